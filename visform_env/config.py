@@ -1,0 +1,739 @@
+"""Scenario parameters: frozen dataclasses, validated in one place, loaded from TOML.
+
+A scenario file has one table per dataclass below (``[camera]``, ``[leader]``, ...). The same
+fields are reachable from Python (``parallel_env(scenario, leader={"speed": 1.0})``) and from
+the command line (``--set leader.speed=1.0``); all three paths end in ``dataclasses.replace``,
+so ``__post_init__`` validates every value however it arrived. Errors name the field, the value
+and what was expected. Degrees appear only here, at the user-facing edge.
+
+The choices the paper leaves open (DESIGN.md) are the defaults below, each with its reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from visform_env.camera import Intrinsics
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
+SOLVER_EXACT = "exact"
+
+
+class ConfigError(ValueError):
+    """A scenario value that is missing, of the wrong type or out of range."""
+
+
+def _fail(path: str, value: Any, expected: str) -> None:
+    raise ConfigError(f"{path}: expected {expected}, got {value!r}")
+
+
+def _check(cond: bool, path: str, value: Any, expected: str) -> None:
+    if not cond:
+        _fail(path, value, expected)
+
+
+def _finite(x: float) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The camera, eqs. (4) to (6). 640 x 480 with a horizontal half-FOV of 55 deg (paper)
+    gives a_m = a_n = 224.1 px and a vertical half-FOV of 47 deg. The paper does not give the
+    feature height; 0.5 m keeps a leader visible down to 0.47 m range."""
+
+    width: int = 640
+    height: int = 480
+    fov_deg: float = 55.0
+    feature_height: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            _check(
+                isinstance(v, int) and v >= 2 and v % 2 == 0,
+                f"camera.{name}",
+                v,
+                "an even integer >= 2 (pixels)",
+            )
+        _check(
+            _finite(self.fov_deg) and 0 < self.fov_deg < 90,
+            "camera.fov_deg",
+            self.fov_deg,
+            "a half field of view in (0, 90) degrees",
+        )
+        _check(
+            _finite(self.feature_height) and self.feature_height > 0,
+            "camera.feature_height",
+            self.feature_height,
+            "a height > 0 (m)",
+        )
+
+    def intrinsics(self, focal_scale: float = 1.0) -> Intrinsics:
+        return Intrinsics.from_fov(
+            self.width, self.height, self.fov_deg, self.feature_height, focal_scale
+        )
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Camera imperfections, all off by default. ``focal_scale`` is the ratio of the focal
+    length the follower assumes to the true one (calibration mismatch); the image itself is
+    unaffected, only what the follower reconstructs from it."""
+
+    pixel_std: float = 0.0
+    round_pixels: bool = False
+    dropout: float = 0.0
+    focal_scale: float = 1.0
+    delay_frames: int = 0
+
+    def __post_init__(self) -> None:
+        _check(
+            _finite(self.pixel_std) and self.pixel_std >= 0,
+            "noise.pixel_std",
+            self.pixel_std,
+            "a standard deviation >= 0 (pixels)",
+        )
+        _check(
+            isinstance(self.round_pixels, bool),
+            "noise.round_pixels",
+            self.round_pixels,
+            "true or false",
+        )
+        _check(
+            _finite(self.dropout) and 0 <= self.dropout < 1,
+            "noise.dropout",
+            self.dropout,
+            "a probability in [0, 1)",
+        )
+        _check(
+            _finite(self.focal_scale) and 0.1 <= self.focal_scale <= 10,
+            "noise.focal_scale",
+            self.focal_scale,
+            "a ratio in [0.1, 10]",
+        )
+        _check(
+            isinstance(self.delay_frames, int) and 0 <= self.delay_frames <= 100,
+            "noise.delay_frames",
+            self.delay_frames,
+            "an integer in [0, 100]",
+        )
+
+    @property
+    def any(self) -> bool:
+        """Whether a step draws random numbers (pixel noise or dropout)."""
+        return self.pixel_std > 0 or self.dropout > 0
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    """eq. (12). k = 4: the superellipse hugs the image rectangle more closely than the
+    ellipse (k = 2) while keeping the gradient moderate at the border."""
+
+    k: int = 4
+
+    def __post_init__(self) -> None:
+        _check(
+            isinstance(self.k, int)
+            and not isinstance(self.k, bool)
+            and self.k >= 2
+            and self.k % 2 == 0
+            and self.k <= 64,
+            "barrier.k",
+            self.k,
+            "an even integer in [2, 64]",
+        )
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Actuator limits of every follower (the paper gives none)."""
+
+    v_max: float = 1.5
+    v_min: float = -1.5
+    omega_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check(_finite(self.v_max) and self.v_max > 0, "robot.v_max", self.v_max, "> 0 (m/s)")
+        _check(
+            _finite(self.v_min) and self.v_min < self.v_max,
+            "robot.v_min",
+            self.v_min,
+            f"< robot.v_max = {self.v_max} (m/s)",
+        )
+        _check(
+            _finite(self.omega_max) and self.omega_max > 0,
+            "robot.omega_max",
+            self.omega_max,
+            "> 0 (rad/s)",
+        )
+
+    @property
+    def lower(self) -> tuple[float, float]:
+        return (self.v_min, -self.omega_max)
+
+    @property
+    def upper(self) -> tuple[float, float]:
+        return (self.v_max, self.omega_max)
+
+
+@dataclass(frozen=True)
+class LeaderConfig:
+    """The scripted leader. Fields a trajectory does not use are ignored by it.
+
+    circle: ``center``, ``radius``, ``start_angle_deg``, ``clockwise``; line: ``start``,
+    ``heading_deg``; figure_eight: ``start`` (its centre), ``size``, ``heading_deg``;
+    waypoints: ``waypoints``, ``loop``; stationary: ``start``, ``heading_deg``. ``speed`` in m/s.
+    """
+
+    trajectory: str = "circle"
+    speed: float = 0.9
+    center: tuple[float, float] = (0.0, 0.0)
+    radius: float = 3.0
+    start_angle_deg: float = 0.0
+    clockwise: bool = False
+    start: tuple[float, float] = (0.0, 0.0)
+    heading_deg: float = 0.0
+    size: float = 6.0
+    waypoints: tuple[tuple[float, float], ...] = ()
+    loop: bool = True
+
+    def __post_init__(self) -> None:
+        _check(
+            self.trajectory in TRAJECTORIES,
+            "leader.trajectory",
+            self.trajectory,
+            f"one of {', '.join(TRAJECTORIES)}",
+        )
+        _check(_finite(self.speed) and self.speed >= 0, "leader.speed", self.speed, ">= 0 (m/s)")
+        _check(_finite(self.radius) and self.radius > 0, "leader.radius", self.radius, "> 0 (m)")
+        _check(_finite(self.size) and self.size > 0, "leader.size", self.size, "> 0 (m)")
+        for name in ("start_angle_deg", "heading_deg"):
+            _check(
+                _finite(getattr(self, name)),
+                f"leader.{name}",
+                getattr(self, name),
+                "a finite angle (degrees)",
+            )
+        if self.trajectory == "waypoints":
+            _check(
+                len(self.waypoints) >= 2,
+                "leader.waypoints",
+                self.waypoints,
+                "at least two [x, y] points",
+            )
+            pairs = list(zip(self.waypoints[:-1], self.waypoints[1:], strict=True))
+            if self.loop:
+                pairs.append((self.waypoints[-1], self.waypoints[0]))
+            _check(
+                all(p != q for p, q in pairs),
+                "leader.waypoints",
+                self.waypoints,
+                "consecutive points that differ (including last to first when loop)",
+            )
+
+    def start_pose(self) -> tuple[float, float, float]:
+        from visform_env.trajectories import leader_state
+
+        pos, heading, _ = leader_state(self, 0.0)
+        return float(pos[0]), float(pos[1]), float(heading)
+
+
+@dataclass(frozen=True)
+class FormationConfig:
+    """The formation: a named ``shape`` (scaled by ``scale``), explicit ``points``, or explicit
+    ``edges`` ``[follower, leader, distance]`` with robot names R1..RN (R1 the leader)."""
+
+    shape: str = ""
+    scale: float = 1.0
+    points: tuple[tuple[float, float], ...] = ()
+    edges: tuple[tuple[str, str, float], ...] = ()
+    min_angle_deg: float = 20.0
+    max_angle_deg: float = 100.0
+
+    def __post_init__(self) -> None:
+        given = [n for n in ("shape", "points", "edges") if getattr(self, n)]
+        _check(
+            len(given) == 1,
+            "formation",
+            given or "nothing",
+            "exactly one of shape, points or edges",
+        )
+        _check(_finite(self.scale) and self.scale > 0, "formation.scale", self.scale, "> 0")
+
+    def build(self):
+        """The validated ``Formation`` (Proposition 1)."""
+        from visform_env import formation as fm
+
+        Formation, FormationError = fm.Formation, fm.FormationError
+        try:
+            if self.edges:
+                return Formation.from_edges(self.edges)
+            pts = fm.shape_points(self.shape) if self.shape else self.points
+            return Formation.from_points(
+                [(self.scale * x, self.scale * y) for x, y in pts],
+                min_angle_deg=self.min_angle_deg,
+                max_angle_deg=self.max_angle_deg,
+            )
+        except FormationError as e:
+            raise ConfigError(f"formation: {e}") from e
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    """Initial follower poses. ``poses`` maps robot names to ``[x, y, heading_deg]``; robots not
+    listed start at their place in the formation's shape, placed behind the leader's start and
+    facing their leaders. ``random`` perturbs those places (seeded by ``reset``) and keeps a draw
+    only if every follower sees its leaders."""
+
+    poses: tuple[tuple[str, tuple[float, float, float]], ...] = ()
+    random: bool = False
+    position_std: float = 0.3
+    heading_std_deg: float = 10.0
+    max_tries: int = 200
+
+    def __post_init__(self) -> None:
+        for name, pose in self.poses:
+            _check(
+                len(pose) == 3 and all(_finite(v) for v in pose),
+                f"initial.poses.{name}",
+                pose,
+                "[x, y, heading_deg] with finite numbers",
+            )
+        _check(
+            _finite(self.position_std) and self.position_std >= 0,
+            "initial.position_std",
+            self.position_std,
+            ">= 0 (m)",
+        )
+        _check(
+            _finite(self.heading_std_deg) and self.heading_std_deg >= 0,
+            "initial.heading_std_deg",
+            self.heading_std_deg,
+            ">= 0 (degrees)",
+        )
+        _check(
+            isinstance(self.max_tries, int) and self.max_tries >= 1,
+            "initial.max_tries",
+            self.max_tries,
+            "an integer >= 1",
+        )
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """Time step and length. dt = 0.05 s is a 20 Hz camera; the paper gives neither."""
+
+    dt: float = 0.05
+    duration: float = 30.0
+    max_cycles: int = 0
+    lost_timeout: float = math.inf
+
+    def __post_init__(self) -> None:
+        _check(_finite(self.dt) and 0 < self.dt <= 1, "episode.dt", self.dt, "a step in (0, 1] s")
+        _check(
+            _finite(self.duration) and self.duration > 0,
+            "episode.duration",
+            self.duration,
+            "> 0 (s)",
+        )
+        _check(
+            isinstance(self.max_cycles, int) and self.max_cycles >= 0,
+            "episode.max_cycles",
+            self.max_cycles,
+            "an integer >= 0 (0: duration / dt)",
+        )
+        _check(
+            isinstance(self.lost_timeout, (int, float)) and self.lost_timeout > 0,
+            "episode.lost_timeout",
+            self.lost_timeout,
+            "> 0 s (inf: never terminate)",
+        )
+
+    @property
+    def steps(self) -> int:
+        return self.max_cycles or max(1, round(self.duration / self.dt))
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Per follower and step: ``-formation * sum_j |e_j| - visibility * (leaders out of view)
+    - effort * |a|^2`` with ``a`` the normalised action, ``e_j = ||r_j|| - d_j``."""
+
+    formation: float = 1.0
+    visibility: float = 1.0
+    effort: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("formation", "visibility", "effort"):
+            v = getattr(self, name)
+            _check(_finite(v) and v >= 0, f"reward.{name}", v, "a weight >= 0")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """How a follower tracks its leaders from its images (``visform_env.estimation``).
+
+    ``method = "difference"``: the leader velocity from two successive frames and odometry
+    (Sec. 3.2), optionally smoothed (``smoothing`` = weight of the previous estimate);
+    ``"kalman"``: a constant-velocity Kalman filter with odometry as the known input, leader
+    acceleration noise ``accel_std`` (m/s^2) and pixel noise from ``[noise]``. A leader missed
+    for at most ``coast_frames`` frames is carried forward by dead reckoning and still counts as
+    tracked (rows of the shield); a longer gap drops it until it is seen again."""
+
+    method: str = "difference"
+    smoothing: float = 0.0
+    accel_std: float = 2.0
+    coast_frames: int = 5
+
+    def __post_init__(self) -> None:
+        _check(
+            self.method in ("difference", "kalman"),
+            "estimator.method",
+            self.method,
+            "'difference' or 'kalman'",
+        )
+        _check(
+            _finite(self.smoothing) and 0 <= self.smoothing < 1,
+            "estimator.smoothing",
+            self.smoothing,
+            "a weight in [0, 1)",
+        )
+        _check(
+            _finite(self.accel_std) and self.accel_std > 0,
+            "estimator.accel_std",
+            self.accel_std,
+            "> 0 (m/s^2)",
+        )
+        _check(
+            isinstance(self.coast_frames, int) and 0 <= self.coast_frames <= 1000,
+            "estimator.coast_frames",
+            self.coast_frames,
+            "an integer in [0, 1000]",
+        )
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """The CBF-QP of eq. (13); see ``safety.filter`` for the meaning of each field.
+
+    ``condition = "discrete"`` enforces ``h(r_{k+1}) >= margin + (1 - gamma dt)(h - margin)`` on
+    the exact one-step prediction (linearised ``iterations`` times); ``"continuous"`` is eq. (13)
+    as written. ``observe = "camera"`` uses only what the follower measures (tracked by
+    ``[estimator]``); ``"ground_truth"`` the true relative state and leader velocity (ablation).
+    ``robust`` tightens the discrete condition by that many standard deviations of the
+    predicted barrier, from the estimator's covariance (0: off). ``margin`` is in barrier
+    units: with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge."""
+
+    gamma: float = 2.0
+    margin: float = 0.05
+    condition: str = "discrete"
+    iterations: int = 2
+    solver: str = SOLVER_EXACT
+    slack_weight: float = 1e4
+    observe: str = "camera"
+    robust: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check(
+            _finite(self.gamma) and self.gamma > 0,
+            "shield.gamma",
+            self.gamma,
+            "alpha(h) = gamma h with gamma > 0",
+        )
+        _check(
+            _finite(self.margin) and 0 <= self.margin < 1,
+            "shield.margin",
+            self.margin,
+            "a barrier margin in [0, 1)",
+        )
+        _check(
+            self.condition in ("discrete", "continuous"),
+            "shield.condition",
+            self.condition,
+            "'discrete' or 'continuous'",
+        )
+        _check(
+            isinstance(self.iterations, int) and 1 <= self.iterations <= 10,
+            "shield.iterations",
+            self.iterations,
+            "an integer in [1, 10]",
+        )
+        _check(
+            isinstance(self.solver, str) and self.solver != "",
+            "shield.solver",
+            self.solver,
+            "'exact' or a qpsolvers solver name",
+        )
+        _check(
+            _finite(self.slack_weight) and self.slack_weight > 0,
+            "shield.slack_weight",
+            self.slack_weight,
+            "> 0",
+        )
+        _check(
+            self.observe in ("camera", "ground_truth"),
+            "shield.observe",
+            self.observe,
+            "'camera' or 'ground_truth'",
+        )
+        _check(
+            _finite(self.robust) and 0 <= self.robust <= 10,
+            "shield.robust",
+            self.robust,
+            "a number of standard deviations in [0, 10]",
+        )
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The nominal controller, eq. (14) with ``f_i = gain sum_j (||r_j||^2 - d_j^2) r_j``."""
+
+    gain: float = 0.5
+    feedforward: bool = False
+
+    def __post_init__(self) -> None:
+        _check(_finite(self.gain) and self.gain > 0, "controller.gain", self.gain, "> 0")
+        _check(
+            isinstance(self.feedforward, bool),
+            "controller.feedforward",
+            self.feedforward,
+            "true or false",
+        )
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    name: str = "custom"
+    description: str = ""
+    formation: FormationConfig = field(
+        default_factory=lambda: FormationConfig(edges=(("R2", "R1", 2.8),))
+    )
+    initial: InitialConfig = field(default_factory=InitialConfig)
+    leader: LeaderConfig = field(default_factory=LeaderConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    barrier: BarrierConfig = field(default_factory=BarrierConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def __post_init__(self) -> None:
+        formation = self.formation.build()
+        object.__setattr__(self, "_formation", formation)
+        followers = ", ".join(formation.names[i] for i in formation.followers)
+        for name, _ in self.initial.poses:
+            _check(
+                name in formation.names and name != formation.names[formation.leader],
+                f"initial.poses.{name}",
+                name,
+                f"a follower's name, one of {followers} (the leader's pose comes from [leader])",
+            )
+
+    @property
+    def formation_graph(self):
+        """The validated ``Formation`` built from ``[formation]``."""
+        return self._formation
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data (TOML-compatible apart from ``inf``), e.g. to save a resolved config."""
+        out = dataclasses.asdict(self)
+        out["initial"]["poses"] = {n: list(p) for n, p in self.initial.poses}
+        return out
+
+
+SECTIONS = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}
+
+
+# --------------------------------------------------------------------------- conversion
+
+
+def _convert(value: Any, tp: Any, path: str) -> Any:
+    """Convert TOML data to the annotated field type, or fail naming ``path``."""
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        _check(isinstance(value, bool), path, value, "true or false")
+        return value
+    if tp is int:
+        _check(isinstance(value, int) and not isinstance(value, bool), path, value, "an integer")
+        return value
+    if tp is float:
+        _check(
+            isinstance(value, (int, float)) and not isinstance(value, bool), path, value, "a number"
+        )
+        return float(value)
+    if tp is str:
+        _check(isinstance(value, str), path, value, "a string")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        for arg in args:
+            try:
+                return _convert(value, arg, path)
+            except ConfigError:
+                continue
+        _fail(path, value, " or ".join(getattr(a, "__name__", str(a)) for a in args))
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if path.endswith("initial.poses"):
+            _check(isinstance(value, Mapping), path, value, "a table {name = [x, y, heading_deg]}")
+            return tuple(
+                (str(k), _convert(v, tuple[float, float, float], f"{path}.{k}"))
+                for k, v in value.items()
+            )
+        _check(isinstance(value, (list, tuple)), path, value, "a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
+        _check(len(value) == len(args), path, value, f"a list of {len(args)} values")
+        return tuple(
+            _convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
+        )
+    raise TypeError(f"unsupported config type {tp!r} at {path}")  # pragma: no cover
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _replace_section(section_obj: Any, section: str, values: Mapping[str, Any]) -> Any:
+    cls = type(section_obj)
+    hints = _hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    changes = {}
+    for key, value in values.items():
+        if key not in names:
+            raise ConfigError(f"{section}.{key}: unknown field; [{section}] has {', '.join(names)}")
+        changes[key] = _convert(value, hints[key], f"{section}.{key}")
+    if section == "formation" and {"shape", "points", "edges"} & changes.keys():
+        # choosing one way to give the formation clears the others
+        for other in ("shape", "points", "edges"):
+            if other not in changes:
+                changes[other] = type(getattr(section_obj, other))()
+    return dataclasses.replace(section_obj, **changes)
+
+
+def apply(config: ScenarioConfig, data: Mapping[str, Any]) -> ScenarioConfig:
+    """Apply nested data ``{section: {field: value}}`` (as TOML gives it) to ``config``."""
+    changes: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in ("name", "description"):
+            changes[key] = _convert(value, str, key)
+        elif key in SECTIONS:
+            _check(isinstance(value, Mapping), key, value, f"a table [{key}]")
+            changes[key] = _replace_section(getattr(config, key), key, value)
+        else:
+            raise ConfigError(
+                f"{key}: unknown section; a scenario has name, description, "
+                + ", ".join(f"[{s}]" for s in SECTIONS if s not in ("name", "description"))
+            )
+    return dataclasses.replace(config, **changes)
+
+
+def parse_override(item: str) -> tuple[str, str, Any]:
+    """``"section.field=value"`` -> ``(section, field, value)``; the value is read as TOML, and a
+    bare word that is not TOML (``--set leader.trajectory=line``) as a string."""
+    key, sep, raw = item.partition("=")
+    section, dot, name = key.strip().partition(".")
+    if not sep or not dot or not section or not name:
+        raise ConfigError(f"--set {item!r}: expected section.field=value, e.g. leader.speed=1.2")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return section, name, value
+
+
+def overrides_to_data(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Dotted overrides (``"a.b=v"`` strings or ``{"a.b": v}``) as nested data for ``apply``."""
+    items = (
+        [(*k.split(".", 1), v) if "." in k else (k, "", v) for k, v in overrides.items()]
+        if isinstance(overrides, Mapping)
+        else [parse_override(s) for s in overrides]
+    )
+    data: dict[str, dict[str, Any]] = {}
+    for section, name, value in items:
+        if not name:
+            raise ConfigError(f"{section!r}: expected section.field, e.g. leader.speed")
+        data.setdefault(section, {})[name] = value
+    return data
+
+
+# --------------------------------------------------------------------------- scenarios
+
+
+def list_scenarios() -> dict[str, str]:
+    """Bundled scenario names with their one-line descriptions."""
+    out = {}
+    for path in sorted(SCENARIO_DIR.glob("*.toml")):
+        with path.open("rb") as fh:
+            out[path.stem] = tomllib.load(fh).get("description", "")
+    return out
+
+
+def scenario_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ConfigError(f"scenario: no such file {str(p)!r}")
+        return p
+    bundled = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not bundled.is_file():
+        raise ConfigError(
+            f"scenario: unknown name {str(name_or_path)!r}; bundled scenarios are "
+            f"{', '.join(list_scenarios())}, or give a path to a .toml file"
+        )
+    return bundled
+
+
+def load_scenario(
+    scenario: str | Path | ScenarioConfig = "paper_single",
+    overrides: Iterable[str] | Mapping[str, Any] = (),
+    **sections: Mapping[str, Any],
+) -> ScenarioConfig:
+    """Load a bundled scenario by name, or a TOML file by path, then apply overrides.
+
+    ``overrides`` are dotted (``["leader.speed=1.2"]`` or ``{"leader.speed": 1.2}``);
+    ``sections`` are nested (``leader={"speed": 1.2}``).
+    """
+    if isinstance(scenario, ScenarioConfig):
+        config = scenario
+    else:
+        path = scenario_path(scenario)
+        try:
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{path}: not valid TOML: {e}") from e
+        data.setdefault("name", path.stem)
+        try:
+            # start from an empty-formation default so the file's formation is the only one
+            config = apply(ScenarioConfig(), data)
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from e
+    extra = overrides_to_data(overrides)
+    for section, values in sections.items():
+        extra.setdefault(section, {}).update(values)
+    return apply(config, extra) if extra else config
