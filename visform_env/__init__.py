@@ -1,0 +1,33 @@
+"""visform: vision-based formation control under camera field-of-view limits.
+
+import visform_env
+env = visform_env.parallel_env(scenario="paper_single", render_mode="rgb_array")
+"""
+
+from __future__ import annotations
+
+from pettingzoo.utils import parallel_to_aec
+
+from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load_scenario
+from visform_env.env import FormationEnv
+
+__all__ = [
+    "ConfigError",
+    "FormationEnv",
+    "ScenarioConfig",
+    "env",
+    "list_scenarios",
+    "load_scenario",
+    "parallel_env",
+]
+
+
+def parallel_env(scenario: str | ScenarioConfig = "paper_single", **kwargs) -> FormationEnv:
+    """The PettingZoo parallel env. ``kwargs``: ``render_mode``, ``max_cycles``, ``overrides``
+    (dotted, ``{"leader.speed": 1.2}``) or whole sections (``leader={"speed": 1.2}``)."""
+    return FormationEnv(scenario, **kwargs)
+
+
+def env(scenario: str | ScenarioConfig = "paper_single", **kwargs):
+    """The AEC form of ``parallel_env`` (PettingZoo's ``parallel_to_aec``)."""
+    return parallel_to_aec(parallel_env(scenario, **kwargs))

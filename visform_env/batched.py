@@ -1,0 +1,135 @@
+"""B copies of a scenario stepped at once, optionally behind the batched safety filter.
+
+Arrays throughout: observations ``(B, F, OBS_DIM)``, actions ``(B, F, 2)``, rewards ``(B, F)``,
+``terminated``/``truncated`` ``(B,)``. The physics is ``FormationCore`` (the same code as the
+PettingZoo env, which is this core at B = 1), so copy ``b`` seeded with ``s`` reproduces
+``parallel_env(...).reset(seed=s)`` step for step.
+
+With ``autoreset=True`` a copy whose episode ended is reset inside ``step`` (with its own
+generator, as a single env reset without a seed would be); its last observation is returned in
+``info["final_observation"]`` and the returned observation is the new episode's first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+
+from visform_env.config import ScenarioConfig, ShieldConfig, load_scenario
+from visform_env.core import FormationCore
+
+
+class BatchedFormationEnv:
+    def __init__(
+        self,
+        scenario: str | ScenarioConfig = "paper_single",
+        num_envs: int = 1,
+        *,
+        shield: bool | ShieldConfig | Mapping[str, Any] = False,
+        autoreset: bool = True,
+        overrides: Mapping[str, Any] | Sequence[str] = (),
+        **sections: Mapping[str, Any],
+    ):
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
+        self.config = load_scenario(scenario, overrides, **sections)
+        self.core = FormationCore(self.config)
+        self.num_envs = num_envs
+        self.autoreset = autoreset
+        self.possible_agents = list(self.core.agents)
+        self.n_followers = self.core.n_followers
+        self.state = self.core.new_state(num_envs)
+        self.rngs = [seeding.np_random()[0] for _ in range(num_envs)]
+        self.filter = None
+        if shield:
+            from safety.filter import SafetyFilter
+
+            opts = self.config.shield
+            if isinstance(shield, ShieldConfig):
+                opts = shield
+            elif isinstance(shield, Mapping):
+                opts = load_scenario(self.config, shield=dict(shield)).shield
+            self.filter = SafetyFilter(self.config, (num_envs, self.n_followers), opts)
+        self._obs: np.ndarray | None = None
+        self._done = np.zeros(num_envs, dtype=bool)
+
+    @property
+    def shielded(self) -> bool:
+        return self.filter is not None
+
+    def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
+        """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
+        if seed is not None:
+            seeds = (
+                [seed + b for b in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+            )
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"reset: {len(seeds)} seeds for {self.num_envs} copies")
+            self.rngs = [seeding.np_random(int(s))[0] for s in seeds]
+        self.core.reset(self.state, self.rngs)
+        if self.filter is not None:
+            self.filter.reset()
+        self._done[:] = False
+        self._obs = self.core.observe(self.state)
+        return self._obs, self._info()
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        if self._obs is None:
+            raise RuntimeError("step() called before reset()")
+        actions = np.asarray(actions)
+        expected = (self.num_envs, self.n_followers, 2)
+        if actions.shape != expected:
+            raise ValueError(f"actions: expected shape {expected}, got {actions.shape}")
+        if actions.dtype.kind not in "fiu":
+            raise ValueError(f"actions: expected real numbers, got dtype {actions.dtype}")
+        bad = ~np.all(np.isfinite(actions), axis=-1)
+        if bad.any():
+            b, f = np.argwhere(bad)[0]
+            raise ValueError(
+                f"actions: non-finite action {actions[b, f].tolist()} for copy {b}, agent "
+                f"{self.possible_agents[f]}"
+            )
+        if not self.autoreset and self._done.all():
+            raise RuntimeError("step() called after every copy's episode ended; call reset()")
+        shield_info = None
+        if self.filter is not None:
+            truth = visible = None
+            if self.filter.options.observe == "ground_truth":
+                truth = self.core.ground_truth(self.state)
+                visible = self.state.visible
+            res = self.filter.filter(self._obs, actions, truth, visible)
+            shield_info = res
+            actions = res.action
+        rewards, terminated, truncated = self.core.step(self.state, actions, self.rngs)
+        obs = self.core.observe(self.state)
+        info = self._info()
+        if shield_info is not None:
+            info["shield"] = shield_info
+        done = terminated | truncated
+        if self.autoreset and done.any():
+            info["final_observation"] = obs.copy()
+            idx = np.flatnonzero(done)
+            self.core.reset(self.state, self.rngs, idx)
+            if self.filter is not None:
+                self.filter.reset(done)
+            obs = self.core.observe(self.state)
+        else:
+            self._done |= done
+        self._obs = obs
+        return obs, rewards, terminated, truncated, info
+
+    def _info(self) -> dict[str, Any]:
+        """Ground truth per copy (copies: an autoreset overwrites the state)."""
+        s = self.state
+        return {
+            "barrier": s.barrier.copy(),
+            "formation_error": s.formation_error.copy(),
+            "visible": s.visible.copy(),
+            "poses": s.poses.copy(),
+            "t": s.t.copy(),
+        }

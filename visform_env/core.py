@@ -1,0 +1,324 @@
+"""The shared, vectorised simulation core: B copies of one scenario as arrays.
+
+``FormationCore`` holds a scenario's static arrays; ``SimState`` holds the state of B copies
+(shapes ``(B, robots, ...)`` and ``(B, followers, slots, ...)``). ``reset`` and ``step`` are
+orchestration over the pure functions of ``camera``, ``dynamics``, ``trajectories`` and
+``safety.barrier``; the PettingZoo env is this core at B = 1, the batched env is it at any B.
+
+Slots: each follower has two leader slots, its leaders in increasing index order; the first
+follower's second slot is empty (``slot_mask`` False) and reads as zeros everywhere.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from safety.barrier import true_barrier
+from visform_env.camera import in_image, project, relative_body, rotate_world_to_body
+from visform_env.config import ScenarioConfig
+from visform_env.dynamics import unicycle_step, wrap_angle
+from visform_env.trajectories import leader_state
+
+#: Per slot: m/a, n/b, visible flag, desired distance (m); then the own last (v, omega),
+#: normalised to the action range.
+SLOT_FEATURES = 4
+OBS_DIM = 2 * SLOT_FEATURES + 2
+#: Upper bound of the desired-distance feature (m): fixed so all scenarios share one space.
+MAX_DISTANCE = 100.0
+#: A random initial pose is kept only if every leader's barrier is at least this.
+INITIAL_BARRIER_MIN = 0.1
+
+
+def observation_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the observation Box, the same for every scenario."""
+    slot_low = [-1.0, -1.0, 0.0, 0.0]
+    slot_high = [1.0, 1.0, 1.0, MAX_DISTANCE]
+    low = np.array(slot_low * 2 + [-1.0, -1.0], dtype=np.float32)
+    high = np.array(slot_high * 2 + [1.0, 1.0], dtype=np.float32)
+    return low, high
+
+
+@dataclass
+class SimState:
+    """Mutable state of B copies. Arrays are owned by the state and updated in place."""
+
+    t: np.ndarray  # (B,) s
+    steps: np.ndarray  # (B,) int
+    poses: np.ndarray  # (B, R, 3) world poses, the leader's row from its trajectory
+    vel_world: np.ndarray  # (B, R, 2) world velocity over the last step (leader: current)
+    u_last: np.ndarray  # (B, F, 2) last applied (v, omega)
+    lost: np.ndarray  # (B, F) s since a follower last saw all its leaders
+    pixel_hist: np.ndarray  # (B, D+1, F, 2, 2) captured frames, newest first
+    seen_hist: np.ndarray  # (B, D+1, F, 2) detections in those frames
+    # derived after every reset/step
+    rel_body: np.ndarray  # (B, F, 2, 2) true leader positions in F_i
+    barrier: np.ndarray  # (B, F, 2) true h (eq. 12), 0 in empty slots
+    visible: np.ndarray  # (B, F, 2) true: in front and inside the image
+    formation_error: np.ndarray  # (B, F, 2) ||r|| - d, 0 in empty slots
+
+    @property
+    def num_envs(self) -> int:
+        return self.t.shape[0]
+
+
+class FormationCore:
+    """Static scenario arrays and the batched reset/step."""
+
+    def __init__(self, config: ScenarioConfig):
+        self.config = config
+        f = config.formation_graph
+        self.formation = f
+        self.names = tuple(f.names)
+        self.n_robots = len(f.names)
+        self.leader = f.leader
+        self.followers = np.asarray(f.followers, dtype=np.intp)
+        self.agents = tuple(f.names[i] for i in f.followers)
+        self.n_followers = len(self.agents)
+        self.slot_mask = np.asarray(f.slot_mask, dtype=bool)
+        # empty slots point at the leader so gathers stay valid; masks zero them out
+        self.slot_leaders = np.where(self.slot_mask, f.slot_leaders, f.leader).astype(np.intp)
+        self.slot_distance = np.where(self.slot_mask, f.slot_distance, 0.0)
+        self.leader_names = tuple(
+            tuple(f.names[j] for j, ok in zip(row, mask, strict=True) if ok)
+            for row, mask in zip(self.slot_leaders, self.slot_mask, strict=True)
+        )
+        self.intr_true = config.camera.intrinsics()
+        self.intr_assumed = config.camera.intrinsics(config.noise.focal_scale)
+        self.k = config.barrier.k
+        self.dt = config.episode.dt
+        self.max_steps = config.episode.steps
+        self.lower = np.array(config.robot.lower)
+        self.upper = np.array(config.robot.upper)
+        self.delay = config.noise.delay_frames
+        self.obs_low, self.obs_high = observation_bounds()
+        if np.any(self.slot_distance > MAX_DISTANCE):
+            raise ValueError(f"desired distances must be <= {MAX_DISTANCE} m")
+        self._base_poses = self._formation_poses()
+        self._check_initial_view()
+
+    # ------------------------------------------------------------------ actions
+
+    def action_to_input(self, action: np.ndarray) -> np.ndarray:
+        """Normalised action in [-1, 1]^2 (clipped) to physical (v, omega)."""
+        a = np.clip(action, -1.0, 1.0)
+        return self.lower + 0.5 * (a + 1.0) * (self.upper - self.lower)
+
+    def input_to_action(self, u: np.ndarray) -> np.ndarray:
+        """Physical (v, omega) to the normalised action range (the inverse of the above)."""
+        return 2.0 * (u - self.lower) / (self.upper - self.lower) - 1.0
+
+    # ------------------------------------------------------------------ initial poses
+
+    def _formation_poses(self) -> np.ndarray:
+        """Follower poses from ``[initial]``: listed poses, else the shape behind the leader."""
+        cfg = self.config
+        x0, y0, psi0 = cfg.leader.start_pose()
+        shape = np.asarray(self.formation.positions, dtype=float)
+        rel = shape - shape[self.leader]
+        c, s = math.cos(psi0), math.sin(psi0)
+        placed = np.stack(
+            (x0 + c * rel[:, 0] - s * rel[:, 1], y0 + s * rel[:, 0] + c * rel[:, 1]), 1
+        )
+        poses = np.zeros((self.n_robots, 3))
+        poses[:, :2] = placed
+        poses[self.leader] = (x0, y0, psi0)
+        for i, row, mask in zip(self.followers, self.slot_leaders, self.slot_mask, strict=True):
+            target = placed[row[mask]].mean(axis=0) - placed[i]
+            poses[i, 2] = math.atan2(target[1], target[0])
+        listed = dict(cfg.initial.poses)
+        for i, name in enumerate(self.names):
+            if name in listed:
+                x, y, hd = listed[name]
+                poses[i] = (x, y, math.radians(hd))
+        return poses
+
+    def _check_initial_view(self) -> None:
+        """Fixed initial poses must let every follower see its leaders (fail loudly if not)."""
+        if self.config.initial.random:
+            return
+        rel = self._rel_body(self._base_poses[None])[0]
+        pixel, in_front = project(rel, self.intr_true)
+        vis = in_image(pixel, in_front, self.intr_true)
+        for fi, agent in enumerate(self.agents):
+            for s in range(2):
+                if self.slot_mask[fi, s] and not vis[fi, s]:
+                    leader = self.names[self.slot_leaders[fi, s]]
+                    bearing = math.degrees(math.atan2(rel[fi, s, 1], rel[fi, s, 0]))
+                    raise ValueError(
+                        f"initial pose of {agent} does not see its leader {leader}: bearing "
+                        f"{bearing:.1f} deg, range {np.hypot(*rel[fi, s]):.2f} m, camera "
+                        f"half-FOV {self.config.camera.fov_deg} deg, minimum range "
+                        f"{self.intr_true.min_depth:.2f} m; set initial.poses.{agent}"
+                    )
+
+    def _random_poses(self, rng: np.random.Generator) -> np.ndarray:
+        cfg = self.config.initial
+        for _ in range(cfg.max_tries):
+            poses = self._base_poses.copy()
+            noise = rng.normal(size=(self.n_followers, 3))
+            poses[self.followers, :2] += cfg.position_std * noise[:, :2]
+            poses[self.followers, 2] = wrap_angle(
+                poses[self.followers, 2] + math.radians(cfg.heading_std_deg) * noise[:, 2]
+            )
+            rel = self._rel_body(poses[None])[0]
+            h = true_barrier(rel, self.intr_true, self.k)
+            if np.all(h[self.slot_mask] >= INITIAL_BARRIER_MIN):
+                return poses
+        raise RuntimeError(
+            f"no random initial pose in {cfg.max_tries} tries lets every follower see its "
+            "leaders; lower initial.position_std / initial.heading_std_deg"
+        )
+
+    # ------------------------------------------------------------------ sensing
+
+    def _rel_body(self, poses: np.ndarray) -> np.ndarray:
+        """True leader positions in each follower's F_i, ``(B, F, 2, 2)``, eq. (3)."""
+        follower = poses[:, self.followers][:, :, None, :]
+        leader_pos = poses[:, self.slot_leaders, :2]
+        return relative_body(follower, leader_pos)
+
+    def _sense(self, state: SimState) -> np.ndarray:
+        """Ground truth after a reset or step; returns the true pixels ``(B, F, 2, 2)``."""
+        rel = self._rel_body(state.poses)
+        state.rel_body[:] = rel
+        pixel, in_front = project(rel, self.intr_true)
+        mask = self.slot_mask
+        state.visible[:] = in_image(pixel, in_front, self.intr_true) & mask
+        state.barrier[:] = np.where(mask, true_barrier(rel, self.intr_true, self.k), 0.0)
+        dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
+        state.formation_error[:] = np.where(mask, dist - self.slot_distance, 0.0)
+        return pixel
+
+    def _capture(self, state: SimState, pixel: np.ndarray, rngs, idx: np.ndarray | None) -> None:
+        """One camera frame per copy: noise, rounding, dropout; pushed into the delay line."""
+        noise = self.config.noise
+        seen = state.visible.copy()
+        if noise.any:
+            # each copy draws from its own generator so copies match single envs seed for seed
+            todo = range(state.num_envs) if idx is None else idx
+            for b in todo:
+                g = rngs[b]
+                if noise.pixel_std > 0:
+                    pixel[b] += noise.pixel_std * g.normal(size=pixel[b].shape)
+                if noise.dropout > 0:
+                    seen[b] &= g.random(size=seen[b].shape) >= noise.dropout
+        if noise.round_pixels:
+            pixel = np.round(pixel)
+        if noise.pixel_std > 0 or noise.round_pixels:
+            # a detector reports only points that land inside the image
+            seen &= (np.abs(pixel[..., 0]) <= self.intr_true.a) & (
+                np.abs(pixel[..., 1]) <= self.intr_true.b
+            )
+        pixel = np.where(seen[..., None], pixel, 0.0)
+        if idx is None:
+            if self.delay:
+                state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
+                state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
+            state.pixel_hist[:, 0] = pixel
+            state.seen_hist[:, 0] = seen
+        else:  # a reset: the delay line holds only this first frame
+            state.pixel_hist[idx] = pixel[idx][:, None]
+            state.seen_hist[idx] = seen[idx][:, None]
+
+    # ------------------------------------------------------------------ reset / step
+
+    def new_state(self, num_envs: int) -> SimState:
+        B, R, F, D = num_envs, self.n_robots, self.n_followers, self.delay
+        return SimState(
+            t=np.zeros(B),
+            steps=np.zeros(B, dtype=np.int64),
+            poses=np.zeros((B, R, 3)),
+            vel_world=np.zeros((B, R, 2)),
+            u_last=np.zeros((B, F, 2)),
+            lost=np.zeros((B, F)),
+            pixel_hist=np.zeros((B, D + 1, F, 2, 2)),
+            seen_hist=np.zeros((B, D + 1, F, 2), dtype=bool),
+            rel_body=np.zeros((B, F, 2, 2)),
+            barrier=np.zeros((B, F, 2)),
+            visible=np.zeros((B, F, 2), dtype=bool),
+            formation_error=np.zeros((B, F, 2)),
+        )
+
+    def reset(self, state: SimState, rngs, idx: np.ndarray | None = None) -> None:
+        """Reset the copies ``idx`` (all if None) in place; ``rngs[b]`` is copy b's generator."""
+        idx = np.arange(state.num_envs) if idx is None else np.asarray(idx, dtype=np.intp)
+        if idx.size == 0:
+            return
+        state.t[idx] = 0.0
+        state.steps[idx] = 0
+        if self.config.initial.random:
+            state.poses[idx] = np.stack([self._random_poses(rngs[b]) for b in idx])
+        else:
+            state.poses[idx] = self._base_poses
+        state.vel_world[idx] = 0.0
+        _, _, vel = leader_state(self.config.leader, 0.0)
+        state.vel_world[idx, self.leader] = vel
+        state.u_last[idx] = 0.0
+        state.lost[idx] = 0.0
+        pixel = self._sense(state)
+        self._capture(state, pixel, rngs, idx)
+
+    def step(self, state: SimState, action: np.ndarray, rngs) -> tuple[np.ndarray, ...]:
+        """Advance all copies by one step with normalised actions ``(B, F, 2)``.
+
+        Returns ``(rewards (B, F), terminated (B,), truncated (B,))``.
+        """
+        u = self.action_to_input(action)
+        fol = state.poses[:, self.followers]
+        new = unicycle_step(fol, u, self.dt)
+        state.poses[:, self.followers] = new
+        state.vel_world[:, self.followers] = (new[..., :2] - fol[..., :2]) / self.dt
+        state.u_last[:] = u
+        state.t += self.dt
+        state.steps += 1
+        pos, heading, vel = leader_state(self.config.leader, state.t)
+        state.poses[:, self.leader, :2] = pos
+        state.poses[:, self.leader, 2] = heading
+        state.vel_world[:, self.leader] = vel
+        pixel = self._sense(state)
+        self._capture(state, pixel, rngs, None)
+
+        all_seen = np.all(state.visible | ~self.slot_mask, axis=-1)
+        state.lost[:] = np.where(all_seen, 0.0, state.lost + self.dt)
+        terminated = np.any(state.lost > self.config.episode.lost_timeout, axis=-1)
+        truncated = state.steps >= self.max_steps
+        return self.reward(state, action), terminated, truncated & ~terminated
+
+    def reward(self, state: SimState, action: np.ndarray) -> np.ndarray:
+        """Per follower: formation, visibility and effort terms (``RewardConfig``)."""
+        w = self.config.reward
+        err = np.sum(np.abs(state.formation_error), axis=-1)
+        lost = np.sum(self.slot_mask & ~state.visible, axis=-1)
+        a = np.clip(action, -1.0, 1.0)
+        effort = a[..., 0] ** 2 + a[..., 1] ** 2
+        return -(w.formation * err + w.visibility * lost + w.effort * effort)
+
+    # ------------------------------------------------------------------ outputs
+
+    def measurement(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
+        """What each follower's camera delivers now: centred pixels ``(B, F, 2, 2)`` (zero where
+        not detected) and detections ``(B, F, 2)``, ``noise.delay_frames`` frames old."""
+        return state.pixel_hist[:, self.delay], state.seen_hist[:, self.delay]
+
+    def observe(self, state: SimState) -> np.ndarray:
+        """Observations ``(B, F, OBS_DIM)`` float32: per slot (m/a, n/b, seen, d), own (v, w)."""
+        pixel, seen = self.measurement(state)
+        B, F = state.num_envs, self.n_followers
+        obs = np.empty((B, F, OBS_DIM), dtype=np.float32)
+        slots = obs[..., : 2 * SLOT_FEATURES].reshape(B, F, 2, SLOT_FEATURES)
+        slots[..., 0] = pixel[..., 0] / self.intr_true.a
+        slots[..., 1] = pixel[..., 1] / self.intr_true.b
+        slots[..., 2] = seen
+        slots[..., 3] = self.slot_distance
+        obs[..., 2 * SLOT_FEATURES :] = np.clip(self.input_to_action(state.u_last), -1.0, 1.0)
+        return obs
+
+    def ground_truth(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
+        """True ``rel_body`` ``(B, F, 2, 2)`` and each leader's world velocity in F_i (the
+        leader's current one; a following leader's over its last step), for ablations."""
+        vel = state.vel_world[:, self.slot_leaders]
+        theta = state.poses[:, self.followers, 2][:, :, None]
+        return state.rel_body.copy(), rotate_world_to_body(vel, theta)
