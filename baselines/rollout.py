@@ -1,0 +1,220 @@
+"""Run policies on a scenario and measure them: the engine of ``visform run``/``evaluate``.
+
+``rollout`` steps B seeded copies of a scenario at once (``BatchedFormationEnv``, the same
+physics as the PettingZoo env) for one episode each, optionally behind the safety filter, and
+records everything as arrays. ``episode_metrics`` turns one recorded copy into the numbers of
+``metrics.json``; ``write_timeseries`` writes its ``timeseries.csv``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from baselines.policy import Policy
+from safety.qp import QPStatus
+from visform_env.batched import BatchedFormationEnv
+from visform_env.config import ScenarioConfig
+from visform_env.io import atomic_write
+
+#: Formation is "reached" once the largest |e| stays below this (m).
+FORMATION_THRESHOLD = 0.2
+
+
+@dataclass
+class Recording:
+    """One episode per copy; time-major arrays, ``T`` steps, ``B`` copies."""
+
+    config: ScenarioConfig
+    seeds: list[int]
+    shielded: bool
+    t: np.ndarray  # (T+1,)
+    poses: np.ndarray  # (T+1, B, R, 3)
+    pixel: np.ndarray  # (T+1, B, F, 2, 2) what the cameras delivered
+    seen: np.ndarray  # (T+1, B, F, 2)
+    barrier: np.ndarray  # (T+1, B, F, 2) true h
+    formation_error: np.ndarray  # (T+1, B, F, 2)
+    visible: np.ndarray  # (T+1, B, F, 2)
+    u_nominal: np.ndarray  # (T, B, F, 2) the policy's input (physical)
+    u_safe: np.ndarray  # (T, B, F, 2) the applied input (physical)
+    delta: np.ndarray  # (T, B, F) ||u_safe - u_nominal||
+    status: np.ndarray  # (T, B, F) QPStatus (OPTIMAL when unshielded)
+    slack: np.ndarray  # (T, B, F, 2)
+    reward: np.ndarray  # (T, B, F)
+    length: np.ndarray  # (B,) steps actually taken (an episode may terminate early)
+    wall_time: float  # s, the whole rollout
+    slot_mask: np.ndarray  # (F, 2)
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.seeds)
+
+
+def rollout(
+    config: ScenarioConfig,
+    make_policy: Callable[[BatchedFormationEnv], Policy],
+    seeds: Sequence[int],
+    shield: bool | dict[str, Any] = False,
+    progress: Callable[[int], None] | None = None,
+) -> Recording:
+    """One episode for each seed, all copies stepped together."""
+    seeds = [int(s) for s in seeds]
+    env = BatchedFormationEnv(config, len(seeds), shield=shield, autoreset=False)
+    policy = make_policy(env)
+    core = env.core
+    T, B, F, R = core.max_steps, len(seeds), core.n_followers, core.n_robots
+    rec = Recording(
+        config=env.config,
+        seeds=seeds,
+        shielded=env.shielded,
+        t=np.zeros(T + 1),
+        poses=np.zeros((T + 1, B, R, 3)),
+        pixel=np.zeros((T + 1, B, F, 2, 2)),
+        seen=np.zeros((T + 1, B, F, 2), bool),
+        barrier=np.zeros((T + 1, B, F, 2)),
+        formation_error=np.zeros((T + 1, B, F, 2)),
+        visible=np.zeros((T + 1, B, F, 2), bool),
+        u_nominal=np.zeros((T, B, F, 2)),
+        u_safe=np.zeros((T, B, F, 2)),
+        delta=np.zeros((T, B, F)),
+        status=np.zeros((T, B, F), np.int8),
+        slack=np.zeros((T, B, F, 2)),
+        reward=np.zeros((T, B, F)),
+        length=np.full(B, T),
+        wall_time=0.0,
+        slot_mask=core.slot_mask.copy(),
+    )
+    start = time.perf_counter()
+    obs, _ = env.reset(seed=seeds)
+    policy.reset(seed=seeds[0])
+    _record_state(rec, env, 0)
+    alive = np.ones(B, bool)
+    for k in range(T):
+        action = policy.act_batch(obs)
+        obs, reward, term, trunc, info = env.step(action)
+        u_nom = core.action_to_input(action)
+        if "shield" in info:
+            res = info["shield"]
+            rec.u_safe[k], rec.delta[k], rec.status[k] = res.u_safe, res.delta, res.status
+            rec.slack[k] = res.slack
+        else:
+            rec.u_safe[k] = u_nom
+        rec.u_nominal[k] = u_nom
+        rec.reward[k] = reward
+        _record_state(rec, env, k + 1)
+        ended = alive & (term | trunc)
+        rec.length[ended] = k + 1
+        alive &= ~ended
+        if progress is not None:
+            progress(k + 1)
+        if not alive.any():
+            break
+    rec.wall_time = time.perf_counter() - start
+    return rec
+
+
+def _record_state(rec: Recording, env: BatchedFormationEnv, k: int) -> None:
+    s = env.state
+    rec.t[k] = s.t[0]
+    rec.poses[k] = s.poses
+    rec.pixel[k], rec.seen[k] = env.core.measurement(s)
+    rec.barrier[k] = s.barrier
+    rec.formation_error[k] = s.formation_error
+    rec.visible[k] = s.visible
+
+
+def time_to_formation(err_max: np.ndarray, t: np.ndarray, threshold: float) -> float:
+    """First time after which ``err_max`` stays below ``threshold`` (nan if never)."""
+    above = np.flatnonzero(err_max >= threshold)
+    if above.size == 0:
+        return float(t[0])
+    last = above[-1]
+    return float(t[last + 1]) if last + 1 < len(t) else math.nan
+
+
+def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
+    """The numbers of ``metrics.json`` for copy ``b``."""
+    n = int(rec.length[b])
+    mask = rec.slot_mask
+    h = rec.barrier[: n + 1, b][:, mask]  # (n+1, E)
+    e = rec.formation_error[: n + 1, b][:, mask]
+    err_max = np.abs(e).max(axis=1)
+    status = rec.status[:n, b]
+    delta = rec.delta[:n, b]
+    active = (delta > 1e-9) | (status != QPStatus.OPTIMAL)
+    F = mask.shape[0]
+    return {
+        "steps": n,
+        "min_barrier": float(h.min()),
+        "violation_fraction": float(np.mean(np.any(h[1:] < 0, axis=1))) if n else 0.0,
+        "final_formation_error": float(err_max[-1]),
+        "rms_formation_error": float(np.sqrt(np.mean(e[1:] ** 2))) if n else 0.0,
+        "time_to_formation": time_to_formation(err_max, rec.t[: n + 1], FORMATION_THRESHOLD),
+        "return": float(rec.reward[:n, b].sum(axis=0).mean()),
+        "shield_interventions": int(active.sum()) if rec.shielded else 0,
+        "intervention_rate": float(active.mean()) if rec.shielded and n else 0.0,
+        "mean_correction": float(delta.mean()) if rec.shielded and n else 0.0,
+        "infeasible_steps": int((status != QPStatus.OPTIMAL).sum()),
+        "wall_time_per_step": rec.wall_time / max(1, int(rec.length.max())) / rec.num_envs,
+        "followers": F,
+    }
+
+
+def _edge_labels(config: ScenarioConfig) -> list[tuple[int, int, str]]:
+    """``(follower slot index, leader slot, "R3_R1")`` for every edge."""
+    from visform_env.core import FormationCore
+
+    core = FormationCore(config)
+    out = []
+    for fi, agent in enumerate(core.agents):
+        for s in range(2):
+            if core.slot_mask[fi, s]:
+                out.append((fi, s, f"{agent}_{core.names[core.slot_leaders[fi, s]]}"))
+    return out
+
+
+def write_timeseries(rec: Recording, path: str | Path, b: int = 0) -> Path:
+    """``timeseries.csv`` for copy ``b``: time; poses; pixels; barrier and formation error per
+    edge; nominal and safe inputs per follower. Written atomically."""
+    from visform_env.core import FormationCore
+
+    core = FormationCore(rec.config)
+    edges = _edge_labels(rec.config)
+    header = ["t"]
+    header += [f"{n}_{c}" for n in core.names for c in ("x", "y", "theta")]
+    header += [f"pixel_{lab}_{c}" for _, _, lab in edges for c in ("m", "n", "seen")]
+    header += [f"barrier_{lab}" for _, _, lab in edges]
+    header += [f"formation_error_{lab}" for _, _, lab in edges]
+    header += [
+        f"{kind}_{a}_{c}"
+        for kind in ("nominal", "safe")
+        for a in core.agents
+        for c in ("v", "omega")
+    ]
+    n = int(rec.length[b])
+    rows = []
+    for k in range(n + 1):
+        row = [rec.t[k]]
+        row += rec.poses[k, b].ravel().tolist()
+        for fi, s, _ in edges:
+            row += [*rec.pixel[k, b, fi, s].tolist(), int(rec.seen[k, b, fi, s])]
+        row += [rec.barrier[k, b, fi, s] for fi, s, _ in edges]
+        row += [rec.formation_error[k, b, fi, s] for fi, s, _ in edges]
+        kk = min(k, n - 1)  # the last state has no action; repeat the last one
+        row += rec.u_nominal[kk, b].ravel().tolist() + rec.u_safe[kk, b].ravel().tolist()
+        rows.append(row)
+    return atomic_write(path, lambda fh: _write_csv(fh, header, rows))
+
+
+def _write_csv(fh, header, rows) -> None:
+    w = csv.writer(fh)
+    w.writerow(header)
+    for row in rows:
+        w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in row])
