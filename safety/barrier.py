@@ -33,6 +33,20 @@ from visform_env.dynamics import (
 BARRIER_FLOOR = -100.0
 
 
+def ipow(x: np.ndarray, k: int) -> np.ndarray:
+    """``x ** k`` for an integer ``k >= 1`` by repeated squaring: numpy's integer power on
+    float arrays goes through ``pow`` and is several times slower."""
+    result = None
+    base = x
+    while True:
+        if k & 1:
+            result = base if result is None else result * base
+        k >>= 1
+        if not k:
+            return result
+        base = base * base
+
+
 def validate_k(k: object) -> int:
     """k must be an even integer >= 2 (eq. 12 with odd k would not bound negative pixels)."""
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 2 or k % 2:
@@ -42,13 +56,13 @@ def validate_k(k: object) -> int:
 
 def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """h of eq. (12) from centred pixel coordinates ``(..., 2)``."""
-    return 1.0 - (pixel[..., 0] / a) ** k - (pixel[..., 1] / b) ** k
+    return 1.0 - ipow(pixel[..., 0] / a, k) - ipow(pixel[..., 1] / b, k)
 
 
 def barrier_grad_pixel(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """``dh/d(m, n)``, shape ``(..., 2)``."""
     return np.stack(
-        (-k / a * (pixel[..., 0] / a) ** (k - 1), -k / b * (pixel[..., 1] / b) ** (k - 1)), axis=-1
+        (-k / a * ipow(pixel[..., 0] / a, k - 1), -k / b * ipow(pixel[..., 1] / b, k - 1)), axis=-1
     )
 
 
@@ -75,7 +89,7 @@ def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
     # |ratio| above 10 already means h < -100 for every k >= 2; clipping avoids overflow.
     rm = np.clip(pixel[..., 0] / intr.a, -10.0, 10.0)
     rn = np.clip(pixel[..., 1] / intr.b, -10.0, 10.0)
-    h = 1.0 - rm**k - rn**k
+    h = 1.0 - ipow(rm, k) - ipow(rn, k)
     return np.where(in_front, np.maximum(h, BARRIER_FLOOR), BARRIER_FLOOR)
 
 

@@ -33,7 +33,7 @@ class BatchedFormationEnv:
         overrides: Mapping[str, Any] | Sequence[str] = (),
         **sections: Mapping[str, Any],
     ):
-        if not isinstance(num_envs, int) or num_envs < 1:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
         self.config = load_scenario(scenario, overrides, **sections)
         self.core = FormationCore(self.config)
@@ -64,7 +64,9 @@ class BatchedFormationEnv:
         """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
         if seed is not None:
             seeds = (
-                [seed + b for b in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+                [int(seed) + b for b in range(self.num_envs)]
+                if isinstance(seed, (int, np.integer))
+                else list(seed)
             )
             if len(seeds) != self.num_envs:
                 raise ValueError(f"reset: {len(seeds)} seeds for {self.num_envs} copies")

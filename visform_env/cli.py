@@ -189,6 +189,217 @@ def reproduce(
     typer.echo(f"wrote {out}/REPRODUCTION.md and figures")
 
 
+@app.command()
+def train(
+    scenario: ScenarioOpt = "paper_single",
+    shield: Annotated[bool, typer.Option("--shield/--no-shield", help="CBF in the loop")] = True,
+    timesteps: Annotated[int | None, typer.Option(help="total environment steps")] = None,
+    seed: SeedOpt = 0,
+    out: Annotated[Path, typer.Option("--out", "-o", help="run folder")] = Path("runs/ppo"),
+    resume: Annotated[Path | None, typer.Option(help="continue the run in this folder")] = None,
+    sets: SetOpt = None,
+    hp: Annotated[
+        list[str] | None,
+        typer.Option("--hp", help="a train.TrainConfig field: name=value (repeatable)"),
+    ] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+) -> None:
+    """Train PPO (stable-baselines3), one policy shared by all followers."""
+    from train.ppo import TrainConfig, train_config_from, train_run
+
+    folder = resume or out
+    try:
+        if resume is not None:
+            cfg = train_config_from(resume / "config.json", timesteps=timesteps)
+        else:
+            cfg = TrainConfig()
+            cfg = train_config_from(
+                None,
+                base=cfg,
+                scenario=scenario,
+                shield=shield,
+                timesteps=timesteps,
+                seed=seed,
+                sets=sets,
+                hp=hp or (),
+            )
+        _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
+        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
+    except KeyboardInterrupt as e:
+        typer.secho(str(e) or "interrupted", err=True, fg="yellow")
+        raise typer.Exit(130) from None
+    except ValueError as e:
+        _fail(str(e))
+    fe = summary["final_eval"]
+    typer.echo(
+        f"trained {summary['num_timesteps']} steps in {summary['wall_time_s']:.0f} s "
+        f"({summary['steps_per_second']:.0f} steps/s); train violations "
+        f"{summary['train_violations']}; eval final error {fe['final_formation_error']:.3f} m, "
+        f"min h {fe['min_barrier']:.3f}"
+    )
+    typer.echo(f"wrote {folder}/model.zip")
+
+
+@app.command()
+def evaluate(
+    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")],
+    scenario: ScenarioOpt = "paper_single",
+    shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
+    episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
+    seed: Annotated[int, typer.Option(help="first seed")] = 10_000,
+    sets: SetOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="write metrics.json")] = None,
+) -> None:
+    """Metrics over many episodes: mean and 95% interval."""
+    from baselines.registry import resolve_policy
+    from baselines.rollout import episode_metrics, rollout
+    from train.stats import aggregate
+    from visform_env.io import write_json
+
+    if episodes < 1:
+        _fail(f"--episodes: expected >= 1, got {episodes}")
+    cfg = _config(scenario, sets)
+    try:
+        factory, shielded, label = resolve_policy(policy, shield, seed)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    seeds = list(range(seed, seed + episodes))
+    rec = rollout(cfg, factory, seeds, shield=shielded)
+    per = [episode_metrics(rec, b) for b in range(episodes)]
+    agg = aggregate(per)
+    for key in (
+        "final_formation_error",
+        "rms_formation_error",
+        "min_barrier",
+        "violation_fraction",
+        "time_to_formation",
+        "return",
+        "intervention_rate",
+        "infeasible_steps",
+    ):
+        a = agg[key]
+        typer.echo(f"{key:<24} {a['mean']:>10.4g}  [{a['ci_low']:.4g}, {a['ci_high']:.4g}]")
+    if out is not None:
+        write_json(
+            out / "metrics.json",
+            {
+                "scenario": cfg.name,
+                "policy": label,
+                "shield": shielded,
+                "seeds": seeds,
+                "aggregate": agg,
+                "episodes": per,
+            },
+        )
+        typer.echo(f"wrote {out}/metrics.json")
+
+
+class _ListOptionsCommand(typer.core.TyperCommand):
+    """Lets benchmark's list options take several values after one flag
+    (``--policies nominal cbf``) as well as repeated flags; the next ``-...`` ends a list."""
+
+    list_options = ("--scenarios", "--policies", "--seeds", "--sweeps")
+
+    def make_parser(self, ctx):
+        parser = super().make_parser(ctx)
+        for flag in self.list_options:
+            opt = getattr(parser, "_long_opt", {}).get(flag)
+            if opt is None:  # pragma: no cover - click internals changed: repeat the flag
+                continue
+
+            def process(value, state, _process=opt.process):
+                _process(value, state)
+                while state.rargs and not state.rargs[0].startswith("-"):
+                    _process(state.rargs.pop(0), state)
+
+            opt.process = process
+        return parser
+
+
+@app.command(cls=_ListOptionsCommand)
+def benchmark(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")],
+    scenarios: Annotated[
+        list[str] | None,
+        typer.Option(help="bundled names or .toml paths (default: every bundled scenario)"),
+    ] = None,
+    policies: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="nominal, cbf, random+shield, ppo_single[+shield], ppo_triangle[+shield], "
+            "PATH/model.zip[+shield] (default: all of these that are available)"
+        ),
+    ] = None,
+    episodes: Annotated[
+        int | None, typer.Option(help="episodes per cell (default 20, or one per --seeds)")
+    ] = None,
+    seeds: Annotated[
+        list[int] | None, typer.Option(help="episode seeds (default 0..episodes-1)")
+    ] = None,
+    sweeps: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="pixel_noise, calibration, dropout, delay, leader_speed (NAME=v1,v2,... for "
+            "own values) or none (default: all five)"
+        ),
+    ] = None,
+    sweep_scenario: Annotated[str, typer.Option(help="the scenario the sweeps vary")] = (
+        "paper_triangle"
+    ),
+    jobs: Annotated[
+        int | None,
+        typer.Option("--jobs", "-j", help="parallel processes (default: all cores; 1: in-process)"),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
+    ] = False,
+    sets: SetOpt = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+) -> None:
+    """Every policy on every scenario and under camera imperfections, mean and 95% interval
+    per cell: results.csv, results.md, plots and benchmark.json in --out."""
+    import os
+
+    from train.benchmark import BASE, BenchmarkSpec, WorkerError, run_benchmark
+
+    n_jobs = jobs if jobs is not None else (os.cpu_count() or 1)
+    if n_jobs < 1:
+        _fail(f"--jobs: expected >= 1, got {n_jobs}")
+    if episodes is None:
+        episodes = len(seeds) if seeds else 20
+
+    def note(msg: str) -> None:
+        typer.secho(f"note: {msg}", err=True, fg="yellow")
+
+    try:
+        spec = BenchmarkSpec(
+            scenarios=tuple(scenarios) if scenarios else None,
+            policies=tuple(policies) if policies else None,
+            episodes=episodes,
+            seeds=tuple(seeds) if seeds else None,
+            sweeps=tuple(sweeps) if sweeps else None,
+            sweep_scenario=sweep_scenario,
+            sets=tuple(sets or ()),
+        )
+        rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=note)
+    except KeyboardInterrupt:
+        typer.secho(
+            "interrupted; finished cells are cached: rerun with --resume", err=True, fg="yellow"
+        )
+        raise typer.Exit(130) from None
+    except (ValueError, WorkerError) as e:
+        _fail(str(e))
+    head = ("scenario", "policy", "violations", "final err", "interv.")
+    typer.echo(f"{head[0]:<20} {head[1]:<22} {head[2]:>10} {head[3]:>10} {head[4]:>8}")
+    for r in rows:
+        if r["sweep"] == BASE:
+            typer.echo(
+                f"{r['scenario']:<20} {r['policy']:<22} {r['violation_fraction_mean']:>10.4f} "
+                f"{r['final_formation_error_mean']:>10.4f} {r['intervention_rate_mean']:>8.3f}"
+            )
+    typer.echo(f"wrote {out}/results.md, results.csv, benchmark.json and plots ({len(rows)} cells)")
+
+
 def main() -> None:
     try:
         app()

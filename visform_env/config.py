@@ -31,6 +31,8 @@ from visform_env.camera import Intrinsics
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
 SOLVER_EXACT = "exact"
+#: Upper bound of the desired-distance observation feature (m), the same for every scenario.
+MAX_DISTANCE = 100.0
 
 
 class ConfigError(ValueError):
@@ -47,7 +49,12 @@ def _check(cond: bool, path: str, value: Any, expected: str) -> None:
 
 
 def _finite(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)
+    """A finite real number (``True``/``False`` are not numbers here)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
 
 
 @dataclass(frozen=True)
@@ -127,7 +134,7 @@ class NoiseConfig:
             "a ratio in [0.1, 10]",
         )
         _check(
-            isinstance(self.delay_frames, int) and 0 <= self.delay_frames <= 100,
+            _int(self.delay_frames) and 0 <= self.delay_frames <= 100,
             "noise.delay_frames",
             self.delay_frames,
             "an integer in [0, 100]",
@@ -148,7 +155,7 @@ class BarrierConfig:
 
     def __post_init__(self) -> None:
         _check(
-            isinstance(self.k, int)
+            _int(self.k)
             and not isinstance(self.k, bool)
             and self.k >= 2
             and self.k % 2 == 0
@@ -229,6 +236,27 @@ class LeaderConfig:
                 getattr(self, name),
                 "a finite angle (degrees)",
             )
+        for name in ("center", "start"):
+            v = getattr(self, name)
+            _check(
+                len(v) == 2 and all(_finite(c) for c in v),
+                f"leader.{name}",
+                v,
+                "[x, y] with finite numbers (m)",
+            )
+        _check(
+            all(len(p) == 2 and all(_finite(c) for c in p) for p in self.waypoints),
+            "leader.waypoints",
+            self.waypoints,
+            "a list of [x, y] with finite numbers",
+        )
+        for name in ("clockwise", "loop"):
+            _check(
+                isinstance(getattr(self, name), bool),
+                f"leader.{name}",
+                getattr(self, name),
+                "true or false",
+            )
         if self.trajectory == "waypoints":
             _check(
                 len(self.waypoints) >= 2,
@@ -282,15 +310,25 @@ class FormationConfig:
         Formation, FormationError = fm.Formation, fm.FormationError
         try:
             if self.edges:
-                return Formation.from_edges(self.edges)
-            pts = fm.shape_points(self.shape) if self.shape else self.points
-            return Formation.from_points(
-                [(self.scale * x, self.scale * y) for x, y in pts],
-                min_angle_deg=self.min_angle_deg,
-                max_angle_deg=self.max_angle_deg,
-            )
+                f = Formation.from_edges(self.edges)
+            else:
+                pts = fm.shape_points(self.shape) if self.shape else self.points
+                f = Formation.from_points(
+                    [(self.scale * x, self.scale * y) for x, y in pts],
+                    min_angle_deg=self.min_angle_deg,
+                    max_angle_deg=self.max_angle_deg,
+                )
         except FormationError as e:
             raise ConfigError(f"formation: {e}") from e
+        for e, (i, j) in enumerate(f.edges):
+            # the observation's distance feature is bounded so every scenario shares one space
+            _check(
+                f.distances[e] <= MAX_DISTANCE,
+                f"formation: edge {f.names[i]} -> {f.names[j]}",
+                f.distances[e],
+                f"a distance <= {MAX_DISTANCE:g} m",
+            )
+        return f
 
 
 @dataclass(frozen=True)
@@ -307,6 +345,7 @@ class InitialConfig:
     max_tries: int = 200
 
     def __post_init__(self) -> None:
+        _check(isinstance(self.random, bool), "initial.random", self.random, "true or false")
         for name, pose in self.poses:
             _check(
                 len(pose) == 3 and all(_finite(v) for v in pose),
@@ -327,7 +366,7 @@ class InitialConfig:
             ">= 0 (degrees)",
         )
         _check(
-            isinstance(self.max_tries, int) and self.max_tries >= 1,
+            _int(self.max_tries) and self.max_tries >= 1,
             "initial.max_tries",
             self.max_tries,
             "an integer >= 1",
@@ -352,7 +391,7 @@ class EpisodeConfig:
             "> 0 (s)",
         )
         _check(
-            isinstance(self.max_cycles, int) and self.max_cycles >= 0,
+            _int(self.max_cycles) and self.max_cycles >= 0,
             "episode.max_cycles",
             self.max_cycles,
             "an integer >= 0 (0: duration / dt)",
@@ -420,7 +459,7 @@ class EstimatorConfig:
             "> 0 (m/s^2)",
         )
         _check(
-            isinstance(self.coast_frames, int) and 0 <= self.coast_frames <= 1000,
+            _int(self.coast_frames) and 0 <= self.coast_frames <= 1000,
             "estimator.coast_frames",
             self.coast_frames,
             "an integer in [0, 1000]",
@@ -468,7 +507,7 @@ class ShieldConfig:
             "'discrete' or 'continuous'",
         )
         _check(
-            isinstance(self.iterations, int) and 1 <= self.iterations <= 10,
+            _int(self.iterations) and 1 <= self.iterations <= 10,
             "shield.iterations",
             self.iterations,
             "an integer in [1, 10]",
@@ -668,6 +707,8 @@ def parse_override(item: str) -> tuple[str, str, Any]:
 
 def overrides_to_data(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     """Dotted overrides (``"a.b=v"`` strings or ``{"a.b": v}``) as nested data for ``apply``."""
+    if isinstance(overrides, str):
+        overrides = [overrides]
     items = (
         [(*k.split(".", 1), v) if "." in k else (k, "", v) for k, v in overrides.items()]
         if isinstance(overrides, Mapping)
@@ -729,11 +770,14 @@ def load_scenario(
             raise ConfigError(f"{path}: not valid TOML: {e}") from e
         data.setdefault("name", path.stem)
         try:
-            # start from an empty-formation default so the file's formation is the only one
+            if "formation" not in data:
+                raise ConfigError("[formation]: missing; a scenario needs shape, points or edges")
             config = apply(ScenarioConfig(), data)
         except ConfigError as e:
             raise ConfigError(f"{path}: {e}") from e
     extra = overrides_to_data(overrides)
     for section, values in sections.items():
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"{section}: expected a table [{section}], got {values!r}")
         extra.setdefault(section, {}).update(values)
     return apply(config, extra) if extra else config

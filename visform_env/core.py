@@ -18,7 +18,7 @@ import numpy as np
 
 from safety.barrier import true_barrier
 from visform_env.camera import in_image, project, relative_body, rotate_world_to_body
-from visform_env.config import ScenarioConfig
+from visform_env.config import MAX_DISTANCE, ScenarioConfig
 from visform_env.dynamics import unicycle_step, wrap_angle
 from visform_env.trajectories import leader_state
 
@@ -26,8 +26,6 @@ from visform_env.trajectories import leader_state
 #: normalised to the action range.
 SLOT_FEATURES = 4
 OBS_DIM = 2 * SLOT_FEATURES + 2
-#: Upper bound of the desired-distance feature (m): fixed so all scenarios share one space.
-MAX_DISTANCE = 100.0
 #: A random initial pose is kept only if every leader's barrier is at least this.
 INITIAL_BARRIER_MIN = 0.1
 
@@ -94,8 +92,6 @@ class FormationCore:
         self.upper = np.array(config.robot.upper)
         self.delay = config.noise.delay_frames
         self.obs_low, self.obs_high = observation_bounds()
-        if np.any(self.slot_distance > MAX_DISTANCE):
-            raise ValueError(f"desired distances must be <= {MAX_DISTANCE} m")
         self._base_poses = self._formation_poses()
         self._check_initial_view()
 
@@ -266,6 +262,7 @@ class FormationCore:
 
         Returns ``(rewards (B, F), terminated (B,), truncated (B,))``.
         """
+        action = np.asarray(action, dtype=np.float64)  # float32 actions would compute in float32
         u = self.action_to_input(action)
         fol = state.poses[:, self.followers]
         new = unicycle_step(fol, u, self.dt)

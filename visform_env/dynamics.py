@@ -23,7 +23,9 @@ import numpy as np
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
     """Wrap to [-pi, pi)."""
-    return (theta + np.pi) % (2 * np.pi) - np.pi
+    w = (theta + np.pi) % (2 * np.pi) - np.pi
+    # rounding can land exactly on +pi just below -pi; fold it back
+    return np.where(w >= np.pi, w - 2 * np.pi, w)
 
 
 def _sinc(phi: np.ndarray) -> np.ndarray:

@@ -59,6 +59,8 @@ class FormationEnv(ParallelEnv, EzPickle):
             )
         config = load_scenario(scenario, overrides, **sections)
         if max_cycles is not None:
+            if isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1:
+                raise ValueError(f"max_cycles: expected an integer >= 1, got {max_cycles!r}")
             config = load_scenario(config, {"episode.max_cycles": max_cycles})
         self.config = config
         self.core = FormationCore(config)
@@ -67,13 +69,17 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         low, high = self.core.obs_low, self.core.obs_high
-        obs_space = spaces.Box(low, high, dtype=np.float32)
-        act_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        # one space object per agent, built once; the same object on every call
-        self.observation_spaces = {a: obs_space for a in self.possible_agents}
-        self.action_spaces = {a: act_space for a in self.possible_agents}
+        # one space object per agent (each seeds its own sampler), built once, the same object
+        # on every call
+        self.observation_spaces = {
+            a: spaces.Box(low, high, dtype=np.float32) for a in self.possible_agents
+        }
+        self.action_spaces = {
+            a: spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32) for a in self.possible_agents
+        }
         self.state_ = self.core.new_state(1)
         self.np_random, _ = seeding.np_random()
+        self._was_reset = False
         self._renderer = None
         self._trail: list[np.ndarray] = []
 
@@ -110,12 +116,15 @@ class FormationEnv(ParallelEnv, EzPickle):
         if seed is not None:
             self.np_random, _ = seeding.np_random(seed)
         self.core.reset(self.state_, [self.np_random])
+        self._was_reset = True
         self.agents = list(self.possible_agents)
         self._trail = [self.state_.poses[0].copy()]
         obs = self._observations()
         return obs, self._infos(truncated=False)
 
     def step(self, actions: Mapping[str, Any]):
+        if not self._was_reset:
+            raise RuntimeError("step() called before reset()")
         if not self.agents:
             raise RuntimeError(
                 "step() called after the episode ended (all agents are done); call reset()"
@@ -148,7 +157,10 @@ class FormationEnv(ParallelEnv, EzPickle):
             raise ValueError(f"no action for agent(s) {missing}; every live agent must act")
         out = np.zeros((len(self.possible_agents), 2))
         for agent, act in actions.items():
-            arr = np.asarray(act)
+            try:
+                arr = np.asarray(act)
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"action for {agent}: not an array of 2 numbers ({e})") from None
             if arr.dtype.kind not in "fiu":
                 raise ValueError(
                     f"action for {agent}: expected real numbers, got dtype {arr.dtype}"

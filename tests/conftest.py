@@ -1,0 +1,33 @@
+"""Shared fixtures."""
+
+from __future__ import annotations
+
+import types
+import warnings
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def pz_test() -> types.SimpleNamespace:
+    """PettingZoo's conformance tests.
+
+    ``pettingzoo.test.api_test`` imports ``pettingzoo.classic.connect_four_v3`` at module level,
+    which emits PettingZoo's own "old environment creation API" DeprecationWarning; with
+    ``filterwarnings = error`` that import would fail. The warning is about PettingZoo's
+    bundled example envs, not ours, so it is silenced for this import only.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from pettingzoo.test import (
+            api_test,
+            max_cycles_test,
+            parallel_api_test,
+            parallel_seed_test,
+        )
+    return types.SimpleNamespace(
+        api_test=api_test,
+        max_cycles_test=max_cycles_test,
+        parallel_api_test=parallel_api_test,
+        parallel_seed_test=parallel_seed_test,
+    )
