@@ -11,40 +11,27 @@ With the relative kinematics ``r' = M(r) u + w`` (DESIGN.md), eq. (13) reads
 
     grad_r h . M(r) u  >=  -alpha(h) - grad_r h . w        (L_f h = 0, L_G h = grad_r h . M(r))
 
-``continuous_row`` builds that row with ``alpha(h) = gamma h``. ``discrete_row`` builds the
-discrete-time condition ``h(r_{k+1}) >= eps + (1 - gamma dt)(h(r_k) - eps)`` on the exact
-one-step prediction, linearised in ``u`` around a point ``u0`` (see ``safety.filter``).
-All functions are pure and broadcast over leading batch dimensions.
+``continuous_row`` builds that row with ``alpha(h) = gamma (h - margin)``. ``discrete_row``
+builds the discrete-time condition ``h(r_{k+1}) >= eps + (1 - gamma dt)(h(r_k) - eps)`` on the
+exact one-step prediction, linearised in ``u`` around a point ``u0`` (see ``safety.filter``).
+
+Each relation is one scalar function compiled with numba (``*_point``); the array functions
+apply it over any leading batch dimensions.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from visform_env.camera import Intrinsics, pixel_jacobian, project
-from visform_env.dynamics import (
-    predict_relative_jacobian,
-    relative_rate_matrix,
-    transition_matrix,
-)
+from visform_env.camera import Intrinsics, pixel_jacobian_point, project_point
+from visform_env.dynamics import predict_jacobian_terms, predict_terms, step_terms
+from visform_env.jit import njit
 
 #: Reported barrier values are floored here: h -> -inf as the leader nears the camera plane, and
 #: eq. (6) has no meaning behind it, where the reported value is the floor.
 BARRIER_FLOOR = -100.0
-
-
-def ipow(x: np.ndarray, k: int) -> np.ndarray:
-    """``x ** k`` for an integer ``k >= 1`` by repeated squaring: numpy's integer power on
-    float arrays goes through ``pow`` and is several times slower."""
-    result = None
-    base = x
-    while True:
-        if k & 1:
-            result = base if result is None else result * base
-        k >>= 1
-        if not k:
-            return result
-        base = base * base
 
 
 def validate_k(k: object) -> int:
@@ -54,30 +41,233 @@ def validate_k(k: object) -> int:
     return int(k)
 
 
+# --------------------------------------------------------------------------- scalar relations
+
+
+@njit
+def ipow(x: float, k: int) -> float:
+    """``x ** k`` for an integer ``k >= 1`` by repeated squaring (exact for small k)."""
+    result = 1.0
+    base = x
+    while k > 0:
+        if k & 1:
+            result *= base
+        k >>= 1
+        if k:
+            base *= base
+    return result
+
+
+@njit
+def barrier_point(m: float, n: float, a: float, b: float, k: int) -> float:
+    """h of eq. (12) from centred pixel coordinates."""
+    return 1.0 - ipow(m / a, k) - ipow(n / b, k)
+
+
+@njit
+def barrier_grad_pixel_point(m: float, n: float, a: float, b: float, k: int):
+    """``dh/d(m, n)``."""
+    return -k / a * ipow(m / a, k - 1), -k / b * ipow(n / b, k - 1)
+
+
+@njit
+def barrier_grad_point(
+    x: float, y: float, a_m: float, a_n: float, hf: float, a: float, b: float, k: int
+):
+    """``(h, dh/dx, dh/dy)`` at ``r = (x, y)`` in F_i: eq. (12) through eq. (6). Behind the
+    camera plane neither exists: ``(BARRIER_FLOOR, 0, 0)``."""
+    m, n, in_front = project_point(x, y, a_m, a_n, hf)
+    if not in_front:
+        return BARRIER_FLOOR, 0.0, 0.0
+    gm, gn = barrier_grad_pixel_point(m, n, a, b, k)
+    dm_dx, dm_dy, dn_dx = pixel_jacobian_point(x, y, a_m, a_n, hf)
+    return barrier_point(m, n, a, b, k), gm * dm_dx + gn * dn_dx, gm * dm_dy
+
+
+@njit
+def true_barrier_point(
+    x: float, y: float, a_m: float, a_n: float, hf: float, a: float, b: float, k: int
+) -> float:
+    """eq. (12) as a perfect camera would give it, floored at ``BARRIER_FLOOR``; behind the
+    camera, where eq. (6) has no meaning, the floor."""
+    m, n, in_front = project_point(x, y, a_m, a_n, hf)
+    if not in_front:
+        return BARRIER_FLOOR
+    # beyond |ratio| = (2 - floor)^(1/k), h is below the floor whatever the other term:
+    # clipping there reaches the floor for every k and never overflows
+    top = (2.0 - BARRIER_FLOOR) ** (1.0 / k)
+    rm = min(max(m / a, -top), top)
+    rn = min(max(n / b, -top), top)
+    return max(1.0 - ipow(rm, k) - ipow(rn, k), BARRIER_FLOOR)
+
+
+@njit
+def continuous_row_point(x, y, wx, wy, a_m, a_n, hf, a, b, k, gamma, margin):
+    """eq. (13) with ``alpha(h) = gamma (h - margin)``: ``(A0, A1, b, h)`` of ``A u >= b``.
+
+    ``A = L_G h = grad_r h . M(r)``, ``M = [[-1, y], [0, -x]]``; ``b = -alpha(h) - dh/dt`` with
+    ``dh/dt = grad_r h . w``, the leader's contribution.
+    """
+    h, gx, gy = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)
+    return -gx, gx * y - gy * x, -gamma * (h - margin) - (gx * wx + gy * wy), h
+
+
+@njit
+def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> float:
+    """Lower bound on ``h(r_{k+1})``: ``eps + (1 - gamma dt)(h - eps)``, gamma dt capped at 1."""
+    lam = max(0.0, 1.0 - gamma * dt)
+    return margin + lam * (h - margin)
+
+
+@njit
+def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa, T):
+    """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed."""
+    nx, ny, j00, j01, j10, j11 = predict_jacobian_terms(x, y, wx, wy, dt, T)
+    h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
+    A0, A1 = gx * j00 + gy * j10, gx * j01 + gy * j11
+    rhs = A0 * v0 + A1 * w0 - (h - target)
+    if kappa > 0.0:
+        rhs += kappa * predicted_barrier_std(gx, gy, T[2], T[3], dt, P)
+    return A0, A1, rhs, h
+
+
+@njit
+def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa):
+    """Discrete-time CBF row linearised at ``u0 = (v0, w0)``: ``(A0, A1, b, h_pred)``.
+
+    ``g(u) = h(predict(r, w, u)) - target >= 0`` is linearised as ``g(u0) + dg/du (u - u0) >= 0``,
+    i.e. ``A u >= b``, ``A = dg/du(u0)``, ``b = A u0 - g(u0)``; ``h_pred`` is ``h`` predicted for
+    ``u0``. With the covariance ``P`` (4x4) of ``(r, w)`` and ``kappa > 0`` the row is tightened
+    by ``kappa`` standard deviations of the predicted barrier, ``sqrt(g_h . Sigma_r+ . g_h)``:
+    a robust CBF against the follower's own estimation error.
+    """
+    return discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa,
+                              step_terms(v0, w0, dt))
+
+
+@njit
+def predicted_barrier_std(gx, gy, c, s, dt, P) -> float:
+    """Standard deviation of the predicted barrier from the covariance ``P`` (4x4) of
+    ``(r, w)``: ``sqrt(g . Sigma_r+ . g)`` with ``Sigma_r+ = F[:2] P F[:2]^T``
+    (``visform_env.dynamics.fill_transition``, ``c, s = cos, sin`` of the turn) and ``g``
+    the gradient at the prediction."""
+    e, f = gx * c - gy * s, gx * s + gy * c  # g . F[:2] = (e, f, e dt, f dt)
+    fx = (e, f, e * dt, f * dt)
+    var = 0.0
+    for i in range(4):
+        for j in range(4):
+            var += fx[i] * P[i, j] * fx[j]
+    return math.sqrt(max(var, 0.0))
+
+
+@njit
+def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, kappa, T):
+    """The exact discrete-time condition for the step ``T`` (``step_terms``), not linearised:
+    ``(h(r+) - target - kappa sigma, h(r+))``."""
+    nx, ny = predict_terms(x, y, wx, wy, dt, T)
+    h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
+    g = h - target
+    if kappa > 0.0:
+        g -= kappa * predicted_barrier_std(gx, gy, T[2], T[3], dt, P)
+    return g, h
+
+
+@njit
+def discrete_condition_point(x, y, wx, wy, v, w, target, a_m, a_n, hf, a, b, k, dt, P, kappa):
+    """The exact discrete-time condition at ``u = (v, w)``, not linearised: returns
+    ``(h(r+) - target - kappa sigma, h(r+))``."""
+    return discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, kappa,
+                                    step_terms(v, w, dt))
+
+
+# --------------------------------------------------------------------------- array functions
+
+
+def _rows(*arrays, last):
+    from visform_env.dynamics import _flat
+
+    return _flat(*arrays, last=last)
+
+
+@njit
+def _barrier_many(p, a, b, k, out):
+    for i in range(p.shape[0]):
+        out[i] = barrier_point(p[i, 0], p[i, 1], a, b, k)
+
+
+@njit
+def _grad_pixel_many(p, a, b, k, out):
+    for i in range(p.shape[0]):
+        out[i, 0], out[i, 1] = barrier_grad_pixel_point(p[i, 0], p[i, 1], a, b, k)
+
+
+@njit
+def _barrier_grad_many(r, a_m, a_n, hf, a, b, k, h, g):
+    for i in range(r.shape[0]):
+        h[i], g[i, 0], g[i, 1] = barrier_grad_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
+
+
+@njit
+def _true_barrier_many(r, a_m, a_n, hf, a, b, k, out):
+    for i in range(r.shape[0]):
+        out[i] = true_barrier_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
+
+
+@njit
+def _continuous_many(r, w, a_m, a_n, hf, a, b, k, gamma, margin, A, rhs, h):
+    for i in range(r.shape[0]):
+        A[i, 0], A[i, 1], rhs[i], h[i] = continuous_row_point(
+            r[i, 0], r[i, 1], w[i, 0], w[i, 1], a_m, a_n, hf, a, b, k, gamma, margin
+        )
+
+
+@njit
+def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h):
+    for i in range(r.shape[0]):
+        A[i, 0], A[i, 1], rhs[i], h[i] = discrete_row_point(
+            r[i, 0],
+            r[i, 1],
+            w[i, 0],
+            w[i, 1],
+            u0[i, 0],
+            u0[i, 1],
+            tgt[i],
+            a_m,
+            a_n,
+            hf,
+            a,
+            b,
+            k,
+            dt,
+            P[i],
+            kappa,
+        )
+
+
 def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """h of eq. (12) from centred pixel coordinates ``(..., 2)``."""
-    return 1.0 - ipow(pixel[..., 0] / a, k) - ipow(pixel[..., 1] / b, k)
+    (p,), lead = _rows(pixel, last=((2,),))
+    out = np.empty(p.shape[0])
+    _barrier_many(p, float(a), float(b), int(k), out)
+    return out.reshape(lead)
 
 
 def barrier_grad_pixel(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """``dh/d(m, n)``, shape ``(..., 2)``."""
-    return np.stack(
-        (-k / a * ipow(pixel[..., 0] / a, k - 1), -k / b * ipow(pixel[..., 1] / b, k - 1)), axis=-1
-    )
+    (p,), lead = _rows(pixel, last=((2,),))
+    out = np.empty_like(p)
+    _grad_pixel_many(p, float(a), float(b), int(k), out)
+    return out.reshape(lead + (2,))
 
 
 def barrier_and_grad(
     rel_body: np.ndarray, intr: Intrinsics, k: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """``h(r)`` and ``grad_r h``, ``(...,)`` and ``(..., 2)``, for ``x_F > 0``."""
-    pixel, _ = project(rel_body, intr)
-    g_pix = barrier_grad_pixel(pixel, intr.a, intr.b, k)
-    J = pixel_jacobian(rel_body, intr)
-    grad = np.stack(
-        (g_pix[..., 0] * J[..., 0, 0] + g_pix[..., 1] * J[..., 1, 0], g_pix[..., 0] * J[..., 0, 1]),
-        axis=-1,
-    )
-    return barrier(pixel, intr.a, intr.b, k), grad
+    (r,), lead = _rows(rel_body, last=((2,),))
+    h, g = np.empty(r.shape[0]), np.empty_like(r)
+    _barrier_grad_many(r, *intr.params, int(k), h, g)
+    return h.reshape(lead), g.reshape(lead + (2,))
 
 
 def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
@@ -85,12 +275,10 @@ def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
 
     Behind the camera (``x_F <= 0``) the projection does not exist and the floor is reported.
     """
-    pixel, in_front = project(rel_body, intr)
-    # |ratio| above 10 already means h < -100 for every k >= 2; clipping avoids overflow.
-    rm = np.clip(pixel[..., 0] / intr.a, -10.0, 10.0)
-    rn = np.clip(pixel[..., 1] / intr.b, -10.0, 10.0)
-    h = 1.0 - ipow(rm, k) - ipow(rn, k)
-    return np.where(in_front, np.maximum(h, BARRIER_FLOOR), BARRIER_FLOOR)
+    (r,), lead = _rows(rel_body, last=((2,),))
+    out = np.empty(r.shape[0])
+    _true_barrier_many(r, *intr.params, int(k), out)
+    return out.reshape(lead)
 
 
 def continuous_row(
@@ -106,17 +294,16 @@ def continuous_row(
     ``A = L_G h = grad_r h . M(r)`` ``(..., 2)``; ``b = -gamma (h - margin) - dh/dt`` with
     ``dh/dt = grad_r h . w`` the leader's contribution.
     """
-    h, grad = barrier_and_grad(rel_body, intr, k)
-    M = relative_rate_matrix(rel_body)
-    A = np.einsum("...i,...ij->...j", grad, M)
-    dh_dt = np.sum(grad * vel_leader_body, axis=-1)
-    return A, -gamma * (h - margin) - dh_dt, h
+    (r, w), lead = _rows(rel_body, vel_leader_body, last=((2,), (2,)))
+    A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
+    _continuous_many(r, w, *intr.params, int(k), float(gamma), float(margin), A, rhs, h)
+    return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)
 
 
 def discrete_target(h: np.ndarray, gamma: float, dt: float, margin: float) -> np.ndarray:
     """Lower bound on ``h(r_{k+1})``: ``eps + (1 - gamma dt)(h - eps)``, gamma dt capped at 1."""
     lam = max(0.0, 1.0 - gamma * dt)
-    return margin + lam * (h - margin)
+    return margin + lam * (np.asarray(h, dtype=np.float64) - margin)
 
 
 def discrete_row(
@@ -137,16 +324,13 @@ def discrete_row(
     ``b = A u0 - g(u0)``. ``h_pred`` is ``h`` at the prediction for ``u0``.
 
     With the covariance ``cov`` ``(..., 4, 4)`` of ``(r, w)`` the row is tightened by ``kappa``
-    standard deviations of the predicted barrier, ``sqrt(grad h+ . Sigma_r+ . grad h+)``: a
-    robust CBF against the follower's own estimation error.
+    standard deviations of the predicted barrier: a robust CBF against estimation error.
     """
-    r_next, J = predict_relative_jacobian(rel_body, vel_leader_body, u0, dt)
-    h_pred, grad = barrier_and_grad(r_next, intr, k)
-    A = np.einsum("...i,...ij->...j", grad, J)
-    b = np.sum(A * u0, axis=-1) - (h_pred - target)
-    if cov is not None and kappa > 0:
-        F = transition_matrix(u0, dt)[..., :2, :]
-        sigma_r = F @ cov @ np.swapaxes(F, -1, -2)
-        var_h = np.einsum("...i,...ij,...j->...", grad, sigma_r, grad)
-        b = b + kappa * np.sqrt(np.maximum(var_h, 0.0))
-    return A, b, h_pred
+    if cov is None:
+        cov, kappa = np.zeros((4, 4)), 0.0
+    (r, w, u, tgt, P), lead = _rows(
+        rel_body, vel_leader_body, u0, target, cov, last=((2,), (2,), (2,), (), (4, 4))
+    )
+    A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
+    _discrete_many(r, w, u, tgt, *intr.params, int(k), float(dt), P, float(kappa), A, rhs, h)
+    return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)

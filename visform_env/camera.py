@@ -5,7 +5,8 @@ height ``h_f`` (``feature_height``) relative to the optical centre. Pixel coordi
 on the image centre, so the image bounds are symmetric, ``|m| <= a``, ``|n| <= b``, as the
 barrier of eq. (12) assumes (``a = -m_min = m_max``).
 
-All functions are pure and broadcast over leading batch dimensions.
+Each relation is one scalar function compiled with numba (``*_point``), used by the batched
+kernels; the array functions below apply it over any leading batch dimensions.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from visform_env.jit import njit
 
 # Depth below which a feature point counts as "on the camera": projecting it would overflow.
 MIN_DEPTH = 1e-9
@@ -51,12 +54,109 @@ class Intrinsics:
         """Closest depth at which the feature point is still inside the image (``|n| <= b``)."""
         return self.a_n * self.feature_height / self.b
 
+    @property
+    def params(self) -> tuple[float, float, float, float, float]:
+        """``(a_m, a_n, h_f, a, b)``, the order the kernels take them in."""
+        return self.a_m, self.a_n, self.feature_height, self.a, self.b
+
+
+# --------------------------------------------------------------------------- scalar relations
+
+
+@njit
+def rotate_to_body(vx: float, vy: float, theta: float) -> tuple[float, float]:
+    """``R(theta)^T v``: a world-frame vector in the body frame (eq. 3)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return c * vx + s * vy, -s * vx + c * vy
+
+
+@njit
+def project_point(x: float, y: float, a_m: float, a_n: float, hf: float):
+    """eq. (6): centred pixels ``(m, n, in_front)`` of a feature at ``(x_F, y_F)``.
+
+    Behind (or on) the camera plane the projection does not exist: ``(0, 0, False)``.
+    """
+    if not x > MIN_DEPTH:
+        return 0.0, 0.0, False
+    return -a_m * y / x, -a_n * hf / x, True
+
+
+@njit
+def backproject_point(m: float, n: float, a_m: float, a_n: float, hf: float):
+    """Inverse of eq. (6) (Sec. 3.2): ``x_F = -a_n h_f / n``, ``y_F = -m x_F / a_m``.
+
+    Only ``n < 0`` can come from eq. (6) for a feature above the optical centre; elsewhere
+    ``(0, 0, False)``.
+    """
+    if not n < 0.0:
+        return 0.0, 0.0, False
+    x = -a_n * hf / n
+    return x, -m * x / a_m, True
+
+
+@njit
+def in_image_point(m: float, n: float, in_front: bool, a: float, b: float) -> bool:
+    """Visibility: in front of the camera and inside the pixel bounds of eq. (11)."""
+    return in_front and abs(m) <= a and abs(n) <= b
+
+
+@njit
+def pixel_jacobian_point(x: float, y: float, a_m: float, a_n: float, hf: float):
+    """``d(m, n)/d(x_F, y_F)`` of eq. (6) as ``(dm/dx, dm/dy, dn/dx)`` (``dn/dy = 0``)."""
+    inv = 1.0 / x
+    return a_m * y * inv * inv, -a_m * inv, a_n * hf * inv * inv
+
+
+@njit
+def backproject_jacobian_point(x: float, m: float, a_m: float, a_n: float, hf: float):
+    """``d(x_F, y_F)/d(m, n)`` of the inverse of eq. (6) as ``(dx/dn, dy/dm, dy/dn)``."""
+    dx_dn = x * x / (a_n * hf)
+    return dx_dn, -x / a_m, -m / a_m * dx_dn
+
+
+# --------------------------------------------------------------------------- array functions
+
+
+@njit
+def _rotate_many(v, th, out):
+    for i in range(v.shape[0]):
+        out[i, 0], out[i, 1] = rotate_to_body(v[i, 0], v[i, 1], th[i])
+
+
+@njit
+def _project_many(r, a_m, a_n, hf, pix, ok):
+    for i in range(r.shape[0]):
+        pix[i, 0], pix[i, 1], ok[i] = project_point(r[i, 0], r[i, 1], a_m, a_n, hf)
+
+
+@njit
+def _backproject_many(p, a_m, a_n, hf, rel, ok):
+    for i in range(p.shape[0]):
+        rel[i, 0], rel[i, 1], ok[i] = backproject_point(p[i, 0], p[i, 1], a_m, a_n, hf)
+
+
+@njit
+def _pixel_jacobian_many(r, a_m, a_n, hf, J):
+    for i in range(r.shape[0]):
+        J[i, 0, 0], J[i, 0, 1], J[i, 1, 0] = pixel_jacobian_point(r[i, 0], r[i, 1], a_m, a_n, hf)
+        J[i, 1, 1] = 0.0
+
+
+def _vec(x: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+    """``(..., 2)`` as a contiguous ``(N, 2)`` float64 array, and the leading shape."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.ascontiguousarray(x.reshape(-1, 2)), x.shape[:-1]
+
 
 def rotate_world_to_body(vec_world: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``R(theta)^T vec``: a world-frame vector expressed in the body frame (eq. 3)."""
-    c, s = np.cos(theta), np.sin(theta)
-    x, y = vec_world[..., 0], vec_world[..., 1]
-    return np.stack((c * x + s * y, -s * x + c * y), axis=-1)
+    """``R(theta)^T vec``: a world-frame vector ``(..., 2)`` expressed in the body frame."""
+    vec_world, theta = np.asarray(vec_world, np.float64), np.asarray(theta, np.float64)
+    lead = np.broadcast_shapes(vec_world.shape[:-1], theta.shape)
+    v = np.ascontiguousarray(np.broadcast_to(vec_world, lead + (2,)).reshape(-1, 2))
+    th = np.ascontiguousarray(np.broadcast_to(theta, lead).reshape(-1))
+    out = np.empty_like(v)
+    _rotate_many(v, th, out)
+    return out.reshape(lead + (2,))
 
 
 def relative_body(pose_follower: np.ndarray, pos_leader_world: np.ndarray) -> np.ndarray:
@@ -64,6 +164,7 @@ def relative_body(pose_follower: np.ndarray, pos_leader_world: np.ndarray) -> np
 
     ``pose_follower`` is ``(..., 3)`` = (x, y, theta); ``pos_leader_world`` is ``(..., 2)``.
     """
+    pose_follower = np.asarray(pose_follower, np.float64)
     return rotate_world_to_body(pos_leader_world - pose_follower[..., :2], pose_follower[..., 2])
 
 
@@ -71,28 +172,26 @@ def project(rel_body: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndar
     """Centred pixel coordinates ``(m, n)`` of the feature point, eq. (6).
 
     Returns ``(pixel, in_front)``. Where the point is not in front of the camera
-    (``x_F <= MIN_DEPTH``) the projection does not exist; ``pixel`` is then set to zero so that
+    (``x_F <= MIN_DEPTH``) the projection does not exist; ``pixel`` is then zero so that
     nothing downstream sees inf or NaN, and ``in_front`` is False.
     """
-    x, y = rel_body[..., 0], rel_body[..., 1]
-    in_front = x > MIN_DEPTH
-    inv_x = 1.0 / np.where(in_front, x, 1.0)
-    m = np.where(in_front, -intr.a_m * y * inv_x, 0.0)
-    n = np.where(in_front, -intr.a_n * intr.feature_height * inv_x, 0.0)
-    return np.stack((m, n), axis=-1), in_front
+    r, shape = _vec(rel_body)
+    pix, ok = np.empty_like(r), np.empty(r.shape[0], dtype=bool)
+    _project_many(r, intr.a_m, intr.a_n, intr.feature_height, pix, ok)
+    return pix.reshape(shape + (2,)), ok.reshape(shape)
 
 
 def backproject(pixel: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Relative position in F_i from centred pixels, the inverse of eq. (6) (Sec. 3.2).
 
-    ``x_F = -a_n h_f / n``, ``y_F = -m x_F / a_m``. Returns ``(rel_body, valid)``: only ``n < 0``
-    can come from eq. (6) for a feature above the optical centre; elsewhere (an empty slot, a
-    corrupted pixel) ``rel_body`` is zero and ``valid`` False.
+    Returns ``(rel_body, valid)``: only ``n < 0`` can come from eq. (6) for a feature above the
+    optical centre; elsewhere (an empty slot, a corrupted pixel) ``rel_body`` is zero and
+    ``valid`` False.
     """
-    n = pixel[..., 1]
-    valid = n < 0
-    x = np.where(valid, -intr.a_n * intr.feature_height / np.where(valid, n, -1.0), 0.0)
-    return np.stack((x, -pixel[..., 0] * x / intr.a_m), axis=-1), valid
+    p, shape = _vec(pixel)
+    rel, ok = np.empty_like(p), np.empty(p.shape[0], dtype=bool)
+    _backproject_many(p, intr.a_m, intr.a_n, intr.feature_height, rel, ok)
+    return rel.reshape(shape + (2,)), ok.reshape(shape)
 
 
 def in_image(pixel: np.ndarray, in_front: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -102,10 +201,7 @@ def in_image(pixel: np.ndarray, in_front: np.ndarray, intr: Intrinsics) -> np.nd
 
 def pixel_jacobian(rel_body: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """``d(m, n)/d(x_F, y_F)`` of eq. (6), shape ``(..., 2, 2)``; valid for ``x_F > 0``."""
-    x, y = rel_body[..., 0], rel_body[..., 1]
-    inv_x = 1.0 / x
-    J = np.zeros(rel_body.shape[:-1] + (2, 2))
-    J[..., 0, 0] = intr.a_m * y * inv_x * inv_x
-    J[..., 0, 1] = -intr.a_m * inv_x
-    J[..., 1, 0] = intr.a_n * intr.feature_height * inv_x * inv_x
-    return J
+    r, shape = _vec(rel_body)
+    J = np.empty((r.shape[0], 2, 2))
+    _pixel_jacobian_many(r, intr.a_m, intr.a_n, intr.feature_height, J)
+    return J.reshape(shape + (2, 2))

@@ -5,38 +5,247 @@ For constant ``u = (v, omega)`` over ``dt`` the unicycle moves on a circular arc
 
     dx = v dt sin(phi) / phi,   dy = v dt (1 - cos(phi)) / phi,   dtheta = phi,
 
-which is smooth at ``phi = 0`` (a straight line). Writing it through ``np.sinc`` keeps it exact and
-free of cancellation for small ``phi``.
+which is smooth at ``phi = 0`` (a straight line); ``sinc`` and ``cosc`` below evaluate it
+without cancellation for small ``phi``.
 
 A leader treated as holonomic (eq. 2) with constant world velocity, seen from follower ``i``,
 moves in F_i as ``d rel_body/dt = M(r) u + w`` (DESIGN.md). Over one step the exact map is
 ``r+ = R(-phi) (r + w dt - dp(u))`` with ``w`` in the frame at the start of the step; the
 inverse of the same map estimates ``w`` from two frames and the follower's odometry (Sec. 3.2).
 
-All functions are pure and broadcast over leading batch dimensions.
+Each relation is one scalar function compiled with numba (``*_point``); the array functions
+apply it over any leading batch dimensions.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from visform_env.jit import njit
+
+# --------------------------------------------------------------------------- scalar relations
+
+
+@njit
+def wrap(theta: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    w = (theta + math.pi) % (2 * math.pi) - math.pi
+    return w - 2 * math.pi if w >= math.pi else w  # rounding can land on +pi
+
+
+@njit
+def step_terms(v: float, omega: float, dt: float):
+    """Everything one step of constant ``(v, omega)`` needs, computed once per input:
+    ``(dx, dy, cos phi, sin phi, ddx/dv, ddy/dv, ddx/domega, ddy/domega)`` with ``(dx, dy)`` the
+    exact displacement of eq. (1) in the start frame and ``phi = omega dt``. Two trig calls
+    (of ``phi / 2``) and no cancellation near ``phi = 0``."""
+    phi = omega * dt
+    sh, ch = math.sin(0.5 * phi), math.cos(0.5 * phi)
+    sn, cs = 2.0 * sh * ch, 1.0 - 2.0 * sh * sh
+    if abs(phi) < 1e-3:  # the series are exact to rounding here
+        p2 = phi * phi
+        sinc_ = 1.0 - p2 / 6.0 + p2 * p2 / 120.0
+        cosc_ = phi * (0.5 - p2 / 24.0 + p2 * p2 / 720.0)
+        dsinc_ = phi * (-1.0 / 3.0 + p2 / 30.0)
+        dcosc_ = 0.5 - p2 / 8.0 + p2 * p2 / 144.0
+    else:
+        sinc_ = sn / phi
+        cosc_ = 2.0 * sh * sh / phi  # (1 - cos phi) / phi
+        dsinc_ = (cs - sinc_) / phi
+        dcosc_ = (sn - cosc_) / phi
+    vdt = v * dt
+    return (vdt * sinc_, vdt * cosc_, cs, sn, dt * sinc_, dt * cosc_, vdt * dt * dsinc_,
+            vdt * dt * dcosc_)  # fmt: skip
+
+
+@njit
+def displacement_point(v: float, omega: float, dt: float):
+    """Exact displacement over ``dt``, eq. (1): ``(dx, dy, dtheta)`` in the start frame."""
+    T = step_terms(v, omega, dt)
+    return T[0], T[1], omega * dt
+
+
+@njit
+def unicycle_step_point(x: float, y: float, theta: float, v: float, omega: float, dt: float):
+    """Pose after ``dt`` with constant ``(v, omega)``: exact integration of eq. (1)."""
+    dx, dy, dth = displacement_point(v, omega, dt)
+    c, s = math.cos(theta), math.sin(theta)
+    return x + c * dx - s * dy, y + s * dx + c * dy, wrap(theta + dth)
+
+
+@njit
+def predict_terms(rx: float, ry: float, wx: float, wy: float, dt: float, T):
+    """``predict_point`` with the step's ``step_terms`` ``T`` precomputed."""
+    qx, qy = rx + wx * dt - T[0], ry + wy * dt - T[1]
+    c, s = T[2], T[3]
+    return c * qx + s * qy, -s * qx + c * qy
+
+
+@njit
+def predict_point(rx: float, ry: float, wx: float, wy: float, v: float, omega: float, dt: float):
+    """Leader position in F_i after one step: ``r+ = R(-phi) (r + w dt - dp(u))``."""
+    return predict_terms(rx, ry, wx, wy, dt, step_terms(v, omega, dt))
+
+
+@njit
+def predict_jacobian_terms(rx: float, ry: float, wx: float, wy: float, dt: float, T):
+    """``predict_jacobian_point`` with the step's ``step_terms`` ``T`` precomputed."""
+    qx, qy = rx + wx * dt - T[0], ry + wy * dt - T[1]
+    c, s = T[2], T[3]
+    nx, ny = c * qx + s * qy, -s * qx + c * qy
+    # dq/dv = -(T4, T5), dq/domega = -(T6, T7); d/domega of R(-phi) q at fixed q: dt (ny, -nx)
+    return (
+        nx,
+        ny,
+        -(c * T[4] + s * T[5]),
+        -(c * T[6] + s * T[7]) + dt * ny,
+        -(-s * T[4] + c * T[5]),
+        -(-s * T[6] + c * T[7]) - dt * nx,
+    )
+
+
+@njit
+def predict_jacobian_point(
+    rx: float, ry: float, wx: float, wy: float, v: float, omega: float, dt: float
+):
+    """``predict_point`` and its Jacobian in ``u``: ``(rx+, ry+, J00, J01, J10, J11)`` with
+    ``J[:, 0] = d r+/dv`` and ``J[:, 1] = d r+/domega``."""
+    return predict_jacobian_terms(rx, ry, wx, wy, dt, step_terms(v, omega, dt))
+
+
+@njit
+def leader_velocity_point(
+    px: float, py: float, nx: float, ny: float, v: float, omega: float, dt: float
+):
+    """Leader's world velocity in the current F_i from its positions in the previous frame
+    ``(px, py)`` and the current one ``(nx, ny)``, and the follower's last input (Sec. 3.2).
+
+    The exact inverse of ``predict_point``: the follower's own motion is removed, so a
+    stationary leader gives zero whatever the follower did.
+    """
+    dx, dy, phi = displacement_point(v, omega, dt)
+    c, s = math.cos(phi), math.sin(phi)
+    # leader displacement over the step, in the previous frame
+    ex = c * nx - s * ny + dx - px
+    ey = s * nx + c * ny + dy - py
+    return (c * ex + s * ey) / dt, (-s * ex + c * ey) / dt
+
+
+@njit
+def fill_transition(phi: float, dt: float, F) -> None:
+    """Write into ``F`` (4x4) the linear map of ``(r, w)`` over one step of turn ``phi``:
+    ``F = [[R, R dt], [0, R]]``, ``R = R(-phi)``, the linear part of ``predict_point`` with
+    ``w+ = R w`` (the same world velocity seen from the turned frame)."""
+    c, s = math.cos(phi), math.sin(phi)
+    for i in range(4):
+        for j in range(4):
+            F[i, j] = 0.0
+    for o in (0, 2):
+        F[o, o] = c
+        F[o, o + 1] = s
+        F[o + 1, o] = -s
+        F[o + 1, o + 1] = c
+    F[0, 2], F[0, 3], F[1, 2], F[1, 3] = c * dt, s * dt, -s * dt, c * dt
+
+
+@njit
+def propagate_covariance(P, phi: float, dt: float, q: float, out) -> None:
+    """``out = F P F^T + Q`` for the state ``(r, w)`` over one step (4x4 arrays, ``out`` may
+    not be ``P``); ``F`` as in ``fill_transition``, ``Q`` white leader acceleration of variance
+    ``q`` (``accel_std^2``). Written out, as the kernels call it per leader and step."""
+    c, s = math.cos(phi), math.sin(phi)
+    # G = [[I, dt I], [0, I]] P [[I, 0], [dt I, I]] (the translation part), then rotate by
+    # blockdiag(R, R) on both sides
+    for i in range(4):
+        for j in range(4):
+            out[i, j] = P[i, j]
+    for j in range(4):  # rows: r += dt w
+        out[0, j] += dt * out[2, j]
+        out[1, j] += dt * out[3, j]
+    for i in range(4):  # columns
+        out[i, 0] += dt * out[i, 2]
+        out[i, 1] += dt * out[i, 3]
+    for o in (0, 2):  # rotate rows o, o+1 by R(-phi) = [[c, s], [-s, c]]
+        for j in range(4):
+            a, b = out[o, j], out[o + 1, j]
+            out[o, j], out[o + 1, j] = c * a + s * b, -s * a + c * b
+    for o in (0, 2):  # and the columns
+        for i in range(4):
+            a, b = out[i, o], out[i, o + 1]
+            out[i, o], out[i, o + 1] = c * a + s * b, -s * a + c * b
+    q4, q3, q2 = q * dt**4 / 4, q * dt**3 / 2, q * dt * dt
+    for i in range(2):
+        out[i, i] += q4
+        out[i, i + 2] += q3
+        out[i + 2, i] += q3
+        out[i + 2, i + 2] += q2
+
+
+# --------------------------------------------------------------------------- array functions
+
+
+@njit
+def _step_many(pose, u, dt, out):
+    for i in range(pose.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = unicycle_step_point(
+            pose[i, 0], pose[i, 1], pose[i, 2], u[i, 0], u[i, 1], dt
+        )
+
+
+@njit
+def _displacement_many(u, dt, dp, dth):
+    for i in range(u.shape[0]):
+        dp[i, 0], dp[i, 1], dth[i] = displacement_point(u[i, 0], u[i, 1], dt)
+
+
+@njit
+def _predict_many(r, w, u, dt, out, J, want_jac):
+    for i in range(r.shape[0]):
+        if want_jac:
+            (out[i, 0], out[i, 1], J[i, 0, 0], J[i, 0, 1], J[i, 1, 0], J[i, 1, 1]) = (
+                predict_jacobian_point(r[i, 0], r[i, 1], w[i, 0], w[i, 1], u[i, 0], u[i, 1], dt)
+            )
+        else:
+            out[i, 0], out[i, 1] = predict_point(
+                r[i, 0], r[i, 1], w[i, 0], w[i, 1], u[i, 0], u[i, 1], dt
+            )
+
+
+@njit
+def _velocity_many(p, n, u, dt, out):
+    for i in range(p.shape[0]):
+        out[i, 0], out[i, 1] = leader_velocity_point(
+            p[i, 0], p[i, 1], n[i, 0], n[i, 1], u[i, 0], u[i, 1], dt
+        )
+
+
+@njit
+def _wrap_many(th, out):
+    for i in range(th.shape[0]):
+        out[i] = wrap(th[i])
+
+
+def _flat(*arrays: np.ndarray, last: tuple[int, ...]):
+    """Broadcast arrays over their leading dims; each flattened to ``(N, *last_i)``."""
+    arrays = [np.asarray(a, dtype=np.float64) for a in arrays]
+    lead = np.broadcast_shapes(
+        *(a.shape[: a.ndim - len(t)] for a, t in zip(arrays, last, strict=True))
+    )
+    out = [
+        np.ascontiguousarray(np.broadcast_to(a, lead + t).reshape((-1,) + t))
+        for a, t in zip(arrays, last, strict=True)
+    ]
+    return out, lead
 
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
     """Wrap to [-pi, pi)."""
-    w = (theta + np.pi) % (2 * np.pi) - np.pi
-    # rounding can land exactly on +pi just below -pi; fold it back
-    return np.where(w >= np.pi, w - 2 * np.pi, w)
-
-
-def _sinc(phi: np.ndarray) -> np.ndarray:
-    """sin(phi)/phi, exact at 0."""
-    return np.sinc(phi / np.pi)
-
-
-def _cosc(phi: np.ndarray) -> np.ndarray:
-    """(1 - cos(phi))/phi = sin(phi/2) sinc(phi/2), without cancellation near 0."""
-    half = 0.5 * phi
-    return np.sin(half) * _sinc(half)
+    th = np.asarray(theta, dtype=np.float64)
+    out = np.empty(th.size)
+    _wrap_many(np.ascontiguousarray(th.reshape(-1)), out)
+    return out.reshape(th.shape)
 
 
 def unicycle_displacement(u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -45,26 +254,18 @@ def unicycle_displacement(u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndar
     Returns ``(dp_body, dtheta)``: ``(..., 2)`` in the body frame at the start of the step, and
     ``(...,)``.
     """
-    v, omega = u[..., 0], u[..., 1]
-    phi = omega * dt
-    s = v * dt
-    return np.stack((s * _sinc(phi), s * _cosc(phi)), axis=-1), phi
+    (uf,), lead = _flat(u, last=((2,),))
+    dp, dth = np.empty_like(uf), np.empty(uf.shape[0])
+    _displacement_many(uf, dt, dp, dth)
+    return dp.reshape(lead + (2,)), dth.reshape(lead)
 
 
 def unicycle_step(pose: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """Pose after ``dt`` with constant ``u``, exact integration of eq. (1), heading wrapped."""
-    dp_body, dtheta = unicycle_displacement(u, dt)
-    theta = pose[..., 2]
-    c, s = np.cos(theta), np.sin(theta)
-    dx, dy = dp_body[..., 0], dp_body[..., 1]
-    return np.stack(
-        (
-            pose[..., 0] + c * dx - s * dy,
-            pose[..., 1] + s * dx + c * dy,
-            wrap_angle(theta + dtheta),
-        ),
-        axis=-1,
-    )
+    (pf, uf), lead = _flat(pose, u, last=((3,), (2,)))
+    out = np.empty_like(pf)
+    _step_many(pf, uf, dt, out)
+    return out.reshape(lead + (3,))
 
 
 def relative_rate_matrix(rel_body: np.ndarray) -> np.ndarray:
@@ -85,10 +286,10 @@ def predict_relative(
     ``vel_leader_body`` is the leader's world velocity expressed in the current F_i; the leader is
     assumed to hold it over the step (eq. 2), the follower applies ``u`` exactly (eq. 1).
     """
-    dp_body, phi = unicycle_displacement(u, dt)
-    q = rel_body + vel_leader_body * dt - dp_body
-    c, s = np.cos(phi), np.sin(phi)
-    return np.stack((c * q[..., 0] + s * q[..., 1], -s * q[..., 0] + c * q[..., 1]), axis=-1)
+    (r, w, uf), lead = _flat(rel_body, vel_leader_body, u, last=((2,), (2,), (2,)))
+    out = np.empty_like(r)
+    _predict_many(r, w, uf, dt, out, np.empty((1, 2, 2)), False)
+    return out.reshape(lead + (2,))
 
 
 def predict_relative_jacobian(
@@ -98,30 +299,10 @@ def predict_relative_jacobian(
 
     ``J[..., :, 0] = d r+/dv``, ``J[..., :, 1] = d r+/domega``.
     """
-    v, omega = u[..., 0], u[..., 1]
-    phi = omega * dt
-    sinc, cosc = _sinc(phi), _cosc(phi)
-    dp = np.stack((v * dt * sinc, v * dt * cosc), axis=-1)
-    # d sinc/dphi and d cosc/dphi: series near 0, where the closed forms cancel.
-    small = np.abs(phi) < 1e-3
-    p = np.where(small, 1.0, phi)
-    phi2 = phi * phi
-    dsinc = np.where(small, -phi / 3 + phi * phi2 / 30, (np.cos(p) - sinc) / p)
-    dcosc = np.where(small, 0.5 - phi2 / 8 + phi2 * phi2 / 144, (np.sin(p) - cosc) / p)
-    q = rel_body + vel_leader_body * dt - dp
-    c, s = np.cos(phi), np.sin(phi)
-    qx, qy = q[..., 0], q[..., 1]
-    r_next = np.stack((c * qx + s * qy, -s * qx + c * qy), axis=-1)
-    # dq/dv = -dt (sinc, cosc); dq/domega = -v dt^2 (dsinc, dcosc)
-    dqv_x, dqv_y = -dt * sinc, -dt * cosc
-    dqw_x, dqw_y = -v * dt * dt * dsinc, -v * dt * dt * dcosc
-    J = np.empty(rel_body.shape[:-1] + (2, 2))
-    J[..., 0, 0] = c * dqv_x + s * dqv_y
-    J[..., 1, 0] = -s * dqv_x + c * dqv_y
-    # d/domega of R(-phi) q: dt * (-s qx + c qy, -c qx - s qy) = dt * (r_next_y, -r_next_x)
-    J[..., 0, 1] = c * dqw_x + s * dqw_y + dt * r_next[..., 1]
-    J[..., 1, 1] = -s * dqw_x + c * dqw_y - dt * r_next[..., 0]
-    return r_next, J
+    (r, w, uf), lead = _flat(rel_body, vel_leader_body, u, last=((2,), (2,), (2,)))
+    out, J = np.empty_like(r), np.empty((r.shape[0], 2, 2))
+    _predict_many(r, w, uf, dt, out, J, True)
+    return out.reshape(lead + (2,)), J.reshape(lead + (2, 2))
 
 
 def leader_velocity_body(
@@ -132,24 +313,22 @@ def leader_velocity_body(
     The exact inverse of ``predict_relative``: the follower's own motion ``u_prev`` over the
     last step is removed, so a stationary leader gives zero whatever the follower did.
     """
-    dp_body, phi = unicycle_displacement(u_prev, dt)
-    c, s = np.cos(phi), np.sin(phi)
-    x, y = rel_now[..., 0], rel_now[..., 1]
-    # leader displacement over the step, in the previous frame
-    disp = np.stack((c * x - s * y, s * x + c * y), axis=-1) + dp_body - rel_prev
-    dx, dy = disp[..., 0], disp[..., 1]
-    return np.stack((c * dx + s * dy, -s * dx + c * dy), axis=-1) / dt
+    (p, n, uf), lead = _flat(rel_prev, rel_now, u_prev, last=((2,), (2,), (2,)))
+    out = np.empty_like(p)
+    _velocity_many(p, n, uf, dt, out)
+    return out.reshape(lead + (2,))
+
+
+@njit
+def _transition_many(phi, dt, F):
+    for i in range(phi.shape[0]):
+        fill_transition(phi[i], dt, F[i])
 
 
 def transition_matrix(u: np.ndarray, dt: float) -> np.ndarray:
     """Linear map of ``(rel_body, vel_body)`` over one step with input ``u`` (``(..., 4, 4)``):
     ``r+ = R(-phi)(r + w dt) - R(-phi) dp(u)``, ``w+ = R(-phi) w`` (``predict_relative``)."""
-    phi = u[..., 1] * dt
-    c, s = np.cos(phi), np.sin(phi)
-    F = np.zeros(phi.shape + (4, 4))
-    for off in (0, 2):
-        F[..., off, off] = F[..., off + 1, off + 1] = c
-        F[..., off, off + 1] = s
-        F[..., off + 1, off] = -s
-    F[..., :2, 2:] = F[..., :2, :2] * dt
-    return F
+    phi = np.asarray(u, dtype=np.float64)[..., 1] * dt
+    F = np.empty((phi.size, 4, 4))
+    _transition_many(np.ascontiguousarray(phi.reshape(-1)), dt, F)
+    return F.reshape(phi.shape + (4, 4))

@@ -1,0 +1,42 @@
+"""The compiler for the maths: numba's ``njit``, cached on disk.
+
+Every equation is written once as a scalar function compiled with ``njit``; the batched kernels
+(the env step, the leader tracker, the safety filter) loop over copies, followers and leaders
+calling those same functions, and the numpy-facing functions (``camera.project`` and the like)
+are thin loops over them too. Setting ``NUMBA_DISABLE_JIT=1`` runs everything as plain Python
+(slow, but debuggable).
+
+Compiled kernels are cached per machine. Numba keys a cache entry on the file of the function
+itself, not on the functions it inlines from other files, so an edited relation could leave a
+stale kernel behind; the cache therefore lives in a folder named by a hash of all the sources
+that hold compiled code (unless ``NUMBA_CACHE_DIR`` is set).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from functools import partial
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parent.parent
+_SOURCES = ("visform_env", "safety")
+
+
+def _cache_dir() -> str:
+    digest = hashlib.sha256()
+    for pkg in _SOURCES:
+        for path in sorted((_ROOT / pkg).glob("*.py")):
+            digest.update(path.name.encode())
+            digest.update(path.read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return str(base / "visform" / "numba" / digest.hexdigest()[:16])
+
+
+if "NUMBA_CACHE_DIR" not in os.environ:
+    os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
+
+import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
+
+#: compile once per machine and source version, release the GIL, strict IEEE maths
+njit = partial(numba.njit, cache=True, nogil=True, fastmath=False)
