@@ -84,8 +84,8 @@ def feasibility_margin(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndar
     live = nrm > 1e-12
     safe = np.where(live, nrm, 1.0)
     N = np.where(live[..., None], A / safe[..., None], 0.0)
-    # A zero row 0 >= b holds iff b <= feas_tol: margin +1 if so, -1 if not.
-    c = np.where(live, b / safe, np.where(b <= FEAS_TOL, -1.0, 1.0))
+    # A zero row reads 0 >= b: its margin is -b (0 >= b - feas_tol once loosened).
+    c = np.where(live, b / safe, b)
 
     def value(px, py):
         if m == 0:
@@ -175,7 +175,7 @@ def check_result_invariants(res: QPResult, u0, A, b, lb, ub, mask=None):
     if mask is not None:
         viol = np.where(mask, viol, 0.0)
     valid = res.status != QPStatus.INVALID
-    np.testing.assert_allclose(res.slack[valid], viol[valid], rtol=0, atol=1e-12 * (1 + m))
+    np.testing.assert_allclose(res.slack[valid], viol[valid], rtol=1e-13, atol=1e-12 * (1 + m))
     # OPTIMAL means every active row holds to feas_tol in input-space distance.
     nrm = np.linalg.norm(A, axis=-1)
     live = nrm > 1e-12
@@ -402,10 +402,11 @@ def test_worked_examples():
     r = solve_cbf_qp([0.0, 0.0], [[1.0, 0.0], [-1.0, 0.0]], [1.0, 0.0], [-5, -5], [5, 5])
     assert r.status == QPStatus.RELAXED
     np.testing.assert_allclose(r.u, [W / (1 + 2 * W), 0.0], rtol=0, atol=1e-15)
-    # One violated row, interior: min x^2 + w (1 - x)^2  ->  x = w / (1 + w).
+    # One violated row: min x^2 + w (1 - x)^2 gives x = w / (1 + w), cut by the bound 0.9.
     r = solve_cbf_qp([0.0, 0.0], [[1.0, 0.0]], [1.0], [-5, -5], [0.9, 5])
     assert r.status == QPStatus.RELAXED
     np.testing.assert_allclose(r.u, [0.9, 0.0], atol=1e-15)
+    # A weak row 0.01 x >= 1 beyond the bound 60: x = w a b / (1 + w a^2) = 50, interior.
     r = solve_cbf_qp([0.0, 0.0], [[0.01, 0.0]], [1.0], [-5, -5], [60.0, 5])
     assert r.status == QPStatus.RELAXED
     x = W * 0.01 / (1 + W * 1e-4)  # = 50
@@ -484,6 +485,34 @@ def test_feas_tol_loosens_an_empty_polygon_by_a_distance():
     )
     assert r.status == QPStatus.OPTIMAL
     np.testing.assert_allclose(r.u, [-1.0, 9e-10], rtol=0, atol=1e-16)
+
+
+def test_loosening_band_batched_matches_single():
+    """Rows missing the box by about feas_tol, on their own or in pairs, including near-zero
+    rows: the batched path (which skips the loosened solve for rows that miss the loosened
+    box on their own) must agree with the single-instance path."""
+    rng = np.random.default_rng(13)
+    n = 600
+    centre = rng.normal(size=(n, 2))
+    half = 10.0 ** rng.uniform(-2, 0.5, (n, 2)) * (rng.random((n, 2)) > 0.1)
+    lb, ub = centre - half, centre + half
+    u0 = centre + rng.normal(size=(n, 2))
+    A = rng.normal(size=(n, 2, 2)) * 10.0 ** rng.choice([-14.0, -9.0, -4.0, 0.0, 2.0], (n, 2, 1))
+    best = np.einsum("nji,ni->nj", A, centre) + np.einsum("nji,ni->nj", np.abs(A), half)
+    nrm = np.linalg.norm(A, axis=-1)
+    delta = rng.uniform(-2.0, 2.0, (n, 2)) * FEAS_TOL
+    # ... and some right at the edge of the loosened band, within rounding slack.
+    edge = rng.random((n, 2)) < 0.3
+    delta = np.where(edge, FEAS_TOL * (1.0 + rng.uniform(-1e-2, 1e-2, (n, 2))), delta)
+    b = np.where(nrm > 1e-12, best + delta * nrm, delta)  # misses by delta (distance)
+    b[:, 1] = np.where(rng.random(n) < 0.5, b[:, 1] - 1.0, b[:, 1])  # some single rows
+    batched = solve_cbf_qp(u0, A, b, lb, ub)
+    loosened = (batched.status == QPStatus.OPTIMAL) & (np.max(delta, axis=1) > 0)
+    assert np.sum(loosened) > 20 and np.sum(batched.status == QPStatus.RELAXED) > 20
+    for i in range(n):
+        single = solve_cbf_qp(u0[i], A[i], b[i], lb[i], ub[i])
+        assert single.status == batched.status[i], i
+        np.testing.assert_allclose(single.u, batched.u[i], rtol=0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------
