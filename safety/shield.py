@@ -19,7 +19,7 @@ from pettingzoo.utils import BaseParallelWrapper
 
 from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus
-from visform_env.env import FormationEnv
+from visform_env.parallel import FormationEnv
 
 
 class SafetyShield(BaseParallelWrapper):

@@ -1,15 +1,17 @@
 """visform: vision-based formation control under camera field-of-view limits.
 
-import visform_env
-env = visform_env.parallel_env(scenario="paper_single", render_mode="rgb_array")
+    import visform_env
+    env = visform_env.parallel_env(scenario="paper_single", render_mode="rgb_array")
 """
 
 from __future__ import annotations
 
-from pettingzoo.utils import parallel_to_aec
+from typing import TYPE_CHECKING
 
 from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load_scenario
-from visform_env.env import FormationEnv
+
+if TYPE_CHECKING:  # pragma: no cover
+    from visform_env.parallel import FormationEnv
 
 __all__ = [
     "ConfigError",
@@ -25,9 +27,24 @@ __all__ = [
 def parallel_env(scenario: str | ScenarioConfig = "paper_single", **kwargs) -> FormationEnv:
     """The PettingZoo parallel env. ``kwargs``: ``render_mode``, ``max_cycles``, ``overrides``
     (dotted, ``{"leader.speed": 1.2}``) or whole sections (``leader={"speed": 1.2}``)."""
+    from visform_env.parallel import FormationEnv
+
     return FormationEnv(scenario, **kwargs)
 
 
 def env(scenario: str | ScenarioConfig = "paper_single", **kwargs):
     """The AEC form of ``parallel_env`` (PettingZoo's ``parallel_to_aec``)."""
+    from pettingzoo.utils import parallel_to_aec
+
     return parallel_to_aec(parallel_env(scenario, **kwargs))
+
+
+def __getattr__(name: str):
+    # the env pulls in the safety package, which itself uses this package's maths: import it
+    # on first use so either package can be imported first (the module is ``parallel`` so
+    # that importing it never shadows the ``env()`` factory PettingZoo's tools call)
+    if name == "FormationEnv":
+        from visform_env.parallel import FormationEnv
+
+        return FormationEnv
+    raise AttributeError(f"module 'visform_env' has no attribute {name!r}")

@@ -63,7 +63,7 @@ def render(
     """Write an animation (GIF) of one episode, random actions by default."""
     from baselines.registry import resolve_policy
     from safety.shield import SafetyShield
-    from visform_env.env import FormationEnv
+    from visform_env.parallel import FormationEnv
     from visform_env.rendering import save_gif
 
     if out.suffix.lower() != ".gif":

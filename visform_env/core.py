@@ -16,10 +16,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safety.barrier import true_barrier
-from visform_env.camera import in_image, project, relative_body, rotate_world_to_body
+from safety.barrier import true_barrier, true_barrier_point
+from visform_env.camera import (
+    in_image,
+    in_image_point,
+    project,
+    project_point,
+    relative_body,
+    rotate_to_body,
+    rotate_world_to_body,
+)
 from visform_env.config import MAX_DISTANCE, ScenarioConfig
-from visform_env.dynamics import unicycle_step, wrap_angle
+from visform_env.dynamics import unicycle_step_point, wrap_angle
+from visform_env.jit import njit
 from visform_env.trajectories import leader_state
 
 #: Per slot: m/a, n/b, visible flag, desired distance (m); then the own last (v, omega),
@@ -178,19 +187,24 @@ class FormationCore:
 
     def _sense(self, state: SimState) -> np.ndarray:
         """Ground truth after a reset or step; returns the true pixels ``(B, F, 2, 2)``."""
-        rel = self._rel_body(state.poses)
-        state.rel_body[:] = rel
-        pixel, in_front = project(rel, self.intr_true)
-        mask = self.slot_mask
-        state.visible[:] = in_image(pixel, in_front, self.intr_true) & mask
-        state.barrier[:] = np.where(mask, true_barrier(rel, self.intr_true, self.k), 0.0)
-        dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
-        state.formation_error[:] = np.where(mask, dist - self.slot_distance, 0.0)
+        pixel = np.empty(state.rel_body.shape)
+        _sense_kernel(
+            state.poses, self.followers, self.slot_leaders, self.slot_mask, self.slot_distance,
+            *self.intr_true.params, self.k,
+            state.rel_body, pixel, state.visible, state.barrier, state.formation_error,
+        )  # fmt: skip
         return pixel
 
     def _capture(self, state: SimState, pixel: np.ndarray, rngs, idx: np.ndarray | None) -> None:
         """One camera frame per copy: noise, rounding, dropout; pushed into the delay line."""
         noise = self.config.noise
+        if idx is None and not (noise.any or noise.round_pixels):
+            # the common case, a perfect camera: one pass, no temporaries
+            if self.delay:
+                state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
+                state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
+            _capture_kernel(pixel, state.visible, state.pixel_hist[:, 0], state.seen_hist[:, 0])
+            return
         seen = state.visible.copy()
         if noise.any:
             # each copy draws from its own generator so copies match single envs seed for seed
@@ -262,13 +276,11 @@ class FormationCore:
 
         Returns ``(rewards (B, F), terminated (B,), truncated (B,))``.
         """
-        action = np.asarray(action, dtype=np.float64)  # float32 actions would compute in float32
-        u = self.action_to_input(action)
-        fol = state.poses[:, self.followers]
-        new = unicycle_step(fol, u, self.dt)
-        state.poses[:, self.followers] = new
-        state.vel_world[:, self.followers] = (new[..., :2] - fol[..., :2]) / self.dt
-        state.u_last[:] = u
+        action = np.ascontiguousarray(action, dtype=np.float64)  # float32 would compute in f32
+        _advance_kernel(
+            state.poses, action, self.followers, self.lower, self.upper, self.dt,
+            state.vel_world, state.u_last,
+        )  # fmt: skip
         state.t += self.dt
         state.steps += 1
         pos, heading, vel = leader_state(self.config.leader, state.t)
@@ -277,21 +289,16 @@ class FormationCore:
         state.vel_world[:, self.leader] = vel
         pixel = self._sense(state)
         self._capture(state, pixel, rngs, None)
-
-        all_seen = np.all(state.visible | ~self.slot_mask, axis=-1)
-        state.lost[:] = np.where(all_seen, 0.0, state.lost + self.dt)
-        terminated = np.any(state.lost > self.config.episode.lost_timeout, axis=-1)
-        truncated = state.steps >= self.max_steps
-        return self.reward(state, action), terminated, truncated & ~terminated
-
-    def reward(self, state: SimState, action: np.ndarray) -> np.ndarray:
-        """Per follower: formation, visibility and effort terms (``RewardConfig``)."""
         w = self.config.reward
-        err = np.sum(np.abs(state.formation_error), axis=-1)
-        lost = np.sum(self.slot_mask & ~state.visible, axis=-1)
-        a = np.clip(action, -1.0, 1.0)
-        effort = a[..., 0] ** 2 + a[..., 1] ** 2
-        return -(w.formation * err + w.visibility * lost + w.effort * effort)
+        rewards = np.empty(state.lost.shape)
+        terminated = np.empty(state.num_envs, dtype=np.bool_)
+        _outcome_kernel(
+            state.formation_error, state.visible, self.slot_mask, action, w.formation,
+            w.visibility, w.effort, self.dt, float(self.config.episode.lost_timeout),
+            state.lost, rewards, terminated,
+        )  # fmt: skip
+        truncated = state.steps >= self.max_steps
+        return rewards, terminated, truncated & ~terminated
 
     # ------------------------------------------------------------------ outputs
 
@@ -303,14 +310,11 @@ class FormationCore:
     def observe(self, state: SimState) -> np.ndarray:
         """Observations ``(B, F, OBS_DIM)`` float32: per slot (m/a, n/b, seen, d), own (v, w)."""
         pixel, seen = self.measurement(state)
-        B, F = state.num_envs, self.n_followers
-        obs = np.empty((B, F, OBS_DIM), dtype=np.float32)
-        slots = obs[..., : 2 * SLOT_FEATURES].reshape(B, F, 2, SLOT_FEATURES)
-        slots[..., 0] = pixel[..., 0] / self.intr_true.a
-        slots[..., 1] = pixel[..., 1] / self.intr_true.b
-        slots[..., 2] = seen
-        slots[..., 3] = self.slot_distance
-        obs[..., 2 * SLOT_FEATURES :] = np.clip(self.input_to_action(state.u_last), -1.0, 1.0)
+        obs = np.empty((state.num_envs, self.n_followers, OBS_DIM), dtype=np.float32)
+        _observe_kernel(
+            pixel, seen, self.slot_distance, state.u_last, self.lower, self.upper,
+            self.intr_true.a, self.intr_true.b, obs,
+        )  # fmt: skip
         return obs
 
     def ground_truth(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
@@ -319,3 +323,97 @@ class FormationCore:
         vel = state.vel_world[:, self.slot_leaders]
         theta = state.poses[:, self.followers, 2][:, :, None]
         return state.rel_body.copy(), rotate_world_to_body(vel, theta)
+
+
+# ----------------------------------------------------------------------------- kernels
+
+
+@njit
+def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last):
+    """Normalised actions (clipped) to (v, omega), then eq. (1) exactly, for every follower."""
+    for b in range(poses.shape[0]):
+        for f in range(followers.shape[0]):
+            i = followers[f]
+            a0 = min(max(action[b, f, 0], -1.0), 1.0)
+            a1 = min(max(action[b, f, 1], -1.0), 1.0)
+            v = lower[0] + 0.5 * (a0 + 1.0) * (upper[0] - lower[0])
+            w = lower[1] + 0.5 * (a1 + 1.0) * (upper[1] - lower[1])
+            x, y = poses[b, i, 0], poses[b, i, 1]
+            poses[b, i, 0], poses[b, i, 1], poses[b, i, 2] = unicycle_step_point(
+                x, y, poses[b, i, 2], v, w, dt
+            )
+            vel_world[b, i, 0] = (poses[b, i, 0] - x) / dt
+            vel_world[b, i, 1] = (poses[b, i, 1] - y) / dt
+            u_last[b, f, 0], u_last[b, f, 1] = v, w
+
+
+@njit
+def _sense_kernel(poses, followers, slot_leaders, slot_mask, slot_distance,
+                  a_m, a_n, hf, a, b_img, k, rel, pixel, visible, barrier, ferr):  # fmt: skip
+    """Ground truth for every follower and slot: eq. (3), eq. (6), eq. (12), ||r|| - d."""
+    for b in range(poses.shape[0]):
+        for f in range(followers.shape[0]):
+            i = followers[f]
+            for s in range(2):
+                j = slot_leaders[f, s]
+                x, y = rotate_to_body(poses[b, j, 0] - poses[b, i, 0],
+                                      poses[b, j, 1] - poses[b, i, 1], poses[b, i, 2])
+                rel[b, f, s, 0], rel[b, f, s, 1] = x, y
+                m, n, front = project_point(x, y, a_m, a_n, hf)
+                pixel[b, f, s, 0], pixel[b, f, s, 1] = m, n
+                if slot_mask[f, s]:
+                    visible[b, f, s] = in_image_point(m, n, front, a, b_img)
+                    barrier[b, f, s] = true_barrier_point(x, y, a_m, a_n, hf, a, b_img, k)
+                    ferr[b, f, s] = math.sqrt(x * x + y * y) - slot_distance[f, s]
+                else:
+                    visible[b, f, s] = False
+                    barrier[b, f, s] = 0.0
+                    ferr[b, f, s] = 0.0
+
+
+@njit
+def _capture_kernel(pixel, visible, pixel_out, seen_out):
+    """A perfect camera's frame: the true pixels where the leader is in view, else zero."""
+    for b in range(pixel.shape[0]):
+        for f in range(pixel.shape[1]):
+            for s in range(2):
+                v = visible[b, f, s]
+                seen_out[b, f, s] = v
+                pixel_out[b, f, s, 0] = pixel[b, f, s, 0] if v else 0.0
+                pixel_out[b, f, s, 1] = pixel[b, f, s, 1] if v else 0.0
+
+
+@njit
+def _outcome_kernel(ferr, visible, slot_mask, action, w_form, w_vis, w_eff, dt, timeout,
+                    lost, reward, terminated):  # fmt: skip
+    """Reward (``RewardConfig``) and the time each follower has missed a leader."""
+    for b in range(ferr.shape[0]):
+        terminated[b] = False
+        for f in range(ferr.shape[1]):
+            err, missing = 0.0, 0
+            for s in range(2):
+                err += abs(ferr[b, f, s])
+                if slot_mask[f, s] and not visible[b, f, s]:
+                    missing += 1
+            a0 = min(max(action[b, f, 0], -1.0), 1.0)
+            a1 = min(max(action[b, f, 1], -1.0), 1.0)
+            reward[b, f] = -(w_form * err + w_vis * missing + w_eff * (a0 * a0 + a1 * a1))
+            lost[b, f] = 0.0 if missing == 0 else lost[b, f] + dt
+            if lost[b, f] > timeout:
+                terminated[b] = True
+
+
+@njit
+def _observe_kernel(pixel, seen, slot_distance, u_last, lower, upper, a, b_img, obs):
+    """The observation layout of ``FormationCore.observe``."""
+    for b in range(pixel.shape[0]):
+        for f in range(pixel.shape[1]):
+            for s in range(2):
+                o = s * SLOT_FEATURES
+                obs[b, f, o] = pixel[b, f, s, 0] / a
+                obs[b, f, o + 1] = pixel[b, f, s, 1] / b_img
+                obs[b, f, o + 2] = 1.0 if seen[b, f, s] else 0.0
+                obs[b, f, o + 3] = slot_distance[f, s]
+            for c in range(2):
+                x = 2.0 * (u_last[b, f, c] - lower[c]) / (upper[c] - lower[c]) - 1.0
+                obs[b, f, 2 * SLOT_FEATURES + c] = min(max(x, -1.0), 1.0)

@@ -14,14 +14,21 @@ pure functions of ``camera`` and ``dynamics``. The nominal controller and the sh
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from visform_env.camera import Intrinsics, backproject, rotate_world_to_body
+from visform_env.camera import (
+    Intrinsics,
+    backproject_jacobian_point,
+    backproject_point,
+    rotate_to_body,
+)
 from visform_env.config import ScenarioConfig
 from visform_env.core import SLOT_FEATURES
-from visform_env.dynamics import leader_velocity_body, predict_relative, transition_matrix
+from visform_env.dynamics import leader_velocity_point, predict_point, propagate_covariance
+from visform_env.jit import njit
 
 
 @dataclass(frozen=True)
@@ -97,17 +104,6 @@ VEL_PRIOR_STD = 2.0
 PIXEL_STD_FLOOR = 0.01
 
 
-def backproject_jacobian(rel_body: np.ndarray, pixel: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """``d rel_body / d(m, n)`` of the inverse of eq. (6), ``(..., 2, 2)``."""
-    x = rel_body[..., 0]
-    dx_dn = x * x / (intr.a_n * intr.feature_height)
-    J = np.zeros(rel_body.shape[:-1] + (2, 2))
-    J[..., 0, 1] = dx_dn
-    J[..., 1, 0] = -x / intr.a_m
-    J[..., 1, 1] = -pixel[..., 0] / intr.a_m * dx_dn
-    return J
-
-
 class LeaderTracker:
     """Relative positions and leader velocities from successive frames and odometry.
 
@@ -135,12 +131,7 @@ class LeaderTracker:
         self.coast = np.inf if coast_frames is None else coast_frames
         self.batch_shape = tuple(batch_shape)
         self.pixel_var = max(pixel_var, PIXEL_STD_FLOOR**2)
-        dt = model.dt
-        q = accel_std**2
-        eye = np.eye(2)
-        self._Q = np.block(
-            [[q * dt**4 / 4 * eye, q * dt**3 / 2 * eye], [q * dt**3 / 2 * eye, q * dt**2 * eye]]
-        )
+        self.q = accel_std**2
         slot = self.batch_shape + (2,)
         self._rel = np.zeros(slot + (2,))  # estimate at the measurement time (k - delay)
         self._vel = np.zeros(slot + (2,))
@@ -188,89 +179,176 @@ class LeaderTracker:
     def update(self, meas: Measurement) -> Track:
         """Fold in a new frame; returns the estimates at the present time."""
         model = self.model
-        fresh = self._fresh[..., None]
-        self._u_hist[1:] = self._u_hist[:-1]
-        self._u_hist[0] = np.where(self._fresh[..., None], 0.0, meas.u_last)
-        u_meas = self._u_hist[model.delay][..., None, :]  # input over the step before the frame
-
-        rel_meas, ok = backproject(meas.pixel, model.intr)
-        seen = meas.seen & ok & meas.slot_mask
-        alive = (self._age < np.inf) & ~fresh  # a track exists from earlier frames
-        # previous estimate carried to this frame's time by the relative kinematics
-        rel_pred = predict_relative(self._rel, self._vel, u_meas, model.dt)
-        # the same world velocity, seen from the frame rotated by the follower's own turn
-        vel_pred = rotate_world_to_body(self._vel, u_meas[..., 1] * model.dt)
-        F = transition_matrix(u_meas, model.dt)
-        P_pred = F @ self._P @ np.swapaxes(F, -1, -2) + self._Q
-        # measurement noise of the back-projected position, from the pixel noise
-        Jb = backproject_jacobian(rel_meas, meas.pixel, model.intr)
-        Rz = self.pixel_var * Jb @ np.swapaxes(Jb, -1, -2)
-        if self.method == "kalman":
-            rel, vel, P, valid = self._kalman(seen, alive, rel_meas, rel_pred, vel_pred, P_pred, Rz)
-        else:
-            rel, vel, P, valid = self._difference(
-                seen, alive, rel_meas, rel_pred, vel_pred, u_meas, P_pred, Rz
-            )
-        self._age = np.where(seen, 0.0, self._age + 1)
-        tracked = np.isfinite(self._age) & (self._age <= self.coast)
-        self._count = np.where(tracked, self._count + seen, 0)
-        self._rel = np.where(tracked[..., None], rel, 0.0)
-        self._vel = np.where(tracked[..., None], vel, 0.0)
-        self._P = np.where(tracked[..., None, None], 0.5 * (P + np.swapaxes(P, -1, -2)), 0.0)
-        self._vel_valid = valid & tracked
-        self._age = np.where(tracked, self._age, np.inf)
-        self._fresh[...] = False
-
-        rel, vel, P = self._rel, self._vel, self._P
-        for j in range(model.delay - 1, -1, -1):  # latency compensation, oldest input first
-            u = self._u_hist[j][..., None, :]
-            rel = np.where(tracked[..., None], predict_relative(rel, vel, u, model.dt), 0.0)
-            vel = rotate_world_to_body(vel, u[..., 1] * model.dt)
-            F = transition_matrix(u, model.dt)
-            P = F @ P @ np.swapaxes(F, -1, -2) + self._Q
+        n = int(np.prod(self.batch_shape, dtype=np.int64))
+        slot = self.batch_shape + (2,)
+        out_rel, out_vel = np.empty(slot + (2,)), np.empty(slot + (2,))
+        out_P = np.empty(slot + (4, 4))
+        measured, tracked = np.empty(slot, bool), np.empty(slot, bool)
+        vel_valid = np.empty(slot, bool)
+        _track_kernel(
+            np.ascontiguousarray(meas.pixel, dtype=np.float64).reshape(n, 2, 2),
+            np.ascontiguousarray(meas.seen, dtype=np.bool_).reshape(n, 2),
+            np.ascontiguousarray(meas.slot_mask, dtype=np.bool_).reshape(n, 2),
+            np.ascontiguousarray(meas.u_last, dtype=np.float64).reshape(n, 2),
+            self._rel.reshape(n, 2, 2),
+            self._vel.reshape(n, 2, 2),
+            self._P.reshape(n, 2, 4, 4),
+            self._age.reshape(n, 2),
+            self._count.reshape(n, 2),
+            self._vel_valid.reshape(n, 2),
+            self._u_hist.reshape(model.delay + 1, n, 2),
+            self._fresh.reshape(n),
+            model.intr.a_m,
+            model.intr.a_n,
+            model.intr.feature_height,
+            model.dt,
+            model.delay,
+            self.method == "kalman",
+            self.smoothing,
+            float(self.coast),
+            self.q,
+            self.pixel_var,
+            out_rel.reshape(n, 2, 2),
+            out_vel.reshape(n, 2, 2),
+            out_P.reshape(n, 2, 4, 4),
+            measured.reshape(n, 2),
+            tracked.reshape(n, 2),
+            vel_valid.reshape(n, 2),
+        )
         return Track(
-            rel_body=rel,
-            vel_body=vel,
-            cov=P,
-            measured=seen,
+            rel_body=out_rel,
+            vel_body=out_vel,
+            cov=out_P,
+            measured=measured,
             tracked=tracked,
-            vel_valid=self._vel_valid.copy(),
+            vel_valid=vel_valid,
         )
 
-    def _difference(self, seen, alive, rel_meas, rel_pred, vel_pred, u_meas, P_pred, Rz):
-        dt = self.model.dt
-        both = seen & alive & (self._age == 0)  # this frame and the previous one
-        vel_new = leader_velocity_body(self._rel, rel_meas, u_meas, dt)
-        lam = self.smoothing
-        smooth = (both & self._vel_valid)[..., None]
-        vel_new = np.where(smooth, lam * vel_pred + (1 - lam) * vel_new, vel_new)
-        coasting = alive & ~both
-        vel = np.where(both[..., None], vel_new, np.where(coasting[..., None], vel_pred, 0.0))
-        rel = np.where(seen[..., None], rel_meas, rel_pred)
-        # covariance of a two-frame difference (both frames with noise Rz), else the prior
-        P_diff = np.block([[Rz, Rz / dt], [Rz / dt, 2 * Rz / dt**2]])
-        P_first = np.zeros_like(P_pred)
-        P_first[..., :2, :2] = Rz
-        P_first[..., 2:, 2:] = VEL_PRIOR_STD**2 * np.eye(2)
-        P = np.where(
-            both[..., None, None], P_diff, np.where(seen[..., None, None], P_first, P_pred)
-        )
-        return rel, vel, P, both | (coasting & self._vel_valid)
 
-    def _kalman(self, seen, alive, rel_meas, rel_pred, vel_pred, P_pred, Rz):
-        x_pred = np.concatenate((rel_pred, vel_pred), axis=-1)
-        S = P_pred[..., :2, :2] + Rz
-        K = P_pred[..., :, :2] @ np.linalg.inv(np.where(seen[..., None, None], S, np.eye(2)))
-        innov = rel_meas - rel_pred
-        x_upd = x_pred + np.einsum("...ij,...j->...i", K, innov)
-        P_upd = P_pred - K @ P_pred[..., :2, :]
-        # a new track starts at the measurement with a broad velocity prior
-        P_new = np.zeros_like(P_pred)
-        P_new[..., :2, :2] = Rz
-        P_new[..., 2:, 2:] = VEL_PRIOR_STD**2 * np.eye(2)
-        x_new = np.concatenate((rel_meas, np.zeros_like(rel_meas)), axis=-1)
-        upd = (seen & alive)[..., None]
-        new = (seen & ~alive)[..., None]
-        x = np.where(upd, x_upd, np.where(new, x_new, x_pred))
-        P = np.where(upd[..., None], P_upd, np.where(new[..., None], P_new, P_pred))
-        return x[..., :2], x[..., 2:], P, alive & (self._count + seen >= 2)
+@njit
+def _track_kernel(
+    pixel, seen_in, slot_mask, u_last,
+    rel, vel, P, age, count, vvalid, u_hist, fresh,
+    a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
+    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid,
+):  # fmt: skip
+    """One frame for N followers x 2 slots; state arrays are updated in place."""
+    Rz = np.empty((2, 2))
+    Pp = np.empty((4, 4))
+    Pn = np.empty((4, 4))
+    x = np.empty(4)
+    for i in range(pixel.shape[0]):
+        new_track = fresh[i]
+        for j in range(delay, 0, -1):
+            u_hist[j, i, 0], u_hist[j, i, 1] = u_hist[j - 1, i, 0], u_hist[j - 1, i, 1]
+        u_hist[0, i, 0] = 0.0 if new_track else u_last[i, 0]
+        u_hist[0, i, 1] = 0.0 if new_track else u_last[i, 1]
+        vm, wm = u_hist[delay, i, 0], u_hist[delay, i, 1]  # input over the step before the frame
+        phi = wm * dt
+        for s in range(2):
+            mx, my, ok = backproject_point(pixel[i, s, 0], pixel[i, s, 1], a_m, a_n, hf)
+            # a corrupted (non-finite) pixel is no detection: it would poison the track
+            ok = ok and math.isfinite(mx) and math.isfinite(my)
+            seen = seen_in[i, s] and ok and slot_mask[i, s]
+            alive = age[i, s] < np.inf and not new_track  # a track from earlier frames
+            # the previous estimate carried to this frame's time by the relative kinematics
+            px, py = predict_point(rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1],
+                                   vm, wm, dt)
+            # the same world velocity, seen from the frame turned by the follower's own turn
+            qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
+            propagate_covariance(P[i, s], phi, dt, q, Pp)
+            # measurement noise of the back-projected position, from the pixel noise
+            dx_dn, dy_dm, dy_dn = backproject_jacobian_point(mx, pixel[i, s, 0], a_m, a_n, hf)
+            Rz[0, 0] = pix_var * dx_dn * dx_dn
+            Rz[0, 1] = Rz[1, 0] = pix_var * dx_dn * dy_dn
+            Rz[1, 1] = pix_var * (dy_dm * dy_dm + dy_dn * dy_dn)
+            if kalman:
+                upd, first = seen and alive, seen and not alive
+                if upd:
+                    s00, s01 = Pp[0, 0] + Rz[0, 0], Pp[0, 1] + Rz[0, 1]
+                    s10, s11 = Pp[1, 0] + Rz[1, 0], Pp[1, 1] + Rz[1, 1]
+                    det = s00 * s11 - s01 * s10
+                    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+                    ex, ey = mx - px, my - py
+                    x[0], x[1], x[2], x[3] = px, py, qx, qy
+                    for r in range(4):  # K = P[:, :2] S^-1; x += K e; P -= K P[:2, :]
+                        k0 = Pp[r, 0] * i00 + Pp[r, 1] * i10
+                        k1 = Pp[r, 0] * i01 + Pp[r, 1] * i11
+                        x[r] += k0 * ex + k1 * ey
+                        for c in range(4):
+                            Pn[r, c] = Pp[r, c] - (k0 * Pp[0, c] + k1 * Pp[1, c])
+                    nrx, nry, nvx, nvy = x[0], x[1], x[2], x[3]
+                elif first:  # a new track starts at the measurement with a broad prior
+                    nrx, nry, nvx, nvy = mx, my, 0.0, 0.0
+                    _prior(Rz, Pn)
+                else:
+                    nrx, nry, nvx, nvy = px, py, qx, qy
+                    Pn[:, :] = Pp
+                valid = alive and count[i, s] + seen >= 2
+            else:
+                both = seen and alive and age[i, s] == 0.0  # this frame and the previous one
+                coasting = alive and not both
+                if both:
+                    nvx, nvy = leader_velocity_point(rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm,
+                                                     dt)
+                    if vvalid[i, s] and lam > 0.0:
+                        nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
+                    # covariance of a two-frame difference (both frames with noise Rz)
+                    for r in range(2):
+                        for c in range(2):
+                            Pn[r, c] = Rz[r, c]
+                            Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / dt
+                            Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (dt * dt)
+                elif coasting:
+                    nvx, nvy = qx, qy
+                else:
+                    nvx, nvy = 0.0, 0.0
+                if seen:
+                    nrx, nry = mx, my
+                    if not both:
+                        _prior(Rz, Pn)
+                else:
+                    nrx, nry = px, py
+                    Pn[:, :] = Pp
+                valid = both or (coasting and vvalid[i, s])
+            a = 0.0 if seen else age[i, s] + 1.0
+            tracked = a < np.inf and a <= coast
+            if tracked:
+                count[i, s] += seen
+                rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
+                for r in range(4):
+                    for c in range(4):
+                        P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+                age[i, s] = a
+            else:
+                count[i, s] = 0
+                rel[i, s, :] = 0.0
+                vel[i, s, :] = 0.0
+                P[i, s, :, :] = 0.0
+                age[i, s] = np.inf
+            vvalid[i, s] = valid and tracked
+            out_measured[i, s] = seen
+            out_tracked[i, s] = tracked
+            out_vvalid[i, s] = vvalid[i, s]
+            # latency compensation: carry the estimate to now with the own inputs since
+            rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
+            Pn[:, :] = P[i, s]
+            for j in range(delay - 1, -1, -1):
+                v, w = u_hist[j, i, 0], u_hist[j, i, 1]
+                if tracked:
+                    rx, ry = predict_point(rx, ry, wx, wy, v, w, dt)
+                wx, wy = rotate_to_body(wx, wy, w * dt)
+                propagate_covariance(Pn, w * dt, dt, q, Pp)
+                Pn[:, :] = Pp
+            out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
+            out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
+            out_P[i, s] = Pn
+        fresh[i] = False
+
+
+@njit
+def _prior(Rz, out) -> None:
+    """Covariance of a first detection: position from the pixels, a broad velocity prior."""
+    out[:, :] = 0.0
+    out[:2, :2] = Rz
+    out[2, 2] = out[3, 3] = VEL_PRIOR_STD**2
