@@ -6,7 +6,7 @@
 Everything comes from the camera: ``r_j`` is reconstructed from pixels (inverse of eq. 6) and
 carried forward by dead reckoning while a leader is out of view; the controller never uses a
 world pose (``[estimator]`` sets how leaders are tracked). Optionally the estimated leader
-velocity is fed forward (``f_i += mean_j w_j``).
+velocity is fed forward, as the input that would cancel it in the relative kinematics.
 """
 
 from __future__ import annotations
@@ -26,16 +26,23 @@ def nominal_input(
 ) -> np.ndarray:
     """eq. (14): ``(v, omega)`` ``(..., 2)`` from leader positions ``(..., 2, 2)`` in F_i.
 
-    ``slot_mask`` ``(..., 2)`` selects the slots that hold a (tracked) leader. With
-    ``vel_leader_body`` the mean velocity of those leaders is added to ``f_i`` (feed-forward).
+    ``slot_mask`` ``(..., 2)`` selects the slots that hold a (tracked) leader; the others are
+    ignored whatever they hold. With ``vel_leader_body`` a feed-forward is added: per leader
+    the input that would hold its relative position still, ``M(r) u_ff = -w`` (the relative
+    kinematics, DESIGN.md), i.e. ``omega_ff = w_y / x_F``, ``v_ff = w_x + y_F omega_ff``,
+    averaged over the leaders.
     """
-    sq = rel_body[..., 0] ** 2 + rel_body[..., 1] ** 2
+    rel = np.where(slot_mask[..., None], rel_body, 0.0)
+    sq = rel[..., 0] ** 2 + rel[..., 1] ** 2
     weight = np.where(slot_mask, gain * (sq - desired**2), 0.0)
-    f = np.sum(weight[..., None] * rel_body, axis=-2)
+    f = np.sum(weight[..., None] * rel, axis=-2)
     if vel_leader_body is not None:
-        count = np.sum(slot_mask, axis=-1, keepdims=True)
-        ff = np.sum(np.where(slot_mask[..., None], vel_leader_body, 0.0), axis=-2)
-        f = f + ff / np.maximum(count, 1)
+        w = np.where(slot_mask[..., None], vel_leader_body, 0.0)
+        x = np.where(slot_mask & (rel[..., 0] > 0), rel[..., 0], np.inf)  # no leader: no term
+        omega_ff = w[..., 1] / x
+        v_ff = np.where(np.isfinite(x), w[..., 0] + rel[..., 1] * omega_ff, 0.0)
+        count = np.maximum(np.sum(np.isfinite(x), axis=-1), 1)
+        f = f + np.stack((v_ff.sum(axis=-1), omega_ff.sum(axis=-1)), axis=-1) / count[..., None]
     return f
 
 

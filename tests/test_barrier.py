@@ -1,0 +1,421 @@
+"""The pixel-space barrier, eq. (12), and the CBF rows built on it (eq. 13, and the discrete-time
+condition of safety.filter): values and gradients against independent formulas and central
+finite differences, the floored "true" barrier, k validation."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from safety.barrier import (
+    BARRIER_FLOOR,
+    barrier,
+    barrier_and_grad,
+    barrier_grad_pixel,
+    continuous_row,
+    discrete_row,
+    discrete_target,
+    true_barrier,
+    validate_k,
+)
+from visform_env.camera import MIN_DEPTH, Intrinsics
+from visform_env.config import CameraConfig
+from visform_env.dynamics import predict_relative
+
+ROOT = Path(__file__).resolve().parents[1]
+SETTINGS = settings(max_examples=60, deadline=None, database=None)
+
+#: the default camera, and a non-square one so that a_m / a_n or a / b mix-ups show
+INTR_DEFAULT = CameraConfig().intrinsics()
+INTR_SKEW = Intrinsics(a_m=300.0, a_n=250.0, a=320.0, b=200.0, feature_height=0.4)
+INTRS = {"default": INTR_DEFAULT, "skew": INTR_SKEW}
+
+ks = st.sampled_from([2, 4, 6, 8, 16])
+
+
+def h_ref(r: np.ndarray, intr: Intrinsics, k: int) -> float:
+    """eq. (12) through eq. (6), written out independently for one point with x_F > 0."""
+    x, y = float(r[0]), float(r[1])
+    m = -intr.a_m * y / x
+    n = -intr.a_n * intr.feature_height / x
+    return 1.0 - (m / intr.a) ** k - (n / intr.b) ** k
+
+
+def point_from_ratios(rm: float, rn: float, intr: Intrinsics) -> np.ndarray:
+    """The relative position whose pixel ratios are (m/a, n/b); rn < 0 (feature above)."""
+    x = intr.a_n * intr.feature_height / (-rn * intr.b)
+    y = -rm * intr.a * x / intr.a_m
+    return np.array([x, y])
+
+
+def fd_grad(f, r: np.ndarray, rel_step: float = 1e-6) -> np.ndarray:
+    """Central finite differences of a scalar function of a small vector."""
+    r = np.asarray(r, dtype=float)
+    g = np.zeros_like(r)
+    for i in range(r.size):
+        e = np.zeros_like(r)
+        e[i] = rel_step * max(1.0, abs(r[i]))
+        g[i] = (f(r + e) - f(r - e)) / (2 * e[i])
+    return g
+
+
+def assert_close_vec(got, want, rtol=1e-5, atol=1e-9):
+    """Relative to the largest component; ``atol`` covers the finite differences' rounding
+    where the function is flat (|h| ~ 1 over a step ~ 1e-6 leaves ~1e-10)."""
+    got, want = np.asarray(got, float), np.asarray(want, float)
+    scale = float(np.max(np.abs(want)))
+    np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * scale + atol)
+
+
+# --------------------------------------------------------------------------- imports
+
+
+@pytest.mark.parametrize("module", ["safety.barrier", "safety.shield"])
+def test_safety_modules_import_first(module):
+    """safety.barrier uses visform_env's maths and visform_env's env uses safety.barrier: either
+    package must be importable first (a fresh interpreter)."""
+    proc = subprocess.run(
+        [sys.executable, "-c", f"import {module}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr[-800:]
+
+
+# --------------------------------------------------------------------------- eq. (12)
+
+
+@SETTINGS
+@given(
+    rm=st.floats(-1.5, 1.5),
+    rn=st.floats(-1.5, -0.05),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_barrier_value_matches_eq12(rm, rn, k, cam):
+    intr = INTRS[cam]
+    r = point_from_ratios(rm, rn, intr)
+    h, _ = barrier_and_grad(r, intr, k)
+    assert h == pytest.approx(h_ref(r, intr, k), rel=1e-12, abs=1e-12)
+    assert h == pytest.approx(1.0 - rm**k - rn**k, rel=1e-9, abs=1e-9)
+    # the pixel form agrees
+    pixel = np.array([rm * intr.a, rn * intr.b])
+    assert barrier(pixel, intr.a, intr.b, k) == pytest.approx(h, rel=1e-9, abs=1e-9)
+
+
+@SETTINGS
+@given(
+    rm=st.floats(-1.3, 1.3),
+    rn=st.floats(-1.3, -0.05),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_barrier_grad_matches_finite_differences(rm, rn, k, cam):
+    intr = INTRS[cam]
+    r = point_from_ratios(rm, rn, intr)
+    _, grad = barrier_and_grad(r, intr, k)
+    assert_close_vec(grad, fd_grad(lambda q: h_ref(q, intr, k), r))
+
+
+@SETTINGS
+@given(
+    side=st.sampled_from([-1.0, 1.0]),
+    frac=st.floats(0.985, 0.995),
+    rn=st.floats(-0.9, -0.1),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_barrier_grad_near_image_border(side, frac, rn, k, cam):
+    """|m/a| ~ 0.99: the gradient is steep and must still be exact."""
+    intr = INTRS[cam]
+    r = point_from_ratios(side * frac, rn, intr)
+    h, grad = barrier_and_grad(r, intr, k)
+    assert h == pytest.approx(h_ref(r, intr, k), rel=1e-12, abs=1e-12)
+    assert_close_vec(grad, fd_grad(lambda q: h_ref(q, intr, k), r))
+    # moving the leader further to the image side lowers h
+    assert np.sign(grad[1]) == side
+
+
+@SETTINGS
+@given(
+    depth=st.floats(1.0, 1.02),
+    rm=st.floats(-0.9, 0.9),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_barrier_grad_leader_close_to_camera(depth, rm, k, cam):
+    """x_F near intr.min_depth, where the feature reaches the image's top edge (|n| = b)."""
+    intr = INTRS[cam]
+    x = depth * intr.min_depth
+    r = np.array([x, -rm * intr.a * x / intr.a_m])
+    h, grad = barrier_and_grad(r, intr, k)
+    assert h == pytest.approx(h_ref(r, intr, k), rel=1e-12, abs=1e-12)
+    assert_close_vec(grad, fd_grad(lambda q: h_ref(q, intr, k), r, rel_step=1e-7))
+    assert grad[0] > 0  # backing away from the camera raises h
+
+
+def test_min_depth_is_the_top_edge():
+    for intr in INTRS.values():
+        r = np.array([intr.min_depth, 0.0])
+        h, _ = barrier_and_grad(r, intr, 2)
+        assert h == pytest.approx(0.0, abs=1e-12)
+
+
+@SETTINGS
+@given(
+    m=st.floats(-400.0, 400.0),
+    n=st.floats(-400.0, 400.0),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_barrier_grad_pixel_matches_finite_differences(m, n, k, cam):
+    intr = INTRS[cam]
+    p = np.array([m, n])
+    g = barrier_grad_pixel(p, intr.a, intr.b, k)
+
+    def f(q):
+        return float(barrier(q, intr.a, intr.b, k))
+
+    assert_close_vec(g, fd_grad(f, p))
+
+
+def test_barrier_broadcasts_over_batch_dims():
+    rng = np.random.default_rng(0)
+    ratios = rng.uniform([-0.9, -0.9], [0.9, -0.1], size=(3, 4, 2))
+    r = np.stack([point_from_ratios(a, b, INTR_SKEW) for a, b in ratios.reshape(-1, 2)]).reshape(
+        3, 4, 2
+    )
+    h, g = barrier_and_grad(r, INTR_SKEW, 4)
+    assert h.shape == (3, 4) and g.shape == (3, 4, 2)
+    h1, g1 = barrier_and_grad(r[1, 2], INTR_SKEW, 4)
+    assert h[1, 2] == h1 and np.array_equal(g[1, 2], g1)
+
+
+# --------------------------------------------------------------------------- true barrier
+
+
+@pytest.mark.parametrize("k", [2, 4, 64])
+def test_true_barrier_floors_behind_and_on_the_camera(k):
+    r = np.array([[-1.0, 0.3], [0.0, 0.0], [0.0, 5.0], [-1e-300, 0.0], [MIN_DEPTH, 1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        h = true_barrier(r, INTR_DEFAULT, k)
+    assert np.all(h == BARRIER_FLOOR)
+
+
+@pytest.mark.parametrize("k", [4, 6, 64])
+@pytest.mark.parametrize("x", [1e-8, 1e-6, 1e-3, 0.05])
+def test_true_barrier_tiny_depth_is_the_floor_without_warnings(k, x):
+    r = np.array([[x, 0.0], [x, 1e3], [x, -1e-3]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        h = true_barrier(r, INTR_DEFAULT, k)
+    assert np.all(np.isfinite(h))
+    assert np.all(h == BARRIER_FLOOR)
+
+
+def test_true_barrier_k2_far_outside_is_the_floor():
+    h = true_barrier(np.array([1e-8, 0.0]), INTR_DEFAULT, 2)
+    assert h == BARRIER_FLOOR
+
+
+@pytest.mark.parametrize("k", [400, 1000])
+def test_true_barrier_huge_k_never_overflows(k):
+    r = np.array([[1e-8, 0.0], [0.1, 0.0], [3.0, 0.1], [3.0, -50.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        h = true_barrier(r, INTR_DEFAULT, k)
+    assert np.all(np.isfinite(h))
+    assert h[0] == BARRIER_FLOOR and h[1] == BARRIER_FLOOR and h[3] == BARRIER_FLOOR
+    assert h[2] == pytest.approx(1.0)
+
+
+@SETTINGS
+@given(rm=st.floats(-3.0, 3.0), rn=st.floats(-3.0, -0.01), k=st.sampled_from([4, 6, 8, 16]))
+def test_true_barrier_is_eq12_floored(rm, rn, k):
+    r = point_from_ratios(rm, rn, INTR_DEFAULT)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        h = true_barrier(r, INTR_DEFAULT, k)
+    assert h == pytest.approx(max(h_ref(r, INTR_DEFAULT, k), BARRIER_FLOOR), rel=1e-9, abs=1e-9)
+
+
+# --------------------------------------------------------------------------- k
+
+
+@pytest.mark.parametrize("k", [2, 4, 64, np.int64(6)])
+def test_validate_k_accepts_even_integers(k):
+    out = validate_k(k)
+    assert out == int(k) and type(out) is int
+
+
+@pytest.mark.parametrize("k", [3, 1, 0, -2, -4, True, False, 4.0, 2.5, "4", None])
+def test_validate_k_rejects(k):
+    with pytest.raises(ValueError, match="k"):
+        validate_k(k)
+
+
+# --------------------------------------------------------------------------- rows
+
+
+def relative_rate_fd(
+    r: np.ndarray, w: np.ndarray, u: np.ndarray, intr: Intrinsics, k: int, eps: float = 1e-6
+) -> float:
+    """dh/dt along the true relative motion, by central differences in time.
+
+    The follower starts at the origin heading along x (so F_i = W at t = 0) and moves along a
+    curve with velocity v along its heading and turn rate omega; the leader moves with world
+    velocity w. ``rel(t) = R(theta(t))^T (p_leader(t) - p_follower(t))`` (eq. 3).
+    """
+    v, om = u
+
+    def rel(t):
+        th = om * t
+        pf = np.array([v * t, 0.0])  # first order is all a central difference needs
+        d = r + w * t - pf
+        c, s = math.cos(th), math.sin(th)
+        return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]])
+
+    return (h_ref(rel(eps), intr, k) - h_ref(rel(-eps), intr, k)) / (2 * eps)
+
+
+@SETTINGS
+@given(
+    rm=st.floats(-0.99, 0.99),
+    rn=st.floats(-0.99, -0.1),
+    w=st.tuples(st.floats(-2, 2), st.floats(-2, 2)),
+    u=st.tuples(st.floats(-1.5, 1.5), st.floats(-2, 2)),
+    gamma=st.floats(0.1, 10.0),
+    margin=st.floats(0.0, 0.5),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_continuous_row_is_hdot_plus_alpha(rm, rn, w, u, gamma, margin, k, cam):
+    """A u - b = dh/dt + gamma (h - margin), dh/dt along r' = M(r) u + w."""
+    intr = INTRS[cam]
+    r = point_from_ratios(rm, rn, intr)
+    w, u = np.array(w), np.array(u)
+    A, b, h = continuous_row(r, w, intr, k, gamma, margin)
+    assert A.shape == (2,) and np.shape(b) == () and np.shape(h) == ()
+    assert h == pytest.approx(h_ref(r, intr, k), rel=1e-12, abs=1e-12)
+    lhs = float(A @ u - b)
+    hdot = relative_rate_fd(r, w, u, intr, k)
+    rhs = hdot + gamma * (h_ref(r, intr, k) - margin)
+    scale = 1.0 + abs(hdot) + gamma + np.abs(A).sum() * 3
+    assert lhs == pytest.approx(rhs, abs=1e-6 * scale)
+
+
+def test_continuous_row_broadcasts():
+    rng = np.random.default_rng(1)
+    r = np.stack(
+        [
+            point_from_ratios(a, b, INTR_DEFAULT)
+            for a, b in rng.uniform([-0.9, -0.9], [0.9, -0.2], size=(6, 2))
+        ]
+    ).reshape(3, 2, 2)
+    w = rng.normal(size=(3, 2, 2))
+    A, b, h = continuous_row(r, w, INTR_DEFAULT, 4, 2.0, 0.05)
+    assert A.shape == (3, 2, 2) and b.shape == (3, 2) and h.shape == (3, 2)
+    A1, b1, _ = continuous_row(r[2, 1], w[2, 1], INTR_DEFAULT, 4, 2.0, 0.05)
+    np.testing.assert_allclose(A[2, 1], A1)
+    assert b[2, 1] == pytest.approx(b1)
+
+
+def test_discrete_target():
+    assert discrete_target(np.array(0.8), 2.0, 0.05, 0.1) == pytest.approx(0.1 + 0.9 * 0.7)
+    # gamma dt >= 1: the target is the margin itself
+    assert discrete_target(np.array(0.8), 50.0, 0.05, 0.1) == pytest.approx(0.1)
+    assert discrete_target(np.array(0.1), 2.0, 0.05, 0.1) == pytest.approx(0.1)
+
+
+def h_next(r, w, u, dt, intr, k):
+    return h_ref(predict_relative(r, w, np.asarray(u, float), dt), intr, k)
+
+
+@SETTINGS
+@given(
+    rm=st.floats(-0.95, 0.95),
+    rn=st.floats(-0.95, -0.1),
+    w=st.tuples(st.floats(-2, 2), st.floats(-2, 2)),
+    u0=st.tuples(st.floats(-1.5, 1.5), st.floats(-2, 2)),
+    dt=st.sampled_from([0.01, 0.05, 0.1]),
+    target=st.floats(-0.2, 0.9),
+    k=ks,
+    cam=st.sampled_from(sorted(INTRS)),
+)
+def test_discrete_row_is_linearised_prediction(rm, rn, w, u0, dt, target, k, cam):
+    intr = INTRS[cam]
+    r = point_from_ratios(rm, rn, intr)
+    w, u0 = np.array(w), np.array(u0)
+    r_next = predict_relative(r, w, u0, dt)
+    if r_next[0] <= 0.05:  # the prediction left the front of the camera: no barrier there
+        return
+    A, b, h_pred = discrete_row(r, w, u0, np.array(target), intr, k, dt)
+    assert h_pred == pytest.approx(h_next(r, w, u0, dt, intr, k), rel=1e-10, abs=1e-10)
+    fd = fd_grad(lambda q: h_next(r, w, q, dt, intr, k), u0, rel_step=1e-6)
+    assert_close_vec(A, fd, rtol=2e-5)
+    # A u >= b  <=>  g(u0) + A (u - u0) >= 0 with g = h(r+) - target
+    assert float(b) == pytest.approx(float(A @ u0) - (h_pred - target), rel=1e-12, abs=1e-12)
+
+
+@SETTINGS
+@given(
+    rm=st.floats(-0.9, 0.9),
+    rn=st.floats(-0.9, -0.15),
+    w=st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5)),
+    u0=st.tuples(st.floats(-1.5, 1.5), st.floats(-2, 2)),
+    kappa=st.floats(0.5, 5.0),
+    seed=st.integers(0, 2**31),
+    k=ks,
+)
+def test_discrete_row_robust_tightening(rm, rn, w, u0, kappa, seed, k):
+    """With cov of (r, w), b rises by kappa * std of h(r+), sigma computed independently: the
+    Jacobian of r+ in (r, w) and grad h at r+ by finite differences."""
+    intr, dt = INTR_DEFAULT, 0.05
+    r = point_from_ratios(rm, rn, intr)
+    w, u0 = np.array(w), np.array(u0)
+    if predict_relative(r, w, u0, dt)[0] <= 0.05:
+        return
+    rng = np.random.default_rng(seed)
+    L = rng.normal(size=(4, 4)) * np.array([1e-2, 1e-2, 1e-1, 1e-1])[:, None]
+    cov = L @ L.T
+    target = np.array(0.2)
+    A0, b0, h0 = discrete_row(r, w, u0, target, intr, k, dt)
+    A1, b1, h1 = discrete_row(r, w, u0, target, intr, k, dt, cov=cov, kappa=kappa)
+    np.testing.assert_array_equal(A0, A1)
+    assert h0 == h1
+
+    z = np.concatenate([r, w])
+
+    def r_next_of(zz):
+        return predict_relative(zz[:2], zz[2:], u0, dt)
+
+    J = np.stack([fd_grad(lambda zz, i=i: r_next_of(zz)[i], z, rel_step=1e-6) for i in range(2)])
+    g = fd_grad(lambda q: h_ref(q, intr, k), r_next_of(z), rel_step=1e-7)
+    sigma = math.sqrt(max(float(g @ J @ cov @ J.T @ g), 0.0))
+    assert float(b1 - b0) == pytest.approx(kappa * sigma, rel=1e-4, abs=1e-9)
+    # kappa = 0 or no covariance: no tightening
+    _, b2, _ = discrete_row(r, w, u0, target, intr, k, dt, cov=cov, kappa=0.0)
+    assert float(b2) == float(b0)
+
+
+def test_discrete_row_holds_exactly_at_the_linearisation_point():
+    """If A u0 >= b the nonlinear condition h(r+(u0)) >= target holds (it is g(u0) >= 0)."""
+    intr = INTR_DEFAULT
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        r = point_from_ratios(rng.uniform(-0.95, 0.95), rng.uniform(-0.95, -0.2), intr)
+        w, u0 = rng.normal(size=2), rng.uniform([-1.5, -2], [1.5, 2])
+        target = np.array(rng.uniform(0, 0.8))
+        A, b, h_pred = discrete_row(r, w, u0, target, intr, 4, 0.05)
+        assert (float(A @ u0) >= float(b)) == (h_pred >= target) or abs(h_pred - target) < 1e-12

@@ -1,0 +1,400 @@
+"""The visibility safety filter (safety/filter.py): discrete-time safety along whole episodes,
+the continuous-time condition's violation, agreement with a real QP solver and between the
+batched filter and the per-env shield, ground-truth ablation and degenerate input."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import visform_env
+from baselines.nominal import NominalController
+from baselines.registry import resolve_policy
+from baselines.rollout import episode_metrics, rollout
+from safety.filter import SafetyFilter
+from safety.qp import QPStatus
+from safety.shield import SafetyShield
+from visform_env.batched import BatchedFormationEnv
+from visform_env.camera import MIN_DEPTH
+from visform_env.config import load_scenario
+from visform_env.core import SLOT_FEATURES, FormationCore
+
+SEEDS = [0, 1, 2]
+NOISE = {
+    "clean": {},
+    "pixel_std_0.5": {"pixel_std": 0.5},
+    "pixel_std_1_rounded": {"pixel_std": 1.0, "round_pixels": True},
+    "dropout_0.1": {"dropout": 0.1},
+}
+
+
+def nominal_factory(env):
+    return NominalController.for_env(env)
+
+
+def unsafe_after_optimal(rec) -> list[tuple[int, int, int, int, float]]:
+    """(copy, step, follower, slot, h) wherever the true h after a step is < 0 although the
+    follower's QP at that step was OPTIMAL; also any h < 0 at the start."""
+    out = []
+    mask = rec.slot_mask
+    for b in range(rec.num_envs):
+        n = int(rec.length[b])
+        h = rec.barrier[: n + 1, b]
+        for fi, s in zip(*np.nonzero(mask), strict=True):
+            if h[0, fi, s] < 0:
+                out.append((b, -1, fi, s, h[0, fi, s]))
+            ok = rec.status[:n, b, fi] == QPStatus.OPTIMAL
+            bad = np.flatnonzero(ok & (h[1:, fi, s] < 0))
+            out += [(b, int(k), fi, s, float(h[k + 1, fi, s])) for k in bad]
+    return out
+
+
+def optimal_fraction(rec) -> float:
+    fr = [
+        np.mean(rec.status[: int(rec.length[b]), b] == QPStatus.OPTIMAL)
+        for b in range(rec.num_envs)
+    ]
+    return float(np.min(fr))
+
+
+# --------------------------------------------------------------------------- the headline
+
+
+@pytest.mark.parametrize("noise", list(NOISE))
+@pytest.mark.parametrize("scenario", ["paper_single", "paper_triangle"])
+def test_shield_keeps_true_barrier_nonnegative_every_step(scenario, noise):
+    """The discrete-time remedy: h >= 0 at every step of the episode, for every leader,
+    whenever the QP was OPTIMAL, not approximately."""
+    cfg = load_scenario(scenario, noise=NOISE[noise])
+    # a noise-free camera makes every seed the same episode: one is enough
+    rec = rollout(cfg, nominal_factory, SEEDS if NOISE[noise] else [0], shield=True)
+    assert rec.shielded
+    assert (rec.length == cfg.episode.steps).all()  # whole episodes
+    assert unsafe_after_optimal(rec) == []
+    # non-vacuous: the QPs were (almost) all optimal and the shield did act
+    assert optimal_fraction(rec) > 0.98
+    assert (rec.delta > 1e-6).any()
+
+
+@pytest.mark.parametrize("scenario", ["paper_single", "paper_triangle"])
+def test_nominal_alone_loses_the_leader(scenario):
+    """Without the shield the same controller violates: the test above is not vacuous."""
+    rec = rollout(load_scenario(scenario), nominal_factory, [0], shield=False)
+    m = episode_metrics(rec)
+    assert m["min_barrier"] < 0 and m["violation_fraction"] > 0.05
+    assert m["shield_interventions"] == 0
+
+
+def test_continuous_condition_violates_on_the_triangle():
+    """Eq. (13) as written, held over dt = 0.05 s, lets h fall below zero although every QP
+    was feasible: why safety.filter defaults to the discrete condition."""
+    cfg = load_scenario("paper_triangle")
+    rec = rollout(cfg, nominal_factory, [0], shield={"condition": "continuous", "margin": 0.0})
+    bad = unsafe_after_optimal(rec)
+    assert bad, "expected h < 0 after an OPTIMAL continuous-time QP"
+    assert episode_metrics(rec)["min_barrier"] < 0
+
+
+def test_shield_through_the_pettingzoo_wrapper_is_safe():
+    env = SafetyShield(visform_env.parallel_env("paper_triangle", noise={"pixel_std": 0.5}))
+    obs, infos = env.reset(seed=1)
+    pol = NominalController.for_env(env)
+    for a in env.agents:
+        assert np.all(infos[a]["barrier"] >= 0)
+    steps = optimal = 0
+    while env.agents:
+        obs, _, _, _, infos = env.step(pol.act(obs))
+        steps += 1
+        for info in infos.values():
+            if info["qp_status"] == "optimal":
+                optimal += 1
+                assert np.all(info["barrier"] >= 0), (steps, info)
+    assert steps == env.unwrapped.max_cycles
+    assert optimal >= 0.98 * 2 * steps
+
+
+def test_ground_truth_ablation_is_safe():
+    cfg = load_scenario("paper_single")
+    rec = rollout(cfg, nominal_factory, [0], shield={"observe": "ground_truth"})
+    assert unsafe_after_optimal(rec) == []
+    assert optimal_fraction(rec) > 0.98
+    # and through the wrapper, a short run
+    env = SafetyShield(visform_env.parallel_env("paper_single"), observe="ground_truth")
+    assert env.options.observe == "ground_truth"
+    obs, _ = env.reset(seed=0)
+    pol = NominalController.for_env(env)
+    for _ in range(60):
+        obs, _, _, _, infos = env.step(pol.act(obs))
+        info = infos["R2"]
+        assert info["qp_status"] == "optimal" and np.all(info["barrier"] >= 0)
+
+
+# --------------------------------------------------------------------------- solvers, batching
+
+
+def test_clarabel_agrees_with_exact_along_an_episode():
+    cfg = load_scenario("paper_single")
+    env = BatchedFormationEnv(cfg, 1, shield=True, autoreset=False)
+    pol = NominalController.for_env(env)
+    clarabel = SafetyFilter(cfg, (1, 1), load_scenario(cfg, shield={"solver": "clarabel"}).shield)
+    obs, _ = env.reset(seed=0)
+    active = 0
+    for _ in range(120):
+        action = pol.act_batch(obs)
+        ref = clarabel.filter(obs, action)  # the same frames: the same tracker state
+        obs, _, _, _, info = env.step(action)
+        res = info["shield"]
+        np.testing.assert_array_equal(ref.status, res.status)
+        np.testing.assert_allclose(ref.u_safe, res.u_safe, atol=1e-5)
+        np.testing.assert_allclose(ref.action, res.action, atol=1e-5)
+        active += int(res.active.sum())
+    assert active > 20  # the comparison covered steps where the constraint binds
+
+
+def test_batched_filter_equals_per_env_shield():
+    """One SafetyFilter on (B, F) arrays, fed the frames and proposals of B wrapped envs,
+    gives copy for copy the wrappers' results along their seeded episodes."""
+    overrides = {"noise.pixel_std": 0.5, "episode.max_cycles": 150}
+    cfg = load_scenario("paper_triangle", overrides)
+    seeds = [5, 9]
+    envs = [SafetyShield(visform_env.parallel_env(cfg)) for _ in seeds]
+    pols = [NominalController.for_env(env) for env in envs]
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)]
+    batched = SafetyFilter(cfg, (len(seeds), 2))
+    agents = envs[0].possible_agents
+    active = 0
+    for _ in range(150):
+        acts = [pol.act(o) for pol, o in zip(pols, obs, strict=True)]
+        stacked_obs = np.stack([[o[a] for a in agents] for o in obs])
+        stacked_act = np.stack([[act[a] for a in agents] for act in acts])
+        bres = batched.filter(stacked_obs, stacked_act)
+        for b, env in enumerate(envs):
+            obs[b], _, _, _, infos = env.step(acts[b])
+            res = env.last_result
+            np.testing.assert_allclose(res.u_safe[0], bres.u_safe[b], rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(res.status[0], bres.status[b])
+            np.testing.assert_array_equal(res.rows[0], bres.rows[b])
+            np.testing.assert_allclose(res.slack[0], bres.slack[b], atol=1e-9)
+            for i, a in enumerate(agents):
+                assert infos[a]["shield_delta"] == pytest.approx(bres.delta[b, i], abs=1e-9)
+        active += int(bres.active.sum())
+    assert active > 20
+
+
+def test_batched_env_copies_follow_the_single_envs():
+    """The batched env behind the filter tracks the wrapped single envs (float32 rounding of
+    the actions lets them drift apart only slowly)."""
+    cfg = load_scenario("paper_triangle", {"noise.pixel_std": 0.5, "episode.max_cycles": 60})
+    seeds = [5, 9]
+    benv = BatchedFormationEnv(cfg, len(seeds), shield=True, autoreset=False)
+    bpol = NominalController.for_env(benv)
+    bobs, _ = benv.reset(seed=seeds)
+    envs = [SafetyShield(visform_env.parallel_env(cfg)) for _ in seeds]
+    pols = [NominalController.for_env(env) for env in envs]
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)]
+    for _ in range(60):
+        bobs, *_ = benv.step(bpol.act_batch(bobs))
+        for b, env in enumerate(envs):
+            obs[b], *_ = env.step(pols[b].act(obs[b]))
+            np.testing.assert_allclose(
+                env.unwrapped.state_.poses[0], benv.state.poses[b], atol=1e-5
+            )
+
+
+def test_filter_result_shapes_and_fields():
+    cfg = load_scenario("paper_triangle")
+    core = FormationCore(cfg)
+    state = core.new_state(3)
+    core.reset(state, [np.random.default_rng(i) for i in range(3)])
+    filt = SafetyFilter(cfg, (3, 2))
+    rng = np.random.default_rng(0)
+    action = rng.uniform(-1, 1, (3, 2, 2))
+    res = filt.filter(core.observe(state), action)
+    assert res.action.shape == (3, 2, 2) and res.action.dtype == np.float32
+    for name in (
+        "u_nominal",
+        "u_safe",
+        "slack",
+        "rows",
+        "barrier_est",
+        "barrier_pred",
+        "velocity_valid",
+    ):
+        assert getattr(res, name).shape == (3, 2, 2), name
+    assert res.delta.shape == res.status.shape == res.active.shape == (3, 2)
+    np.testing.assert_allclose(res.u_nominal, core.action_to_input(action))
+    np.testing.assert_allclose(res.delta, np.linalg.norm(res.u_safe - res.u_nominal, axis=-1))
+    np.testing.assert_array_equal(res.rows, core.slot_mask & state.visible)
+    # the follower's estimate of h is the true one (noise-free camera, float32 observations)
+    np.testing.assert_allclose(res.barrier_est[res.rows], state.barrier[res.rows], atol=1e-4)
+    assert np.all(res.slack[~res.rows] == 0) and np.all(res.barrier_est[~res.rows] == 0)
+    assert not res.velocity_valid.any()  # one frame gives no velocity yet
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _first_obs(scenario="paper_single", **sections):
+    cfg = load_scenario(scenario, **sections)
+    core = FormationCore(cfg)
+    state = core.new_state(1)
+    core.reset(state, [np.random.default_rng(0)])
+    return cfg, core, state, core.observe(state)
+
+
+def _truth(rel, vel, n_followers=1):
+    rel = np.broadcast_to(np.asarray(rel, float), (1, n_followers, 2, 2)).copy()
+    vel = np.broadcast_to(np.asarray(vel, float), (1, n_followers, 2, 2)).copy()
+    return rel, vel
+
+
+def _check_sane(res, cfg):
+    lb, ub = np.array(cfg.robot.lower), np.array(cfg.robot.upper)
+    assert np.all(np.isfinite(res.action)) and np.all(np.abs(res.action) <= 1)
+    assert np.all(np.isfinite(res.u_safe))
+    assert np.all(res.u_safe >= lb - 1e-12) and np.all(res.u_safe <= ub + 1e-12)
+    assert set(np.unique(res.status)) <= {int(s) for s in QPStatus}
+    assert np.all(np.isfinite(res.slack)) and np.all(np.isfinite(res.delta))
+    # diagnostics may be -inf for a leader on the camera (h -> -inf), never NaN
+    for name in ("barrier_est", "barrier_pred"):
+        assert not np.any(np.isnan(getattr(res, name))), name
+
+
+def test_nan_leader_velocity_gives_finite_action():
+    cfg, core, state, obs = _first_obs(shield={"observe": "ground_truth"})
+    filt = SafetyFilter(cfg, (1, 1))
+    rel, vel = core.ground_truth(state)
+    vel[..., 0, :] = np.nan
+    res = filt.filter(obs, np.array([[[0.5, 0.3]]]), (rel, vel), state.visible)
+    _check_sane(res, cfg)
+    assert res.rows[0, 0, 0] and not res.velocity_valid[0, 0, 0]
+
+
+def test_ground_truth_mode_needs_the_truth():
+    cfg, _, _, obs = _first_obs(shield={"observe": "ground_truth"})
+    filt = SafetyFilter(cfg, (1, 1))
+    with pytest.raises(ValueError, match="ground_truth"):
+        filt.filter(obs, np.zeros((1, 1, 2)))
+
+
+DEGENERATE = {
+    "optical_axis_1e-6": [1e-6, 0.0],
+    "optical_axis_just_in_front": [1.5 * MIN_DEPTH, 0.0],
+    "optical_axis_1e-3_offset": [1e-3, 0.1],
+    "on_top_of_follower": [0.0, 0.0],
+    "beside_follower": [0.0, 1.0],
+    "behind_camera": [-1.0, 0.2],
+    "far_behind": [-1e6, 3.0],
+    "nan_position": [np.nan, 0.0],
+    "inf_position": [np.inf, 0.0],
+}
+
+
+@pytest.mark.parametrize("vel", [[0.0, 0.9], [np.nan, np.nan]], ids=["vel", "nan_vel"])
+@pytest.mark.parametrize("rel", list(DEGENERATE))
+def test_degenerate_geometry_gives_finite_bounded_actions(rel, vel):
+    cfg, _, state, obs = _first_obs(shield={"observe": "ground_truth"})
+    filt = SafetyFilter(cfg, (1, 1))
+    truth = _truth(DEGENERATE[rel], vel)
+    visible = np.array([[[True, False]]])
+    for action in ([0.5, 0.3], [-1.0, 1.0], [1.0, -1.0]):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            res = filt.filter(obs, np.array([[action]]), truth, visible)
+        _check_sane(res, cfg)
+        r = DEGENERATE[rel]
+        if not (np.isfinite(r[0]) and r[0] > 0 and np.isfinite(r[1])):
+            assert not res.rows[0, 0, 0]  # no row on a leader that is not in front
+        assert not res.rows[0, 0, 1]  # the empty slot never gives a row
+
+
+@pytest.mark.parametrize("x", [1e-12, MIN_DEPTH])
+def test_leader_on_the_camera_plane_is_not_believed_safe(x):
+    """0 < x_F <= MIN_DEPTH: camera.project says "not in front"; the filter must not take the
+    leader for perfectly safe (h = 1)."""
+    cfg, _, _, obs = _first_obs(shield={"observe": "ground_truth"})
+    filt = SafetyFilter(cfg, (1, 1))
+    res = filt.filter(
+        obs, np.array([[[0.5, 0.3]]]), _truth([x, 0.0], [0.0, 0.9]), np.array([[[True, False]]])
+    )
+    _check_sane(res, cfg)
+    assert (not res.rows[0, 0, 0]) or res.barrier_est[0, 0, 0] <= 0
+
+
+def test_k64_close_leader_does_not_warn():
+    """k = 64 (the largest BarrierConfig allows) with the leader almost on the camera: the
+    powers overflow; the filter must neither warn nor return NaN (braking, INVALID, is fine)."""
+    cfg, _, _, obs = _first_obs(barrier={"k": 64}, shield={"observe": "ground_truth"})
+    filt = SafetyFilter(cfg, (1, 1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = filt.filter(
+            obs,
+            np.array([[[0.5, 0.3]]]),
+            _truth([1e-6, 0.0], [0.0, 0.9]),
+            np.array([[[True, False]]]),
+        )
+    _check_sane(res, cfg)
+
+
+CRAFTED = {  # (m/a, n/b) in an observation that claims a detection
+    "very_far": (0.0, -1e-9),
+    "top_edge": (0.0, -1.0),
+    "beyond_top_edge": (0.0, -2.0),
+    "very_close": (0.0, -1e6),
+    "far_right": (1e9, -0.5),
+    "below_optical_centre": (0.0, 0.5),
+    "nan_m": (np.nan, -0.5),
+    "nan_n": (0.5, np.nan),
+}
+
+
+@pytest.mark.parametrize("slot", list(CRAFTED))
+def test_crafted_camera_observations_give_finite_bounded_actions(slot):
+    cfg, _, _, obs = _first_obs()
+    filt = SafetyFilter(cfg, (1, 1))
+    for _ in range(3):  # a first frame, then frames with a velocity estimate
+        o = obs.copy()
+        o[0, 0, 0:2] = CRAFTED[slot]
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            res = filt.filter(o, np.array([[[0.5, 0.3]]]))
+        _check_sane(res, cfg)
+
+
+def test_out_of_view_leader_gives_no_row_and_is_reported():
+    """R3 of the triangle sees R1 but not R2: one row, for R1; R2's slot has none."""
+    cfg, core, state, obs = _first_obs("paper_triangle")
+    filt = SafetyFilter(cfg, (1, 2))
+    o = obs.copy()
+    r3 = 1
+    o[0, r3, SLOT_FEATURES : SLOT_FEATURES + 3] = 0.0  # R3's slot 1 (R2): not detected
+    res = filt.filter(o, np.zeros((1, 2, 2)))
+    np.testing.assert_array_equal(res.rows[0], [[True, False], [True, False]])
+    assert res.slack[0, r3, 1] == 0 and res.barrier_est[0, r3, 1] == 0
+    assert res.barrier_est[0, r3, 0] == pytest.approx(state.barrier[0, r3, 0], abs=1e-4)
+    # nothing seen at all: no rows, the proposal passes unchanged
+    o[..., 2 : 2 * SLOT_FEATURES : SLOT_FEATURES] = 0.0
+    filt.reset()
+    res = filt.filter(o, np.full((1, 2, 2), 0.25))
+    assert not res.rows.any()
+    np.testing.assert_array_equal(res.status, QPStatus.OPTIMAL)
+    np.testing.assert_allclose(res.action, 0.25)
+    assert not res.active.any()
+
+
+def test_reset_mask_restarts_tracks_of_masked_copies():
+    cfg = load_scenario("paper_single")
+    policy, shielded, _ = resolve_policy("cbf")
+    assert shielded
+    env = BatchedFormationEnv(cfg, 2, shield=True, autoreset=False)
+    obs, _ = env.reset(seed=0)
+    act = np.zeros((2, 1, 2))
+    for _ in range(3):
+        obs, _, _, _, info = env.step(act)
+    assert info["shield"].velocity_valid[:, 0, 0].all()
+    env.filter.reset(np.array([True, False]))
+    obs, _, _, _, info = env.step(act)
+    np.testing.assert_array_equal(info["shield"].velocity_valid[:, 0, 0], [False, True])

@@ -1,0 +1,146 @@
+"""The policy interface (dict and batch forms), the scripted policies and the registry behind
+``--policy``."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+import visform_env
+from baselines.nominal import NominalController
+from baselines.policy import Policy, RandomPolicy, ZeroPolicy
+from baselines.registry import SCRIPTED, policy_names, resolve_policy
+from visform_env.batched import BatchedFormationEnv
+from visform_env.config import load_scenario
+from visform_env.core import OBS_DIM
+
+
+def test_random_policy_is_seeded_and_in_range():
+    cfg = load_scenario("paper_triangle")
+    obs = np.zeros((3, 2, OBS_DIM), dtype=np.float32)
+    a = RandomPolicy(cfg, ["R2", "R3"], 3, seed=7)
+    b = RandomPolicy(cfg, ["R2", "R3"], 3, seed=7)
+    seq_a = [a.act_batch(obs) for _ in range(20)]
+    seq_b = [b.act_batch(obs) for _ in range(20)]
+    for x, y in zip(seq_a, seq_b, strict=True):
+        assert x.shape == (3, 2, 2) and x.dtype == np.float32
+        np.testing.assert_array_equal(x, y)
+        assert np.all(x >= -1) and np.all(x <= 1)
+    assert not np.array_equal(seq_a[0], seq_a[1])
+    other = RandomPolicy(cfg, ["R2", "R3"], 3, seed=8).act_batch(obs)
+    assert not np.array_equal(other, seq_a[0])
+    # reset with a seed restarts the stream; without one it continues
+    a.reset(seed=7)
+    np.testing.assert_array_equal(a.act_batch(obs), seq_a[0])
+    a.reset()
+    np.testing.assert_array_equal(a.act_batch(obs), seq_a[1])
+
+
+def test_zero_policy_stands_still():
+    cfg = load_scenario("paper_single", robot={"v_min": -0.5, "v_max": 2.0})
+    pol = ZeroPolicy(cfg, ["R2"], 2)
+    act = pol.act_batch(np.zeros((2, 1, OBS_DIM), dtype=np.float32))
+    assert act.shape == (2, 1, 2) and act.dtype == np.float32
+    env = visform_env.parallel_env(cfg)
+    np.testing.assert_allclose(env.core.action_to_input(act), 0.0, atol=1e-6)
+
+
+def test_act_dict_form_equals_act_batch():
+    env = visform_env.parallel_env("paper_triangle")
+    obs, _ = env.reset(seed=0)
+    single = NominalController.for_env(env)
+    batch = NominalController.for_env(env)
+    for _ in range(30):
+        got = single.act(obs)
+        stacked = np.stack([obs[a] for a in env.possible_agents])[None]
+        want = batch.act_batch(stacked)[0]
+        assert set(got) == set(env.agents)
+        for i, a in enumerate(env.possible_agents):
+            np.testing.assert_array_equal(got[a], want[i])
+        obs, *_ = env.step(got)
+
+
+def test_act_skips_agents_without_observations():
+    cfg = load_scenario("paper_triangle")
+    pol = RandomPolicy(cfg, ["R2", "R3"], seed=0)
+    out = pol.act({"R3": np.zeros(OBS_DIM, np.float32)})
+    assert list(out) == ["R3"]
+    assert pol.act({}) == {}
+
+
+def test_act_is_for_a_single_env():
+    pol = RandomPolicy(load_scenario("paper_single"), ["R2"], num_envs=4, seed=0)
+    with pytest.raises(RuntimeError, match="single env"):
+        pol.act({"R2": np.zeros(OBS_DIM, np.float32)})
+
+
+def test_base_policy_is_abstract():
+    pol = Policy(load_scenario("paper_single"), ["R2"])
+    with pytest.raises(NotImplementedError):
+        pol.act_batch(np.zeros((1, 1, OBS_DIM), np.float32))
+
+
+def test_for_env_reads_single_and_batched_envs():
+    env = visform_env.parallel_env("paper_triangle")
+    pol = NominalController.for_env(env)
+    assert pol.agents == ("R2", "R3") and pol.num_envs == 1 and pol.config is env.config
+    benv = BatchedFormationEnv("paper_triangle", 5)
+    bpol = NominalController.for_env(benv)
+    assert bpol.num_envs == 5 and bpol.tracker.batch_shape == (5, 2)
+    obs, _ = benv.reset(seed=0)
+    assert bpol.act_batch(obs).shape == (5, 2, 2)
+
+
+# --------------------------------------------------------------------------- registry
+
+
+@pytest.mark.parametrize(
+    ("name", "shield", "shielded", "label", "cls"),
+    [
+        ("nominal", False, False, "nominal", NominalController),
+        ("nominal", True, True, "nominal+shield", NominalController),
+        ("cbf", False, True, "cbf", NominalController),
+        ("cbf", True, True, "cbf", NominalController),
+        ("random", False, False, "random", RandomPolicy),
+        ("random", True, True, "random+shield", RandomPolicy),
+        ("zero", False, False, "zero", ZeroPolicy),
+    ],
+)
+def test_resolve_policy_names(name, shield, shielded, label, cls):
+    factory, got_shielded, got_label = resolve_policy(name, shield)
+    assert got_shielded is shielded and got_label == label
+    env = visform_env.parallel_env("paper_single")
+    pol = factory(env)
+    assert type(pol) is cls and pol.agents == ("R2",)
+
+
+def test_resolve_policy_random_uses_the_seed():
+    env = visform_env.parallel_env("paper_single")
+    obs = np.zeros((1, 1, OBS_DIM), np.float32)
+    a = resolve_policy("random", seed=3)[0](env).act_batch(obs)
+    b = resolve_policy("random", seed=3)[0](env).act_batch(obs)
+    c = resolve_policy("random", seed=4)[0](env).act_batch(obs)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_policy_names_lists_every_scripted_policy():
+    names = policy_names()
+    assert set(SCRIPTED) <= set(names)
+    assert {"nominal", "cbf", "random", "zero"} <= set(names)
+
+
+def test_unknown_policy_lists_valid_names():
+    with pytest.raises(ValueError, match="unknown policy 'magic'") as exc:
+        resolve_policy("magic")
+    for name in ("nominal", "cbf", "random", "zero", "model.zip"):
+        assert name in str(exc.value)
+
+
+def test_missing_model_file_is_a_clear_error_without_sb3(tmp_path, monkeypatch):
+    # as if the [train] extra were not installed: `import stable_baselines3` fails
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    with pytest.raises(ValueError, match="not found"):
+        resolve_policy(str(tmp_path / "nope" / "model.zip"))

@@ -1,0 +1,128 @@
+"""A trained PPO model as a visform ``Policy``: loaded from ``model.zip`` and its stats.
+
+A training run's folder holds ``model.zip`` (SB3), ``vecnormalize.pkl`` (observation
+normalisation statistics) and ``config.json`` (the resolved training configuration). Loading
+checks each before any work starts and says what is wrong with which file.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from baselines.policy import Policy
+from visform_env.core import OBS_DIM
+
+
+class ModelError(ValueError):
+    """A model file that is missing, corrupt or does not fit the scenario."""
+
+
+class LearnedPolicy(Policy):
+    """Deterministic actions of an SB3 model, with its observation normalisation."""
+
+    name = "ppo"
+
+    def __init__(
+        self,
+        config,
+        agents,
+        num_envs=1,
+        *,
+        model=None,
+        obs_rms=None,
+        clip_obs: float = 10.0,
+        epsilon: float = 1e-8,
+        label: str = "ppo",
+    ):
+        super().__init__(config, agents, num_envs)
+        self.model = model
+        self.obs_rms = obs_rms
+        self.clip_obs = clip_obs
+        self.epsilon = epsilon
+        self.name = label
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        if self.obs_rms is None:
+            return obs
+        mean, var = self.obs_rms
+        return np.clip((obs - mean) / np.sqrt(var + self.epsilon), -self.clip_obs, self.clip_obs)
+
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        flat = obs.reshape(-1, obs.shape[-1]).astype(np.float32)
+        action, _ = self.model.predict(self.normalize(flat), deterministic=True)
+        return np.clip(action, -1.0, 1.0).reshape(obs.shape[:-1] + (2,)).astype(np.float32)
+
+
+def _model_path(path: Path) -> Path:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.zip"
+    if not path.is_file():
+        raise ModelError(f"model file not found: {str(path)!r}")
+    if not zipfile.is_zipfile(path):
+        raise ModelError(f"{str(path)!r} is not an SB3 model (not a zip archive)")
+    return path
+
+
+def load_model(path: str | Path):
+    """``(model, obs_rms or None, clip_obs, train_config dict or None)`` from a model path."""
+    path = _model_path(Path(path))
+    try:
+        from stable_baselines3 import PPO
+    except ImportError as e:  # the [train] extra is not installed
+        raise ModelError(
+            f"loading {str(path)!r} needs stable-baselines3 and torch: pip install 'visform[train]'"
+        ) from e
+    try:
+        model = PPO.load(path, device="cpu")
+    except Exception as e:  # SB3 raises many kinds for a damaged archive
+        raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from e
+    shape = getattr(model.observation_space, "shape", None)
+    if shape != (OBS_DIM,):
+        raise ModelError(
+            f"{str(path)!r}: observation space {model.observation_space} does not fit visform's "
+            f"({OBS_DIM},) follower observation"
+        )
+    if getattr(model.action_space, "shape", None) != (2,):
+        raise ModelError(f"{str(path)!r}: action space {model.action_space}, expected Box (2,)")
+    obs_rms, clip_obs = None, 10.0
+    stats = path.parent / "vecnormalize.pkl"
+    if stats.is_file():
+        try:
+            with stats.open("rb") as fh:
+                vn = pickle.load(fh)
+            obs_rms = (np.asarray(vn.obs_rms.mean), np.asarray(vn.obs_rms.var))
+            clip_obs = float(vn.clip_obs)
+        except Exception as e:
+            raise ModelError(f"cannot read normalisation statistics {str(stats)!r}: {e}") from e
+        if obs_rms[0].shape != (OBS_DIM,):
+            raise ModelError(
+                f"{str(stats)!r}: statistics of shape {obs_rms[0].shape}, expected ({OBS_DIM},)"
+            )
+    train_config = None
+    cfg = path.parent / "config.json"
+    if cfg.is_file():
+        try:
+            train_config = json.loads(cfg.read_text())
+        except json.JSONDecodeError as e:
+            raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
+    return model, obs_rms, clip_obs, train_config
+
+
+def load_learned_policy(path: str | Path) -> Callable:
+    """A policy factory ``env -> LearnedPolicy`` (the model is loaded once, now)."""
+    model, obs_rms, clip_obs, _ = load_model(path)
+    label = Path(path).parent.name if Path(path).suffix == ".zip" else Path(path).name
+
+    def factory(env) -> LearnedPolicy:
+        return LearnedPolicy.for_env(
+            env, model=model, obs_rms=obs_rms, clip_obs=clip_obs, label=f"ppo[{label}]"
+        )
+
+    return factory
