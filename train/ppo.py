@@ -1,0 +1,425 @@
+"""PPO (stable-baselines3) for the followers, optionally with the safety shield in the loop.
+
+Read top to bottom: the hyper-parameters (``TrainConfig``), the environment (every follower of
+every copy a slot of one ``VecEnv``, one shared policy), the model, the callbacks
+(checkpoints, evaluation, applied actions) and the loop.
+
+The shield in the loop. With ``shield=True`` every proposed action passes the CBF-QP before
+the env applies it, so exploration itself never leaves the safe set. The learner is trained on
+the action actually applied (``learn_from="applied"``): after each step the rollout buffer's
+action is replaced by the shield's output and its log-probability recomputed under the current
+policy, so PPO's ratio is formed for what really happened. ``shield_penalty`` subtracts
+``w * ||a_safe - a_proposed||`` from the reward, which teaches the policy to propose actions the
+shield need not correct (default 0.1; 0 turns it off).
+
+Checkpoints (every ``checkpoint_every`` steps, at rollout boundaries, written atomically) hold
+the model with its optimiser, the normalisation statistics, the env state and every random
+generator, so ``--resume`` continues exactly where the checkpoint left off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pickle
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.io import atomic_write, write_json, write_text
+
+CHECKPOINT = "checkpoint"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every hyper-parameter, with its default, in one place (CLI flags map onto these)."""
+
+    scenario: str = "paper_single"
+    sets: tuple[str, ...] = ("initial.random=true",)
+    shield: bool = True
+    shield_penalty: float = 0.1
+    learn_from: str = "applied"
+    timesteps: int = 400_000
+    seed: int = 0
+    copies: int = 16
+    n_steps: int = 128
+    batch_size: int = 512
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    log_std_init: float = -0.5
+    normalize_obs: bool = True
+    normalize_reward: bool = True
+    eval_every: int = 50_000
+    eval_episodes: int = 10
+    eval_seed: int = 10_000
+    checkpoint_every: int = 50_000
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        def bad(name, expected):
+            raise ValueError(f"train.{name}: expected {expected}, got {getattr(self, name)!r}")
+
+        if self.learn_from not in ("applied", "proposed"):
+            bad("learn_from", "'applied' or 'proposed'")
+        for name in (
+            "timesteps",
+            "copies",
+            "n_steps",
+            "batch_size",
+            "n_epochs",
+            "eval_episodes",
+            "torch_threads",
+        ):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                bad(name, "an integer >= 1")
+        for name in ("eval_every", "checkpoint_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                bad(name, "an integer >= 0 (0: never)")
+        if not self.shield_penalty >= 0:
+            bad("shield_penalty", ">= 0")
+        if not (0 < self.gamma <= 1 and 0 < self.gae_lambda <= 1):
+            bad("gamma", "gamma and gae_lambda in (0, 1]")
+
+    def scenario_config(self) -> ScenarioConfig:
+        return load_scenario(self.scenario, self.sets)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# ----------------------------------------------------------------------------- environment
+
+
+def make_vec_env(cfg: TrainConfig, scenario: ScenarioConfig):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from train.vecenv import FormationVecEnv
+
+    venv = FormationVecEnv(
+        scenario,
+        cfg.copies,
+        shield=cfg.shield,
+        shield_penalty=cfg.shield_penalty if cfg.shield else 0.0,
+        seed=cfg.seed,
+    )
+    return VecNormalize(
+        venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma
+    )
+
+
+# ----------------------------------------------------------------------------- callbacks
+
+
+def _callbacks(cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class AppliedAction(BaseCallback):
+        """Put the applied (shielded) action into the rollout buffer, with its log-prob."""
+
+        def _on_step(self) -> bool:
+            if cfg.learn_from != "applied" or not cfg.shield:
+                return True
+            import torch
+
+            loc = self.locals
+            applied = np.stack([info["applied_action"] for info in loc["infos"]])
+            actions = loc["actions"]
+            if actions.shape != applied.shape:  # pragma: no cover - SB3 internals changed
+                raise RuntimeError("unexpected SB3 rollout layout; use learn_from='proposed'")
+            actions[...] = applied  # the buffer stores this very array after the callback
+            with torch.no_grad():
+                obs = torch.as_tensor(self.model._last_obs, device=self.model.device)
+                _, log_prob, _ = self.model.policy.evaluate_actions(
+                    obs, torch.as_tensor(applied, device=self.model.device)
+                )
+            loc["log_probs"].copy_(log_prob)
+            return True
+
+    class Periodic(BaseCallback):
+        """Checkpoints and evaluation at rollout boundaries (a consistent state to resume)."""
+
+        def __init__(self):
+            super().__init__()
+            self.next_ckpt = start_step
+            self.next_eval = start_step + cfg.eval_every if cfg.eval_every else None
+
+        def _on_rollout_start(self) -> None:
+            n = self.model.num_timesteps
+            if cfg.checkpoint_every and n >= self.next_ckpt:
+                save_checkpoint(self.model, out / CHECKPOINT)
+                while self.next_ckpt <= n:
+                    self.next_ckpt += cfg.checkpoint_every
+            if self.next_eval is not None and n >= self.next_eval:
+                evaluate_during_training(self.model, cfg, scenario, out, self.logger)
+                while self.next_eval <= n:
+                    self.next_eval += cfg.eval_every
+
+        def _on_step(self) -> bool:
+            return True
+
+    class Safety(BaseCallback):
+        """Log true-visibility violations seen during training."""
+
+        def _on_rollout_end(self) -> None:
+            venv = self.model.get_env().venv
+            self.logger.record("safety/train_violations", venv.violations)
+            self.logger.record("safety/train_violation_rate", venv.violations / max(1, venv.steps))
+
+        def _on_step(self) -> bool:
+            return True
+
+    return [AppliedAction(), Periodic(), Safety()]
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def save_checkpoint(model, folder: Path) -> None:
+    """Model (with optimiser), VecNormalize, env state and RNG states; each file atomic, the
+    manifest last, so a checkpoint is complete exactly when its manifest says so."""
+    import torch
+
+    folder.mkdir(parents=True, exist_ok=True)
+    vn = model.get_env()
+    atomic_write(folder / "model.zip", lambda fh: model.save(fh), mode="wb")
+    atomic_write(folder / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
+    atomic_write(folder / "env.pkl", lambda fh: pickle.dump(vn.venv, fh), "wb")
+    rng = {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+    atomic_write(folder / "rng.pkl", lambda fh: pickle.dump(rng, fh), "wb")
+    write_json(
+        folder / "manifest.json", {"num_timesteps": int(model.num_timesteps), "time": time.time()}
+    )
+
+
+def load_checkpoint(folder: Path, cfg: TrainConfig):
+    import torch
+    from stable_baselines3 import PPO
+
+    manifest = folder / "manifest.json"
+    if not manifest.is_file():
+        raise ValueError(f"no complete checkpoint in {str(folder)!r} (missing manifest.json)")
+    with (folder / "env.pkl").open("rb") as fh:
+        venv = pickle.load(fh)
+    with (folder / "vecnormalize.pkl").open("rb") as fh:
+        vn = pickle.load(fh)
+    vn.set_venv(venv)
+    model = PPO.load(folder / "model.zip", env=vn, device="cpu")
+    with (folder / "rng.pkl").open("rb") as fh:
+        rng = pickle.load(fh)
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["python"])
+    return model
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def evaluate_during_training(
+    model, cfg: TrainConfig, scenario: ScenarioConfig, out: Path, logger=None
+) -> dict[str, float]:
+    """Held-out seeds, the metrics of ``visform run``, averaged; appended to ``eval.csv``."""
+    from baselines.rollout import episode_metrics, rollout
+    from train.policy import LearnedPolicy
+
+    vn = model.get_env()
+    obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
+    seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
+    rec = rollout(
+        scenario,
+        lambda env: LearnedPolicy.for_env(env, model=model, obs_rms=obs_rms, clip_obs=vn.clip_obs),
+        seeds,
+        shield=cfg.shield,
+    )
+    ms = [episode_metrics(rec, b) for b in range(len(seeds))]
+    keys = (
+        "final_formation_error",
+        "rms_formation_error",
+        "min_barrier",
+        "violation_fraction",
+        "return",
+        "intervention_rate",
+    )
+    mean = {k: float(np.mean([m[k] for m in ms])) for k in keys}
+    mean["num_timesteps"] = int(model.num_timesteps)
+    if logger is not None:
+        for k in keys:
+            logger.record(f"eval/{k}", mean[k])
+    path = out / "eval.csv"
+    header = "num_timesteps," + ",".join(keys) + "\n"
+    line = f"{mean['num_timesteps']}," + ",".join(f"{mean[k]:.6g}" for k in keys) + "\n"
+    old = path.read_text() if path.is_file() else header
+    write_text(path, old + line)
+    return mean
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def train_config_from(
+    saved: str | Path | None,
+    base: TrainConfig | None = None,
+    hp: tuple[str, ...] | list[str] = (),
+    sets: list[str] | None = None,
+    **fields: Any,
+) -> TrainConfig:
+    """A ``TrainConfig`` from a run's ``config.json`` (to resume) or from ``base``, then
+    ``fields`` (None values ignored), ``sets`` (scenario overrides, appended) and ``hp``
+    (``"name=value"`` strings, the value read as TOML)."""
+    from visform_env.config import parse_override
+
+    if saved is not None:
+        saved = Path(saved)
+        if not saved.is_file():
+            raise ValueError(f"--resume: {str(saved.parent)!r} has no config.json; not a run")
+        data = json.loads(saved.read_text())["train"]
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        cfg = TrainConfig(**data)
+    else:
+        cfg = base or TrainConfig()
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    changes = {k: v for k, v in fields.items() if v is not None}
+    if sets:
+        changes["sets"] = tuple(cfg.sets) + tuple(sets)
+    for item in hp:
+        _, name, value = parse_override(f"train.{item}")
+        if name not in names:
+            raise ValueError(
+                f"--hp {item!r}: unknown field; TrainConfig has {', '.join(sorted(names))}"
+            )
+        changes[name] = tuple(value) if isinstance(value, list) else value
+    return dataclasses.replace(cfg, **changes)
+
+
+def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True):
+    """Train (or continue) into ``out``; returns the final model. Ctrl-C keeps the last
+    checkpoint and says how to continue."""
+    import torch
+    from stable_baselines3 import PPO
+
+    out = Path(out)
+    scenario = cfg.scenario_config()
+    resolved = {"train": cfg.to_dict(), "scenario": scenario.to_dict()}
+    torch.set_num_threads(cfg.torch_threads)
+    if resume:
+        saved = out / "config.json"
+        if not saved.is_file():
+            raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
+        old = json.loads(saved.read_text())
+        mine = json.loads(json.dumps(resolved, default=str))
+        diff = _config_diff(old, mine, ignore={"train.timesteps"})
+        if diff:
+            raise ValueError(
+                f"--resume {str(out)!r}: that run used a different configuration: "
+                + "; ".join(diff)
+            )
+        model = load_checkpoint(out / CHECKPOINT, cfg)
+    else:
+        if (out / "config.json").exists():
+            raise ValueError(
+                f"{str(out)!r} already holds a training run; use --resume or another --out"
+            )
+        out.mkdir(parents=True, exist_ok=True)
+        env = make_vec_env(cfg, scenario)
+        model = PPO(
+            "MlpPolicy",
+            env,
+            n_steps=cfg.n_steps,
+            batch_size=cfg.batch_size,
+            n_epochs=cfg.n_epochs,
+            learning_rate=cfg.learning_rate,
+            gamma=cfg.gamma,
+            gae_lambda=cfg.gae_lambda,
+            clip_range=cfg.clip_range,
+            ent_coef=cfg.ent_coef,
+            vf_coef=cfg.vf_coef,
+            max_grad_norm=cfg.max_grad_norm,
+            seed=cfg.seed,
+            policy_kwargs={"net_arch": list(cfg.net_arch), "log_std_init": cfg.log_std_init},
+            tensorboard_log=str(out / "tb"),
+            device="cpu",
+            verbose=0,
+        )
+    write_json(out / "config.json", resolved)
+    start = int(model.num_timesteps)
+    remaining = cfg.timesteps - start
+    callbacks = _callbacks(cfg, out, scenario, start)
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        if remaining > 0:
+            model.learn(
+                total_timesteps=remaining,
+                callback=callbacks,
+                reset_num_timesteps=not resume,
+                progress_bar=progress_bar,
+                tb_log_name="ppo",
+            )
+    except KeyboardInterrupt:
+        interrupted = True
+    wall = time.perf_counter() - t0
+    if interrupted:
+        done = json.loads((out / CHECKPOINT / "manifest.json").read_text())["num_timesteps"]
+        raise KeyboardInterrupt(
+            f"interrupted at step {model.num_timesteps}; the last checkpoint (step {done}) is in "
+            f"{out / CHECKPOINT}; continue with: visform train --resume {out}"
+        )
+    save_checkpoint(model, out / CHECKPOINT)
+    atomic_write(out / "model.zip", lambda fh: model.save(fh), mode="wb")
+    vn = model.get_env()
+    atomic_write(out / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
+    final = evaluate_during_training(model, cfg, scenario, out)
+    venv = vn.venv
+    summary = {
+        "num_timesteps": int(model.num_timesteps),
+        "wall_time_s": wall,
+        "steps_per_second": (model.num_timesteps - start) / max(wall, 1e-9),
+        "train_violations": int(venv.violations),
+        "train_violation_rate": venv.violations / max(1, venv.steps),
+        "final_eval": final,
+    }
+    write_json(out / "summary.json", summary)
+    return model, summary
+
+
+def train_run(
+    cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True
+) -> dict:
+    """``train`` for the command line: returns the summary only."""
+    return train(cfg, out, resume=resume, progress_bar=progress_bar)[1]
+
+
+def _config_diff(old: dict, new: dict, ignore: set[str], prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(old) | set(new)):
+        path = f"{prefix}{key}"
+        if path in ignore:
+            continue
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _config_diff(a, b, ignore, f"{path}.")
+        elif a != b:
+            out.append(f"{path}: was {a!r}, now {b!r}")
+    return out
+
+
+__all__ = ["TrainConfig", "train", "train_config_from", "train_run"]

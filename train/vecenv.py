@@ -1,0 +1,129 @@
+"""An SB3 ``VecEnv`` over the batched env: every follower of every copy is one slot.
+
+All followers share one observation and action space, so one policy serves them all (parameter
+sharing). ``num_envs = copies x followers``; slot ``b * F + f`` is follower ``f`` of copy ``b``.
+The copies step together in numpy (``BatchedFormationEnv``), optionally behind the batched
+safety filter, and reset themselves when their episode ends. Each slot's info carries what SB3
+needs: ``TimeLimit.truncated`` (so a truncated episode is bootstrapped) and
+``terminal_observation``; plus ``applied_action``, the action the env actually applied (the
+shield's output), which ``train.ppo`` feeds to the learner in place of the proposed one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv
+
+from visform_env.batched import BatchedFormationEnv
+from visform_env.config import ScenarioConfig
+
+
+class FormationVecEnv(VecEnv):
+    def __init__(
+        self,
+        config: ScenarioConfig,
+        num_copies: int,
+        *,
+        shield: bool | dict[str, Any] = False,
+        shield_penalty: float = 0.0,
+        seed: int | None = None,
+    ):
+        if shield_penalty < 0:
+            raise ValueError(f"shield_penalty: expected >= 0, got {shield_penalty!r}")
+        self.env = BatchedFormationEnv(config, num_copies, shield=shield, autoreset=True)
+        self.config = self.env.config
+        self.copies = num_copies
+        self.followers = self.env.n_followers
+        self.shield_penalty = shield_penalty
+        low, high = self.env.core.obs_low, self.env.core.obs_high
+        obs_space = spaces.Box(low, high, dtype=np.float32)
+        act_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+        super().__init__(num_copies * self.followers, obs_space, act_space)
+        self._base_seed = seed
+        self._actions: np.ndarray | None = None
+        self.episode_returns = np.zeros(self.num_envs)
+        self.episode_lengths = np.zeros(self.num_envs, dtype=np.int64)
+        self.violations = 0  # follower-steps with a true barrier < 0, since construction
+        self.steps = 0  # follower-steps since construction
+
+    # -- SB3 VecEnv API -----------------------------------------------------------------
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        self._base_seed = seed
+        return [None if seed is None else seed + i for i in range(self.num_envs)]
+
+    def reset(self) -> np.ndarray:
+        seed = self._base_seed
+        obs, _ = self.env.reset(seed=seed)
+        self._base_seed = None  # like gymnasium: a seed applies to the next reset only
+        self.episode_returns[:] = 0.0
+        self.episode_lengths[:] = 0
+        return obs.reshape(self.num_envs, -1)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(
+            self.copies, self.followers, 2
+        )
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        proposed = np.clip(self._actions, -1.0, 1.0)
+        obs, rew, term, trunc, info = self.env.step(proposed)
+        self._actions = None
+        applied = proposed
+        if "shield" in info:
+            applied = info["shield"].action.astype(np.float64)
+            if self.shield_penalty:
+                rew = rew - self.shield_penalty * np.linalg.norm(applied - proposed, axis=-1)
+        n, F = self.num_envs, self.followers
+        h = info["barrier"]
+        mask = self.env.core.slot_mask
+        violated = np.any((h < 0) & mask, axis=-1)  # (copies, followers)
+        self.violations += int(violated.sum())
+        self.steps += n
+        rewards = rew.reshape(n).astype(np.float32)
+        done_copy = term | trunc
+        dones = np.repeat(done_copy, F)
+        self.episode_returns += rewards
+        self.episode_lengths += 1
+        flat_applied = applied.reshape(n, 2).astype(np.float32)
+        infos: list[dict[str, Any]] = []
+        final = info.get("final_observation")
+        for i in range(n):
+            b = i // F
+            d = {"applied_action": flat_applied[i], "violation": bool(violated.flat[i])}
+            if done_copy[b]:
+                d["TimeLimit.truncated"] = bool(trunc[b] and not term[b])
+                d["terminal_observation"] = final[b, i % F].copy()
+                d["episode"] = {
+                    "r": float(self.episode_returns[i]),
+                    "l": int(self.episode_lengths[i]),
+                }
+                self.episode_returns[i] = 0.0
+                self.episode_lengths[i] = 0
+            infos.append(d)
+        return obs.reshape(n, -1), rewards, dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        idx = self._get_indices(indices)
+        if attr_name == "render_mode":
+            return [None for _ in idx]
+        value = getattr(self.env, attr_name)
+        return [value for _ in idx]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        raise AttributeError(f"FormationVecEnv does not support set_attr({attr_name!r})")
+
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
+        raise AttributeError(f"FormationVecEnv does not support env_method({method_name!r})")
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
