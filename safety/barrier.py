@@ -119,7 +119,7 @@ def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> f
     return margin + lam * (h - margin)
 
 
-@njit
+@njit(inline="always")
 def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa, T):
     """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed."""
     nx, ny, j00, j01, j10, j11 = predict_jacobian_terms(x, y, wx, wy, dt, T)
@@ -145,7 +145,7 @@ def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, 
                               step_terms(v0, w0, dt))
 
 
-@njit
+@njit(inline="always")
 def predicted_barrier_std(gx, gy, c, s, dt, P) -> float:
     """Standard deviation of the predicted barrier from the covariance ``P`` (4x4) of
     ``(r, w)``: ``sqrt(g . Sigma_r+ . g)`` with ``Sigma_r+ = F[:2] P F[:2]^T``
@@ -160,7 +160,7 @@ def predicted_barrier_std(gx, gy, c, s, dt, P) -> float:
     return math.sqrt(max(var, 0.0))
 
 
-@njit
+@njit(inline="always")
 def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, kappa, T):
     """The exact discrete-time condition for the step ``T`` (``step_terms``), not linearised:
     ``(h(r+) - target - kappa sigma, h(r+))``."""

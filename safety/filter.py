@@ -30,15 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from safety.barrier import (
-    barrier_and_grad,
     barrier_grad_point,
-    continuous_row,
     continuous_row_point,
     discrete_condition_point,
     discrete_condition_terms,
-    discrete_row,
     discrete_row_terms,
-    discrete_target,
     discrete_target_point,
 )
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
@@ -46,7 +42,7 @@ from safety.qp_kernel import qp_point
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.dynamics import step_terms
 from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
-from visform_env.jit import njit
+from visform_env.jit import chunk_count, njit, prange
 
 
 @dataclass(frozen=True)
@@ -92,6 +88,18 @@ class SafetyFilter:
         self.lb = self.model.lower
         self.ub = self.model.upper
         self.true_intr = config.camera.intrinsics()
+        self._box = (*(float(x) for x in self.lb), *(float(x) for x in self.ub))
+        n = self._n = math.prod(self.batch_shape)
+        self._chunks = chunk_count(n)
+        self._work = (
+            np.empty((n, 2, 2)),
+            np.empty((n, 2, 2)),
+            np.empty((n, 2)),
+            np.empty((n, 2, 2)),
+            np.empty((n, 2)),
+            np.empty((n, 2)),
+            np.empty((n, 3)),
+        )
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
@@ -119,82 +127,92 @@ class SafetyFilter:
             rows = track.tracked
             vel_valid = track.vel_valid
             intr = model.intr
-        u_nom = model.action_to_input(np.asarray(action, dtype=np.float64))
-        if opt.solver != "exact":
-            return self._filter_qpsolvers(meas, rel, vel, cov, rows, vel_valid, u_nom, intr)
+        u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
         shape = u_nom.shape[:-1]
-        n = int(np.prod(shape, dtype=np.int64))
-        out = _outputs(shape)
-        _filter_kernel(
-            np.ascontiguousarray(rel, dtype=np.float64).reshape(n, 2, 2),
-            np.ascontiguousarray(vel, dtype=np.float64).reshape(n, 2, 2),
-            np.ascontiguousarray(cov, dtype=np.float64).reshape(n, 2, 4, 4),
-            np.ascontiguousarray(rows, dtype=np.bool_).reshape(n, 2),
-            np.ascontiguousarray(vel_valid, dtype=np.bool_).reshape(n, 2),
-            np.ascontiguousarray(u_nom).reshape(n, 2),
-            np.ascontiguousarray(meas.u_last).reshape(n, 2),
-            *(float(x) for x in self.lb), *(float(x) for x in self.ub),
-            *intr.params, self.k, model.dt,
-            opt.gamma, opt.margin, opt.robust, opt.condition == "discrete", opt.iterations,
-            opt.slack_weight, QP_TOL,
-            *(a.reshape((n,) + a.shape[len(shape):]) for a in out),
-        )  # fmt: skip
-        u, status, slack, rows_out, h_est, h_pred, vvalid = out
-        return FilterResult(
-            action=np.clip(model.input_to_action(u), -1.0, 1.0).astype(np.float32),
-            u_nominal=u_nom,
-            u_safe=u,
-            delta=np.hypot(u[..., 0] - u_nom[..., 0], u[..., 1] - u_nom[..., 1]),
-            status=status,
-            slack=slack,
-            rows=rows_out,
-            barrier_est=h_est,
-            barrier_pred=h_pred,
-            velocity_valid=vvalid,
-        )
-
-    def _filter_qpsolvers(self, meas, rel, vel, cov, rows, vel_valid, u_nom, intr):
-        """The same filter with a qpsolvers backend for the QP (slow; for cross-checks)."""
-        opt, model = self.options, self.model
-        finite_vel = np.all(np.isfinite(vel), axis=-1)
-        vel = np.where(finite_vel[..., None], vel, 0.0)
-        vel_valid = vel_valid & finite_vel
-        rows = rows & (rel[..., 0] > 0) & np.all(np.isfinite(rel), axis=-1)
-        rel = np.where(rows[..., None], rel, _SAFE_REL)
-        h_now, _ = barrier_and_grad(rel, intr, self.k)
-
-        def solve(A, b):
-            return solve_cbf_qp(u_nom, A, b, self.lb, self.ub, row_mask=rows, solver=opt.solver,
-                                slack_weight=opt.slack_weight)
-
-        if opt.condition == "continuous":
-            A, b, _ = continuous_row(rel, vel, intr, self.k, opt.gamma, opt.margin)
-            res = solve(A, b)
-            u = res.u
-            h_pred = np.zeros_like(h_now)
+        n = math.prod(shape)
+        if n != self._n:
+            raise ValueError(
+                f"filter: {shape} followers, but the filter was built for {self.batch_shape}"
+            )
+        u_nom = u_nom.reshape(n, 2)
+        f64, b1 = np.float64, np.bool_
+        inputs = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
+                  _c(cov, f64).reshape(n, 2, 4, 4), _c(rows, b1).reshape(n, 2),
+                  _c(vel_valid, b1).reshape(n, 2))  # fmt: skip
+        u_last = _c(meas.u_last, f64).reshape(n, 2)
+        r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
+        act = np.empty((n, 2), b1)
+        u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
+        vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
+        act_out, delta = np.empty((n, 2), np.float32), np.empty(n)
+        params = (*intr.params, self.k, model.dt)
+        discrete = opt.condition == "discrete"
+        # a miss of the exact condition below ftol (the linearisation's curvature error) is
+        # accepted; were it accepted every step, h would settle ftol / (gamma dt) below the
+        # margin, so ftol keeps that at half the margin
+        ftol = 0.5 * opt.margin * min(1.0, opt.gamma * model.dt) + QP_TOL
+        if opt.solver == "exact":
+            _filter_kernel(*inputs, u_nom, u_last, self._box, *params, opt.gamma, opt.margin,
+                           opt.robust, discrete, opt.iterations, opt.slack_weight, QP_TOL, ftol,
+                           r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
+                           h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
         else:
-            target = discrete_target(h_now, opt.gamma, model.dt, opt.margin)
-            u = np.clip(meas.u_last, self.lb, self.ub)
-            for _ in range(opt.iterations):
-                A, b, _ = discrete_row(
-                    rel, vel, u[..., None, :], target, intr, self.k, model.dt, cov, opt.robust
-                )
-                res = solve(A, b)
-                u = res.u
-            _, _, h_pred = discrete_row(rel, vel, u[..., None, :], target, intr, self.k, model.dt)
-        zero = np.zeros_like(h_now)
+            rel_, vel_, P, rows_, vv_ = inputs
+            _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.gamma,
+                        opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+            g, st = self._general_qp(u_nom, r, wv, P, act, target, u, A, rhs, hp, best, slack,
+                                     params, discrete)  # fmt: skip
+            _safeguard_finish_many(discrete, r, wv, P, act, target, u, g, st, best, ftol,
+                                   *params, opt.robust, hp, slack, u_nom, self._box, h_est,
+                                   status, delta, act_out, h_pred)  # fmt: skip
         return FilterResult(
-            action=np.clip(model.input_to_action(u), -1.0, 1.0).astype(np.float32),
-            u_nominal=u_nom,
-            u_safe=u,
-            delta=np.linalg.norm(u - u_nom, axis=-1),
-            status=res.status,
-            slack=np.where(rows, res.slack, 0.0),
-            rows=rows,
-            barrier_est=np.where(rows, h_now, zero),
-            barrier_pred=np.where(rows, h_pred, zero),
-            velocity_valid=vel_valid & rows,
+            action=act_out.reshape(shape + (2,)),
+            u_nominal=u_nom.reshape(shape + (2,)),
+            u_safe=u.reshape(shape + (2,)),
+            delta=delta.reshape(shape),
+            status=status.reshape(shape),
+            slack=slack.reshape(shape + (2,)),
+            rows=act.reshape(shape + (2,)),
+            barrier_est=h_est.reshape(shape + (2,)),
+            barrier_pred=h_pred.reshape(shape + (2,)),
+            velocity_valid=vvalid.reshape(shape + (2,)),
         )
+
+    def _general_qp(self, u_nom, r, wv, P, act, target, u, A, rhs, hp, best, slack, params,
+                    discrete):  # fmt: skip
+        """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
+        cross-checks): the same steps, the QP solved in Python."""
+        opt, n = self.options, u.shape[0]
+        g, st = np.full(n, -np.inf), np.zeros(n, np.int8)
+
+        def solve(idx):
+            res = solve_cbf_qp(u_nom[idx], A[idx], rhs[idx], self.lb, self.ub, row_mask=act[idx],
+                               solver=opt.solver, slack_weight=opt.slack_weight)  # fmt: skip
+            return res.u, res.status, res.slack
+
+        if not discrete:
+            idx = np.arange(n)
+            for i in idx:
+                for s in range(2):
+                    A[i, s, 0], A[i, s, 1], rhs[i, s], _ = continuous_row_point(
+                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], *params[:-1],
+                        opt.gamma, opt.margin)  # fmt: skip
+            u[:], st[:], slack[:] = solve(idx)
+            hp[:] = 0.0
+            return g, st
+        todo = np.arange(n)
+        for it in range(opt.iterations + 1):
+            _linearise_many(todo, r, wv, P, act, target, u, *params, opt.robust, A, rhs, hp,
+                            best, g)  # fmt: skip
+            if it > 0:
+                todo = todo[(g[todo] < 0.0) & (st[todo] == 0)]
+            if it == opt.iterations or todo.size == 0:
+                break
+            new_u, st[todo], slack[todo] = solve(todo)
+            moved = np.any(new_u != u[todo], axis=-1)
+            u[todo] = new_u
+            todo = todo[moved]
+        return g, st
 
 
 #: Placeholder relative position for slots without a row: keeps the row maths finite.
@@ -203,138 +221,204 @@ _SAFE_REL = np.array([1.0, 0.0])
 QP_TOL = 1e-9
 
 
-def _outputs(shape):
-    return (
-        np.empty(shape + (2,)),
-        np.empty(shape, np.int8),
-        np.empty(shape + (2,)),
-        np.empty(shape + (2,), np.bool_),
-        np.empty(shape + (2,)),
-        np.empty(shape + (2,)),
-        np.empty(shape + (2,), np.bool_),
-    )
+def _c(x: np.ndarray, dtype) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------- kernels
+# One follower's filter in three steps, each a scalar function over the batch arrays at index
+# ``i`` (indexing, not views: views cost reference counting). The exact path fuses them with
+# the compiled QP in one parallel kernel; the qpsolvers path runs the same steps as batch
+# kernels around a Python QP call. Per-follower state: r, wv (leader positions/velocities),
+# act (rows), target (the discrete condition's bound), u, best (g, anchor).
+
+
+@njit(inline="always")
+def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
+               gamma, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+    """Sanitise the estimates, evaluate h and the discrete targets; start at the last input."""
+    for s in range(2):
+        x, y, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
+        fin = math.isfinite(wx) and math.isfinite(wy)
+        if not fin:  # a broken estimate: assume a still leader, and report it
+            wx = wy = 0.0
+        # a row needs a finite point in front of the camera
+        ok = rows_in[i, s] and math.isfinite(x) and math.isfinite(y) and x > 0.0
+        act[i, s] = ok
+        vvalid[i, s] = vvalid_in[i, s] and fin and ok
+        if not ok:
+            x, y = 1.0, 0.0
+        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1] = x, y, wx, wy
+        h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
+        target[i, s] = discrete_target_point(h_est[i, s], gamma, dt, margin)
+    u[i, 0] = min(max(u_last[i, 0], box[0]), box[2])
+    u[i, 1] = min(max(u_last[i, 1], box[1]), box[3])
+    best[i, 0], best[i, 1], best[i, 2] = -math.inf, u[i, 0], u[i, 1]
+
+
+@njit(inline="always")
+def _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs, hp,
+                   best):  # fmt: skip
+    """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
+    (at its linearisation point a row is exact) and keeps the best point in ``best``."""
+    ux, uy = u[i, 0], u[i, 1]
+    T = step_terms(ux, uy, dt)  # shared by both rows
+    g = math.inf
+    for s in range(2):
+        A[i, s, 0], A[i, s, 1], rhs[i, s], hp[i, s] = discrete_row_terms(
+            r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m, a_n,
+            hf, a, b, k, dt, P[i, s], kappa, T,
+        )  # fmt: skip
+        if act[i, s]:
+            g = min(g, A[i, s, 0] * ux + A[i, s, 1] * uy - rhs[i, s])
+    if g > best[i, 0]:
+        best[i, 0], best[i, 1], best[i, 2] = g, ux, uy
+    return g
 
 
 @njit
-def _filter_kernel(
-    rel, vel, cov, rows_in, vvalid_in, u_nom, u_last,
-    lbx, lby, ubx, uby, a_m, a_n, hf, a, b, k, dt,
-    gamma, margin, kappa, discrete, iterations, w, tol,
-    u_out, status, slack, rows, h_est, h_pred, vvalid,
-):  # fmt: skip
-    """eq. (13) for N followers: rows from their two leader slots, the discrete (or
-    continuous) condition, the exact QP; see ``SafetyFilter``."""
-    A = np.empty((2, 2))
-    rhs = np.empty(2)
-    target = np.empty(2)
-    r = np.empty((2, 2))
-    wv = np.empty((2, 2))
-    sl = np.empty(2)
-    work = np.empty((10, 20))  # qp_kernel.workspace(2)
-    for i in range(u_nom.shape[0]):
-        for s in range(2):
-            x, y, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
-            fin = math.isfinite(wx) and math.isfinite(wy)
-            if not fin:  # a broken estimate: assume a still leader, and report it
-                wx = wy = 0.0
-            # a row needs a finite point in front of the camera
-            ok = rows_in[i, s] and math.isfinite(x) and math.isfinite(y) and x > 0.0
-            rows[i, s] = ok
-            vvalid[i, s] = vvalid_in[i, s] and fin and ok
-            if not ok:
-                x, y = 1.0, 0.0
-            r[s, 0], r[s, 1], wv[s, 0], wv[s, 1] = x, y, wx, wy
-            h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
-            target[s] = discrete_target_point(h_est[i, s], gamma, dt, margin)
-        un, wn = u_nom[i, 0], u_nom[i, 1]
-        if not discrete:
-            for s in range(2):
-                A[s, 0], A[s, 1], rhs[s], _ = continuous_row_point(
-                    r[s, 0], r[s, 1], wv[s, 0], wv[s, 1], a_m, a_n, hf, a, b, k, gamma, margin
-                )
-            ux, uy, st = qp_point(un, wn, A, rhs, rows[i], lbx, lby, ubx, uby, w, tol, sl, work)
-            for s in range(2):
-                h_pred[i, s] = 0.0
-        else:
-            ux, uy = min(max(u_last[i, 0], lbx), ubx), min(max(u_last[i, 1], lby), uby)
-            cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)  # the nominal, clipped
-            st = 0
-            best_g, ax_, ay_ = -math.inf, ux, uy  # the safest point linearised at so far
-            # the margin absorbs the one-step model's small errors, linearisation included;
-            # only a miss by a fifth of it calls for backing off
-            ftol = 0.2 * margin + tol
-            for _ in range(iterations):  # sequential linearisation of the discrete condition
-                g = math.inf
-                T = step_terms(ux, uy, dt)  # shared by both rows
-                for s in range(2):
-                    A[s, 0], A[s, 1], rhs[s], _ = discrete_row_terms(
-                        r[s, 0], r[s, 1], wv[s, 0], wv[s, 1], ux, uy, target[s], a_m, a_n, hf,
-                        a, b, k, dt, cov[i, s], kappa, T,
-                    )
-                    if rows[i, s]:
-                        g = min(g, A[s, 0] * ux + A[s, 1] * uy - rhs[s])
-                if g > best_g:
-                    best_g, ax_, ay_ = g, ux, uy
-                nux, nuy, st = qp_point(un, wn, A, rhs, rows[i], lbx, lby, ubx, uby, w, tol, sl,
-                                        work)
-                # converged: linearised where the solution is (steady tracking), or the
-                # nominal itself meets the exact condition
-                done = abs(nux - ux) + abs(nuy - uy) <= 1e-9
-                ux, uy = nux, nuy
-                if done or (nux == cx and nuy == cy and _condition(
-                        r, wv, rows[i], ux, uy, target, a_m, a_n, hf, a, b, k, dt, cov[i], kappa,
-                        h_pred[i]) >= -ftol):
-                    break
-            g = _condition(r, wv, rows[i], ux, uy, target, a_m, a_n, hf, a, b, k, dt, cov[i],
-                           kappa, h_pred[i])
-            if g > best_g:
-                best_g, ax_, ay_ = g, ux, uy
-            if g < -ftol and st == 0:
-                # the linearisations did not converge onto the condition (it curves strongly
-                # near the image border); if a point linearised at satisfies it, back off along
-                # the segment towards it, by bisection, to the nearest point where it holds;
-                # otherwise keep the point that violates it least and report the relaxation
-                if best_g >= 0.0:
-                    lo, hi = 0.0, 1.0  # fraction of the way from (ux, uy) to the anchor
-                    for _ in range(30):
-                        mid = 0.5 * (lo + hi)
-                        if _condition(r, wv, rows[i], ux + mid * (ax_ - ux), uy + mid * (ay_ - uy),
-                                      target, a_m, a_n, hf, a, b, k, dt, cov[i], kappa,
-                                      h_pred[i]) >= 0.0:
-                            hi = mid
-                        else:
-                            lo = mid
-                    ux, uy = ux + hi * (ax_ - ux), uy + hi * (ay_ - uy)
-                else:
-                    ux, uy, st = ax_, ay_, 1
-                g = _condition(r, wv, rows[i], ux, uy, target, a_m, a_n, hf, a, b, k, dt,
-                               cov[i], kappa, h_pred[i])
-                for s in range(2):  # the reported slack: the condition's violation
-                    sl[s] = 0.0
-                if st == 1:
-                    for s in range(2):
-                        if rows[i, s]:
-                            sl[s] = max(0.0, -discrete_condition_point(
-                                r[s, 0], r[s, 1], wv[s, 0], wv[s, 1], ux, uy, target[s], a_m,
-                                a_n, hf, a, b, k, dt, cov[i, s], kappa)[0])
-        u_out[i, 0], u_out[i, 1], status[i] = ux, uy, st
-        for s in range(2):
-            slack[i, s] = sl[s] if rows[i, s] else 0.0
-            if not rows[i, s]:
-                h_est[i, s] = h_pred[i, s] = 0.0
-
-
-@njit
-def _condition(r, wv, rows, ux, uy, target, a_m, a_n, hf, a, b, k, dt, cov, kappa, h_pred):
-    """The exact one-step condition at ``u``, the least over the slots with a row (``inf`` if
-    none); writes the predicted barriers into ``h_pred``."""
+def _condition_one(i, r, wv, P, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp):
+    """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
+    writes the predicted barriers into ``hp[i]``."""
     g = math.inf
     T = step_terms(ux, uy, dt)
     for s in range(2):
-        gs, h_pred[s] = discrete_condition_terms(
-            r[s, 0], r[s, 1], wv[s, 0], wv[s, 1], target[s], a_m, a_n, hf, a, b, k, dt, cov[s],
-            kappa, T,
-        )
-        if rows[s]:
+        gs, hp[i, s] = discrete_condition_terms(
+            r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf, a, b,
+            k, dt, P[i, s], kappa, T,
+        )  # fmt: skip
+        if act[i, s]:
             g = min(g, gs)
     return g
+
+
+@njit
+def _safeguard_one(i, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
+                   kappa, hp, slack):  # fmt: skip
+    """After the linearisations: if the solution misses the exact condition by more than
+    ``ftol`` (the condition curves strongly near the image border and the linearisations did
+    not converge onto it), back off along the segment towards the safest point linearised at,
+    by bisection, to the nearest point where it holds; if no such point was seen keep the
+    least violating one and report the step as relaxed. Returns the status."""
+    if not (g < -ftol and st == 0):
+        return st
+    ux, uy = u[i, 0], u[i, 1]
+    bx, by = best[i, 1], best[i, 2]
+    if best[i, 0] >= 0.0:
+        lo, hi = 0.0, 1.0  # fraction of the way from u to the anchor
+        for _ in range(16):  # to 1.5e-5 of the segment
+            mid = 0.5 * (lo + hi)
+            vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
+            if _condition_one(i, r, wv, P, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
+                              kappa, hp) >= 0.0:  # fmt: skip
+                hi = mid
+            else:
+                lo = mid
+        ux, uy = ux + hi * (bx - ux), uy + hi * (by - uy)
+    else:
+        ux, uy, st = bx, by, 1
+    u[i, 0], u[i, 1] = ux, uy
+    _condition_one(i, r, wv, P, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp)
+    for s in range(2):  # the reported slack: the exact condition's violation
+        slack[i, s] = 0.0
+        if st == 1 and act[i, s]:
+            slack[i, s] = max(0.0, -discrete_condition_point(
+                r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m,
+                a_n, hf, a, b, k, dt, P[i, s], kappa)[0])  # fmt: skip
+    return st
+
+
+@njit(inline="always")
+def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action, h_pred):
+    """Outputs of one follower: status, correction, the normalised action, masked reports."""
+    ux, uy = u[i, 0], u[i, 1]
+    status[i] = st
+    delta[i] = math.sqrt((ux - u_nom[i, 0]) ** 2 + (uy - u_nom[i, 1]) ** 2)
+    # the normalised action the env applies (the inverse of its rescaling)
+    action[i, 0] = min(max(2.0 * (ux - box[0]) / (box[2] - box[0]) - 1.0, -1.0), 1.0)
+    action[i, 1] = min(max(2.0 * (uy - box[1]) / (box[3] - box[1]) - 1.0, -1.0), 1.0)
+    for s in range(2):
+        h_pred[i, s] = hp[i, s] if act[i, s] else 0.0
+        if not act[i, s]:
+            slack[i, s] = 0.0
+            h_est[i, s] = 0.0
+
+
+@njit(parallel=True)
+def _filter_kernel(rel, vel, cov, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
+                   k, dt, gamma, margin, kappa, discrete, iterations, w, tol, ftol,
+                   r, wv, act, target, A, rhs, hp, best,
+                   u, status, slack, h_est, h_pred, vvalid, action, delta, nchunks):  # fmt: skip
+    """eq. (13) for N followers with the exact QP, all steps fused; see ``SafetyFilter``."""
+    P = cov
+    n = u_nom.shape[0]
+    lbx, lby, ubx, uby = box[0], box[1], box[2], box[3]
+    for chunk in prange(nchunks):  # followers are independent: split them over the cores
+        Ai, bi, ai, si = np.empty((2, 2)), np.empty(2), np.empty(2, np.bool_), np.empty(2)
+        work = np.empty((10, 20))  # qp_kernel.workspace(2)
+        for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
+            _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k,
+                       dt, gamma, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+            un, wn = u_nom[i, 0], u_nom[i, 1]
+            for s in range(2):
+                ai[s] = act[i, s]
+            st = 0
+            if not discrete:
+                for s in range(2):
+                    Ai[s, 0], Ai[s, 1], bi[s], _ = continuous_row_point(
+                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], a_m, a_n, hf, a, b, k,
+                        gamma, margin)  # fmt: skip
+                u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, w, tol,
+                                                si, work)  # fmt: skip
+                hp[i, 0] = hp[i, 1] = 0.0
+            else:
+                g = -math.inf
+                for it in range(iterations + 1):  # sequential linearisation of the condition
+                    g = _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt,
+                                       kappa, A, rhs, hp, best)  # fmt: skip
+                    # done once a QP solution meets the exact condition, when the QP had to
+                    # relax, or when the budget is spent; g is then the condition at u
+                    if (it > 0 and (g >= 0.0 or st != 0)) or it == iterations:
+                        break
+                    for s in range(2):
+                        Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
+                    nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, w, tol, si,
+                                            work)  # fmt: skip
+                    if nux == u[i, 0] and nuy == u[i, 1]:  # linearised at its own solution
+                        break
+                    u[i, 0], u[i, 1] = nux, nuy
+            for s in range(2):
+                slack[i, s] = si[s]
+            if discrete:
+                st = _safeguard_one(i, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n,
+                                    hf, a, b, k, dt, kappa, hp, slack)  # fmt: skip
+            _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action,
+                        h_pred)  # fmt: skip
+
+
+@njit
+def _setup_many(rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
+                gamma, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+    for i in range(rel.shape[0]):
+        _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
+                   gamma, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+
+
+@njit
+def _linearise_many(idx, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs,
+                    hp, best, g):  # fmt: skip
+    for i in idx:
+        g[i] = _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A,
+                              rhs, hp, best)  # fmt: skip
+
+
+@njit
+def _safeguard_finish_many(discrete, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n, hf,
+                           a, b, k, dt, kappa, hp, slack, u_nom, box, h_est, status, delta,
+                           action, h_pred):  # fmt: skip
+    for i in range(u.shape[0]):
+        s_i = st[i]
+        if discrete:
+            s_i = _safeguard_one(i, r, wv, P, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
+                                 hf, a, b, k, dt, kappa, hp, slack)  # fmt: skip
+        _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, s_i, delta, action, h_pred)

@@ -29,7 +29,7 @@ BIG = 1e300
 MAX_MAGNITUDE = 1e100
 
 
-@njit
+@njit(inline="always")
 def _segment_interval(q, d, centre, half):
     """Interval of s with |q + s d - centre| <= half, for one coordinate."""
     if abs(d) < FLAT_DIRECTION:  # the coordinate does not move along the line
@@ -40,32 +40,30 @@ def _segment_interval(q, d, centre, half):
     return mid - rad, mid + rad
 
 
-@njit
-def hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, loosen, work):
+@njit(inline="always")
+def hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
     """Exact hard QP by candidate enumeration, every row loosened by the distance ``loosen``;
-    returns ``(ux, uy, feasible)``. ``work`` is scratch space of shape ``(6, m)``."""
-    m = ax.shape[0]
-    nx, ny, c, tau, live = work[0], work[1], work[2], work[3], work[4]
-    qxs, qys = work[5], work[6]
+    returns ``(ux, uy, feasible)``. Rows 0-2 of ``work`` hold the rows' ``a_x, a_y, b``; rows
+    3-9 are scratch. (Plain indexing, no array views: views cost reference counting.)"""
     cx, cy = 0.5 * (lbx + ubx), 0.5 * (lby + uby)
     hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
     scale = abs(cx) + abs(cy) + hx + hy
     for j in range(m):  # unit normals: row j reads n_j . u >= c_j (a distance)
-        nrm = math.sqrt(ax[j] * ax[j] + ay[j] * ay[j])
+        nrm = math.sqrt(work[0, j] * work[0, j] + work[1, j] * work[1, j])
         ok = nrm > DEGENERATE_ROW_NORM
-        live[j] = 1.0 if ok else 0.0
+        work[7, j] = 1.0 if ok else 0.0
         inv = 1.0 / nrm if ok else 1.0
-        c[j] = bb[j] * inv - loosen  # degenerate rows: 0 >= b_j - loosen
-        tau[j] = -ROUNDING_SLACK * (1.0 + abs(c[j]) + scale)  # a row holds up to rounding
+        work[5, j] = work[2, j] * inv - loosen  # degenerate rows: 0 >= b_j - loosen
+        work[6, j] = -ROUNDING_SLACK * (1.0 + abs(work[5, j]) + scale)  # a row holds up to rounding
         inv = inv if ok else 0.0
-        nx[j], ny[j] = ax[j] * inv, ay[j] * inv
+        work[3, j], work[4, j] = work[0, j] * inv, work[1, j] * inv
     # costs relative to the box centre stay exact to rounding when u_nom is far away
     kx, ky = cx - 2.0 * u0x, cy - 2.0 * u0y
 
     bx, by = min(max(u0x, lbx), ubx), min(max(u0y, lby), uby)  # no row active
     feasible = True
     for j in range(m):
-        feasible = feasible and nx[j] * bx + ny[j] * by - c[j] >= tau[j]
+        feasible = feasible and work[3, j] * bx + work[4, j] * by - work[5, j] >= work[6, j]
     if feasible:  # the box projection satisfies every row: it is the optimum
         return bx, by, True
     best = math.inf
@@ -77,12 +75,12 @@ def hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, loosen, work):
     hy = hy + 0.01 * ROUNDING_SLACK * (abs(cy) + hy)
     ex, ey = u0x - cx, u0y - cy
     for j in range(m):
-        t = c[j] - nx[j] * cx - ny[j] * cy
-        qx, qy = cx + t * nx[j], cy + t * ny[j]
-        qxs[j], qys[j] = qx, qy
-        if live[j] == 0.0:
+        t = work[5, j] - work[3, j] * cx - work[4, j] * cy
+        qx, qy = cx + t * work[3, j], cy + t * work[4, j]
+        work[8, j], work[9, j] = qx, qy
+        if work[7, j] == 0.0:
             continue
-        dx, dy = -ny[j], nx[j]
+        dx, dy = -work[4, j], work[3, j]
         s0 = dx * ex + dy * ey
         lox, hix = _segment_interval(qx, dx, cx, hx)
         loy, hiy = _segment_interval(qy, dy, cy, hy)
@@ -94,7 +92,7 @@ def hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, loosen, work):
         ok = True
         for k in range(m):
             if k != j:  # row j holds: the clip moves the point by rounding only
-                ok = ok and nx[k] * px + ny[k] * py - c[k] >= tau[k]
+                ok = ok and work[3, k] * px + work[4, k] * py - work[5, k] >= work[6, k]
         f = (px - cx) * (px + kx) + (py - cy) * (py + ky)
         if ok and f < best:
             bx, by, best = px, py, f
@@ -103,18 +101,18 @@ def hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, loosen, work):
     # (Cramer's rule would lose accuracy like 1/sin(angle) even inside the box)
     for i in range(m):
         for j in range(i + 1, m):
-            det = nx[i] * ny[j] - ny[i] * nx[j]  # = n_j . d_i
+            det = work[3, i] * work[4, j] - work[4, i] * work[3, j]  # = n_j . d_i
             if not abs(det) > PARALLEL_SIN:
                 continue
-            s = (c[j] - nx[j] * qxs[i] - ny[j] * qys[i]) / det
-            px, py = qxs[i] - s * ny[i], qys[i] + s * nx[i]
+            s = (work[5, j] - work[3, j] * work[8, i] - work[4, j] * work[9, i]) / det
+            px, py = work[8, i] - s * work[4, i], work[9, i] + s * work[3, i]
             if not (abs(px - cx) <= hx and abs(py - cy) <= hy):
                 continue
             px, py = min(max(px, lbx), ubx), min(max(py, lby), uby)
             ok = True
             for k in range(m):
                 if k != i and k != j:
-                    ok = ok and nx[k] * px + ny[k] * py - c[k] >= tau[k]
+                    ok = ok and work[3, k] * px + work[4, k] * py - work[5, k] >= work[6, k]
             f = (px - cx) * (px + kx) + (py - cy) * (py + ky)
             if ok and f < best:
                 bx, by, best = px, py, f
@@ -122,37 +120,37 @@ def hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, loosen, work):
 
 
 @njit
-def hopeless(ax, ay, bb, lbx, lby, ubx, uby, loosen) -> bool:
+def hopeless(work, m, lbx, lby, ubx, uby, loosen) -> bool:
     """Whether some row misses the whole box even loosened by ``loosen`` (then loosening
     cannot help; the same acceptance test as ``hard_qp``, with twice the slack)."""
     cx, cy = 0.5 * (lbx + ubx), 0.5 * (lby + uby)
     hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
     scale = abs(cx) + abs(cy) + hx + hy
-    for j in range(ax.shape[0]):
-        nrm = math.sqrt(ax[j] * ax[j] + ay[j] * ay[j])
+    for j in range(m):
+        nrm = math.sqrt(work[0, j] * work[0, j] + work[1, j] * work[1, j])
         live = nrm > DEGENERATE_ROW_NORM
         inv = 1.0 / nrm if live else 1.0
-        c = bb[j] * inv - loosen
-        top = (ax[j] * cx + ay[j] * cy + abs(ax[j]) * hx + abs(ay[j]) * hy) * (inv if live else 0.0)
+        c = work[2, j] * inv - loosen
+        top = (work[0, j] * cx + work[1, j] * cy + abs(work[0, j]) * hx + abs(work[1, j]) * hy) * (
+            inv if live else 0.0
+        )
         if top - c < -2.0 * ROUNDING_SLACK * (1.0 + abs(c) + scale):
             return True
     return False
 
 
 @njit
-def relaxed_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, w, work):
+def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
     """Exact slack QP: ``min ||u - u0||^2 + w sum_j max(0, b_j - a_j u)^2`` over the box.
 
     Enumerates the rows treated as violated (all subsets) x the active box face (interior or
     an edge; corners come from clamping), minimises each smooth piece in closed form, and
     keeps the least true cost (compared a second time through ``F(u) - F(best)``, since
-    near-optimal candidates differ in ``F`` by less than its rounding). ``work`` is scratch
-    space of shape ``(3, max(m, 5 * 2^m))``.
+    near-optimal candidates differ in ``F`` by less than its rounding). Rows 0-2 of ``work``
+    hold the rows, rows 3-5 are scratch of length ``5 * 2^m``.
     """
-    m = ax.shape[0]
-    E, px, py = work[0], work[1], work[2]
     for j in range(m):
-        E[j] = bb[j] - ax[j] * u0x - ay[j] * u0y  # residuals at u_nom
+        work[3, j] = work[2, j] - work[0, j] * u0x - work[1, j] * u0y  # residuals at u_nom
     nc = (1 << m) * 5
     k = 0
     for S in range(1 << m):
@@ -161,59 +159,59 @@ def relaxed_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, w, work):
         sxx = syy = numx = numy = 0.0
         for j in range(m):
             if S >> j & 1:
-                sxx += w * ax[j] * ax[j]
-                syy += w * ay[j] * ay[j]
-                numx += w * E[j] * ax[j]
-                numy += w * E[j] * ay[j]
+                sxx += w * work[0, j] * work[0, j]
+                syy += w * work[1, j] * work[1, j]
+                numx += w * work[3, j] * work[0, j]
+                numy += w * work[3, j] * work[1, j]
         det = 1.0 + sxx + syy
         for i in range(m):
             for j in range(i + 1, m):
                 if S >> i & 1 and S >> j & 1:
-                    cross = ax[i] * ay[j] - ay[i] * ax[j]
+                    cross = work[0, i] * work[1, j] - work[1, i] * work[0, j]
                     wc = w * w * cross
                     det += wc * cross
-                    numx += wc * (E[i] * ay[j] - E[j] * ay[i])
-                    numy += wc * (E[j] * ax[i] - E[i] * ax[j])
-        px[k], py[k] = u0x + numx / det, u0y + numy / det  # interior
+                    numx += wc * (work[3, i] * work[1, j] - work[3, j] * work[1, i])
+                    numy += wc * (work[3, j] * work[0, i] - work[3, i] * work[0, j])
+        work[4, k], work[5, k] = u0x + numx / det, u0y + numy / det  # interior
         k += 1
         for fx in (lbx, ubx):  # an edge x = fx: minimise over y
             acc = 0.0
             for j in range(m):
                 if S >> j & 1:
-                    acc += w * ay[j] * (E[j] - ax[j] * (fx - u0x))
-            px[k], py[k] = fx, u0y + acc / (1.0 + syy)
+                    acc += w * work[1, j] * (work[3, j] - work[0, j] * (fx - u0x))
+            work[4, k], work[5, k] = fx, u0y + acc / (1.0 + syy)
             k += 1
         for fy in (lby, uby):
             acc = 0.0
             for j in range(m):
                 if S >> j & 1:
-                    acc += w * ax[j] * (E[j] - ay[j] * (fy - u0y))
-            px[k], py[k] = u0x + acc / (1.0 + sxx), fy
+                    acc += w * work[0, j] * (work[3, j] - work[1, j] * (fy - u0y))
+            work[4, k], work[5, k] = u0x + acc / (1.0 + sxx), fy
             k += 1
     best, fbest = 0, math.inf
     for k in range(nc):
-        px[k], py[k] = min(max(px[k], lbx), ubx), min(max(py[k], lby), uby)
-        dx, dy = px[k] - u0x, py[k] - u0y
+        work[4, k], work[5, k] = min(max(work[4, k], lbx), ubx), min(max(work[5, k], lby), uby)
+        dx, dy = work[4, k] - u0x, work[5, k] - u0y
         f = dx * dx + dy * dy
         for j in range(m):
-            r = max(bb[j] - ax[j] * px[k] - ay[j] * py[k], 0.0)
+            r = max(work[2, j] - work[0, j] * work[4, k] - work[1, j] * work[5, k], 0.0)
             f += w * r * r
         if f < fbest:
             best, fbest = k, f
-    bx, by = px[best], py[best]
+    bx, by = work[4, best], work[5, best]
     best2, dbest = best, 0.0
     for k in range(nc):  # F(p) - F(best), free of cancellation
-        dx, dy = px[k] - bx, py[k] - by
-        df = dx * (px[k] + bx - 2.0 * u0x) + dy * (py[k] + by - 2.0 * u0y)
+        dx, dy = work[4, k] - bx, work[5, k] - by
+        df = dx * (work[4, k] + bx - 2.0 * u0x) + dy * (work[5, k] + by - 2.0 * u0y)
         for j in range(m):
-            step = ax[j] * dx + ay[j] * dy
-            vb = bb[j] - ax[j] * bx - ay[j] * by
+            step = work[0, j] * dx + work[1, j] * dy
+            vb = work[2, j] - work[0, j] * bx - work[1, j] * by
             v = vb - step
             rb, r = max(vb, 0.0), max(v, 0.0)
             df += w * (-step if (v > 0.0 and vb > 0.0) else r - rb) * (r + rb)
         if df < dbest:
             best2, dbest = k, df
-    return px[best2], py[best2]
+    return work[4, best2], work[5, best2]
 
 
 def workspace(m: int) -> np.ndarray:
@@ -225,34 +223,31 @@ def workspace(m: int) -> np.ndarray:
 def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, w, tol, slack, work):
     """One CBF-QP: returns ``(ux, uy, status)`` and writes the per-row violation of the
     returned input into ``slack`` (0 for inactive rows). Never raises, never returns NaN.
-    ``work`` comes from ``workspace(m)``."""
+    ``A (m, 2)``, ``b``/``active``/``slack (m,)``; ``work`` comes from ``workspace(m)``."""
     m = b.shape[0]
-    ax, ay, bb = work[0, :m], work[1, :m], work[2, :m]
-    hard, soft = work[3:10, :m], work[3:6]
     finite = abs(u0x) <= MAX_MAGNITUDE and abs(u0y) <= MAX_MAGNITUDE
     for j in range(m):
         if active[j]:
-            ax[j], ay[j], bb[j] = A[j, 0], A[j, 1], b[j]
+            ax, ay, bj = A[j, 0], A[j, 1], b[j]
             finite = finite and (
-                abs(ax[j]) <= MAX_MAGNITUDE
-                and abs(ay[j]) <= MAX_MAGNITUDE
-                and abs(bb[j]) <= MAX_MAGNITUDE
+                abs(ax) <= MAX_MAGNITUDE and abs(ay) <= MAX_MAGNITUDE and abs(bj) <= MAX_MAGNITUDE
             )
         else:  # (0, 0) . u >= -1: always satisfied, no line, no slack
-            ax[j], ay[j], bb[j] = 0.0, 0.0, -1.0
+            ax, ay, bj = 0.0, 0.0, -1.0
+        work[0, j], work[1, j], work[2, j] = ax, ay, bj
     status = OPTIMAL
     ux = uy = math.nan
     if finite:
-        ux, uy, ok = hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, 0.0, hard)
+        ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, 0.0)
         # an empty polygon: loosen the rows by the distance tol, then soften them
-        if not ok and not hopeless(ax, ay, bb, lbx, lby, ubx, uby, tol):
-            ux, uy, ok = hard_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, tol, hard)
+        if not ok and not hopeless(work, m, lbx, lby, ubx, uby, tol):
+            ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, tol)
         if not ok:
             status = RELAXED
-            ux, uy = relaxed_qp(u0x, u0y, ax, ay, bb, lbx, lby, ubx, uby, w, soft)
+            ux, uy = relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w)
         finite = math.isfinite(ux) and math.isfinite(uy)
         for j in range(m):
-            slack[j] = max(bb[j] - ax[j] * ux - ay[j] * uy, 0.0)
+            slack[j] = max(work[2, j] - work[0, j] * ux - work[1, j] * uy, 0.0)
             finite = finite and math.isfinite(slack[j])
     if not finite:
         status = INVALID
@@ -268,8 +263,13 @@ def qp_many(u0, A, b, active, lb, ub, w, tol, u, status, slack):
     bounds ``(N, 2)``; outputs ``u (N, 2)``, ``status (N,)``, ``slack (N, m)``."""
     m = b.shape[1]
     work = np.empty((10, max(m, 5 * (1 << m))))
+    Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, dtype=np.bool_), np.empty(m)
     for i in range(u0.shape[0]):
+        for j in range(m):  # per-instance copies, not views (views cost reference counting)
+            Ai[j, 0], Ai[j, 1], bi[j], ai[j] = A[i, j, 0], A[i, j, 1], b[i, j], active[i, j]
         u[i, 0], u[i, 1], status[i] = qp_point(
-            u0[i, 0], u0[i, 1], A[i], b[i], active[i], lb[i, 0], lb[i, 1], ub[i, 0], ub[i, 1],
-            w, tol, slack[i], work,
+            u0[i, 0], u0[i, 1], Ai, bi, ai, lb[i, 0], lb[i, 1], ub[i, 0], ub[i, 1], w, tol, si,
+            work,
         )  # fmt: skip
+        for j in range(m):
+            slack[i, j] = si[j]

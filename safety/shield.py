@@ -65,10 +65,12 @@ class SafetyShield(BaseParallelWrapper):
             visible = base.state_.visible[0:1]
         res = self.filter.filter(self._obs, proposed[None], truth, visible)
         self.last_result = res
-        safe = {a: res.action[0, base._index[a]] for a in actions}
-        obs, rewards, terms, truncs, infos = self.env.step(safe)
-        for agent, info in infos.items():
-            info.update(self._info(res, base, agent))
+        if self.env is base:  # validated already: straight to the physics
+            obs, rewards, terms, truncs, infos = base._step_array(res.action[0].astype(np.float64))
+        else:
+            safe = {a: res.action[0, base._index[a]] for a in actions}
+            obs, rewards, terms, truncs, infos = self.env.step(safe)
+        self._add_infos(res, base, infos)
         self._obs = self._stack(obs)
         return obs, rewards, terms, truncs, infos
 
@@ -79,22 +81,30 @@ class SafetyShield(BaseParallelWrapper):
             out[0, base._index[agent]] = o
         return out
 
-    @staticmethod
-    def _info(res: FilterResult, base, agent: str) -> dict[str, Any]:
-        i = base._index[agent]
-        mask = base.core.slot_mask[i]
-        rows = res.rows[0, i]
-        leaders = [n for n, m in zip(base.core.slot_leaders[i], mask, strict=True) if m]
-        names = [base.core.names[j] for j in leaders]
-        return {
-            "shield_active": bool(res.active[0, i]),
-            "action_nominal": base.core.input_to_action(res.u_nominal[0, i]).astype(np.float32),
-            "action_safe": res.action[0, i].copy(),
-            "shield_delta": float(res.delta[0, i]),
-            "qp_status": QPStatus(int(res.status[0, i])).name.lower(),
-            "slack": res.slack[0, i, mask].copy(),
-            "shield_rows": [n for n, r in zip(names, rows[mask], strict=True) if r],
-            "leaders_out_of_view": [n for n, r in zip(names, rows[mask], strict=True) if not r],
-            "barrier_estimate": res.barrier_est[0, i, mask].copy(),
-            "barrier_predicted": res.barrier_pred[0, i, mask].copy(),
-        }
+    def _add_infos(self, res: FilterResult, base, infos: dict) -> None:
+        """The shield's per-agent entries (see the module docstring)."""
+        active = res.active[0].tolist()
+        delta = res.delta[0].tolist()
+        status = res.status[0].tolist()
+        rows = res.rows[0].tolist()
+        nominal = base.core.input_to_action(res.u_nominal[0]).astype(np.float32)
+        for agent, info in infos.items():
+            i = base._index[agent]
+            slots = base._slots[i]
+            names = base.core.leader_names[i]
+            seen = [rows[i][s] for s in slots]
+            info.update({
+                "shield_active": active[i],
+                "action_nominal": nominal[i],
+                "action_safe": res.action[0, i].copy(),
+                "shield_delta": delta[i],
+                "qp_status": _STATUS_NAMES[status[i]],
+                "slack": res.slack[0, i, slots],
+                "shield_rows": [n for n, r in zip(names, seen, strict=True) if r],
+                "leaders_out_of_view": [n for n, r in zip(names, seen, strict=True) if not r],
+                "barrier_estimate": res.barrier_est[0, i, slots],
+                "barrier_predicted": res.barrier_pred[0, i, slots],
+            })  # fmt: skip
+
+
+_STATUS_NAMES = {s.value: s.name.lower() for s in QPStatus}

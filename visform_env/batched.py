@@ -7,7 +7,8 @@ PettingZoo env, which is this core at B = 1), so copy ``b`` seeded with ``s`` re
 
 With ``autoreset=True`` a copy whose episode ended is reset inside ``step`` (with its own
 generator, as a single env reset without a seed would be); its last observation is returned in
-``info["final_observation"]`` and the returned observation is the new episode's first.
+``info["final_observation"]`` and the returned observation is the new episode's first. The
+ground-truth arrays in ``info`` are valid until the next ``step``: copy what you keep.
 """
 
 from __future__ import annotations
@@ -109,11 +110,12 @@ class BatchedFormationEnv:
             actions = res.action
         rewards, terminated, truncated = self.core.step(self.state, actions, self.rngs)
         obs = self.core.observe(self.state)
-        info = self._info()
+        done = terminated | truncated
+        resetting = self.autoreset and done.any()
+        info = self._info(copy=resetting)
         if shield_info is not None:
             info["shield"] = shield_info
-        done = terminated | truncated
-        if self.autoreset and done.any():
+        if resetting:
             info["final_observation"] = obs.copy()
             idx = np.flatnonzero(done)
             self.core.reset(self.state, self.rngs, idx)
@@ -125,13 +127,15 @@ class BatchedFormationEnv:
         self._obs = obs
         return obs, rewards, terminated, truncated, info
 
-    def _info(self) -> dict[str, Any]:
-        """Ground truth per copy (copies: an autoreset overwrites the state)."""
+    def _info(self, copy: bool = True) -> dict[str, Any]:
+        """Ground truth per copy. Without ``copy`` the arrays are the state's own, valid until
+        the next ``step``; a step that resets copies must copy them first."""
         s = self.state
-        return {
-            "barrier": s.barrier.copy(),
-            "formation_error": s.formation_error.copy(),
-            "visible": s.visible.copy(),
-            "poses": s.poses.copy(),
-            "t": s.t.copy(),
+        arrays = {
+            "barrier": s.barrier,
+            "formation_error": s.formation_error,
+            "visible": s.visible,
+            "poses": s.poses,
+            "t": s.t,
         }
+        return {k: v.copy() for k, v in arrays.items()} if copy else arrays

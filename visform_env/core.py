@@ -28,7 +28,7 @@ from visform_env.camera import (
 )
 from visform_env.config import MAX_DISTANCE, ScenarioConfig
 from visform_env.dynamics import unicycle_step_point, wrap_angle
-from visform_env.jit import njit
+from visform_env.jit import chunk_count, njit, prange
 from visform_env.trajectories import leader_state
 
 #: Per slot: m/a, n/b, visible flag, desired distance (m); then the own last (v, omega),
@@ -192,6 +192,7 @@ class FormationCore:
             state.poses, self.followers, self.slot_leaders, self.slot_mask, self.slot_distance,
             *self.intr_true.params, self.k,
             state.rel_body, pixel, state.visible, state.barrier, state.formation_error,
+            chunk_count(state.num_envs),
         )  # fmt: skip
         return pixel
 
@@ -279,7 +280,7 @@ class FormationCore:
         action = np.ascontiguousarray(action, dtype=np.float64)  # float32 would compute in f32
         _advance_kernel(
             state.poses, action, self.followers, self.lower, self.upper, self.dt,
-            state.vel_world, state.u_last,
+            state.vel_world, state.u_last, chunk_count(state.num_envs),
         )  # fmt: skip
         state.t += self.dt
         state.steps += 1
@@ -328,47 +329,55 @@ class FormationCore:
 # ----------------------------------------------------------------------------- kernels
 
 
-@njit
-def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last):
+@njit(parallel=True)
+def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last, nchunks):
     """Normalised actions (clipped) to (v, omega), then eq. (1) exactly, for every follower."""
-    for b in range(poses.shape[0]):
-        for f in range(followers.shape[0]):
-            i = followers[f]
-            a0 = min(max(action[b, f, 0], -1.0), 1.0)
-            a1 = min(max(action[b, f, 1], -1.0), 1.0)
-            v = lower[0] + 0.5 * (a0 + 1.0) * (upper[0] - lower[0])
-            w = lower[1] + 0.5 * (a1 + 1.0) * (upper[1] - lower[1])
-            x, y = poses[b, i, 0], poses[b, i, 1]
-            poses[b, i, 0], poses[b, i, 1], poses[b, i, 2] = unicycle_step_point(
-                x, y, poses[b, i, 2], v, w, dt
-            )
-            vel_world[b, i, 0] = (poses[b, i, 0] - x) / dt
-            vel_world[b, i, 1] = (poses[b, i, 1] - y) / dt
-            u_last[b, f, 0], u_last[b, f, 1] = v, w
+    B = poses.shape[0]
+    for chunk in prange(nchunks):
+        for b in range(chunk * B // nchunks, (chunk + 1) * B // nchunks):
+            for f in range(followers.shape[0]):
+                i = followers[f]
+                a0 = min(max(action[b, f, 0], -1.0), 1.0)
+                a1 = min(max(action[b, f, 1], -1.0), 1.0)
+                v = lower[0] + 0.5 * (a0 + 1.0) * (upper[0] - lower[0])
+                w = lower[1] + 0.5 * (a1 + 1.0) * (upper[1] - lower[1])
+                x, y = poses[b, i, 0], poses[b, i, 1]
+                poses[b, i, 0], poses[b, i, 1], poses[b, i, 2] = unicycle_step_point(
+                    x, y, poses[b, i, 2], v, w, dt
+                )
+                vel_world[b, i, 0] = (poses[b, i, 0] - x) / dt
+                vel_world[b, i, 1] = (poses[b, i, 1] - y) / dt
+                u_last[b, f, 0], u_last[b, f, 1] = v, w
 
 
-@njit
+@njit(parallel=True)
 def _sense_kernel(poses, followers, slot_leaders, slot_mask, slot_distance,
-                  a_m, a_n, hf, a, b_img, k, rel, pixel, visible, barrier, ferr):  # fmt: skip
+                  a_m, a_n, hf, a, b_img, k, rel, pixel, visible, barrier, ferr,
+                  nchunks):  # fmt: skip
     """Ground truth for every follower and slot: eq. (3), eq. (6), eq. (12), ||r|| - d."""
-    for b in range(poses.shape[0]):
-        for f in range(followers.shape[0]):
-            i = followers[f]
-            for s in range(2):
-                j = slot_leaders[f, s]
-                x, y = rotate_to_body(poses[b, j, 0] - poses[b, i, 0],
-                                      poses[b, j, 1] - poses[b, i, 1], poses[b, i, 2])
-                rel[b, f, s, 0], rel[b, f, s, 1] = x, y
-                m, n, front = project_point(x, y, a_m, a_n, hf)
-                pixel[b, f, s, 0], pixel[b, f, s, 1] = m, n
-                if slot_mask[f, s]:
-                    visible[b, f, s] = in_image_point(m, n, front, a, b_img)
-                    barrier[b, f, s] = true_barrier_point(x, y, a_m, a_n, hf, a, b_img, k)
-                    ferr[b, f, s] = math.sqrt(x * x + y * y) - slot_distance[f, s]
-                else:
-                    visible[b, f, s] = False
-                    barrier[b, f, s] = 0.0
-                    ferr[b, f, s] = 0.0
+    B = poses.shape[0]
+    for chunk in prange(nchunks):
+        for b in range(chunk * B // nchunks, (chunk + 1) * B // nchunks):
+            for f in range(followers.shape[0]):
+                i = followers[f]
+                for s in range(2):
+                    j = slot_leaders[f, s]
+                    x, y = rotate_to_body(
+                        poses[b, j, 0] - poses[b, i, 0],
+                        poses[b, j, 1] - poses[b, i, 1],
+                        poses[b, i, 2],
+                    )
+                    rel[b, f, s, 0], rel[b, f, s, 1] = x, y
+                    m, n, front = project_point(x, y, a_m, a_n, hf)
+                    pixel[b, f, s, 0], pixel[b, f, s, 1] = m, n
+                    if slot_mask[f, s]:
+                        visible[b, f, s] = in_image_point(m, n, front, a, b_img)
+                        barrier[b, f, s] = true_barrier_point(x, y, a_m, a_n, hf, a, b_img, k)
+                        ferr[b, f, s] = math.sqrt(x * x + y * y) - slot_distance[f, s]
+                    else:
+                        visible[b, f, s] = False
+                        barrier[b, f, s] = 0.0
+                        ferr[b, f, s] = 0.0
 
 
 @njit

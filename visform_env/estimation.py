@@ -28,7 +28,7 @@ from visform_env.camera import (
 from visform_env.config import ScenarioConfig
 from visform_env.core import SLOT_FEATURES
 from visform_env.dynamics import leader_velocity_point, predict_point, propagate_covariance
-from visform_env.jit import njit
+from visform_env.jit import chunk_count, njit, prange
 
 
 @dataclass(frozen=True)
@@ -73,17 +73,34 @@ class Measurement:
 
 def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
     """Invert ``FormationCore.observe`` for observations ``(..., OBS_DIM)``."""
-    obs = np.asarray(obs, dtype=np.float64)
-    slots = obs[..., : 2 * SLOT_FEATURES].reshape(obs.shape[:-1] + (2, SLOT_FEATURES))
-    pixel = np.stack((slots[..., 0] * model.intr.a, slots[..., 1] * model.intr.b), axis=-1)
-    desired = slots[..., 3]
+    obs = np.asarray(obs)
+    lead = obs.shape[:-1]
+    n = int(np.prod(lead, dtype=np.int64))
+    pixel, seen = np.empty(lead + (2, 2)), np.empty(lead + (2,), dtype=np.bool_)
+    desired, u_last = np.empty(lead + (2,)), np.empty(lead + (2,))
+    _decode_kernel(
+        np.ascontiguousarray(obs, dtype=np.float64).reshape(n, obs.shape[-1]),
+        model.intr.a, model.intr.b, model.lower, model.upper,
+        pixel.reshape(n, 2, 2), seen.reshape(n, 2), desired.reshape(n, 2), u_last.reshape(n, 2),
+    )  # fmt: skip
     return Measurement(
-        pixel=pixel,
-        seen=slots[..., 2] > 0.5,
-        desired=desired,
-        slot_mask=desired > 0,
-        u_last=model.action_to_input(obs[..., 2 * SLOT_FEATURES :]),
+        pixel=pixel, seen=seen, desired=desired, slot_mask=desired > 0, u_last=u_last
     )
+
+
+@njit
+def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
+    """The inverse of ``FormationCore.observe``'s layout (see ``visform_env.core``)."""
+    for i in range(obs.shape[0]):
+        for s in range(2):
+            o = s * SLOT_FEATURES
+            pixel[i, s, 0] = obs[i, o] * a
+            pixel[i, s, 1] = obs[i, o + 1] * b
+            seen[i, s] = obs[i, o + 2] > 0.5
+            desired[i, s] = obs[i, o + 3]
+        for c in range(2):
+            x = min(max(obs[i, 2 * SLOT_FEATURES + c], -1.0), 1.0)
+            u_last[i, c] = lower[c] + 0.5 * (x + 1.0) * (upper[c] - lower[c])
 
 
 @dataclass(frozen=True)
@@ -142,6 +159,19 @@ class LeaderTracker:
         # own inputs, newest first: u_hist[j] = u_{k-1-j}
         self._u_hist = np.zeros((model.delay + 1,) + self.batch_shape + (2,))
         self._fresh = np.ones(self.batch_shape, dtype=bool)
+        n = self._n = int(np.prod(self.batch_shape, dtype=np.int64))
+        # flat views of the state for the kernel, made once (the same memory)
+        self._flat = (
+            self._rel.reshape(n, 2, 2),
+            self._vel.reshape(n, 2, 2),
+            self._P.reshape(n, 2, 4, 4),
+            self._age.reshape(n, 2),
+            self._count.reshape(n, 2),
+            self._vel_valid.reshape(n, 2),
+            self._u_hist.reshape(model.delay + 1, n, 2),
+            self._fresh.reshape(n),
+        )
+        self._chunks = chunk_count(n)
 
     @classmethod
     def from_config(cls, config: ScenarioConfig, batch_shape, coast_frames: int | None = -1):
@@ -178,43 +208,21 @@ class LeaderTracker:
 
     def update(self, meas: Measurement) -> Track:
         """Fold in a new frame; returns the estimates at the present time."""
-        model = self.model
-        n = int(np.prod(self.batch_shape, dtype=np.int64))
+        model, n = self.model, self._n
         slot = self.batch_shape + (2,)
         out_rel, out_vel = np.empty(slot + (2,)), np.empty(slot + (2,))
         out_P = np.empty(slot + (4, 4))
         measured, tracked = np.empty(slot, bool), np.empty(slot, bool)
         vel_valid = np.empty(slot, bool)
         _track_kernel(
-            np.ascontiguousarray(meas.pixel, dtype=np.float64).reshape(n, 2, 2),
-            np.ascontiguousarray(meas.seen, dtype=np.bool_).reshape(n, 2),
-            np.ascontiguousarray(meas.slot_mask, dtype=np.bool_).reshape(n, 2),
-            np.ascontiguousarray(meas.u_last, dtype=np.float64).reshape(n, 2),
-            self._rel.reshape(n, 2, 2),
-            self._vel.reshape(n, 2, 2),
-            self._P.reshape(n, 2, 4, 4),
-            self._age.reshape(n, 2),
-            self._count.reshape(n, 2),
-            self._vel_valid.reshape(n, 2),
-            self._u_hist.reshape(model.delay + 1, n, 2),
-            self._fresh.reshape(n),
-            model.intr.a_m,
-            model.intr.a_n,
-            model.intr.feature_height,
-            model.dt,
-            model.delay,
-            self.method == "kalman",
-            self.smoothing,
-            float(self.coast),
-            self.q,
-            self.pixel_var,
-            out_rel.reshape(n, 2, 2),
-            out_vel.reshape(n, 2, 2),
-            out_P.reshape(n, 2, 4, 4),
-            measured.reshape(n, 2),
-            tracked.reshape(n, 2),
-            vel_valid.reshape(n, 2),
-        )
+            _c(meas.pixel, np.float64).reshape(n, 2, 2), _c(meas.seen, np.bool_).reshape(n, 2),
+            _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
+            *self._flat,
+            model.intr.a_m, model.intr.a_n, model.intr.feature_height, model.dt, model.delay,
+            self.method == "kalman", self.smoothing, float(self.coast), self.q, self.pixel_var,
+            out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
+            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2), self._chunks,
+        )  # fmt: skip
         return Track(
             rel_body=out_rel,
             vel_body=out_vel,
@@ -225,125 +233,137 @@ class LeaderTracker:
         )
 
 
-@njit
+def _c(x: np.ndarray, dtype) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
+@njit(parallel=True)
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
     rel, vel, P, age, count, vvalid, u_hist, fresh,
     a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
-    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid,
+    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, nchunks,
 ):  # fmt: skip
     """One frame for N followers x 2 slots; state arrays are updated in place."""
-    Rz = np.empty((2, 2))
-    Pp = np.empty((4, 4))
-    Pn = np.empty((4, 4))
-    x = np.empty(4)
-    for i in range(pixel.shape[0]):
-        new_track = fresh[i]
-        for j in range(delay, 0, -1):
-            u_hist[j, i, 0], u_hist[j, i, 1] = u_hist[j - 1, i, 0], u_hist[j - 1, i, 1]
-        u_hist[0, i, 0] = 0.0 if new_track else u_last[i, 0]
-        u_hist[0, i, 1] = 0.0 if new_track else u_last[i, 1]
-        vm, wm = u_hist[delay, i, 0], u_hist[delay, i, 1]  # input over the step before the frame
-        phi = wm * dt
-        for s in range(2):
-            mx, my, ok = backproject_point(pixel[i, s, 0], pixel[i, s, 1], a_m, a_n, hf)
-            # a corrupted (non-finite) pixel is no detection: it would poison the track
-            ok = ok and math.isfinite(mx) and math.isfinite(my)
-            seen = seen_in[i, s] and ok and slot_mask[i, s]
-            alive = age[i, s] < np.inf and not new_track  # a track from earlier frames
-            # the previous estimate carried to this frame's time by the relative kinematics
-            px, py = predict_point(rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1],
-                                   vm, wm, dt)
-            # the same world velocity, seen from the frame turned by the follower's own turn
-            qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
-            propagate_covariance(P[i, s], phi, dt, q, Pp)
-            # measurement noise of the back-projected position, from the pixel noise
-            dx_dn, dy_dm, dy_dn = backproject_jacobian_point(mx, pixel[i, s, 0], a_m, a_n, hf)
-            Rz[0, 0] = pix_var * dx_dn * dx_dn
-            Rz[0, 1] = Rz[1, 0] = pix_var * dx_dn * dy_dn
-            Rz[1, 1] = pix_var * (dy_dm * dy_dm + dy_dn * dy_dn)
-            if kalman:
-                upd, first = seen and alive, seen and not alive
-                if upd:
-                    s00, s01 = Pp[0, 0] + Rz[0, 0], Pp[0, 1] + Rz[0, 1]
-                    s10, s11 = Pp[1, 0] + Rz[1, 0], Pp[1, 1] + Rz[1, 1]
-                    det = s00 * s11 - s01 * s10
-                    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-                    ex, ey = mx - px, my - py
-                    x[0], x[1], x[2], x[3] = px, py, qx, qy
-                    for r in range(4):  # K = P[:, :2] S^-1; x += K e; P -= K P[:2, :]
-                        k0 = Pp[r, 0] * i00 + Pp[r, 1] * i10
-                        k1 = Pp[r, 0] * i01 + Pp[r, 1] * i11
-                        x[r] += k0 * ex + k1 * ey
-                        for c in range(4):
-                            Pn[r, c] = Pp[r, c] - (k0 * Pp[0, c] + k1 * Pp[1, c])
-                    nrx, nry, nvx, nvy = x[0], x[1], x[2], x[3]
-                elif first:  # a new track starts at the measurement with a broad prior
-                    nrx, nry, nvx, nvy = mx, my, 0.0, 0.0
-                    _prior(Rz, Pn)
-                else:
-                    nrx, nry, nvx, nvy = px, py, qx, qy
-                    Pn[:, :] = Pp
-                valid = alive and count[i, s] + seen >= 2
-            else:
-                both = seen and alive and age[i, s] == 0.0  # this frame and the previous one
-                coasting = alive and not both
-                if both:
-                    nvx, nvy = leader_velocity_point(rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm,
-                                                     dt)
-                    if vvalid[i, s] and lam > 0.0:
-                        nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
-                    # covariance of a two-frame difference (both frames with noise Rz)
-                    for r in range(2):
-                        for c in range(2):
-                            Pn[r, c] = Rz[r, c]
-                            Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / dt
-                            Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (dt * dt)
-                elif coasting:
-                    nvx, nvy = qx, qy
-                else:
-                    nvx, nvy = 0.0, 0.0
-                if seen:
-                    nrx, nry = mx, my
-                    if not both:
+    n = pixel.shape[0]
+    for chunk in prange(nchunks):  # followers are independent: split them over the cores
+        Rz = np.empty((2, 2))
+        Pp = np.empty((4, 4))
+        Pn = np.empty((4, 4))
+        x = np.empty(4)
+        for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
+            new_track = fresh[i]
+            for j in range(delay, 0, -1):
+                u_hist[j, i, 0], u_hist[j, i, 1] = u_hist[j - 1, i, 0], u_hist[j - 1, i, 1]
+            u_hist[0, i, 0] = 0.0 if new_track else u_last[i, 0]
+            u_hist[0, i, 1] = 0.0 if new_track else u_last[i, 1]
+            vm, wm = (
+                u_hist[delay, i, 0],
+                u_hist[delay, i, 1],
+            )  # input over the step before the frame
+            phi = wm * dt
+            for s in range(2):
+                mx, my, ok = backproject_point(pixel[i, s, 0], pixel[i, s, 1], a_m, a_n, hf)
+                # a corrupted (non-finite) pixel is no detection: it would poison the track
+                ok = ok and math.isfinite(mx) and math.isfinite(my)
+                seen = seen_in[i, s] and ok and slot_mask[i, s]
+                alive = age[i, s] < np.inf and not new_track  # a track from earlier frames
+                # the previous estimate carried to this frame's time by the relative kinematics
+                px, py = predict_point(
+                    rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1], vm, wm, dt
+                )
+                # the same world velocity, seen from the frame turned by the follower's own turn
+                qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
+                if kalman or not seen:  # the difference estimate replaces it when seen
+                    propagate_covariance(P[i, s], phi, dt, q, Pp)
+                # measurement noise of the back-projected position, from the pixel noise
+                dx_dn, dy_dm, dy_dn = backproject_jacobian_point(mx, pixel[i, s, 0], a_m, a_n, hf)
+                Rz[0, 0] = pix_var * dx_dn * dx_dn
+                Rz[0, 1] = Rz[1, 0] = pix_var * dx_dn * dy_dn
+                Rz[1, 1] = pix_var * (dy_dm * dy_dm + dy_dn * dy_dn)
+                if kalman:
+                    upd, first = seen and alive, seen and not alive
+                    if upd:
+                        s00, s01 = Pp[0, 0] + Rz[0, 0], Pp[0, 1] + Rz[0, 1]
+                        s10, s11 = Pp[1, 0] + Rz[1, 0], Pp[1, 1] + Rz[1, 1]
+                        det = s00 * s11 - s01 * s10
+                        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+                        ex, ey = mx - px, my - py
+                        x[0], x[1], x[2], x[3] = px, py, qx, qy
+                        for r in range(4):  # K = P[:, :2] S^-1; x += K e; P -= K P[:2, :]
+                            k0 = Pp[r, 0] * i00 + Pp[r, 1] * i10
+                            k1 = Pp[r, 0] * i01 + Pp[r, 1] * i11
+                            x[r] += k0 * ex + k1 * ey
+                            for c in range(4):
+                                Pn[r, c] = Pp[r, c] - (k0 * Pp[0, c] + k1 * Pp[1, c])
+                        nrx, nry, nvx, nvy = x[0], x[1], x[2], x[3]
+                    elif first:  # a new track starts at the measurement with a broad prior
+                        nrx, nry, nvx, nvy = mx, my, 0.0, 0.0
                         _prior(Rz, Pn)
+                    else:
+                        nrx, nry, nvx, nvy = px, py, qx, qy
+                        Pn[:, :] = Pp
+                    valid = alive and count[i, s] + seen >= 2
                 else:
-                    nrx, nry = px, py
-                    Pn[:, :] = Pp
-                valid = both or (coasting and vvalid[i, s])
-            a = 0.0 if seen else age[i, s] + 1.0
-            tracked = a < np.inf and a <= coast
-            if tracked:
-                count[i, s] += seen
-                rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
-                for r in range(4):
-                    for c in range(4):
-                        P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
-                age[i, s] = a
-            else:
-                count[i, s] = 0
-                rel[i, s, :] = 0.0
-                vel[i, s, :] = 0.0
-                P[i, s, :, :] = 0.0
-                age[i, s] = np.inf
-            vvalid[i, s] = valid and tracked
-            out_measured[i, s] = seen
-            out_tracked[i, s] = tracked
-            out_vvalid[i, s] = vvalid[i, s]
-            # latency compensation: carry the estimate to now with the own inputs since
-            rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
-            Pn[:, :] = P[i, s]
-            for j in range(delay - 1, -1, -1):
-                v, w = u_hist[j, i, 0], u_hist[j, i, 1]
+                    both = seen and alive and age[i, s] == 0.0  # this frame and the previous one
+                    coasting = alive and not both
+                    if both:
+                        nvx, nvy = leader_velocity_point(
+                            rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm, dt
+                        )
+                        if vvalid[i, s] and lam > 0.0:
+                            nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
+                        # covariance of a two-frame difference (both frames with noise Rz)
+                        for r in range(2):
+                            for c in range(2):
+                                Pn[r, c] = Rz[r, c]
+                                Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / dt
+                                Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (dt * dt)
+                    elif coasting:
+                        nvx, nvy = qx, qy
+                    else:
+                        nvx, nvy = 0.0, 0.0
+                    if seen:
+                        nrx, nry = mx, my
+                        if not both:
+                            _prior(Rz, Pn)
+                    else:
+                        nrx, nry = px, py
+                        Pn[:, :] = Pp
+                    valid = both or (coasting and vvalid[i, s])
+                a = 0.0 if seen else age[i, s] + 1.0
+                tracked = a < np.inf and a <= coast
                 if tracked:
-                    rx, ry = predict_point(rx, ry, wx, wy, v, w, dt)
-                wx, wy = rotate_to_body(wx, wy, w * dt)
-                propagate_covariance(Pn, w * dt, dt, q, Pp)
-                Pn[:, :] = Pp
-            out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
-            out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
-            out_P[i, s] = Pn
-        fresh[i] = False
+                    count[i, s] += seen
+                    rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
+                    for r in range(4):
+                        for c in range(4):
+                            P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+                    age[i, s] = a
+                else:
+                    count[i, s] = 0
+                    rel[i, s, :] = 0.0
+                    vel[i, s, :] = 0.0
+                    P[i, s, :, :] = 0.0
+                    age[i, s] = np.inf
+                vvalid[i, s] = valid and tracked
+                out_measured[i, s] = seen
+                out_tracked[i, s] = tracked
+                out_vvalid[i, s] = vvalid[i, s]
+                # latency compensation: carry the estimate to now with the own inputs since
+                rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
+                Pn[:, :] = P[i, s]
+                for j in range(delay - 1, -1, -1):
+                    v, w = u_hist[j, i, 0], u_hist[j, i, 1]
+                    if tracked:
+                        rx, ry = predict_point(rx, ry, wx, wy, v, w, dt)
+                    wx, wy = rotate_to_body(wx, wy, w * dt)
+                    propagate_covariance(Pn, w * dt, dt, q, Pp)
+                    Pn[:, :] = Pp
+                out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
+                out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
+                out_P[i, s] = Pn
+            fresh[i] = False
 
 
 @njit

@@ -40,3 +40,16 @@ import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
 
 #: compile once per machine and source version, release the GIL, strict IEEE maths
 njit = partial(numba.njit, cache=True, nogil=True, fastmath=False)
+
+prange = numba.prange
+
+#: Below this many items a kernel runs in one chunk: waking the other threads costs more.
+PARALLEL_MIN = 256
+
+
+def chunk_count(n: int) -> int:
+    """How many chunks a ``parallel=True`` kernel splits ``n`` independent items into (passed
+    in from Python: a kernel that asked numba itself could not be cached)."""
+    if n < PARALLEL_MIN:
+        return 1
+    return min(n, 8 * numba.get_num_threads())

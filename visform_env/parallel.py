@@ -68,6 +68,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.possible_agents = list(self.core.agents)
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._slots = [np.flatnonzero(m) for m in self.core.slot_mask]  # each agent's leaders
         low, high = self.core.obs_low, self.core.obs_high
         # one space object per agent (each seeds its own sampler), built once, the same object
         # on every call
@@ -129,14 +130,18 @@ class FormationEnv(ParallelEnv, EzPickle):
             raise RuntimeError(
                 "step() called after the episode ended (all agents are done); call reset()"
             )
-        action = self.validate_actions(actions)
+        return self._step_array(self.validate_actions(actions))
+
+    def _step_array(self, action: np.ndarray):
+        """``step`` for an already validated ``(F, 2)`` action array."""
         rewards, terminated, truncated = self.core.step(self.state_, action[None], [self.np_random])
         term, trunc = bool(terminated[0]), bool(truncated[0])
-        self._trail.append(self.state_.poses[0].copy())
+        if self.render_mode is not None:  # the path drawn by render()
+            self._trail.append(self.state_.poses[0].copy())
         obs = self._observations()
         infos = self._infos(truncated=trunc)
         agents = self.agents
-        rew = {a: float(rewards[0, self._index[a]]) for a in agents}
+        rew = dict(zip(agents, rewards[0, [self._index[a] for a in agents]].tolist(), strict=True))
         terms = dict.fromkeys(agents, term)
         truncs = dict.fromkeys(agents, trunc)
         if term or trunc:
@@ -181,11 +186,11 @@ class FormationEnv(ParallelEnv, EzPickle):
         out = {}
         for a in self.agents:
             i = self._index[a]
-            mask = core.slot_mask[i]
+            slots = self._slots[i]  # integer indexing copies: fresh arrays every step
             out[a] = {
-                "barrier": s.barrier[0, i, mask].copy(),
-                "formation_error": s.formation_error[0, i, mask].copy(),
-                "visible": s.visible[0, i, mask].copy(),
+                "barrier": s.barrier[0, i, slots],
+                "formation_error": s.formation_error[0, i, slots],
+                "visible": s.visible[0, i, slots],
                 "leaders": core.leader_names[i],
                 "pose": s.poses[0, core.followers[i]].copy(),
                 "TimeLimit.truncated": truncated,

@@ -3,7 +3,7 @@
 Each trajectory is a pure function of time: ``leader_state(cfg, t)`` returns the leader's world
 position ``(..., 2)``, heading ``(...,)`` and world velocity ``(..., 2)`` for an array of times,
 so every copy of a batched environment can sit at its own time. The leader is a unicycle moving
-along the path; its followers treat it as holonomic (eq. 2).
+along the path; its followers treat it as holonomic (eq. 2). Each kind is one compiled loop.
 """
 
 from __future__ import annotations
@@ -14,23 +14,27 @@ from functools import lru_cache
 import numpy as np
 
 from visform_env.config import LeaderConfig
+from visform_env.dynamics import wrap
+from visform_env.jit import njit
 
 
-def _circle(cfg: LeaderConfig, t: np.ndarray):
-    sign = -1.0 if cfg.clockwise else 1.0
-    ang = math.radians(cfg.start_angle_deg) + sign * cfg.speed / cfg.radius * t
-    c, s = np.cos(ang), np.sin(ang)
-    pos = np.stack((cfg.center[0] + cfg.radius * c, cfg.center[1] + cfg.radius * s), axis=-1)
-    vel = sign * cfg.speed * np.stack((-s, c), axis=-1)
-    return pos, ang + sign * math.pi / 2, vel
+@njit
+def _circle(t, cx, cy, radius, speed, start, sign, pos, heading, vel):
+    for i in range(t.shape[0]):
+        ang = start + sign * speed / radius * t[i]
+        c, s = math.cos(ang), math.sin(ang)
+        pos[i, 0], pos[i, 1] = cx + radius * c, cy + radius * s
+        vel[i, 0], vel[i, 1] = -sign * speed * s, sign * speed * c
+        heading[i] = wrap(ang + sign * math.pi / 2)
 
 
-def _line(cfg: LeaderConfig, t: np.ndarray):
-    hd = math.radians(cfg.heading_deg)
-    direction = np.array([math.cos(hd), math.sin(hd)])
-    pos = np.asarray(cfg.start) + cfg.speed * t[..., None] * direction
-    vel = np.broadcast_to(cfg.speed * direction, pos.shape).copy()
-    return pos, np.full(t.shape, hd), vel
+@njit
+def _line(t, x0, y0, hd, speed, pos, heading, vel):
+    c, s = math.cos(hd), math.sin(hd)
+    for i in range(t.shape[0]):
+        pos[i, 0], pos[i, 1] = x0 + speed * t[i] * c, y0 + speed * t[i] * s
+        vel[i, 0], vel[i, 1] = speed * c, speed * s
+        heading[i] = wrap(hd)
 
 
 @lru_cache(maxsize=32)
@@ -42,60 +46,68 @@ def _eight_rate(size: float, speed: float) -> float:
     return 2 * math.pi * speed / perimeter
 
 
-def _figure_eight(cfg: LeaderConfig, t: np.ndarray):
-    """Lissajous figure-eight ``(A sin wt, A/2 sin 2wt)`` rotated by ``heading_deg``."""
-    w = _eight_rate(cfg.size, cfg.speed)
-    p = w * t
-    A = cfg.size
-    x, y = A * np.sin(p), 0.5 * A * np.sin(2 * p)
-    vx, vy = A * w * np.cos(p), A * w * np.cos(2 * p)
-    hd = math.radians(cfg.heading_deg)
+@njit
+def _figure_eight(t, x0, y0, hd, size, rate, pos, heading, vel):
+    """Lissajous figure-eight ``(A sin wt, A/2 sin 2wt)`` rotated by ``hd``."""
     c, s = math.cos(hd), math.sin(hd)
-    pos = np.stack((cfg.start[0] + c * x - s * y, cfg.start[1] + s * x + c * y), axis=-1)
-    vel = np.stack((c * vx - s * vy, s * vx + c * vy), axis=-1)
-    heading = np.arctan2(vel[..., 1], vel[..., 0])
-    return pos, heading, vel
+    for i in range(t.shape[0]):
+        p = rate * t[i]
+        x, y = size * math.sin(p), 0.5 * size * math.sin(2 * p)
+        vx, vy = size * rate * math.cos(p), size * rate * math.cos(2 * p)
+        pos[i, 0], pos[i, 1] = x0 + c * x - s * y, y0 + s * x + c * y
+        vel[i, 0], vel[i, 1] = c * vx - s * vy, s * vx + c * vy
+        heading[i] = wrap(math.atan2(vel[i, 1], vel[i, 0]))
 
 
-def _waypoints(cfg: LeaderConfig, t: np.ndarray):
-    """Straight segments between ``waypoints`` at constant speed; loops back if ``loop``."""
-    pts = np.asarray(cfg.waypoints, dtype=float)
-    if cfg.loop:
-        pts = np.vstack((pts, pts[:1]))
-    seg = np.diff(pts, axis=0)
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate(([0.0], np.cumsum(length)))
-    total = cum[-1]
-    s = cfg.speed * t
-    moving = np.ones(t.shape, bool)
-    if cfg.loop:
-        s = np.mod(s, total)
-    else:
-        moving = s < total
-        s = np.minimum(s, total)
-    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    direction = seg[i] / length[i][..., None]
-    pos = pts[i] + (s - cum[i])[..., None] * direction
-    vel = np.where(moving[..., None], cfg.speed * direction, 0.0)
-    return pos, np.arctan2(direction[..., 1], direction[..., 0]), vel
-
-
-def _stationary(cfg: LeaderConfig, t: np.ndarray):
-    pos = np.broadcast_to(np.asarray(cfg.start, dtype=float), t.shape + (2,)).copy()
-    return pos, np.full(t.shape, math.radians(cfg.heading_deg)), np.zeros(t.shape + (2,))
-
-
-_KINDS = {
-    "circle": _circle,
-    "line": _line,
-    "figure_eight": _figure_eight,
-    "waypoints": _waypoints,
-    "stationary": _stationary,
-}
+@njit
+def _waypoints(t, pts, cum, speed, loop, pos, heading, vel):
+    """Straight segments between ``pts`` at constant speed; ``cum`` the arc length at each."""
+    nseg = pts.shape[0] - 1
+    total = cum[nseg]
+    for i in range(t.shape[0]):
+        arc = speed * t[i]
+        moving = True
+        if loop:
+            arc = arc % total
+        elif arc >= total:
+            arc, moving = total, False
+        k = 0
+        while k < nseg - 1 and cum[k + 1] <= arc:
+            k += 1
+        dx, dy = pts[k + 1, 0] - pts[k, 0], pts[k + 1, 1] - pts[k, 1]
+        length = math.sqrt(dx * dx + dy * dy)
+        ux, uy = dx / length, dy / length
+        pos[i, 0] = pts[k, 0] + (arc - cum[k]) * ux
+        pos[i, 1] = pts[k, 1] + (arc - cum[k]) * uy
+        vel[i, 0], vel[i, 1] = (speed * ux, speed * uy) if moving else (0.0, 0.0)
+        heading[i] = wrap(math.atan2(uy, ux))
 
 
 def leader_state(cfg: LeaderConfig, t: np.ndarray | float) -> tuple[np.ndarray, ...]:
     """World position ``(..., 2)``, heading ``(...,)`` and velocity ``(..., 2)`` at times ``t``."""
-    t = np.asarray(t, dtype=float)
-    pos, heading, vel = _KINDS[cfg.trajectory](cfg, t)
-    return pos, (heading + math.pi) % (2 * math.pi) - math.pi, vel
+    t = np.asarray(t, dtype=np.float64)
+    shape = t.shape
+    tf = np.ascontiguousarray(t.reshape(-1))
+    n = tf.shape[0]
+    pos, heading, vel = np.empty((n, 2)), np.empty(n), np.empty((n, 2))
+    kind = cfg.trajectory
+    if kind == "circle":
+        _circle(tf, *cfg.center, cfg.radius, cfg.speed, math.radians(cfg.start_angle_deg),
+                -1.0 if cfg.clockwise else 1.0, pos, heading, vel)  # fmt: skip
+    elif kind == "line":
+        _line(tf, *cfg.start, math.radians(cfg.heading_deg), cfg.speed, pos, heading, vel)
+    elif kind == "figure_eight":
+        rate = _eight_rate(cfg.size, cfg.speed)
+        _figure_eight(tf, *cfg.start, math.radians(cfg.heading_deg), cfg.size, rate, pos,
+                      heading, vel)  # fmt: skip
+    elif kind == "waypoints":
+        pts = np.asarray(cfg.waypoints, dtype=np.float64)
+        if cfg.loop:
+            pts = np.vstack((pts, pts[:1]))
+        cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))))
+        _waypoints(tf, pts, cum, cfg.speed, cfg.loop, pos, heading, vel)
+    else:  # stationary
+        pos[:] = cfg.start
+        heading[:] = wrap(math.radians(cfg.heading_deg))
+        vel[:] = 0.0
+    return pos.reshape(shape + (2,)), heading.reshape(shape), vel.reshape(shape + (2,))
