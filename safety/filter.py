@@ -161,7 +161,7 @@ class SafetyFilter:
             _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.gamma,
                         opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, act, target, u, A, rhs, hp, best, slack,
-                                     params, discrete)  # fmt: skip
+                                     params, discrete, ftol)  # fmt: skip
             _safeguard_finish_many(discrete, r, wv, P, act, target, u, g, st, best, ftol,
                                    *params, opt.robust, hp, slack, u_nom, self._box, h_est,
                                    status, delta, act_out, h_pred)  # fmt: skip
@@ -179,7 +179,7 @@ class SafetyFilter:
         )
 
     def _general_qp(self, u_nom, r, wv, P, act, target, u, A, rhs, hp, best, slack, params,
-                    discrete):  # fmt: skip
+                    discrete, ftol):  # fmt: skip
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
         cross-checks): the same steps, the QP solved in Python."""
         opt, n = self.options, u.shape[0]
@@ -200,12 +200,17 @@ class SafetyFilter:
             u[:], st[:], slack[:] = solve(idx)
             hp[:] = 0.0
             return g, st
-        todo = np.arange(n)
+        # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
+        nominal = np.clip(u_nom, self.lb, self.ub)
+        _condition_many(r, wv, P, act, target, nominal, *params, opt.robust, hp, g)
+        idle = g >= 0.0
+        u[idle] = nominal[idle]
+        todo = np.flatnonzero(~idle)
         for it in range(opt.iterations + 1):
             _linearise_many(todo, r, wv, P, act, target, u, *params, opt.robust, A, rhs, hp,
                             best, g)  # fmt: skip
             if it > 0:
-                todo = todo[(g[todo] < 0.0) & (st[todo] == 0)]
+                todo = todo[(g[todo] < -ftol) & (st[todo] == 0)]
             if it == opt.iterations or todo.size == 0:
                 break
             new_u, st[todo], slack[todo] = solve(todo)
@@ -372,13 +377,23 @@ def _filter_kernel(rel, vel, cov, rows_in, vvalid_in, u_nom, u_last, box, a_m, a
                                                 si, work)  # fmt: skip
                 hp[i, 0] = hp[i, 1] = 0.0
             else:
-                g = -math.inf
-                for it in range(iterations + 1):  # sequential linearisation of the condition
+                # the nominal itself meets the exact condition (the shield is idle): it is the
+                # optimum, no QP needed
+                cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
+                g = _condition_one(i, r, wv, P, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
+                                   kappa, hp)  # fmt: skip
+                if g >= 0.0:
+                    u[i, 0], u[i, 1] = cx, cy
+                    si[0] = si[1] = 0.0
+                    iters = -1
+                else:
+                    iters = iterations
+                for it in range(iters + 1):  # sequential linearisation of the condition
                     g = _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt,
                                        kappa, A, rhs, hp, best)  # fmt: skip
                     # done once a QP solution meets the exact condition, when the QP had to
                     # relax, or when the budget is spent; g is then the condition at u
-                    if (it > 0 and (g >= 0.0 or st != 0)) or it == iterations:
+                    if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
                         break
                     for s in range(2):
                         Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
@@ -410,6 +425,13 @@ def _linearise_many(idx, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, ka
     for i in idx:
         g[i] = _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A,
                               rhs, hp, best)  # fmt: skip
+
+
+@njit
+def _condition_many(r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, hp, g):
+    for i in range(u.shape[0]):
+        g[i] = _condition_one(i, r, wv, P, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
+                              dt, kappa, hp)  # fmt: skip
 
 
 @njit

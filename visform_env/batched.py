@@ -90,9 +90,8 @@ class BatchedFormationEnv:
             raise ValueError(f"actions: expected shape {expected}, got {actions.shape}")
         if actions.dtype.kind not in "fiu":
             raise ValueError(f"actions: expected real numbers, got dtype {actions.dtype}")
-        bad = ~np.all(np.isfinite(actions), axis=-1)
-        if bad.any():
-            b, f = np.argwhere(bad)[0]
+        if not np.isfinite(actions).all():
+            b, f = np.argwhere(~np.all(np.isfinite(actions), axis=-1))[0]
             raise ValueError(
                 f"actions: non-finite action {actions[b, f].tolist()} for copy {b}, agent "
                 f"{self.possible_agents[f]}"

@@ -302,7 +302,7 @@ def _track_kernel(
                         _prior(Rz, Pn)
                     else:
                         nrx, nry, nvx, nvy = px, py, qx, qy
-                        Pn[:, :] = Pp
+                        _copy44(Pp, Pn)
                     valid = alive and count[i, s] + seen >= 2
                 else:
                     both = seen and alive and age[i, s] == 0.0  # this frame and the previous one
@@ -329,7 +329,7 @@ def _track_kernel(
                             _prior(Rz, Pn)
                     else:
                         nrx, nry = px, py
-                        Pn[:, :] = Pp
+                        _copy44(Pp, Pn)
                     valid = both or (coasting and vvalid[i, s])
                 a = 0.0 if seen else age[i, s] + 1.0
                 tracked = a < np.inf and a <= coast
@@ -342,9 +342,10 @@ def _track_kernel(
                     age[i, s] = a
                 else:
                     count[i, s] = 0
-                    rel[i, s, :] = 0.0
-                    vel[i, s, :] = 0.0
-                    P[i, s, :, :] = 0.0
+                    rel[i, s, 0] = rel[i, s, 1] = vel[i, s, 0] = vel[i, s, 1] = 0.0
+                    for p in range(4):
+                        for c in range(4):
+                            P[i, s, p, c] = 0.0
                     age[i, s] = np.inf
                 vvalid[i, s] = valid and tracked
                 out_measured[i, s] = seen
@@ -352,23 +353,35 @@ def _track_kernel(
                 out_vvalid[i, s] = vvalid[i, s]
                 # latency compensation: carry the estimate to now with the own inputs since
                 rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
-                Pn[:, :] = P[i, s]
+                for p in range(4):
+                    for c in range(4):
+                        Pn[p, c] = P[i, s, p, c]
                 for j in range(delay - 1, -1, -1):
                     v, w = u_hist[j, i, 0], u_hist[j, i, 1]
                     if tracked:
                         rx, ry = predict_point(rx, ry, wx, wy, v, w, dt)
                     wx, wy = rotate_to_body(wx, wy, w * dt)
                     propagate_covariance(Pn, w * dt, dt, q, Pp)
-                    Pn[:, :] = Pp
+                    _copy44(Pp, Pn)
                 out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
                 out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
-                out_P[i, s] = Pn
+                for p in range(4):
+                    for c in range(4):
+                        out_P[i, s, p, c] = Pn[p, c]
             fresh[i] = False
 
 
 @njit
 def _prior(Rz, out) -> None:
     """Covariance of a first detection: position from the pixels, a broad velocity prior."""
-    out[:, :] = 0.0
-    out[:2, :2] = Rz
+    for p in range(4):
+        for c in range(4):
+            out[p, c] = Rz[p, c] if p < 2 and c < 2 else 0.0
     out[2, 2] = out[3, 3] = VEL_PRIOR_STD**2
+
+
+@njit(inline="always")
+def _copy44(src, dst) -> None:
+    for p in range(4):
+        for c in range(4):
+            dst[p, c] = src[p, c]
