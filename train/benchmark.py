@@ -548,7 +548,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
 # ----------------------------------------------------------------------------- running
 
 _IN_WORKER = False
-_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
 @contextlib.contextmanager

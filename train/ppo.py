@@ -5,12 +5,16 @@ every copy a slot of one ``VecEnv``, one shared policy), the model, the callback
 (checkpoints, evaluation, applied actions) and the loop.
 
 The shield in the loop. With ``shield=True`` every proposed action passes the CBF-QP before
-the env applies it, so exploration itself never leaves the safe set. The learner is trained on
-the action actually applied (``learn_from="applied"``): after each step the rollout buffer's
-action is replaced by the shield's output and its log-probability recomputed under the current
-policy, so PPO's ratio is formed for what really happened. ``shield_penalty`` subtracts
-``w * ||a_safe - a_proposed||`` from the reward, which teaches the policy to propose actions the
-shield need not correct (default 0.1; 0 turns it off).
+the env applies it, so exploration itself never leaves the safe set. The learner sees the
+action actually applied: it is in its next observation (the follower's odometry, the last two
+entries) and it is what the reward and the next state follow from; the shield is part of the
+dynamics the policy learns (``learn_from="proposed"``, the default). The alternative,
+``learn_from="applied"``, writes the shield's output into the rollout buffer in place of the
+proposed action (with its log-probability recomputed); measured on paper_single (300k steps,
+seed 0) it collapsed: final formation error 0.69 m with the shield correcting 78% of the
+steps, against 0.007 m and 9% for "proposed", so it is an option, not the default.
+``shield_penalty`` subtracts ``w * ||a_safe - a_proposed||`` from the reward, which teaches the
+policy to propose actions the shield need not correct (default 0.1; 0 turns it off).
 
 Checkpoints (every ``checkpoint_every`` steps, at rollout boundaries, written atomically) hold
 the model with its optimiser, the normalisation statistics, the env state and every random
@@ -44,7 +48,7 @@ class TrainConfig:
     sets: tuple[str, ...] = ("initial.random=true",)
     shield: bool = True
     shield_penalty: float = 0.1
-    learn_from: str = "applied"
+    learn_from: str = "proposed"
     timesteps: int = 400_000
     seed: int = 0
     copies: int = 16
@@ -52,6 +56,7 @@ class TrainConfig:
     batch_size: int = 512
     n_epochs: int = 10
     learning_rate: float = 3e-4
+    lr_schedule: str = "linear"
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip_range: float = 0.2
@@ -74,6 +79,8 @@ class TrainConfig:
 
         if self.learn_from not in ("applied", "proposed"):
             bad("learn_from", "'applied' or 'proposed'")
+        if self.lr_schedule not in ("constant", "linear"):
+            bad("lr_schedule", "'constant' or 'linear' (to zero at the end of training)")
         for name in (
             "timesteps",
             "copies",
@@ -346,7 +353,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
             n_steps=cfg.n_steps,
             batch_size=cfg.batch_size,
             n_epochs=cfg.n_epochs,
-            learning_rate=cfg.learning_rate,
+            learning_rate=_schedule(cfg),
             gamma=cfg.gamma,
             gae_lambda=cfg.gae_lambda,
             clip_range=cfg.clip_range,
@@ -406,6 +413,23 @@ def train_run(
 ) -> dict:
     """``train`` for the command line: returns the summary only."""
     return train(cfg, out, resume=resume, progress_bar=progress_bar)[1]
+
+
+def _schedule(cfg: TrainConfig):
+    """SB3 learning rate: constant, or linear in the remaining progress (1 -> 0)."""
+    if cfg.lr_schedule == "constant":
+        return cfg.learning_rate
+    return _Linear(cfg.learning_rate)
+
+
+@dataclass(frozen=True)
+class _Linear:
+    """A picklable linear schedule (SB3 saves the schedule with the model)."""
+
+    initial: float
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.initial * progress_remaining
 
 
 def _config_diff(old: dict, new: dict, ignore: set[str], prefix: str = "") -> list[str]:

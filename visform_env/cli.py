@@ -400,6 +400,20 @@ def benchmark(
     typer.echo(f"wrote {out}/results.md, results.csv, benchmark.json and plots ({len(rows)} cells)")
 
 
+@app.command()
+def bench(
+    quick: Annotated[bool, typer.Option(help="small sizes (for tests), not the targets")] = False,
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
+        "results/bench"
+    ),
+) -> None:
+    """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
+    from train.bench import BenchSpec, run_bench
+
+    run_bench(BenchSpec.make(quick), out, log=typer.echo)
+    typer.echo(f"wrote {out}/bench.json")
+
+
 def main() -> None:
     try:
         app()

@@ -38,6 +38,12 @@ if "NUMBA_CACHE_DIR" not in os.environ:
 
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
 
+# Threads: TBB if installed, else numba's own workqueue; never OpenMP by default: with another
+# busy process on the machine (a second benchmark job, a training run) OpenMP's spinning threads
+# made a parallel kernel 20x slower here, while TBB and workqueue lost nothing.
+if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
+
 #: compile once per machine and source version, release the GIL, strict IEEE maths
 njit = partial(numba.njit, cache=True, nogil=True, fastmath=False)
 

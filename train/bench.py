@@ -1,0 +1,421 @@
+"""``visform bench``: speed measured in one run, against the peers, with the targets checked.
+
+Every figure is a median over repeats of a timed loop (the machines are shared and noisy), and
+every ratio is formed from figures of this same run. Results go to ``DIR/bench.json``.
+
+Measured: the CBF-QP per solve (exact kernel one at a time and batched, qpsolvers+Clarabel,
+Clarabel directly with data updates) on the same random instances; env steps per second
+(PettingZoo env bare and behind the shield; the batched env at several B with and without the
+shield; traced peak memory); the peers (PettingZoo MPE2 ``simple_spread_v3``; VMAS
+``simple_spread`` on the CPU when installed); PPO training throughput on the batched path
+against a per-env path, and the share of training time spent in the environment.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import statistics
+import time
+import tracemalloc
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from visform_env.io import write_json
+
+SCENARIO = "paper_triangle"
+
+
+@dataclass(frozen=True)
+class BenchSpec:
+    """What to measure; ``quick`` is the reduced set the test suite runs."""
+
+    quick: bool = False
+    repeats: int = 7
+    batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096, 16384)
+    qp_sizes: tuple[int, ...] = (1, 64, 1024, 16384)
+    ppo_steps: int = 40_960
+    ppo_copies: int = 16
+
+    @classmethod
+    def make(cls, quick: bool) -> BenchSpec:
+        if quick:
+            return cls(quick=True, repeats=2, batch_sizes=(1, 64, 256), qp_sizes=(1, 64, 1024),
+                       ppo_steps=2048, ppo_copies=4)  # fmt: skip
+        return cls()
+
+
+def _median_time(fn: Callable[[], Any], repeats: int, min_time: float = 0.05) -> float:
+    """Median seconds per call of ``fn`` over ``repeats`` batches of at least ``min_time``."""
+    fn()  # warm up (compilation, caches)
+    n = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        dt = time.perf_counter() - t0
+        if dt >= min_time or n >= 1 << 20:
+            break
+        n *= 2
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        times.append((time.perf_counter() - t0) / n)
+    return statistics.median(times)
+
+
+# ----------------------------------------------------------------------------- QP
+
+
+def qp_instances(n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random two-row CBF-QPs in the actuator box of the scenarios: about half have the
+    nominal outside the rows, some are infeasible (the mix the shield meets with a random
+    policy)."""
+    rng = np.random.default_rng(seed)
+    lb, ub = np.array([-1.5, -2.0]), np.array([1.5, 2.0])
+    return {
+        "u_nom": rng.uniform(lb, ub, size=(n, 2)) * 1.2,
+        "A": rng.normal(size=(n, 2, 2)),
+        "b": rng.normal(-0.5, 0.8, size=(n, 2)),
+        "lb": lb,
+        "ub": ub,
+    }
+
+
+def bench_qp(spec: BenchSpec) -> dict[str, Any]:
+    from safety.qp import solve_cbf_qp
+
+    big = max(spec.qp_sizes)
+    inst = qp_instances(big)
+    u, A, b, lb, ub = inst["u_nom"], inst["A"], inst["b"], inst["lb"], inst["ub"]
+    out: dict[str, Any] = {"instances": big, "rows": 2}
+    k = 200 if spec.quick else 2000
+
+    def scalar():
+        for i in range(k):
+            solve_cbf_qp(u[i], A[i], b[i], lb, ub)
+
+    out["exact_scalar_us"] = _median_time(scalar, spec.repeats) / k * 1e6
+    out["exact_batched_us"] = {}
+    for n in spec.qp_sizes:
+        t = _median_time(lambda n=n: solve_cbf_qp(u[:n], A[:n], b[:n], lb, ub), spec.repeats)
+        out["exact_batched_us"][str(n)] = t / n * 1e6
+    kq = 20 if spec.quick else 200
+
+    def qpsolvers_clarabel():
+        solve_cbf_qp(u[:kq], A[:kq], b[:kq], lb, ub, solver="clarabel")
+
+    out["qpsolvers_clarabel_us"] = _median_time(qpsolvers_clarabel, max(1, spec.repeats // 2),
+                                                0.0) / kq * 1e6  # fmt: skip
+    out["clarabel_direct_us"] = (
+        _clarabel_direct(u[:kq], A[:kq], b[:kq], lb, ub, max(1, spec.repeats // 2)) / kq * 1e6
+    )
+    return out
+
+
+def _clarabel_direct(u, A, b, lb, ub, repeats: int) -> float:
+    """Clarabel without qpsolvers: one solver, its data updated per instance (the hard QP)."""
+    import clarabel
+    import scipy.sparse as sp
+
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    G0 = np.vstack([-A[0], np.eye(2), -np.eye(2)])
+    h0 = np.concatenate([-b[0], ub, -lb])
+    solver = clarabel.DefaultSolver(sp.csc_matrix(2 * np.eye(2)), -2 * u[0], sp.csc_matrix(G0),
+                                    h0, [clarabel.NonnegativeConeT(6)], settings)  # fmt: skip
+
+    def run():
+        for i in range(len(u)):
+            G = sp.csc_matrix(np.vstack([-A[i], np.eye(2), -np.eye(2)]))
+            solver.update(q=-2 * u[i], A=G.data, b=np.concatenate([-b[i], ub, -lb]))
+            solver.solve()
+
+    return _median_time(run, repeats, 0.0)
+
+
+# ----------------------------------------------------------------------------- envs
+
+
+def _single_env_rate(shield: bool, repeats: int, n: int = 400) -> float:
+    import visform_env
+    from safety.shield import SafetyShield
+
+    env = visform_env.parallel_env(SCENARIO)
+    if shield:
+        env = SafetyShield(env)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = [{a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.possible_agents}
+            for _ in range(64)]  # fmt: skip
+    state = {"k": 0}
+
+    def run():
+        for _ in range(n):
+            if not env.agents:
+                env.reset()
+            env.step(acts[state["k"] % 64])
+            state["k"] += 1
+
+    return n / _median_time(run, repeats)
+
+
+def _batched_rate(B: int, shield: bool, repeats: int) -> float:
+    from visform_env.batched import BatchedFormationEnv
+
+    env = BatchedFormationEnv(SCENARIO, B, shield=shield)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, size=(8, B, env.n_followers, 2))
+    state = {"k": 0}
+
+    def run():
+        env.step(acts[state["k"] % 8])
+        state["k"] += 1
+
+    return B * env.n_followers / _median_time(run, repeats)
+
+
+def _traced_peak(B: int, shield: bool) -> int:
+    """Peak traced memory (bytes) of building the batched env and stepping it a few times."""
+    from visform_env.batched import BatchedFormationEnv
+
+    rng = np.random.default_rng(0)
+    tracemalloc.start()
+    env = BatchedFormationEnv(SCENARIO, B, shield=shield)
+    env.reset(seed=0)
+    acts = rng.uniform(-1, 1, size=(B, env.n_followers, 2))
+    for _ in range(3):
+        env.step(acts)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak
+
+
+def bench_envs(spec: BenchSpec) -> dict[str, Any]:
+    from visform_env.config import load_scenario
+
+    robots = len(load_scenario(SCENARIO).formation_graph.names)
+    out: dict[str, Any] = {"scenario": SCENARIO, "robots": robots, "followers": robots - 1}
+    out["single_steps_per_s"] = {
+        "bare": _single_env_rate(False, spec.repeats),
+        "shield": _single_env_rate(True, spec.repeats),
+    }
+    batched = {}
+    for B in spec.batch_sizes:
+        batched[str(B)] = {
+            "bare": _batched_rate(B, False, spec.repeats),
+            "shield": _batched_rate(B, True, spec.repeats),
+        }
+    out["batched_follower_steps_per_s"] = batched
+    mem = {str(B): _traced_peak(B, True) for B in spec.batch_sizes}
+    out["peak_bytes_shield"] = mem
+    out["bytes_per_copy_robot"] = {k: v / (int(k) * robots) for k, v in mem.items()}
+    return out
+
+
+# ----------------------------------------------------------------------------- peers
+
+
+def bench_mpe2(repeats: int, n: int = 400) -> float | None:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from mpe2 import simple_spread_v3
+    except ImportError:
+        return None
+    env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=25)
+    env.reset(seed=0)
+    acts = [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(64)]
+    state = {"k": 0}
+
+    def run():
+        for _ in range(n):
+            if not env.agents:
+                env.reset()
+            env.step(acts[state["k"] % 64])
+            state["k"] += 1
+
+    return n / _median_time(run, repeats)
+
+
+def bench_vmas(repeats: int, num_envs: int = 1024) -> float | None:
+    """VMAS ``simple_spread`` agent-steps per second on the CPU, if VMAS is installed."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import torch
+            import vmas
+    except ImportError:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = vmas.make_env("simple_spread", num_envs=num_envs, device="cpu",
+                            continuous_actions=True, seed=0)  # fmt: skip
+        env.reset()
+    acts = [torch.rand(num_envs, 2) * 2 - 1 for _ in env.agents]
+
+    def run():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env.step(acts)
+
+    return num_envs * len(env.agents) / _median_time(run, repeats)
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def bench_training(spec: BenchSpec, out_dir: Path) -> dict[str, Any]:
+    """PPO env-steps per second on the batched path and on a per-env path (one PettingZoo env
+    per copy, stepped in a Python loop), with the share of the time spent in the env."""
+    from stable_baselines3 import PPO
+
+    from train.ppo import TrainConfig
+    from train.vecenv import FormationVecEnv, PettingZooVecEnv, TimedVecEnv
+    from visform_env.config import load_scenario
+
+    cfg = TrainConfig(scenario=SCENARIO, copies=spec.ppo_copies)
+    scen = load_scenario(SCENARIO, cfg.sets)
+    out = {}
+    for name, make in (
+        ("batched", lambda: FormationVecEnv(scen, cfg.copies, shield=True, seed=0)),
+        ("per_env", lambda: PettingZooVecEnv(scen, cfg.copies, shield=True, seed=0)),
+    ):
+        venv = TimedVecEnv(make())
+        model = PPO("MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+                    n_epochs=cfg.n_epochs, seed=0, device="cpu", verbose=0)  # fmt: skip
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=spec.ppo_steps)
+        wall = time.perf_counter() - t0
+        out[name] = {
+            "steps": int(model.num_timesteps),
+            "wall_s": wall,
+            "steps_per_s": model.num_timesteps / wall,
+            "env_share": venv.env_time / wall,
+        }
+    out["speedup"] = out["batched"]["steps_per_s"] / out["per_env"]["steps_per_s"]
+    return out
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] = print) -> dict:
+    import numba
+    import torch
+
+    out_dir = Path(out_dir)
+    torch.set_num_threads(1)  # PPO here uses small networks; the env uses numba's threads
+    log(f"visform bench ({'quick' if spec.quick else 'full'}), {numba.get_num_threads()} "
+        "threads")  # fmt: skip
+    res: dict[str, Any] = {
+        "machine": {
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "cpus": numba.config.NUMBA_NUM_THREADS,
+            "numba_threads": numba.get_num_threads(),
+        },  # fmt: skip
+        "spec": spec.__dict__,
+    }
+    log("QP ...")
+    res["qp"] = bench_qp(spec)
+    log("environments ...")
+    res["env"] = bench_envs(spec)
+    log("peers ...")
+    res["peers"] = {
+        "mpe2_simple_spread_steps_per_s": bench_mpe2(spec.repeats),
+        "vmas_simple_spread_agent_steps_per_s": bench_vmas(
+            spec.repeats, 256 if spec.quick else 1024
+        ),  # fmt: skip
+    }
+    log("PPO training ...")
+    res["training"] = bench_training(spec, out_dir)
+    res["targets"] = targets(res, spec)
+    write_json(out_dir / "bench.json", res)
+    log(format_table(res))
+    return res
+
+
+def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
+    """The issue's targets, each a ratio or figure of this run, and whether it is met."""
+    qp, env, peers, tr = res["qp"], res["env"], res["peers"], res["training"]
+    out: dict[str, Any] = {}
+    n_ref = "1024" if "1024" in qp["exact_batched_us"] else max(qp["exact_batched_us"], key=int)
+    speedup = qp["qpsolvers_clarabel_us"] / qp["exact_batched_us"][n_ref]
+    out["qp_speedup_vs_qpsolvers_clarabel"] = {"value": speedup, "target": ">= 100",
+                                               "met": speedup >= 100}  # fmt: skip
+    big = [k for k in qp["exact_batched_us"] if int(k) >= 1024]
+    worst = max(qp["exact_batched_us"][k] for k in big) if big else math.nan
+    out["qp_us_batched_n_ge_1024"] = {"value": worst, "target": "<= 0.5 us", "met": worst <= 0.5}
+    mpe = peers["mpe2_simple_spread_steps_per_s"]
+    single = env["single_steps_per_s"]["shield"]
+    ratio = single / mpe if mpe else math.nan
+    out["single_shield_vs_mpe2"] = {"value": ratio, "target": ">= 2", "met": ratio >= 2}
+    key = (
+        "4096"
+        if "4096" in env["batched_follower_steps_per_s"]
+        else max(env["batched_follower_steps_per_s"], key=int)
+    )
+    rate = env["batched_follower_steps_per_s"][key]["shield"]
+    out["batched_shield_follower_steps_per_s"] = {
+        "B": int(key),
+        "value": rate,
+        "target": ">= 2e6",
+        "met": rate >= 2e6,
+    }
+    vmas = peers["vmas_simple_spread_agent_steps_per_s"]
+    vr = rate / vmas if vmas else math.nan
+    out["batched_shield_vs_vmas"] = {"value": vr, "target": ">= 2", "met": bool(vmas) and vr >= 2}
+    per = env["bytes_per_copy_robot"]
+    sizes = sorted(per, key=int)
+    lo, hi = per[sizes[len(sizes) // 2]], per[sizes[-1]]
+    out["memory_linear"] = {"bytes_per_copy_robot_mid": lo, "bytes_per_copy_robot_max": hi,
+                            "ratio": hi / lo, "target": "ratio in [0.5, 2]",
+                            "met": 0.5 <= hi / lo <= 2}  # fmt: skip
+    share = tr["batched"]["env_share"]
+    out["env_share_of_training"] = {"value": share, "target": "< 0.2", "met": share < 0.2}
+    if spec.quick:
+        for v in out.values():
+            v["note"] = "quick mode: small sizes, not the targets' conditions"
+    return out
+
+
+def format_table(res: dict) -> str:
+    qp, env, peers, tr = res["qp"], res["env"], res["peers"], res["training"]
+    lines = ["", "QP (2 rows), median us per solve:"]
+    lines.append(f"  exact, one call per QP        {qp['exact_scalar_us']:10.3f}")
+    for n, t in qp["exact_batched_us"].items():
+        lines.append(f"  exact, batched N={n:<6}       {t:10.3f}")
+    lines.append(f"  qpsolvers + Clarabel          {qp['qpsolvers_clarabel_us']:10.1f}")
+    lines.append(f"  Clarabel direct, updates      {qp['clarabel_direct_us']:10.1f}")
+    lines.append(f"\n{env['scenario']} ({env['followers']} followers), steps per second:")
+    s = env["single_steps_per_s"]
+    lines.append(f"  PettingZoo env                {s['bare']:12,.0f}   behind shield "
+                 f"{s['shield']:12,.0f}")  # fmt: skip
+    lines.append("  batched, follower-steps/s:")
+    for B, r in env["batched_follower_steps_per_s"].items():
+        lines.append(f"    B={B:<6} bare {r['bare']:14,.0f}   shield {r['shield']:14,.0f}")
+    mpe, vmas = (
+        peers["mpe2_simple_spread_steps_per_s"],
+        peers["vmas_simple_spread_agent_steps_per_s"],
+    )
+    lines.append(f"\npeers: MPE2 simple_spread_v3 {mpe or float('nan'):,.0f} steps/s; VMAS "
+                 f"simple_spread {vmas or float('nan'):,.0f} agent-steps/s")  # fmt: skip
+    b, p = tr["batched"], tr["per_env"]
+    lines.append(f"\nPPO: batched {b['steps_per_s']:,.0f} steps/s (env {b['env_share']:.0%} of "
+                 f"time), per-env {p['steps_per_s']:,.0f} steps/s (env {p['env_share']:.0%}); "
+                 f"x{tr['speedup']:.2f}")  # fmt: skip
+    lines.append("\ntargets:")
+    for name, t in res["targets"].items():
+        val = t.get("value", t.get("ratio"))
+        lines.append(f"  {'met' if t['met'] else 'NOT met':8} {name:40} {val:.4g} "
+                     f"(target {t['target']})")  # fmt: skip
+    return "\n".join(lines)
