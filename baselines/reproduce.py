@@ -161,6 +161,15 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
     return metrics
 
 
+def _continuous_outcome(name: str, m: dict) -> str:
+    if m["min_barrier"] >= 0:
+        return f"on {name} h stayed >= 0 (min {m['min_barrier']:.4f})"
+    return (
+        f"on {name} h fell below 0 (min {m['min_barrier']:.4g}, violation fraction "
+        f"{m['violation_fraction']:.3f})"
+    )
+
+
 def _report(runs, recs: dict[str, Recording], metrics: dict[str, dict]) -> str:
     single = recs["single_nominal"].config
     tri = recs["triangle_cbf"].config
@@ -236,20 +245,22 @@ def _report(runs, recs: dict[str, Recording], metrics: dict[str, dict]) -> str:
         "",
         "## Where we differ, and why",
         "",
-        "- The formation error settles at a small non-zero value rather than exactly zero. The "
-        "leader keeps circling and eq. (14) has no feed-forward of the leader's velocity, so "
-        "a steady lag remains that shrinks as the gain grows. Measured with feed-forward of "
-        f"the estimated leader velocity: paper_single {fin(single_fin_ff)} (without: "
-        f"{fin(single_fin)}); triangle {fin(tri_fin_ff)}.",
+        "- With eq. (14) as written the formation error settles at a small non-zero value "
+        "rather than exactly zero: the leader keeps circling and the law has no feed-forward "
+        "of its velocity, so a steady lag remains (it shrinks as the gain grows). Adding the "
+        "feed-forward of the estimated leader velocity (an option, `controller.feedforward`) "
+        f"removes it: paper_single {fin(single_fin_ff)} (without: {fin(single_fin)}); "
+        f"triangle {fin(tri_fin_ff)}.",
         "- Our nominal-only follower is camera-only: once R1 leaves the image it steers on a "
         "dead-reckoned estimate, so the time R1 spends out of view depends on that choice. The "
         "paper does not say what its follower sensed while the leader was outside the FOV.",
-        f"- Eq. (13) as written (continuous time, no margin) held over a {single.episode.dt} s "
-        f"step lets h dip below zero: min h = {cont['min_barrier']:.4f} on paper_single "
-        f"(violation fraction {cont['violation_fraction']:.3f}) and "
-        f"{cont_tri['min_barrier']:.4g} on paper_triangle (violation fraction "
-        f"{cont_tri['violation_fraction']:.3f}). The discrete-time condition used by default "
-        "keeps h >= 0 at every step (table above); see `safety/filter.py`.",
+        "- Eq. (13) as written (continuous time, no margin), its input held over a "
+        f"{single.episode.dt} s step: "
+        + _continuous_outcome("paper_single", cont)
+        + "; "
+        + _continuous_outcome("paper_triangle", cont_tri)
+        + ". The discrete-time condition used by default keeps h >= 0 at every step of both "
+        "(table above); see `safety/filter.py`.",
         "",
         "## Figures",
         "",

@@ -89,6 +89,14 @@ class SafetyFilter:
         self.ub = self.model.upper
         self.true_intr = config.camera.intrinsics()
         self._box = (*(float(x) for x in self.lb), *(float(x) for x in self.ub))
+        # a leader that is itself a follower can manoeuvre between frames: extra position
+        # variance (in robust sigmas) for those slots, 0 elsewhere
+        f = config.formation_graph
+        follows = np.array([[f.slot_mask[i, s] and f.slot_leaders[i, s] != f.leader
+                             for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
+        eps = 1.5 * self.options.follower_leader_accel * config.episode.dt**2
+        kappa = self.options.robust
+        self._extra_var = np.where(follows, (eps / kappa) ** 2 if kappa > 0 else 0.0, 0.0)
         n = self._n = math.prod(self.batch_shape)
         self._chunks = chunk_count(n)
         self._work = (
@@ -127,6 +135,10 @@ class SafetyFilter:
             rows = track.tracked
             vel_valid = track.vel_valid
             intr = model.intr
+        if self._extra_var.any() and opt.observe == "camera":
+            cov = cov.copy()
+            for d in range(2):
+                cov[..., d, d] += self._extra_var
         u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
         shape = u_nom.shape[:-1]
         n = math.prod(shape)

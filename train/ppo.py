@@ -405,6 +405,9 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
         "final_eval": final,
     }
     write_json(out / "summary.json", summary)
+    from train.curves import plot_training_curve
+
+    plot_training_curve(out, out / "training_curve.png", title=f"PPO on {cfg.scenario}")
     return model, summary
 
 

@@ -475,7 +475,10 @@ class ShieldConfig:
     as written. ``observe = "camera"`` uses only what the follower measures (tracked by
     ``[estimator]``); ``"ground_truth"`` the true relative state and leader velocity (ablation).
     ``robust`` tightens the discrete condition by that many standard deviations of the
-    predicted barrier, from the estimator's covariance (0: off). ``margin`` is in barrier
+    predicted barrier, from the estimator's covariance (0: off). ``follower_leader_accel``
+    (m/s^2) bounds how hard a leader that is itself a follower may manoeuvre between two frames:
+    it adds a position uncertainty ``1.5 a dt^2`` (held as ``robust`` sigmas) to those leaders,
+    whose next move a camera cannot predict (0: off; needs ``robust > 0``). ``margin`` is in barrier
     units: with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge."""
 
     gamma: float = 2.0
@@ -486,6 +489,7 @@ class ShieldConfig:
     slack_weight: float = 1e4
     observe: str = "camera"
     robust: float = 2.0
+    follower_leader_accel: float = 0.0
 
     def __post_init__(self) -> None:
         _check(
@@ -535,6 +539,12 @@ class ShieldConfig:
             "shield.robust",
             self.robust,
             "a number of standard deviations in [0, 10]",
+        )
+        _check(
+            _finite(self.follower_leader_accel) and self.follower_leader_accel >= 0,
+            "shield.follower_leader_accel",
+            self.follower_leader_accel,
+            ">= 0 (m/s^2)",
         )
 
 

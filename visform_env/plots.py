@@ -122,13 +122,14 @@ def plot_barrier(rec, path: str | Path, b: int = 0, title: str = "") -> Path:
     t = rec.t[: n + 1]
     fig = Figure(figsize=(6.4, 3.6))
     ax = fig.add_subplot()
-    clipped = False
+    clipped, lowest = False, 0.0
     for fi, s, label in _edges(core):
         h = rec.barrier[: n + 1, b, fi, s]
         clipped |= bool(np.any(h < BARRIER_PLOT_FLOOR))
+        lowest = min(lowest, float(h.min()))
         ax.plot(t, np.maximum(h, BARRIER_PLOT_FLOOR), lw=1.2, label=f"h {label}")
     ax.axhline(0.0, color="#d62728", lw=0.8, ls="--")
-    ax.set_ylim(BARRIER_PLOT_FLOOR - 0.05, 1.05)
+    ax.set_ylim(max(BARRIER_PLOT_FLOOR, lowest) - 0.1, 1.05)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("barrier h")
     if clipped:
