@@ -92,11 +92,12 @@ def qp_instances(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 def bench_qp(spec: BenchSpec) -> dict[str, Any]:
     from safety.qp import solve_cbf_qp
 
-    big = max(spec.qp_sizes)
+    k = 200 if spec.quick else 2000  # instances for the one-at-a-time path
+    kq = 20 if spec.quick else 200  # instances for the (slow) Clarabel paths
+    big = max(*spec.qp_sizes, k, kq)
     inst = qp_instances(big)
     u, A, b, lb, ub = inst["u_nom"], inst["A"], inst["b"], inst["lb"], inst["ub"]
     out: dict[str, Any] = {"instances": big, "rows": 2}
-    k = 200 if spec.quick else 2000
 
     def scalar():
         for i in range(k):
@@ -107,7 +108,6 @@ def bench_qp(spec: BenchSpec) -> dict[str, Any]:
     for n in spec.qp_sizes:
         t = _median_time(lambda n=n: solve_cbf_qp(u[:n], A[:n], b[:n], lb, ub), spec.repeats)
         out["exact_batched_us"][str(n)] = t / n * 1e6
-    kq = 20 if spec.quick else 200
 
     def qpsolvers_clarabel():
         solve_cbf_qp(u[:kq], A[:kq], b[:kq], lb, ub, solver="clarabel")

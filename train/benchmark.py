@@ -727,7 +727,7 @@ def check_out_dir(out: Path, config: dict[str, Any], resume: bool) -> None:
 
 
 def _jsonable(x: Any) -> Any:
-    from visform_env.io import _jsonable as enc
+    from visform_env.io import jsonable as enc
 
     return enc(x)
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pickle
 import random
 import time
@@ -35,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from visform_env.config import ScenarioConfig, load_scenario
-from visform_env.io import atomic_write, write_json, write_text
+from visform_env.io import atomic_write, jsonable, write_json, write_text
 
 CHECKPOINT = "checkpoint"
 
@@ -99,8 +100,17 @@ class TrainConfig:
                 bad(name, "an integer >= 0 (0: never)")
         if not self.shield_penalty >= 0:
             bad("shield_penalty", ">= 0")
-        if not (0 < self.gamma <= 1 and 0 < self.gae_lambda <= 1):
-            bad("gamma", "gamma and gae_lambda in (0, 1]")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 < getattr(self, name) <= 1:
+                bad(name, "a number in (0, 1]")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            bad("learning_rate", "a finite number > 0")
+        if not (math.isfinite(self.clip_range) and self.clip_range > 0):
+            bad("clip_range", "a finite number > 0")
+        if self.batch_size < 2:
+            bad("batch_size", "an integer >= 2")
+        if not self.net_arch or any(not isinstance(w, int) or w < 1 for w in self.net_arch):
+            bad("net_arch", "a non-empty list of layer widths >= 1")
 
     def scenario_config(self) -> ScenarioConfig:
         return load_scenario(self.scenario, self.sets)
@@ -206,6 +216,7 @@ def save_checkpoint(model, folder: Path) -> None:
     atomic_write(folder / "model.zip", lambda fh: model.save(fh), mode="wb")
     atomic_write(folder / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
     atomic_write(folder / "env.pkl", lambda fh: pickle.dump(vn.venv, fh), "wb")
+    atomic_write(folder / "returns.npy", lambda fh: np.save(fh, vn.returns), "wb")
     rng = {
         "torch": torch.get_rng_state(),
         "numpy": np.random.get_state(),
@@ -229,7 +240,10 @@ def load_checkpoint(folder: Path, cfg: TrainConfig):
     with (folder / "vecnormalize.pkl").open("rb") as fh:
         vn = pickle.load(fh)
     vn.set_venv(venv)
-    model = PPO.load(folder / "model.zip", env=vn, device="cpu")
+    # VecNormalize does not pickle its running returns, and set_venv zeroes them
+    vn.returns = np.load(folder / "returns.npy")
+    # keep the episodes in flight: the checkpoint holds the env state and the last observation
+    model = PPO.load(folder / "model.zip", env=vn, device="cpu", force_reset=False)
     with (folder / "rng.pkl").open("rb") as fh:
         rng = pickle.load(fh)
     torch.set_rng_state(rng["torch"])
@@ -332,7 +346,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
         if not saved.is_file():
             raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
         old = json.loads(saved.read_text())
-        mine = json.loads(json.dumps(resolved, default=str))
+        mine = json.loads(json.dumps(jsonable(resolved)))  # as config.json holds it
         diff = _config_diff(old, mine, ignore={"train.timesteps"})
         if diff:
             raise ValueError(
@@ -385,7 +399,13 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
         interrupted = True
     wall = time.perf_counter() - t0
     if interrupted:
-        done = json.loads((out / CHECKPOINT / "manifest.json").read_text())["num_timesteps"]
+        manifest = out / CHECKPOINT / "manifest.json"
+        if not manifest.is_file():
+            raise KeyboardInterrupt(
+                f"interrupted at step {model.num_timesteps}; no checkpoint was written "
+                "(checkpoint_every=0), so there is nothing to resume from"
+            )
+        done = json.loads(manifest.read_text())["num_timesteps"]
         raise KeyboardInterrupt(
             f"interrupted at step {model.num_timesteps}; the last checkpoint (step {done}) is in "
             f"{out / CHECKPOINT}; continue with: visform train --resume {out}"

@@ -154,6 +154,8 @@ class PettingZooVecEnv(VecEnv):
         self._base_seed = seed
         self._actions = None
         self._obs = None
+        self.episode_returns = np.zeros(self.num_envs)
+        self.episode_lengths = np.zeros(self.num_envs, dtype=np.int64)
 
     def seed(self, seed: int | None = None):
         self._base_seed = seed
@@ -168,6 +170,8 @@ class PettingZooVecEnv(VecEnv):
                for b, env in enumerate(self.envs)]  # fmt: skip
         self._base_seed = None
         self._obs = obs
+        self.episode_returns[:] = 0.0
+        self.episode_lengths[:] = 0
         return self._flat(obs)
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -193,12 +197,18 @@ class PettingZooVecEnv(VecEnv):
                 i = b * F + f
                 obs_out[i] = obs[a]
                 rewards[i] = rew[a]
+                self.episode_returns[i] += rew[a]
+                self.episode_lengths[i] += 1
                 d = {"applied_action": info[a].get("action_safe", act[a]),
                      "violation": bool(np.any(info[a]["barrier"] < 0))}  # fmt: skip
                 if done:
                     dones[i] = True
                     d["TimeLimit.truncated"] = truncated
                     d["terminal_observation"] = final[a]
+                    d["episode"] = {"r": float(self.episode_returns[i]),
+                                    "l": int(self.episode_lengths[i])}  # fmt: skip
+                    self.episode_returns[i] = 0.0
+                    self.episode_lengths[i] = 0
                 infos.append(d)
         return obs_out, rewards, dones, infos
 

@@ -160,18 +160,31 @@ class LeaderTracker:
         self._u_hist = np.zeros((model.delay + 1,) + self.batch_shape + (2,))
         self._fresh = np.ones(self.batch_shape, dtype=bool)
         n = self._n = int(np.prod(self.batch_shape, dtype=np.int64))
-        # flat views of the state for the kernel, made once (the same memory)
-        self._flat = (
+        self._flat = self._views()
+        self._chunks = chunk_count(n)
+
+    def _views(self) -> tuple[np.ndarray, ...]:
+        """Flat views of the state for the kernel (the same memory as the state arrays)."""
+        n = self._n
+        return (
             self._rel.reshape(n, 2, 2),
             self._vel.reshape(n, 2, 2),
             self._P.reshape(n, 2, 4, 4),
             self._age.reshape(n, 2),
             self._count.reshape(n, 2),
             self._vel_valid.reshape(n, 2),
-            self._u_hist.reshape(model.delay + 1, n, 2),
+            self._u_hist.reshape(self.model.delay + 1, n, 2),
             self._fresh.reshape(n),
         )
-        self._chunks = chunk_count(n)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_flat"]  # views would unpickle as copies, cut off from the state
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._flat = self._views()
 
     @classmethod
     def from_config(cls, config: ScenarioConfig, batch_shape, coast_frames: int | None = -1):

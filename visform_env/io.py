@@ -36,21 +36,22 @@ def atomic_write(path: str | Path, write: Callable[[Any], None], mode: str = "w"
     return path
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """Plain JSON data: numpy values as lists, nan as None, infinities as \"inf\"/\"-inf\"."""
     if isinstance(x, float) and not math.isfinite(x):
         return None if math.isnan(x) else ("inf" if x > 0 else "-inf")
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if hasattr(x, "tolist"):
-        return _jsonable(x.tolist())
+        return jsonable(x.tolist())
     return x
 
 
 def write_json(path: str | Path, data: Any) -> Path:
     """Strict JSON (nan -> null, inf -> "inf"), written atomically."""
-    text = json.dumps(_jsonable(data), indent=2, sort_keys=False, allow_nan=False)
+    text = json.dumps(jsonable(data), indent=2, sort_keys=False, allow_nan=False)
     return atomic_write(path, lambda fh: fh.write(text + "\n"))
 
 
