@@ -26,6 +26,16 @@ from visform_env.io import atomic_write
 
 #: Formation is "reached" once the largest |e| stays below this (m).
 FORMATION_THRESHOLD = 0.2
+#: The metrics ``visform run`` prints (``metrics.json`` holds these and more).
+HEADLINE_METRICS = (
+    "min_barrier",
+    "violation_fraction",
+    "final_formation_error",
+    "rms_formation_error",
+    "shield_interventions",
+    "infeasible_steps",
+    "steps",
+)
 
 
 @dataclass
@@ -56,6 +66,36 @@ class Recording:
     def num_envs(self) -> int:
         return len(self.seeds)
 
+    @classmethod
+    def allocate(cls, config: ScenarioConfig, seeds: Sequence[int], shielded: bool,
+                 steps: int) -> Recording:  # fmt: skip
+        """Zeroed arrays for ``steps`` steps of ``len(seeds)`` copies."""
+        from visform_env.core import FormationCore
+
+        core = FormationCore(config)
+        T, B, F, R = steps, len(seeds), core.n_followers, core.n_robots
+        return cls(
+            config=config,
+            seeds=list(seeds),
+            shielded=shielded,
+            t=np.zeros(T + 1),
+            poses=np.zeros((T + 1, B, R, 3)),
+            pixel=np.zeros((T + 1, B, F, 2, 2)),
+            seen=np.zeros((T + 1, B, F, 2), bool),
+            barrier=np.zeros((T + 1, B, F, 2)),
+            formation_error=np.zeros((T + 1, B, F, 2)),
+            visible=np.zeros((T + 1, B, F, 2), bool),
+            u_nominal=np.zeros((T, B, F, 2)),
+            u_safe=np.zeros((T, B, F, 2)),
+            delta=np.zeros((T, B, F)),
+            status=np.zeros((T, B, F), np.int8),
+            slack=np.zeros((T, B, F, 2)),
+            reward=np.zeros((T, B, F)),
+            length=np.full(B, T),
+            wall_time=0.0,
+            slot_mask=core.slot_mask.copy(),
+        )
+
 
 def rollout(
     config: ScenarioConfig,
@@ -69,28 +109,8 @@ def rollout(
     env = BatchedFormationEnv(config, len(seeds), shield=shield, autoreset=False)
     policy = make_policy(env)
     core = env.core
-    T, B, F, R = core.max_steps, len(seeds), core.n_followers, core.n_robots
-    rec = Recording(
-        config=env.config,
-        seeds=seeds,
-        shielded=env.shielded,
-        t=np.zeros(T + 1),
-        poses=np.zeros((T + 1, B, R, 3)),
-        pixel=np.zeros((T + 1, B, F, 2, 2)),
-        seen=np.zeros((T + 1, B, F, 2), bool),
-        barrier=np.zeros((T + 1, B, F, 2)),
-        formation_error=np.zeros((T + 1, B, F, 2)),
-        visible=np.zeros((T + 1, B, F, 2), bool),
-        u_nominal=np.zeros((T, B, F, 2)),
-        u_safe=np.zeros((T, B, F, 2)),
-        delta=np.zeros((T, B, F)),
-        status=np.zeros((T, B, F), np.int8),
-        slack=np.zeros((T, B, F, 2)),
-        reward=np.zeros((T, B, F)),
-        length=np.full(B, T),
-        wall_time=0.0,
-        slot_mask=core.slot_mask.copy(),
-    )
+    T, B = core.max_steps, len(seeds)
+    rec = Recording.allocate(env.config, seeds, env.shielded, T)
     start = time.perf_counter()
     obs, _ = env.reset(seed=seeds)
     policy.reset(seed=seeds[0])

@@ -9,20 +9,13 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
+from baselines.rollout import HEADLINE_METRICS
 from visform_env.cli import app
 from visform_env.config import list_scenarios
 
 runner = CliRunner()
 
-METRIC_KEYS = {
-    "min_barrier",
-    "violation_fraction",
-    "final_formation_error",
-    "rms_formation_error",
-    "shield_interventions",
-    "infeasible_steps",
-    "steps",
-}
+METRIC_KEYS = set(HEADLINE_METRICS)
 RUN_FILES = [
     "metrics.json",
     "timeseries.csv",

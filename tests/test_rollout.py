@@ -22,34 +22,14 @@ from baselines.rollout import (
 )
 from safety.qp import QPStatus
 from visform_env.config import load_scenario
-from visform_env.core import FormationCore
 
 
 def synthetic(scenario: str, T: int, B: int = 1, shielded: bool = True) -> Recording:
     cfg = load_scenario(scenario)
-    core = FormationCore(cfg)
-    R, F = core.n_robots, core.n_followers
-    return Recording(
-        config=cfg,
-        seeds=list(range(B)),
-        shielded=shielded,
-        t=np.arange(T + 1) * cfg.episode.dt,
-        poses=np.zeros((T + 1, B, R, 3)),
-        pixel=np.zeros((T + 1, B, F, 2, 2)),
-        seen=np.zeros((T + 1, B, F, 2), bool),
-        barrier=np.zeros((T + 1, B, F, 2)),
-        formation_error=np.zeros((T + 1, B, F, 2)),
-        visible=np.zeros((T + 1, B, F, 2), bool),
-        u_nominal=np.zeros((T, B, F, 2)),
-        u_safe=np.zeros((T, B, F, 2)),
-        delta=np.zeros((T, B, F)),
-        status=np.zeros((T, B, F), np.int8),
-        slack=np.zeros((T, B, F, 2)),
-        reward=np.zeros((T, B, F)),
-        length=np.full(B, T),
-        wall_time=1.0,
-        slot_mask=core.slot_mask.copy(),
-    )
+    rec = Recording.allocate(cfg, list(range(B)), shielded, T)
+    rec.t[:] = np.arange(T + 1) * cfg.episode.dt
+    rec.wall_time = 1.0
+    return rec
 
 
 def single_known() -> Recording:

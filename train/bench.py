@@ -155,13 +155,19 @@ def _single_env_rate(shield: bool, repeats: int, n: int = 400) -> float:
     rng = np.random.default_rng(0)
     acts = [{a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.possible_agents}
             for _ in range(64)]  # fmt: skip
+    return _parallel_env_rate(env, acts, repeats, n)
+
+
+def _parallel_env_rate(env, acts: list[dict], repeats: int, n: int) -> float:
+    """Steps per second of a PettingZoo parallel env cycling through prepared action dicts
+    (resetting when an episode ends), the same loop for visform and the peers."""
     state = {"k": 0}
 
     def run():
         for _ in range(n):
             if not env.agents:
                 env.reset()
-            env.step(acts[state["k"] % 64])
+            env.step(acts[state["k"] % len(acts)])
             state["k"] += 1
 
     return n / _median_time(run, repeats)
@@ -234,16 +240,7 @@ def bench_mpe2(repeats: int, n: int = 400) -> float | None:
     env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=25)
     env.reset(seed=0)
     acts = [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(64)]
-    state = {"k": 0}
-
-    def run():
-        for _ in range(n):
-            if not env.agents:
-                env.reset()
-            env.step(acts[state["k"] % 64])
-            state["k"] += 1
-
-    return n / _median_time(run, repeats)
+    return _parallel_env_rate(env, acts, repeats, n)
 
 
 def bench_vmas(repeats: int, num_envs: int = 1024) -> float | None:

@@ -50,7 +50,7 @@ class TrainConfig:
     shield: bool = True
     shield_penalty: float = 0.1
     learn_from: str = "proposed"
-    timesteps: int = 400_000
+    timesteps: int = 500_000
     seed: int = 0
     copies: int = 16
     n_steps: int = 128

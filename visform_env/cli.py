@@ -111,7 +111,7 @@ def run(
 ) -> None:
     """One episode: metrics.json, timeseries.csv and plots in --out."""
     from baselines.registry import resolve_policy
-    from baselines.rollout import episode_metrics, rollout, write_timeseries
+    from baselines.rollout import HEADLINE_METRICS, episode_metrics, rollout, write_timeseries
     from visform_env.io import write_json
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
@@ -144,15 +144,7 @@ def run(
             every=2,
             sets=sets,
         )
-    for key in (
-        "min_barrier",
-        "violation_fraction",
-        "final_formation_error",
-        "rms_formation_error",
-        "shield_interventions",
-        "infeasible_steps",
-        "steps",
-    ):
+    for key in HEADLINE_METRICS:
         typer.echo(
             f"{key:<24} {m[key]:.6g}" if isinstance(m[key], float) else f"{key:<24} {m[key]}"
         )
@@ -403,9 +395,7 @@ def benchmark(
 @app.command()
 def bench(
     quick: Annotated[bool, typer.Option(help="small sizes (for tests), not the targets")] = False,
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
-        "results/bench"
-    ),
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/bench"),
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
     from train.bench import BenchSpec, run_bench
