@@ -214,6 +214,18 @@ def _scenario_label(s: str) -> str:
     return Path(s).stem if s.endswith(".toml") else s
 
 
+def _trained_on(config: dict) -> str:
+    """The training scenario's name from a run's ``config.json`` (``train.ppo`` writes
+    ``{"train": {"scenario": name, ...}, "scenario": {resolved fields}}``)."""
+    train = config.get("train")
+    if isinstance(train, dict) and isinstance(train.get("scenario"), str):
+        return _scenario_label(train["scenario"])
+    scen = config.get("scenario")
+    if isinstance(scen, dict):
+        return str(scen.get("name", ""))
+    return _scenario_label(str(scen or ""))
+
+
 def parse_policy(name: str) -> PolicyChoice:
     """A policy name as the table shows it -> ``PolicyChoice`` (models are located, not yet
     loaded). Raises ``BenchmarkError`` for unknown names, ``ModelUnavailable`` for a shipped
@@ -249,7 +261,7 @@ def parse_policy(name: str) -> PolicyChoice:
     cfg = path.parent / "config.json"
     if cfg.is_file():
         try:
-            trained_on = _scenario_label(str(json.loads(cfg.read_text()).get("scenario", "")))
+            trained_on = _trained_on(json.loads(cfg.read_text()))
         except (json.JSONDecodeError, AttributeError) as e:
             raise ModelError(f"{str(cfg)!r} is not a training config: {e}") from e
     return PolicyChoice(name, "model", str(path), shield, _digest(path), trained_on)
