@@ -120,14 +120,16 @@ def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> f
 
 
 @njit(inline="always")
-def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa, T):
-    """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed."""
+def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, e2, kappa,
+                       T):  # fmt: skip
+    """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed and a
+    bound ``sqrt(e2)`` on an unpredictable displacement of the leader (``barrier_tightening``)."""
     nx, ny, j00, j01, j10, j11 = predict_jacobian_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     A0, A1 = gx * j00 + gy * j10, gx * j01 + gy * j11
     rhs = A0 * v0 + A1 * w0 - (h - target)
-    if kappa > 0.0:
-        rhs += kappa * predicted_barrier_std(gx, gy, T[2], T[3], dt, P)
+    if kappa > 0.0 or e2 > 0.0:
+        rhs += barrier_tightening(gx, gy, T[2], T[3], dt, P, kappa, e2)
     return A0, A1, rhs, h
 
 
@@ -141,34 +143,40 @@ def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, 
     by ``kappa`` standard deviations of the predicted barrier, ``sqrt(g_h . Sigma_r+ . g_h)``:
     a robust CBF against the follower's own estimation error.
     """
-    return discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa,
-                              step_terms(v0, w0, dt))
+    return discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, 0.0,
+                              kappa, step_terms(v0, w0, dt))  # fmt: skip
 
 
 @njit(inline="always")
-def predicted_barrier_std(gx, gy, c, s, dt, P) -> float:
-    """Standard deviation of the predicted barrier from the covariance ``P`` (4x4) of
-    ``(r, w)``: ``sqrt(g . Sigma_r+ . g)`` with ``Sigma_r+ = F[:2] P F[:2]^T``
-    (``visform_env.dynamics.fill_transition``, ``c, s = cos, sin`` of the turn) and ``g``
-    the gradient at the prediction."""
+def barrier_tightening(gx, gy, c, s, dt, P, kappa, e2) -> float:
+    """How much the discrete condition is tightened: ``sqrt(kappa^2 g.Sigma_r+.g + e2 |g'|^2)``.
+
+    ``Sigma_r+ = F[:2] P F[:2]^T`` is the covariance of the predicted position from the
+    covariance ``P`` (4x4) of ``(r, w)`` (``visform_env.dynamics.fill_transition``; ``c, s`` are
+    the cosine and sine of the turn), ``g`` the barrier's gradient at the prediction and ``g'``
+    that gradient in the frame before the turn. The first term is ``kappa`` standard deviations
+    of the predicted barrier (a robust CBF against the follower's own estimation error); the
+    second, ``sqrt(e2) |g'|``, bounds to first order what a displacement of the leader by up to
+    ``sqrt(e2)`` that no camera predicts can do to it. With ``kappa > 0`` it is ``kappa``
+    standard deviations for the covariance ``P + (e2 / kappa^2) diag(1, 1, 0, 0)``."""
     e, f = gx * c - gy * s, gx * s + gy * c  # g . F[:2] = (e, f, e dt, f dt)
     fx = (e, f, e * dt, f * dt)
     var = 0.0
     for i in range(4):
         for j in range(4):
             var += fx[i] * P[i, j] * fx[j]
-    return math.sqrt(max(var, 0.0))
+    return math.sqrt(max(kappa * kappa * var + e2 * (e * e + f * f), 0.0))
 
 
 @njit(inline="always")
-def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, kappa, T):
+def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, e2, kappa, T):
     """The exact discrete-time condition for the step ``T`` (``step_terms``), not linearised:
     ``(h(r+) - target - kappa sigma, h(r+))``."""
     nx, ny = predict_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     g = h - target
-    if kappa > 0.0:
-        g -= kappa * predicted_barrier_std(gx, gy, T[2], T[3], dt, P)
+    if kappa > 0.0 or e2 > 0.0:
+        g -= barrier_tightening(gx, gy, T[2], T[3], dt, P, kappa, e2)
     return g, h
 
 
@@ -176,8 +184,8 @@ def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
 def discrete_condition_point(x, y, wx, wy, v, w, target, a_m, a_n, hf, a, b, k, dt, P, kappa):
     """The exact discrete-time condition at ``u = (v, w)``, not linearised: returns
     ``(h(r+) - target - kappa sigma, h(r+))``."""
-    return discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, kappa,
-                                    step_terms(v, w, dt))
+    return discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, 0.0,
+                                    kappa, step_terms(v, w, dt))  # fmt: skip
 
 
 # --------------------------------------------------------------------------- array functions

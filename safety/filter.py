@@ -32,7 +32,6 @@ import numpy as np
 from safety.barrier import (
     barrier_grad_point,
     continuous_row_point,
-    discrete_condition_point,
     discrete_condition_terms,
     discrete_row_terms,
     discrete_target_point,
@@ -84,20 +83,30 @@ class SafetyFilter:
         self.model = FollowerModel.from_config(config)
         self.k = config.barrier.k
         self.batch_shape = tuple(batch_shape)
+        f = config.formation_graph
+        if not self.batch_shape or self.batch_shape[-1] != len(f.followers):
+            raise ValueError(
+                f"SafetyFilter: batch_shape must end in the number of followers "
+                f"({len(f.followers)}), got {self.batch_shape}"
+            )
         self.tracker = LeaderTracker.from_config(config, self.batch_shape)
         self.lb = self.model.lower
         self.ub = self.model.upper
         self.true_intr = config.camera.intrinsics()
         self._box = (*(float(x) for x in self.lb), *(float(x) for x in self.ub))
-        # a leader that is itself a follower can manoeuvre between frames: extra position
-        # variance (in robust sigmas) for those slots, 0 elsewhere
-        f = config.formation_graph
+        # a leader that is itself a follower can manoeuvre between frames: the square of the
+        # displacement bound for those slots, 0 elsewhere (``barrier_tightening``)
         follows = np.array([[f.slot_mask[i, s] and f.slot_leaders[i, s] != f.leader
                              for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
         eps = 1.5 * self.options.follower_leader_accel * config.episode.dt**2
-        kappa = self.options.robust
-        self._extra_var = np.where(follows, (eps / kappa) ** 2 if kappa > 0 else 0.0, 0.0)
+        extra = np.where(follows, eps**2, 0.0)
         n = self._n = math.prod(self.batch_shape)
+        # per follower and slot of the flattened batch: (n, 2), added inside the kernels (a
+        # copy of the covariance per call cost more than the filter's arithmetic)
+        self._extra_var = np.ascontiguousarray(
+            np.broadcast_to(extra, self.batch_shape[:-1] + extra.shape)
+        ).reshape(n, 2)
+        self._no_extra_var = np.zeros((n, 2))
         self._chunks = chunk_count(n)
         self._work = (
             np.empty((n, 2, 2)),
@@ -135,10 +144,6 @@ class SafetyFilter:
             rows = track.tracked
             vel_valid = track.vel_valid
             intr = model.intr
-        if self._extra_var.any() and opt.observe == "camera":
-            cov = cov.copy()
-            for d in range(2):
-                cov[..., d, d] += self._extra_var
         u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
         shape = u_nom.shape[:-1]
         n = math.prod(shape)
@@ -153,6 +158,7 @@ class SafetyFilter:
                   _c(vel_valid, b1).reshape(n, 2))  # fmt: skip
         u_last = _c(meas.u_last, f64).reshape(n, 2)
         r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
+        X = self._extra_var if opt.observe == "camera" else self._no_extra_var
         act = np.empty((n, 2), b1)
         u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
         vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
@@ -164,17 +170,19 @@ class SafetyFilter:
         # margin, so ftol keeps that at half the margin
         ftol = 0.5 * opt.margin * min(1.0, opt.gamma * model.dt) + QP_TOL
         if opt.solver == "exact":
-            _filter_kernel(*inputs, u_nom, u_last, self._box, *params, opt.gamma, opt.margin,
-                           opt.robust, discrete, opt.iterations, opt.slack_weight, QP_TOL, ftol,
+            rel_, vel_, P, rows_, vv_ = inputs
+            _filter_kernel(rel_, vel_, P, X, rows_, vv_, u_nom, u_last, self._box, *params,
+                           opt.gamma, opt.margin, opt.robust, discrete, opt.iterations,
+                           opt.slack_weight, QP_TOL, ftol,
                            r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
                            h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
         else:
             rel_, vel_, P, rows_, vv_ = inputs
             _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.gamma,
                         opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
-            g, st = self._general_qp(u_nom, r, wv, P, act, target, u, A, rhs, hp, best, slack,
+            g, st = self._general_qp(u_nom, r, wv, P, X, act, target, u, A, rhs, hp, best, slack,
                                      params, discrete, ftol)  # fmt: skip
-            _safeguard_finish_many(discrete, r, wv, P, act, target, u, g, st, best, ftol,
+            _safeguard_finish_many(discrete, r, wv, P, X, act, target, u, g, st, best, ftol,
                                    *params, opt.robust, hp, slack, u_nom, self._box, h_est,
                                    status, delta, act_out, h_pred)  # fmt: skip
         return FilterResult(
@@ -190,7 +198,7 @@ class SafetyFilter:
             velocity_valid=vvalid.reshape(shape + (2,)),
         )
 
-    def _general_qp(self, u_nom, r, wv, P, act, target, u, A, rhs, hp, best, slack, params,
+    def _general_qp(self, u_nom, r, wv, P, X, act, target, u, A, rhs, hp, best, slack, params,
                     discrete, ftol):  # fmt: skip
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
         cross-checks): the same steps, the QP solved in Python."""
@@ -214,12 +222,12 @@ class SafetyFilter:
             return g, st
         # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
         nominal = np.clip(u_nom, self.lb, self.ub)
-        _condition_many(r, wv, P, act, target, nominal, *params, opt.robust, hp, g)
+        _condition_many(r, wv, P, X, act, target, nominal, *params, opt.robust, hp, g)
         idle = g >= 0.0
         u[idle] = nominal[idle]
         todo = np.flatnonzero(~idle)
         for it in range(opt.iterations + 1):
-            _linearise_many(todo, r, wv, P, act, target, u, *params, opt.robust, A, rhs, hp,
+            _linearise_many(todo, r, wv, P, X, act, target, u, *params, opt.robust, A, rhs, hp,
                             best, g)  # fmt: skip
             if it > 0:
                 todo = todo[(g[todo] < -ftol) & (st[todo] == 0)]
@@ -274,7 +282,7 @@ def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b,
 
 
 @njit(inline="always")
-def _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs, hp,
+def _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs, hp,
                    best):  # fmt: skip
     """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
     (at its linearisation point a row is exact) and keeps the best point in ``best``."""
@@ -284,7 +292,7 @@ def _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa
     for s in range(2):
         A[i, s, 0], A[i, s, 1], rhs[i, s], hp[i, s] = discrete_row_terms(
             r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m, a_n,
-            hf, a, b, k, dt, P[i, s], kappa, T,
+            hf, a, b, k, dt, P[i, s], X[i, s], kappa, T,
         )  # fmt: skip
         if act[i, s]:
             g = min(g, A[i, s, 0] * ux + A[i, s, 1] * uy - rhs[i, s])
@@ -294,7 +302,7 @@ def _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa
 
 
 @njit
-def _condition_one(i, r, wv, P, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp):
+def _condition_one(i, r, wv, P, X, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp):
     """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
     writes the predicted barriers into ``hp[i]``."""
     g = math.inf
@@ -302,7 +310,7 @@ def _condition_one(i, r, wv, P, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, 
     for s in range(2):
         gs, hp[i, s] = discrete_condition_terms(
             r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf, a, b,
-            k, dt, P[i, s], kappa, T,
+            k, dt, P[i, s], X[i, s], kappa, T,
         )  # fmt: skip
         if act[i, s]:
             g = min(g, gs)
@@ -310,7 +318,7 @@ def _condition_one(i, r, wv, P, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, 
 
 
 @njit
-def _safeguard_one(i, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
+def _safeguard_one(i, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
                    kappa, hp, slack):  # fmt: skip
     """After the linearisations: if the solution misses the exact condition by more than
     ``ftol`` (the condition curves strongly near the image border and the linearisations did
@@ -326,7 +334,7 @@ def _safeguard_one(i, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n, hf,
         for _ in range(16):  # to 1.5e-5 of the segment
             mid = 0.5 * (lo + hi)
             vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
-            if _condition_one(i, r, wv, P, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
+            if _condition_one(i, r, wv, P, X, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
                               kappa, hp) >= 0.0:  # fmt: skip
                 hi = mid
             else:
@@ -335,13 +343,14 @@ def _safeguard_one(i, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n, hf,
     else:
         ux, uy, st = bx, by, 1
     u[i, 0], u[i, 1] = ux, uy
-    _condition_one(i, r, wv, P, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp)
+    _condition_one(i, r, wv, P, X, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp)
+    T = step_terms(ux, uy, dt)
     for s in range(2):  # the reported slack: the exact condition's violation
         slack[i, s] = 0.0
         if st == 1 and act[i, s]:
-            slack[i, s] = max(0.0, -discrete_condition_point(
-                r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m,
-                a_n, hf, a, b, k, dt, P[i, s], kappa)[0])  # fmt: skip
+            slack[i, s] = max(0.0, -discrete_condition_terms(
+                r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf,
+                a, b, k, dt, P[i, s], X[i, s], kappa, T)[0])  # fmt: skip
     return st
 
 
@@ -362,7 +371,7 @@ def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, acti
 
 
 @njit(parallel=True)
-def _filter_kernel(rel, vel, cov, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
+def _filter_kernel(rel, vel, cov, X, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
                    k, dt, gamma, margin, kappa, discrete, iterations, w, tol, ftol,
                    r, wv, act, target, A, rhs, hp, best,
                    u, status, slack, h_est, h_pred, vvalid, action, delta, nchunks):  # fmt: skip
@@ -392,7 +401,7 @@ def _filter_kernel(rel, vel, cov, rows_in, vvalid_in, u_nom, u_last, box, a_m, a
                 # the nominal itself meets the exact condition (the shield is idle): it is the
                 # optimum, no QP needed
                 cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-                g = _condition_one(i, r, wv, P, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
+                g = _condition_one(i, r, wv, P, X, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
                                    kappa, hp)  # fmt: skip
                 if g >= 0.0:
                     u[i, 0], u[i, 1] = cx, cy
@@ -401,7 +410,7 @@ def _filter_kernel(rel, vel, cov, rows_in, vvalid_in, u_nom, u_last, box, a_m, a
                 else:
                     iters = iterations
                 for it in range(iters + 1):  # sequential linearisation of the condition
-                    g = _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt,
+                    g = _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt,
                                        kappa, A, rhs, hp, best)  # fmt: skip
                     # done once a QP solution meets the exact condition, when the QP had to
                     # relax, or when the budget is spent; g is then the condition at u
@@ -417,7 +426,7 @@ def _filter_kernel(rel, vel, cov, rows_in, vvalid_in, u_nom, u_last, box, a_m, a
             for s in range(2):
                 slack[i, s] = si[s]
             if discrete:
-                st = _safeguard_one(i, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n,
+                st = _safeguard_one(i, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n,
                                     hf, a, b, k, dt, kappa, hp, slack)  # fmt: skip
             _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action,
                         h_pred)  # fmt: skip
@@ -432,27 +441,27 @@ def _setup_many(rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k
 
 
 @njit
-def _linearise_many(idx, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs,
+def _linearise_many(idx, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs,
                     hp, best, g):  # fmt: skip
     for i in idx:
-        g[i] = _linearise_one(i, r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A,
+        g[i] = _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A,
                               rhs, hp, best)  # fmt: skip
 
 
 @njit
-def _condition_many(r, wv, P, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, hp, g):
+def _condition_many(r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, hp, g):
     for i in range(u.shape[0]):
-        g[i] = _condition_one(i, r, wv, P, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
+        g[i] = _condition_one(i, r, wv, P, X, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
                               dt, kappa, hp)  # fmt: skip
 
 
 @njit
-def _safeguard_finish_many(discrete, r, wv, P, act, target, u, g, st, best, ftol, a_m, a_n, hf,
+def _safeguard_finish_many(discrete, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n, hf,
                            a, b, k, dt, kappa, hp, slack, u_nom, box, h_est, status, delta,
                            action, h_pred):  # fmt: skip
     for i in range(u.shape[0]):
         s_i = st[i]
         if discrete:
-            s_i = _safeguard_one(i, r, wv, P, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
+            s_i = _safeguard_one(i, r, wv, P, X, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
                                  hf, a, b, k, dt, kappa, hp, slack)  # fmt: skip
         _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, s_i, delta, action, h_pred)

@@ -419,3 +419,42 @@ def test_discrete_row_holds_exactly_at_the_linearisation_point():
         target = np.array(rng.uniform(0, 0.8))
         A, b, h_pred = discrete_row(r, w, u0, target, intr, 4, 0.05)
         assert (float(A @ u0) >= float(b)) == (h_pred >= target) or abs(h_pred - target) < 1e-12
+
+
+def test_displacement_bound_tightening():
+    """``e2`` in the row and condition terms (the shield's bound on a following leader's
+    manoeuvre): with ``kappa > 0`` it is the covariance widened by ``e2 / kappa^2`` in r; with
+    ``kappa = 0`` it tightens by ``sqrt(e2) |grad h|`` at the prediction, the first-order worst
+    case of a displacement of the leader by ``sqrt(e2)``."""
+    from safety.barrier import barrier_grad_point, discrete_condition_terms, discrete_row_terms
+    from visform_env.dynamics import predict_terms, step_terms
+
+    rng = np.random.default_rng(3)
+    i = INTR_DEFAULT
+    cam = (i.a_m, i.a_n, i.feature_height, i.a, i.b)
+    dt = 0.05
+    for _ in range(50):
+        L = rng.normal(size=(4, 4)) * 0.05
+        P = L @ L.T
+        e2, kappa = float(rng.uniform(0.0, 0.01)), float(rng.uniform(0.5, 3.0))
+        wide = P + np.diag([1.0, 1.0, 0.0, 0.0]) * e2 / kappa**2
+        x, y = rng.uniform(1.0, 5.0), rng.uniform(-1.0, 1.0)
+        wx, wy = rng.normal(size=2)
+        v, w = rng.uniform(-1.5, 1.5), rng.uniform(-2.0, 2.0)
+        T = step_terms(v, w, dt)
+        row = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, e2, kappa, T)
+        ref = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, wide, 0.0, kappa, T)
+        np.testing.assert_allclose(row, ref, rtol=1e-12, atol=1e-14)
+        cond = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, e2, kappa, T)
+        ref = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, wide, 0.0, kappa, T)
+        np.testing.assert_allclose(cond, ref, rtol=1e-12, atol=1e-14)
+        # without the robust term: the deterministic first-order bound
+        nx, ny = predict_terms(x, y, wx, wy, dt, T)
+        _, gx, gy = barrier_grad_point(nx, ny, *cam, 4)
+        bound = math.sqrt(e2) * math.hypot(gx, gy)
+        g0, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, 0.0, 0.0, T)
+        g1, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, e2, 0.0, T)
+        assert g0 - g1 == pytest.approx(bound, rel=1e-9, abs=1e-15)
+        r0 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, 0.0, 0.0, T)
+        r1 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, e2, 0.0, T)
+        assert r1[2] - r0[2] == pytest.approx(bound, rel=1e-9, abs=1e-15)

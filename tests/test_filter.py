@@ -183,6 +183,37 @@ def test_batched_filter_equals_per_env_shield():
     assert active > 20
 
 
+def test_follower_leader_bound_tightens_only_rows_to_a_following_leader():
+    """``shield.follower_leader_accel`` widens the position uncertainty of a leader that is
+    itself a follower (R3's R2), never of the formation's leader: on the same frames and random
+    proposals R2's input is unchanged and R3's differs; exact and Clarabel agree with it on."""
+    cfg = load_scenario("paper_triangle", {"episode.max_cycles": 80})
+    assert cfg.shield.follower_leader_accel > 0
+    env = BatchedFormationEnv(cfg, 1, shield=True, autoreset=False)
+    no_bound = load_scenario(cfg, shield={"follower_leader_accel": 0}).shield
+    loose = SafetyFilter(cfg, (1, 2), no_bound)
+    clarabel = SafetyFilter(cfg, (1, 2), load_scenario(cfg, shield={"solver": "clarabel"}).shield)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    r3_differs = 0
+    for _ in range(80):
+        action = rng.uniform(-1, 1, (1, 2, 2))
+        ref, ref_cl = loose.filter(obs, action), clarabel.filter(obs, action)
+        obs, _, _, _, info = env.step(action)
+        res = info["shield"]
+        np.testing.assert_array_equal(res.u_safe[0, 0], ref.u_safe[0, 0])
+        np.testing.assert_array_equal(ref_cl.status, res.status)
+        np.testing.assert_allclose(ref_cl.u_safe, res.u_safe, atol=1e-5)
+        r3_differs += int(np.any(res.u_safe[0, 1] != ref.u_safe[0, 1]))
+    assert r3_differs > 10
+
+
+def test_filter_batch_shape_must_end_in_the_followers():
+    cfg = load_scenario("paper_triangle")
+    with pytest.raises(ValueError, match=r"number of followers \(2\), got \(4, 3\)"):
+        SafetyFilter(cfg, (4, 3))
+
+
 def test_batched_env_copies_follow_the_single_envs():
     """The batched env behind the filter tracks the wrapped single envs (float32 rounding of
     the actions lets them drift apart only slowly)."""

@@ -283,8 +283,6 @@ def test_resume_continues_from_the_checkpoint(resumed):
     assert steps[-1] == N
 
 
-
-
 def test_resume_after_ctrl_c_equals_the_uninterrupted_run(resumed):
     assert resumed["resumed"] is not None
     diff = _max_diff(_params(resumed["whole"]), _params(resumed["resumed"]))
@@ -765,4 +763,3 @@ def test_shipped_model_evaluates_through_the_cli(tmp_path):
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["shield"] is True and len(m["episodes"]) == 2
     assert math.isfinite(m["aggregate"]["final_formation_error"]["mean"])
-

@@ -477,11 +477,12 @@ class ShieldConfig:
     ``robust`` tightens the discrete condition by that many standard deviations of the
     predicted barrier, from the estimator's covariance (0: off). ``follower_leader_accel``
     (m/s^2) bounds how hard a leader that is itself a follower may manoeuvre between two frames:
-    it adds a position uncertainty ``1.5 a dt^2`` (held as ``robust`` sigmas) to those leaders,
-    whose next move a camera cannot predict (0: off; needs ``robust > 0``). Without it a
-    manoeuvring R2 pushed R3's barrier below zero on random_triangle (1 seed in 10, nominal
-    controller); with 10 m/s^2 no violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in barrier
-    units: with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge."""
+    the discrete condition is tightened against a displacement of up to ``1.5 a dt^2`` of those
+    leaders, whose next move a camera cannot predict (0: off; combined with ``robust``, see
+    ``safety.barrier.barrier_tightening``). Without it a manoeuvring R2 pushed R3's barrier
+    below zero on random_triangle (1 seed in 10, nominal controller); with 10 m/s^2 no
+    violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in barrier units:
+    with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge."""
 
     gamma: float = 2.0
     margin: float = 0.05
