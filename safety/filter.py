@@ -61,7 +61,7 @@ class FilterResult:
 
     @property
     def active(self) -> np.ndarray:
-        return (self.delta > 1e-9) | (self.status != QPStatus.OPTIMAL)
+        return (self.delta > 1e-9) | (self.status != _OPTIMAL)
 
 
 class SafetyFilter:
@@ -240,6 +240,7 @@ class SafetyFilter:
         return g, st
 
 
+_OPTIMAL = int(QPStatus.OPTIMAL)  # an IntEnum member costs microseconds in an array compare
 #: Placeholder relative position for slots without a row: keeps the row maths finite.
 _SAFE_REL = np.array([1.0, 0.0])
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.

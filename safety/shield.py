@@ -43,6 +43,7 @@ class SafetyShield(BaseParallelWrapper):
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
+        self._slot_views: list | None = None
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -82,28 +83,36 @@ class SafetyShield(BaseParallelWrapper):
         return out
 
     def _add_infos(self, res: FilterResult, base, infos: dict) -> None:
-        """The shield's per-agent entries (see the module docstring)."""
+        """The shield's per-agent entries (see the module docstring). The result's arrays are
+        fresh every step, so the entries may be views of them."""
+        if self._slot_views is None:  # each agent's leader slots: as a slice where contiguous
+            self._slot_views = [
+                (slice(int(s[0]), int(s[-1]) + 1) if np.all(np.diff(s) == 1) else s, s.tolist())
+                for s in base._slots
+            ]
         active = res.active[0].tolist()
         delta = res.delta[0].tolist()
         status = res.status[0].tolist()
         rows = res.rows[0].tolist()
         nominal = base.core.input_to_action(res.u_nominal[0]).astype(np.float32)
+        action, slack = res.action[0], res.slack[0]
+        h_est, h_pred = res.barrier_est[0], res.barrier_pred[0]
         for agent, info in infos.items():
             i = base._index[agent]
-            slots = base._slots[i]
+            slots, slot_list = self._slot_views[i]
             names = base.core.leader_names[i]
-            seen = [rows[i][s] for s in slots]
+            seen = [rows[i][s] for s in slot_list]
             info.update({
                 "shield_active": active[i],
                 "action_nominal": nominal[i],
-                "action_safe": res.action[0, i].copy(),
+                "action_safe": action[i],
                 "shield_delta": delta[i],
                 "qp_status": _STATUS_NAMES[status[i]],
-                "slack": res.slack[0, i, slots],
+                "slack": slack[i, slots],
                 "shield_rows": [n for n, r in zip(names, seen, strict=True) if r],
                 "leaders_out_of_view": [n for n, r in zip(names, seen, strict=True) if not r],
-                "barrier_estimate": res.barrier_est[0, i, slots],
-                "barrier_predicted": res.barrier_pred[0, i, slots],
+                "barrier_estimate": h_est[i, slots],
+                "barrier_predicted": h_pred[i, slots],
             })  # fmt: skip
 
 
