@@ -1084,8 +1084,8 @@ def calibration_paragraph(rows: list[dict[str, Any]]) -> str:
             view_ok.append(p)
         elif v_max - v_ref <= VIEW_TOLERANCE:
             view = (
-                f"violated no more than when calibrated ({_fmt(v_ref)} at {_fmt(ref)}, at most "
-                f"{_fmt(v_max)})"
+                f"violated about as often as when calibrated ({_fmt(v_ref)} at {_fmt(ref)}, "
+                f"at most {_fmt(v_max)})"
             )
         else:
             view = (
