@@ -153,9 +153,9 @@ class SafetyFilter:
             )
         u_nom = u_nom.reshape(n, 2)
         f64, b1 = np.float64, np.bool_
-        inputs = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
-                  _c(cov, f64).reshape(n, 2, 4, 4), _c(rows, b1).reshape(n, 2),
-                  _c(vel_valid, b1).reshape(n, 2))  # fmt: skip
+        rel_, vel_, P = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
+                         _c(cov, f64).reshape(n, 2, 4, 4))  # fmt: skip
+        rows_, vv_ = _c(rows, b1).reshape(n, 2), _c(vel_valid, b1).reshape(n, 2)
         u_last = _c(meas.u_last, f64).reshape(n, 2)
         r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
         X = self._extra_var if opt.observe == "camera" else self._no_extra_var
@@ -170,14 +170,12 @@ class SafetyFilter:
         # margin, so ftol keeps that at half the margin
         ftol = 0.5 * opt.margin * min(1.0, opt.gamma * model.dt) + QP_TOL
         if opt.solver == "exact":
-            rel_, vel_, P, rows_, vv_ = inputs
             _filter_kernel(rel_, vel_, P, X, rows_, vv_, u_nom, u_last, self._box, *params,
                            opt.gamma, opt.margin, opt.robust, discrete, opt.iterations,
                            opt.slack_weight, QP_TOL, ftol,
                            r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
                            h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
         else:
-            rel_, vel_, P, rows_, vv_ = inputs
             _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.gamma,
                         opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, X, act, target, u, A, rhs, hp, best, slack,

@@ -43,7 +43,12 @@ class SafetyShield(BaseParallelWrapper):
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
-        self._slot_views: list | None = None
+        # each agent's leader slots, as a slice where contiguous (a view, not a copy, of the
+        # filter's fresh per-step arrays) and as a list
+        self._slot_views = [
+            (slice(int(s[0]), int(s[-1]) + 1) if np.all(np.diff(s) == 1) else s, s.tolist())
+            for s in base._slots
+        ]
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -85,11 +90,6 @@ class SafetyShield(BaseParallelWrapper):
     def _add_infos(self, res: FilterResult, base, infos: dict) -> None:
         """The shield's per-agent entries (see the module docstring). The result's arrays are
         fresh every step, so the entries may be views of them."""
-        if self._slot_views is None:  # each agent's leader slots: as a slice where contiguous
-            self._slot_views = [
-                (slice(int(s[0]), int(s[-1]) + 1) if np.all(np.diff(s) == 1) else s, s.tolist())
-                for s in base._slots
-            ]
         active = res.active[0].tolist()
         delta = res.delta[0].tolist()
         status = res.status[0].tolist()
