@@ -24,8 +24,6 @@ but outside the image). The panel title gives the true barrier values.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -43,6 +41,7 @@ from matplotlib.patches import Patch, Polygon, Rectangle
 
 from visform_env.camera import project
 from visform_env.core import FormationCore, SimState
+from visform_env.io import atomic_write
 from visform_env.trajectories import leader_state
 
 #: |formation error| (m) at the red end of the edge colour scale (green is 0).
@@ -633,12 +632,6 @@ class Renderer:
         self._background = None
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def save_gif(frames: Sequence[np.ndarray], path: str | Path, fps: int = 20) -> Path:
     """Write ``frames`` (each ``(H, W, 3)`` uint8, all one shape) as a GIF looping forever.
 
@@ -669,20 +662,15 @@ def save_gif(frames: Sequence[np.ndarray], path: str | Path, fps: int = 20) -> P
         images.append(Image.fromarray(arr))
     if not path.parent.is_dir():
         raise ValueError(f"path: directory {str(path.parent)!r} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            images[0].save(
-                fh,
-                format="GIF",
-                save_all=True,
-                append_images=images[1:],
-                duration=round(1000 / fps),
-                loop=0,
-            )
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; give it a normal mode
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(
+        path,
+        lambda fh: images[0].save(
+            fh,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=round(1000 / fps),
+            loop=0,
+        ),
+        mode="wb",
+    )
