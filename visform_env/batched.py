@@ -115,7 +115,7 @@ class BatchedFormationEnv:
         if shield_info is not None:
             info["shield"] = shield_info
         if resetting:
-            info["final_observation"] = obs.copy()
+            info["final_observation"] = obs  # fresh from observe(); obs is rebound below
             idx = np.flatnonzero(done)
             self.core.reset(self.state, self.rngs, idx)
             if self.filter is not None:

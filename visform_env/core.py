@@ -93,7 +93,6 @@ class FormationCore:
             for row, mask in zip(self.slot_leaders, self.slot_mask, strict=True)
         )
         self.intr_true = config.camera.intrinsics()
-        self.intr_assumed = config.camera.intrinsics(config.noise.focal_scale)
         self.k = config.barrier.k
         self.dt = config.episode.dt
         self.max_steps = config.episode.steps
@@ -199,11 +198,11 @@ class FormationCore:
     def _capture(self, state: SimState, pixel: np.ndarray, rngs, idx: np.ndarray | None) -> None:
         """One camera frame per copy: noise, rounding, dropout; pushed into the delay line."""
         noise = self.config.noise
+        if idx is None and self.delay:  # a step: the delay line moves on by one frame
+            state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
+            state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
         if idx is None and not (noise.any or noise.round_pixels):
             # the common case, a perfect camera: one pass, no temporaries
-            if self.delay:
-                state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
-                state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
             _capture_kernel(pixel, state.visible, state.pixel_hist[:, 0], state.seen_hist[:, 0])
             return
         seen = state.visible.copy()
@@ -220,14 +219,9 @@ class FormationCore:
             pixel = np.round(pixel)
         if noise.pixel_std > 0 or noise.round_pixels:
             # a detector reports only points that land inside the image
-            seen &= (np.abs(pixel[..., 0]) <= self.intr_true.a) & (
-                np.abs(pixel[..., 1]) <= self.intr_true.b
-            )
+            seen = in_image(pixel, seen, self.intr_true)
         pixel = np.where(seen[..., None], pixel, 0.0)
         if idx is None:
-            if self.delay:
-                state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
-                state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
             state.pixel_hist[:, 0] = pixel
             state.seen_hist[:, 0] = seen
         else:  # a reset: the delay line holds only this first frame

@@ -59,6 +59,19 @@ def _figure_eight(t, x0, y0, hd, size, rate, pos, heading, vel):
         heading[i] = wrap(math.atan2(vel[i, 1], vel[i, 0]))
 
 
+@lru_cache(maxsize=32)
+def _waypoint_table(waypoints: tuple, loop: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The path's corners (closed when ``loop``) and the arc length at each, built once per
+    path rather than at every step (read-only: the cache shares them)."""
+    pts = np.asarray(waypoints, dtype=np.float64)
+    if loop:
+        pts = np.vstack((pts, pts[:1]))
+    cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))))
+    pts.setflags(write=False)
+    cum.setflags(write=False)
+    return pts, cum
+
+
 @njit
 def _waypoints(t, pts, cum, speed, loop, pos, heading, vel):
     """Straight segments between ``pts`` at constant speed; ``cum`` the arc length at each."""
@@ -101,10 +114,7 @@ def leader_state(cfg: LeaderConfig, t: np.ndarray | float) -> tuple[np.ndarray, 
         _figure_eight(tf, *cfg.start, math.radians(cfg.heading_deg), cfg.size, rate, pos,
                       heading, vel)  # fmt: skip
     elif kind == "waypoints":
-        pts = np.asarray(cfg.waypoints, dtype=np.float64)
-        if cfg.loop:
-            pts = np.vstack((pts, pts[:1]))
-        cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))))
+        pts, cum = _waypoint_table(cfg.waypoints, cfg.loop)
         _waypoints(tf, pts, cum, cfg.speed, cfg.loop, pos, heading, vel)
     else:  # stationary
         pos[:] = cfg.start
