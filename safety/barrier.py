@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from visform_env.camera import Intrinsics, pixel_jacobian_point, project_point
-from visform_env.dynamics import predict_jacobian_terms, predict_terms, step_terms
+from visform_env.dynamics import flat_batch, predict_jacobian_terms, predict_terms, step_terms
 from visform_env.jit import njit
 
 #: Reported barrier values are floored here: h -> -inf as the leader nears the camera plane, and
@@ -191,12 +191,6 @@ def discrete_condition_point(x, y, wx, wy, v, w, target, a_m, a_n, hf, a, b, k, 
 # --------------------------------------------------------------------------- array functions
 
 
-def _rows(*arrays, last):
-    from visform_env.dynamics import _flat
-
-    return _flat(*arrays, last=last)
-
-
 @njit
 def _barrier_many(p, a, b, k, out):
     for i in range(p.shape[0]):
@@ -254,7 +248,7 @@ def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h
 
 def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """h of eq. (12) from centred pixel coordinates ``(..., 2)``."""
-    (p,), lead = _rows(pixel, last=((2,),))
+    (p,), lead = flat_batch(pixel, last=((2,),))
     out = np.empty(p.shape[0])
     _barrier_many(p, float(a), float(b), int(k), out)
     return out.reshape(lead)
@@ -262,7 +256,7 @@ def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
 
 def barrier_grad_pixel(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """``dh/d(m, n)``, shape ``(..., 2)``."""
-    (p,), lead = _rows(pixel, last=((2,),))
+    (p,), lead = flat_batch(pixel, last=((2,),))
     out = np.empty_like(p)
     _grad_pixel_many(p, float(a), float(b), int(k), out)
     return out.reshape(lead + (2,))
@@ -272,7 +266,7 @@ def barrier_and_grad(
     rel_body: np.ndarray, intr: Intrinsics, k: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """``h(r)`` and ``grad_r h``, ``(...,)`` and ``(..., 2)``, for ``x_F > 0``."""
-    (r,), lead = _rows(rel_body, last=((2,),))
+    (r,), lead = flat_batch(rel_body, last=((2,),))
     h, g = np.empty(r.shape[0]), np.empty_like(r)
     _barrier_grad_many(r, *intr.params, int(k), h, g)
     return h.reshape(lead), g.reshape(lead + (2,))
@@ -283,7 +277,7 @@ def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
 
     Behind the camera (``x_F <= 0``) the projection does not exist and the floor is reported.
     """
-    (r,), lead = _rows(rel_body, last=((2,),))
+    (r,), lead = flat_batch(rel_body, last=((2,),))
     out = np.empty(r.shape[0])
     _true_barrier_many(r, *intr.params, int(k), out)
     return out.reshape(lead)
@@ -302,7 +296,7 @@ def continuous_row(
     ``A = L_G h = grad_r h . M(r)`` ``(..., 2)``; ``b = -gamma (h - margin) - dh/dt`` with
     ``dh/dt = grad_r h . w`` the leader's contribution.
     """
-    (r, w), lead = _rows(rel_body, vel_leader_body, last=((2,), (2,)))
+    (r, w), lead = flat_batch(rel_body, vel_leader_body, last=((2,), (2,)))
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
     _continuous_many(r, w, *intr.params, int(k), float(gamma), float(margin), A, rhs, h)
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)
@@ -336,7 +330,7 @@ def discrete_row(
     """
     if cov is None:
         cov, kappa = np.zeros((4, 4)), 0.0
-    (r, w, u, tgt, P), lead = _rows(
+    (r, w, u, tgt, P), lead = flat_batch(
         rel_body, vel_leader_body, u0, target, cov, last=((2,), (2,), (2,), (), (4, 4))
     )
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from visform_env.dynamics import flat_batch
 from visform_env.jit import njit
 
 # Depth below which a feature point counts as "on the camera": projecting it would overflow.
@@ -142,18 +143,9 @@ def _pixel_jacobian_many(r, a_m, a_n, hf, J):
         J[i, 1, 1] = 0.0
 
 
-def _vec(x: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
-    """``(..., 2)`` as a contiguous ``(N, 2)`` float64 array, and the leading shape."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.ascontiguousarray(x.reshape(-1, 2)), x.shape[:-1]
-
-
 def rotate_world_to_body(vec_world: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """``R(theta)^T vec``: a world-frame vector ``(..., 2)`` expressed in the body frame."""
-    vec_world, theta = np.asarray(vec_world, np.float64), np.asarray(theta, np.float64)
-    lead = np.broadcast_shapes(vec_world.shape[:-1], theta.shape)
-    v = np.ascontiguousarray(np.broadcast_to(vec_world, lead + (2,)).reshape(-1, 2))
-    th = np.ascontiguousarray(np.broadcast_to(theta, lead).reshape(-1))
+    (v, th), lead = flat_batch(vec_world, theta, last=((2,), ()))
     out = np.empty_like(v)
     _rotate_many(v, th, out)
     return out.reshape(lead + (2,))
@@ -175,7 +167,7 @@ def project(rel_body: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndar
     (``x_F <= MIN_DEPTH``) the projection does not exist; ``pixel`` is then zero so that
     nothing downstream sees inf or NaN, and ``in_front`` is False.
     """
-    r, shape = _vec(rel_body)
+    (r,), shape = flat_batch(rel_body, last=((2,),))
     pix, ok = np.empty_like(r), np.empty(r.shape[0], dtype=bool)
     _project_many(r, intr.a_m, intr.a_n, intr.feature_height, pix, ok)
     return pix.reshape(shape + (2,)), ok.reshape(shape)
@@ -188,7 +180,7 @@ def backproject(pixel: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.nda
     optical centre; elsewhere (an empty slot, a corrupted pixel) ``rel_body`` is zero and
     ``valid`` False.
     """
-    p, shape = _vec(pixel)
+    (p,), shape = flat_batch(pixel, last=((2,),))
     rel, ok = np.empty_like(p), np.empty(p.shape[0], dtype=bool)
     _backproject_many(p, intr.a_m, intr.a_n, intr.feature_height, rel, ok)
     return rel.reshape(shape + (2,)), ok.reshape(shape)
@@ -201,7 +193,7 @@ def in_image(pixel: np.ndarray, in_front: np.ndarray, intr: Intrinsics) -> np.nd
 
 def pixel_jacobian(rel_body: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """``d(m, n)/d(x_F, y_F)`` of eq. (6), shape ``(..., 2, 2)``; valid for ``x_F > 0``."""
-    r, shape = _vec(rel_body)
+    (r,), shape = flat_batch(rel_body, last=((2,),))
     J = np.empty((r.shape[0], 2, 2))
     _pixel_jacobian_many(r, intr.a_m, intr.a_n, intr.feature_height, J)
     return J.reshape(shape + (2, 2))

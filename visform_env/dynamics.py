@@ -227,8 +227,9 @@ def _wrap_many(th, out):
         out[i] = wrap(th[i])
 
 
-def _flat(*arrays: np.ndarray, last: tuple[int, ...]):
-    """Broadcast arrays over their leading dims; each flattened to ``(N, *last_i)``."""
+def flat_batch(*arrays: np.ndarray, last: tuple[tuple[int, ...], ...]):
+    """Broadcast float64 arrays over their leading dims, each flattened to a contiguous
+    ``(N, *last_i)``; returns them and the leading shape (the array functions' common front)."""
     arrays = [np.asarray(a, dtype=np.float64) for a in arrays]
     lead = np.broadcast_shapes(
         *(a.shape[: a.ndim - len(t)] for a, t in zip(arrays, last, strict=True))
@@ -254,7 +255,7 @@ def unicycle_displacement(u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndar
     Returns ``(dp_body, dtheta)``: ``(..., 2)`` in the body frame at the start of the step, and
     ``(...,)``.
     """
-    (uf,), lead = _flat(u, last=((2,),))
+    (uf,), lead = flat_batch(u, last=((2,),))
     dp, dth = np.empty_like(uf), np.empty(uf.shape[0])
     _displacement_many(uf, dt, dp, dth)
     return dp.reshape(lead + (2,)), dth.reshape(lead)
@@ -262,7 +263,7 @@ def unicycle_displacement(u: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndar
 
 def unicycle_step(pose: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     """Pose after ``dt`` with constant ``u``, exact integration of eq. (1), heading wrapped."""
-    (pf, uf), lead = _flat(pose, u, last=((3,), (2,)))
+    (pf, uf), lead = flat_batch(pose, u, last=((3,), (2,)))
     out = np.empty_like(pf)
     _step_many(pf, uf, dt, out)
     return out.reshape(lead + (3,))
@@ -286,7 +287,7 @@ def predict_relative(
     ``vel_leader_body`` is the leader's world velocity expressed in the current F_i; the leader is
     assumed to hold it over the step (eq. 2), the follower applies ``u`` exactly (eq. 1).
     """
-    (r, w, uf), lead = _flat(rel_body, vel_leader_body, u, last=((2,), (2,), (2,)))
+    (r, w, uf), lead = flat_batch(rel_body, vel_leader_body, u, last=((2,), (2,), (2,)))
     out = np.empty_like(r)
     _predict_many(r, w, uf, dt, out, np.empty((1, 2, 2)), False)
     return out.reshape(lead + (2,))
@@ -299,7 +300,7 @@ def predict_relative_jacobian(
 
     ``J[..., :, 0] = d r+/dv``, ``J[..., :, 1] = d r+/domega``.
     """
-    (r, w, uf), lead = _flat(rel_body, vel_leader_body, u, last=((2,), (2,), (2,)))
+    (r, w, uf), lead = flat_batch(rel_body, vel_leader_body, u, last=((2,), (2,), (2,)))
     out, J = np.empty_like(r), np.empty((r.shape[0], 2, 2))
     _predict_many(r, w, uf, dt, out, J, True)
     return out.reshape(lead + (2,)), J.reshape(lead + (2, 2))
@@ -313,7 +314,7 @@ def leader_velocity_body(
     The exact inverse of ``predict_relative``: the follower's own motion ``u_prev`` over the
     last step is removed, so a stationary leader gives zero whatever the follower did.
     """
-    (p, n, uf), lead = _flat(rel_prev, rel_now, u_prev, last=((2,), (2,), (2,)))
+    (p, n, uf), lead = flat_batch(rel_prev, rel_now, u_prev, last=((2,), (2,), (2,)))
     out = np.empty_like(p)
     _velocity_many(p, n, uf, dt, out)
     return out.reshape(lead + (2,))
