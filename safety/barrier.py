@@ -180,14 +180,6 @@ def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
     return g, h
 
 
-@njit
-def discrete_condition_point(x, y, wx, wy, v, w, target, a_m, a_n, hf, a, b, k, dt, P, kappa):
-    """The exact discrete-time condition at ``u = (v, w)``, not linearised: returns
-    ``(h(r+) - target - kappa sigma, h(r+))``."""
-    return discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, 0.0,
-                                    kappa, step_terms(v, w, dt))  # fmt: skip
-
-
 # --------------------------------------------------------------------------- array functions
 
 
@@ -250,7 +242,7 @@ def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """h of eq. (12) from centred pixel coordinates ``(..., 2)``."""
     (p,), lead = flat_batch(pixel, last=((2,),))
     out = np.empty(p.shape[0])
-    _barrier_many(p, float(a), float(b), int(k), out)
+    _barrier_many(p, float(a), float(b), validate_k(k), out)
     return out.reshape(lead)
 
 
@@ -258,7 +250,7 @@ def barrier_grad_pixel(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndar
     """``dh/d(m, n)``, shape ``(..., 2)``."""
     (p,), lead = flat_batch(pixel, last=((2,),))
     out = np.empty_like(p)
-    _grad_pixel_many(p, float(a), float(b), int(k), out)
+    _grad_pixel_many(p, float(a), float(b), validate_k(k), out)
     return out.reshape(lead + (2,))
 
 
@@ -268,7 +260,7 @@ def barrier_and_grad(
     """``h(r)`` and ``grad_r h``, ``(...,)`` and ``(..., 2)``, for ``x_F > 0``."""
     (r,), lead = flat_batch(rel_body, last=((2,),))
     h, g = np.empty(r.shape[0]), np.empty_like(r)
-    _barrier_grad_many(r, *intr.params, int(k), h, g)
+    _barrier_grad_many(r, *intr.params, validate_k(k), h, g)
     return h.reshape(lead), g.reshape(lead + (2,))
 
 
@@ -279,7 +271,7 @@ def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
     """
     (r,), lead = flat_batch(rel_body, last=((2,),))
     out = np.empty(r.shape[0])
-    _true_barrier_many(r, *intr.params, int(k), out)
+    _true_barrier_many(r, *intr.params, validate_k(k), out)
     return out.reshape(lead)
 
 
@@ -298,7 +290,7 @@ def continuous_row(
     """
     (r, w), lead = flat_batch(rel_body, vel_leader_body, last=((2,), (2,)))
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
-    _continuous_many(r, w, *intr.params, int(k), float(gamma), float(margin), A, rhs, h)
+    _continuous_many(r, w, *intr.params, validate_k(k), float(gamma), float(margin), A, rhs, h)
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)
 
 
@@ -334,5 +326,5 @@ def discrete_row(
         rel_body, vel_leader_body, u0, target, cov, last=((2,), (2,), (2,), (), (4, 4))
     )
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
-    _discrete_many(r, w, u, tgt, *intr.params, int(k), float(dt), P, float(kappa), A, rhs, h)
+    _discrete_many(r, w, u, tgt, *intr.params, validate_k(k), float(dt), P, float(kappa), A, rhs, h)
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)

@@ -37,7 +37,7 @@ from safety.barrier import (
     discrete_target_point,
 )
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
-from safety.qp_kernel import qp_point
+from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.dynamics import step_terms
 from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
@@ -239,8 +239,6 @@ class SafetyFilter:
 
 
 _OPTIMAL = int(QPStatus.OPTIMAL)  # an IntEnum member costs microseconds in an array compare
-#: Placeholder relative position for slots without a row: keeps the row maths finite.
-_SAFE_REL = np.array([1.0, 0.0])
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
 
@@ -270,7 +268,7 @@ def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b,
         ok = rows_in[i, s] and math.isfinite(x) and math.isfinite(y) and x > 0.0
         act[i, s] = ok
         vvalid[i, s] = vvalid_in[i, s] and fin and ok
-        if not ok:
+        if not ok:  # a placeholder in front of the camera keeps the row maths finite
             x, y = 1.0, 0.0
         r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1] = x, y, wx, wy
         h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
@@ -380,7 +378,7 @@ def _filter_kernel(rel, vel, cov, X, rows_in, vvalid_in, u_nom, u_last, box, a_m
     lbx, lby, ubx, uby = box[0], box[1], box[2], box[3]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
         Ai, bi, ai, si = np.empty((2, 2)), np.empty(2), np.empty(2, np.bool_), np.empty(2)
-        work = np.empty((10, 20))  # qp_kernel.workspace(2)
+        work = workspace(2)
         for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
             _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k,
                        dt, gamma, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip

@@ -214,6 +214,7 @@ def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
     return work[4, best2], work[5, best2]
 
 
+@njit
 def workspace(m: int) -> np.ndarray:
     """Scratch space for ``qp_point`` with ``m`` rows (allocate once, reuse)."""
     return np.empty((10, max(m, 5 * (1 << m))))
@@ -262,7 +263,7 @@ def qp_many(u0, A, b, active, lb, ub, w, tol, u, status, slack):
     """``qp_point`` for N instances: ``u0 (N, 2)``, ``A (N, m, 2)``, ``b``/``active (N, m)``,
     bounds ``(N, 2)``; outputs ``u (N, 2)``, ``status (N,)``, ``slack (N, m)``."""
     m = b.shape[1]
-    work = np.empty((10, max(m, 5 * (1 << m))))
+    work = workspace(m)
     Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, dtype=np.bool_), np.empty(m)
     for i in range(u0.shape[0]):
         for j in range(m):  # per-instance copies, not views (views cost reference counting)

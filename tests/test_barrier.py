@@ -458,3 +458,19 @@ def test_displacement_bound_tightening():
         r0 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, 0.0, 0.0, T)
         r1 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, e2, 0.0, T)
         assert r1[2] - r0[2] == pytest.approx(bound, rel=1e-9, abs=1e-15)
+
+
+@pytest.mark.parametrize("k", [3, 0, 4.0, True])
+def test_array_functions_reject_a_bad_k(k):
+    """The numpy-facing functions validate k like the config does: an odd k would not bound
+    negative pixels, and a silent int() of a float or bool would hide a caller's mistake."""
+    pixel = np.array([[10.0, 5.0]])
+    rel = np.array([[2.0, 0.3]])
+    for call in (
+        lambda: barrier(pixel, 320.0, 240.0, k),
+        lambda: barrier_grad_pixel(pixel, 320.0, 240.0, k),
+        lambda: barrier_and_grad(rel, INTR_DEFAULT, k),
+        lambda: true_barrier(rel, INTR_DEFAULT, k),
+    ):
+        with pytest.raises(ValueError, match="barrier k must be an even integer"):
+            call()
