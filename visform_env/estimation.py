@@ -366,9 +366,7 @@ def _track_kernel(
                 out_vvalid[i, s] = vvalid[i, s]
                 # latency compensation: carry the estimate to now with the own inputs since
                 rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
-                for p in range(4):
-                    for c in range(4):
-                        Pn[p, c] = P[i, s, p, c]
+                _copy44(P[i, s], Pn)
                 for j in range(delay - 1, -1, -1):
                     v, w = u_hist[j, i, 0], u_hist[j, i, 1]
                     if tracked:
@@ -378,9 +376,7 @@ def _track_kernel(
                     _copy44(Pp, Pn)
                 out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
                 out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
-                for p in range(4):
-                    for c in range(4):
-                        out_P[i, s, p, c] = Pn[p, c]
+                _copy44(Pn, out_P[i, s])
             fresh[i] = False
 
 
