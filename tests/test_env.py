@@ -336,12 +336,15 @@ def test_step_after_the_end_raises_and_reset_revives():
 
 
 def test_max_cycles_setter():
+    """The setter checks what the constructor checks (one helper serves both)."""
     env = visform_env.parallel_env("paper_single")
     env.max_cycles = 5
     assert env.max_cycles == 5
-    for bad in (0, -1, 2.5, "5"):
-        with pytest.raises(ValueError, match="max_cycles"):
+    for bad in (0, -1, 2.5, "5", True):
+        with pytest.raises(ValueError, match="max_cycles: expected an integer >= 1"):
             env.max_cycles = bad
+        with pytest.raises(ValueError, match="max_cycles: expected an integer >= 1"):
+            visform_env.parallel_env("paper_single", max_cycles=bad)
 
 
 def test_bad_render_mode():
@@ -575,3 +578,4 @@ def test_action_space_seeding_is_per_agent():
         env.action_space("R2").seed(seed_r2)
         samples.append(env.action_space("R3").sample())
     np.testing.assert_array_equal(samples[0], samples[1])
+

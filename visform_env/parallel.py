@@ -59,9 +59,7 @@ class FormationEnv(ParallelEnv, EzPickle):
             )
         config = load_scenario(scenario, overrides, **sections)
         if max_cycles is not None:
-            if isinstance(max_cycles, bool) or not isinstance(max_cycles, int) or max_cycles < 1:
-                raise ValueError(f"max_cycles: expected an integer >= 1, got {max_cycles!r}")
-            config = load_scenario(config, {"episode.max_cycles": max_cycles})
+            config = load_scenario(config, {"episode.max_cycles": _max_cycles(max_cycles)})
         self.config = config
         self.core = FormationCore(config)
         self.render_mode = render_mode
@@ -103,9 +101,7 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
-        if not isinstance(value, int) or value < 1:
-            raise ValueError(f"max_cycles: expected an integer >= 1, got {value!r}")
-        self.core.max_steps = value
+        self.core.max_steps = _max_cycles(value)
 
     @property
     def time(self) -> float:
@@ -216,3 +212,10 @@ class FormationEnv(ParallelEnv, EzPickle):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def _max_cycles(value: object) -> int:
+    """PettingZoo's episode length, as the constructor and the property setter take it."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"max_cycles: expected an integer >= 1, got {value!r}")
+    return value
