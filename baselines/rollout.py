@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from baselines.policy import Policy
+from safety.filter import shield_active
 from safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
@@ -168,7 +169,7 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
     err_max = np.abs(e).max(axis=1)
     status = rec.status[:n, b]
     delta = rec.delta[:n, b]
-    active = (delta > 1e-9) | (status != QPStatus.OPTIMAL)
+    active = shield_active(delta, status)
     F = mask.shape[0]
     return {
         "steps": n,

@@ -61,7 +61,15 @@ class FilterResult:
 
     @property
     def active(self) -> np.ndarray:
-        return (self.delta > 1e-9) | (self.status != _OPTIMAL)
+        return shield_active(self.delta, self.status)
+
+
+def shield_active(delta: np.ndarray, status: np.ndarray) -> np.ndarray:
+    """Where the shield acted: it changed the input, or its QP was not plainly optimal."""
+    return (delta > 1e-9) | (status != _OPTIMAL)
+
+
+_OPTIMAL = int(QPStatus.OPTIMAL)  # an IntEnum member costs microseconds in an array compare
 
 
 class SafetyFilter:
@@ -238,7 +246,6 @@ class SafetyFilter:
         return g, st
 
 
-_OPTIMAL = int(QPStatus.OPTIMAL)  # an IntEnum member costs microseconds in an array compare
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
 
