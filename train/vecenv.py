@@ -23,7 +23,37 @@ from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
 
 
-class FormationVecEnv(VecEnv):
+class _SlotVecEnv(VecEnv):
+    """What both VecEnvs share: one slot per follower per copy, SB3's seeding convention, the
+    end-of-episode entries of a slot's info, and no per-slot attribute access."""
+
+    def _start_counters(self) -> None:
+        self.episode_returns = np.zeros(self.num_envs)
+        self.episode_lengths = np.zeros(self.num_envs, dtype=np.int64)
+
+    def _end_episode(self, i: int, info: dict, truncated: bool, terminal_obs) -> None:
+        """Slot ``i``'s episode ended: what SB3 reads from its info; the counters restart."""
+        info["TimeLimit.truncated"] = truncated
+        info["terminal_observation"] = terminal_obs
+        info["episode"] = {"r": float(self.episode_returns[i]), "l": int(self.episode_lengths[i])}
+        self.episode_returns[i] = 0.0
+        self.episode_lengths[i] = 0
+
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        self._base_seed = seed
+        return [None if seed is None else seed + i for i in range(self.num_envs)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        raise AttributeError(f"{type(self).__name__} does not support set_attr({attr_name!r})")
+
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
+        raise AttributeError(f"{type(self).__name__} does not support env_method({method_name!r})")
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+
+class FormationVecEnv(_SlotVecEnv):
     def __init__(
         self,
         config: ScenarioConfig,
@@ -46,16 +76,11 @@ class FormationVecEnv(VecEnv):
         super().__init__(num_copies * self.followers, obs_space, act_space)
         self._base_seed = seed
         self._actions: np.ndarray | None = None
-        self.episode_returns = np.zeros(self.num_envs)
-        self.episode_lengths = np.zeros(self.num_envs, dtype=np.int64)
+        self._start_counters()
         self.violations = 0  # follower-steps with a true barrier < 0, since construction
         self.steps = 0  # follower-steps since construction
 
     # -- SB3 VecEnv API -----------------------------------------------------------------
-
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        self._base_seed = seed
-        return [None if seed is None else seed + i for i in range(self.num_envs)]
 
     def reset(self) -> np.ndarray:
         seed = self._base_seed
@@ -99,14 +124,7 @@ class FormationVecEnv(VecEnv):
             b = i // F
             d = {"applied_action": flat_applied[i], "violation": bool(violated.flat[i])}
             if done_copy[b]:
-                d["TimeLimit.truncated"] = bool(trunc[b] and not term[b])
-                d["terminal_observation"] = final[b, i % F].copy()
-                d["episode"] = {
-                    "r": float(self.episode_returns[i]),
-                    "l": int(self.episode_lengths[i]),
-                }
-                self.episode_returns[i] = 0.0
-                self.episode_lengths[i] = 0
+                self._end_episode(i, d, bool(trunc[b] and not term[b]), final[b, i % F].copy())
             infos.append(d)
         return obs.reshape(n, -1), rewards, dones, infos
 
@@ -120,17 +138,8 @@ class FormationVecEnv(VecEnv):
         value = getattr(self.env, attr_name)
         return [value for _ in idx]
 
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        raise AttributeError(f"FormationVecEnv does not support set_attr({attr_name!r})")
 
-    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
-        raise AttributeError(f"FormationVecEnv does not support env_method({method_name!r})")
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
-
-
-class PettingZooVecEnv(VecEnv):
+class PettingZooVecEnv(_SlotVecEnv):
     """The per-env path: ``copies`` PettingZoo envs (behind ``SafetyShield`` if asked), each
     follower a slot, stepped one env at a time in Python. Works with any visform parallel env
     (and wrappers); ``FormationVecEnv`` is the same interface on the batched core."""
@@ -154,12 +163,7 @@ class PettingZooVecEnv(VecEnv):
         self._base_seed = seed
         self._actions = None
         self._obs = None
-        self.episode_returns = np.zeros(self.num_envs)
-        self.episode_lengths = np.zeros(self.num_envs, dtype=np.int64)
-
-    def seed(self, seed: int | None = None):
-        self._base_seed = seed
-        return [None if seed is None else seed + i for i in range(self.num_envs)]
+        self._start_counters()
 
     def _flat(self, obs_list) -> np.ndarray:
         return np.stack([o[a] for o in obs_list for a in self.agents]).astype(np.float32)
@@ -203,12 +207,7 @@ class PettingZooVecEnv(VecEnv):
                      "violation": bool(np.any(info[a]["barrier"] < 0))}  # fmt: skip
                 if done:
                     dones[i] = True
-                    d["TimeLimit.truncated"] = truncated
-                    d["terminal_observation"] = final[a]
-                    d["episode"] = {"r": float(self.episode_returns[i]),
-                                    "l": int(self.episode_lengths[i])}  # fmt: skip
-                    self.episode_returns[i] = 0.0
-                    self.episode_lengths[i] = 0
+                    self._end_episode(i, d, truncated, final[a])
                 infos.append(d)
         return obs_out, rewards, dones, infos
 
@@ -220,15 +219,6 @@ class PettingZooVecEnv(VecEnv):
         if attr_name == "render_mode":
             return [None for _ in self._get_indices(indices)]
         raise AttributeError(f"PettingZooVecEnv does not support get_attr({attr_name!r})")
-
-    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-        raise AttributeError(f"PettingZooVecEnv does not support set_attr({attr_name!r})")
-
-    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
-        raise AttributeError(f"PettingZooVecEnv does not support env_method({method_name!r})")
-
-    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]
 
 
 class TimedVecEnv(VecEnvWrapper):
