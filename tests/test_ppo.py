@@ -220,8 +220,8 @@ class _Spy:
                 if interrupt:
                     raise KeyboardInterrupt
 
-        def spy_load(folder, cfg):
-            model = load(folder, cfg)
+        def spy_load(folder):
+            model = load(folder)
             self.loaded = _snapshot(model)
             return model
 
@@ -302,7 +302,7 @@ def finished(tmp_path_factory):
     cfg = resume_cfg(eval_every=0)
     folder = tmp_path_factory.mktemp("finished")
     model, _ = train(cfg, folder, progress_bar=False)
-    return model, ppo.load_checkpoint(folder / CHECKPOINT, cfg), cfg
+    return model, ppo.load_checkpoint(folder / CHECKPOINT), cfg
 
 
 def test_checkpoint_restores_the_last_observation(finished):

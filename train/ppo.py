@@ -206,15 +206,22 @@ def _callbacks(cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step
 # ----------------------------------------------------------------------------- checkpoints
 
 
+def save_policy(model, folder: Path):
+    """What a trained policy is: ``model.zip`` and its ``vecnormalize.pkl``, each atomic;
+    returns the VecNormalize."""
+    vn = model.get_env()
+    atomic_write(folder / "model.zip", lambda fh: model.save(fh), mode="wb")
+    atomic_write(folder / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
+    return vn
+
+
 def save_checkpoint(model, folder: Path) -> None:
     """Model (with optimiser), VecNormalize, env state and RNG states; each file atomic, the
     manifest last, so a checkpoint is complete exactly when its manifest says so."""
     import torch
 
     folder.mkdir(parents=True, exist_ok=True)
-    vn = model.get_env()
-    atomic_write(folder / "model.zip", lambda fh: model.save(fh), mode="wb")
-    atomic_write(folder / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
+    vn = save_policy(model, folder)
     atomic_write(folder / "env.pkl", lambda fh: pickle.dump(vn.venv, fh), "wb")
     atomic_write(folder / "returns.npy", lambda fh: np.save(fh, vn.returns), "wb")
     rng = {
@@ -228,7 +235,7 @@ def save_checkpoint(model, folder: Path) -> None:
     )
 
 
-def load_checkpoint(folder: Path, cfg: TrainConfig):
+def load_checkpoint(folder: Path):
     import torch
     from stable_baselines3 import PPO
 
@@ -353,7 +360,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
                 f"--resume {str(out)!r}: that run used a different configuration: "
                 + "; ".join(diff)
             )
-        model = load_checkpoint(out / CHECKPOINT, cfg)
+        model = load_checkpoint(out / CHECKPOINT)
     else:
         if (out / "config.json").exists():
             raise ValueError(
@@ -411,9 +418,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
             f"{out / CHECKPOINT}; continue with: visform train --resume {out}"
         )
     save_checkpoint(model, out / CHECKPOINT)
-    atomic_write(out / "model.zip", lambda fh: model.save(fh), mode="wb")
-    vn = model.get_env()
-    atomic_write(out / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
+    vn = save_policy(model, out)
     final = evaluate_during_training(model, cfg, scenario, out)
     venv = vn.venv
     summary = {
