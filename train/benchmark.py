@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from visform_env.config import ConfigError, list_scenarios, load_scenario, tomllib
-from visform_env.io import atomic_write, save_figure, write_json, write_text
+from visform_env.io import as_stored, atomic_write, save_figure, write_json, write_text
 
 #: Per-episode metrics, in table order (``episode_metrics`` plus ``formation_reached``).
 METRICS = (
@@ -723,7 +723,7 @@ def check_out_dir(out: Path, config: dict[str, Any], resume: bool) -> None:
             old = json.loads(meta.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise BenchmarkError(f"{str(meta)!r} is not readable ({e}); use another --out") from e
-        new = json.loads(json.dumps(_jsonable(config)))
+        new = as_stored(config)
         if old != new:
             keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise BenchmarkError(
@@ -736,12 +736,6 @@ def check_out_dir(out: Path, config: dict[str, Any], resume: bool) -> None:
             f"--out {str(out)!r} already holds benchmark results ({len(cached)} cached cells); "
             "pass --resume to continue it, or choose another --out"
         )
-
-
-def _jsonable(x: Any) -> Any:
-    from visform_env.io import jsonable as enc
-
-    return enc(x)
 
 
 def run_benchmark(

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from visform_env.config import ScenarioConfig, load_scenario
-from visform_env.io import atomic_write, jsonable, write_json, write_text
+from visform_env.io import as_stored, atomic_write, write_json, write_text
 
 CHECKPOINT = "checkpoint"
 
@@ -353,7 +353,7 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
         if not saved.is_file():
             raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
         old = json.loads(saved.read_text())
-        mine = json.loads(json.dumps(jsonable(resolved)))  # as config.json holds it
+        mine = as_stored(resolved)  # as config.json holds it
         diff = _config_diff(old, mine, ignore={"train.timesteps"})
         if diff:
             raise ValueError(

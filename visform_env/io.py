@@ -49,6 +49,12 @@ def jsonable(x: Any) -> Any:
     return x
 
 
+def as_stored(x: Any) -> Any:
+    """``x`` as ``write_json`` stores it and ``json.load`` reads it back (for comparing a
+    configuration with one on disk)."""
+    return json.loads(json.dumps(jsonable(x), allow_nan=False))
+
+
 def write_json(path: str | Path, data: Any) -> Path:
     """Strict JSON (nan -> null, inf -> "inf"), written atomically."""
     text = json.dumps(jsonable(data), indent=2, sort_keys=False, allow_nan=False)
