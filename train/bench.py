@@ -20,6 +20,7 @@ import time
 import tracemalloc
 import warnings
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,23 +53,18 @@ class BenchSpec:
 
 def _median_time(fn: Callable[[], Any], repeats: int, min_time: float = 0.05) -> float:
     """Median seconds per call of ``fn`` over ``repeats`` batches of at least ``min_time``."""
+
+    def batch(n: int) -> float:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        return time.perf_counter() - t0
+
     fn()  # warm up (compilation, caches)
     n = 1
-    while True:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        dt = time.perf_counter() - t0
-        if dt >= min_time or n >= 1 << 20:
-            break
+    while batch(n) < min_time and n < 1 << 20:
         n *= 2
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        times.append((time.perf_counter() - t0) / n)
-    return statistics.median(times)
+    return statistics.median(batch(n) / n for _ in range(repeats))
 
 
 # ----------------------------------------------------------------------------- QP
@@ -230,10 +226,17 @@ def bench_envs(spec: BenchSpec) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- peers
 
 
+@contextmanager
+def _quiet():
+    """The peers warn about their own deprecations; their speed is what is measured here."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
 def bench_mpe2(repeats: int, n: int = 400) -> float | None:
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet():
             from mpe2 import simple_spread_v3
     except ImportError:
         return None
@@ -246,22 +249,19 @@ def bench_mpe2(repeats: int, n: int = 400) -> float | None:
 def bench_vmas(repeats: int, num_envs: int = 1024) -> float | None:
     """VMAS ``simple_spread`` agent-steps per second on the CPU, if VMAS is installed."""
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet():
             import torch
             import vmas
     except ImportError:
         return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with _quiet():
         env = vmas.make_env("simple_spread", num_envs=num_envs, device="cpu",
                             continuous_actions=True, seed=0)  # fmt: skip
         env.reset()
     acts = [torch.rand(num_envs, 2) * 2 - 1 for _ in env.agents]
 
     def run():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet():
             env.step(acts)
 
     return num_envs * len(env.agents) / _median_time(run, repeats)
@@ -270,7 +270,7 @@ def bench_vmas(repeats: int, num_envs: int = 1024) -> float | None:
 # ----------------------------------------------------------------------------- training
 
 
-def bench_training(spec: BenchSpec, out_dir: Path) -> dict[str, Any]:
+def bench_training(spec: BenchSpec) -> dict[str, Any]:
     """PPO env-steps per second on the batched path and on a per-env path (one PettingZoo env
     per copy, stepped in a Python loop), with the share of the time spent in the env."""
     from stable_baselines3 import PPO
@@ -334,7 +334,7 @@ def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] =
         ),  # fmt: skip
     }
     log("PPO training ...")
-    res["training"] = bench_training(spec, out_dir)
+    res["training"] = bench_training(spec)
     res["targets"] = targets(res, spec)
     write_json(out_dir / "bench.json", res)
     log(format_table(res))
