@@ -29,6 +29,16 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
+def _policy(policy: str, shield: bool, seed: int):
+    """``baselines.registry.resolve_policy``, its errors as a CLI error."""
+    from baselines.registry import resolve_policy
+
+    try:
+        return resolve_policy(policy, shield, seed)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+
+
 def _config(scenario: str, sets: list[str] | None):
     from visform_env.config import ConfigError, load_scenario
 
@@ -61,7 +71,6 @@ def render(
     sets: SetOpt = None,
 ) -> None:
     """Write an animation (GIF) of one episode, random actions by default."""
-    from baselines.registry import resolve_policy
     from safety.shield import SafetyShield
     from visform_env.parallel import FormationEnv
     from visform_env.rendering import save_gif
@@ -71,10 +80,7 @@ def render(
     if every < 1 or steps < 0:
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
-    try:
-        factory, shielded, _ = resolve_policy(policy, shield, seed)
-    except (ValueError, FileNotFoundError) as e:
-        _fail(str(e))
+    factory, shielded, _ = _policy(policy, shield, seed)
     env = FormationEnv(cfg, render_mode="rgb_array")
     if shielded:
         env = SafetyShield(env)
@@ -110,16 +116,12 @@ def run(
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
 ) -> None:
     """One episode: metrics.json, timeseries.csv and plots in --out."""
-    from baselines.registry import resolve_policy
     from baselines.rollout import HEADLINE_METRICS, episode_metrics, rollout, write_timeseries
     from visform_env.io import write_json
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
     cfg = _config(scenario, sets)
-    try:
-        factory, shielded, label = resolve_policy(policy, shield, seed)
-    except (ValueError, FileNotFoundError) as e:
-        _fail(str(e))
+    factory, shielded, label = _policy(policy, shield, seed)
     from tqdm import tqdm
 
     with tqdm(total=cfg.episode.steps, desc=f"{label} on {cfg.name}", unit="step") as bar:
@@ -197,17 +199,15 @@ def train(
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Train PPO (stable-baselines3), one policy shared by all followers."""
-    from train.ppo import TrainConfig, train_config_from, train_run
+    from train.ppo import train_config_from, train_run
 
     folder = resume or out
     try:
         if resume is not None:
             cfg = train_config_from(resume / "config.json", timesteps=timesteps)
         else:
-            cfg = TrainConfig()
             cfg = train_config_from(
                 None,
-                base=cfg,
                 scenario=scenario,
                 shield=shield,
                 timesteps=timesteps,
@@ -243,7 +243,6 @@ def evaluate(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="write metrics.json")] = None,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
-    from baselines.registry import resolve_policy
     from baselines.rollout import episode_metrics, rollout
     from train.stats import aggregate
     from visform_env.io import write_json
@@ -251,10 +250,7 @@ def evaluate(
     if episodes < 1:
         _fail(f"--episodes: expected >= 1, got {episodes}")
     cfg = _config(scenario, sets)
-    try:
-        factory, shielded, label = resolve_policy(policy, shield, seed)
-    except (ValueError, FileNotFoundError) as e:
-        _fail(str(e))
+    factory, shielded, label = _policy(policy, shield, seed)
     seeds = list(range(seed, seed + episodes))
     rec = rollout(cfg, factory, seeds, shield=shielded)
     per = [episode_metrics(rec, b) for b in range(episodes)]
