@@ -121,13 +121,7 @@ def test_batched_matches_single_envs_for_a_whole_episode(case):
 
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_batched_shield_matches_safety_shield(case):
-    run_equivalence(case, seeds=[3, 17, 99], shield=True, max_cycles=150)
-
-
-@pytest.mark.parametrize("case", sorted(CASES))
-def test_batched_shield_matches_safety_shield_up_to_float32(case):
-    # what does hold despite the bug above: agreement to float32 rounding
-    run_equivalence(case, seeds=[5, 6], shield=True, max_cycles=120, tol=1e-4)
+    run_equivalence(case, seeds=[3, 5, 6, 17, 99], shield=True, max_cycles=150)
 
 
 def test_batched_matches_single_envs_with_float32_actions():
@@ -318,10 +312,6 @@ def test_overrides_reach_batched_config():
 
 def test_numpy_integer_seed():
     env = BatchedFormationEnv("random_triangle", 2)
-    try:
-        obs, _ = env.reset(seed=np.int64(3))
-    except (ValueError, TypeError) as e:
-        assert "seed" in str(e)
-    else:
-        ref, _ = BatchedFormationEnv("random_triangle", 2).reset(seed=3)
-        np.testing.assert_array_equal(obs, ref)
+    obs, _ = env.reset(seed=np.int64(3))
+    ref, _ = BatchedFormationEnv("random_triangle", 2).reset(seed=3)
+    np.testing.assert_array_equal(obs, ref)

@@ -492,13 +492,7 @@ def test_ragged_action_names_the_agent():
 
 def test_step_before_reset_raises():
     env = visform_env.parallel_env("paper_single")
-    with pytest.raises(RuntimeError, match=r"reset\(\)"):
-        env.step({"R2": [0.0, 0.0]})
-
-
-def test_step_before_reset_says_so():
-    env = visform_env.parallel_env("paper_single")
-    with pytest.raises(RuntimeError, match="before reset"):
+    with pytest.raises(RuntimeError, match=r"before reset\(\)"):
         env.step({"R2": [0.0, 0.0]})
 
 

@@ -183,15 +183,26 @@ def test_controller_config_defaults_and_bad_gain():
 
 
 def test_controller_reset_forgets_tracks():
-    env = visform_env.parallel_env("paper_single")
-    obs, _ = env.reset(seed=0)
+    """After reset() the controller acts as a fresh one: with the Kalman tracker and the
+    feed-forward its actions depend on the track, so stale tracks would show (with the default
+    estimator the first actions saturate and could not tell)."""
+    env = visform_env.parallel_env(
+        "paper_single", overrides={"estimator.method": "kalman", "controller.feedforward": True}
+    )
     pol = NominalController.for_env(env)
-    first = pol.act(obs)
-    for _ in range(10):
-        obs, *_ = env.step(pol.act(obs))
+
+    def episode_start(n=20):
+        obs, _ = env.reset(seed=0)
+        acts = []
+        for _ in range(n):
+            act = pol.act(obs)
+            acts.append(act["R2"])
+            obs, *_ = env.step(act)
+        return np.array(acts)
+
+    first = episode_start()
     pol.reset()
-    obs, _ = env.reset(seed=0)
-    np.testing.assert_array_equal(pol.act(obs)["R2"], first["R2"])
+    np.testing.assert_array_equal(episode_start(), first)
 
 
 @pytest.mark.parametrize("angle", [0.3, -0.5])

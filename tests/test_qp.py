@@ -592,8 +592,9 @@ def test_masked_rows_behave_like_absent_rows(solver):
     np.testing.assert_allclose(masked.slack[:, 0], absent.slack[:, 0], rtol=0, atol=tol)
     np.testing.assert_array_equal(masked.slack[:, 1], 0.0)
     # All rows masked: clip of the nominal input.
-    none = solve_cbf_qp(u0, garbage_A, garbage_b, lb, ub, np.zeros((n, 2), dtype=bool))
-    np.testing.assert_array_equal(none.u, np.clip(u0, lb, ub))
+    none = solve_cbf_qp(u0, garbage_A, garbage_b, lb, ub, np.zeros((n, 2), dtype=bool),
+                        solver=solver, solver_options=opts)  # fmt: skip
+    np.testing.assert_allclose(none.u, np.clip(u0, lb, ub), rtol=0, atol=tol)
     assert np.all(none.status == QPStatus.OPTIMAL) and np.all(none.slack == 0.0)
 
 

@@ -29,31 +29,21 @@ INFO_KEYS = {
 }
 
 
-def _pettingzoo_tests():
-    with warnings.catch_warnings():
-        # pettingzoo.test imports old-API classic envs, which warn (DeprecationWarning) on import
-        warnings.simplefilter("ignore", DeprecationWarning)
-        from pettingzoo.test import api_test, parallel_api_test
-    return api_test, parallel_api_test
-
-
 # --------------------------------------------------------------------------- API
 
 
 @pytest.mark.parametrize("scenario", ["paper_single", "paper_triangle"])
-def test_parallel_api_test(scenario):
-    _, parallel_api_test = _pettingzoo_tests()
-    parallel_api_test(SafetyShield(visform_env.parallel_env(scenario)), num_cycles=100)
+def test_parallel_api_test(pz_test, scenario):
+    pz_test.parallel_api_test(SafetyShield(visform_env.parallel_env(scenario)), num_cycles=100)
 
 
 @pytest.mark.parametrize("scenario", ["paper_single", "paper_triangle"])
-def test_aec_api_test_of_the_wrapped_env(scenario):
-    api_test, _ = _pettingzoo_tests()
+def test_aec_api_test_of_the_wrapped_env(pz_test, scenario):
     env = parallel_to_aec(SafetyShield(visform_env.parallel_env(scenario)))
     with warnings.catch_warnings():
         # api_test recommends names like "player_0"; the paper names robots R1..RN
         warnings.filterwarnings("ignore", message="We recommend agents", category=UserWarning)
-        api_test(env, num_cycles=50)
+        pz_test.api_test(env, num_cycles=50)
 
 
 def test_keeps_the_env_spaces_and_agents():
