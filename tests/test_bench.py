@@ -4,8 +4,12 @@ known numbers, the QP instances, and the command's wiring."""
 from __future__ import annotations
 
 import copy
+import importlib
+import importlib.metadata
+import importlib.util
 import json
 import math
+import warnings
 from numbers import Real
 
 import numpy as np
@@ -83,18 +87,112 @@ def test_bench_figures_are_positive_and_finite(quick, section):
             assert 0 < res["training"][path]["env_share"] < 1
 
 
-def test_bench_peers_are_positive_when_installed(quick):
-    _, res, _ = quick
-    peers = res["peers"]
-    assert set(peers) == {"mpe2_simple_spread_steps_per_s", "vmas_simple_spread_agent_steps_per_s"}
-    for name, module in (("mpe2_simple_spread_steps_per_s", "mpe2"),
-                         ("vmas_simple_spread_agent_steps_per_s", "vmas")):  # fmt: skip
+def _spread_scenario() -> str | None:
+    """The MPE2 spread scenario that imports here (what the bench must then have measured)."""
+    for name in bench.MPE2_SPREAD:
         try:
-            __import__(module)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                importlib.import_module(f"mpe2.{name}")
         except ImportError:
-            assert peers[name] is None
             continue
-        assert math.isfinite(peers[name]) and peers[name] > 0, name
+        return name
+    return None
+
+
+def test_bench_measured_mpe2_when_its_spread_scenario_imports(quick):
+    _, res, lines = quick
+    peer = res["peers"]["mpe2"]
+    name = _spread_scenario()
+    if name is None:
+        assert peer is None
+        pytest.skip("no MPE2 spread scenario importable here")
+    assert peer["scenario"] == name
+    assert peer["version"] == importlib.metadata.version("mpe2")
+    assert math.isfinite(peer["steps_per_s"]) and peer["steps_per_s"] > 0
+    ratio = res["targets"]["single_shield_vs_mpe2"]
+    assert math.isfinite(ratio["value"]) and ratio["peer"] == f"mpe2 {peer['version']} {name}"
+    assert f"mpe2 {peer['version']} {name}" in lines[-1] and "nan" not in lines[-1]
+
+
+def test_bench_measured_vmas_when_it_imports(quick):
+    _, res, _ = quick
+    peer = res["peers"]["vmas"]
+    if importlib.util.find_spec("vmas") is None:
+        assert peer is None
+        pytest.skip("VMAS is not installed here")
+    assert peer["version"] == importlib.metadata.version("vmas")
+    assert peer["scenario"] == "simple_spread" and peer["device"] == "cpu"
+    assert math.isfinite(peer["agent_steps_per_s"]) and peer["agent_steps_per_s"] > 0
+    assert math.isfinite(res["targets"]["batched_shield_vs_vmas"]["value"])
+
+
+def _fake_mpe2(monkeypatch, version: str, scenarios: dict[str, object]) -> None:
+    """An installed mpe2 of ``version`` whose only spread modules are ``scenarios``."""
+    import sys
+    import types
+
+    monkeypatch.setattr(bench, "_installed_version", lambda d: version if d == "mpe2" else None)
+    monkeypatch.setitem(sys.modules, "mpe2", types.ModuleType("mpe2"))
+    for name in bench.MPE2_SPREAD:
+        if name in scenarios:
+            monkeypatch.setitem(sys.modules, f"mpe2.{name}", scenarios[name])
+        else:
+            monkeypatch.setitem(sys.modules, f"mpe2.{name}", None)  # import raises
+
+
+def test_mpe2_without_a_spread_scenario_is_an_error_not_a_nan(monkeypatch):
+    _fake_mpe2(monkeypatch, "9.9.0", {})
+    with pytest.raises(bench.PeerError, match=r"mpe2 9\.9\.0 .*simple_spread_v4.*simple_spread_v3"):
+        bench.bench_mpe2(repeats=1)
+
+
+def test_older_mpe2_is_measured_on_v3(monkeypatch):
+    import types
+
+    v3 = types.ModuleType("mpe2.simple_spread_v3")
+    monkeypatch.setattr(bench, "_parallel_env_rate", lambda env, acts, repeats, n: 1234.0)
+
+    class _Env:
+        possible_agents = ["agent_0"]
+
+        def reset(self, seed=None):
+            return {}, {}
+
+        def action_space(self, agent):
+            import gymnasium
+
+            return gymnasium.spaces.Box(-1, 1, (2,))
+
+    v3.parallel_env = lambda **kw: _Env()
+    _fake_mpe2(monkeypatch, "1.0.1", {"simple_spread_v3": v3})
+    peer = bench.bench_mpe2(repeats=1)
+    assert peer == {"package": "mpe2", "version": "1.0.1", "scenario": "simple_spread_v3",
+                    "steps_per_s": 1234.0}  # fmt: skip
+
+
+def test_an_installed_peer_that_fails_is_an_error_naming_it(monkeypatch):
+    import types
+
+    v4 = types.ModuleType("mpe2.simple_spread_v4")
+
+    def broken(**kw):
+        raise RuntimeError("no display")
+
+    v4.parallel_env = broken
+    _fake_mpe2(monkeypatch, "1.2.0", {"simple_spread_v4": v4})
+    with pytest.raises(bench.PeerError, match="mpe2 1.2.0 simple_spread_v4 .*RuntimeError: no dis"):
+        bench.bench_mpe2(repeats=1)
+
+
+def test_cli_bench_reports_a_peer_error_in_one_line(monkeypatch, tmp_path):
+    def fail(*a, **k):
+        raise bench.PeerError("mpe2 9.9.0 is installed but has none of simple_spread_v4")
+
+    monkeypatch.setattr(bench, "run_bench", fail)
+    r = CliRunner().invoke(app, ["bench", "--quick", "--out", str(tmp_path)])
+    assert r.exit_code == 2
+    assert "error: mpe2 9.9.0 is installed" in r.output and "Traceback" not in r.output
 
 
 def test_bench_targets_are_all_there_with_a_bool(quick):
@@ -136,9 +234,11 @@ def _result() -> dict:
             "bytes_per_copy_robot": {"64": 400.0, "4096": 100.0, "16384": 200.0},  # 200/100
         },
         "peers": {
-            "mpe2_simple_spread_steps_per_s": 1000.0,
-            "vmas_simple_spread_agent_steps_per_s": 1e6,  # 2e6 / 1e6 = 2
-        },
+            "mpe2": {"package": "mpe2", "version": "1.2.0", "scenario": "simple_spread_v4",
+                     "steps_per_s": 1000.0},
+            "vmas": {"package": "vmas", "version": "1.5.2", "scenario": "simple_spread",
+                     "device": "cpu", "num_envs": 1024, "agent_steps_per_s": 1e6},  # 2e6/1e6
+        },  # fmt: skip
         "training": {
             "batched": {"steps_per_s": 3000.0, "env_share": 0.1},
             "per_env": {"steps_per_s": 1000.0, "env_share": 0.5},
@@ -184,7 +284,7 @@ def test_targets_at_their_thresholds():
         ("env/single_steps_per_s/shield", 1999.0, {"single_shield_vs_mpe2"}),
         ("env/batched_follower_steps_per_s/4096/shield", 1.99e6,
          {"batched_shield_follower_steps_per_s", "batched_shield_vs_vmas"}),
-        ("peers/vmas_simple_spread_agent_steps_per_s", 1.01e6, {"batched_shield_vs_vmas"}),
+        ("peers/vmas/agent_steps_per_s", 1.01e6, {"batched_shield_vs_vmas"}),
         ("env/bytes_per_copy_robot/16384", 201.0, {"memory_linear"}),
         ("env/bytes_per_copy_robot/16384", 49.0, {"memory_linear"}),
         ("training/batched/env_share", 0.2, {"env_share_of_training"}),  # strictly below 0.2
@@ -201,12 +301,15 @@ def test_memory_ratio_at_the_lower_bound():
 
 
 def test_targets_without_the_peers():
-    res = _with(_result(), "peers/mpe2_simple_spread_steps_per_s", None)
-    res = _with(res, "peers/vmas_simple_spread_agent_steps_per_s", None)
+    res = _with(_result(), "peers/mpe2", None)
+    res = _with(res, "peers/vmas", None)
     t = targets(res, FULL)
     for name in ("single_shield_vs_mpe2", "batched_shield_vs_vmas"):
         assert t[name]["met"] is False and math.isnan(t[name]["value"])
     assert t["qp_speedup_vs_qpsolvers_clarabel"]["met"] is True
+    res["targets"] = t
+    table = format_table(res)
+    assert "mpe2 not installed" in table and "vmas not installed" in table
 
 
 def test_targets_fall_back_to_the_largest_size():
@@ -230,6 +333,8 @@ def test_format_table_reads_a_result():
     table = format_table(res)
     assert "NOT met" in table and "env_share_of_training" in table
     assert "x3.00" in table
+    assert "mpe2 1.2.0 simple_spread_v4 1,000 steps/s" in table
+    assert "vmas 1.5.2 simple_spread 1,000,000 agent-steps/s" in table
 
 
 # ----------------------------------------------------------------------------- QP instances

@@ -6,8 +6,10 @@ every ratio is formed from figures of this same run. Results go to ``DIR/bench.j
 Measured: the CBF-QP per solve (exact kernel one at a time and batched, qpsolvers+Clarabel,
 Clarabel directly with data updates) on the same random instances; env steps per second
 (PettingZoo env bare and behind the shield; the batched env at several B with and without the
-shield; traced peak memory); the peers (PettingZoo MPE2 ``simple_spread_v3``; VMAS
-``simple_spread`` on the CPU when installed); PPO training throughput on the batched path
+shield; traced peak memory); the peers, when installed (MPE2's spread scenario,
+``simple_spread_v4`` or, on older MPE2, ``v3``; VMAS ``simple_spread`` on the CPU), each
+recorded with its package version and scenario (a peer that is installed but cannot be
+measured is an error, never a ``nan``); PPO training throughput on the batched path
 against a per-env path, and the share of training time spent in the environment.
 """
 
@@ -234,37 +236,105 @@ def _quiet():
         yield
 
 
-def bench_mpe2(repeats: int, n: int = 400) -> float | None:
+class PeerError(RuntimeError):
+    """A peer that is installed but cannot be measured: never reported as a missing figure."""
+
+
+def _installed_version(dist: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
     try:
-        with _quiet():
-            from mpe2 import simple_spread_v3
-    except ImportError:
+        return version(dist)
+    except PackageNotFoundError:
         return None
-    env = simple_spread_v3.parallel_env(N=3, continuous_actions=True, max_cycles=25)
-    env.reset(seed=0)
-    acts = [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(64)]
-    return _parallel_env_rate(env, acts, repeats, n)
 
 
-def bench_vmas(repeats: int, num_envs: int = 1024) -> float | None:
-    """VMAS ``simple_spread`` agent-steps per second on the CPU, if VMAS is installed."""
+#: MPE2's spread scenario, newest first: mpe2 1.2 ships ``simple_spread_v4`` and dropped v3
+MPE2_SPREAD = ("simple_spread_v4", "simple_spread_v3")
+
+
+def mpe2_spread() -> tuple[str, Any] | None:
+    """The installed MPE2's spread scenario as ``(name, module)``, ``None`` if MPE2 is not
+    installed. An installed MPE2 with neither scenario raises ``PeerError``: the bench would
+    otherwise print ``nan`` for a peer that is there."""
+    import importlib
+
+    version = _installed_version("mpe2")
+    if version is None:
+        return None
+    for name in MPE2_SPREAD:
+        try:
+            with _quiet():
+                return name, importlib.import_module(f"mpe2.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"mpe2.{name}":  # the scenario is there, something it needs is not
+                raise PeerError(f"mpe2 {version}: mpe2.{name} does not import: {e}") from e
+    raise PeerError(f"mpe2 {version} is installed but has none of {', '.join(MPE2_SPREAD)}; "
+                    "add its spread scenario to train.bench.MPE2_SPREAD")  # fmt: skip
+
+
+def _measured(peer: dict[str, Any], key: str, measure: Callable[[], float]) -> dict[str, Any]:
+    """``peer`` with the figure ``measure()`` returns under ``key``; any failure, or a figure
+    that is not a positive finite number, is a ``PeerError`` naming the peer."""
+    what = f"{peer['package']} {peer['version']} {peer['scenario']}"
     try:
+        value = float(measure())
+    except Exception as e:  # the peer's own failure, whatever it is, named as the peer's
+        raise PeerError(f"{what} is installed but could not be measured: "
+                        f"{type(e).__name__}: {e}") from e  # fmt: skip
+    if not (math.isfinite(value) and value > 0):
+        raise PeerError(f"{what}: measured {value!r} {key}, not a positive finite figure")
+    return {**peer, key: value}
+
+
+def bench_mpe2(repeats: int, n: int = 400) -> dict[str, Any] | None:
+    """MPE2's spread scenario (3 agents, continuous actions, 25-step episodes) in steps per
+    second, through the same loop as visform's PettingZoo env; ``None`` if MPE2 is not
+    installed."""
+    found = mpe2_spread()
+    if found is None:
+        return None
+    name, module = found
+
+    def measure() -> float:
+        with _quiet():
+            env = module.parallel_env(N=3, continuous_actions=True, max_cycles=25)
+            env.reset(seed=0)
+        acts = [{a: env.action_space(a).sample() for a in env.possible_agents}
+                for _ in range(64)]  # fmt: skip
+        with _quiet():
+            return _parallel_env_rate(env, acts, repeats, n)
+
+    peer = {"package": "mpe2", "version": _installed_version("mpe2"), "scenario": name}
+    return _measured(peer, "steps_per_s", measure)
+
+
+def bench_vmas(repeats: int, num_envs: int = 1024) -> dict[str, Any] | None:
+    """VMAS ``simple_spread`` agent-steps per second on the CPU; ``None`` if VMAS is not
+    installed."""
+    version = _installed_version("vmas")
+    if version is None:
+        return None
+
+    def measure() -> float:
         with _quiet():
             import torch
             import vmas
-    except ImportError:
-        return None
-    with _quiet():
-        env = vmas.make_env("simple_spread", num_envs=num_envs, device="cpu",
-                            continuous_actions=True, seed=0)  # fmt: skip
-        env.reset()
-    acts = [torch.rand(num_envs, 2) * 2 - 1 for _ in env.agents]
 
-    def run():
-        with _quiet():
-            env.step(acts)
+            env = vmas.make_env("simple_spread", num_envs=num_envs, device="cpu",
+                                continuous_actions=True, seed=0)  # fmt: skip
+            env.reset()
+        acts = [torch.rand(num_envs, 2) * 2 - 1 for _ in env.agents]
 
-    return num_envs * len(env.agents) / _median_time(run, repeats)
+        def run():
+            with _quiet():
+                env.step(acts)
+
+        return num_envs * len(env.agents) / _median_time(run, repeats)
+
+    peer = {"package": "vmas", "version": version, "scenario": "simple_spread", "device": "cpu",
+            "num_envs": num_envs}  # fmt: skip
+    return _measured(peer, "agent_steps_per_s", measure)
 
 
 # ----------------------------------------------------------------------------- training
@@ -328,13 +398,12 @@ def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] =
     res["env"] = bench_envs(spec)
     log("peers ...")
     res["peers"] = {
-        "mpe2_simple_spread_steps_per_s": bench_mpe2(spec.repeats),
-        "vmas_simple_spread_agent_steps_per_s": bench_vmas(
-            spec.repeats, 256 if spec.quick else 1024
-        ),  # fmt: skip
+        "mpe2": bench_mpe2(spec.repeats),
+        "vmas": bench_vmas(spec.repeats, 256 if spec.quick else 1024),
     }
     log("PPO training ...")
     res["training"] = bench_training(spec)
+    res["machine"]["threading_layer"] = numba.threading_layer()  # known once a kernel ran
     res["targets"] = targets(res, spec)
     write_json(out_dir / "bench.json", res)
     log(format_table(res))
@@ -352,10 +421,11 @@ def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
     big = [k for k in qp["exact_batched_us"] if int(k) >= 1024]
     worst = max(qp["exact_batched_us"][k] for k in big) if big else math.nan
     out["qp_us_batched_n_ge_1024"] = {"value": worst, "target": "<= 0.5 us", "met": worst <= 0.5}
-    mpe = peers["mpe2_simple_spread_steps_per_s"]
     single = env["single_steps_per_s"]["shield"]
-    ratio = single / mpe if mpe else math.nan
-    out["single_shield_vs_mpe2"] = {"value": ratio, "target": ">= 2", "met": ratio >= 2}
+    mpe = peers["mpe2"]
+    ratio = single / mpe["steps_per_s"] if mpe else math.nan
+    out["single_shield_vs_mpe2"] = {"value": ratio, "target": ">= 2", "met": ratio >= 2,
+                                    "peer": _peer_name(mpe)}  # fmt: skip
     key = (
         "4096"
         if "4096" in env["batched_follower_steps_per_s"]
@@ -368,9 +438,10 @@ def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
         "target": ">= 2e6",
         "met": rate >= 2e6,
     }
-    vmas = peers["vmas_simple_spread_agent_steps_per_s"]
-    vr = rate / vmas if vmas else math.nan
-    out["batched_shield_vs_vmas"] = {"value": vr, "target": ">= 2", "met": bool(vmas) and vr >= 2}
+    vmas = peers["vmas"]
+    vr = rate / vmas["agent_steps_per_s"] if vmas else math.nan
+    out["batched_shield_vs_vmas"] = {"value": vr, "target": ">= 2", "met": vr >= 2,
+                                     "peer": _peer_name(vmas)}  # fmt: skip
     per = env["bytes_per_copy_robot"]
     sizes = sorted(per, key=int)
     lo, hi = per[sizes[len(sizes) // 2]], per[sizes[-1]]
@@ -383,6 +454,13 @@ def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
         for v in out.values():
             v["note"] = "quick mode: small sizes, not the targets' conditions"
     return out
+
+
+def _peer_name(peer: dict[str, Any] | None, package: str = "") -> str:
+    """``"mpe2 1.2.0 simple_spread_v4"``, or ``"PACKAGE not installed"``."""
+    if peer is None:
+        return f"{package or 'peer'} not installed"
+    return f"{peer['package']} {peer['version']} {peer['scenario']}"
 
 
 def format_table(res: dict) -> str:
@@ -400,12 +478,12 @@ def format_table(res: dict) -> str:
     lines.append("  batched, follower-steps/s:")
     for B, r in env["batched_follower_steps_per_s"].items():
         lines.append(f"    B={B:<6} bare {r['bare']:14,.0f}   shield {r['shield']:14,.0f}")
-    mpe, vmas = (
-        peers["mpe2_simple_spread_steps_per_s"],
-        peers["vmas_simple_spread_agent_steps_per_s"],
-    )
-    lines.append(f"\npeers: MPE2 simple_spread_v3 {mpe or float('nan'):,.0f} steps/s; VMAS "
-                 f"simple_spread {vmas or float('nan'):,.0f} agent-steps/s")  # fmt: skip
+    mpe, vmas = peers["mpe2"], peers["vmas"]
+    lines.append("\npeers: " + "; ".join([
+        f"{_peer_name(mpe)} {mpe['steps_per_s']:,.0f} steps/s" if mpe else _peer_name(mpe, "mpe2"),
+        f"{_peer_name(vmas)} {vmas['agent_steps_per_s']:,.0f} agent-steps/s ({vmas['num_envs']} "
+        "envs, CPU)" if vmas else _peer_name(vmas, "vmas"),
+    ]))  # fmt: skip
     b, p = tr["batched"], tr["per_env"]
     lines.append(f"\nPPO: batched {b['steps_per_s']:,.0f} steps/s (env {b['env_share']:.0%} of "
                  f"time), per-env {p['steps_per_s']:,.0f} steps/s (env {p['env_share']:.0%}); "
@@ -413,6 +491,7 @@ def format_table(res: dict) -> str:
     lines.append("\ntargets:")
     for name, t in res["targets"].items():
         val = t.get("value", t.get("ratio"))
-        lines.append(f"  {'met' if t['met'] else 'NOT met':8} {name:40} {val:.4g} "
+        shown = t["peer"] if math.isnan(val) and "peer" in t else f"{val:.4g}"
+        lines.append(f"  {'met' if t['met'] else 'NOT met':8} {name:40} {shown} "
                      f"(target {t['target']})")  # fmt: skip
     return "\n".join(lines)

@@ -394,9 +394,12 @@ def bench(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/bench"),
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, run_bench
+    from train.bench import BenchSpec, PeerError, run_bench
 
-    run_bench(BenchSpec.make(quick), out, log=typer.echo)
+    try:
+        run_bench(BenchSpec.make(quick), out, log=typer.echo)
+    except PeerError as e:
+        _fail(str(e))
     typer.echo(f"wrote {out}/bench.json")
 
 

@@ -38,9 +38,44 @@ if "NUMBA_CACHE_DIR" not in os.environ:
 
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
 
-# Threads: TBB if installed, else numba's own workqueue; never OpenMP by default: with another
-# busy process on the machine (a second benchmark job, a training run) OpenMP's spinning threads
-# made a parallel kernel 20x slower here, while TBB and workqueue lost nothing.
+#: the TBB library of the ``tbb`` wheel, by platform (the wheel ships it as a plain file)
+_TBB_LIBRARY = {"linux": "libtbb.so.12", "darwin": "libtbb.12.dylib"}
+
+
+def load_tbb() -> str | None:
+    """Load the ``tbb`` wheel's library so that numba can use TBB threads; its path, or None.
+
+    pip installs ``libtbb.so.12`` into the environment's ``lib/`` folder, which the dynamic
+    linker searches for a system Python but not in a virtual environment: there numba reports
+    TBB unavailable ("libtbb.so.12: cannot open shared object file") and falls back to
+    workqueue. Loaded here by path with ``RTLD_GLOBAL``, numba's TBB extension then finds it by
+    its soname."""
+    import ctypes
+    import sys
+    from importlib.metadata import PackageNotFoundError, distribution
+
+    name = next((v for k, v in _TBB_LIBRARY.items() if sys.platform.startswith(k)), None)
+    try:
+        files = distribution("tbb").files if name else None
+    except PackageNotFoundError:
+        return None
+    for f in files or ():
+        if f.name == name:
+            path = Path(distribution("tbb").locate_file(f)).resolve()
+            if path.is_file():
+                ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+                return str(path)
+    return None
+
+
+# Threads: TBB, else numba's own workqueue; never OpenMP by default: with another busy process
+# on the machine (a second benchmark job, a training run) OpenMP's spinning threads made a
+# parallel kernel 20x slower here, while TBB and workqueue lost nothing. TBB first because it is
+# thread-safe: two Python threads launching parallel kernels at once abort the whole process
+# under workqueue ("Nested parallel kernel launch detected"), and the kernels release the GIL.
+_LAYER = os.environ.get("NUMBA_THREADING_LAYER", "default").lower()
+#: the TBB library loaded at import (None: not installed, or another layer was asked for)
+TBB_LIBRARY = load_tbb() if _LAYER in ("default", "tbb", "safe", "threadsafe") else None
 if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
     numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
 
