@@ -16,26 +16,10 @@ from matplotlib.patches import Polygon, Wedge
 
 from visform_env.core import FormationCore
 from visform_env.io import save_figure
+from visform_env.palette import ALERT, IN_VIEW, robot_colors
 
 #: Barrier plots clip values below this (h -> -inf as a leader nears the camera plane).
 BARRIER_PLOT_FLOOR = -1.0
-
-
-def robot_colors(n: int) -> list[str]:
-    """R1 black, followers from tab10 (shared with the renderer's palette)."""
-    palette = [
-        "#1f77b4",
-        "#ff7f0e",
-        "#2ca02c",
-        "#d62728",
-        "#9467bd",
-        "#8c564b",
-        "#e377c2",
-        "#7f7f7f",
-        "#bcbd22",
-        "#17becf",
-    ]
-    return ["#222222"] + [palette[i % len(palette)] for i in range(n - 1)]
 
 
 def _robot_marker(ax, pose, color, size=0.35, zorder=5):
@@ -88,7 +72,7 @@ def plot_trajectory(
                     reach,
                     math.degrees(th) - fov,
                     math.degrees(th) + fov,
-                    fc=("#d62728" if lost else "#1f77b4"),
+                    fc=(ALERT if lost else IN_VIEW),
                     alpha=0.08,
                     ec="none",
                 )
@@ -128,7 +112,7 @@ def plot_barrier(rec, path: str | Path, b: int = 0, title: str = "") -> Path:
         clipped |= bool(np.any(h < BARRIER_PLOT_FLOOR))
         lowest = min(lowest, float(h.min()))
         ax.plot(t, np.maximum(h, BARRIER_PLOT_FLOOR), lw=1.2, label=f"h {label}")
-    ax.axhline(0.0, color="#d62728", lw=0.8, ls="--")
+    ax.axhline(0.0, color=ALERT, lw=0.8, ls="--")
     ax.set_ylim(max(BARRIER_PLOT_FLOOR, lowest) - 0.1, 1.05)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("barrier h")

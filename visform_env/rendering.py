@@ -42,24 +42,12 @@ from matplotlib.patches import Patch, Polygon, Rectangle
 from visform_env.camera import project
 from visform_env.core import FormationCore, SimState
 from visform_env.io import atomic_write
+from visform_env.palette import ALERT, LEADER, follower_color
 from visform_env.trajectories import leader_state
 
 #: |formation error| (m) at the red end of the edge colour scale (green is 0).
 ERROR_SCALE = 1.0
 ERROR_CMAP = "RdYlGn_r"
-LEADER_COLOUR = "#1a1a1a"
-#: Follower colours: tab10 without green and red, which the error scale uses.
-FOLLOWER_COLOURS = (
-    "#1f77b4",
-    "#ff7f0e",
-    "#9467bd",
-    "#8c564b",
-    "#e377c2",
-    "#17becf",
-    "#bcbd22",
-    "#7f7f7f",
-    "#393b79",
-)
 #: Most followers the camera grid lays out (3 x 3); more are refused rather than drawn illegibly.
 MAX_PANELS = 9
 
@@ -203,9 +191,9 @@ class Renderer:
     # ------------------------------------------------------------------ setup
 
     def _robot_colours(self) -> list[str]:
-        colours = [LEADER_COLOUR] * self.core.n_robots
+        colours = [LEADER] * self.core.n_robots
         for fi, i in enumerate(self.core.followers):
-            colours[i] = FOLLOWER_COLOURS[fi % len(FOLLOWER_COLOURS)]
+            colours[i] = follower_color(fi)
         return colours
 
     def _planned_path(self) -> np.ndarray:
@@ -287,10 +275,10 @@ class Renderer:
         )
 
         world = [
-            Line2D([], [], color=LEADER_COLOUR, lw=1.8, alpha=0.85),
+            Line2D([], [], color=LEADER, lw=1.8, alpha=0.85),
             Line2D([], [], color="0.6", ls=":", lw=1.0),
-            Line2D([], [], color=FOLLOWER_COLOURS[0], lw=1.1, alpha=0.45),
-            Patch(fc=FOLLOWER_COLOURS[0], ec=FOLLOWER_COLOURS[0], alpha=0.15, lw=0.8),
+            Line2D([], [], color=follower_color(0), lw=1.1, alpha=0.45),
+            Patch(fc=follower_color(0), ec=follower_color(0), alpha=0.15, lw=0.8),
         ]
         self.fig.legend(
             world,
@@ -426,7 +414,7 @@ class Renderer:
                 0.45 * b + 0.22 * b * s,
                 "",
                 fontsize=8,
-                color="#c0392b",
+                color=ALERT,
                 ha="center",
                 va="center",
                 zorder=6,
@@ -606,7 +594,7 @@ class Renderer:
                     note.set_text(text)
                     note.set_visible(True)
             title.set_text("   ".join(parts))
-            title.set_color("#c0392b" if bad else "black")
+            title.set_color(ALERT if bad else "black")
 
     def _show(self, frame: np.ndarray) -> None:
         plt = self._plt
