@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 import train.benchmark as bm
+import train.benchmark.run as bm_run
+import train.registry as registry
 from train.benchmark import (
     METRICS,
     NONDETERMINISTIC,
@@ -166,7 +168,7 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_table(full, tmp_pa
             raise KeyboardInterrupt
         return real(job)
 
-    monkeypatch.setattr(bm, "run_job", flaky)
+    monkeypatch.setattr(bm_run, "run_job", flaky)
     with pytest.raises(KeyboardInterrupt):
         run_benchmark(SMALL, out, jobs=1, resume=False, progress=False, plots=False)
     cached = _snapshot(out / "cells")
@@ -182,7 +184,7 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_table(full, tmp_pa
         return real(job)
 
     calls["n"] = 0
-    monkeypatch.setattr(bm, "run_job", counting)
+    monkeypatch.setattr(bm_run, "run_job", counting)
     rows = run_benchmark(SMALL, out, jobs=1, resume=True, progress=False, plots=False)
     assert calls["n"] == 2  # 4 distinct rollouts (pixel_std = 0 is the base), 2 were done
     after = _snapshot(out / "cells")
@@ -253,7 +255,7 @@ def test_out_folder_of_a_different_configuration(full):
 
 
 def test_missing_shipped_models(tmp_path, monkeypatch):
-    monkeypatch.setattr(bm, "models_dir", lambda: tmp_path / "no_models")
+    monkeypatch.setattr(registry, "models_dir", lambda: tmp_path / "no_models")
     # asked for explicitly: an error before any work
     with pytest.raises(ModelUnavailable, match="ppo_single.*no model at.*not trained yet"):
         run_benchmark(
@@ -436,7 +438,7 @@ def test_cli_list_options_also_repeat(tmp_path):
 def test_copy_of_a_finished_run_resumes_without_work(full, tmp_path, monkeypatch):
     out = tmp_path / "copy"
     shutil.copytree(full, out)
-    monkeypatch.setattr(bm, "run_job", lambda job: pytest.fail("no cell should run"))
+    monkeypatch.setattr(bm_run, "run_job", lambda job: pytest.fail("no cell should run"))
     rows = run_benchmark(SMALL, out, jobs=1, resume=True, progress=False, plots=False)
     assert len(rows) == N_CELLS
     assert read_results(out / "results.csv") == read_results(full / "results.csv")

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 
@@ -132,15 +130,15 @@ def test_policy_names_lists_every_scripted_policy():
     assert {"nominal", "cbf", "random", "zero"} <= set(names)
 
 
-def test_unknown_policy_lists_valid_names():
+def test_unknown_policy_lists_the_scripted_names():
     with pytest.raises(ValueError, match="unknown policy 'magic'") as exc:
         resolve_policy("magic")
-    for name in ("nominal", "cbf", "random", "zero", "model.zip"):
+    for name in ("nominal", "cbf", "random", "zero", "+shield"):
         assert name in str(exc.value)
 
 
-def test_missing_model_file_is_a_clear_error_without_sb3(tmp_path, monkeypatch):
-    # as if the [train] extra were not installed: `import stable_baselines3` fails
-    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
-    with pytest.raises(ValueError, match="not found"):
-        resolve_policy(str(tmp_path / "nope" / "model.zip"))
+def test_scripted_names_take_the_shield_suffix():
+    assert resolve_policy("random+shield")[1:] == (True, "random+shield")
+    assert resolve_policy("nominal+shield", shield=True)[1:] == (True, "nominal+shield")
+    with pytest.raises(ValueError, match="cbf already runs behind the shield"):
+        resolve_policy("cbf+shield")

@@ -22,6 +22,7 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
+POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
 
 
 def _fail(msg: str) -> None:
@@ -30,8 +31,8 @@ def _fail(msg: str) -> None:
 
 
 def _policy(policy: str, shield: bool, seed: int):
-    """``baselines.registry.resolve_policy``, its errors as a CLI error."""
-    from baselines.registry import resolve_policy
+    """``train.registry.resolve_policy``, its errors as a CLI error."""
+    from train.registry import resolve_policy
 
     try:
         return resolve_policy(policy, shield, seed)
@@ -63,7 +64,7 @@ def scenarios() -> None:
 def render(
     scenario: ScenarioOpt = "paper_triangle",
     out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path("episode.gif"),
-    policy: Annotated[str, typer.Option(help="random, nominal, cbf or a model.zip")] = "random",
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "random",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     seed: SeedOpt = 0,
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
@@ -108,7 +109,7 @@ def render(
 @app.command()
 def run(
     scenario: ScenarioOpt = "paper_single",
-    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")] = "cbf",
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "cbf",
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
@@ -234,7 +235,7 @@ def train(
 
 @app.command()
 def evaluate(
-    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")],
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)],
     scenario: ScenarioOpt = "paper_single",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,

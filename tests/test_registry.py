@@ -1,0 +1,110 @@
+"""``train.registry``: the one policy-name grammar of ``run``, ``render``, ``evaluate`` and
+``benchmark`` (scripted names from ``baselines.registry`` plus the learned policies)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+import visform_env  # noqa: E402
+from baselines.nominal import NominalController  # noqa: E402
+from train.policy import LearnedPolicy, ModelError  # noqa: E402
+from train.registry import (  # noqa: E402
+    SHIPPED_MODELS,
+    PolicyChoice,
+    parse_policy,
+    policy_names,
+    resolve_policy,
+    shipped_model,
+)
+from visform_env.cli import app  # noqa: E402
+
+
+def test_unknown_policy_lists_valid_names():
+    with pytest.raises(ValueError, match="unknown policy 'magic'") as exc:
+        resolve_policy("magic")
+    for name in ("nominal", "cbf", "random", "zero", "model.zip"):
+        assert name in str(exc.value)
+    for name in ("ppo_single", "ppo_triangle"):
+        assert name in str(exc.value)
+
+
+def test_missing_model_file_is_a_clear_error_without_sb3(tmp_path, monkeypatch):
+    # as if the [train] extra were not installed: `import stable_baselines3` fails
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    with pytest.raises(ValueError, match="not found"):
+        resolve_policy(str(tmp_path / "nope" / "model.zip"))
+
+
+def test_scripted_names_parse_as_in_baselines():
+    assert parse_policy("cbf") == PolicyChoice("cbf", "scripted", "cbf", True)
+    assert parse_policy("nominal") == PolicyChoice("nominal", "scripted", "nominal", False)
+    assert parse_policy(" random+shield ") == PolicyChoice(
+        "random+shield", "scripted", "random", True
+    )
+    with pytest.raises(ValueError, match="cbf already runs behind the shield"):
+        parse_policy("cbf+shield")
+    with pytest.raises(ValueError, match="expected a name"):
+        parse_policy(" ")
+    factory, shielded, label = resolve_policy("nominal", shield=True)
+    assert (shielded, label) == (True, "nominal+shield")
+    assert type(factory(visform_env.parallel_env("paper_single"))) is NominalController
+
+
+def test_bundled_model_names():
+    assert set(SHIPPED_MODELS) <= set(policy_names())
+    choice = parse_policy("ppo_single+shield")
+    assert choice.kind == "model" and choice.shield
+    assert choice.base == str(shipped_model("ppo_single")) and choice.trained_on == "paper_single"
+    assert len(choice.digest) == 64
+    factory, shielded, label = resolve_policy("ppo_single")
+    assert (shielded, label) == (False, "ppo_single")
+    pol = factory(visform_env.parallel_env("paper_single"))
+    assert isinstance(pol, LearnedPolicy)
+    assert resolve_policy("ppo_triangle", shield=True)[1:] == (True, "ppo_triangle+shield")
+
+
+def test_model_path_label_and_bad_files(tmp_path):
+    path = shipped_model("ppo_single")
+    _, shielded, label = resolve_policy(f"{path}+shield")
+    assert (shielded, label) == (True, f"{path.parent.name}+shield")
+    junk = tmp_path / "junk" / "model.zip"
+    junk.parent.mkdir()
+    junk.write_text("not a model")
+    with pytest.raises(ModelError, match="not an SB3 model"):
+        resolve_policy(str(junk))
+
+
+def test_scripted_grammar_does_not_import_train():
+    code = (
+        "import sys, baselines.registry, baselines.reproduce; "
+        "print([m for m in sys.modules if m == 'train' or m.startswith('train.')])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize(("name", "shielded"), [("ppo_single", False), ("ppo_single+shield", True)])
+def test_cli_evaluate_a_bundled_model(tmp_path, name, shielded):
+    from typer.testing import CliRunner
+
+    out = tmp_path / "eval"
+    args = ["evaluate", "--policy", name, "--episodes", "2", "--set", "episode.duration=1"]
+    res = CliRunner().invoke(app, [*args, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["policy"] == name and m["shield"] is shielded and m["seeds"] == [10_000, 10_001]
+    assert m["aggregate"]["final_formation_error"]["n"] == 2
+
+
+def test_cli_unknown_policy_lists_the_learned_names(tmp_path):
+    from typer.testing import CliRunner
+
+    res = CliRunner().invoke(app, ["evaluate", "--policy", "magic"])
+    assert res.exit_code == 2
+    assert "unknown policy 'magic'" in res.output and "ppo_single" in res.output

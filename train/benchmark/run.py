@@ -1,0 +1,276 @@
+"""Running the benchmark: the worker pool, the cell cache and resume.
+
+Cells run in parallel processes (spawned, one BLAS thread each) or in-process (``jobs=1``) and
+are cached one JSON file each under ``out/cells`` (keyed by a hash of what the cell computes),
+so an interrupted benchmark resumes where it stopped and produces the same table.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import sys
+from collections.abc import Callable, Iterator
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from train.benchmark.plan import (
+    METRICS,
+    BenchmarkError,
+    BenchmarkSpec,
+    Cell,
+    Job,
+    plan_benchmark,
+)
+from train.benchmark.report import write_outputs
+from visform_env.config import load_scenario
+from visform_env.io import as_stored, write_json
+
+
+class WorkerError(RuntimeError):
+    """A worker process died (finished cells stay cached)."""
+
+
+_IN_WORKER = False
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """Spawned workers inherit the environment: one BLAS/OpenMP thread each (set before they
+    import numpy/torch), so J workers use J cores rather than J x cores."""
+    old = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _init_worker() -> None:
+    global _IN_WORKER
+    _IN_WORKER = True
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+    if "torch" in sys.modules:  # pragma: no cover - torch is imported lazily, with the model
+        sys.modules["torch"].set_num_threads(1)
+
+
+@lru_cache(maxsize=4)
+def _learned_factory(path: str, digest: str) -> Callable:
+    if _IN_WORKER:
+        import torch
+
+        torch.set_num_threads(1)
+    from train.policy import load_learned_policy
+
+    return load_learned_policy(path)
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """One rollout of ``job.seeds``: per-episode metrics (the worker's entry point)."""
+    from baselines.registry import resolve_policy
+    from baselines.rollout import episode_metrics, rollout
+
+    cfg = load_scenario(job.source, job.sets)
+    if job.field:
+        cfg = load_scenario(cfg, {job.field: job.value})
+    if job.kind == "scripted":
+        factory, shielded, _ = resolve_policy(job.base, job.shield, 0)
+    else:
+        factory, shielded = _learned_factory(job.base, job.digest), job.shield
+    rec = rollout(cfg, factory, list(job.seeds), shield=shielded)
+    episodes = []
+    for b, seed in enumerate(job.seeds):
+        m = episode_metrics(rec, b)
+        m["formation_reached"] = float(math.isfinite(m["time_to_formation"]))
+        episodes.append({"seed": seed, "steps": m["steps"], **{k: m[k] for k in METRICS}})
+    return {"episodes": episodes, "wall_time": rec.wall_time}
+
+
+def _execute(jobs: list[Job], n_jobs: int, done: Callable[[Job, dict[str, Any]], None]) -> None:
+    """Run ``jobs`` (largest first) in-process (``n_jobs == 1``) or in spawned processes;
+    ``done`` is called in this process as each finishes."""
+    jobs = sorted(jobs, key=lambda j: -j.cost)
+    if n_jobs == 1 or len(jobs) <= 1:
+        for job in jobs:
+            done(job, run_job(job))
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = multiprocessing.get_context("spawn")
+    with _single_threaded_children():
+        pool = ProcessPoolExecutor(
+            max_workers=min(n_jobs, len(jobs)), mp_context=ctx, initializer=_init_worker
+        )
+        try:
+            futures = {pool.submit(run_job, job): job for job in jobs}
+            for fut in as_completed(futures):
+                done(futures[fut], fut.result())
+        except BrokenProcessPool as e:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise WorkerError(
+                "a benchmark worker process died; cells finished so far are cached (--resume "
+                "continues). Calling run_benchmark from a script needs the "
+                "`if __name__ == '__main__':` guard (workers are spawned), or use jobs=1"
+            ) from e
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+
+
+def _from_json(x: Any) -> Any:
+    """Undo ``visform_env.io.write_json``'s encoding of non-finite floats."""
+    if x is None:
+        return math.nan
+    if x == "inf":
+        return math.inf
+    if x == "-inf":
+        return -math.inf
+    return x
+
+
+def _cell_record(cell: Cell, result: dict[str, Any], seeds: list[int]) -> dict[str, Any]:
+    from train.stats import aggregate
+
+    per = [{k: float(_from_json(e[k])) for k in METRICS} for e in result["episodes"]]
+    return {
+        "key": cell.key,
+        "scenario": cell.scenario,
+        "policy": cell.policy.name,
+        "shield": cell.policy.shield,
+        "model": cell.policy.digest,
+        "sweep": cell.sweep,
+        "field": cell.field,
+        "value": cell.value,
+        "seeds": seeds,
+        "wall_time": result["wall_time"],
+        "aggregate": aggregate(per),
+        "episodes": result["episodes"],
+    }
+
+
+def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> dict[str, Any] | None:
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if rec.get("key") != cell.key or rec.get("seeds") != seeds:
+        return None
+    if not all(m in rec.get("aggregate", {}) for m in METRICS):
+        return None
+    return rec
+
+
+def _row(rec: dict[str, Any]) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "scenario": rec["scenario"],
+        "policy": rec["policy"],
+        "shield": bool(rec["shield"]),
+        "sweep": rec["sweep"],
+        "value": rec["value"],
+        "episodes": len(rec["seeds"]),
+    }
+    for m in METRICS:
+        a = rec["aggregate"][m]
+        for part in ("mean", "ci_low", "ci_high"):
+            row[f"{m}_{part}"] = float(_from_json(a[part]))
+    return row
+
+
+def check_out_dir(out: Path, config: dict[str, Any], resume: bool) -> None:
+    """Refuse an output folder holding another benchmark, or results without ``resume``."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise BenchmarkError(f"--out {str(out)!r} is a file, expected a folder")
+    meta = out / "benchmark.json"
+    if meta.is_file():
+        try:
+            old = json.loads(meta.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise BenchmarkError(f"{str(meta)!r} is not readable ({e}); use another --out") from e
+        new = as_stored(config)
+        if old != new:
+            keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise BenchmarkError(
+                f"--out {str(out)!r} holds a benchmark of a different configuration (differs "
+                f"in: {', '.join(keys)}); use another --out"
+            )
+    cached = list((out / "cells").glob("*.json")) if (out / "cells").is_dir() else []
+    if not resume and (cached or (out / "results.csv").exists()):
+        raise BenchmarkError(
+            f"--out {str(out)!r} already holds benchmark results ({len(cached)} cached cells); "
+            "pass --resume to continue it, or choose another --out"
+        )
+
+
+def run_benchmark(
+    spec: BenchmarkSpec,
+    out: Path,
+    jobs: int,
+    resume: bool,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+    plots: bool = True,
+) -> list[dict[str, Any]]:
+    """Run (or resume) the benchmark into ``out``; returns the rows of ``results.csv``.
+
+    Everything is validated before any work: ``spec`` (``plan_benchmark``) and ``out``
+    (``check_out_dir``). ``log`` receives notes such as skipped policies (default: stderr);
+    ``plots=False`` skips the figures (tables only)."""
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise BenchmarkError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(out)
+    plan = plan_benchmark(spec)
+    check_out_dir(out, plan.config, resume)
+    for note in plan.notes:
+        log(note)
+    write_json(out / "benchmark.json", plan.config)
+
+    cells_dir = out / "cells"
+    records: dict[str, dict[str, Any]] = {}
+    for cell in plan.cells:
+        rec = _load_cached(cells_dir / f"{cell.key}.json", cell, plan.seeds) if resume else None
+        if rec is not None:
+            records[cell.key] = rec
+    pending = [c for c in plan.cells if c.key not in records]
+    by_run: dict[str, list[Cell]] = {}
+    for c in pending:
+        by_run.setdefault(c.run, []).append(c)
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=len(plan.cells),
+        initial=len(records),
+        desc="benchmark",
+        unit="cell",
+        disable=not progress,
+    )
+
+    def done(job: Job, result: dict[str, Any]) -> None:
+        for cell in by_run[job.run]:
+            rec = _cell_record(cell, result, plan.seeds)
+            write_json(cells_dir / f"{cell.key}.json", rec)
+            # what resume would read back: the same numbers either way
+            records[cell.key] = json.loads((cells_dir / f"{cell.key}.json").read_text())
+            bar.update(1)
+            bar.set_postfix_str(f"{cell.scenario} {cell.policy.name} {cell.sweep}", refresh=False)
+
+    try:
+        _execute([plan.jobs[r] for r in by_run], jobs, done)
+    finally:
+        bar.close()
+    rows = [_row(records[c.key]) for c in plan.cells]
+    write_outputs(plan, rows, out, plots)
+    return rows

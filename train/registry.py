@@ -1,0 +1,142 @@
+"""Policies by name, learned ones included: what ``--policy`` (``run``, ``render``,
+``evaluate``) and ``--policies`` (``benchmark``) accept.
+
+It extends the scripted grammar of ``baselines.registry`` (``nominal``, ``cbf``, ``random``,
+``zero``, the ``+shield`` suffix) with trained PPO models: the bundled ones by name
+(``ppo_single``, ``ppo_triangle``: ``train/models/<run>/model.zip``) and any ``PATH/model.zip``
+or run folder. A name is parsed into a ``PolicyChoice`` before any work starts (models located
+and their files checked, not yet loaded); ``resolve_policy`` turns a name into a policy factory.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from baselines import registry as scripted
+from baselines.registry import SHIELD_SUFFIX, PolicyNameError
+
+SHIPPED_MODELS = {"ppo_single": "paper_single", "ppo_triangle": "paper_triangle"}
+
+
+@dataclass(frozen=True)
+class PolicyChoice:
+    """A resolved policy: ``kind`` "scripted" (``base`` a registry name) or "model" (``base``
+    the model path); ``digest`` the model files' sha256; ``trained_on`` its training
+    scenario (from the run's config.json), if known."""
+
+    name: str
+    kind: str
+    base: str
+    shield: bool
+    digest: str = ""
+    trained_on: str = ""
+
+
+class ModelUnavailable(ValueError):
+    """A shipped model that has not been trained (yet)."""
+
+    def __init__(self, message: str, path: Path):
+        super().__init__(message)
+        self.path = path
+
+
+def models_dir() -> Path:
+    """Where the shipped models live: ``train/models`` of the installed package."""
+    import train
+
+    return Path(train.__file__).parent / "models"
+
+
+def shipped_model(name: str) -> Path:
+    return models_dir() / SHIPPED_MODELS[name] / "model.zip"
+
+
+def policy_names() -> list[str]:
+    """Every accepted base name (each but ``cbf`` also takes ``+shield``)."""
+    return [*scripted.policy_names(), *SHIPPED_MODELS, "PATH/model.zip"]
+
+
+def policy_help() -> str:
+    return f"{', '.join(policy_names())} (each but cbf optionally {SHIELD_SUFFIX})"
+
+
+def _digest(path: Path) -> str:
+    h = hashlib.sha256()
+    for p in (path, path.parent / "vecnormalize.pkl"):
+        if p.is_file():
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _scenario_label(s: str) -> str:
+    return Path(s).stem if s.endswith(".toml") else s
+
+
+def _trained_on(config: dict) -> str:
+    """The training scenario's name from a run's ``config.json`` (``train.ppo`` writes
+    ``{"train": {"scenario": name, ...}, "scenario": {resolved fields}}``)."""
+    train = config.get("train")
+    if isinstance(train, dict) and isinstance(train.get("scenario"), str):
+        return _scenario_label(train["scenario"])
+    scen = config.get("scenario")
+    if isinstance(scen, dict):
+        return str(scen.get("name", ""))
+    return _scenario_label(str(scen or ""))
+
+
+def parse_policy(name: str) -> PolicyChoice:
+    """A policy name as the table shows it -> ``PolicyChoice`` (models are located, not yet
+    loaded). Raises ``PolicyNameError`` for unknown names, ``ModelUnavailable`` for a shipped
+    model that does not exist, ``train.policy.ModelError`` for a bad model path."""
+    from train.policy import ModelError, _model_path
+
+    if not isinstance(name, str) or not name.strip():
+        raise PolicyNameError(f"policy: expected a name, got {name!r}; valid: {policy_help()}")
+    name = name.strip()
+    parsed = scripted.parse_scripted(name)
+    if parsed is not None:
+        return PolicyChoice(name, "scripted", *parsed)
+    base, shield = scripted.split_shield(name)
+    if base in SHIPPED_MODELS:
+        path = shipped_model(base)
+        if not path.is_file():
+            raise ModelUnavailable(
+                f"policy {name!r}: no model at {str(path)!r} (not trained yet?); leave {name!r} "
+                "out or give a PATH/model.zip",
+                path,
+            )
+    elif base.endswith(".zip") or Path(base).is_dir():
+        path = Path(base)
+    else:
+        raise PolicyNameError(f"unknown policy {name!r}; valid: {policy_help()}")
+    path = _model_path(path)  # ModelError: missing or not a zip archive
+    trained_on = SHIPPED_MODELS.get(base, "")
+    cfg = path.parent / "config.json"
+    if cfg.is_file():
+        try:
+            trained_on = _trained_on(json.loads(cfg.read_text()))
+        except (json.JSONDecodeError, AttributeError) as e:
+            raise ModelError(f"{str(cfg)!r} is not a training config: {e}") from e
+    return PolicyChoice(name, "model", str(path), shield, _digest(path), trained_on)
+
+
+def resolve_policy(name: str, shield: bool = False, seed: int = 0) -> tuple[Callable, bool, str]:
+    """``(factory(env) -> Policy, shielded, label)`` for any policy name; ``shield`` adds the
+    filter as the ``+shield`` suffix does. A model is loaded (and its files validated) now,
+    before any work starts."""
+    from train.policy import load_learned_policy
+
+    choice = parse_policy(name)
+    shielded = choice.shield or shield
+    if choice.kind == "scripted":
+        factory = scripted.scripted_factory(choice.base, seed)
+        return factory, shielded, scripted.label(choice.base, shielded)
+    base, _ = scripted.split_shield(choice.name)
+    label = base if base in SHIPPED_MODELS else Path(base).parent.name or Path(base).stem
+    label += SHIELD_SUFFIX if shielded else ""
+    return load_learned_policy(choice.base), shielded, label
