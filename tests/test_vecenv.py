@@ -1,5 +1,6 @@
-"""``train.vecenv``: the SB3 ``VecEnv`` over the batched env (slot ``b * F + f``), the per-env
-path over PettingZoo envs and the timing wrapper."""
+"""``train.vecenv``: the SB3 ``VecEnv`` over the batched env (slot ``b * F + f``); and the speed
+bench's per-env path over PettingZoo envs and timing wrapper (``train.bench_vecenv``), checked
+against it."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize  # noqa: E402
 
-from train.vecenv import FormationVecEnv, PettingZooVecEnv, TimedVecEnv  # noqa: E402
+from train.bench_vecenv import PettingZooVecEnv, TimedVecEnv  # noqa: E402
+from train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
 from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402

@@ -275,8 +275,9 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
     per copy, stepped in a Python loop), with the share of the time spent in the env."""
     from stable_baselines3 import PPO
 
+    from train.bench_vecenv import PettingZooVecEnv, TimedVecEnv
     from train.ppo import TrainConfig
-    from train.vecenv import FormationVecEnv, PettingZooVecEnv, TimedVecEnv
+    from train.vecenv import FormationVecEnv
     from visform_env.config import load_scenario
 
     cfg = TrainConfig(scenario=SCENARIO, copies=spec.ppo_copies)
