@@ -391,6 +391,10 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
     start = int(model.num_timesteps)
     remaining = cfg.timesteps - start
     callbacks = _callbacks(cfg, out, scenario, start)
+    if progress_bar:
+        from train.progress import TqdmCallback
+
+        callbacks.append(TqdmCallback(cfg.timesteps, start, desc=f"train {cfg.scenario}"))
     t0 = time.perf_counter()
     interrupted = False
     try:
@@ -399,7 +403,6 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
                 total_timesteps=remaining,
                 callback=callbacks,
                 reset_num_timesteps=not resume,
-                progress_bar=progress_bar,
                 tb_log_name="ppo",
             )
     except KeyboardInterrupt:

@@ -253,7 +253,11 @@ def evaluate(
     cfg = _config(scenario, sets)
     factory, shielded, label = _policy(policy, shield, seed)
     seeds = list(range(seed, seed + episodes))
-    rec = rollout(cfg, factory, seeds, shield=shielded)
+    from tqdm import tqdm
+
+    desc = f"{label} on {cfg.name}, {episodes} episodes"
+    with tqdm(total=cfg.episode.steps, desc=desc, unit="step") as bar:
+        rec = rollout(cfg, factory, seeds, shield=shielded, progress=lambda k: bar.update(1))
     per = [episode_metrics(rec, b) for b in range(episodes)]
     agg = aggregate(per)
     for key in (
