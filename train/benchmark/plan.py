@@ -4,6 +4,9 @@ The spec (``BenchmarkSpec``: scenarios, policies, seeds, sweeps), the camera and
 (``SWEEPS``), and ``plan_benchmark``, which resolves it into cells (one ``(scenario, policy,
 sweep, value)`` each, keyed by a hash of what it computes) and the distinct rollouts (``Job``)
 behind them. Policy names go through ``train.registry``, the one grammar the CLI also uses.
+
+(A little over 400 lines: ``plan_benchmark`` is one validation pass of ~170 lines, every check
+before any work, that reads best whole, beside the spec types it validates.)
 """
 
 from __future__ import annotations
