@@ -21,6 +21,7 @@ import numpy as np
 from baselines.policy import Policy
 from safety.filter import shield_active
 from safety.qp import QPStatus
+from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
 from visform_env.io import atomic_write
@@ -107,7 +108,7 @@ def rollout(
 ) -> Recording:
     """One episode for each seed, all copies stepped together."""
     seeds = [int(s) for s in seeds]
-    env = BatchedFormationEnv(config, len(seeds), shield=shield, autoreset=False)
+    env = with_shield(BatchedFormationEnv(config, len(seeds), autoreset=False), shield)
     policy = make_policy(env)
     core = env.core
     T, B = core.max_steps, len(seeds)

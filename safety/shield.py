@@ -1,17 +1,29 @@
-"""``SafetyShield``: the paper's safety filter around any visform parallel env.
+"""The paper's safety filter as a wrapper: ``SafetyShield`` around the PettingZoo env,
+``BatchedSafetyShield`` around ``BatchedFormationEnv``.
 
-Each agent's proposed action is projected onto the visibility-safe set (``SafetyFilter``)
-before the env applies it. The spaces are the env's; every agent's info gains
+Each agent's proposed action is projected onto the visibility-safe set (``SafetyFilter``,
+whose ``filter(obs, proposed) -> FilterResult`` is the one contract both wrappers drive)
+before the env applies it. Two classes, not one that accepts either env: the envs' step
+contracts differ (dicts of agents, PettingZoo's wrapper protocol vs. arrays over copies), and
+one class branching on the env's kind at every call would be two wrappers in one. What they
+share, the option handling and the filter call, is written once below.
+
+``SafetyShield``: the spaces are the env's; every agent's info gains
 ``shield_active``, ``action_nominal``, ``action_safe`` (normalised actions), ``shield_delta``
 (``||u* - u_hat||`` in physical units), ``qp_status``, ``slack`` (per leader),
 ``shield_rows`` (leaders that gave a row), ``leaders_out_of_view`` (leaders that did not),
 ``barrier_estimate`` (h as the follower believes it) and ``barrier_predicted`` (h predicted
 after the step).
+
+``BatchedSafetyShield``: the same ``reset``/``step`` as the batched env, whose ``info`` gains
+``"shield"``, the step's ``FilterResult`` (arrays over ``(B, F)``); copies the env resets
+inside ``step`` (``autoreset``) start their leader tracks afresh.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -19,6 +31,8 @@ from pettingzoo.utils import BaseParallelWrapper
 
 from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus
+from visform_env.batched import BatchedFormationEnv
+from visform_env.config import ConfigError, ScenarioConfig, ShieldConfig, load_scenario
 from visform_env.parallel import FormationEnv
 
 
@@ -32,14 +46,7 @@ class SafetyShield(BaseParallelWrapper):
         base = env.unwrapped
         if not isinstance(base, FormationEnv):
             raise TypeError(f"SafetyShield wraps visform envs, got {type(base).__name__}")
-        cfg = base.config.shield
-        names = {f.name for f in dataclasses.fields(cfg)}
-        unknown = sorted(set(options) - names)
-        if unknown:
-            raise ValueError(
-                f"SafetyShield: unknown option(s) {unknown}; options are {sorted(names)}"
-            )
-        self.options = dataclasses.replace(cfg, **options)
+        self.options = shield_options(base.config, options, "SafetyShield")
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
@@ -65,11 +72,7 @@ class SafetyShield(BaseParallelWrapper):
                 "step() called after the episode ended (all agents are done); call reset()"
             )
         proposed = base.validate_actions(actions)
-        truth = visible = None
-        if self.options.observe == "ground_truth":
-            truth = tuple(x[0:1] for x in base.core.ground_truth(base.state_))
-            visible = base.state_.visible[0:1]
-        res = self.filter.filter(self._obs, proposed[None], truth, visible)
+        res = _filter(self.filter, base.core, base.state_, self._obs, proposed[None])
         self.last_result = res
         if self.env is base:  # validated already: straight to the physics
             obs, rewards, terms, truncs, infos = base._step_array(res.action[0].astype(np.float64))
@@ -117,3 +120,89 @@ class SafetyShield(BaseParallelWrapper):
 
 
 _STATUS_NAMES = {s.value: s.name.lower() for s in QPStatus}
+
+
+class BatchedSafetyShield:
+    """Wrap a ``BatchedFormationEnv``: every step's actions ``(B, F, 2)`` pass the filter first.
+
+    ``options`` override fields of the scenario's ``[shield]``, as for ``SafetyShield``. Other
+    attributes (``config``, ``core``, ``state``, ``num_envs``, ``n_followers``, ...) are the
+    wrapped env's; ``info["shield"]`` is the step's ``FilterResult``."""
+
+    def __init__(self, env: BatchedFormationEnv, **options: Any):
+        base = getattr(env, "unwrapped", None)
+        if not isinstance(base, BatchedFormationEnv):
+            raise TypeError(
+                f"BatchedSafetyShield wraps visform's BatchedFormationEnv, got {type(env).__name__}"
+            )
+        self.env = env
+        self.options = shield_options(base.config, options, "BatchedSafetyShield")
+        self.filter = SafetyFilter(base.config, (base.num_envs, base.n_followers), self.options)
+        self._obs: np.ndarray | None = None
+
+    @property
+    def shielded(self) -> bool:
+        return True
+
+    @property
+    def unwrapped(self) -> BatchedFormationEnv:
+        return self.env.unwrapped
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached for names the shield does not define: the env's (never private ones,
+        # which would hide typos behind the env's internals)
+        if name.startswith("_"):
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return getattr(self.env, name)
+
+    def reset(self, seed: int | Any = None) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset(seed=seed)
+        self.filter.reset()
+        self._obs = obs
+        return obs, info
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        base = self.env.unwrapped
+        proposed = base.validate_actions(actions)  # the caller's actions, before the filter's
+        res = _filter(self.filter, base.core, base.state, self._obs, proposed)
+        obs, rewards, terminated, truncated, info = self.env.step(res.action)
+        info["shield"] = res
+        if base.autoreset:
+            done = terminated | truncated
+            if done.any():  # the env reset these copies: so do their leader tracks
+                self.filter.reset(done)
+        self._obs = obs
+        return obs, rewards, terminated, truncated, info
+
+
+def with_shield(
+    env: BatchedFormationEnv, shield: bool | Mapping[str, Any]
+) -> BatchedFormationEnv | BatchedSafetyShield:
+    """``env`` behind a ``BatchedSafetyShield`` when ``shield`` is True or a mapping of options
+    (as ``rollout(..., shield=...)`` and the CLI's ``--shield`` take it), else ``env``."""
+    if isinstance(shield, Mapping):
+        return BatchedSafetyShield(env, **shield)
+    if not isinstance(shield, bool):
+        raise TypeError(f"shield: expected True, False or a mapping of options, got {shield!r}")
+    return BatchedSafetyShield(env) if shield else env
+
+
+def shield_options(config: ScenarioConfig, options: Mapping[str, Any], who: str) -> ShieldConfig:
+    """The scenario's ``[shield]`` with ``options`` applied (and validated) as TOML would be."""
+    names = [f.name for f in dataclasses.fields(ShieldConfig)]
+    unknown = sorted(set(options) - set(names))
+    if unknown:
+        raise ConfigError(f"{who}: unknown option(s) {unknown}; options are {sorted(names)}")
+    return load_scenario(config, shield=dict(options)).shield if options else config.shield
+
+
+def _filter(flt: SafetyFilter, core, state, obs: np.ndarray, proposed: np.ndarray):
+    """One filter call for every copy in ``state``; with ``observe = "ground_truth"`` the filter
+    also gets their true relative state (an ablation)."""
+    truth = visible = None
+    if flt.options.observe == "ground_truth":
+        truth = core.ground_truth(state)
+        visible = state.visible
+    return flt.filter(obs, proposed, truth, visible)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import SafetyShield
+from safety.shield import BatchedSafetyShield, SafetyShield, with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.core import OBS_DIM
 
@@ -90,7 +90,7 @@ def run_equivalence(case, seeds, *, shield=False, max_cycles=None, tol=TOL, dtyp
     if max_cycles is not None:
         kwargs["episode"] = {"max_cycles": max_cycles}
     B = len(seeds)
-    batched = BatchedFormationEnv(name, B, shield=shield, **kwargs)
+    batched = with_shield(BatchedFormationEnv(name, B, **kwargs), shield)
     singles = make_singles(name, seeds, kwargs, shield)
     obs, info = batched.reset(seed=list(seeds))
     resets = [env.reset(seed=s) for env, s in zip(singles, seeds, strict=True)]
@@ -221,7 +221,9 @@ def test_no_autoreset_stops_after_every_copy_ended():
 
 
 def test_shield_infos_and_autoreset_run():
-    batched = BatchedFormationEnv("paper_triangle", 2, shield=True, episode={"max_cycles": 3})
+    batched = BatchedSafetyShield(
+        BatchedFormationEnv("paper_triangle", 2, episode={"max_cycles": 3})
+    )
     assert batched.shielded
     batched.reset(seed=0)
     for _ in range(4):
@@ -233,10 +235,10 @@ def test_shield_infos_and_autoreset_run():
 
 
 def test_shield_options_mapping():
-    batched = BatchedFormationEnv("paper_triangle", 1, shield={"gamma": 3.0})
+    batched = with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": 3.0})
     assert batched.filter.options.gamma == 3.0
     with pytest.raises(visform_env.ConfigError, match="shield.gamma"):
-        BatchedFormationEnv("paper_triangle", 1, shield={"gamma": -1.0})
+        with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": -1.0})
 
 
 # ------------------------------------------------------------------ bad input

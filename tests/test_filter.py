@@ -15,7 +15,7 @@ from baselines.registry import resolve_policy
 from baselines.rollout import episode_metrics, rollout
 from safety.filter import SafetyFilter
 from safety.qp import QPStatus
-from safety.shield import SafetyShield
+from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.camera import MIN_DEPTH
 from visform_env.config import load_scenario
@@ -136,7 +136,7 @@ def test_ground_truth_ablation_is_safe():
 
 def test_clarabel_agrees_with_exact_along_an_episode():
     cfg = load_scenario("paper_single")
-    env = BatchedFormationEnv(cfg, 1, shield=True, autoreset=False)
+    env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))
     pol = NominalController.for_env(env)
     clarabel = SafetyFilter(cfg, (1, 1), load_scenario(cfg, shield={"solver": "clarabel"}).shield)
     obs, _ = env.reset(seed=0)
@@ -189,7 +189,7 @@ def test_follower_leader_bound_tightens_only_rows_to_a_following_leader():
     proposals R2's input is unchanged and R3's differs; exact and Clarabel agree with it on."""
     cfg = load_scenario("paper_triangle", {"episode.max_cycles": 80})
     assert cfg.shield.follower_leader_accel > 0
-    env = BatchedFormationEnv(cfg, 1, shield=True, autoreset=False)
+    env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))
     no_bound = load_scenario(cfg, shield={"follower_leader_accel": 0}).shield
     loose = SafetyFilter(cfg, (1, 2), no_bound)
     clarabel = SafetyFilter(cfg, (1, 2), load_scenario(cfg, shield={"solver": "clarabel"}).shield)
@@ -219,7 +219,7 @@ def test_batched_env_copies_follow_the_single_envs():
     the actions lets them drift apart only slowly)."""
     cfg = load_scenario("paper_triangle", {"noise.pixel_std": 0.5, "episode.max_cycles": 60})
     seeds = [5, 9]
-    benv = BatchedFormationEnv(cfg, len(seeds), shield=True, autoreset=False)
+    benv = BatchedSafetyShield(BatchedFormationEnv(cfg, len(seeds), autoreset=False))
     bpol = NominalController.for_env(benv)
     bobs, _ = benv.reset(seed=seeds)
     envs = [SafetyShield(visform_env.parallel_env(cfg)) for _ in seeds]
@@ -420,7 +420,7 @@ def test_reset_mask_restarts_tracks_of_masked_copies():
     cfg = load_scenario("paper_single")
     policy, shielded, _ = resolve_policy("cbf")
     assert shielded
-    env = BatchedFormationEnv(cfg, 2, shield=True, autoreset=False)
+    env = BatchedSafetyShield(BatchedFormationEnv(cfg, 2, autoreset=False))
     obs, _ = env.reset(seed=0)
     act = np.zeros((2, 1, 2))
     for _ in range(3):

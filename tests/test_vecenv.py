@@ -13,6 +13,7 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize  # noqa: E402
 
+from safety.shield import BatchedSafetyShield  # noqa: E402
 from train.vecenv import FormationVecEnv, PettingZooVecEnv, TimedVecEnv  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
 from visform_env.config import load_scenario  # noqa: E402
@@ -103,7 +104,7 @@ def test_slots_are_copy_major(triangle):
 def test_applied_action_is_the_shields_action(triangle):
     copies = 2
     venv = FormationVecEnv(triangle, copies, shield=True, seed=3)
-    twin = BatchedFormationEnv(triangle, copies, shield=True, autoreset=True)
+    twin = BatchedSafetyShield(BatchedFormationEnv(triangle, copies, autoreset=True))
     venv.reset()
     twin.reset(seed=3)
     rng = np.random.default_rng(2)

@@ -170,9 +170,10 @@ def _parallel_env_rate(env, acts: list[dict], repeats: int, n: int) -> float:
 
 
 def _batched_rate(B: int, shield: bool, repeats: int) -> float:
+    from safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
-    env = BatchedFormationEnv(SCENARIO, B, shield=shield)
+    env = with_shield(BatchedFormationEnv(SCENARIO, B), shield)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, size=(8, B, env.n_followers, 2))
@@ -187,11 +188,12 @@ def _batched_rate(B: int, shield: bool, repeats: int) -> float:
 
 def _traced_peak(B: int, shield: bool) -> int:
     """Peak traced memory (bytes) of building the batched env and stepping it a few times."""
+    from safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     rng = np.random.default_rng(0)
     tracemalloc.start()
-    env = BatchedFormationEnv(SCENARIO, B, shield=shield)
+    env = with_shield(BatchedFormationEnv(SCENARIO, B), shield)
     env.reset(seed=0)
     acts = rng.uniform(-1, 1, size=(B, env.n_followers, 2))
     for _ in range(3):

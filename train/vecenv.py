@@ -19,6 +19,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
+from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
 
@@ -65,7 +66,7 @@ class FormationVecEnv(_SlotVecEnv):
     ):
         if shield_penalty < 0:
             raise ValueError(f"shield_penalty: expected >= 0, got {shield_penalty!r}")
-        self.env = BatchedFormationEnv(config, num_copies, shield=shield, autoreset=True)
+        self.env = with_shield(BatchedFormationEnv(config, num_copies, autoreset=True), shield)
         self.config = self.env.config
         self.copies = num_copies
         self.followers = self.env.n_followers

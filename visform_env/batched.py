@@ -1,4 +1,4 @@
-"""B copies of a scenario stepped at once, optionally behind the batched safety filter.
+"""B copies of a scenario stepped at once.
 
 Arrays throughout: observations ``(B, F, OBS_DIM)``, actions ``(B, F, 2)``, rewards ``(B, F)``,
 ``terminated``/``truncated`` ``(B,)``. The physics is ``FormationCore`` (the same code as the
@@ -9,6 +9,9 @@ With ``autoreset=True`` a copy whose episode ended is reset inside ``step`` (wit
 generator, as a single env reset without a seed would be); its last observation is returned in
 ``info["final_observation"]`` and the returned observation is the new episode's first. The
 ground-truth arrays in ``info`` are valid until the next ``step``: copy what you keep.
+
+The safety filter is not part of the env: wrap it, ``safety.shield.BatchedSafetyShield(env)``,
+as ``safety.shield.SafetyShield`` wraps the PettingZoo env.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from visform_env.config import ScenarioConfig, ShieldConfig, load_scenario
+from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.core import FormationCore
 
 
@@ -29,7 +32,6 @@ class BatchedFormationEnv:
         scenario: str | ScenarioConfig = "paper_single",
         num_envs: int = 1,
         *,
-        shield: bool | ShieldConfig | Mapping[str, Any] = False,
         autoreset: bool = True,
         overrides: Mapping[str, Any] | Sequence[str] = (),
         **sections: Mapping[str, Any],
@@ -44,22 +46,18 @@ class BatchedFormationEnv:
         self.n_followers = self.core.n_followers
         self.state = self.core.new_state(num_envs)
         self.rngs = [seeding.np_random()[0] for _ in range(num_envs)]
-        self.filter = None
-        if shield:
-            from safety.filter import SafetyFilter
-
-            opts = self.config.shield
-            if isinstance(shield, ShieldConfig):
-                opts = shield
-            elif isinstance(shield, Mapping):
-                opts = load_scenario(self.config, shield=dict(shield)).shield
-            self.filter = SafetyFilter(self.config, (num_envs, self.n_followers), opts)
         self._obs: np.ndarray | None = None
         self._done = np.zeros(num_envs, dtype=bool)
 
     @property
     def shielded(self) -> bool:
-        return self.filter is not None
+        """Whether a safety filter stands between the caller and the physics: never here
+        (``BatchedSafetyShield`` answers True)."""
+        return False
+
+    @property
+    def unwrapped(self) -> BatchedFormationEnv:
+        return self
 
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
@@ -73,8 +71,6 @@ class BatchedFormationEnv:
                 raise ValueError(f"reset: {len(seeds)} seeds for {self.num_envs} copies")
             self.rngs = [seeding.np_random(int(s))[0] for s in seeds]
         self.core.reset(self.state, self.rngs)
-        if self.filter is not None:
-            self.filter.reset()
         self._done[:] = False
         self._obs = self.core.observe(self.state)
         return self._obs, self._info()
@@ -82,6 +78,25 @@ class BatchedFormationEnv:
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        actions = self.validate_actions(actions)
+        rewards, terminated, truncated = self.core.step(self.state, actions, self.rngs)
+        obs = self.core.observe(self.state)
+        done = terminated | truncated
+        resetting = self.autoreset and done.any()
+        info = self._info(copy=resetting)
+        if resetting:
+            info["final_observation"] = obs  # fresh from observe(); obs is rebound below
+            idx = np.flatnonzero(done)
+            self.core.reset(self.state, self.rngs, idx)
+            obs = self.core.observe(self.state)
+        else:
+            self._done |= done
+        self._obs = obs
+        return obs, rewards, terminated, truncated, info
+
+    def validate_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Check that a step may be taken now with ``actions`` ``(B, F, 2)``; return them as an
+        array. A wrapper that changes the actions (the shield) checks the caller's first."""
         if self._obs is None:
             raise RuntimeError("step() called before reset()")
         actions = np.asarray(actions)
@@ -98,33 +113,7 @@ class BatchedFormationEnv:
             )
         if not self.autoreset and self._done.all():
             raise RuntimeError("step() called after every copy's episode ended; call reset()")
-        shield_info = None
-        if self.filter is not None:
-            truth = visible = None
-            if self.filter.options.observe == "ground_truth":
-                truth = self.core.ground_truth(self.state)
-                visible = self.state.visible
-            res = self.filter.filter(self._obs, actions, truth, visible)
-            shield_info = res
-            actions = res.action
-        rewards, terminated, truncated = self.core.step(self.state, actions, self.rngs)
-        obs = self.core.observe(self.state)
-        done = terminated | truncated
-        resetting = self.autoreset and done.any()
-        info = self._info(copy=resetting)
-        if shield_info is not None:
-            info["shield"] = shield_info
-        if resetting:
-            info["final_observation"] = obs  # fresh from observe(); obs is rebound below
-            idx = np.flatnonzero(done)
-            self.core.reset(self.state, self.rngs, idx)
-            if self.filter is not None:
-                self.filter.reset(done)
-            obs = self.core.observe(self.state)
-        else:
-            self._done |= done
-        self._obs = obs
-        return obs, rewards, terminated, truncated, info
+        return actions
 
     def _info(self, copy: bool = True) -> dict[str, Any]:
         """Ground truth per copy. Without ``copy`` the arrays are the state's own, valid until
