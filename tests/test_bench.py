@@ -17,7 +17,7 @@ from typer.testing import CliRunner  # noqa: E402
 
 import train.bench as bench  # noqa: E402
 from train.bench import BenchSpec, format_table, qp_instances, run_bench, targets  # noqa: E402
-from visform_env.cli import app  # noqa: E402
+from visform.cli import app  # noqa: E402
 
 TARGETS = (
     "qp_speedup_vs_qpsolvers_clarabel",

@@ -377,7 +377,7 @@ def test_transfer_paragraph_without_learned_policies():
 def test_cli_benchmark(tmp_path):
     from typer.testing import CliRunner
 
-    from visform_env.cli import app
+    from visform.cli import app
 
     out = tmp_path / "tmp"
     args = "benchmark --scenarios paper_single --policies nominal cbf --episodes 2 --sweeps none"
@@ -400,7 +400,7 @@ def test_cli_list_options_also_repeat(tmp_path):
     """``--policies a --policies b`` is the same as ``--policies a b``."""
     from typer.testing import CliRunner
 
-    from visform_env.cli import app
+    from visform.cli import app
 
     out = tmp_path / "rep"
     result = CliRunner().invoke(

@@ -10,7 +10,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from baselines.rollout import HEADLINE_METRICS
-from visform_env.cli import app
+from visform.cli import app
 from visform_env.config import list_scenarios
 
 runner = CliRunner()

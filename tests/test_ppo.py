@@ -28,10 +28,11 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 import train.ppo as ppo  # noqa: E402
+from safety.shield import BatchedSafetyShield  # noqa: E402
 from train.policy import LearnedPolicy, ModelError, load_learned_policy, load_model  # noqa: E402
 from train.ppo import CHECKPOINT, TrainConfig, train, train_config_from  # noqa: E402
+from visform.cli import app  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
-from visform_env.cli import app  # noqa: E402
 from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
 
@@ -737,7 +738,7 @@ def _shipped(name: str) -> Path:
 def test_shipped_model_loads_and_acts(name):
     path = _shipped(name)
     model, obs_rms, clip_obs, _ = load_model(path)
-    env = BatchedFormationEnv(name, 2, shield=True, autoreset=False)
+    env = BatchedSafetyShield(BatchedFormationEnv(name, 2, autoreset=False))
     pol = load_learned_policy(path)(env)
     obs, _ = env.reset(seed=0)
     for _ in range(20):

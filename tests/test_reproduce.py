@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from baselines.reproduce import _fmt_intervals, _negative_intervals
 from baselines.rollout import Recording
-from visform_env.cli import app
+from visform.cli import app
 from visform_env.config import load_scenario
 
 FIGURES = [
