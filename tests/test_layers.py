@@ -1,0 +1,103 @@
+"""The packages form layers and every import points down them (CONTRIBUTING.md):
+``visform_env`` <- ``safety`` <- ``baselines`` <- ``train`` <- ``visform``.
+
+Every import counts: at module level, inside functions (lazy), under ``if TYPE_CHECKING:``. A
+lazy import up the layers is still a dependency up the layers; it only hides the cycle."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+#: lowest first: a package may import the ones before it, never the ones after it
+LAYERS = ("visform_env", "safety", "baselines", "train", "visform")
+
+#: Known offenders, ``(file, imported module)``, still on this branch while issue 10's other
+#: parts land. The final form of this tuple is empty: remove an entry once its import is gone.
+ALLOWED: tuple[tuple[str, str], ...] = (
+    # TODO(issue 10, part C): the barrier function moves from safety into visform_env
+    ("visform_env/core.py", "safety.barrier"),
+    # TODO(issue 10, part B): the policy registry stops reaching up into train
+    ("baselines/registry.py", "train.policy"),
+)
+
+
+def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
+    """``(line, module)`` for every import in ``path`` of a layer above ``own``."""
+    rank = LAYERS.index(own)
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    found = []
+    for node in ast.walk(tree):  # every node: function bodies and TYPE_CHECKING blocks too
+        if isinstance(node, ast.Import):
+            modules = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            modules = [node.module]
+        else:  # a relative import stays inside its own package
+            continue
+        for module in modules:
+            top = module.split(".")[0]
+            if top in LAYERS and LAYERS.index(top) > rank:
+                found.append((node.lineno, module))
+    return found
+
+
+def layer_files() -> list[tuple[Path, str]]:
+    return [(p, pkg) for pkg in LAYERS for p in sorted((ROOT / pkg).rglob("*.py"))]
+
+
+def test_every_layer_is_a_package_with_modules():
+    for pkg in LAYERS:
+        assert (ROOT / pkg / "__init__.py").is_file(), pkg
+    assert len(layer_files()) > 30
+
+
+def test_no_import_runs_up_the_layers():
+    offences = []
+    for path, pkg in layer_files():
+        rel = path.relative_to(ROOT).as_posix()
+        for line, module in upward_imports(path, pkg):
+            if (rel, module) not in ALLOWED:
+                offences.append(
+                    f"{rel}:{line}: imports {module} ({pkg} is below {module.split('.')[0]})"
+                )
+    assert not offences, (
+        "imports up the layers " + " <- ".join(LAYERS) + ":\n" + "\n".join(offences)
+    )
+
+
+def test_the_allow_list_names_real_files():
+    for rel, module in ALLOWED:
+        assert (ROOT / rel).is_file(), rel
+        assert module.split(".")[0] in LAYERS, module
+
+
+@pytest.mark.parametrize(
+    "source",
+    [
+        "import train.ppo\n",
+        "from train import ppo\n",
+        "def f():\n    from train.policy import LearnedPolicy\n",
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from train.ppo import TrainConfig\n",
+        "class A:\n    def m(self):\n        import visform.cli as c\n",
+    ],
+)
+def test_the_check_sees_every_kind_of_import(tmp_path, source):
+    path = tmp_path / "mod.py"
+    path.write_text(source)
+    found = upward_imports(path, "safety")
+    assert len(found) == 1
+    line, module = found[0]
+    assert module.split(".")[0] in ("train", "visform")
+    assert source.splitlines()[line - 1].strip().startswith(("import", "from"))
+
+
+def test_the_check_allows_imports_down_and_relative(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text(
+        "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\nimport safety.qp\n"
+    )
+    assert upward_imports(path, "safety") == []
