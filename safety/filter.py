@@ -136,6 +136,19 @@ class SafetyFilter:
         truth: tuple[np.ndarray, np.ndarray] | None = None,
         visible: np.ndarray | None = None,
     ) -> FilterResult:
+        """The filter contract: a proposed action in, the safe action and diagnostics out.
+
+        ``obs`` ``(*batch_shape, OBS_DIM)`` are the env's observations the proposal was made
+        from (the follower's camera and odometry, all the filter uses by default) and
+        ``action`` ``(*batch_shape, 2)`` the proposed normalised actions. Returns a
+        ``FilterResult``: ``action``, the safe normalised action to apply instead, plus per
+        follower the inputs before and after (physical units), the correction, the QP status,
+        the slack, which leaders gave a row, and the barrier believed now and predicted after
+        the step. Each call advances the leader tracks by one frame, so call it once per env
+        step, in order, and ``reset`` where the env resets. ``truth`` and ``visible`` are for
+        ``observe = "ground_truth"`` only (see the class docstring). Both shield wrappers
+        (``safety.shield``) drive the filter through this call alone.
+        """
         opt, model = self.options, self.model
         meas = decode_observation(obs, model)
         track = self.tracker.update(meas)

@@ -241,6 +241,42 @@ def test_shield_options_mapping():
         with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": -1.0})
 
 
+def test_batched_shield_is_a_wrapper_over_the_env():
+    env = BatchedFormationEnv("paper_triangle", 3, episode={"max_cycles": 5})
+    shielded = BatchedSafetyShield(env, gamma=3.0)
+    assert shielded.unwrapped is env and shielded.env is env
+    assert shielded.config is env.config and shielded.core is env.core
+    assert shielded.num_envs == 3 and shielded.n_followers == 2
+    assert shielded.filter.options.gamma == 3.0 and shielded.options is shielded.filter.options
+    assert shielded.filter.batch_shape == (3, 2)
+    assert with_shield(env, False) is env
+    with pytest.raises(AttributeError, match="_obs"):
+        shielded._obs_typo  # noqa: B018
+    with pytest.raises(AttributeError, match="no_such"):
+        shielded.no_such  # noqa: B018
+
+
+def test_batched_shield_bad_input():
+    env = BatchedFormationEnv("paper_triangle", 2)
+    with pytest.raises(TypeError, match="BatchedFormationEnv"):
+        BatchedSafetyShield(visform_env.parallel_env("paper_triangle"))
+    with pytest.raises(ValueError, match=r"unknown option.*'gama'") as exc:
+        BatchedSafetyShield(env, gama=1.0)
+    assert "gamma" in str(exc.value)
+    with pytest.raises(TypeError, match="shield"):
+        with_shield(env, "yes")
+    shielded = BatchedSafetyShield(env)
+    with pytest.raises(RuntimeError, match="before reset"):
+        shielded.step(np.zeros((2, 2, 2)))
+    shielded.reset(seed=0)
+    with pytest.raises(ValueError, match=r"expected shape \(2, 2, 2\)"):
+        shielded.step(np.zeros((2, 1, 2)))
+    bad = np.zeros((2, 2, 2))
+    bad[1, 0, 1] = np.nan
+    with pytest.raises(ValueError, match="copy 1, agent R2"):
+        shielded.step(bad)
+
+
 # ------------------------------------------------------------------ bad input
 
 
