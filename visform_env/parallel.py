@@ -1,24 +1,7 @@
 """The PettingZoo parallel environment: followers that see their leaders only through a camera.
 
-Agents are the followers (``R2``, ``R3``, ...); the leader ``R1`` is scripted. Each step every
-follower receives its camera's view of its (one or two) leaders and its own odometry, and
-chooses a normalised (v, omega). The physics lives in ``FormationCore``; this class converts
-between its arrays and PettingZoo's dictionaries, validates actions and renders.
-
-Observation (float32, 10 values, the same space for every agent and every scenario):
-for each of two leader slots ``(m/a, n/b, seen, d)`` — normalised centred pixel coordinates of
-the leader's feature point, whether it was detected, and the slot's desired distance in metres
-(pixels zero when not detected; the first follower's second slot is all zeros) — then the
-follower's last applied ``(v, omega)`` rescaled to [-1, 1].
-
-Action: ``Box(-1, 1, (2,), float32)``, rescaled linearly to ``[v_min, v_max] x [-w_max, w_max]``;
-finite values outside [-1, 1] are clipped.
-
-Reward per follower: ``-formation * sum_j |e_j| - visibility * (leaders out of view) - effort *
-|a|^2``, ``e_j = ||r_j|| - d_j`` (weights in ``[reward]``).
-
-Infos (ground truth, for evaluation, per agent, one entry per leader): ``barrier`` (eq. 12, true
-camera), ``formation_error``, ``visible``, ``leaders``, and the follower's world ``pose``.
+``FormationEnv``'s docstring is the environment's card (observation, action, reward, infos,
+start, end, versions). Users pin a version through ``visform_env.visform_v0``.
 """
 
 from __future__ import annotations
@@ -36,6 +19,117 @@ from visform_env.core import FormationCore
 
 
 class FormationEnv(ParallelEnv, EzPickle):
+    r"""## Description
+
+    Unicycle robots keep a distance-based formation behind a scripted leader ``R1``, each
+    seeing its leaders only through a forward camera with a limited field of view. The agents
+    are the followers ``R2, R3, ...``; each has one or two leaders (its formation graph is
+    acyclic and minimally persistent: ``R2`` follows ``R1`` alone, every later follower two
+    earlier robots). A follower observes its leaders' feature points in its image and its
+    own last input, and chooses a normalised ``(v, omega)``. It must reach its desired
+    distances without letting a leader leave the image: the visibility barrier
+    ``h = 1 - (m/a)^k - (n/b)^k`` (eq. 12) must stay >= 0. ``safety.shield.SafetyShield`` wraps
+    this env with the paper's CBF-QP (eq. 13) that enforces it.
+
+    The physics is ``visform_env.core.FormationCore`` at one copy: exact unicycle steps
+    (eq. 1) of ``episode.dt`` s with the action held (zero-order hold), the leader on its
+    ``[leader]`` trajectory, pixels by eq. (6) through ``[camera]``, perturbed by ``[noise]``.
+    Scenarios: ``visform_env.list_scenarios()`` (``paper_single``, ``paper_triangle``, ...).
+
+    ## Arguments
+
+    | argument | default | meaning |
+    |---|---|---|
+    | ``scenario`` | ``"paper_single"`` | scenario name, TOML path or ``ScenarioConfig`` |
+    | ``render_mode`` | ``None`` | ``None``, ``"human"`` (a window) or ``"rgb_array"`` (frames) |
+    | ``max_cycles`` | ``None`` | episode length in steps (>= 1), as ``episode.max_cycles`` |
+    | ``overrides`` | ``()`` | dotted: ``{"leader.speed": 1.2}`` or ``["leader.speed=1.2"]`` |
+    | ``**sections`` | | whole tables: ``leader={"speed": 1.2}``, ``noise={"pixel_std": 1.0}`` |
+
+    Every value is validated (``visform_env.config``); a bad one raises ``ConfigError``
+    naming ``section.field``.
+
+    ## Observation space
+
+    ``Box(low, high, (10,), float32)``, the same for every agent and every scenario
+    (``visform_env.core.observation_bounds``). Two leader slots of four values, the agent's
+    leaders in increasing robot index; an agent with one leader has its second slot all
+    zeros.
+
+    | index | value | range | meaning |
+    |---|---|---|---|
+    | 0 | ``m / a`` | [-1, 1] | leader 1's horizontal pixel (eq. 6, centred) over the half-width |
+    | 1 | ``n / b`` | [-1, 1] | leader 1's vertical pixel over the half-height (< 0 when seen) |
+    | 2 | seen | {0, 1} | 1 if leader 1 was detected in this frame |
+    | 3 | ``d_1`` | [0, 100] | desired distance to leader 1 (m) |
+    | 4-7 | | | the same for leader 2 |
+    | 8 | ``v`` | [-1, 1] | own last applied linear speed, in the action's scale |
+    | 9 | ``omega`` | [-1, 1] | own last applied turn rate, in the action's scale |
+
+    Pixels are 0 where the leader was not detected (out of the image, behind the camera,
+    or dropped by ``noise.dropout``). They are the frame of ``noise.delay_frames`` steps ago,
+    with ``noise.pixel_std`` px Gaussian noise and optional rounding; the last input is exact.
+
+    ## Action space
+
+    ``Box(-1, 1, (2,), float32)`` per agent, mapped linearly onto
+    ``[v_min, v_max] x [-omega_max, omega_max]`` (``[robot]``, m/s and rad/s); finite values
+    outside [-1, 1] are clipped. Every live agent must act each step; a missing, unknown,
+    misshaped or non-finite action raises ``ValueError`` naming the agent.
+
+    ## Rewards
+
+    Per agent and step, with ``e_j = ||r_j|| - d_j`` the true distance error to each leader
+    and ``a`` the clipped action (weights from ``[reward]``, defaults 1, 1, 0.01)::
+
+        r = -formation * sum_j |e_j| - visibility * (leaders truly out of view) - effort * |a|^2
+
+    ## Infos
+
+    Ground truth for evaluation, per agent, arrays with one entry per leader (``n_j`` = 1 or
+    2), fresh every step:
+
+    | key | type, shape | meaning |
+    |---|---|---|
+    | ``barrier`` | float64 ``(n_j,)`` | true ``h``, eq. (12), floored at -100 (behind the camera) |
+    | ``formation_error`` | float64 ``(n_j,)`` | ``||r_j|| - d_j`` (m) |
+    | ``visible`` | bool ``(n_j,)`` | leader in front of the camera and inside the image |
+    | ``leaders`` | tuple of str | the leaders' names, in slot order (``("R1", "R2")``) |
+    | ``pose`` | float64 ``(3,)`` | own world pose ``(x, y, theta)``, m and rad |
+    | ``TimeLimit.truncated`` | bool | the episode was cut by its length |
+
+    Behind ``SafetyShield`` each agent's info gains: ``shield_active`` (bool: the shield
+    changed the input or its QP was not plainly optimal), ``action_nominal`` and
+    ``action_safe`` (float32 ``(2,)``, normalised), ``shield_delta`` (float,
+    ``||u* - u_hat||`` in physical units), ``qp_status`` (``"optimal"``, ``"relaxed"`` or
+    ``"invalid"``), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and ``leaders_out_of_view``
+    (lists of leader names that did and did not give a CBF row), ``barrier_estimate`` and
+    ``barrier_predicted`` (float64 ``(n_j,)``: ``h`` as the follower believes it now, and
+    predicted after the step).
+
+    ## Starting state
+
+    The leader starts on its trajectory at t = 0. Followers stand in the ``[formation]``
+    shape turned to the leader's heading, each facing the mean of its leaders, unless
+    ``[initial].poses`` places them; fixed poses that leave a leader out of view raise
+    ``ValueError`` at construction. With ``initial.random`` each follower's position gets
+    Gaussian noise of ``position_std`` m and its heading ``heading_std_deg``, redrawn until
+    every true barrier is >= 0.1 (at most ``max_tries`` draws, else ``RuntimeError``). Last
+    inputs start at zero. ``reset(seed=s)`` seeds the generator of the random start and noise.
+
+    ## Episode end
+
+    All agents end together. Truncation after ``episode.steps`` steps (``max_cycles`` if
+    given, else ``round(duration / dt)``; 400 on ``paper_single``, 600 on
+    ``paper_triangle``). Termination when some follower has had a leader out of view for
+    longer than ``episode.lost_timeout`` s (default infinite: never). ``agents`` is then
+    empty and ``step`` raises ``RuntimeError`` until ``reset``.
+
+    ## Version history
+
+    - v0 (``visform_v0``, visform 0.1.0): the initial release.
+    """
+
     metadata = {
         "name": "visform_v0",
         "render_modes": ["human", "rgb_array"],
