@@ -29,7 +29,7 @@ def nominal_input(
     ``slot_mask`` ``(..., 2)`` selects the slots that hold a (tracked) leader; the others are
     ignored whatever they hold. With ``vel_leader_body`` a feed-forward is added: per leader
     the input that would hold its relative position still, ``M(r) u_ff = -w`` (the relative
-    kinematics, DESIGN.md), i.e. ``omega_ff = w_y / x_F``, ``v_ff = w_x + y_F omega_ff``,
+    kinematics, docs/design.md), i.e. ``omega_ff = w_y / x_F``, ``v_ff = w_x + y_F omega_ff``,
     averaged over the leaders.
     """
     rel = np.where(slot_mask[..., None], rel_body, 0.0)

@@ -208,7 +208,7 @@ def test_controller_reset_forgets_tracks():
 @pytest.mark.parametrize("angle", [0.3, -0.5])
 def test_feedforward_holds_the_relative_position_at_the_desired_distance(angle):
     """At the desired distance f = 0; the feed-forward alone must cancel the leader's motion
-    seen in F_i: r' = M(r) u + w = 0 (DESIGN.md relative kinematics)."""
+    seen in F_i: r' = M(r) u + w = 0 (docs/design.md, relative kinematics)."""
     d = 2.8
     r = np.array([[d * np.cos(angle), d * np.sin(angle)], [0.0, 0.0]])
     w = np.array([[0.6, 0.5], [0.0, 0.0]])
