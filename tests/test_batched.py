@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import SafetyShield
+from safety.shield import BatchedSafetyShield, SafetyShield, with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.core import OBS_DIM
 
@@ -90,7 +90,7 @@ def run_equivalence(case, seeds, *, shield=False, max_cycles=None, tol=TOL, dtyp
     if max_cycles is not None:
         kwargs["episode"] = {"max_cycles": max_cycles}
     B = len(seeds)
-    batched = BatchedFormationEnv(name, B, shield=shield, **kwargs)
+    batched = with_shield(BatchedFormationEnv(name, B, **kwargs), shield)
     singles = make_singles(name, seeds, kwargs, shield)
     obs, info = batched.reset(seed=list(seeds))
     resets = [env.reset(seed=s) for env, s in zip(singles, seeds, strict=True)]
@@ -221,7 +221,9 @@ def test_no_autoreset_stops_after_every_copy_ended():
 
 
 def test_shield_infos_and_autoreset_run():
-    batched = BatchedFormationEnv("paper_triangle", 2, shield=True, episode={"max_cycles": 3})
+    batched = BatchedSafetyShield(
+        BatchedFormationEnv("paper_triangle", 2, episode={"max_cycles": 3})
+    )
     assert batched.shielded
     batched.reset(seed=0)
     for _ in range(4):
@@ -233,10 +235,46 @@ def test_shield_infos_and_autoreset_run():
 
 
 def test_shield_options_mapping():
-    batched = BatchedFormationEnv("paper_triangle", 1, shield={"gamma": 3.0})
+    batched = with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": 3.0})
     assert batched.filter.options.gamma == 3.0
     with pytest.raises(visform_env.ConfigError, match="shield.gamma"):
-        BatchedFormationEnv("paper_triangle", 1, shield={"gamma": -1.0})
+        with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": -1.0})
+
+
+def test_batched_shield_is_a_wrapper_over_the_env():
+    env = BatchedFormationEnv("paper_triangle", 3, episode={"max_cycles": 5})
+    shielded = BatchedSafetyShield(env, gamma=3.0)
+    assert shielded.unwrapped is env and shielded.env is env
+    assert shielded.config is env.config and shielded.core is env.core
+    assert shielded.num_envs == 3 and shielded.n_followers == 2
+    assert shielded.filter.options.gamma == 3.0 and shielded.options is shielded.filter.options
+    assert shielded.filter.batch_shape == (3, 2)
+    assert with_shield(env, False) is env
+    with pytest.raises(AttributeError, match="_obs"):
+        shielded._obs_typo  # noqa: B018
+    with pytest.raises(AttributeError, match="no_such"):
+        shielded.no_such  # noqa: B018
+
+
+def test_batched_shield_bad_input():
+    env = BatchedFormationEnv("paper_triangle", 2)
+    with pytest.raises(TypeError, match="BatchedFormationEnv"):
+        BatchedSafetyShield(visform_env.parallel_env("paper_triangle"))
+    with pytest.raises(ValueError, match=r"unknown option.*'gama'") as exc:
+        BatchedSafetyShield(env, gama=1.0)
+    assert "gamma" in str(exc.value)
+    with pytest.raises(TypeError, match="shield"):
+        with_shield(env, "yes")
+    shielded = BatchedSafetyShield(env)
+    with pytest.raises(RuntimeError, match="before reset"):
+        shielded.step(np.zeros((2, 2, 2)))
+    shielded.reset(seed=0)
+    with pytest.raises(ValueError, match=r"expected shape \(2, 2, 2\)"):
+        shielded.step(np.zeros((2, 1, 2)))
+    bad = np.zeros((2, 2, 2))
+    bad[1, 0, 1] = np.nan
+    with pytest.raises(ValueError, match="copy 1, agent R2"):
+        shielded.step(bad)
 
 
 # ------------------------------------------------------------------ bad input
