@@ -30,8 +30,19 @@ from visform_env.dynamics import flat_batch, predict_jacobian_terms, predict_ter
 from visform_env.jit import njit
 
 #: Reported barrier values are floored here: h -> -inf as the leader nears the camera plane, and
-#: eq. (6) has no meaning behind it, where the reported value is the floor.
+#: eq. (6) has no meaning behind it (x_F <= 0), where the reported value is the floor. Evaluated
+#: there regardless, eq. (6) flips the signs of m and n and eq. (12) comes out positive (up to
+#: 0.999 for a leader straight behind on paper_single), calling a leader the camera cannot see
+#: "well inside the image"; the floor counts it as the violation it is.
 BARRIER_FLOOR = -100.0
+
+
+def describe_barrier(h: float, digits: int = 4) -> str:
+    """A reported barrier value for people: the floor named as such, not printed as if -100
+    had been measured."""
+    if h <= BARRIER_FLOOR:
+        return f"{BARRIER_FLOOR:g} (floor: a leader behind the camera, or h below the floor)"
+    return f"{h:.{digits}g}"
 
 
 def validate_k(k: object) -> int:
