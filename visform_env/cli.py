@@ -146,7 +146,12 @@ def run(
             every=2,
             sets=sets,
         )
+    from safety.barrier import describe_barrier
+
     for key in HEADLINE_METRICS:
+        if key == "min_barrier":
+            typer.echo(f"{key:<24} {describe_barrier(m[key], 6)}")
+            continue
         typer.echo(
             f"{key:<24} {m[key]:.6g}" if isinstance(m[key], float) else f"{key:<24} {m[key]}"
         )
@@ -163,10 +168,12 @@ def reproduce(
     from tqdm import tqdm
 
     from baselines.reproduce import reproduce as run_reproduce
+    from safety.barrier import describe_barrier
 
-    bar = tqdm(total=9, desc="reproduce", unit="run")
+    bar = tqdm(total=1, desc="reproduce", unit="run")
 
     def progress(name: str, i: int, n: int) -> None:
+        bar.total = n + 1  # the runs, then the figures
         bar.set_postfix_str(name)
         bar.n = i
         bar.refresh()
@@ -177,7 +184,7 @@ def reproduce(
     bar.close()
     for name, m in metrics.items():
         typer.echo(
-            f"{name:<28} min h {m['min_barrier']:>9.4f}   final error "
+            f"{name:<28} min h {describe_barrier(m['min_barrier']):>9}   final error "
             f"{m['final_formation_error']:.3f} m"
         )
     typer.echo(f"wrote {out}/REPRODUCTION.md and figures")
