@@ -252,7 +252,11 @@ def _edge_final(rec: Recording, last_s: float = 5.0) -> dict[str, tuple[float, f
 
 
 def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run everything, write figures, ``metrics.json`` per run and ``REPRODUCTION.md``."""
+    """Run everything, write figures, ``metrics.json`` per run and ``REPRODUCTION.md``.
+
+    ``summary.json`` holds the paper's runs; the runs behind the explanations write their
+    ``metrics.json`` under ``analysis/`` and what was derived from them to ``analysis.json``.
+    """
     out = Path(out)
     single = load_scenario("paper_single")
     triangle = load_scenario("paper_triangle")
