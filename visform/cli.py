@@ -22,6 +22,14 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
+BackendOpt = Annotated[
+    str,
+    typer.Option(help="local (processes here) or ray (Ray tasks: the distributed extra)"),
+]
+AddressOpt = Annotated[
+    str | None,
+    typer.Option(help="the Ray cluster's head, HOST:PORT or auto (default: a local Ray)"),
+]
 POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
 
 
@@ -348,19 +356,27 @@ def benchmark(
     ),
     jobs: Annotated[
         int | None,
-        typer.Option("--jobs", "-j", help="parallel processes (default: all cores; 1: in-process)"),
+        typer.Option(
+            "--jobs",
+            "-j",
+            help="parallel processes, or the local Ray's CPUs with --backend ray (default: all "
+            "cores; 1: in-process)",
+        ),
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+    backend: BackendOpt = "local",
+    address: AddressOpt = None,
 ) -> None:
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
     per cell: results.csv, results.md, plots and benchmark.json in --out."""
     import os
 
     from train.benchmark import BASE, BenchmarkSpec, WorkerError, run_benchmark
+    from train.distributed import WorkerLost
 
     n_jobs = jobs if jobs is not None else (os.cpu_count() or 1)
     if n_jobs < 1:
@@ -381,13 +397,16 @@ def benchmark(
             sweep_scenario=sweep_scenario,
             sets=tuple(sets or ()),
         )
-        rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=note)
+        rows = run_benchmark(
+            spec, out, n_jobs, resume, progress=progress, log=note, backend=backend,
+            address=address,
+        )  # fmt: skip
     except KeyboardInterrupt:
         typer.secho(
             "interrupted; finished cells are cached: rerun with --resume", err=True, fg="yellow"
         )
         raise typer.Exit(130) from None
-    except (ValueError, WorkerError) as e:
+    except (ValueError, WorkerError, WorkerLost) as e:
         _fail(str(e))
     head = ("scenario", "policy", "violations", "final err", "interv.")
     typer.echo(f"{head[0]:<20} {head[1]:<22} {head[2]:>10} {head[3]:>10} {head[4]:>8}")
@@ -398,6 +417,71 @@ def benchmark(
                 f"{r['final_formation_error_mean']:>10.4f} {r['intervention_rate_mean']:>8.3f}"
             )
     typer.echo(f"wrote {out}/results.md, results.csv, benchmark.json and plots ({len(rows)} cells)")
+
+
+class _SweepCommand(_ListOptionsCommand):
+    list_options = ("--grid", "--seeds")
+
+
+@app.command(cls=_SweepCommand)
+def sweep(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")],
+    grid: Annotated[
+        list[str],
+        typer.Option(
+            help="NAME=v1,v2,...: a train.TrainConfig field or a scenario field section.field "
+            "(repeatable; every combination runs)"
+        ),
+    ],
+    seeds: Annotated[list[int] | None, typer.Option(help="training seeds (default 0)")] = None,
+    scenario: ScenarioOpt = "paper_single",
+    shield: Annotated[bool, typer.Option("--shield/--no-shield", help="CBF in the loop")] = True,
+    timesteps: Annotated[int | None, typer.Option(help="environment steps per trial")] = None,
+    sets: SetOpt = None,
+    hp: Annotated[
+        list[str] | None,
+        typer.Option("--hp", help="a TrainConfig field for every trial: name=value"),
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="continue the sweep in --out (finished trials)")
+    ] = False,
+    backend: Annotated[
+        str, typer.Option(help="ray (Ray tasks; the distributed extra) or local (in-process)")
+    ] = "ray",
+    address: AddressOpt = None,
+    cpus: Annotated[
+        int | None, typer.Option(help="CPUs of the local Ray (default: all); not with --address")
+    ] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+) -> None:
+    """Train one PPO run per grid point and seed (this project's batched trainer), each
+    trial's held-out evaluation in sweep.csv, sweep.md and sweep.png in --out."""
+    from train.distributed import WorkerLost
+    from train.ppo import train_config_from
+    from train.sweep import SweepSpec, run_sweep
+
+    def note(msg: str) -> None:
+        typer.secho(f"note: {msg}", err=True, fg="yellow")
+
+    try:
+        if cpus is not None and cpus < 1:
+            raise ValueError(f"--cpus: expected >= 1, got {cpus}")
+        base = train_config_from(
+            None, scenario=scenario, shield=shield, timesteps=timesteps, sets=sets, hp=hp or ()
+        )
+        spec = SweepSpec(grid=tuple(grid), seeds=tuple(seeds) if seeds else (0,), base=base)
+        rows = run_sweep(
+            spec, out, resume=resume, backend=backend, address=address, num_cpus=cpus,
+            progress=progress, log=note,
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        typer.secho(
+            "interrupted; finished trials are kept: rerun with --resume", err=True, fg="yellow"
+        )
+        raise typer.Exit(130) from None
+    except (ValueError, WorkerLost) as e:
+        _fail(str(e))
+    typer.echo(f"wrote {out}/sweep.md, sweep.csv and sweep.png ({len(rows)} trials)")
 
 
 @app.command()

@@ -34,6 +34,8 @@ class WorkerError(RuntimeError):
     """A worker process died (finished cells stay cached)."""
 
 
+#: How cells execute: processes on this machine, or Ray tasks (``train.distributed``).
+BACKENDS = ("local", "ray")
 _IN_WORKER = False
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
 
@@ -94,10 +96,23 @@ def run_job(job: Job) -> dict[str, Any]:
     return {"episodes": episodes, "wall_time": rec.wall_time}
 
 
-def _execute(jobs: list[Job], n_jobs: int, done: Callable[[Job, dict[str, Any]], None]) -> None:
-    """Run ``jobs`` (largest first) in-process (``n_jobs == 1``) or in spawned processes;
-    ``done`` is called in this process as each finishes."""
+def _execute(
+    jobs: list[Job],
+    n_jobs: int,
+    done: Callable[[Job, dict[str, Any]], None],
+    backend: str = "local",
+    address: str | None = None,
+) -> None:
+    """Run ``jobs`` (largest first) in-process (``n_jobs == 1``), in spawned processes, or as
+    Ray tasks (``backend="ray"``: a local Ray of ``n_jobs`` CPUs, or the cluster at
+    ``address``); ``done`` is called in this process as each finishes."""
     jobs = sorted(jobs, key=lambda j: -j.cost)
+    if backend == "ray":
+        from train.distributed import connect, run_tasks
+
+        connect(address, num_cpus=n_jobs if address is None else None)
+        run_tasks(run_job, jobs, done)
+        return
     if n_jobs == 1 or len(jobs) <= 1:
         for job in jobs:
             done(job, run_job(job))
@@ -221,14 +236,28 @@ def run_benchmark(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     plots: bool = True,
+    backend: str = "local",
+    address: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run (or resume) the benchmark into ``out``; returns the rows of ``results.csv``.
 
-    Everything is validated before any work: ``spec`` (``plan_benchmark``) and ``out``
-    (``check_out_dir``). ``log`` receives notes such as skipped policies (default: stderr);
-    ``plots=False`` skips the figures (tables only)."""
+    Everything is validated before any work: ``spec`` (``plan_benchmark``), ``out``
+    (``check_out_dir``) and, for ``backend="ray"``, Ray itself and ``address``. ``log``
+    receives notes such as skipped policies (default: stderr); ``plots=False`` skips the
+    figures (tables only). ``backend`` chooses how cells execute (``"local"``: processes on
+    this machine, ``jobs`` of them; ``"ray"``: Ray tasks, on a local Ray of ``jobs`` CPUs or
+    the cluster at ``address``); the results are the same either way."""
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise BenchmarkError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    if backend not in BACKENDS:
+        raise BenchmarkError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "ray":
+        from train.distributed import check_address, require_ray
+
+        require_ray()
+        check_address(address)
+    elif address is not None:
+        raise BenchmarkError("--address needs --backend ray")
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = Path(out)
     plan = plan_benchmark(spec)
@@ -268,7 +297,7 @@ def run_benchmark(
             bar.set_postfix_str(f"{cell.scenario} {cell.policy.name} {cell.sweep}", refresh=False)
 
     try:
-        _execute([plan.jobs[r] for r in by_run], jobs, done)
+        _execute([plan.jobs[r] for r in by_run], jobs, done, backend, address)
     finally:
         bar.close()
     rows = [_row(records[c.key]) for c in plan.cells]
