@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from baselines.policy import Policy
-from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
+from safety.estimation import FollowerModel, LeaderTracker, decode_observation
 
 
 def nominal_input(

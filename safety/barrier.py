@@ -1,11 +1,10 @@
-"""The pixel-space visibility barrier, eq. (12), and the rows of the CBF-QP, eq. (13).
+"""The rows of the CBF-QP, eq. (13), on the pixel-space visibility barrier of eq. (12).
 
-    h = 1 - (m / a)^k - (n / b)^k,     k even,  a = m_max = -m_min,  b = n_max = -n_min.
-
-``h >= 0`` keeps the feature point inside a superellipse inscribed in the image (k = 2 an
-ellipse; larger k approaches the image rectangle). ``h`` depends on the state only through the
-pixel coordinates, so a follower evaluates it from its own image; its gradient with respect to
-the relative position ``r = rel_body`` follows by the chain rule through eq. (6).
+The barrier itself, ``h = 1 - (m / a)^k - (n / b)^k``, is a property of the image and lives in
+``visform_env.image`` (the env reports it as ground truth); it is re-exported here. ``h``
+depends on the state only through the pixel coordinates, so a follower evaluates it from its
+own image; its gradient with respect to the relative position ``r = rel_body`` follows by the
+chain rule through eq. (6).
 
 With the relative kinematics ``r' = M(r) u + w`` (DESIGN.md), eq. (13) reads
 
@@ -27,41 +26,18 @@ import numpy as np
 
 from visform_env.camera import Intrinsics, pixel_jacobian_point, project_point
 from visform_env.dynamics import flat_batch, predict_jacobian_terms, predict_terms, step_terms
+from visform_env.image import (  # noqa: F401  (re-exported: the barrier's users import it here)
+    BARRIER_FLOOR,
+    barrier,
+    barrier_point,
+    ipow,
+    true_barrier,
+    true_barrier_point,
+    validate_k,
+)
 from visform_env.jit import njit
 
-#: Reported barrier values are floored here: h -> -inf as the leader nears the camera plane, and
-#: eq. (6) has no meaning behind it, where the reported value is the floor.
-BARRIER_FLOOR = -100.0
-
-
-def validate_k(k: object) -> int:
-    """k must be an even integer >= 2 (eq. 12 with odd k would not bound negative pixels)."""
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 2 or k % 2:
-        raise ValueError(f"barrier k must be an even integer >= 2, got {k!r}")
-    return int(k)
-
-
 # --------------------------------------------------------------------------- scalar relations
-
-
-@njit
-def ipow(x: float, k: int) -> float:
-    """``x ** k`` for an integer ``k >= 1`` by repeated squaring (exact for small k)."""
-    result = 1.0
-    base = x
-    while k > 0:
-        if k & 1:
-            result *= base
-        k >>= 1
-        if k:
-            base *= base
-    return result
-
-
-@njit
-def barrier_point(m: float, n: float, a: float, b: float, k: int) -> float:
-    """h of eq. (12) from centred pixel coordinates."""
-    return 1.0 - ipow(m / a, k) - ipow(n / b, k)
 
 
 @njit
@@ -82,23 +58,6 @@ def barrier_grad_point(
     gm, gn = barrier_grad_pixel_point(m, n, a, b, k)
     dm_dx, dm_dy, dn_dx = pixel_jacobian_point(x, y, a_m, a_n, hf)
     return barrier_point(m, n, a, b, k), gm * dm_dx + gn * dn_dx, gm * dm_dy
-
-
-@njit
-def true_barrier_point(
-    x: float, y: float, a_m: float, a_n: float, hf: float, a: float, b: float, k: int
-) -> float:
-    """eq. (12) as a perfect camera would give it, floored at ``BARRIER_FLOOR``; behind the
-    camera, where eq. (6) has no meaning, the floor."""
-    m, n, in_front = project_point(x, y, a_m, a_n, hf)
-    if not in_front:
-        return BARRIER_FLOOR
-    # beyond |ratio| = (2 - floor)^(1/k), h is below the floor whatever the other term:
-    # clipping there reaches the floor for every k and never overflows
-    top = (2.0 - BARRIER_FLOOR) ** (1.0 / k)
-    rm = min(max(m / a, -top), top)
-    rn = min(max(n / b, -top), top)
-    return max(1.0 - ipow(rm, k) - ipow(rn, k), BARRIER_FLOOR)
 
 
 @njit
@@ -184,12 +143,6 @@ def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
 
 
 @njit
-def _barrier_many(p, a, b, k, out):
-    for i in range(p.shape[0]):
-        out[i] = barrier_point(p[i, 0], p[i, 1], a, b, k)
-
-
-@njit
 def _grad_pixel_many(p, a, b, k, out):
     for i in range(p.shape[0]):
         out[i, 0], out[i, 1] = barrier_grad_pixel_point(p[i, 0], p[i, 1], a, b, k)
@@ -199,12 +152,6 @@ def _grad_pixel_many(p, a, b, k, out):
 def _barrier_grad_many(r, a_m, a_n, hf, a, b, k, h, g):
     for i in range(r.shape[0]):
         h[i], g[i, 0], g[i, 1] = barrier_grad_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
-
-
-@njit
-def _true_barrier_many(r, a_m, a_n, hf, a, b, k, out):
-    for i in range(r.shape[0]):
-        out[i] = true_barrier_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
 
 
 @njit
@@ -238,14 +185,6 @@ def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h
         )
 
 
-def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
-    """h of eq. (12) from centred pixel coordinates ``(..., 2)``."""
-    (p,), lead = flat_batch(pixel, last=((2,),))
-    out = np.empty(p.shape[0])
-    _barrier_many(p, float(a), float(b), validate_k(k), out)
-    return out.reshape(lead)
-
-
 def barrier_grad_pixel(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
     """``dh/d(m, n)``, shape ``(..., 2)``."""
     (p,), lead = flat_batch(pixel, last=((2,),))
@@ -262,17 +201,6 @@ def barrier_and_grad(
     h, g = np.empty(r.shape[0]), np.empty_like(r)
     _barrier_grad_many(r, *intr.params, validate_k(k), h, g)
     return h.reshape(lead), g.reshape(lead + (2,))
-
-
-def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
-    """The value of eq. (12) a perfect camera would give, floored at ``BARRIER_FLOOR``.
-
-    Behind the camera (``x_F <= 0``) the projection does not exist and the floor is reported.
-    """
-    (r,), lead = flat_batch(rel_body, last=((2,),))
-    out = np.empty(r.shape[0])
-    _true_barrier_many(r, *intr.params, validate_k(k), out)
-    return out.reshape(lead)
 
 
 def continuous_row(

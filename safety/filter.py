@@ -1,7 +1,7 @@
 """The visibility safety filter: eq. (13) for every follower, from what its camera shows.
 
 For each follower the filter reconstructs its leaders' relative positions and velocities
-(``visform_env.estimation``), builds one CBF row per leader currently in view, and projects the
+(``safety.estimation``), builds one CBF row per leader currently in view, and projects the
 proposed input onto the safe set with the QP of ``safety.qp``.
 
 Discrete-time safety. Eq. (13) is a continuous-time condition; held over a finite step ``dt``
@@ -36,11 +36,11 @@ from safety.barrier import (
     discrete_row_terms,
     discrete_target_point,
 )
+from safety.estimation import FollowerModel, LeaderTracker, decode_observation
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.dynamics import step_terms
-from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
 from visform_env.jit import chunk_count, njit, prange
 
 

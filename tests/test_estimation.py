@@ -1,4 +1,4 @@
-"""What a follower can know (visform_env.estimation): decoding its observation, and tracking its
+"""What a follower can know (safety.estimation): decoding its observation, and tracking its
 leaders' relative positions and velocities from successive frames and its own odometry."""
 
 from __future__ import annotations
@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from visform_env.camera import backproject
-from visform_env.config import load_scenario
-from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
-from visform_env.estimation import (
+from safety.estimation import (
     FollowerModel,
     LeaderTracker,
     Measurement,
     decode_observation,
 )
+from visform_env.camera import backproject
+from visform_env.config import load_scenario
+from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
 
 #: a leader on a straight line at constant velocity, followed by R2 from behind
 LINE = {

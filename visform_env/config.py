@@ -1,10 +1,14 @@
-"""Scenario parameters: frozen dataclasses, validated in one place, loaded from TOML.
+"""Scenario parameters: the schema, frozen dataclasses validated in one place.
 
 A scenario file has one table per dataclass below (``[camera]``, ``[leader]``, ...). The same
 fields are reachable from Python (``parallel_env(scenario, leader={"speed": 1.0})``) and from
-the command line (``--set leader.speed=1.0``); all three paths end in ``dataclasses.replace``,
-so ``__post_init__`` validates every value however it arrived. Errors name the field, the value
-and what was expected. Degrees appear only here, at the user-facing edge.
+the command line (``--set leader.speed=1.0``); all three paths end in ``dataclasses.replace``
+(``visform_env.scenario``, the TOML loader), so ``__post_init__`` validates every value however
+it arrived. Errors name the field, the value and what was expected. Degrees appear only here,
+at the user-facing edge. The loader's names (``load_scenario``, ``list_scenarios``, ...) are
+re-exported here, so ``from visform_env.config import load_scenario`` keeps working.
+
+(Over 400 lines: one job, the thirteen sections' fields, defaults and checks side by side.)
 
 The choices the paper leaves open (DESIGN.md) are the defaults below, each with its reason.
 """
@@ -13,22 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-import types
-import typing
-from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
+from visform_env import formation as fm
 from visform_env.camera import Intrinsics
+from visform_env.trajectories import leader_state
 
-SCENARIO_DIR = Path(__file__).parent / "scenarios"
 TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
 SOLVER_EXACT = "exact"
 #: Upper bound of the desired-distance observation feature (m), the same for every scenario.
@@ -275,8 +270,6 @@ class LeaderConfig:
             )
 
     def start_pose(self) -> tuple[float, float, float]:
-        from visform_env.trajectories import leader_state
-
         pos, heading, _ = leader_state(self, 0.0)
         return float(pos[0]), float(pos[1]), float(heading)
 
@@ -304,21 +297,10 @@ class FormationConfig:
         _check(_finite(self.scale) and self.scale > 0, "formation.scale", self.scale, "> 0")
 
     def build(self):
-        """The validated ``Formation`` (Proposition 1)."""
-        from visform_env import formation as fm
-
-        Formation, FormationError = fm.Formation, fm.FormationError
+        """The validated ``Formation`` (Proposition 1), built by ``formation.build_formation``."""
         try:
-            if self.edges:
-                f = Formation.from_edges(self.edges)
-            else:
-                pts = fm.shape_points(self.shape) if self.shape else self.points
-                f = Formation.from_points(
-                    [(self.scale * x, self.scale * y) for x, y in pts],
-                    min_angle_deg=self.min_angle_deg,
-                    max_angle_deg=self.max_angle_deg,
-                )
-        except FormationError as e:
+            f = fm.build_formation(self)
+        except fm.FormationError as e:
             raise ConfigError(f"formation: {e}") from e
         for e, (i, j) in enumerate(f.edges):
             # the observation's distance feature is bounded so every scenario shares one space
@@ -425,7 +407,7 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """How a follower tracks its leaders from its images (``visform_env.estimation``).
+    """How a follower tracks its leaders from its images (``safety.estimation``).
 
     ``method = "difference"``: the leader velocity from two successive frames and odometry
     (Sec. 3.2), optionally smoothed (``smoothing`` = weight of the previous estimate);
@@ -614,183 +596,15 @@ class ScenarioConfig:
 SECTIONS = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}
 
 
-# --------------------------------------------------------------------------- conversion
+#: the loader's names, kept importable from here (``visform_env.scenario`` imports this module,
+#: so they are looked up on first use rather than imported at the top)
+_LOADER = ("SCENARIO_DIR", "apply", "list_scenarios", "load_scenario", "overrides_to_data",
+           "parse_override", "scenario_path", "tomllib")  # fmt: skip
 
 
-def _convert(value: Any, tp: Any, path: str) -> Any:
-    """Convert TOML data to the annotated field type, or fail naming ``path``."""
-    origin = typing.get_origin(tp)
-    if tp is bool:
-        _check(isinstance(value, bool), path, value, "true or false")
-        return value
-    if tp is int:
-        _check(isinstance(value, int) and not isinstance(value, bool), path, value, "an integer")
-        return value
-    if tp is float:
-        _check(
-            isinstance(value, (int, float)) and not isinstance(value, bool), path, value, "a number"
-        )
-        return float(value)
-    if tp is str:
-        _check(isinstance(value, str), path, value, "a string")
-        return value
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        for arg in args:
-            try:
-                return _convert(value, arg, path)
-            except ConfigError:
-                continue
-        _fail(path, value, " or ".join(getattr(a, "__name__", str(a)) for a in args))
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if path.endswith("initial.poses"):
-            _check(isinstance(value, Mapping), path, value, "a table {name = [x, y, heading_deg]}")
-            return tuple(
-                (str(k), _convert(v, tuple[float, float, float], f"{path}.{k}"))
-                for k, v in value.items()
-            )
-        _check(isinstance(value, (list, tuple)), path, value, "a list")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
-        _check(len(value) == len(args), path, value, f"a list of {len(args)} values")
-        return tuple(
-            _convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
-        )
-    raise TypeError(f"unsupported config type {tp!r} at {path}")  # pragma: no cover
+def __getattr__(name: str) -> Any:
+    if name in _LOADER:
+        from visform_env import scenario
 
-
-_HINTS: dict[type, dict[str, Any]] = {}
-
-
-def _hints(cls: type) -> dict[str, Any]:
-    if cls not in _HINTS:
-        _HINTS[cls] = typing.get_type_hints(cls)
-    return _HINTS[cls]
-
-
-def _replace_section(section_obj: Any, section: str, values: Mapping[str, Any]) -> Any:
-    cls = type(section_obj)
-    hints = _hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    changes = {}
-    for key, value in values.items():
-        if key not in names:
-            raise ConfigError(f"{section}.{key}: unknown field; [{section}] has {', '.join(names)}")
-        changes[key] = _convert(value, hints[key], f"{section}.{key}")
-    if section == "formation" and {"shape", "points", "edges"} & changes.keys():
-        # choosing one way to give the formation clears the others
-        for other in ("shape", "points", "edges"):
-            if other not in changes:
-                changes[other] = type(getattr(section_obj, other))()
-    return dataclasses.replace(section_obj, **changes)
-
-
-def apply(config: ScenarioConfig, data: Mapping[str, Any]) -> ScenarioConfig:
-    """Apply nested data ``{section: {field: value}}`` (as TOML gives it) to ``config``."""
-    changes: dict[str, Any] = {}
-    for key, value in data.items():
-        if key in ("name", "description"):
-            changes[key] = _convert(value, str, key)
-        elif key in SECTIONS:
-            _check(isinstance(value, Mapping), key, value, f"a table [{key}]")
-            changes[key] = _replace_section(getattr(config, key), key, value)
-        else:
-            raise ConfigError(
-                f"{key}: unknown section; a scenario has name, description, "
-                + ", ".join(f"[{s}]" for s in SECTIONS if s not in ("name", "description"))
-            )
-    return dataclasses.replace(config, **changes)
-
-
-def parse_override(item: str) -> tuple[str, str, Any]:
-    """``"section.field=value"`` -> ``(section, field, value)``; the value is read as TOML, and a
-    bare word that is not TOML (``--set leader.trajectory=line``) as a string."""
-    key, sep, raw = item.partition("=")
-    section, dot, name = key.strip().partition(".")
-    if not sep or not dot or not section or not name:
-        raise ConfigError(f"--set {item!r}: expected section.field=value, e.g. leader.speed=1.2")
-    raw = raw.strip()
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return section, name, value
-
-
-def overrides_to_data(overrides: Iterable[str] | Mapping[str, Any]) -> dict[str, dict[str, Any]]:
-    """Dotted overrides (``"a.b=v"`` strings or ``{"a.b": v}``) as nested data for ``apply``."""
-    if isinstance(overrides, str):
-        overrides = [overrides]
-    items = (
-        [(*k.split(".", 1), v) if "." in k else (k, "", v) for k, v in overrides.items()]
-        if isinstance(overrides, Mapping)
-        else [parse_override(s) for s in overrides]
-    )
-    data: dict[str, dict[str, Any]] = {}
-    for section, name, value in items:
-        if not name:
-            raise ConfigError(f"{section!r}: expected section.field, e.g. leader.speed")
-        data.setdefault(section, {})[name] = value
-    return data
-
-
-# --------------------------------------------------------------------------- scenarios
-
-
-def list_scenarios() -> dict[str, str]:
-    """Bundled scenario names with their one-line descriptions."""
-    out = {}
-    for path in sorted(SCENARIO_DIR.glob("*.toml")):
-        with path.open("rb") as fh:
-            out[path.stem] = tomllib.load(fh).get("description", "")
-    return out
-
-
-def scenario_path(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"scenario: no such file {str(p)!r}")
-        return p
-    bundled = SCENARIO_DIR / f"{name_or_path}.toml"
-    if not bundled.is_file():
-        raise ConfigError(
-            f"scenario: unknown name {str(name_or_path)!r}; bundled scenarios are "
-            f"{', '.join(list_scenarios())}, or give a path to a .toml file"
-        )
-    return bundled
-
-
-def load_scenario(
-    scenario: str | Path | ScenarioConfig = "paper_single",
-    overrides: Iterable[str] | Mapping[str, Any] = (),
-    **sections: Mapping[str, Any],
-) -> ScenarioConfig:
-    """Load a bundled scenario by name, or a TOML file by path, then apply overrides.
-
-    ``overrides`` are dotted (``["leader.speed=1.2"]`` or ``{"leader.speed": 1.2}``);
-    ``sections`` are nested (``leader={"speed": 1.2}``).
-    """
-    if isinstance(scenario, ScenarioConfig):
-        config = scenario
-    else:
-        path = scenario_path(scenario)
-        try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: not valid TOML: {e}") from e
-        data.setdefault("name", path.stem)
-        try:
-            if "formation" not in data:
-                raise ConfigError("[formation]: missing; a scenario needs shape, points or edges")
-            config = apply(ScenarioConfig(), data)
-        except ConfigError as e:
-            raise ConfigError(f"{path}: {e}") from e
-    extra = overrides_to_data(overrides)
-    for section, values in sections.items():
-        if not isinstance(values, Mapping):
-            raise ConfigError(f"{section}: expected a table [{section}], got {values!r}")
-        extra.setdefault(section, {}).update(values)
-    return apply(config, extra) if extra else config
+        return getattr(scenario, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

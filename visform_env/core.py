@@ -3,7 +3,7 @@
 ``FormationCore`` holds a scenario's static arrays; ``SimState`` holds the state of B copies
 (shapes ``(B, robots, ...)`` and ``(B, followers, slots, ...)``). ``reset`` and ``step`` are
 orchestration over the pure functions of ``camera``, ``dynamics``, ``trajectories`` and
-``safety.barrier``; the PettingZoo env is this core at B = 1, the batched env is it at any B.
+``image``; the PettingZoo env is this core at B = 1, the batched env is it at any B.
 
 Slots: each follower has two leader slots, its leaders in increasing index order; the first
 follower's second slot is empty (``slot_mask`` False) and reads as zeros everywhere.
@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safety.barrier import true_barrier, true_barrier_point
 from visform_env.camera import (
     in_image,
     in_image_point,
@@ -28,6 +27,7 @@ from visform_env.camera import (
 )
 from visform_env.config import MAX_DISTANCE, ScenarioConfig
 from visform_env.dynamics import unicycle_step_point, wrap_angle
+from visform_env.image import true_barrier, true_barrier_point
 from visform_env.jit import chunk_count, njit, prange
 from visform_env.trajectories import leader_state
 

@@ -702,3 +702,17 @@ def shape_points(name: str, scale: float = 1.0) -> np.ndarray:
             f"shape {name!r}: scale must be a positive finite number, got {scale!r}"
         )
     return SHAPES[name](scale)
+
+
+def build_formation(spec) -> Formation:
+    """The ``Formation`` a ``[formation]`` table describes (``config.FormationConfig``): explicit
+    ``edges``, or a named ``shape`` or explicit ``points`` scaled by ``scale`` and given leaders
+    within the bearing limits ``min_angle_deg``/``max_angle_deg``."""
+    if spec.edges:
+        return Formation.from_edges(spec.edges)
+    pts = shape_points(spec.shape) if spec.shape else spec.points
+    return Formation.from_points(
+        [(spec.scale * x, spec.scale * y) for x, y in pts],
+        min_angle_deg=spec.min_angle_deg,
+        max_angle_deg=spec.max_angle_deg,
+    )

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from visform_env.config import LeaderConfig
 from visform_env.dynamics import wrap
 from visform_env.jit import njit
+
+if TYPE_CHECKING:  # the schema imports this module to place the leader: no import back
+    from visform_env.config import LeaderConfig
 
 
 @njit
