@@ -79,63 +79,71 @@ def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> f
 
 
 @njit(inline="always")
-def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, e2, kappa,
-                       T):  # fmt: skip
+def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P,
+                       follower_leader_var, robust, T):  # fmt: skip
     """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed and a
-    bound ``sqrt(e2)`` on an unpredictable displacement of the leader (``barrier_tightening``)."""
+    bound ``sqrt(follower_leader_var)`` on an unpredictable displacement of the leader
+    (``barrier_tightening``)."""
     nx, ny, j00, j01, j10, j11 = predict_jacobian_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     A0, A1 = gx * j00 + gy * j10, gx * j01 + gy * j11
     rhs = A0 * v0 + A1 * w0 - (h - target)
-    if kappa > 0.0 or e2 > 0.0:
-        rhs += barrier_tightening(gx, gy, T[2], T[3], dt, P, kappa, e2)
+    if robust > 0.0 or follower_leader_var > 0.0:
+        rhs += barrier_tightening(
+            gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, follower_leader_var
+        )
     return A0, A1, rhs, h
 
 
 @njit
-def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa):
+def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, robust):
     """Discrete-time CBF row linearised at ``u0 = (v0, w0)``: ``(A0, A1, b, h_pred)``.
 
     ``g(u) = h(predict(r, w, u)) - target >= 0`` is linearised as ``g(u0) + dg/du (u - u0) >= 0``,
     i.e. ``A u >= b``, ``A = dg/du(u0)``, ``b = A u0 - g(u0)``; ``h_pred`` is ``h`` predicted for
-    ``u0``. With the covariance ``P`` (4x4) of ``(r, w)`` and ``kappa > 0`` the row is tightened
-    by ``kappa`` standard deviations of the predicted barrier, ``sqrt(g_h . Sigma_r+ . g_h)``:
+    ``u0``. With the covariance ``P`` (4x4) of ``(r, w)`` and ``robust > 0`` the row is tightened
+    by ``robust`` standard deviations of the predicted barrier, ``sqrt(g_h . Sigma_r+ . g_h)``:
     a robust CBF against the follower's own estimation error.
     """
     return discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, 0.0,
-                              kappa, step_terms(v0, w0, dt))  # fmt: skip
+                              robust, step_terms(v0, w0, dt))  # fmt: skip
 
 
 @njit(inline="always")
-def barrier_tightening(gx, gy, c, s, dt, P, kappa, e2) -> float:
-    """How much the discrete condition is tightened: ``sqrt(kappa^2 g.Sigma_r+.g + e2 |g'|^2)``.
+def barrier_tightening(gx, gy, c, s, dt, P, robust, follower_leader_var) -> float:
+    """How much the discrete condition is tightened: ``sqrt(robust^2 g.Sigma_r+.g + V |g'|^2)``
+    with ``V = follower_leader_var``.
 
     ``Sigma_r+ = F[:2] P F[:2]^T`` is the covariance of the predicted position from the
     covariance ``P`` (4x4) of ``(r, w)`` (``visform_env.dynamics.fill_transition``; ``c, s`` are
     the cosine and sine of the turn), ``g`` the barrier's gradient at the prediction and ``g'``
-    that gradient in the frame before the turn. The first term is ``kappa`` standard deviations
+    that gradient in the frame before the turn. The first term is ``robust`` standard deviations
     of the predicted barrier (a robust CBF against the follower's own estimation error); the
-    second, ``sqrt(e2) |g'|``, bounds to first order what a displacement of the leader by up to
-    ``sqrt(e2)`` that no camera predicts can do to it. With ``kappa > 0`` it is ``kappa``
-    standard deviations for the covariance ``P + (e2 / kappa^2) diag(1, 1, 0, 0)``."""
+    second, ``sqrt(V) |g'|``, bounds to first order what a displacement of the leader by up to
+    ``sqrt(V)`` that no camera predicts can do to it (the shield's ``follower_leader_accel``:
+    ``V = (1.5 a dt^2)^2``). With ``robust > 0`` it is ``robust`` standard deviations for the
+    covariance ``P + (V / robust^2) diag(1, 1, 0, 0)``."""
     e, f = gx * c - gy * s, gx * s + gy * c  # g . F[:2] = (e, f, e dt, f dt)
     fx = (e, f, e * dt, f * dt)
     var = 0.0
     for i in range(4):
         for j in range(4):
             var += fx[i] * P[i, j] * fx[j]
-    return math.sqrt(max(kappa * kappa * var + e2 * (e * e + f * f), 0.0))
+    return math.sqrt(max(robust * robust * var + follower_leader_var * (e * e + f * f), 0.0))
 
 
 @njit(inline="always")
-def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, e2, kappa, T):
+def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
+                             follower_leader_var, robust, T):  # fmt: skip
     """The exact discrete-time condition for the step ``T`` (``step_terms``), not linearised:
-    ``(h(r+) - target - kappa sigma, h(r+))``."""
+    ``(h(r+) - target - robust sigma, h(r+))``."""
     nx, ny = predict_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     g = h - target
-    if kappa > 0.0 or e2 > 0.0:
-        g -= barrier_tightening(gx, gy, T[2], T[3], dt, P, kappa, e2)
+    if robust > 0.0 or follower_leader_var > 0.0:
+        g -= barrier_tightening(
+            gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, follower_leader_var
+        )
     return g, h
 
 
@@ -149,13 +157,15 @@ def _grad_pixel_many(p, a, b, k, out):
 
 
 @njit
-def _barrier_grad_many(r, a_m, a_n, hf, a, b, k, h, g):
+def _barrier_grad_many(r, cam, k, h, g):
+    a_m, a_n, hf, a, b = cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b
     for i in range(r.shape[0]):
         h[i], g[i, 0], g[i, 1] = barrier_grad_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
 
 
 @njit
-def _continuous_many(r, w, a_m, a_n, hf, a, b, k, gamma, margin, A, rhs, h):
+def _continuous_many(r, w, cam, k, gamma, margin, A, rhs, h):
+    a_m, a_n, hf, a, b = cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b
     for i in range(r.shape[0]):
         A[i, 0], A[i, 1], rhs[i], h[i] = continuous_row_point(
             r[i, 0], r[i, 1], w[i, 0], w[i, 1], a_m, a_n, hf, a, b, k, gamma, margin
@@ -163,7 +173,8 @@ def _continuous_many(r, w, a_m, a_n, hf, a, b, k, gamma, margin, A, rhs, h):
 
 
 @njit
-def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h):
+def _discrete_many(r, w, u0, tgt, cam, k, dt, P, robust, A, rhs, h):
+    a_m, a_n, hf, a, b = cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b
     for i in range(r.shape[0]):
         A[i, 0], A[i, 1], rhs[i], h[i] = discrete_row_point(
             r[i, 0],
@@ -181,7 +192,7 @@ def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h
             k,
             dt,
             P[i],
-            kappa,
+            robust,
         )
 
 
@@ -199,7 +210,7 @@ def barrier_and_grad(
     """``h(r)`` and ``grad_r h``, ``(...,)`` and ``(..., 2)``, for ``x_F > 0``."""
     (r,), lead = flat_batch(rel_body, last=((2,),))
     h, g = np.empty(r.shape[0]), np.empty_like(r)
-    _barrier_grad_many(r, *intr.params, validate_k(k), h, g)
+    _barrier_grad_many(r, intr.params, validate_k(k), h, g)
     return h.reshape(lead), g.reshape(lead + (2,))
 
 
@@ -218,7 +229,7 @@ def continuous_row(
     """
     (r, w), lead = flat_batch(rel_body, vel_leader_body, last=((2,), (2,)))
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
-    _continuous_many(r, w, *intr.params, validate_k(k), float(gamma), float(margin), A, rhs, h)
+    _continuous_many(r, w, intr.params, validate_k(k), float(gamma), float(margin), A, rhs, h)
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)
 
 
@@ -237,7 +248,7 @@ def discrete_row(
     k: int,
     dt: float,
     cov: np.ndarray | None = None,
-    kappa: float = 0.0,
+    robust: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Discrete-time CBF row linearised at ``u0``; returns ``(A, b, h_pred)``.
 
@@ -245,14 +256,16 @@ def discrete_row(
     ``g(u0) + dg/du(u0) (u - u0) >= 0``, i.e. ``A u >= b`` with ``A = dg/du(u0)`` and
     ``b = A u0 - g(u0)``. ``h_pred`` is ``h`` at the prediction for ``u0``.
 
-    With the covariance ``cov`` ``(..., 4, 4)`` of ``(r, w)`` the row is tightened by ``kappa``
+    With the covariance ``cov`` ``(..., 4, 4)`` of ``(r, w)`` the row is tightened by ``robust``
     standard deviations of the predicted barrier: a robust CBF against estimation error.
     """
     if cov is None:
-        cov, kappa = np.zeros((4, 4)), 0.0
+        cov, robust = np.zeros((4, 4)), 0.0
     (r, w, u, tgt, P), lead = flat_batch(
         rel_body, vel_leader_body, u0, target, cov, last=((2,), (2,), (2,), (), (4, 4))
     )
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
-    _discrete_many(r, w, u, tgt, *intr.params, validate_k(k), float(dt), P, float(kappa), A, rhs, h)
+    _discrete_many(
+        r, w, u, tgt, intr.params, validate_k(k), float(dt), P, float(robust), A, rhs, h
+    )
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)

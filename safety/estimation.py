@@ -27,7 +27,15 @@ from visform_env.camera import (
 )
 from visform_env.config import ScenarioConfig
 from visform_env.core import SLOT_FEATURES
-from visform_env.dynamics import leader_velocity_point, predict_point, propagate_covariance
+from visform_env.dynamics import (
+    Drive,
+    action_to_input,
+    action_to_input_point,
+    input_to_action,
+    leader_velocity_point,
+    predict_point,
+    propagate_covariance,
+)
 from visform_env.jit import chunk_count, njit, prange
 
 
@@ -37,27 +45,34 @@ class FollowerModel:
     actuator limits, the control period and the camera latency."""
 
     intr: Intrinsics
-    lower: np.ndarray
-    upper: np.ndarray
-    dt: float
+    drive: Drive
     delay: int
 
     @classmethod
     def from_config(cls, config: ScenarioConfig) -> FollowerModel:
         return cls(
             intr=config.camera.intrinsics(config.noise.focal_scale),
-            lower=np.array(config.robot.lower),
-            upper=np.array(config.robot.upper),
-            dt=config.episode.dt,
+            drive=config.drive(),
             delay=config.noise.delay_frames,
         )
 
+    @property
+    def lower(self) -> np.ndarray:
+        return self.drive.lower
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.drive.upper
+
+    @property
+    def dt(self) -> float:
+        return self.drive.dt
+
     def action_to_input(self, action: np.ndarray) -> np.ndarray:
-        a = np.clip(action, -1.0, 1.0)
-        return self.lower + 0.5 * (a + 1.0) * (self.upper - self.lower)
+        return action_to_input(action, self.drive)
 
     def input_to_action(self, u: np.ndarray) -> np.ndarray:
-        return 2.0 * (u - self.lower) / (self.upper - self.lower) - 1.0
+        return input_to_action(u, self.drive)
 
 
 @dataclass(frozen=True)
@@ -80,7 +95,7 @@ def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
     desired, u_last = np.empty(lead + (2,)), np.empty(lead + (2,))
     _decode_kernel(
         np.ascontiguousarray(obs, dtype=np.float64).reshape(n, obs.shape[-1]),
-        model.intr.a, model.intr.b, model.lower, model.upper,
+        model.intr.a, model.intr.b, model.drive,
         pixel.reshape(n, 2, 2), seen.reshape(n, 2), desired.reshape(n, 2), u_last.reshape(n, 2),
     )  # fmt: skip
     return Measurement(
@@ -89,7 +104,7 @@ def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
 
 
 @njit
-def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
+def _decode_kernel(obs, a, b, drive, pixel, seen, desired, u_last):
     """The inverse of ``FormationCore.observe``'s layout (see ``visform_env.core``)."""
     for i in range(obs.shape[0]):
         for s in range(2):
@@ -99,8 +114,9 @@ def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
             seen[i, s] = obs[i, o + 2] > 0.5
             desired[i, s] = obs[i, o + 3]
         for c in range(2):
-            x = min(max(obs[i, 2 * SLOT_FEATURES + c], -1.0), 1.0)
-            u_last[i, c] = lower[c] + 0.5 * (x + 1.0) * (upper[c] - lower[c])
+            u_last[i, c] = action_to_input_point(
+                obs[i, 2 * SLOT_FEATURES + c], drive.lower[c], drive.upper[c]
+            )
 
 
 @dataclass(frozen=True)

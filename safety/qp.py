@@ -186,7 +186,7 @@ def solve_cbf_qp(
         )
     if not (math.isfinite(feas_tol) and feas_tol > 0):
         raise ValueError(f"feas_tol must be finite and > 0, got {feas_tol!r}")
-    w, tol = float(slack_weight), float(feas_tol)
+    slack_weight, tol = float(slack_weight), float(feas_tol)
 
     u_nom = np.asarray(u_nom, dtype=np.float64)
     A = np.asarray(A, dtype=np.float64)
@@ -243,10 +243,10 @@ def solve_cbf_qp(
     )
     if solver == "exact":
         u, status, slack = np.empty((n, 2)), np.empty(n, dtype=np.int8), np.empty((n, m))
-        qp_many(u0, A2, b2, mask, lb2, ub2, w, tol, u, status, slack)
+        qp_many(u0, A2, b2, mask, lb2, ub2, slack_weight, tol, u, status, slack)
     else:
         u, status, slack = _solve_general(
-            u0, A2, b2, mask, lb2, ub2, w, tol, solver, dict(solver_options or {})
+            u0, A2, b2, mask, lb2, ub2, slack_weight, tol, solver, dict(solver_options or {})
         )
     return QPResult(
         u=u.reshape(batch + (2,)),
@@ -255,7 +255,7 @@ def solve_cbf_qp(
     )
 
 
-def _solve_general(u0, A2, b2, mask, lb2, ub2, w, tol, solver, options):
+def _solve_general(u0, A2, b2, mask, lb2, ub2, slack_weight, tol, solver, options):
     """The qpsolvers path with the exact path's input policy (masked rows ignored, non-finite
     instances INVALID with the braking action)."""
     n, m = b2.shape
@@ -269,7 +269,7 @@ def _solve_general(u0, A2, b2, mask, lb2, ub2, w, tol, solver, options):
     box = (lb2[:, 0], lb2[:, 1], ub2[:, 0], ub2[:, 1])
     with np.errstate(all="ignore"):  # absurd magnitudes are caught by the guard below
         ux, uy, relaxed = _solve_qpsolvers(
-            u0[:, 0], u0[:, 1], ax, ay, bb, box, invalid, w, tol, solver, options
+            u0[:, 0], u0[:, 1], ax, ay, bb, box, invalid, slack_weight, tol, solver, options
         )
         u = np.stack((ux, uy), axis=-1)
         slack = np.empty((n, m))
@@ -301,7 +301,7 @@ def _solve_qpsolvers(
     bb: Rows,
     box: tuple[Any, Any, Any, Any],
     skip: np.ndarray,
-    w: float,
+    slack_weight: float,
     tol: float,
     solver: str,
     options: dict[str, Any],
@@ -336,7 +336,7 @@ def _solve_qpsolvers(
     u0 = np.stack([u0x, u0y], axis=-1)
     box_rows = np.vstack([np.eye(2), -np.eye(2)])  # u <= ub, -u <= -lb
     P_hard = mat(2.0 * np.eye(2))
-    P_slack = mat(np.diag(np.concatenate([[2.0, 2.0], np.full(m, 2.0 * w)])))
+    P_slack = mat(np.diag(np.concatenate([[2.0, 2.0], np.full(m, 2.0 * slack_weight)])))
     ux, uy = np.zeros(n), np.zeros(n)
     relaxed = np.zeros(n, dtype=bool)
     for i in np.flatnonzero(~skip):

@@ -2,8 +2,8 @@
 
 ``qp_point`` solves ``min ||u - u_nom||^2 s.t. A u >= b (active rows), lb <= u <= ub`` for two
 inputs and a few rows exactly, with the infeasibility policy of ``safety.qp`` (rows loosened by
-``tol``, then softened with a slack of weight ``w``, bounds always hard). See the module
-docstring of ``safety.qp`` for the algorithm; this is its only implementation.
+``tol``, then softened with a slack of weight ``slack_weight``, bounds always hard). See the
+module docstring of ``safety.qp`` for the algorithm; this is its only implementation.
 """
 
 from __future__ import annotations
@@ -140,8 +140,9 @@ def hopeless(work, m, lbx, lby, ubx, uby, loosen) -> bool:
 
 
 @njit
-def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
-    """Exact slack QP: ``min ||u - u0||^2 + w sum_j max(0, b_j - a_j u)^2`` over the box.
+def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight):
+    """Exact slack QP: ``min ||u - u0||^2 + w sum_j max(0, b_j - a_j u)^2`` over the box, with
+    ``w = slack_weight``.
 
     Enumerates the rows treated as violated (all subsets) x the active box face (interior or
     an edge; corners come from clamping), minimises each smooth piece in closed form, and
@@ -159,16 +160,16 @@ def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
         sxx = syy = numx = numy = 0.0
         for j in range(m):
             if S >> j & 1:
-                sxx += w * work[0, j] * work[0, j]
-                syy += w * work[1, j] * work[1, j]
-                numx += w * work[3, j] * work[0, j]
-                numy += w * work[3, j] * work[1, j]
+                sxx += slack_weight * work[0, j] * work[0, j]
+                syy += slack_weight * work[1, j] * work[1, j]
+                numx += slack_weight * work[3, j] * work[0, j]
+                numy += slack_weight * work[3, j] * work[1, j]
         det = 1.0 + sxx + syy
         for i in range(m):
             for j in range(i + 1, m):
                 if S >> i & 1 and S >> j & 1:
                     cross = work[0, i] * work[1, j] - work[1, i] * work[0, j]
-                    wc = w * w * cross
+                    wc = slack_weight * slack_weight * cross
                     det += wc * cross
                     numx += wc * (work[3, i] * work[1, j] - work[3, j] * work[1, i])
                     numy += wc * (work[3, j] * work[0, i] - work[3, i] * work[0, j])
@@ -178,14 +179,14 @@ def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
             acc = 0.0
             for j in range(m):
                 if S >> j & 1:
-                    acc += w * work[1, j] * (work[3, j] - work[0, j] * (fx - u0x))
+                    acc += slack_weight * work[1, j] * (work[3, j] - work[0, j] * (fx - u0x))
             work[4, k], work[5, k] = fx, u0y + acc / (1.0 + syy)
             k += 1
         for fy in (lby, uby):
             acc = 0.0
             for j in range(m):
                 if S >> j & 1:
-                    acc += w * work[0, j] * (work[3, j] - work[1, j] * (fy - u0y))
+                    acc += slack_weight * work[0, j] * (work[3, j] - work[1, j] * (fy - u0y))
             work[4, k], work[5, k] = u0x + acc / (1.0 + sxx), fy
             k += 1
     best, fbest = 0, math.inf
@@ -195,7 +196,7 @@ def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
         f = dx * dx + dy * dy
         for j in range(m):
             r = max(work[2, j] - work[0, j] * work[4, k] - work[1, j] * work[5, k], 0.0)
-            f += w * r * r
+            f += slack_weight * r * r
         if f < fbest:
             best, fbest = k, f
     bx, by = work[4, best], work[5, best]
@@ -208,7 +209,7 @@ def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
             vb = work[2, j] - work[0, j] * bx - work[1, j] * by
             v = vb - step
             rb, r = max(vb, 0.0), max(v, 0.0)
-            df += w * (-step if (v > 0.0 and vb > 0.0) else r - rb) * (r + rb)
+            df += slack_weight * (-step if (v > 0.0 and vb > 0.0) else r - rb) * (r + rb)
         if df < dbest:
             best2, dbest = k, df
     return work[4, best2], work[5, best2]
@@ -221,7 +222,7 @@ def workspace(m: int) -> np.ndarray:
 
 
 @njit
-def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, w, tol, slack, work):
+def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slack, work):
     """One CBF-QP: returns ``(ux, uy, status)`` and writes the per-row violation of the
     returned input into ``slack`` (0 for inactive rows). Never raises, never returns NaN.
     ``A (m, 2)``, ``b``/``active``/``slack (m,)``; ``work`` comes from ``workspace(m)``."""
@@ -245,7 +246,7 @@ def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, w, tol, slack, work):
             ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, tol)
         if not ok:
             status = RELAXED
-            ux, uy = relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, w)
+            ux, uy = relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight)
         finite = math.isfinite(ux) and math.isfinite(uy)
         for j in range(m):
             slack[j] = max(work[2, j] - work[0, j] * ux - work[1, j] * uy, 0.0)
@@ -259,7 +260,7 @@ def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, w, tol, slack, work):
 
 
 @njit
-def qp_many(u0, A, b, active, lb, ub, w, tol, u, status, slack):
+def qp_many(u0, A, b, active, lb, ub, slack_weight, tol, u, status, slack):
     """``qp_point`` for N instances: ``u0 (N, 2)``, ``A (N, m, 2)``, ``b``/``active (N, m)``,
     bounds ``(N, 2)``; outputs ``u (N, 2)``, ``status (N,)``, ``slack (N, m)``."""
     m = b.shape[1]
@@ -269,8 +270,8 @@ def qp_many(u0, A, b, active, lb, ub, w, tol, u, status, slack):
         for j in range(m):  # per-instance copies, not views (views cost reference counting)
             Ai[j, 0], Ai[j, 1], bi[j], ai[j] = A[i, j, 0], A[i, j, 1], b[i, j], active[i, j]
         u[i, 0], u[i, 1], status[i] = qp_point(
-            u0[i, 0], u0[i, 1], Ai, bi, ai, lb[i, 0], lb[i, 1], ub[i, 0], ub[i, 1], w, tol, si,
-            work,
+            u0[i, 0], u0[i, 1], Ai, bi, ai, lb[i, 0], lb[i, 1], ub[i, 0], ub[i, 1], slack_weight,
+            tol, si, work,
         )  # fmt: skip
         for j in range(m):
             slack[i, j] = si[j]

@@ -391,7 +391,7 @@ def test_discrete_row_robust_tightening(rm, rn, w, u0, kappa, seed, k):
     cov = L @ L.T
     target = np.array(0.2)
     A0, b0, h0 = discrete_row(r, w, u0, target, intr, k, dt)
-    A1, b1, h1 = discrete_row(r, w, u0, target, intr, k, dt, cov=cov, kappa=kappa)
+    A1, b1, h1 = discrete_row(r, w, u0, target, intr, k, dt, cov=cov, robust=kappa)
     np.testing.assert_array_equal(A0, A1)
     assert h0 == h1
 
@@ -405,7 +405,7 @@ def test_discrete_row_robust_tightening(rm, rn, w, u0, kappa, seed, k):
     sigma = math.sqrt(max(float(g @ J @ cov @ J.T @ g), 0.0))
     assert float(b1 - b0) == pytest.approx(kappa * sigma, rel=1e-4, abs=1e-9)
     # kappa = 0 or no covariance: no tightening
-    _, b2, _ = discrete_row(r, w, u0, target, intr, k, dt, cov=cov, kappa=0.0)
+    _, b2, _ = discrete_row(r, w, u0, target, intr, k, dt, cov=cov, robust=0.0)
     assert float(b2) == float(b0)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +22,16 @@ from visform_env.jit import njit
 
 # Depth below which a feature point counts as "on the camera": projecting it would overflow.
 MIN_DEPTH = 1e-9
+
+
+class CameraParams(NamedTuple):
+    """``Intrinsics`` as the compiled kernels take them, read by name."""
+
+    a_m: float
+    a_n: float
+    feature_height: float
+    a: float
+    b: float
 
 
 @dataclass(frozen=True)
@@ -56,9 +67,9 @@ class Intrinsics:
         return self.a_n * self.feature_height / self.b
 
     @property
-    def params(self) -> tuple[float, float, float, float, float]:
-        """``(a_m, a_n, h_f, a, b)``, the order the kernels take them in."""
-        return self.a_m, self.a_n, self.feature_height, self.a, self.b
+    def params(self) -> CameraParams:
+        """The bundle the compiled kernels take."""
+        return CameraParams(self.a_m, self.a_n, self.feature_height, self.a, self.b)
 
 
 # --------------------------------------------------------------------------- scalar relations

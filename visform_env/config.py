@@ -20,8 +20,11 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from visform_env import formation as fm
 from visform_env.camera import Intrinsics
+from visform_env.dynamics import Drive
 from visform_env.trajectories import leader_state
 
 TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
@@ -580,6 +583,11 @@ class ScenarioConfig:
                 name,
                 f"a follower's name, one of {followers} (the leader's pose comes from [leader])",
             )
+
+    def drive(self) -> Drive:
+        """The followers' input box and control period, the one place ``episode.dt`` is read
+        for the maths (the env, the tracker and the filter all take it from here)."""
+        return Drive(np.array(self.robot.lower), np.array(self.robot.upper), self.episode.dt)
 
     @property
     def formation_graph(self):

@@ -26,7 +26,14 @@ from visform_env.camera import (
     rotate_world_to_body,
 )
 from visform_env.config import MAX_DISTANCE, ScenarioConfig
-from visform_env.dynamics import unicycle_step_point, wrap_angle
+from visform_env.dynamics import (
+    action_to_input,
+    action_to_input_point,
+    input_to_action,
+    input_to_action_point,
+    unicycle_step_point,
+    wrap_angle,
+)
 from visform_env.image import true_barrier, true_barrier_point
 from visform_env.jit import chunk_count, njit, prange
 from visform_env.trajectories import leader_state
@@ -94,25 +101,27 @@ class FormationCore:
         )
         self.intr_true = config.camera.intrinsics()
         self.k = config.barrier.k
-        self.dt = config.episode.dt
+        self.drive = config.drive()
         self.max_steps = config.episode.steps
-        self.lower = np.array(config.robot.lower)
-        self.upper = np.array(config.robot.upper)
         self.delay = config.noise.delay_frames
         self.obs_low, self.obs_high = observation_bounds()
         self._base_poses = self._formation_poses()
         self._check_initial_view()
 
+    @property
+    def dt(self) -> float:
+        """The control period (s), from ``drive``."""
+        return self.drive.dt
+
     # ------------------------------------------------------------------ actions
 
     def action_to_input(self, action: np.ndarray) -> np.ndarray:
         """Normalised action in [-1, 1]^2 (clipped) to physical (v, omega)."""
-        a = np.clip(action, -1.0, 1.0)
-        return self.lower + 0.5 * (a + 1.0) * (self.upper - self.lower)
+        return action_to_input(action, self.drive)
 
     def input_to_action(self, u: np.ndarray) -> np.ndarray:
         """Physical (v, omega) to the normalised action range (the inverse of the above)."""
-        return 2.0 * (u - self.lower) / (self.upper - self.lower) - 1.0
+        return input_to_action(u, self.drive)
 
     # ------------------------------------------------------------------ initial poses
 
@@ -187,9 +196,10 @@ class FormationCore:
     def _sense(self, state: SimState) -> np.ndarray:
         """Ground truth after a reset or step; returns the true pixels ``(B, F, 2, 2)``."""
         pixel = np.empty(state.rel_body.shape)
+        cam = self.intr_true.params
         _sense_kernel(
             state.poses, self.followers, self.slot_leaders, self.slot_mask, self.slot_distance,
-            *self.intr_true.params, self.k,
+            cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b, self.k,
             state.rel_body, pixel, state.visible, state.barrier, state.formation_error,
             chunk_count(state.num_envs),
         )  # fmt: skip
@@ -273,10 +283,10 @@ class FormationCore:
         """
         action = np.ascontiguousarray(action, dtype=np.float64)  # float32 would compute in f32
         _advance_kernel(
-            state.poses, action, self.followers, self.lower, self.upper, self.dt,
+            state.poses, action, self.followers, self.drive.lower, self.drive.upper, self.drive.dt,
             state.vel_world, state.u_last, chunk_count(state.num_envs),
         )  # fmt: skip
-        state.t += self.dt
+        state.t += self.drive.dt
         state.steps += 1
         pos, heading, vel = leader_state(self.config.leader, state.t)
         state.poses[:, self.leader, :2] = pos
@@ -289,7 +299,7 @@ class FormationCore:
         terminated = np.empty(state.num_envs, dtype=np.bool_)
         _outcome_kernel(
             state.formation_error, state.visible, self.slot_mask, action, w.formation,
-            w.visibility, w.effort, self.dt, float(self.config.episode.lost_timeout),
+            w.visibility, w.effort, self.drive.dt, float(self.config.episode.lost_timeout),
             state.lost, rewards, terminated,
         )  # fmt: skip
         truncated = state.steps >= self.max_steps
@@ -307,8 +317,8 @@ class FormationCore:
         pixel, seen = self.measurement(state)
         obs = np.empty((state.num_envs, self.n_followers, OBS_DIM), dtype=np.float32)
         _observe_kernel(
-            pixel, seen, self.slot_distance, state.u_last, self.lower, self.upper,
-            self.intr_true.a, self.intr_true.b, obs,
+            pixel, seen, self.slot_distance, state.u_last, self.drive, self.intr_true.a,
+            self.intr_true.b, obs,
         )  # fmt: skip
         return obs
 
@@ -325,16 +335,16 @@ class FormationCore:
 
 @njit(parallel=True)
 def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last, nchunks):
-    """Normalised actions (clipped) to (v, omega), then eq. (1) exactly, for every follower."""
+    """Normalised actions (clipped) to (v, omega), then eq. (1) exactly, for every follower.
+    (Parallel kernels take numbers and arrays only: numba's parallel loops cannot pass a
+    bundle such as ``Drive`` into their chunks.)"""
     B = poses.shape[0]
     for chunk in prange(nchunks):
         for b in range(chunk * B // nchunks, (chunk + 1) * B // nchunks):
             for f in range(followers.shape[0]):
                 i = followers[f]
-                a0 = min(max(action[b, f, 0], -1.0), 1.0)
-                a1 = min(max(action[b, f, 1], -1.0), 1.0)
-                v = lower[0] + 0.5 * (a0 + 1.0) * (upper[0] - lower[0])
-                w = lower[1] + 0.5 * (a1 + 1.0) * (upper[1] - lower[1])
+                v = action_to_input_point(action[b, f, 0], lower[0], upper[0])
+                w = action_to_input_point(action[b, f, 1], lower[1], upper[1])
                 x, y = poses[b, i, 0], poses[b, i, 1]
                 poses[b, i, 0], poses[b, i, 1], poses[b, i, 2] = unicycle_step_point(
                     x, y, poses[b, i, 2], v, w, dt
@@ -407,7 +417,7 @@ def _outcome_kernel(ferr, visible, slot_mask, action, w_form, w_vis, w_eff, dt, 
 
 
 @njit
-def _observe_kernel(pixel, seen, slot_distance, u_last, lower, upper, a, b_img, obs):
+def _observe_kernel(pixel, seen, slot_distance, u_last, drive, a, b_img, obs):
     """The observation layout of ``FormationCore.observe``."""
     for b in range(pixel.shape[0]):
         for f in range(pixel.shape[1]):
@@ -418,5 +428,5 @@ def _observe_kernel(pixel, seen, slot_distance, u_last, lower, upper, a, b_img, 
                 obs[b, f, o + 2] = 1.0 if seen[b, f, s] else 0.0
                 obs[b, f, o + 3] = slot_distance[f, s]
             for c in range(2):
-                x = 2.0 * (u_last[b, f, c] - lower[c]) / (upper[c] - lower[c]) - 1.0
+                x = input_to_action_point(u_last[b, f, c], drive.lower[c], drive.upper[c])
                 obs[b, f, 2 * SLOT_FEATURES + c] = min(max(x, -1.0), 1.0)

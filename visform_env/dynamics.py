@@ -20,12 +20,54 @@ apply it over any leading batch dimensions.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from visform_env.jit import njit
 
+
+class StepTerms(NamedTuple):
+    """What one step of constant ``(v, omega)`` over ``dt`` gives every relation below
+    (``step_terms``): the exact displacement of eq. (1) in the start frame, the turn
+    ``phi = omega dt`` as its cosine and sine, and the displacement's derivatives in ``u``."""
+
+    dx: float
+    dy: float
+    cos_phi: float
+    sin_phi: float
+    ddx_dv: float
+    ddy_dv: float
+    ddx_domega: float
+    ddy_domega: float
+
+
+class Drive(NamedTuple):
+    """A follower's actuation, bound once per scenario (``ScenarioConfig.drive``, the one
+    reader of ``episode.dt``): the input box ``lower <= (v, omega) <= upper`` (``[robot]``)
+    onto which the normalised action ``[-1, 1]^2`` maps, and the control period ``dt``."""
+
+    lower: np.ndarray  # (2,) (v_min, -omega_max)
+    upper: np.ndarray  # (2,) (v_max, omega_max)
+    dt: float
+
+
 # --------------------------------------------------------------------------- scalar relations
+
+
+@njit
+def action_to_input_point(a: float, lower: float, upper: float) -> float:
+    """One component of the normalised action (clipped to [-1, 1]) as the physical input."""
+    a = min(max(a, -1.0), 1.0)
+    return lower + 0.5 * (a + 1.0) * (upper - lower)
+
+
+@njit
+def input_to_action_point(u: float, lower: float, upper: float) -> float:
+    """The inverse of ``action_to_input_point`` (not clipped: inputs outside the box map
+    outside [-1, 1])."""
+    return 2.0 * (u - lower) / (upper - lower) - 1.0
+
 
 
 @njit
@@ -36,11 +78,9 @@ def wrap(theta: float) -> float:
 
 
 @njit
-def step_terms(v: float, omega: float, dt: float):
-    """Everything one step of constant ``(v, omega)`` needs, computed once per input:
-    ``(dx, dy, cos phi, sin phi, ddx/dv, ddy/dv, ddx/domega, ddy/domega)`` with ``(dx, dy)`` the
-    exact displacement of eq. (1) in the start frame and ``phi = omega dt``. Two trig calls
-    (of ``phi / 2``) and no cancellation near ``phi = 0``."""
+def step_terms(v: float, omega: float, dt: float) -> StepTerms:
+    """Everything one step of constant ``(v, omega)`` needs, computed once per input
+    (``StepTerms``). Two trig calls (of ``phi / 2``) and no cancellation near ``phi = 0``."""
     phi = omega * dt
     sh, ch = math.sin(0.5 * phi), math.cos(0.5 * phi)
     sn, cs = 2.0 * sh * ch, 1.0 - 2.0 * sh * sh
@@ -56,15 +96,15 @@ def step_terms(v: float, omega: float, dt: float):
         dsinc_ = (cs - sinc_) / phi
         dcosc_ = (sn - cosc_) / phi
     vdt = v * dt
-    return (vdt * sinc_, vdt * cosc_, cs, sn, dt * sinc_, dt * cosc_, vdt * dt * dsinc_,
-            vdt * dt * dcosc_)  # fmt: skip
+    return StepTerms(vdt * sinc_, vdt * cosc_, cs, sn, dt * sinc_, dt * cosc_, vdt * dt * dsinc_,
+                     vdt * dt * dcosc_)  # fmt: skip
 
 
 @njit
 def displacement_point(v: float, omega: float, dt: float):
     """Exact displacement over ``dt``, eq. (1): ``(dx, dy, dtheta)`` in the start frame."""
     T = step_terms(v, omega, dt)
-    return T[0], T[1], omega * dt
+    return T.dx, T.dy, omega * dt
 
 
 @njit
@@ -78,8 +118,8 @@ def unicycle_step_point(x: float, y: float, theta: float, v: float, omega: float
 @njit
 def predict_terms(rx: float, ry: float, wx: float, wy: float, dt: float, T):
     """``predict_point`` with the step's ``step_terms`` ``T`` precomputed."""
-    qx, qy = rx + wx * dt - T[0], ry + wy * dt - T[1]
-    c, s = T[2], T[3]
+    qx, qy = rx + wx * dt - T.dx, ry + wy * dt - T.dy
+    c, s = T.cos_phi, T.sin_phi
     return c * qx + s * qy, -s * qx + c * qy
 
 
@@ -92,17 +132,17 @@ def predict_point(rx: float, ry: float, wx: float, wy: float, v: float, omega: f
 @njit
 def predict_jacobian_terms(rx: float, ry: float, wx: float, wy: float, dt: float, T):
     """``predict_jacobian_point`` with the step's ``step_terms`` ``T`` precomputed."""
-    qx, qy = rx + wx * dt - T[0], ry + wy * dt - T[1]
-    c, s = T[2], T[3]
+    qx, qy = rx + wx * dt - T.dx, ry + wy * dt - T.dy
+    c, s = T.cos_phi, T.sin_phi
     nx, ny = c * qx + s * qy, -s * qx + c * qy
-    # dq/dv = -(T4, T5), dq/domega = -(T6, T7); d/domega of R(-phi) q at fixed q: dt (ny, -nx)
+    # dq/du = -d(dx, dy)/du; d/domega of R(-phi) q at fixed q: dt (ny, -nx)
     return (
         nx,
         ny,
-        -(c * T[4] + s * T[5]),
-        -(c * T[6] + s * T[7]) + dt * ny,
-        -(-s * T[4] + c * T[5]),
-        -(-s * T[6] + c * T[7]) - dt * nx,
+        -(c * T.ddx_dv + s * T.ddy_dv),
+        -(c * T.ddx_domega + s * T.ddy_domega) + dt * ny,
+        -(-s * T.ddx_dv + c * T.ddy_dv),
+        -(-s * T.ddx_domega + c * T.ddy_domega) - dt * nx,
     )
 
 
@@ -239,6 +279,20 @@ def flat_batch(*arrays: np.ndarray, last: tuple[tuple[int, ...], ...]):
         for a, t in zip(arrays, last, strict=True)
     ]
     return out, lead
+
+
+def action_to_input(action: np.ndarray, drive: Drive) -> np.ndarray:
+    """Normalised actions ``(..., 2)`` (clipped) as physical ``(v, omega)``: the array form of
+    ``action_to_input_point``, written with numpy so a float32 action rounds as it always has
+    (``tests/test_dynamics.py`` checks the two agree)."""
+    a = np.clip(action, -1.0, 1.0)
+    return drive.lower + 0.5 * (a + 1.0) * (drive.upper - drive.lower)
+
+
+def input_to_action(u: np.ndarray, drive: Drive) -> np.ndarray:
+    """Physical ``(v, omega)`` ``(..., 2)`` in the normalised action range (the inverse of
+    ``action_to_input``, not clipped)."""
+    return 2.0 * (u - drive.lower) / (drive.upper - drive.lower) - 1.0
 
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:

@@ -81,9 +81,10 @@ def _barrier_many(p, a, b, k, out):
 
 
 @njit
-def _true_barrier_many(r, a_m, a_n, hf, a, b, k, out):
+def _true_barrier_many(r, cam, k, out):
     for i in range(r.shape[0]):
-        out[i] = true_barrier_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
+        out[i] = true_barrier_point(r[i, 0], r[i, 1], cam.a_m, cam.a_n, cam.feature_height,
+                                    cam.a, cam.b, k)  # fmt: skip
 
 
 def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
@@ -101,5 +102,5 @@ def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
     """
     (r,), lead = flat_batch(rel_body, last=((2,),))
     out = np.empty(r.shape[0])
-    _true_barrier_many(r, *intr.params, validate_k(k), out)
+    _true_barrier_many(r, intr.params, validate_k(k), out)
     return out.reshape(lead)
