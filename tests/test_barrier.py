@@ -5,6 +5,7 @@ finite differences, the floored "true" barrier, k validation."""
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
 import warnings
@@ -474,3 +475,24 @@ def test_array_functions_reject_a_bad_k(k):
     ):
         with pytest.raises(ValueError, match="barrier k must be an even integer"):
             call()
+
+
+def test_barrier_of_eq12_lives_in_the_env_layer():
+    """The env reports the true barrier without importing the safety layer; safety.barrier
+    re-exports the same functions, not copies."""
+    import safety.barrier as sb
+    import visform_env.image as im
+
+    for name in ("barrier", "barrier_point", "true_barrier", "true_barrier_point",
+                 "validate_k", "BARRIER_FLOOR"):  # fmt: skip
+        assert getattr(sb, name) is getattr(im, name)
+    code = (
+        "import sys, visform_env, visform_env.core, visform_env.parallel, visform_env.batched, "
+        "visform_env.scenario; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'safety', 'baselines', 'train'}))"
+    )
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root,
+                         env=env, check=True)  # fmt: skip
+    assert out.stdout.strip() == "[]"

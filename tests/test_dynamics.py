@@ -12,6 +12,11 @@ from hypothesis import strategies as st
 
 from visform_env.camera import relative_body, rotate_world_to_body
 from visform_env.dynamics import (
+    Drive,
+    action_to_input,
+    action_to_input_point,
+    input_to_action,
+    input_to_action_point,
     leader_velocity_body,
     predict_relative,
     predict_relative_jacobian,
@@ -337,3 +342,44 @@ def test_transition_matrix_batched():
     assert F.shape == (2, 3, 4, 4)
     for idx in np.ndindex(2, 3):
         np.testing.assert_array_equal(F[idx], transition_matrix(u[idx], 0.05))
+
+
+# --------------------------------------------------------------------------- action <-> input
+
+
+def _drive() -> Drive:
+    return Drive(np.array([-1.5, -2.0]), np.array([1.5, 2.0]), 0.05)
+
+
+@given(st.floats(-3.0, 3.0, allow_nan=False), st.floats(-3.0, 3.0, allow_nan=False))
+@SETTINGS
+def test_action_map_array_form_equals_the_compiled_one(a0, a1):
+    """The numpy pair and the compiled scalar pair are one map, bit for bit (float64)."""
+    drive = _drive()
+    u = action_to_input(np.array([a0, a1]), drive)
+    for c, a in enumerate((a0, a1)):
+        assert u[c] == action_to_input_point(a, drive.lower[c], drive.upper[c])
+        back = input_to_action(u, drive)[c]
+        assert back == input_to_action_point(u[c], drive.lower[c], drive.upper[c])
+        assert back == pytest.approx(min(max(a, -1.0), 1.0), abs=1e-12)
+
+
+def test_action_map_ends_and_clipping():
+    drive = _drive()
+    np.testing.assert_array_equal(action_to_input(np.array([-1.0, 1.0]), drive), [-1.5, 2.0])
+    np.testing.assert_array_equal(action_to_input(np.array([-7.0, 7.0]), drive), [-1.5, 2.0])
+    np.testing.assert_allclose(input_to_action(np.array([0.0, 0.0]), drive), [0.0, 0.0])
+    # the inverse is not clipped: an input outside the box maps outside [-1, 1]
+    assert input_to_action(np.array([3.0, 0.0]), drive)[0] == pytest.approx(2.0)  # 2 v_max
+
+
+def test_scenario_drive_is_the_one_reader_of_dt():
+    from visform_env.config import load_scenario
+    from visform_env.core import FormationCore
+
+    cfg = load_scenario("paper_single", ["episode.dt=0.02", "robot.v_min=-0.5"])
+    drive = cfg.drive()
+    assert drive.dt == 0.02
+    np.testing.assert_array_equal(drive.lower, [-0.5, -cfg.robot.omega_max])
+    np.testing.assert_array_equal(drive.upper, [cfg.robot.v_max, cfg.robot.omega_max])
+    assert FormationCore(cfg).dt == 0.02

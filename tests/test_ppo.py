@@ -763,3 +763,10 @@ def test_shipped_model_evaluates_through_the_cli(tmp_path):
     m = json.loads((tmp_path / "metrics.json").read_text())
     assert m["shield"] is True and len(m["episodes"]) == 2
     assert math.isfinite(m["aggregate"]["final_formation_error"]["mean"])
+
+
+def test_hp_docs_cover_every_train_config_field():
+    docs = ppo.hp_docs()
+    assert list(docs) == [f.name for f in dataclasses.fields(TrainConfig)]
+    assert all(isinstance(d, str) and d.strip() for d in docs.values())
+    assert "discount" in docs["gamma"]

@@ -41,38 +41,50 @@ from visform_env.io import as_stored, atomic_write, write_json, write_text
 CHECKPOINT = "checkpoint"
 
 
+def _hp(default: Any, doc: str) -> Any:
+    """A ``TrainConfig`` field with its one-line documentation (``hp_docs``)."""
+    return dataclasses.field(default=default, metadata={"doc": doc})
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every hyper-parameter, with its default, in one place (CLI flags map onto these)."""
+    """Every hyper-parameter, with its default, in one place (CLI flags map onto these); each
+    field's meaning is its ``doc`` (``hp_docs()``)."""
 
-    scenario: str = "paper_single"
-    sets: tuple[str, ...] = ("initial.random=true",)
-    shield: bool = True
-    shield_penalty: float = 0.1
-    learn_from: str = "proposed"
-    timesteps: int = 500_000
-    seed: int = 0
-    copies: int = 16
-    n_steps: int = 128
-    batch_size: int = 512
-    n_epochs: int = 10
-    learning_rate: float = 3e-4
-    lr_schedule: str = "linear"
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    net_arch: tuple[int, ...] = (64, 64)
-    log_std_init: float = -0.5
-    normalize_obs: bool = True
-    normalize_reward: bool = True
-    eval_every: int = 50_000
-    eval_episodes: int = 10
-    eval_seed: int = 10_000
-    checkpoint_every: int = 50_000
-    torch_threads: int = 1
+    scenario: str = _hp("paper_single", "scenario to train on: a bundled name or a .toml path")
+    sets: tuple[str, ...] = _hp(
+        ("initial.random=true",), "scenario overrides section.field=value applied on top"
+    )
+    shield: bool = _hp(True, "pass every proposed action through the CBF-QP shield")
+    shield_penalty: float = _hp(
+        0.1, "reward penalty weight on ||a_safe - a_proposed|| (0: off; only with the shield)"
+    )
+    learn_from: str = _hp(
+        "proposed", "'proposed' (shield part of the dynamics) or 'applied' (buffer holds a_safe)"
+    )
+    timesteps: int = _hp(500_000, "total environment steps, summed over followers and copies")
+    seed: int = _hp(0, "seed of the env copies, the policy and every random generator")
+    copies: int = _hp(16, "scenario copies simulated side by side (each follower one slot)")
+    n_steps: int = _hp(128, "PPO rollout length per slot before each update")
+    batch_size: int = _hp(512, "PPO minibatch size")
+    n_epochs: int = _hp(10, "PPO passes over each rollout")
+    learning_rate: float = _hp(3e-4, "Adam learning rate (initial value with lr_schedule)")
+    lr_schedule: str = _hp("linear", "'constant' or 'linear' (to zero at the end of training)")
+    gamma: float = _hp(0.99, "PPO discount factor (SB3's gamma; also the reward normaliser's)")
+    gae_lambda: float = _hp(0.95, "GAE lambda of the advantage estimate")
+    clip_range: float = _hp(0.2, "PPO clipping of the probability ratio")
+    ent_coef: float = _hp(0.0, "entropy bonus weight")
+    vf_coef: float = _hp(0.5, "value loss weight")
+    max_grad_norm: float = _hp(0.5, "gradient norm clip")
+    net_arch: tuple[int, ...] = _hp((64, 64), "hidden layer widths of the policy and value nets")
+    log_std_init: float = _hp(-0.5, "initial log standard deviation of the Gaussian policy")
+    normalize_obs: bool = _hp(True, "normalise observations with running statistics")
+    normalize_reward: bool = _hp(True, "normalise rewards by a running return scale")
+    eval_every: int = _hp(50_000, "steps between evaluations (0: never)")
+    eval_episodes: int = _hp(10, "episodes per evaluation")
+    eval_seed: int = _hp(10_000, "seed of the first evaluation episode (apart from training)")
+    checkpoint_every: int = _hp(50_000, "steps between checkpoints (0: never)")
+    torch_threads: int = _hp(1, "torch CPU threads")
 
     def __post_init__(self) -> None:
         def bad(name, expected):
@@ -117,6 +129,12 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def hp_docs() -> dict[str, str]:
+    """Each ``TrainConfig`` field's one-line documentation, in declaration order (for a
+    ``--hp`` listing or ``--help``)."""
+    return {f.name: f.metadata["doc"] for f in dataclasses.fields(TrainConfig)}
 
 
 # ----------------------------------------------------------------------------- environment
