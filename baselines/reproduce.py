@@ -214,7 +214,7 @@ def _report(runs, recs: dict[str, Recording], metrics: dict[str, dict]) -> str:
         f"v in [{single.robot.v_min}, {single.robot.v_max}] m/s, |omega| <= "
         f"{single.robot.omega_max} rad/s; dt = {single.episode.dt} s.",
         f"- Shield: discrete-time CBF on the exact one-step prediction, alpha(h) = gamma h with "
-        f"gamma = {single.shield.gamma}, margin {single.shield.margin}, robust tightening "
+        f"gamma = {single.shield.cbf_rate}, margin {single.shield.margin}, robust tightening "
         f"{single.shield.robust} sigma, exact QP solver; leader velocity by two-frame "
         "difference and odometry (Sec. 3.2).",
         "",

@@ -9,14 +9,14 @@ it lets ``h`` dip below zero while the constraint is active (the curvature of ``
 motion is ignored). The default ``condition = "discrete"`` instead imposes the discrete-time
 CBF condition on the exact one-step prediction of the relative position,
 
-    h(r_{k+1}(u)) >= margin + (1 - gamma dt) (h(r_k) - margin),
+    h(r_{k+1}(u)) >= margin + (1 - cbf_rate dt) (h(r_k) - margin),
 
 where ``r_{k+1}(u)`` integrates the unicycle exactly (eq. 1) and moves the leader with its
 estimated velocity (eq. 2). The condition is nonlinear in ``u``; it is linearised around the
 follower's last input and re-linearised around each solution (``iterations`` times, sequential
 QP). The small ``margin`` absorbs what the one-step model does not know (the leader's
 acceleration over a step, the last linearisation's error, the velocity estimate's error).
-``condition = "continuous"`` is eq. (13) as written, with ``alpha(h) = gamma (h - margin)``.
+``condition = "continuous"`` is eq. (13) as written, with ``alpha(h) = cbf_rate (h - margin)``.
 
 Infeasibility never raises: the QP softens the CBF rows with a slack (actuator bounds stay
 hard, ``safety.qp``) and reports it. A leader out of view gives no row and is reported.
@@ -119,12 +119,12 @@ class SafetyFilter:
         # copy of the covariance per call cost more than the filter's arithmetic)
         var = np.ascontiguousarray(np.broadcast_to(var, self.batch_shape[:-1] + var.shape))
         # a miss of the exact condition below ftol (the linearisation's curvature error) is
-        # accepted; were it accepted every step, h would settle ftol / (gamma dt) below the
+        # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
         # margin, so ftol keeps that at half the margin
-        ftol = 0.5 * opt.margin * min(1.0, opt.gamma * dt) + QP_TOL
+        ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * dt) + QP_TOL
         intr = self.intr_true if opt.observe == "ground_truth" else self.model.intr
         self._params = FilterParams(
-            cam=intr.params, k=self.k, dt=float(dt), cbf_rate=float(opt.gamma),
+            cam=intr.params, k=self.k, dt=float(dt), cbf_rate=float(opt.cbf_rate),
             margin=float(opt.margin), robust=float(opt.robust),
             discrete=opt.condition == "discrete", iterations=int(opt.iterations),
             slack_weight=float(opt.slack_weight), tol=QP_TOL, ftol=ftol,

@@ -233,10 +233,10 @@ def test_shield_infos_and_autoreset_run():
 
 
 def test_shield_options_mapping():
-    batched = BatchedFormationEnv("paper_triangle", 1, shield={"gamma": 3.0})
-    assert batched.filter.options.gamma == 3.0
-    with pytest.raises(visform_env.ConfigError, match="shield.gamma"):
-        BatchedFormationEnv("paper_triangle", 1, shield={"gamma": -1.0})
+    batched = BatchedFormationEnv("paper_triangle", 1, shield={"cbf_rate": 3.0})
+    assert batched.filter.options.cbf_rate == 3.0
+    with pytest.raises(visform_env.ConfigError, match="shield.cbf_rate"):
+        BatchedFormationEnv("paper_triangle", 1, shield={"cbf_rate": -1.0})
 
 
 # ------------------------------------------------------------------ bad input

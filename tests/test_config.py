@@ -156,8 +156,8 @@ BAD_VALUES = [
     ("estimator.accel_std", NAN, "> 0"),
     ("estimator.coast_frames", -1, "[0, 1000]"),
     ("estimator.coast_frames", 1001, "[0, 1000]"),
-    ("shield.gamma", 0.0, "gamma > 0"),
-    ("shield.gamma", NAN, "gamma > 0"),
+    ("shield.cbf_rate", 0.0, "cbf_rate > 0"),
+    ("shield.cbf_rate", NAN, "cbf_rate > 0"),
     ("shield.margin", 1.0, "[0, 1)"),
     ("shield.margin", -0.01, "[0, 1)"),
     ("shield.condition", "exact", "'discrete' or 'continuous'"),
@@ -658,7 +658,7 @@ accel_std = 1.0
 coast_frames = 3
 
 [shield]
-gamma = 1.5
+cbf_rate = 1.5
 margin = 0.1
 condition = "continuous"
 iterations = 3
@@ -700,7 +700,7 @@ def test_toml_file_equals_config_built_in_code(tmp_path):
         reward=RewardConfig(formation=2.0, visibility=0.5, effort=0.0),
         estimator=EstimatorConfig(method="kalman", smoothing=0.2, accel_std=1.0, coast_frames=3),
         shield=ShieldConfig(
-            gamma=1.5,
+            cbf_rate=1.5,
             margin=0.1,
             condition="continuous",
             iterations=3,
@@ -758,3 +758,17 @@ def test_bad_values_in_a_file_name_file_and_field(tmp_path, body, field):
         load_scenario(path)
     msg = str(err.value)
     assert msg.startswith(f"{path}: {field}"), msg
+
+
+def test_renamed_shield_gamma_is_refused_naming_cbf_rate(tmp_path):
+    """``shield.gamma`` became ``shield.cbf_rate`` (PPO's discount is ``train.gamma``): the old
+    name fails on every path, naming the new one, and is not silently ignored."""
+    with pytest.raises(ConfigError, match=r"shield.gamma: renamed to shield.cbf_rate"):
+        load_scenario("paper_single", ["shield.gamma=3"])
+    with pytest.raises(ConfigError, match=r"shield.gamma: renamed to shield.cbf_rate"):
+        load_scenario("paper_single", shield={"gamma": 3.0})
+    path = tmp_path / "old.toml"
+    path.write_text('[formation]\nshape = "triangle"\n[shield]\ngamma = 3.0\n')
+    with pytest.raises(ConfigError, match=r"old.toml: shield.gamma: renamed to shield.cbf_rate"):
+        load_scenario(path)
+    assert load_scenario("paper_single", ["shield.cbf_rate=3"]).shield.cbf_rate == 3.0

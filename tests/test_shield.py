@@ -192,9 +192,9 @@ def test_shield_holds_the_leader_against_a_spinning_proposal():
 @pytest.mark.parametrize(
     ("options", "field"),
     [
-        ({"gamma": 0}, "gamma"),
-        ({"gamma": -1.0}, "gamma"),
-        ({"gamma": float("nan")}, "gamma"),
+        ({"cbf_rate": 0}, "cbf_rate"),
+        ({"cbf_rate": -1.0}, "cbf_rate"),
+        ({"cbf_rate": float("nan")}, "cbf_rate"),
         ({"margin": -0.1}, "margin"),
         ({"margin": 1.0}, "margin"),
         ({"condition": "sometimes"}, "condition"),
@@ -215,13 +215,13 @@ def test_bad_options_raise_naming_the_field(options, field):
 def test_unknown_option_lists_the_valid_ones():
     with pytest.raises(ValueError, match="unknown option") as exc:
         SafetyShield(visform_env.parallel_env("paper_single"), alpha=1.0)
-    for name in ("gamma", "margin", "condition", "solver", "observe"):
+    for name in ("cbf_rate", "margin", "condition", "solver", "observe"):
         assert name in str(exc.value)
 
 
 def test_bad_shield_section_in_the_scenario_raises():
-    with pytest.raises(ConfigError, match="shield.gamma"):
-        visform_env.parallel_env("paper_single", shield={"gamma": 0.0})
+    with pytest.raises(ConfigError, match="shield.cbf_rate"):
+        visform_env.parallel_env("paper_single", shield={"cbf_rate": 0.0})
     with pytest.raises(ConfigError, match="shield.margin"):
         load_scenario("paper_single", {"shield.margin": -0.1})
 
@@ -286,7 +286,7 @@ def test_step_before_reset_and_after_the_end():
 
 
 def test_options_override_the_scenario_section():
-    cfg = load_scenario("paper_single", shield={"gamma": 3.0, "margin": 0.1})
+    cfg = load_scenario("paper_single", shield={"cbf_rate": 3.0, "margin": 0.1})
     env = SafetyShield(visform_env.parallel_env(cfg), margin=0.02)
-    assert env.options.gamma == 3.0 and env.options.margin == 0.02
+    assert env.options.cbf_rate == 3.0 and env.options.margin == 0.02
     assert env.filter.options is env.options

@@ -455,9 +455,12 @@ class EstimatorConfig:
 class ShieldConfig:
     """The CBF-QP of eq. (13); see ``safety.filter`` for the meaning of each field.
 
-    ``condition = "discrete"`` enforces ``h(r_{k+1}) >= margin + (1 - gamma dt)(h - margin)`` on
-    the exact one-step prediction (linearised ``iterations`` times); ``"continuous"`` is eq. (13)
-    as written. ``observe = "camera"`` uses only what the follower measures (tracked by
+    ``cbf_rate`` is the rate of the class-K function ``alpha(h) = cbf_rate h`` (the paper's
+    gamma; renamed so it is not mistaken for PPO's discount ``train.gamma``; ``shield.gamma`` is
+    refused with a message naming the new field). ``condition = "discrete"`` enforces
+    ``h(r_{k+1}) >= margin + (1 - cbf_rate dt)(h - margin)`` on the exact one-step prediction
+    (linearised ``iterations`` times); ``"continuous"`` is eq. (13) as written.
+    ``observe = "camera"`` uses only what the follower measures (tracked by
     ``[estimator]``); ``"ground_truth"`` the true relative state and leader velocity (ablation).
     ``robust`` tightens the discrete condition by that many standard deviations of the
     predicted barrier, from the estimator's covariance (0: off). ``follower_leader_accel``
@@ -469,7 +472,7 @@ class ShieldConfig:
     violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in barrier units:
     with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge."""
 
-    gamma: float = 2.0
+    cbf_rate: float = 2.0
     margin: float = 0.05
     condition: str = "discrete"
     iterations: int = 2
@@ -481,10 +484,10 @@ class ShieldConfig:
 
     def __post_init__(self) -> None:
         _check(
-            _finite(self.gamma) and self.gamma > 0,
-            "shield.gamma",
-            self.gamma,
-            "alpha(h) = gamma h with gamma > 0",
+            _finite(self.cbf_rate) and self.cbf_rate > 0,
+            "shield.cbf_rate",
+            self.cbf_rate,
+            "alpha(h) = cbf_rate h with cbf_rate > 0",
         )
         _check(
             _finite(self.margin) and 0 <= self.margin < 1,
@@ -602,6 +605,9 @@ class ScenarioConfig:
 
 
 SECTIONS = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}
+
+#: fields that were renamed: ``{(section, old): new}``; the old name is refused naming the new
+RENAMED = {("shield", "gamma"): "cbf_rate"}
 
 
 #: the loader's names, kept importable from here (``visform_env.scenario`` imports this module,

@@ -21,7 +21,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from visform_env.config import SECTIONS, ConfigError, ScenarioConfig, _check, _fail
+from visform_env.config import RENAMED, SECTIONS, ConfigError, ScenarioConfig, _check, _fail
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
@@ -87,6 +87,11 @@ def _replace_section(section_obj: Any, section: str, values: Mapping[str, Any]) 
     names = [f.name for f in dataclasses.fields(cls)]
     changes = {}
     for key, value in values.items():
+        if (section, key) in RENAMED:
+            new = RENAMED[section, key]
+            raise ConfigError(
+                f"{section}.{key}: renamed to {section}.{new}; write {section}.{new} = {value!r}"
+            )
         if key not in names:
             raise ConfigError(f"{section}.{key}: unknown field; [{section}] has {', '.join(names)}")
         changes[key] = _convert(value, hints[key], f"{section}.{key}")
