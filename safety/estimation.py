@@ -9,7 +9,11 @@ With a known camera latency of ``d`` frames the delayed measurement is propagate
 present with the follower's own last ``d`` inputs.
 
 ``LeaderTracker`` keeps that small state for any batch shape ``(..., F)``; the maths is the
-pure functions of ``camera`` and ``dynamics``. The nominal controller and the shield both use it.
+pure functions of ``camera`` and ``dynamics``. The nominal controller and the shield both use it;
+the env never does, so it lives in the safety layer. ``decode_observation`` lives here too: the
+env owns the layout (``visform_env.core.SLOT_FEATURES``, ``FormationCore.observe``), but reading
+it back is the follower's act, done with its ``FollowerModel`` (its own calibration and input
+box), and only the tracker's users need it.
 """
 
 from __future__ import annotations
@@ -29,9 +33,8 @@ from visform_env.config import ScenarioConfig
 from visform_env.core import SLOT_FEATURES
 from visform_env.dynamics import (
     Drive,
-    action_to_input,
+    DrivenMixin,
     action_to_input_point,
-    input_to_action,
     leader_velocity_point,
     predict_point,
     propagate_covariance,
@@ -40,7 +43,7 @@ from visform_env.jit import chunk_count, njit, prange
 
 
 @dataclass(frozen=True)
-class FollowerModel:
+class FollowerModel(DrivenMixin):
     """A follower's knowledge of itself: the camera as calibrated (possibly wrong), its
     actuator limits, the control period and the camera latency."""
 
@@ -55,24 +58,6 @@ class FollowerModel:
             drive=config.drive(),
             delay=config.noise.delay_frames,
         )
-
-    @property
-    def lower(self) -> np.ndarray:
-        return self.drive.lower
-
-    @property
-    def upper(self) -> np.ndarray:
-        return self.drive.upper
-
-    @property
-    def dt(self) -> float:
-        return self.drive.dt
-
-    def action_to_input(self, action: np.ndarray) -> np.ndarray:
-        return action_to_input(action, self.drive)
-
-    def input_to_action(self, u: np.ndarray) -> np.ndarray:
-        return input_to_action(u, self.drive)
 
 
 @dataclass(frozen=True)

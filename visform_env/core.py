@@ -27,9 +27,8 @@ from visform_env.camera import (
 )
 from visform_env.config import MAX_DISTANCE, ScenarioConfig
 from visform_env.dynamics import (
-    action_to_input,
+    DrivenMixin,
     action_to_input_point,
-    input_to_action,
     input_to_action_point,
     unicycle_step_point,
     wrap_angle,
@@ -78,7 +77,7 @@ class SimState:
         return self.t.shape[0]
 
 
-class FormationCore:
+class FormationCore(DrivenMixin):
     """Static scenario arrays and the batched reset/step."""
 
     def __init__(self, config: ScenarioConfig):
@@ -107,21 +106,6 @@ class FormationCore:
         self.obs_low, self.obs_high = observation_bounds()
         self._base_poses = self._formation_poses()
         self._check_initial_view()
-
-    @property
-    def dt(self) -> float:
-        """The control period (s), from ``drive``."""
-        return self.drive.dt
-
-    # ------------------------------------------------------------------ actions
-
-    def action_to_input(self, action: np.ndarray) -> np.ndarray:
-        """Normalised action in [-1, 1]^2 (clipped) to physical (v, omega)."""
-        return action_to_input(action, self.drive)
-
-    def input_to_action(self, u: np.ndarray) -> np.ndarray:
-        """Physical (v, omega) to the normalised action range (the inverse of the above)."""
-        return input_to_action(u, self.drive)
 
     # ------------------------------------------------------------------ initial poses
 

@@ -295,6 +295,33 @@ def input_to_action(u: np.ndarray, drive: Drive) -> np.ndarray:
     return 2.0 * (u - drive.lower) / (drive.upper - drive.lower) - 1.0
 
 
+class DrivenMixin:
+    """For classes holding a ``drive``: its bounds, period and action map as their own."""
+
+    drive: Drive
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.drive.lower
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.drive.upper
+
+    @property
+    def dt(self) -> float:
+        """The control period (s)."""
+        return self.drive.dt
+
+    def action_to_input(self, action: np.ndarray) -> np.ndarray:
+        """Normalised action in [-1, 1]^2 (clipped) to physical (v, omega)."""
+        return action_to_input(action, self.drive)
+
+    def input_to_action(self, u: np.ndarray) -> np.ndarray:
+        """Physical (v, omega) to the normalised action range (the inverse of the above)."""
+        return input_to_action(u, self.drive)
+
+
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
     """Wrap to [-pi, pi)."""
     th = np.asarray(theta, dtype=np.float64)
