@@ -29,22 +29,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safety.estimation import FollowerModel, LeaderTracker, decode_observation
-from safety.filter_kernel import (
-    FilterInputs,
-    FilterOutputs,
-    FilterParams,
-    FilterWork,
-    condition_many,
-    continuous_rows_many,
-    filter_kernel,
-    linearise_many,
-    safeguard_finish_many,
-    setup_many,
+from safety.barrier import (
+    barrier_grad_point,
+    continuous_row_point,
+    discrete_condition_terms,
+    discrete_row_terms,
+    discrete_target_point,
 )
+from safety.estimation import FollowerModel, LeaderTracker, decode_observation
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
+from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
-from visform_env.jit import chunk_count
+from visform_env.dynamics import input_to_action_point, step_terms
+from visform_env.jit import chunk_count, njit, prange
 
 
 @dataclass(frozen=True)
@@ -104,37 +101,30 @@ class SafetyFilter:
         self.lb = self.model.lower
         self.ub = self.model.upper
         self.intr_true = config.camera.intrinsics()
-        opt, dt = self.options, self.model.dt
-        n = self._n = math.prod(self.batch_shape)
+        self._box = (*(float(x) for x in self.lb), *(float(x) for x in self.ub))
         # a leader that is itself a follower can manoeuvre between frames: the square of the
-        # displacement bound for those slots, 0 elsewhere (``barrier_tightening``); a camera
-        # cannot predict it, the ground truth needs no such bound
+        # displacement bound for those slots, 0 elsewhere (``barrier_tightening``)
         follows = np.array([[f.slot_mask[i, s] and f.slot_leaders[i, s] != f.leader
                              for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
-        bound = 1.5 * opt.follower_leader_accel * dt**2
+        bound = 1.5 * self.options.follower_leader_accel * self.model.dt**2
         var = np.where(follows, bound**2, 0.0)
-        if opt.observe != "camera":
-            var = np.zeros_like(var)
+        n = self._n = math.prod(self.batch_shape)
         # per follower and slot of the flattened batch: (n, 2), added inside the kernels (a
         # copy of the covariance per call cost more than the filter's arithmetic)
-        var = np.ascontiguousarray(np.broadcast_to(var, self.batch_shape[:-1] + var.shape))
-        # a miss of the exact condition below ftol (the linearisation's curvature error) is
-        # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
-        # margin, so ftol keeps that at half the margin
-        ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * dt) + QP_TOL
-        intr = self.intr_true if opt.observe == "ground_truth" else self.model.intr
-        self._params = FilterParams(
-            cam=intr.params, k=self.k, dt=float(dt), cbf_rate=float(opt.cbf_rate),
-            margin=float(opt.margin), robust=float(opt.robust),
-            discrete=opt.condition == "discrete", iterations=int(opt.iterations),
-            slack_weight=float(opt.slack_weight), tol=QP_TOL, ftol=ftol,
-            box=(*(float(x) for x in self.lb), *(float(x) for x in self.ub)),
-            follower_leader_var=var.reshape(n, 2),
-        )  # fmt: skip
+        self._follower_leader_var = np.ascontiguousarray(
+            np.broadcast_to(var, self.batch_shape[:-1] + var.shape)
+        ).reshape(n, 2)
+        self._no_follower_leader_var = np.zeros((n, 2))
         self._chunks = chunk_count(n)
-        self._work = (np.empty((n, 2, 2)), np.empty((n, 2, 2)), np.empty((n, 2)),
-                      np.empty((n, 2, 2)), np.empty((n, 2)), np.empty((n, 2)),
-                      np.empty((n, 3)))  # fmt: skip
+        self._work = (
+            np.empty((n, 2, 2)),
+            np.empty((n, 2, 2)),
+            np.empty((n, 2)),
+            np.empty((n, 2, 2)),
+            np.empty((n, 2)),
+            np.empty((n, 2)),
+            np.empty((n, 3)),
+        )
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
@@ -156,10 +146,12 @@ class SafetyFilter:
             cov = np.zeros(track.cov.shape)
             rows = np.asarray(visible, bool) & meas.slot_mask
             vel_valid = rows
+            intr = self.intr_true
         else:
             rel, vel, cov = track.rel_body, track.vel_body, track.cov
             rows = track.tracked
             vel_valid = track.vel_valid
+            intr = model.intr
         u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
         shape = u_nom.shape[:-1]
         n = math.prod(shape)
@@ -169,69 +161,84 @@ class SafetyFilter:
             )
         u_nom = u_nom.reshape(n, 2)
         f64, b1 = np.float64, np.bool_
-        inp = FilterInputs(
-            rel=_c(rel, f64).reshape(n, 2, 2), vel=_c(vel, f64).reshape(n, 2, 2),
-            cov=_c(cov, f64).reshape(n, 2, 4, 4), rows=_c(rows, b1).reshape(n, 2),
-            vel_valid=_c(vel_valid, b1).reshape(n, 2), u_nom=u_nom,
-            u_last=_c(meas.u_last, f64).reshape(n, 2),
-        )  # fmt: skip
+        rel_, vel_, P = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
+                         _c(cov, f64).reshape(n, 2, 4, 4))  # fmt: skip
+        rows_, vv_ = _c(rows, b1).reshape(n, 2), _c(vel_valid, b1).reshape(n, 2)
+        u_last = _c(meas.u_last, f64).reshape(n, 2)
         r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
-        wk = FilterWork(r, wv, np.empty((n, 2), b1), target, A, rhs, hp, best)
-        out = FilterOutputs(
-            u=np.empty((n, 2)), status=np.empty(n, np.int8), slack=np.zeros((n, 2)),
-            h_est=np.empty((n, 2)), h_pred=np.empty((n, 2)), vvalid=np.empty((n, 2), b1),
-            action=np.empty((n, 2), np.float32), delta=np.empty(n),
-        )  # fmt: skip
-        prm = self._params
+        # V: follower_leader_var per follower and slot (see __init__)
+        V = self._follower_leader_var if opt.observe == "camera" else self._no_follower_leader_var
+        act = np.empty((n, 2), b1)
+        u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
+        vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
+        act_out, delta = np.empty((n, 2), np.float32), np.empty(n)
+        params = (*intr.params, self.k, model.dt)
+        discrete = opt.condition == "discrete"
+        # a miss of the exact condition below ftol (the linearisation's curvature error) is
+        # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
+        # margin, so ftol keeps that at half the margin
+        ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * model.dt) + QP_TOL
         if opt.solver == "exact":
-            filter_kernel(inp, prm, wk, out, self._chunks)
+            _filter_kernel(rel_, vel_, P, V, rows_, vv_, u_nom, u_last, self._box, *params,
+                           opt.cbf_rate, opt.margin, opt.robust, discrete, opt.iterations,
+                           opt.slack_weight, QP_TOL, ftol,
+                           r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
+                           h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
         else:
-            setup_many(inp, prm, wk, out)
-            g, st = self._general_qp(inp, prm, wk, out)
-            safeguard_finish_many(inp, prm, wk, out, g, st)
-        u, act = out.u, wk.act
+            _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.cbf_rate,
+                        opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+            g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
+                                     params, discrete, ftol)  # fmt: skip
+            _safeguard_finish_many(discrete, r, wv, P, V, act, target, u, g, st, best, ftol,
+                                   *params, opt.robust, hp, slack, u_nom, self._box, h_est,
+                                   status, delta, act_out, h_pred)  # fmt: skip
         return FilterResult(
-            action=out.action.reshape(shape + (2,)),
+            action=act_out.reshape(shape + (2,)),
             u_nominal=u_nom.reshape(shape + (2,)),
             u_safe=u.reshape(shape + (2,)),
-            delta=out.delta.reshape(shape),
-            status=out.status.reshape(shape),
-            slack=out.slack.reshape(shape + (2,)),
+            delta=delta.reshape(shape),
+            status=status.reshape(shape),
+            slack=slack.reshape(shape + (2,)),
             rows=act.reshape(shape + (2,)),
-            barrier_est=out.h_est.reshape(shape + (2,)),
-            barrier_pred=out.h_pred.reshape(shape + (2,)),
-            velocity_valid=out.vvalid.reshape(shape + (2,)),
+            barrier_est=h_est.reshape(shape + (2,)),
+            barrier_pred=h_pred.reshape(shape + (2,)),
+            velocity_valid=vvalid.reshape(shape + (2,)),
         )
 
-    def _general_qp(self, inp, prm, wk, out):
-        """The linearisation loop of ``filter_kernel`` with a qpsolvers backend (slow; for
+    def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, params,
+                    discrete, ftol):  # fmt: skip
+        """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
         cross-checks): the same steps, the QP solved in Python."""
-        opt, n = self.options, inp.u_nom.shape[0]
-        u, u_nom, act, slack = out.u, inp.u_nom, wk.act, out.slack
+        opt, n = self.options, u.shape[0]
         g, st = np.full(n, -np.inf), np.zeros(n, np.int8)
 
         def solve(idx):
-            res = solve_cbf_qp(u_nom[idx], wk.A[idx], wk.rhs[idx], self.lb, self.ub,
-                               row_mask=act[idx], solver=opt.solver,
-                               slack_weight=prm.slack_weight)  # fmt: skip
+            res = solve_cbf_qp(u_nom[idx], A[idx], rhs[idx], self.lb, self.ub, row_mask=act[idx],
+                               solver=opt.solver, slack_weight=opt.slack_weight)  # fmt: skip
             return res.u, res.status, res.slack
 
-        if not prm.discrete:
-            continuous_rows_many(prm, wk)
-            u[:], st[:], slack[:] = solve(np.arange(n))
-            wk.hp[:] = 0.0
+        if not discrete:
+            idx = np.arange(n)
+            for i in idx:
+                for s in range(2):
+                    A[i, s, 0], A[i, s, 1], rhs[i, s], _ = continuous_row_point(
+                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], *params[:-1],
+                        opt.cbf_rate, opt.margin)  # fmt: skip
+            u[:], st[:], slack[:] = solve(idx)
+            hp[:] = 0.0
             return g, st
         # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
         nominal = np.clip(u_nom, self.lb, self.ub)
-        condition_many(inp, prm, wk, nominal, g)
+        _condition_many(r, wv, P, V, act, target, nominal, *params, opt.robust, hp, g)
         idle = g >= 0.0
         u[idle] = nominal[idle]
         todo = np.flatnonzero(~idle)
-        for it in range(prm.iterations + 1):
-            linearise_many(todo, inp, prm, wk, out, g)
+        for it in range(opt.iterations + 1):
+            _linearise_many(todo, r, wv, P, V, act, target, u, *params, opt.robust, A, rhs, hp,
+                            best, g)  # fmt: skip
             if it > 0:
-                todo = todo[(g[todo] < -prm.ftol) & (st[todo] == 0)]
-            if it == prm.iterations or todo.size == 0:
+                todo = todo[(g[todo] < -ftol) & (st[todo] == 0)]
+            if it == opt.iterations or todo.size == 0:
                 break
             new_u, st[todo], slack[todo] = solve(todo)
             moved = np.any(new_u != u[todo], axis=-1)
@@ -246,3 +253,221 @@ QP_TOL = 1e-9
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=dtype)
+
+
+# ----------------------------------------------------------------------------- kernels
+# One follower's filter in three steps, each a scalar function over the batch arrays at index
+# ``i`` (indexing, not views: views cost reference counting). The exact path fuses them with
+# the compiled QP in one parallel kernel; the qpsolvers path runs the same steps as batch
+# kernels around a Python QP call. Per-follower state: r, wv (leader positions/velocities),
+# act (rows), target (the discrete condition's bound), u, best (g, anchor).
+
+
+@njit(inline="always")
+def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
+               cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+    """Sanitise the estimates, evaluate h and the discrete targets; start at the last input."""
+    for s in range(2):
+        x, y, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
+        fin = math.isfinite(wx) and math.isfinite(wy)
+        if not fin:  # a broken estimate: assume a still leader, and report it
+            wx = wy = 0.0
+        # a row needs a finite point in front of the camera
+        ok = rows_in[i, s] and math.isfinite(x) and math.isfinite(y) and x > 0.0
+        act[i, s] = ok
+        vvalid[i, s] = vvalid_in[i, s] and fin and ok
+        if not ok:  # a placeholder in front of the camera keeps the row maths finite
+            x, y = 1.0, 0.0
+        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1] = x, y, wx, wy
+        h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
+        target[i, s] = discrete_target_point(h_est[i, s], cbf_rate, dt, margin)
+    u[i, 0] = min(max(u_last[i, 0], box[0]), box[2])
+    u[i, 1] = min(max(u_last[i, 1], box[1]), box[3])
+    best[i, 0], best[i, 1], best[i, 2] = -math.inf, u[i, 0], u[i, 1]
+
+
+@njit(inline="always")
+def _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A, rhs, hp,
+                   best):  # fmt: skip
+    """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
+    (at its linearisation point a row is exact) and keeps the best point in ``best``."""
+    ux, uy = u[i, 0], u[i, 1]
+    T = step_terms(ux, uy, dt)  # shared by both rows
+    g = math.inf
+    for s in range(2):
+        A[i, s, 0], A[i, s, 1], rhs[i, s], hp[i, s] = discrete_row_terms(
+            r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m, a_n,
+            hf, a, b, k, dt, P[i, s], V[i, s], robust, T,
+        )  # fmt: skip
+        if act[i, s]:
+            g = min(g, A[i, s, 0] * ux + A[i, s, 1] * uy - rhs[i, s])
+    if g > best[i, 0]:
+        best[i, 0], best[i, 1], best[i, 2] = g, ux, uy
+    return g
+
+
+@njit
+def _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, robust, hp):
+    """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
+    writes the predicted barriers into ``hp[i]``."""
+    g = math.inf
+    T = step_terms(ux, uy, dt)
+    for s in range(2):
+        gs, hp[i, s] = discrete_condition_terms(
+            r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf, a, b,
+            k, dt, P[i, s], V[i, s], robust, T,
+        )  # fmt: skip
+        if act[i, s]:
+            g = min(g, gs)
+    return g
+
+
+@njit
+def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
+                   robust, hp, slack):  # fmt: skip
+    """After the linearisations: if the solution misses the exact condition by more than
+    ``ftol`` (the condition curves strongly near the image border and the linearisations did
+    not converge onto it), back off along the segment towards the safest point linearised at,
+    by bisection, to the nearest point where it holds; if no such point was seen keep the
+    least violating one and report the step as relaxed. Returns the status."""
+    if not (g < -ftol and st == 0):
+        return st
+    ux, uy = u[i, 0], u[i, 1]
+    bx, by = best[i, 1], best[i, 2]
+    if best[i, 0] >= 0.0:
+        lo, hi = 0.0, 1.0  # fraction of the way from u to the anchor
+        for _ in range(16):  # to 1.5e-5 of the segment
+            mid = 0.5 * (lo + hi)
+            vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
+            if _condition_one(i, r, wv, P, V, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
+                              robust, hp) >= 0.0:  # fmt: skip
+                hi = mid
+            else:
+                lo = mid
+        ux, uy = ux + hi * (bx - ux), uy + hi * (by - uy)
+    else:
+        ux, uy, st = bx, by, 1
+    u[i, 0], u[i, 1] = ux, uy
+    _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, robust, hp)
+    T = step_terms(ux, uy, dt)
+    for s in range(2):  # the reported slack: the exact condition's violation
+        slack[i, s] = 0.0
+        if st == 1 and act[i, s]:
+            slack[i, s] = max(0.0, -discrete_condition_terms(
+                r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf,
+                a, b, k, dt, P[i, s], V[i, s], robust, T)[0])  # fmt: skip
+    return st
+
+
+@njit(inline="always")
+def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action, h_pred):
+    """Outputs of one follower: status, correction, the normalised action, masked reports."""
+    ux, uy = u[i, 0], u[i, 1]
+    status[i] = st
+    delta[i] = math.sqrt((ux - u_nom[i, 0]) ** 2 + (uy - u_nom[i, 1]) ** 2)
+    # the normalised action the env applies (the inverse of its rescaling)
+    action[i, 0] = min(max(input_to_action_point(ux, box[0], box[2]), -1.0), 1.0)
+    action[i, 1] = min(max(input_to_action_point(uy, box[1], box[3]), -1.0), 1.0)
+    for s in range(2):
+        h_pred[i, s] = hp[i, s] if act[i, s] else 0.0
+        if not act[i, s]:
+            slack[i, s] = 0.0
+            h_est[i, s] = 0.0
+
+
+@njit(parallel=True)
+def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
+                   k, dt, cbf_rate, margin, robust, discrete, iterations, slack_weight, tol, ftol,
+                   r, wv, act, target, A, rhs, hp, best,
+                   u, status, slack, h_est, h_pred, vvalid, action, delta, nchunks):  # fmt: skip
+    """eq. (13) for N followers with the exact QP, all steps fused; see ``SafetyFilter``."""
+    P = cov
+    n = u_nom.shape[0]
+    lbx, lby, ubx, uby = box[0], box[1], box[2], box[3]
+    for chunk in prange(nchunks):  # followers are independent: split them over the cores
+        Ai, bi, ai, si = np.empty((2, 2)), np.empty(2), np.empty(2, np.bool_), np.empty(2)
+        work = workspace(2)
+        for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
+            _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k,
+                       dt, cbf_rate, margin, r, wv, act, target, h_est, vvalid, u,
+                       best)  # fmt: skip
+            un, wn = u_nom[i, 0], u_nom[i, 1]
+            for s in range(2):
+                ai[s] = act[i, s]
+            st = 0
+            if not discrete:
+                for s in range(2):
+                    Ai[s, 0], Ai[s, 1], bi[s], _ = continuous_row_point(
+                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], a_m, a_n, hf, a, b, k,
+                        cbf_rate, margin)  # fmt: skip
+                u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby,
+                                                slack_weight, tol, si, work)  # fmt: skip
+                hp[i, 0] = hp[i, 1] = 0.0
+            else:
+                # the nominal itself meets the exact condition (the shield is idle): it is the
+                # optimum, no QP needed
+                cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
+                g = _condition_one(i, r, wv, P, V, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
+                                   robust, hp)  # fmt: skip
+                if g >= 0.0:
+                    u[i, 0], u[i, 1] = cx, cy
+                    si[0] = si[1] = 0.0
+                    iters = -1
+                else:
+                    iters = iterations
+                for it in range(iters + 1):  # sequential linearisation of the condition
+                    g = _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt,
+                                       robust, A, rhs, hp, best)  # fmt: skip
+                    # done once a QP solution meets the exact condition, when the QP had to
+                    # relax, or when the budget is spent; g is then the condition at u
+                    if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
+                        break
+                    for s in range(2):
+                        Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
+                    nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight,
+                                            tol, si, work)  # fmt: skip
+                    if nux == u[i, 0] and nuy == u[i, 1]:  # linearised at its own solution
+                        break
+                    u[i, 0], u[i, 1] = nux, nuy
+            for s in range(2):
+                slack[i, s] = si[s]
+            if discrete:
+                st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n,
+                                    hf, a, b, k, dt, robust, hp, slack)  # fmt: skip
+            _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action,
+                        h_pred)  # fmt: skip
+
+
+@njit
+def _setup_many(rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
+                cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+    for i in range(rel.shape[0]):
+        _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
+                   cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+
+
+@njit
+def _linearise_many(idx, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A, rhs,
+                    hp, best, g):  # fmt: skip
+    for i in idx:
+        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A,
+                              rhs, hp, best)  # fmt: skip
+
+
+@njit
+def _condition_many(r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, hp, g):
+    for i in range(u.shape[0]):
+        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
+                              dt, robust, hp)  # fmt: skip
+
+
+@njit
+def _safeguard_finish_many(discrete, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, hf,
+                           a, b, k, dt, robust, hp, slack, u_nom, box, h_est, status, delta,
+                           action, h_pred):  # fmt: skip
+    for i in range(u.shape[0]):
+        s_i = st[i]
+        if discrete:
+            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
+                                 hf, a, b, k, dt, robust, hp, slack)  # fmt: skip
+        _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, s_i, delta, action, h_pred)
