@@ -7,11 +7,16 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from visform_env.camera import relative_body, rotate_world_to_body
 from visform_env.dynamics import (
+    Drive,
+    action_to_input,
+    action_to_input_point,
+    input_to_action,
+    input_to_action_point,
     leader_velocity_body,
     predict_relative,
     predict_relative_jacobian,
@@ -118,13 +123,17 @@ def test_displacement_continuous_at_zero():
 
 @SETTINGS
 @given(x=finite, y=finite, th=heading, v=speed, w=turn, dt=step)
+# a sub-ulp move on the diagonal: both coordinates round up by one ulp of 9.5
+@example(x=9.5, y=9.5, th=math.pi / 4, v=1.4e-13, w=0.0, dt=0.01)
 def test_step_heading_wrapped_and_equivalent(x, y, th, v, w, dt):
     out = unicycle_step(np.array([x, y, th]), np.array([v, w]), dt)
     assert np.all(np.isfinite(out))
     assert -math.pi <= out[2] <= math.pi
     assert angle_diff(out[2], th + w * dt) < 1e-12
-    # distance travelled along an arc: the chord is at most |v| dt
-    assert math.hypot(out[0] - x, out[1] - y) <= abs(v) * dt * (1 + 1e-12) + 1e-15
+    # distance travelled along an arc: the chord is at most |v| dt, up to the rounding of the
+    # new position itself (half an ulp per coordinate, so up to one ulp of each in the chord)
+    rounding = math.hypot(math.ulp(out[0]), math.ulp(out[1]))
+    assert math.hypot(out[0] - x, out[1] - y) <= abs(v) * dt * (1 + 1e-12) + rounding + 1e-15
 
 
 @SETTINGS
@@ -337,3 +346,44 @@ def test_transition_matrix_batched():
     assert F.shape == (2, 3, 4, 4)
     for idx in np.ndindex(2, 3):
         np.testing.assert_array_equal(F[idx], transition_matrix(u[idx], 0.05))
+
+
+# --------------------------------------------------------------------------- action <-> input
+
+
+def _drive() -> Drive:
+    return Drive(np.array([-1.5, -2.0]), np.array([1.5, 2.0]), 0.05)
+
+
+@given(st.floats(-3.0, 3.0, allow_nan=False), st.floats(-3.0, 3.0, allow_nan=False))
+@SETTINGS
+def test_action_map_array_form_equals_the_compiled_one(a0, a1):
+    """The numpy pair and the compiled scalar pair are one map, bit for bit (float64)."""
+    drive = _drive()
+    u = action_to_input(np.array([a0, a1]), drive)
+    for c, a in enumerate((a0, a1)):
+        assert u[c] == action_to_input_point(a, drive.lower[c], drive.upper[c])
+        back = input_to_action(u, drive)[c]
+        assert back == input_to_action_point(u[c], drive.lower[c], drive.upper[c])
+        assert back == pytest.approx(min(max(a, -1.0), 1.0), abs=1e-12)
+
+
+def test_action_map_ends_and_clipping():
+    drive = _drive()
+    np.testing.assert_array_equal(action_to_input(np.array([-1.0, 1.0]), drive), [-1.5, 2.0])
+    np.testing.assert_array_equal(action_to_input(np.array([-7.0, 7.0]), drive), [-1.5, 2.0])
+    np.testing.assert_allclose(input_to_action(np.array([0.0, 0.0]), drive), [0.0, 0.0])
+    # the inverse is not clipped: an input outside the box maps outside [-1, 1]
+    assert input_to_action(np.array([3.0, 0.0]), drive)[0] == pytest.approx(2.0)  # 2 v_max
+
+
+def test_scenario_drive_is_the_one_reader_of_dt():
+    from visform_env.config import load_scenario
+    from visform_env.core import FormationCore
+
+    cfg = load_scenario("paper_single", ["episode.dt=0.02", "robot.v_min=-0.5"])
+    drive = cfg.drive()
+    assert drive.dt == 0.02
+    np.testing.assert_array_equal(drive.lower, [-0.5, -cfg.robot.omega_max])
+    np.testing.assert_array_equal(drive.upper, [cfg.robot.v_max, cfg.robot.omega_max])
+    assert FormationCore(cfg).dt == 0.02
