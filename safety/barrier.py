@@ -1,11 +1,10 @@
-"""The pixel-space visibility barrier, eq. (12), and the rows of the CBF-QP, eq. (13).
+"""The rows of the CBF-QP, eq. (13), on the pixel-space visibility barrier of eq. (12).
 
-    h = 1 - (m / a)^k - (n / b)^k,     k even,  a = m_max = -m_min,  b = n_max = -n_min.
-
-``h >= 0`` keeps the feature point inside a superellipse inscribed in the image (k = 2 an
-ellipse; larger k approaches the image rectangle). ``h`` depends on the state only through the
-pixel coordinates, so a follower evaluates it from its own image; its gradient with respect to
-the relative position ``r = rel_body`` follows by the chain rule through eq. (6).
+The barrier itself, ``h = 1 - (m / a)^k - (n / b)^k``, is a property of the image and lives in
+``visform_env.image`` (the env reports it as ground truth); it is re-exported here. ``h``
+depends on the state only through the pixel coordinates, so a follower evaluates it from its
+own image; its gradient with respect to the relative position ``r = rel_body`` follows by the
+chain rule through eq. (6).
 
 With the relative kinematics ``r' = M(r) u + w`` (DESIGN.md), eq. (13) reads
 
@@ -27,52 +26,19 @@ import numpy as np
 
 from visform_env.camera import Intrinsics, pixel_jacobian_point, project_point
 from visform_env.dynamics import flat_batch, predict_jacobian_terms, predict_terms, step_terms
+from visform_env.image import (  # noqa: F401  (re-exported: the barrier's users import it here)
+    BARRIER_FLOOR,
+    barrier,
+    barrier_point,
+    describe_barrier,
+    ipow,
+    true_barrier,
+    true_barrier_point,
+    validate_k,
+)
 from visform_env.jit import njit
 
-#: Reported barrier values are floored here: h -> -inf as the leader nears the camera plane, and
-#: eq. (6) has no meaning behind it (x_F <= 0), where the reported value is the floor. Evaluated
-#: there regardless, eq. (6) flips the signs of m and n and eq. (12) comes out positive (up to
-#: 0.999 for a leader straight behind on paper_single), calling a leader the camera cannot see
-#: "well inside the image"; the floor counts it as the violation it is.
-BARRIER_FLOOR = -100.0
-
-
-def describe_barrier(h: float, digits: int = 4) -> str:
-    """A reported barrier value for people: the floor named as such, not printed as if -100
-    had been measured."""
-    if h <= BARRIER_FLOOR:
-        return f"{BARRIER_FLOOR:g} (floor: a leader behind the camera, or h below the floor)"
-    return f"{h:.{digits}g}"
-
-
-def validate_k(k: object) -> int:
-    """k must be an even integer >= 2 (eq. 12 with odd k would not bound negative pixels)."""
-    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 2 or k % 2:
-        raise ValueError(f"barrier k must be an even integer >= 2, got {k!r}")
-    return int(k)
-
-
 # --------------------------------------------------------------------------- scalar relations
-
-
-@njit
-def ipow(x: float, k: int) -> float:
-    """``x ** k`` for an integer ``k >= 1`` by repeated squaring (exact for small k)."""
-    result = 1.0
-    base = x
-    while k > 0:
-        if k & 1:
-            result *= base
-        k >>= 1
-        if k:
-            base *= base
-    return result
-
-
-@njit
-def barrier_point(m: float, n: float, a: float, b: float, k: int) -> float:
-    """h of eq. (12) from centred pixel coordinates."""
-    return 1.0 - ipow(m / a, k) - ipow(n / b, k)
 
 
 @njit
@@ -96,23 +62,6 @@ def barrier_grad_point(
 
 
 @njit
-def true_barrier_point(
-    x: float, y: float, a_m: float, a_n: float, hf: float, a: float, b: float, k: int
-) -> float:
-    """eq. (12) as a perfect camera would give it, floored at ``BARRIER_FLOOR``; behind the
-    camera, where eq. (6) has no meaning, the floor."""
-    m, n, in_front = project_point(x, y, a_m, a_n, hf)
-    if not in_front:
-        return BARRIER_FLOOR
-    # beyond |ratio| = (2 - floor)^(1/k), h is below the floor whatever the other term:
-    # clipping there reaches the floor for every k and never overflows
-    top = (2.0 - BARRIER_FLOOR) ** (1.0 / k)
-    rm = min(max(m / a, -top), top)
-    rn = min(max(n / b, -top), top)
-    return max(1.0 - ipow(rm, k) - ipow(rn, k), BARRIER_FLOOR)
-
-
-@njit
 def continuous_row_point(x, y, wx, wy, a_m, a_n, hf, a, b, k, gamma, margin):
     """eq. (13) with ``alpha(h) = gamma (h - margin)``: ``(A0, A1, b, h)`` of ``A u >= b``.
 
@@ -131,73 +80,75 @@ def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> f
 
 
 @njit(inline="always")
-def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, e2, kappa,
-                       T):  # fmt: skip
+def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P,
+                       follower_leader_var, robust, T):  # fmt: skip
     """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed and a
-    bound ``sqrt(e2)`` on an unpredictable displacement of the leader (``barrier_tightening``)."""
+    bound ``sqrt(follower_leader_var)`` on an unpredictable displacement of the leader
+    (``barrier_tightening``)."""
     nx, ny, j00, j01, j10, j11 = predict_jacobian_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     A0, A1 = gx * j00 + gy * j10, gx * j01 + gy * j11
     rhs = A0 * v0 + A1 * w0 - (h - target)
-    if kappa > 0.0 or e2 > 0.0:
-        rhs += barrier_tightening(gx, gy, T[2], T[3], dt, P, kappa, e2)
+    if robust > 0.0 or follower_leader_var > 0.0:
+        rhs += barrier_tightening(
+            gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, follower_leader_var
+        )
     return A0, A1, rhs, h
 
 
 @njit
-def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, kappa):
+def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, robust):
     """Discrete-time CBF row linearised at ``u0 = (v0, w0)``: ``(A0, A1, b, h_pred)``.
 
     ``g(u) = h(predict(r, w, u)) - target >= 0`` is linearised as ``g(u0) + dg/du (u - u0) >= 0``,
     i.e. ``A u >= b``, ``A = dg/du(u0)``, ``b = A u0 - g(u0)``; ``h_pred`` is ``h`` predicted for
-    ``u0``. With the covariance ``P`` (4x4) of ``(r, w)`` and ``kappa > 0`` the row is tightened
-    by ``kappa`` standard deviations of the predicted barrier, ``sqrt(g_h . Sigma_r+ . g_h)``:
+    ``u0``. With the covariance ``P`` (4x4) of ``(r, w)`` and ``robust > 0`` the row is tightened
+    by ``robust`` standard deviations of the predicted barrier, ``sqrt(g_h . Sigma_r+ . g_h)``:
     a robust CBF against the follower's own estimation error.
     """
     return discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P, 0.0,
-                              kappa, step_terms(v0, w0, dt))  # fmt: skip
+                              robust, step_terms(v0, w0, dt))  # fmt: skip
 
 
 @njit(inline="always")
-def barrier_tightening(gx, gy, c, s, dt, P, kappa, e2) -> float:
-    """How much the discrete condition is tightened: ``sqrt(kappa^2 g.Sigma_r+.g + e2 |g'|^2)``.
+def barrier_tightening(gx, gy, c, s, dt, P, robust, follower_leader_var) -> float:
+    """How much the discrete condition is tightened: ``sqrt(robust^2 g.Sigma_r+.g + V |g'|^2)``
+    with ``V = follower_leader_var``.
 
     ``Sigma_r+ = F[:2] P F[:2]^T`` is the covariance of the predicted position from the
     covariance ``P`` (4x4) of ``(r, w)`` (``visform_env.dynamics.fill_transition``; ``c, s`` are
     the cosine and sine of the turn), ``g`` the barrier's gradient at the prediction and ``g'``
-    that gradient in the frame before the turn. The first term is ``kappa`` standard deviations
+    that gradient in the frame before the turn. The first term is ``robust`` standard deviations
     of the predicted barrier (a robust CBF against the follower's own estimation error); the
-    second, ``sqrt(e2) |g'|``, bounds to first order what a displacement of the leader by up to
-    ``sqrt(e2)`` that no camera predicts can do to it. With ``kappa > 0`` it is ``kappa``
-    standard deviations for the covariance ``P + (e2 / kappa^2) diag(1, 1, 0, 0)``."""
+    second, ``sqrt(V) |g'|``, bounds to first order what a displacement of the leader by up to
+    ``sqrt(V)`` that no camera predicts can do to it (the shield's ``follower_leader_accel``:
+    ``V = (1.5 a dt^2)^2``). With ``robust > 0`` it is ``robust`` standard deviations for the
+    covariance ``P + (V / robust^2) diag(1, 1, 0, 0)``."""
     e, f = gx * c - gy * s, gx * s + gy * c  # g . F[:2] = (e, f, e dt, f dt)
     fx = (e, f, e * dt, f * dt)
     var = 0.0
     for i in range(4):
         for j in range(4):
             var += fx[i] * P[i, j] * fx[j]
-    return math.sqrt(max(kappa * kappa * var + e2 * (e * e + f * f), 0.0))
+    return math.sqrt(max(robust * robust * var + follower_leader_var * (e * e + f * f), 0.0))
 
 
 @njit(inline="always")
-def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, e2, kappa, T):
+def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
+                             follower_leader_var, robust, T):  # fmt: skip
     """The exact discrete-time condition for the step ``T`` (``step_terms``), not linearised:
-    ``(h(r+) - target - kappa sigma, h(r+))``."""
+    ``(h(r+) - target - robust sigma, h(r+))``."""
     nx, ny = predict_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     g = h - target
-    if kappa > 0.0 or e2 > 0.0:
-        g -= barrier_tightening(gx, gy, T[2], T[3], dt, P, kappa, e2)
+    if robust > 0.0 or follower_leader_var > 0.0:
+        g -= barrier_tightening(
+            gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, follower_leader_var
+        )
     return g, h
 
 
 # --------------------------------------------------------------------------- array functions
-
-
-@njit
-def _barrier_many(p, a, b, k, out):
-    for i in range(p.shape[0]):
-        out[i] = barrier_point(p[i, 0], p[i, 1], a, b, k)
 
 
 @njit
@@ -207,19 +158,15 @@ def _grad_pixel_many(p, a, b, k, out):
 
 
 @njit
-def _barrier_grad_many(r, a_m, a_n, hf, a, b, k, h, g):
+def _barrier_grad_many(r, cam, k, h, g):
+    a_m, a_n, hf, a, b = cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b
     for i in range(r.shape[0]):
         h[i], g[i, 0], g[i, 1] = barrier_grad_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
 
 
 @njit
-def _true_barrier_many(r, a_m, a_n, hf, a, b, k, out):
-    for i in range(r.shape[0]):
-        out[i] = true_barrier_point(r[i, 0], r[i, 1], a_m, a_n, hf, a, b, k)
-
-
-@njit
-def _continuous_many(r, w, a_m, a_n, hf, a, b, k, gamma, margin, A, rhs, h):
+def _continuous_many(r, w, cam, k, gamma, margin, A, rhs, h):
+    a_m, a_n, hf, a, b = cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b
     for i in range(r.shape[0]):
         A[i, 0], A[i, 1], rhs[i], h[i] = continuous_row_point(
             r[i, 0], r[i, 1], w[i, 0], w[i, 1], a_m, a_n, hf, a, b, k, gamma, margin
@@ -227,7 +174,8 @@ def _continuous_many(r, w, a_m, a_n, hf, a, b, k, gamma, margin, A, rhs, h):
 
 
 @njit
-def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h):
+def _discrete_many(r, w, u0, tgt, cam, k, dt, P, robust, A, rhs, h):
+    a_m, a_n, hf, a, b = cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b
     for i in range(r.shape[0]):
         A[i, 0], A[i, 1], rhs[i], h[i] = discrete_row_point(
             r[i, 0],
@@ -245,16 +193,8 @@ def _discrete_many(r, w, u0, tgt, a_m, a_n, hf, a, b, k, dt, P, kappa, A, rhs, h
             k,
             dt,
             P[i],
-            kappa,
+            robust,
         )
-
-
-def barrier(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
-    """h of eq. (12) from centred pixel coordinates ``(..., 2)``."""
-    (p,), lead = flat_batch(pixel, last=((2,),))
-    out = np.empty(p.shape[0])
-    _barrier_many(p, float(a), float(b), validate_k(k), out)
-    return out.reshape(lead)
 
 
 def barrier_grad_pixel(pixel: np.ndarray, a: float, b: float, k: int) -> np.ndarray:
@@ -271,19 +211,8 @@ def barrier_and_grad(
     """``h(r)`` and ``grad_r h``, ``(...,)`` and ``(..., 2)``, for ``x_F > 0``."""
     (r,), lead = flat_batch(rel_body, last=((2,),))
     h, g = np.empty(r.shape[0]), np.empty_like(r)
-    _barrier_grad_many(r, *intr.params, validate_k(k), h, g)
+    _barrier_grad_many(r, intr.params, validate_k(k), h, g)
     return h.reshape(lead), g.reshape(lead + (2,))
-
-
-def true_barrier(rel_body: np.ndarray, intr: Intrinsics, k: int) -> np.ndarray:
-    """The value of eq. (12) a perfect camera would give, floored at ``BARRIER_FLOOR``.
-
-    Behind the camera (``x_F <= 0``) the projection does not exist and the floor is reported.
-    """
-    (r,), lead = flat_batch(rel_body, last=((2,),))
-    out = np.empty(r.shape[0])
-    _true_barrier_many(r, *intr.params, validate_k(k), out)
-    return out.reshape(lead)
 
 
 def continuous_row(
@@ -301,7 +230,7 @@ def continuous_row(
     """
     (r, w), lead = flat_batch(rel_body, vel_leader_body, last=((2,), (2,)))
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
-    _continuous_many(r, w, *intr.params, validate_k(k), float(gamma), float(margin), A, rhs, h)
+    _continuous_many(r, w, intr.params, validate_k(k), float(gamma), float(margin), A, rhs, h)
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)
 
 
@@ -320,7 +249,7 @@ def discrete_row(
     k: int,
     dt: float,
     cov: np.ndarray | None = None,
-    kappa: float = 0.0,
+    robust: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Discrete-time CBF row linearised at ``u0``; returns ``(A, b, h_pred)``.
 
@@ -328,14 +257,16 @@ def discrete_row(
     ``g(u0) + dg/du(u0) (u - u0) >= 0``, i.e. ``A u >= b`` with ``A = dg/du(u0)`` and
     ``b = A u0 - g(u0)``. ``h_pred`` is ``h`` at the prediction for ``u0``.
 
-    With the covariance ``cov`` ``(..., 4, 4)`` of ``(r, w)`` the row is tightened by ``kappa``
+    With the covariance ``cov`` ``(..., 4, 4)`` of ``(r, w)`` the row is tightened by ``robust``
     standard deviations of the predicted barrier: a robust CBF against estimation error.
     """
     if cov is None:
-        cov, kappa = np.zeros((4, 4)), 0.0
+        cov, robust = np.zeros((4, 4)), 0.0
     (r, w, u, tgt, P), lead = flat_batch(
         rel_body, vel_leader_body, u0, target, cov, last=((2,), (2,), (2,), (), (4, 4))
     )
     A, rhs, h = np.empty_like(r), np.empty(r.shape[0]), np.empty(r.shape[0])
-    _discrete_many(r, w, u, tgt, *intr.params, validate_k(k), float(dt), P, float(kappa), A, rhs, h)
+    _discrete_many(
+        r, w, u, tgt, intr.params, validate_k(k), float(dt), P, float(robust), A, rhs, h
+    )
     return A.reshape(lead + (2,)), rhs.reshape(lead), h.reshape(lead)

@@ -9,7 +9,11 @@ With a known camera latency of ``d`` frames the delayed measurement is propagate
 present with the follower's own last ``d`` inputs.
 
 ``LeaderTracker`` keeps that small state for any batch shape ``(..., F)``; the maths is the
-pure functions of ``camera`` and ``dynamics``. The nominal controller and the shield both use it.
+pure functions of ``camera`` and ``dynamics``. The nominal controller and the shield both use it;
+the env never does, so it lives in the safety layer. ``decode_observation`` lives here too: the
+env owns the layout (``visform_env.core.SLOT_FEATURES``, ``FormationCore.observe``), but reading
+it back is the follower's act, done with its ``FollowerModel`` (its own calibration and input
+box), and only the tracker's users need it.
 """
 
 from __future__ import annotations
@@ -27,37 +31,33 @@ from visform_env.camera import (
 )
 from visform_env.config import ScenarioConfig
 from visform_env.core import SLOT_FEATURES
-from visform_env.dynamics import leader_velocity_point, predict_point, propagate_covariance
+from visform_env.dynamics import (
+    Drive,
+    DrivenMixin,
+    action_to_input_point,
+    leader_velocity_point,
+    predict_point,
+    propagate_covariance,
+)
 from visform_env.jit import chunk_count, njit, prange
 
 
 @dataclass(frozen=True)
-class FollowerModel:
+class FollowerModel(DrivenMixin):
     """A follower's knowledge of itself: the camera as calibrated (possibly wrong), its
     actuator limits, the control period and the camera latency."""
 
     intr: Intrinsics
-    lower: np.ndarray
-    upper: np.ndarray
-    dt: float
+    drive: Drive
     delay: int
 
     @classmethod
     def from_config(cls, config: ScenarioConfig) -> FollowerModel:
         return cls(
             intr=config.camera.intrinsics(config.noise.focal_scale),
-            lower=np.array(config.robot.lower),
-            upper=np.array(config.robot.upper),
-            dt=config.episode.dt,
+            drive=config.drive(),
             delay=config.noise.delay_frames,
         )
-
-    def action_to_input(self, action: np.ndarray) -> np.ndarray:
-        a = np.clip(action, -1.0, 1.0)
-        return self.lower + 0.5 * (a + 1.0) * (self.upper - self.lower)
-
-    def input_to_action(self, u: np.ndarray) -> np.ndarray:
-        return 2.0 * (u - self.lower) / (self.upper - self.lower) - 1.0
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
     desired, u_last = np.empty(lead + (2,)), np.empty(lead + (2,))
     _decode_kernel(
         np.ascontiguousarray(obs, dtype=np.float64).reshape(n, obs.shape[-1]),
-        model.intr.a, model.intr.b, model.lower, model.upper,
+        model.intr.a, model.intr.b, model.drive,
         pixel.reshape(n, 2, 2), seen.reshape(n, 2), desired.reshape(n, 2), u_last.reshape(n, 2),
     )  # fmt: skip
     return Measurement(
@@ -89,7 +89,7 @@ def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
 
 
 @njit
-def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
+def _decode_kernel(obs, a, b, drive, pixel, seen, desired, u_last):
     """The inverse of ``FormationCore.observe``'s layout (see ``visform_env.core``)."""
     for i in range(obs.shape[0]):
         for s in range(2):
@@ -99,8 +99,9 @@ def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
             seen[i, s] = obs[i, o + 2] > 0.5
             desired[i, s] = obs[i, o + 3]
         for c in range(2):
-            x = min(max(obs[i, 2 * SLOT_FEATURES + c], -1.0), 1.0)
-            u_last[i, c] = lower[c] + 0.5 * (x + 1.0) * (upper[c] - lower[c])
+            u_last[i, c] = action_to_input_point(
+                obs[i, 2 * SLOT_FEATURES + c], drive.lower[c], drive.upper[c]
+            )
 
 
 @dataclass(frozen=True)
