@@ -39,6 +39,15 @@ from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.io import as_stored, atomic_write, write_json, write_text
 
 CHECKPOINT = "checkpoint"
+#: The held-out evaluation's metrics (means over the episodes), in ``eval.csv`` order.
+EVAL_METRICS = (
+    "final_formation_error",
+    "rms_formation_error",
+    "min_barrier",
+    "violation_fraction",
+    "return",
+    "intervention_rate",
+)
 
 
 def _hp(default: Any, doc: str) -> Any:
@@ -297,14 +306,7 @@ def evaluate_during_training(
         shield=cfg.shield,
     )
     ms = [episode_metrics(rec, b) for b in range(len(seeds))]
-    keys = (
-        "final_formation_error",
-        "rms_formation_error",
-        "min_barrier",
-        "violation_fraction",
-        "return",
-        "intervention_rate",
-    )
+    keys = EVAL_METRICS
     mean = {k: float(np.mean([m[k] for m in ms])) for k in keys}
     mean["num_timesteps"] = int(model.num_timesteps)
     if logger is not None:

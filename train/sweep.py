@@ -36,19 +36,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from train.ppo import TrainConfig
+from train.ppo import EVAL_METRICS, TrainConfig
 from visform_env.config import ConfigError, load_scenario, parse_override
-from visform_env.io import as_stored, atomic_write, save_figure, write_json, write_text
-
-#: The trainer's final evaluation, as ``sweep.csv`` reports it (means over the eval episodes).
-EVAL_METRICS = (
-    "final_formation_error",
-    "rms_formation_error",
-    "min_barrier",
-    "violation_fraction",
-    "return",
-    "intervention_rate",
+from visform_env.io import (
+    as_stored,
+    atomic_write,
+    check_stored_config,
+    save_figure,
+    write_json,
+    write_text,
 )
+
 RUN_METRICS = ("num_timesteps", "train_violations", "wall_time_s", "steps_per_second")
 BACKENDS = ("local", "ray")
 _TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
@@ -235,18 +233,7 @@ def _check_out(out: Path, config: dict[str, Any], resume: bool) -> None:
     if out.exists() and not out.is_dir():
         raise SweepError(f"--out {str(out)!r} is a file, expected a folder")
     meta = out / "sweep.json"
-    if meta.is_file():
-        try:
-            old = json.loads(meta.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise SweepError(f"{str(meta)!r} is not readable ({e}); use another --out") from e
-        new = as_stored(config)
-        if old != new:
-            keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            raise SweepError(
-                f"--out {str(out)!r} holds a sweep of a different configuration (differs in: "
-                f"{', '.join(keys)}); use another --out"
-            )
+    check_stored_config(meta, config, "a sweep", SweepError)
     done = list((out / "trials").glob("*.json")) if (out / "trials").is_dir() else []
     if not resume and (done or meta.is_file()):
         raise SweepError(

@@ -55,6 +55,28 @@ def as_stored(x: Any) -> Any:
     return json.loads(json.dumps(jsonable(x), allow_nan=False))
 
 
+def check_stored_config(
+    meta: Path, config: Any, what: str, error: type[Exception] = ValueError
+) -> None:
+    """Refuse (``error``) an output folder whose stored configuration ``meta`` (a JSON file
+    written by ``write_json``) differs from ``config``, naming the keys that differ; an absent
+    ``meta`` passes. ``what`` names the run kind in the message ("a benchmark", "a sweep")."""
+    if not meta.is_file():
+        return
+    out = meta.parent
+    try:
+        old = json.loads(meta.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise error(f"{str(meta)!r} is not readable ({e}); use another --out") from e
+    new = as_stored(config)
+    if old != new:
+        keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        raise error(
+            f"--out {str(out)!r} holds {what} of a different configuration (differs "
+            f"in: {', '.join(keys)}); use another --out"
+        )
+
+
 def write_json(path: str | Path, data: Any) -> Path:
     """Strict JSON (nan -> null, inf -> "inf"), written atomically."""
     text = json.dumps(jsonable(data), indent=2, sort_keys=False, allow_nan=False)

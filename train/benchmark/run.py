@@ -27,7 +27,7 @@ from train.benchmark.plan import (
 )
 from train.benchmark.report import write_outputs
 from visform_env.config import load_scenario
-from visform_env.io import as_stored, write_json
+from visform_env.io import check_stored_config, write_json
 
 
 class WorkerError(RuntimeError):
@@ -207,19 +207,7 @@ def check_out_dir(out: Path, config: dict[str, Any], resume: bool) -> None:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise BenchmarkError(f"--out {str(out)!r} is a file, expected a folder")
-    meta = out / "benchmark.json"
-    if meta.is_file():
-        try:
-            old = json.loads(meta.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise BenchmarkError(f"{str(meta)!r} is not readable ({e}); use another --out") from e
-        new = as_stored(config)
-        if old != new:
-            keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            raise BenchmarkError(
-                f"--out {str(out)!r} holds a benchmark of a different configuration (differs "
-                f"in: {', '.join(keys)}); use another --out"
-            )
+    check_stored_config(out / "benchmark.json", config, "a benchmark", BenchmarkError)
     cached = list((out / "cells").glob("*.json")) if (out / "cells").is_dir() else []
     if not resume and (cached or (out / "results.csv").exists()):
         raise BenchmarkError(
