@@ -126,6 +126,18 @@ def test_cli_names_the_unreachable_address(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_cli_sweep_names_a_bad_grid_before_any_work(tmp_path):
+    out = tmp_path / "s"
+    res = runner.invoke(app, ["sweep", "--out", str(out), "--grid", "lerning_rate=1e-3"])
+    assert res.exit_code == 2
+    assert "unknown field 'lerning_rate'" in res.output
+    res = runner.invoke(
+        app, ["sweep", "--out", str(out), "--grid", "noise.pixel_std=-1", "--backend", "local"]
+    )
+    assert res.exit_code == 2 and "noise.pixel_std" in res.output
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     "grid, match",
     [
@@ -264,8 +276,8 @@ def test_sweep_on_ray_with_resume(session, tmp_path):
     assert (out / "trials" / f"{kept}.json").stat().st_mtime_ns == kept_time
     assert (out / "trials" / kept / "model.zip").stat().st_mtime_ns == kept_model
     assert (out / "trials" / f"{lost}.json").is_file()
-    det = [{k: v for k, v in r.items() if k not in ("wall_time_s", "steps_per_second")}
-           for r in (rows, rows2)]  # fmt: skip
+    timing = ("wall_time_s", "steps_per_second")
+    det = [[{k: v for k, v in r.items() if k not in timing} for r in rs] for rs in (rows, rows2)]
     assert det[0] == det[1]  # the rerun trial trains to the same evaluation
 
 
