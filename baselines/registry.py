@@ -21,8 +21,11 @@ def policy_names() -> list[str]:
     return [*SCRIPTED, "PATH/model.zip"]
 
 
-def resolve_policy(name: str, shield: bool = False, seed: int = 0) -> tuple[Callable, bool, str]:
-    """``(factory(env) -> Policy, shielded, label)`` for a policy name or a model path."""
+def resolve_policy(
+    name: str, shield: bool = False, seed: int = 0, trust: bool = False
+) -> tuple[Callable, bool, str]:
+    """``(factory(env) -> Policy, shielded, label)`` for a policy name or a model path
+    (``trust``: load a model that is not verified, ``train.policy.load_model``)."""
     if name in SCRIPTED:
         cls, implied = SCRIPTED[name]
         kwargs = {"seed": seed} if cls is RandomPolicy else {}
@@ -33,7 +36,7 @@ def resolve_policy(name: str, shield: bool = False, seed: int = 0) -> tuple[Call
     if path.suffix == ".zip" or path.is_dir():
         from train.policy import load_learned_policy
 
-        loader = load_learned_policy(path)  # validates the file before any work starts
+        loader = load_learned_policy(path, trust)  # validates the file before any work starts
         label = f"{path.parent.name or path.stem}" + ("+shield" if shield else "")
         return loader, shield, label
     raise ValueError(f"unknown policy {name!r}; expected one of {', '.join(policy_names())}")

@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+import os
 import types
 import warnings
 
 import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _signing_key(tmp_path_factory):
+    """Manifests signed in the tests use a key of their own, not the account's
+    (``visform_env.io.key_path``); subprocesses inherit it."""
+    old = os.environ.get("VISFORM_KEY_FILE")
+    os.environ["VISFORM_KEY_FILE"] = str(tmp_path_factory.mktemp("key") / "manifest.key")
+    yield
+    if old is None:
+        os.environ.pop("VISFORM_KEY_FILE", None)
+    else:
+        os.environ["VISFORM_KEY_FILE"] = old
 
 
 @pytest.fixture(scope="session")

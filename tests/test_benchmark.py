@@ -285,6 +285,7 @@ def models(tmp_path_factory) -> types.SimpleNamespace:
     from stable_baselines3 import PPO
 
     from visform_env.core import OBS_DIM
+    from visform_env.io import write_manifest
 
     def make(folder: Path, dim: int) -> Path:
         class Env(gym.Env):
@@ -296,6 +297,8 @@ def models(tmp_path_factory) -> types.SimpleNamespace:
             folder / "model.zip"
         )
         (folder / "config.json").write_text(json.dumps({"scenario": "paper_single"}))
+        # a model made here: its signed manifest is what lets the benchmark unpickle it
+        write_manifest(folder, ["model.zip", "config.json"])
         return folder / "model.zip"
 
     root = tmp_path_factory.mktemp("models")

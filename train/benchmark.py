@@ -21,6 +21,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -126,6 +127,8 @@ class BenchmarkSpec:
     sweep_scenario: str = "paper_triangle"
     sweep_policies: tuple[str, ...] | None = None
     sets: tuple[str, ...] = ()
+    #: load models that are not verified (``train.policy.load_model``: their pickles run code)
+    trust_models: bool = False
 
     def __post_init__(self) -> None:
         for name in ("scenarios", "policies", "seeds", "sweeps", "sweep_policies", "sets"):
@@ -267,13 +270,13 @@ def parse_policy(name: str) -> PolicyChoice:
     return PolicyChoice(name, "model", str(path), shield, _digest(path), trained_on)
 
 
-def _check_model(choice: PolicyChoice, configs: dict[str, Any]) -> None:
-    """Load the model once (validating its files) and check it fits every scenario's
-    observation and action spaces."""
+def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = False) -> None:
+    """Load the model once (verifying and validating its files) and check it fits every
+    scenario's observation and action spaces."""
     from train.policy import ModelError, load_model
     from visform_env.core import FormationCore
 
-    model, *_ = load_model(choice.base)
+    model, *_ = load_model(choice.base, trust)
     obs_shape = getattr(model.observation_space, "shape", None)
     act_shape = getattr(model.action_space, "shape", None)
     for label, cfg in configs.items():
@@ -471,7 +474,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
                 on.update(
                     {f"{sweep_scenario} ({k[0]}={k[1]})": c for k, c in sweep_configs.items()}
                 )
-            _check_model(p, on)
+            _check_model(p, on, spec.trust_models)
 
     cells: list[Cell] = []
     jobs: dict[str, Job] = {}
@@ -593,9 +596,15 @@ def _learned_factory(path: str, digest: str) -> Callable:
         import torch
 
         torch.set_num_threads(1)
-    from train.policy import load_learned_policy
+    from train.policy import ModelError, load_learned_policy
 
-    return load_learned_policy(path)
+    # the planning process verified these very bytes (``_check_model``), or was told to trust
+    # them; a file changed since is refused
+    if _digest(Path(path)) != digest:
+        raise ModelError(f"{path!r} changed since the benchmark was planned")
+    with warnings.catch_warnings():  # the planning process said so once already
+        warnings.simplefilter("ignore", UserWarning)
+        return load_learned_policy(path, trust=True)
 
 
 def run_job(job: Job) -> dict[str, Any]:

@@ -3,12 +3,21 @@
 A training run's folder holds ``model.zip`` (SB3), ``vecnormalize.pkl`` (observation
 normalisation statistics) and ``config.json`` (the resolved training configuration). Loading
 checks each before any work starts and says what is wrong with which file.
+
+Trust. ``model.zip`` and ``vecnormalize.pkl`` are pickles, and unpickling runs whatever code
+the file names. So a model is opened only when its folder's ``manifest.json``
+(``visform_env.io.read_manifest``) matches its files and it is either one of the shipped models
+(``train/models/*``) or was written by visform on this account (a signed manifest). Anything
+else, a model from elsewhere, loads only with ``trust=True`` (``--trust-model``), with a
+warning.
 """
 
 from __future__ import annotations
 
 import json
 import pickle
+import pickletools
+import warnings
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
@@ -17,6 +26,10 @@ import numpy as np
 
 from baselines.policy import Policy
 from visform_env.core import OBS_DIM
+from visform_env.io import ManifestError, UntrustedError, read_manifest
+
+#: The shipped models: trusted where they are, once their manifests match.
+SHIPPED_DIR = Path(__file__).resolve().parent / "models"
 
 
 class ModelError(ValueError):
@@ -70,9 +83,67 @@ def _model_path(path: Path) -> Path:
     return path
 
 
-def load_model(path: str | Path):
-    """``(model, obs_rms or None, clip_obs, train_config dict or None)`` from a model path."""
+def _inspect(path: Path) -> None:
+    """What can be checked without unpickling anything: the archive's ``data`` record and its
+    spaces' shapes (SB3 stores them readable next to the pickled space), and that
+    ``vecnormalize.pkl`` is one complete pickle stream (parsed, not run)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        obs, act = data["observation_space"], data["action_space"]
+    except Exception as e:  # a damaged archive raises many kinds
+        raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from None
+    shape = obs.get("_shape") if isinstance(obs, dict) else None
+    if shape is not None and list(shape) != [OBS_DIM]:
+        raise ModelError(
+            f"{str(path)!r}: observation space of shape {tuple(shape)} does not fit visform's "
+            f"({OBS_DIM},) follower observation"
+        )
+    shape = act.get("_shape") if isinstance(act, dict) else None
+    if shape is not None and list(shape) != [2]:
+        raise ModelError(f"{str(path)!r}: action space of shape {tuple(shape)}, expected Box (2,)")
+    stats = path.parent / "vecnormalize.pkl"
+    if stats.is_file():
+        try:
+            ops = list(pickletools.genops(stats.read_bytes()))
+            if not ops or ops[-1][0].name != "STOP":
+                raise ValueError("no end of pickle")
+        except Exception as e:
+            raise ModelError(
+                f"cannot read normalisation statistics {str(stats)!r}: not a complete pickle ({e})"
+            ) from None
+
+
+def verify_model(path: str | Path, trust: bool = False) -> Path:
+    """The model file of ``path`` once its folder may be unpickled (see the module notes);
+    ``ModelError`` otherwise. With ``trust`` an unverified model passes, with a warning."""
     path = _model_path(Path(path))
+    _inspect(path)
+    folder = path.parent
+    required = tuple(n for n in (path.name, "vecnormalize.pkl") if (folder / n).is_file())
+    shipped = folder.resolve().parent == SHIPPED_DIR
+    try:
+        read_manifest(folder, required, trust=trust or shipped)
+    except ManifestError as e:
+        if not trust:
+            hint = "" if isinstance(e, UntrustedError) else "; loading it unpickles code from it"
+            raise ModelError(
+                f"refusing to load {str(path)!r}: {e}{hint}. Only if you trust where it came "
+                "from: pass --trust-model (Python: trust=True)"
+            ) from None
+        warnings.warn(
+            f"loading the unverified model {str(path)!r} because you trust it ({e}); its "
+            "pickles can run arbitrary code",
+            UserWarning,
+            stacklevel=3,
+        )
+    return path
+
+
+def load_model(path: str | Path, trust: bool = False):
+    """``(model, obs_rms or None, clip_obs, train_config dict or None)`` from a model path,
+    verified first (``verify_model``; ``trust`` loads an unverified model)."""
+    path = verify_model(path, trust)
     try:
         from stable_baselines3 import PPO
     except ImportError as e:  # the [train] extra is not installed
@@ -115,9 +186,10 @@ def load_model(path: str | Path):
     return model, obs_rms, clip_obs, train_config
 
 
-def load_learned_policy(path: str | Path) -> Callable:
-    """A policy factory ``env -> LearnedPolicy`` (the model is loaded once, now)."""
-    model, obs_rms, clip_obs, _ = load_model(path)
+def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
+    """A policy factory ``env -> LearnedPolicy`` (the model is verified and loaded once, now;
+    ``trust`` as in ``load_model``)."""
+    model, obs_rms, clip_obs, _ = load_model(path, trust)
     label = Path(path).parent.name if Path(path).suffix == ".zip" else Path(path).name
 
     def factory(env) -> LearnedPolicy:

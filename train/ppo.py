@@ -16,9 +16,18 @@ steps, against 0.007 m and 9% for "proposed", so it is an option, not the defaul
 ``shield_penalty`` subtracts ``w * ||a_safe - a_proposed||`` from the reward, which teaches the
 policy to propose actions the shield need not correct (default 0.1; 0 turns it off).
 
-Checkpoints (every ``checkpoint_every`` steps, at rollout boundaries, written atomically) hold
-the model with its optimiser, the normalisation statistics, the env state and every random
-generator, so ``--resume`` continues exactly where the checkpoint left off.
+Checkpoints (every ``checkpoint_every`` steps, at rollout boundaries) hold the model with its
+optimiser, the normalisation statistics, the env state, every random generator and
+``eval.csv`` as it stood, so ``--resume`` continues exactly where the checkpoint left off. Each
+is a folder whose signed manifest (``visform_env.io.write_manifest``: SHA-256 of every file,
+the step, the training wall time so far) is written last; the one before it is kept as
+``checkpoint.prev`` until the new one is complete. Resume verifies the manifest before it
+unpickles anything and falls back to the previous checkpoint if the last one does not match
+(a kill between two files, a truncated or replaced file), so a kill at any moment loses at
+most the steps since the last complete checkpoint, and ``eval.csv`` (evaluations on a
+schedule of absolute steps) and ``summary.json`` come out as in an uninterrupted run. A run
+killed before its first checkpoint has nothing to resume; the same command without
+``--resume`` starts it again.
 """
 
 from __future__ import annotations
@@ -28,7 +37,9 @@ import json
 import math
 import pickle
 import random
+import shutil
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,9 +47,29 @@ from typing import Any
 import numpy as np
 
 from visform_env.config import ScenarioConfig, load_scenario
-from visform_env.io import as_stored, atomic_write, write_json, write_text
+from visform_env.io import (
+    ManifestError,
+    as_stored,
+    atomic_write,
+    read_manifest,
+    write_json,
+    write_manifest,
+    write_text,
+)
 
 CHECKPOINT = "checkpoint"
+#: The checkpoint before the last, kept until a new one is complete.
+PREVIOUS = "checkpoint.prev"
+#: What a checkpoint folder holds besides its manifest (and ``eval.csv`` once there is one).
+CHECKPOINT_FILES = ("model.zip", "vecnormalize.pkl", "env.pkl", "returns.npy", "rng.pkl")
+#: What a trained policy is; the run folder's manifest covers these and ``config.json``.
+POLICY_FILES = ("model.zip", "vecnormalize.pkl")
+#: Attribute on the model carrying the training wall time so far (s) into a checkpoint.
+_WALL = "_visform_wall_s"
+
+
+class CheckpointWarning(UserWarning):
+    """The last checkpoint was refused and an earlier one is used."""
 
 
 @dataclass(frozen=True)
@@ -142,7 +173,18 @@ def make_vec_env(cfg: TrainConfig, scenario: ScenarioConfig):
 # ----------------------------------------------------------------------------- callbacks
 
 
-def _callbacks(cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step: int):
+def _first_due(start: int, every: int, rollout: int, minimum: int) -> int:
+    """The smallest multiple of ``every``, at least ``minimum``, that a rollout boundary at or
+    after ``start`` (boundaries ``rollout`` apart) reaches first: the schedule of a run that
+    was never interrupted, so a resumed run evaluates at the same steps."""
+    m = max(minimum, (start - rollout) // every + 1)
+    return m * every
+
+
+def _callbacks(
+    cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step: int, clock=None,
+    resumed: bool = False,
+):  # fmt: skip
     from stable_baselines3.common.callbacks import BaseCallback
 
     class AppliedAction(BaseCallback):
@@ -170,14 +212,23 @@ def _callbacks(cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step
     class Periodic(BaseCallback):
         """Checkpoints and evaluation at rollout boundaries (a consistent state to resume)."""
 
-        def __init__(self):
-            super().__init__()
-            self.next_ckpt = start_step
-            self.next_eval = start_step + cfg.eval_every if cfg.eval_every else None
+        def _on_training_start(self) -> None:
+            rollout = self.model.n_steps * self.model.n_envs
+            # a fresh run checkpoints at once; a resumed one has its checkpoint at start_step
+            self.next_ckpt = (
+                start_step // cfg.checkpoint_every * cfg.checkpoint_every + cfg.checkpoint_every
+                if resumed and cfg.checkpoint_every
+                else start_step
+            )
+            self.next_eval = (
+                _first_due(start_step, cfg.eval_every, rollout, 1) if cfg.eval_every else None
+            )
 
         def _on_rollout_start(self) -> None:
             n = self.model.num_timesteps
             if cfg.checkpoint_every and n >= self.next_ckpt:
+                if clock is not None:
+                    setattr(self.model, _WALL, clock())
                 save_checkpoint(self.model, out / CHECKPOINT)
                 while self.next_ckpt <= n:
                     self.next_ckpt += cfg.checkpoint_every
@@ -210,17 +261,28 @@ def save_policy(model, folder: Path):
     """What a trained policy is: ``model.zip`` and its ``vecnormalize.pkl``, each atomic;
     returns the VecNormalize."""
     vn = model.get_env()
-    atomic_write(folder / "model.zip", lambda fh: model.save(fh), mode="wb")
+    atomic_write(folder / "model.zip", lambda fh: model.save(fh, exclude=[_WALL]), mode="wb")
     atomic_write(folder / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
     return vn
 
 
 def save_checkpoint(model, folder: Path) -> None:
-    """Model (with optimiser), VecNormalize, env state and RNG states; each file atomic, the
-    manifest last, so a checkpoint is complete exactly when its manifest says so."""
+    """Model (with optimiser), VecNormalize, env state, RNG states and the run's ``eval.csv``
+    (``folder.parent``) into a fresh ``folder``, the signed manifest last, so a checkpoint is
+    complete exactly when its manifest matches. A complete checkpoint already in ``folder`` is
+    kept as ``checkpoint.prev`` until then."""
     import torch
 
-    folder.mkdir(parents=True, exist_ok=True)
+    prev = folder.with_name(PREVIOUS)
+    if folder.is_dir():
+        try:
+            read_manifest(folder, CHECKPOINT_FILES)
+        except ManifestError:  # an incomplete write: the previous checkpoint is the good one
+            shutil.rmtree(folder)
+        else:
+            shutil.rmtree(prev, ignore_errors=True)
+            folder.rename(prev)
+    folder.mkdir(parents=True)
     vn = save_policy(model, folder)
     atomic_write(folder / "env.pkl", lambda fh: pickle.dump(vn.venv, fh), "wb")
     atomic_write(folder / "returns.npy", lambda fh: np.save(fh, vn.returns), "wb")
@@ -230,32 +292,88 @@ def save_checkpoint(model, folder: Path) -> None:
         "python": random.getstate(),
     }
     atomic_write(folder / "rng.pkl", lambda fh: pickle.dump(rng, fh), "wb")
-    write_json(
-        folder / "manifest.json", {"num_timesteps": int(model.num_timesteps), "time": time.time()}
-    )
+    names = list(CHECKPOINT_FILES)
+    evals = folder.parent / "eval.csv"
+    if evals.is_file():  # the evaluations before this step (those at it come after)
+        text = evals.read_bytes()
+        atomic_write(folder / "eval.csv", lambda fh: fh.write(text), "wb")
+        names.append("eval.csv")
+    write_manifest(
+        folder, names, num_timesteps=int(model.num_timesteps),
+        wall_time_s=float(getattr(model, _WALL, 0.0)), time=time.time(),
+    )  # fmt: skip
 
 
-def load_checkpoint(folder: Path):
+def latest_checkpoint(out: Path, trust: bool = False) -> tuple[Path, dict]:
+    """``(folder, manifest)`` of the newest checkpoint of run ``out`` that matches its
+    manifest (``checkpoint``, else ``checkpoint.prev`` with a ``CheckpointWarning`` saying why
+    the last one was refused); ``ValueError`` naming each refused file if there is none.
+    ``trust`` accepts a manifest signed elsewhere (the files must still match it)."""
+    reasons = []
+    for name in (CHECKPOINT, PREVIOUS):
+        folder = out / name
+        if name == PREVIOUS and not folder.is_dir():
+            continue
+        try:
+            manifest = read_manifest(folder, CHECKPOINT_FILES, trust=trust)
+        except ManifestError as e:
+            reasons.append(str(e))
+            continue
+        if reasons:
+            warnings.warn(
+                f"the last checkpoint is refused ({reasons[0]}); resuming from the previous "
+                f"one, {str(folder)!r} (step {manifest['num_timesteps']})",
+                CheckpointWarning,
+                stacklevel=2,
+            )
+        return folder, manifest
+    hint = ""
+    if not (out / CHECKPOINT).exists() and not (out / PREVIOUS).exists():
+        hint = (
+            "; the run stopped before its first checkpoint, so there is nothing to resume: "
+            "run the same command without --resume to start it again"
+        )
+    raise ValueError(f"--resume {str(out)!r}: no complete checkpoint: " + "; ".join(reasons) + hint)
+
+
+def load_checkpoint(folder: Path, trust: bool = False):
+    """The model of the checkpoint in ``folder``, with its env, statistics and the global
+    RNG states restored; the manifest is verified (and, unless ``trust``, its signature)
+    before anything is unpickled."""
     import torch
     from stable_baselines3 import PPO
 
-    manifest = folder / "manifest.json"
-    if not manifest.is_file():
-        raise ValueError(f"no complete checkpoint in {str(folder)!r} (missing manifest.json)")
-    with (folder / "env.pkl").open("rb") as fh:
-        venv = pickle.load(fh)
-    with (folder / "vecnormalize.pkl").open("rb") as fh:
-        vn = pickle.load(fh)
-    vn.set_venv(venv)
-    # VecNormalize does not pickle its running returns, and set_venv zeroes them
-    vn.returns = np.load(folder / "returns.npy")
-    # keep the episodes in flight: the checkpoint holds the env state and the last observation
-    model = PPO.load(folder / "model.zip", env=vn, device="cpu", force_reset=False)
-    with (folder / "rng.pkl").open("rb") as fh:
-        rng = pickle.load(fh)
-    torch.set_rng_state(rng["torch"])
-    np.random.set_state(rng["numpy"])
-    random.setstate(rng["python"])
+    manifest = read_manifest(folder, CHECKPOINT_FILES, trust=trust)
+
+    def unpickle(name):
+        with (folder / name).open("rb") as fh:
+            return pickle.load(fh)
+
+    def damaged(name, e):
+        return ValueError(f"checkpoint file {str(folder / name)!r} cannot be read: "
+                          f"{type(e).__name__}: {e}")  # fmt: skip
+
+    name = "env.pkl"
+    try:
+        venv = unpickle(name)
+        name = "vecnormalize.pkl"
+        vn = unpickle(name)
+        vn.set_venv(venv)
+        # VecNormalize does not pickle its running returns, and set_venv zeroes them
+        name = "returns.npy"
+        vn.returns = np.load(folder / name)
+        # keep the episodes in flight: the checkpoint holds the env state and the last
+        # observation
+        name = "model.zip"
+        model = PPO.load(folder / name, env=vn, device="cpu", force_reset=False)
+        name = "rng.pkl"
+        rng = unpickle(name)
+        torch.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["python"])
+    except Exception as e:  # matches its manifest, yet unreadable: another library version
+        raise damaged(name, e) from e
+    setattr(model, _WALL, float(manifest.get("wall_time_s", 0.0)))
     return model
 
 
@@ -319,7 +437,7 @@ def train_config_from(
         saved = Path(saved)
         if not saved.is_file():
             raise ValueError(f"--resume: {str(saved.parent)!r} has no config.json; not a run")
-        data = json.loads(saved.read_text())["train"]
+        data = read_run_config(saved)["train"]
         data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         cfg = TrainConfig(**data)
     else:
@@ -338,9 +456,30 @@ def train_config_from(
     return dataclasses.replace(cfg, **changes)
 
 
-def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True):
-    """Train (or continue) into ``out``; returns the final model. Ctrl-C keeps the last
-    checkpoint and says how to continue."""
+def read_run_config(path: Path) -> dict:
+    """A run's ``config.json``; a damaged one is a ``ValueError`` naming it."""
+    try:
+        data = json.loads(Path(path).read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{str(path)!r} is damaged (not valid JSON: {e})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
+        raise ValueError(f"{str(path)!r} is not a visform training config (no 'train' table)")
+    return data
+
+
+def _holds_a_run(out: Path) -> bool:
+    """More than a ``config.json`` (a run killed before its first checkpoint holds nothing
+    else worth keeping, and may be started again)."""
+    return any((out / n).exists() for n in (CHECKPOINT, PREVIOUS, "model.zip", "summary.json"))
+
+
+def train(
+    cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
+    trust: bool = False,
+):  # fmt: skip
+    """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
+    checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
+    resumes a run whose checkpoint was signed elsewhere (a copied folder)."""
     import torch
     from stable_baselines3 import PPO
 
@@ -348,11 +487,12 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
     scenario = cfg.scenario_config()
     resolved = {"train": cfg.to_dict(), "scenario": scenario.to_dict()}
     torch.set_num_threads(cfg.torch_threads)
+    resumed_at = None
     if resume:
         saved = out / "config.json"
         if not saved.is_file():
             raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
-        old = json.loads(saved.read_text())
+        old = read_run_config(saved)
         mine = as_stored(resolved)  # as config.json holds it
         diff = _config_diff(old, mine, ignore={"train.timesteps"})
         if diff:
@@ -360,13 +500,25 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
                 f"--resume {str(out)!r}: that run used a different configuration: "
                 + "; ".join(diff)
             )
-        model = load_checkpoint(out / CHECKPOINT)
+        folder, manifest = latest_checkpoint(out, trust)
+        model = load_checkpoint(folder) if not trust else load_checkpoint(folder, trust=True)
+        resumed_at = int(model.num_timesteps)
+        done = _finished_summary(out, resumed_at, cfg.timesteps)
+        if done is not None:  # a finished run: nothing to add, nothing to rewrite
+            return model, done
+        # the evaluations before the checkpoint, as they stood when it was written
+        evals = folder / "eval.csv"
+        if evals.is_file():
+            write_text(out / "eval.csv", evals.read_text())
+        else:
+            (out / "eval.csv").unlink(missing_ok=True)
     else:
-        if (out / "config.json").exists():
+        if (out / "config.json").exists() and _holds_a_run(out):
             raise ValueError(
                 f"{str(out)!r} already holds a training run; use --resume or another --out"
             )
         out.mkdir(parents=True, exist_ok=True)
+        (out / "eval.csv").unlink(missing_ok=True)  # a run killed before its first checkpoint
         env = make_vec_env(cfg, scenario)
         model = PPO(
             "MlpPolicy",
@@ -390,8 +542,14 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
     write_json(out / "config.json", resolved)
     start = int(model.num_timesteps)
     remaining = cfg.timesteps - start
-    callbacks = _callbacks(cfg, out, scenario, start)
+    # training wall time across sessions: what the checkpoint had, plus this session's
+    before = float(getattr(model, _WALL, 0.0))
     t0 = time.perf_counter()
+
+    def clock() -> float:
+        return before + time.perf_counter() - t0
+
+    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume)
     interrupted = False
     try:
         if remaining > 0:
@@ -404,27 +562,33 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
             )
     except KeyboardInterrupt:
         interrupted = True
-    wall = time.perf_counter() - t0
+    wall = clock()
     if interrupted:
-        manifest = out / CHECKPOINT / "manifest.json"
-        if not manifest.is_file():
+        try:
+            with warnings.catch_warnings():  # which one is said below
+                warnings.simplefilter("ignore", CheckpointWarning)
+                _, manifest = latest_checkpoint(out, trust=True)
+        except ValueError:
             raise KeyboardInterrupt(
                 f"interrupted at step {model.num_timesteps}; no checkpoint was written "
-                "(checkpoint_every=0), so there is nothing to resume from"
-            )
-        done = json.loads(manifest.read_text())["num_timesteps"]
+                "(checkpoint_every=0, or before the first), so there is nothing to resume from"
+            ) from None
         raise KeyboardInterrupt(
-            f"interrupted at step {model.num_timesteps}; the last checkpoint (step {done}) is in "
-            f"{out / CHECKPOINT}; continue with: visform train --resume {out}"
+            f"interrupted at step {model.num_timesteps}; the last checkpoint (step "
+            f"{manifest['num_timesteps']}) is in {out / CHECKPOINT}; continue with: visform "
+            f"train --resume {out}"
         )
-    save_checkpoint(model, out / CHECKPOINT)
+    setattr(model, _WALL, wall)
+    if int(model.num_timesteps) != resumed_at:  # else it is the checkpoint just loaded
+        save_checkpoint(model, out / CHECKPOINT)
     vn = save_policy(model, out)
+    write_manifest(out, [*POLICY_FILES, "config.json"], num_timesteps=int(model.num_timesteps))
     final = evaluate_during_training(model, cfg, scenario, out)
     venv = vn.venv
     summary = {
         "num_timesteps": int(model.num_timesteps),
         "wall_time_s": wall,
-        "steps_per_second": (model.num_timesteps - start) / max(wall, 1e-9),
+        "steps_per_second": model.num_timesteps / max(wall, 1e-9),
         "train_violations": int(venv.violations),
         "train_violation_rate": venv.violations / max(1, venv.steps),
         "final_eval": final,
@@ -436,11 +600,28 @@ def train(cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar:
     return model, summary
 
 
+def _finished_summary(out: Path, step: int, timesteps: int) -> dict | None:
+    """The summary of a run that finished at ``step`` (its last checkpoint) and whose files
+    are all there, else None (it still has to train, or to finish writing)."""
+    path = out / "summary.json"
+    if step < timesteps or not path.is_file() or not (out / "training_curve.png").is_file():
+        return None
+    try:
+        summary = json.loads(path.read_text())
+        read_manifest(out, POLICY_FILES, trust=True)
+    except (ValueError, UnicodeDecodeError):  # damaged: write them again
+        return None
+    if not isinstance(summary, dict) or summary.get("num_timesteps") != step:
+        return None
+    return summary
+
+
 def train_run(
-    cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True
-) -> dict:
+    cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
+    trust: bool = False,
+) -> dict:  # fmt: skip
     """``train`` for the command line: returns the summary only."""
-    return train(cfg, out, resume=resume, progress_bar=progress_bar)[1]
+    return train(cfg, out, resume=resume, progress_bar=progress_bar, trust=trust)[1]
 
 
 def _schedule(cfg: TrainConfig):

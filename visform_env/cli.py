@@ -22,6 +22,13 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
+TrustOpt = Annotated[
+    bool,
+    typer.Option(
+        "--trust-model",
+        help="load a model not verified as shipped or trained here (its pickles can run code)",
+    ),
+]
 
 
 def _fail(msg: str) -> None:
@@ -29,12 +36,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _policy(policy: str, shield: bool, seed: int):
+def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
     """``baselines.registry.resolve_policy``, its errors as a CLI error."""
     from baselines.registry import resolve_policy
 
     try:
-        return resolve_policy(policy, shield, seed)
+        return resolve_policy(policy, shield, seed, trust)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
 
@@ -69,6 +76,7 @@ def render(
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
     every: Annotated[int, typer.Option(help="render every n-th step")] = 2,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
 ) -> None:
     """Write an animation (GIF) of one episode, random actions by default."""
     from safety.shield import SafetyShield
@@ -80,7 +88,7 @@ def render(
     if every < 1 or steps < 0:
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
-    factory, shielded, _ = _policy(policy, shield, seed)
+    factory, shielded, _ = _policy(policy, shield, seed, trust_model)
     env = FormationEnv(cfg, render_mode="rgb_array")
     if shielded:
         env = SafetyShield(env)
@@ -112,6 +120,7 @@ def run(
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/run"),
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
 ) -> None:
@@ -121,7 +130,7 @@ def run(
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     from tqdm import tqdm
 
     with tqdm(total=cfg.episode.steps, desc=f"{label} on {cfg.name}", unit="step") as bar:
@@ -192,6 +201,7 @@ def train(
     out: Annotated[Path, typer.Option("--out", "-o", help="run folder")] = Path("runs/ppo"),
     resume: Annotated[Path | None, typer.Option(help="continue the run in this folder")] = None,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     hp: Annotated[
         list[str] | None,
         typer.Option("--hp", help="a train.TrainConfig field: name=value (repeatable)"),
@@ -216,7 +226,8 @@ def train(
                 hp=hp or (),
             )
         _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
-        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
+        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress,
+                            trust=trust_model)  # fmt: skip
     except KeyboardInterrupt as e:
         typer.secho(str(e) or "interrupted", err=True, fg="yellow")
         raise typer.Exit(130) from None
@@ -240,6 +251,7 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
     seed: Annotated[int, typer.Option(help="first seed")] = 10_000,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="write metrics.json")] = None,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
@@ -250,7 +262,7 @@ def evaluate(
     if episodes < 1:
         _fail(f"--episodes: expected >= 1, got {episodes}")
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     seeds = list(range(seed, seed + episodes))
     rec = rollout(cfg, factory, seeds, shield=shielded)
     per = [episode_metrics(rec, b) for b in range(episodes)]
@@ -342,6 +354,7 @@ def benchmark(
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
@@ -368,6 +381,7 @@ def benchmark(
             sweeps=tuple(sweeps) if sweeps else None,
             sweep_scenario=sweep_scenario,
             sets=tuple(sets or ()),
+            trust_models=trust_model,
         )
         rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=note)
     except KeyboardInterrupt:
