@@ -20,6 +20,14 @@ acceleration over a step, the last linearisation's error, the velocity estimate'
 
 Infeasibility never raises: the QP softens the CBF rows with a slack (actuator bounds stay
 hard, ``safety.qp``) and reports it. A leader out of view gives no row and is reported.
+
+Input the filter cannot use. Arrays of the wrong shape or of a non-numeric dtype are a
+``ValueError`` naming the expected shape, before any compiled code reads them. A follower whose
+proposed action is not finite, or whose observation is not finite or lies outside the
+observation space (``visform_env.core.observation_bounds``: a pixel beyond the image cannot
+come from the camera), gets status ``INVALID`` and the braking input ``clip((0, 0), lb, ub)``,
+no rows and zero slack and barriers; its frame reaches the tracker as a frame without
+detections (as a dropped frame would). The other followers are unaffected.
 """
 
 from __future__ import annotations
@@ -39,6 +47,7 @@ from safety.barrier import (
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
+from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.dynamics import step_terms
 from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
 from visform_env.jit import chunk_count, njit, prange
@@ -136,6 +145,63 @@ class SafetyFilter:
         truth: tuple[np.ndarray, np.ndarray] | None = None,
         visible: np.ndarray | None = None,
     ) -> FilterResult:
+        proposed = action
+        obs, action, bad = self._checked(obs, action, truth, visible)
+        res = self._filter(obs, action, truth, visible)
+        if bad is not None:
+            self._brake(res, bad, proposed)
+        return res
+
+    def _checked(self, obs, action, truth, visible):
+        """Shapes and dtypes (a ``ValueError``), then the followers whose input is unusable:
+        ``(obs, action, bad)`` with those followers' entries made harmless, ``bad`` their
+        flattened indices (None if there are none)."""
+        bs = self.batch_shape
+        obs = _real("obs", obs, bs + (OBS_DIM,), bs)
+        action = _real("action", action, bs + (2,), bs)
+        if truth is not None:
+            if not isinstance(truth, (tuple, list)) or len(truth) != 2:
+                raise ValueError("filter: truth must be a pair (rel_body, vel)")
+            _real("truth rel_body", truth[0], bs + (2, 2), bs)
+            _real("truth vel", truth[1], bs + (2, 2), bs)
+        if visible is not None:
+            _real("visible", visible, bs + (2,), bs)
+        flat_obs, flat_act = obs.reshape(-1, OBS_DIM), action.reshape(-1, 2)
+        with np.errstate(invalid="ignore"):  # NaN compares False: it is caught as not finite
+            inside = (flat_obs >= _OBS_LOW) & (flat_obs <= _OBS_HIGH)
+        bad = ~(inside.all(axis=1) & np.isfinite(flat_act).all(axis=1))
+        if not bad.any():
+            return obs, action, None
+        obs, action = obs.copy(), action.copy()
+        o, a = obs.reshape(-1, OBS_DIM), action.reshape(-1, 2)
+        # the frame as one without detections; what is still finite and in range stays
+        o[bad] = np.where(inside[bad] & np.isfinite(o[bad]), o[bad], 0.0)
+        for s_ in range(2):
+            o[bad, s_ * SLOT_FEATURES : s_ * SLOT_FEATURES + 3] = 0.0
+        a[bad] = 0.0
+        return obs, action, np.flatnonzero(bad)
+
+    def _brake(self, res: FilterResult, bad: np.ndarray, proposed) -> None:
+        """The documented answer to unusable input, for the followers ``bad`` (``proposed``:
+        the actions as given, reported as ``u_nominal``)."""
+        lb, ub = np.asarray(self.lb, float), np.asarray(self.ub, float)
+        brake = np.clip(0.0, lb, ub)
+        nb = len(self.batch_shape)
+        flat = {k: getattr(res, k).reshape((self._n,) + getattr(res, k).shape[nb:])
+                for k in ("action", "u_safe", "delta", "status", "slack", "rows", "barrier_est",
+                          "barrier_pred", "velocity_valid")}  # fmt: skip
+        flat["u_safe"][bad] = brake
+        flat["action"][bad] = np.clip(self.model.input_to_action(brake), -1.0, 1.0)
+        flat["status"][bad] = QPStatus.INVALID
+        u_nom = self.model.action_to_input(np.asarray(proposed, np.float64).reshape(-1, 2)[bad])
+        flat["delta"][bad] = np.sqrt(((brake - u_nom) ** 2).sum(axis=-1))
+        for k in ("slack", "barrier_est", "barrier_pred"):
+            flat[k][bad] = 0.0
+        flat["rows"][bad] = False
+        flat["velocity_valid"][bad] = False
+        res.u_nominal.reshape(self._n, 2)[bad] = u_nom
+
+    def _filter(self, obs, action, truth, visible) -> FilterResult:
         opt, model = self.options, self.model
         meas = decode_observation(obs, model)
         track = self.tracker.update(meas)
@@ -252,6 +318,24 @@ QP_TOL = 1e-9
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=dtype)
+
+
+#: The observation space with room for float32 rounding at its edges.
+_OBS_LOW, _OBS_HIGH = (b.astype(np.float64) + 1e-5 * d
+                       for b, d in zip(observation_bounds(), (-1, 1), strict=True))  # fmt: skip
+
+
+def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` as float64 of exactly ``shape``, else a ``ValueError`` saying what was expected."""
+    arr = np.asarray(x)
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"filter: {name} must hold real numbers, got dtype {arr.dtype}")
+    if arr.shape != shape:
+        raise ValueError(
+            f"filter: {name} has shape {arr.shape}; expected {shape} (the filter's batch_shape "
+            f"{batch_shape} + {shape[len(batch_shape) :]})"
+        )
+    return arr.astype(np.float64, copy=False) if arr.dtype.kind == "f" else arr.astype(np.float64)
 
 
 # ----------------------------------------------------------------------------- kernels

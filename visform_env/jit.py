@@ -10,12 +10,18 @@ Compiled kernels are cached per machine. Numba keys a cache entry on the file of
 itself, not on the functions it inlines from other files, so an edited relation could leave a
 stale kernel behind; the cache therefore lives in a folder named by a hash of all the sources
 that hold compiled code (unless ``NUMBA_CACHE_DIR`` is set).
+
+A damaged cache entry (a truncated ``.nbi`` index or ``.nbc`` data file, say from a process
+killed while the disk was full) would make every later process die inside numba. Loading an
+entry is therefore guarded: an entry that cannot be read is removed, with a one-line notice on
+stderr, and the function compiles again as on a cache miss.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from functools import partial
 from pathlib import Path
 
@@ -43,6 +49,57 @@ import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
 # made a parallel kernel 20x slower here, while TBB and workqueue lost nothing.
 if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
     numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
+
+
+def _discard(path: str, error: BaseException) -> None:
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+    sys.stderr.write(
+        f"visform: removed a damaged numba cache file {path} ({type(error).__name__}: "
+        f"{error}); compiling again\n"
+    )
+
+
+def _guard_cache_loading() -> None:
+    """Make a damaged cache entry a cache miss (see the module notes)."""
+    from numba.core import caching
+
+    files, cache = caching.IndexDataCacheFile, caching.Cache
+    if getattr(cache.load_overload, "_visform_guarded", False):
+        return
+    load_index, load_data, load_overload = files._load_index, files._load_data, cache.load_overload
+
+    def _load_index(self):
+        try:
+            return load_index(self)
+        except Exception as e:  # unpickling a damaged file raises many kinds
+            _discard(self._index_path, e)
+            return {}
+
+    def _load_data(self, name):
+        try:
+            return load_data(self, name)
+        except OSError:  # a vanished file: numba treats it as a miss itself
+            raise
+        except Exception as e:
+            _discard(self._data_path(name), e)
+            return None
+
+    def guarded_load_overload(self, sig, target_context):
+        try:
+            return load_overload(self, sig, target_context)
+        except Exception as e:  # read, but not rebuilt: drop the function's index
+            _discard(self._cache_file._index_path, e)
+            return None
+
+    guarded_load_overload._visform_guarded = True
+    files._load_index, files._load_data = _load_index, _load_data
+    cache.load_overload = guarded_load_overload
+
+
+_guard_cache_loading()
 
 #: compile once per machine and source version, release the GIL, strict IEEE maths
 njit = partial(numba.njit, cache=True, nogil=True, fastmath=False)
