@@ -328,6 +328,8 @@ def latest_checkpoint(out: Path, trust: bool = False) -> tuple[Path, dict]:
             )
         return folder, manifest
     hint = ""
+    if any("not written by visform on this account" in r for r in reasons):
+        hint = "; if you trust where this run came from, resume with --trust-model"
     if not (out / CHECKPOINT).exists() and not (out / PREVIOUS).exists():
         hint = (
             "; the run stopped before its first checkpoint, so there is nothing to resume: "

@@ -1,0 +1,559 @@
+"""Faults and hostile input (issue 12): checkpoints killed at every file boundary or damaged
+afterwards, pickles that would run code, input the safety filter cannot use, a damaged
+compile cache. Seeded and short: tiny training runs (paper_single, 4 copies, 256 steps a
+rollout, 768 steps in all), a throw-away numba cache in a subprocess."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import textwrap
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safety.filter import SafetyFilter
+from safety.qp import QPStatus
+from visform_env.config import load_scenario
+from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# ============================================================================ checkpoints
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("stable_baselines3")
+
+import train.ppo as ppo  # noqa: E402
+from train.policy import ModelError, load_model  # noqa: E402
+from train.ppo import CHECKPOINT, PREVIOUS, CheckpointWarning, TrainConfig, train  # noqa: E402
+from visform_env.io import MANIFEST, ManifestError, write_manifest  # noqa: E402
+
+ROLLOUT = 4 * 64
+N = 3 * ROLLOUT  # checkpoints at 0, 256, 512 and the final one at 768
+K = 2 * ROLLOUT  # the checkpoint the faults hit: the one that rotates a complete one away
+CKPT_NAMES = ("model.zip", "vecnormalize.pkl", "env.pkl", "returns.npy", "rng.pkl", "eval.csv",
+              MANIFEST)  # fmt: skip
+TIMING = ("wall_time_s", "steps_per_second")
+
+
+def tiny(**kw) -> TrainConfig:
+    base = {
+        "sets": ("initial.random=true", "episode.duration=2.0", "episode.lost_timeout=100.0"),
+        "shield": False,
+        "timesteps": N,
+        "copies": 4,
+        "n_steps": 64,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "eval_every": ROLLOUT,
+        "eval_episodes": 1,
+        "checkpoint_every": ROLLOUT,
+        "lr_schedule": "constant",
+    }
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _state(model) -> dict:
+    """What resuming must restore exactly."""
+    vn = model.get_env()
+    return {
+        "step": int(model.num_timesteps),
+        "params": {k: v.detach().clone() for k, v in model.policy.state_dict().items()},
+        "adam": [
+            {k: torch.as_tensor(v).clone() for k, v in s.items()}
+            for s in model.policy.optimizer.state_dict()["state"].values()
+        ],
+        "obs_mean": vn.obs_rms.mean.copy(),
+        "returns": vn.returns.copy(),
+        "poses": vn.venv.env.state.poses.copy(),
+        "last_obs": model._last_obs.copy(),
+        "torch_rng": torch.get_rng_state().clone(),
+        "numpy_rng": np.random.get_state()[1].copy(),
+    }
+
+
+def _assert_same_state(a: dict, b: dict) -> None:
+    assert a["step"] == b["step"]
+    for k in a["params"]:
+        assert torch.equal(a["params"][k], b["params"][k]), k
+    for x, y in zip(a["adam"], b["adam"], strict=True):
+        for k in x:
+            assert torch.equal(x[k], y[k]), k
+    for k in ("obs_mean", "returns", "poses", "last_obs", "numpy_rng"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert torch.equal(a["torch_rng"], b["torch_rng"])
+
+
+class _Killed(BaseException):
+    """A simulated SIGKILL: nothing in the training code catches it."""
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run (with the state at each checkpoint) and, from a second identical
+    run, the run folder as it stood at every file boundary of the checkpoint at step K:
+    before each directory operation and each file write, after the last, and in the middle of
+    each file write (a temporary file left behind, as a kill leaves it)."""
+    mp = pytest.MonkeyPatch()
+    states: dict[int, dict] = {}
+    save = ppo.save_checkpoint
+
+    def recording_save(model, folder):
+        save(model, folder)
+        states.setdefault(int(model.num_timesteps), _state(model))
+
+    mp.setattr(ppo, "save_checkpoint", recording_save)
+    whole = tmp_path_factory.mktemp("whole")
+    model, summary = train(tiny(), whole, progress_bar=False)
+    mp.undo()
+
+    snaps: list[tuple[str, Path]] = []
+    root = tmp_path_factory.mktemp("snapshots")
+    run = tmp_path_factory.mktemp("faulted")
+    active = []
+
+    def snap(label: str, tmp_file: str | None = None) -> None:
+        dest = root / f"{len(snaps):02d}"
+        shutil.copytree(run, dest)
+        if tmp_file:  # a kill during the write: the temporary file stays, the target does not
+            (dest / CHECKPOINT / f".{tmp_file}.killed.tmp").write_bytes(b"\x80\x04partial")
+        snaps.append((label, dest))
+
+    def hook(name, fn, key):
+        def wrapped(*args, **kwargs):
+            if active:
+                label = key(*args, **kwargs)
+                if label:
+                    snap(f"before {label}")
+                    if label.startswith("write "):
+                        snap(f"during {label}", label.split(" ", 1)[1])
+            return fn(*args, **kwargs)
+
+        return wrapped
+
+    ours = (CHECKPOINT, PREVIOUS)
+    mp.setattr(ppo, "atomic_write", hook("w", ppo.atomic_write,
+                                         lambda p, *a, **k: f"write {p.name}"))  # fmt: skip
+    mp.setattr(ppo, "write_manifest", hook("m", ppo.write_manifest,
+                                           lambda f, *a, **k: f"write {MANIFEST}"))  # fmt: skip
+    mp.setattr(shutil, "rmtree", hook("r", shutil.rmtree,
+                                      lambda p, *a, **k: f"remove {Path(p).name}"
+                                      if Path(p).name in ours else None))  # fmt: skip
+    mp.setattr(Path, "rename", hook("n", Path.rename,
+                                    lambda p, *a, **k: f"rename {p.name}"
+                                    if p.name in ours else None))  # fmt: skip
+    mp.setattr(Path, "mkdir", hook("k", Path.mkdir,
+                                   lambda p, *a, **k: f"mkdir {p.name}"
+                                   if p.name in ours and not k.get("exist_ok") else None))
+
+    def faulted_save(model, folder):
+        active.append(int(model.num_timesteps) == K)
+        if not active[-1]:
+            active.clear()
+        save(model, folder)
+        if active:
+            active.clear()
+            snap("after the manifest")
+            raise _Killed
+
+    mp.setattr(ppo, "save_checkpoint", faulted_save)
+    with pytest.raises(_Killed):
+        train(tiny(), run, progress_bar=False)
+    mp.undo()
+    return {"folder": whole, "model": model, "summary": summary, "states": states,
+            "snapshots": snaps}  # fmt: skip
+
+
+def _resume_state(folder: Path) -> tuple[int, dict, list[str]]:
+    """Choose and load the checkpoint a resume would: (step, state, warnings)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CheckpointWarning)
+        chosen, manifest = ppo.latest_checkpoint(folder)
+        model = ppo.load_checkpoint(chosen)
+    msgs = [str(w.message) for w in caught if issubclass(w.category, CheckpointWarning)]
+    return int(manifest["num_timesteps"]), _state(model), msgs
+
+
+def _eval_steps(folder: Path) -> list[int]:
+    path = folder / "eval.csv"
+    if not path.is_file():
+        return []
+    return [int(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
+
+
+def test_a_kill_at_every_file_boundary_resumes_from_the_newest_complete_checkpoint(reference):
+    snaps, states = reference["snapshots"], reference["states"]
+    labels = [label for label, _ in snaps]
+    # the write of checkpoint K: remove checkpoint.prev, move checkpoint there, a fresh folder,
+    # five state files, eval.csv, the manifest; each write also killed half-way
+    assert labels[:3] == [f"before remove {PREVIOUS}", f"before rename {CHECKPOINT}",
+                          f"before mkdir {CHECKPOINT}"]  # fmt: skip
+    writes = [name for name in CKPT_NAMES]
+    assert [lb for lb in labels if lb.startswith("before write")] == [
+        f"before write {n}" for n in writes
+    ]
+    assert len(snaps) == 3 + 2 * len(writes) + 1 == 18
+    for label, folder in snaps:
+        step, state, msgs = _resume_state(folder)
+        # only once its manifest is written is the new checkpoint the one to resume from
+        want = K if label == "after the manifest" else K - ROLLOUT
+        assert step == want, label
+        _assert_same_state(state, states[want])
+        # until checkpoint K-256 is moved aside it is the newest; from then until K's manifest,
+        # resume falls back to it, and says so, naming what it refused
+        fell_back = label not in labels[:2] and label != "after the manifest"
+        assert len(msgs) == int(fell_back), label
+        if fell_back:
+            assert str(folder / CHECKPOINT) in msgs[0] and "previous" in msgs[0]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "remove", "stale"])
+@pytest.mark.parametrize("name", CKPT_NAMES)
+def test_a_damaged_checkpoint_file_is_refused_by_name_and_the_previous_one_used(
+    reference, tmp_path, name, damage
+):
+    folder = tmp_path / "run"
+    shutil.copytree(reference["snapshots"][-1][1], folder)  # complete checkpoints at K and K-256
+    target = folder / CHECKPOINT / name
+    if damage == "truncate":
+        target.write_bytes(target.read_bytes()[: target.stat().st_size // 2])
+    elif damage == "remove":
+        target.unlink()
+    else:  # the file of the checkpoint before: a kill between two files of an older layout
+        older = folder / PREVIOUS / name
+        if not older.is_file():
+            pytest.skip(f"the checkpoint at {K - ROLLOUT} has no {name} (no evaluation yet)")
+        shutil.copy(older, target)
+    step, state, msgs = _resume_state(folder)
+    assert step == K - ROLLOUT
+    _assert_same_state(state, reference["states"][K - ROLLOUT])
+    assert len(msgs) == 1 and str(target) in msgs[0]
+    # with the previous checkpoint damaged as well, resume refuses, naming both
+    (folder / PREVIOUS / "rng.pkl").write_bytes(b"")
+    with pytest.raises(ValueError, match="no complete checkpoint") as exc:
+        ppo.latest_checkpoint(folder)
+    assert str(folder / PREVIOUS / "rng.pkl") in str(exc.value)
+
+
+def _resume_to_the_end(src: Path, dest: Path) -> tuple:
+    shutil.copytree(src, dest)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CheckpointWarning)
+        return train(tiny(), dest, resume=True, progress_bar=False)
+
+
+@pytest.mark.parametrize("at", ["before rename checkpoint", "during write model.zip",
+                                "after the manifest"])  # fmt: skip
+def test_after_a_kill_and_resume_the_run_equals_the_uninterrupted_one(reference, tmp_path, at):
+    src = dict(reference["snapshots"])[at]
+    model, summary = _resume_to_the_end(src, tmp_path / "run")
+    ref = reference["folder"]
+    for k, v in reference["model"].policy.state_dict().items():
+        assert torch.equal(v, model.policy.state_dict()[k]), k
+    # the evaluations: the same steps, none lost, none twice, the same numbers
+    assert _eval_steps(ref) == [ROLLOUT, 2 * ROLLOUT, N]
+    assert (tmp_path / "run" / "eval.csv").read_text() == (ref / "eval.csv").read_text()
+    want = {k: v for k, v in reference["summary"].items() if k not in TIMING}
+    assert {k: v for k, v in summary.items() if k not in TIMING} == want
+    assert summary["steps_per_second"] > 0 and summary["wall_time_s"] > 0
+    on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert on_disk["num_timesteps"] == N and on_disk["final_eval"] == want["final_eval"]
+
+
+def test_resuming_a_finished_run_changes_nothing(reference, tmp_path):
+    folder = tmp_path / "run"
+    shutil.copytree(reference["folder"], folder)
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    model, summary = train(tiny(), folder, resume=True, progress_bar=False)
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
+    assert summary == reference["summary"] and summary["steps_per_second"] > 0
+    assert int(model.num_timesteps) == N
+
+
+def test_a_run_killed_before_its_first_checkpoint_is_restartable(reference, tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    shutil.copy(reference["folder"] / "config.json", folder / "config.json")
+    with pytest.raises(ValueError, match="before its first checkpoint.*without --resume"):
+        train(tiny(), folder, resume=True, progress_bar=False)
+    _, summary = train(tiny(), folder, progress_bar=False)  # the same command, again
+    assert (folder / "eval.csv").read_text() == (reference["folder"] / "eval.csv").read_text()
+    assert summary["final_eval"] == reference["summary"]["final_eval"]
+
+
+@pytest.mark.parametrize("name", ["model.zip", "vecnormalize.pkl", "config.json"])
+def test_truncated_run_files_give_one_error_naming_the_file(reference, tmp_path, name):
+    folder = tmp_path / "run"
+    shutil.copytree(reference["folder"], folder)
+    path = folder / name
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    if name == "config.json":
+        with pytest.raises(ValueError, match="damaged") as exc:
+            train(tiny(), folder, resume=True, progress_bar=False)
+        with pytest.raises(ValueError, match="damaged"):
+            ppo.train_config_from(path)
+    else:
+        with pytest.raises(ModelError) as exc:
+            load_model(folder / "model.zip")
+    assert str(path) in str(exc.value)
+    assert "Unpickling" not in str(exc.value) and "AssertionError" not in str(exc.value)
+
+
+# ============================================================================ trust
+
+
+class _Payload:
+    """Unpickling this writes a marker file: what a hostile pickle could do instead."""
+
+    def __init__(self, marker: Path):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"with open({self.marker!r}, 'w') as fh: fh.write('ran')",))
+
+
+def _hostile_folder(reference, tmp_path: Path, where: str) -> tuple[Path, Path]:
+    """A copy of a trained model's folder with a payload in ``vecnormalize.pkl`` or in the
+    cloudpickled learning-rate schedule inside ``model.zip``, and a manifest that matches
+    the files (anyone can write one) but was not signed on this account."""
+    folder, marker = tmp_path / "elsewhere", tmp_path / "marker"
+    folder.mkdir()
+    for n in ("model.zip", "vecnormalize.pkl", "config.json"):
+        shutil.copy(reference["folder"] / n, folder / n)
+    blob = pickle.dumps(_Payload(marker))
+    if where == "vecnormalize.pkl":
+        (folder / where).write_bytes(blob)
+    else:
+        with zipfile.ZipFile(reference["folder"] / "model.zip") as z:
+            items = {n: z.read(n) for n in z.namelist()}
+        data = json.loads(items["data"])
+        data["lr_schedule"][":serialized:"] = base64.b64encode(blob).decode()
+        items["data"] = json.dumps(data).encode()
+        with zipfile.ZipFile(folder / "model.zip", "w") as z:
+            for n, b in items.items():
+                z.writestr(n, b)
+    write_manifest(folder, ["model.zip", "vecnormalize.pkl", "config.json"], sign=False)
+    return folder, marker
+
+
+@pytest.mark.parametrize("where", ["vecnormalize.pkl", "model.zip"])
+def test_a_pickle_payload_in_an_untrusted_model_is_not_run(reference, tmp_path, where):
+    from typer.testing import CliRunner
+
+    from visform_env.cli import app
+
+    folder, marker = _hostile_folder(reference, tmp_path, where)
+    with pytest.raises(ModelError, match="--trust-model"):
+        load_model(folder / "model.zip")
+    (folder / MANIFEST).unlink()  # no manifest at all: the same
+    with pytest.raises(ModelError, match="--trust-model"):
+        load_model(folder)
+    runner = CliRunner()
+    model = str(folder / "model.zip")
+    for args in (["run", "--policy", model, "--set", "episode.duration=1"],
+                 ["evaluate", "--policy", model, "--episodes", "1"],
+                 ["benchmark", "--policies", model, "--scenarios", "paper_single",
+                  "--episodes", "1", "--sweeps", "none", "--jobs", "1"]):  # fmt: skip
+        res = runner.invoke(app, [*args, "--out", str(tmp_path / args[0])])
+        assert res.exit_code == 2, res.output
+        assert "--trust-model" in res.stderr and "Traceback" not in res.output
+    assert not marker.exists(), "the payload ran"
+    # the flag is what opens it (and the payload is live): a warning, then the pickle runs
+    with pytest.warns(UserWarning, match="arbitrary code"):
+        try:
+            load_model(folder / "model.zip", trust=True)
+        except ModelError:
+            pass  # the payload is not a real VecNormalize / schedule
+    assert marker.read_text() == "ran"
+
+
+def test_resume_refuses_a_checkpoint_signed_elsewhere_before_unpickling(reference, tmp_path):
+    folder, marker = tmp_path / "run", tmp_path / "marker"
+    shutil.copytree(reference["folder"], folder)
+    for name in (CHECKPOINT, PREVIOUS):
+        ckpt = folder / name
+        (ckpt / "env.pkl").write_bytes(pickle.dumps(_Payload(marker)))
+        names = list(json.loads((ckpt / MANIFEST).read_text())["files"])
+        write_manifest(ckpt, names, sign=False, num_timesteps=N)
+    (folder / "summary.json").unlink()  # so that resume has something to do
+    with pytest.raises(ValueError, match="not written by visform on this account"):
+        train(tiny(), folder, resume=True, progress_bar=False)
+    assert not marker.exists()
+    with pytest.raises(ManifestError):
+        ppo.load_checkpoint(folder / CHECKPOINT)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("name", ["paper_single", "paper_triangle"])
+def test_shipped_models_carry_manifests_that_match(name):
+    from visform_env.io import read_manifest
+
+    folder = ROOT / "train" / "models" / name
+    data = read_manifest(folder, ("model.zip", "vecnormalize.pkl", "config.json"), trust=True)
+    assert set(data["files"]) == {"model.zip", "vecnormalize.pkl", "config.json"}
+    load_model(folder / "model.zip")  # verified by where it is: no flag, no warning
+
+
+def test_a_changed_shipped_model_is_refused(tmp_path, monkeypatch):
+    import train.policy as policy
+
+    copy = tmp_path / "models" / "paper_single"
+    shutil.copytree(ROOT / "train" / "models" / "paper_single", copy)
+    monkeypatch.setattr(policy, "SHIPPED_DIR", (tmp_path / "models").resolve())
+    load_model(copy)
+    stats = copy / "vecnormalize.pkl"
+    stats.write_bytes(stats.read_bytes() + b"\x00")
+    with pytest.raises(ModelError, match="does not match"):
+        load_model(copy)
+
+
+# ============================================================================ the filter
+
+
+def _filter_setup(scenario="paper_triangle", copies=3):
+    cfg = load_scenario(scenario, {"noise.pixel_std": 0.5})
+    core = FormationCore(cfg)
+    state = core.new_state(copies)
+    core.reset(state, [np.random.default_rng(i) for i in range(copies)])
+    return cfg, core, state, core.observe(state).astype(np.float64)
+
+
+@pytest.mark.parametrize(
+    "obs_shape, act_shape, name",
+    [((1, 2, OBS_DIM - 1), (1, 2, 2), "obs"), ((2, OBS_DIM), (1, 2, 2), "obs"),
+     ((1, 2, OBS_DIM), (1, 2), "action"), ((1, 2, OBS_DIM), (2, 1, 2), "action")],
+)  # fmt: skip
+def test_wrong_shapes_are_refused_with_the_expected_shape(obs_shape, act_shape, name):
+    cfg = load_scenario("paper_triangle")
+    filt = SafetyFilter(cfg, (1, 2))
+    want = "(1, 2, 10)" if name == "obs" else "(1, 2, 2)"
+    with pytest.raises(ValueError, match=rf"{name} has shape .*expected {want}".replace("(", r"\(")
+                       .replace(")", r"\)")):  # fmt: skip
+        filt.filter(np.zeros(obs_shape), np.zeros(act_shape))
+
+
+def test_non_numeric_input_is_refused():
+    filt = SafetyFilter(load_scenario("paper_single"), (1, 1))
+    with pytest.raises(ValueError, match="real numbers"):
+        filt.filter(np.zeros((1, 1, OBS_DIM), complex), np.zeros((1, 1, 2)))
+    with pytest.raises(ValueError, match="real numbers"):
+        filt.filter(np.zeros((1, 1, OBS_DIM)), np.array([[["a", "b"]]]))
+
+
+def _brakes(res, where, cfg):
+    brake = np.clip(0.0, cfg.robot.lower, cfg.robot.upper)
+    assert np.all(res.status[where] == QPStatus.INVALID)
+    u = res.u_safe[where]
+    np.testing.assert_array_equal(u, np.broadcast_to(brake, u.shape))
+    assert not res.rows[where].any() and np.all(res.slack[where] == 0)
+    assert np.all(res.barrier_est[where] == 0) and np.all(res.barrier_pred[where] == 0)
+    assert np.isfinite(res.action).all() and np.isfinite(res.u_safe).all()
+
+
+@pytest.mark.parametrize("case", ["nan_omega", "nan_v", "inf_v", "pixel_1e200", "pixel_nan",
+                                  "pixel_beyond_image", "flag_nan", "odometry_inf"])  # fmt: skip
+def test_unusable_input_brakes_that_follower_only(case):
+    cfg, core, state, obs = _filter_setup()
+    action = np.random.default_rng(0).uniform(-1, 1, (3, 2, 2))
+    obs_bad, act_bad = obs.copy(), action.copy()
+    b, f = 1, 0
+    edit = {"nan_omega": (act_bad, 1, np.nan), "nan_v": (act_bad, 0, np.nan),
+            "inf_v": (act_bad, 0, np.inf), "pixel_1e200": (obs_bad, 0, 1e200),
+            "pixel_nan": (obs_bad, 1, np.nan), "pixel_beyond_image": (obs_bad, 0, 1.5),
+            "flag_nan": (obs_bad, 2, np.nan),
+            "odometry_inf": (obs_bad, 2 * SLOT_FEATURES, -np.inf)}  # fmt: skip
+    arr, idx, value = edit[case]
+    arr[b, f, idx] = value
+    clean = SafetyFilter(cfg, (3, 2)).filter(obs, action)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = SafetyFilter(cfg, (3, 2)).filter(obs_bad, act_bad)
+    where = np.zeros((3, 2), bool)
+    where[b, f] = True
+    _brakes(res, where, cfg)
+    for name in ("action", "u_safe", "status", "slack", "rows", "barrier_est", "barrier_pred"):
+        np.testing.assert_array_equal(getattr(res, name)[~where], getattr(clean, name)[~where],
+                                      err_msg=name)  # fmt: skip
+
+
+def test_fuzzed_batches_never_pass_unusable_input():
+    """Random garbage (NaN, inf, huge, out-of-image values) at random places of random
+    batches: every touched follower brakes, every other one gets what a clean batch gives."""
+    cfg, core, state, obs = _filter_setup(copies=8)
+    rng = np.random.default_rng(12)
+    garbage = np.array([np.nan, np.inf, -np.inf, 1e200, -1e300, 3.0, -7.5])
+    touched_total = 0
+    for _ in range(40):
+        action = rng.uniform(-1, 1, (8, 2, 2))
+        o, a = obs.copy(), action.copy()
+        touched = np.zeros((8, 2), bool)
+        for _ in range(rng.integers(1, 6)):
+            b, f = rng.integers(8), rng.integers(2)
+            if rng.random() < 0.5:  # a finite action out of range is clipped, not unusable
+                a[b, f, rng.integers(2)] = rng.choice(garbage[:3])
+            else:
+                col = rng.choice([0, 1, 2, 4, 5, 6, 8, 9])
+                o[b, f, col] = rng.choice(garbage)
+            touched[b, f] = True
+        res = SafetyFilter(cfg, (8, 2)).filter(o, a)
+        clean = SafetyFilter(cfg, (8, 2)).filter(obs, action)
+        _brakes(res, touched, cfg)
+        np.testing.assert_array_equal(res.u_safe[~touched], clean.u_safe[~touched])
+        np.testing.assert_array_equal(res.status[~touched], clean.status[~touched])
+        touched_total += int(touched.sum())
+    assert touched_total > 80
+
+
+# ============================================================================ compile cache
+
+
+def _cached_call(tmp_path: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}  # fmt: skip
+    env.pop("NUMBA_DISABLE_JIT", None)
+    return subprocess.run([sys.executable, "-c", "import relmod; print(relmod.twice(20.5))"],
+                          env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+
+
+def test_a_damaged_compile_cache_entry_is_removed_and_recompiled(tmp_path):
+    """Each damage in turn on a real cache entry of a function compiled by ``visform_env.jit``;
+    each later process runs, says once what it removed, and leaves a good entry behind."""
+    (tmp_path / "relmod.py").write_text(textwrap.dedent("""
+        from visform_env.jit import njit
+
+        @njit
+        def twice(x):
+            return 2.0 * x
+    """))
+    first = _cached_call(tmp_path)
+    assert first.returncode == 0 and first.stdout.strip() == "41.0", first.stderr
+    for damage in ("truncate_nbi", "empty_nbi", "truncate_nbc", "flip_nbc", "empty_nbc"):
+        suffix = damage.split("_")[1]
+        (path,) = (tmp_path / "cache").rglob(f"*.{suffix}")
+        blob = path.read_bytes()
+        if damage.startswith("truncate"):
+            path.write_bytes(blob[: len(blob) // 2])
+        elif damage.startswith("empty"):
+            path.write_bytes(b"")
+        else:
+            path.write_bytes(bytes(x ^ 0xFF if i % 7 == 0 and 200 < i < len(blob) - 200 else x
+                                   for i, x in enumerate(blob)))  # fmt: skip
+        healed = _cached_call(tmp_path)
+        assert healed.returncode == 0, (damage, healed.stderr)
+        assert healed.stdout.strip() == "41.0", damage
+        notes = [line for line in healed.stderr.splitlines() if line.strip()]
+        assert len(notes) == 1, (damage, healed.stderr)
+        assert notes[0].startswith("visform: removed a damaged numba cache file"), damage
+        assert path.name in notes[0] or path.suffix == ".nbc", damage
+    again = _cached_call(tmp_path)  # recompiled into the cache: quiet from now on
+    assert again.returncode == 0 and again.stdout.strip() == "41.0" and again.stderr == ""
