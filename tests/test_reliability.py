@@ -263,6 +263,8 @@ def test_after_a_kill_and_resume_the_run_equals_the_uninterrupted_one(reference,
     # the evaluations: the same steps, none lost, none twice, the same numbers
     assert _eval_steps(ref) == [ROLLOUT, 2 * ROLLOUT, N]
     assert (tmp_path / "run" / "eval.csv").read_text() == (ref / "eval.csv").read_text()
+    curve = (tmp_path / "run" / "training_curve.png").read_bytes()
+    assert curve == (ref / "training_curve.png").read_bytes()
     want = {k: v for k, v in reference["summary"].items() if k not in TIMING}
     assert {k: v for k, v in summary.items() if k not in TIMING} == want
     assert summary["steps_per_second"] > 0 and summary["wall_time_s"] > 0

@@ -275,8 +275,8 @@ def save_checkpoint(model, folder: Path) -> None:
 
     prev = folder.with_name(PREVIOUS)
     if folder.is_dir():
-        try:
-            read_manifest(folder, CHECKPOINT_FILES)
+        try:  # complete is enough here (a resumed copy is signed elsewhere)
+            read_manifest(folder, CHECKPOINT_FILES, trust=True)
         except ManifestError:  # an incomplete write: the previous checkpoint is the good one
             shutil.rmtree(folder)
         else:
