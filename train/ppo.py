@@ -552,6 +552,10 @@ def train(
         return before + time.perf_counter() - t0
 
     callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume)
+    if progress_bar:
+        from train.progress import TqdmCallback
+
+        callbacks.append(TqdmCallback(cfg.timesteps, start, desc=f"train {cfg.scenario}"))
     interrupted = False
     try:
         if remaining > 0:
@@ -559,7 +563,6 @@ def train(
                 total_timesteps=remaining,
                 callback=callbacks,
                 reset_num_timesteps=not resume,
-                progress_bar=progress_bar,
                 tb_log_name="ppo",
             )
     except KeyboardInterrupt:

@@ -22,6 +22,7 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
+POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
 TrustOpt = Annotated[
     bool,
     typer.Option(
@@ -37,8 +38,8 @@ def _fail(msg: str) -> None:
 
 
 def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
-    """``baselines.registry.resolve_policy``, its errors as a CLI error."""
-    from baselines.registry import resolve_policy
+    """``train.registry.resolve_policy``, its errors as a CLI error."""
+    from train.registry import resolve_policy
 
     try:
         return resolve_policy(policy, shield, seed, trust)
@@ -70,7 +71,7 @@ def scenarios() -> None:
 def render(
     scenario: ScenarioOpt = "paper_triangle",
     out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path("episode.gif"),
-    policy: Annotated[str, typer.Option(help="random, nominal, cbf or a model.zip")] = "random",
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "random",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     seed: SeedOpt = 0,
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
@@ -116,7 +117,7 @@ def render(
 @app.command()
 def run(
     scenario: ScenarioOpt = "paper_single",
-    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")] = "cbf",
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "cbf",
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
@@ -245,7 +246,7 @@ def train(
 
 @app.command()
 def evaluate(
-    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")],
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)],
     scenario: ScenarioOpt = "paper_single",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
@@ -264,7 +265,11 @@ def evaluate(
     cfg = _config(scenario, sets)
     factory, shielded, label = _policy(policy, shield, seed, trust_model)
     seeds = list(range(seed, seed + episodes))
-    rec = rollout(cfg, factory, seeds, shield=shielded)
+    from tqdm import tqdm
+
+    desc = f"{label} on {cfg.name}, {episodes} episodes"
+    with tqdm(total=cfg.episode.steps, desc=desc, unit="step") as bar:
+        rec = rollout(cfg, factory, seeds, shield=shielded, progress=lambda k: bar.update(1))
     per = [episode_metrics(rec, b) for b in range(episodes)]
     agg = aggregate(per)
     for key in (
@@ -408,9 +413,12 @@ def bench(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/bench"),
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, run_bench
+    from train.bench import BenchSpec, PeerError, run_bench
 
-    run_bench(BenchSpec.make(quick), out, log=typer.echo)
+    try:
+        run_bench(BenchSpec.make(quick), out, log=typer.echo)
+    except PeerError as e:
+        _fail(str(e))
     typer.echo(f"wrote {out}/bench.json")
 
 
