@@ -396,6 +396,51 @@ def test_resume_refuses_a_checkpoint_signed_elsewhere_before_unpickling(referenc
     assert not marker.exists()
 
 
+def _foreign_key(monkeypatch, tmp_path):
+    """Sign as another account would: another key file."""
+    monkeypatch.setenv("VISFORM_KEY_FILE", str(tmp_path / "other.key"))
+
+
+def test_a_model_from_elsewhere_runs_with_the_flag_and_a_warning(reference, tmp_path,
+                                                                  monkeypatch):  # fmt: skip
+    from typer.testing import CliRunner
+
+    from visform_env.cli import app
+
+    folder = tmp_path / "colleague"
+    shutil.copytree(reference["folder"], folder)
+    key = os.environ["VISFORM_KEY_FILE"]
+    _foreign_key(monkeypatch, tmp_path)
+    write_manifest(folder, ["model.zip", "vecnormalize.pkl", "config.json"])
+    monkeypatch.setenv("VISFORM_KEY_FILE", key)
+    runner = CliRunner()
+    args = ["run", "--policy", str(folder), "--set", "episode.duration=1", "--out"]
+    refused = runner.invoke(app, [*args, str(tmp_path / "a")])
+    assert refused.exit_code == 2 and "not written by visform on this account" in refused.stderr
+    with pytest.warns(UserWarning, match="unverified model.*arbitrary code"):
+        trusted = runner.invoke(app, [*args, str(tmp_path / "b"), "--trust-model"])
+    assert trusted.exit_code == 0, trusted.output
+    assert (tmp_path / "b" / "metrics.json").is_file()
+
+
+def test_resume_of_a_copied_run_needs_the_flag(reference, tmp_path, monkeypatch):
+    folder = tmp_path / "run"
+    shutil.copytree(reference["snapshots"][-1][1], folder)  # killed after the checkpoint at K
+    key = os.environ["VISFORM_KEY_FILE"]
+    _foreign_key(monkeypatch, tmp_path)
+    for name in (CHECKPOINT, PREVIOUS):
+        m = json.loads((folder / name / MANIFEST).read_text())
+        write_manifest(folder / name, list(m["files"]), num_timesteps=m["num_timesteps"],
+                       wall_time_s=m["wall_time_s"])  # fmt: skip
+    monkeypatch.setenv("VISFORM_KEY_FILE", key)
+    with pytest.raises(ValueError, match="resume with --trust-model"):
+        train(tiny(), folder, resume=True, progress_bar=False)
+    model, summary = train(tiny(), folder, resume=True, progress_bar=False, trust=True)
+    assert summary["final_eval"] == reference["summary"]["final_eval"]
+    for k, v in reference["model"].policy.state_dict().items():
+        assert torch.equal(v, model.policy.state_dict()[k]), k
+
+
 @pytest.mark.parametrize("name", ["paper_single", "paper_triangle"])
 def test_shipped_models_carry_manifests_that_match(name):
     from visform_env.io import read_manifest
@@ -442,6 +487,14 @@ def test_wrong_shapes_are_refused_with_the_expected_shape(obs_shape, act_shape, 
     with pytest.raises(ValueError, match=rf"{name} has shape .*expected {want}".replace("(", r"\(")
                        .replace(")", r"\)")):  # fmt: skip
         filt.filter(np.zeros(obs_shape), np.zeros(act_shape))
+
+
+def test_the_decoder_refuses_rows_of_another_length():
+    from visform_env.estimation import FollowerModel, decode_observation
+
+    model = FollowerModel.from_config(load_scenario("paper_single"))
+    with pytest.raises(ValueError, match=rf"expected \(\.\.\., {OBS_DIM}\)"):
+        decode_observation(np.zeros((1, 1, OBS_DIM - 1)), model)
 
 
 def test_non_numeric_input_is_refused():

@@ -123,7 +123,7 @@ def verify_model(path: str | Path, trust: bool = False) -> Path:
     required = tuple(n for n in (path.name, "vecnormalize.pkl") if (folder / n).is_file())
     shipped = folder.resolve().parent == SHIPPED_DIR
     try:
-        read_manifest(folder, required, trust=trust or shipped)
+        read_manifest(folder, required, trust=shipped)
     except ManifestError as e:
         if not trust:
             hint = "" if isinstance(e, UntrustedError) else "; loading it unpickles code from it"

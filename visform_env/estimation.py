@@ -26,7 +26,7 @@ from visform_env.camera import (
     rotate_to_body,
 )
 from visform_env.config import ScenarioConfig
-from visform_env.core import SLOT_FEATURES
+from visform_env.core import OBS_DIM, SLOT_FEATURES
 from visform_env.dynamics import leader_velocity_point, predict_point, propagate_covariance
 from visform_env.jit import chunk_count, njit, prange
 
@@ -74,6 +74,8 @@ class Measurement:
 def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
     """Invert ``FormationCore.observe`` for observations ``(..., OBS_DIM)``."""
     obs = np.asarray(obs)
+    if obs.ndim < 1 or obs.shape[-1] != OBS_DIM:  # the kernel reads OBS_DIM values a row
+        raise ValueError(f"observations of shape {obs.shape}; expected (..., {OBS_DIM})")
     lead = obs.shape[:-1]
     n = int(np.prod(lead, dtype=np.int64))
     pixel, seen = np.empty(lead + (2, 2)), np.empty(lead + (2,), dtype=np.bool_)
