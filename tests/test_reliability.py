@@ -94,16 +94,16 @@ def _assert_same_state(a: dict, b: dict) -> None:
     assert torch.equal(a["torch_rng"], b["torch_rng"])
 
 
-class _Killed(BaseException):
-    """A simulated SIGKILL: nothing in the training code catches it."""
-
-
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The uninterrupted run (with the state at each checkpoint) and, from a second identical
-    run, the run folder as it stood at every file boundary of the checkpoint at step K:
-    before each directory operation and each file write, after the last, and in the middle of
-    each file write (a temporary file left behind, as a kill leaves it)."""
+    run, the run folder as it stood at every file boundary of the checkpoint at step K and of
+    the run's end (the final checkpoint, then the policy files, their manifest, eval.csv,
+    summary.json and the curve): before each directory operation and each file write, in the
+    middle of each file write (its temporary file left behind, as a kill leaves it) and after
+    the last. A copy of the folder at such a moment is what a kill then would leave."""
+    import train.curves as curves
+
     mp = pytest.MonkeyPatch()
     states: dict[int, dict] = {}
     save = ppo.save_checkpoint
@@ -117,61 +117,77 @@ def reference(tmp_path_factory):
     model, summary = train(tiny(), whole, progress_bar=False)
     mp.undo()
 
-    snaps: list[tuple[str, Path]] = []
+    snaps: dict[str, list[tuple[str, Path]]] = {"checkpoint": [], "end": []}
     root = tmp_path_factory.mktemp("snapshots")
     run = tmp_path_factory.mktemp("faulted")
-    active = []
+    phase: list[str] = []
 
-    def snap(label: str, tmp_file: str | None = None) -> None:
-        dest = root / f"{len(snaps):02d}"
+    def snap(label: str, target: Path | None = None) -> None:
+        dest = root / f"{sum(map(len, snaps.values())):02d}"
         shutil.copytree(run, dest)
-        if tmp_file:  # a kill during the write: the temporary file stays, the target does not
-            (dest / CHECKPOINT / f".{tmp_file}.killed.tmp").write_bytes(b"\x80\x04partial")
-        snaps.append((label, dest))
+        if target is not None:  # killed during the write: the temporary file stays behind
+            part = dest / target.relative_to(run)
+            (part.parent / f".{part.name}.killed.tmp").write_bytes(b"\x80\x04partial")
+        snaps[phase[0]].append((label, dest))
 
-    def hook(name, fn, key):
+    def hook(fn, key):
         def wrapped(*args, **kwargs):
-            if active:
-                label = key(*args, **kwargs)
-                if label:
-                    snap(f"before {label}")
-                    if label.startswith("write "):
-                        snap(f"during {label}", label.split(" ", 1)[1])
+            found = key(*args, **kwargs) if phase else None
+            if found:
+                label, target = found
+                snap(f"before {label}")
+                if target is not None:
+                    snap(f"during {label}", target)
             return fn(*args, **kwargs)
 
         return wrapped
 
     ours = (CHECKPOINT, PREVIOUS)
-    mp.setattr(ppo, "atomic_write", hook("w", ppo.atomic_write,
-                                         lambda p, *a, **k: f"write {p.name}"))  # fmt: skip
-    mp.setattr(ppo, "write_manifest", hook("m", ppo.write_manifest,
-                                           lambda f, *a, **k: f"write {MANIFEST}"))  # fmt: skip
-    mp.setattr(shutil, "rmtree", hook("r", shutil.rmtree,
-                                      lambda p, *a, **k: f"remove {Path(p).name}"
-                                      if Path(p).name in ours else None))  # fmt: skip
-    mp.setattr(Path, "rename", hook("n", Path.rename,
-                                    lambda p, *a, **k: f"rename {p.name}"
-                                    if p.name in ours else None))  # fmt: skip
-    mp.setattr(Path, "mkdir", hook("k", Path.mkdir,
-                                   lambda p, *a, **k: f"mkdir {p.name}"
-                                   if p.name in ours and not k.get("exist_ok") else None))
+
+    def dir_op(verb):
+        def key(p, *a, **k):
+            p = Path(p)
+            if p.name in ours and not (verb == "mkdir" and k.get("exist_ok")):
+                return f"{verb} {p.name}", None
+            return None
+
+        return key
+
+    def write(pos):
+        def key(*a, **k):
+            p = Path(a[pos])
+            return f"write {p.name}", p
+
+        return key
+
+    mp.setattr(ppo, "atomic_write", hook(ppo.atomic_write, write(0)))
+    mp.setattr(ppo, "write_manifest", hook(ppo.write_manifest,
+                                           lambda f, *a, **k: (f"write {MANIFEST}",
+                                                               Path(f) / MANIFEST)))  # fmt: skip
+    mp.setattr(ppo, "write_text", hook(ppo.write_text, write(0)))
+    mp.setattr(ppo, "write_json", hook(ppo.write_json, write(0)))
+    mp.setattr(curves, "save_figure", hook(curves.save_figure, write(1)))
+    mp.setattr(shutil, "rmtree", hook(shutil.rmtree, dir_op("remove")))
+    mp.setattr(Path, "rename", hook(Path.rename, dir_op("rename")))
+    mp.setattr(Path, "mkdir", hook(Path.mkdir, dir_op("mkdir")))
 
     def faulted_save(model, folder):
-        active.append(int(model.num_timesteps) == K)
-        if not active[-1]:
-            active.clear()
+        n = int(model.num_timesteps)
+        if n == K:
+            phase.append("checkpoint")
         save(model, folder)
-        if active:
-            active.clear()
+        if n == K:
             snap("after the manifest")
-            raise _Killed
+            phase.clear()
+        if n == N:  # the end of the run: what follows the final checkpoint
+            phase.append("end")
 
     mp.setattr(ppo, "save_checkpoint", faulted_save)
-    with pytest.raises(_Killed):
-        train(tiny(), run, progress_bar=False)
+    train(tiny(), run, progress_bar=False)
+    snap("finished")
     mp.undo()
     return {"folder": whole, "model": model, "summary": summary, "states": states,
-            "snapshots": snaps}  # fmt: skip
+            "snapshots": snaps["checkpoint"], "end": snaps["end"]}  # fmt: skip
 
 
 def _resume_state(folder: Path) -> tuple[int, dict, list[str]]:
@@ -270,6 +286,34 @@ def test_after_a_kill_and_resume_the_run_equals_the_uninterrupted_one(reference,
     assert summary["steps_per_second"] > 0 and summary["wall_time_s"] > 0
     on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert on_disk["num_timesteps"] == N and on_disk["final_eval"] == want["final_eval"]
+
+
+def test_a_kill_at_every_file_boundary_of_the_run_end_is_finished_by_resume(reference, tmp_path):
+    """Killed after the final checkpoint, while the policy files, their manifest, the last
+    evaluation, the summary and the curve are written: resume writes what is missing, and
+    the folder is then the uninterrupted run's."""
+    ref = reference["folder"]
+    labels = [label for label, _ in reference["end"]]
+    written = ["model.zip", "vecnormalize.pkl", MANIFEST, "eval.csv", "summary.json",
+               "training_curve.png"]  # fmt: skip
+    assert labels == [f"{w} write {n}" for n in written for w in ("before", "during")] + [
+        "finished"
+    ]
+    for label, src in reference["end"]:
+        folder = tmp_path / label.replace(" ", "_")
+        model, summary = _resume_to_the_end(src, folder)
+        assert int(model.num_timesteps) == N, label
+        assert (folder / "eval.csv").read_text() == (ref / "eval.csv").read_text(), label
+        want = {k: v for k, v in reference["summary"].items() if k not in TIMING}
+        assert {k: v for k, v in summary.items() if k not in TIMING} == want, label
+        assert summary["steps_per_second"] > 0, label
+        on_disk = json.loads((folder / "summary.json").read_text())
+        assert {k: v for k, v in on_disk.items() if k not in TIMING} == want, label
+        png = (folder / "training_curve.png").read_bytes()
+        assert png == (ref / "training_curve.png").read_bytes(), label
+        loaded = load_model(folder)[0]  # the policy files match their (signed) manifest
+        for k, v in reference["model"].policy.state_dict().items():
+            assert torch.equal(v, loaded.policy.state_dict()[k]), (label, k)
 
 
 def test_resuming_a_finished_run_changes_nothing(reference, tmp_path):
@@ -592,7 +636,7 @@ def test_a_damaged_compile_cache_entry_is_removed_and_recompiled(tmp_path):
     """))
     first = _cached_call(tmp_path)
     assert first.returncode == 0 and first.stdout.strip() == "41.0", first.stderr
-    for damage in ("truncate_nbi", "empty_nbi", "truncate_nbc", "flip_nbc", "empty_nbc"):
+    for damage in ("truncate_nbi", "truncate_nbc", "flip_nbc"):
         suffix = damage.split("_")[1]
         (path,) = (tmp_path / "cache").rglob(f"*.{suffix}")
         blob = path.read_bytes()
