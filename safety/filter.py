@@ -166,14 +166,15 @@ class SafetyFilter:
             _real("truth vel", truth[1], bs + (2, 2), bs)
         if visible is not None:
             _real("visible", visible, bs + (2,), bs)
-        flat_obs, flat_act = obs.reshape(-1, OBS_DIM), action.reshape(-1, 2)
-        with np.errstate(invalid="ignore"):  # NaN compares False: it is caught as not finite
-            inside = (flat_obs >= _OBS_LOW) & (flat_obs <= _OBS_HIGH)
-        bad = ~(inside.all(axis=1) & np.isfinite(flat_act).all(axis=1))
-        if not bad.any():
+        obs, action = np.ascontiguousarray(obs), np.ascontiguousarray(action)
+        bad = np.empty(self._n, np.bool_)
+        if not _unusable_kernel(obs.reshape(-1, OBS_DIM), action.reshape(-1, 2), _OBS_LOW,
+                                _OBS_HIGH, bad):  # fmt: skip
             return obs, action, None
         obs, action = obs.copy(), action.copy()
         o, a = obs.reshape(-1, OBS_DIM), action.reshape(-1, 2)
+        with np.errstate(invalid="ignore"):  # NaN compares False: not inside
+            inside = (o >= _OBS_LOW) & (o <= _OBS_HIGH)
         # the frame as one without detections; what is still finite and in range stays
         o[bad] = np.where(inside[bad] & np.isfinite(o[bad]), o[bad], 0.0)
         for s_ in range(2):
@@ -325,8 +326,24 @@ _OBS_LOW, _OBS_HIGH = (b.astype(np.float64) + 1e-5 * d
                        for b, d in zip(observation_bounds(), (-1, 1), strict=True))  # fmt: skip
 
 
+@njit
+def _unusable_kernel(obs, action, low, high, bad):
+    """Per follower: an observation entry outside ``[low, high]`` (NaN included) or a proposed
+    action that is not finite; returns whether any follower is."""
+    found = False
+    for i in range(obs.shape[0]):
+        ok = math.isfinite(action[i, 0]) and math.isfinite(action[i, 1])
+        for j in range(obs.shape[1]):
+            x = obs[i, j]
+            if not (low[j] <= x <= high[j]):
+                ok = False
+        bad[i] = not ok
+        found = found or not ok
+    return found
+
+
 def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) -> np.ndarray:
-    """``x`` as float64 of exactly ``shape``, else a ``ValueError`` saying what was expected."""
+    """``x`` as floats of exactly ``shape``, else a ``ValueError`` saying what was expected."""
     arr = np.asarray(x)
     if arr.dtype.kind not in "biuf":
         raise ValueError(f"filter: {name} must hold real numbers, got dtype {arr.dtype}")
@@ -335,7 +352,7 @@ def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) ->
             f"filter: {name} has shape {arr.shape}; expected {shape} (the filter's batch_shape "
             f"{batch_shape} + {shape[len(batch_shape) :]})"
         )
-    return arr.astype(np.float64, copy=False) if arr.dtype.kind == "f" else arr.astype(np.float64)
+    return arr if arr.dtype.kind == "f" else arr.astype(np.float64)  # float32 stays (a copy costs)
 
 
 # ----------------------------------------------------------------------------- kernels
