@@ -485,6 +485,32 @@ def test_resume_of_a_copied_run_needs_the_flag(reference, tmp_path, monkeypatch)
         assert torch.equal(v, model.policy.state_dict()[k]), k
 
 
+def test_the_signing_key_is_private_made_once_and_an_edited_manifest_fails(tmp_path,
+                                                                          monkeypatch):  # fmt: skip
+    import hashlib
+
+    from visform_env.io import UntrustedError, read_manifest
+
+    key = tmp_path / "k" / "manifest.key"
+    monkeypatch.setenv("VISFORM_KEY_FILE", str(key))
+    folder = tmp_path / "f"
+    folder.mkdir()
+    (folder / "a.pkl").write_bytes(b"good")
+    write_manifest(folder, ["a.pkl"], num_timesteps=3)
+    assert key.stat().st_mode & 0o777 == 0o600
+    first = key.read_bytes()
+    assert read_manifest(folder)["num_timesteps"] == 3
+    assert key.read_bytes() == first
+    # replacing a file and editing its hash into the manifest: the signature no longer fits
+    (folder / "a.pkl").write_bytes(b"evil")
+    m = json.loads((folder / MANIFEST).read_text())
+    m["files"]["a.pkl"]["sha256"] = hashlib.sha256(b"evil").hexdigest()
+    (folder / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(UntrustedError, match="not written by visform on this account"):
+        read_manifest(folder)
+    assert read_manifest(folder, trust=True)["files"]["a.pkl"]["bytes"] == 4
+
+
 @pytest.mark.parametrize("name", ["paper_single", "paper_triangle"])
 def test_shipped_models_carry_manifests_that_match(name):
     from visform_env.io import read_manifest

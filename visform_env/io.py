@@ -186,10 +186,12 @@ def read_manifest(folder: str | Path, required: tuple[str, ...] = (), trust: boo
                 "after the manifest)"
             )
     signature = data.get("signature")
-    signed = isinstance(signature, str) and hmac.compare_digest(
-        signature.encode(), _signature(data).encode()
-    )
-    if not trust and not signed:
+    if trust:  # the caller vouches for the source: the key is not needed (nor made)
+        return data
+    if not (
+        isinstance(signature, str)
+        and hmac.compare_digest(signature.encode(), _signature(data).encode())
+    ):
         raise UntrustedError(
             f"{str(folder)!r} was not written by visform on this account (its manifest is not "
             "signed here); its pickle files can run arbitrary code when loaded"
