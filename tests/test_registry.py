@@ -22,7 +22,7 @@ from train.registry import (  # noqa: E402
     resolve_policy,
     shipped_model,
 )
-from visform_env.cli import app  # noqa: E402
+from visform.cli import app  # noqa: E402
 
 
 def test_unknown_policy_lists_valid_names():

@@ -396,7 +396,7 @@ def _hostile_folder(reference, tmp_path: Path, where: str) -> tuple[Path, Path]:
 def test_a_pickle_payload_in_an_untrusted_model_is_not_run(reference, tmp_path, where):
     from typer.testing import CliRunner
 
-    from visform_env.cli import app
+    from visform.cli import app
 
     folder, marker = _hostile_folder(reference, tmp_path, where)
     with pytest.raises(ModelError, match="--trust-model"):
@@ -449,7 +449,7 @@ def test_a_model_from_elsewhere_runs_with_the_flag_and_a_warning(reference, tmp_
                                                                   monkeypatch):  # fmt: skip
     from typer.testing import CliRunner
 
-    from visform_env.cli import app
+    from visform.cli import app
 
     folder = tmp_path / "colleague"
     shutil.copytree(reference["folder"], folder)
