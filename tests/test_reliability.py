@@ -560,7 +560,7 @@ def test_wrong_shapes_are_refused_with_the_expected_shape(obs_shape, act_shape, 
 
 
 def test_the_decoder_refuses_rows_of_another_length():
-    from visform_env.estimation import FollowerModel, decode_observation
+    from safety.estimation import FollowerModel, decode_observation
 
     model = FollowerModel.from_config(load_scenario("paper_single"))
     with pytest.raises(ValueError, match=rf"expected \(\.\.\., {OBS_DIM}\)"):
