@@ -73,8 +73,16 @@ def _edge_final(rec: Recording, last_s: float = 5.0) -> dict[str, tuple[float, f
     return out
 
 
+#: The one output of ``reproduce`` that differs between runs (wall times; untracked in git).
+TIMING_FILE = "timing.json"
+
+
 def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run everything, write figures, ``metrics.json`` per run and ``REPRODUCTION.md``."""
+    """Run everything, write figures, ``metrics.json`` per run and ``REPRODUCTION.md``.
+
+    Every file written is a function of the code and the scenarios alone (the same bytes on
+    every run) except ``timing.json``, which holds each run's wall time.
+    """
     out = Path(out)
     single = load_scenario("paper_single")
     triangle = load_scenario("paper_triangle")
@@ -98,6 +106,7 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
     }
     recs: dict[str, Recording] = {}
     metrics: dict[str, dict] = {}
+    timing: dict[str, dict[str, float]] = {}
     for i, (name, (cfg, pol, shield_opts)) in enumerate(runs.items()):
         if progress:
             progress(name, i, len(runs))
@@ -106,6 +115,12 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
         rec = rollout(cfg, factory, [0], shield=shield)
         recs[name] = rec
         metrics[name] = episode_metrics(rec)
+        # wall time varies run to run: it goes to the untracked timing file, so the files
+        # that carry the paper's numbers come out byte-identical on every run
+        timing[name] = {
+            "wall_time": rec.wall_time,
+            "wall_time_per_step": metrics[name].pop("wall_time_per_step"),
+        }
         write_json(out / name / "metrics.json", metrics[name])
         write_timeseries(rec, out / name / "timeseries.csv")
     if progress:
@@ -158,6 +173,7 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
     report = _report(runs, recs, metrics)
     write_text(out / "REPRODUCTION.md", report)
     write_json(out / "summary.json", metrics)
+    write_json(out / TIMING_FILE, timing)
     return metrics
 
 

@@ -116,6 +116,33 @@ def test_reproduce_writes_figures_and_a_truthful_report(tmp_path):
         assert (out / name).is_file(), name
 
 
+def test_reproduce_twice_gives_the_same_bytes(tmp_path):
+    """Rerunning the README's main command leaves a checkout clean: every file but the
+    untracked wall-time file is byte-identical between two runs, figures included."""
+    from baselines.reproduce import TIMING_FILE, reproduce
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    reproduce(a)
+    reproduce(b)
+    files_a = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    assert files_a == files_b
+    assert any(f.suffix == ".png" for f in files_a)
+    differing = [str(f) for f in files_a if (a / f).read_bytes() != (b / f).read_bytes()]
+    assert set(differing) <= {TIMING_FILE}
+    # the wall times live there and nowhere else
+    timing = _strict((a / TIMING_FILE).read_text())
+    assert set(timing) == set(RUNS)
+    assert all(t["wall_time"] > 0 and t["wall_time_per_step"] > 0 for t in timing.values())
+    for run in RUNS:
+        assert "wall_time_per_step" not in _strict((a / run / "metrics.json").read_text())
+    # the repository keeps the timing file out of git (regenerating docs/ leaves it clean)
+    from pathlib import Path
+
+    gitignore = (Path(__file__).resolve().parents[1] / ".gitignore").read_text().splitlines()
+    assert f"/docs/reproduction/{TIMING_FILE}" in gitignore
+
+
 def test_negative_intervals():
     cfg = load_scenario("paper_single")
     T = 6

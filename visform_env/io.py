@@ -65,8 +65,22 @@ def write_text(path: str | Path, text: str) -> Path:
     return atomic_write(path, lambda fh: fh.write(text))
 
 
+#: Per format, the metadata matplotlib would stamp that varies between runs or versions (the
+#: PNG "Software" string names matplotlib's version; PDF and SVG carry the date): dropped so
+#: the same figure gives the same bytes and regenerated figures leave a checkout clean.
+_VOLATILE_METADATA = {
+    "png": {"Software": None},
+    "pdf": {"Creator": None, "Producer": None, "CreationDate": None},
+    "svg": {"Creator": None, "Date": None},
+}
+
+
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Save a matplotlib figure atomically (format from the suffix)."""
+    """Save a matplotlib figure atomically (format from the suffix), byte-for-byte the same
+    for the same figure."""
     path = Path(path)
-    fmt = path.suffix.lstrip(".") or "png"
-    return atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=dpi), mode="wb")
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    metadata = _VOLATILE_METADATA.get(fmt)
+    return atomic_write(
+        path, lambda fh: fig.savefig(fh, format=fmt, dpi=dpi, metadata=metadata), mode="wb"
+    )
