@@ -3,6 +3,9 @@ wrappers that put it in front of visform's envs (``SafetyShield``, ``BatchedSafe
 
 from __future__ import annotations
 
+#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
+__visform__ = True
+
 __all__ = ["BatchedSafetyShield", "QPStatus", "SafetyFilter", "SafetyShield", "solve_cbf_qp"]
 
 

@@ -15,6 +15,11 @@ lazy ``__getattr__`` would only hide import errors until first use.
 
 from __future__ import annotations
 
+# first of all: a foreign ``safety``/``baselines``/``train`` must fail here, by name, not deep
+# inside the first import that happens to need the missing piece (the module checks on import)
+from visform import _layers  # noqa: F401
+
+# isort: split
 from baselines.nominal import NominalController
 from safety.filter import FilterResult, SafetyFilter
 from safety.shield import BatchedSafetyShield, SafetyShield

@@ -6,6 +6,9 @@
 
 from __future__ import annotations
 
+#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
+__visform__ = True
+
 from typing import TYPE_CHECKING
 
 from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load_scenario
