@@ -25,6 +25,7 @@ from safety.filter import FilterResult, SafetyFilter
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform import cli
 from visform._version import __version__
+from visform.check import ScenarioCheckError, check_scenario
 from visform_env import env, list_scenarios, load_scenario, parallel_env
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ConfigError, ScenarioConfig
@@ -39,8 +40,10 @@ __all__ = [
     "NominalController",
     "SafetyFilter",
     "SafetyShield",
+    "ScenarioCheckError",
     "ScenarioConfig",
     "__version__",
+    "check_scenario",
     "cli",
     "env",
     "list_scenarios",

@@ -61,6 +61,23 @@ def scenarios() -> None:
 
 
 @app.command()
+def check(
+    scenario: Annotated[str, typer.Argument(help="bundled name or .toml path")],
+    seeds: Annotated[
+        int, typer.Option("--seeds", help="seeds of the shielded rollouts (0..N-1)", min=1)
+    ] = 3,
+) -> None:
+    """Check a scenario: PettingZoo's and Gymnasium's API tests, a seeded determinism check
+    and shielded rollouts; prints each result and exits 2 if any failed."""
+    from visform.check import check_scenario
+
+    report = check_scenario(scenario, seeds=range(seeds), raise_on_failure=False)
+    typer.echo(report.format())
+    if not report.ok:
+        raise typer.Exit(2)
+
+
+@app.command()
 def render(
     scenario: ScenarioOpt = "paper_triangle",
     out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path("episode.gif"),
