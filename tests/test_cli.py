@@ -173,6 +173,15 @@ def test_render_writes_a_gif(tmp_path):
     assert f"wrote {out}" in res.stdout
 
 
+def test_render_covers_the_whole_episode_by_default(tmp_path):
+    out = tmp_path / "whole.gif"
+    res = invoke("render", "--scenario", "paper_single", "--out", str(out), "--every", "40")
+    assert res.exit_code == 0, res.output
+    with Image.open(out) as im:
+        assert im.n_frames == 11  # the first frame and every 40th of 400 steps (20 s)
+    assert "over 20 s" in res.stdout
+
+
 def test_render_with_the_shield(tmp_path):
     out = tmp_path / "cbf.gif"
     res = invoke(

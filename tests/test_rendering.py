@@ -3,6 +3,7 @@ test."""
 
 from __future__ import annotations
 
+import copy
 import os
 import subprocess
 import sys
@@ -224,3 +225,40 @@ def test_pettingzoo_render_test():
         from pettingzoo.test.render_test import render_test
     # render_test drives the env with agent_iter/last: it needs the AEC form
     render_test(lambda render_mode=None: visform_env.env("paper_triangle", render_mode=render_mode))
+
+
+def test_fix_view_pins_the_world_limits_over_an_episode():
+    """An animation's axes must not move between frames: with ``fix_view`` every frame has
+    the limits of the box around the points given, which holds every robot."""
+    env = visform_env.parallel_env("paper_triangle")
+    env.reset(seed=0)
+    start = copy.deepcopy(env.state_)
+    states, trail = [], [env.state_.poses[0].copy()]
+    for k in range(120):
+        env.step({a: np.array([1.0, 0.3 if k < 60 else -0.3], np.float32) for a in env.agents})
+        trail.append(env.state_.poses[0].copy())
+        if k % 30 == 0:
+            states.append((copy.deepcopy(env.state_), len(trail)))
+    poses = np.asarray(trail)
+    free, pinned = Renderer(env.core), Renderer(env.core)
+    pinned.fix_view(poses[..., :2])
+    limits_free, limits_pinned = set(), set()
+    for state, n in states:
+        free.draw(state, poses[:n])
+        pinned.draw(state, poses[:n])
+        limits_free.add(free.ax_world.get_xlim() + free.ax_world.get_ylim())
+        limits_pinned.add(pinned.ax_world.get_xlim() + pinned.ax_world.get_ylim())
+    assert len(limits_free) > 1  # the robots drive off: a following view moves
+    assert len(limits_pinned) == 1
+    x0, x1, y0, y1 = limits_pinned.pop()
+    assert x0 < poses[..., 0].min() and poses[..., 0].max() < x1
+    assert y0 < poses[..., 1].min() and poses[..., 1].max() < y1
+    assert x1 - x0 == pytest.approx(y1 - y0)  # square, as the following view
+    pinned.fix_view(None)  # and back to following
+    pinned.draw(start, poses[:1])
+    assert pinned.ax_world.get_xlim() + pinned.ax_world.get_ylim() != (x0, x1, y0, y1)
+    for bad in (np.zeros((0, 2)), np.zeros(3), np.full((2, 2), np.nan)):
+        with pytest.raises(ValueError, match="points"):
+            pinned.fix_view(bad)
+    free.close()
+    pinned.close()

@@ -88,10 +88,16 @@ def render(
     every: Annotated[int, typer.Option(help="render every n-th step")] = 2,
     sets: SetOpt = None,
 ) -> None:
-    """Write an animation (GIF) of one episode, random actions by default."""
+    """Write an animation (GIF) of one episode (the whole episode unless --steps), random
+    actions by default. The world view's limits are fixed over the whole animation."""
+    import copy
+
+    import numpy as np
+    from tqdm import tqdm
+
     from safety.shield import SafetyShield
     from visform_env.parallel import FormationEnv
-    from visform_env.rendering import save_gif
+    from visform_env.rendering import Renderer, save_gif
 
     if out.suffix.lower() != ".gif":
         _fail(f"--out must end in .gif, got {str(out)!r}")
@@ -99,28 +105,36 @@ def render(
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
     factory, shielded, _ = _policy(policy, shield, seed)
-    env = FormationEnv(cfg, render_mode="rgb_array")
+    env = FormationEnv(cfg)
     if shielded:
         env = SafetyShield(env)
     pol = factory(env)
     obs, _ = env.reset(seed=seed)
     pol.reset(seed=seed)
-    frames = [env.render()]
+    base = env.unwrapped
+    # the episode first, the frames after: the view is fixed to a box around every pose of
+    # the episode, which is known only at its end
+    trail = [base.state_.poses[0].copy()]
+    shots = [(copy.deepcopy(base.state_), 1)]
     k = 0
-    from tqdm import tqdm
-
-    total = steps or env.unwrapped.max_cycles
+    total = steps or base.max_cycles
     with tqdm(total=total, desc=f"render {cfg.name}", unit="step") as bar:
         while env.agents and (not steps or k < steps):
             obs, *_ = env.step(pol.act(obs))
             k += 1
+            trail.append(base.state_.poses[0].copy())
             bar.update()
             if k % every == 0:
-                frames.append(env.render())
-    fps = max(1, round(env.unwrapped.metadata["render_fps"] / every))
-    save_gif(frames, out, fps=fps)
+                shots.append((copy.deepcopy(base.state_), len(trail)))
     env.close()
-    typer.echo(f"wrote {out} ({len(frames)} frames, {fps} fps)")
+    poses = np.asarray(trail)
+    renderer = Renderer(base.core)
+    renderer.fix_view(poses[..., :2])
+    frames = [renderer.draw(state, poses[:n]) for state, n in shots]
+    renderer.close()
+    fps = max(1, round(base.metadata["render_fps"] / every))
+    save_gif(frames, out, fps=fps)
+    typer.echo(f"wrote {out} ({len(frames)} frames over {k * cfg.episode.dt:g} s, {fps} fps)")
 
 
 @app.command()

@@ -7,7 +7,9 @@ from frame to frame (axes, ticks, image rectangles, the barrier's level set, the
 rendered once into a cached background that each frame restores before drawing the moving
 artists on top (blitting). The world view's limits follow the robots with hysteresis (and
 take in the leader's whole path when it is compact, as on the paper's circle); only on frames
-where they move is the world view's part of the background redrawn.
+where they move is the world view's part of the background redrawn. ``fix_view`` pins them to
+a box around given points instead: an animation of a recorded episode passes every pose of it,
+so its axes never move (``visform render`` does).
 
 Left: the world, robots as oriented triangles (the leader R1 in black), each follower's camera
 field of view (half-angle ``camera.fov_deg``), the formation graph's edges follower -> leader
@@ -183,6 +185,7 @@ class Renderer:
         self._d_max = float(np.max(core.slot_distance[core.slot_mask]))
         self._planned = self._planned_path()
         self._view: np.ndarray | None = None  # (cx, cy, half) of the world view
+        self._fixed: np.ndarray | None = None  # the view fix_view pinned, if any
         self._background = None
         self._build_figure()
         self._window = None
@@ -441,11 +444,30 @@ class Renderer:
 
     # ------------------------------------------------------------------ world limits
 
+    def _margin(self) -> float:
+        return _VIEW_MARGIN * self._d_max + 0.5
+
+    def fix_view(self, points: np.ndarray | None) -> None:
+        """Pin the world view to the square box around ``points`` (``(..., 2)`` world
+        positions, e.g. every pose of an episode) for every later frame; ``None`` lets it
+        follow the robots again."""
+        if points is None:
+            self._fixed = None
+            return
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim < 2 or pts.shape[-1] != 2 or pts.size == 0:
+            raise ValueError(f"points: expected world positions of shape (..., 2), got {pts.shape}")
+        pts = pts.reshape(-1, 2)
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("points: expected finite world positions, got NaN or inf")
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        self._fixed = np.array([*(lo + hi) / 2, np.max(hi - lo) / 2 + self._margin()])
+
     def _update_view(self, pos: np.ndarray, ahead: np.ndarray, reset: bool) -> bool:
         """Move the world view towards a square box around the robots and the leader's whole
         path when that is compact, else around the robots and ``ahead``, where the leader is
-        heading. Returns whether the limits changed."""
-        margin = _VIEW_MARGIN * self._d_max + 0.5
+        heading (or to the view ``fix_view`` pinned). Returns whether the limits changed."""
+        margin = self._margin()
         lo, hi = pos.min(axis=0), pos.max(axis=0)
         path_lo, path_hi = self._planned.min(axis=0), self._planned.max(axis=0)
         if np.max(path_hi - path_lo) <= 4.0 * self._d_max + 2.0:
@@ -454,7 +476,9 @@ class Renderer:
             lo, hi = np.minimum(lo, ahead), np.maximum(hi, ahead)
         target = np.array([*(lo + hi) / 2, np.max(hi - lo) / 2 + margin])
         view = self._view
-        if view is None or reset:
+        if self._fixed is not None:
+            new = self._fixed
+        elif view is None or reset:
             new = target
         else:
             inner = view[2] - _VIEW_INNER * margin
