@@ -153,6 +153,8 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
         recs["triangle_cbf"],
         out / "fig5_triangle_trajectory.png",
         snapshots=(0.0, 10.0, 20.0, 30.0),
+        # the FOVs at the start and the end only: eight overlapping wedges hid the paths
+        fov_snapshots=(0.0, 30.0),
         title="Fig. 5 analogue: triangle formation, nominal + CBF",
     )
     plot_barrier(

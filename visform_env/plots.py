@@ -30,6 +30,14 @@ def _robot_marker(ax, pose, color, size=0.35, zorder=5):
     ax.add_patch(Polygon(pts, closed=True, fc=color, ec="black", lw=0.6, zorder=zorder))
 
 
+def _fov_wedge(ax, pose, reach: float, fov_deg: float, colour) -> None:
+    """A camera's field of view: a faint fill and a fainter outline, so overlaps stay legible."""
+    x, y, th = pose
+    lo, hi = math.degrees(th) - fov_deg, math.degrees(th) + fov_deg
+    ax.add_patch(Wedge((x, y), reach, lo, hi, fc=colour, alpha=FOV_ALPHA, ec="none"))
+    ax.add_patch(Wedge((x, y), reach, lo, hi, fc="none", ec=colour, alpha=0.3, lw=0.6))
+
+
 def _edges(core: FormationCore):
     for fi, agent in enumerate(core.agents):
         for s in range(2):
@@ -37,11 +45,21 @@ def _edges(core: FormationCore):
                 yield fi, s, f"{agent}\u2192{core.names[core.slot_leaders[fi, s]]}"
 
 
+#: FOV wedges are drawn this transparent (with a fainter outline): several overlap.
+FOV_ALPHA = 0.06
+
+
 def plot_trajectory(
-    rec, path: str | Path, b: int = 0, snapshots: Sequence[float] = (), title: str = ""
+    rec,
+    path: str | Path,
+    b: int = 0,
+    snapshots: Sequence[float] = (),
+    title: str = "",
+    fov_snapshots: Sequence[float] | None = None,
 ) -> Path:
-    """World paths; at each snapshot time the robots, the followers' FOV wedges (red where a
-    leader is out of view) and the formation edges."""
+    """World paths; at each snapshot time the robots and the formation edges, and at each of
+    ``fov_snapshots`` (default: every snapshot) the followers' FOV wedges (red where a leader
+    is out of view), each reaching a little past that follower's farthest desired leader."""
     core = FormationCore(rec.config)
     n = int(rec.length[b])
     poses = rec.poses[: n + 1, b]
@@ -58,25 +76,20 @@ def plot_trajectory(
             label=name,
         )
     fov = rec.config.camera.fov_deg
-    reach = 1.2 * float(core.slot_distance.max())
-    for ts in snapshots or (0.0,):
+    snapshots = tuple(snapshots) or (0.0,)
+    fov_steps = {
+        int(np.clip(round(ts / core.dt), 0, n))
+        for ts in (snapshots if fov_snapshots is None else fov_snapshots)
+    }
+    for ts in snapshots:
         k = int(np.clip(round(ts / core.dt), 0, n))
         for r in range(core.n_robots):
             _robot_marker(ax, poses[k, r], colors[r])
         for fi, i in enumerate(core.followers):
-            lost = bool(np.any(~rec.visible[k, b, fi] & core.slot_mask[fi]))
-            x, y, th = poses[k, i]
-            ax.add_patch(
-                Wedge(
-                    (x, y),
-                    reach,
-                    math.degrees(th) - fov,
-                    math.degrees(th) + fov,
-                    fc=(ALERT if lost else IN_VIEW),
-                    alpha=0.08,
-                    ec="none",
-                )
-            )
+            if k in fov_steps:
+                lost = bool(np.any(~rec.visible[k, b, fi] & core.slot_mask[fi]))
+                reach = 1.15 * float(core.slot_distance[fi][core.slot_mask[fi]].max())
+                _fov_wedge(ax, poses[k, i], reach, fov, ALERT if lost else IN_VIEW)
             for s in range(2):
                 if core.slot_mask[fi, s]:
                     j = core.slot_leaders[fi, s]
