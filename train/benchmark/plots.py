@@ -15,39 +15,57 @@ from visform_env.palette import series_colors
 
 
 def plot_bars(base: list[dict[str, Any]], metric: str, path: Path) -> Path:
-    """Grouped bars: one group per scenario, one bar per policy, 95% CI whiskers."""
+    """One panel per scenario, each on its own y scale, one bar per policy with its 95% CI
+    whiskers: on a shared linear axis one scenario's large values flattened the others' bars
+    (``paper_single``'s errors are a hundredth of ``wedge10``'s)."""
     from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
 
     scenarios = _unique([r["scenario"] for r in base])
     policies = _unique([r["policy"] for r in base])
     colors = series_colors(policies)
     scale = 1e6 if metric == "wall_time_per_step" else 1.0
-    fig = Figure(figsize=(max(6.0, 1.0 + 0.35 * len(scenarios) * len(policies)), 4.2))
-    ax = fig.add_subplot()
-    width = 0.8 / max(1, len(policies))
-    for j, p in enumerate(policies):
-        xs, ys, lo, hi = [], [], [], []
-        for i, s in enumerate(scenarios):
+    cols = min(3, max(1, len(scenarios)))
+    rows = math.ceil(len(scenarios) / cols)
+    fig = Figure(figsize=(max(6.0, 0.32 * len(policies) * cols + 1.2 * cols), 2.3 * rows + 1.0))
+    axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    for ax, s in zip(axes, scenarios, strict=False):
+        for j, p in enumerate(policies):
             r = next((r for r in base if r["scenario"] == s and r["policy"] == p), None)
             if r is None or not math.isfinite(r[f"{metric}_mean"]):
                 continue
             m = r[f"{metric}_mean"] * scale
             low, high = r[f"{metric}_ci_low"] * scale, r[f"{metric}_ci_high"] * scale
-            xs.append(i - 0.4 + width * (j + 0.5))
-            ys.append(m)
-            lo.append(max(0.0, m - low) if math.isfinite(low) else 0.0)
-            hi.append(max(0.0, high - m) if math.isfinite(high) else 0.0)
-        if xs:
-            ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, color=colors[p], label=p)
-    ax.set_xticks(range(len(scenarios)))
-    ax.set_xticklabels(scenarios, rotation=20, ha="right")
-    ax.set_ylabel(_SHORT[metric] if metric == "wall_time_per_step" else metric)
-    ax.set_title(f"{metric} (mean, 95% CI)")
-    ax.axhline(0.0, color="black", lw=0.6)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
+            err = [
+                [max(0.0, m - low) if math.isfinite(low) else 0.0],
+                [max(0.0, high - m) if math.isfinite(high) else 0.0],
+            ]
+            ax.bar(j, m, 0.8, yerr=err, capsize=2, color=colors[p])
+        ax.set_title(s, fontsize=9)
+        ax.set_xticks([])
+        ax.axhline(0.0, color="black", lw=0.6)
+        ax.grid(axis="y", alpha=0.3)
+        ax.tick_params(axis="y", labelsize=7)
+    for ax in axes[len(scenarios) :]:
+        ax.set_visible(False)
+    label = _SHORT[metric] if metric == "wall_time_per_step" else metric
+    fig.supylabel(label, fontsize=9)
+    fig.suptitle(f"{metric} (mean, 95% CI; each scenario on its own scale)", fontsize=10)
+    fig.legend(
+        [Patch(color=colors[p]) for p in policies],
+        policies,
+        loc="lower center",
+        ncol=min(len(policies), 7),
+        fontsize=7,
+        frameon=False,
+    )
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     return save_figure(fig, path)
+
+
+#: Sweep lines' markers, largest first and hollow, so policies on the same values (three
+#: shielded policies all at zero violations) show as nested marks instead of one line.
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 
 
 def plot_sweep(rows: list[dict[str, Any]], sweep: Sweep, path: Path) -> Path:
@@ -60,13 +78,24 @@ def plot_sweep(rows: list[dict[str, Any]], sweep: Sweep, path: Path) -> Path:
     fig = Figure(figsize=(10.0, 4.0))
     axes = fig.subplots(1, 2)
     for ax, metric in zip(axes, ("violation_fraction", "final_formation_error"), strict=True):
-        for p in policies:
+        for j, p in enumerate(policies):
             rs = sorted((r for r in rows if r["policy"] == p), key=lambda r: float(r["value"]))
             x = np.array([float(r["value"]) for r in rs])
             y = np.array([r[f"{metric}_mean"] for r in rs])
             lo = np.array([r[f"{metric}_ci_low"] for r in rs])
             hi = np.array([r[f"{metric}_ci_high"] for r in rs])
-            ax.plot(x, y, marker="o", color=colors[p], label=p)
+            ax.plot(
+                x,
+                y,
+                marker=_MARKERS[j % len(_MARKERS)],
+                ms=max(3.0, 10.0 - 2.0 * j),
+                mfc="none",
+                mew=1.4,
+                lw=1.2,
+                ls=("-", "--", "-.", ":")[j % 4],
+                color=colors[p],
+                label=p,
+            )
             ok = np.isfinite(lo) & np.isfinite(hi)
             if ok.any():
                 ax.fill_between(x[ok], lo[ok], hi[ok], color=colors[p], alpha=0.2, lw=0)
