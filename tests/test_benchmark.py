@@ -442,3 +442,27 @@ def test_copy_of_a_finished_run_resumes_without_work(full, tmp_path, monkeypatch
     rows = run_benchmark(SMALL, out, jobs=1, resume=True, progress=False, plots=False)
     assert len(rows) == N_CELLS
     assert read_results(out / "results.csv") == read_results(full / "results.csv")
+
+
+def test_results_carry_the_iqm_of_each_cells_episodes(full):
+    """The IQM columns are the 25%-trimmed mean of the cell's cached episodes (what rliable's
+    ``aggregate_iqm`` computes), inside their bootstrap interval."""
+    from scipy import stats
+
+    from train.benchmark.report import IQM_PARTS
+
+    rows = read_results(full / "results.csv")
+    cells = [json.loads(p.read_text()) for p in (full / "cells").glob("*.json")]
+    by_cell = {(c["policy"], c["sweep"], "" if c["value"] is None else str(c["value"])): c
+               for c in cells}  # fmt: skip
+    for r in rows:
+        cell = by_cell[(r["policy"], r["sweep"], r["value"])]
+        for m in METRICS:
+            iqm, lo, hi = (float(r[f"{m}_{p}"]) for p in IQM_PARTS)
+            values = np.array([np.nan if e[m] is None else e[m] for e in cell["episodes"]], float)
+            values = values[np.isfinite(values)]
+            if values.size == 0:
+                assert math.isnan(iqm) and math.isnan(lo) and math.isnan(hi), (m, r)
+                continue
+            assert iqm == pytest.approx(stats.trim_mean(values, 0.25), rel=1e-12, abs=1e-15)
+            assert lo <= iqm <= hi, (m, r)

@@ -39,3 +39,44 @@ def aggregate(metrics: Sequence[dict], level: float = 0.95) -> dict[str, dict[st
         mean, lo, hi = mean_ci(vals, level)
         out[k] = {"mean": mean, "ci_low": lo, "ci_high": hi, "n": int(np.isfinite(vals).sum())}
     return out
+
+
+#: Resamples of ``iqm_ci``'s bootstrap (changing the seed moved its bounds by about 1% of the
+#: interval's width on 10 normal samples); fixed, with the seed, so results.csv is a function
+#: of the episodes alone.
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def iqm_ci(
+    values: Sequence[float],
+    level: float = 0.95,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """``(IQM, low, high)``: the interquartile mean (the 25%-trimmed mean, rliable's
+    ``aggregate_iqm``, the RL reporting standard of Agarwal et al. 2021) and its percentile
+    bootstrap interval over episodes (rliable's stratified bootstrap with one task).
+
+    Robust where the mean is not: one episode that loses its leader for good moves the mean of
+    ten a lot and the IQM little. NaN values are dropped; fewer than two finite values give the
+    value itself (one) or NaN (none). Deterministic for a given ``seed``.
+    """
+    if not 0 < level < 1:
+        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
+    x = np.asarray(values, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return math.nan, math.nan, math.nan
+    m = float(stats.trim_mean(x, 0.25))
+    if x.size == 1 or np.all(x == x[0]):
+        return m, m, m
+    res = stats.bootstrap(
+        (x,),
+        lambda s, axis: stats.trim_mean(s, 0.25, axis=axis),
+        confidence_level=level,
+        n_resamples=resamples,
+        method="percentile",
+        random_state=np.random.default_rng(seed),  # `rng=` only from scipy 1.15
+    )
+    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return m, min(lo, m), max(hi, m)

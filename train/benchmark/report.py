@@ -19,8 +19,17 @@ from visform_env.io import atomic_write, write_text
 VIEW_TOLERANCE = 0.01
 
 
+#: Per metric, after the mean and its Student-t interval: the interquartile mean and its
+#: bootstrap interval (``train.stats.iqm_ci``).
+IQM_PARTS = ("iqm", "iqm_ci_low", "iqm_ci_high")
+
+
 def csv_columns() -> list[str]:
-    return [*ID_COLUMNS, *(f"{m}_{p}" for m in METRICS for p in ("mean", "ci_low", "ci_high"))]
+    return [
+        *ID_COLUMNS,
+        *(f"{m}_{p}" for m in METRICS for p in ("mean", "ci_low", "ci_high")),
+        *(f"{m}_{p}" for m in METRICS for p in IQM_PARTS),
+    ]
 
 
 def _csv_value(v: Any) -> str:

@@ -25,7 +25,8 @@ from train.benchmark.plan import (
     Job,
     plan_benchmark,
 )
-from train.benchmark.report import write_outputs
+from train.benchmark.report import IQM_PARTS, write_outputs
+from train.stats import iqm_ci
 from visform_env.config import load_scenario
 from visform_env.io import as_stored, write_json
 
@@ -184,6 +185,13 @@ def _row(rec: dict[str, Any]) -> dict[str, Any]:
         a = rec["aggregate"][m]
         for part in ("mean", "ci_low", "ci_high"):
             row[f"{m}_{part}"] = float(_from_json(a[part]))
+    # from the episodes, not the cached aggregate: cells cached before these columns existed
+    # give them too, without a rerun
+    for m in METRICS:
+        values = [float(_from_json(e[m])) for e in rec["episodes"]]
+        iqm = iqm_ci(values)
+        for part, v in zip(IQM_PARTS, iqm, strict=True):
+            row[f"{m}_{part}"] = v
     return row
 
 
