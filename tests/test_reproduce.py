@@ -132,10 +132,12 @@ def test_reproduce_twice_gives_the_same_bytes(tmp_path):
     assert set(differing) <= {TIMING_FILE}
     # the wall times live there and nowhere else
     timing = _strict((a / TIMING_FILE).read_text())
-    assert set(timing) == set(RUNS)
+    assert set(RUNS) <= set(timing)  # and the runs behind the explanations (analysis/)
     assert all(t["wall_time"] > 0 and t["wall_time_per_step"] > 0 for t in timing.values())
-    for run in RUNS:
-        assert "wall_time_per_step" not in _strict((a / run / "metrics.json").read_text())
+    per_run = [a / run / "metrics.json" for run in RUNS] + sorted(a.glob("analysis/*/metrics.json"))
+    assert len(per_run) == len(timing)
+    for path in per_run:
+        assert "wall_time_per_step" not in _strict(path.read_text()), path
     # the repository keeps the timing file out of git (regenerating docs/ leaves it clean)
     from pathlib import Path
 
