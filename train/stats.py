@@ -9,16 +9,21 @@ import numpy as np
 from scipy import stats
 
 
+def _finite(values: Sequence[float], level: float) -> np.ndarray:
+    """The finite values (NaN, e.g. a formation never reached, is dropped); ``level`` checked."""
+    if not 0 < level < 1:
+        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
+    x = np.asarray(values, dtype=float)
+    return x[np.isfinite(x)]
+
+
 def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
     """``(mean, low, high)``: the two-sided Student-t interval for the mean.
 
     NaN values (e.g. a formation never reached) are dropped; with fewer than two finite values
     the interval is the mean itself (one value) or NaN (none).
     """
-    if not 0 < level < 1:
-        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
-    x = np.asarray(values, dtype=float)
-    x = x[np.isfinite(x)]
+    x = _finite(values, level)
     if x.size == 0:
         return math.nan, math.nan, math.nan
     m = float(x.mean())
@@ -61,10 +66,7 @@ def iqm_ci(
     ten a lot and the IQM little. NaN values are dropped; fewer than two finite values give the
     value itself (one) or NaN (none). Deterministic for a given ``seed``.
     """
-    if not 0 < level < 1:
-        raise ValueError(f"level: expected a probability in (0, 1), got {level!r}")
-    x = np.asarray(values, dtype=float)
-    x = x[np.isfinite(x)]
+    x = _finite(values, level)
     if x.size == 0:
         return math.nan, math.nan, math.nan
     m = float(stats.trim_mean(x, 0.25))
