@@ -9,7 +9,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from visform_env.formation import SHAPES, Formation, FormationError, shape_points
+from visform_env.formation import Formation, FormationError
+from visform_env.shapes import SHAPES, shape_points
 
 PAPER = [("R2", "R1", 2.8), ("R3", "R1", 3.6), ("R3", "R2", 2.1)]
 # R2 follows R1, R3 {R1, R2}, R4 {R2, R3}, R5 {R1, R4}: R5's leaders R1, R4 share no edge

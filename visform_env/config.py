@@ -25,6 +25,7 @@ import numpy as np
 from visform_env import formation as fm
 from visform_env.camera import Intrinsics
 from visform_env.dynamics import Drive
+from visform_env.shapes import build_formation
 from visform_env.trajectories import leader_state
 
 TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
@@ -300,9 +301,9 @@ class FormationConfig:
         _check(_finite(self.scale) and self.scale > 0, "formation.scale", self.scale, "> 0")
 
     def build(self):
-        """The validated ``Formation`` (Proposition 1), built by ``formation.build_formation``."""
+        """The validated ``Formation`` (Proposition 1), built by ``shapes.build_formation``."""
         try:
-            f = fm.build_formation(self)
+            f = build_formation(self)
         except fm.FormationError as e:
             raise ConfigError(f"formation: {e}") from e
         for e, (i, j) in enumerate(f.edges):

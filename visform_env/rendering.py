@@ -21,6 +21,10 @@ they truly are (hollow; clipped to the image border, direction kept, when in fro
 but outside the image). The panel title gives the true barrier values.
 
 ``save_gif`` writes frames to an animated GIF atomically.
+
+Over 400 lines because ``Renderer`` is one object: the world view and the camera panels share
+one figure, one cached background and one blitting pass, and splitting them would hand the
+figure's layout and artists across a module boundary.
 """
 
 from __future__ import annotations
