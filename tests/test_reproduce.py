@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from baselines.reproduce import _fmt_intervals, _negative_intervals
+from baselines.analysis import fmt_intervals, negative_intervals
 from baselines.rollout import Recording
 from visform.cli import app
 from visform_env.config import load_scenario
@@ -170,7 +170,7 @@ def test_negative_intervals():
         wall_time=0.0,
         slot_mask=np.array([[True, False]]),
     )
-    iv = _negative_intervals(rec, 0, 0)
+    iv = negative_intervals(rec, 0, 0)
     assert iv == [(0.5, 1.5), (2.5, 3.0)]
-    assert _fmt_intervals(iv) == "0.50-1.50 s, 2.50-3.00 s"
-    assert _fmt_intervals([]) == "none"
+    assert fmt_intervals(iv) == "0.50-1.50 s, 2.50-3.00 s"
+    assert fmt_intervals([]) == "none"

@@ -11,8 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from baselines.registry import resolve_policy
-from baselines.reproduce import (
+from baselines.analysis import (
     TrueNominal,
     blind_barrier,
     calibrated_steady_state,
@@ -21,6 +20,7 @@ from baselines.reproduce import (
     follower_steady_states,
     triangle_r3_steady_states,
 )
+from baselines.registry import resolve_policy
 from baselines.rollout import rollout
 from safety.barrier import BARRIER_FLOOR, describe_barrier, true_barrier
 from visform_env.camera import backproject, project
