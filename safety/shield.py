@@ -1,17 +1,33 @@
 """``SafetyShield``: the paper's safety filter around any visform parallel env.
 
 Each agent's proposed action is projected onto the visibility-safe set (``SafetyFilter``)
-before the env applies it. The spaces are the env's; every agent's info gains
-``shield_active``, ``action_nominal``, ``action_safe`` (normalised actions), ``shield_delta``
-(``||u* - u_hat||`` in physical units), ``qp_status``, ``slack`` (per leader),
-``shield_rows`` (leaders that gave a row), ``leaders_out_of_view`` (leaders that did not),
-``barrier_estimate`` (h as the follower believes it) and ``barrier_predicted`` (h predicted
-after the step).
+before the env applies it. The spaces are the env's. Every agent's info gains these entries,
+numbers only, present with the same shapes and dtypes at ``reset()`` (where the shield has not
+acted yet: the neutral values in brackets) and every ``step()``; per-leader arrays follow the
+env's ``leaders`` order:
+
+- ``shield_active`` bool: the shield changed the action or its QP was not plainly optimal
+  [False];
+- ``action_nominal``, ``action_safe`` float32 ``(2,)``: the proposed (clipped) and the applied
+  normalised action [zeros];
+- ``shield_delta`` float: ``||u* - u_hat||`` in physical units [0.0];
+- ``qp_status`` int: a ``safety.qp.QPStatus`` code, 0 optimal, 1 relaxed (the CBF rows were
+  softened), 2 invalid (non-finite input, braking) [0];
+- ``slack`` float64 ``(n,)``: the softening of each leader's row [zeros];
+- ``shield_rows`` bool ``(n,)``: the leader gave a CBF row [False];
+- ``leaders_out_of_view`` bool ``(n,)``: the leader gave no row, not being tracked [at reset:
+  not detected in the first frame];
+- ``barrier_estimate`` float64 ``(n,)``: h as the follower believes it (0 without a row) [zeros];
+- ``barrier_predicted`` float64 ``(n,)``: h predicted after the step (0 without a row) [zeros].
+
+``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -54,7 +70,26 @@ class SafetyShield(BaseParallelWrapper):
         obs, infos = self.env.reset(seed=seed, options=options)
         self.filter.reset()
         self._obs = self._stack(obs)
+        self._add_reset_infos(self.env.unwrapped, infos)
         return obs, infos
+
+    def get_state(self) -> ShieldSnapshot:
+        """The env's ``get_state()`` plus the filter's leader tracks and last observation."""
+        return ShieldSnapshot(
+            self.env.get_state(),
+            copy.deepcopy(self.filter.tracker),
+            None if self._obs is None else self._obs.copy(),
+        )
+
+    def set_state(self, snapshot: ShieldSnapshot) -> None:
+        if not isinstance(snapshot, ShieldSnapshot):
+            raise TypeError(
+                f"SafetyShield.set_state: expected the snapshot its get_state() returns, got "
+                f"{type(snapshot).__name__}"
+            )
+        self.env.set_state(snapshot.env)
+        self.filter.tracker = copy.deepcopy(snapshot.tracker)
+        self._obs = None if snapshot.obs is None else snapshot.obs.copy()
 
     def step(self, actions):
         base = self.env.unwrapped
@@ -93,27 +128,52 @@ class SafetyShield(BaseParallelWrapper):
         active = res.active[0].tolist()
         delta = res.delta[0].tolist()
         status = res.status[0].tolist()
-        rows = res.rows[0].tolist()
         nominal = base.core.input_to_action(res.u_nominal[0]).astype(np.float32)
-        action, slack = res.action[0], res.slack[0]
+        action, slack, rows = res.action[0], res.slack[0], res.rows[0]
         h_est, h_pred = res.barrier_est[0], res.barrier_pred[0]
         for agent, info in infos.items():
             i = base._index[agent]
-            slots, slot_list = self._slot_views[i]
-            names = base.core.leader_names[i]
-            seen = [rows[i][s] for s in slot_list]
+            slots = self._slot_views[i][0]
+            gave_row = rows[i, slots].copy()
             info.update({
                 "shield_active": active[i],
                 "action_nominal": nominal[i],
                 "action_safe": action[i],
                 "shield_delta": delta[i],
-                "qp_status": _STATUS_NAMES[status[i]],
+                "qp_status": status[i],
                 "slack": slack[i, slots],
-                "shield_rows": [n for n, r in zip(names, seen, strict=True) if r],
-                "leaders_out_of_view": [n for n, r in zip(names, seen, strict=True) if not r],
+                "shield_rows": gave_row,
+                "leaders_out_of_view": ~gave_row,
                 "barrier_estimate": h_est[i, slots],
                 "barrier_predicted": h_pred[i, slots],
             })  # fmt: skip
 
+    def _add_reset_infos(self, base, infos: dict) -> None:
+        """The same keys at reset, with the neutral values of a shield that has not acted."""
+        seen = base.core.measurement(base.state_)[1][0]
+        for agent, info in infos.items():
+            i = base._index[agent]
+            slots = self._slot_views[i][0]
+            n = len(self._slot_views[i][1])
+            info.update({
+                "shield_active": False,
+                "action_nominal": np.zeros(2, dtype=np.float32),
+                "action_safe": np.zeros(2, dtype=np.float32),
+                "shield_delta": 0.0,
+                "qp_status": int(QPStatus.OPTIMAL),
+                "slack": np.zeros(n),
+                "shield_rows": np.zeros(n, dtype=bool),
+                "leaders_out_of_view": ~seen[i, slots],
+                "barrier_estimate": np.zeros(n),
+                "barrier_predicted": np.zeros(n),
+            })  # fmt: skip
 
-_STATUS_NAMES = {s.value: s.name.lower() for s in QPStatus}
+
+@dataclass(frozen=True)
+class ShieldSnapshot:
+    """``SafetyShield.get_state()``: the env's snapshot, the filter's tracker, the last
+    observation the filter will read."""
+
+    env: Any
+    tracker: Any
+    obs: np.ndarray | None

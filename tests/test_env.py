@@ -20,7 +20,9 @@ from visform_env.dynamics import unicycle_step
 SCENARIOS = sorted(visform_env.list_scenarios())
 RANDOM_INITIAL = [n for n in SCENARIOS if visform_env.load_scenario(n).initial.random]
 NOISE = {"pixel_std": 1.0, "dropout": 0.1}
-INFO_KEYS = {"barrier", "formation_error", "visible", "leaders", "pose", "TimeLimit.truncated"}
+INFO_KEYS = {
+    "barrier", "formation_error", "visible", "leaders", "pose", "cost", "TimeLimit.truncated"
+}
 
 # PettingZoo recommends agent names like "player_0"; the paper (and CONTRIBUTING.md) name the
 # robots R1..RN, so the AEC api_test's naming advice is expected and allowed.
@@ -265,8 +267,12 @@ def test_infos_structure(name):
             leaders = core.leader_names[i]
             n = int(core.slot_mask[i].sum())
             assert INFO_KEYS <= set(info)
-            assert isinstance(info["leaders"], tuple) and len(info["leaders"]) == n
+            assert info["leaders"].dtype == np.int64 and info["leaders"].shape == (n,)
+            assert tuple(core.names[j] for j in info["leaders"]) == leaders
+            assert env.leader_names(agent) == leaders
             assert all(name in core.names and name != agent for name in leaders)
+            assert isinstance(info["cost"], int)
+            assert info["cost"] == int(np.count_nonzero(~info["visible"]))
             assert info["barrier"].shape == info["formation_error"].shape == (n,)
             assert info["visible"].shape == (n,) and info["visible"].dtype == bool
             assert info["pose"].shape == (3,)
@@ -282,8 +288,9 @@ def test_infos_structure(name):
 def test_infos_one_entry_per_leader_in_paper_triangle():
     env = visform_env.parallel_env("paper_triangle")
     _, infos = env.reset(seed=0)
-    assert infos["R2"]["leaders"] == ("R1",)
-    assert infos["R3"]["leaders"] == ("R1", "R2")
+    np.testing.assert_array_equal(infos["R2"]["leaders"], [0])
+    np.testing.assert_array_equal(infos["R3"]["leaders"], [0, 1])
+    assert env.leader_names("R2") == ("R1",) and env.leader_names("R3") == ("R1", "R2")
     assert len(infos["R2"]["barrier"]) == 1 and len(infos["R3"]["barrier"]) == 2
     np.testing.assert_allclose(infos["R2"]["pose"], [1.0, 0.0, math.radians(-36)])
     np.testing.assert_allclose(infos["R3"]["pose"], [0.5, 1.5, math.radians(-50)])

@@ -108,7 +108,7 @@ def test_shield_through_the_pettingzoo_wrapper_is_safe():
         obs, _, _, _, infos = env.step(pol.act(obs))
         steps += 1
         for info in infos.values():
-            if info["qp_status"] == "optimal":
+            if info["qp_status"] == QPStatus.OPTIMAL:
                 optimal += 1
                 assert np.all(info["barrier"] >= 0), (steps, info)
     assert steps == env.unwrapped.max_cycles
@@ -128,7 +128,7 @@ def test_ground_truth_ablation_is_safe():
     for _ in range(60):
         obs, _, _, _, infos = env.step(pol.act(obs))
         info = infos["R2"]
-        assert info["qp_status"] == "optimal" and np.all(info["barrier"] >= 0)
+        assert info["qp_status"] == QPStatus.OPTIMAL and np.all(info["barrier"] >= 0)
 
 
 # --------------------------------------------------------------------------- solvers, batching

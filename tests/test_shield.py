@@ -12,6 +12,7 @@ from pettingzoo.utils import parallel_to_aec
 
 import visform_env
 from baselines.nominal import NominalController
+from safety.qp import QPStatus
 from safety.shield import SafetyShield
 from visform_env.config import ConfigError, load_scenario
 
@@ -112,18 +113,19 @@ def test_infos_describe_the_correction():
             assert info["shield_delta"] == pytest.approx(
                 np.linalg.norm(u_applied - u_hat), abs=1e-5
             )
-            assert info["qp_status"] in {"optimal", "relaxed", "invalid"}
+            assert info["qp_status"] in {int(s) for s in QPStatus}
+            assert isinstance(info["qp_status"], int)
             assert info["shield_active"] == (
-                info["shield_delta"] > 1e-9 or info["qp_status"] != "optimal"
+                info["shield_delta"] > 1e-9 or info["qp_status"] != QPStatus.OPTIMAL
             )
             assert info["slack"].shape == (n_leaders,) and np.all(info["slack"] >= 0)
             assert info["barrier_estimate"].shape == info["barrier_predicted"].shape == (n_leaders,)
-            assert sorted(info["shield_rows"] + info["leaders_out_of_view"]) == sorted(
-                info["leaders"]
-            )
+            assert info["shield_rows"].dtype == info["leaders_out_of_view"].dtype == bool
+            assert info["shield_rows"].shape == info["leaders_out_of_view"].shape == (n_leaders,)
+            np.testing.assert_array_equal(info["shield_rows"], ~info["leaders_out_of_view"])
             # noise-free camera: every leader in view gives a row, with the true h as estimate
             slot_mask = base.core.slot_mask[i]
-            assert info["shield_rows"] == list(info["leaders"])
+            assert info["shield_rows"].all()
             np.testing.assert_allclose(
                 info["barrier_estimate"], barrier_before[a][slot_mask], atol=1e-4
             )
@@ -155,8 +157,9 @@ def test_leader_out_of_view_gives_no_row_and_is_reported():
         if was_seen:
             continue
         checked += 1
-        assert info["shield_rows"] == [] and info["leaders_out_of_view"] == ["R1"]
-        assert info["qp_status"] == "optimal" and not info["shield_active"]
+        np.testing.assert_array_equal(info["shield_rows"], [False])
+        np.testing.assert_array_equal(info["leaders_out_of_view"], [True])
+        assert info["qp_status"] == QPStatus.OPTIMAL and not info["shield_active"]
         assert info["shield_delta"] == 0.0
         np.testing.assert_array_equal(info["slack"], [0.0])
         np.testing.assert_array_equal(info["barrier_estimate"], [0.0])
@@ -182,8 +185,9 @@ def test_shield_holds_the_leader_against_a_spinning_proposal():
         _, _, _, _, infos = env.step(spin)
         info = infos["R2"]
         assert info["visible"][0] and info["barrier"][0] >= 0
-        assert info["shield_rows"] == ["R1"] and info["leaders_out_of_view"] == []
-        assert info["qp_status"] == "optimal"
+        np.testing.assert_array_equal(info["shield_rows"], [True])
+        np.testing.assert_array_equal(info["leaders_out_of_view"], [False])
+        assert info["qp_status"] == QPStatus.OPTIMAL
 
 
 # --------------------------------------------------------------------------- bad input

@@ -9,6 +9,11 @@ With ``autoreset=True`` a copy whose episode ended is reset inside ``step`` (wit
 generator, as a single env reset without a seed would be); its last observation is returned in
 ``info["final_observation"]`` and the returned observation is the new episode's first. The
 ground-truth arrays in ``info`` are valid until the next ``step``: copy what you keep.
+``info["cost"]`` ``(B, F)`` int64 is the safe-RL cost, each follower's number of leaders out of
+its image (as the PettingZoo env's per-agent ``cost``).
+
+This is not an SB3 ``VecEnv``: ``train.vecenv.FormationVecEnv`` is that interface on this env
+(one slot per follower per copy).
 """
 
 from __future__ import annotations
@@ -137,4 +142,6 @@ class BatchedFormationEnv:
             "poses": s.poses,
             "t": s.t,
         }
-        return {k: v.copy() for k, v in arrays.items()} if copy else arrays
+        out = {k: v.copy() for k, v in arrays.items()} if copy else arrays
+        out["cost"] = self.core.cost(s)  # fresh: leaders out of view per follower, (B, F)
+        return out

@@ -88,10 +88,12 @@ class FormationCore:
         # empty slots point at the leader so gathers stay valid; masks zero them out
         self.slot_leaders = np.where(self.slot_mask, f.slot_leaders, f.leader).astype(np.intp)
         self.slot_distance = np.where(self.slot_mask, f.slot_distance, 0.0)
-        self.leader_names = tuple(
-            tuple(f.names[j] for j, ok in zip(row, mask, strict=True) if ok)
+        # each follower's leaders in slot order: robot indices (what the infos carry) and names
+        self.leader_index = tuple(
+            np.array([j for j, ok in zip(row, mask, strict=True) if ok], dtype=np.int64)
             for row, mask in zip(self.slot_leaders, self.slot_mask, strict=True)
         )
+        self.leader_names = tuple(tuple(f.names[j] for j in row) for row in self.leader_index)
         self.intr_true = config.camera.intrinsics()
         self.k = config.barrier.k
         self.dt = config.episode.dt
@@ -311,6 +313,11 @@ class FormationCore:
             self.intr_true.a, self.intr_true.b, obs,
         )  # fmt: skip
         return obs
+
+    def cost(self, state: SimState) -> np.ndarray:
+        """The safe-RL cost ``(B, F)`` int64: how many of each follower's leaders are out of its
+        image now (true camera; the count the reward's visibility term weighs)."""
+        return np.count_nonzero(self.slot_mask & ~state.visible, axis=-1)
 
     def ground_truth(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
         """True ``rel_body`` ``(B, F, 2, 2)`` and each leader's world velocity in F_i (the

@@ -17,12 +17,27 @@ finite values outside [-1, 1] are clipped.
 Reward per follower: ``-formation * sum_j |e_j| - visibility * (leaders out of view) - effort *
 |a|^2``, ``e_j = ||r_j|| - d_j`` (weights in ``[reward]``).
 
-Infos (ground truth, for evaluation, per agent, one entry per leader): ``barrier`` (eq. 12, true
-camera), ``formation_error``, ``visible``, ``leaders``, and the follower's world ``pose``.
+Infos, per agent: numbers only, with the same keys, shapes and dtypes at ``reset()`` and every
+``step()`` (what TorchRL, RLlib and SuperSuit need). Ground truth, for evaluation; one entry per
+leader, in slot order:
+
+- ``barrier`` float64 ``(n,)``: h of eq. (12) with the true camera;
+- ``formation_error`` float64 ``(n,)``: ``||r|| - d``;
+- ``visible`` bool ``(n,)``: the leader is in front of the camera and inside the image;
+- ``leaders`` int64 ``(n,)``: the leaders' indices into ``core.names`` (their names:
+  ``env.leader_names(agent)``);
+- ``pose`` float64 ``(3,)``: the follower's world ``(x, y, theta)``;
+- ``cost`` int: the safe-RL cost of the state just reached, the number of the follower's
+  leaders out of its image (0 while it sees them all);
+- ``TimeLimit.truncated`` bool.
+
+``get_state()`` / ``set_state()`` snapshot and restore the whole simulation (``copy.deepcopy``
+uses them).
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Any
 
@@ -33,6 +48,7 @@ from pettingzoo import ParallelEnv
 
 from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.core import FormationCore
+from visform_env.snapshot import EnvSnapshot, check_snapshot
 
 
 class FormationEnv(ParallelEnv, EzPickle):
@@ -178,7 +194,10 @@ class FormationEnv(ParallelEnv, EzPickle):
         return {a: obs[self._index[a]] for a in self.agents}
 
     def _infos(self, truncated: bool) -> dict[str, dict[str, Any]]:
+        # numbers only, the same keys, shapes and dtypes at reset and every step (see the module
+        # docstring): TorchRL builds its specs from the reset's infos
         s, core = self.state_, self.core
+        cost = core.cost(s)[0].tolist()
         out = {}
         for a in self.agents:
             i = self._index[a]
@@ -187,11 +206,39 @@ class FormationEnv(ParallelEnv, EzPickle):
                 "barrier": s.barrier[0, i, slots],
                 "formation_error": s.formation_error[0, i, slots],
                 "visible": s.visible[0, i, slots],
-                "leaders": core.leader_names[i],
+                "leaders": core.leader_index[i].copy(),
                 "pose": s.poses[0, core.followers[i]].copy(),
+                "cost": cost[i],
                 "TimeLimit.truncated": truncated,
             }
         return out
+
+    def leader_names(self, agent: str) -> tuple[str, ...]:
+        """The names of ``agent``'s leaders, in the order of its per-leader info entries
+        (``info["leaders"]`` holds their indices into ``core.names``)."""
+        return self.core.leader_names[self._index[self._agent(agent)]]
+
+    # ----------------------------------------------------------------- snapshots
+
+    def get_state(self) -> EnvSnapshot:
+        """A copy of the whole simulation (robots, camera delay line, loss timers, step count,
+        random generator, live agents) that ``set_state`` restores, so a planner can branch:
+        after ``set_state(s)`` the same actions give the same future as from where ``s`` was
+        taken. Not PettingZoo's ``state()`` (a global observation array, not provided)."""
+        return EnvSnapshot.capture(self)
+
+    def set_state(self, snapshot: EnvSnapshot) -> None:
+        """Restore a ``get_state()`` snapshot of an env of the same scenario (copied in, so one
+        snapshot can seed many branches)."""
+        check_snapshot(snapshot).restore(self)
+
+    def __deepcopy__(self, memo: dict) -> FormationEnv:
+        # EzPickle alone would rebuild a fresh, un-reset env: copy the simulation as well
+        args, kwargs = self._ezpickle_args, self._ezpickle_kwargs
+        new = type(self)(*copy.deepcopy(args, memo), **copy.deepcopy(kwargs, memo))
+        new.set_state(self.get_state())
+        memo[id(self)] = new
+        return new
 
     # ----------------------------------------------------------------- rendering
 

@@ -1,0 +1,76 @@
+"""Infos every adapter accepts: numbers only, the same keys, shapes and dtypes at ``reset()`` and
+at every ``step()``, bare and behind the shield; the safe-RL ``cost``."""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+import pytest
+
+import visform_env
+from safety.shield import SafetyShield
+from visform_env.batched import BatchedFormationEnv
+
+
+def signature(info: dict) -> dict:
+    """Key -> (kind, shape, dtype) of one agent's info; fails on anything but numbers."""
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, np.ndarray):
+            assert v.dtype.kind in "biuf", (k, v.dtype)
+            out[k] = ("array", v.shape, v.dtype)
+        else:
+            assert isinstance(v, (bool, numbers.Integral, numbers.Real)), (k, type(v))
+            assert not isinstance(v, str), k
+            out[k] = ("scalar", type(v))
+    return out
+
+
+@pytest.mark.parametrize("shield", [False, True])
+@pytest.mark.parametrize("scenario", ["paper_single", "paper_triangle", "diamond_waypoints"])
+def test_same_numeric_keys_at_reset_and_every_step(scenario, shield):
+    env = visform_env.parallel_env(scenario, max_cycles=40, noise={"dropout": 0.3})
+    if shield:
+        env = SafetyShield(env)
+    _, infos = env.reset(seed=1)
+    first = {a: signature(i) for a, i in infos.items()}
+    if shield:
+        assert {"qp_status", "shield_rows", "barrier_predicted"} <= set(first["R2"])
+    rng = np.random.default_rng(0)
+    while env.agents:
+        _, _, _, _, infos = env.step({a: rng.uniform(-1, 1, 2) for a in env.agents})
+        assert {a: signature(i) for a, i in infos.items()} == first
+
+
+def test_cost_counts_the_leaders_out_of_the_image():
+    """Spinning on the spot loses R1; the cost is 1 exactly on the steps it is out of view, and
+    the reward's visibility term pays for the same count."""
+    env = visform_env.parallel_env("paper_triangle", reward={"formation": 0.0, "effort": 0.0})
+    _, infos = env.reset(seed=0)
+    assert all(i["cost"] == 0 for i in infos.values())
+    seen_cost = set()
+    for _ in range(60):
+        _, rew, _, _, infos = env.step({a: np.array([0.0, 1.0]) for a in env.agents})
+        for a, info in infos.items():
+            assert info["cost"] == int((~info["visible"]).sum())
+            assert rew[a] == pytest.approx(-info["cost"])
+            seen_cost.add(info["cost"])
+    assert {0, 1} <= seen_cost and 2 in seen_cost  # R3 lost both leaders at some point
+
+
+def test_batched_cost_matches_the_single_env():
+    seeds = [3, 4]
+    batched = BatchedFormationEnv("paper_triangle", num_envs=2, autoreset=False)
+    _, info = batched.reset(seed=seeds)
+    singles = [visform_env.parallel_env("paper_triangle") for _ in seeds]
+    for e, s in zip(singles, seeds, strict=True):
+        e.reset(seed=s)
+    rng = np.random.default_rng(1)
+    for _ in range(40):
+        act = rng.uniform(-1, 1, (2, 2, 2))
+        _, _, _, _, info = batched.step(act)
+        assert info["cost"].shape == (2, 2) and info["cost"].dtype == np.int64
+        for b, e in enumerate(singles):
+            _, _, _, _, infos = e.step({a: act[b, f] for f, a in enumerate(e.possible_agents)})
+            assert [infos[a]["cost"] for a in e.possible_agents] == info["cost"][b].tolist()

@@ -1,0 +1,94 @@
+"""Snapshots of a PettingZoo env's whole simulation, so planners and MPC baselines can branch.
+
+``FormationEnv.get_state()`` returns an ``EnvSnapshot``; ``set_state(snapshot)`` puts it back.
+A snapshot owns copies of everything the future depends on: every array of ``SimState``
+(poses, velocities, last inputs, loss timers, the camera's delay line of captured frames, time
+and step count), the env's random generator (camera noise, dropout, random starts), the live
+agents and the episode length. It is an ordinary frozen dataclass of numpy arrays and plain
+values: ``copy.deepcopy`` and ``pickle`` work on it, and restoring copies it in again, so one
+snapshot can seed any number of branches.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from visform_env.core import SimState
+
+if TYPE_CHECKING:  # pragma: no cover
+    from visform_env.parallel import FormationEnv
+
+
+def _copy_sim(sim: SimState) -> SimState:
+    return SimState(**{f.name: getattr(sim, f.name).copy() for f in dataclasses.fields(sim)})
+
+
+@dataclass(frozen=True)
+class EnvSnapshot:
+    """The state of one ``FormationEnv`` (see the module docstring)."""
+
+    scenario: str  # the scenario's name, for error messages
+    agents: tuple[str, ...]  # the possible agents: a snapshot fits only the same formation
+    sim: SimState
+    rng: dict[str, Any]  # ``np_random.bit_generator.state``
+    live: tuple[str, ...]  # ``env.agents``
+    was_reset: bool
+    max_steps: int
+    trail: tuple[np.ndarray, ...]  # the path ``render()`` draws
+
+    @classmethod
+    def capture(cls, env: FormationEnv) -> EnvSnapshot:
+        return cls(
+            scenario=env.config.name,
+            agents=tuple(env.possible_agents),
+            sim=_copy_sim(env.state_),
+            rng=copy.deepcopy(env.np_random.bit_generator.state),
+            live=tuple(env.agents),
+            was_reset=env._was_reset,
+            max_steps=env.core.max_steps,
+            trail=tuple(p.copy() for p in env._trail),
+        )
+
+    def restore(self, env: FormationEnv) -> None:
+        """Copy this snapshot into ``env`` (which must run the same formation and camera)."""
+        if tuple(env.possible_agents) != self.agents:
+            raise ValueError(
+                f"set_state: the snapshot is of scenario {self.scenario!r} with agents "
+                f"{list(self.agents)}; this env ({env.config.name!r}) has {env.possible_agents}"
+            )
+        for f in dataclasses.fields(SimState):
+            have, want = getattr(env.state_, f.name), getattr(self.sim, f.name)
+            if have.shape != want.shape:
+                raise ValueError(
+                    f"set_state: snapshot field {f.name} has shape {want.shape}, this env's "
+                    f"{have.shape} (scenario {self.scenario!r} vs {env.config.name!r}: a "
+                    "different formation or camera delay)"
+                )
+        for f in dataclasses.fields(SimState):
+            np.copyto(getattr(env.state_, f.name), getattr(self.sim, f.name))
+        bit_gen = env.np_random.bit_generator
+        if type(bit_gen).__name__ != self.rng.get("bit_generator"):
+            env.np_random = np.random.Generator(getattr(np.random, self.rng["bit_generator"])())
+        env.np_random.bit_generator.state = copy.deepcopy(self.rng)
+        env.agents = list(self.live)
+        env._was_reset = self.was_reset
+        env.core.max_steps = self.max_steps
+        env._trail = [p.copy() for p in self.trail]
+
+
+def check_snapshot(value: object) -> EnvSnapshot:
+    """``set_state``'s argument check: a clear error for anything but a snapshot."""
+    if isinstance(value, EnvSnapshot):
+        return value
+    hint = ""
+    if isinstance(value, np.ndarray):
+        hint = " (an array is what PettingZoo's state() would return, which this env does not)"
+    raise TypeError(
+        f"set_state: expected the EnvSnapshot that get_state() returns, got "
+        f"{type(value).__name__}{hint}"
+    )
