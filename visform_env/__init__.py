@@ -2,6 +2,10 @@
 
     import visform_env
     env = visform_env.parallel_env(scenario="paper_single", render_mode="rgb_array")
+
+Importing the package registers its envs with Gymnasium
+(``gymnasium.make("visform/PaperSingle-v0")``) and PettingZoo
+(``pettingzoo.make("parallel", "visform/PaperTriangle-v0")``); see ``visform_env.registration``.
 """
 
 from __future__ import annotations
@@ -37,6 +41,16 @@ def env(scenario: str | ScenarioConfig = "paper_single", **kwargs):
     from pettingzoo.utils import parallel_to_aec
 
     return parallel_to_aec(parallel_env(scenario, **kwargs))
+
+
+def _register() -> None:
+    from visform_env.registration import register_gymnasium, register_pettingzoo
+
+    register_gymnasium()
+    register_pettingzoo()
+
+
+_register()
 
 
 def __getattr__(name: str):

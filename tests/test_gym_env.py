@@ -1,0 +1,87 @@
+"""The Gymnasium single-agent env and the registry entries (Gymnasium and PettingZoo)."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pettingzoo
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import visform_env
+from safety.shield import SafetyShield
+from visform_env.gym_env import FormationGymEnv
+from visform_env.registration import camel
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_gymnasium_and_sb3_checkers_pass(shield):
+    check_env(gymnasium.make("visform/PaperSingle-v0", shield=shield).unwrapped)
+    sb3_check_env(gymnasium.make("visform/Formation-v0", scenario="paper_single", shield=shield))
+
+
+def test_generic_id_takes_a_scenario_file_and_overrides(tmp_path):
+    src = visform_env.config.scenario_path("paper_single").read_text()
+    path = tmp_path / "mine.toml"
+    path.write_text(src)
+    env = gymnasium.make("visform/Formation-v0", scenario=str(path), leader={"speed": 0.5})
+    assert env.unwrapped.config.leader.speed == 0.5
+
+
+def test_more_than_one_follower_is_refused_naming_the_scenario():
+    with pytest.raises(ValueError, match=r"'paper_triangle' has 2 followers \(R2, R3\)"):
+        gymnasium.make("visform/Formation-v0", scenario="paper_triangle")
+
+
+def test_bad_shield_option_is_named():
+    with pytest.raises(ValueError, match="unknown option"):
+        FormationGymEnv(shield={"gama": 1.0})
+    with pytest.raises(TypeError, match="shield"):
+        FormationGymEnv(shield="yes")
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_same_episode_as_the_pettingzoo_env(shield):
+    gym_env = FormationGymEnv("paper_single", shield=shield, max_cycles=50)
+    pz = visform_env.parallel_env("paper_single", max_cycles=50)
+    if shield:
+        pz = SafetyShield(pz)
+    obs_g, info_g = gym_env.reset(seed=3)
+    obs_p, info_p = pz.reset(seed=3)
+    np.testing.assert_array_equal(obs_g, obs_p["R2"])
+    assert info_g.keys() == info_p["R2"].keys()
+    rng = np.random.default_rng(0)
+    done = False
+    while not done:
+        act = rng.uniform(-1, 1, 2).astype(np.float32)
+        obs_g, rew_g, term_g, trunc_g, info_g = gym_env.step(act)
+        obs_p, rew_p, term_p, trunc_p, info_p = pz.step({"R2": act})
+        np.testing.assert_array_equal(obs_g, obs_p["R2"])
+        assert (rew_g, term_g, trunc_g) == (rew_p["R2"], term_p["R2"], trunc_p["R2"])
+        assert info_g["cost"] == info_p["R2"]["cost"]
+        done = term_g or trunc_g
+    assert trunc_g and not term_g
+
+
+def test_gymnasium_env_branches_from_a_snapshot():
+    env = FormationGymEnv(shield=True, noise={"pixel_std": 1.0})
+    env.reset(seed=0)
+    snap = env.get_state()
+    acts = np.random.default_rng(1).uniform(-1, 1, (30, 2))
+    first = [env.step(a)[0] for a in acts]
+    env.set_state(snap)
+    np.testing.assert_array_equal(first, [env.step(a)[0] for a in acts])
+
+
+@pytest.mark.parametrize("kind", ["parallel", "aec"])
+def test_pettingzoo_registry(kind):
+    for name in visform_env.list_scenarios():
+        env = pettingzoo.make(kind, f"visform/{camel(name)}-v0")
+        assert env.unwrapped.config.name == name
+    env = pettingzoo.make(kind, "visform/Formation-v0", scenario="v5", max_cycles=7)
+    assert env.unwrapped.config.name == "v5" and env.unwrapped.max_cycles == 7
+
+
+def test_camel_case_ids():
+    assert camel("paper_triangle") == "PaperTriangle" and camel("wedge10") == "Wedge10"
