@@ -35,6 +35,7 @@ HEADLINE_METRICS = (
     "rms_formation_error",
     "shield_interventions",
     "infeasible_steps",
+    "episode_cost",
     "steps",
 )
 
@@ -171,6 +172,8 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
     delta = rec.delta[:n, b]
     active = shield_active(delta, status)
     F = mask.shape[0]
+    # the safe-RL cost of each state after a step: a follower's leaders out of its image
+    cost = np.count_nonzero(mask & ~rec.visible[1 : n + 1, b], axis=-1)  # (n, F)
     return {
         "steps": n,
         "min_barrier": float(h.min()),
@@ -179,6 +182,7 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
         "rms_formation_error": float(np.sqrt(np.mean(e[1:] ** 2))) if n else 0.0,
         "time_to_formation": time_to_formation(err_max, rec.t[: n + 1], FORMATION_THRESHOLD),
         "return": float(rec.reward[:n, b].sum(axis=0).mean()),
+        "episode_cost": float(cost.sum(axis=0).mean()),
         "shield_interventions": int(active.sum()) if rec.shielded else 0,
         "intervention_rate": float(active.mean()) if rec.shielded and n else 0.0,
         "mean_correction": float(delta.mean()) if rec.shielded and n else 0.0,

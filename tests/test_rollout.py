@@ -66,6 +66,19 @@ def test_episode_metrics_known_values():
     assert m["followers"] == 1
 
 
+def test_episode_cost_sums_the_leaders_out_of_view_per_follower():
+    rec = synthetic("paper_triangle", 4, B=2)
+    rec.visible[:] = True
+    rec.visible[:, :, 0, 1] = False  # R2's empty slot: never a cost
+    rec.visible[0, 1] = False  # the initial state is not a step's outcome
+    rec.visible[2, 1, 0, 0] = False  # R2 loses R1 once
+    rec.visible[3:, 1, 1, :] = False  # R3 loses both leaders for the last two steps
+    assert episode_metrics(rec, b=0)["episode_cost"] == 0.0
+    assert episode_metrics(rec, b=1)["episode_cost"] == pytest.approx((1 + 4) / 2)
+    rec.length[1] = 3  # the last step is not part of a shorter episode
+    assert episode_metrics(rec, b=1)["episode_cost"] == pytest.approx((1 + 2) / 2)
+
+
 def test_episode_metrics_unshielded_reports_no_interventions():
     rec = single_known()
     rec.shielded = False
