@@ -1,0 +1,87 @@
+"""Every ```python block of README.md and docs/*.md runs, each in a fresh namespace (with the
+Agg matplotlib backend). A block whose first line is ``# requires: MODULE`` is skipped, naming
+the module, when that module is not installed. Also: the newcomer files (LICENSE,
+CITATION.cff, the example scenario) exist and say what they must."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+
+import visform_env
+from visform_env.config import ScenarioConfig, tomllib
+
+ROOT = Path(__file__).resolve().parent.parent
+FENCE = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+
+
+def blocks() -> list:
+    out = []
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]:
+        text = doc.read_text(encoding="utf-8")
+        for m in FENCE.finditer(text):
+            line = text.count("\n", 0, m.start()) + 1
+            rel = doc.relative_to(ROOT)
+            out.append(pytest.param(m.group(1), id=f"{rel}:{line}"))
+    return out
+
+
+def test_the_readme_has_python_blocks():
+    assert len(blocks()) >= 8
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning:torchrl")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:torchrl")
+@pytest.mark.parametrize("code", blocks())
+def test_snippet_runs(code, monkeypatch, tmp_path):
+    first = code.splitlines()[0]
+    if first.startswith("# requires:"):
+        module = first.split(":", 1)[1].strip()
+        if importlib.util.find_spec(module) is None:
+            pytest.skip(f"needs {module}, which is not installed")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.chdir(tmp_path)  # whatever a snippet writes lands here
+    exec(compile(code, "<README snippet>", "exec"), {"__name__": "__readme__"})  # noqa: S102
+
+
+# ------------------------------------------------------------------ newcomer files
+
+
+def test_license_is_mit_as_pyproject_says():
+    text = (ROOT / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "the visform authors" in text
+    assert 'license = { text = "MIT" }' in (ROOT / "pyproject.toml").read_text()
+
+
+def test_citation_cites_the_software_and_the_paper():
+    text = (ROOT / "CITATION.cff").read_text()
+    for key in ("cff-version: 1.2.0", "message:", "title:", "authors:", "license: MIT",
+                "references:"):  # fmt: skip
+        assert re.search(rf"^{re.escape(key)}", text, re.M), key
+    assert 'title: "Vision-based Formation Control with Control Barrier Function"' in text
+    version = re.search(r'^version = "(.*)"', (ROOT / "pyproject.toml").read_text(), re.M)
+    assert f"version: {version.group(1)}" in text
+
+
+def test_example_scenario_loads_and_names_every_field():
+    path = ROOT / "docs" / "example_scenario.toml"
+    text = path.read_text()
+    data = tomllib.loads(text)
+    env = visform_env.parallel_env(str(path))
+    env.reset(seed=0)
+    assert env.config.name == "example_scenario" and len(env.possible_agents) == 2
+    for section in fields(ScenarioConfig):
+        if section.name in ("name", "description"):
+            continue
+        assert section.name in data, f"[{section.name}] missing"
+        for f in fields(getattr(env.config, section.name)):
+            # set in the file, or shown commented out (``# key = ...``, ``# [section.key]``)
+            commented = rf"^#\s*(\[{section.name}\.)?{f.name}\b"
+            shown = f.name in data[section.name] or re.search(commented, text, re.M)
+            assert shown, f"{section.name}.{f.name} not in the example"
+    assert os.path.basename(path) in (ROOT / "README.md").read_text()
