@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import re
+import shlex
 from dataclasses import fields
 from pathlib import Path
 
@@ -47,6 +48,44 @@ def test_snippet_runs(code, monkeypatch, tmp_path):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.chdir(tmp_path)  # whatever a snippet writes lands here
     exec(compile(code, "<README snippet>", "exec"), {"__name__": "__readme__"})  # noqa: S102
+
+
+BASH = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
+
+
+def commands() -> list:
+    """Every ``visform ...`` command of the README's bash blocks (not run: they are long jobs)."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    out = []
+    for m in BASH.finditer(text):
+        for line in m.group(1).splitlines():
+            for part in line.split("&&"):
+                words = shlex.split(part.strip())
+                if words[:1] == ["visform"]:
+                    out.append(pytest.param(words[1:], id=" ".join(words[:2])))
+    return out
+
+
+def test_the_readme_names_commands():
+    assert len(commands()) >= 3
+
+
+@pytest.mark.parametrize("args", commands())
+def test_readme_command_parses(args):
+    """Its options exist (click rejects an unknown option before it acts on ``--help``)."""
+    from typer.testing import CliRunner
+
+    result = CliRunner().invoke(cli_app(), [*args, "--help"])
+    assert result.exit_code == 0, (args, result.output)
+    assert "Usage" in result.output
+
+
+def cli_app():
+    try:
+        from visform.cli import app
+    except ImportError:  # before the CLI moved to the visform package
+        from visform_env.cli import app
+    return app
 
 
 # ------------------------------------------------------------------ newcomer files
