@@ -60,8 +60,8 @@ def commands() -> list:
     for m in BASH.finditer(text):
         for line in m.group(1).splitlines():
             for part in line.split("&&"):
-                words = shlex.split(part.strip())
-                if words[:1] == ["visform"]:
+                if part.strip().startswith("visform "):
+                    words = shlex.split(part, comments=True)
                     out.append(pytest.param(words[1:], id=" ".join(words[:2])))
     return out
 
