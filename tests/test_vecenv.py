@@ -85,6 +85,7 @@ def test_reset_and_step_contract(triangle, shield):
         for i in infos:
             assert i["applied_action"].shape == (2,)
             assert isinstance(i["violation"], bool)
+            assert isinstance(i["cost"], int) and 0 <= i["cost"] <= 2
 
 
 def test_slots_are_copy_major(triangle):
@@ -96,8 +97,9 @@ def test_slots_are_copy_major(triangle):
     ref, _ = twin.reset(seed=4)
     np.testing.assert_array_equal(obs, ref.reshape(-1, OBS_DIM))
     a = _actions(np.random.default_rng(0), venv.num_envs, 1, scale=1.0)[0]
-    obs, rew, *_ = venv.step(a)
-    ref, ref_rew, *_ = twin.step(a.reshape(3, 2, 2))
+    obs, rew, _, infos = venv.step(a)
+    ref, ref_rew, _, _, ref_info = twin.step(a.reshape(3, 2, 2))
+    assert [i["cost"] for i in infos] == ref_info["cost"].reshape(-1).tolist()
     np.testing.assert_array_equal(obs, ref.reshape(-1, OBS_DIM))
     np.testing.assert_array_equal(rew, ref_rew.reshape(-1).astype(np.float32))
 

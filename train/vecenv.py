@@ -6,7 +6,8 @@ The copies step together in numpy (``BatchedFormationEnv``), optionally behind t
 safety filter, and reset themselves when their episode ends. Each slot's info carries what SB3
 needs: ``TimeLimit.truncated`` (so a truncated episode is bootstrapped) and
 ``terminal_observation``; plus ``applied_action``, the action the env actually applied (the
-shield's output), which ``train.ppo`` feeds to the learner in place of the proposed one.
+shield's output), which ``train.ppo`` feeds to the learner in place of the proposed one, and
+``cost``, the follower's leaders out of view (the PettingZoo env's ``info["cost"]``).
 """
 
 from __future__ import annotations
@@ -119,10 +120,12 @@ class FormationVecEnv(_SlotVecEnv):
         self.episode_lengths += 1
         flat_applied = applied.reshape(n, 2).astype(np.float32)
         infos: list[dict[str, Any]] = []
+        cost = info["cost"].reshape(n).tolist()
         final = info.get("final_observation")
         for i in range(n):
             b = i // F
-            d = {"applied_action": flat_applied[i], "violation": bool(violated.flat[i])}
+            d = {"applied_action": flat_applied[i], "violation": bool(violated.flat[i]),
+                 "cost": cost[i]}  # fmt: skip
             if done_copy[b]:
                 self._end_episode(i, d, bool(trunc[b] and not term[b]), final[b, i % F].copy())
             infos.append(d)
