@@ -7,6 +7,10 @@ and step count), the env's random generator (camera noise, dropout, random start
 agents and the episode length. It is an ordinary frozen dataclass of numpy arrays and plain
 values: ``copy.deepcopy`` and ``pickle`` work on it, and restoring copies it in again, so one
 snapshot can seed any number of branches.
+
+``copy.deepcopy(env)`` copies the state through a snapshot. Pickling the env itself still
+rebuilds a fresh, un-reset env from its constructor arguments (``EzPickle``: what vectorisers
+that ship env constructors to worker processes expect); pickle a snapshot to carry a state.
 """
 
 from __future__ import annotations
