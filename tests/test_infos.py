@@ -11,6 +11,7 @@ import pytest
 import visform_env
 from safety.shield import SafetyShield
 from visform_env.batched import BatchedFormationEnv
+from visform_env.slot_infos import PER_LEADER_KEYS, SlotInfos
 
 
 def signature(info: dict) -> dict:
@@ -74,3 +75,27 @@ def test_batched_cost_matches_the_single_env():
         for b, e in enumerate(singles):
             _, _, _, _, infos = e.step({a: act[b, f] for f, a in enumerate(e.possible_agents)})
             assert [infos[a]["cost"] for a in e.possible_agents] == info["cost"][b].tolist()
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_slot_infos_pads_per_leader_entries_to_the_two_slots(shield):
+    env = visform_env.parallel_env("paper_triangle", max_cycles=5)
+    if shield:
+        env = SafetyShield(env)
+    padded = SlotInfos(env)
+    _, infos = padded.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        for a, info in infos.items():
+            mask = info["leader_mask"]
+            assert mask.tolist() == ([True, False] if a == "R2" else [True, True])
+            for key in PER_LEADER_KEYS:
+                if key in info:
+                    assert info[key].shape == (2,), key
+            assert info["leaders"][~mask].tolist() == [-1] * int((~mask).sum())
+            base = env.unwrapped
+            h = base.state_.barrier[0, base._index[a]]
+            np.testing.assert_array_equal(info["barrier"][mask], h[mask])
+            assert not info["visible"][~mask].any() and not info["barrier"][~mask].any()
+        assert signature(infos["R2"]) == signature(infos["R3"])  # one shape for all agents
+        _, _, _, _, infos = padded.step({a: rng.uniform(-1, 1, 2) for a in padded.agents})

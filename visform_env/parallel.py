@@ -31,6 +31,10 @@ leader, in slot order:
   leaders out of its image (0 while it sees them all);
 - ``TimeLimit.truncated`` bool.
 
+Per-leader shapes differ between followers with one leader and with two;
+``visform_env.slot_infos.SlotInfos`` pads them to the observation's two slots for tools that
+stack all agents into one batch.
+
 ``get_state()`` / ``set_state()`` snapshot and restore the whole simulation (``copy.deepcopy``
 uses them).
 """
