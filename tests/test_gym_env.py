@@ -10,15 +10,36 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import visform_env
-from safety.shield import SafetyShield
+from safety.shield import GymSafetyShield, SafetyShield
 from visform_env.gym_env import FormationGymEnv
 from visform_env.registration import camel
 
 
+def shielded(env, shield: bool):
+    return GymSafetyShield(env) if shield else env
+
+
 @pytest.mark.parametrize("shield", [False, True])
 def test_gymnasium_and_sb3_checkers_pass(shield):
-    check_env(gymnasium.make("visform/PaperSingle-v0", shield=shield).unwrapped)
-    sb3_check_env(gymnasium.make("visform/Formation-v0", scenario="paper_single", shield=shield))
+    env = gymnasium.make("visform/PaperSingle-v0")
+    check_env(shielded(env, shield).unwrapped)
+    env = gymnasium.make("visform/Formation-v0", scenario="paper_single")
+    sb3_check_env(shielded(env, shield))
+
+
+def test_the_shield_wrapper_keeps_makes_wrappers_and_adds_its_infos():
+    env = GymSafetyShield(gymnasium.make("visform/PaperSingle-v0"), gamma=1.0)
+    assert isinstance(env.unwrapped.parallel_env, SafetyShield)
+    assert env.unwrapped.parallel_env.options.gamma == 1.0
+    assert "PassiveEnvChecker" in str(env) or "OrderEnforcing" in str(env)
+    _, info = env.reset(seed=0)
+    assert info["qp_status"] == 0 and not info["shield_active"]
+    acted = False
+    for _ in range(40):  # spinning on the spot loses R1 without the shield (test_shield.py)
+        _, _, _, _, info = env.step(np.array([0.0, 1.0], np.float32))
+        acted |= info["shield_active"]
+        assert info["visible"].all() and info["cost"] == 0
+    assert acted
 
 
 def test_generic_id_takes_a_scenario_file_and_overrides(tmp_path):
@@ -34,16 +55,18 @@ def test_more_than_one_follower_is_refused_naming_the_scenario():
         gymnasium.make("visform/Formation-v0", scenario="paper_triangle")
 
 
-def test_bad_shield_option_is_named():
+def test_bad_shield_use_is_named():
     with pytest.raises(ValueError, match="unknown option"):
-        FormationGymEnv(shield={"gama": 1.0})
-    with pytest.raises(TypeError, match="shield"):
-        FormationGymEnv(shield="yes")
+        GymSafetyShield(FormationGymEnv(), gama=1.0)
+    with pytest.raises(ValueError, match="behind a shield already"):
+        GymSafetyShield(GymSafetyShield(FormationGymEnv()))
+    with pytest.raises(TypeError, match="Gymnasium env"):
+        GymSafetyShield(gymnasium.make("CartPole-v1"))
 
 
 @pytest.mark.parametrize("shield", [False, True])
 def test_same_episode_as_the_pettingzoo_env(shield):
-    gym_env = FormationGymEnv("paper_single", shield=shield, max_cycles=50)
+    gym_env = shielded(FormationGymEnv("paper_single", max_cycles=50), shield)
     pz = visform_env.parallel_env("paper_single", max_cycles=50)
     if shield:
         pz = SafetyShield(pz)
@@ -65,12 +88,12 @@ def test_same_episode_as_the_pettingzoo_env(shield):
 
 
 def test_gymnasium_env_branches_from_a_snapshot():
-    env = FormationGymEnv(shield=True, noise={"pixel_std": 1.0})
+    env = GymSafetyShield(FormationGymEnv(noise={"pixel_std": 1.0}))
     env.reset(seed=0)
-    snap = env.get_state()
+    snap = env.unwrapped.get_state()
     acts = np.random.default_rng(1).uniform(-1, 1, (30, 2))
     first = [env.step(a)[0] for a in acts]
-    env.set_state(snap)
+    env.unwrapped.set_state(snap)
     np.testing.assert_array_equal(first, [env.step(a)[0] for a in acts])
 
 

@@ -1,11 +1,12 @@
 """Every ```python block of README.md and docs/*.md runs, each in a fresh namespace (with the
 Agg matplotlib backend). A block whose first line is ``# requires: MODULE`` is skipped, naming
-the module, when that module is not installed. Also: the newcomer files (LICENSE,
-CITATION.cff, the example scenario) exist and say what they must."""
+the module and the import error, when that module does not import. Also: the README's
+``visform`` commands parse, and the newcomer files (LICENSE, CITATION.cff, the example
+scenario) exist and say what they must."""
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import os
 import re
 import shlex
@@ -43,8 +44,10 @@ def test_snippet_runs(code, monkeypatch, tmp_path):
     first = code.splitlines()[0]
     if first.startswith("# requires:"):
         module = first.split(":", 1)[1].strip()
-        if importlib.util.find_spec(module) is None:
-            pytest.skip(f"needs {module}, which is not installed")
+        try:
+            importlib.import_module(module)
+        except ImportError as e:  # absent, or installed without its own dependencies
+            pytest.skip(f"needs {module}, which does not import here: {e}")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.chdir(tmp_path)  # whatever a snippet writes lands here
     exec(compile(code, "<README snippet>", "exec"), {"__name__": "__readme__"})  # noqa: S102

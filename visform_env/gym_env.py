@@ -2,16 +2,17 @@
 
 ``FormationGymEnv`` is the PettingZoo env of the same scenario seen through its one follower:
 the same observation and action spaces, reward, ``terminated``/``truncated`` and info entries
-(``visform_env.parallel``; with ``shield=`` also the shield's, ``safety.shield``), so Gymnasium
-wrappers, SB3's single-env path and every single-agent tool apply. Registered on import of
-``visform_env`` (``visform_env.registration``)::
+(``FormationEnv``'s card), so Gymnasium wrappers, SB3's single-env path and every single-agent
+tool apply. Registered on import of ``visform_env`` (``visform_env.registration``)::
 
     import gymnasium, visform_env
     env = gymnasium.make("visform/PaperSingle-v0")
-    env = gymnasium.make("visform/Formation-v0", scenario="my_scenario.toml", shield=True)
+    env = gymnasium.make("visform/Formation-v0", scenario="my_scenario.toml")
 
-A scenario with more than one follower is refused with its followers named: use the PettingZoo
-env (``visform_env.parallel_env``) or ``train.vecenv.FormationVecEnv`` for those.
+The safety filter is a wrapper one layer up, as for the other envs:
+``safety.shield.GymSafetyShield(env)``. A scenario with more than one follower is refused with
+its followers named: use the PettingZoo env (``visform_env.parallel_env``) or
+``train.vecenv.FormationVecEnv`` for those.
 """
 
 from __future__ import annotations
@@ -27,8 +28,8 @@ from visform_env.parallel import FormationEnv
 
 
 class FormationGymEnv(gymnasium.Env):
-    """``shield``: False, True (the scenario's ``[shield]``) or a mapping of ``SafetyShield``
-    options (``{"gamma": 1.0}``); the other arguments are ``FormationEnv``'s."""
+    """The arguments are ``FormationEnv``'s. ``parallel_env`` is the PettingZoo env it drives
+    (``GymSafetyShield`` puts the shield around it)."""
 
     metadata = FormationEnv.metadata
 
@@ -36,7 +37,6 @@ class FormationGymEnv(gymnasium.Env):
         self,
         scenario: str | ScenarioConfig = "paper_single",
         *,
-        shield: bool | Mapping[str, Any] = False,
         render_mode: str | None = None,
         max_cycles: int | None = None,
         overrides: Mapping[str, Any] | tuple[str, ...] = (),
@@ -49,15 +49,7 @@ class FormationGymEnv(gymnasium.Env):
                 f"({', '.join(base.possible_agents)}); the Gymnasium env takes single-follower "
                 "scenarios only: use visform_env.parallel_env (PettingZoo) for this one"
             )
-        if not isinstance(shield, (bool, Mapping)):
-            raise TypeError(
-                f"shield: expected a bool or a mapping of SafetyShield options, got {shield!r}"
-            )
         self.parallel_env = base
-        if shield:
-            from safety.shield import SafetyShield
-
-            self.parallel_env = SafetyShield(base, **(dict(shield) if shield is not True else {}))
         self.agent = base.possible_agents[0]
         self.config = base.config
         self.render_mode = render_mode
@@ -82,7 +74,8 @@ class FormationGymEnv(gymnasium.Env):
         self.parallel_env.close()
 
     def get_state(self):
-        """The PettingZoo env's (or shield's) snapshot; see ``FormationEnv.get_state``."""
+        """The PettingZoo env's snapshot (with the shield's tracks when shielded); see
+        ``FormationEnv.get_state``."""
         return self.parallel_env.get_state()
 
     def set_state(self, snapshot) -> None:
