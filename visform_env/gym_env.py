@@ -17,7 +17,6 @@ its followers named: use the PettingZoo env (``visform_env.parallel_env``) or
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any
 
 import gymnasium
@@ -33,16 +32,9 @@ class FormationGymEnv(gymnasium.Env):
 
     metadata = FormationEnv.metadata
 
-    def __init__(
-        self,
-        scenario: str | ScenarioConfig = "paper_single",
-        *,
-        render_mode: str | None = None,
-        max_cycles: int | None = None,
-        overrides: Mapping[str, Any] | tuple[str, ...] = (),
-        **sections: Mapping[str, Any],
-    ):
-        base = FormationEnv(scenario, render_mode, max_cycles, overrides, **sections)
+    def __init__(self, scenario: str | ScenarioConfig = "paper_single", **kwargs: Any):
+        # kwargs exactly as FormationEnv takes them (render_mode, max_cycles, overrides, sections)
+        base = FormationEnv(scenario, **kwargs)
         if len(base.possible_agents) != 1:
             raise ValueError(
                 f"scenario {base.config.name!r} has {len(base.possible_agents)} followers "
@@ -52,7 +44,7 @@ class FormationGymEnv(gymnasium.Env):
         self.parallel_env = base
         self.agent = base.possible_agents[0]
         self.config = base.config
-        self.render_mode = render_mode
+        self.render_mode = base.render_mode
         self.observation_space = base.observation_space(self.agent)
         self.action_space = base.action_space(self.agent)
 
