@@ -28,9 +28,9 @@ def test_gymnasium_and_sb3_checkers_pass(shield):
 
 
 def test_the_shield_wrapper_keeps_makes_wrappers_and_adds_its_infos():
-    env = GymSafetyShield(gymnasium.make("visform/PaperSingle-v0"), gamma=1.0)
+    env = GymSafetyShield(gymnasium.make("visform/PaperSingle-v0"), cbf_rate=1.0)
     assert isinstance(env.unwrapped.parallel_env, SafetyShield)
-    assert env.unwrapped.parallel_env.options.gamma == 1.0
+    assert env.unwrapped.parallel_env.options.cbf_rate == 1.0
     assert "PassiveEnvChecker" in str(env) or "OrderEnforcing" in str(env)
     _, info = env.reset(seed=0)
     assert info["qp_status"] == 0 and not info["shield_active"]

@@ -10,12 +10,12 @@ Importing the package registers its envs with Gymnasium
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load_scenario
 
-if TYPE_CHECKING:  # pragma: no cover
-    from visform_env.parallel import FormationEnv
+# the env's module is ``parallel``, not ``env``, so that importing it never shadows the
+# ``env()`` factory below, which PettingZoo's tools call
+from visform_env.parallel import FormationEnv
+from visform_env.registration import register_gymnasium, register_pettingzoo
 
 __all__ = [
     "ConfigError",
@@ -31,8 +31,6 @@ __all__ = [
 def parallel_env(scenario: str | ScenarioConfig = "paper_single", **kwargs) -> FormationEnv:
     """The PettingZoo parallel env. ``kwargs``: ``render_mode``, ``max_cycles``, ``overrides``
     (dotted, ``{"leader.speed": 1.2}``) or whole sections (``leader={"speed": 1.2}``)."""
-    from visform_env.parallel import FormationEnv
-
     return FormationEnv(scenario, **kwargs)
 
 
@@ -43,22 +41,6 @@ def env(scenario: str | ScenarioConfig = "paper_single", **kwargs):
     return parallel_to_aec(parallel_env(scenario, **kwargs))
 
 
-def _register() -> None:
-    from visform_env.registration import register_gymnasium, register_pettingzoo
-
-    register_gymnasium()
-    register_pettingzoo()
-
-
-_register()
-
-
-def __getattr__(name: str):
-    # the env pulls in the safety package, which itself uses this package's maths: import it
-    # on first use so either package can be imported first (the module is ``parallel`` so
-    # that importing it never shadows the ``env()`` factory PettingZoo's tools call)
-    if name == "FormationEnv":
-        from visform_env.parallel import FormationEnv
-
-        return FormationEnv
-    raise AttributeError(f"module 'visform_env' has no attribute {name!r}")
+# the registries' entries (entry points are strings: nothing is imported until an env is made)
+register_gymnasium()
+register_pettingzoo()
