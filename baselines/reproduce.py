@@ -251,11 +251,17 @@ def _edge_final(rec: Recording, last_s: float = 5.0) -> dict[str, tuple[float, f
     return out
 
 
+#: The one output of ``reproduce`` that differs between runs (wall times; untracked in git).
+TIMING_FILE = "timing.json"
+
+
 def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Run everything, write figures, ``metrics.json`` per run and ``REPRODUCTION.md``.
 
     ``summary.json`` holds the paper's runs; the runs behind the explanations write their
     ``metrics.json`` under ``analysis/`` and what was derived from them to ``analysis.json``.
+    Every file written is a function of the code and the scenarios alone (the same bytes on
+    every run) except ``timing.json``, which holds each run's wall time.
     """
     out = Path(out)
     single = load_scenario("paper_single")
@@ -298,6 +304,7 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
     total = len(runs) + len(analysis_runs)
     recs: dict[str, Recording] = {}
     metrics: dict[str, dict] = {}
+    timing: dict[str, dict[str, float]] = {}
     for i, (name, (cfg, pol, shield_opts)) in enumerate({**runs, **analysis_runs}.items()):
         if progress:
             progress(name, i, total)
@@ -309,6 +316,12 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
         rec = rollout(cfg, factory, [0], shield=shield)
         recs[name] = rec
         m = episode_metrics(rec)
+        # wall time varies run to run: it goes to the untracked timing file, so the files
+        # that carry the paper's numbers come out byte-identical on every run
+        timing[name] = {
+            "wall_time": rec.wall_time,
+            "wall_time_per_step": m.pop("wall_time_per_step"),
+        }
         if name in runs:
             metrics[name] = m
             write_json(out / name / "metrics.json", m)
@@ -345,6 +358,8 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
         recs["triangle_cbf"],
         out / "fig5_triangle_trajectory.png",
         snapshots=(0.0, 10.0, 20.0, 30.0),
+        # the FOVs at the start and the end only: eight overlapping wedges hid the paths
+        fov_snapshots=(0.0, 30.0),
         title="Fig. 5 analogue: triangle formation, nominal + CBF",
     )
     plot_barrier(
@@ -371,6 +386,7 @@ def reproduce(out: str | Path, progress: Callable[[str, int, int], None] | None 
     report = _report(runs, recs, metrics, analysis)
     write_text(out / "REPRODUCTION.md", report)
     write_json(out / "summary.json", metrics)
+    write_json(out / TIMING_FILE, timing)
     return metrics
 
 

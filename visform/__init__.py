@@ -15,11 +15,17 @@ lazy ``__getattr__`` would only hide import errors until first use.
 
 from __future__ import annotations
 
+# first of all: a foreign ``safety``/``baselines``/``train`` must fail here, by name, not deep
+# inside the first import that happens to need the missing piece (the module checks on import)
+from visform import _layers  # noqa: F401
+
+# isort: split
 from baselines.nominal import NominalController
 from safety.filter import FilterResult, SafetyFilter
 from safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
 from visform import cli
 from visform._version import __version__
+from visform.check import ScenarioCheckError, check_scenario
 from visform_env import env, list_scenarios, load_scenario, parallel_env
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ConfigError, ScenarioConfig
@@ -37,8 +43,10 @@ __all__ = [
     "NominalController",
     "SafetyFilter",
     "SafetyShield",
+    "ScenarioCheckError",
     "ScenarioConfig",
     "__version__",
+    "check_scenario",
     "cli",
     "env",
     "list_scenarios",
