@@ -6,6 +6,7 @@ start, end, versions). Users pin a version through ``visform_env.visform_v0``.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Any
 
@@ -16,6 +17,7 @@ from pettingzoo import ParallelEnv
 
 from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.core import FormationCore
+from visform_env.snapshot import EnvSnapshot, check_snapshot
 
 
 class FormationEnv(ParallelEnv, EzPickle):
@@ -86,26 +88,46 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     ## Infos
 
-    Ground truth for evaluation, per agent, arrays with one entry per leader (``n_j`` = 1 or
-    2), fresh every step:
+    Numbers only, with the same keys, shapes and dtypes at ``reset()`` and at every ``step()``
+    (TorchRL builds its specs from the reset's), bare and behind the shield. Ground truth for
+    evaluation, per agent; arrays have one entry per leader (``n_j`` = 1 or 2) in slot order,
+    fresh every step:
 
     | key | type, shape | meaning |
     |---|---|---|
     | ``barrier`` | float64 ``(n_j,)`` | true ``h``, eq. (12), floored at -100 (behind the camera) |
     | ``formation_error`` | float64 ``(n_j,)`` | ``||r_j|| - d_j`` (m) |
     | ``visible`` | bool ``(n_j,)`` | leader in front of the camera and inside the image |
-    | ``leaders`` | tuple of str | the leaders' names, in slot order (``("R1", "R2")``) |
+    | ``leaders`` | int64 ``(n_j,)`` | the leaders' indices into ``core.names`` (see below) |
     | ``pose`` | float64 ``(3,)`` | own world pose ``(x, y, theta)``, m and rad |
+    | ``cost`` | int | the safe-RL cost: how many of its leaders are out of its image now |
     | ``TimeLimit.truncated`` | bool | the episode was cut by its length |
 
-    Behind ``SafetyShield`` each agent's info gains: ``shield_active`` (bool: the shield
-    changed the input or its QP was not plainly optimal), ``action_nominal`` and
-    ``action_safe`` (float32 ``(2,)``, normalised), ``shield_delta`` (float,
-    ``||u* - u_hat||`` in physical units), ``qp_status`` (``"optimal"``, ``"relaxed"`` or
-    ``"invalid"``), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and ``leaders_out_of_view``
-    (lists of leader names that did and did not give a CBF row), ``barrier_estimate`` and
-    ``barrier_predicted`` (float64 ``(n_j,)``: ``h`` as the follower believes it now, and
-    predicted after the step).
+    ``leader_names(agent)`` gives the leaders' names (``("R1", "R2")``) in the same order.
+    ``cost`` counts what the reward's visibility term weighs; it is 0 at every step where the
+    follower sees all its leaders (``metrics.json``'s ``episode_cost`` sums it per follower).
+
+    Behind ``SafetyShield`` each agent's info gains (neutral values at ``reset()``, where the
+    shield has not acted: zeros, False, status 0): ``shield_active`` (bool: the shield changed
+    the input or its QP was not plainly optimal), ``action_nominal`` and ``action_safe``
+    (float32 ``(2,)``, normalised), ``shield_delta`` (float, ``||u* - u_hat||`` in physical
+    units), ``qp_status`` (int, a ``safety.qp.QPStatus`` code: 0 optimal, 1 relaxed, 2
+    invalid), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and ``leaders_out_of_view`` (bool
+    ``(n_j,)``: the leader did / did not give a CBF row; at reset, not detected in the first
+    frame), ``barrier_estimate`` and ``barrier_predicted`` (float64 ``(n_j,)``: ``h`` as the
+    follower believes it now, and predicted after the step; 0 without a row).
+
+    Per-leader shapes differ between agents with one leader and with two;
+    ``visform_env.slot_infos.SlotInfos`` pads them to the two observation slots (plus
+    ``leader_mask``) for tools that stack all agents into one batch.
+
+    ## Snapshots
+
+    ``get_state()`` returns a copy of the whole simulation (poses, velocities, last inputs,
+    loss timers, the camera's delay line, time, step count, the random generator, the live
+    agents) and ``set_state(s)`` restores it, so a planner can branch from a state; behind
+    ``SafetyShield`` the snapshot also holds the filter's leader tracks. ``copy.deepcopy``
+    copies the state. PettingZoo's ``state()`` (a global-observation array) is not provided.
 
     ## Starting state
 
@@ -272,7 +294,10 @@ class FormationEnv(ParallelEnv, EzPickle):
         return {a: obs[self._index[a]] for a in self.agents}
 
     def _infos(self, truncated: bool) -> dict[str, dict[str, Any]]:
+        # numbers only, the same keys, shapes and dtypes at reset and every step (see the module
+        # docstring): TorchRL builds its specs from the reset's infos
         s, core = self.state_, self.core
+        cost = core.cost(s)[0].tolist()
         out = {}
         for a in self.agents:
             i = self._index[a]
@@ -281,11 +306,39 @@ class FormationEnv(ParallelEnv, EzPickle):
                 "barrier": s.barrier[0, i, slots],
                 "formation_error": s.formation_error[0, i, slots],
                 "visible": s.visible[0, i, slots],
-                "leaders": core.leader_names[i],
+                "leaders": core.leader_index[i].copy(),
                 "pose": s.poses[0, core.followers[i]].copy(),
+                "cost": cost[i],
                 "TimeLimit.truncated": truncated,
             }
         return out
+
+    def leader_names(self, agent: str) -> tuple[str, ...]:
+        """The names of ``agent``'s leaders, in the order of its per-leader info entries
+        (``info["leaders"]`` holds their indices into ``core.names``)."""
+        return self.core.leader_names[self._index[self._agent(agent)]]
+
+    # ----------------------------------------------------------------- snapshots
+
+    def get_state(self) -> EnvSnapshot:
+        """A copy of the whole simulation (robots, camera delay line, loss timers, step count,
+        random generator, live agents) that ``set_state`` restores, so a planner can branch:
+        after ``set_state(s)`` the same actions give the same future as from where ``s`` was
+        taken. Not PettingZoo's ``state()`` (a global observation array, not provided)."""
+        return EnvSnapshot.capture(self)
+
+    def set_state(self, snapshot: EnvSnapshot) -> None:
+        """Restore a ``get_state()`` snapshot of an env of the same scenario (copied in, so one
+        snapshot can seed many branches)."""
+        check_snapshot(snapshot).restore(self)
+
+    def __deepcopy__(self, memo: dict) -> FormationEnv:
+        # EzPickle alone would rebuild a fresh, un-reset env: copy the simulation as well
+        args, kwargs = self._ezpickle_args, self._ezpickle_kwargs
+        new = type(self)(*copy.deepcopy(args, memo), **copy.deepcopy(kwargs, memo))
+        new.set_state(self.get_state())
+        memo[id(self)] = new
+        return new
 
     # ----------------------------------------------------------------- rendering
 
