@@ -125,10 +125,13 @@ def parse_policy(name: str) -> PolicyChoice:
     return PolicyChoice(name, "model", str(path), shield, _digest(path), trained_on)
 
 
-def resolve_policy(name: str, shield: bool = False, seed: int = 0) -> tuple[Callable, bool, str]:
+def resolve_policy(
+    name: str, shield: bool = False, seed: int = 0, trust: bool = False
+) -> tuple[Callable, bool, str]:
     """``(factory(env) -> Policy, shielded, label)`` for any policy name; ``shield`` adds the
-    filter as the ``+shield`` suffix does. A model is loaded (and its files validated) now,
-    before any work starts."""
+    filter as the ``+shield`` suffix does. A model is loaded (and its files verified and
+    validated) now, before any work starts; ``trust`` loads one that is not verified
+    (``train.policy.load_model``)."""
     from train.policy import load_learned_policy
 
     choice = parse_policy(name)
@@ -139,4 +142,4 @@ def resolve_policy(name: str, shield: bool = False, seed: int = 0) -> tuple[Call
     base, _ = scripted.split_shield(choice.name)
     label = base if base in SHIPPED_MODELS else Path(base).parent.name or Path(base).stem
     label += SHIELD_SUFFIX if shielded else ""
-    return load_learned_policy(choice.base), shielded, label
+    return load_learned_policy(choice.base, trust), shielded, label

@@ -31,6 +31,13 @@ AddressOpt = Annotated[
     typer.Option(help="the Ray cluster's head, HOST:PORT or auto (default: a local Ray)"),
 ]
 POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
+TrustOpt = Annotated[
+    bool,
+    typer.Option(
+        "--trust-model",
+        help="load a model not verified as shipped or trained here (its pickles can run code)",
+    ),
+]
 
 
 def _fail(msg: str) -> None:
@@ -38,12 +45,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _policy(policy: str, shield: bool, seed: int):
+def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
     """``train.registry.resolve_policy``, its errors as a CLI error."""
     from train.registry import resolve_policy
 
     try:
-        return resolve_policy(policy, shield, seed)
+        return resolve_policy(policy, shield, seed, trust)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
 
@@ -69,6 +76,23 @@ def scenarios() -> None:
 
 
 @app.command()
+def check(
+    scenario: Annotated[str, typer.Argument(help="bundled name or .toml path")],
+    seeds: Annotated[
+        int, typer.Option("--seeds", help="seeds of the shielded rollouts (0..N-1)", min=1)
+    ] = 3,
+) -> None:
+    """Check a scenario: PettingZoo's and Gymnasium's API tests, a seeded determinism check
+    and shielded rollouts; prints each result and exits 2 if any failed."""
+    from visform.check import check_scenario
+
+    report = check_scenario(scenario, seeds=range(seeds), raise_on_failure=False)
+    typer.echo(report.format())
+    if not report.ok:
+        raise typer.Exit(2)
+
+
+@app.command()
 def render(
     scenario: ScenarioOpt = "paper_triangle",
     out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path("episode.gif"),
@@ -78,40 +102,55 @@ def render(
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
     every: Annotated[int, typer.Option(help="render every n-th step")] = 2,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
 ) -> None:
-    """Write an animation (GIF) of one episode, random actions by default."""
+    """Write an animation (GIF) of one episode (the whole episode unless --steps), random
+    actions by default. The world view's limits are fixed over the whole animation."""
+    import copy
+
+    import numpy as np
+    from tqdm import tqdm
+
     from safety.shield import SafetyShield
     from visform_env.parallel import FormationEnv
-    from visform_env.rendering import save_gif
+    from visform_env.rendering import Renderer, save_gif
 
     if out.suffix.lower() != ".gif":
         _fail(f"--out must end in .gif, got {str(out)!r}")
     if every < 1 or steps < 0:
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
-    factory, shielded, _ = _policy(policy, shield, seed)
-    env = FormationEnv(cfg, render_mode="rgb_array")
+    factory, shielded, _ = _policy(policy, shield, seed, trust_model)
+    env = FormationEnv(cfg)
     if shielded:
         env = SafetyShield(env)
     pol = factory(env)
     obs, _ = env.reset(seed=seed)
     pol.reset(seed=seed)
-    frames = [env.render()]
+    base = env.unwrapped
+    # the episode first, the frames after: the view is fixed to a box around every pose of
+    # the episode, which is known only at its end
+    trail = [base.state_.poses[0].copy()]
+    shots = [(copy.deepcopy(base.state_), 1)]
     k = 0
-    from tqdm import tqdm
-
-    total = steps or env.unwrapped.max_cycles
+    total = steps or base.max_cycles
     with tqdm(total=total, desc=f"render {cfg.name}", unit="step") as bar:
         while env.agents and (not steps or k < steps):
             obs, *_ = env.step(pol.act(obs))
             k += 1
+            trail.append(base.state_.poses[0].copy())
             bar.update()
             if k % every == 0:
-                frames.append(env.render())
-    fps = max(1, round(env.unwrapped.metadata["render_fps"] / every))
-    save_gif(frames, out, fps=fps)
+                shots.append((copy.deepcopy(base.state_), len(trail)))
     env.close()
-    typer.echo(f"wrote {out} ({len(frames)} frames, {fps} fps)")
+    poses = np.asarray(trail)
+    renderer = Renderer(base.core)
+    renderer.fix_view(poses[..., :2])
+    frames = [renderer.draw(state, poses[:n]) for state, n in shots]
+    renderer.close()
+    fps = max(1, round(base.metadata["render_fps"] / every))
+    save_gif(frames, out, fps=fps)
+    typer.echo(f"wrote {out} ({len(frames)} frames over {k * cfg.episode.dt:g} s, {fps} fps)")
 
 
 @app.command()
@@ -121,6 +160,7 @@ def run(
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/run"),
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
 ) -> None:
@@ -130,7 +170,7 @@ def run(
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     from tqdm import tqdm
 
     with tqdm(total=cfg.episode.steps, desc=f"{label} on {cfg.name}", unit="step") as bar:
@@ -208,6 +248,7 @@ def train(
     out: Annotated[Path, typer.Option("--out", "-o", help="run folder")] = Path("runs/ppo"),
     resume: Annotated[Path | None, typer.Option(help="continue the run in this folder")] = None,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     hp: Annotated[
         list[str] | None,
         typer.Option("--hp", help="a train.TrainConfig field: name=value (repeatable)"),
@@ -232,7 +273,8 @@ def train(
                 hp=hp or (),
             )
         _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
-        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
+        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress,
+                            trust=trust_model)  # fmt: skip
     except KeyboardInterrupt as e:
         typer.secho(str(e) or "interrupted", err=True, fg="yellow")
         raise typer.Exit(130) from None
@@ -256,6 +298,7 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
     seed: Annotated[int, typer.Option(help="first seed")] = 10_000,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="write metrics.json")] = None,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
@@ -266,7 +309,7 @@ def evaluate(
     if episodes < 1:
         _fail(f"--episodes: expected >= 1, got {episodes}")
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     seeds = list(range(seed, seed + episodes))
     from tqdm import tqdm
 
@@ -367,6 +410,7 @@ def benchmark(
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
     backend: BackendOpt = "local",
     address: AddressOpt = None,
@@ -396,6 +440,7 @@ def benchmark(
             sweeps=tuple(sweeps) if sweeps else None,
             sweep_scenario=sweep_scenario,
             sets=tuple(sets or ()),
+            trust_models=trust_model,
         )
         rows = run_benchmark(
             spec, out, n_jobs, resume, progress=progress, log=note, backend=backend,

@@ -107,6 +107,8 @@ class BenchmarkSpec:
     sweep_scenario: str = "paper_triangle"
     sweep_policies: tuple[str, ...] | None = None
     sets: tuple[str, ...] = ()
+    #: load models that are not verified (``train.policy.load_model``: their pickles run code)
+    trust_models: bool = False
 
     def __post_init__(self) -> None:
         for name in ("scenarios", "policies", "seeds", "sweeps", "sweep_policies", "sets"):
@@ -154,13 +156,13 @@ _SHORT = {
 }
 
 
-def _check_model(choice: PolicyChoice, configs: dict[str, Any]) -> None:
+def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = False) -> None:
     """Load the model once (validating its files) and check it fits every scenario's
     observation and action spaces."""
     from train.policy import ModelError, load_model
     from visform_env.core import FormationCore
 
-    model, *_ = load_model(choice.base)
+    model, *_ = load_model(choice.base, trust)
     obs_shape = getattr(model.observation_space, "shape", None)
     act_shape = getattr(model.action_space, "shape", None)
     for label, cfg in configs.items():
@@ -360,7 +362,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
                 on.update(
                     {f"{sweep_scenario} ({k[0]}={k[1]})": c for k, c in sweep_configs.items()}
                 )
-            _check_model(p, on)
+            _check_model(p, on, spec.trust_models)
 
     cells: list[Cell] = []
     jobs: dict[str, Job] = {}

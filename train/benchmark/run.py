@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator
 from functools import lru_cache
 from pathlib import Path
@@ -25,7 +26,8 @@ from train.benchmark.plan import (
     Job,
     plan_benchmark,
 )
-from train.benchmark.report import write_outputs
+from train.benchmark.report import IQM_PARTS, write_outputs
+from train.stats import iqm_ci
 from visform_env.config import load_scenario
 from visform_env.io import check_stored_config, write_json
 
@@ -70,9 +72,16 @@ def _learned_factory(path: str, digest: str) -> Callable:
         import torch
 
         torch.set_num_threads(1)
-    from train.policy import load_learned_policy
+    from train.policy import ModelError, load_learned_policy
+    from train.registry import _digest
 
-    return load_learned_policy(path)
+    # the planning process verified these very bytes (``plan._check_model``), or was told to
+    # trust them; a file changed since is refused
+    if _digest(Path(path)) != digest:
+        raise ModelError(f"{path!r} changed since the benchmark was planned")
+    with warnings.catch_warnings():  # the planning process said so once already
+        warnings.simplefilter("ignore", UserWarning)
+        return load_learned_policy(path, trust=True)
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -199,6 +208,13 @@ def _row(rec: dict[str, Any]) -> dict[str, Any]:
         a = rec["aggregate"][m]
         for part in ("mean", "ci_low", "ci_high"):
             row[f"{m}_{part}"] = float(_from_json(a[part]))
+    # from the episodes, not the cached aggregate: cells cached before these columns existed
+    # give them too, without a rerun
+    for m in METRICS:
+        values = [float(_from_json(e[m])) for e in rec["episodes"]]
+        iqm = iqm_ci(values)
+        for part, v in zip(IQM_PARTS, iqm, strict=True):
+            row[f"{m}_{part}"] = v
     return row
 
 
