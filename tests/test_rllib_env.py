@@ -97,5 +97,5 @@ def test_two_iterations_of_rllib_ppo_with_the_safety_metrics():
     assert set(m) >= {"min_barrier", "violation_fraction", "intervention_rate"}
     assert 0 <= m["violation_fraction"] <= 1 and 0 <= m["intervention_rate"] <= 1
     assert np.isfinite(m["min_barrier"]) and m["min_barrier"] <= 1
-    assert "cost" not in m  # the env's infos carry no cost today
+    assert m["cost"] >= 0  # the env's per-step cost (infos["cost"]), summed per episode
     assert SHARED_POLICY in result["learners"]  # one module, shared by R2 and R3

@@ -103,8 +103,9 @@ def policy_mapping_fn(agent_id: str, *args: Any, **kwargs: Any) -> str:
 class SafetyMetricsCallback(RLlibCallback):
     """Per episode, into RLlib's metrics under ``env_runners/visform/``: the lowest barrier
     ``h`` of any follower and leader (eq. 12; < 0: a leader left the image), the fraction of
-    steps with a violation, the fraction of agent-steps the shield corrected, and the summed
-    ``cost`` where the env's infos carry one."""
+    steps with a violation, the fraction of agent-steps the shield corrected, and the
+    episode's ``cost`` (``infos["cost"]``: leaders out of view) summed over steps and
+    followers, where the infos carry one."""
 
     def on_episode_start(self, *, episode, **kwargs) -> None:
         episode.custom_data["visform"] = {"min_h": np.inf, "violations": 0, "steps": 0,
