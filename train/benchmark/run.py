@@ -3,15 +3,23 @@
 Cells run in parallel processes (spawned, one BLAS thread each) or in-process (``jobs=1``) and
 are cached one JSON file each under ``out/cells`` (keyed by a hash of what the cell computes),
 so an interrupted benchmark resumes where it stopped and produces the same table.
+
+Reliability: workers end when the benchmark process dies (a ``SIGKILL`` leaves no orphans);
+one benchmark at a time per out folder (``out/.lock``, held for the whole run, released by the
+OS when the holder dies); every cell file carries the SHA-256 of its content, and a cell that
+fails the check on resume is recomputed with a notice.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
 import sys
+import threading
+import time
 from collections.abc import Callable, Iterator
 from functools import lru_cache
 from pathlib import Path
@@ -54,9 +62,33 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _init_worker() -> None:
+def _die_with_parent(parent: int, poll_s: float = 0.2) -> None:
+    """End this worker when the benchmark process ``parent`` dies, even by ``SIGKILL`` (which
+    runs no clean-up in the parent). Linux: the kernel sends ``SIGKILL`` on the parent's death
+    (``PR_SET_PDEATHSIG``); everywhere: a daemon thread sees the parent change and exits."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+            import signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
+def _init_worker(parent: int | None = None) -> None:
     global _IN_WORKER
     _IN_WORKER = True
+    if parent is not None:
+        _die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})
     if "torch" in sys.modules:  # pragma: no cover - torch is imported lazily, with the model
         sys.modules["torch"].set_num_threads(1)
@@ -109,7 +141,10 @@ def _execute(jobs: list[Job], n_jobs: int, done: Callable[[Job, dict[str, Any]],
     ctx = multiprocessing.get_context("spawn")
     with _single_threaded_children():
         pool = ProcessPoolExecutor(
-            max_workers=min(n_jobs, len(jobs)), mp_context=ctx, initializer=_init_worker
+            max_workers=min(n_jobs, len(jobs)),
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
         )
         try:
             futures = {pool.submit(run_job, job): job for job in jobs}
@@ -159,16 +194,73 @@ def _cell_record(cell: Cell, result: dict[str, Any], seeds: list[int]) -> dict[s
     }
 
 
-def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> dict[str, Any] | None:
+def _digest(rec: dict[str, Any]) -> str:
+    """SHA-256 of a cell record as stored (canonical JSON, without its own ``sha256``)."""
+    body = {k: v for k, v in as_stored(rec).items() if k != "sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _write_cell(path: Path, rec: dict[str, Any]) -> dict[str, Any]:
+    """Write a cell record with its SHA-256; returns the record as resume will read it."""
+    write_json(path, {**rec, "sha256": _digest(rec)})
+    return json.loads(path.read_text())
+
+
+def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> tuple[dict[str, Any] | None, str]:
+    """The cached record of ``cell`` and ``""``, or ``None`` and why it cannot be used
+    (``""`` when there is no file: nothing to report)."""
+    if not path.exists():
+        return None, ""
     try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
+        rec = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        return None, f"unreadable ({type(e).__name__})"
+    if not isinstance(rec, dict) or "sha256" not in rec:
+        return None, "no checksum"
+    if rec["sha256"] != _digest(rec):
+        return None, "checksum mismatch"
     if rec.get("key") != cell.key or rec.get("seeds") != seeds:
-        return None
+        return None, "written for another cell or other seeds"
     if not all(m in rec.get("aggregate", {}) for m in METRICS):
-        return None
-    return rec
+        return None, "metrics missing"
+    return rec, ""
+
+
+@contextlib.contextmanager
+def out_lock(out: Path) -> Iterator[None]:
+    """Hold ``out/.lock`` for the whole run so a second benchmark on the same folder fails at
+    once (it would duplicate the work and race on the files). The OS releases the lock when
+    its holder exits or is killed, so a stale lock file never blocks a later run."""
+    if out.exists() and not out.is_dir():
+        raise BenchmarkError(f"--out {str(out)!r} is a file, expected a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / ".lock"
+    fh = open(path, "a+")  # noqa: SIM115 - held open for the whole run
+    try:
+        try:
+            if os.name == "nt":  # pragma: no cover - no fcntl on Windows
+                import msvcrt
+
+                msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
+            else:
+                import fcntl
+
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            raise BenchmarkError(
+                f"--out {str(out)!r} is in use by another benchmark (pid {holder}); wait for "
+                "it to finish or choose another --out"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
 
 
 def _row(rec: dict[str, Any]) -> dict[str, Any]:
@@ -232,17 +324,29 @@ def run_benchmark(
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = Path(out)
     plan = plan_benchmark(spec)
-    check_out_dir(out, plan.config, resume)
+    with out_lock(out):  # first: a running benchmark is named as such, not as "results"
+        check_out_dir(out, plan.config, resume)
+        return _run_locked(plan, out, jobs, resume, progress, log, plots)
+
+
+def _run_locked(
+    plan, out: Path, jobs: int, resume: bool, progress: bool, log: Callable, plots: bool
+) -> list[dict[str, Any]]:
     for note in plan.notes:
         log(note)
     write_json(out / "benchmark.json", plan.config)
 
     cells_dir = out / "cells"
     records: dict[str, dict[str, Any]] = {}
-    for cell in plan.cells:
-        rec = _load_cached(cells_dir / f"{cell.key}.json", cell, plan.seeds) if resume else None
+    for cell in plan.cells if resume else ():
+        rec, why = _load_cached(cells_dir / f"{cell.key}.json", cell, plan.seeds)
         if rec is not None:
             records[cell.key] = rec
+        elif why:
+            log(
+                f"cell {cell.key}.json ({cell.scenario} {cell.policy.name} {cell.sweep}) is "
+                f"corrupt ({why}); recomputing it"
+            )
     pending = [c for c in plan.cells if c.key not in records]
     by_run: dict[str, list[Cell]] = {}
     for c in pending:
@@ -260,10 +364,9 @@ def run_benchmark(
 
     def done(job: Job, result: dict[str, Any]) -> None:
         for cell in by_run[job.run]:
-            rec = _cell_record(cell, result, plan.seeds)
-            write_json(cells_dir / f"{cell.key}.json", rec)
             # what resume would read back: the same numbers either way
-            records[cell.key] = json.loads((cells_dir / f"{cell.key}.json").read_text())
+            path = cells_dir / f"{cell.key}.json"
+            records[cell.key] = _write_cell(path, _cell_record(cell, result, plan.seeds))
             bar.update(1)
             bar.set_postfix_str(f"{cell.scenario} {cell.policy.name} {cell.sweep}", refresh=False)
 
