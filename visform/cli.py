@@ -1,13 +1,26 @@
 """The ``visform`` command line. Every ``--set section.field=value`` maps onto the scenario's
-frozen dataclasses (``visform_env.config``), exactly as TOML files and Python keywords do."""
+frozen dataclasses (``visform_env.config``), exactly as TOML files and Python keywords do.
+
+Conventions shared by every command: the default scenario is ``DEFAULT_SCENARIO``; output goes
+to ``results/<command>`` unless ``--out`` says otherwise, and ``--out`` is checked (a folder,
+writable, space left) before any work; long work shows a progress bar (``--progress/
+--no-progress``). A user's mistake (a bad value, file or folder) ends in one ``error:`` line on
+stderr and exit status 2; anything else is a bug, reported in one line with exit status 1, its
+traceback shown with ``visform --debug ...``.
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
 import sys
 from pathlib import Path
 from typing import Annotated
 
+import click
 import typer
+
+from train.ppo import TrainConfig
 
 app = typer.Typer(
     add_completion=False,
@@ -16,18 +29,151 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+#: The scenario every command runs when ``--scenario`` is not given.
+DEFAULT_SCENARIO = "paper_single"
+#: Free space an output folder must have before a command starts (MB): the largest output of
+#: one command (a training run's checkpoints and logs) is a few MB; this leaves a wide margin.
+MIN_FREE_MB = 64
+#: Largest seed: numpy's legacy global seeding (used by stable-baselines3) takes 32 bits.
+MAX_SEED = 2**32 - 1
+
 ScenarioOpt = Annotated[str, typer.Option("--scenario", "-s", help="bundled name or .toml path")]
 SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
 ]
-SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="episode seed")]
+ProgressOpt = Annotated[
+    bool, typer.Option("--progress/--no-progress", help="show a progress bar on stderr")
+]
 POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
+
+
+def _out_help(what: str, command: str) -> str:
+    return f"{what} (default results/{command})"
 
 
 def _fail(msg: str) -> None:
     typer.secho(f"error: {msg}", err=True, fg="red")
     raise typer.Exit(2)
+
+
+def _note(msg: str) -> None:
+    typer.secho(f"note: {msg}", err=True, fg="yellow")
+
+
+#: What a user's mistake raises: the project's own errors (``ConfigError``, ``BenchmarkError``,
+#: ``ModelError``, ... are ``ValueError``s), bad files and folders (``OSError``) and a worker of
+#: the benchmark that died (its message says what to do).
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from train.benchmark.run import WorkerError
+
+    return (ValueError, OSError, WorkerError)
+
+
+def _message(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.strerror:
+        where = f": {e.filename!s}" if e.filename else ""
+        return f"{e.strerror}{where}"
+    return str(e) or type(e).__name__
+
+
+def _debug(ctx: click.Context) -> bool:
+    return bool((ctx.find_root().obj or {}).get("debug")) or bool(os.environ.get("VISFORM_DEBUG"))
+
+
+class _Command(typer.core.TyperCommand):
+    """Every command runs through ``invoke``: user mistakes become one ``error:`` line and
+    exit 2, an interrupt exit 130, a bug one line and exit 1 (``--debug``: the traceback)."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except (typer.Exit, click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+            raise
+        except KeyboardInterrupt as e:
+            typer.secho(str(e) or "interrupted", err=True, fg="yellow")
+            raise typer.Exit(130) from None
+        except Exception as e:
+            if _debug(ctx):
+                raise
+            if isinstance(e, _user_errors()):
+                _fail(_message(e))
+            typer.secho(
+                f"error: internal error ({type(e).__name__}: {e}); this is a bug, please "
+                "report it with the traceback from `visform --debug ...`",
+                err=True,
+                fg="red",
+            )
+            raise typer.Exit(1) from None
+
+
+def _version(value: bool) -> None:
+    if value:
+        from visform._version import __version__
+
+        typer.echo(f"visform {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    ctx: typer.Context,
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="print the version and exit"
+        ),
+    ] = False,
+    debug: Annotated[
+        bool,
+        typer.Option(
+            "--debug", help="show the full traceback of any error (also: VISFORM_DEBUG=1)"
+        ),
+    ] = False,
+) -> None:
+    """visform: vision-based formation control under camera FOV limits, with a CBF shield."""
+    ctx.obj = {"debug": debug}
+
+
+def _command(**kwargs):
+    kwargs.setdefault("cls", _Command)
+    return app.command(**kwargs)
+
+
+def _check_out(out: Path, kind: str = "folder") -> None:
+    """Refuse an ``--out`` that cannot be written, before any work: a file where a folder is
+    expected (or the reverse), a folder without write permission, a disk nearly full."""
+    out = Path(out)
+    if kind == "folder" and out.exists() and not out.is_dir():
+        _fail(f"--out {str(out)!r} is a file, expected a folder")
+    if kind == "file" and out.is_dir():
+        _fail(f"--out {str(out)!r} is a folder, expected a file name")
+    parent = out if kind == "folder" else out.parent
+    existing = parent
+    while not existing.exists():
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        _fail(f"--out {str(out)!r}: {str(existing)!r} is a file, so no folder can be made there")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        _fail(f"--out {str(out)!r}: {str(existing)!r} is not writable")
+    try:
+        free = shutil.disk_usage(existing).free
+    except OSError:  # the free space cannot be known here: the write itself will tell
+        return
+    if free < MIN_FREE_MB * 2**20:
+        _fail(
+            f"--out {str(out)!r}: only {free / 2**20:.1f} MB free on its disk, need at least "
+            f"{MIN_FREE_MB} MB"
+        )
+
+
+def _check_sets(sets: list[str] | None, flag: str = "--set") -> None:
+    for item in sets or ():
+        if "\n" in item or "\r" in item:
+            _fail(f"{flag} {item!r}: a value must be on one line (it holds a line break)")
 
 
 def _policy(policy: str, shield: bool, seed: int):
@@ -41,15 +187,13 @@ def _policy(policy: str, shield: bool, seed: int):
 
 
 def _config(scenario: str, sets: list[str] | None):
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import load_scenario
 
-    try:
-        return load_scenario(scenario, sets or ())
-    except ConfigError as e:
-        _fail(str(e))
+    _check_sets(sets)
+    return load_scenario(scenario, sets or ())
 
 
-@app.command()
+@_command()
 def scenarios() -> None:
     """List the bundled scenarios, one line each."""
     from visform_env.config import list_scenarios, load_scenario
@@ -60,16 +204,19 @@ def scenarios() -> None:
         typer.echo(f"{name:<20} {n:>2} robots  {desc}")
 
 
-@app.command()
+@_command()
 def render(
-    scenario: ScenarioOpt = "paper_triangle",
-    out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path("episode.gif"),
+    scenario: ScenarioOpt = DEFAULT_SCENARIO,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="output .gif (default results/render/episode.gif)")
+    ] = Path("results/render/episode.gif"),
     policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "random",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     seed: SeedOpt = 0,
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
     every: Annotated[int, typer.Option(help="render every n-th step")] = 2,
     sets: SetOpt = None,
+    progress: ProgressOpt = True,
 ) -> None:
     """Write an animation (GIF) of one episode, random actions by default."""
     from safety.shield import SafetyShield
@@ -82,6 +229,7 @@ def render(
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
     factory, shielded, _ = _policy(policy, shield, seed)
+    _check_out(out, "file")
     env = FormationEnv(cfg, render_mode="rgb_array")
     if shielded:
         env = SafetyShield(env)
@@ -93,7 +241,7 @@ def render(
     from tqdm import tqdm
 
     total = steps or env.unwrapped.max_cycles
-    with tqdm(total=total, desc=f"render {cfg.name}", unit="step") as bar:
+    with tqdm(total=total, desc=f"render {cfg.name}", unit="step", disable=not progress) as bar:
         while env.agents and (not steps or k < steps):
             obs, *_ = env.step(pol.act(obs))
             k += 1
@@ -106,15 +254,18 @@ def render(
     typer.echo(f"wrote {out} ({len(frames)} frames, {fps} fps)")
 
 
-@app.command()
+@_command()
 def run(
-    scenario: ScenarioOpt = "paper_single",
+    scenario: ScenarioOpt = DEFAULT_SCENARIO,
     policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "cbf",
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/run"),
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help=_out_help("output folder", "run"))
+    ] = Path("results/run"),
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
+    progress: ProgressOpt = True,
 ) -> None:
     """One episode: metrics.json, timeseries.csv and plots in --out."""
     from baselines.rollout import HEADLINE_METRICS, episode_metrics, rollout, write_timeseries
@@ -123,9 +274,11 @@ def run(
 
     cfg = _config(scenario, sets)
     factory, shielded, label = _policy(policy, shield, seed)
+    _check_out(out)
     from tqdm import tqdm
 
-    with tqdm(total=cfg.episode.steps, desc=f"{label} on {cfg.name}", unit="step") as bar:
+    desc = f"{label} on {cfg.name}"
+    with tqdm(total=cfg.episode.steps, desc=desc, unit="step", disable=not progress) as bar:
         rec = rollout(cfg, factory, [seed], shield=shielded, progress=lambda k: bar.update(1))
     m = episode_metrics(rec)
     m.update({"scenario": cfg.name, "policy": label, "seed": seed, "shield": shielded})
@@ -146,6 +299,7 @@ def run(
             steps=0,
             every=2,
             sets=sets,
+            progress=progress,
         )
     for key in HEADLINE_METRICS:
         typer.echo(
@@ -154,18 +308,20 @@ def run(
     typer.echo(f"wrote {out}/")
 
 
-@app.command()
+@_command()
 def reproduce(
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
-        "results/reproduction"
-    ),
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help=_out_help("output folder", "reproduce"))
+    ] = Path("results/reproduce"),
+    progress: ProgressOpt = True,
 ) -> None:
     """Regenerate the paper's Figs. 2-6 and REPRODUCTION.md."""
     from tqdm import tqdm
 
     from baselines.reproduce import reproduce as run_reproduce
 
-    bar = tqdm(total=9, desc="reproduce", unit="run")
+    _check_out(out)
+    bar = tqdm(total=9, desc="reproduce", unit="run", disable=not progress)
 
     def progress(name: str, i: int, n: int) -> None:
         bar.set_postfix_str(name)
@@ -184,45 +340,92 @@ def reproduce(
     typer.echo(f"wrote {out}/REPRODUCTION.md and figures")
 
 
-@app.command()
+#: ``train`` options a saved run fixes: with ``--resume`` they must be left out or agree.
+_RUN_FIXED = {"scenario": "scenario", "shield": "shield", "seed": "seed"}
+
+
+def _explicit(ctx: click.Context, name: str) -> bool:
+    """Whether the user gave option ``name`` (not its default)."""
+    src = ctx.get_parameter_source(name)
+    return src not in (None, click.core.ParameterSource.DEFAULT)
+
+
+def _check_resume(ctx: click.Context, saved, out: Path, resume: Path, sets, hp) -> None:
+    """Refuse ``train --resume`` options that contradict the saved run (they were ignored)."""
+    wrong = []
+    for opt, field in _RUN_FIXED.items():
+        new = ctx.params[opt]
+        if _explicit(ctx, opt) and new != getattr(saved, field):
+            wrong.append(f"--{opt} {new!r} (the run has {getattr(saved, field)!r})")
+    if sets:
+        wrong.append(f"--set {' '.join(sets)} (the run has {list(saved.sets)})")
+    for item in hp or ():
+        name, _, value = item.partition("=")
+        wrong.append(
+            f"--hp {item} (the run has {name.strip()}={getattr(saved, name.strip(), '?')!r})"
+        )
+    if _explicit(ctx, "out") and Path(out).resolve() != Path(resume).resolve():
+        wrong.append(f"--out {str(out)!r} (--resume continues in {str(resume)!r})")
+    if wrong:
+        _fail(
+            f"--resume {str(resume)!r} continues the saved run as it was configured; these "
+            f"options contradict it: {'; '.join(wrong)}. Drop them (only --timesteps may "
+            "change, to extend the run), or start a new run with another --out"
+        )
+
+
+@_command()
 def train(
-    scenario: ScenarioOpt = "paper_single",
+    ctx: typer.Context,
+    scenario: ScenarioOpt = TrainConfig.scenario,
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="CBF in the loop")] = True,
-    timesteps: Annotated[int | None, typer.Option(help="total environment steps")] = None,
-    seed: SeedOpt = 0,
-    out: Annotated[Path, typer.Option("--out", "-o", help="run folder")] = Path("runs/ppo"),
-    resume: Annotated[Path | None, typer.Option(help="continue the run in this folder")] = None,
+    timesteps: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help=f"total environment steps (default {TrainConfig.timesteps:,}; with --resume: "
+            "the saved run's, or a larger total to extend it)",
+        ),
+    ] = None,
+    seed: SeedOpt = TrainConfig.seed,
+    out: Annotated[Path, typer.Option("--out", "-o", help=_out_help("run folder", "train"))] = (
+        Path("results/train")
+    ),
+    resume: Annotated[
+        Path | None,
+        typer.Option(help="continue the run in this folder (its saved options; no others)"),
+    ] = None,
     sets: SetOpt = None,
     hp: Annotated[
         list[str] | None,
         typer.Option("--hp", help="a train.TrainConfig field: name=value (repeatable)"),
     ] = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Train PPO (stable-baselines3), one policy shared by all followers."""
     from train.ppo import train_config_from, train_run
 
+    _check_sets(sets)
+    _check_sets(hp, "--hp")
     folder = resume or out
-    try:
-        if resume is not None:
-            cfg = train_config_from(resume / "config.json", timesteps=timesteps)
-        else:
-            cfg = train_config_from(
-                None,
-                scenario=scenario,
-                shield=shield,
-                timesteps=timesteps,
-                seed=seed,
-                sets=sets,
-                hp=hp or (),
-            )
-        _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
-        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
-    except KeyboardInterrupt as e:
-        typer.secho(str(e) or "interrupted", err=True, fg="yellow")
-        raise typer.Exit(130) from None
-    except ValueError as e:
-        _fail(str(e))
+    if resume is not None:
+        cfg = train_config_from(resume / "config.json", timesteps=timesteps)
+        _check_resume(ctx, cfg, out, resume, sets, hp)
+    else:
+        cfg = train_config_from(
+            None,
+            scenario=scenario,
+            shield=shield,
+            timesteps=timesteps,
+            seed=seed,
+            sets=sets,
+            hp=hp or (),
+        )
+        if timesteps is None and not any(h.split("=")[0].strip() == "timesteps" for h in hp or ()):
+            _note(f"--timesteps not given: training the default {cfg.timesteps:,} steps")
+    _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
+    _check_out(folder)
+    summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
     fe = summary["final_eval"]
     typer.echo(
         f"trained {summary['num_timesteps']} steps in {summary['wall_time_s']:.0f} s "
@@ -233,15 +436,18 @@ def train(
     typer.echo(f"wrote {folder}/model.zip")
 
 
-@app.command()
+@_command()
 def evaluate(
     policy: Annotated[str, typer.Option(help=POLICY_HELP)],
-    scenario: ScenarioOpt = "paper_single",
+    scenario: ScenarioOpt = DEFAULT_SCENARIO,
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
-    seed: Annotated[int, typer.Option(help="first seed")] = 10_000,
+    seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="first seed")] = 10_000,
     sets: SetOpt = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="write metrics.json")] = None,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help=_out_help("folder for metrics.json", "evaluate"))
+    ] = Path("results/evaluate"),
+    progress: ProgressOpt = True,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
     from baselines.rollout import episode_metrics, rollout
@@ -250,15 +456,24 @@ def evaluate(
 
     if episodes < 1:
         _fail(f"--episodes: expected >= 1, got {episodes}")
+    if seed + episodes - 1 > MAX_SEED:
+        _fail(f"--seed {seed} + --episodes {episodes}: the last seed exceeds {MAX_SEED}")
     cfg = _config(scenario, sets)
     factory, shielded, label = _policy(policy, shield, seed)
+    _check_out(out)
     seeds = list(range(seed, seed + episodes))
     from tqdm import tqdm
 
     desc = f"{label} on {cfg.name}, {episodes} episodes"
-    with tqdm(total=cfg.episode.steps, desc=desc, unit="step") as bar:
+    with tqdm(total=cfg.episode.steps, desc=desc, unit="step", disable=not progress) as bar:
         rec = rollout(cfg, factory, seeds, shield=shielded, progress=lambda k: bar.update(1))
     per = [episode_metrics(rec, b) for b in range(episodes)]
+    if episodes > 1 and _identical_episodes(per):
+        _note(
+            f"all {episodes} episodes are identical (the scenario, its start and the policy "
+            "are deterministic), so every interval has zero width; --set initial.random=true "
+            "(or camera noise) makes the seeds matter"
+        )
     agg = aggregate(per)
     for key in (
         "final_formation_error",
@@ -272,22 +487,31 @@ def evaluate(
     ):
         a = agg[key]
         typer.echo(f"{key:<24} {a['mean']:>10.4g}  [{a['ci_low']:.4g}, {a['ci_high']:.4g}]")
-    if out is not None:
-        write_json(
-            out / "metrics.json",
-            {
-                "scenario": cfg.name,
-                "policy": label,
-                "shield": shielded,
-                "seeds": seeds,
-                "aggregate": agg,
-                "episodes": per,
-            },
-        )
-        typer.echo(f"wrote {out}/metrics.json")
+    write_json(
+        out / "metrics.json",
+        {
+            "scenario": cfg.name,
+            "policy": label,
+            "shield": shielded,
+            "seeds": seeds,
+            "aggregate": agg,
+            "episodes": per,
+        },
+    )
+    typer.echo(f"wrote {out}/metrics.json")
 
 
-class _ListOptionsCommand(typer.core.TyperCommand):
+def _identical_episodes(per: list[dict]) -> bool:
+    """Whether every episode's metrics equal the first's (wall times aside, they are timing)."""
+
+    def key(m: dict) -> dict:
+        return {k: v for k, v in m.items() if not k.startswith("wall_time")}
+
+    first = key(per[0])
+    return all(key(m) == first for m in per[1:])
+
+
+class _ListOptionsCommand(_Command):
     """Lets benchmark's list options take several values after one flag
     (``--policies nominal cbf``) as well as repeated flags; the next ``-...`` ends a list."""
 
@@ -309,9 +533,11 @@ class _ListOptionsCommand(typer.core.TyperCommand):
         return parser
 
 
-@app.command(cls=_ListOptionsCommand)
+@_command(cls=_ListOptionsCommand)
 def benchmark(
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help=_out_help("output folder", "benchmark"))
+    ] = Path("results/benchmark"),
     scenarios: Annotated[
         list[str] | None,
         typer.Option(help="bundled names or .toml paths (default: every bundled scenario)"),
@@ -347,13 +573,11 @@ def benchmark(
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
-    progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+    progress: ProgressOpt = True,
 ) -> None:
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
     per cell: results.csv, results.md, plots and benchmark.json in --out."""
-    import os
-
-    from train.benchmark import BASE, BenchmarkSpec, WorkerError, run_benchmark
+    from train.benchmark import BASE, BenchmarkSpec, run_benchmark
 
     n_jobs = jobs if jobs is not None else (os.cpu_count() or 1)
     if n_jobs < 1:
@@ -361,27 +585,22 @@ def benchmark(
     if episodes is None:
         episodes = len(seeds) if seeds else 20
 
-    def note(msg: str) -> None:
-        typer.secho(f"note: {msg}", err=True, fg="yellow")
-
+    _check_sets(sets)
+    _check_out(out)
+    spec = BenchmarkSpec(
+        scenarios=tuple(scenarios) if scenarios else None,
+        policies=tuple(policies) if policies else None,
+        episodes=episodes,
+        seeds=tuple(seeds) if seeds else None,
+        sweeps=tuple(sweeps) if sweeps else None,
+        sweep_scenario=sweep_scenario,
+        sets=tuple(sets or ()),
+    )
     try:
-        spec = BenchmarkSpec(
-            scenarios=tuple(scenarios) if scenarios else None,
-            policies=tuple(policies) if policies else None,
-            episodes=episodes,
-            seeds=tuple(seeds) if seeds else None,
-            sweeps=tuple(sweeps) if sweeps else None,
-            sweep_scenario=sweep_scenario,
-            sets=tuple(sets or ()),
-        )
-        rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=note)
+        rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=_note)
     except KeyboardInterrupt:
-        typer.secho(
-            "interrupted; finished cells are cached: rerun with --resume", err=True, fg="yellow"
-        )
-        raise typer.Exit(130) from None
-    except (ValueError, WorkerError) as e:
-        _fail(str(e))
+        msg = "interrupted; finished cells are cached: rerun with --resume"
+        raise KeyboardInterrupt(msg) from None
     head = ("scenario", "policy", "violations", "final err", "interv.")
     typer.echo(f"{head[0]:<20} {head[1]:<22} {head[2]:>10} {head[3]:>10} {head[4]:>8}")
     for r in rows:
@@ -393,17 +612,20 @@ def benchmark(
     typer.echo(f"wrote {out}/results.md, results.csv, benchmark.json and plots ({len(rows)} cells)")
 
 
-@app.command()
+@_command()
 def bench(
     quick: Annotated[bool, typer.Option(help="small sizes (for tests), not the targets")] = False,
-    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/bench"),
+    out: Annotated[Path, typer.Option("--out", "-o", help=_out_help("output folder", "bench"))] = (
+        Path("results/bench")
+    ),
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
     from train.bench import BenchSpec, PeerError, run_bench
 
+    _check_out(out)
     try:
         run_bench(BenchSpec.make(quick), out, log=typer.echo)
-    except PeerError as e:
+    except PeerError as e:  # a peer library missing or broken: the user's environment
         _fail(str(e))
     typer.echo(f"wrote {out}/bench.json")
 
@@ -411,7 +633,7 @@ def bench(
 def main() -> None:
     try:
         app()
-    except KeyboardInterrupt:  # pragma: no cover
+    except KeyboardInterrupt:  # pragma: no cover - outside a command (while parsing)
         typer.secho("interrupted", err=True, fg="yellow")
         sys.exit(130)
 
