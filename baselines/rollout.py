@@ -144,7 +144,7 @@ def rollout(
 
 def _record_state(rec: Recording, env: BatchedFormationEnv, k: int) -> None:
     s = env.state
-    rec.t[k] = s.t[0]
+    rec.t[k] = s.t.max()  # the running copies' clock (an ended copy's stopped at its end)
     rec.poses[k] = s.poses
     rec.pixel[k], rec.seen[k] = env.core.measurement(s)
     rec.barrier[k] = s.barrier

@@ -39,6 +39,56 @@ from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.io import as_stored, atomic_write, write_json, write_text
 
 CHECKPOINT = "checkpoint"
+#: Largest seed: numpy's legacy global seeding (which stable-baselines3 calls) takes 32 bits.
+MAX_SEED = 2**32 - 1
+#: Largest rollout (copies x n_steps): SB3's buffer holds this many steps of each follower,
+#: 18 float32 a step (10 observation, 2 action, 6 bookkeeping): 75 MB per follower.
+MAX_ROLLOUT = 2**20
+_BIG = 10**12
+
+
+def _real(x: object) -> bool:
+    """A finite real number (``True``/``False`` are not numbers here)."""
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+#: Each field of ``TrainConfig``: (type, low, high, what the error says is expected). For
+#: floats a range written "(low, high]" in the expectation excludes ``low``; for strings
+#: ``low`` lists the allowed values (empty: any non-empty text). The ranges are those where
+#: PPO is meaningful and memory stays bounded, not tuning advice.
+_TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
+    "scenario": (str, (), None, "a bundled scenario name or a .toml path"),
+    "shield": (bool, None, None, "true or false"),
+    "shield_penalty": (float, 0.0, 1e3, "a number in [0, 1000]"),
+    "learn_from": (str, ("applied", "proposed"), None, "'applied' or 'proposed'"),
+    "timesteps": (int, 1, _BIG, "an integer >= 1 (at most 10^12)"),
+    "seed": (int, 0, MAX_SEED, f"an integer in [0, {MAX_SEED}]"),
+    "copies": (int, 1, 4096, "an integer >= 1 (at most 4096)"),
+    "n_steps": (int, 1, MAX_ROLLOUT, f"an integer >= 1 (at most {MAX_ROLLOUT})"),
+    "batch_size": (int, 2, MAX_ROLLOUT, f"an integer >= 2 (at most {MAX_ROLLOUT})"),
+    "n_epochs": (int, 1, 1000, "an integer >= 1 (at most 1000)"),
+    "learning_rate": (float, 0.0, 1.0, "a finite number in (0, 1]"),
+    "lr_schedule": (
+        str,
+        ("constant", "linear"),
+        None,
+        "'constant' or 'linear' (to zero at the end of training)",
+    ),
+    "gamma": (float, 0.0, 1.0, "a number in (0, 1]"),
+    "gae_lambda": (float, 0.0, 1.0, "a number in (0, 1]"),
+    "clip_range": (float, 0.0, 10.0, "a finite number in (0, 10]"),
+    "ent_coef": (float, 0.0, 10.0, "a finite number in [0, 10]"),
+    "vf_coef": (float, 0.0, 10.0, "a finite number in [0, 10]"),
+    "max_grad_norm": (float, 0.0, 1e6, "a finite number in (0, 1e6]"),
+    "log_std_init": (float, -20.0, 2.0, "a finite number in [-20, 2] (log of a std)"),
+    "normalize_obs": (bool, None, None, "true or false"),
+    "normalize_reward": (bool, None, None, "true or false"),
+    "eval_every": (int, 0, _BIG, "an integer >= 0 (0: never)"),
+    "eval_episodes": (int, 1, 10_000, "an integer >= 1 (at most 10000)"),
+    "eval_seed": (int, 0, MAX_SEED, f"an integer in [0, {MAX_SEED}]"),
+    "checkpoint_every": (int, 0, _BIG, "an integer >= 0 (0: never)"),
+    "torch_threads": (int, 1, 1024, "an integer >= 1 (at most 1024)"),
+}
 
 
 @dataclass(frozen=True)
@@ -78,39 +128,37 @@ class TrainConfig:
         def bad(name, expected):
             raise ValueError(f"train.{name}: expected {expected}, got {getattr(self, name)!r}")
 
-        if self.learn_from not in ("applied", "proposed"):
-            bad("learn_from", "'applied' or 'proposed'")
-        if self.lr_schedule not in ("constant", "linear"):
-            bad("lr_schedule", "'constant' or 'linear' (to zero at the end of training)")
-        for name in (
-            "timesteps",
-            "copies",
-            "n_steps",
-            "batch_size",
-            "n_epochs",
-            "eval_episodes",
-            "torch_threads",
+        for name, (kind, lo, hi, what) in _TRAIN_FIELDS.items():
+            v = getattr(self, name)
+            if kind is bool:
+                ok = isinstance(v, bool)
+            elif kind is int:
+                ok = isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+            elif kind is float:
+                ok = _real(v) and lo <= v <= hi and not (f"({lo:g}," in what and v == lo)
+            else:  # str choices (lo: the allowed values) or free text
+                ok = isinstance(v, str) and (v in lo if lo else bool(v.strip()))
+            if not ok:
+                bad(name, what)
+        if not isinstance(self.sets, tuple) or not all(isinstance(x, str) for x in self.sets):
+            bad("sets", "a list of 'section.field=value' strings")
+        if (
+            not isinstance(self.net_arch, tuple)
+            or not 1 <= len(self.net_arch) <= 16
+            or any(
+                isinstance(w, bool) or not isinstance(w, int) or not 1 <= w <= 4096
+                for w in self.net_arch
+            )
         ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                bad(name, "an integer >= 1")
-        for name in ("eval_every", "checkpoint_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 0:
-                bad(name, "an integer >= 0 (0: never)")
-        if not self.shield_penalty >= 0:
-            bad("shield_penalty", ">= 0")
-        for name in ("gamma", "gae_lambda"):
-            if not 0 < getattr(self, name) <= 1:
-                bad(name, "a number in (0, 1]")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            bad("learning_rate", "a finite number > 0")
-        if not (math.isfinite(self.clip_range) and self.clip_range > 0):
-            bad("clip_range", "a finite number > 0")
-        if self.batch_size < 2:
-            bad("batch_size", "an integer >= 2")
-        if not self.net_arch or any(not isinstance(w, int) or w < 1 for w in self.net_arch):
-            bad("net_arch", "a non-empty list of layer widths >= 1")
+            bad("net_arch", "a list of 1 to 16 layer widths, each an integer in [1, 4096]")
+        if self.copies * self.n_steps > MAX_ROLLOUT:
+            raise ValueError(
+                f"train.copies x train.n_steps: expected at most {MAX_ROLLOUT:,} (the rollout "
+                f"buffer holds that many steps of every follower), got {self.copies} x "
+                f"{self.n_steps} = {self.copies * self.n_steps:,}"
+            )
+        if self.eval_seed + self.eval_episodes - 1 > MAX_SEED:
+            bad("eval_seed", f"an integer with eval_seed + eval_episodes - 1 <= {MAX_SEED}")
 
     def scenario_config(self) -> ScenarioConfig:
         return load_scenario(self.scenario, self.sets)

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
-import click
 import typer
 
 from train.ppo import TrainConfig
@@ -78,7 +77,7 @@ def _message(e: BaseException) -> str:
     return str(e) or type(e).__name__
 
 
-def _debug(ctx: click.Context) -> bool:
+def _debug(ctx: typer.Context) -> bool:
     return bool((ctx.find_root().obj or {}).get("debug")) or bool(os.environ.get("VISFORM_DEBUG"))
 
 
@@ -86,16 +85,16 @@ class _Command(typer.core.TyperCommand):
     """Every command runs through ``invoke``: user mistakes become one ``error:`` line and
     exit 2, an interrupt exit 130, a bug one line and exit 1 (``--debug``: the traceback)."""
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
-        except (typer.Exit, click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+        except (typer.Exit, typer.Abort):
             raise
         except KeyboardInterrupt as e:
             typer.secho(str(e) or "interrupted", err=True, fg="yellow")
             raise typer.Exit(130) from None
         except Exception as e:
-            if _debug(ctx):
+            if _debug(ctx) or type(e).__module__.startswith("typer"):  # typer's usage errors
                 raise
             if isinstance(e, _user_errors()):
                 _fail(_message(e))
@@ -344,13 +343,13 @@ def reproduce(
 _RUN_FIXED = {"scenario": "scenario", "shield": "shield", "seed": "seed"}
 
 
-def _explicit(ctx: click.Context, name: str) -> bool:
+def _explicit(ctx: typer.Context, name: str) -> bool:
     """Whether the user gave option ``name`` (not its default)."""
     src = ctx.get_parameter_source(name)
-    return src not in (None, click.core.ParameterSource.DEFAULT)
+    return src is not None and src.name != "DEFAULT"
 
 
-def _check_resume(ctx: click.Context, saved, out: Path, resume: Path, sets, hp) -> None:
+def _check_resume(ctx: typer.Context, saved, out: Path, resume: Path, sets, hp) -> None:
     """Refuse ``train --resume`` options that contradict the saved run (they were ignored)."""
     wrong = []
     for opt, field in _RUN_FIXED.items():

@@ -8,7 +8,10 @@ PettingZoo env, which is this core at B = 1), so copy ``b`` seeded with ``s`` re
 With ``autoreset=True`` a copy whose episode ended is reset inside ``step`` (with its own
 generator, as a single env reset without a seed would be); its last observation is returned in
 ``info["final_observation"]`` and the returned observation is the new episode's first. The
-ground-truth arrays in ``info`` are valid until the next ``step``: copy what you keep.
+ground-truth arrays in ``info`` are valid until the next ``step``: copy what you keep. With
+``autoreset=False`` a copy whose episode ended stays as it ended until ``reset``: later steps do
+not simulate it (its state and random generator are left untouched), reward it 0 and keep
+reporting the ``terminated``/``truncated`` it ended with.
 
 The safety filter is not part of the env: wrap it, ``safety.shield.BatchedSafetyShield(env)``,
 as ``safety.shield.SafetyShield`` wraps the PettingZoo env.
@@ -16,6 +19,7 @@ as ``safety.shield.SafetyShield`` wraps the PettingZoo env.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -23,7 +27,7 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from visform_env.config import ScenarioConfig, load_scenario
-from visform_env.core import FormationCore
+from visform_env.core import FormationCore, check_seed
 
 
 class BatchedFormationEnv:
@@ -48,6 +52,7 @@ class BatchedFormationEnv:
         self.rngs = [seeding.np_random()[0] for _ in range(num_envs)]
         self._obs: np.ndarray | None = None
         self._done = np.zeros(num_envs, dtype=bool)
+        self._ended = (np.zeros(num_envs, dtype=bool), np.zeros(num_envs, dtype=bool))
 
     @property
     def shielded(self) -> bool:
@@ -62,16 +67,19 @@ class BatchedFormationEnv:
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
         if seed is not None:
-            seeds = (
-                [int(seed) + b for b in range(self.num_envs)]
-                if isinstance(seed, (int, np.integer))
-                else list(seed)
-            )
+            if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+                seeds = [check_seed(seed) + b for b in range(self.num_envs)]
+            elif isinstance(seed, (Sequence, np.ndarray)) and not isinstance(seed, str):
+                seeds = [check_seed(s, f"seed[{b}]") for b, s in enumerate(seed)]
+            else:
+                check_seed(seed)  # raises, naming the value
             if len(seeds) != self.num_envs:
                 raise ValueError(f"reset: {len(seeds)} seeds for {self.num_envs} copies")
-            self.rngs = [seeding.np_random(int(s))[0] for s in seeds]
+            self.rngs = [seeding.np_random(s)[0] for s in seeds]
         self.core.reset(self.state, self.rngs)
         self._done[:] = False
+        for flags in self._ended:
+            flags[:] = False
         self._obs = self.core.observe(self.state)
         return self._obs, self._info()
 
@@ -79,7 +87,21 @@ class BatchedFormationEnv:
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = self.validate_actions(actions)
+        frozen = np.flatnonzero(self._done) if not self.autoreset else ()
+        if len(frozen):  # ended copies stay as they ended: keep their state and generators
+            kept = {
+                f.name: getattr(self.state, f.name)[frozen].copy()
+                for f in dataclasses.fields(self.state)
+            }
+            kept_rng = [self.rngs[b].bit_generator.state for b in frozen]
         rewards, terminated, truncated = self.core.step(self.state, actions, self.rngs)
+        if len(frozen):
+            for name, value in kept.items():
+                getattr(self.state, name)[frozen] = value
+            for b, st in zip(frozen, kept_rng, strict=True):
+                self.rngs[b].bit_generator.state = st
+            rewards[frozen] = 0.0
+            terminated[frozen], truncated[frozen] = self._ended[0][frozen], self._ended[1][frozen]
         obs = self.core.observe(self.state)
         done = terminated | truncated
         resetting = self.autoreset and done.any()
@@ -90,6 +112,8 @@ class BatchedFormationEnv:
             self.core.reset(self.state, self.rngs, idx)
             obs = self.core.observe(self.state)
         else:
+            new = done & ~self._done
+            self._ended[0][new], self._ended[1][new] = terminated[new], truncated[new]
             self._done |= done
         self._obs = obs
         return obs, rewards, terminated, truncated, info

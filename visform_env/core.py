@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -420,3 +421,12 @@ def _observe_kernel(pixel, seen, slot_distance, u_last, lower, upper, a, b_img, 
             for c in range(2):
                 x = 2.0 * (u_last[b, f, c] - lower[c]) / (upper[c] - lower[c]) - 1.0
                 obs[b, f, 2 * SLOT_FEATURES + c] = min(max(x, -1.0), 1.0)
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """``seed`` as a Python int, or a ``ValueError`` naming it: a non-negative integer (numpy
+    integers too; not ``True``/``False``, floats or strings), as the generators require."""
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+        if seed >= 0:
+            return int(seed)
+    raise ValueError(f"reset: {name} must be a non-negative integer, got {seed!r}")

@@ -30,6 +30,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+#: Largest coordinate of a formation point (m): far beyond any robot formation, small enough
+#: that distances and their squares stay exact to many digits.
+MAX_COORDINATE = 1e6
+
 # d_ij must match ||p_i - p_j|| to this relative tolerance when positions are given
 POSITION_RTOL = 1e-9
 # Relative margin of the strict triangle inequality: tighter than this is a degenerate
@@ -554,6 +558,13 @@ def _check_points(points: ArrayLike) -> np.ndarray:
     if bad.any():
         v = int(np.argmax(bad))
         raise FormationError(f"point {v} (R{v + 1}) must be finite, got {pts[v].tolist()}")
+    far = np.abs(pts).max(axis=1) > MAX_COORDINATE
+    if far.any():  # beyond it the squared distances below overflow and every pair "coincides"
+        v = int(np.argmax(far))
+        raise FormationError(
+            f"point {v} (R{v + 1}) must lie within +-{MAX_COORDINATE:g} m of the origin, got "
+            f"{pts[v].tolist()}"
+        )
     gap = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
     size = gap.max()
     i, j = np.triu_indices(len(pts), 1)

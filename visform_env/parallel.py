@@ -15,7 +15,7 @@ from gymnasium.utils import EzPickle, seeding
 from pettingzoo import ParallelEnv
 
 from visform_env.config import ScenarioConfig, load_scenario
-from visform_env.core import FormationCore
+from visform_env.core import FormationCore, check_seed
 
 
 class FormationEnv(ParallelEnv, EzPickle):
@@ -205,7 +205,7 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self.np_random, _ = seeding.np_random(seed)
+            self.np_random, _ = seeding.np_random(check_seed(seed))
         self.core.reset(self.state_, [self.np_random])
         self._was_reset = True
         self.agents = list(self.possible_agents)

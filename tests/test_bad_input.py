@@ -1,0 +1,176 @@
+"""Bad input that used to end in a traceback or a silent wrong value (issue 12), each case a
+test: seeds, ``--hp`` values, far-away formation points, ended copies of the batched env."""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+
+import visform
+from train.ppo import MAX_ROLLOUT, MAX_SEED, TrainConfig, train_config_from
+from visform_env.formation import MAX_COORDINATE, Formation, FormationError
+
+# ----------------------------------------------------------------------------- seeds
+
+
+@pytest.mark.parametrize("seed", [-1, "abc", 1.5, True, np.float64(2.0), [0]])
+def test_reset_with_a_bad_seed_names_it(seed):
+    env = visform.parallel_env("paper_single")
+    with pytest.raises(ValueError, match=r"seed must be a non-negative integer, got") as exc:
+        env.reset(seed=seed)
+    assert repr(seed) in str(exc.value)
+
+
+@pytest.mark.parametrize(
+    ("seed", "named"),
+    [(-1, "seed"), ("abc", "seed"), (1.5, "seed"), ([0, -3], "seed[1]"), ([0, "x"], "seed[1]")],
+)
+def test_batched_reset_with_a_bad_seed_names_it(seed, named):
+    env = visform.BatchedFormationEnv("paper_single", 2)
+    with pytest.raises(ValueError, match=rf"{re.escape(named)} must be a non-negative integer"):
+        env.reset(seed=seed)
+
+
+def test_good_seeds_still_work_and_agree():
+    a = visform.parallel_env("paper_single").reset(seed=np.int64(7))[0]
+    b = visform.parallel_env("paper_single").reset(seed=7)[0]
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    env = visform.BatchedFormationEnv("paper_single", 2)
+    o1 = env.reset(seed=np.arange(3, 5))[0]
+    o2 = env.reset(seed=3)[0]  # copy b gets 3 + b
+    assert np.array_equal(o1, o2)
+
+
+# ----------------------------------------------------------------------------- --hp
+
+
+@pytest.mark.parametrize(
+    ("hp", "field", "expected"),
+    [
+        ("gamma=abc", "gamma", "(0, 1]"),
+        ("seed=abc", "seed", f"[0, {MAX_SEED}]"),
+        ("seed=-1", "seed", f"[0, {MAX_SEED}]"),
+        (f"seed={2**32}", "seed", f"[0, {MAX_SEED}]"),
+        ("max_grad_norm=-1", "max_grad_norm", "(0, 1e6]"),
+        ("max_grad_norm=0", "max_grad_norm", "(0, 1e6]"),
+        ("normalize_obs=3", "normalize_obs", "true or false"),
+        ("normalize_reward='yes'", "normalize_reward", "true or false"),
+        ("shield=1", "shield", "true or false"),
+        ("ent_coef=nan", "ent_coef", "[0, 10]"),
+        ("ent_coef=inf", "ent_coef", "[0, 10]"),
+        ("vf_coef=-0.5", "vf_coef", "[0, 10]"),
+        ("log_std_init=1e300", "log_std_init", "[-20, 2]"),
+        ("learning_rate=2.0", "learning_rate", "(0, 1]"),
+        ("clip_range=nan", "clip_range", "(0, 10]"),
+        ("timesteps=1e6", "timesteps", "an integer"),
+        ("timesteps=true", "timesteps", "an integer"),
+        ("copies=100000", "copies", "at most 4096"),
+        ("n_epochs=0", "n_epochs", "an integer >= 1"),
+        ("torch_threads=1.0", "torch_threads", "an integer"),
+        ("eval_seed=-5", "eval_seed", f"[0, {MAX_SEED}]"),
+        ("net_arch=[64, 'a']", "net_arch", "layer widths"),
+        ("net_arch=[]", "net_arch", "layer widths"),
+        ("net_arch=[100000]", "net_arch", "[1, 4096]"),
+        ("scenario=3", "scenario", "scenario name"),
+        ("sets=[1]", "sets", "section.field=value"),
+    ],
+)
+def test_every_hp_field_is_type_and_range_checked(hp, field, expected):
+    with pytest.raises(ValueError) as exc:
+        train_config_from(None, hp=[hp])
+    msg = str(exc.value)
+    assert msg.startswith(f"train.{field}: expected") and expected in msg, msg
+    assert "got" in msg
+
+
+def test_rollout_size_is_bounded_with_the_budget_in_the_error():
+    with pytest.raises(
+        ValueError, match=rf"copies x train.n_steps: expected at most {MAX_ROLLOUT:,}"
+    ):
+        TrainConfig(copies=1024, n_steps=2048)
+    TrainConfig(copies=1024, n_steps=1024)  # exactly the budget
+
+
+def test_every_train_field_has_a_check():
+    import dataclasses
+
+    import train.ppo as ppo
+
+    checked = set(ppo._TRAIN_FIELDS) | {"sets", "net_arch"}
+    assert checked == {f.name for f in dataclasses.fields(TrainConfig)}
+
+
+def test_defaults_and_integers_for_floats_are_accepted():
+    TrainConfig()
+    cfg = train_config_from(None, hp=["gamma=1", "ent_coef=0", "max_grad_norm=10"])
+    assert cfg.gamma == 1 and cfg.max_grad_norm == 10
+
+
+# ----------------------------------------------------------------------------- formation points
+
+
+def test_far_points_are_refused_not_said_to_coincide():
+    with pytest.raises(FormationError) as exc:
+        Formation.from_points([[0, 0], [-1e200, 0], [-1e200, 1e200]])
+    msg = str(exc.value)
+    assert "coincide" not in msg
+    assert "point 1 (R2)" in msg and f"{MAX_COORDINATE:g}" in msg and "-1e+200" in msg
+
+
+def test_points_that_do_coincide_are_still_named():
+    with pytest.raises(FormationError, match=r"points 1 and 2 \(R2, R3\) coincide"):
+        Formation.from_points([[0, 0], [3, 1], [3, 1]])
+    # a large but admissible formation is fine
+    Formation.from_points([[0, 0], [-MAX_COORDINATE, 0], [-MAX_COORDINATE, 10.0]])
+
+
+# ----------------------------------------------------------------------------- autoreset=False
+
+
+def test_an_ended_copy_is_not_simulated_or_rewarded_without_autoreset():
+    env = visform.BatchedFormationEnv(
+        "paper_triangle", 2, autoreset=False, overrides=["episode.duration=1"]
+    )
+    env.reset(seed=0)
+    env.state.steps[0] = env.core.max_steps - 1  # copy 0 ends (truncated) at the next step
+    act = np.full((2, env.n_followers, 2), 0.5)
+    obs, rew, term, trunc, info = env.step(act)
+    assert trunc[0] and not trunc[1] and not term.any()
+    end_obs, end_poses, end_t = obs[0].copy(), env.state.poses[0].copy(), env.state.t[0]
+    rng_state = env.rngs[0].bit_generator.state
+    for _ in range(5):
+        obs, rew, term, trunc, info = env.step(act)
+        assert np.all(rew[0] == 0.0) and np.all(rew[1] != 0.0)
+        assert trunc[0] and not term[0]  # still reported as it ended
+        assert np.array_equal(obs[0], end_obs) and np.array_equal(info["poses"][0], end_poses)
+        assert info["t"][0] == end_t and info["t"][1] > end_t
+    assert env.rngs[0].bit_generator.state == rng_state
+    assert not np.array_equal(env.state.poses[1], end_poses)  # the other copy went on
+    env.reset(seed=0)  # a reset clears the ended flags
+    _, rew, _, trunc, _ = env.step(act)
+    assert not trunc.any() and np.all(rew != 0.0)
+
+
+def test_freezing_leaves_the_rollout_metrics_unchanged():
+    """A rollout of copies of different lengths: each copy's metrics equal its own episode."""
+    from baselines.registry import resolve_policy
+    from baselines.rollout import episode_metrics, rollout
+
+    # a follower that stands still loses its leader, at a time that depends on the start
+    sets = ["episode.duration=10", "episode.lost_timeout=0.2", "initial.random=true"]
+    cfg = visform.load_scenario("paper_single", sets)
+    factory, shielded, _ = resolve_policy("zero", False, 0)
+    seeds = [0, 1, 2]
+    both = rollout(cfg, factory, seeds, shield=shielded)
+    assert len(set(both.length.tolist())) == 3, both.length  # three different lengths
+    for b, seed in enumerate(seeds):
+        alone = rollout(cfg, factory, [seed], shield=shielded)
+        m, m1 = episode_metrics(both, b), episode_metrics(alone, 0)
+        for k in m:
+            if not k.startswith("wall_time"):
+                assert m[k] == m1[k] or (math.isnan(m[k]) and math.isnan(m1[k])), k
+        n = int(alone.length[0])
+        assert np.array_equal(both.t[: n + 1], alone.t[: n + 1])
