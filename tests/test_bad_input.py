@@ -174,3 +174,100 @@ def test_freezing_leaves_the_rollout_metrics_unchanged():
                 assert m[k] == m1[k] or (math.isnan(m[k]) and math.isnan(m1[k])), k
         n = int(alone.length[0])
         assert np.array_equal(both.t[: n + 1], alone.t[: n + 1])
+
+
+# ----------------------------------------------------------------------------- scenario bounds
+
+#: Each failing value issue 12 lists (and a few neighbours), with what the error must say.
+SCENARIO_BOUNDS = [
+    ("episode.max_cycles=1000000000", "episode.max_cycles", "1000000"),
+    ("episode.dt=1e-300", "episode.dt", "[0.0001, 1]"),
+    ("episode.duration=1e300", "episode.duration", "(0, 100000]"),
+    ("noise.pixel_std=1e300", "noise.pixel_std", "[0, 1000]"),
+    ("estimator.accel_std=1e300", "estimator.accel_std", "(0, 1000]"),
+    ("shield.follower_leader_accel=1e300", "shield.follower_leader_accel", "[0, 1000]"),
+    ("robot.v_min=-1e300", "robot.v_min", "[-100,"),
+    ("robot.v_max=1e300", "robot.v_max", "(0, 100]"),
+    ("robot.omega_max=1e300", "robot.omega_max", "(0, 100]"),
+    ("leader.center=[1e300,0]", "leader.center", "1e+06"),
+    ("leader.start=[0,-1e7]", "leader.start", "1e+06"),
+    ("leader.waypoints=[[0,0],[1e300,0]]", "leader.waypoints", "1e+06"),
+    ("leader.speed=1e300", "leader.speed", "[0, 100]"),
+    ("leader.radius=1e300", "leader.radius", "(0, 1e+06]"),
+    ("leader.size=1e300", "leader.size", "(0, 1e+06]"),
+    ("leader.heading_deg=1e300", "leader.heading_deg", "[-3600, 3600]"),
+    ("leader.start_angle_deg=-1e300", "leader.start_angle_deg", "[-3600, 3600]"),
+    ("initial.poses={R2=[1e300,0,0]}", "initial.poses.R2", "1e+06"),
+    ("initial.position_std=1e300", "initial.position_std", "[0, 100]"),
+    ("initial.heading_std_deg=1e300", "initial.heading_std_deg", "[0, 360]"),
+    ("initial.max_tries=1000000000", "initial.max_tries", "[1, 100000]"),
+    ("camera.width=1000000", "camera.width", "8192"),
+    ("camera.feature_height=1e300", "camera.feature_height", "(0, 100]"),
+    ("reward.formation=1e300", "reward.formation", "[0, 1e+06]"),
+    ("shield.gamma=1e300", "shield.gamma", "(0, 1000]"),
+    ("shield.slack_weight=1e300", "shield.slack_weight", "(0, 1e+12]"),
+    ("controller.gain=1e300", "controller.gain", "(0, 1000]"),
+    ("formation.scale=1e300", "formation.scale", "(0, 10000]"),
+]
+
+
+@pytest.mark.parametrize(("item", "field", "expected"), SCENARIO_BOUNDS)
+def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field, expected):
+    from visform_env.config import ConfigError, load_scenario
+
+    with pytest.raises(ConfigError) as exc:
+        load_scenario("paper_single", [item])
+    msg = str(exc.value)
+    assert field in msg and expected in msg, msg
+
+
+def test_episode_steps_times_robots_within_the_memory_budget():
+    from visform_env.config import MAX_RECORDED, ConfigError, load_scenario
+
+    # wedge10: 10 robots; 10^6 steps x 10 robots is over the budget though each is allowed
+    with pytest.raises(ConfigError, match=rf"steps x robots.*{MAX_RECORDED:,}"):
+        load_scenario("wedge10", ["episode.max_cycles=1000000"])
+    load_scenario("paper_single", ["episode.max_cycles=1000000"])  # 2 robots: within
+
+
+def test_rollout_copies_within_the_memory_budget():
+    from baselines.registry import resolve_policy
+    from baselines.rollout import rollout
+    from visform_env.config import MAX_RECORDED, load_scenario
+
+    cfg = load_scenario("paper_single", ["episode.max_cycles=1000000"])
+    factory, shielded, _ = resolve_policy("zero", False, 0)
+    with pytest.raises(ValueError, match=rf"steps x robots x copies.*{MAX_RECORDED:,}"):
+        rollout(cfg, factory, list(range(8)), shield=shielded)
+
+
+def test_every_bundled_scenario_is_within_the_bounds():
+    from visform_env.config import list_scenarios, load_scenario
+
+    for name in list_scenarios():
+        load_scenario(name)
+
+
+def test_set_value_with_a_newline_is_an_error():
+    from visform_env.config import ConfigError, load_scenario
+
+    with pytest.raises(ConfigError, match="line break"):
+        load_scenario("paper_single", ["leader.speed=0.5\nepisode.duration=1"])
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"\xef\xbb\xbf[formation]\nshape = 'triangle'\n", "byte-order mark"),
+        (b"[formation]\nshape = '\xff\xfe'\n", "not UTF-8"),
+    ],
+    ids=["bom", "invalid-utf8"],
+)
+def test_scenario_file_encoding_errors_name_the_file(tmp_path, content, message):
+    from visform_env.config import ConfigError, load_scenario
+
+    path = tmp_path / "mine.toml"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError, match=message) as exc:
+        load_scenario(path)
+    assert str(path) in str(exc.value)

@@ -26,6 +26,7 @@ app = typer.Typer(
     no_args_is_help=True,
     help="visform: vision-based formation control under camera FOV limits, with a CBF shield.",
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # usage errors as plain lines ("Error: ..."), not a drawn box
 )
 
 #: The scenario every command runs when ``--scenario`` is not given.
@@ -46,10 +47,6 @@ ProgressOpt = Annotated[
     bool, typer.Option("--progress/--no-progress", help="show a progress bar on stderr")
 ]
 POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
-
-
-def _out_help(what: str, command: str) -> str:
-    return f"{what} (default results/{command})"
 
 
 def _fail(msg: str) -> None:
@@ -206,9 +203,9 @@ def scenarios() -> None:
 @_command()
 def render(
     scenario: ScenarioOpt = DEFAULT_SCENARIO,
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help="output .gif (default results/render/episode.gif)")
-    ] = Path("results/render/episode.gif"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path(
+        "results/render/episode.gif"
+    ),
     policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "random",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     seed: SeedOpt = 0,
@@ -260,9 +257,7 @@ def run(
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help=_out_help("output folder", "run"))
-    ] = Path("results/run"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/run"),
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
     progress: ProgressOpt = True,
 ) -> None:
@@ -309,9 +304,9 @@ def run(
 
 @_command()
 def reproduce(
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help=_out_help("output folder", "reproduce"))
-    ] = Path("results/reproduce"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
+        "results/reproduce"
+    ),
     progress: ProgressOpt = True,
 ) -> None:
     """Regenerate the paper's Figs. 2-6 and REPRODUCTION.md."""
@@ -387,9 +382,7 @@ def train(
         ),
     ] = None,
     seed: SeedOpt = TrainConfig.seed,
-    out: Annotated[Path, typer.Option("--out", "-o", help=_out_help("run folder", "train"))] = (
-        Path("results/train")
-    ),
+    out: Annotated[Path, typer.Option("--out", "-o", help="run folder")] = Path("results/train"),
     resume: Annotated[
         Path | None,
         typer.Option(help="continue the run in this folder (its saved options; no others)"),
@@ -443,9 +436,9 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
     seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="first seed")] = 10_000,
     sets: SetOpt = None,
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help=_out_help("folder for metrics.json", "evaluate"))
-    ] = Path("results/evaluate"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for metrics.json")] = Path(
+        "results/evaluate"
+    ),
     progress: ProgressOpt = True,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
@@ -534,9 +527,9 @@ class _ListOptionsCommand(_Command):
 
 @_command(cls=_ListOptionsCommand)
 def benchmark(
-    out: Annotated[
-        Path, typer.Option("--out", "-o", help=_out_help("output folder", "benchmark"))
-    ] = Path("results/benchmark"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
+        "results/benchmark"
+    ),
     scenarios: Annotated[
         list[str] | None,
         typer.Option(help="bundled names or .toml paths (default: every bundled scenario)"),
@@ -614,7 +607,7 @@ def benchmark(
 @_command()
 def bench(
     quick: Annotated[bool, typer.Option(help="small sizes (for tests), not the targets")] = False,
-    out: Annotated[Path, typer.Option("--out", "-o", help=_out_help("output folder", "bench"))] = (
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = (
         Path("results/bench")
     ),
 ) -> None:
