@@ -1,7 +1,7 @@
 """The visibility safety filter: eq. (13) for every follower, from what its camera shows.
 
 For each follower the filter reconstructs its leaders' relative positions and velocities
-(``visform_env.estimation``), builds one CBF row per leader currently in view, and projects the
+(``safety.estimation``), builds one CBF row per leader currently in view, and projects the
 proposed input onto the safe set with the QP of ``safety.qp``.
 
 Discrete-time safety. Eq. (13) is a continuous-time condition; held over a finite step ``dt``
@@ -9,14 +9,14 @@ it lets ``h`` dip below zero while the constraint is active (the curvature of ``
 motion is ignored). The default ``condition = "discrete"`` instead imposes the discrete-time
 CBF condition on the exact one-step prediction of the relative position,
 
-    h(r_{k+1}(u)) >= margin + (1 - gamma dt) (h(r_k) - margin),
+    h(r_{k+1}(u)) >= margin + (1 - cbf_rate dt) (h(r_k) - margin),
 
 where ``r_{k+1}(u)`` integrates the unicycle exactly (eq. 1) and moves the leader with its
 estimated velocity (eq. 2). The condition is nonlinear in ``u``; it is linearised around the
 follower's last input and re-linearised around each solution (``iterations`` times, sequential
 QP). The small ``margin`` absorbs what the one-step model does not know (the leader's
 acceleration over a step, the last linearisation's error, the velocity estimate's error).
-``condition = "continuous"`` is eq. (13) as written, with ``alpha(h) = gamma (h - margin)``.
+``condition = "continuous"`` is eq. (13) as written, with ``alpha(h) = cbf_rate (h - margin)``.
 
 Infeasibility never raises: the QP softens the CBF rows with a slack (actuator bounds stay
 hard, ``safety.qp``) and reports it. A leader out of view gives no row and is reported.
@@ -36,11 +36,11 @@ from safety.barrier import (
     discrete_row_terms,
     discrete_target_point,
 )
+from safety.estimation import FollowerModel, LeaderTracker, decode_observation
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
-from visform_env.dynamics import step_terms
-from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
+from visform_env.dynamics import input_to_action_point, step_terms
 from visform_env.jit import chunk_count, njit, prange
 
 
@@ -100,21 +100,21 @@ class SafetyFilter:
         self.tracker = LeaderTracker.from_config(config, self.batch_shape)
         self.lb = self.model.lower
         self.ub = self.model.upper
-        self.true_intr = config.camera.intrinsics()
+        self.intr_true = config.camera.intrinsics()
         self._box = (*(float(x) for x in self.lb), *(float(x) for x in self.ub))
         # a leader that is itself a follower can manoeuvre between frames: the square of the
         # displacement bound for those slots, 0 elsewhere (``barrier_tightening``)
         follows = np.array([[f.slot_mask[i, s] and f.slot_leaders[i, s] != f.leader
                              for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
-        eps = 1.5 * self.options.follower_leader_accel * config.episode.dt**2
-        extra = np.where(follows, eps**2, 0.0)
+        bound = 1.5 * self.options.follower_leader_accel * self.model.dt**2
+        var = np.where(follows, bound**2, 0.0)
         n = self._n = math.prod(self.batch_shape)
         # per follower and slot of the flattened batch: (n, 2), added inside the kernels (a
         # copy of the covariance per call cost more than the filter's arithmetic)
-        self._extra_var = np.ascontiguousarray(
-            np.broadcast_to(extra, self.batch_shape[:-1] + extra.shape)
+        self._follower_leader_var = np.ascontiguousarray(
+            np.broadcast_to(var, self.batch_shape[:-1] + var.shape)
         ).reshape(n, 2)
-        self._no_extra_var = np.zeros((n, 2))
+        self._no_follower_leader_var = np.zeros((n, 2))
         self._chunks = chunk_count(n)
         self._work = (
             np.empty((n, 2, 2)),
@@ -159,7 +159,7 @@ class SafetyFilter:
             cov = np.zeros(track.cov.shape)
             rows = np.asarray(visible, bool) & meas.slot_mask
             vel_valid = rows
-            intr = self.true_intr
+            intr = self.intr_true
         else:
             rel, vel, cov = track.rel_body, track.vel_body, track.cov
             rows = track.tracked
@@ -179,7 +179,8 @@ class SafetyFilter:
         rows_, vv_ = _c(rows, b1).reshape(n, 2), _c(vel_valid, b1).reshape(n, 2)
         u_last = _c(meas.u_last, f64).reshape(n, 2)
         r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
-        X = self._extra_var if opt.observe == "camera" else self._no_extra_var
+        # V: follower_leader_var per follower and slot (see __init__)
+        V = self._follower_leader_var if opt.observe == "camera" else self._no_follower_leader_var
         act = np.empty((n, 2), b1)
         u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
         vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
@@ -187,21 +188,21 @@ class SafetyFilter:
         params = (*intr.params, self.k, model.dt)
         discrete = opt.condition == "discrete"
         # a miss of the exact condition below ftol (the linearisation's curvature error) is
-        # accepted; were it accepted every step, h would settle ftol / (gamma dt) below the
+        # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
         # margin, so ftol keeps that at half the margin
-        ftol = 0.5 * opt.margin * min(1.0, opt.gamma * model.dt) + QP_TOL
+        ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * model.dt) + QP_TOL
         if opt.solver == "exact":
-            _filter_kernel(rel_, vel_, P, X, rows_, vv_, u_nom, u_last, self._box, *params,
-                           opt.gamma, opt.margin, opt.robust, discrete, opt.iterations,
+            _filter_kernel(rel_, vel_, P, V, rows_, vv_, u_nom, u_last, self._box, *params,
+                           opt.cbf_rate, opt.margin, opt.robust, discrete, opt.iterations,
                            opt.slack_weight, QP_TOL, ftol,
                            r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
                            h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
         else:
-            _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.gamma,
+            _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.cbf_rate,
                         opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
-            g, st = self._general_qp(u_nom, r, wv, P, X, act, target, u, A, rhs, hp, best, slack,
+            g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
                                      params, discrete, ftol)  # fmt: skip
-            _safeguard_finish_many(discrete, r, wv, P, X, act, target, u, g, st, best, ftol,
+            _safeguard_finish_many(discrete, r, wv, P, V, act, target, u, g, st, best, ftol,
                                    *params, opt.robust, hp, slack, u_nom, self._box, h_est,
                                    status, delta, act_out, h_pred)  # fmt: skip
         return FilterResult(
@@ -217,7 +218,7 @@ class SafetyFilter:
             velocity_valid=vvalid.reshape(shape + (2,)),
         )
 
-    def _general_qp(self, u_nom, r, wv, P, X, act, target, u, A, rhs, hp, best, slack, params,
+    def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, params,
                     discrete, ftol):  # fmt: skip
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
         cross-checks): the same steps, the QP solved in Python."""
@@ -235,18 +236,18 @@ class SafetyFilter:
                 for s in range(2):
                     A[i, s, 0], A[i, s, 1], rhs[i, s], _ = continuous_row_point(
                         r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], *params[:-1],
-                        opt.gamma, opt.margin)  # fmt: skip
+                        opt.cbf_rate, opt.margin)  # fmt: skip
             u[:], st[:], slack[:] = solve(idx)
             hp[:] = 0.0
             return g, st
         # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
         nominal = np.clip(u_nom, self.lb, self.ub)
-        _condition_many(r, wv, P, X, act, target, nominal, *params, opt.robust, hp, g)
+        _condition_many(r, wv, P, V, act, target, nominal, *params, opt.robust, hp, g)
         idle = g >= 0.0
         u[idle] = nominal[idle]
         todo = np.flatnonzero(~idle)
         for it in range(opt.iterations + 1):
-            _linearise_many(todo, r, wv, P, X, act, target, u, *params, opt.robust, A, rhs, hp,
+            _linearise_many(todo, r, wv, P, V, act, target, u, *params, opt.robust, A, rhs, hp,
                             best, g)  # fmt: skip
             if it > 0:
                 todo = todo[(g[todo] < -ftol) & (st[todo] == 0)]
@@ -277,7 +278,7 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
 
 @njit(inline="always")
 def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
-               gamma, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+               cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
     """Sanitise the estimates, evaluate h and the discrete targets; start at the last input."""
     for s in range(2):
         x, y, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
@@ -292,14 +293,14 @@ def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b,
             x, y = 1.0, 0.0
         r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1] = x, y, wx, wy
         h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
-        target[i, s] = discrete_target_point(h_est[i, s], gamma, dt, margin)
+        target[i, s] = discrete_target_point(h_est[i, s], cbf_rate, dt, margin)
     u[i, 0] = min(max(u_last[i, 0], box[0]), box[2])
     u[i, 1] = min(max(u_last[i, 1], box[1]), box[3])
     best[i, 0], best[i, 1], best[i, 2] = -math.inf, u[i, 0], u[i, 1]
 
 
 @njit(inline="always")
-def _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs, hp,
+def _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A, rhs, hp,
                    best):  # fmt: skip
     """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
     (at its linearisation point a row is exact) and keeps the best point in ``best``."""
@@ -309,7 +310,7 @@ def _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, ka
     for s in range(2):
         A[i, s, 0], A[i, s, 1], rhs[i, s], hp[i, s] = discrete_row_terms(
             r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m, a_n,
-            hf, a, b, k, dt, P[i, s], X[i, s], kappa, T,
+            hf, a, b, k, dt, P[i, s], V[i, s], robust, T,
         )  # fmt: skip
         if act[i, s]:
             g = min(g, A[i, s, 0] * ux + A[i, s, 1] * uy - rhs[i, s])
@@ -319,7 +320,7 @@ def _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, ka
 
 
 @njit
-def _condition_one(i, r, wv, P, X, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp):
+def _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, robust, hp):
     """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
     writes the predicted barriers into ``hp[i]``."""
     g = math.inf
@@ -327,7 +328,7 @@ def _condition_one(i, r, wv, P, X, act, target, ux, uy, a_m, a_n, hf, a, b, k, d
     for s in range(2):
         gs, hp[i, s] = discrete_condition_terms(
             r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf, a, b,
-            k, dt, P[i, s], X[i, s], kappa, T,
+            k, dt, P[i, s], V[i, s], robust, T,
         )  # fmt: skip
         if act[i, s]:
             g = min(g, gs)
@@ -335,8 +336,8 @@ def _condition_one(i, r, wv, P, X, act, target, ux, uy, a_m, a_n, hf, a, b, k, d
 
 
 @njit
-def _safeguard_one(i, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
-                   kappa, hp, slack):  # fmt: skip
+def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
+                   robust, hp, slack):  # fmt: skip
     """After the linearisations: if the solution misses the exact condition by more than
     ``ftol`` (the condition curves strongly near the image border and the linearisations did
     not converge onto it), back off along the segment towards the safest point linearised at,
@@ -351,8 +352,8 @@ def _safeguard_one(i, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n, 
         for _ in range(16):  # to 1.5e-5 of the segment
             mid = 0.5 * (lo + hi)
             vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
-            if _condition_one(i, r, wv, P, X, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
-                              kappa, hp) >= 0.0:  # fmt: skip
+            if _condition_one(i, r, wv, P, V, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
+                              robust, hp) >= 0.0:  # fmt: skip
                 hi = mid
             else:
                 lo = mid
@@ -360,14 +361,14 @@ def _safeguard_one(i, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n, 
     else:
         ux, uy, st = bx, by, 1
     u[i, 0], u[i, 1] = ux, uy
-    _condition_one(i, r, wv, P, X, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, kappa, hp)
+    _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, robust, hp)
     T = step_terms(ux, uy, dt)
     for s in range(2):  # the reported slack: the exact condition's violation
         slack[i, s] = 0.0
         if st == 1 and act[i, s]:
             slack[i, s] = max(0.0, -discrete_condition_terms(
                 r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf,
-                a, b, k, dt, P[i, s], X[i, s], kappa, T)[0])  # fmt: skip
+                a, b, k, dt, P[i, s], V[i, s], robust, T)[0])  # fmt: skip
     return st
 
 
@@ -378,8 +379,8 @@ def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, acti
     status[i] = st
     delta[i] = math.sqrt((ux - u_nom[i, 0]) ** 2 + (uy - u_nom[i, 1]) ** 2)
     # the normalised action the env applies (the inverse of its rescaling)
-    action[i, 0] = min(max(2.0 * (ux - box[0]) / (box[2] - box[0]) - 1.0, -1.0), 1.0)
-    action[i, 1] = min(max(2.0 * (uy - box[1]) / (box[3] - box[1]) - 1.0, -1.0), 1.0)
+    action[i, 0] = min(max(input_to_action_point(ux, box[0], box[2]), -1.0), 1.0)
+    action[i, 1] = min(max(input_to_action_point(uy, box[1], box[3]), -1.0), 1.0)
     for s in range(2):
         h_pred[i, s] = hp[i, s] if act[i, s] else 0.0
         if not act[i, s]:
@@ -388,8 +389,8 @@ def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, acti
 
 
 @njit(parallel=True)
-def _filter_kernel(rel, vel, cov, X, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
-                   k, dt, gamma, margin, kappa, discrete, iterations, w, tol, ftol,
+def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
+                   k, dt, cbf_rate, margin, robust, discrete, iterations, slack_weight, tol, ftol,
                    r, wv, act, target, A, rhs, hp, best,
                    u, status, slack, h_est, h_pred, vvalid, action, delta, nchunks):  # fmt: skip
     """eq. (13) for N followers with the exact QP, all steps fused; see ``SafetyFilter``."""
@@ -401,7 +402,8 @@ def _filter_kernel(rel, vel, cov, X, rows_in, vvalid_in, u_nom, u_last, box, a_m
         work = workspace(2)
         for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
             _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k,
-                       dt, gamma, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+                       dt, cbf_rate, margin, r, wv, act, target, h_est, vvalid, u,
+                       best)  # fmt: skip
             un, wn = u_nom[i, 0], u_nom[i, 1]
             for s in range(2):
                 ai[s] = act[i, s]
@@ -410,16 +412,16 @@ def _filter_kernel(rel, vel, cov, X, rows_in, vvalid_in, u_nom, u_last, box, a_m
                 for s in range(2):
                     Ai[s, 0], Ai[s, 1], bi[s], _ = continuous_row_point(
                         r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], a_m, a_n, hf, a, b, k,
-                        gamma, margin)  # fmt: skip
-                u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, w, tol,
-                                                si, work)  # fmt: skip
+                        cbf_rate, margin)  # fmt: skip
+                u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby,
+                                                slack_weight, tol, si, work)  # fmt: skip
                 hp[i, 0] = hp[i, 1] = 0.0
             else:
                 # the nominal itself meets the exact condition (the shield is idle): it is the
                 # optimum, no QP needed
                 cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-                g = _condition_one(i, r, wv, P, X, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
-                                   kappa, hp)  # fmt: skip
+                g = _condition_one(i, r, wv, P, V, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
+                                   robust, hp)  # fmt: skip
                 if g >= 0.0:
                     u[i, 0], u[i, 1] = cx, cy
                     si[0] = si[1] = 0.0
@@ -427,58 +429,58 @@ def _filter_kernel(rel, vel, cov, X, rows_in, vvalid_in, u_nom, u_last, box, a_m
                 else:
                     iters = iterations
                 for it in range(iters + 1):  # sequential linearisation of the condition
-                    g = _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt,
-                                       kappa, A, rhs, hp, best)  # fmt: skip
+                    g = _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt,
+                                       robust, A, rhs, hp, best)  # fmt: skip
                     # done once a QP solution meets the exact condition, when the QP had to
                     # relax, or when the budget is spent; g is then the condition at u
                     if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
                         break
                     for s in range(2):
                         Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
-                    nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, w, tol, si,
-                                            work)  # fmt: skip
+                    nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight,
+                                            tol, si, work)  # fmt: skip
                     if nux == u[i, 0] and nuy == u[i, 1]:  # linearised at its own solution
                         break
                     u[i, 0], u[i, 1] = nux, nuy
             for s in range(2):
                 slack[i, s] = si[s]
             if discrete:
-                st = _safeguard_one(i, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n,
-                                    hf, a, b, k, dt, kappa, hp, slack)  # fmt: skip
+                st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n,
+                                    hf, a, b, k, dt, robust, hp, slack)  # fmt: skip
             _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action,
                         h_pred)  # fmt: skip
 
 
 @njit
 def _setup_many(rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
-                gamma, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+                cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
     for i in range(rel.shape[0]):
         _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
-                   gamma, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+                   cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
 
 
 @njit
-def _linearise_many(idx, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A, rhs,
+def _linearise_many(idx, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A, rhs,
                     hp, best, g):  # fmt: skip
     for i in idx:
-        g[i] = _linearise_one(i, r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, A,
+        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A,
                               rhs, hp, best)  # fmt: skip
 
 
 @njit
-def _condition_many(r, wv, P, X, act, target, u, a_m, a_n, hf, a, b, k, dt, kappa, hp, g):
+def _condition_many(r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, hp, g):
     for i in range(u.shape[0]):
-        g[i] = _condition_one(i, r, wv, P, X, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
-                              dt, kappa, hp)  # fmt: skip
+        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
+                              dt, robust, hp)  # fmt: skip
 
 
 @njit
-def _safeguard_finish_many(discrete, r, wv, P, X, act, target, u, g, st, best, ftol, a_m, a_n, hf,
-                           a, b, k, dt, kappa, hp, slack, u_nom, box, h_est, status, delta,
+def _safeguard_finish_many(discrete, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, hf,
+                           a, b, k, dt, robust, hp, slack, u_nom, box, h_est, status, delta,
                            action, h_pred):  # fmt: skip
     for i in range(u.shape[0]):
         s_i = st[i]
         if discrete:
-            s_i = _safeguard_one(i, r, wv, P, X, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
-                                 hf, a, b, k, dt, kappa, hp, slack)  # fmt: skip
+            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
+                                 hf, a, b, k, dt, robust, hp, slack)  # fmt: skip
         _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, s_i, delta, action, h_pred)

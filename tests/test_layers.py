@@ -18,8 +18,6 @@ LAYERS = ("visform_env", "safety", "baselines", "train", "visform")
 #: Known offenders, ``(file, imported module)``, still on this branch while issue 10's other
 #: parts land. The final form of this tuple is empty: remove an entry once its import is gone.
 ALLOWED: tuple[tuple[str, str], ...] = (
-    # TODO(issue 10, part C): the barrier function moves from safety into visform_env
-    ("visform_env/core.py", "safety.barrier"),
 )
 
 
