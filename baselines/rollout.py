@@ -23,7 +23,7 @@ from safety.filter import shield_active
 from safety.qp import QPStatus
 from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import ScenarioConfig
+from visform_env.config import ScenarioConfig, check_recorded
 from visform_env.io import atomic_write
 
 #: Formation is "reached" once the largest |e| stays below this (m).
@@ -76,6 +76,7 @@ class Recording:
 
         core = FormationCore(config)
         T, B, F, R = steps, len(seeds), core.n_followers, core.n_robots
+        check_recorded(T, R, B, "rollout: ")
         return cls(
             config=config,
             seeds=list(seeds),

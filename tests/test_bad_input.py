@@ -180,34 +180,36 @@ def test_freezing_leaves_the_rollout_metrics_unchanged():
 
 #: Each failing value issue 12 lists (and a few neighbours), with what the error must say.
 SCENARIO_BOUNDS = [
-    ("episode.max_cycles=1000000000", "episode.max_cycles", "1000000"),
-    ("episode.dt=1e-300", "episode.dt", "[0.0001, 1]"),
-    ("episode.duration=1e300", "episode.duration", "(0, 100000]"),
-    ("noise.pixel_std=1e300", "noise.pixel_std", "[0, 1000]"),
-    ("estimator.accel_std=1e300", "estimator.accel_std", "(0, 1000]"),
-    ("shield.follower_leader_accel=1e300", "shield.follower_leader_accel", "[0, 1000]"),
-    ("robot.v_min=-1e300", "robot.v_min", "[-100,"),
-    ("robot.v_max=1e300", "robot.v_max", "(0, 100]"),
-    ("robot.omega_max=1e300", "robot.omega_max", "(0, 100]"),
-    ("leader.center=[1e300,0]", "leader.center", "1e+06"),
-    ("leader.start=[0,-1e7]", "leader.start", "1e+06"),
-    ("leader.waypoints=[[0,0],[1e300,0]]", "leader.waypoints", "1e+06"),
-    ("leader.speed=1e300", "leader.speed", "[0, 100]"),
-    ("leader.radius=1e300", "leader.radius", "(0, 1e+06]"),
-    ("leader.size=1e300", "leader.size", "(0, 1e+06]"),
-    ("leader.heading_deg=1e300", "leader.heading_deg", "[-3600, 3600]"),
-    ("leader.start_angle_deg=-1e300", "leader.start_angle_deg", "[-3600, 3600]"),
-    ("initial.poses={R2=[1e300,0,0]}", "initial.poses.R2", "1e+06"),
-    ("initial.position_std=1e300", "initial.position_std", "[0, 100]"),
-    ("initial.heading_std_deg=1e300", "initial.heading_std_deg", "[0, 360]"),
-    ("initial.max_tries=1000000000", "initial.max_tries", "[1, 100000]"),
-    ("camera.width=1000000", "camera.width", "8192"),
-    ("camera.feature_height=1e300", "camera.feature_height", "(0, 100]"),
-    ("reward.formation=1e300", "reward.formation", "[0, 1e+06]"),
-    ("shield.gamma=1e300", "shield.gamma", "(0, 1000]"),
-    ("shield.slack_weight=1e300", "shield.slack_weight", "(0, 1e+12]"),
-    ("controller.gain=1e300", "controller.gain", "(0, 1000]"),
-    ("formation.scale=1e300", "formation.scale", "(0, 10000]"),
+    ("episode.max_cycles=1000000000", "episode.max_cycles", "at most 1000000"),
+    ("episode.dt=1e-300", "episode.dt", "at least 0.0001 s"),
+    ("episode.duration=1e300", "episode.duration", "at most 100000 s"),
+    ("episode.duration=100000", "episode.duration / episode.dt", "at most 1,000,000 steps"),
+    ("noise.pixel_std=1e300", "noise.pixel_std", "at most 1000 pixels"),
+    ("estimator.accel_std=1e300", "estimator.accel_std", "at most 1000 m/s^2"),
+    ("shield.follower_leader_accel=1e300", "shield.follower_leader_accel", "at most 1000"),
+    ("robot.v_min=-1e300", "robot.v_min", "at least -100"),
+    ("robot.v_max=1e300", "robot.v_max", "at most 100 m/s"),
+    ("robot.omega_max=1e300", "robot.omega_max", "at most 100 rad/s"),
+    ("leader.center=[1e300,0]", "leader.center", "within +-1e+06"),
+    ("leader.start=[0,-1e7]", "leader.start", "within +-1e+06"),
+    ("leader.waypoints=[[0,0],[1e300,0]]", "leader.waypoints", "within +-1e+06"),
+    ("leader.speed=1e300", "leader.speed", "at most 100 m/s"),
+    ("leader.radius=1e300", "leader.radius", "at most 1e+06 m"),
+    ("leader.size=1e300", "leader.size", "at most 1e+06 m"),
+    ("leader.heading_deg=1e300", "leader.heading_deg", "at most 3600 deg"),
+    ("leader.start_angle_deg=-1e300", "leader.start_angle_deg", ">= -3600"),
+    ("initial.poses={R2=[1e300,0,0]}", "initial.poses.R2", "within +-1e+06 m"),
+    ("initial.poses={R2=[0,0,1e300]}", "initial.poses.R2", "within +-3600 deg"),
+    ("initial.position_std=1e300", "initial.position_std", "at most 100 m"),
+    ("initial.heading_std_deg=1e300", "initial.heading_std_deg", "at most 360 deg"),
+    ("initial.max_tries=1000000000", "initial.max_tries", "at most 100000"),
+    ("camera.width=1000000", "camera.width", "at most 8192"),
+    ("camera.feature_height=1e300", "camera.feature_height", "at most 100 m"),
+    ("reward.formation=1e300", "reward.formation", "at most 1e+06"),
+    ("shield.cbf_rate=1e300", "shield.cbf_rate", "at most 1000"),
+    ("shield.slack_weight=1e300", "shield.slack_weight", "at most 1e+12"),
+    ("controller.gain=1e300", "controller.gain", "at most 1000"),
+    ("formation.scale=1e300", "formation.scale", "at most 10000"),
 ]
 
 
@@ -222,12 +224,12 @@ def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field
 
 
 def test_episode_steps_times_robots_within_the_memory_budget():
-    from visform_env.config import MAX_RECORDED, ConfigError, load_scenario
+    from visform_env.config import MAX_RECORDED, ConfigError, check_recorded, load_scenario
 
-    # wedge10: 10 robots; 10^6 steps x 10 robots is over the budget though each is allowed
-    with pytest.raises(ConfigError, match=rf"steps x robots.*{MAX_RECORDED:,}"):
-        load_scenario("wedge10", ["episode.max_cycles=1000000"])
-    load_scenario("paper_single", ["episode.max_cycles=1000000"])  # 2 robots: within
+    # wedge10: 10 robots x the longest episode is exactly the budget
+    load_scenario("wedge10", ["episode.max_cycles=1000000"])
+    with pytest.raises(ConfigError, match=rf"steps x robots: expected at most {MAX_RECORDED:,}"):
+        check_recorded(1_000_000, 11, 1, "")
 
 
 def test_rollout_copies_within_the_memory_budget():
@@ -235,10 +237,12 @@ def test_rollout_copies_within_the_memory_budget():
     from baselines.rollout import rollout
     from visform_env.config import MAX_RECORDED, load_scenario
 
-    cfg = load_scenario("paper_single", ["episode.max_cycles=1000000"])
+    cfg = load_scenario("wedge10", ["episode.max_cycles=1000000"])
     factory, shielded, _ = resolve_policy("zero", False, 0)
-    with pytest.raises(ValueError, match=rf"steps x robots x copies.*{MAX_RECORDED:,}"):
-        rollout(cfg, factory, list(range(8)), shield=shielded)
+    match = rf"rollout: episode steps x robots x copies: expected at most {MAX_RECORDED:,}"
+    with pytest.raises(ValueError, match=match) as exc:
+        rollout(cfg, factory, [0, 1], shield=shielded)
+    assert "1,000,000 x 10 x 2 = 20,000,000" in str(exc.value)
 
 
 def test_every_bundled_scenario_is_within_the_bounds():

@@ -45,8 +45,10 @@ def _one_error_line(res, *parts: str) -> None:
         (["--set", "shield.solver=gurobi"], ["gurobi"]),
         (["--set", "leader.trajectory=line"], ["does not see its leader"]),
         (["--set", "leader.speed=0.5\nepisode.duration=1"], ["--set", "line break"]),
+        (["--set", "episode.max_cycles=1000000000"], ["episode.max_cycles", "at most 1000000"]),
+        (["--set", "robot.v_min=-1e300"], ["robot.v_min", "at least -100"]),
     ],
-    ids=["unknown-solver", "trajectory-not-valid", "newline-in-set"],
+    ids=["unknown-solver", "trajectory-not-valid", "newline-in-set", "max-cycles", "v-min"],
 )
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, parts):
     res = invoke("run", "--scenario", "paper_triangle", "--out", tmp_path / "x", *SHORT, *args)

@@ -166,12 +166,6 @@ def _check_out(out: Path, kind: str = "folder") -> None:
         )
 
 
-def _check_sets(sets: list[str] | None, flag: str = "--set") -> None:
-    for item in sets or ():
-        if "\n" in item or "\r" in item:
-            _fail(f"{flag} {item!r}: a value must be on one line (it holds a line break)")
-
-
 def _policy(policy: str, shield: bool, seed: int):
     """``train.registry.resolve_policy``, its errors as a CLI error."""
     from train.registry import resolve_policy
@@ -185,7 +179,6 @@ def _policy(policy: str, shield: bool, seed: int):
 def _config(scenario: str, sets: list[str] | None):
     from visform_env.config import load_scenario
 
-    _check_sets(sets)
     return load_scenario(scenario, sets or ())
 
 
@@ -404,8 +397,6 @@ def train(
     """Train PPO (stable-baselines3), one policy shared by all followers."""
     from train.ppo import train_config_from, train_run
 
-    _check_sets(sets)
-    _check_sets(hp, "--hp")
     folder = resume or out
     if resume is not None:
         cfg = train_config_from(resume / "config.json", timesteps=timesteps)
@@ -584,7 +575,6 @@ def benchmark(
     if episodes is None:
         episodes = len(seeds) if seeds else 20
 
-    _check_sets(sets)
     _check_out(out)
     spec = BenchmarkSpec(
         scenarios=tuple(scenarios) if scenarios else None,

@@ -31,6 +31,19 @@ TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
 SOLVER_EXACT = "exact"
 #: Upper bound of the desired-distance observation feature (m), the same for every scenario.
 MAX_DISTANCE = 100.0
+#: Largest coordinate anywhere in a scenario (m): the leader's track, waypoints, initial poses,
+#: formation points. Far beyond any robot formation; small enough that squared distances stay
+#: exact to many digits (at 1e300 they overflowed: formation error inf).
+MAX_COORDINATE = fm.MAX_COORDINATE
+#: Largest angle in degrees a scenario may give (ten turns either way).
+MAX_DEGREES = 3600.0
+#: Longest episode (steps). With ``MAX_RECORDED`` it bounds what a rollout allocates.
+MAX_EPISODE_STEPS = 1_000_000
+#: Memory budget of a recorded rollout: episode steps x robots x copies at most this many. A
+#: recorded copy-robot-step is at most 157 bytes (``baselines.rollout.Recording``: 24 for the
+#: pose, 133 per follower), so the budget is about 1.6 GB; ``episode.max_cycles=10^9`` asked
+#: for 67 GiB and ended in a MemoryError.
+MAX_RECORDED = 10_000_000
 
 
 class ConfigError(ValueError):
@@ -55,6 +68,38 @@ def _int(x: object) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
+def _bounded(
+    value: Any,
+    path: str,
+    lo: float,
+    hi: float,
+    expected: str,
+    unit: str = "",
+    *,
+    open_lo: bool = False,
+    integer: bool = False,
+) -> None:
+    """``lo <= value <= hi`` (``lo < value`` with ``open_lo``), finite (an integer with
+    ``integer``), or a ``ConfigError``: ``expected`` says the lower bound, the upper is added."""
+    ok = (_int(value) if integer else _finite(value)) and (
+        (lo < value if open_lo else lo <= value) and value <= hi
+    )
+    top = str(int(hi)) if integer else f"{hi:g}"
+    _check(ok, path, value, f"{expected} and at most {top}" + (f" {unit}" if unit else ""))
+
+
+def _point(p: Any, n: int = 2) -> bool:
+    """``n`` finite numbers, the first two (x, y) within ``MAX_COORDINATE``; a third (a heading
+    in degrees) within ``MAX_DEGREES``."""
+    return (
+        isinstance(p, (tuple, list))
+        and len(p) == n
+        and all(_finite(c) for c in p)
+        and all(abs(c) <= MAX_COORDINATE for c in p[:2])
+        and all(abs(c) <= MAX_DEGREES for c in p[2:])
+    )
+
+
 @dataclass(frozen=True)
 class CameraConfig:
     """The camera, eqs. (4) to (6). 640 x 480 with a horizontal half-FOV of 55 deg (paper)
@@ -70,10 +115,10 @@ class CameraConfig:
         for name in ("width", "height"):
             v = getattr(self, name)
             _check(
-                isinstance(v, int) and v >= 2 and v % 2 == 0,
+                _int(v) and 2 <= v <= 8192 and v % 2 == 0,
                 f"camera.{name}",
                 v,
-                "an even integer >= 2 (pixels)",
+                "an even integer >= 2 (pixels) and at most 8192",
             )
         _check(
             _finite(self.fov_deg) and 0 < self.fov_deg < 90,
@@ -81,12 +126,10 @@ class CameraConfig:
             self.fov_deg,
             "a half field of view in (0, 90) degrees",
         )
-        _check(
-            _finite(self.feature_height) and self.feature_height > 0,
-            "camera.feature_height",
-            self.feature_height,
-            "a height > 0 (m)",
-        )
+        _bounded(
+            self.feature_height, "camera.feature_height", 0, 100, "a height > 0 (m)", "m",
+            open_lo=True,
+        )  # fmt: skip
 
     def intrinsics(self, focal_scale: float = 1.0) -> Intrinsics:
         return Intrinsics.from_fov(
@@ -107,12 +150,10 @@ class NoiseConfig:
     delay_frames: int = 0
 
     def __post_init__(self) -> None:
-        _check(
-            _finite(self.pixel_std) and self.pixel_std >= 0,
-            "noise.pixel_std",
-            self.pixel_std,
-            "a standard deviation >= 0 (pixels)",
-        )
+        _bounded(
+            self.pixel_std, "noise.pixel_std", 0, 1000, "a standard deviation >= 0 (pixels)",
+            "pixels",
+        )  # fmt: skip
         _check(
             isinstance(self.round_pixels, bool),
             "noise.round_pixels",
@@ -173,19 +214,14 @@ class RobotConfig:
     omega_max: float = 2.0
 
     def __post_init__(self) -> None:
-        _check(_finite(self.v_max) and self.v_max > 0, "robot.v_max", self.v_max, "> 0 (m/s)")
+        _bounded(self.v_max, "robot.v_max", 0, 100, "> 0 (m/s)", "m/s", open_lo=True)
         _check(
-            _finite(self.v_min) and self.v_min < self.v_max,
+            _finite(self.v_min) and -100 <= self.v_min < self.v_max,
             "robot.v_min",
             self.v_min,
-            f"< robot.v_max = {self.v_max} (m/s)",
+            f"< robot.v_max = {self.v_max} (m/s) and at least -100",
         )
-        _check(
-            _finite(self.omega_max) and self.omega_max > 0,
-            "robot.omega_max",
-            self.omega_max,
-            "> 0 (rad/s)",
-        )
+        _bounded(self.omega_max, "robot.omega_max", 0, 100, "> 0 (rad/s)", "rad/s", open_lo=True)
 
     @property
     def lower(self) -> tuple[float, float]:
@@ -224,29 +260,23 @@ class LeaderConfig:
             self.trajectory,
             f"one of {', '.join(TRAJECTORIES)}",
         )
-        _check(_finite(self.speed) and self.speed >= 0, "leader.speed", self.speed, ">= 0 (m/s)")
-        _check(_finite(self.radius) and self.radius > 0, "leader.radius", self.radius, "> 0 (m)")
-        _check(_finite(self.size) and self.size > 0, "leader.size", self.size, "> 0 (m)")
+        _bounded(self.speed, "leader.speed", 0, 100, ">= 0 (m/s)", "m/s")
+        _bounded(self.radius, "leader.radius", 0, MAX_COORDINATE, "> 0 (m)", "m", open_lo=True)
+        _bounded(self.size, "leader.size", 0, MAX_COORDINATE, "> 0 (m)", "m", open_lo=True)
         for name in ("start_angle_deg", "heading_deg"):
-            _check(
-                _finite(getattr(self, name)),
-                f"leader.{name}",
-                getattr(self, name),
-                "a finite angle (degrees)",
-            )
+            _bounded(
+                getattr(self, name), f"leader.{name}", -MAX_DEGREES, MAX_DEGREES,
+                f"a finite angle (degrees) >= {-MAX_DEGREES:g}", "deg",
+            )  # fmt: skip
+        within = f"finite numbers (m) within +-{MAX_COORDINATE:g}"
         for name in ("center", "start"):
             v = getattr(self, name)
-            _check(
-                len(v) == 2 and all(_finite(c) for c in v),
-                f"leader.{name}",
-                v,
-                "[x, y] with finite numbers (m)",
-            )
+            _check(_point(v), f"leader.{name}", v, f"[x, y] with {within}")
         _check(
-            all(len(p) == 2 and all(_finite(c) for c in p) for p in self.waypoints),
+            all(_point(p) for p in self.waypoints),
             "leader.waypoints",
             self.waypoints,
-            "a list of [x, y] with finite numbers",
+            f"a list of [x, y] with {within}",
         )
         for name in ("clockwise", "loop"):
             _check(
@@ -297,7 +327,7 @@ class FormationConfig:
             given or "nothing",
             "exactly one of shape, points or edges",
         )
-        _check(_finite(self.scale) and self.scale > 0, "formation.scale", self.scale, "> 0")
+        _bounded(self.scale, "formation.scale", 0, 10_000, "> 0", open_lo=True)
 
     def build(self):
         """The validated ``Formation`` (Proposition 1), built by ``formation.build_formation``."""
@@ -333,29 +363,15 @@ class InitialConfig:
         _check(isinstance(self.random, bool), "initial.random", self.random, "true or false")
         for name, pose in self.poses:
             _check(
-                len(pose) == 3 and all(_finite(v) for v in pose),
+                _point(pose, 3),
                 f"initial.poses.{name}",
                 pose,
-                "[x, y, heading_deg] with finite numbers",
+                f"[x, y, heading_deg] with finite numbers, x and y within +-{MAX_COORDINATE:g} m, "
+                f"the heading within +-{MAX_DEGREES:g} deg",
             )
-        _check(
-            _finite(self.position_std) and self.position_std >= 0,
-            "initial.position_std",
-            self.position_std,
-            ">= 0 (m)",
-        )
-        _check(
-            _finite(self.heading_std_deg) and self.heading_std_deg >= 0,
-            "initial.heading_std_deg",
-            self.heading_std_deg,
-            ">= 0 (degrees)",
-        )
-        _check(
-            _int(self.max_tries) and self.max_tries >= 1,
-            "initial.max_tries",
-            self.max_tries,
-            "an integer >= 1",
-        )
+        _bounded(self.position_std, "initial.position_std", 0, 100, ">= 0 (m)", "m")
+        _bounded(self.heading_std_deg, "initial.heading_std_deg", 0, 360, ">= 0 (degrees)", "deg")
+        _bounded(self.max_tries, "initial.max_tries", 1, 100_000, "an integer >= 1", integer=True)
 
 
 @dataclass(frozen=True)
@@ -368,24 +384,34 @@ class EpisodeConfig:
     lost_timeout: float = math.inf
 
     def __post_init__(self) -> None:
-        _check(_finite(self.dt) and 0 < self.dt <= 1, "episode.dt", self.dt, "a step in (0, 1] s")
         _check(
-            _finite(self.duration) and self.duration > 0,
-            "episode.duration",
-            self.duration,
-            "> 0 (s)",
+            _finite(self.dt) and 1e-4 <= self.dt <= 1,
+            "episode.dt",
+            self.dt,
+            "a step in (0, 1] s and at least 0.0001 s",
         )
-        _check(
-            _int(self.max_cycles) and self.max_cycles >= 0,
-            "episode.max_cycles",
+        _bounded(self.duration, "episode.duration", 0, 100_000, "> 0 (s)", "s", open_lo=True)
+        _bounded(
             self.max_cycles,
+            "episode.max_cycles",
+            0,
+            MAX_EPISODE_STEPS,
             "an integer >= 0 (0: duration / dt)",
+            integer=True,
         )
         _check(
-            isinstance(self.lost_timeout, (int, float)) and self.lost_timeout > 0,
+            isinstance(self.lost_timeout, (int, float))
+            and not isinstance(self.lost_timeout, bool)
+            and self.lost_timeout > 0,
             "episode.lost_timeout",
             self.lost_timeout,
             "> 0 s (inf: never terminate)",
+        )
+        _check(
+            self.steps <= MAX_EPISODE_STEPS,
+            "episode.duration / episode.dt",
+            f"{self.duration:g} / {self.dt:g} = {self.duration / self.dt:.6g} steps",
+            f"at most {MAX_EPISODE_STEPS:,} steps",
         )
 
     @property
@@ -405,7 +431,7 @@ class RewardConfig:
     def __post_init__(self) -> None:
         for name in ("formation", "visibility", "effort"):
             v = getattr(self, name)
-            _check(_finite(v) and v >= 0, f"reward.{name}", v, "a weight >= 0")
+            _bounded(v, f"reward.{name}", 0, 1e6, "a weight >= 0")
 
 
 @dataclass(frozen=True)
@@ -437,11 +463,8 @@ class EstimatorConfig:
             self.smoothing,
             "a weight in [0, 1)",
         )
-        _check(
-            _finite(self.accel_std) and self.accel_std > 0,
-            "estimator.accel_std",
-            self.accel_std,
-            "> 0 (m/s^2)",
+        _bounded(
+            self.accel_std, "estimator.accel_std", 0, 1000, "> 0 (m/s^2)", "m/s^2", open_lo=True
         )
         _check(
             _int(self.coast_frames) and 0 <= self.coast_frames <= 1000,
@@ -483,12 +506,10 @@ class ShieldConfig:
     follower_leader_accel: float = 10.0
 
     def __post_init__(self) -> None:
-        _check(
-            _finite(self.cbf_rate) and self.cbf_rate > 0,
-            "shield.cbf_rate",
-            self.cbf_rate,
-            "alpha(h) = cbf_rate h with cbf_rate > 0",
-        )
+        _bounded(
+            self.cbf_rate, "shield.cbf_rate", 0, 1000, "alpha(h) = cbf_rate h with cbf_rate > 0",
+            "1/s", open_lo=True,
+        )  # fmt: skip
         _check(
             _finite(self.margin) and 0 <= self.margin < 1,
             "shield.margin",
@@ -513,12 +534,7 @@ class ShieldConfig:
             self.solver,
             "'exact' or a qpsolvers solver name",
         )
-        _check(
-            _finite(self.slack_weight) and self.slack_weight > 0,
-            "shield.slack_weight",
-            self.slack_weight,
-            "> 0",
-        )
+        _bounded(self.slack_weight, "shield.slack_weight", 0, 1e12, "> 0", open_lo=True)
         _check(
             self.observe in ("camera", "ground_truth"),
             "shield.observe",
@@ -531,12 +547,10 @@ class ShieldConfig:
             self.robust,
             "a number of standard deviations in [0, 10]",
         )
-        _check(
-            _finite(self.follower_leader_accel) and self.follower_leader_accel >= 0,
-            "shield.follower_leader_accel",
-            self.follower_leader_accel,
-            ">= 0 (m/s^2)",
-        )
+        _bounded(
+            self.follower_leader_accel, "shield.follower_leader_accel", 0, 1000,
+            ">= 0 (m/s^2, 0: off)", "m/s^2",
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -547,7 +561,7 @@ class ControllerConfig:
     feedforward: bool = False
 
     def __post_init__(self) -> None:
-        _check(_finite(self.gain) and self.gain > 0, "controller.gain", self.gain, "> 0")
+        _bounded(self.gain, "controller.gain", 0, 1000, "> 0", open_lo=True)
         _check(
             isinstance(self.feedforward, bool),
             "controller.feedforward",
@@ -578,6 +592,7 @@ class ScenarioConfig:
     def __post_init__(self) -> None:
         formation = self.formation.build()
         object.__setattr__(self, "_formation", formation)
+        check_recorded(self.episode.steps, len(formation.names), 1, "")
         followers = ", ".join(formation.names[i] for i in formation.followers)
         for name, _ in self.initial.poses:
             _check(
@@ -602,6 +617,20 @@ class ScenarioConfig:
         out = dataclasses.asdict(self)
         out["initial"]["poses"] = {n: list(p) for n, p in self.initial.poses}
         return out
+
+
+def check_recorded(steps: int, robots: int, copies: int, where: str) -> None:
+    """Episode steps x robots x copies within ``MAX_RECORDED``, the memory budget of a recorded
+    rollout, or a ``ConfigError`` giving the product and the budget."""
+    n = steps * robots * copies
+    if n > MAX_RECORDED:
+        parts = "steps x robots" + (" x copies" if copies > 1 or where else "")
+        nums = f"{steps:,} x {robots}" + (f" x {copies}" if copies > 1 or where else "")
+        raise ConfigError(
+            f"{where}episode {parts}: expected at most {MAX_RECORDED:,} (the memory budget of a "
+            f"recorded rollout, about 1.6 GB), got {nums} = {n:,}; shorten the episode "
+            "(episode.duration, episode.max_cycles)" + (" or run fewer copies" if where else "")
+        )
 
 
 SECTIONS = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}

@@ -120,9 +120,37 @@ def apply(config: ScenarioConfig, data: Mapping[str, Any]) -> ScenarioConfig:
     return dataclasses.replace(config, **changes)
 
 
+def read_scenario_text(path: Path) -> str:
+    """A scenario file's text, or a ``ConfigError`` naming the file: TOML is UTF-8 without a
+    byte-order mark (which tomllib reports only as "Invalid statement (at line 1, column 1)")."""
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ConfigError(f"scenario {str(path)!r}: cannot be read ({e.strerror})") from e
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raise ConfigError(
+            f"scenario {str(path)!r}: starts with a UTF-8 byte-order mark, which TOML does not "
+            "allow; save the file as UTF-8 without BOM"
+        )
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ConfigError(
+            f"scenario {str(path)!r}: not UTF-8 (byte {raw[e.start]:#04x} on line {line}); "
+            "TOML files are UTF-8"
+        ) from None
+
+
 def parse_override(item: str) -> tuple[str, str, Any]:
     """``"section.field=value"`` -> ``(section, field, value)``; the value is read as TOML, and a
-    bare word that is not TOML (``--set leader.trajectory=line``) as a string."""
+    bare word that is not TOML (``--set leader.trajectory=line``) as a string. A value is one
+    line: TOML would read past a line break into what looks like another statement, and
+    silently drop it."""
+    if not isinstance(item, str):
+        raise ConfigError(f"--set {item!r}: expected a 'section.field=value' string")
+    if "\n" in item or "\r" in item:
+        raise ConfigError(f"--set {item!r}: a value must be on one line (it holds a line break)")
     key, sep, raw = item.partition("=")
     section, dot, name = key.strip().partition(".")
     if not sep or not dot or not section or not name:
@@ -194,8 +222,7 @@ def load_scenario(
     else:
         path = scenario_path(scenario)
         try:
-            with path.open("rb") as fh:
-                data = tomllib.load(fh)
+            data = tomllib.loads(read_scenario_text(path))
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML: {e}") from e
         data.setdefault("name", path.stem)
