@@ -19,7 +19,7 @@ from typing import Annotated
 
 import typer
 
-from train.ppo import TrainConfig
+from train.ppo import MAX_SEED, TrainConfig
 
 app = typer.Typer(
     add_completion=False,
@@ -34,8 +34,6 @@ DEFAULT_SCENARIO = "paper_single"
 #: Free space an output folder must have before a command starts (MB): the largest output of
 #: one command (a training run's checkpoints and logs) is a few MB; this leaves a wide margin.
 MIN_FREE_MB = 64
-#: Largest seed: numpy's legacy global seeding (used by stable-baselines3) takes 32 bits.
-MAX_SEED = 2**32 - 1
 
 ScenarioOpt = Annotated[str, typer.Option("--scenario", "-s", help="bundled name or .toml path")]
 SetOpt = Annotated[
@@ -354,10 +352,8 @@ def _check_resume(ctx: typer.Context, saved, out: Path, resume: Path, sets, hp) 
     if sets:
         wrong.append(f"--set {' '.join(sets)} (the run has {list(saved.sets)})")
     for item in hp or ():
-        name, _, value = item.partition("=")
-        wrong.append(
-            f"--hp {item} (the run has {name.strip()}={getattr(saved, name.strip(), '?')!r})"
-        )
+        name = item.partition("=")[0].strip()
+        wrong.append(f"--hp {item} (the run has {name}={getattr(saved, name, '?')!r})")
     if _explicit(ctx, "out") and Path(out).resolve() != Path(resume).resolve():
         wrong.append(f"--out {str(out)!r} (--resume continues in {str(resume)!r})")
     if wrong:
