@@ -45,6 +45,13 @@ ProgressOpt = Annotated[
     bool, typer.Option("--progress/--no-progress", help="show a progress bar on stderr")
 ]
 POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
+TrustOpt = Annotated[
+    bool,
+    typer.Option(
+        "--trust-model",
+        help="load a model not verified as shipped or trained here (its pickles can run code)",
+    ),
+]
 
 
 def _fail(msg: str) -> None:
@@ -164,12 +171,12 @@ def _check_out(out: Path, kind: str = "folder") -> None:
         )
 
 
-def _policy(policy: str, shield: bool, seed: int):
+def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
     """``train.registry.resolve_policy``, its errors as a CLI error."""
     from train.registry import resolve_policy
 
     try:
-        return resolve_policy(policy, shield, seed)
+        return resolve_policy(policy, shield, seed, trust)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
 
@@ -221,6 +228,7 @@ def render(
     every: Annotated[int, typer.Option(help="render every n-th step")] = 2,
     sets: SetOpt = None,
     progress: ProgressOpt = True,
+    trust_model: TrustOpt = False,
 ) -> None:
     """Write an animation (GIF) of one episode (the whole episode unless --steps), random
     actions by default. The world view's limits are fixed over the whole animation."""
@@ -238,7 +246,7 @@ def render(
     if every < 1 or steps < 0:
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
-    factory, shielded, _ = _policy(policy, shield, seed)
+    factory, shielded, _ = _policy(policy, shield, seed, trust_model)
     _check_out(out, "file")
     env = FormationEnv(cfg)
     if shielded:
@@ -279,6 +287,7 @@ def run(
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/run"),
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
     progress: ProgressOpt = True,
@@ -289,7 +298,7 @@ def run(
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     _check_out(out)
     from tqdm import tqdm
 
@@ -316,6 +325,7 @@ def run(
             every=2,
             sets=sets,
             progress=progress,
+            trust_model=trust_model,
         )
     from safety.barrier import describe_barrier
 
@@ -415,6 +425,7 @@ def train(
         typer.Option(help="continue the run in this folder (its saved options; no others)"),
     ] = None,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     hp: Annotated[
         list[str] | None,
         typer.Option("--hp", help="a train.TrainConfig field: name=value (repeatable)"),
@@ -442,7 +453,9 @@ def train(
             _note(f"--timesteps not given: training the default {cfg.timesteps:,} steps")
     _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
     _check_out(folder)
-    summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
+    summary = train_run(
+        cfg, folder, resume=resume is not None, progress_bar=progress, trust=trust_model
+    )
     fe = summary["final_eval"]
     typer.echo(
         f"trained {summary['num_timesteps']} steps in {summary['wall_time_s']:.0f} s "
@@ -461,6 +474,7 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
     seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="first seed")] = 10_000,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="folder for metrics.json")] = Path(
         "results/evaluate"
     ),
@@ -476,7 +490,7 @@ def evaluate(
     if seed + episodes - 1 > MAX_SEED:
         _fail(f"--seed {seed} + --episodes {episodes}: the last seed exceeds {MAX_SEED}")
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     _check_out(out)
     seeds = list(range(seed, seed + episodes))
     from tqdm import tqdm
@@ -590,6 +604,7 @@ def benchmark(
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     progress: ProgressOpt = True,
 ) -> None:
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
@@ -611,6 +626,7 @@ def benchmark(
         sweeps=tuple(sweeps) if sweeps else None,
         sweep_scenario=sweep_scenario,
         sets=tuple(sets or ()),
+        trust_models=trust_model,
     )
     try:
         rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=_note)
