@@ -566,7 +566,7 @@ def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch)
     )
     for p in cells[:3]:  # rewritten whole, with a checksum that holds
         rec = json.loads(p.read_text())
-        assert rec["sha256"] == bm_run._digest(rec)
+        assert rec["sha256"] == bm_run._cell_digest(rec)
     # a clean resume reports nothing and runs nothing
     notes.clear()
     monkeypatch.setattr(bm_run, "run_job", lambda job: pytest.fail("no cell should run"))

@@ -211,7 +211,7 @@ def test_resume_accepts_options_that_agree(tmp_path, monkeypatch):
     run = _saved_run(tmp_path / "run")
     seen = {}
 
-    def fake_train_run(cfg, folder, resume, progress_bar):
+    def fake_train_run(cfg, folder, resume, progress_bar, **kw):
         seen.update(cfg=cfg, folder=folder, resume=resume)
         raise KeyboardInterrupt("stopped by the test")
 
@@ -226,7 +226,7 @@ def test_resume_accepts_options_that_agree(tmp_path, monkeypatch):
 def test_train_without_timesteps_says_how_many(tmp_path, monkeypatch):
     import train.ppo
 
-    def fake_train_run(cfg, folder, resume, progress_bar):
+    def fake_train_run(cfg, folder, resume, progress_bar, **kw):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(train.ppo, "train_run", fake_train_run)

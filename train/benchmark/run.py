@@ -203,7 +203,7 @@ def _cell_record(cell: Cell, result: dict[str, Any], seeds: list[int]) -> dict[s
     }
 
 
-def _digest(rec: dict[str, Any]) -> str:
+def _cell_digest(rec: dict[str, Any]) -> str:
     """SHA-256 of a cell record as stored (canonical JSON, without its own ``sha256``)."""
     body = {k: v for k, v in as_stored(rec).items() if k != "sha256"}
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -212,7 +212,7 @@ def _digest(rec: dict[str, Any]) -> str:
 
 def _write_cell(path: Path, rec: dict[str, Any]) -> dict[str, Any]:
     """Write a cell record with its SHA-256; returns the record as resume will read it."""
-    write_json(path, {**rec, "sha256": _digest(rec)})
+    write_json(path, {**rec, "sha256": _cell_digest(rec)})
     return json.loads(path.read_text())
 
 
@@ -227,7 +227,7 @@ def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> tuple[dict[str, An
         return None, f"unreadable ({type(e).__name__})"
     if not isinstance(rec, dict) or "sha256" not in rec:
         return None, "no checksum"
-    if rec["sha256"] != _digest(rec):
+    if rec["sha256"] != _cell_digest(rec):
         return None, "checksum mismatch"
     if rec.get("key") != cell.key or rec.get("seeds") != seeds:
         return None, "written for another cell or other seeds"
