@@ -1,11 +1,12 @@
 """The visibility safety filter: the pixel-space barrier (eq. 12), the CBF-QP (eq. 13) and the
-wrappers that put it in front of visform's envs (``SafetyShield``, ``BatchedSafetyShield``)."""
+wrappers that put it in front of visform's envs (``SafetyShield``, ``GymSafetyShield``,
+``BatchedSafetyShield``)."""
 
 from __future__ import annotations
 
 from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus, solve_cbf_qp
-from safety.shield import BatchedSafetyShield, SafetyShield
+from safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
 
 #: visform's own package, not PyPI's of the same name (checked by ``import visform``)
 __visform__ = True
@@ -13,6 +14,7 @@ __visform__ = True
 __all__ = [
     "BatchedSafetyShield",
     "FilterResult",
+    "GymSafetyShield",
     "QPStatus",
     "SafetyFilter",
     "SafetyShield",

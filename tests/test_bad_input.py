@@ -144,6 +144,7 @@ def test_an_ended_copy_is_not_simulated_or_rewarded_without_autoreset():
     for _ in range(5):
         obs, rew, term, trunc, info = env.step(act)
         assert np.all(rew[0] == 0.0) and np.all(rew[1] != 0.0)
+        assert np.all(info["cost"][0] == 0)
         assert trunc[0] and not term[0]  # still reported as it ended
         assert np.array_equal(obs[0], end_obs) and np.array_equal(info["poses"][0], end_poses)
         assert info["t"][0] == end_t and info["t"][1] > end_t

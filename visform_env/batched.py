@@ -10,8 +10,13 @@ generator, as a single env reset without a seed would be); its last observation 
 ``info["final_observation"]`` and the returned observation is the new episode's first. The
 ground-truth arrays in ``info`` are valid until the next ``step``: copy what you keep. With
 ``autoreset=False`` a copy whose episode ended stays as it ended until ``reset``: later steps do
-not simulate it (its state and random generator are left untouched), reward it 0 and keep
-reporting the ``terminated``/``truncated`` it ended with.
+not simulate it (its state and random generator are left untouched), reward and cost it 0 and
+keep reporting the ``terminated``/``truncated`` it ended with.
+``info["cost"]`` ``(B, F)`` int64 is the safe-RL cost, each follower's number of leaders out of
+its image (as the PettingZoo env's per-agent ``cost``).
+
+This is not an SB3 ``VecEnv``: ``train.vecenv.FormationVecEnv`` is that interface on this env
+(one slot per follower per copy).
 
 The safety filter is not part of the env: wrap it, ``safety.shield.BatchedSafetyShield(env)``,
 as ``safety.shield.SafetyShield`` wraps the PettingZoo env.
@@ -106,6 +111,8 @@ class BatchedFormationEnv:
         done = terminated | truncated
         resetting = self.autoreset and done.any()
         info = self._info(copy=resetting)
+        if len(frozen):
+            info["cost"][frozen] = 0  # not simulated: no step to cost, as none to reward
         if resetting:
             info["final_observation"] = obs  # fresh from observe(); obs is rebound below
             idx = np.flatnonzero(done)
@@ -150,4 +157,6 @@ class BatchedFormationEnv:
             "poses": s.poses,
             "t": s.t,
         }
-        return {k: v.copy() for k, v in arrays.items()} if copy else arrays
+        out = {k: v.copy() for k, v in arrays.items()} if copy else arrays
+        out["cost"] = self.core.cost(s)  # fresh: leaders out of view per follower, (B, F)
+        return out
