@@ -6,7 +6,7 @@ depends on the state only through the pixel coordinates, so a follower evaluates
 own image; its gradient with respect to the relative position ``r = rel_body`` follows by the
 chain rule through eq. (6).
 
-With the relative kinematics ``r' = M(r) u + w`` (DESIGN.md), eq. (13) reads
+With the relative kinematics ``r' = M(r) u + w`` (docs/design.md), eq. (13) reads
 
     grad_r h . M(r) u  >=  -alpha(h) - grad_r h . w        (L_f h = 0, L_G h = grad_r h . M(r))
 

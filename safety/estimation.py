@@ -3,7 +3,7 @@
 A follower has no communication and no world pose. From its image it reconstructs each
 leader's relative position (inverse of eq. 6, with the intrinsics it *assumes*); from two
 successive frames and its own odometry it estimates the leader's velocity (Sec. 3.2, "VO and
-IMU"), removing its own motion exactly with the relative kinematics (DESIGN.md). When a leader
+IMU"), removing its own motion exactly with the relative kinematics (docs/design.md). When a leader
 is out of view the track is carried forward by the same relative kinematics (dead reckoning).
 With a known camera latency of ``d`` frames the delayed measurement is propagated to the
 present with the follower's own last ``d`` inputs.

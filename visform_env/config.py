@@ -10,7 +10,7 @@ re-exported here, so ``from visform_env.config import load_scenario`` keeps work
 
 (Over 400 lines: one job, the thirteen sections' fields, defaults and checks side by side.)
 
-The choices the paper leaves open (DESIGN.md) are the defaults below, each with its reason.
+The choices the paper leaves open (docs/design.md) are the defaults below, each with its reason.
 """
 
 from __future__ import annotations

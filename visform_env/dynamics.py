@@ -9,7 +9,7 @@ which is smooth at ``phi = 0`` (a straight line); ``sinc`` and ``cosc`` below ev
 without cancellation for small ``phi``.
 
 A leader treated as holonomic (eq. 2) with constant world velocity, seen from follower ``i``,
-moves in F_i as ``d rel_body/dt = M(r) u + w`` (DESIGN.md). Over one step the exact map is
+moves in F_i as ``d rel_body/dt = M(r) u + w`` (docs/design.md). Over one step the exact map is
 ``r+ = R(-phi) (r + w dt - dp(u))`` with ``w`` in the frame at the start of the step; the
 inverse of the same map estimates ``w`` from two frames and the follower's odometry (Sec. 3.2).
 
