@@ -23,7 +23,7 @@ from safety.filter import shield_active
 from safety.qp import QPStatus
 from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import ScenarioConfig
+from visform_env.config import ScenarioConfig, check_recorded
 from visform_env.io import atomic_write
 
 #: Formation is "reached" once the largest |e| stays below this (m).
@@ -77,6 +77,7 @@ class Recording:
 
         core = FormationCore(config)
         T, B, F, R = steps, len(seeds), core.n_followers, core.n_robots
+        check_recorded(T, R, B, "rollout: ")
         return cls(
             config=config,
             seeds=list(seeds),
@@ -145,7 +146,7 @@ def rollout(
 
 def _record_state(rec: Recording, env: BatchedFormationEnv, k: int) -> None:
     s = env.state
-    rec.t[k] = s.t[0]
+    rec.t[k] = s.t.max()  # the running copies' clock (an ended copy's stopped at its end)
     rec.poses[k] = s.poses
     rec.pixel[k], rec.seen[k] = env.core.measurement(s)
     rec.barrier[k] = s.barrier
