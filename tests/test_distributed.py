@@ -142,7 +142,7 @@ def test_cli_sweep_names_a_bad_grid_before_any_work(tmp_path):
     "grid, match",
     [
         (["lerning_rate=1e-3"], r"unknown field 'lerning_rate'.*learning_rate.*section\.field"),
-        (["learning_rate=1e-3,-1"], r"learning_rate=-1.*train\.learning_rate.*finite number > 0"),
+        (["learning_rate=1e-3,-1"], r"learning_rate=-1.*train\.learning_rate.*expected.*got -1"),
         (["noise.pixel_std=0,-1"], r"noise\.pixel_std"),
         (["noise.pixle_std=0"], r"pixle_std"),
         (["seed=1,2"], r"'seed' is not a grid axis.*--seeds"),
