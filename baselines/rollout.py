@@ -20,7 +20,7 @@ import numpy as np
 
 from baselines.policy import Policy
 from safety.filter import shield_active
-from safety.qp import QPStatus
+from safety.qp import FEASIBLE_STATUSES, QPStatus
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
 from visform_env.io import atomic_write
@@ -58,6 +58,9 @@ class Recording:
     delta: np.ndarray  # (T, B, F) ||u_safe - u_nominal||
     status: np.ndarray  # (T, B, F) QPStatus (OPTIMAL when unshielded)
     slack: np.ndarray  # (T, B, F, 2)
+    rows: np.ndarray  # (T, B, F, 2) the shield imposed a CBF row for this leader
+    lost: np.ndarray  # (T, B, F, 2) a leader that gave no row (QPStatus.LOST)
+    assumption_violated: np.ndarray  # (T, B, F) an innovation beyond [contract]
     reward: np.ndarray  # (T, B, F)
     length: np.ndarray  # (B,) steps actually taken (an episode may terminate early)
     wall_time: float  # s, the whole rollout
@@ -91,6 +94,9 @@ class Recording:
             delta=np.zeros((T, B, F)),
             status=np.zeros((T, B, F), np.int8),
             slack=np.zeros((T, B, F, 2)),
+            rows=np.zeros((T, B, F, 2), bool),
+            lost=np.zeros((T, B, F, 2), bool),
+            assumption_violated=np.zeros((T, B, F), bool),
             reward=np.zeros((T, B, F)),
             length=np.full(B, T),
             wall_time=0.0,
@@ -123,8 +129,10 @@ def rollout(
         u_nom = core.action_to_input(action)
         if "shield" in info:
             res = info["shield"]
+            u_nom = res.u_nominal  # the same input, converted as the shield measured delta
             rec.u_safe[k], rec.delta[k], rec.status[k] = res.u_safe, res.delta, res.status
-            rec.slack[k] = res.slack
+            rec.slack[k], rec.rows[k], rec.lost[k] = res.slack, res.rows, res.lost
+            rec.assumption_violated[k] = res.assumption_violated
         else:
             rec.u_safe[k] = u_nom
         rec.u_nominal[k] = u_nom
@@ -182,10 +190,39 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
         "shield_interventions": int(active.sum()) if rec.shielded else 0,
         "intervention_rate": float(active.mean()) if rec.shielded and n else 0.0,
         "mean_correction": float(delta.mean()) if rec.shielded and n else 0.0,
-        "infeasible_steps": int((status != QPStatus.OPTIMAL).sum()),
+        "infeasible_steps": int(np.isin(status, (QPStatus.RELAXED, QPStatus.INVALID)).sum()),
+        "coasting_steps": int((status == QPStatus.COASTING).sum()),
+        "lost_steps": int((status == QPStatus.LOST).sum()),
+        "assumption_violated_steps": int(rec.assumption_violated[:n, b].sum()),
+        "contract_violations": int(contract_violations(rec, b).sum()),
+        "max_time_to_reacquire": max_time_to_reacquire(rec, b),
         "wall_time_per_step": rec.wall_time / max(1, int(rec.length.max())) / rec.num_envs,
         "followers": F,
     }
+
+
+def contract_violations(rec: Recording, b: int = 0) -> np.ndarray:
+    """Follower-steps ``(n, F)`` of copy ``b`` on which the shield's promise broke: its QP was
+    feasible, no innovation left the contract, and still a leader with a row ended the step
+    outside the image (true h < 0). Zero is what the contract promises."""
+    n = int(rec.length[b])
+    feasible = np.isin(rec.status[:n, b], FEASIBLE_STATUSES) & ~rec.assumption_violated[:n, b]
+    broke = np.any(rec.rows[:n, b] & (rec.barrier[1 : n + 1, b] < 0.0), axis=-1)
+    return feasible & broke
+
+
+def max_time_to_reacquire(rec: Recording, b: int = 0) -> float:
+    """The longest stretch (s) any leader of copy ``b`` stayed lost before the shield had a
+    row for it again (0 if none was lost; a stretch still open at the end counts to the end)."""
+    n = int(rec.length[b])
+    lost = rec.lost[:n, b].reshape(n, -1)
+    longest = 0
+    for col in lost.T:
+        run = 0
+        for x in col:
+            run = run + 1 if x else 0
+            longest = max(longest, run)
+    return longest * rec.config.episode.dt
 
 
 def _edge_labels(config: ScenarioConfig) -> list[tuple[int, int, str]]:

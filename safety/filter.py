@@ -40,6 +40,7 @@ from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.dynamics import step_terms
+from visform_env.camera import pixel_jacobian
 from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
 from visform_env.jit import chunk_count, njit, prange
 
@@ -58,6 +59,10 @@ class FilterResult:
     barrier_est: np.ndarray  # (..., 2) h the follower believes now (0 where no row)
     barrier_pred: np.ndarray  # (..., 2) predicted h after the step with u_safe (0 where no row)
     velocity_valid: np.ndarray  # (..., 2) leader velocity from two successive frames
+    coasting: np.ndarray  # (..., 2) a row from dead reckoning: the leader missed this frame
+    lost: np.ndarray  # (..., 2) a leader that should be tracked gave no row
+    innovation: np.ndarray  # (..., 2) |predicted - observed pixel| (px; NaN: no prediction)
+    assumption_violated: np.ndarray  # (...,) an innovation beyond what [contract] allows
 
     @property
     def active(self) -> np.ndarray:
@@ -65,11 +70,13 @@ class FilterResult:
 
 
 def shield_active(delta: np.ndarray, status: np.ndarray) -> np.ndarray:
-    """Where the shield acted: it changed the input, or its QP was not plainly optimal."""
-    return (delta > 1e-9) | (status != _OPTIMAL)
+    """Where the shield acted: it changed the input, its QP was not feasible, or it ran its
+    recovery for a lost leader (a coasting step with the input unchanged is not acting)."""
+    return (delta > 1e-9) | ((status != _OPTIMAL) & (status != _COASTING))
 
 
-_OPTIMAL = int(QPStatus.OPTIMAL)  # an IntEnum member costs microseconds in an array compare
+# IntEnum members cost microseconds in an array compare
+_OPTIMAL, _COASTING, _LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(QPStatus.LOST)
 
 
 class SafetyFilter:
@@ -102,19 +109,28 @@ class SafetyFilter:
         self.ub = self.model.upper
         self.true_intr = config.camera.intrinsics()
         self._box = (*(float(x) for x in self.lb), *(float(x) for x in self.ub))
-        # a leader that is itself a follower can manoeuvre between frames: the square of the
-        # displacement bound for those slots, 0 elsewhere (``barrier_tightening``)
+        contract = self.contract = config.resolved_contract
+        # the bound on each slot's leader acceleration: the scripted leader's, or that of a
+        # leader that is itself a follower (whose next move no camera predicts)
         follows = np.array([[f.slot_mask[i, s] and f.slot_leaders[i, s] != f.leader
                              for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
-        eps = 1.5 * self.options.follower_leader_accel * config.episode.dt**2
-        extra = np.where(follows, eps**2, 0.0)
+        accel = np.where(follows, self.options.follower_leader_accel, contract.leader_accel)
         n = self._n = math.prod(self.batch_shape)
-        # per follower and slot of the flattened batch: (n, 2), added inside the kernels (a
-        # copy of the covariance per call cost more than the filter's arithmetic)
-        self._extra_var = np.ascontiguousarray(
-            np.broadcast_to(extra, self.batch_shape[:-1] + extra.shape)
+        self._accel = np.ascontiguousarray(
+            np.broadcast_to(accel, self.batch_shape[:-1] + accel.shape)
         ).reshape(n, 2)
         self._no_extra_var = np.zeros((n, 2))
+        # recovery state: each leader's last estimated bearing, turned with the follower since
+        self._bearing = np.zeros((n, 2))
+        self._bearing_known = np.zeros((n, 2), bool)
+        self._prev_age = np.full((n, 2), np.inf)
+        self._vel_age = np.full((n, 2), np.inf)  # frames since the last two-frame difference
+        self._prev_u = np.zeros((n, 2))
+        # the bound on each slot's leader speed when its velocity is not yet known (a following
+        # leader: the robots' speed limit)
+        self._speed = np.ascontiguousarray(np.broadcast_to(
+            np.where(follows, max(abs(self.lb[0]), abs(self.ub[0])), contract.leader_speed),
+            self.batch_shape[:-1] + accel.shape)).reshape(n, 2)  # fmt: skip
         self._chunks = chunk_count(n)
         self._work = (
             np.empty((n, 2, 2)),
@@ -128,6 +144,17 @@ class SafetyFilter:
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
+        if mask is None:
+            m = np.ones(self._n, bool)
+        else:
+            m = np.asarray(mask, bool)
+            m = np.broadcast_to(m.reshape(m.shape + (1,) * (len(self.batch_shape) - m.ndim)),
+                                self.batch_shape).reshape(self._n)  # fmt: skip
+        self._bearing[m] = 0.0
+        self._bearing_known[m] = False
+        self._prev_age[m] = np.inf
+        self._vel_age[m] = np.inf
+        self._prev_u[m] = 0.0
 
     def filter(
         self,
@@ -149,7 +176,8 @@ class SafetyFilter:
             intr = self.true_intr
         else:
             rel, vel, cov = track.rel_body, track.vel_body, track.cov
-            rows = track.tracked
+            # a row while the contract covers the gap since the last detection
+            rows = track.tracked & (track.age <= self.contract.missed_frames)
             vel_valid = track.vel_valid
             intr = model.intr
         u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
@@ -160,13 +188,27 @@ class SafetyFilter:
                 f"filter: {shape} followers, but the filter was built for {self.batch_shape}"
             )
         u_nom = u_nom.reshape(n, 2)
+        u_prop = u_nom
         f64, b1 = np.float64, np.bool_
         rel_, vel_, P = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
                          _c(cov, f64).reshape(n, 2, 4, 4))  # fmt: skip
         rows_, vv_ = _c(rows, b1).reshape(n, 2), _c(vel_valid, b1).reshape(n, 2)
         u_last = _c(meas.u_last, f64).reshape(n, 2)
         r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
-        X = self._extra_var if opt.observe == "camera" else self._no_extra_var
+        age = track.age.reshape(n, 2)
+        measured = _c(track.measured, b1).reshape(n, 2)
+        prev_vel_age = self._vel_age
+        # the two-frame difference is refreshed by a detection right after a detection
+        self._vel_age = np.where(measured & (self._prev_age == 0.0), 0.0,
+                                 np.where(np.isfinite(age), prev_vel_age + 1.0, np.inf))  # fmt: skip
+        X = self._no_extra_var
+        if opt.observe == "camera":
+            with np.errstate(invalid="ignore"):  # inf - inf: no track, no tightening needed
+                w = self._vel_age - age
+            X = self._unseen_displacement(1.0 + self.contract.delay_frames + age, w, vv_) ** 2
+        slot_mask = _c(meas.slot_mask, b1).reshape(n, 2)
+        if opt.recovery:
+            u_nom = self._recovery_proposal(u_nom, slot_mask & ~rows_, rows_, rel_)
         act = np.empty((n, 2), b1)
         u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
         vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
@@ -191,9 +233,24 @@ class SafetyFilter:
             _safeguard_finish_many(discrete, r, wv, P, X, act, target, u, g, st, best, ftol,
                                    *params, opt.robust, hp, slack, u_nom, self._box, h_est,
                                    status, delta, act_out, h_pred)  # fmt: skip
+        if u_nom is not u_prop:  # the correction is measured from the policy's proposal
+            delta = np.hypot(u[:, 0] - u_prop[:, 0], u[:, 1] - u_prop[:, 1])
+        lost = slot_mask & ~act
+        coasting = act & ~_c(track.measured, b1).reshape(n, 2)
+        feasible = status == _OPTIMAL
+        status[feasible & coasting.any(axis=1)] = _COASTING
+        status[feasible & lost.any(axis=1)] = _LOST
+        innov = np.hypot(track.innovation[..., 0], track.innovation[..., 1]).reshape(n, 2)
+        violated = np.zeros(n, bool)
+        if opt.observe == "camera":
+            allowed = self._innovation_allowance(r, u_last, model, prev_vel_age)  # r: sanitised
+            with np.errstate(invalid="ignore"):
+                violated = np.any(innov > allowed, axis=1)
+            self._last_allow = allowed
+        self._after_step(act, rel_, u, age, u_last)
         return FilterResult(
             action=act_out.reshape(shape + (2,)),
-            u_nominal=u_nom.reshape(shape + (2,)),
+            u_nominal=u_prop.reshape(shape + (2,)),
             u_safe=u.reshape(shape + (2,)),
             delta=delta.reshape(shape),
             status=status.reshape(shape),
@@ -202,7 +259,75 @@ class SafetyFilter:
             barrier_est=h_est.reshape(shape + (2,)),
             barrier_pred=h_pred.reshape(shape + (2,)),
             velocity_valid=vvalid.reshape(shape + (2,)),
+            coasting=coasting.reshape(shape + (2,)),
+            lost=lost.reshape(shape + (2,)),
+            innovation=innov.reshape(shape + (2,)),
+            assumption_violated=violated.reshape(shape),
         )
+
+    def _unseen_displacement(self, j: np.ndarray, w: np.ndarray, known: np.ndarray) -> np.ndarray:
+        """The bound (m, ``(n, 2)``) on how far each leader may end up from where the
+        constant-velocity prediction puts it, ``j`` frames after its last detection, with a
+        velocity estimate taken ``w`` frames before that detection (the module docstring):
+        ``SAFETY_FACTOR a dt^2 j (j + 1 + 2 w) / 2``; a leader whose velocity is not known
+        yet (``known`` False, predicted still) ``v_max dt j + a (j dt)^2 / 2``."""
+        dt = self.model.dt
+        j = np.where(np.isfinite(j), j, 1.0)
+        w = np.where(np.isfinite(w), np.maximum(w, 0.0), 0.0)
+        a = self._accel
+        return np.where(known, 0.5 * SAFETY_FACTOR * a * dt**2 * j * (j + 1.0 + 2.0 * w),
+                        self._speed * dt * j + 0.5 * a * (j * dt) ** 2)  # fmt: skip
+
+    def _innovation_allowance(self, rel: np.ndarray, u_last: np.ndarray, model: FollowerModel,
+                              prev_vel_age: np.ndarray) -> np.ndarray:  # fmt: skip
+        """The largest innovation (px, ``(n, 2)``) the contract allows a detection after a gap
+        of ``g`` frames (the previous step's age + 1): the leader's unpredictable displacement
+        over the gap (``_unseen_displacement``) through the pixel Jacobian, ``INNOVATION_SIGMAS``
+        standard deviations of the pixel noise (rounding included) carried through the
+        two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances), and the calibration error's
+        share: a focal length off by ``eps`` misplaces the follower's own motion by up to
+        ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` per frame where its input changed by ``du``."""
+        c, dt = self.contract, model.dt
+        g = self._prev_age + 1.0
+        J = pixel_jacobian(rel, model.intr)  # (n, 2, 2, 2)
+        jn = np.sqrt(np.sum(J * J, axis=(-2, -1)))
+        # only a prediction with a known velocity gives an innovation
+        with np.errstate(invalid="ignore"):
+            w = prev_vel_age - self._prev_age
+        e = self._unseen_displacement(g, w, np.True_)
+        g = np.where(np.isfinite(g), g, 1.0)
+        du = np.abs(u_last - self._prev_u)
+        cal = c.focal_error * (du[:, None, 0] + math.sqrt(2.0) * np.hypot(rel[..., 0], rel[..., 1])
+                               * du[:, None, 1]) * dt * g  # fmt: skip
+        var = c.pixel_std**2 + (1.0 / 12.0 if c.round_pixels else 0.0)
+        noise = INNOVATION_SIGMAS * np.sqrt(var * ((1.0 + g) ** 2 + g**2 + 1.0))
+        return jn * (e + cal) + noise + INNOVATION_FLOOR
+
+    def _recovery_proposal(self, u_nom, lost, rows, rel):
+        """Followers with a lost leader stop translating and turn towards its last estimated
+        bearing (an unknown bearing: to the left) at up to ``recovery_turn_rate``."""
+        who = lost.any(axis=1)
+        if not who.any():
+            return u_nom
+        first = np.argmax(lost, axis=1)  # the first lost slot is the one looked for
+        idx = np.arange(self._n)
+        bearing = np.where(self._bearing_known[idx, first], self._bearing[idx, first], np.inf)
+        rate = self.options.recovery_turn_rate
+        omega = np.clip(RECOVERY_GAIN * bearing, -rate, rate)
+        out = u_nom.copy()
+        out[who, 0] = 0.0
+        out[who, 1] = omega[who]
+        return np.clip(out, self.lb, self.ub)
+
+    def _after_step(self, act, rel, u, age, u_last):
+        """Keep what the next step needs: each leader's bearing (turned by the follower's own
+        turn over this step), the ages and the last input."""
+        dt = self.model.dt
+        self._bearing[act] = np.arctan2(rel[..., 1], rel[..., 0])[act]
+        self._bearing_known |= act
+        self._bearing = np.angle(np.exp(1j * (self._bearing - u[:, None, 1] * dt)))  # wrapped
+        self._prev_age = age.copy()
+        self._prev_u = u_last.copy()
 
     def _general_qp(self, u_nom, r, wv, P, X, act, target, u, A, rhs, hp, best, slack, params,
                     discrete, ftol):  # fmt: skip
@@ -248,6 +373,16 @@ class SafetyFilter:
 
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
+#: Factor on the derived bound of a leader's unpredicted displacement (the default shield's
+#: earlier follower-leader bound, ``1.5 a dt^2``, is this at one frame): the bound is first
+#: order in the barrier, and the factor covers its curvature over the displacement.
+SAFETY_FACTOR = 1.5
+#: Standard deviations of the pixel noise an innovation may reach within the contract.
+INNOVATION_SIGMAS = 4.0
+#: Innovation (px) always allowed: the float32 observation's rounding and the linearisation.
+INNOVATION_FLOOR = 0.05
+#: Recovery turn rate per radian of bearing (1/s), before the ``recovery_turn_rate`` clip.
+RECOVERY_GAIN = 2.0
 
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:

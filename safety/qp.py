@@ -93,11 +93,21 @@ __all__ = ["MAX_MAGNITUDE", "QPStatus", "QPResult", "solve_cbf_qp"]
 
 
 class QPStatus(enum.IntEnum):
-    """Outcome of one CBF-QP, eq. (13)."""
+    """Outcome of one CBF-QP, eq. (13), and of the step around it (``safety.filter``): a step
+    whose QP was feasible is ``COASTING`` when a leader's row rests on dead reckoning (missed
+    in this frame) and ``LOST`` when a leader that should be tracked gave no row at all (the
+    shield then runs its recovery; no guarantee holds for that leader). ``solve_cbf_qp`` itself
+    returns only the first three."""
 
     OPTIMAL = 0  # hard QP feasible (possibly after loosening rows by feas_tol) and solved
     RELAXED = 1  # hard QP infeasible; CBF rows softened, bounds kept hard
     INVALID = 2  # non-finite (or > MAX_MAGNITUDE) input: braking clip((0, 0), lb, ub)
+    COASTING = 3  # feasible; a leader's row from dead reckoning (not detected in this frame)
+    LOST = 4  # feasible for the rows there are; a leader gave no row (recovery running)
+
+
+#: The statuses of a step whose QP was feasible: the shield's guarantee applies to its rows.
+FEASIBLE_STATUSES = (QPStatus.OPTIMAL, QPStatus.COASTING, QPStatus.LOST)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,10 @@ before the env applies it. The spaces are the env's; every agent's info gains
 (``||u* - u_hat||`` in physical units), ``qp_status``, ``slack`` (per leader),
 ``shield_rows`` (leaders that gave a row), ``leaders_out_of_view`` (leaders that did not),
 ``barrier_estimate`` (h as the follower believes it) and ``barrier_predicted`` (h predicted
-after the step).
+after the step). Numbers present from ``reset`` on (0 there): ``leaders_coasting`` and
+``leaders_lost`` (leaders whose row rests on dead reckoning / that gave no row: ``qp_status``
+"coasting" / "lost") and ``assumption_violated`` (1 when an innovation left ``[contract]``: the
+guarantee did not apply to this step).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class SafetyShield(BaseParallelWrapper):
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
         self.filter.reset()
+        for info in infos.values():
+            info.update(_RESET_COUNTS)
         self._obs = self._stack(obs)
         return obs, infos
 
@@ -97,6 +102,8 @@ class SafetyShield(BaseParallelWrapper):
         nominal = base.core.input_to_action(res.u_nominal[0]).astype(np.float32)
         action, slack = res.action[0], res.slack[0]
         h_est, h_pred = res.barrier_est[0], res.barrier_pred[0]
+        coasting, lost = res.coasting[0].sum(axis=-1).tolist(), res.lost[0].sum(axis=-1).tolist()
+        violated = res.assumption_violated[0].tolist()
         for agent, info in infos.items():
             i = base._index[agent]
             slots, slot_list = self._slot_views[i]
@@ -113,7 +120,11 @@ class SafetyShield(BaseParallelWrapper):
                 "leaders_out_of_view": [n for n, r in zip(names, seen, strict=True) if not r],
                 "barrier_estimate": h_est[i, slots],
                 "barrier_predicted": h_pred[i, slots],
+                "leaders_coasting": coasting[i],
+                "leaders_lost": lost[i],
+                "assumption_violated": int(violated[i]),
             })  # fmt: skip
 
 
 _STATUS_NAMES = {s.value: s.name.lower() for s in QPStatus}
+_RESET_COUNTS = {"leaders_coasting": 0, "leaders_lost": 0, "assumption_violated": 0}

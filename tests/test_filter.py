@@ -4,6 +4,7 @@ batched filter and the per-env shield, ground-truth ablation and degenerate inpu
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -14,7 +15,7 @@ from baselines.nominal import NominalController
 from baselines.registry import resolve_policy
 from baselines.rollout import episode_metrics, rollout
 from safety.filter import SafetyFilter
-from safety.qp import QPStatus
+from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import SafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.camera import MIN_DEPTH
@@ -36,7 +37,8 @@ def nominal_factory(env):
 
 def unsafe_after_optimal(rec) -> list[tuple[int, int, int, int, float]]:
     """(copy, step, follower, slot, h) wherever the true h after a step is < 0 although the
-    follower's QP at that step was OPTIMAL; also any h < 0 at the start."""
+    follower's QP at that step was feasible (OPTIMAL, or COASTING / LOST: the QP of the rows
+    there were was feasible); also any h < 0 at the start."""
     out = []
     mask = rec.slot_mask
     for b in range(rec.num_envs):
@@ -45,15 +47,16 @@ def unsafe_after_optimal(rec) -> list[tuple[int, int, int, int, float]]:
         for fi, s in zip(*np.nonzero(mask), strict=True):
             if h[0, fi, s] < 0:
                 out.append((b, -1, fi, s, h[0, fi, s]))
-            ok = rec.status[:n, b, fi] == QPStatus.OPTIMAL
+            ok = np.isin(rec.status[:n, b, fi], FEASIBLE_STATUSES)
             bad = np.flatnonzero(ok & (h[1:, fi, s] < 0))
             out += [(b, int(k), fi, s, float(h[k + 1, fi, s])) for k in bad]
     return out
 
 
 def optimal_fraction(rec) -> float:
+    """The least fraction of follower-steps over the copies whose QP was feasible."""
     fr = [
-        np.mean(rec.status[: int(rec.length[b]), b] == QPStatus.OPTIMAL)
+        np.mean(np.isin(rec.status[: int(rec.length[b]), b], FEASIBLE_STATUSES))
         for b in range(rec.num_envs)
     ]
     return float(np.min(fr))
@@ -406,14 +409,24 @@ def test_out_of_view_leader_gives_no_row_and_is_reported():
     np.testing.assert_array_equal(res.rows[0], [[True, False], [True, False]])
     assert res.slack[0, r3, 1] == 0 and res.barrier_est[0, r3, 1] == 0
     assert res.barrier_est[0, r3, 0] == pytest.approx(state.barrier[0, r3, 0], abs=1e-4)
-    # nothing seen at all: no rows, the proposal passes unchanged
+    # R3 lost R2: never silent (issue 11), R2 keeps a plain OPTIMAL
+    np.testing.assert_array_equal(res.status[0], [QPStatus.OPTIMAL, QPStatus.LOST])
+    np.testing.assert_array_equal(res.lost[0], [[False, False], [False, True]])
+    # nothing seen at all: no rows, every follower reports LOST; without recovery the
+    # proposal passes unchanged, with it (the default) each stops and turns (to the left: no
+    # bearing was ever seen) at the recovery rate
     o[..., 2 : 2 * SLOT_FEATURES : SLOT_FEATURES] = 0.0
+    plain = SafetyFilter(cfg, (1, 2), dataclasses.replace(cfg.shield, recovery=False))
+    res = plain.filter(o, np.full((1, 2, 2), 0.25))
+    assert not res.rows.any()
+    np.testing.assert_array_equal(res.status, QPStatus.LOST)
+    np.testing.assert_allclose(res.action, 0.25)
+    assert res.active.all()  # a lost leader is never a silent step
     filt.reset()
     res = filt.filter(o, np.full((1, 2, 2), 0.25))
-    assert not res.rows.any()
-    np.testing.assert_array_equal(res.status, QPStatus.OPTIMAL)
-    np.testing.assert_allclose(res.action, 0.25)
-    assert not res.active.any()
+    np.testing.assert_array_equal(res.status, QPStatus.LOST)
+    np.testing.assert_allclose(res.u_safe[0], [[0.0, cfg.shield.recovery_turn_rate]] * 2)
+    assert res.active.all() and res.lost[0, :, 0].all()
 
 
 def test_reset_mask_restarts_tracks_of_masked_copies():

@@ -136,14 +136,21 @@ def test_infos_describe_the_correction():
     assert seen_active and seen_idle
 
 
-def test_leader_out_of_view_gives_no_row_and_is_reported():
+@pytest.mark.parametrize("recovery", [False, True])
+def test_leader_out_of_view_gives_no_row_and_is_reported(recovery):
     """A camera that (almost) never detects R1, no coasting: the shield has no row for R1 and
-    says so; the proposal passes unchanged."""
+    says so (``qp_status`` "lost", never a silent "optimal"); without recovery the proposal
+    passes unchanged, with it R2 stops and turns left (no bearing seen yet) at the recovery
+    rate."""
     env = SafetyShield(
         visform_env.parallel_env(
             "paper_single", noise={"dropout": 0.999}, estimator={"coast_frames": 0}
-        )
+        ),
+        recovery=recovery,
     )
+    core = env.unwrapped.core
+    rate = env.options.recovery_turn_rate
+    recovering = core.input_to_action(np.array([0.0, rate])).astype(np.float32)
     obs, _ = env.reset(seed=0)
     assert obs["R2"][2] == 0  # not detected
     checked = 0
@@ -156,11 +163,16 @@ def test_leader_out_of_view_gives_no_row_and_is_reported():
             continue
         checked += 1
         assert info["shield_rows"] == [] and info["leaders_out_of_view"] == ["R1"]
-        assert info["qp_status"] == "optimal" and not info["shield_active"]
-        assert info["shield_delta"] == 0.0
+        assert info["qp_status"] == "lost" and info["shield_active"]
+        assert info["leaders_lost"] == 1 and info["leaders_coasting"] == 0
         np.testing.assert_array_equal(info["slack"], [0.0])
         np.testing.assert_array_equal(info["barrier_estimate"], [0.0])
-        np.testing.assert_allclose(info["action_safe"], proposal["R2"], atol=1e-7)
+        if recovery:
+            np.testing.assert_allclose(info["action_safe"], recovering, atol=1e-6)
+            assert info["shield_delta"] > 0.0
+        else:
+            assert info["shield_delta"] == 0.0
+            np.testing.assert_allclose(info["action_safe"], proposal["R2"], atol=1e-7)
     assert checked >= 15
 
 

@@ -204,7 +204,12 @@ class LeaderConfig:
 
     circle: ``center``, ``radius``, ``start_angle_deg``, ``clockwise``; line: ``start``,
     ``heading_deg``; figure_eight: ``start`` (its centre), ``size``, ``heading_deg``;
-    waypoints: ``waypoints``, ``loop``; stationary: ``start``, ``heading_deg``. ``speed`` in m/s.
+    waypoints: ``waypoints``, ``loop``, ``turn_rate``; stationary: ``start``, ``heading_deg``.
+    ``speed`` in m/s. A waypoint path turns its corners on arcs at ``turn_rate`` (rad/s), so its
+    acceleration stays bounded (``speed * turn_rate``; a sharp corner would need an unbounded
+    one), and without ``loop`` it brakes to a stop at its last point at that same rate.
+    ``turn_rate = inf`` (the default) keeps the corners sharp and the stop instant: outside
+    any ``[contract]``, which then asks for a finite rate.
     """
 
     trajectory: str = "circle"
@@ -218,6 +223,7 @@ class LeaderConfig:
     size: float = 6.0
     waypoints: tuple[tuple[float, float], ...] = ()
     loop: bool = True
+    turn_rate: float = math.inf
 
     def __post_init__(self) -> None:
         _check(
@@ -229,6 +235,12 @@ class LeaderConfig:
         _check(_finite(self.speed) and self.speed >= 0, "leader.speed", self.speed, ">= 0 (m/s)")
         _check(_finite(self.radius) and self.radius > 0, "leader.radius", self.radius, "> 0 (m)")
         _check(_finite(self.size) and self.size > 0, "leader.size", self.size, "> 0 (m)")
+        _check(
+            (_finite(self.turn_rate) or self.turn_rate == math.inf) and self.turn_rate > 0,
+            "leader.turn_rate",
+            self.turn_rate,
+            "> 0 (rad/s; inf: sharp corners)",
+        )
         for name in ("start_angle_deg", "heading_deg"):
             _check(
                 _finite(getattr(self, name)),
@@ -273,6 +285,9 @@ class LeaderConfig:
                 self.waypoints,
                 "consecutive points that differ (including last to first when loop)",
             )
+            from visform_env.trajectories import waypoint_pieces
+
+            waypoint_pieces(self.waypoints, self.loop, self.speed / self.turn_rate)
 
     def start_pose(self) -> tuple[float, float, float]:
         from visform_env.trajectories import leader_state
@@ -482,7 +497,10 @@ class ShieldConfig:
     ``safety.barrier.barrier_tightening``). Without it a manoeuvring R2 pushed R3's barrier
     below zero on random_triangle (1 seed in 10, nominal controller); with 10 m/s^2 no
     violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in barrier units:
-    with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge."""
+    with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge. With ``recovery``
+    a follower that has lost a leader (no row) is proposed, instead of its policy's input, to
+    stop translating and turn towards the leader's last estimated bearing at up to
+    ``recovery_turn_rate`` (rad/s) until it sees it again; its other leader's row still holds."""
 
     gamma: float = 2.0
     margin: float = 0.05
@@ -493,6 +511,8 @@ class ShieldConfig:
     observe: str = "camera"
     robust: float = 2.0
     follower_leader_accel: float = 10.0
+    recovery: bool = True
+    recovery_turn_rate: float = 1.0
 
     def __post_init__(self) -> None:
         _check(
@@ -549,6 +569,160 @@ class ShieldConfig:
             self.follower_leader_accel,
             ">= 0 (m/s^2)",
         )
+        _check(isinstance(self.recovery, bool), "shield.recovery", self.recovery, "true or false")
+        _check(
+            _finite(self.recovery_turn_rate) and self.recovery_turn_rate > 0,
+            "shield.recovery_turn_rate",
+            self.recovery_turn_rate,
+            "> 0 (rad/s)",
+        )
+
+
+@dataclass(frozen=True)
+class ContractConfig:
+    """The assumptions under which the shield promises ``h >= 0`` for every leader whose QP was
+    feasible (``safety.filter`` derives the tightening from them; README, "The contract").
+
+    The scripted leader: speed at most ``leader_speed`` (m/s), acceleration (centripetal
+    included) at most ``leader_accel`` (m/s^2), heading rate at most ``leader_turn_rate``
+    (rad/s); a leader that is itself a follower is bounded by ``shield.follower_leader_accel``.
+    The camera: pixel noise of standard deviation at most ``pixel_std`` (px), at most
+    ``missed_frames`` consecutive missed detections, a latency of at most ``delay_frames``
+    frames, a focal length assumed within ``[focal_scale_min, focal_scale_max]`` of the true
+    one, and a time step of at most ``max_dt`` (s). Camera fields left unset take the
+    scenario's own ``[noise]`` (and ``estimator.coast_frames``): the contract then covers
+    exactly the camera the scenario simulates. A scenario outside its contract is rejected
+    before any step, naming the field."""
+
+    leader_speed: float = 1.5
+    leader_accel: float = 1.0
+    leader_turn_rate: float = 1.0
+    pixel_std: float | None = None
+    missed_frames: int | None = None
+    delay_frames: int | None = None
+    focal_scale_min: float | None = None
+    focal_scale_max: float | None = None
+    max_dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, unit in (("leader_speed", "m/s"), ("leader_accel", "m/s^2"),
+                           ("leader_turn_rate", "rad/s")):  # fmt: skip
+            v = getattr(self, name)
+            _check(_finite(v) and v >= 0, f"contract.{name}", v, f"a bound >= 0 ({unit})")
+        if self.pixel_std is not None:
+            _check(
+                _finite(self.pixel_std) and self.pixel_std >= 0,
+                "contract.pixel_std",
+                self.pixel_std,
+                "a standard deviation >= 0 (pixels)",
+            )
+        for name in ("missed_frames", "delay_frames"):
+            v = getattr(self, name)
+            if v is not None:
+                _check(_int(v) and 0 <= v <= 100, f"contract.{name}", v, "an integer in [0, 100]")
+        for name in ("focal_scale_min", "focal_scale_max"):
+            v = getattr(self, name)
+            if v is not None:
+                _check(_finite(v) and 0.1 <= v <= 10, f"contract.{name}", v, "a ratio in [0.1, 10]")
+        lo, hi = self.focal_scale_min, self.focal_scale_max
+        if lo is not None and hi is not None:
+            _check(lo <= hi, "contract.focal_scale_min", lo, f"<= contract.focal_scale_max = {hi}")
+        _check(
+            _finite(self.max_dt) and 0 < self.max_dt <= 1,
+            "contract.max_dt",
+            self.max_dt,
+            "a step in (0, 1] s",
+        )
+
+
+@dataclass(frozen=True)
+class Contract:
+    """``ContractConfig`` resolved against its scenario: every bound a number (``resolve``)."""
+
+    leader_speed: float
+    leader_accel: float
+    leader_turn_rate: float
+    follower_accel: float
+    pixel_std: float
+    round_pixels: bool
+    missed_frames: int
+    delay_frames: int
+    focal_scale_min: float
+    focal_scale_max: float
+    max_dt: float
+
+    @property
+    def focal_error(self) -> float:
+        """The largest relative error of the assumed focal length, ``max |1 - s|``."""
+        return max(abs(1.0 - self.focal_scale_min), abs(1.0 - self.focal_scale_max))
+
+
+def resolve_contract(config: ScenarioConfig) -> Contract:
+    """The scenario's contract with its unset camera fields taken from ``[noise]``, checked
+    against the scenario: a scenario that breaks its own contract fails naming the field."""
+    c, noise = config.contract, config.noise
+    pick = lambda v, default: default if v is None else v  # noqa: E731
+    out = Contract(
+        leader_speed=c.leader_speed,
+        leader_accel=c.leader_accel,
+        leader_turn_rate=c.leader_turn_rate,
+        follower_accel=config.shield.follower_leader_accel,
+        pixel_std=pick(c.pixel_std, noise.pixel_std),
+        round_pixels=noise.round_pixels,
+        missed_frames=pick(c.missed_frames, config.estimator.coast_frames),
+        delay_frames=pick(c.delay_frames, noise.delay_frames),
+        focal_scale_min=pick(c.focal_scale_min, min(noise.focal_scale, 1.0)),
+        focal_scale_max=pick(c.focal_scale_max, max(noise.focal_scale, 1.0)),
+        max_dt=c.max_dt,
+    )
+    from visform_env.trajectories import trajectory_bounds
+
+    speed, accel, turn = trajectory_bounds(config.leader)
+    slack = 1e-9  # sampled bounds of an exactly bounded path may round above the bound
+    for name, value, bound in (
+        ("leader_speed", speed, out.leader_speed),
+        ("leader_accel", accel, out.leader_accel),
+        ("leader_turn_rate", turn, out.leader_turn_rate),
+    ):
+        _check(
+            value <= bound * (1 + slack) + slack,
+            f"contract.{name}",
+            bound,
+            f"a bound >= the scenario's leader ({config.leader.trajectory}) {value:.4g}"
+            + ("; its corners are sharp: set leader.turn_rate" if math.isinf(value) else ""),
+        )
+    _check(
+        noise.pixel_std <= out.pixel_std,
+        "contract.pixel_std",
+        out.pixel_std,
+        f"a bound >= noise.pixel_std = {noise.pixel_std}",
+    )
+    _check(
+        noise.delay_frames <= out.delay_frames,
+        "contract.delay_frames",
+        out.delay_frames,
+        f"a bound >= noise.delay_frames = {noise.delay_frames}",
+    )
+    _check(
+        out.missed_frames <= config.estimator.coast_frames,
+        "contract.missed_frames",
+        out.missed_frames,
+        f"at most estimator.coast_frames = {config.estimator.coast_frames} (the tracker "
+        "drops a leader after that many missed frames)",
+    )
+    _check(
+        out.focal_scale_min <= noise.focal_scale <= out.focal_scale_max,
+        "contract.focal_scale_min",
+        (out.focal_scale_min, out.focal_scale_max),
+        f"a range holding noise.focal_scale = {noise.focal_scale}",
+    )
+    _check(
+        config.episode.dt <= out.max_dt,
+        "contract.max_dt",
+        out.max_dt,
+        f"a bound >= episode.dt = {config.episode.dt}",
+    )
+    return out
 
 
 @dataclass(frozen=True)
@@ -586,10 +760,12 @@ class ScenarioConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     shield: ShieldConfig = field(default_factory=ShieldConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    contract: ContractConfig = field(default_factory=ContractConfig)
 
     def __post_init__(self) -> None:
         formation = self.formation.build()
         object.__setattr__(self, "_formation", formation)
+        object.__setattr__(self, "_contract", resolve_contract(self))
         followers = ", ".join(formation.names[i] for i in formation.followers)
         for name, _ in self.initial.poses:
             _check(
@@ -598,6 +774,11 @@ class ScenarioConfig:
                 name,
                 f"a follower's name, one of {followers} (the leader's pose comes from [leader])",
             )
+
+    @property
+    def resolved_contract(self) -> Contract:
+        """``[contract]`` with every bound a number, checked against this scenario."""
+        return self._contract
 
     @property
     def formation_graph(self):
@@ -620,6 +801,9 @@ SECTIONS = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}
 def _convert(value: Any, tp: Any, path: str) -> Any:
     """Convert TOML data to the annotated field type, or fail naming ``path``."""
     origin = typing.get_origin(tp)
+    if tp is type(None):
+        _check(value is None, path, value, "unset")
+        return value
     if tp is bool:
         _check(isinstance(value, bool), path, value, "true or false")
         return value
@@ -641,7 +825,8 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
                 return _convert(value, arg, path)
             except ConfigError:
                 continue
-        _fail(path, value, " or ".join(getattr(a, "__name__", str(a)) for a in args))
+        named = [getattr(a, "__name__", str(a)) for a in args if a is not type(None)]
+        _fail(path, value, " or ".join(named) + (" (or left unset)" if len(named) < len(args) else ""))
     if origin is tuple:
         args = typing.get_args(tp)
         if path.endswith("initial.poses"):

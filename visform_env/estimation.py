@@ -23,6 +23,7 @@ from visform_env.camera import (
     Intrinsics,
     backproject_jacobian_point,
     backproject_point,
+    project_point,
     rotate_to_body,
 )
 from visform_env.config import ScenarioConfig
@@ -113,6 +114,8 @@ class Track:
     measured: np.ndarray  # (..., 2) the newest frame detected this leader
     tracked: np.ndarray  # (..., 2) detected now, or missed for at most ``coast_frames`` frames
     vel_valid: np.ndarray  # (..., 2) the velocity rests on at least two detections
+    age: np.ndarray  # (..., 2) frames since the last detection (0: seen now, inf: no track)
+    innovation: np.ndarray  # (..., 2, 2) predicted minus observed pixel (NaN: no prediction)
 
 
 #: Prior standard deviation of a newly seen leader's velocity (m/s), Kalman filter.
@@ -227,6 +230,7 @@ class LeaderTracker:
         out_P = np.empty(slot + (4, 4))
         measured, tracked = np.empty(slot, bool), np.empty(slot, bool)
         vel_valid = np.empty(slot, bool)
+        innov = np.empty(slot + (2,))
         _track_kernel(
             _c(meas.pixel, np.float64).reshape(n, 2, 2), _c(meas.seen, np.bool_).reshape(n, 2),
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
@@ -234,7 +238,8 @@ class LeaderTracker:
             model.intr.a_m, model.intr.a_n, model.intr.feature_height, model.dt, model.delay,
             self.method == "kalman", self.smoothing, float(self.coast), self.q, self.pixel_var,
             out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
-            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2), self._chunks,
+            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2),
+            innov.reshape(n, 2, 2), self._chunks,
         )  # fmt: skip
         return Track(
             rel_body=out_rel,
@@ -243,6 +248,8 @@ class LeaderTracker:
             measured=measured,
             tracked=tracked,
             vel_valid=vel_valid,
+            age=self._age.copy(),
+            innovation=innov,
         )
 
 
@@ -255,9 +262,12 @@ def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
     rel, vel, P, age, count, vvalid, u_hist, fresh,
     a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
-    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, nchunks,
+    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov, nchunks,
 ):  # fmt: skip
-    """One frame for N followers x 2 slots; state arrays are updated in place."""
+    """One frame for N followers x 2 slots; state arrays are updated in place. ``out_innov``:
+    the previous estimate's prediction of this frame's pixels minus the pixels observed,
+    where a detection meets a track with a known velocity (NaN elsewhere; inf where the
+    prediction is behind the camera)."""
     n = pixel.shape[0]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
         Rz = np.empty((2, 2))
@@ -287,6 +297,11 @@ def _track_kernel(
                 )
                 # the same world velocity, seen from the frame turned by the follower's own turn
                 qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
+                out_innov[i, s, 0] = out_innov[i, s, 1] = math.nan
+                if seen and alive and vvalid[i, s]:
+                    pm, pn, front = project_point(px, py, a_m, a_n, hf)
+                    out_innov[i, s, 0] = pm - pixel[i, s, 0] if front else math.inf
+                    out_innov[i, s, 1] = pn - pixel[i, s, 1] if front else math.inf
                 if kalman or not seen:  # the difference estimate replaces it when seen
                     propagate_covariance(P[i, s], phi, dt, q, Pp)
                 # measurement noise of the back-projected position, from the pixel noise

@@ -59,41 +59,119 @@ def _figure_eight(t, x0, y0, hd, size, rate, pos, heading, vel):
         heading[i] = wrap(math.atan2(vel[i, 1], vel[i, 0]))
 
 
+#: Piece kinds of a waypoint path: a straight stretch, an arc (a rounded corner).
+_LINE, _ARC = 0, 1
+
+
 @lru_cache(maxsize=32)
-def _waypoint_table(waypoints: tuple, loop: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The path's corners (closed when ``loop``) and the arc length at each, built once per
-    path rather than at every step (read-only: the cache shares them)."""
+def waypoint_pieces(waypoints: tuple, loop: bool, radius: float) -> np.ndarray:
+    """The waypoint path as pieces ``(kind, arc length at start, length, x0, y0, heading0,
+    curvature)``, one row each: straight stretches between corners rounded by arcs of
+    ``radius`` (speed / turn rate), tangent to both stretches. A loop starts where the
+    rounding of its first corner ends. Built once per path (read-only: the cache shares it).
+    Fails naming ``leader.turn_rate`` when a stretch is too short for its corners' arcs."""
+    from visform_env.config import ConfigError
+
     pts = np.asarray(waypoints, dtype=np.float64)
     if loop:
         pts = np.vstack((pts, pts[:1]))
-    cum = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))))
-    pts.setflags(write=False)
-    cum.setflags(write=False)
-    return pts, cum
+    d = np.diff(pts, axis=0)
+    length = np.hypot(d[:, 0], d[:, 1])
+    head = np.arctan2(d[:, 1], d[:, 0])
+    nseg = len(length)
+    # corner c sits between segment c - 1 and segment c (with wrap-around on a loop)
+    corners = range(nseg) if loop else range(1, nseg)
+    turn, cut = np.zeros(nseg), np.zeros(nseg)  # turn angle and tangent distance per corner
+    for c in corners:
+        phi = float(wrap(head[c] - head[c - 1]))
+        if radius > 0.0 and abs(phi) > math.pi - 1e-9:
+            raise ConfigError(f"leader.waypoints: a U-turn at {pts[c].tolist()} cannot be rounded")
+        turn[c], cut[c] = phi, radius * math.tan(0.5 * abs(phi))
+    rows = []
+    for k in range(nseg):
+        start_cut = cut[k]
+        end_cut = cut[(k + 1) % nseg] if (loop or k + 1 < nseg) else 0.0
+        straight = length[k] - start_cut - end_cut
+        if straight < -1e-12:
+            raise ConfigError(
+                f"leader.turn_rate: expected a rate whose corner arcs (radius speed / turn_rate "
+                f"= {radius:.3g} m) fit the waypoint stretch {pts[k].tolist()} -> "
+                f"{pts[k + 1].tolist()}, got too slow a rate"
+            )
+        u = np.array([math.cos(head[k]), math.sin(head[k])])
+        p0 = pts[k] + start_cut * u
+        rows.append((_LINE, 0.0, max(straight, 0.0), *p0, head[k], 0.0))
+        c = (k + 1) % nseg
+        if (loop or k + 1 < nseg) and turn[c] != 0.0 and radius > 0.0:
+            rows.append((_ARC, 0.0, radius * abs(turn[c]), *(p0 + max(straight, 0.0) * u),
+                         head[k], math.copysign(1.0 / radius, turn[c])))  # fmt: skip
+    table = np.array(rows, dtype=np.float64)
+    table[1:, 1] = np.cumsum(table[:-1, 2])
+    table.setflags(write=False)
+    return table
 
 
 @njit
-def _waypoints(t, pts, cum, speed, loop, pos, heading, vel):
-    """Straight segments between ``pts`` at constant speed; ``cum`` the arc length at each."""
-    nseg = pts.shape[0] - 1
-    total = cum[nseg]
+def _piece_point(table, k, sigma):
+    """Position and heading ``sigma`` into piece ``k``."""
+    x0, y0, h0, kappa = table[k, 3], table[k, 4], table[k, 5], table[k, 6]
+    if table[k, 0] == _ARC:
+        h = h0 + kappa * sigma
+        return x0 + (math.sin(h) - math.sin(h0)) / kappa, y0 - (math.cos(h) - math.cos(h0)) / kappa, h
+    return x0 + sigma * math.cos(h0), y0 + sigma * math.sin(h0), h0
+
+
+@njit
+def _waypoints(t, table, speed, brake, loop, pos, heading, vel):
+    """Along the pieces at constant speed; without ``loop`` braking at ``brake`` (m/s^2; inf:
+    at once) to a stop at the end."""
+    npc = table.shape[0]
+    total = table[npc - 1, 1] + table[npc - 1, 2]
+    sharp = not math.isfinite(brake)
+    # where braking starts, in time
+    t_brake = (total - (0.0 if sharp else 0.5 * speed * speed / brake)) / max(speed, 1e-300)
     for i in range(t.shape[0]):
-        arc = speed * t[i]
-        moving = True
+        arc, v = speed * t[i], speed
         if loop:
             arc = arc % total
-        elif arc >= total:
-            arc, moving = total, False
+        elif t[i] >= t_brake and sharp:
+            arc, v = total, 0.0
+        elif t[i] >= t_brake:
+            tau = min(t[i] - t_brake, speed / brake)
+            v = speed - brake * tau
+            arc = min(speed * t_brake + speed * tau - 0.5 * brake * tau * tau, total)
         k = 0
-        while k < nseg - 1 and cum[k + 1] <= arc:
+        while k < npc - 1 and table[k + 1, 1] <= arc:
             k += 1
-        dx, dy = pts[k + 1, 0] - pts[k, 0], pts[k + 1, 1] - pts[k, 1]
-        length = math.sqrt(dx * dx + dy * dy)
-        ux, uy = dx / length, dy / length
-        pos[i, 0] = pts[k, 0] + (arc - cum[k]) * ux
-        pos[i, 1] = pts[k, 1] + (arc - cum[k]) * uy
-        vel[i, 0], vel[i, 1] = (speed * ux, speed * uy) if moving else (0.0, 0.0)
-        heading[i] = wrap(math.atan2(uy, ux))
+        x, y, h = _piece_point(table, k, arc - table[k, 1])
+        pos[i, 0], pos[i, 1] = x, y
+        vel[i, 0], vel[i, 1] = v * math.cos(h), v * math.sin(h)
+        heading[i] = wrap(h)
+
+
+def trajectory_bounds(cfg: LeaderConfig) -> tuple[float, float, float]:
+    """The leader's largest speed (m/s), acceleration (m/s^2, centripetal included) and heading
+    rate (rad/s) along its whole path: what ``[contract]`` must cover."""
+    v = cfg.speed
+    kind = cfg.trajectory
+    if kind == "circle":
+        return v, v * v / cfg.radius, v / cfg.radius
+    if kind in ("line", "stationary"):
+        return (v if kind == "line" else 0.0), 0.0, 0.0
+    if kind == "waypoints":
+        if v == 0.0:
+            return 0.0, 0.0, 0.0
+        # sharp corners (turn_rate inf) turn in no time: an unbounded acceleration
+        return v, v * cfg.turn_rate, cfg.turn_rate
+    # figure-eight (A sin p, A/2 sin 2p), p = rate t: sampled densely over one period
+    rate = _eight_rate(cfg.size, v)
+    p = np.linspace(0.0, 2 * math.pi, 20001)
+    a = cfg.size
+    dx, dy = a * rate * np.cos(p), a * rate * np.cos(2 * p)
+    ddx, ddy = -a * rate**2 * np.sin(p), -2 * a * rate**2 * np.sin(2 * p)
+    speed = np.hypot(dx, dy)
+    turn = np.abs(dx * ddy - dy * ddx) / np.maximum(speed, 1e-12) ** 2
+    return float(speed.max()), float(np.hypot(ddx, ddy).max()), float(turn.max())
 
 
 def leader_state(cfg: LeaderConfig, t: np.ndarray | float) -> tuple[np.ndarray, ...]:
@@ -114,8 +192,9 @@ def leader_state(cfg: LeaderConfig, t: np.ndarray | float) -> tuple[np.ndarray, 
         _figure_eight(tf, *cfg.start, math.radians(cfg.heading_deg), cfg.size, rate, pos,
                       heading, vel)  # fmt: skip
     elif kind == "waypoints":
-        pts, cum = _waypoint_table(cfg.waypoints, cfg.loop)
-        _waypoints(tf, pts, cum, cfg.speed, cfg.loop, pos, heading, vel)
+        table = waypoint_pieces(cfg.waypoints, cfg.loop, cfg.speed / cfg.turn_rate)
+        brake = cfg.speed * cfg.turn_rate
+        _waypoints(tf, table, cfg.speed, brake, cfg.loop, pos, heading, vel)
     else:  # stationary
         pos[:] = cfg.start
         heading[:] = wrap(math.radians(cfg.heading_deg))
