@@ -1,0 +1,417 @@
+"""``visform stress``: the shield's contract tested on a wide seeded grid of scenario variants.
+
+The grid (``plan_stress``) varies, one at a time and in combinations, everything the contract
+speaks about: the field of view (half-FOV 30-70 deg), the leader's speed (up to the robots'
+limit) and every trajectory kind, start poses near the image border and close to the leader,
+random formations of 4-10 robots (``Formation.from_points``), pixel noise and rounding,
+dropout up to 50%, latency up to 4 frames, a focal length assumed 0.8-1.2x the true one, and
+time steps 0.02-0.1 s. Each variant runs behind the default shield with the nominal
+controller, a random policy and the bundled PPO policies. Each variant states its own
+``[contract]``: the camera's faults as its ``[noise]`` simulates them (the contract's default)
+and its leader's bounds as its trajectory needs them (``trajectory_bounds``, never below the
+defaults), so that every step of the grid is one the contract speaks about.
+
+Per variant and policy it reports follower-steps, the steps within the contract (no
+innovation beyond it), the **violations**: follower-steps within the contract whose QP was
+feasible and still a leader with a row ended outside the image (true h < 0; the contract
+promises 0), and the relaxed (infeasible QP), coasting, lost and assumption-violated steps, the
+longest time to reacquire a lost leader, min h and the final formation error
+(``stress.csv``, ``stress.md``). It lives in ``train`` because it runs the PPO policies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from visform_env.config import ConfigError, ScenarioConfig, load_scenario
+from visform_env.io import atomic_write
+
+#: The policies of the grid; every one runs behind the shield.
+POLICIES = ("nominal", "random", "ppo_single", "ppo_triangle")
+#: The shipped PPO models (``train/models/<dir>/model.zip``).
+PPO_MODELS = {"ppo_single": "paper_single", "ppo_triangle": "paper_triangle"}
+#: Columns of ``stress.csv``, in order.
+COLUMNS = (
+    "variant", "scenario", "policy", "seeds", "follower_steps", "steps_in_contract",
+    "violations", "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
+    "max_time_to_reacquire", "min_barrier", "final_formation_error", "overrides",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One scenario variant: a bundled scenario and dotted overrides."""
+
+    name: str
+    scenario: str
+    sets: tuple[tuple[str, Any], ...] = ()
+
+    def config(self) -> ScenarioConfig:
+        return contract_for(load_scenario(self.scenario, _loose(dict(self.sets))),
+                            dict(self.sets))  # fmt: skip
+
+
+_LOOSE = {"contract.leader_speed": 1e9, "contract.leader_accel": 1e9,
+          "contract.leader_turn_rate": 1e9}  # fmt: skip
+
+
+def _loose(sets: dict[str, Any]) -> dict[str, Any]:
+    return {**_LOOSE, **sets}
+
+
+def contract_for(loose: ScenarioConfig, sets: dict[str, Any]) -> ScenarioConfig:
+    """The variant with a contract that covers its leader: the defaults, raised to the
+    leader's bounds where its trajectory needs more."""
+    from visform_env.config import ContractConfig
+    from visform_env.trajectories import trajectory_bounds
+
+    speed, accel, turn = trajectory_bounds(loose.leader)
+    d = ContractConfig()
+    contract = {
+        "contract.leader_speed": max(d.leader_speed, speed),
+        "contract.leader_accel": max(d.leader_accel, accel),
+        "contract.leader_turn_rate": max(d.leader_turn_rate, turn),
+    }
+    return load_scenario(loose.name if _bundled(loose.name) else loose, {**sets, **contract})
+
+
+def _bundled(name: str) -> bool:
+    from visform_env.config import list_scenarios
+
+    return name in list_scenarios()
+
+
+# ----------------------------------------------------------------------------- the grid
+
+
+def _border_start(rng: np.random.Generator, cfg: ScenarioConfig, close: bool) -> dict:
+    """A single follower's start with its leader near the image's side border (at 85-95% of
+    the half field of view), at 0.8-1.2 m when ``close``, else at the desired distance."""
+    x0, y0, th0 = cfg.leader.start_pose()
+    half = math.radians(cfg.camera.fov_deg)
+    bearing = float(rng.choice([-1, 1]) * rng.uniform(0.85, 0.95) * half)
+    rho = float(rng.uniform(0.8, 1.2)) if close else float(cfg.formation_graph.distances[0])
+    # behind the leader, looking so that it sits at ``bearing`` in the image
+    direction = th0 + math.pi + float(rng.uniform(-0.6, 0.6))
+    px, py = x0 + rho * math.cos(direction), y0 + rho * math.sin(direction)
+    heading = math.atan2(y0 - py, x0 - px) - bearing
+    return {"initial.poses": {"R2": [px, py, math.degrees(heading)]}}
+
+
+def _random_shape(rng: np.random.Generator, n: int) -> list[list[float]]:
+    """``n`` points, the leader first, the others in loose ranks behind it."""
+    pts = [[0.0, 0.0]]
+    for i in range(1, n):
+        rank = 1 + (i - 1) // 2
+        pts.append([-rank * float(rng.uniform(1.8, 2.6)),
+                    float(rng.uniform(-1.0, 1.0)) * 1.3 * rank])  # fmt: skip
+    return pts
+
+
+def _shape_variant(rng: np.random.Generator, n: int, k: int) -> Variant | None:
+    """A random formation of ``n`` robots that ``Formation.from_points`` accepts and whose
+    seeded random start lets every follower see its leaders (None if 20 draws fail)."""
+    from visform_env.core import FormationCore
+
+    for _ in range(20):
+        sets = (("formation.points", _random_shape(rng, n)), ("initial.random", True),
+                ("initial.position_std", 0.2), ("initial.heading_std_deg", 5.0),
+                ("leader.trajectory", "circle"), ("leader.center", [0.0, 12.0]),
+                ("leader.radius", 12.0), ("leader.start_angle_deg", -90.0),
+                ("leader.speed", float(rng.uniform(0.3, 0.8))))  # fmt: skip
+        v = Variant(f"shape{n}_{k}", "v5", sets)
+        try:
+            cfg = v.config()
+            core = FormationCore(cfg)
+            core.reset(core.new_state(1), [np.random.default_rng(0)])
+        except (ConfigError, RuntimeError):
+            continue
+        return v
+    return None
+
+
+def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
+    """The seeded grid of variants (``quick``: a handful, for the test suite)."""
+    rng = np.random.default_rng(seed)
+    out: list[Variant] = []
+
+    def add(name, scenario, **sets):
+        out.append(Variant(name, scenario, tuple(sets.items())))
+
+    if quick:
+        add("baseline", "paper_triangle")
+        add("speed1.5", "paper_triangle", **{"leader.speed": 1.5})
+        add("dropout0.5", "paper_triangle", **{"noise.dropout": 0.5})
+        add("combined", "paper_triangle", **_COMBINED)
+        return out
+    for scen in ("paper_single", "paper_triangle"):
+        for fov in (30.0, 40.0, 50.0, 60.0, 70.0):
+            add(f"fov{fov:g}", scen, **{"camera.fov_deg": fov})
+        for speed in (0.3, 1.2, 1.4, 1.5):
+            add(f"speed{speed:g}", scen, **{"leader.speed": speed})
+        for kind, extra in (("line", {"leader.heading_deg": 90.0}),
+                            ("figure_eight", {"leader.size": 8.0}),
+                            ("waypoints", {"leader.waypoints": [[3.0, 0.0], [3.0, 10.0],
+                                                                [-7.0, 10.0], [-7.0, 0.0]],
+                                           "leader.turn_rate": 1.0}),
+                            ("stationary", {"leader.start": [3.0, 0.0],
+                                            "leader.heading_deg": 90.0})):  # fmt: skip
+            for speed in (0.6, 1.5):
+                if kind == "stationary" and speed > 0.6:
+                    continue
+                add(f"{kind}{speed:g}", scen, **{"leader.trajectory": kind,
+                                                 "leader.speed": speed, **extra})  # fmt: skip
+        for std in (0.5, 1.0, 2.0):
+            add(f"pixel{std:g}", scen, **{"noise.pixel_std": std})
+        add("rounded", scen, **{"noise.round_pixels": True})
+        for p in (0.1, 0.3, 0.5):
+            add(f"dropout{p:g}", scen, **{"noise.dropout": p})
+        for d in (1, 2, 4):
+            add(f"delay{d}", scen, **{"noise.delay_frames": d})
+        for s in (0.8, 0.9, 1.1, 1.2):
+            add(f"focal{s:g}", scen, **{"noise.focal_scale": s})
+        for dt in (0.02, 0.1):
+            add(f"dt{dt:g}", scen, **{"episode.dt": dt})
+        add("combined", scen, **_COMBINED)
+        add("combined_hard", scen, **{"noise.pixel_std": 2.0, "noise.round_pixels": True,
+                                      "noise.dropout": 0.5, "noise.delay_frames": 4,
+                                      "noise.focal_scale": 1.2, "leader.speed": 1.2})  # fmt: skip
+        add("fast_delayed", scen, **{"leader.speed": 1.5, "noise.delay_frames": 2,
+                                     "noise.dropout": 0.2})  # fmt: skip
+        add("coarse_noisy", scen, **{"episode.dt": 0.1, "noise.pixel_std": 1.0,
+                                     "noise.focal_scale": 0.8})  # fmt: skip
+    base = load_scenario("paper_single")
+    for k in range(4):
+        close = k % 2 == 1
+        add(f"border{'_close' if close else ''}{k}", "paper_single",
+            **_border_start(rng, base, close))  # fmt: skip
+        add(f"border_noisy{k}", "paper_single", **_border_start(rng, base, close),
+            **{"noise.pixel_std": 1.0, "noise.dropout": 0.2})  # fmt: skip
+    for n, k in ((4, 0), (5, 1), (6, 2), (8, 3), (10, 4)):
+        v = _shape_variant(rng, n, k)
+        if v is not None:
+            out.append(v)
+            out.append(Variant(f"{v.name}_faults", v.scenario, v.sets + (
+                ("noise.pixel_std", 1.0), ("noise.dropout", 0.2),
+                ("noise.delay_frames", 1))))  # fmt: skip
+    for scen in ("random_triangle", "diamond_waypoints", "v5", "wedge10"):
+        add("bundled", scen)
+        add("combined", scen, **_COMBINED)
+    return out
+
+
+#: Issue 11's combined faults.
+_COMBINED = {"noise.pixel_std": 1.0, "noise.round_pixels": True, "noise.dropout": 0.2,
+             "noise.delay_frames": 2, "noise.focal_scale": 0.9}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- running
+
+
+@dataclass(frozen=True)
+class Job:
+    variant: Variant
+    policy: str
+    seeds: tuple[int, ...]
+    max_cycles: int = 0
+
+
+def _factory(policy: str) -> Callable:
+    from baselines.registry import resolve_policy
+
+    if policy in PPO_MODELS:
+        import train
+        from train.policy import load_learned_policy
+
+        path = Path(train.__file__).parent / "models" / PPO_MODELS[policy] / "model.zip"
+        return load_learned_policy(path)
+    return resolve_policy(policy, True, 0)[0]
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """One variant x policy: every seed's episode behind the shield, summed up."""
+    from baselines.rollout import contract_violations, episode_metrics, rollout
+    from safety.qp import QPStatus
+
+    cfg = job.variant.config()
+    if job.max_cycles:
+        cfg = load_scenario(cfg, {"episode.max_cycles": job.max_cycles})
+    rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
+    row = {k: 0 for k in COLUMNS[4:12]}
+    row.update(min_barrier=math.inf, final_formation_error=0.0)
+    for b in range(len(job.seeds)):
+        n = int(rec.length[b])
+        m = episode_metrics(rec, b)
+        F = rec.slot_mask.shape[0]
+        row["follower_steps"] += n * F
+        row["steps_in_contract"] += int((~rec.assumption_violated[:n, b]).sum())
+        row["violations"] += int(contract_violations(rec, b).sum())
+        row["relaxed_steps"] += int((rec.status[:n, b] == QPStatus.RELAXED).sum())
+        row["coasting_steps"] += m["coasting_steps"]
+        row["lost_steps"] += m["lost_steps"]
+        row["assumption_violated_steps"] += m["assumption_violated_steps"]
+        row["max_time_to_reacquire"] = max(row["max_time_to_reacquire"],
+                                           m["max_time_to_reacquire"])  # fmt: skip
+        row["min_barrier"] = min(row["min_barrier"], m["min_barrier"])
+        row["final_formation_error"] += m["final_formation_error"] / len(job.seeds)
+    return {
+        "variant": job.variant.name, "scenario": job.variant.scenario, "policy": job.policy,
+        "seeds": len(job.seeds), **row,
+        "overrides": "; ".join(f"{k}={v}" for k, v in job.variant.sets),
+    }  # fmt: skip
+
+
+def _init_worker() -> None:
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def run_stress(
+    quick: bool = False,
+    jobs: int = 1,
+    seeds: int | None = None,
+    policies: Sequence[str] = POLICIES,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Every variant x policy of the grid; one row each, in the grid's order."""
+    unknown = sorted(set(policies) - set(POLICIES))
+    if unknown:
+        raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
+    n_seeds = seeds if seeds is not None else (1 if quick else 3)
+    todo = [Job(v, p, tuple(range(n_seeds)), 60 if quick else 0)
+            for v in plan_stress(quick) for p in policies]  # fmt: skip
+    results: dict[int, dict[str, Any]] = {}
+    if jobs <= 1:
+        for i, job in enumerate(todo):
+            results[i] = run_job(job)
+            if progress:
+                progress(results[i])
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        old = {k: os.environ.get(k) for k in _THREAD_VARS}
+        os.environ.update({k: "1" for k in _THREAD_VARS})  # inherited by the spawned workers
+        try:
+            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_init_worker) as pool:  # fmt: skip
+                futures = {pool.submit(run_job, job): i for i, job in enumerate(todo)}
+                for fut, i in futures.items():
+                    results[i] = fut.result()
+                    if progress:
+                        progress(results[i])
+        finally:
+            for k, v in old.items():
+                os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+    return [results[i] for i in range(len(todo))]
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The grid's sums (min h: the least; reacquire: the longest)."""
+    out: dict[str, Any] = {"variants": len({(r["scenario"], r["variant"]) for r in rows}),
+                           "runs": len(rows)}  # fmt: skip
+    for k in COLUMNS[4:11]:
+        out[k] = sum(int(r[k]) for r in rows)
+    out["max_time_to_reacquire"] = max((float(r["max_time_to_reacquire"]) for r in rows),
+                                       default=0.0)  # fmt: skip
+    out["min_barrier"] = min((float(r["min_barrier"]) for r in rows), default=math.nan)
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
+    t = totals(rows)
+    head = ["variant", "scenario", "policy", "follower-steps", "in contract", "violations",
+            "relaxed", "coasting", "lost", "out of contract", "reacquire (s)", "min h",
+            "final error (m)"]  # fmt: skip
+    keys = ["variant", "scenario", "policy", "follower_steps", "steps_in_contract", "violations",
+            "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
+            "max_time_to_reacquire", "min_barrier", "final_formation_error"]  # fmt: skip
+    lines = [
+        "# Stress grid of the shield's contract",
+        "",
+        f"`{command}`",
+        "",
+        f"{t['variants']} variants x policies = {t['runs']} runs, {t['follower_steps']} "
+        f"follower-steps, {t['steps_in_contract']} within the contract. **Violations** (a "
+        f"feasible step within the contract that still ended with a leader out of the image): "
+        f"**{t['violations']}**. Relaxed (infeasible QP) {t['relaxed_steps']}, coasting "
+        f"{t['coasting_steps']}, lost {t['lost_steps']} (longest time to reacquire "
+        f"{t['max_time_to_reacquire']:.2f} s), out of contract {t['assumption_violated_steps']}"
+        f"; least true h {t['min_barrier']:.3g} (a lost leader's, where negative).",
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(rows: Sequence[dict[str, Any]], out: str | Path, command: str) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(COLUMNS))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: _fmt(r[k]) for k in COLUMNS})
+    text = buf.getvalue()
+    atomic_write(out / "stress.csv", lambda fh: fh.write(text))
+    md = stress_markdown(rows, command)
+    atomic_write(out / "stress.md", lambda fh: fh.write(md))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="visform stress", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run_command(p.parse_args(argv))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="a handful of variants (seconds)")
+    p.add_argument("--out", required=True, help="directory for stress.csv and stress.md")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per variant (3; quick 1)")
+    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
+
+
+def run_command(args: argparse.Namespace) -> int:
+    start = time.perf_counter()
+    rows = run_stress(args.quick, args.jobs, args.seeds, args.policies)
+    cmd = "visform stress" + (" --quick" if args.quick else "") + f" --out {args.out}"
+    write_outputs(rows, args.out, cmd)
+    t = totals(rows)
+    print(f"{t['runs']} runs, {t['follower_steps']} follower-steps, violations "
+          f"{t['violations']}, lost {t['lost_steps']}, out of contract "
+          f"{t['assumption_violated_steps']} ({time.perf_counter() - start:.0f} s); "
+          f"wrote {Path(args.out) / 'stress.md'}")  # fmt: skip
+    return 1 if t["violations"] else 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
+
+
+__all__ = ["Variant", "plan_stress", "run_stress", "totals", "write_outputs", "main"]
