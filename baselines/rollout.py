@@ -58,13 +58,20 @@ class Recording:
     delta: np.ndarray  # (T, B, F) ||u_safe - u_nominal||
     status: np.ndarray  # (T, B, F) QPStatus (OPTIMAL when unshielded)
     slack: np.ndarray  # (T, B, F, 2)
-    rows: np.ndarray  # (T, B, F, 2) the shield imposed a CBF row for this leader
-    lost: np.ndarray  # (T, B, F, 2) a leader that gave no row (QPStatus.LOST)
-    assumption_violated: np.ndarray  # (T, B, F) an innovation beyond [contract]
     reward: np.ndarray  # (T, B, F)
     length: np.ndarray  # (B,) steps actually taken (an episode may terminate early)
     wall_time: float  # s, the whole rollout
     slot_mask: np.ndarray  # (F, 2)
+    # the shield's view of each leader (all False when unshielded; zeros when not given)
+    rows: np.ndarray | None = None  # (T, B, F, 2) the shield imposed a CBF row for it
+    lost: np.ndarray | None = None  # (T, B, F, 2) a leader that gave no row (QPStatus.LOST)
+    assumption_violated: np.ndarray | None = None  # (T, B, F) an innovation beyond [contract]
+
+    def __post_init__(self) -> None:
+        for name, shape in (("rows", self.slack.shape), ("lost", self.slack.shape),
+                            ("assumption_violated", self.delta.shape)):  # fmt: skip
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(shape, bool))
 
     @property
     def num_envs(self) -> int:
@@ -94,9 +101,6 @@ class Recording:
             delta=np.zeros((T, B, F)),
             status=np.zeros((T, B, F), np.int8),
             slack=np.zeros((T, B, F, 2)),
-            rows=np.zeros((T, B, F, 2), bool),
-            lost=np.zeros((T, B, F, 2), bool),
-            assumption_violated=np.zeros((T, B, F), bool),
             reward=np.zeros((T, B, F)),
             length=np.full(B, T),
             wall_time=0.0,

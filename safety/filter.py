@@ -38,9 +38,9 @@ from safety.barrier import (
 )
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
+from visform_env.camera import pixel_jacobian
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.dynamics import step_terms
-from visform_env.camera import pixel_jacobian
 from visform_env.estimation import FollowerModel, LeaderTracker, decode_observation
 from visform_env.jit import chunk_count, njit, prange
 
@@ -199,8 +199,8 @@ class SafetyFilter:
         measured = _c(track.measured, b1).reshape(n, 2)
         prev_vel_age = self._vel_age
         # the two-frame difference is refreshed by a detection right after a detection
-        self._vel_age = np.where(measured & (self._prev_age == 0.0), 0.0,
-                                 np.where(np.isfinite(age), prev_vel_age + 1.0, np.inf))  # fmt: skip
+        fresh = measured & (self._prev_age == 0.0)
+        self._vel_age = np.where(fresh, 0.0, np.where(np.isfinite(age), prev_vel_age + 1.0, np.inf))
         X = self._no_extra_var
         if opt.observe == "camera":
             with np.errstate(invalid="ignore"):  # inf - inf: no track, no tightening needed

@@ -826,7 +826,8 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
             except ConfigError:
                 continue
         named = [getattr(a, "__name__", str(a)) for a in args if a is not type(None)]
-        _fail(path, value, " or ".join(named) + (" (or left unset)" if len(named) < len(args) else ""))
+        unset = " (or left unset)" if len(named) < len(args) else ""
+        _fail(path, value, " or ".join(named) + unset)
     if origin is tuple:
         args = typing.get_args(tp)
         if path.endswith("initial.poses"):

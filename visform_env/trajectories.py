@@ -117,7 +117,8 @@ def _piece_point(table, k, sigma):
     x0, y0, h0, kappa = table[k, 3], table[k, 4], table[k, 5], table[k, 6]
     if table[k, 0] == _ARC:
         h = h0 + kappa * sigma
-        return x0 + (math.sin(h) - math.sin(h0)) / kappa, y0 - (math.cos(h) - math.cos(h0)) / kappa, h
+        dx, dy = (math.sin(h) - math.sin(h0)) / kappa, -(math.cos(h) - math.cos(h0)) / kappa
+        return x0 + dx, y0 + dy, h
     return x0 + sigma * math.cos(h0), y0 + sigma * math.sin(h0), h0
 
 

@@ -1,0 +1,247 @@
+"""The shield's contract (issue 11): its assumptions as validated fields, leaders bounded,
+lost tracks reported and recovered, innovations beyond the contract flagged, the stress grid."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import visform_env
+from baselines.nominal import NominalController
+from baselines.rollout import contract_violations, episode_metrics, rollout
+from safety.filter import SafetyFilter
+from safety.qp import QPStatus
+from safety.shield import SafetyShield
+from visform_env.config import ConfigError, LeaderConfig, load_scenario
+from visform_env.trajectories import leader_state, trajectory_bounds
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    ("sets", "field"),
+    [
+        ({"contract.leader_accel": -1.0}, "contract.leader_accel"),
+        ({"contract.leader_speed": math.inf}, "contract.leader_speed"),
+        ({"contract.leader_turn_rate": math.nan}, "contract.leader_turn_rate"),
+        ({"contract.pixel_std": -0.5}, "contract.pixel_std"),
+        ({"contract.delay_frames": -1}, "contract.delay_frames"),
+        ({"contract.missed_frames": 2.5}, "contract.missed_frames"),
+        ({"contract.focal_scale_min": 0.0}, "contract.focal_scale_min"),
+        ({"contract.focal_scale_min": 1.1, "contract.focal_scale_max": 0.9},
+         "contract.focal_scale_min"),
+        ({"contract.max_dt": 0.0}, "contract.max_dt"),
+        # inconsistent with the scenario it belongs to
+        ({"leader.speed": 1.6}, "contract.leader_speed"),
+        ({"leader.speed": 1.5, "leader.radius": 1.0}, "contract.leader_accel"),
+        ({"contract.leader_turn_rate": 0.2}, "contract.leader_turn_rate"),
+        ({"noise.pixel_std": 1.0, "contract.pixel_std": 0.5}, "contract.pixel_std"),
+        ({"noise.delay_frames": 2, "contract.delay_frames": 1}, "contract.delay_frames"),
+        ({"contract.missed_frames": 6}, "contract.missed_frames"),
+        ({"noise.focal_scale": 0.8, "contract.focal_scale_min": 0.9}, "contract.focal_scale_min"),
+        ({"episode.dt": 0.2}, "contract.max_dt"),
+        ({"leader.trajectory": "waypoints", "leader.waypoints": [[0, 0], [5, 0], [5, 5]]},
+         "contract.leader_accel"),  # sharp corners: an unbounded acceleration
+    ],  # fmt: skip
+)
+def test_bad_contract_fails_naming_the_field_before_any_step(sets, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        load_scenario("paper_triangle", sets)
+
+
+def test_default_contract_covers_every_bundled_scenario():
+    for name in visform_env.list_scenarios():
+        c = load_scenario(name).resolved_contract
+        speed, accel, turn = trajectory_bounds(load_scenario(name).leader)
+        assert speed <= c.leader_speed and accel <= c.leader_accel and turn <= c.leader_turn_rate
+    # a stated bound the scenario's own camera stays within is kept
+    c = load_scenario("paper_triangle", {"noise.pixel_std": 0.5, "contract.pixel_std": 1.0,
+                                         "noise.delay_frames": 1}).resolved_contract  # fmt: skip
+    assert (c.pixel_std, c.delay_frames, c.missed_frames) == (1.0, 1, 5)
+
+
+# --------------------------------------------------------------------------- trajectories
+
+ROUNDED = LeaderConfig(trajectory="waypoints", speed=0.8, turn_rate=1.2,
+                       waypoints=((0.0, 0.0), (6.0, 0.0), (6.0, 5.0), (0.0, 5.0)))  # fmt: skip
+
+
+@pytest.mark.parametrize("loop", [True, False])
+def test_rounded_waypoints_keep_speed_and_acceleration_bounded(loop):
+    cfg = LeaderConfig(**{**ROUNDED.__dict__, "loop": loop})
+    dt = 1e-3
+    t = np.arange(0.0, 60.0, dt)
+    pos, heading, vel = leader_state(cfg, t)
+    speed, accel, turn = trajectory_bounds(cfg)
+    assert speed == 0.8 and accel == pytest.approx(0.8 * 1.2) and turn == 1.2
+    assert np.max(np.hypot(*np.diff(pos, axis=0).T)) <= 0.8 * dt * (1 + 1e-9)  # continuous
+    a = np.hypot(*(np.diff(vel, axis=0) / dt).T)
+    assert a.max() <= accel * 1.01
+    # the velocity is the time derivative of the position, corners included
+    np.testing.assert_allclose(np.diff(pos, axis=0) / dt, 0.5 * (vel[1:] + vel[:-1]), atol=2e-3)
+    if not loop:  # brakes to a stop at the last point, and stays there
+        np.testing.assert_allclose(pos[-1], [0.0, 5.0], atol=1e-9)
+        np.testing.assert_array_equal(vel[-1], 0.0)
+
+
+def test_corner_arcs_that_do_not_fit_fail_naming_turn_rate():
+    with pytest.raises(ConfigError, match=r"leader\.turn_rate"):
+        LeaderConfig(**{**ROUNDED.__dict__, "turn_rate": 0.05})
+
+
+def test_figure_eight_bounds_match_finite_differences():
+    cfg = load_scenario("random_triangle").leader
+    speed, accel, turn = trajectory_bounds(cfg)
+    dt = 1e-3
+    _, heading, vel = leader_state(cfg, np.arange(0.0, 100.0, dt))
+    assert np.hypot(*vel.T).max() == pytest.approx(speed, rel=1e-4)
+    assert np.hypot(*(np.diff(vel, axis=0) / dt).T).max() == pytest.approx(accel, rel=1e-3)
+    dh = np.abs(np.angle(np.exp(1j * np.diff(heading)))) / dt
+    assert dh.max() == pytest.approx(turn, rel=1e-3)
+
+
+# --------------------------------------------------------------------------- issue 11's cases
+
+
+def _nominal(cfg, seeds):
+    return rollout(cfg, NominalController.for_env, seeds, shield=True)
+
+
+def _min_h_with_rows(rec, b):
+    n = int(rec.length[b])
+    h = rec.barrier[1 : n + 1, b]
+    return float(h[rec.rows[:n, b]].min())
+
+
+def test_fast_leader_keeps_h_nonnegative():
+    """Issue 11, case 1: R1 at 1.5 m/s; the two-frame estimate's lag on the turning leader is
+    inside the bound on its acceleration (min true h was -0.0015 at step 0.3 s)."""
+    rec = _nominal(load_scenario("paper_triangle", {"leader.speed": 1.5}), [0])
+    assert contract_violations(rec, 0).sum() == 0
+    assert rec.barrier[:, 0][:, rec.slot_mask].min() > 0.05
+
+
+def test_dropout_half_is_never_silent_and_recovers():
+    """Issue 11, case 2: half the frames dropped. Rows coast on dead reckoning, a leader missed
+    for longer than the contract covers is LOST (never a silent OPTIMAL), the follower turns
+    back to it and reacquires it; no feasible step within the contract loses a leader."""
+    rec = _nominal(load_scenario("paper_triangle", {"noise.dropout": 0.5}), [0, 2, 3])
+    for b in range(3):
+        m = episode_metrics(rec, b)
+        assert m["contract_violations"] == 0 and m["coasting_steps"] > 100
+        assert m["min_barrier"] > 0.0  # R1 was lost from view in 5 of 6 seeds before
+        lost = rec.lost[: m["steps"], b]
+        assert np.all(rec.status[: m["steps"], b][lost.any(-1)] != QPStatus.OPTIMAL)
+        assert m["max_time_to_reacquire"] < 1.0
+
+
+def test_combined_faults_keep_rows_safe():
+    """Issue 11, case 3: 1 px noise with rounding, 20% dropout, 2 frames delay, focal 0.9;
+    seed 1 reached h = -18.5 before; the delay now widens the unseen displacement."""
+    cfg = load_scenario("paper_triangle", {"noise.pixel_std": 1.0, "noise.round_pixels": True,
+                                           "noise.dropout": 0.2, "noise.delay_frames": 2,
+                                           "noise.focal_scale": 0.9})  # fmt: skip
+    rec = _nominal(cfg, [1])
+    assert contract_violations(rec, 0).sum() == 0
+    assert _min_h_with_rows(rec, 0) > 0.0
+
+
+# --------------------------------------------------------------------------- statuses
+
+
+def test_shield_infos_carry_the_counts_from_reset_on():
+    env = SafetyShield(visform_env.parallel_env("paper_triangle", noise={"dropout": 0.5}))
+    _, infos = env.reset(seed=0)
+    keys = ("leaders_coasting", "leaders_lost", "assumption_violated")
+    for info in infos.values():
+        assert all(info[k] == 0 for k in keys)
+    policy = NominalController.for_env(env)
+    obs, infos = env.reset(seed=0)
+    seen = {"coasting": 0}
+    for _ in range(100):
+        obs, _, _, _, infos = env.step(policy.act(obs))
+        for info in infos.values():
+            assert all(isinstance(info[k], int) for k in keys)
+            if info["leaders_coasting"]:
+                assert info["qp_status"] in ("coasting", "lost", "relaxed")
+                seen["coasting"] += 1
+    assert seen["coasting"] > 10
+
+
+def test_lost_timeout_still_terminates_behind_the_recovering_shield():
+    """A camera that never detects R1 (so the recovery never finds it) and a leader running
+    off sideways: R1 leaves the true view and the episode ends ``lost_timeout`` later."""
+    env = SafetyShield(visform_env.parallel_env(
+        "paper_single", noise={"dropout": 0.999}, estimator={"coast_frames": 0},
+        episode={"lost_timeout": 0.5},
+        leader={"trajectory": "line", "start": [3.0, 0.0], "heading_deg": 90.0, "speed": 1.5},
+    ), recovery_turn_rate=0.1)  # fmt: skip
+    obs, _ = env.reset(seed=0)
+    steps, out_of_view = 0, 0
+    while env.agents:
+        obs, _, terms, truncs, infos = env.step({"R2": np.zeros(2, np.float32)})
+        steps += 1
+        out_of_view = 0 if infos["R2"]["visible"][0] else out_of_view + 1
+        assert infos["R2"]["qp_status"] == "lost"
+    assert terms["R2"] and not truncs["R2"]
+    assert out_of_view == pytest.approx(0.5 / 0.05, abs=1)
+
+
+def test_recovery_turns_towards_the_last_bearing():
+    """R2 sees R1, then no longer detects it (no coasting): the shield stops it and turns it
+    towards R1's last bearing, at most at the recovery rate."""
+    cfg = load_scenario("paper_single", {"estimator.coast_frames": 0, "contract.missed_frames": 0})
+    filt = SafetyFilter(cfg, (1, 1))
+    env = visform_env.parallel_env(cfg)
+    obs, _ = env.reset(seed=0)
+    o = np.stack([obs["R2"]])[None]
+    res = filt.filter(o, np.zeros((1, 1, 2)))
+    assert res.status[0, 0] == QPStatus.OPTIMAL
+    rel = env.unwrapped.core.ground_truth(env.unwrapped.state_)[0][0, 0, 0]
+    bearing = math.atan2(rel[1], rel[0])  # R1 where R2 last saw it (it did not move)
+    assert abs(bearing) > 0.05
+    o_lost = o.copy()
+    o_lost[..., 2] = 0.0  # R1 not detected
+    res = filt.filter(o_lost, np.zeros((1, 1, 2)))
+    assert res.status[0, 0] == QPStatus.LOST and res.u_safe[0, 0, 0] == 0.0
+    assert np.sign(res.u_safe[0, 0, 1]) == np.sign(bearing)
+    assert abs(res.u_safe[0, 0, 1]) <= cfg.shield.recovery_turn_rate
+
+
+def test_innovation_beyond_the_contract_is_flagged():
+    """A leader that jumps 20 px between frames (far beyond what 1 m/s^2 allows) is flagged; the
+    clean paper run never is."""
+    rec = _nominal(load_scenario("paper_triangle"), [0])
+    assert not rec.assumption_violated.any()
+    cfg = load_scenario("paper_single")
+    filt = SafetyFilter(cfg, (1, 1))
+    env = visform_env.parallel_env(cfg)
+    obs, _ = env.reset(seed=0)
+    o = np.stack([obs["R2"]])[None].astype(np.float64)
+    for _ in range(3):
+        res = filt.filter(o, np.zeros((1, 1, 2)))
+    assert not res.assumption_violated[0, 0]
+    o[0, 0, 0] += 20.0 / cfg.camera.intrinsics().a  # m/a: 20 px to the side
+    res = filt.filter(o, np.zeros((1, 1, 2)))
+    assert res.assumption_violated[0, 0] and res.innovation[0, 0, 0] == pytest.approx(20, rel=0.05)
+
+
+# --------------------------------------------------------------------------- stress
+
+
+def test_stress_quick_reports_no_violation(tmp_path):
+    from train.stress import COLUMNS, main, totals
+
+    assert main(["--quick", "--out", str(tmp_path), "--policies", "nominal", "random"]) == 0
+    import csv
+
+    with open(tmp_path / "stress.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == list(COLUMNS) and len(rows) == 8
+    t = totals(rows)
+    assert t["violations"] == 0 and t["follower_steps"] == 8 * 120
+    assert t["lost_steps"] > 0 and t["coasting_steps"] > 0  # the grid did reach those states
+    md = (tmp_path / "stress.md").read_text()
+    assert "visform stress --quick" in md and "**0**" in md
