@@ -232,11 +232,18 @@ def test_innovation_beyond_the_contract_is_flagged():
 
 
 def test_stress_quick_reports_no_violation(tmp_path):
-    from train.stress import COLUMNS, main, totals
-
-    assert main(["--quick", "--out", str(tmp_path), "--policies", "nominal", "random"]) == 0
+    """``visform stress --quick``: issue 11's cases and a baseline behind the shield."""
     import csv
 
+    from typer.testing import CliRunner
+
+    from train.stress import COLUMNS, totals
+    from visform.cli import app
+
+    res = CliRunner().invoke(app, ["stress", "--quick", "--out", str(tmp_path),
+                                   "--policies", "nominal", "--policies", "random"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "violations 0" in res.output
     with open(tmp_path / "stress.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert list(rows[0]) == list(COLUMNS) and len(rows) == 8

@@ -172,9 +172,10 @@ def _parallel_env_rate(env, acts: list[dict], repeats: int, n: int) -> float:
 
 
 def _batched_rate(B: int, shield: bool, repeats: int) -> float:
+    from safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
-    env = BatchedFormationEnv(SCENARIO, B, shield=shield)
+    env = with_shield(BatchedFormationEnv(SCENARIO, B), shield)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, size=(8, B, env.n_followers, 2))
@@ -189,11 +190,12 @@ def _batched_rate(B: int, shield: bool, repeats: int) -> float:
 
 def _traced_peak(B: int, shield: bool) -> int:
     """Peak traced memory (bytes) of building the batched env and stepping it a few times."""
+    from safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     rng = np.random.default_rng(0)
     tracemalloc.start()
-    env = BatchedFormationEnv(SCENARIO, B, shield=shield)
+    env = with_shield(BatchedFormationEnv(SCENARIO, B), shield)
     env.reset(seed=0)
     acts = rng.uniform(-1, 1, size=(B, env.n_followers, 2))
     for _ in range(3):
@@ -345,8 +347,9 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
     per copy, stepped in a Python loop), with the share of the time spent in the env."""
     from stable_baselines3 import PPO
 
+    from train.bench_vecenv import PettingZooVecEnv, TimedVecEnv
     from train.ppo import TrainConfig
-    from train.vecenv import FormationVecEnv, PettingZooVecEnv, TimedVecEnv
+    from train.vecenv import FormationVecEnv
     from visform_env.config import load_scenario
 
     cfg = TrainConfig(scenario=SCENARIO, copies=spec.ppo_copies)

@@ -21,12 +21,10 @@ longest time to reacquire a lost leader, min h and the final formation error
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import math
 import os
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -383,35 +381,4 @@ def write_outputs(rows: Sequence[dict[str, Any]], out: str | Path, command: str)
     atomic_write(out / "stress.md", lambda fh: fh.write(md))
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="visform stress", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run_command(p.parse_args(argv))
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--quick", action="store_true", help="a handful of variants (seconds)")
-    p.add_argument("--out", required=True, help="directory for stress.csv and stress.md")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per variant (3; quick 1)")
-    p.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
-
-
-def run_command(args: argparse.Namespace) -> int:
-    start = time.perf_counter()
-    rows = run_stress(args.quick, args.jobs, args.seeds, args.policies)
-    cmd = "visform stress" + (" --quick" if args.quick else "") + f" --out {args.out}"
-    write_outputs(rows, args.out, cmd)
-    t = totals(rows)
-    print(f"{t['runs']} runs, {t['follower_steps']} follower-steps, violations "
-          f"{t['violations']}, lost {t['lost_steps']}, out of contract "
-          f"{t['assumption_violated_steps']} ({time.perf_counter() - start:.0f} s); "
-          f"wrote {Path(args.out) / 'stress.md'}")  # fmt: skip
-    return 1 if t["violations"] else 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
-
-
-__all__ = ["Variant", "plan_stress", "run_stress", "totals", "write_outputs", "main"]
+__all__ = ["Variant", "plan_stress", "run_stress", "totals", "write_outputs"]

@@ -22,6 +22,7 @@ SetOpt = Annotated[
     typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
+POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
 
 
 def _fail(msg: str) -> None:
@@ -30,8 +31,8 @@ def _fail(msg: str) -> None:
 
 
 def _policy(policy: str, shield: bool, seed: int):
-    """``baselines.registry.resolve_policy``, its errors as a CLI error."""
-    from baselines.registry import resolve_policy
+    """``train.registry.resolve_policy``, its errors as a CLI error."""
+    from train.registry import resolve_policy
 
     try:
         return resolve_policy(policy, shield, seed)
@@ -63,7 +64,7 @@ def scenarios() -> None:
 def render(
     scenario: ScenarioOpt = "paper_triangle",
     out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path("episode.gif"),
-    policy: Annotated[str, typer.Option(help="random, nominal, cbf or a model.zip")] = "random",
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "random",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     seed: SeedOpt = 0,
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
@@ -108,7 +109,7 @@ def render(
 @app.command()
 def run(
     scenario: ScenarioOpt = "paper_single",
-    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")] = "cbf",
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "cbf",
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
@@ -146,7 +147,12 @@ def run(
             every=2,
             sets=sets,
         )
+    from safety.barrier import describe_barrier
+
     for key in HEADLINE_METRICS:
+        if key == "min_barrier":
+            typer.echo(f"{key:<24} {describe_barrier(m[key], 6)}")
+            continue
         typer.echo(
             f"{key:<24} {m[key]:.6g}" if isinstance(m[key], float) else f"{key:<24} {m[key]}"
         )
@@ -163,10 +169,12 @@ def reproduce(
     from tqdm import tqdm
 
     from baselines.reproduce import reproduce as run_reproduce
+    from safety.barrier import describe_barrier
 
-    bar = tqdm(total=9, desc="reproduce", unit="run")
+    bar = tqdm(total=1, desc="reproduce", unit="run")
 
     def progress(name: str, i: int, n: int) -> None:
+        bar.total = n + 1  # the runs, then the figures
         bar.set_postfix_str(name)
         bar.n = i
         bar.refresh()
@@ -177,7 +185,7 @@ def reproduce(
     bar.close()
     for name, m in metrics.items():
         typer.echo(
-            f"{name:<28} min h {m['min_barrier']:>9.4f}   final error "
+            f"{name:<28} min h {describe_barrier(m['min_barrier']):>9}   final error "
             f"{m['final_formation_error']:.3f} m"
         )
     typer.echo(f"wrote {out}/REPRODUCTION.md and figures")
@@ -234,7 +242,7 @@ def train(
 
 @app.command()
 def evaluate(
-    policy: Annotated[str, typer.Option(help="nominal, cbf, random, zero or a model.zip")],
+    policy: Annotated[str, typer.Option(help=POLICY_HELP)],
     scenario: ScenarioOpt = "paper_single",
     shield: Annotated[bool, typer.Option("--shield/--no-shield")] = False,
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
@@ -252,7 +260,11 @@ def evaluate(
     cfg = _config(scenario, sets)
     factory, shielded, label = _policy(policy, shield, seed)
     seeds = list(range(seed, seed + episodes))
-    rec = rollout(cfg, factory, seeds, shield=shielded)
+    from tqdm import tqdm
+
+    desc = f"{label} on {cfg.name}, {episodes} episodes"
+    with tqdm(total=cfg.episode.steps, desc=desc, unit="step") as bar:
+        rec = rollout(cfg, factory, seeds, shield=shielded, progress=lambda k: bar.update(1))
     per = [episode_metrics(rec, b) for b in range(episodes)]
     agg = aggregate(per)
     for key in (
@@ -401,6 +413,45 @@ def bench(
     except PeerError as e:
         _fail(str(e))
     typer.echo(f"wrote {out}/bench.json")
+
+
+@app.command()
+def stress(
+    quick: Annotated[bool, typer.Option(help="a handful of variants (seconds), for tests")] = False,
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
+        "results/stress"
+    ),
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="parallel processes")] = 1,
+    seeds: Annotated[
+        int | None, typer.Option(help="episodes per variant and policy (default 3; quick 1)")
+    ] = None,
+    policies: Annotated[
+        list[str] | None,
+        typer.Option(help="nominal, random, ppo_single, ppo_triangle (default: all four)"),
+    ] = None,
+) -> None:
+    """The shield's contract on a wide seeded grid of scenario variants x policies behind the
+    shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
+    stress.csv and stress.md. Exits 1 if a feasible step within the contract lost a leader."""
+    from train.stress import POLICIES, run_stress, totals, write_outputs
+
+    if jobs < 1:
+        _fail(f"--jobs: expected >= 1, got {jobs}")
+    try:
+        rows = run_stress(quick, jobs, seeds, tuple(policies) if policies else POLICIES)
+    except ValueError as e:
+        _fail(str(e))
+    command = "visform stress" + (" --quick" if quick else "") + f" --out {out}"
+    write_outputs(rows, out, command)
+    t = totals(rows)
+    typer.echo(
+        f"{t['runs']} runs, {t['follower_steps']} follower-steps ({t['steps_in_contract']} "
+        f"within the contract): violations {t['violations']}, relaxed {t['relaxed_steps']}, "
+        f"lost {t['lost_steps']}, out of contract {t['assumption_violated_steps']}"
+    )
+    typer.echo(f"wrote {out}/stress.md and stress.csv")
+    if t["violations"]:
+        raise typer.Exit(1)
 
 
 def main() -> None:
