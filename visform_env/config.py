@@ -444,6 +444,9 @@ class EstimatorConfig:
 
     ``method = "difference"``: the leader velocity from two successive frames and odometry
     (Sec. 3.2), optionally smoothed (``smoothing`` = weight of the previous estimate);
+    ``"extrapolate"``: the two-frame velocity extrapolated by the change since the previous
+    pair to the middle of the coming step (``2 w_k - w_{k-1}``, aware of the leader's
+    acceleration; no smoothing);
     ``"kalman"``: a constant-velocity Kalman filter with odometry as the known input, leader
     acceleration noise ``accel_std`` (m/s^2) and pixel noise from ``[noise]``. A leader missed
     for at most ``coast_frames`` frames is carried forward by dead reckoning and still counts as
@@ -456,10 +459,10 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         _check(
-            self.method in ("difference", "kalman"),
+            self.method in ("difference", "kalman", "extrapolate"),
             "estimator.method",
             self.method,
-            "'difference' or 'kalman'",
+            "'difference', 'kalman' or 'extrapolate'",
         )
         _check(
             _finite(self.smoothing) and 0 <= self.smoothing < 1,

@@ -120,6 +120,8 @@ class Track:
 
 #: Prior standard deviation of a newly seen leader's velocity (m/s), Kalman filter.
 VEL_PRIOR_STD = 2.0
+#: The ``smoothing`` weight that makes the two-frame update ``2 w_k - w_{k-1}``.
+EXTRAPOLATE = -1.0
 #: Pixel noise floor (px) so that a noise-free camera still gives a well-posed filter.
 PIXEL_STD_FLOOR = 0.01
 
@@ -127,7 +129,10 @@ PIXEL_STD_FLOOR = 0.01
 class LeaderTracker:
     """Relative positions and leader velocities from successive frames and odometry.
 
-    ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity)
+    ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity),
+    ``"extrapolate"`` (the two-frame velocity extrapolated to the middle of the next step by its
+    change since the previous pair, ``2 w_k - w_{k-1}``: exact to first order for a leader of
+    constant acceleration, at about five times the difference's noise variance)
     or ``"kalman"`` (constant-velocity Kalman filter; use it with a noisy camera).
     """
 
@@ -141,13 +146,16 @@ class LeaderTracker:
         accel_std: float = 2.0,
         pixel_var: float = 0.0,
     ):
-        if method not in ("difference", "kalman"):
-            raise ValueError(f"method: expected 'difference' or 'kalman', got {method!r}")
+        if method not in ("difference", "kalman", "extrapolate"):
+            raise ValueError(
+                f"method: expected 'difference', 'kalman' or 'extrapolate', got {method!r}"
+            )
         if not 0.0 <= smoothing < 1.0:
             raise ValueError(f"smoothing: expected a weight in [0, 1), got {smoothing!r}")
         self.model = model
         self.method = method
         self.smoothing = smoothing
+        self._lam = EXTRAPOLATE if method == "extrapolate" else smoothing
         self.coast = np.inf if coast_frames is None else coast_frames
         self.batch_shape = tuple(batch_shape)
         self.pixel_var = max(pixel_var, PIXEL_STD_FLOOR**2)
@@ -159,6 +167,7 @@ class LeaderTracker:
         self._age = np.full(slot, np.inf)  # frames since the last detection
         self._count = np.zeros(slot, dtype=np.int64)  # detections in this track
         self._vel_valid = np.zeros(slot, dtype=bool)
+        self._diff = np.zeros(slot + (2,))  # the last two-frame difference, in F_i now
         # own inputs, newest first: u_hist[j] = u_{k-1-j}
         self._u_hist = np.zeros((model.delay + 1,) + self.batch_shape + (2,))
         self._fresh = np.ones(self.batch_shape, dtype=bool)
@@ -176,6 +185,7 @@ class LeaderTracker:
             self._age.reshape(n, 2),
             self._count.reshape(n, 2),
             self._vel_valid.reshape(n, 2),
+            self._diff.reshape(n, 2, 2),
             self._u_hist.reshape(self.model.delay + 1, n, 2),
             self._fresh.reshape(n),
         )
@@ -219,6 +229,7 @@ class LeaderTracker:
         self._age[m] = np.inf
         self._count[m] = 0
         self._vel_valid[m] = False
+        self._diff[m] = 0.0
         self._u_hist[:, m] = 0.0
         self._fresh[m] = True
 
@@ -236,7 +247,7 @@ class LeaderTracker:
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
             *self._flat,
             model.intr.a_m, model.intr.a_n, model.intr.feature_height, model.dt, model.delay,
-            self.method == "kalman", self.smoothing, float(self.coast), self.q, self.pixel_var,
+            self.method == "kalman", self._lam, float(self.coast), self.q, self.pixel_var,
             out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
             measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2),
             innov.reshape(n, 2, 2), self._chunks,
@@ -260,7 +271,7 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
 @njit(parallel=True)
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
-    rel, vel, P, age, count, vvalid, u_hist, fresh,
+    rel, vel, P, age, count, vvalid, diff, u_hist, fresh,
     a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
     out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov, nchunks,
 ):  # fmt: skip
@@ -297,6 +308,8 @@ def _track_kernel(
                 )
                 # the same world velocity, seen from the frame turned by the follower's own turn
                 qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
+                dqx, dqy = rotate_to_body(diff[i, s, 0], diff[i, s, 1], phi)
+                ndx, ndy = dqx, dqy
                 out_innov[i, s, 0] = out_innov[i, s, 1] = math.nan
                 if seen and alive and vvalid[i, s]:
                     pm, pn, front = project_point(px, py, a_m, a_n, hf)
@@ -339,8 +352,11 @@ def _track_kernel(
                         nvx, nvy = leader_velocity_point(
                             rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm, dt
                         )
+                        ndx, ndy = nvx, nvy
                         if vvalid[i, s] and lam > 0.0:
                             nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
+                        elif vvalid[i, s] and lam < 0.0:  # EXTRAPOLATE: 2 w_k - w_{k-1}
+                            nvx, nvy = 2.0 * nvx - dqx, 2.0 * nvy - dqy
                         # covariance of a two-frame difference (both frames with noise Rz)
                         for r in range(2):
                             for c in range(2):
@@ -364,6 +380,7 @@ def _track_kernel(
                 if tracked:
                     count[i, s] += seen
                     rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
+                    diff[i, s, 0], diff[i, s, 1] = ndx, ndy
                     for r in range(4):
                         for c in range(4):
                             P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
@@ -371,6 +388,7 @@ def _track_kernel(
                 else:
                     count[i, s] = 0
                     rel[i, s, 0] = rel[i, s, 1] = vel[i, s, 0] = vel[i, s, 1] = 0.0
+                    diff[i, s, 0] = diff[i, s, 1] = 0.0
                     for p in range(4):
                         for c in range(4):
                             P[i, s, p, c] = 0.0
