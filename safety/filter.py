@@ -19,7 +19,49 @@ acceleration over a step, the last linearisation's error, the velocity estimate'
 ``condition = "continuous"`` is eq. (13) as written, with ``alpha(h) = gamma (h - margin)``.
 
 Infeasibility never raises: the QP softens the CBF rows with a slack (actuator bounds stay
-hard, ``safety.qp``) and reports it. A leader out of view gives no row and is reported.
+hard, ``safety.qp``) and reports it.
+
+The contract (``[contract]``, ``visform_env.config.ContractConfig``; README, "The contract").
+The shield promises ``h >= 0`` after every step, for every leader that gave a row, on every
+step whose QP was feasible (status OPTIMAL, COASTING or LOST), provided that: the scripted
+leader's acceleration is at most ``a_L`` (centripetal included: speed x turn rate), a
+following leader's at most ``shield.follower_leader_accel``, its speed at most
+``leader_speed`` (the robots' limit for a following leader); pixel noise has a standard
+deviation of at most ``pixel_std``; at most ``missed_frames`` consecutive frames are missed;
+the latency is at most ``delay_frames`` = D frames; the assumed focal length is within
+``[focal_scale_min, focal_scale_max]`` of the true one; ``dt <= max_dt``.
+
+The tightening derived from them. Let the leader's last detection be ``age`` frames ago
+(frames of the measurement's time; 0 when seen now), measured D frames late, and let its
+velocity estimate ``w^`` be the two-frame difference of a pair ``W`` frames older than that
+detection. The difference is the mean velocity over its frame pair, so at the pair's time
+``|w^ - w| <= a dt / 2``, and ``W`` frames later ``<= a dt (W + 1/2)``. The prediction
+carries the detection over ``j = 1 + D + age`` frames (the delay multiplies the horizon the
+leader moves unseen), along which ``|integral w - w^ j dt| <= a dt (W + 1/2) j dt + a (j
+dt)^2 / 2``, so the leader ends up within
+
+    e = a dt^2 j (j + 1 + 2 W) / 2        (x SAFETY_FACTOR = 1.5; 1.5 a dt^2 at j = 1)
+
+of where the constant-velocity model puts it; a leader whose velocity is not known yet is
+predicted still and ends up within ``v_max dt j + a (j dt)^2 / 2``. The discrete condition
+is tightened by ``e |grad h|`` (first order in the barrier; ``barrier_tightening``, inside the
+compiled kernels, which the single and batched shields share), on top of ``robust``
+standard deviations of the predicted barrier from the tracker's covariance, which carries
+the pixel noise (and rounding, 1/12 px^2). A leader missed for longer than ``missed_frames``
+gets no row: the step is LOST, never a silent OPTIMAL, and with ``shield.recovery`` the
+follower's proposal becomes "stop translating, turn towards the leader's last estimated
+bearing at up to ``recovery_turn_rate``" until it is seen again (its other leader's row
+still holds). A focal length off by ``eps`` leaves ``h`` exact now (pixels are re-projected
+with the same intrinsics) and misplaces only the follower's own motion in the prediction,
+by ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` for an input change ``du`` between frames: the
+margin absorbs it (measured: the stress grid's focal-scale variants), and the innovation
+check below allows for it.
+
+Outside the contract the shield says so: each detection that meets a track with a known
+velocity gives an innovation, predicted minus observed pixels; beyond what the contract
+allows (``_innovation_allowance``: ``e`` over the gap through the pixel Jacobian, 4 standard
+deviations of the pixel noise through the two-frame prediction, the focal error's share)
+the follower-step is flagged ``assumption_violated``: the guarantee did not apply.
 """
 
 from __future__ import annotations

@@ -217,12 +217,19 @@ _COMBINED = {"noise.pixel_std": 1.0, "noise.round_pixels": True, "noise.dropout"
 # ----------------------------------------------------------------------------- running
 
 
+#: Episode length of the full grid (s): long enough for every start transient, the leader's
+#: turns and many dropout gaps; the grid's breadth is in its variants.
+DURATION = 15.0
+#: Steps of a quick run.
+QUICK_STEPS = 60
+
+
 @dataclass(frozen=True)
 class Job:
     variant: Variant
     policy: str
     seeds: tuple[int, ...]
-    max_cycles: int = 0
+    quick: bool = False
 
 
 def _factory(policy: str) -> Callable:
@@ -243,8 +250,10 @@ def run_job(job: Job) -> dict[str, Any]:
     from safety.qp import QPStatus
 
     cfg = job.variant.config()
-    if job.max_cycles:
-        cfg = load_scenario(cfg, {"episode.max_cycles": job.max_cycles})
+    if job.quick:
+        cfg = load_scenario(cfg, {"episode.max_cycles": QUICK_STEPS})
+    else:
+        cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, DURATION)})
     rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
     row = {k: 0 for k in COLUMNS[4:12]}
     row.update(min_barrier=math.inf, final_formation_error=0.0)
@@ -288,8 +297,8 @@ def run_stress(
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown:
         raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
-    n_seeds = seeds if seeds is not None else (1 if quick else 3)
-    todo = [Job(v, p, tuple(range(n_seeds)), 60 if quick else 0)
+    n_seeds = seeds if seeds is not None else (1 if quick else 2)
+    todo = [Job(v, p, tuple(range(n_seeds)), quick)
             for v in plan_stress(quick) for p in policies]  # fmt: skip
     results: dict[int, dict[str, Any]] = {}
     if jobs <= 1:

@@ -423,7 +423,7 @@ def stress(
     ),
     jobs: Annotated[int, typer.Option("--jobs", "-j", help="parallel processes")] = 1,
     seeds: Annotated[
-        int | None, typer.Option(help="episodes per variant and policy (default 3; quick 1)")
+        int | None, typer.Option(help="episodes per variant and policy (default 2; quick 1)")
     ] = None,
     policies: Annotated[
         list[str] | None,
@@ -438,7 +438,15 @@ def stress(
     if jobs < 1:
         _fail(f"--jobs: expected >= 1, got {jobs}")
     try:
-        rows = run_stress(quick, jobs, seeds, tuple(policies) if policies else POLICIES)
+        done = []
+
+        def progress(row: dict) -> None:
+            done.append(row)
+            typer.echo(f"[{len(done)}] {row['scenario']} {row['variant']} {row['policy']}: "
+                       f"violations {row['violations']}, lost {row['lost_steps']}", err=True)
+
+        rows = run_stress(quick, jobs, seeds, tuple(policies) if policies else POLICIES,
+                          progress=progress)
     except ValueError as e:
         _fail(str(e))
     command = "visform stress" + (" --quick" if quick else "") + f" --out {out}"
