@@ -230,6 +230,7 @@ class Job:
     policy: str
     seeds: tuple[int, ...]
     quick: bool = False
+    duration: float = DURATION
 
 
 def _factory(policy: str) -> Callable:
@@ -253,7 +254,7 @@ def run_job(job: Job) -> dict[str, Any]:
     if job.quick:
         cfg = load_scenario(cfg, {"episode.max_cycles": QUICK_STEPS})
     else:
-        cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, DURATION)})
+        cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, job.duration)})
     rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
     row = {k: 0 for k in COLUMNS[4:12]}
     row.update(min_barrier=math.inf, final_formation_error=0.0)
@@ -292,13 +293,15 @@ def run_stress(
     seeds: int | None = None,
     policies: Sequence[str] = POLICIES,
     progress: Callable[[dict[str, Any]], None] | None = None,
+    duration: float = DURATION,
 ) -> list[dict[str, Any]]:
-    """Every variant x policy of the grid; one row each, in the grid's order."""
+    """Every variant x policy of the grid; one row each, in the grid's order; full-grid
+    episodes last at most ``duration`` s."""
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown:
         raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
     n_seeds = seeds if seeds is not None else (1 if quick else 2)
-    todo = [Job(v, p, tuple(range(n_seeds)), quick)
+    todo = [Job(v, p, tuple(range(n_seeds)), quick, duration)
             for v in plan_stress(quick) for p in policies]  # fmt: skip
     results: dict[int, dict[str, Any]] = {}
     if jobs <= 1:

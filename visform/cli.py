@@ -3,6 +3,7 @@ frozen dataclasses (``visform_env.config``), exactly as TOML files and Python ke
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -429,6 +430,7 @@ def stress(
         list[str] | None,
         typer.Option(help="nominal, random, ppo_single, ppo_triangle (default: all four)"),
     ] = None,
+    duration: Annotated[float, typer.Option(help="longest episode of the full grid (s)")] = 15.0,
 ) -> None:
     """The shield's contract on a wide seeded grid of scenario variants x policies behind the
     shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
@@ -437,6 +439,8 @@ def stress(
 
     if jobs < 1:
         _fail(f"--jobs: expected >= 1, got {jobs}")
+    if not (math.isfinite(duration) and duration > 0):
+        _fail(f"--duration: expected a time > 0 s, got {duration}")
     try:
         done = []
 
@@ -446,10 +450,14 @@ def stress(
                        f"violations {row['violations']}, lost {row['lost_steps']}", err=True)
 
         rows = run_stress(quick, jobs, seeds, tuple(policies) if policies else POLICIES,
-                          progress=progress)
+                          progress=progress, duration=duration)
     except ValueError as e:
         _fail(str(e))
-    command = "visform stress" + (" --quick" if quick else "") + f" --out {out}"
+    command = "visform stress" + (" --quick" if quick else "")
+    if not quick:
+        command += f" --seeds {seeds or 2} --duration {duration:g}"
+        command += f" --jobs {jobs}" if jobs > 1 else ""
+    command += f" --out {out}"
     write_outputs(rows, out, command)
     t = totals(rows)
     typer.echo(
