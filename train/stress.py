@@ -27,6 +27,7 @@ import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any
 
@@ -233,7 +234,9 @@ class Job:
     duration: float = DURATION
 
 
+@cache
 def _factory(policy: str) -> Callable:
+    """The policy's factory; a PPO model is loaded once per process."""
     from baselines.registry import resolve_policy
 
     if policy in PPO_MODELS:
