@@ -252,3 +252,21 @@ def test_stress_quick_reports_no_violation(tmp_path):
     assert t["lost_steps"] > 0 and t["coasting_steps"] > 0  # the grid did reach those states
     md = (tmp_path / "stress.md").read_text()
     assert "visform stress --quick" in md and "**0**" in md
+
+
+def test_every_variant_of_the_full_grid_starts():
+    """Each variant of ``visform stress`` builds within its contract and resets (its followers
+    see their leaders at the start), so the full grid runs to the end."""
+    from train.stress import plan_stress
+    from visform_env.core import FormationCore
+
+    variants = plan_stress()
+    assert len(variants) >= 90
+    names = {v.name for v in variants}
+    assert {"fov30", "fov70", "speed1.5", "dropout0.5", "delay4", "focal0.8", "focal1.2",
+            "dt0.02", "dt0.1", "combined", "waypoints1.5", "stationary0.6"} <= names  # fmt: skip
+    assert any(n.startswith("shape10") for n in names) and any("border_close" in n for n in names)
+    for v in variants:
+        cfg = v.config()
+        core = FormationCore(cfg)
+        core.reset(core.new_state(2), [np.random.default_rng(0), np.random.default_rng(1)])

@@ -156,7 +156,8 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
         return out
     for scen in ("paper_single", "paper_triangle"):
         for fov in (30.0, 40.0, 50.0, 60.0, 70.0):
-            add(f"fov{fov:g}", scen, **{"camera.fov_deg": fov})
+            # the paper's start poses need the paper's view: start placed in the shape instead
+            add(f"fov{fov:g}", scen, **{"camera.fov_deg": fov, **_SHAPE_START})
         for speed in (0.3, 1.2, 1.4, 1.5):
             add(f"speed{speed:g}", scen, **{"leader.speed": speed})
         for kind, extra in (("line", {"leader.heading_deg": 90.0}),
@@ -169,8 +170,8 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
             for speed in (0.6, 1.5):
                 if kind == "stationary" and speed > 0.6:
                     continue
-                add(f"{kind}{speed:g}", scen, **{"leader.trajectory": kind,
-                                                 "leader.speed": speed, **extra})  # fmt: skip
+                add(f"{kind}{speed:g}", scen, **{"leader.trajectory": kind, "leader.speed": speed,
+                                                 **_SHAPE_START, **extra})  # fmt: skip
         for std in (0.5, 1.0, 2.0):
             add(f"pixel{std:g}", scen, **{"noise.pixel_std": std})
         add("rounded", scen, **{"noise.round_pixels": True})
@@ -210,6 +211,9 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
     return out
 
 
+#: Followers start at their places in the shape behind the leader's start, facing it (seeded
+#: perturbation): the paper's start poses suit only the paper's leader and camera.
+_SHAPE_START = {"initial.poses": {}, "initial.random": True}
 #: Issue 11's combined faults.
 _COMBINED = {"noise.pixel_std": 1.0, "noise.round_pixels": True, "noise.dropout": 0.2,
              "noise.delay_frames": 2, "noise.focal_scale": 0.9}  # fmt: skip
