@@ -41,7 +41,7 @@ from visform_env.parallel import FormationEnv
 
 class SafetyShield(BaseParallelWrapper):
     """Wrap a visform parallel env; ``options`` override fields of the scenario's ``[shield]``
-    (``gamma``, ``margin``, ``condition``, ``iterations``, ``solver``, ``slack_weight``,
+    (``cbf_rate``, ``margin``, ``condition``, ``iterations``, ``solver``, ``slack_weight``,
     ``observe``); the leader tracking follows the scenario's ``[estimator]``."""
 
     def __init__(self, env, **options: Any):

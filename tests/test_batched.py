@@ -235,19 +235,19 @@ def test_shield_infos_and_autoreset_run():
 
 
 def test_shield_options_mapping():
-    batched = with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": 3.0})
-    assert batched.filter.options.gamma == 3.0
-    with pytest.raises(visform_env.ConfigError, match="shield.gamma"):
-        with_shield(BatchedFormationEnv("paper_triangle", 1), {"gamma": -1.0})
+    batched = with_shield(BatchedFormationEnv("paper_triangle", 1), {"cbf_rate": 3.0})
+    assert batched.filter.options.cbf_rate == 3.0
+    with pytest.raises(visform_env.ConfigError, match="shield.cbf_rate"):
+        with_shield(BatchedFormationEnv("paper_triangle", 1), {"cbf_rate": -1.0})
 
 
 def test_batched_shield_is_a_wrapper_over_the_env():
     env = BatchedFormationEnv("paper_triangle", 3, episode={"max_cycles": 5})
-    shielded = BatchedSafetyShield(env, gamma=3.0)
+    shielded = BatchedSafetyShield(env, cbf_rate=3.0)
     assert shielded.unwrapped is env and shielded.env is env
     assert shielded.config is env.config and shielded.core is env.core
     assert shielded.num_envs == 3 and shielded.n_followers == 2
-    assert shielded.filter.options.gamma == 3.0 and shielded.options is shielded.filter.options
+    assert shielded.filter.options.cbf_rate == 3.0 and shielded.options is shielded.filter.options
     assert shielded.filter.batch_shape == (3, 2)
     assert with_shield(env, False) is env
     with pytest.raises(AttributeError, match="_obs"):
@@ -262,7 +262,7 @@ def test_batched_shield_bad_input():
         BatchedSafetyShield(visform_env.parallel_env("paper_triangle"))
     with pytest.raises(ValueError, match=r"unknown option.*'gama'") as exc:
         BatchedSafetyShield(env, gama=1.0)
-    assert "gamma" in str(exc.value)
+    assert "cbf_rate" in str(exc.value)
     with pytest.raises(TypeError, match="shield"):
         with_shield(env, "yes")
     shielded = BatchedSafetyShield(env)

@@ -130,7 +130,8 @@ def test_set_changes_the_run(tmp_path):
         ("leader.speed=-1", ["leader.speed"]),
         ("leader.speed=fast", ["leader.speed"]),
         ("barrier.k=3", ["barrier.k"]),
-        ("shield.gamma=0", ["shield.gamma"]),
+        ("shield.cbf_rate=0", ["shield.cbf_rate"]),
+        ("shield.gamma=2", ["shield.gamma", "renamed to shield.cbf_rate"]),
         ("nosuch.field=1", ["nosuch", "unknown section"]),
         ("leaderspeed", ["section.field=value"]),
     ],
@@ -171,6 +172,15 @@ def test_render_writes_a_gif(tmp_path):
         w, h = im.size
         assert w > 100 and h > 100
     assert f"wrote {out}" in res.stdout
+
+
+def test_render_covers_the_whole_episode_by_default(tmp_path):
+    out = tmp_path / "whole.gif"
+    res = invoke("render", "--scenario", "paper_single", "--out", str(out), "--every", "40")
+    assert res.exit_code == 0, res.output
+    with Image.open(out) as im:
+        assert im.n_frames == 11  # the first frame and every 40th of 400 steps (20 s)
+    assert "over 20 s" in res.stdout
 
 
 def test_render_with_the_shield(tmp_path):

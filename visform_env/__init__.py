@@ -6,12 +6,14 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load_scenario
 
-if TYPE_CHECKING:  # pragma: no cover
-    from visform_env.parallel import FormationEnv
+# the env's module is ``parallel``, not ``env``, so that importing it never shadows the
+# ``env()`` factory below, which PettingZoo's tools call
+from visform_env.parallel import FormationEnv
+
+#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
+__visform__ = True
 
 __all__ = [
     "ConfigError",
@@ -27,8 +29,6 @@ __all__ = [
 def parallel_env(scenario: str | ScenarioConfig = "paper_single", **kwargs) -> FormationEnv:
     """The PettingZoo parallel env. ``kwargs``: ``render_mode``, ``max_cycles``, ``overrides``
     (dotted, ``{"leader.speed": 1.2}``) or whole sections (``leader={"speed": 1.2}``)."""
-    from visform_env.parallel import FormationEnv
-
     return FormationEnv(scenario, **kwargs)
 
 
@@ -38,13 +38,3 @@ def env(scenario: str | ScenarioConfig = "paper_single", **kwargs):
 
     return parallel_to_aec(parallel_env(scenario, **kwargs))
 
-
-def __getattr__(name: str):
-    # the env pulls in the safety package, which itself uses this package's maths: import it
-    # on first use so either package can be imported first (the module is ``parallel`` so
-    # that importing it never shadows the ``env()`` factory PettingZoo's tools call)
-    if name == "FormationEnv":
-        from visform_env.parallel import FormationEnv
-
-        return FormationEnv
-    raise AttributeError(f"module 'visform_env' has no attribute {name!r}")

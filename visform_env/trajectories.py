@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from visform_env.config import LeaderConfig
 from visform_env.dynamics import wrap
 from visform_env.jit import njit
+
+if TYPE_CHECKING:  # the schema imports this module to place the leader: no import back
+    from visform_env.config import LeaderConfig
 
 
 @njit
@@ -69,9 +72,8 @@ def waypoint_pieces(waypoints: tuple, loop: bool, radius: float) -> np.ndarray:
     curvature)``, one row each: straight stretches between corners rounded by arcs of
     ``radius`` (speed / turn rate), tangent to both stretches. A loop starts where the
     rounding of its first corner ends. Built once per path (read-only: the cache shares it).
-    Fails naming ``leader.turn_rate`` when a stretch is too short for its corners' arcs."""
-    from visform_env.config import ConfigError
-
+    Raises ``ValueError`` naming ``leader.turn_rate`` when a stretch is too short for its
+    corners' arcs."""
     pts = np.asarray(waypoints, dtype=np.float64)
     if loop:
         pts = np.vstack((pts, pts[:1]))
@@ -85,7 +87,7 @@ def waypoint_pieces(waypoints: tuple, loop: bool, radius: float) -> np.ndarray:
     for c in corners:
         phi = float(wrap(head[c] - head[c - 1]))
         if radius > 0.0 and abs(phi) > math.pi - 1e-9:
-            raise ConfigError(f"leader.waypoints: a U-turn at {pts[c].tolist()} cannot be rounded")
+            raise ValueError(f"leader.waypoints: a U-turn at {pts[c].tolist()} cannot be rounded")
         turn[c], cut[c] = phi, radius * math.tan(0.5 * abs(phi))
     rows = []
     for k in range(nseg):
@@ -93,7 +95,7 @@ def waypoint_pieces(waypoints: tuple, loop: bool, radius: float) -> np.ndarray:
         end_cut = cut[(k + 1) % nseg] if (loop or k + 1 < nseg) else 0.0
         straight = length[k] - start_cut - end_cut
         if straight < -1e-12:
-            raise ConfigError(
+            raise ValueError(
                 f"leader.turn_rate: expected a rate whose corner arcs (radius speed / turn_rate "
                 f"= {radius:.3g} m) fit the waypoint stretch {pts[k].tolist()} -> "
                 f"{pts[k + 1].tolist()}, got too slow a rate"
