@@ -351,6 +351,28 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+#: What each variant varies, by the start of its name (the grid's axes).
+AXES = (("fov", "field of view 30-70 deg"), ("speed", "leader speed 0.3-1.5 m/s"),
+        ("line", "line leader"), ("figure_eight", "figure-eight leader"),
+        ("waypoints", "rounded waypoints"), ("stationary", "stationary leader"),
+        ("pixel", "pixel noise 0.5-2 px"), ("rounded", "rounding"),
+        ("dropout", "dropout 10-50%"), ("delay", "delay 1-4 frames"),
+        ("focal", "focal scale 0.8-1.2"), ("dt", "dt 0.02 / 0.1 s"),
+        ("combined", "combined faults"), ("fast_delayed", "fast + delay + dropout"),
+        ("coarse_noisy", "dt 0.1 + noise + focal 0.8"), ("border", "start near the border"),
+        ("shape", "random 4-10 robot shapes"), ("bundled", "other bundled scenarios"))  # fmt: skip
+
+
+def axis_summary(rows: Sequence[dict[str, Any]]) -> list[tuple[str, dict[str, Any]]]:
+    """``totals`` per axis of the grid (``AXES``), in its order."""
+    out = []
+    for prefix, label in AXES:
+        part = [r for r in rows if str(r["variant"]).startswith(prefix)]
+        if part:
+            out.append((label, totals(part)))
+    return out
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -376,7 +398,18 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         f"**{t['violations']}**. Relaxed (infeasible QP) {t['relaxed_steps']}, coasting "
         f"{t['coasting_steps']}, lost {t['lost_steps']} (longest time to reacquire "
         f"{t['max_time_to_reacquire']:.2f} s), out of contract {t['assumption_violated_steps']}"
-        f"; least true h {t['min_barrier']:.3g} (a lost leader's, where negative).",
+        f"; least true h {t['min_barrier']:.3g} (below 0 only on relaxed, lost or out-of-contract "
+        "steps: anywhere else it would count as a violation).",
+        "",
+        "| axis | runs | follower-steps | in contract | violations | relaxed | coasting | lost "
+        "| out of contract | reacquire (s) | min h |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+        *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
+          f"{a['violations']} | {a['relaxed_steps']} | {a['coasting_steps']} | {a['lost_steps']} "
+          f"| {a['assumption_violated_steps']} | {a['max_time_to_reacquire']:.2f} | "
+          f"{a['min_barrier']:.3g} |" for label, a in axis_summary(rows)),
+        "",
+        "Every variant and policy:",
         "",
         "| " + " | ".join(head) + " |",
         "|" + "---|" * len(head),
