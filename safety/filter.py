@@ -214,7 +214,8 @@ class SafetyFilter:
         follower the inputs before and after (physical units), the correction, the QP status,
         the slack, which leaders gave a row, and the barrier believed now and predicted after
         the step; which rows coast and which leaders are lost (``QPStatus.COASTING`` /
-        ``LOST``), the innovations and whether one left the contract (``assumption_violated``). Each call advances the leader tracks by one frame, so call it once per env
+        ``LOST``), the innovations and whether one left the contract (``assumption_violated``).
+        Each call advances the leader tracks by one frame, so call it once per env
         step, in order, and ``reset`` where the env resets. ``truth`` and ``visible`` are for
         ``observe = "ground_truth"`` only (see the class docstring). Both shield wrappers
         (``safety.shield``) drive the filter through this call alone.

@@ -34,6 +34,11 @@ METRICS = (
     "intervention_rate",
     "mean_correction",
     "infeasible_steps",
+    # the shield's contract (issue 11): never a silent lost track or out-of-contract step
+    "coasting_steps",
+    "lost_steps",
+    "assumption_violated_steps",
+    "contract_violations",
     "wall_time_per_step",
 )
 #: Metrics that vary from run to run (machine load): excluded from determinism comparisons.
@@ -150,6 +155,10 @@ _SHORT = {
     "intervention_rate": "interv.",
     "mean_correction": "correction",
     "infeasible_steps": "infeasible",
+    "coasting_steps": "coasting",
+    "lost_steps": "lost",
+    "assumption_violated_steps": "out of contract",
+    "contract_violations": "contract viol.",
     "wall_time_per_step": "µs/step",
 }
 

@@ -115,6 +115,10 @@ def results_markdown(plan: Plan, rows: list[dict[str, Any]]) -> str:
         "the error stays below 0.2 m, over the episodes that reached formation (`reached`: "
         "their fraction); `interv.`: fraction of follower steps the shield changed the input; "
         "`correction`: mean ||u_safe - u_nominal||; `infeasible`: QP steps relaxed by slack; "
+        "`coasting`/`lost`: follower steps whose leader rows rest on dead reckoning / with a "
+        "leader that gave no row; `out of contract`: steps whose innovation left the "
+        "shield's contract; `contract viol.`: feasible steps within the contract that still "
+        "ended with a leader out of the image (the contract promises 0); "
         "`µs/step`: wall time per environment step and copy. All columns are deterministic "
         "given the seeds except `µs/step` (wall time, which varies with the machine and its "
         "load; it is excluded when runs are compared for determinism).",
