@@ -133,7 +133,8 @@ class LeaderTracker:
     ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity),
     ``"extrapolate"`` (the two-frame velocity extrapolated to the middle of the next step by its
     change since the previous pair, ``2 w_k - w_{k-1}``: exact to first order for a leader of
-    constant acceleration, at about five times the difference's noise variance)
+    constant acceleration, at about five times the difference's noise variance; its covariance
+    is left the difference's, so ``shield.robust`` underestimates its noise)
     or ``"kalman"`` (constant-velocity Kalman filter; use it with a noisy camera).
     """
 
