@@ -165,7 +165,7 @@ def test_shield_infos_carry_the_counts_from_reset_on():
         for info in infos.values():
             assert all(isinstance(info[k], int) for k in keys)
             if info["leaders_coasting"]:
-                assert info["qp_status"] in ("coasting", "lost", "relaxed")
+                assert info["qp_status"] in (QPStatus.COASTING, QPStatus.LOST, QPStatus.RELAXED)
                 seen["coasting"] += 1
     assert seen["coasting"] > 10
 
@@ -184,7 +184,7 @@ def test_lost_timeout_still_terminates_behind_the_recovering_shield():
         obs, _, terms, truncs, infos = env.step({"R2": np.zeros(2, np.float32)})
         steps += 1
         out_of_view = 0 if infos["R2"]["visible"][0] else out_of_view + 1
-        assert infos["R2"]["qp_status"] == "lost"
+        assert infos["R2"]["qp_status"] == QPStatus.LOST
     assert terms["R2"] and not truncs["R2"]
     assert out_of_view == pytest.approx(0.5 / 0.05, abs=1)
 

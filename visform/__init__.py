@@ -22,7 +22,7 @@ from visform import _layers  # noqa: F401
 # isort: split
 from baselines.nominal import NominalController
 from safety.filter import FilterResult, SafetyFilter
-from safety.shield import BatchedSafetyShield, SafetyShield
+from safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
 from visform import cli
 from visform._version import __version__
 from visform.check import ScenarioCheckError, check_scenario
@@ -30,6 +30,7 @@ from visform_env import env, list_scenarios, load_scenario, parallel_env
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ConfigError, ScenarioConfig
 from visform_env.formation import Formation
+from visform_env.gym_env import FormationGymEnv
 
 __all__ = [
     "BatchedFormationEnv",
@@ -37,6 +38,8 @@ __all__ = [
     "ConfigError",
     "FilterResult",
     "Formation",
+    "FormationGymEnv",
+    "GymSafetyShield",
     "NominalController",
     "SafetyFilter",
     "SafetyShield",

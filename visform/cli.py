@@ -24,6 +24,13 @@ SetOpt = Annotated[
 ]
 SeedOpt = Annotated[int, typer.Option("--seed", help="episode seed")]
 POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
+TrustOpt = Annotated[
+    bool,
+    typer.Option(
+        "--trust-model",
+        help="load a model not verified as shipped or trained here (its pickles can run code)",
+    ),
+]
 
 
 def _fail(msg: str) -> None:
@@ -31,12 +38,12 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _policy(policy: str, shield: bool, seed: int):
+def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
     """``train.registry.resolve_policy``, its errors as a CLI error."""
     from train.registry import resolve_policy
 
     try:
-        return resolve_policy(policy, shield, seed)
+        return resolve_policy(policy, shield, seed, trust)
     except (ValueError, FileNotFoundError) as e:
         _fail(str(e))
 
@@ -88,6 +95,7 @@ def render(
     steps: Annotated[int, typer.Option(help="steps to render (0: whole episode)")] = 0,
     every: Annotated[int, typer.Option(help="render every n-th step")] = 2,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
 ) -> None:
     """Write an animation (GIF) of one episode (the whole episode unless --steps), random
     actions by default. The world view's limits are fixed over the whole animation."""
@@ -105,7 +113,7 @@ def render(
     if every < 1 or steps < 0:
         _fail("--every must be >= 1 and --steps >= 0")
     cfg = _config(scenario, sets)
-    factory, shielded, _ = _policy(policy, shield, seed)
+    factory, shielded, _ = _policy(policy, shield, seed, trust_model)
     env = FormationEnv(cfg)
     if shielded:
         env = SafetyShield(env)
@@ -145,6 +153,7 @@ def run(
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="filter the policy")] = False,
     seed: SeedOpt = 0,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/run"),
     animate: Annotated[bool, typer.Option(help="also write episode.gif")] = False,
 ) -> None:
@@ -154,7 +163,7 @@ def run(
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     from tqdm import tqdm
 
     with tqdm(total=cfg.episode.steps, desc=f"{label} on {cfg.name}", unit="step") as bar:
@@ -232,6 +241,7 @@ def train(
     out: Annotated[Path, typer.Option("--out", "-o", help="run folder")] = Path("runs/ppo"),
     resume: Annotated[Path | None, typer.Option(help="continue the run in this folder")] = None,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     hp: Annotated[
         list[str] | None,
         typer.Option("--hp", help="a train.TrainConfig field: name=value (repeatable)"),
@@ -256,7 +266,8 @@ def train(
                 hp=hp or (),
             )
         _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
-        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress)
+        summary = train_run(cfg, folder, resume=resume is not None, progress_bar=progress,
+                            trust=trust_model)  # fmt: skip
     except KeyboardInterrupt as e:
         typer.secho(str(e) or "interrupted", err=True, fg="yellow")
         raise typer.Exit(130) from None
@@ -280,6 +291,7 @@ def evaluate(
     episodes: Annotated[int, typer.Option(help="episodes (seeds seed, seed+1, ...)")] = 20,
     seed: Annotated[int, typer.Option(help="first seed")] = 10_000,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="write metrics.json")] = None,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
@@ -290,7 +302,7 @@ def evaluate(
     if episodes < 1:
         _fail(f"--episodes: expected >= 1, got {episodes}")
     cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed)
+    factory, shielded, label = _policy(policy, shield, seed, trust_model)
     seeds = list(range(seed, seed + episodes))
     from tqdm import tqdm
 
@@ -386,6 +398,7 @@ def benchmark(
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
+    trust_model: TrustOpt = False,
     progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
 ) -> None:
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
@@ -412,6 +425,7 @@ def benchmark(
             sweeps=tuple(sweeps) if sweeps else None,
             sweep_scenario=sweep_scenario,
             sets=tuple(sets or ()),
+            trust_models=trust_model,
         )
         rows = run_benchmark(spec, out, n_jobs, resume, progress=progress, log=note)
     except KeyboardInterrupt:

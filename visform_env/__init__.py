@@ -2,6 +2,10 @@
 
     import visform_env
     env = visform_env.parallel_env(scenario="paper_single", render_mode="rgb_array")
+
+Importing the package registers its envs with Gymnasium
+(``gymnasium.make("visform/PaperSingle-v0")``) and PettingZoo
+(``pettingzoo.make("parallel", "visform/PaperTriangle-v0")``); see ``visform_env.registration``.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load
 # the env's module is ``parallel``, not ``env``, so that importing it never shadows the
 # ``env()`` factory below, which PettingZoo's tools call
 from visform_env.parallel import FormationEnv
+from visform_env.registration import register_gymnasium, register_pettingzoo
 
 #: visform's own package, not PyPI's of the same name (checked by ``import visform``)
 __visform__ = True
@@ -38,3 +43,7 @@ def env(scenario: str | ScenarioConfig = "paper_single", **kwargs):
 
     return parallel_to_aec(parallel_env(scenario, **kwargs))
 
+
+# the registries' entries (entry points are strings: nothing is imported until an env is made)
+register_gymnasium()
+register_pettingzoo()

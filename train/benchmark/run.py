@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from collections.abc import Callable, Iterator
 from functools import lru_cache
 from pathlib import Path
@@ -69,9 +70,16 @@ def _learned_factory(path: str, digest: str) -> Callable:
         import torch
 
         torch.set_num_threads(1)
-    from train.policy import load_learned_policy
+    from train.policy import ModelError, load_learned_policy
+    from train.registry import _digest
 
-    return load_learned_policy(path)
+    # the planning process verified these very bytes (``plan._check_model``), or was told to
+    # trust them; a file changed since is refused
+    if _digest(Path(path)) != digest:
+        raise ModelError(f"{path!r} changed since the benchmark was planned")
+    with warnings.catch_warnings():  # the planning process said so once already
+        warnings.simplefilter("ignore", UserWarning)
+        return load_learned_policy(path, trust=True)
 
 
 def run_job(job: Job) -> dict[str, Any]:
