@@ -8,6 +8,11 @@ import warnings
 
 import pytest
 
+#: The fuzz and property tests' size, times this factor: ``VISFORM_FUZZ_SCALE=50 python -m
+#: pytest tests/test_reliability.py tests/test_qp.py`` is the long run the README reports; the
+#: suite runs at 1.
+FUZZ_SCALE = int(os.environ.get("VISFORM_FUZZ_SCALE", "1"))
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _signing_key(tmp_path_factory):

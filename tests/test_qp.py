@@ -7,6 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
+from conftest import FUZZ_SCALE
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog, nnls
@@ -330,7 +331,7 @@ def single_instance(draw):
     return u0, A, b, lo, lo + width
 
 
-@settings(max_examples=400, deadline=None, database=None)
+@settings(max_examples=400 * FUZZ_SCALE, deadline=None, database=None)
 @given(single_instance())
 def test_exact_single_instances_kkt(instance):
     """Adversarial single instances (zero rows, flat boxes, axis-aligned, exact ties)."""

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import FUZZ_SCALE
 
 from safety.filter import SafetyFilter
 from safety.qp import QPStatus
@@ -618,7 +619,7 @@ def test_fuzzed_batches_never_pass_unusable_input():
     rng = np.random.default_rng(12)
     garbage = np.array([np.nan, np.inf, -np.inf, 1e200, -1e300, 3.0, -7.5])
     touched_total = 0
-    for _ in range(40):
+    for _ in range(40 * FUZZ_SCALE):
         action = rng.uniform(-1, 1, (8, 2, 2))
         o, a = obs.copy(), action.copy()
         touched = np.zeros((8, 2), bool)
@@ -636,7 +637,8 @@ def test_fuzzed_batches_never_pass_unusable_input():
         np.testing.assert_array_equal(res.u_safe[~touched], clean.u_safe[~touched])
         np.testing.assert_array_equal(res.status[~touched], clean.status[~touched])
         touched_total += int(touched.sum())
-    assert touched_total > 80
+    assert touched_total > 80 * FUZZ_SCALE
+    print(f"fuzzed {40 * FUZZ_SCALE} batches, {touched_total} followers touched")
 
 
 # ============================================================================ compile cache
