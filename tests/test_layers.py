@@ -97,3 +97,15 @@ def test_the_check_allows_imports_down_and_relative(tmp_path):
         "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\nimport safety.qp\n"
     )
     assert upward_imports(path, "safety") == []
+
+
+def test_contributing_lists_every_module():
+    """CONTRIBUTING.md's layout names every module of the five packages by its path."""
+    text = (ROOT / "CONTRIBUTING.md").read_text(encoding="utf-8")
+    missing = [
+        str(path.relative_to(ROOT))
+        for pkg in LAYERS
+        for path in sorted((ROOT / pkg).rglob("*.py"))
+        if f"`{path.relative_to(ROOT).as_posix()}`" not in text
+    ]
+    assert not missing, f"CONTRIBUTING.md's layout does not list: {', '.join(missing)}"
