@@ -27,6 +27,7 @@ from visform_env.camera import (
     Intrinsics,
     backproject_jacobian_point,
     backproject_point,
+    project_point,
     rotate_to_body,
 )
 from visform_env.config import ScenarioConfig
@@ -116,10 +117,14 @@ class Track:
     measured: np.ndarray  # (..., 2) the newest frame detected this leader
     tracked: np.ndarray  # (..., 2) detected now, or missed for at most ``coast_frames`` frames
     vel_valid: np.ndarray  # (..., 2) the velocity rests on at least two detections
+    age: np.ndarray  # (..., 2) frames since the last detection (0: seen now, inf: no track)
+    innovation: np.ndarray  # (..., 2, 2) predicted minus observed pixel (NaN: no prediction)
 
 
 #: Prior standard deviation of a newly seen leader's velocity (m/s), Kalman filter.
 VEL_PRIOR_STD = 2.0
+#: The ``smoothing`` weight that makes the two-frame update ``2 w_k - w_{k-1}``.
+EXTRAPOLATE = -1.0
 #: Pixel noise floor (px) so that a noise-free camera still gives a well-posed filter.
 PIXEL_STD_FLOOR = 0.01
 
@@ -127,7 +132,11 @@ PIXEL_STD_FLOOR = 0.01
 class LeaderTracker:
     """Relative positions and leader velocities from successive frames and odometry.
 
-    ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity)
+    ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity),
+    ``"extrapolate"`` (the two-frame velocity extrapolated to the middle of the next step by its
+    change since the previous pair, ``2 w_k - w_{k-1}``: exact to first order for a leader of
+    constant acceleration, at about five times the difference's noise variance; its covariance
+    is left the difference's, so ``shield.robust`` underestimates its noise)
     or ``"kalman"`` (constant-velocity Kalman filter; use it with a noisy camera).
     """
 
@@ -141,13 +150,16 @@ class LeaderTracker:
         accel_std: float = 2.0,
         pixel_var: float = 0.0,
     ):
-        if method not in ("difference", "kalman"):
-            raise ValueError(f"method: expected 'difference' or 'kalman', got {method!r}")
+        if method not in ("difference", "kalman", "extrapolate"):
+            raise ValueError(
+                f"method: expected 'difference', 'kalman' or 'extrapolate', got {method!r}"
+            )
         if not 0.0 <= smoothing < 1.0:
             raise ValueError(f"smoothing: expected a weight in [0, 1), got {smoothing!r}")
         self.model = model
         self.method = method
         self.smoothing = smoothing
+        self._lam = EXTRAPOLATE if method == "extrapolate" else smoothing
         self.coast = np.inf if coast_frames is None else coast_frames
         self.batch_shape = tuple(batch_shape)
         self.pixel_var = max(pixel_var, PIXEL_STD_FLOOR**2)
@@ -159,6 +171,7 @@ class LeaderTracker:
         self._age = np.full(slot, np.inf)  # frames since the last detection
         self._count = np.zeros(slot, dtype=np.int64)  # detections in this track
         self._vel_valid = np.zeros(slot, dtype=bool)
+        self._diff = np.zeros(slot + (2,))  # the last two-frame difference, in F_i now
         # own inputs, newest first: u_hist[j] = u_{k-1-j}
         self._u_hist = np.zeros((model.delay + 1,) + self.batch_shape + (2,))
         self._fresh = np.ones(self.batch_shape, dtype=bool)
@@ -176,6 +189,7 @@ class LeaderTracker:
             self._age.reshape(n, 2),
             self._count.reshape(n, 2),
             self._vel_valid.reshape(n, 2),
+            self._diff.reshape(n, 2, 2),
             self._u_hist.reshape(self.model.delay + 1, n, 2),
             self._fresh.reshape(n),
         )
@@ -219,6 +233,7 @@ class LeaderTracker:
         self._age[m] = np.inf
         self._count[m] = 0
         self._vel_valid[m] = False
+        self._diff[m] = 0.0
         self._u_hist[:, m] = 0.0
         self._fresh[m] = True
 
@@ -230,14 +245,16 @@ class LeaderTracker:
         out_P = np.empty(slot + (4, 4))
         measured, tracked = np.empty(slot, bool), np.empty(slot, bool)
         vel_valid = np.empty(slot, bool)
+        innov = np.empty(slot + (2,))
         _track_kernel(
             _c(meas.pixel, np.float64).reshape(n, 2, 2), _c(meas.seen, np.bool_).reshape(n, 2),
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
             *self._flat,
             model.intr.a_m, model.intr.a_n, model.intr.feature_height, model.dt, model.delay,
-            self.method == "kalman", self.smoothing, float(self.coast), self.q, self.pixel_var,
+            self.method == "kalman", self._lam, float(self.coast), self.q, self.pixel_var,
             out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
-            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2), self._chunks,
+            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2),
+            innov.reshape(n, 2, 2), self._chunks,
         )  # fmt: skip
         return Track(
             rel_body=out_rel,
@@ -246,6 +263,8 @@ class LeaderTracker:
             measured=measured,
             tracked=tracked,
             vel_valid=vel_valid,
+            age=self._age.copy(),
+            innovation=innov,
         )
 
 
@@ -256,11 +275,14 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
 @njit(parallel=True)
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
-    rel, vel, P, age, count, vvalid, u_hist, fresh,
+    rel, vel, P, age, count, vvalid, diff, u_hist, fresh,
     a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
-    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, nchunks,
+    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov, nchunks,
 ):  # fmt: skip
-    """One frame for N followers x 2 slots; state arrays are updated in place."""
+    """One frame for N followers x 2 slots; state arrays are updated in place. ``out_innov``:
+    the previous estimate's prediction of this frame's pixels minus the pixels observed,
+    where a detection meets a track with a known velocity (NaN elsewhere; inf where the
+    prediction is behind the camera)."""
     n = pixel.shape[0]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
         Rz = np.empty((2, 2))
@@ -290,6 +312,13 @@ def _track_kernel(
                 )
                 # the same world velocity, seen from the frame turned by the follower's own turn
                 qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
+                dqx, dqy = rotate_to_body(diff[i, s, 0], diff[i, s, 1], phi)
+                ndx, ndy = dqx, dqy
+                out_innov[i, s, 0] = out_innov[i, s, 1] = math.nan
+                if seen and alive and vvalid[i, s]:
+                    pm, pn, front = project_point(px, py, a_m, a_n, hf)
+                    out_innov[i, s, 0] = pm - pixel[i, s, 0] if front else math.inf
+                    out_innov[i, s, 1] = pn - pixel[i, s, 1] if front else math.inf
                 if kalman or not seen:  # the difference estimate replaces it when seen
                     propagate_covariance(P[i, s], phi, dt, q, Pp)
                 # measurement noise of the back-projected position, from the pixel noise
@@ -327,8 +356,11 @@ def _track_kernel(
                         nvx, nvy = leader_velocity_point(
                             rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm, dt
                         )
+                        ndx, ndy = nvx, nvy
                         if vvalid[i, s] and lam > 0.0:
                             nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
+                        elif vvalid[i, s] and lam < 0.0:  # EXTRAPOLATE: 2 w_k - w_{k-1}
+                            nvx, nvy = 2.0 * nvx - dqx, 2.0 * nvy - dqy
                         # covariance of a two-frame difference (both frames with noise Rz)
                         for r in range(2):
                             for c in range(2):
@@ -352,6 +384,7 @@ def _track_kernel(
                 if tracked:
                     count[i, s] += seen
                     rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
+                    diff[i, s, 0], diff[i, s, 1] = ndx, ndy
                     for r in range(4):
                         for c in range(4):
                             P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
@@ -359,6 +392,7 @@ def _track_kernel(
                 else:
                     count[i, s] = 0
                     rel[i, s, 0] = rel[i, s, 1] = vel[i, s, 0] = vel[i, s, 1] = 0.0
+                    diff[i, s, 0] = diff[i, s, 1] = 0.0
                     for p in range(4):
                         for c in range(4):
                             P[i, s, p, c] = 0.0

@@ -20,15 +20,20 @@ env's ``leaders`` order:
   normalised action [zeros];
 - ``shield_delta`` float: ``||u* - u_hat||`` in physical units [0.0];
 - ``qp_status`` int: a ``safety.qp.QPStatus`` code, 0 optimal, 1 relaxed (the CBF rows were
-  softened), 2 invalid (non-finite input, braking) [0];
+  softened), 2 invalid (non-finite input, braking), 3 coasting (a leader's row rests on dead
+  reckoning), 4 lost (a leader that should be tracked gave no row; the recovery runs) [0];
 - ``slack`` float64 ``(n,)``: the softening of each leader's row [zeros];
 - ``shield_rows`` bool ``(n,)``: the leader gave a CBF row [False];
 - ``leaders_out_of_view`` bool ``(n,)``: the leader gave no row, not being tracked [at reset:
   not detected in the first frame];
 - ``barrier_estimate`` float64 ``(n,)``: h as the follower believes it (0 without a row) [zeros];
-- ``barrier_predicted`` float64 ``(n,)``: h predicted after the step (0 without a row) [zeros].
+- ``barrier_predicted`` float64 ``(n,)``: h predicted after the step (0 without a row) [zeros];
+- ``leaders_coasting``, ``leaders_lost`` int: how many leaders coast / are lost [0];
+- ``assumption_violated`` int: 1 when an innovation left ``[contract]``, so the shield's
+  guarantee did not apply to the step [0].
 
-``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks.
+``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks
+(and its recovery state).
 
 ``GymSafetyShield``: the same around the single-follower Gymnasium env.
 
@@ -91,6 +96,7 @@ class SafetyShield(BaseParallelWrapper):
             self.env.get_state(),
             copy.deepcopy(self.filter.tracker),
             None if self._obs is None else self._obs.copy(),
+            self.filter.contract_state(),
         )
 
     def set_state(self, snapshot: ShieldSnapshot) -> None:
@@ -101,6 +107,7 @@ class SafetyShield(BaseParallelWrapper):
             )
         self.env.set_state(snapshot.env)
         self.filter.tracker = copy.deepcopy(snapshot.tracker)
+        self.filter.set_contract_state(snapshot.contract_state)
         self._obs = None if snapshot.obs is None else snapshot.obs.copy()
 
     def step(self, actions):
@@ -139,6 +146,8 @@ class SafetyShield(BaseParallelWrapper):
         nominal = base.core.input_to_action(res.u_nominal[0]).astype(np.float32)
         action, slack, rows = res.action[0], res.slack[0], res.rows[0]
         h_est, h_pred = res.barrier_est[0], res.barrier_pred[0]
+        coasting, lost = res.coasting[0].sum(axis=-1).tolist(), res.lost[0].sum(axis=-1).tolist()
+        violated = res.assumption_violated[0].tolist()
         for agent, info in infos.items():
             i = base._index[agent]
             slots = self._slot_views[i][0]
@@ -154,6 +163,9 @@ class SafetyShield(BaseParallelWrapper):
                 "leaders_out_of_view": ~gave_row,
                 "barrier_estimate": h_est[i, slots],
                 "barrier_predicted": h_pred[i, slots],
+                "leaders_coasting": coasting[i],
+                "leaders_lost": lost[i],
+                "assumption_violated": int(violated[i]),
             })  # fmt: skip
 
     def _add_reset_infos(self, base, infos: dict) -> None:
@@ -174,17 +186,21 @@ class SafetyShield(BaseParallelWrapper):
                 "leaders_out_of_view": ~seen[i, slots],
                 "barrier_estimate": np.zeros(n),
                 "barrier_predicted": np.zeros(n),
+                "leaders_coasting": 0,
+                "leaders_lost": 0,
+                "assumption_violated": 0,
             })  # fmt: skip
 
 
 @dataclass(frozen=True)
 class ShieldSnapshot:
     """``SafetyShield.get_state()``: the env's snapshot, the filter's tracker, the last
-    observation the filter will read."""
+    observation the filter will read, the filter's recovery and contract state."""
 
     env: Any
     tracker: Any
     obs: np.ndarray | None
+    contract_state: dict[str, np.ndarray]  # SafetyFilter.contract_state()
 
 
 class BatchedSafetyShield:

@@ -149,7 +149,7 @@ BAD_VALUES = [
     ("reward.formation", -1.0, ">= 0"),
     ("reward.visibility", NAN, ">= 0"),
     ("reward.effort", INF, ">= 0"),
-    ("estimator.method", "ekf", "'difference' or 'kalman'"),
+    ("estimator.method", "ekf", "'difference', 'kalman' or 'extrapolate'"),
     ("estimator.smoothing", 1.0, "[0, 1)"),
     ("estimator.smoothing", -0.5, "[0, 1)"),
     ("estimator.accel_std", 0.0, "> 0"),
