@@ -39,7 +39,7 @@ from visform_env.dynamics import (
     predict_point,
     propagate_covariance,
 )
-from visform_env.jit import chunk_count, njit, prange
+from visform_env.jit import chunk_count, chunked, njit, prange
 
 
 @dataclass(frozen=True)
@@ -251,7 +251,7 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=dtype)
 
 
-@njit(parallel=True)
+@chunked
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
     rel, vel, P, age, count, vvalid, u_hist, fresh,

@@ -41,7 +41,7 @@ from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.dynamics import input_to_action_point, step_terms
-from visform_env.jit import chunk_count, njit, prange
+from visform_env.jit import chunk_count, chunked, njit, prange
 
 
 @dataclass(frozen=True)
@@ -388,7 +388,7 @@ def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, acti
             h_est[i, s] = 0.0
 
 
-@njit(parallel=True)
+@chunked
 def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
                    k, dt, cbf_rate, margin, robust, discrete, iterations, slack_weight, tol, ftol,
                    r, wv, act, target, A, rhs, hp, best,

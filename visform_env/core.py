@@ -34,7 +34,7 @@ from visform_env.dynamics import (
     wrap_angle,
 )
 from visform_env.image import true_barrier, true_barrier_point
-from visform_env.jit import chunk_count, njit, prange
+from visform_env.jit import chunk_count, chunked, njit, prange
 from visform_env.trajectories import leader_state
 
 #: Per slot: m/a, n/b, visible flag, desired distance (m); then the own last (v, omega),
@@ -317,7 +317,7 @@ class FormationCore(DrivenMixin):
 # ----------------------------------------------------------------------------- kernels
 
 
-@njit(parallel=True)
+@chunked
 def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last, nchunks):
     """Normalised actions (clipped) to (v, omega), then eq. (1) exactly, for every follower.
     (Parallel kernels take numbers and arrays only: numba's parallel loops cannot pass a
@@ -338,7 +338,7 @@ def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_las
                 u_last[b, f, 0], u_last[b, f, 1] = v, w
 
 
-@njit(parallel=True)
+@chunked
 def _sense_kernel(poses, followers, slot_leaders, slot_mask, slot_distance,
                   a_m, a_n, hf, a, b_img, k, rel, pixel, visible, barrier, ferr,
                   nchunks):  # fmt: skip

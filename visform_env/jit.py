@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
+import time
+import types
 from functools import partial
 from pathlib import Path
 
@@ -37,6 +40,50 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
 
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
+from numba.core import event as _event  # noqa: E402
+
+#: the folder numba caches compiled kernels in
+CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
+#: no compiled kernel on disk for these sources at import: the first kernel call compiles
+COLD_CACHE = not CACHE_DIR.is_dir() or next(CACHE_DIR.rglob("*.nbi"), None) is None
+#: what compiling everything a ``visform reproduce`` runs took from an empty cache (measured
+#: on 2 shared cores, ``visform bench``'s ``compile`` figures); announced on a cold cache
+FIRST_RUN_COMPILE_S = 60
+
+
+class CompileWatch(_event.Listener):
+    """Times numba's compilations (cache misses only: a kernel loaded from the disk cache is
+    no ``numba:compile`` event) and, on a cold cache, says so on stderr before the first one
+    instead of leaving a progress bar at 0 for a minute."""
+
+    def __init__(self, announce: bool):
+        self.announce = announce
+        self.log: list[tuple[str, float]] = []  # (kernel, seconds), outermost compiles only
+        self._depth, self._t0 = 0, 0.0
+
+    def on_start(self, event) -> None:
+        if self._depth == 0:
+            if self.announce:
+                self.announce = False
+                print(f"visform: compiling kernels (first run only, about {FIRST_RUN_COMPILE_S}"
+                      f" s; cached in {CACHE_DIR})", file=sys.stderr, flush=True)  # fmt: skip
+            self._t0 = time.perf_counter()
+        self._depth += 1
+
+    def on_end(self, event) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            name = getattr(event.data["dispatcher"], "__qualname__", "?")
+            self.log.append((name, time.perf_counter() - self._t0))
+
+    @property
+    def seconds(self) -> float:
+        """Time spent compiling in this process so far."""
+        return sum(t for _, t in self.log)
+
+
+COMPILES = CompileWatch(announce=COLD_CACHE)
+_event.register("numba:compile", COMPILES)
 
 #: the TBB library of the ``tbb`` wheel, by platform (the wheel ships it as a plain file)
 _TBB_LIBRARY = {"linux": "libtbb.so.12", "darwin": "libtbb.12.dylib"}
@@ -84,7 +131,9 @@ njit = partial(numba.njit, cache=True, nogil=True, fastmath=False)
 
 prange = numba.prange
 
-#: Below this many items a kernel runs in one chunk: waking the other threads costs more.
+#: Below this many items a kernel runs in one chunk, in the calling thread (``chunked``): waking
+#: the other threads costs more. Measured on 2 cores (``visform bench``'s crossover figures):
+#: the filter kernel breaks even with 2 chunks at about 256 followers.
 PARALLEL_MIN = 256
 
 
@@ -94,3 +143,32 @@ def chunk_count(n: int) -> int:
     if n < PARALLEL_MIN:
         return 1
     return min(n, 8 * numba.get_num_threads())
+
+
+class ChunkedKernel:
+    """A kernel compiled twice from one source: ``parallel`` (its ``prange`` over chunks on the
+    thread pool) and ``serial`` (``prange`` as ``range``, in the calling thread). A call whose
+    last argument, the chunk count, is 1 runs the serial one: even a one-chunk parallel launch
+    goes through the pool, and a single env's tiny kernels then cost what waking an idle core
+    costs (4x between an idle and a busy machine here), not what their maths costs."""
+
+    def __init__(self, fn: types.FunctionType):
+        self.py_func = fn
+        self.parallel = njit(parallel=True)(fn)
+        # a distinct function object and name: numba keys its disk cache on the qualified
+        # name, so the two compilations of one source would otherwise overwrite each other
+        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_serial",
+                                  fn.__defaults__, fn.__closure__)  # fmt: skip
+        twin.__qualname__ = fn.__qualname__ + "_serial"
+        twin.__module__, twin.__doc__ = fn.__module__, fn.__doc__
+        self.serial = njit(twin)
+        self.__doc__, self.__name__ = fn.__doc__, fn.__name__
+
+    def __call__(self, *args):
+        return (self.serial if args[-1] == 1 else self.parallel)(*args)
+
+
+def chunked(fn: types.FunctionType) -> ChunkedKernel:
+    """``njit(parallel=True)`` for a kernel whose last argument is its chunk count
+    (``chunk_count``), with a serial twin for one chunk (``ChunkedKernel``)."""
+    return ChunkedKernel(fn)
