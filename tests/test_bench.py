@@ -228,8 +228,8 @@ def _result() -> dict:
             "single_steps_per_s": {"bare": 8000.0, "shield": 2000.0},  # 2000 / 1000 = 2
             "batched_follower_steps_per_s": {
                 "64": {"bare": 1e6, "shield": 5e5},
-                "4096": {"bare": 4e6, "shield": 2e6},
-                "16384": {"bare": 8e6, "shield": 4e6},  # 4096 is the reference, not the max
+                "4096": {"bare": 8e6, "shield": 4e6},
+                "16384": {"bare": 16e6, "shield": 8e6},  # 4096 is the reference, not the max
             },
             "bytes_per_copy_robot": {"64": 400.0, "4096": 100.0, "16384": 200.0},  # 200/100
         },
@@ -237,7 +237,7 @@ def _result() -> dict:
             "mpe2": {"package": "mpe2", "version": "1.2.0", "scenario": "simple_spread_v4",
                      "steps_per_s": 1000.0},
             "vmas": {"package": "vmas", "version": "1.5.2", "scenario": "simple_spread",
-                     "device": "cpu", "num_envs": 1024, "agent_steps_per_s": 1e6},  # 2e6/1e6
+                     "device": "cpu", "num_envs": 1024, "agent_steps_per_s": 2e6},  # 4e6/2e6
         },  # fmt: skip
         "training": {
             "batched": {"steps_per_s": 3000.0, "env_share": 0.1},
@@ -267,7 +267,7 @@ def test_targets_at_their_thresholds():
     assert t["qp_us_batched_n_ge_1024"]["value"] == 0.5
     assert t["single_shield_vs_mpe2"]["value"] == 2.0
     assert t["batched_shield_follower_steps_per_s"]["B"] == 4096
-    assert t["batched_shield_follower_steps_per_s"]["value"] == 2e6
+    assert t["batched_shield_follower_steps_per_s"]["value"] == 4e6
     assert t["batched_shield_vs_vmas"]["value"] == 2.0
     assert t["memory_linear"]["ratio"] == 2.0
     assert t["env_share_of_training"]["value"] == 0.1
@@ -282,9 +282,9 @@ def test_targets_at_their_thresholds():
         ("qp/qpsolvers_clarabel_us", 49.9, {"qp_speedup_vs_qpsolvers_clarabel"}),
         ("qp/exact_batched_us/4096", 0.51, {"qp_us_batched_n_ge_1024"}),  # the worst size counts
         ("env/single_steps_per_s/shield", 1999.0, {"single_shield_vs_mpe2"}),
-        ("env/batched_follower_steps_per_s/4096/shield", 1.99e6,
+        ("env/batched_follower_steps_per_s/4096/shield", 3.99e6,
          {"batched_shield_follower_steps_per_s", "batched_shield_vs_vmas"}),
-        ("peers/vmas/agent_steps_per_s", 1.01e6, {"batched_shield_vs_vmas"}),
+        ("peers/vmas/agent_steps_per_s", 2.01e6, {"batched_shield_vs_vmas"}),
         ("env/bytes_per_copy_robot/16384", 201.0, {"memory_linear"}),
         ("env/bytes_per_copy_robot/16384", 49.0, {"memory_linear"}),
         ("training/batched/env_share", 0.2, {"env_share_of_training"}),  # strictly below 0.2
@@ -314,14 +314,14 @@ def test_targets_without_the_peers():
 
 def test_targets_fall_back_to_the_largest_size():
     res = _with(_result(), "qp/exact_batched_us", {"1": 4.0, "64": 0.25})
-    rates = {"64": {"bare": 1e6, "shield": 5e5}, "256": {"bare": 1e6, "shield": 3e6}}
+    rates = {"64": {"bare": 1e6, "shield": 5e5}, "256": {"bare": 1e6, "shield": 5e6}}
     res = _with(res, "env/batched_follower_steps_per_s", rates)
     t = targets(res, BenchSpec.make(True))
     assert t["qp_speedup_vs_qpsolvers_clarabel"]["value"] == 200.0  # 50 / 0.25 (N = 64)
     assert math.isnan(t["qp_us_batched_n_ge_1024"]["value"])  # nothing >= 1024 measured
     assert t["qp_us_batched_n_ge_1024"]["met"] is False
     assert t["batched_shield_follower_steps_per_s"]["B"] == 256
-    assert t["batched_shield_follower_steps_per_s"]["value"] == 3e6
+    assert t["batched_shield_follower_steps_per_s"]["value"] == 5e6
     assert all("quick mode" in e["note"] for e in t.values())
     assert all(isinstance(e["met"], bool) for e in t.values())
 
@@ -334,7 +334,7 @@ def test_format_table_reads_a_result():
     assert "NOT met" in table and "env_share_of_training" in table
     assert "x3.00" in table
     assert "mpe2 1.2.0 simple_spread_v4 1,000 steps/s" in table
-    assert "vmas 1.5.2 simple_spread 1,000,000 agent-steps/s" in table
+    assert "vmas 1.5.2 simple_spread 2,000,000 agent-steps/s" in table
 
 
 # ----------------------------------------------------------------------------- QP instances

@@ -142,7 +142,7 @@ def _clarabel_direct(u, A, b, lb, ub, repeats: int) -> float:
 # ----------------------------------------------------------------------------- envs
 
 
-def _single_env_rate(shield: bool, repeats: int, n: int = 400) -> float:
+def _single_env(shield: bool):
     import visform_env
     from safety.shield import SafetyShield
 
@@ -153,7 +153,41 @@ def _single_env_rate(shield: bool, repeats: int, n: int = 400) -> float:
     rng = np.random.default_rng(0)
     acts = [{a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.possible_agents}
             for _ in range(64)]  # fmt: skip
+    return env, acts
+
+
+def _single_env_rate(shield: bool, repeats: int, n: int = 400) -> float:
+    env, acts = _single_env(shield)
     return _parallel_env_rate(env, acts, repeats, n)
+
+
+def _single_env_core_us(shield: bool, n: int = 2000) -> float:
+    """Core (CPU) microseconds per step of the single env, all threads counted: what a step
+    costs whatever else the machine runs."""
+    env, acts = _single_env(shield)
+    for k in range(50):
+        env.step(acts[k % len(acts)]) if env.agents else env.reset()
+    t0 = time.process_time()
+    for k in range(n):
+        if not env.agents:
+            env.reset()
+        env.step(acts[k % len(acts)])
+    return (time.process_time() - t0) / n * 1e6
+
+
+@contextmanager
+def _busy_core():
+    """A spinning process beside the measurement (the "busy machine" figures)."""
+    import subprocess
+    import sys
+
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.2)  # let it start spinning
+        yield
+    finally:
+        spin.kill()
+        spin.wait()
 
 
 def _parallel_env_rate(env, acts: list[dict], repeats: int, n: int) -> float:
@@ -171,14 +205,18 @@ def _parallel_env_rate(env, acts: list[dict], repeats: int, n: int) -> float:
     return n / _median_time(run, repeats)
 
 
-def _batched_rate(B: int, shield: bool, repeats: int) -> float:
+def _batched_env(B: int, shield: bool):
     from safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     env = with_shield(BatchedFormationEnv(SCENARIO, B), shield)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    acts = rng.uniform(-1, 1, size=(8, B, env.n_followers, 2))
+    return env, rng.uniform(-1, 1, size=(8, B, env.n_followers, 2))
+
+
+def _batched_rate(B: int, shield: bool, repeats: int) -> float:
+    env, acts = _batched_env(B, shield)
     state = {"k": 0}
 
     def run():
@@ -186,6 +224,46 @@ def _batched_rate(B: int, shield: bool, repeats: int) -> float:
         state["k"] += 1
 
     return B * env.n_followers / _median_time(run, repeats)
+
+
+def _batched_core_ns(B: int, shield: bool, n: int = 20) -> float:
+    """Core (CPU, all threads) nanoseconds per follower-step of the batched env."""
+    env, acts = _batched_env(B, shield)
+    env.step(acts[0])
+    t0 = time.process_time()
+    for k in range(n):
+        env.step(acts[k % 8])
+    return (time.process_time() - t0) / (n * B * env.n_followers) * 1e9
+
+
+@contextmanager
+def _parallel_min(value: int):
+    """Kernels built inside split into chunks from ``value`` items on (``jit.PARALLEL_MIN``)."""
+    import visform_env.jit as jit
+
+    old, jit.PARALLEL_MIN = jit.PARALLEL_MIN, value
+    try:
+        yield
+    finally:
+        jit.PARALLEL_MIN = old
+
+
+def bench_crossover(spec: BenchSpec) -> dict[str, Any]:
+    """The batched env behind the shield with every kernel in one serial chunk against split
+    over the threads, by B: where the threads start to pay (``jit.PARALLEL_MIN``)."""
+    from visform_env.jit import PARALLEL_MIN
+
+    sizes = (16, 64, 256) if spec.quick else (16, 32, 64, 128, 256, 512, 1024)
+    rates: dict[str, dict[str, float]] = {}
+    for B in sizes:
+        with _parallel_min(1 << 62):
+            serial = _batched_rate(B, True, spec.repeats)
+        with _parallel_min(1):
+            parallel = _batched_rate(B, True, spec.repeats)
+        rates[str(B)] = {"serial": serial, "parallel": parallel}
+    wins = [int(B) for B, r in rates.items() if r["parallel"] > r["serial"]]
+    return {"follower_steps_per_s": rates, "parallel_min": PARALLEL_MIN,
+            "first_B_parallel_wins": min(wins) if wins else None}  # fmt: skip
 
 
 def _traced_peak(B: int, shield: bool) -> int:
@@ -214,6 +292,15 @@ def bench_envs(spec: BenchSpec) -> dict[str, Any]:
         "bare": _single_env_rate(False, spec.repeats),
         "shield": _single_env_rate(True, spec.repeats),
     }
+    with _busy_core():
+        out["single_steps_per_s_busy"] = {
+            "bare": _single_env_rate(False, spec.repeats),
+            "shield": _single_env_rate(True, spec.repeats),
+        }
+    out["single_core_us_per_step"] = {
+        "bare": _single_env_core_us(False, 500 if spec.quick else 2000),
+        "shield": _single_env_core_us(True, 500 if spec.quick else 2000),
+    }
     batched = {}
     for B in spec.batch_sizes:
         batched[str(B)] = {
@@ -221,6 +308,10 @@ def bench_envs(spec: BenchSpec) -> dict[str, Any]:
             "shield": _batched_rate(B, True, spec.repeats),
         }
     out["batched_follower_steps_per_s"] = batched
+    ref = 4096 if 4096 in spec.batch_sizes else max(spec.batch_sizes)
+    out["batched_core_ns_per_follower_step"] = {
+        "B": ref, "bare": _batched_core_ns(ref, False), "shield": _batched_core_ns(ref, True)}
+    out["crossover"] = bench_crossover(spec)
     mem = {str(B): _traced_peak(B, True) for B in spec.batch_sizes}
     out["peak_bytes_shield"] = mem
     out["bytes_per_copy_robot"] = {k: v / (int(k) * robots) for k, v in mem.items()}
@@ -339,6 +430,58 @@ def bench_vmas(repeats: int, num_envs: int = 1024) -> dict[str, Any] | None:
     return _measured(peer, "agent_steps_per_s", measure)
 
 
+# ----------------------------------------------------------------------------- compile
+
+#: what a first run compiles: the single env behind the shield (the kernels' serial twins) and
+#: the batched one above ``PARALLEL_MIN`` (the parallel ones)
+_COMPILE_RUN = """
+import json, time
+t0 = time.perf_counter()
+import numpy as np
+import visform_env, visform_env.jit as jit
+from safety.shield import SafetyShield, with_shield
+from visform_env.batched import BatchedFormationEnv
+env = SafetyShield(visform_env.parallel_env("paper_triangle"))
+env.reset(seed=0)
+for _ in range(3):
+    env.step({a: np.zeros(2, np.float32) for a in env.agents})
+single = time.perf_counter() - t0
+benv = with_shield(BatchedFormationEnv("paper_triangle", 2 * jit.PARALLEL_MIN), True)
+benv.reset(seed=0)
+for _ in range(3):
+    benv.step(np.zeros((2 * jit.PARALLEL_MIN, 2, 2)))
+print(json.dumps({"cold_cache": jit.COLD_CACHE, "wall_s": time.perf_counter() - t0,
+                  "single_wall_s": single, "cpu_s": time.process_time(),
+                  "compile_s": jit.COMPILES.seconds, "compiles": len(jit.COMPILES.log),
+                  "slowest": sorted(jit.COMPILES.log, key=lambda x: -x[1])[:6]}))
+"""
+
+
+def bench_compile(spec: BenchSpec) -> dict[str, Any]:
+    """The first run's compile time: the same small run in a fresh process on an empty numba
+    cache, then again on the cache it left. Skipped in quick mode (a minute of CPU)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    if spec.quick:
+        return {"measured": False, "note": "quick mode: not measured"}
+    root = Path(__file__).resolve().parent.parent
+    out: dict[str, Any] = {"measured": True}
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": str(root)}
+        for name in ("cold", "warm"):
+            r = subprocess.run([sys.executable, "-c", _COMPILE_RUN], capture_output=True,
+                               text=True, env=env, cwd=root, timeout=1800)  # fmt: skip
+            if r.returncode != 0:
+                raise RuntimeError(f"compile run ({name}) failed: {r.stderr[-2000:]}")
+            out[name] = json.loads(r.stdout.strip().splitlines()[-1])
+    out["cold_over_warm_wall"] = out["cold"]["wall_s"] / out["warm"]["wall_s"]
+    return out
+
+
 # ----------------------------------------------------------------------------- training
 
 
@@ -404,6 +547,8 @@ def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] =
         "mpe2": bench_mpe2(spec.repeats),
         "vmas": bench_vmas(spec.repeats, 256 if spec.quick else 1024),
     }
+    log("first-run compile ...")
+    res["compile"] = bench_compile(spec)
     log("PPO training ...")
     res["training"] = bench_training(spec)
     res["machine"]["threading_layer"] = numba.threading_layer()  # known once a kernel ran
@@ -438,8 +583,8 @@ def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
     out["batched_shield_follower_steps_per_s"] = {
         "B": int(key),
         "value": rate,
-        "target": ">= 2e6",
-        "met": rate >= 2e6,
+        "target": ">= 4e6",
+        "met": rate >= 4e6,
     }
     vmas = peers["vmas"]
     vr = rate / vmas["agent_steps_per_s"] if vmas else math.nan
@@ -478,15 +623,41 @@ def format_table(res: dict) -> str:
     s = env["single_steps_per_s"]
     lines.append(f"  PettingZoo env                {s['bare']:12,.0f}   behind shield "
                  f"{s['shield']:12,.0f}")  # fmt: skip
+    if "single_steps_per_s_busy" in env:
+        s = env["single_steps_per_s_busy"]
+        lines.append(f"  ... a busy core beside it     {s['bare']:12,.0f}   behind shield "
+                     f"{s['shield']:12,.0f}")  # fmt: skip
+    if "single_core_us_per_step" in env:
+        c = env["single_core_us_per_step"]
+        lines.append(f"  core us per step              {c['bare']:12.1f}   behind shield "
+                     f"{c['shield']:12.1f}")  # fmt: skip
     lines.append("  batched, follower-steps/s:")
     for B, r in env["batched_follower_steps_per_s"].items():
         lines.append(f"    B={B:<6} bare {r['bare']:14,.0f}   shield {r['shield']:14,.0f}")
+    if "batched_core_ns_per_follower_step" in env:
+        c = env["batched_core_ns_per_follower_step"]
+        lines.append(f"  core ns per follower-step at B={c['B']}: bare {c['bare']:.0f}, "
+                     f"shield {c['shield']:.0f}")  # fmt: skip
+    if "crossover" in env:
+        x = env["crossover"]
+        lines.append("  behind the shield, one serial chunk vs split over the threads:")
+        for B, r in x["follower_steps_per_s"].items():
+            lines.append(f"    B={B:<6} serial {r['serial']:12,.0f}   parallel "
+                         f"{r['parallel']:12,.0f}")  # fmt: skip
+        lines.append(f"    threads first win at B={x['first_B_parallel_wins']} "
+                     f"(PARALLEL_MIN {x['parallel_min']} followers)")  # fmt: skip
     mpe, vmas = peers["mpe2"], peers["vmas"]
     lines.append("\npeers: " + "; ".join([
         f"{_peer_name(mpe)} {mpe['steps_per_s']:,.0f} steps/s" if mpe else _peer_name(mpe, "mpe2"),
         f"{_peer_name(vmas)} {vmas['agent_steps_per_s']:,.0f} agent-steps/s ({vmas['num_envs']} "
         "envs, CPU)" if vmas else _peer_name(vmas, "vmas"),
     ]))  # fmt: skip
+    comp = res.get("compile", {})
+    if comp.get("measured"):
+        c, w = comp["cold"], comp["warm"]
+        lines.append(f"\nfirst run (empty numba cache): {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f}"
+                     f" s CPU, {c['compile_s']:.1f} s compiling {c['compiles']} kernels; warm "
+                     f"{w['wall_s']:.1f} s wall (x{comp['cold_over_warm_wall']:.1f})")  # fmt: skip
     b, p = tr["batched"], tr["per_env"]
     lines.append(f"\nPPO: batched {b['steps_per_s']:,.0f} steps/s (env {b['env_share']:.0%} of "
                  f"time), per-env {p['steps_per_s']:,.0f} steps/s (env {p['env_share']:.0%}); "
