@@ -244,6 +244,9 @@ class FormationEnv(ParallelEnv, EzPickle):
         """Check an action dict and return it as ``(F, 2)`` in ``possible_agents`` order."""
         if not isinstance(actions, Mapping):
             raise TypeError(f"actions: expected a dict agent -> action, got {type(actions)}")
+        fast = self._validate_fast(actions)
+        if fast is not None:
+            return fast
         unknown = [a for a in actions if a not in self._index]
         if unknown:
             raise ValueError(f"actions for unknown agent(s) {unknown}; agents are {self.agents}")
@@ -266,6 +269,23 @@ class FormationEnv(ParallelEnv, EzPickle):
                 raise ValueError(f"action for {agent}: expected finite values, got {arr.tolist()}")
             out[self._index[agent]] = arr
         return out
+
+    def _validate_fast(self, actions: Mapping[str, Any]) -> np.ndarray | None:
+        """``validate_actions`` for the common case, checked in one pass: a numpy array of two
+        finite reals for every agent. None when anything differs; the full check then names
+        what is wrong."""
+        order = self.possible_agents
+        if len(actions) != len(order):
+            return None
+        try:
+            acts = [actions[a] for a in order]
+        except KeyError:
+            return None
+        for act in acts:
+            if type(act) is not np.ndarray or act.shape != (2,) or act.dtype.kind not in "fiu":
+                return None
+        out = np.array(acts, dtype=np.float64)
+        return out if np.isfinite(out).all() else None
 
     def _observations(self) -> dict[str, np.ndarray]:
         obs = self.core.observe(self.state_)[0]
