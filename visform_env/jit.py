@@ -46,9 +46,10 @@ from numba.core import event as _event  # noqa: E402
 CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
 #: no compiled kernel on disk for these sources at import: the first kernel call compiles
 COLD_CACHE = not CACHE_DIR.is_dir() or next(CACHE_DIR.rglob("*.nbi"), None) is None
-#: what compiling everything a ``visform reproduce`` runs took from an empty cache (measured
-#: on 2 shared cores, ``visform bench``'s ``compile`` figures); announced on a cold cache
-FIRST_RUN_COMPILE_S = 60
+#: CPU seconds a first run spends compiling, as announced on a cold cache: measured on 2 cores
+#: (41 s of CPU for the single and the batched env behind the shield from an empty cache, and
+#: 41 s against 8 s warm for ``visform reproduce``; ``visform bench``'s ``compile`` figures)
+FIRST_RUN_COMPILE_S = 40
 
 
 class CompileWatch(_event.Listener):
