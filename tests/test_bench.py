@@ -389,3 +389,27 @@ def test_cli_bench_quick_runs_the_quick_spec(tmp_path, monkeypatch):
     assert "table" in res.stdout and f"wrote {tmp_path}/bench.json" in res.stdout
     res = CliRunner().invoke(app, ["bench", "--out", str(tmp_path)])
     assert res.exit_code == 0 and seen["spec"] == BenchSpec()
+
+
+# ----------------------------------------------------------------------------- README
+
+
+def test_update_readme_replaces_only_the_generated_block(tmp_path):
+    res = _result()
+    res["targets"] = targets(res, FULL)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{bench.README_BEGIN}\nold figures\n{bench.README_END}\nafter\n")
+    bench.update_readme(res, readme)
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("after\n")
+    assert "old figures" not in text
+    assert "mpe2 1.2.0 simple_spread_v4 1,000 steps/s" in text and "targets:" in text
+    bench.update_readme(res, readme)  # idempotent: the block is found again
+    assert readme.read_text() == text
+
+
+def test_update_readme_without_the_block_names_the_markers(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text("no block here\n")
+    with pytest.raises(ValueError, match="no generated bench block"):
+        bench.update_readme(_result(), readme)

@@ -669,3 +669,31 @@ def format_table(res: dict) -> str:
         lines.append(f"  {'met' if t['met'] else 'NOT met':8} {name:40} {shown} "
                      f"(target {t['target']})")  # fmt: skip
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- README
+
+#: the README's generated block lies between these lines
+README_BEGIN = "<!-- visform bench: generated from docs/bench/bench.json, do not edit -->"
+README_END = "<!-- end of visform bench -->"
+
+
+def readme_block(res: dict) -> str:
+    """The README's performance figures from a bench result: the table and whether each
+    target is met."""
+    lines = [README_BEGIN, "", "```", format_table(res).strip("\n"), "```", "", README_END]
+    return "\n".join(lines)
+
+
+def update_readme(res: dict, readme: str | Path) -> None:
+    """Replace the generated block of ``readme`` with this result's (written atomically)."""
+    from visform_env.io import write_text
+
+    path = Path(readme)
+    text = path.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        raise ValueError(f"{path}: no generated bench block (the lines {README_BEGIN!r} and "
+                         f"{README_END!r}) to replace")  # fmt: skip
+    head, rest = text.split(README_BEGIN, 1)
+    tail = rest.split(README_END, 1)[1]
+    write_text(path, head + readme_block(res) + tail)

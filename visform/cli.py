@@ -404,15 +404,20 @@ def benchmark(
 def bench(
     quick: Annotated[bool, typer.Option(help="small sizes (for tests), not the targets")] = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/bench"),
+    readme: Annotated[
+        Path | None, typer.Option(help="also regenerate this README's performance figures")
+    ] = None,
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, PeerError, run_bench
+    from train.bench import BenchSpec, PeerError, run_bench, update_readme
 
     try:
-        run_bench(BenchSpec.make(quick), out, log=typer.echo)
-    except PeerError as e:
+        res = run_bench(BenchSpec.make(quick), out, log=typer.echo)
+        if readme is not None:
+            update_readme(res, readme)
+    except (PeerError, ValueError) as e:
         _fail(str(e))
-    typer.echo(f"wrote {out}/bench.json")
+    typer.echo(f"wrote {out}/bench.json" + (f" and {readme}'s figures" if readme else ""))
 
 
 def main() -> None:
