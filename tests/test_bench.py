@@ -152,6 +152,7 @@ def test_older_mpe2_is_measured_on_v3(monkeypatch):
 
     v3 = types.ModuleType("mpe2.simple_spread_v3")
     monkeypatch.setattr(bench, "_parallel_env_rate", lambda env, acts, repeats, n: 1234.0)
+    monkeypatch.setattr(bench, "_parallel_env_core_us", lambda env, acts, n: 500.0)
 
     class _Env:
         possible_agents = ["agent_0"]
@@ -168,7 +169,7 @@ def test_older_mpe2_is_measured_on_v3(monkeypatch):
     _fake_mpe2(monkeypatch, "1.0.1", {"simple_spread_v3": v3})
     peer = bench.bench_mpe2(repeats=1)
     assert peer == {"package": "mpe2", "version": "1.0.1", "scenario": "simple_spread_v3",
-                    "steps_per_s": 1234.0}  # fmt: skip
+                    "steps_per_s": 1234.0, "core_us_per_step": 500.0}  # fmt: skip
 
 
 def test_an_installed_peer_that_fails_is_an_error_naming_it(monkeypatch):

@@ -162,9 +162,13 @@ def _single_env_rate(shield: bool, repeats: int, n: int = 400) -> float:
 
 
 def _single_env_core_us(shield: bool, n: int = 2000) -> float:
-    """Core (CPU) microseconds per step of the single env, all threads counted: what a step
-    costs whatever else the machine runs."""
     env, acts = _single_env(shield)
+    return _parallel_env_core_us(env, acts, n)
+
+
+def _parallel_env_core_us(env, acts: list[dict], n: int) -> float:
+    """Core (CPU, all threads) microseconds per step of a PettingZoo parallel env, through the
+    loop of ``_parallel_env_rate``: what a step costs whatever else the machine runs."""
     for k in range(50):
         env.step(acts[k % len(acts)]) if env.agents else env.reset()
     t0 = time.process_time()
@@ -396,10 +400,13 @@ def bench_mpe2(repeats: int, n: int = 400) -> dict[str, Any] | None:
         acts = [{a: env.action_space(a).sample() for a in env.possible_agents}
                 for _ in range(64)]  # fmt: skip
         with _quiet():
-            return _parallel_env_rate(env, acts, repeats, n)
+            rate = _parallel_env_rate(env, acts, repeats, n)
+            core["us"] = _parallel_env_core_us(env, acts, 2000)
+        return rate
 
+    core: dict[str, float] = {}
     peer = {"package": "mpe2", "version": _installed_version("mpe2"), "scenario": name}
-    return _measured(peer, "steps_per_s", measure)
+    return {**_measured(peer, "steps_per_s", measure), "core_us_per_step": core["us"]}
 
 
 def bench_vmas(repeats: int, num_envs: int = 1024) -> dict[str, Any] | None:
@@ -647,6 +654,11 @@ def format_table(res: dict) -> str:
         lines.append(f"    threads first win at B={x['first_B_parallel_wins']} "
                      f"(PARALLEL_MIN {x['parallel_min']} followers)")  # fmt: skip
     mpe, vmas = peers["mpe2"], peers["vmas"]
+    if mpe and "core_us_per_step" in mpe and "single_core_us_per_step" in env:
+        lines.append(f"  core time behind the shield vs {_peer_name(mpe)}: "
+                     f"{env['single_core_us_per_step']['shield']:.1f} vs "
+                     f"{mpe['core_us_per_step']:.1f} us per step (x"
+                     f"{mpe['core_us_per_step'] / env['single_core_us_per_step']['shield']:.2f})")
     lines.append("\npeers: " + "; ".join([
         f"{_peer_name(mpe)} {mpe['steps_per_s']:,.0f} steps/s" if mpe else _peer_name(mpe, "mpe2"),
         f"{_peer_name(vmas)} {vmas['agent_steps_per_s']:,.0f} agent-steps/s ({vmas['num_envs']} "
