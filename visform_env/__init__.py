@@ -12,6 +12,9 @@ from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load
 # ``env()`` factory below, which PettingZoo's tools call
 from visform_env.parallel import FormationEnv
 
+#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
+__visform__ = True
+
 __all__ = [
     "ConfigError",
     "FormationEnv",
