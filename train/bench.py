@@ -627,17 +627,12 @@ def format_table(res: dict) -> str:
     lines.append(f"  qpsolvers + Clarabel          {qp['qpsolvers_clarabel_us']:10.1f}")
     lines.append(f"  Clarabel direct, updates      {qp['clarabel_direct_us']:10.1f}")
     lines.append(f"\n{env['scenario']} ({env['followers']} followers), steps per second:")
-    s = env["single_steps_per_s"]
-    lines.append(f"  PettingZoo env                {s['bare']:12,.0f}   behind shield "
-                 f"{s['shield']:12,.0f}")  # fmt: skip
-    if "single_steps_per_s_busy" in env:
-        s = env["single_steps_per_s_busy"]
-        lines.append(f"  ... a busy core beside it     {s['bare']:12,.0f}   behind shield "
-                     f"{s['shield']:12,.0f}")  # fmt: skip
-    if "single_core_us_per_step" in env:
-        c = env["single_core_us_per_step"]
-        lines.append(f"  core us per step              {c['bare']:12.1f}   behind shield "
-                     f"{c['shield']:12.1f}")  # fmt: skip
+    for key, label, fmt in (("single_steps_per_s", "PettingZoo env", ",.0f"),
+                            ("single_steps_per_s_busy", "... a busy core beside it", ",.0f"),
+                            ("single_core_us_per_step", "core us per step", ".1f")):  # fmt: skip
+        if key in env:
+            s = env[key]
+            lines.append(f"  {label:<28}{s['bare']:12{fmt}}   behind shield {s['shield']:12{fmt}}")
     lines.append("  batched, follower-steps/s:")
     for B, r in env["batched_follower_steps_per_s"].items():
         lines.append(f"    B={B:<6} bare {r['bare']:14,.0f}   shield {r['shield']:14,.0f}")
