@@ -69,3 +69,47 @@ def test_two_threads_may_step_batched_envs_at_once():
         print("ok")
     """)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+
+
+def test_one_chunk_runs_the_serial_twin_with_the_parallel_numbers():
+    import numpy as np
+
+    from visform_env import core
+    from visform_env.jit import ChunkedKernel
+
+    kernel = core._advance_kernel
+    assert isinstance(kernel, ChunkedKernel)
+    rng = np.random.default_rng(0)
+    B, followers, lower, upper = 64, np.array([1, 2]), np.array([-1.0, -2.0]), np.array([1.0, 2.0])
+    poses, action = rng.normal(size=(B, 3, 3)), rng.uniform(-1.2, 1.2, size=(B, 2, 2))
+
+    def advance(nchunks):
+        out = poses.copy(), np.zeros((B, 3, 2)), np.zeros((B, 2, 2))
+        kernel(out[0], action, followers, lower, upper, 0.1, out[1], out[2], nchunks)
+        return out
+
+    for one, split in zip(advance(1), advance(4), strict=True):
+        np.testing.assert_array_equal(one, split)
+    calls, serial = [], kernel.serial
+    kernel.serial = lambda *a: calls.append(a[-1]) or serial(*a)
+    try:
+        advance(1)
+        advance(4)
+    finally:
+        kernel.serial = serial
+    assert calls == [1]  # only the one-chunk call ran the serial twin
+
+
+def test_a_cold_cache_announces_the_compile_once_on_stderr(tmp_path):
+    code = """
+        import numpy as np
+        from visform_env.camera import project
+        from visform_env.config import load_scenario
+        project(np.ones((3, 2)), load_scenario("paper_triangle").camera.intrinsics())
+        print("ok")
+    """
+    cold = _python(code, NUMBA_CACHE_DIR=str(tmp_path))
+    assert cold.returncode == 0, cold.stderr[-2000:]
+    assert cold.stderr.count("compiling kernels (first run only, about") == 1, cold.stderr
+    warm = _python(code, NUMBA_CACHE_DIR=str(tmp_path))
+    assert warm.returncode == 0 and "compiling kernels" not in warm.stderr, warm.stderr
