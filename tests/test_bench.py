@@ -414,3 +414,16 @@ def test_update_readme_without_the_block_names_the_markers(tmp_path):
     readme.write_text("no block here\n")
     with pytest.raises(ValueError, match="no generated bench block"):
         bench.update_readme(_result(), readme)
+
+
+def test_cli_bench_checks_the_readme_before_the_run(monkeypatch, tmp_path):
+    def never(*a, **k):
+        raise AssertionError("the bench ran although the README has no block")
+
+    monkeypatch.setattr(bench, "run_bench", never)
+    readme = tmp_path / "README.md"
+    readme.write_text("no block\n")
+    r = CliRunner().invoke(app, ["bench", "--quick", "--out", str(tmp_path / "b"), "--readme",
+                                 str(readme)])  # fmt: skip
+    assert r.exit_code == 2
+    assert "no generated bench block" in r.output and "Traceback" not in r.output

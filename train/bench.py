@@ -692,15 +692,24 @@ def readme_block(res: dict) -> str:
     return "\n".join(lines)
 
 
-def update_readme(res: dict, readme: str | Path) -> None:
-    """Replace the generated block of ``readme`` with this result's (written atomically)."""
-    from visform_env.io import write_text
-
+def readme_parts(readme: str | Path) -> tuple[str, str]:
+    """The text of ``readme`` before and after its generated block; ``ValueError`` when it is
+    not a readable file with the block."""
     path = Path(readme)
-    text = path.read_text()
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the README ({e.strerror or e})") from None
     if README_BEGIN not in text or README_END not in text:
         raise ValueError(f"{path}: no generated bench block (the lines {README_BEGIN!r} and "
                          f"{README_END!r}) to replace")  # fmt: skip
     head, rest = text.split(README_BEGIN, 1)
-    tail = rest.split(README_END, 1)[1]
-    write_text(path, head + readme_block(res) + tail)
+    return head, rest.split(README_END, 1)[1]
+
+
+def update_readme(res: dict, readme: str | Path) -> None:
+    """Replace the generated block of ``readme`` with this result's (written atomically)."""
+    from visform_env.io import write_text
+
+    head, tail = readme_parts(readme)
+    write_text(Path(readme), head + readme_block(res) + tail)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -421,3 +422,12 @@ def _observe_kernel(pixel, seen, slot_distance, u_last, drive, a, b_img, obs):
             for c in range(2):
                 x = input_to_action_point(u_last[b, f, c], drive.lower[c], drive.upper[c])
                 obs[b, f, 2 * SLOT_FEATURES + c] = min(max(x, -1.0), 1.0)
+
+
+def check_seed(seed: Any, name: str = "seed") -> int:
+    """``seed`` as a Python int, or a ``ValueError`` naming it: a non-negative integer (numpy
+    integers too; not ``True``/``False``, floats or strings), as the generators require."""
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+        if seed >= 0:
+            return int(seed)
+    raise ValueError(f"reset: {name} must be a non-negative integer, got {seed!r}")
