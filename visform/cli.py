@@ -11,6 +11,7 @@ traceback shown with ``visform --debug ...``.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import sys
@@ -670,6 +671,60 @@ def bench(
     if readme is not None:
         update_readme(res, readme)
     typer.echo(f"wrote {out}/bench.json" + (f" and {readme}'s figures" if readme else ""))
+
+
+@app.command()
+def stress(
+    quick: Annotated[bool, typer.Option(help="a handful of variants (seconds), for tests")] = False,
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
+        "results/stress"
+    ),
+    jobs: Annotated[int, typer.Option("--jobs", "-j", help="parallel processes")] = 1,
+    seeds: Annotated[
+        int | None, typer.Option(help="episodes per variant and policy (default 2; quick 1)")
+    ] = None,
+    policies: Annotated[
+        list[str] | None,
+        typer.Option(help="nominal, random, ppo_single, ppo_triangle (default: all four)"),
+    ] = None,
+    duration: Annotated[float, typer.Option(help="longest episode of the full grid (s)")] = 15.0,
+) -> None:
+    """The shield's contract on a wide seeded grid of scenario variants x policies behind the
+    shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
+    stress.csv and stress.md. Exits 1 if a feasible step within the contract lost a leader."""
+    from train.stress import POLICIES, run_stress, totals, write_outputs
+
+    if jobs < 1:
+        _fail(f"--jobs: expected >= 1, got {jobs}")
+    if not (math.isfinite(duration) and duration > 0):
+        _fail(f"--duration: expected a time > 0 s, got {duration}")
+    try:
+        done = []
+
+        def progress(row: dict) -> None:
+            done.append(row)
+            typer.echo(f"[{len(done)}] {row['scenario']} {row['variant']} {row['policy']}: "
+                       f"violations {row['violations']}, lost {row['lost_steps']}", err=True)
+
+        rows = run_stress(quick, jobs, seeds, tuple(policies) if policies else POLICIES,
+                          progress=progress, duration=duration)
+    except ValueError as e:
+        _fail(str(e))
+    command = "visform stress" + (" --quick" if quick else "")
+    if not quick:
+        command += f" --seeds {seeds or 2} --duration {duration:g}"
+        command += f" --jobs {jobs}" if jobs > 1 else ""
+    command += f" --out {out}"
+    write_outputs(rows, out, command)
+    t = totals(rows)
+    typer.echo(
+        f"{t['runs']} runs, {t['follower_steps']} follower-steps ({t['steps_in_contract']} "
+        f"within the contract): violations {t['violations']}, relaxed {t['relaxed_steps']}, "
+        f"lost {t['lost_steps']}, out of contract {t['assumption_violated_steps']}"
+    )
+    typer.echo(f"wrote {out}/stress.md and stress.csv")
+    if t["violations"]:
+        raise typer.Exit(1)
 
 
 def main() -> None:

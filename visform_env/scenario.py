@@ -32,6 +32,9 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 def _convert(value: Any, tp: Any, path: str) -> Any:
     """Convert TOML data to the annotated field type, or fail naming ``path``."""
     origin = typing.get_origin(tp)
+    if tp is type(None):
+        _check(value is None, path, value, "unset")
+        return value
     if tp is bool:
         _check(isinstance(value, bool), path, value, "true or false")
         return value
@@ -53,7 +56,9 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
                 return _convert(value, arg, path)
             except ConfigError:
                 continue
-        _fail(path, value, " or ".join(getattr(a, "__name__", str(a)) for a in args))
+        named = [getattr(a, "__name__", str(a)) for a in args if a is not type(None)]
+        unset = " (or left unset)" if len(named) < len(args) else ""
+        _fail(path, value, " or ".join(named) + unset)
     if origin is tuple:
         args = typing.get_args(tp)
         if path.endswith("initial.poses"):
