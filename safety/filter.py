@@ -93,7 +93,7 @@ from visform_env.camera import pixel_jacobian
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.dynamics import input_to_action_point, step_terms
-from visform_env.jit import chunk_count, njit, prange
+from visform_env.jit import chunk_count, chunked, njit, prange
 
 
 @dataclass(frozen=True)
@@ -682,7 +682,7 @@ def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, acti
             h_est[i, s] = 0.0
 
 
-@njit(parallel=True)
+@chunked
 def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
                    k, dt, cbf_rate, margin, robust, discrete, iterations, slack_weight, tol, ftol,
                    r, wv, act, target, A, rhs, hp, best,

@@ -729,16 +729,26 @@ def bench(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = (
         Path("results/bench")
     ),
+    readme: Annotated[
+        Path | None, typer.Option(help="also regenerate this README's performance figures")
+    ] = None,
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, PeerError, run_bench
+    from train.bench import BenchSpec, PeerError, readme_parts, run_bench, update_readme
 
     _check_out(out)
+    if readme is not None:
+        try:
+            readme_parts(readme)  # a README without the block fails now, not after the run
+        except ValueError as e:
+            _fail(str(e))
     try:
-        run_bench(BenchSpec.make(quick), out, log=typer.echo)
+        res = run_bench(BenchSpec.make(quick), out, log=typer.echo)
     except PeerError as e:  # a peer library missing or broken: the user's environment
         _fail(str(e))
-    typer.echo(f"wrote {out}/bench.json")
+    if readme is not None:
+        update_readme(res, readme)
+    typer.echo(f"wrote {out}/bench.json" + (f" and {readme}'s figures" if readme else ""))
 
 
 @app.command()
