@@ -234,8 +234,13 @@ def test_a_kill_at_every_file_boundary_resumes_from_the_newest_complete_checkpoi
             assert str(folder / CHECKPOINT) in msgs[0] and "previous" in msgs[0]
 
 
-@pytest.mark.parametrize("damage", ["truncate", "remove", "stale"])
-@pytest.mark.parametrize("name", CKPT_NAMES)
+# every damage to every file, but a stale eval.csv: the checkpoint before (at K - ROLLOUT) was
+# written before the first evaluation and holds no eval.csv to go stale from
+DAMAGES = [(n, d) for d in ("truncate", "remove", "stale") for n in CKPT_NAMES
+           if (n, d) != ("eval.csv", "stale")]  # fmt: skip
+
+
+@pytest.mark.parametrize("name, damage", DAMAGES)
 def test_a_damaged_checkpoint_file_is_refused_by_name_and_the_previous_one_used(
     reference, tmp_path, name, damage
 ):
@@ -247,10 +252,7 @@ def test_a_damaged_checkpoint_file_is_refused_by_name_and_the_previous_one_used(
     elif damage == "remove":
         target.unlink()
     else:  # the file of the checkpoint before: a kill between two files of an older layout
-        older = folder / PREVIOUS / name
-        if not older.is_file():
-            pytest.skip(f"the checkpoint at {K - ROLLOUT} has no {name} (no evaluation yet)")
-        shutil.copy(older, target)
+        shutil.copy(folder / PREVIOUS / name, target)
     step, state, msgs = _resume_state(folder)
     assert step == K - ROLLOUT
     _assert_same_state(state, reference["states"][K - ROLLOUT])
