@@ -7,9 +7,15 @@ lazy import up the layers is still a dependency up the layers; it only hides the
 from __future__ import annotations
 
 import ast
+import sys
 from pathlib import Path
 
 import pytest
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
 #: lowest first: a package may import the ones before it, never the ones after it
@@ -109,3 +115,16 @@ def test_contributing_lists_every_module():
         if f"`{path.relative_to(ROOT).as_posix()}`" not in text
     ]
     assert not missing, f"CONTRIBUTING.md's layout does not list: {', '.join(missing)}"
+
+
+def test_the_distribution_ships_every_package():
+    """``pip install .`` (not editable) installs only the packages pyproject lists: a
+    subpackage missing there works in the editable checkout and is absent for users."""
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "packages"])  # fmt: skip
+    found = {
+        ".".join(init.parent.relative_to(ROOT).parts)
+        for pkg in LAYERS
+        for init in (ROOT / pkg).rglob("__init__.py")
+    }
+    assert found <= listed, f"pyproject.toml's packages miss {sorted(found - listed)}"
