@@ -350,8 +350,8 @@ def _installed_version(dist: str) -> str | None:
 MPE2_SPREAD = ("simple_spread_v4", "simple_spread_v3")
 
 
-def mpe2_spread() -> tuple[str, Any] | None:
-    """The installed MPE2's spread scenario as ``(name, module)``, ``None`` if MPE2 is not
+def mpe2_spread() -> tuple[str, Any, str] | None:
+    """The installed MPE2's spread scenario as ``(name, module, version)``, ``None`` if MPE2 is not
     installed. An installed MPE2 with neither scenario raises ``PeerError``: the bench would
     otherwise print ``nan`` for a peer that is there."""
     import importlib
@@ -362,7 +362,7 @@ def mpe2_spread() -> tuple[str, Any] | None:
     for name in MPE2_SPREAD:
         try:
             with _quiet():
-                return name, importlib.import_module(f"mpe2.{name}")
+                return name, importlib.import_module(f"mpe2.{name}"), version
         except ModuleNotFoundError as e:
             if e.name != f"mpe2.{name}":  # the scenario is there, something it needs is not
                 raise PeerError(f"mpe2 {version}: mpe2.{name} does not import: {e}") from e
@@ -391,7 +391,7 @@ def bench_mpe2(repeats: int, n: int = 400) -> dict[str, Any] | None:
     found = mpe2_spread()
     if found is None:
         return None
-    name, module = found
+    name, module, version = found
 
     def measure() -> float:
         with _quiet():
@@ -405,7 +405,7 @@ def bench_mpe2(repeats: int, n: int = 400) -> dict[str, Any] | None:
         return rate
 
     core: dict[str, float] = {}
-    peer = {"package": "mpe2", "version": _installed_version("mpe2"), "scenario": name}
+    peer = {"package": "mpe2", "version": version, "scenario": name}
     return {**_measured(peer, "steps_per_s", measure), "core_us_per_step": core["us"]}
 
 

@@ -108,13 +108,15 @@ def load_tbb() -> str | None:
     from importlib.metadata import PackageNotFoundError, distribution
 
     name = next((v for k, v in _TBB_LIBRARY.items() if sys.platform.startswith(k)), None)
+    if name is None:
+        return None
     try:
-        files = distribution("tbb").files if name else None
+        dist = distribution("tbb")
     except PackageNotFoundError:
         return None
-    for f in files or ():
+    for f in dist.files or ():
         if f.name == name:
-            path = Path(distribution("tbb").locate_file(f)).resolve()
+            path = Path(dist.locate_file(f)).resolve()
             if path.is_file():
                 ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
                 return str(path)
