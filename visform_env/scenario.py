@@ -21,7 +21,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from visform_env.config import RENAMED, SECTIONS, ConfigError, ScenarioConfig, _check, _fail
+from visform_env.checks import _fail
+from visform_env.config import RENAMED, SECTIONS, ConfigError, ScenarioConfig, _check
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 

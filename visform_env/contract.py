@@ -1,0 +1,162 @@
+"""The shield's contract: ``[contract]`` (``ContractConfig``) and ``Contract``, the contract
+resolved against its scenario (``resolve_contract``), which rejects a scenario outside it.
+
+Part of the schema of ``visform_env.config``, validated in the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from visform_env.checks import _check, _finite, _int
+from visform_env.trajectories import trajectory_bounds
+
+if TYPE_CHECKING:
+    from visform_env.config import ScenarioConfig
+
+
+@dataclass(frozen=True)
+class ContractConfig:
+    """The assumptions under which the shield promises ``h >= 0`` for every leader whose QP was
+    feasible (``safety.filter`` derives the tightening from them; README, "The contract").
+
+    The scripted leader: speed at most ``leader_speed`` (m/s), acceleration (centripetal
+    included) at most ``leader_accel`` (m/s^2), heading rate at most ``leader_turn_rate``
+    (rad/s); a leader that is itself a follower is bounded by ``shield.follower_leader_accel``.
+    The camera: pixel noise of standard deviation at most ``pixel_std`` (px), at most
+    ``missed_frames`` consecutive missed detections, a latency of at most ``delay_frames``
+    frames, a focal length assumed within ``[focal_scale_min, focal_scale_max]`` of the true
+    one, and a time step of at most ``max_dt`` (s). Camera fields left unset take the
+    scenario's own ``[noise]`` (and ``estimator.coast_frames``): the contract then covers
+    exactly the camera the scenario simulates. A scenario outside its contract is rejected
+    before any step, naming the field."""
+
+    leader_speed: float = 1.5
+    leader_accel: float = 1.0
+    leader_turn_rate: float = 1.0
+    pixel_std: float | None = None
+    missed_frames: int | None = None
+    delay_frames: int | None = None
+    focal_scale_min: float | None = None
+    focal_scale_max: float | None = None
+    max_dt: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, unit in (("leader_speed", "m/s"), ("leader_accel", "m/s^2"),
+                           ("leader_turn_rate", "rad/s")):  # fmt: skip
+            v = getattr(self, name)
+            _check(_finite(v) and v >= 0, f"contract.{name}", v, f"a bound >= 0 ({unit})")
+        if self.pixel_std is not None:
+            _check(
+                _finite(self.pixel_std) and self.pixel_std >= 0,
+                "contract.pixel_std",
+                self.pixel_std,
+                "a standard deviation >= 0 (pixels)",
+            )
+        for name in ("missed_frames", "delay_frames"):
+            v = getattr(self, name)
+            if v is not None:
+                _check(_int(v) and 0 <= v <= 100, f"contract.{name}", v, "an integer in [0, 100]")
+        for name in ("focal_scale_min", "focal_scale_max"):
+            v = getattr(self, name)
+            if v is not None:
+                _check(_finite(v) and 0.1 <= v <= 10, f"contract.{name}", v, "a ratio in [0.1, 10]")
+        lo, hi = self.focal_scale_min, self.focal_scale_max
+        if lo is not None and hi is not None:
+            _check(lo <= hi, "contract.focal_scale_min", lo, f"<= contract.focal_scale_max = {hi}")
+        _check(
+            _finite(self.max_dt) and 0 < self.max_dt <= 1,
+            "contract.max_dt",
+            self.max_dt,
+            "a step in (0, 1] s",
+        )
+
+
+@dataclass(frozen=True)
+class Contract:
+    """``ContractConfig`` resolved against its scenario: every bound a number (``resolve``)."""
+
+    leader_speed: float
+    leader_accel: float
+    leader_turn_rate: float
+    follower_accel: float
+    pixel_std: float
+    round_pixels: bool
+    missed_frames: int
+    delay_frames: int
+    focal_scale_min: float
+    focal_scale_max: float
+    max_dt: float
+
+    @property
+    def focal_error(self) -> float:
+        """The largest relative error of the assumed focal length, ``max |1 - s|``."""
+        return max(abs(1.0 - self.focal_scale_min), abs(1.0 - self.focal_scale_max))
+
+
+def resolve_contract(config: ScenarioConfig) -> Contract:
+    """The scenario's contract with its unset camera fields taken from ``[noise]``, checked
+    against the scenario: a scenario that breaks its own contract fails naming the field."""
+    c, noise = config.contract, config.noise
+    pick = lambda v, default: default if v is None else v  # noqa: E731
+    out = Contract(
+        leader_speed=c.leader_speed,
+        leader_accel=c.leader_accel,
+        leader_turn_rate=c.leader_turn_rate,
+        follower_accel=config.shield.follower_leader_accel,
+        pixel_std=pick(c.pixel_std, noise.pixel_std),
+        round_pixels=noise.round_pixels,
+        missed_frames=pick(c.missed_frames, config.estimator.coast_frames),
+        delay_frames=pick(c.delay_frames, noise.delay_frames),
+        focal_scale_min=pick(c.focal_scale_min, min(noise.focal_scale, 1.0)),
+        focal_scale_max=pick(c.focal_scale_max, max(noise.focal_scale, 1.0)),
+        max_dt=c.max_dt,
+    )
+    speed, accel, turn = trajectory_bounds(config.leader)
+    slack = 1e-9  # sampled bounds of an exactly bounded path may round above the bound
+    for name, value, bound in (
+        ("leader_speed", speed, out.leader_speed),
+        ("leader_accel", accel, out.leader_accel),
+        ("leader_turn_rate", turn, out.leader_turn_rate),
+    ):
+        _check(
+            value <= bound * (1 + slack) + slack,
+            f"contract.{name}",
+            bound,
+            f"a bound >= the scenario's leader ({config.leader.trajectory}) {value:.4g}"
+            + ("; its corners are sharp: set leader.turn_rate" if math.isinf(value) else ""),
+        )
+    _check(
+        noise.pixel_std <= out.pixel_std,
+        "contract.pixel_std",
+        out.pixel_std,
+        f"a bound >= noise.pixel_std = {noise.pixel_std}",
+    )
+    _check(
+        noise.delay_frames <= out.delay_frames,
+        "contract.delay_frames",
+        out.delay_frames,
+        f"a bound >= noise.delay_frames = {noise.delay_frames}",
+    )
+    _check(
+        out.missed_frames <= config.estimator.coast_frames,
+        "contract.missed_frames",
+        out.missed_frames,
+        f"at most estimator.coast_frames = {config.estimator.coast_frames} (the tracker "
+        "drops a leader after that many missed frames)",
+    )
+    _check(
+        out.focal_scale_min <= noise.focal_scale <= out.focal_scale_max,
+        "contract.focal_scale_min",
+        (out.focal_scale_min, out.focal_scale_max),
+        f"a range holding noise.focal_scale = {noise.focal_scale}",
+    )
+    _check(
+        config.episode.dt <= out.max_dt,
+        "contract.max_dt",
+        out.max_dt,
+        f"a bound >= episode.dt = {config.episode.dt}",
+    )
+    return out
