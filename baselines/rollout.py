@@ -23,6 +23,7 @@ from safety.filter import shield_active
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
+from visform_env.bodies import separation_metrics
 from visform_env.config import ScenarioConfig, check_recorded
 from visform_env.io import atomic_write
 
@@ -55,6 +56,7 @@ class Recording:
     barrier: np.ndarray  # (T+1, B, F, 2) true h
     formation_error: np.ndarray  # (T+1, B, F, 2)
     visible: np.ndarray  # (T+1, B, F, 2)
+    occluded: np.ndarray  # (T+1, B, F, 2) another robot's body hid the leader
     u_nominal: np.ndarray  # (T, B, F, 2) the policy's input (physical)
     u_safe: np.ndarray  # (T, B, F, 2) the applied input (physical)
     delta: np.ndarray  # (T, B, F) ||u_safe - u_nominal||
@@ -99,6 +101,7 @@ class Recording:
             barrier=np.zeros((T + 1, B, F, 2)),
             formation_error=np.zeros((T + 1, B, F, 2)),
             visible=np.zeros((T + 1, B, F, 2), bool),
+            occluded=np.zeros((T + 1, B, F, 2), bool),
             u_nominal=np.zeros((T, B, F, 2)),
             u_safe=np.zeros((T, B, F, 2)),
             delta=np.zeros((T, B, F)),
@@ -164,6 +167,7 @@ def _record_state(rec: Recording, env: BatchedFormationEnv, k: int) -> None:
     rec.barrier[k] = s.barrier
     rec.formation_error[k] = s.formation_error
     rec.visible[k] = s.visible
+    rec.occluded[k] = s.occluded
 
 
 def time_to_formation(err_max: np.ndarray, t: np.ndarray, threshold: float) -> float:
@@ -208,7 +212,21 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
         "max_time_to_reacquire": max_time_to_reacquire(rec, b),
         "wall_time_per_step": rec.wall_time / max(1, int(rec.length.max())) / rec.num_envs,
         "followers": F,
+        **body_metrics(rec, b),
     }
+
+
+def body_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
+    """Copy ``b``'s bodies over its episode (``visform_env.bodies``): ``collisions`` (pair-steps
+    with overlapping bodies), ``near_misses`` (pair-steps within ``collision.margin`` of
+    touching), ``min_separation`` (the least gap, m) and ``occluded_leader_steps`` (leader-steps
+    another robot's body hid). Steps after the reset state only, as the other counts."""
+    n = int(rec.length[b])
+    cfg = rec.config
+    radius, _ = cfg.bodies.arrays(tuple(cfg.formation_graph.names))
+    out = separation_metrics(rec.poses[1 : n + 1, b], radius, cfg.collision.margin)
+    out["occluded_leader_steps"] = int(np.count_nonzero(rec.occluded[1 : n + 1, b]))
+    return out
 
 
 def contract_violations(rec: Recording, b: int = 0) -> np.ndarray:

@@ -529,7 +529,7 @@ def test_state_never_nan_under_extreme_actions():
     [
         ("paper_single", {"R2": [1.0, 0.0, 120.0]}, "R2", "R1"),  # facing away
         ("paper_single", {"R2": [1.0, 0.0, 60.0]}, "R2", "R1"),  # just outside the FOV
-        ("paper_single", {"R2": [2.8, 0.0, 0.0]}, "R2", "R1"),  # closer than min range
+        ("paper_single", {"R2": [2.6, 0.0, 0.0]}, "R2", "R1"),  # closer than min range
         ("paper_single", {"R2": [4.0, 0.0, 0.0]}, "R2", "R1"),  # leader behind
         ("paper_triangle", {"R3": [0.5, 1.5, 90.0]}, "R3", "R1"),
     ],

@@ -44,8 +44,11 @@ PPO_MODELS = {"ppo_single": "paper_single", "ppo_triangle": "paper_triangle"}
 COLUMNS = (
     "variant", "scenario", "policy", "seeds", "follower_steps", "steps_in_contract",
     "violations", "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
-    "max_time_to_reacquire", "min_barrier", "final_formation_error", "overrides",
+    "max_time_to_reacquire", "min_barrier", "final_formation_error", "collisions", "near_misses",
+    "occluded_leader_steps", "min_separation", "overrides",
 )  # fmt: skip
+#: The body counts (issue 17), summed like the contract's counts.
+BODY_COUNTS = ("collisions", "near_misses", "occluded_leader_steps")
 
 
 @dataclass(frozen=True)
@@ -118,18 +121,33 @@ def _random_shape(rng: np.random.Generator, n: int) -> list[list[float]]:
     return pts
 
 
-def _shape_variant(rng: np.random.Generator, n: int, k: int) -> Variant | None:
-    """A random formation of ``n`` robots that ``Formation.from_points`` accepts and whose
-    seeded random start lets every follower see its leaders (None if 20 draws fail)."""
+def _dense_shape(rng: np.random.Generator, n: int) -> list[list[float]]:
+    """``n`` points about 1 m apart, the leader first, ranks of two to three behind it."""
+    pts = [[0.0, 0.0]]
+    for i in range(1, n):
+        rank, place = 1 + (i - 1) // 3, (i - 1) % 3 - 1
+        lateral = place * float(rng.uniform(0.9, 1.2)) + float(rng.uniform(-0.1, 0.1))
+        pts.append([-rank * float(rng.uniform(0.9, 1.2)), lateral])
+    return pts
+
+
+def _shape_variant(rng: np.random.Generator, n: int, k: int,
+                   dense: bool = False) -> Variant | None:  # fmt: skip
+    """A random formation of ``n`` robots (``dense``: about 1 m apart) that
+    ``Formation.from_points`` accepts and whose seeded random start lets every follower see its
+    leaders (None if 20 draws fail). Occlusion and collision rows are on (``v5``'s defaults)."""
     from visform_env.core import FormationCore
 
     for _ in range(20):
-        sets = (("formation.points", _random_shape(rng, n)), ("initial.random", True),
+        points = _dense_shape(rng, n) if dense else _random_shape(rng, n)
+        sets = (("formation.points", points), ("initial.random", True),
                 ("initial.position_std", 0.2), ("initial.heading_std_deg", 5.0),
                 ("leader.trajectory", "circle"), ("leader.center", [0.0, 12.0]),
                 ("leader.radius", 12.0), ("leader.start_angle_deg", -90.0),
                 ("leader.speed", float(rng.uniform(0.3, 0.8))))  # fmt: skip
-        v = Variant(f"shape{n}_{k}", "v5", sets)
+        if dense:
+            sets += (("initial.position_std", 0.05),)
+        v = Variant(f"{'dense' if dense else 'shape'}{n}_{k}", "v5", sets)
         try:
             cfg = v.config()
             core = FormationCore(cfg)
@@ -205,7 +223,14 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
             out.append(Variant(f"{v.name}_faults", v.scenario, v.sets + (
                 ("noise.pixel_std", 1.0), ("noise.dropout", 0.2),
                 ("noise.delay_frames", 1))))  # fmt: skip
-    for scen in ("random_triangle", "diamond_waypoints", "v5", "wedge10"):
+    for n, k in ((5, 0), (7, 1), (10, 2)):
+        v = _shape_variant(rng, n, k, dense=True)
+        if v is not None:
+            out.append(v)
+    # the paper's triangle with a camera that robots block, and collision rows
+    add("occlusion", "paper_triangle", **{"camera.occlusion": True, "collision.enabled": True})
+    for scen in ("random_triangle", "diamond_waypoints", "v5", "wedge10", "dense10",
+                 "crossing"):  # fmt: skip
         add("bundled", scen)
         add("combined", scen, **_COMBINED)
     return out
@@ -264,7 +289,8 @@ def run_job(job: Job) -> dict[str, Any]:
         cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, job.duration)})
     rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
     row = {k: 0 for k in COLUMNS[4:12]}
-    row.update(min_barrier=math.inf, final_formation_error=0.0)
+    row.update(min_barrier=math.inf, final_formation_error=0.0, min_separation=math.inf,
+               **dict.fromkeys(BODY_COUNTS, 0))  # fmt: skip
     for b in range(len(job.seeds)):
         n = int(rec.length[b])
         m = episode_metrics(rec, b)
@@ -280,6 +306,9 @@ def run_job(job: Job) -> dict[str, Any]:
                                            m["max_time_to_reacquire"])  # fmt: skip
         row["min_barrier"] = min(row["min_barrier"], m["min_barrier"])
         row["final_formation_error"] += m["final_formation_error"] / len(job.seeds)
+        for k in BODY_COUNTS:
+            row[k] += m[k]
+        row["min_separation"] = min(row["min_separation"], m["min_separation"])
     return {
         "variant": job.variant.name, "scenario": job.variant.scenario, "policy": job.policy,
         "seeds": len(job.seeds), **row,
@@ -348,6 +377,9 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out["max_time_to_reacquire"] = max((float(r["max_time_to_reacquire"]) for r in rows),
                                        default=0.0)  # fmt: skip
     out["min_barrier"] = min((float(r["min_barrier"]) for r in rows), default=math.nan)
+    for k in BODY_COUNTS:
+        out[k] = sum(int(r[k]) for r in rows)
+    out["min_separation"] = min((float(r["min_separation"]) for r in rows), default=math.nan)
     return out
 
 
@@ -360,7 +392,9 @@ AXES = (("fov", "field of view 30-70 deg"), ("speed", "leader speed 0.3-1.5 m/s"
         ("focal", "focal scale 0.8-1.2"), ("dt", "dt 0.02 / 0.1 s"),
         ("combined", "combined faults"), ("fast_delayed", "fast + delay + dropout"),
         ("coarse_noisy", "dt 0.1 + noise + focal 0.8"), ("border", "start near the border"),
-        ("shape", "random 4-10 robot shapes"), ("bundled", "other bundled scenarios"))  # fmt: skip
+        ("shape", "random 4-10 robot shapes"), ("dense", "random dense shapes (~1 m)"),
+        ("occlusion", "occlusion + collision rows"),
+        ("bundled", "other bundled scenarios"))  # fmt: skip
 
 
 def axis_summary(rows: Sequence[dict[str, Any]]) -> list[tuple[str, dict[str, Any]]]:
@@ -383,10 +417,11 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
     t = totals(rows)
     head = ["variant", "scenario", "policy", "follower-steps", "in contract", "violations",
             "relaxed", "coasting", "lost", "out of contract", "reacquire (s)", "min h",
-            "final error (m)"]  # fmt: skip
+            "final error (m)", "collisions", "near misses", "occluded", "min gap (m)"]  # fmt: skip
     keys = ["variant", "scenario", "policy", "follower_steps", "steps_in_contract", "violations",
             "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
-            "max_time_to_reacquire", "min_barrier", "final_formation_error"]  # fmt: skip
+            "max_time_to_reacquire", "min_barrier", "final_formation_error", *BODY_COUNTS,
+            "min_separation"]  # fmt: skip
     lines = [
         "# Stress grid of the shield's contract",
         "",
@@ -399,15 +434,19 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         f"{t['coasting_steps']}, lost {t['lost_steps']} (longest time to reacquire "
         f"{t['max_time_to_reacquire']:.2f} s), out of contract {t['assumption_violated_steps']}"
         f"; least true h {t['min_barrier']:.3g} (below 0 only on relaxed, lost or out-of-contract "
-        "steps: anywhere else it would count as a violation).",
+        "steps: anywhere else it would count as a violation). **Collisions** (pair-steps with "
+        f"overlapping bodies): **{t['collisions']}**; near misses (within collision.margin) "
+        f"{t['near_misses']}; least gap between bodies {t['min_separation']:.3g} m; occluded "
+        f"leader-steps {t['occluded_leader_steps']}.",
         "",
         "| axis | runs | follower-steps | in contract | violations | relaxed | coasting | lost "
-        "| out of contract | reacquire (s) | min h |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| out of contract | reacquire (s) | min h | collisions | occluded | min gap (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
           f"{a['violations']} | {a['relaxed_steps']} | {a['coasting_steps']} | {a['lost_steps']} "
           f"| {a['assumption_violated_steps']} | {a['max_time_to_reacquire']:.2f} | "
-          f"{a['min_barrier']:.3g} |" for label, a in axis_summary(rows)),
+          f"{a['min_barrier']:.3g} | {a['collisions']} | {a['occluded_leader_steps']} | "
+          f"{a['min_separation']:.3g} |" for label, a in axis_summary(rows)),
         "",
         "Every variant and policy:",
         "",

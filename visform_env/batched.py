@@ -13,7 +13,9 @@ ground-truth arrays in ``info`` are valid until the next ``step``: copy what you
 not simulate it (its state and random generator are left untouched), reward and cost it 0 and
 keep reporting the ``terminated``/``truncated`` it ended with.
 ``info["cost"]`` ``(B, F)`` int64 is the safe-RL cost, each follower's number of leaders out of
-its image (as the PettingZoo env's per-agent ``cost``).
+its image (as the PettingZoo env's per-agent ``cost``); ``info["occluded"]`` ``(B, F, 2)`` the
+leaders another robot's body hides, ``info["min_separation"]`` ``(B, F)`` each follower's least
+body gap (m) and ``info["collisions"]`` ``(B, F)`` how many bodies its body overlaps.
 
 This is not an SB3 ``VecEnv``: ``train.vecenv.FormationVecEnv`` is that interface on this env
 (one slot per follower per copy).
@@ -154,9 +156,11 @@ class BatchedFormationEnv:
             "barrier": s.barrier,
             "formation_error": s.formation_error,
             "visible": s.visible,
+            "occluded": s.occluded,
             "poses": s.poses,
             "t": s.t,
         }
         out = {k: v.copy() for k, v in arrays.items()} if copy else arrays
         out["cost"] = self.core.cost(s)  # fresh: leaders out of view per follower, (B, F)
+        out["min_separation"], out["collisions"] = self.core.separation(s)  # fresh, (B, F)
         return out

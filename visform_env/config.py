@@ -34,6 +34,7 @@ from visform_env.checks import (
     _finite,
     _point,
 )
+from visform_env.config_bodies import BodiesConfig, CollisionConfig, check_bodies
 from visform_env.config_sensing import CameraConfig, EstimatorConfig, NoiseConfig
 from visform_env.config_shield import BarrierConfig, ShieldConfig
 from visform_env.contract import Contract, ContractConfig, resolve_contract
@@ -334,6 +335,8 @@ class ScenarioConfig:
     shield: ShieldConfig = field(default_factory=ShieldConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     contract: ContractConfig = field(default_factory=ContractConfig)
+    bodies: BodiesConfig = field(default_factory=BodiesConfig)
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
 
     def __post_init__(self) -> None:
         formation = self.formation.build()
@@ -348,6 +351,7 @@ class ScenarioConfig:
                 name,
                 f"a follower's name, one of {followers} (the leader's pose comes from [leader])",
             )
+        check_bodies(self)
 
     def drive(self) -> Drive:
         """The followers' input box and control period, the one place ``episode.dt`` is read

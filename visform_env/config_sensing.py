@@ -16,12 +16,16 @@ from visform_env.checks import _bounded, _check, _finite, _int
 class CameraConfig:
     """The camera, eqs. (4) to (6). 640 x 480 with a horizontal half-FOV of 55 deg (paper)
     gives a_m = a_n = 224.1 px and a vertical half-FOV of 47 deg. The paper does not give the
-    feature height; 0.5 m keeps a leader visible down to 0.47 m range."""
+    feature height; 0.5 m keeps a leader visible down to 0.47 m range. With ``occlusion`` a
+    leader's feature point is not detected while another robot's body (``[bodies]``) stands in
+    the line of sight (``visform_env.occlusion``, in 3-D); the paper's camera sees through
+    robots (``occlusion = false`` in its two scenarios)."""
 
     width: int = 640
     height: int = 480
     fov_deg: float = 55.0
     feature_height: float = 0.5
+    occlusion: bool = True
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
@@ -42,6 +46,8 @@ class CameraConfig:
             self.feature_height, "camera.feature_height", 0, 100, "a height > 0 (m)", "m",
             open_lo=True,
         )  # fmt: skip
+        _check(isinstance(self.occlusion, bool), "camera.occlusion", self.occlusion,
+               "true or false")  # fmt: skip
 
     def intrinsics(self, focal_scale: float = 1.0) -> Intrinsics:
         return Intrinsics.from_fov(

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from visform_env.bodies import first_overlap, robot_gaps
 from visform_env.camera import (
     in_image,
     in_image_point,
@@ -27,6 +28,7 @@ from visform_env.camera import (
     rotate_world_to_body,
 )
 from visform_env.config import MAX_DISTANCE, ScenarioConfig
+from visform_env.config_bodies import clearance
 from visform_env.dynamics import (
     DrivenMixin,
     action_to_input_point,
@@ -36,6 +38,7 @@ from visform_env.dynamics import (
 )
 from visform_env.image import true_barrier, true_barrier_point
 from visform_env.jit import chunk_count, chunked, njit, prange
+from visform_env.occlusion import occluded_slots
 from visform_env.trajectories import leader_state
 
 #: Per slot: m/a, n/b, visible flag, desired distance (m); then the own last (v, omega),
@@ -72,6 +75,7 @@ class SimState:
     barrier: np.ndarray  # (B, F, 2) true h (eq. 12), 0 in empty slots
     visible: np.ndarray  # (B, F, 2) true: in front and inside the image
     formation_error: np.ndarray  # (B, F, 2) ||r|| - d, 0 in empty slots
+    occluded: np.ndarray  # (B, F, 2) another robot's body hides the leader (camera.occlusion)
 
     @property
     def num_envs(self) -> int:
@@ -107,7 +111,13 @@ class FormationCore(DrivenMixin):
         self.max_steps = config.episode.steps
         self.delay = config.noise.delay_frames
         self.obs_low, self.obs_high = observation_bounds()
+        self.radius, self.body_height = config.bodies.arrays(self.names)
+        # the start must not overlap bodies (nor, with collision rows, sit inside their barrier)
+        self.start_clearance = clearance(config, start=True)
+        # with two robots nothing can stand between a camera and its leader
+        self.occlusion = config.camera.occlusion and self.n_robots > 2
         self._base_poses = self._formation_poses()
+        self._check_initial_bodies()
         self._check_initial_view()
 
     # ------------------------------------------------------------------ initial poses
@@ -154,6 +164,20 @@ class FormationCore(DrivenMixin):
                         f"{self.intr_true.min_depth:.2f} m; set initial.poses.{agent}"
                     )
 
+    def _check_initial_bodies(self) -> None:
+        """Fixed initial poses must keep the bodies apart (by the collision clearance)."""
+        if self.config.initial.random:
+            return
+        bad = first_overlap(self._base_poses, self.radius, self.start_clearance)
+        if bad is not None:
+            i, j, gap = bad
+            what = "overlap" if gap < 0 else "start inside the collision barrier"
+            raise ValueError(
+                f"initial poses of {self.names[i]} and {self.names[j]} {what}: their bodies are "
+                f"{gap:.3f} m apart, at least {self.start_clearance:g} m needed ([bodies], "
+                f"[collision]); set initial.poses.{self.names[max(i, j)]}"
+            )
+
     def _random_poses(self, rng: np.random.Generator) -> np.ndarray:
         cfg = self.config.initial
         for _ in range(cfg.max_tries):
@@ -165,11 +189,13 @@ class FormationCore(DrivenMixin):
             )
             rel = self._rel_body(poses[None])[0]
             h = true_barrier(rel, self.intr_true, self.k)
-            if np.all(h[self.slot_mask] >= INITIAL_BARRIER_MIN):
+            if np.all(h[self.slot_mask] >= INITIAL_BARRIER_MIN) and first_overlap(
+                poses, self.radius, self.start_clearance) is None:  # fmt: skip
                 return poses
         raise RuntimeError(
             f"no random initial pose in {cfg.max_tries} tries lets every follower see its "
-            "leaders; lower initial.position_std / initial.heading_std_deg"
+            "leaders and keeps their bodies apart; lower initial.position_std / "
+            "initial.heading_std_deg"
         )
 
     # ------------------------------------------------------------------ sensing
@@ -190,6 +216,12 @@ class FormationCore(DrivenMixin):
             state.rel_body, pixel, state.visible, state.barrier, state.formation_error,
             chunk_count(state.num_envs),
         )  # fmt: skip
+        if self.occlusion:
+            occluded_slots(
+                state.poses, self.followers, self.slot_leaders, self.slot_mask, self.radius,
+                self.body_height, self.config.bodies.camera_height, cam.feature_height,
+                state.occluded, chunk_count(state.num_envs),
+            )  # fmt: skip
         return pixel
 
     def _capture(self, state: SimState, pixel: np.ndarray, rngs, idx: np.ndarray | None) -> None:
@@ -198,11 +230,13 @@ class FormationCore(DrivenMixin):
         if idx is None and self.delay:  # a step: the delay line moves on by one frame
             state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
             state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
+        # an occluded leader is not detected, as a missed frame (visible: the field of view's)
+        detectable = state.visible & ~state.occluded if self.occlusion else state.visible
         if idx is None and not (noise.any or noise.round_pixels):
             # the common case, a perfect camera: one pass, no temporaries
-            _capture_kernel(pixel, state.visible, state.pixel_hist[:, 0], state.seen_hist[:, 0])
+            _capture_kernel(pixel, detectable, state.pixel_hist[:, 0], state.seen_hist[:, 0])
             return
-        seen = state.visible.copy()
+        seen = detectable.copy()
         if noise.any:
             # each copy draws from its own generator so copies match single envs seed for seed
             todo = range(state.num_envs) if idx is None else idx
@@ -242,6 +276,7 @@ class FormationCore(DrivenMixin):
             barrier=np.zeros((B, F, 2)),
             visible=np.zeros((B, F, 2), dtype=bool),
             formation_error=np.zeros((B, F, 2)),
+            occluded=np.zeros((B, F, 2), dtype=bool),
         )
 
     def reset(self, state: SimState, rngs, idx: np.ndarray | None = None) -> None:
@@ -313,6 +348,12 @@ class FormationCore(DrivenMixin):
         """The safe-RL cost ``(B, F)`` int64: how many of each follower's leaders are out of its
         image now (true camera; the count the reward's visibility term weighs)."""
         return np.count_nonzero(self.slot_mask & ~state.visible, axis=-1)
+
+    def separation(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
+        """Each follower's least body gap to any other robot ``(B, F)`` (m, < 0: overlapping;
+        ``visform_env.bodies``) and how many robots its body overlaps ``(B, F)`` int64."""
+        gaps = robot_gaps(state.poses, self.radius)[:, self.followers]  # (B, F, R)
+        return gaps.min(axis=-1), np.count_nonzero(gaps < 0.0, axis=-1)
 
     def ground_truth(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
         """True ``rel_body`` ``(B, F, 2, 2)`` and each leader's world velocity in F_i (the

@@ -101,6 +101,9 @@ class FormationEnv(ParallelEnv, EzPickle):
     | ``leaders`` | int64 ``(n_j,)`` | the leaders' indices into ``core.names`` (see below) |
     | ``pose`` | float64 ``(3,)`` | own world pose ``(x, y, theta)``, m and rad |
     | ``cost`` | int | the safe-RL cost: how many of its leaders are out of its image now |
+    | ``occluded`` | bool ``(n_j,)`` | another robot's body hides it (``camera.occlusion``) |
+    | ``min_separation`` | float | the least gap between its body and another robot's (m) |
+    | ``collisions`` | int | how many robots' bodies its body overlaps now |
     | ``TimeLimit.truncated`` | bool | the episode was cut by its length |
 
     ``leader_names(agent)`` gives the leaders' names (``("R1", "R2")``) in the same order.
@@ -318,6 +321,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         # docstring): TorchRL builds its specs from the reset's infos
         s, core = self.state_, self.core
         cost = core.cost(s)[0].tolist()
+        sep, hits = (x[0].tolist() for x in core.separation(s))
         out = {}
         for a in self.agents:
             i = self._index[a]
@@ -329,6 +333,9 @@ class FormationEnv(ParallelEnv, EzPickle):
                 "leaders": core.leader_index[i].copy(),
                 "pose": s.poses[0, core.followers[i]].copy(),
                 "cost": cost[i],
+                "occluded": s.occluded[0, i, slots],
+                "min_separation": sep[i],
+                "collisions": hits[i],
                 "TimeLimit.truncated": truncated,
             }
         return out

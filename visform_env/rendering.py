@@ -43,8 +43,9 @@ from matplotlib.collections import LineCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Patch, Polygon, Rectangle
+from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 
+from visform_env.bodies import robot_gaps
 from visform_env.camera import project
 from visform_env.core import FormationCore, SimState
 from visform_env.io import atomic_write
@@ -354,10 +355,15 @@ class Renderer:
         self._edges.set_cmap(self.cmap)
         self._edges.set_norm(self.norm)
         ax.add_collection(self._edges)
-        self._robots, self._labels = [], []
+        self._robots, self._labels, self._bodies = [], [], []
         halo = [patheffects.withStroke(linewidth=2.5, foreground="white")]
         for i, name in enumerate(core.names):
             colour = self._colours[i]
+            # the body to scale ([bodies]); its outline turns red while it overlaps another
+            body = Circle((0.0, 0.0), core.radius[i], fc=colour, ec=colour, alpha=0.35, lw=1.0,
+                          zorder=5)  # fmt: skip
+            ax.add_patch(body)
+            self._bodies.append(self._anim(body))
             p = Polygon(self._unit_shape, closed=True, fc=colour, ec="white", lw=0.8, zorder=6)
             ax.add_patch(p)
             self._robots.append(self._anim(p))
@@ -555,7 +561,10 @@ class Renderer:
         length = max(0.12 * self._d_max, 0.05 * self._view[2])
         shapes = np.einsum("rij,pj->rpi", rot, length * self._unit_shape) + poses[:, None, :2]
         offset = 0.55 * length
+        overlap = robot_gaps(poses, core.radius).min(axis=-1) < 0.0
         for i in range(core.n_robots):
+            self._bodies[i].set_center(poses[i, :2])
+            self._bodies[i].set_edgecolor(ALERT if overlap[i] else self._colours[i])
             self._robots[i].set_xy(shapes[i])
             x, y = poses[i, :2]
             self._labels[i].set_position((x + offset, y + offset))
@@ -613,7 +622,9 @@ class Renderer:
                 if seen[fi, s]:
                     note.set_visible(False)
                 else:
-                    if visible[fi, s]:
+                    if visible[fi, s] and state.occluded[index, fi, s]:
+                        text = f"{name} occluded"
+                    elif visible[fi, s]:
                         text = f"{name} not detected"
                     elif in_front[fi, s]:
                         text = f"{name} out of view"

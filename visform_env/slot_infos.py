@@ -19,6 +19,7 @@ PER_LEADER_KEYS = (
     "barrier",
     "formation_error",
     "visible",
+    "occluded",
     "leaders",
     "slack",
     "shield_rows",

@@ -39,6 +39,11 @@ METRICS = (
     "lost_steps",
     "assumption_violated_steps",
     "contract_violations",
+    # bodies (issue 17): pair-steps overlapping / within the margin, the least gap, occlusions
+    "collisions",
+    "near_misses",
+    "min_separation",
+    "occluded_leader_steps",
     "wall_time_per_step",
 )
 #: Metrics that vary from run to run (machine load): excluded from determinism comparisons.
@@ -161,6 +166,10 @@ _SHORT = {
     "lost_steps": "lost",
     "assumption_violated_steps": "out of contract",
     "contract_violations": "contract viol.",
+    "collisions": "collisions",
+    "near_misses": "near misses",
+    "min_separation": "min gap (m)",
+    "occluded_leader_steps": "occluded",
     "wall_time_per_step": "µs/step",
 }
 

@@ -1,0 +1,158 @@
+"""The scenario's physical sections: ``[bodies]`` (robot sizes) and ``[collision]`` (the shield's
+collision rows, ``safety.collision``), and the checks that tie them to the formation.
+
+Part of the schema of ``visform_env.config`` (which assembles ``ScenarioConfig``), validated in
+the same way. ``check_bodies`` runs when a scenario is built, before any step: a per-robot
+override naming no robot, a desired distance (edge) or a place in the formation's shape closer
+than the two bodies (and, with ``[collision]`` on, its margin and lookaheads) allow, and a
+sensing range too short to see a robot before it can reach the barrier are errors naming the
+robots or the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from visform_env.checks import _bounded, _check, _finite
+
+if TYPE_CHECKING:  # pragma: no cover
+    from visform_env.config import ScenarioConfig
+
+SENSING = ("ground_truth",)
+
+
+@dataclass(frozen=True)
+class BodiesConfig:
+    """Every robot's body, an upright cylinder: ``radius`` and ``height`` (m), ``robots`` a list
+    of ``[name, radius, height]`` for robots that differ. ``camera_height`` is the optical
+    centre's height above the ground (m); the feature point sits ``camera.feature_height``
+    above it. 0.15 m x 0.4 m is a small wheeled robot with a mast; the camera at 0.2 m lets a
+    body hide a leader's feature point when it stands in the nearer 40% of the line of sight
+    (``visform_env.occlusion``)."""
+
+    radius: float = 0.15
+    height: float = 0.4
+    camera_height: float = 0.2
+    robots: tuple[tuple[str, float, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        _bounded(self.radius, "bodies.radius", 0, 100, "a radius > 0 (m)", "m", open_lo=True)
+        _bounded(self.height, "bodies.height", 0, 100, "a height > 0 (m)", "m", open_lo=True)
+        _bounded(self.camera_height, "bodies.camera_height", 0, 100, "a height >= 0 (m)", "m")
+        for entry in self.robots:
+            name = entry[0] if entry else "?"
+            _check(
+                len(entry) == 3 and all(_finite(x) and 0 < x <= 100 for x in entry[1:]),
+                f"bodies.robots.{name}",
+                entry,
+                "[name, radius, height] with a radius and a height > 0 (m) and at most 100",
+            )
+
+    def arrays(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Radii and heights ``(R,)`` in ``names`` order, the overrides applied."""
+        radius = np.full(len(names), float(self.radius))
+        height = np.full(len(names), float(self.height))
+        for name, r, h in self.robots:
+            if name in names:
+                radius[names.index(name)], height[names.index(name)] = r, h
+        return radius, height
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    """The collision rows of the shield (``safety.collision``): a barrier keeping every two
+    bodies at least ``margin`` (m) apart, for the robots within ``sensing_range`` (m) of a
+    follower, whose positions a range sensor gives (``sensing = "ground_truth"``); each
+    follower is represented by a point ``lookahead`` (m) ahead of its axle, which its input
+    moves in any direction. 0.05 m of margin absorbs the float32 action's rounding; 0.1 m of
+    lookahead gives a sideways authority of ``lookahead * omega_max`` = 0.2 m/s at the
+    defaults, for 0.2 m of inflation per pair. ``enabled = false`` drops the rows (the paper's
+    two scenarios)."""
+
+    enabled: bool = True
+    margin: float = 0.05
+    sensing_range: float = 3.0
+    sensing: str = "ground_truth"
+    lookahead: float = 0.1
+
+    def __post_init__(self) -> None:
+        _check(isinstance(self.enabled, bool), "collision.enabled", self.enabled, "true or false")
+        _bounded(self.margin, "collision.margin", 0, 100, "a distance >= 0 (m)", "m")
+        _bounded(
+            self.sensing_range, "collision.sensing_range", 0, 1000, "a range > 0 (m)", "m",
+            open_lo=True,
+        )  # fmt: skip
+        _check(
+            self.sensing in SENSING,
+            "collision.sensing",
+            self.sensing,
+            "'ground_truth' (a range sensor; the only sensing implemented)",
+        )
+        _bounded(self.lookahead, "collision.lookahead", 0, 10, "a distance > 0 (m)", "m",
+                 open_lo=True)  # fmt: skip
+
+
+def clearance(config: ScenarioConfig, start: bool = False) -> float:
+    """What two robots' centres must keep beyond the sum of their radii: the collision rows'
+    margin and both lookaheads with ``[collision]`` on (their barrier C2 is on the points ahead
+    of the axles, ``safety.collision``), else 0. At the ``start`` the barrier must hold
+    whatever the headings: the points may sit a lookahead closer each, ``margin + 4 l``."""
+    c = config.collision
+    return c.margin + (4.0 if start else 2.0) * c.lookahead if c.enabled else 0.0
+
+
+def check_bodies(config: ScenarioConfig) -> None:
+    """The scenario-wide checks of ``[bodies]`` and ``[collision]`` (the module docstring)."""
+    f = config.formation_graph
+    names = tuple(f.names)
+    for entry in config.bodies.robots:
+        _check(entry[0] in names, f"bodies.robots.{entry[0]}", entry[0],
+               f"a robot's name, one of {', '.join(names)}")  # fmt: skip
+    radius, _ = config.bodies.arrays(names)
+    extra = clearance(config)
+    why = " + the collision margin and lookaheads" if extra else ""
+    for e, (i, j) in enumerate(f.edges):
+        need = radius[i] + radius[j] + extra
+        _check(
+            f.distances[e] >= need,
+            f"formation: edge {f.edge_name(e)}",
+            f.distances[e],
+            f"a desired distance >= {need:.3g} m (the two bodies' radii{why})",
+        )
+    pos = np.asarray(f.positions, dtype=float)
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            gap = float(np.hypot(*(pos[i] - pos[j])))
+            need = radius[i] + radius[j] + extra
+            _check(
+                gap >= need,
+                f"formation: robots {names[i]} and {names[j]}",
+                round(gap, 4),
+                f"places at least {need:.3g} m apart (the two bodies' radii{why}); scale the "
+                "formation up or the bodies down",
+            )
+    c = config.collision
+    if not c.enabled:
+        return
+    r = config.robot
+    point_speed = math.hypot(max(r.v_max, -r.v_min), c.lookahead * r.omega_max)
+    closing = (point_speed + max(point_speed, config.contract.leader_speed)) * config.episode.dt
+    need = 2.0 * float(radius.max()) + extra + closing
+    _check(
+        c.sensing_range > need,
+        "collision.sensing_range",
+        c.sensing_range,
+        f"a range > {need:.3g} m (two bodies, the margin and lookaheads, and one step of "
+        "closing speed: a robot must not enter range inside the barrier)",
+    )
+    _check(
+        config.shield.cbf_rate * config.episode.dt <= 1.0,
+        "shield.cbf_rate",
+        config.shield.cbf_rate,
+        f"at most 1 / episode.dt = {1.0 / config.episode.dt:.3g} with [collision] on (the "
+        "discrete barrier (1 - cbf_rate dt) h must stay >= 0)",
+    )
