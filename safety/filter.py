@@ -89,7 +89,7 @@ from safety.barrier import (
 from safety.estimation import FollowerModel, LeaderTracker, decode_observation
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
-from visform_env.camera import pixel_jacobian
+from visform_env.camera import CameraParams, pixel_jacobian
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.dynamics import input_to_action_point, step_terms
@@ -183,6 +183,14 @@ class SafetyFilter:
             np.where(follows, max(abs(self.lb[0]), abs(self.ub[0])), contract.leader_speed),
             self.batch_shape[:-1] + accel.shape)).reshape(n, 2)  # fmt: skip
         self._chunks = chunk_count(n)
+        # a miss of the exact condition below ftol (the linearisation's curvature error) is
+        # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
+        # margin, so ftol keeps that at half the margin
+        opt, dt = self.options, self.model.dt
+        ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * dt) + QP_TOL
+        self._params = filter_params(opt, self.model.intr.params, self.k, dt, self._box, ftol)
+        self._params_truth = filter_params(opt, self.intr_true.params, self.k, dt, self._box, ftol)
+        self._no_extra = (np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), np.bool_))
         self._work = (
             np.empty((n, 2, 2)),
             np.empty((n, 2, 2)),
@@ -224,6 +232,7 @@ class SafetyFilter:
         action: np.ndarray,
         truth: tuple[np.ndarray, np.ndarray] | None = None,
         visible: np.ndarray | None = None,
+        extra: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> FilterResult:
         """The filter contract: a proposed action in, the safe action and diagnostics out.
 
@@ -242,10 +251,19 @@ class SafetyFilter:
         shape or a non-numeric dtype are a ``ValueError``; a follower with a non-finite action
         or an observation outside the observation space gets status ``INVALID`` and the braking
         input (see the module docstring), the others are unaffected.
+
+        ``extra = (A, b, active)``, shapes ``(*batch_shape, K, 2)``, ``(*batch_shape, K)``,
+        ``(*batch_shape, K)`` bool with ``K <= MAX_EXTRA_ROWS``, adds to each follower's QP the
+        linear rows ``A[..., k, :] . u >= b[..., k]`` on its input ``u = (v, omega)`` where
+        ``active``: fixed over the linearisations, softened with the CBF rows when the QP is
+        infeasible (status RELAXED), and met by the returned input whenever the status is
+        OPTIMAL, COASTING or LOST (the discrete condition's safeguard stays within them). None:
+        no extra rows, at no cost. Extra rows do not appear in the result's ``slack``.
         """
         proposed = action
         obs, action, bad = self._checked(obs, action, truth, visible)
-        res = self._filter(obs, action, truth, visible)
+        extra = self._extra_rows(extra)
+        res = self._filter(obs, action, truth, visible, extra)
         if bad is not None:
             self._brake(res, bad, proposed)
         return res
@@ -280,6 +298,29 @@ class SafetyFilter:
         a[bad] = 0.0
         return obs, action, np.flatnonzero(bad)
 
+    def _extra_rows(self, extra):
+        """The caller's extra rows as flat contiguous arrays ``(n, K, 2), (n, K), (n, K)``, or
+        None; a ``ValueError`` for anything else."""
+        if extra is None:
+            return None
+        if not isinstance(extra, (tuple, list)) or len(extra) != 3:
+            raise ValueError("filter: extra must be a triple (A, b, active) or None")
+        bs, n = self.batch_shape, self._n
+        b = np.asarray(extra[1])
+        if b.ndim != len(bs) + 1:
+            raise ValueError(f"filter: extra b has shape {b.shape}; expected {bs} + (K,)")
+        K = b.shape[-1]
+        if K > MAX_EXTRA_ROWS:
+            raise ValueError(f"filter: {K} extra rows per follower; at most {MAX_EXTRA_ROWS}")
+        A = _real("extra A", extra[0], bs + (K, 2), bs)
+        b = _real("extra b", b, bs + (K,), bs)
+        active = np.asarray(extra[2])
+        if active.shape != bs + (K,) or active.dtype != np.bool_:
+            raise ValueError(f"filter: extra active must be bool of shape {bs + (K,)}, got "
+                             f"{active.dtype} {active.shape}")  # fmt: skip
+        return (_c(A, np.float64).reshape(n, K, 2), _c(b, np.float64).reshape(n, K),
+                _c(active, np.bool_).reshape(n, K))  # fmt: skip
+
     def _brake(self, res: FilterResult, bad: np.ndarray, proposed) -> None:
         """The documented answer to unusable input, for the followers ``bad`` (``proposed``:
         the actions as given, reported as ``u_nominal``)."""
@@ -300,7 +341,7 @@ class SafetyFilter:
         flat["velocity_valid"][bad] = False
         res.u_nominal.reshape(self._n, 2)[bad] = u_nom
 
-    def _filter(self, obs, action, truth, visible) -> FilterResult:
+    def _filter(self, obs, action, truth, visible, extra) -> FilterResult:
         opt, model = self.options, self.model
         meas = decode_observation(obs, model)
         track = self.tracker.update(meas)
@@ -311,13 +352,11 @@ class SafetyFilter:
             cov = np.zeros(track.cov.shape)
             rows = np.asarray(visible, bool) & meas.slot_mask
             vel_valid = rows
-            intr = self.intr_true
         else:
             rel, vel, cov = track.rel_body, track.vel_body, track.cov
             # a row while the contract covers the gap since the last detection
             rows = track.tracked & (track.age <= self.contract.missed_frames)
             vel_valid = track.vel_valid
-            intr = model.intr
         u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
         shape = u_nom.shape[:-1]
         n = math.prod(shape)
@@ -352,26 +391,19 @@ class SafetyFilter:
         u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
         vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
         act_out, delta = np.empty((n, 2), np.float32), np.empty(n)
-        params = (*intr.params, self.k, model.dt)
-        discrete = opt.condition == "discrete"
-        # a miss of the exact condition below ftol (the linearisation's curvature error) is
-        # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
-        # margin, so ftol keeps that at half the margin
-        ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * model.dt) + QP_TOL
+        prm = self._params_truth if opt.observe == "ground_truth" else self._params
+        ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
         if opt.solver == "exact":
-            _filter_kernel(rel_, vel_, P, V, rows_, vv_, u_nom, u_last, self._box, *params,
-                           opt.cbf_rate, opt.margin, opt.robust, discrete, opt.iterations,
-                           opt.slack_weight, QP_TOL, ftol,
+            _filter_kernel(rel_, vel_, P, V, rows_, vv_, u_nom, u_last, ex_A, ex_b, ex_act, prm,
                            r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
                            h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
         else:
-            _setup_many(rel_, vel_, rows_, vv_, u_last, self._box, *params, opt.cbf_rate,
-                        opt.margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+            _setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,
+                        best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
-                                     params, discrete, ftol)  # fmt: skip
-            _safeguard_finish_many(discrete, r, wv, P, V, act, target, u, g, st, best, ftol,
-                                   *params, opt.robust, hp, slack, u_nom, self._box, h_est,
-                                   status, delta, act_out, h_pred)  # fmt: skip
+                                     prm, ex_A, ex_b, ex_act)  # fmt: skip
+            _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack,
+                                   u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
         if u_nom is not u_prop:  # the correction is measured from the policy's proposal
             delta = np.hypot(u[:, 0] - u_prop[:, 0], u[:, 1] - u_prop[:, 1])
         lost = slot_mask & ~act
@@ -468,37 +500,42 @@ class SafetyFilter:
         self._prev_age = age.copy()
         self._prev_u = u_last.copy()
 
-    def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, params,
-                    discrete, ftol):  # fmt: skip
+    def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, prm,
+                    ex_A, ex_b, ex_act):  # fmt: skip
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
         cross-checks): the same steps, the QP solved in Python."""
         opt, n = self.options, u.shape[0]
         g, st = np.full(n, -np.inf), np.zeros(n, np.int8)
+        ftol = prm[P_FTOL]
 
         def solve(idx):
-            res = solve_cbf_qp(u_nom[idx], A[idx], rhs[idx], self.lb, self.ub, row_mask=act[idx],
+            rows = np.concatenate([A[idx], ex_A[idx]], axis=1)
+            bs = np.concatenate([rhs[idx], ex_b[idx]], axis=1)
+            mask = np.concatenate([act[idx], ex_act[idx]], axis=1)
+            res = solve_cbf_qp(u_nom[idx], rows, bs, self.lb, self.ub, row_mask=mask,
                                solver=opt.solver, slack_weight=opt.slack_weight)  # fmt: skip
-            return res.u, res.status, res.slack
+            return res.u, res.status, res.slack[:, :2]
 
-        if not discrete:
+        if prm[P_DISCRETE] == 0.0:
             idx = np.arange(n)
+            cam = tuple(prm[P_A_M:P_K])
             for i in idx:
                 for s in range(2):
                     A[i, s, 0], A[i, s, 1], rhs[i, s], _ = continuous_row_point(
-                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], *params[:-1],
+                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], *cam, self.k,
                         opt.cbf_rate, opt.margin)  # fmt: skip
             u[:], st[:], slack[:] = solve(idx)
             hp[:] = 0.0
             return g, st
         # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
         nominal = np.clip(u_nom, self.lb, self.ub)
-        _condition_many(r, wv, P, V, act, target, nominal, *params, opt.robust, hp, g)
+        _condition_many(r, wv, P, V, act, target, nominal, prm, ex_A, ex_b, ex_act, hp, g)
         idle = g >= 0.0
         u[idle] = nominal[idle]
         todo = np.flatnonzero(~idle)
         for it in range(opt.iterations + 1):
-            _linearise_many(todo, r, wv, P, V, act, target, u, *params, opt.robust, A, rhs, hp,
-                            best, g)  # fmt: skip
+            _linearise_many(todo, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
+                            ex_act, g)  # fmt: skip
             if it > 0:
                 todo = todo[(g[todo] < -ftol) & (st[todo] == 0)]
             if it == opt.iterations or todo.size == 0:
@@ -510,6 +547,9 @@ class SafetyFilter:
         return g, st
 
 
+#: The most extra rows a follower's QP takes (``SafetyFilter.filter``'s ``extra``): the relaxed
+#: QP enumerates the subsets of its rows.
+MAX_EXTRA_ROWS = 8
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
 #: Factor on the derived bound of a leader's unpredicted displacement (the default shield's
@@ -562,18 +602,61 @@ def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) ->
     return arr if arr.dtype.kind == "f" else arr.astype(np.float64)  # float32 stays (a copy costs)
 
 
+# ----------------------------------------------------------------------------- parameters
+#: The filter kernels' scalar parameters, as one float64 array (``filter_params``) with a slot
+#: per parameter, each named as its TOML field (``[shield]``, ``[barrier]``, the camera's
+#: intrinsics ``CameraParams``) or, for the box, ``lb``/``ub``'s components: one bundle
+#: instead of 19 positional scalars (numba's parallel loops take an array of numbers at no
+#: cost; tuples of arrays slowed them down).
+PARAM_NAMES = ("lbx", "lby", "ubx", "uby", *CameraParams._fields, "k", "dt", "cbf_rate", "margin",
+               "robust", "discrete", "iterations", "slack_weight", "tol", "ftol")  # fmt: skip
+(P_LBX, P_LBY, P_UBX, P_UBY, P_A_M, P_A_N, P_FEATURE_HEIGHT, P_A, P_B, P_K, P_DT, P_CBF_RATE,
+ P_MARGIN, P_ROBUST, P_DISCRETE, P_ITERATIONS, P_SLACK_WEIGHT, P_TOL,
+ P_FTOL) = range(len(PARAM_NAMES))  # fmt: skip
+
+
+def filter_params(opt: ShieldConfig, cam: CameraParams, k: int, dt: float, box, ftol: float):
+    """The kernels' parameter bundle (``PARAM_NAMES``) for the shield options ``opt``."""
+    values = dict(zip(("lbx", "lby", "ubx", "uby"), box, strict=True), **cam._asdict(), k=k,
+                  dt=dt, cbf_rate=opt.cbf_rate, margin=opt.margin, robust=opt.robust,
+                  discrete=float(opt.condition == "discrete"), iterations=opt.iterations,
+                  slack_weight=opt.slack_weight, tol=QP_TOL, ftol=ftol)  # fmt: skip
+    return np.array([values[name] for name in PARAM_NAMES], np.float64)
+
+
+@njit(inline="always")
+def _camera(prm):
+    """The barrier's camera and exponent: ``(a_m, a_n, feature_height, a, b, k)``."""
+    return prm[P_A_M], prm[P_A_N], prm[P_FEATURE_HEIGHT], prm[P_A], prm[P_B], int(prm[P_K])
+
+
 # ----------------------------------------------------------------------------- kernels
 # One follower's filter in three steps, each a scalar function over the batch arrays at index
 # ``i`` (indexing, not views: views cost reference counting). The exact path fuses them with
 # the compiled QP in one parallel kernel; the qpsolvers path runs the same steps as batch
 # kernels around a Python QP call. Per-follower state: r, wv (leader positions/velocities),
-# act (rows), target (the discrete condition's bound), u, best (g, anchor).
+# act (rows), target (the discrete condition's bound), u, best (g, anchor). ``ex_A, ex_b,
+# ex_act`` are the caller's extra rows (``SafetyFilter.filter``), K = ``ex_b.shape[1]`` per
+# follower (0: none).
 
 
 @njit(inline="always")
-def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
-               cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+def _extra_ok(i, ex_A, ex_b, ex_act, ux, uy, tol):
+    """Whether ``u`` meets follower ``i``'s active extra rows, to the QP's tolerance."""
+    for j in range(ex_b.shape[1]):
+        if ex_act[i, j]:
+            ax, ay, bj = ex_A[i, j, 0], ex_A[i, j, 1], ex_b[i, j]
+            if ax * ux + ay * uy - bj < -tol * (1.0 + abs(ax) + abs(ay) + abs(bj)):
+                return False
+    return True
+
+
+@njit(inline="always")
+def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid,
+               u, best):  # fmt: skip
     """Sanitise the estimates, evaluate h and the discrete targets; start at the last input."""
+    a_m, a_n, hf, a, b, k = _camera(prm)
+    dt, cbf_rate, margin = prm[P_DT], prm[P_CBF_RATE], prm[P_MARGIN]
     for s in range(2):
         x, y, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
         fin = math.isfinite(wx) and math.isfinite(wy)
@@ -588,16 +671,18 @@ def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b,
         r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1] = x, y, wx, wy
         h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
         target[i, s] = discrete_target_point(h_est[i, s], cbf_rate, dt, margin)
-    u[i, 0] = min(max(u_last[i, 0], box[0]), box[2])
-    u[i, 1] = min(max(u_last[i, 1], box[1]), box[3])
+    u[i, 0] = min(max(u_last[i, 0], prm[P_LBX]), prm[P_UBX])
+    u[i, 1] = min(max(u_last[i, 1], prm[P_LBY]), prm[P_UBY])
     best[i, 0], best[i, 1], best[i, 2] = -math.inf, u[i, 0], u[i, 1]
 
 
 @njit(inline="always")
-def _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A, rhs, hp,
-                   best):  # fmt: skip
+def _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act):
     """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
-    (at its linearisation point a row is exact) and keeps the best point in ``best``."""
+    (at its linearisation point a row is exact) and keeps in ``best`` the best point that meets
+    the extra rows (the safeguard's anchor: its segment to a QP solution meets them too)."""
+    a_m, a_n, hf, a, b, k = _camera(prm)
+    dt, robust = prm[P_DT], prm[P_ROBUST]
     ux, uy = u[i, 0], u[i, 1]
     T = step_terms(ux, uy, dt)  # shared by both rows
     g = math.inf
@@ -608,15 +693,17 @@ def _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, ro
         )  # fmt: skip
         if act[i, s]:
             g = min(g, A[i, s, 0] * ux + A[i, s, 1] * uy - rhs[i, s])
-    if g > best[i, 0]:
+    if g > best[i, 0] and _extra_ok(i, ex_A, ex_b, ex_act, ux, uy, prm[P_TOL]):
         best[i, 0], best[i, 1], best[i, 2] = g, ux, uy
     return g
 
 
 @njit
-def _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, robust, hp):
+def _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
     """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
     writes the predicted barriers into ``hp[i]``."""
+    a_m, a_n, hf, a, b, k = _camera(prm)
+    dt, robust = prm[P_DT], prm[P_ROBUST]
     g = math.inf
     T = step_terms(ux, uy, dt)
     for s in range(2):
@@ -630,14 +717,14 @@ def _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, d
 
 
 @njit
-def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, hf, a, b, k, dt,
-                   robust, hp, slack):  # fmt: skip
+def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
     """After the linearisations: if the solution misses the exact condition by more than
     ``ftol`` (the condition curves strongly near the image border and the linearisations did
     not converge onto it), back off along the segment towards the safest point linearised at,
     by bisection, to the nearest point where it holds; if no such point was seen keep the
-    least violating one and report the step as relaxed. Returns the status."""
-    if not (g < -ftol and st == 0):
+    least violating one and report the step as relaxed. Returns the status. (Both ends of the
+    segment meet the extra rows, so every point on it does: they are half-planes.)"""
+    if not (g < -prm[P_FTOL] and st == 0):
         return st
     ux, uy = u[i, 0], u[i, 1]
     bx, by = best[i, 1], best[i, 2]
@@ -646,8 +733,7 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, 
         for _ in range(16):  # to 1.5e-5 of the segment
             mid = 0.5 * (lo + hi)
             vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
-            if _condition_one(i, r, wv, P, V, act, target, vx, vy, a_m, a_n, hf, a, b, k, dt,
-                              robust, hp) >= 0.0:  # fmt: skip
+            if _condition_one(i, r, wv, P, V, act, target, vx, vy, prm, hp) >= 0.0:
                 hi = mid
             else:
                 lo = mid
@@ -655,7 +741,9 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, 
     else:
         ux, uy, st = bx, by, 1
     u[i, 0], u[i, 1] = ux, uy
-    _condition_one(i, r, wv, P, V, act, target, ux, uy, a_m, a_n, hf, a, b, k, dt, robust, hp)
+    _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp)
+    a_m, a_n, hf, a, b, k = _camera(prm)
+    dt, robust = prm[P_DT], prm[P_ROBUST]
     T = step_terms(ux, uy, dt)
     for s in range(2):  # the reported slack: the exact condition's violation
         slack[i, s] = 0.0
@@ -667,14 +755,14 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, 
 
 
 @njit(inline="always")
-def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action, h_pred):
+def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action, h_pred):
     """Outputs of one follower: status, correction, the normalised action, masked reports."""
     ux, uy = u[i, 0], u[i, 1]
     status[i] = st
     delta[i] = math.sqrt((ux - u_nom[i, 0]) ** 2 + (uy - u_nom[i, 1]) ** 2)
     # the normalised action the env applies (the inverse of its rescaling)
-    action[i, 0] = min(max(input_to_action_point(ux, box[0], box[2]), -1.0), 1.0)
-    action[i, 1] = min(max(input_to_action_point(uy, box[1], box[3]), -1.0), 1.0)
+    action[i, 0] = min(max(input_to_action_point(ux, prm[P_LBX], prm[P_UBX]), -1.0), 1.0)
+    action[i, 1] = min(max(input_to_action_point(uy, prm[P_LBY], prm[P_UBY]), -1.0), 1.0)
     for s in range(2):
         h_pred[i, s] = hp[i, s] if act[i, s] else 0.0
         if not act[i, s]:
@@ -683,24 +771,30 @@ def _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, acti
 
 
 @chunked
-def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m, a_n, hf, a, b,
-                   k, dt, cbf_rate, margin, robust, discrete, iterations, slack_weight, tol, ftol,
+def _filter_kernel(rel, vel, P, V, rows_in, vvalid_in, u_nom, u_last, ex_A, ex_b, ex_act, prm,
                    r, wv, act, target, A, rhs, hp, best,
                    u, status, slack, h_est, h_pred, vvalid, action, delta, nchunks):  # fmt: skip
-    """eq. (13) for N followers with the exact QP, all steps fused; see ``SafetyFilter``."""
-    P = cov
+    """eq. (13) for N followers with the exact QP, all steps fused; see ``SafetyFilter``.
+    ``prm``: ``filter_params``; each QP has the two leader rows and the K extra rows."""
     n = u_nom.shape[0]
-    lbx, lby, ubx, uby = box[0], box[1], box[2], box[3]
+    m = 2 + ex_b.shape[1]
+    lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
+    a_m, a_n, hf, a, b, k = _camera(prm)
+    discrete, iterations = prm[P_DISCRETE] != 0.0, int(prm[P_ITERATIONS])
+    slack_weight, tol, ftol = prm[P_SLACK_WEIGHT], prm[P_TOL], prm[P_FTOL]
+    cbf_rate, margin = prm[P_CBF_RATE], prm[P_MARGIN]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
-        Ai, bi, ai, si = np.empty((2, 2)), np.empty(2), np.empty(2, np.bool_), np.empty(2)
-        work = workspace(2)
+        Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
+        work = workspace(m)
         for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
-            _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k,
-                       dt, cbf_rate, margin, r, wv, act, target, h_est, vvalid, u,
-                       best)  # fmt: skip
+            _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
+                       vvalid, u, best)  # fmt: skip
             un, wn = u_nom[i, 0], u_nom[i, 1]
             for s in range(2):
                 ai[s] = act[i, s]
+            for j in range(m - 2):  # fixed over the linearisations
+                Ai[2 + j, 0], Ai[2 + j, 1] = ex_A[i, j, 0], ex_A[i, j, 1]
+                bi[2 + j], ai[2 + j] = ex_b[i, j], ex_act[i, j]
             st = 0
             if not discrete:
                 for s in range(2):
@@ -714,17 +808,16 @@ def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m
                 # the nominal itself meets the exact condition (the shield is idle): it is the
                 # optimum, no QP needed
                 cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-                g = _condition_one(i, r, wv, P, V, act, target, cx, cy, a_m, a_n, hf, a, b, k, dt,
-                                   robust, hp)  # fmt: skip
-                if g >= 0.0:
+                g = _condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
+                if g >= 0.0 and _extra_ok(i, ex_A, ex_b, ex_act, cx, cy, tol):
                     u[i, 0], u[i, 1] = cx, cy
                     si[0] = si[1] = 0.0
                     iters = -1
                 else:
                     iters = iterations
                 for it in range(iters + 1):  # sequential linearisation of the condition
-                    g = _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt,
-                                       robust, A, rhs, hp, best)  # fmt: skip
+                    g = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
+                                       ex_A, ex_b, ex_act)  # fmt: skip
                     # done once a QP solution meets the exact condition, when the QP had to
                     # relax, or when the budget is spent; g is then the condition at u
                     if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
@@ -739,42 +832,41 @@ def _filter_kernel(rel, vel, cov, V, rows_in, vvalid_in, u_nom, u_last, box, a_m
             for s in range(2):
                 slack[i, s] = si[s]
             if discrete:
-                st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n,
-                                    hf, a, b, k, dt, robust, hp, slack)  # fmt: skip
-            _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, st, delta, action,
+                st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
+            _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
                         h_pred)  # fmt: skip
 
 
 @njit
-def _setup_many(rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
-                cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best):  # fmt: skip
+def _setup_many(rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid, u,
+                best):  # fmt: skip
     for i in range(rel.shape[0]):
-        _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, box, a_m, a_n, hf, a, b, k, dt,
-                   cbf_rate, margin, r, wv, act, target, h_est, vvalid, u, best)  # fmt: skip
+        _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
+                   vvalid, u, best)  # fmt: skip
 
 
 @njit
-def _linearise_many(idx, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A, rhs,
-                    hp, best, g):  # fmt: skip
+def _linearise_many(idx, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act,
+                    g):  # fmt: skip
     for i in idx:
-        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, A,
-                              rhs, hp, best)  # fmt: skip
+        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
+                              ex_act)  # fmt: skip
 
 
 @njit
-def _condition_many(r, wv, P, V, act, target, u, a_m, a_n, hf, a, b, k, dt, robust, hp, g):
+def _condition_many(r, wv, P, V, act, target, u, prm, ex_A, ex_b, ex_act, hp, g):
+    """The exact condition at ``u`` per follower, ``-inf`` where ``u`` misses an extra row."""
     for i in range(u.shape[0]):
-        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], a_m, a_n, hf, a, b, k,
-                              dt, robust, hp)  # fmt: skip
+        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], prm, hp)
+        if not _extra_ok(i, ex_A, ex_b, ex_act, u[i, 0], u[i, 1], prm[P_TOL]):
+            g[i] = -math.inf
 
 
 @njit
-def _safeguard_finish_many(discrete, r, wv, P, V, act, target, u, g, st, best, ftol, a_m, a_n, hf,
-                           a, b, k, dt, robust, hp, slack, u_nom, box, h_est, status, delta,
-                           action, h_pred):  # fmt: skip
+def _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack, u_nom,
+                           h_est, status, delta, action, h_pred):  # fmt: skip
     for i in range(u.shape[0]):
         s_i = st[i]
-        if discrete:
-            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, ftol, a_m, a_n,
-                                 hf, a, b, k, dt, robust, hp, slack)  # fmt: skip
-        _finish_one(i, u, u_nom, box, act, h_est, hp, slack, status, s_i, delta, action, h_pred)
+        if prm[P_DISCRETE] != 0.0:
+            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
+        _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, s_i, delta, action, h_pred)

@@ -32,6 +32,16 @@ env's ``leaders`` order:
 - ``assumption_violated`` int: 1 when an innovation left ``[contract]``, so the shield's
   guarantee did not apply to the step [0].
 
+Extra rows (both wrappers; ``SafetyFilter.filter``'s ``extra``): ``extra_rows``, given at
+construction or set later as the attribute, is None or a callable ``extra_rows(env) -> (A, b,
+active)`` or None, called with the unwrapped env before every step's filter, so it reads the
+state the step starts from. It returns rows ``A . u >= b`` on each follower's input ``u = (v,
+omega)`` where ``active``: ``A (F, K, 2)``, ``b (F, K)``, ``active (F, K)`` bool for
+``SafetyShield`` (per agent in the env's ``possible_agents`` order) and ``(B, F, K, 2)``,
+``(B, F, K)``, ``(B, F, K)`` for ``BatchedSafetyShield``, ``K <= safety.filter.MAX_EXTRA_ROWS``.
+Each follower's QP then holds them with its visibility rows, and the applied input meets them
+whenever its status is OPTIMAL, COASTING or LOST.
+
 ``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks
 (and its recovery state).
 
@@ -46,7 +56,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,14 +71,18 @@ from visform_env.config import ConfigError, ScenarioConfig, ShieldConfig, load_s
 from visform_env.gym_env import FormationGymEnv
 from visform_env.parallel import FormationEnv
 
+#: ``extra_rows(env) -> (A, b, active)`` or None: the step's extra QP rows (module docstring)
+ExtraRows = Callable[[Any], "tuple[np.ndarray, np.ndarray, np.ndarray] | None"]
+
 
 class SafetyShield(BaseParallelWrapper):
     """Wrap a visform parallel env; ``options`` override fields of the scenario's ``[shield]``
     (``cbf_rate``, ``margin``, ``condition``, ``iterations``, ``solver``, ``slack_weight``,
     ``observe``); the leader tracking follows the scenario's ``[estimator]``."""
 
-    def __init__(self, env, **options: Any):
+    def __init__(self, env, extra_rows: ExtraRows | None = None, **options: Any):
         super().__init__(env)
+        self.extra_rows = extra_rows  # see the module docstring
         base = env.unwrapped
         if not isinstance(base, FormationEnv):
             raise TypeError(f"SafetyShield wraps visform envs, got {type(base).__name__}")
@@ -119,7 +133,8 @@ class SafetyShield(BaseParallelWrapper):
                 "step() called after the episode ended (all agents are done); call reset()"
             )
         proposed = base.validate_actions(actions)
-        res = _filter(self.filter, base.core, base.state_, self._obs, proposed[None])
+        extra = _extra(self.extra_rows, base, (1,))
+        res = _filter(self.filter, base.core, base.state_, self._obs, proposed[None], extra)
         self.last_result = res
         if self.env is base:  # validated already: straight to the physics
             obs, rewards, terms, truncs, infos = base._step_array(res.action[0].astype(np.float64))
@@ -210,13 +225,16 @@ class BatchedSafetyShield:
     attributes (``config``, ``core``, ``state``, ``num_envs``, ``n_followers``, ...) are the
     wrapped env's; ``info["shield"]`` is the step's ``FilterResult``."""
 
-    def __init__(self, env: BatchedFormationEnv, **options: Any):
+    def __init__(
+        self, env: BatchedFormationEnv, extra_rows: ExtraRows | None = None, **options: Any
+    ):
         base = getattr(env, "unwrapped", None)
         if not isinstance(base, BatchedFormationEnv):
             raise TypeError(
                 f"BatchedSafetyShield wraps visform's BatchedFormationEnv, got {type(env).__name__}"
             )
         self.env = env
+        self.extra_rows = extra_rows  # see the module docstring
         self.options = shield_options(base.config, options, "BatchedSafetyShield")
         self.filter = SafetyFilter(base.config, (base.num_envs, base.n_followers), self.options)
         self._obs: np.ndarray | None = None
@@ -247,7 +265,8 @@ class BatchedSafetyShield:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         base = self.env.unwrapped
         proposed = base.validate_actions(actions)  # the caller's actions, before the filter's
-        res = _filter(self.filter, base.core, base.state, self._obs, proposed)
+        extra = _extra(self.extra_rows, base, ())
+        res = _filter(self.filter, base.core, base.state, self._obs, proposed, extra)
         obs, rewards, terminated, truncated, info = self.env.step(res.action)
         info["shield"] = res
         if base.autoreset:
@@ -301,11 +320,24 @@ def shield_options(config: ScenarioConfig, options: Mapping[str, Any], who: str)
     return load_scenario(config, shield=dict(options)).shield if options else config.shield
 
 
-def _filter(flt: SafetyFilter, core, state, obs: np.ndarray, proposed: np.ndarray):
+def _extra(extra_rows: ExtraRows | None, env, lead: tuple[int, ...]):
+    """The step's extra rows from the wrapper's callable (``lead``: the filter's batch axes the
+    callable leaves out), or None."""
+    rows = None if extra_rows is None else extra_rows(env)
+    if rows is None:
+        return None
+    if not isinstance(rows, (tuple, list)) or len(rows) != 3:
+        raise ValueError(
+            f"extra_rows must return (A, b, active) or None, got {type(rows).__name__}"
+        )
+    return tuple(np.reshape(x, lead + np.shape(x)) for x in rows)
+
+
+def _filter(flt: SafetyFilter, core, state, obs: np.ndarray, proposed: np.ndarray, extra=None):
     """One filter call for every copy in ``state``; with ``observe = "ground_truth"`` the filter
-    also gets their true relative state (an ablation)."""
+    also gets their true relative state (an ablation). ``extra``: the step's extra rows."""
     truth = visible = None
     if flt.options.observe == "ground_truth":
         truth = core.ground_truth(state)
         visible = state.visible
-    return flt.filter(obs, proposed, truth, visible)
+    return flt.filter(obs, proposed, truth, visible, extra)

@@ -1,0 +1,144 @@
+"""The filter's extra linear rows (safety/filter.py ``extra``, the shields' ``extra_rows``):
+the same QP as Clarabel's with the rows appended, the rows met whenever the step is feasible,
+no rows the same as none, and bad input named."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from safety.filter import MAX_EXTRA_ROWS, SafetyFilter
+from safety.qp import FEASIBLE_STATUSES
+from safety.shield import BatchedSafetyShield, SafetyShield
+from visform_env import parallel_env
+from visform_env.batched import BatchedFormationEnv
+from visform_env.config import load_scenario
+
+B, SCENARIO = 16, "paper_triangle"
+
+
+def random_rows(rng, shape, K, lb, ub, infeasible=0.2):
+    """K rows per follower through random directions, each met by a random point of the box
+    (the rows of most followers hold together there); a share ``infeasible`` of the followers
+    get a row no input in the box meets."""
+    A = rng.normal(size=shape + (K, 2)) * rng.choice([0.5, 1.0, 2.0], size=shape + (K, 1))
+    point = rng.uniform(lb, ub, size=shape + (2,))
+    b = np.einsum("...kj,...j->...k", A, point) - rng.exponential(0.3, size=shape + (K,))
+    far = rng.random(shape) < infeasible
+    b[far, 0] = np.abs(A[far, 0]) @ np.maximum(np.abs(lb), np.abs(ub)) + 1.0
+    active = rng.random(shape + (K,)) < 0.7
+    return A, b, active
+
+
+def met(A, b, active, u) -> np.ndarray:
+    """Per follower: every active row holds at ``u`` to the QP's tolerance."""
+    resid = np.einsum("...kj,...j->...k", A, u) - b
+    tol = 1e-8 * (1.0 + np.abs(A).sum(axis=-1) + np.abs(b))
+    return np.all(~active | (resid >= -tol), axis=-1)
+
+
+def _run(condition: str, K: int, seed: int, steps: int = 15):
+    """The exact and the Clarabel filter on the same frames and rows; yields both results."""
+    cfg = load_scenario(SCENARIO, shield={"condition": condition})
+    env = BatchedFormationEnv(cfg, B, autoreset=False)
+    F = env.n_followers
+    exact = SafetyFilter(cfg, (B, F))
+    clarabel = SafetyFilter(cfg, (B, F), load_scenario(cfg, shield={"solver": "clarabel"}).shield)
+    lb, ub = exact.lb, exact.ub
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        action = rng.uniform(-1, 1, (B, F, 2))
+        extra = random_rows(rng, (B, F), K, lb, ub)
+        res, ref = exact.filter(obs, action, extra=extra), clarabel.filter(obs, action, extra=extra)
+        yield extra, res, ref
+        obs, *_ = env.step(res.action)
+
+
+@pytest.mark.parametrize("K", [1, 3, MAX_EXTRA_ROWS])
+def test_extra_rows_agree_with_clarabel(K):
+    """The discrete condition's QPs (the continuous condition's rows under random proposals are
+    badly scaled enough that Clarabel stops at its iteration limit on some)."""
+    compared = 0
+    for _, res, ref in _run("discrete", K, seed=K):
+        both = np.isin(res.status, FEASIBLE_STATUSES) & np.isin(ref.status, FEASIBLE_STATUSES)
+        np.testing.assert_array_equal(res.status, ref.status)
+        # to Clarabel's default accuracy (its interior point stops ~1e-5 from the optimum)
+        np.testing.assert_allclose(res.u_safe[both], ref.u_safe[both], atol=1e-4)
+        compared += int((both & res.active).sum())
+    assert compared > 50  # the rows bound often enough to test something
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("condition", ["discrete", "continuous"])
+def test_extra_rows_hold_whenever_feasible(condition, seed):
+    feasible = 0
+    for (A, b, active), res, _ in _run(condition, MAX_EXTRA_ROWS if seed == 3 else 2, seed):
+        ok = np.isin(res.status, FEASIBLE_STATUSES)
+        assert met(A, b, active, res.u_safe)[ok].all()
+        feasible += int(ok.sum())
+    assert feasible > 100
+
+
+def test_no_active_extra_rows_change_nothing():
+    cfg = load_scenario(SCENARIO)
+    env = BatchedFormationEnv(cfg, B, autoreset=False)
+    F = env.n_followers
+    plain, masked = SafetyFilter(cfg, (B, F)), SafetyFilter(cfg, (B, F))
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(20):
+        action = rng.uniform(-1, 1, (B, F, 2))
+        A, b, _ = random_rows(rng, (B, F), 3, plain.lb, plain.ub)
+        res = plain.filter(obs, action)
+        alt = masked.filter(obs, action, extra=(A, b, np.zeros(b.shape, bool)))
+        for name in ("u_safe", "status", "slack", "barrier_pred"):
+            np.testing.assert_array_equal(getattr(res, name), getattr(alt, name))
+        obs, *_ = env.step(res.action)
+
+
+def test_shields_take_extra_rows_from_a_callable():
+    """A row ``v <= 0.05`` on every follower: each wrapper's applied input meets it."""
+    cap = 0.05
+    env = SafetyShield(parallel_env(SCENARIO))
+    n = env.unwrapped.core.n_followers
+    env.extra_rows = lambda e: (np.tile([-1.0, 0.0], (n, 1, 1)), np.full((n, 1), -cap),
+                                np.ones((n, 1), bool))  # fmt: skip
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step({a: np.ones(2, np.float32) for a in env.agents})
+        res = env.last_result
+        ok = np.isin(res.status, FEASIBLE_STATUSES)
+        assert ok.any() and np.all(res.u_safe[..., 0][ok] <= cap + 1e-9)
+
+    def rows(e):
+        return (np.tile([-1.0, 0.0], (e.num_envs, e.n_followers, 1, 1)),
+                np.full((e.num_envs, e.n_followers, 1), -cap),
+                np.ones((e.num_envs, e.n_followers, 1), bool))  # fmt: skip
+
+    benv = BatchedSafetyShield(BatchedFormationEnv(SCENARIO, 4), extra_rows=rows)
+    benv.reset(seed=0)
+    for _ in range(10):
+        *_, info = benv.step(np.ones((4, n, 2)))
+        res = info["shield"]
+        ok = np.isin(res.status, FEASIBLE_STATUSES)
+        assert ok.any() and np.all(res.u_safe[..., 0][ok] <= cap + 1e-9)
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        ((np.zeros((1, 2, 1, 2)), np.zeros((1, 2, 1))), "triple"),
+        ((np.zeros((1, 2, 1, 3)), np.zeros((1, 2, 1)), np.ones((1, 2, 1), bool)), "extra A"),
+        ((np.zeros((1, 2, 1, 2)), np.zeros((1, 2, 1)), np.ones((1, 2, 1))), "bool"),
+        ((np.zeros((1, 2, 9, 2)), np.zeros((1, 2, 9)), np.ones((1, 2, 9), bool)), "at most"),
+        ((np.zeros((1, 2, 1, 2)), np.zeros((1, 2)), np.ones((1, 2, 1), bool)), "extra b"),
+    ],
+)
+def test_bad_extra_rows_are_named(extra, match):
+    cfg = load_scenario(SCENARIO)
+    env = BatchedFormationEnv(cfg, 1)
+    obs, _ = env.reset(seed=0)
+    flt = SafetyFilter(cfg, (1, 2))
+    with pytest.raises(ValueError, match=match):
+        flt.filter(obs, np.zeros((1, 2, 2)), extra=extra)
