@@ -89,7 +89,7 @@ from safety.barrier import (
 from safety.estimation import FollowerModel, LeaderTracker, decode_observation
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
-from visform_env.camera import CameraParams, pixel_jacobian
+from visform_env.camera import CameraParams, pixel_jacobian_point
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.dynamics import input_to_action_point, step_terms
@@ -170,7 +170,6 @@ class SafetyFilter:
         self._accel = np.ascontiguousarray(
             np.broadcast_to(accel, self.batch_shape[:-1] + accel.shape)
         ).reshape(n, 2)
-        self._no_extra_var = np.zeros((n, 2))
         # recovery state: each leader's last estimated bearing, turned with the follower since
         self._bearing = np.zeros((n, 2))
         self._bearing_known = np.zeros((n, 2), bool)
@@ -188,8 +187,10 @@ class SafetyFilter:
         # margin, so ftol keeps that at half the margin
         opt, dt = self.options, self.model.dt
         ftol = 0.5 * opt.margin * min(1.0, opt.cbf_rate * dt) + QP_TOL
-        self._params = filter_params(opt, self.model.intr.params, self.k, dt, self._box, ftol)
-        self._params_truth = filter_params(opt, self.intr_true.params, self.k, dt, self._box, ftol)
+        self._params = filter_params(opt, contract, self.model.intr.params, self.k, dt, self._box,
+                                     ftol)  # fmt: skip
+        self._params_truth = filter_params(opt, contract, self.intr_true.params, self.k, dt,
+                                           self._box, ftol)  # fmt: skip
         self._no_extra = (np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), np.bool_))
         self._work = (
             np.empty((n, 2, 2)),
@@ -199,6 +200,9 @@ class SafetyFilter:
             np.empty((n, 2)),
             np.empty((n, 2)),
             np.empty((n, 3)),
+            np.empty((n, 2)),  # V: the squared bound on each leader's unseen displacement
+            np.empty((n, 2)),  # w_innov: the velocity estimate's age at the previous frame
+            np.empty((n, 2)),  # u_nom: the proposal the QP starts from (recovery applied)
         )
 
     _CONTRACT_STATE = ("_bearing", "_bearing_known", "_prev_age", "_vel_age", "_prev_u")
@@ -364,61 +368,46 @@ class SafetyFilter:
             raise ValueError(
                 f"filter: {shape} followers, but the filter was built for {self.batch_shape}"
             )
-        u_nom = u_nom.reshape(n, 2)
-        u_prop = u_nom
+        u_prop = u_nom.reshape(n, 2)
         f64, b1 = np.float64, np.bool_
         rel_, vel_, P = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
                          _c(cov, f64).reshape(n, 2, 4, 4))  # fmt: skip
         rows_, vv_ = _c(rows, b1).reshape(n, 2), _c(vel_valid, b1).reshape(n, 2)
         u_last = _c(meas.u_last, f64).reshape(n, 2)
-        r, wv, target, A, rhs, hp, best = self._work  # working state, reused between calls
-        age = track.age.reshape(n, 2)
+        age = _c(track.age, f64).reshape(n, 2)
         measured = _c(track.measured, b1).reshape(n, 2)
-        prev_vel_age = self._vel_age
-        # the two-frame difference is refreshed by a detection right after a detection
-        fresh = measured & (self._prev_age == 0.0)
-        self._vel_age = np.where(fresh, 0.0, np.where(np.isfinite(age), prev_vel_age + 1.0, np.inf))
-        # V: the squared bound on each leader's unseen displacement (_unseen_displacement)
-        V = self._no_extra_var
-        if opt.observe == "camera":
-            with np.errstate(invalid="ignore"):  # inf - inf: no track, no tightening needed
-                w = self._vel_age - age
-            V = self._unseen_displacement(1.0 + self.contract.delay_frames + age, w, vv_) ** 2
         slot_mask = _c(meas.slot_mask, b1).reshape(n, 2)
-        if opt.recovery:
-            u_nom = self._recovery_proposal(u_nom, slot_mask & ~rows_, rows_, rel_)
-        act = np.empty((n, 2), b1)
+        innov_px = _c(track.innovation, f64).reshape(n, 2, 2)
+        # with recovery, a follower with a lost leader gets the recovery proposal, and then
+        # every follower's proposal is clipped to the box and its correction measured with hypot
+        # from the policy's proposal (as the filter always did)
+        recovering = bool(opt.recovery) and bool(np.any(slot_mask > rows_))
+        r, wv, target, A, rhs, hp, best, V, w_innov, u_nom = self._work  # reused between calls
+        contract = (age, measured, slot_mask, innov_px, self._accel, self._speed, self._vel_age,
+                    self._prev_age, self._prev_u, self._bearing, self._bearing_known)  # fmt: skip
+        act, coasting, lost = np.empty((n, 2), b1), np.empty((n, 2), b1), np.empty((n, 2), b1)
         u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
         vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))
         act_out, delta = np.empty((n, 2), np.float32), np.empty(n)
+        innov, violated = np.empty((n, 2)), np.empty(n, b1)
         prm = self._params_truth if opt.observe == "ground_truth" else self._params
         ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
+        outputs = (u, status, slack, h_est, h_pred, vvalid, act_out, delta, innov, violated,
+                   coasting, lost)  # fmt: skip
         if opt.solver == "exact":
-            _filter_kernel(rel_, vel_, P, V, rows_, vv_, u_nom, u_last, ex_A, ex_b, ex_act, prm,
-                           r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est,
-                           h_pred, vvalid, act_out, delta, self._chunks)  # fmt: skip
+            _filter_kernel(rel_, vel_, P, rows_, vv_, u_prop, u_last, ex_A, ex_b, ex_act, prm,
+                           recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A, rhs,
+                           hp, best, *outputs, self._chunks)  # fmt: skip
         else:
+            _pre_many(prm, recovering, rows_, vv_, u_prop, *contract, V, w_innov, u_nom)
             _setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,
                         best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
                                      prm, ex_A, ex_b, ex_act)  # fmt: skip
             _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack,
                                    u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
-        if u_nom is not u_prop:  # the correction is measured from the policy's proposal
-            delta = np.hypot(u[:, 0] - u_prop[:, 0], u[:, 1] - u_prop[:, 1])
-        lost = slot_mask & ~act
-        coasting = act & ~_c(track.measured, b1).reshape(n, 2)
-        feasible = status == _OPTIMAL
-        status[feasible & coasting.any(axis=1)] = _COASTING
-        status[feasible & lost.any(axis=1)] = _LOST
-        innov = np.hypot(track.innovation[..., 0], track.innovation[..., 1]).reshape(n, 2)
-        violated = np.zeros(n, bool)
-        if opt.observe == "camera":
-            allowed = self._innovation_allowance(r, u_last, model, prev_vel_age)  # r: sanitised
-            with np.errstate(invalid="ignore"):
-                violated = np.any(innov > allowed, axis=1)
-            self._last_allow = allowed
-        self._after_step(act, rel_, u, age, u_last)
+            _post_many(prm, self._params, recovering, rel_, u_prop, u_last, r, act, w_innov,
+                       *contract, *outputs)  # fmt: skip
         return FilterResult(
             action=act_out.reshape(shape + (2,)),
             u_nominal=u_prop.reshape(shape + (2,)),
@@ -435,70 +424,6 @@ class SafetyFilter:
             innovation=innov.reshape(shape + (2,)),
             assumption_violated=violated.reshape(shape),
         )
-
-    def _unseen_displacement(self, j: np.ndarray, w: np.ndarray, known: np.ndarray) -> np.ndarray:
-        """The bound (m, ``(n, 2)``) on how far each leader may end up from where the
-        constant-velocity prediction puts it, ``j`` frames after its last detection, with a
-        velocity estimate taken ``w`` frames before that detection (the module docstring):
-        ``SAFETY_FACTOR a dt^2 j (j + 1 + 2 w) / 2``; a leader whose velocity is not known
-        yet (``known`` False, predicted still) ``v_max dt j + a (j dt)^2 / 2``."""
-        dt = self.model.dt
-        j = np.where(np.isfinite(j), j, 1.0)
-        w = np.where(np.isfinite(w), np.maximum(w, 0.0), 0.0)
-        a = self._accel
-        return np.where(known, 0.5 * SAFETY_FACTOR * a * dt**2 * j * (j + 1.0 + 2.0 * w),
-                        self._speed * dt * j + 0.5 * a * (j * dt) ** 2)  # fmt: skip
-
-    def _innovation_allowance(self, rel: np.ndarray, u_last: np.ndarray, model: FollowerModel,
-                              prev_vel_age: np.ndarray) -> np.ndarray:  # fmt: skip
-        """The largest innovation (px, ``(n, 2)``) the contract allows a detection after a gap
-        of ``g`` frames (the previous step's age + 1): the leader's unpredictable displacement
-        over the gap (``_unseen_displacement``) through the pixel Jacobian, ``INNOVATION_SIGMAS``
-        standard deviations of the pixel noise (rounding included) carried through the
-        two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances), and the calibration error's
-        share: a focal length off by ``eps`` misplaces the follower's own motion by up to
-        ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` per frame where its input changed by ``du``."""
-        c, dt = self.contract, model.dt
-        g = self._prev_age + 1.0
-        J = pixel_jacobian(rel, model.intr)  # (n, 2, 2, 2)
-        jn = np.sqrt(np.sum(J * J, axis=(-2, -1)))
-        # only a prediction with a known velocity gives an innovation
-        with np.errstate(invalid="ignore"):
-            w = prev_vel_age - self._prev_age
-        e = self._unseen_displacement(g, w, np.True_)
-        g = np.where(np.isfinite(g), g, 1.0)
-        du = np.abs(u_last - self._prev_u)
-        cal = c.focal_error * (du[:, None, 0] + math.sqrt(2.0) * np.hypot(rel[..., 0], rel[..., 1])
-                               * du[:, None, 1]) * dt * g  # fmt: skip
-        var = c.pixel_std**2 + (1.0 / 12.0 if c.round_pixels else 0.0)
-        noise = INNOVATION_SIGMAS * np.sqrt(var * ((1.0 + g) ** 2 + g**2 + 1.0))
-        return jn * (e + cal) + noise + INNOVATION_FLOOR
-
-    def _recovery_proposal(self, u_nom, lost, rows, rel):
-        """Followers with a lost leader stop translating and turn towards its last estimated
-        bearing (an unknown bearing: to the left) at up to ``recovery_turn_rate``."""
-        who = lost.any(axis=1)
-        if not who.any():
-            return u_nom
-        first = np.argmax(lost, axis=1)  # the first lost slot is the one looked for
-        idx = np.arange(self._n)
-        bearing = np.where(self._bearing_known[idx, first], self._bearing[idx, first], np.inf)
-        rate = self.options.recovery_turn_rate
-        omega = np.clip(RECOVERY_GAIN * bearing, -rate, rate)
-        out = u_nom.copy()
-        out[who, 0] = 0.0
-        out[who, 1] = omega[who]
-        return np.clip(out, self.lb, self.ub)
-
-    def _after_step(self, act, rel, u, age, u_last):
-        """Keep what the next step needs: each leader's bearing (turned by the follower's own
-        turn over this step), the ages and the last input."""
-        dt = self.model.dt
-        self._bearing[act] = np.arctan2(rel[..., 1], rel[..., 0])[act]
-        self._bearing_known |= act
-        self._bearing = np.angle(np.exp(1j * (self._bearing - u[:, None, 1] * dt)))  # wrapped
-        self._prev_age = age.copy()
-        self._prev_u = u_last.copy()
 
     def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, prm,
                     ex_A, ex_b, ex_act):  # fmt: skip
@@ -609,18 +534,26 @@ def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) ->
 #: instead of 19 positional scalars (numba's parallel loops take an array of numbers at no
 #: cost; tuples of arrays slowed them down).
 PARAM_NAMES = ("lbx", "lby", "ubx", "uby", *CameraParams._fields, "k", "dt", "cbf_rate", "margin",
-               "robust", "discrete", "iterations", "slack_weight", "tol", "ftol")  # fmt: skip
+               "robust", "discrete", "iterations", "slack_weight", "tol", "ftol", "observe_camera",
+               "recovery_turn_rate", "delay_frames", "focal_error", "pixel_variance")  # fmt: skip
 (P_LBX, P_LBY, P_UBX, P_UBY, P_A_M, P_A_N, P_FEATURE_HEIGHT, P_A, P_B, P_K, P_DT, P_CBF_RATE,
- P_MARGIN, P_ROBUST, P_DISCRETE, P_ITERATIONS, P_SLACK_WEIGHT, P_TOL,
- P_FTOL) = range(len(PARAM_NAMES))  # fmt: skip
+ P_MARGIN, P_ROBUST, P_DISCRETE, P_ITERATIONS, P_SLACK_WEIGHT, P_TOL, P_FTOL, P_OBSERVE_CAMERA,
+ P_RECOVERY_TURN_RATE, P_DELAY_FRAMES, P_FOCAL_ERROR,
+ P_PIXEL_VARIANCE) = range(len(PARAM_NAMES))  # fmt: skip
 
 
-def filter_params(opt: ShieldConfig, cam: CameraParams, k: int, dt: float, box, ftol: float):
-    """The kernels' parameter bundle (``PARAM_NAMES``) for the shield options ``opt``."""
+def filter_params(opt: ShieldConfig, contract, cam: CameraParams, k: int, dt: float, box,
+                  ftol: float) -> np.ndarray:  # fmt: skip
+    """The kernels' parameter bundle (``PARAM_NAMES``) for the shield options ``opt`` and the
+    resolved ``[contract]`` (``pixel_variance``: the pixel noise's, rounding included)."""
+    var = contract.pixel_std**2 + (1.0 / 12.0 if contract.round_pixels else 0.0)
     values = dict(zip(("lbx", "lby", "ubx", "uby"), box, strict=True), **cam._asdict(), k=k,
                   dt=dt, cbf_rate=opt.cbf_rate, margin=opt.margin, robust=opt.robust,
                   discrete=float(opt.condition == "discrete"), iterations=opt.iterations,
-                  slack_weight=opt.slack_weight, tol=QP_TOL, ftol=ftol)  # fmt: skip
+                  slack_weight=opt.slack_weight, tol=QP_TOL, ftol=ftol,
+                  observe_camera=float(opt.observe == "camera"),
+                  recovery_turn_rate=opt.recovery_turn_rate, delay_frames=contract.delay_frames,
+                  focal_error=contract.focal_error, pixel_variance=var)  # fmt: skip
     return np.array([values[name] for name in PARAM_NAMES], np.float64)
 
 
@@ -770,12 +703,150 @@ def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, acti
             h_est[i, s] = 0.0
 
 
+# The contract's bookkeeping around each follower's QP (module docstring, "The tightening" and
+# "Outside the contract"): before it, the velocity estimates' ages, the bound V on each
+# leader's unseen displacement and the recovery proposal; after it, the statuses, the
+# innovations against what the contract allows, and the state the next step needs.
+
+
+@njit(inline="always")
+def _unseen_displacement(j, w, known, a, speed, dt):
+    """The bound (m) on how far a leader may end up from where the constant-velocity
+    prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
+    ``w`` frames before that detection: ``SAFETY_FACTOR a dt^2 j (j + 1 + 2 w) / 2``; a leader
+    whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
+    dt)^2 / 2``. A ``j`` or ``w`` that is not finite (no track) counts as 1 or 0."""
+    j = j if math.isfinite(j) else 1.0
+    w = max(w, 0.0) if math.isfinite(w) else 0.0
+    if known:
+        return 0.5 * SAFETY_FACTOR * a * dt**2 * j * (j + 1.0 + 2.0 * w)
+    return speed * dt * j + 0.5 * a * (j * dt) ** 2
+
+
+@njit(inline="always")
+def _pre_one(i, prm, recovering, rows_in, vknown, u_prop, age, measured, slot_mask, innov_px,
+             accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V, w_innov,
+             u_nom):  # fmt: skip
+    """Ages, the unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
+    dt = prm[P_DT]
+    for s in range(2):
+        old = vel_age[i, s]
+        w_innov[i, s] = old - prev_age[i, s]  # the previous frame's, for its innovation
+        # the two-frame difference is refreshed by a detection right after a detection
+        if measured[i, s] and prev_age[i, s] == 0.0:
+            vel_age[i, s] = 0.0
+        else:
+            vel_age[i, s] = old + 1.0 if math.isfinite(age[i, s]) else math.inf
+        V[i, s] = 0.0
+        if prm[P_OBSERVE_CAMERA] != 0.0:
+            d = _unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
+                                     vel_age[i, s] - age[i, s], vknown[i, s], accel[i, s],
+                                     speed[i, s], dt)  # fmt: skip
+            V[i, s] = d * d
+    ux, uy = u_prop[i, 0], u_prop[i, 1]
+    if recovering:
+        ux = min(max(ux, prm[P_LBX]), prm[P_UBX])
+        uy = min(max(uy, prm[P_LBY]), prm[P_UBY])
+        for s in range(2):  # the first lost leader is the one looked for
+            if slot_mask[i, s] and not rows_in[i, s]:
+                # stop translating, turn towards its last estimated bearing (unknown: left)
+                rate = prm[P_RECOVERY_TURN_RATE]
+                b = bearing[i, s] if bearing_known[i, s] else math.inf
+                ux = min(max(0.0, prm[P_LBX]), prm[P_UBX])
+                uy = min(max(min(max(RECOVERY_GAIN * b, -rate), rate), prm[P_LBY]), prm[P_UBY])
+                break
+    u_nom[i, 0], u_nom[i, 1] = ux, uy
+
+
+@njit(inline="always")
+def _innovation_allowance(i, s, cam, r, u_last, w, age, prev_u, accel, speed):
+    """The largest innovation (px) the contract allows a detection of slot ``s`` after a gap
+    of ``g`` frames (the previous frame's age + 1; ``cam``: the filter's own intrinsics): the
+    leader's unpredictable displacement over the gap (``_unseen_displacement``) through the
+    pixel Jacobian, ``INNOVATION_SIGMAS`` standard deviations of the pixel noise (rounding
+    included) carried through the two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances),
+    and the calibration error's share: a focal length off by ``eps`` misplaces the follower's
+    own motion by up to ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` per frame where its input
+    changed by ``du``."""
+    dt = cam[P_DT]
+    x, y = r[i, s, 0], r[i, s, 1]
+    j00, j01, j10 = pixel_jacobian_point(x, y, cam[P_A_M], cam[P_A_N], cam[P_FEATURE_HEIGHT])
+    jn = math.sqrt(j00 * j00 + j01 * j01 + j10 * j10 + 0.0)
+    g = age + 1.0
+    e = _unseen_displacement(g, w, True, accel, speed, dt)
+    g = g if math.isfinite(g) else 1.0
+    du0, du1 = abs(u_last[i, 0] - prev_u[i, 0]), abs(u_last[i, 1] - prev_u[i, 1])
+    cal = cam[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g
+    noise = INNOVATION_SIGMAS * math.sqrt(cam[P_PIXEL_VARIANCE] * ((1.0 + g) ** 2 + g**2 + 1.0))
+    return jn * (e + cal) + noise + INNOVATION_FLOOR
+
+
+@njit(inline="always")
+def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
+              slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
+              bearing_known, u, status, delta, innov, violated, coasting, lost):  # fmt: skip
+    """Statuses, innovations and the contract check; then what the next step needs: each
+    leader's bearing (turned by the follower's own turn over this step), the ages, the input."""
+    if recovering:  # the correction is measured from the policy's proposal
+        delta[i] = math.hypot(u[i, 0] - u_prop[i, 0], u[i, 1] - u_prop[i, 1])
+    any_coasting = any_lost = bad = False
+    for s in range(2):
+        lost[i, s] = slot_mask[i, s] and not act[i, s]
+        coasting[i, s] = act[i, s] and not measured[i, s]
+        any_lost, any_coasting = any_lost or lost[i, s], any_coasting or coasting[i, s]
+        innov[i, s] = math.hypot(innov_px[i, s, 0], innov_px[i, s, 1])
+        if prm[P_OBSERVE_CAMERA] != 0.0:
+            bad = bad or innov[i, s] > _innovation_allowance(
+                i, s, cam, r, u_last, w_innov[i, s], prev_age[i, s], prev_u, accel[i, s],
+                speed[i, s])  # fmt: skip
+    violated[i] = bad
+    if status[i] == _OPTIMAL:
+        if any_lost:
+            status[i] = _LOST
+        elif any_coasting:
+            status[i] = _COASTING
+    for s in range(2):
+        b = bearing[i, s]
+        if act[i, s]:
+            b = math.atan2(rel[i, s, 1], rel[i, s, 0])
+            bearing_known[i, s] = True
+        b = b - u[i, 1] * prm[P_DT]
+        bearing[i, s] = math.atan2(math.sin(b), math.cos(b))  # wrapped
+        prev_age[i, s] = age[i, s]
+    prev_u[i, 0], prev_u[i, 1] = u_last[i, 0], u_last[i, 1]
+
+
+@njit
+def _pre_many(prm, recovering, rows_in, vknown, u_prop, age, measured, slot_mask, innov_px, accel,
+              speed, vel_age, prev_age, prev_u, bearing, bearing_known, V, w_innov,
+              u_nom):  # fmt: skip
+    for i in range(u_prop.shape[0]):
+        _pre_one(i, prm, recovering, rows_in, vknown, u_prop, age, measured, slot_mask, innov_px,
+                 accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V, w_innov,
+                 u_nom)  # fmt: skip
+
+
+@njit
+def _post_many(prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
+               slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
+               bearing_known, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
+               violated, coasting, lost):  # fmt: skip
+    for i in range(u.shape[0]):
+        _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
+                  slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
+                  bearing_known, u, status, delta, innov, violated, coasting, lost)  # fmt: skip
+
+
 @chunked
-def _filter_kernel(rel, vel, P, V, rows_in, vvalid_in, u_nom, u_last, ex_A, ex_b, ex_act, prm,
-                   r, wv, act, target, A, rhs, hp, best,
-                   u, status, slack, h_est, h_pred, vvalid, action, delta, nchunks):  # fmt: skip
-    """eq. (13) for N followers with the exact QP, all steps fused; see ``SafetyFilter``.
-    ``prm``: ``filter_params``; each QP has the two leader rows and the K extra rows."""
+def _filter_kernel(rel, vel, P, rows_in, vvalid_in, u_prop, u_last, ex_A, ex_b, ex_act, prm,
+                   recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
+                   prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act,
+                   target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
+                   delta, innov, violated, coasting, lost, nchunks):  # fmt: skip
+    """eq. (13) for N followers with the exact QP and the contract's bookkeeping, all steps
+    fused in one pass; see ``SafetyFilter``. ``prm``: ``filter_params``; each QP has the two
+    leader rows and the K extra rows. (Arrays positional: numba's parallel loops take them
+    so; the scalars are the one bundle ``prm``.)"""
     n = u_nom.shape[0]
     m = 2 + ex_b.shape[1]
     lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
@@ -787,6 +858,9 @@ def _filter_kernel(rel, vel, P, V, rows_in, vvalid_in, u_nom, u_last, ex_A, ex_b
         Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
         work = workspace(m)
         for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
+            _pre_one(i, prm, recovering, rows_in, vvalid_in, u_prop, age, measured, slot_mask,
+                     innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
+                     w_innov, u_nom)  # fmt: skip
             _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                        vvalid, u, best)  # fmt: skip
             un, wn = u_nom[i, 0], u_nom[i, 1]
@@ -835,6 +909,10 @@ def _filter_kernel(rel, vel, P, V, rows_in, vvalid_in, u_nom, u_last, ex_A, ex_b
                 st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
             _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
                         h_pred)  # fmt: skip
+            _post_one(i, prm, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
+                      measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
+                      bearing, bearing_known, u, status, delta, innov, violated, coasting,
+                      lost)  # fmt: skip
 
 
 @njit
