@@ -60,10 +60,11 @@ from typing import Any
 
 import numpy as np
 
+from safety.filter import MAX_EXTRA_ROWS
 from visform_env.config import ScenarioConfig
 
-#: Rows per follower at most: the filter's budget of extra rows (``safety.filter``).
-MAX_ROWS = 8
+#: Rows per follower at most: the filter's budget of extra rows.
+MAX_ROWS = MAX_EXTRA_ROWS
 
 
 def reference_points(poses: np.ndarray, lookahead: np.ndarray) -> np.ndarray:

@@ -40,7 +40,8 @@ omega)`` where ``active``: ``A (F, K, 2)``, ``b (F, K)``, ``active (F, K)`` bool
 ``SafetyShield`` (per agent in the env's ``possible_agents`` order) and ``(B, F, K, 2)``,
 ``(B, F, K)``, ``(B, F, K)`` for ``BatchedSafetyShield``, ``K <= safety.filter.MAX_EXTRA_ROWS``.
 Each follower's QP then holds them with its visibility rows, and the applied input meets them
-whenever its status is OPTIMAL, COASTING or LOST.
+whenever its status is OPTIMAL, COASTING or LOST. A scenario with ``[collision]`` on puts its
+collision rows (``safety.collision.CollisionRows``) first, before the caller's.
 
 ``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks
 (and its recovery state).
@@ -64,6 +65,7 @@ import gymnasium
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
+from safety.collision import with_collision_rows
 from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
@@ -82,10 +84,11 @@ class SafetyShield(BaseParallelWrapper):
 
     def __init__(self, env, extra_rows: ExtraRows | None = None, **options: Any):
         super().__init__(env)
-        self.extra_rows = extra_rows  # see the module docstring
         base = env.unwrapped
         if not isinstance(base, FormationEnv):
             raise TypeError(f"SafetyShield wraps visform envs, got {type(base).__name__}")
+        # the scenario's collision rows ([collision]) come first (see the module docstring)
+        self.extra_rows = with_collision_rows(base.config, extra_rows)
         self.options = shield_options(base.config, options, "SafetyShield")
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
         self._obs: np.ndarray | None = None
@@ -234,7 +237,7 @@ class BatchedSafetyShield:
                 f"BatchedSafetyShield wraps visform's BatchedFormationEnv, got {type(env).__name__}"
             )
         self.env = env
-        self.extra_rows = extra_rows  # see the module docstring
+        self.extra_rows = with_collision_rows(base.config, extra_rows)  # module docstring
         self.options = shield_options(base.config, options, "BatchedSafetyShield")
         self.filter = SafetyFilter(base.config, (base.num_envs, base.n_followers), self.options)
         self._obs: np.ndarray | None = None

@@ -131,9 +131,55 @@ def test_range_self_and_nearest():
     rows = CollisionRows(cfg)
     line = np.zeros((2, 10, 3))
     line[..., 0] = 0.7 * np.arange(10)
-    A, b, active = rows.rows(line)
+    A, b, active = rows.rows(line, np.zeros((2, 2)))
     assert A.shape == (2, 9, MAX_ROWS, 2) and b.shape == active.shape == (2, 9, MAX_ROWS)
     # robots 0.7 m apart on a line: those within the 3 m range, at most MAX_ROWS of them
     idx = np.arange(10)
     within = (np.abs(idx[1:, None] - idx) * 0.7 <= cfg.collision.sensing_range).sum(1) - 1
     assert active.sum(-1).tolist() == [np.minimum(within, MAX_ROWS).tolist()] * 2
+
+
+def test_shields_carry_the_rows_and_keep_bodies_apart():
+    """A follower driven straight at another: without the rows they collide, behind the
+    shield (its default extra rows, the batched and the PettingZoo wrapper alike) they do not,
+    and the applied inputs meet every active row on feasible steps."""
+    import visform_env as ve
+    from safety.qp import FEASIBLE_STATUSES
+    from safety.shield import BatchedSafetyShield, SafetyShield
+    from visform_env.batched import BatchedFormationEnv
+    from visform_env.bodies import pair_gaps
+
+    sets = {"camera.occlusion": False, "leader.trajectory": "stationary",
+            "leader.start": [0.0, 0.0], "leader.heading_deg": 0.0,
+            "initial.poses": {"R2": [-1.5, 0.5, 0.0], "R3": [-2.5, -0.5, 45.0]},
+            "formation.edges": [["R2", "R1", 1.5811], ["R3", "R1", 2.5495],
+                                ["R3", "R2", 1.4142]],
+            "episode.max_cycles": 40}  # fmt: skip
+    cfg = load_scenario("paper_triangle", {**sets, "collision.enabled": True})
+    assert SafetyShield(ve.parallel_env(cfg)).extra_rows is not None
+    assert SafetyShield(ve.parallel_env("paper_triangle")).extra_rows is None
+    # R2 stands still, R3 drives straight at it (action 0.67: v = 1 m/s)
+    push = np.array([[[0.0, 0.0], [0.67, 0.0]]], np.float32)
+    radius = cfg.bodies.arrays(("R1", "R2", "R3"))[0]
+    for shielded in (False, True):
+        env = BatchedFormationEnv(cfg, 1, autoreset=False)
+        if shielded:
+            env = BatchedSafetyShield(env, observe="ground_truth", recovery=False)
+        env.reset(seed=0)
+        least = np.inf
+        for _ in range(40):
+            if shielded:  # the rows this step's filter gets
+                A, b, active = env.extra_rows(env.unwrapped)
+            _, _, term, trunc, info = env.step(push)
+            least = min(least, pair_gaps(env.state.poses[0], radius)[2])  # R2-R3
+            if shielded:
+                res = info["shield"]
+                assert np.isin(res.status, FEASIBLE_STATUSES).all()
+                met = np.einsum("bfkc,bfc->bfk", A, res.u_safe) >= b - 1e-9
+                assert np.all(met | ~active)
+            if (term | trunc).all():
+                break
+        if shielded:
+            assert least >= cfg.collision.margin - 1e-9
+        else:
+            assert least < 0.0  # they do collide without the rows
