@@ -5,18 +5,23 @@ speaks about: the field of view (half-FOV 30-70 deg), the leader's speed (up to 
 limit) and every trajectory kind, start poses near the image border and close to the leader,
 random formations of 4-10 robots (``Formation.from_points``), pixel noise and rounding,
 dropout up to 50%, latency up to 4 frames, a focal length assumed 0.8-1.2x the true one, and
-time steps 0.02-0.1 s. Each variant runs behind the default shield with the nominal
-controller, a random policy and the bundled PPO policies. Each variant states its own
-``[contract]``: the camera's faults as its ``[noise]`` simulates them (the contract's default)
-and its leader's bounds as its trajectory needs them (``trajectory_bounds``, never below the
-defaults), so that every step of the grid is one the contract speaks about.
+time steps 0.02-0.1 s, and the bodies (issue 17): random dense shapes of 5-10 robots about
+1 m apart, the paper's triangle with occlusion and collision rows on, and every bundled
+scenario (occlusion and collision rows on beyond the paper's two). Each variant runs behind
+the default shield with the nominal controller, a random policy and the bundled PPO
+policies. Each variant states its own ``[contract]``: the camera's faults as its ``[noise]``
+simulates them (the contract's default) and its leader's bounds as its trajectory needs them
+(``trajectory_bounds``, never below the defaults), so that every step of the grid is one the
+contract speaks about.
 
 Per variant and policy it reports follower-steps, the steps within the contract (no
 innovation beyond it), the **violations**: follower-steps within the contract whose QP was
 feasible and still a leader with a row ended outside the image (true h < 0; the contract
 promises 0), and the relaxed (infeasible QP), coasting, lost and assumption-violated steps, the
-longest time to reacquire a lost leader, min h and the final formation error
-(``stress.csv``, ``stress.md``). It lives in ``train`` because it runs the PPO policies.
+longest time to reacquire a lost leader, min h and the final formation error, and the
+bodies: **collisions** (pair-steps with overlapping bodies), near misses, occluded
+leader-steps and the least gap between bodies (``stress.csv``, ``stress.md``). It lives in
+``train`` because it runs the PPO policies.
 """
 
 from __future__ import annotations
@@ -330,15 +335,18 @@ def run_stress(
     policies: Sequence[str] = POLICIES,
     progress: Callable[[dict[str, Any]], None] | None = None,
     duration: float = DURATION,
+    only: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Every variant x policy of the grid; one row each, in the grid's order; full-grid
-    episodes last at most ``duration`` s."""
+    episodes last at most ``duration`` s. ``only``: the variants whose name starts with one of
+    these prefixes (an axis of ``AXES``), all if empty."""
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown:
         raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
     n_seeds = seeds if seeds is not None else (1 if quick else 2)
     todo = [Job(v, p, tuple(range(n_seeds)), quick, duration)
-            for v in plan_stress(quick) for p in policies]  # fmt: skip
+            for v in plan_stress(quick) if not only or v.name.startswith(tuple(only))
+            for p in policies]  # fmt: skip
     results: dict[int, dict[str, Any]] = {}
     if jobs <= 1:
         for i, job in enumerate(todo):

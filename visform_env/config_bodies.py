@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from visform_env.checks import _bounded, _check, _finite
+from visform_env.trajectories import trajectory_bounds
 
 if TYPE_CHECKING:  # pragma: no cover
     from visform_env.config import ScenarioConfig
@@ -140,7 +141,8 @@ def check_bodies(config: ScenarioConfig) -> None:
         return
     r = config.robot
     point_speed = math.hypot(max(r.v_max, -r.v_min), c.lookahead * r.omega_max)
-    closing = (point_speed + max(point_speed, config.contract.leader_speed)) * config.episode.dt
+    leader_speed = trajectory_bounds(config.leader)[0]
+    closing = (point_speed + max(point_speed, leader_speed)) * config.episode.dt
     need = 2.0 * float(radius.max()) + extra + closing
     _check(
         c.sensing_range > need,

@@ -69,8 +69,9 @@ class FormationEnv(ParallelEnv, EzPickle):
     | 9 | ``omega`` | [-1, 1] | own last applied turn rate, in the action's scale |
 
     Pixels are 0 where the leader was not detected (out of the image, behind the camera,
-    or dropped by ``noise.dropout``). They are the frame of ``noise.delay_frames`` steps ago,
-    with ``noise.pixel_std`` px Gaussian noise and optional rounding; the last input is exact.
+    dropped by ``noise.dropout``, or hidden by another robot's body with ``camera.occlusion``).
+    They are the frame of ``noise.delay_frames`` steps ago, with ``noise.pixel_std`` px
+    Gaussian noise and optional rounding; the last input is exact.
 
     ## Action space
 
