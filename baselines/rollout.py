@@ -56,7 +56,6 @@ class Recording:
     barrier: np.ndarray  # (T+1, B, F, 2) true h
     formation_error: np.ndarray  # (T+1, B, F, 2)
     visible: np.ndarray  # (T+1, B, F, 2)
-    occluded: np.ndarray  # (T+1, B, F, 2) another robot's body hid the leader
     u_nominal: np.ndarray  # (T, B, F, 2) the policy's input (physical)
     u_safe: np.ndarray  # (T, B, F, 2) the applied input (physical)
     delta: np.ndarray  # (T, B, F) ||u_safe - u_nominal||
@@ -70,10 +69,12 @@ class Recording:
     rows: np.ndarray | None = None  # (T, B, F, 2) the shield imposed a CBF row for it
     lost: np.ndarray | None = None  # (T, B, F, 2) a leader that gave no row (QPStatus.LOST)
     assumption_violated: np.ndarray | None = None  # (T, B, F) an innovation beyond [contract]
+    occluded: np.ndarray | None = None  # (T+1, B, F, 2) another robot's body hid the leader
 
     def __post_init__(self) -> None:
         for name, shape in (("rows", self.slack.shape), ("lost", self.slack.shape),
-                            ("assumption_violated", self.delta.shape)):  # fmt: skip
+                            ("assumption_violated", self.delta.shape),
+                            ("occluded", self.seen.shape)):  # fmt: skip
             if getattr(self, name) is None:
                 setattr(self, name, np.zeros(shape, bool))
 
