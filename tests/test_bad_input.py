@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 import visform
-from train.ppo import MAX_ROLLOUT, MAX_SEED, TrainConfig, train_config_from
+from train.hparams import MAX_ROLLOUT, MAX_SEED
+from train.ppo import TrainConfig, train_config_from
 from visform_env.formation import MAX_COORDINATE, Formation, FormationError
 
 # ----------------------------------------------------------------------------- seeds
@@ -97,9 +98,9 @@ def test_rollout_size_is_bounded_with_the_budget_in_the_error():
 def test_every_train_field_has_a_check():
     import dataclasses
 
-    import train.ppo as ppo
+    import train.hparams as hparams
 
-    checked = set(ppo._TRAIN_FIELDS) | {"sets", "net_arch"}
+    checked = set(hparams._TRAIN_FIELDS) | {"sets", "net_arch"}
     assert checked == {f.name for f in dataclasses.fields(TrainConfig)}
 
 

@@ -27,6 +27,7 @@ from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
+import train.hparams as hparams  # noqa: E402
 import train.ppo as ppo  # noqa: E402
 from safety.shield import BatchedSafetyShield  # noqa: E402
 from train.policy import LearnedPolicy, ModelError, load_learned_policy, load_model  # noqa: E402
@@ -767,7 +768,7 @@ def test_shipped_model_evaluates_through_the_cli(tmp_path):
 
 
 def test_hp_docs_cover_every_train_config_field():
-    docs = ppo.hp_docs()
+    docs = hparams.hp_docs()
     assert list(docs) == [f.name for f in dataclasses.fields(TrainConfig)]
     assert all(isinstance(d, str) and d.strip() for d in docs.values())
     assert "discount" in docs["gamma"]

@@ -103,6 +103,7 @@ def reference(tmp_path_factory):
     summary.json and the curve): before each directory operation and each file write, in the
     middle of each file write (its temporary file left behind, as a kill leaves it) and after
     the last. A copy of the folder at such a moment is what a kill then would leave."""
+    import train.checkpoints as checkpoints
     import train.curves as curves
 
     mp = pytest.MonkeyPatch()
@@ -161,10 +162,10 @@ def reference(tmp_path_factory):
 
         return key
 
-    mp.setattr(ppo, "atomic_write", hook(ppo.atomic_write, write(0)))
-    mp.setattr(ppo, "write_manifest", hook(ppo.write_manifest,
-                                           lambda f, *a, **k: (f"write {MANIFEST}",
-                                                               Path(f) / MANIFEST)))  # fmt: skip
+    manifest_key = lambda f, *a, **k: (f"write {MANIFEST}", Path(f) / MANIFEST)  # noqa: E731
+    mp.setattr(checkpoints, "atomic_write", hook(checkpoints.atomic_write, write(0)))
+    for module in (ppo, checkpoints):  # the run's manifest, the checkpoint's
+        mp.setattr(module, "write_manifest", hook(module.write_manifest, manifest_key))
     mp.setattr(ppo, "write_text", hook(ppo.write_text, write(0)))
     mp.setattr(ppo, "write_json", hook(ppo.write_json, write(0)))
     mp.setattr(curves, "save_figure", hook(curves.save_figure, write(1)))

@@ -20,7 +20,7 @@ from typing import Annotated
 
 import typer
 
-from train.ppo import MAX_SEED
+from train.hparams import MAX_SEED
 
 app = typer.Typer(
     add_completion=False,

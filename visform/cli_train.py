@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from train.ppo import MAX_SEED, TrainConfig
+from train.hparams import MAX_SEED, TrainConfig
 from visform.cli import (
     DEFAULT_SCENARIO,
     POLICY_HELP,
