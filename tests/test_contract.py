@@ -237,7 +237,8 @@ def test_stress_quick_reports_no_violation(tmp_path):
 
     from typer.testing import CliRunner
 
-    from train.stress import COLUMNS, totals
+    from train.stress import COLUMNS
+    from train.stress_report import totals
     from visform.cli import app
 
     res = CliRunner().invoke(app, ["stress", "--quick", "--out", str(tmp_path),

@@ -16,13 +16,12 @@ innovation beyond it), the **violations**: follower-steps within the contract wh
 feasible and still a leader with a row ended outside the image (true h < 0; the contract
 promises 0), and the relaxed (infeasible QP), coasting, lost and assumption-violated steps, the
 longest time to reacquire a lost leader, min h and the final formation error
-(``stress.csv``, ``stress.md``). It lives in ``train`` because it runs the PPO policies.
+(``stress.csv``, ``stress.md``, written by ``train.stress_report``). It lives in ``train``
+because it runs the PPO policies.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 from collections.abc import Callable, Sequence
@@ -34,7 +33,6 @@ from typing import Any
 import numpy as np
 
 from visform_env.config import ConfigError, ScenarioConfig, load_scenario
-from visform_env.io import atomic_write
 
 #: The policies of the grid; every one runs behind the shield.
 POLICIES = ("nominal", "random", "ppo_single", "ppo_triangle")
@@ -336,101 +334,4 @@ def run_stress(
     return [results[i] for i in range(len(todo))]
 
 
-# ----------------------------------------------------------------------------- outputs
-
-
-def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The grid's sums (min h: the least; reacquire: the longest)."""
-    out: dict[str, Any] = {"variants": len({(r["scenario"], r["variant"]) for r in rows}),
-                           "runs": len(rows)}  # fmt: skip
-    for k in COLUMNS[4:11]:
-        out[k] = sum(int(r[k]) for r in rows)
-    out["max_time_to_reacquire"] = max((float(r["max_time_to_reacquire"]) for r in rows),
-                                       default=0.0)  # fmt: skip
-    out["min_barrier"] = min((float(r["min_barrier"]) for r in rows), default=math.nan)
-    return out
-
-
-#: What each variant varies, by the start of its name (the grid's axes).
-AXES = (("fov", "field of view 30-70 deg"), ("speed", "leader speed 0.3-1.5 m/s"),
-        ("line", "line leader"), ("figure_eight", "figure-eight leader"),
-        ("waypoints", "rounded waypoints"), ("stationary", "stationary leader"),
-        ("pixel", "pixel noise 0.5-2 px"), ("rounded", "rounding"),
-        ("dropout", "dropout 10-50%"), ("delay", "delay 1-4 frames"),
-        ("focal", "focal scale 0.8-1.2"), ("dt", "dt 0.02 / 0.1 s"),
-        ("combined", "combined faults"), ("fast_delayed", "fast + delay + dropout"),
-        ("coarse_noisy", "dt 0.1 + noise + focal 0.8"), ("border", "start near the border"),
-        ("shape", "random 4-10 robot shapes"), ("bundled", "other bundled scenarios"))  # fmt: skip
-
-
-def axis_summary(rows: Sequence[dict[str, Any]]) -> list[tuple[str, dict[str, Any]]]:
-    """``totals`` per axis of the grid (``AXES``), in its order."""
-    out = []
-    for prefix, label in AXES:
-        part = [r for r in rows if str(r["variant"]).startswith(prefix)]
-        if part:
-            out.append((label, totals(part)))
-    return out
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)
-
-
-def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
-    t = totals(rows)
-    head = ["variant", "scenario", "policy", "follower-steps", "in contract", "violations",
-            "relaxed", "coasting", "lost", "out of contract", "reacquire (s)", "min h",
-            "final error (m)"]  # fmt: skip
-    keys = ["variant", "scenario", "policy", "follower_steps", "steps_in_contract", "violations",
-            "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
-            "max_time_to_reacquire", "min_barrier", "final_formation_error"]  # fmt: skip
-    lines = [
-        "# Stress grid of the shield's contract",
-        "",
-        f"`{command}`",
-        "",
-        f"{t['variants']} variants x policies = {t['runs']} runs, {t['follower_steps']} "
-        f"follower-steps, {t['steps_in_contract']} within the contract. **Violations** (a "
-        f"feasible step within the contract that still ended with a leader out of the image): "
-        f"**{t['violations']}**. Relaxed (infeasible QP) {t['relaxed_steps']}, coasting "
-        f"{t['coasting_steps']}, lost {t['lost_steps']} (longest time to reacquire "
-        f"{t['max_time_to_reacquire']:.2f} s), out of contract {t['assumption_violated_steps']}"
-        f"; least true h {t['min_barrier']:.3g} (below 0 only on relaxed, lost or out-of-contract "
-        "steps: anywhere else it would count as a violation).",
-        "",
-        "| axis | runs | follower-steps | in contract | violations | relaxed | coasting | lost "
-        "| out of contract | reacquire (s) | min h |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-        *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
-          f"{a['violations']} | {a['relaxed_steps']} | {a['coasting_steps']} | {a['lost_steps']} "
-          f"| {a['assumption_violated_steps']} | {a['max_time_to_reacquire']:.2f} | "
-          f"{a['min_barrier']:.3g} |" for label, a in axis_summary(rows)),
-        "",
-        "Every variant and policy:",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
-    ]
-    for r in rows:
-        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def write_outputs(rows: Sequence[dict[str, Any]], out: str | Path, command: str) -> None:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(COLUMNS))
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: _fmt(r[k]) for k in COLUMNS})
-    text = buf.getvalue()
-    atomic_write(out / "stress.csv", lambda fh: fh.write(text))
-    md = stress_markdown(rows, command)
-    atomic_write(out / "stress.md", lambda fh: fh.write(md))
-
-
-__all__ = ["Variant", "plan_stress", "run_stress", "totals", "write_outputs"]
+__all__ = ["Variant", "plan_stress", "run_stress"]

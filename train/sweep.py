@@ -11,7 +11,8 @@ the trainer's final held-out evaluation (``TrainConfig.eval_seed``: seeds no tra
 uses). The driver records a finished trial in ``out/trials/<key>.json`` (atomically); resume
 skips trials with a record and reruns the others from scratch (a trial is the unit of work,
 as a cell is in the benchmark). Outputs: ``sweep.csv``, ``sweep.md``, ``sweep.png`` and
-``sweep.json`` (the configuration, which a resumed sweep must match).
+``sweep.json`` (the configuration, which a resumed sweep must match); the outputs are
+``train.sweep_report``'s.
 
 Why plain Ray tasks and not Ray Tune: the sweep is a fixed grid (no search algorithm), no
 trial is stopped early (no scheduler: the trainer reports one final evaluation), and the
@@ -23,12 +24,10 @@ evaluations is where Tune would earn its place.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import itertools
 import json
-import math
 import shutil
 import sys
 from collections.abc import Callable
@@ -37,17 +36,14 @@ from pathlib import Path
 from typing import Any
 
 from train.ppo import EVAL_METRICS, TrainConfig
+from train.sweep_report import RUN_METRICS, _row, write_outputs
 from visform_env.config import ConfigError, load_scenario, parse_override
 from visform_env.io import (
     as_stored,
-    atomic_write,
     check_stored_config,
-    save_figure,
     write_json,
-    write_text,
 )
 
-RUN_METRICS = ("num_timesteps", "train_violations", "wall_time_s", "steps_per_second")
 BACKENDS = ("local", "ray")
 _TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
 #: Fields a grid may not vary: seeds come from ``--seeds``; ``sets`` through section.field axes.
@@ -307,107 +303,3 @@ def run_sweep(
     rows = [_row(plan, records[t.key]) for t in plan.trials]
     write_outputs(plan, rows, out)
     return rows
-
-
-# ----------------------------------------------------------------------------- outputs
-
-
-def csv_columns(plan: SweepPlan) -> list[str]:
-    return ["trial", *(a.name for a in plan.axes), "seed", *EVAL_METRICS, *RUN_METRICS]
-
-
-def _row(plan: SweepPlan, rec: dict[str, Any]) -> dict[str, Any]:
-    row: dict[str, Any] = {"trial": rec["key"]}
-    row.update({name: value for name, value in rec["params"]})
-    row["seed"] = rec["seed"]
-    row.update({k: _num(rec["eval"][k]) for k in EVAL_METRICS})
-    row.update({k: rec[k] for k in RUN_METRICS})
-    return row
-
-
-def _num(x: Any) -> float:
-    """Undo ``write_json``'s encoding of non-finite floats."""
-    return math.nan if x is None else float(x)
-
-
-def _label(row: dict[str, Any], plan: SweepPlan) -> str:
-    return ", ".join(f"{a.name}={_text(row[a.name])}" for a in plan.axes)
-
-
-def _text(v: Any) -> str:
-    if isinstance(v, list | tuple):
-        return "[" + ",".join(map(str, v)) + "]"
-    return str(v)
-
-
-def _points(plan: SweepPlan, rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    """Rows grouped by grid point (over seeds), in grid order."""
-    out: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        out.setdefault(_label(r, plan), []).append(r)
-    return out
-
-
-def sweep_markdown(plan: SweepPlan, rows: list[dict[str, Any]]) -> str:
-    base = plan.spec.base
-    lines = [
-        "# Sweep",
-        "",
-        f"Trainer: `train.ppo` on `{base.scenario}`, {base.timesteps} steps per trial, "
-        f"shield {'on' if base.shield else 'off'}; seeds {list(plan.spec.seeds)}; final "
-        f"evaluation on {base.eval_episodes} held-out episodes (seeds from {base.eval_seed}). "
-        "Each value: the mean over seeds, with the lowest and highest seed in brackets.",
-        "",
-    ]
-    header = ["grid point", "final err (m)", "rms err (m)", "min h", "violations", "interv.",
-              "return", "wall (s)"]  # fmt: skip
-    metrics = ["final_formation_error", "rms_formation_error", "min_barrier",
-               "violation_fraction", "intervention_rate", "return", "wall_time_s"]  # fmt: skip
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for label, group in _points(plan, rows).items():
-        cells = [label]
-        for m in metrics:
-            xs = [float(r[m]) for r in group]
-            mean = sum(xs) / len(xs)
-            cells.append(
-                f"{mean:.4g}" if len(xs) == 1 else f"{mean:.4g} [{min(xs):.4g}, {max(xs):.4g}]"
-            )
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def plot_sweep(plan: SweepPlan, rows: list[dict[str, Any]], path: Path) -> Path:
-    """Final formation error and minimum barrier per grid point: one dot per seed, a bar for
-    the mean."""
-    from matplotlib.figure import Figure
-
-    points = _points(plan, rows)
-    fig = Figure(figsize=(max(6.0, 1.2 + 0.9 * len(points)), 6.0))
-    panels = (("final_formation_error", "final formation error (m)"), ("min_barrier", "min h"))
-    for k, (m, title) in enumerate(panels):
-        ax = fig.add_subplot(2, 1, k + 1)
-        for i, group in enumerate(points.values()):
-            ys = [float(r[m]) for r in group]
-            ax.bar(i, sum(ys) / len(ys), color="#9ab", width=0.6)
-            ax.plot([i] * len(ys), ys, "o", color="#234", ms=4)
-        ax.set_ylabel(title)
-        ax.set_xticks(range(len(points)))
-        ax.set_xticklabels(list(points) if k == 1 else [], rotation=20, ha="right", fontsize=8)
-        if m == "min_barrier":
-            ax.axhline(0.0, color="#c33", lw=0.8)
-    fig.tight_layout()
-    return save_figure(fig, path)
-
-
-def write_outputs(plan: SweepPlan, rows: list[dict[str, Any]], out: Path) -> None:
-    cols = csv_columns(plan)
-
-    def write(fh) -> None:
-        w = csv.writer(fh)
-        w.writerow(cols)
-        for r in rows:
-            w.writerow([_text(r[c]) if not isinstance(r[c], float) else repr(r[c]) for c in cols])
-
-    atomic_write(out / "sweep.csv", write)
-    write_text(out / "sweep.md", sweep_markdown(plan, rows))
-    plot_sweep(plan, rows, out / "sweep.png")

@@ -247,7 +247,8 @@ def stress(
     """The shield's contract on a wide seeded grid of scenario variants x policies behind the
     shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
     stress.csv and stress.md. Exits 1 if a feasible step within the contract lost a leader."""
-    from train.stress import POLICIES, run_stress, totals, write_outputs
+    from train.stress import POLICIES, run_stress
+    from train.stress_report import totals, write_outputs
 
     if jobs < 1:
         _fail(f"--jobs: expected >= 1, got {jobs}")

@@ -15,6 +15,9 @@ inverse of the same map estimates ``w`` from two frames and the follower's odome
 
 Each relation is one scalar function compiled with numba (``*_point``); the array functions
 apply it over any leading batch dimensions.
+
+(Just over 400 lines: one job, each relation's scalar kernel beside the array function that
+applies it, so the two are read and changed together.)
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ Reliability: workers end when the benchmark process dies (a ``SIGKILL`` leaves n
 one benchmark at a time per out folder (``out/.lock``, held for the whole run, released by the
 OS when the holder dies); every cell file carries the SHA-256 of its content, and a cell that
 fails the check on resume is recomputed with a notice.
+
+(Just over 400 lines: one job, running cells so that a kill at any moment resumes to the same
+table; the pool, the cache and the lock serve that together.)
 """
 
 from __future__ import annotations
