@@ -1,7 +1,7 @@
 """``visform benchmark``, ``sweep``, ``bench`` and ``stress``: the commands that run grids.
 
-Registered on ``visform.cli.app`` (which imports this module); the conventions of every
-command (``--out`` checked first, one ``error:`` line) are ``visform.cli``'s.
+``visform.cli`` imports this module, which adds the four to its ``app``; each grid is seeded,
+and benchmark and sweep resume where an interrupted run stopped.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``visform train`` and ``visform evaluate``: learning a policy and measuring one.
 
-Registered on ``visform.cli.app`` (which imports this module); the conventions of every
-command (``--out`` checked first, one ``error:`` line) are ``visform.cli``'s.
+Both join ``visform.cli``'s ``app`` when that module imports this one, and follow its
+conventions: ``--out`` checked before any work, a user's mistake ends in one ``error:`` line.
 """
 
 from __future__ import annotations
