@@ -59,3 +59,25 @@ def test_array_form_and_env():
     assert infos["R3"]["occluded"].tolist() == [True, False]  # R2 stands between R3 and R1
     assert infos["R3"]["visible"].tolist() == [True, True]
     assert obs["R3"][2] == 0.0 and obs["R3"][6] == 1.0
+
+
+def test_shield_treats_an_occluded_leader_as_a_missed_detection():
+    """Behind the shield an occluded leader gives no detection: never seen, it is out of view
+    at reset and lost after a step (the contract's answer to missed frames), while the
+    unoccluded leader keeps its row."""
+    from safety.qp import QPStatus
+    from safety.shield import SafetyShield
+
+    env = SafetyShield(ve.parallel_env(
+        "paper_triangle",
+        **{"camera": {"occlusion": True},
+           "initial": {"poses": {"R2": [1.5, 0.0, 0.0], "R3": [0.9, 0.0, 0.0]}}},
+    ))  # fmt: skip
+    _, infos = env.reset(seed=0)
+    assert infos["R3"]["leaders_out_of_view"].tolist() == [True, False]
+    zero = np.zeros(2, np.float32)
+    _, _, _, _, infos = env.step({"R2": zero, "R3": zero})
+    assert infos["R3"]["occluded"][0]
+    assert infos["R3"]["leaders_lost"] == 1 and infos["R3"]["qp_status"] in (
+        QPStatus.LOST, QPStatus.RELAXED)  # RELAXED: its row for R2, 0.6 m ahead, was softened
+    assert infos["R3"]["shield_rows"].tolist() == [False, True]
