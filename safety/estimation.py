@@ -178,6 +178,10 @@ class LeaderTracker:
         n = self._n = int(np.prod(self.batch_shape, dtype=np.int64))
         self._flat = self._views()
         self._chunks = chunk_count(n)
+        intr = model.intr
+        self._params = np.array([intr.a_m, intr.a_n, intr.feature_height, model.dt, model.delay,
+                                 method == "kalman", self._lam, self.coast, self.q,
+                                 self.pixel_var], np.float64)  # fmt: skip
 
     def _views(self) -> tuple[np.ndarray, ...]:
         """Flat views of the state for the kernel (the same memory as the state arrays)."""
@@ -239,7 +243,7 @@ class LeaderTracker:
 
     def update(self, meas: Measurement) -> Track:
         """Fold in a new frame; returns the estimates at the present time."""
-        model, n = self.model, self._n
+        n = self._n
         slot = self.batch_shape + (2,)
         out_rel, out_vel = np.empty(slot + (2,)), np.empty(slot + (2,))
         out_P = np.empty(slot + (4, 4))
@@ -249,9 +253,7 @@ class LeaderTracker:
         _track_kernel(
             _c(meas.pixel, np.float64).reshape(n, 2, 2), _c(meas.seen, np.bool_).reshape(n, 2),
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
-            *self._flat,
-            model.intr.a_m, model.intr.a_n, model.intr.feature_height, model.dt, model.delay,
-            self.method == "kalman", self._lam, float(self.coast), self.q, self.pixel_var,
+            *self._flat, self._params,
             out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
             measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2),
             innov.reshape(n, 2, 2), self._chunks,
@@ -268,6 +270,16 @@ class LeaderTracker:
         )
 
 
+#: The tracker kernel's scalars, one float64 array (``LeaderTracker._params``) read by these
+#: names: the camera's intrinsics, ``dt``, the latency in frames, ``[estimator]``'s method
+#: (kalman or not), smoothing weight (negative: ``EXTRAPOLATE``), coast frames, ``accel_std``
+#: squared and the pixel noise variance.
+TRACK_PARAMS = ("a_m", "a_n", "feature_height", "dt", "delay", "kalman", "smoothing",
+                "coast_frames", "accel_var", "pixel_var")  # fmt: skip
+(T_A_M, T_A_N, T_FEATURE_HEIGHT, T_DT, T_DELAY, T_KALMAN, T_SMOOTHING, T_COAST_FRAMES, T_ACCEL_VAR,
+ T_PIXEL_VAR) = range(len(TRACK_PARAMS))  # fmt: skip
+
+
 def _c(x: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=dtype)
 
@@ -275,15 +287,17 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
 @chunked
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
-    rel, vel, P, age, count, vvalid, diff, u_hist, fresh,
-    a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
+    rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm,
     out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov, nchunks,
 ):  # fmt: skip
     """One frame for N followers x 2 slots; state arrays are updated in place. ``out_innov``:
     the previous estimate's prediction of this frame's pixels minus the pixels observed,
     where a detection meets a track with a known velocity (NaN elsewhere; inf where the
-    prediction is behind the camera)."""
+    prediction is behind the camera). ``prm``: the scalars as one bundle, ``TRACK_PARAMS``."""
     n = pixel.shape[0]
+    a_m, a_n, hf, dt = prm[T_A_M], prm[T_A_N], prm[T_FEATURE_HEIGHT], prm[T_DT]
+    delay, kalman, lam = int(prm[T_DELAY]), prm[T_KALMAN] != 0.0, prm[T_SMOOTHING]
+    coast, q, pix_var = prm[T_COAST_FRAMES], prm[T_ACCEL_VAR], prm[T_PIXEL_VAR]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
         Rz = np.empty((2, 2))
         Pp = np.empty((4, 4))

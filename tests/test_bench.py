@@ -26,6 +26,7 @@ from visform.cli import app  # noqa: E402
 TARGETS = (
     "qp_speedup_vs_qpsolvers_clarabel",
     "qp_us_batched_n_ge_1024",
+    "qp_us_batched_up_to_8_rows",
     "single_shield_vs_mpe2",
     "batched_shield_follower_steps_per_s",
     "batched_shield_vs_vmas",
@@ -71,6 +72,8 @@ def test_bench_json_is_strict_json_with_every_section(quick):
         assert section in data, section
     assert data["spec"]["quick"] is True
     assert data["qp"]["exact_batched_us"].keys() == {"1", "64", "1024"}
+    assert data["qp"]["m_rows"]["ns_per_qp"].keys() == {"2", "4", "8"}
+    assert data["machine"]["versions"]["numba"] == importlib.metadata.version("numba")
     assert data["env"]["batched_follower_steps_per_s"].keys() == {"1", "64", "256"}
     assert data["training"]["batched"]["steps"] >= BenchSpec.make(True).ppo_steps
 
@@ -222,6 +225,8 @@ def _result() -> dict:
             "exact_batched_us": {"1": 4.0, "64": 1.0, "1024": 0.5},
             "qpsolvers_clarabel_us": 50.0,  # 50 / 0.5 = 100
             "clarabel_direct_us": 20.0,
+            "m_rows": {"instances": 4096, "ns_per_qp": {"2": 250.0, "4": 500.0, "8": 1000.0},
+                       "relaxed_share": {"2": 0.25, "4": 0.25, "8": 0.5}},  # fmt: skip
         },
         "env": {
             "scenario": "paper_triangle",
@@ -266,6 +271,7 @@ def test_targets_at_their_thresholds():
     assert tuple(t) == TARGETS
     assert t["qp_speedup_vs_qpsolvers_clarabel"]["value"] == 100.0
     assert t["qp_us_batched_n_ge_1024"]["value"] == 0.5
+    assert t["qp_us_batched_up_to_8_rows"]["value"] == 1.0
     assert t["single_shield_vs_mpe2"]["value"] == 2.0
     assert t["batched_shield_follower_steps_per_s"]["B"] == 4096
     assert t["batched_shield_follower_steps_per_s"]["value"] == 4e6
@@ -282,6 +288,7 @@ def test_targets_at_their_thresholds():
     [
         ("qp/qpsolvers_clarabel_us", 49.9, {"qp_speedup_vs_qpsolvers_clarabel"}),
         ("qp/exact_batched_us/4096", 0.51, {"qp_us_batched_n_ge_1024"}),  # the worst size counts
+        ("qp/m_rows/ns_per_qp/4", 1001.0, {"qp_us_batched_up_to_8_rows"}),  # the worst counts
         ("env/single_steps_per_s/shield", 1999.0, {"single_shield_vs_mpe2"}),
         ("env/batched_follower_steps_per_s/4096/shield", 3.99e6,
          {"batched_shield_follower_steps_per_s", "batched_shield_vs_vmas"}),

@@ -4,7 +4,8 @@ Every figure is a median over repeats of a timed loop (the machines are shared a
 every ratio is formed from figures of this same run. Results go to ``DIR/bench.json``.
 
 Measured: the CBF-QP per solve (exact kernel one at a time and batched, qpsolvers+Clarabel,
-Clarabel directly with data updates) on the same random instances; env steps per second
+Clarabel directly with data updates) on the same random instances, and the exact QP batched
+with 2, 4 and 8 rows (``bench_qp_rows``); env steps per second
 (PettingZoo env bare and behind the shield; the batched env at several B with and without the
 shield; traced peak memory); the peers, when installed (MPE2's spread scenario,
 ``simple_spread_v4`` or, on older MPE2, ``v3``; VMAS ``simple_spread`` on the CPU), each
@@ -87,6 +88,41 @@ def qp_instances(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     }
 
 
+def qp_instances_m(n: int, m: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random ``m``-row QPs in the same box: half the instances feasible by construction (every
+    row through a random point of the box, offset to keep it inside), the other half with
+    random offsets (many of those infeasible: the RELAXED path)."""
+    rng = np.random.default_rng(seed)
+    lb, ub = np.array([-1.5, -2.0]), np.array([1.5, 2.0])
+    A = rng.normal(size=(n, m, 2))
+    point = rng.uniform(lb, ub, size=(n, 1, 2))
+    inside = np.einsum("nmj,nj->nm", A, point[:, 0]) - rng.exponential(0.5, size=(n, m))
+    b = np.where(rng.random((n, 1)) < 0.5, inside, rng.normal(0.0, 1.5, size=(n, m)))
+    return {"u_nom": rng.uniform(lb, ub, size=(n, 2)) * 1.2, "A": A, "b": b, "lb": lb, "ub": ub}
+
+
+#: the row counts of the m-row QP figure (issue 17: the collision rows beside the two visibility
+#: rows), and its batch size
+QP_ROWS, QP_ROWS_N = (2, 4, 8), 4096
+
+
+def bench_qp_rows(spec: BenchSpec) -> dict[str, Any]:
+    """The exact QP batched at ``QP_ROWS_N`` instances per call, ns per QP, for each row count
+    of ``QP_ROWS``, through the public ``solve_cbf_qp`` (and the share that was infeasible)."""
+    from safety.qp import QPStatus, solve_cbf_qp
+
+    n = 1024 if spec.quick else QP_ROWS_N
+    out: dict[str, Any] = {"instances": n, "ns_per_qp": {}, "relaxed_share": {}}
+    for m in QP_ROWS:
+        q = qp_instances_m(n, m, seed=m)
+        args = (q["u_nom"], q["A"], q["b"], q["lb"], q["ub"])
+        t = _median_time(lambda args=args: solve_cbf_qp(*args, solver="exact"), spec.repeats)
+        out["ns_per_qp"][str(m)] = t / n * 1e9
+        status = solve_cbf_qp(*args, solver="exact").status
+        out["relaxed_share"][str(m)] = float(np.mean(status == QPStatus.RELAXED))
+    return out
+
+
 def bench_qp(spec: BenchSpec) -> dict[str, Any]:
     from safety.qp import solve_cbf_qp
 
@@ -115,6 +151,7 @@ def bench_qp(spec: BenchSpec) -> dict[str, Any]:
     out["clarabel_direct_us"] = (
         _clarabel_direct(u[:kq], A[:kq], b[:kq], lb, ub, max(1, spec.repeats // 2)) / kq * 1e6
     )
+    out["m_rows"] = bench_qp_rows(spec)
     return out
 
 
@@ -346,6 +383,10 @@ def _installed_version(dist: str) -> str | None:
         return None
 
 
+#: the distributions whose versions a bench run records (the peers record their own)
+VERSIONED = ("visform", "numpy", "numba", "tbb", "torch", "stable-baselines3", "pettingzoo",
+             "gymnasium", "clarabel")  # fmt: skip
+
 #: MPE2's spread scenario, newest first: mpe2 1.2 ships ``simple_spread_v4`` and dropped v3
 MPE2_SPREAD = ("simple_spread_v4", "simple_spread_v3")
 
@@ -542,6 +583,7 @@ def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] =
             "python": platform.python_version(),
             "cpus": numba.config.NUMBA_NUM_THREADS,
             "numba_threads": numba.get_num_threads(),
+            "versions": {d: _installed_version(d) for d in VERSIONED},
         },  # fmt: skip
         "spec": spec.__dict__,
     }
@@ -576,6 +618,10 @@ def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
     big = [k for k in qp["exact_batched_us"] if int(k) >= 1024]
     worst = max(qp["exact_batched_us"][k] for k in big) if big else math.nan
     out["qp_us_batched_n_ge_1024"] = {"value": worst, "target": "<= 0.5 us", "met": worst <= 0.5}
+    rows = qp.get("m_rows", {"ns_per_qp": {}})  # an older bench.json has no m-row figure
+    worst = max(rows["ns_per_qp"].values(), default=math.nan) / 1e3
+    out["qp_us_batched_up_to_8_rows"] = {"value": worst, "target": "<= 1 us",
+                                         "met": worst <= 1.0}  # fmt: skip
     single = env["single_steps_per_s"]["shield"]
     mpe = peers["mpe2"]
     ratio = single / mpe["steps_per_s"] if mpe else math.nan
@@ -626,6 +672,11 @@ def format_table(res: dict) -> str:
         lines.append(f"  exact, batched N={n:<6}       {t:10.3f}")
     lines.append(f"  qpsolvers + Clarabel          {qp['qpsolvers_clarabel_us']:10.1f}")
     lines.append(f"  Clarabel direct, updates      {qp['clarabel_direct_us']:10.1f}")
+    if "m_rows" in qp:
+        r = qp["m_rows"]
+        lines.append(f"  exact, batched N={r['instances']}, ns per QP by rows (share relaxed):")
+        lines.append("    " + "   ".join(f"{m} rows {ns:7.0f} ({r['relaxed_share'][m]:.0%})"
+                                         for m, ns in r["ns_per_qp"].items()))  # fmt: skip
     lines.append(f"\n{env['scenario']} ({env['followers']} followers), steps per second:")
     for key, label, fmt in (("single_steps_per_s", "PettingZoo env", ",.0f"),
                             ("single_steps_per_s_busy", "... a busy core beside it", ",.0f"),
