@@ -81,18 +81,22 @@ def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
     n = int(np.prod(lead, dtype=np.int64))
     pixel, seen = np.empty(lead + (2, 2)), np.empty(lead + (2,), dtype=np.bool_)
     desired, u_last = np.empty(lead + (2,)), np.empty(lead + (2,))
-    _decode_kernel(
-        np.ascontiguousarray(obs, dtype=np.float64).reshape(n, obs.shape[-1]),
-        model.intr.a, model.intr.b, model.drive,
-        pixel.reshape(n, 2, 2), seen.reshape(n, 2), desired.reshape(n, 2), u_last.reshape(n, 2),
-    )  # fmt: skip
+    decode_flat(obs.reshape(n, OBS_DIM), model, pixel.reshape(n, 2, 2), seen.reshape(n, 2),
+                desired.reshape(n, 2), u_last.reshape(n, 2))  # fmt: skip
     return Measurement(
         pixel=pixel, seen=seen, desired=desired, slot_mask=desired > 0, u_last=u_last
     )
 
 
+def decode_flat(obs: np.ndarray, model: FollowerModel, pixel, seen, desired, u_last) -> None:
+    """``decode_observation`` of ``(n, OBS_DIM)`` observations into flat ``(n, 2, 2)``,
+    ``(n, 2)`` x 3 arrays (reused between steps by ``SafetyFilter``)."""
+    _decode_kernel(np.ascontiguousarray(obs, dtype=np.float64), model.intr.a, model.intr.b,
+                   model.drive.lower, model.drive.upper, pixel, seen, desired, u_last)  # fmt: skip
+
+
 @njit
-def _decode_kernel(obs, a, b, drive, pixel, seen, desired, u_last):
+def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
     """The inverse of ``FormationCore.observe``'s layout (see ``visform_env.core``)."""
     for i in range(obs.shape[0]):
         for s in range(2):
@@ -103,7 +107,7 @@ def _decode_kernel(obs, a, b, drive, pixel, seen, desired, u_last):
             desired[i, s] = obs[i, o + 3]
         for c in range(2):
             u_last[i, c] = action_to_input_point(
-                obs[i, 2 * SLOT_FEATURES + c], drive.lower[c], drive.upper[c]
+                obs[i, 2 * SLOT_FEATURES + c], lower[c], upper[c]
             )
 
 
@@ -245,29 +249,31 @@ class LeaderTracker:
         """Fold in a new frame; returns the estimates at the present time."""
         n = self._n
         slot = self.batch_shape + (2,)
-        out_rel, out_vel = np.empty(slot + (2,)), np.empty(slot + (2,))
-        out_P = np.empty(slot + (4, 4))
-        measured, tracked = np.empty(slot, bool), np.empty(slot, bool)
-        vel_valid = np.empty(slot, bool)
-        innov = np.empty(slot + (2,))
-        _track_kernel(
+        out = (np.empty(slot + (2,)), np.empty(slot + (2,)), np.empty(slot + (4, 4)),
+               np.empty(slot, bool), np.empty(slot, bool), np.empty(slot, bool),
+               np.empty(slot + (2,)))  # fmt: skip
+        self.update_flat(
             _c(meas.pixel, np.float64).reshape(n, 2, 2), _c(meas.seen, np.bool_).reshape(n, 2),
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
-            *self._flat, self._params,
-            out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
-            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2),
-            innov.reshape(n, 2, 2), self._chunks,
+            tuple(x.reshape((n,) + x.shape[len(self.batch_shape):]) for x in out),
         )  # fmt: skip
-        return Track(
-            rel_body=out_rel,
-            vel_body=out_vel,
-            cov=out_P,
-            measured=measured,
-            tracked=tracked,
-            vel_valid=vel_valid,
-            age=self._age.copy(),
-            innovation=innov,
-        )
+        rel, vel, P, measured, tracked, vel_valid, innov = out
+        return Track(rel_body=rel, vel_body=vel, cov=P, measured=measured, tracked=tracked,
+                     vel_valid=vel_valid, age=self._age.copy(), innovation=innov)  # fmt: skip
+
+    def update_flat(self, pixel, seen, slot_mask, u_last, out) -> None:
+        """``update`` on flat arrays: a frame ``(n, 2, 2)``, ``(n, 2)``, ``(n, 2)``, ``(n, 2)``
+        (float64, bool, bool, float64, contiguous) in, the estimates written into ``out``, flat
+        ``(rel, vel, cov, measured, tracked, vel_valid, innovation)`` (the ``Track`` fields);
+        the ages are ``age_flat``, the tracker's own, until the next frame. What
+        ``SafetyFilter`` calls every step, into buffers it reuses."""
+        _track_kernel(pixel, seen, slot_mask, u_last, *self._flat, self._params, *out,
+                      self._chunks)  # fmt: skip
+
+    @property
+    def age_flat(self) -> np.ndarray:
+        """Frames since each slot's last detection, ``(n, 2)``: the tracker's state itself."""
+        return self._flat[3]
 
 
 #: The tracker kernel's scalars, one float64 array (``LeaderTracker._params``) read by these

@@ -86,7 +86,7 @@ from safety.barrier import (
     discrete_row_terms,
     discrete_target_point,
 )
-from safety.estimation import FollowerModel, LeaderTracker, decode_observation
+from safety.estimation import FollowerModel, LeaderTracker, decode_flat
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from safety.qp_kernel import qp_point, workspace
 from visform_env.camera import CameraParams, pixel_jacobian_point
@@ -192,6 +192,14 @@ class SafetyFilter:
         self._params_truth = filter_params(opt, contract, self.intr_true.params, self.k, dt,
                                            self._box, ftol)  # fmt: skip
         self._no_extra = (np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), np.bool_))
+        # the decoded frame and the tracker's estimates, reused between calls (the result's
+        # arrays are fresh every call)
+        self._frame = (np.empty((n, 2, 2)), np.empty((n, 2), np.bool_), np.empty((n, 2)),
+                       np.empty((n, 2)))  # fmt: skip
+        self._track = (np.empty((n, 2, 2)), np.empty((n, 2, 2)), np.empty((n, 2, 4, 4)),
+                       np.empty((n, 2), np.bool_), np.empty((n, 2), np.bool_),
+                       np.empty((n, 2), np.bool_), np.empty((n, 2, 2)))  # fmt: skip
+        self._no_cov = np.zeros((n, 2, 4, 4))  # observe = "ground_truth": no estimation error
         self._work = (
             np.empty((n, 2, 2)),
             np.empty((n, 2, 2)),
@@ -346,38 +354,25 @@ class SafetyFilter:
         res.u_nominal.reshape(self._n, 2)[bad] = u_nom
 
     def _filter(self, obs, action, truth, visible, extra) -> FilterResult:
-        opt, model = self.options, self.model
-        meas = decode_observation(obs, model)
-        track = self.tracker.update(meas)
+        opt, model, n, shape = self.options, self.model, self._n, self.batch_shape
+        f64, b1 = np.float64, np.bool_
+        pixel, seen, desired, u_last = self._frame  # buffers reused between calls
+        decode_flat(obs.reshape(n, OBS_DIM), model, pixel, seen, desired, u_last)
+        slot_mask = desired > 0
+        rel_, vel_, P, measured, tracked, vv_, innov_px = self._track
+        self.tracker.update_flat(pixel, seen, slot_mask, u_last, self._track)
+        age = self.tracker.age_flat
         if opt.observe == "ground_truth":
             if truth is None or visible is None:
                 raise ValueError("observe='ground_truth' needs the true state: pass truth, visible")
-            rel, vel = truth
-            cov = np.zeros(track.cov.shape)
-            rows = np.asarray(visible, bool) & meas.slot_mask
-            vel_valid = rows
+            rel_, vel_ = _c(truth[0], f64).reshape(n, 2, 2), _c(truth[1], f64).reshape(n, 2, 2)
+            P = self._no_cov
+            rows_ = np.asarray(visible, bool).reshape(n, 2) & slot_mask
+            vv_ = rows_
         else:
-            rel, vel, cov = track.rel_body, track.vel_body, track.cov
             # a row while the contract covers the gap since the last detection
-            rows = track.tracked & (track.age <= self.contract.missed_frames)
-            vel_valid = track.vel_valid
-        u_nom = _c(model.action_to_input(np.asarray(action, dtype=np.float64)), np.float64)
-        shape = u_nom.shape[:-1]
-        n = math.prod(shape)
-        if n != self._n:
-            raise ValueError(
-                f"filter: {shape} followers, but the filter was built for {self.batch_shape}"
-            )
-        u_prop = u_nom.reshape(n, 2)
-        f64, b1 = np.float64, np.bool_
-        rel_, vel_, P = (_c(rel, f64).reshape(n, 2, 2), _c(vel, f64).reshape(n, 2, 2),
-                         _c(cov, f64).reshape(n, 2, 4, 4))  # fmt: skip
-        rows_, vv_ = _c(rows, b1).reshape(n, 2), _c(vel_valid, b1).reshape(n, 2)
-        u_last = _c(meas.u_last, f64).reshape(n, 2)
-        age = _c(track.age, f64).reshape(n, 2)
-        measured = _c(track.measured, b1).reshape(n, 2)
-        slot_mask = _c(meas.slot_mask, b1).reshape(n, 2)
-        innov_px = _c(track.innovation, f64).reshape(n, 2, 2)
+            rows_ = tracked & (age <= self.contract.missed_frames)
+        u_prop = _c(model.action_to_input(np.asarray(action, dtype=f64)), f64).reshape(n, 2)
         # with recovery, a follower with a lost leader gets the recovery proposal, and then
         # every follower's proposal is clipped to the box and its correction measured with hypot
         # from the policy's proposal (as the filter always did)
