@@ -63,6 +63,12 @@ allows (``_innovation_allowance``: ``e`` over the gap through the pixel Jacobian
 deviations of the pixel noise through the two-frame prediction, the focal error's share)
 the follower-step is flagged ``assumption_violated``: the guarantee did not apply.
 
+Extra rows (``filter(..., extra=(A, b, active))``; the shields' ``extra_rows``): any other
+linear constraint on a follower's input, ``A u >= b`` (issue 17's collision rows), joins the
+leaders' rows in every QP of the step, fixed over the linearisations and softened with them when
+the QP is infeasible; the discrete condition's safeguard only backs off towards points that meet
+them, so a feasible step's input always does.
+
 Input the filter cannot use. Arrays of the wrong shape or of a non-numeric dtype are a
 ``ValueError`` naming the expected shape, before any compiled code reads them. A follower whose
 proposed action is not finite, or whose observation is not finite or lies outside the
@@ -92,7 +98,7 @@ from safety.qp_kernel import qp_point, workspace
 from visform_env.camera import CameraParams, pixel_jacobian_point
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
-from visform_env.dynamics import input_to_action_point, step_terms
+from visform_env.dynamics import action_to_input_point, input_to_action_point, step_terms
 from visform_env.jit import chunk_count, chunked, njit, prange
 
 
@@ -114,16 +120,18 @@ class FilterResult:
     lost: np.ndarray  # (..., 2) a leader that should be tracked gave no row
     innovation: np.ndarray  # (..., 2) |predicted - observed pixel| (px; NaN: no prediction)
     assumption_violated: np.ndarray  # (...,) an innovation beyond what [contract] allows
-
-    @property
-    def active(self) -> np.ndarray:
-        return shield_active(self.delta, self.status)
+    active: np.ndarray  # (...,) where the shield acted (``shield_active``)
+    action_nominal: np.ndarray  # (..., 2) float32: u_nominal as a normalised action
 
 
 def shield_active(delta: np.ndarray, status: np.ndarray) -> np.ndarray:
     """Where the shield acted: it changed the input, its QP was not feasible, or it ran its
     recovery for a lost leader (a coasting step with the input unchanged is not acting)."""
-    return (delta > 1e-9) | ((status != _OPTIMAL) & (status != _COASTING))
+    return (delta > ACTED) | ((status != _OPTIMAL) & (status != _COASTING))
+
+
+#: A correction (physical input units) above which the shield counts as having acted.
+ACTED = 1e-9
 
 
 # IntEnum members cost microseconds in an array compare
@@ -352,6 +360,8 @@ class SafetyFilter:
         flat["rows"][bad] = False
         flat["velocity_valid"][bad] = False
         res.u_nominal.reshape(self._n, 2)[bad] = u_nom
+        res.action_nominal.reshape(self._n, 2)[bad] = self.model.input_to_action(u_nom)
+        res.active.reshape(self._n)[bad] = True  # INVALID: the shield acted
 
     def _filter(self, obs, action, truth, visible, extra) -> FilterResult:
         opt, model, n, shape = self.options, self.model, self._n, self.batch_shape
@@ -372,11 +382,12 @@ class SafetyFilter:
         else:
             # a row while the contract covers the gap since the last detection
             rows_ = tracked & (age <= self.contract.missed_frames)
-        u_prop = _c(model.action_to_input(np.asarray(action, dtype=f64)), f64).reshape(n, 2)
+        action = _c(action, f64).reshape(n, 2)
         # with recovery, a follower with a lost leader gets the recovery proposal, and then
         # every follower's proposal is clipped to the box and its correction measured with hypot
         # from the policy's proposal (as the filter always did)
         recovering = bool(opt.recovery) and bool(np.any(slot_mask > rows_))
+        u_prop, a_nom, active = np.empty((n, 2)), np.empty((n, 2), np.float32), np.empty(n, b1)
         r, wv, target, A, rhs, hp, best, V, w_innov, u_nom = self._work  # reused between calls
         contract = (age, measured, slot_mask, innov_px, self._accel, self._speed, self._vel_age,
                     self._prev_age, self._prev_u, self._bearing, self._bearing_known)  # fmt: skip
@@ -388,13 +399,13 @@ class SafetyFilter:
         prm = self._params_truth if opt.observe == "ground_truth" else self._params
         ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
         outputs = (u, status, slack, h_est, h_pred, vvalid, act_out, delta, innov, violated,
-                   coasting, lost)  # fmt: skip
+                   coasting, lost, active, a_nom)  # fmt: skip
         if opt.solver == "exact":
-            _filter_kernel(rel_, vel_, P, rows_, vv_, u_prop, u_last, ex_A, ex_b, ex_act, prm,
-                           recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A, rhs,
-                           hp, best, *outputs, self._chunks)  # fmt: skip
+            _filter_kernel(rel_, vel_, P, rows_, vv_, action, u_prop, u_last, ex_A, ex_b, ex_act,
+                           prm, recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A,
+                           rhs, hp, best, *outputs, self._chunks)  # fmt: skip
         else:
-            _pre_many(prm, recovering, rows_, vv_, u_prop, *contract, V, w_innov, u_nom)
+            _pre_many(prm, recovering, rows_, vv_, action, u_prop, *contract, V, w_innov, u_nom)
             _setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,
                         best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
@@ -418,6 +429,8 @@ class SafetyFilter:
             lost=lost.reshape(shape + (2,)),
             innovation=innov.reshape(shape + (2,)),
             assumption_violated=violated.reshape(shape),
+            active=active.reshape(shape),
+            action_nominal=a_nom.reshape(shape + (2,)),
         )
 
     def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, prm,
@@ -719,11 +732,14 @@ def _unseen_displacement(j, w, known, a, speed, dt):
 
 
 @njit(inline="always")
-def _pre_one(i, prm, recovering, rows_in, vknown, u_prop, age, measured, slot_mask, innov_px,
-             accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V, w_innov,
-             u_nom):  # fmt: skip
-    """Ages, the unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
+def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
+             innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
+             w_innov, u_nom):  # fmt: skip
+    """The proposed input ``u_prop`` (the action clipped and mapped), ages, the
+    unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
     dt = prm[P_DT]
+    u_prop[i, 0] = action_to_input_point(action[i, 0], prm[P_LBX], prm[P_UBX])
+    u_prop[i, 1] = action_to_input_point(action[i, 1], prm[P_LBY], prm[P_UBY])
     for s in range(2):
         old = vel_age[i, s]
         w_innov[i, s] = old - prev_age[i, s]  # the previous frame's, for its innovation
@@ -779,9 +795,11 @@ def _innovation_allowance(i, s, cam, r, u_last, w, age, prev_u, accel, speed):
 @njit(inline="always")
 def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
               slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-              bearing_known, u, status, delta, innov, violated, coasting, lost):  # fmt: skip
-    """Statuses, innovations and the contract check; then what the next step needs: each
-    leader's bearing (turned by the follower's own turn over this step), the ages, the input."""
+              bearing_known, u, status, delta, innov, violated, coasting, lost, active,
+              a_nom):  # fmt: skip
+    """Statuses, innovations and the contract check, where the shield acted, the proposal as
+    an action; then what the next step needs: each leader's bearing (turned by the follower's
+    own turn over this step), the ages, the input."""
     if recovering:  # the correction is measured from the policy's proposal
         delta[i] = math.hypot(u[i, 0] - u_prop[i, 0], u[i, 1] - u_prop[i, 1])
     any_coasting = any_lost = bad = False
@@ -800,6 +818,9 @@ def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age
             status[i] = _LOST
         elif any_coasting:
             status[i] = _COASTING
+    active[i] = delta[i] > ACTED or (status[i] != _OPTIMAL and status[i] != _COASTING)
+    a_nom[i, 0] = input_to_action_point(u_prop[i, 0], prm[P_LBX], prm[P_UBX])
+    a_nom[i, 1] = input_to_action_point(u_prop[i, 1], prm[P_LBY], prm[P_UBY])
     for s in range(2):
         b = bearing[i, s]
         if act[i, s]:
@@ -812,32 +833,33 @@ def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age
 
 
 @njit
-def _pre_many(prm, recovering, rows_in, vknown, u_prop, age, measured, slot_mask, innov_px, accel,
-              speed, vel_age, prev_age, prev_u, bearing, bearing_known, V, w_innov,
-              u_nom):  # fmt: skip
+def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
+              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
+              w_innov, u_nom):  # fmt: skip
     for i in range(u_prop.shape[0]):
-        _pre_one(i, prm, recovering, rows_in, vknown, u_prop, age, measured, slot_mask, innov_px,
-                 accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V, w_innov,
-                 u_nom)  # fmt: skip
+        _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
+                 innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
+                 w_innov, u_nom)  # fmt: skip
 
 
 @njit
 def _post_many(prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
                bearing_known, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
-               violated, coasting, lost):  # fmt: skip
+               violated, coasting, lost, active, a_nom):  # fmt: skip
     for i in range(u.shape[0]):
         _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                   slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-                  bearing_known, u, status, delta, innov, violated, coasting, lost)  # fmt: skip
+                  bearing_known, u, status, delta, innov, violated, coasting, lost, active,
+                  a_nom)  # fmt: skip
 
 
 @chunked
-def _filter_kernel(rel, vel, P, rows_in, vvalid_in, u_prop, u_last, ex_A, ex_b, ex_act, prm,
-                   recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
+def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
+                   prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
                    prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act,
                    target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
-                   delta, innov, violated, coasting, lost, nchunks):  # fmt: skip
+                   delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
     """eq. (13) for N followers with the exact QP and the contract's bookkeeping, all steps
     fused in one pass; see ``SafetyFilter``. ``prm``: ``filter_params``; each QP has the two
     leader rows and the K extra rows. (Arrays positional: numba's parallel loops take them
@@ -853,9 +875,9 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, u_prop, u_last, ex_A, ex_b, 
         Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
         work = workspace(m)
         for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
-            _pre_one(i, prm, recovering, rows_in, vvalid_in, u_prop, age, measured, slot_mask,
-                     innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
-                     w_innov, u_nom)  # fmt: skip
+            _pre_one(i, prm, recovering, rows_in, vvalid_in, proposed, u_prop, age, measured,
+                     slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
+                     bearing_known, V, w_innov, u_nom)  # fmt: skip
             _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                        vvalid, u, best)  # fmt: skip
             un, wn = u_nom[i, 0], u_nom[i, 1]
@@ -907,7 +929,7 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, u_prop, u_last, ex_A, ex_b, 
             _post_one(i, prm, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
                       measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
                       bearing, bearing_known, u, status, delta, innov, violated, coasting,
-                      lost)  # fmt: skip
+                      lost, active, a_nom)  # fmt: skip
 
 
 @njit

@@ -158,7 +158,7 @@ class SafetyShield(BaseParallelWrapper):
         active = res.active[0].tolist()
         delta = res.delta[0].tolist()
         status = res.status[0].tolist()
-        nominal = base.core.input_to_action(res.u_nominal[0]).astype(np.float32)
+        nominal = res.action_nominal[0]
         action, slack, rows = res.action[0], res.slack[0], res.rows[0]
         h_est, h_pred = res.barrier_est[0], res.barrier_pred[0]
         coasting, lost = res.coasting[0].sum(axis=-1).tolist(), res.lost[0].sum(axis=-1).tolist()

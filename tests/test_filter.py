@@ -14,7 +14,7 @@ import visform_env
 from baselines.nominal import NominalController
 from baselines.registry import resolve_policy
 from baselines.rollout import episode_metrics, rollout
-from safety.filter import SafetyFilter
+from safety.filter import SafetyFilter, shield_active
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -265,6 +265,26 @@ def test_filter_result_shapes_and_fields():
     np.testing.assert_allclose(res.barrier_est[res.rows], state.barrier[res.rows], atol=1e-4)
     assert np.all(res.slack[~res.rows] == 0) and np.all(res.barrier_est[~res.rows] == 0)
     assert not res.velocity_valid.any()  # one frame gives no velocity yet
+
+
+def test_filter_result_active_and_nominal_action_match_their_definitions():
+    """The kernel's ``active`` and ``action_nominal`` are ``shield_active`` and the proposal
+    mapped back, also for followers whose input is unusable (braked)."""
+    cfg = load_scenario("paper_triangle")
+    env = BatchedFormationEnv(cfg, 16, autoreset=False)
+    filt = SafetyFilter(cfg, (16, 2))
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for k in range(30):
+        action = rng.uniform(-1.5, 1.5, (16, 2, 2))
+        if k % 5 == 0:
+            action[k % 16, 0] = np.nan
+        res = filt.filter(obs, action)
+        np.testing.assert_array_equal(res.active, shield_active(res.delta, res.status))
+        np.testing.assert_array_equal(
+            res.action_nominal, env.core.input_to_action(res.u_nominal).astype(np.float32)
+        )
+        obs, *_ = env.step(res.action)
 
 
 # --------------------------------------------------------------------------- bad input
