@@ -59,9 +59,9 @@ check below allows for it.
 
 Outside the contract the shield says so: each detection that meets a track with a known
 velocity gives an innovation, predicted minus observed pixels; beyond what the contract
-allows (``_innovation_allowance``: ``e`` over the gap through the pixel Jacobian, 4 standard
-deviations of the pixel noise through the two-frame prediction, the focal error's share)
-the follower-step is flagged ``assumption_violated``: the guarantee did not apply.
+allows (``filter_kernels._innovation_allowance``: ``e`` over the gap through the pixel
+Jacobian, 4 standard deviations of the pixel noise through the two-frame prediction, the focal
+error's share) the follower-step is flagged ``assumption_violated``: the guarantee did not apply.
 
 Extra rows (``filter(..., extra=(A, b, active))``; the shields' ``extra_rows``): any other
 linear constraint on a follower's input, ``A u >= b`` (issue 17's collision rows), joins the
@@ -76,6 +76,9 @@ observation space (``visform_env.core.observation_bounds``: a pixel beyond the i
 come from the camera), gets status ``INVALID`` and the braking input ``clip((0, 0), lb, ub)``,
 no rows and zero slack and barriers; its frame reaches the tracker as a frame without
 detections (as a dropped frame would). The other followers are unaffected.
+
+The compiled kernels are in ``safety.filter_kernels``. Over 400 lines: about a hundred are this
+derivation of the contract; the rest is the one class, its result and its input checks.
 """
 
 from __future__ import annotations
@@ -85,21 +88,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safety.barrier import (
-    barrier_grad_point,
-    continuous_row_point,
-    discrete_condition_terms,
-    discrete_row_terms,
-    discrete_target_point,
-)
+from safety.barrier import continuous_row_point
 from safety.estimation import FollowerModel, LeaderTracker, decode_flat
+from safety.filter_kernels import (  # noqa: F401  (constants re-exported: the filter's API)
+    _COASTING,
+    _OPTIMAL,
+    ACTED,
+    INNOVATION_FLOOR,
+    INNOVATION_SIGMAS,
+    MAX_EXTRA_ROWS,
+    P_A_M,
+    P_DISCRETE,
+    P_FTOL,
+    P_K,
+    QP_TOL,
+    RECOVERY_GAIN,
+    SAFETY_FACTOR,
+    _condition_many,
+    _filter_kernel,
+    _linearise_many,
+    _post_many,
+    _pre_many,
+    _safeguard_finish_many,
+    _setup_many,
+    filter_params,
+)
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
-from safety.qp_kernel import qp_point, workspace
-from visform_env.camera import CameraParams, pixel_jacobian_point
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
-from visform_env.dynamics import action_to_input_point, input_to_action_point, step_terms
-from visform_env.jit import chunk_count, chunked, njit, prange
+from visform_env.jit import chunk_count, njit
 
 
 @dataclass(frozen=True)
@@ -130,12 +147,6 @@ def shield_active(delta: np.ndarray, status: np.ndarray) -> np.ndarray:
     return (delta > ACTED) | ((status != _OPTIMAL) & (status != _COASTING))
 
 
-#: A correction (physical input units) above which the shield counts as having acted.
-ACTED = 1e-9
-
-
-# IntEnum members cost microseconds in an array compare
-_OPTIMAL, _COASTING, _LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(QPStatus.LOST)
 
 
 class SafetyFilter:
@@ -480,23 +491,6 @@ class SafetyFilter:
         return g, st
 
 
-#: The most extra rows a follower's QP takes (``SafetyFilter.filter``'s ``extra``): the relaxed
-#: QP enumerates the subsets of its rows.
-MAX_EXTRA_ROWS = 8
-#: Distance by which the QP loosens rows whose polygon is empty before softening them.
-QP_TOL = 1e-9
-#: Factor on the derived bound of a leader's unpredicted displacement (the default shield's
-#: earlier follower-leader bound, ``1.5 a dt^2``, is this at one frame): the bound is first
-#: order in the barrier, and the factor covers its curvature over the displacement.
-SAFETY_FACTOR = 1.5
-#: Standard deviations of the pixel noise an innovation may reach within the contract.
-INNOVATION_SIGMAS = 4.0
-#: Innovation (px) always allowed: the float32 observation's rounding and the linearisation.
-INNOVATION_FLOOR = 0.05
-#: Recovery turn rate per radian of bearing (1/s), before the ``recovery_turn_rate`` clip.
-RECOVERY_GAIN = 2.0
-
-
 def _c(x: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=dtype)
 
@@ -535,433 +529,3 @@ def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) ->
     return arr if arr.dtype.kind == "f" else arr.astype(np.float64)  # float32 stays (a copy costs)
 
 
-# ----------------------------------------------------------------------------- parameters
-#: The filter kernels' scalar parameters, as one float64 array (``filter_params``) with a slot
-#: per parameter, each named as its TOML field (``[shield]``, ``[barrier]``, the camera's
-#: intrinsics ``CameraParams``) or, for the box, ``lb``/``ub``'s components: one bundle
-#: instead of 19 positional scalars (numba's parallel loops take an array of numbers at no
-#: cost; tuples of arrays slowed them down).
-PARAM_NAMES = ("lbx", "lby", "ubx", "uby", *CameraParams._fields, "k", "dt", "cbf_rate", "margin",
-               "robust", "discrete", "iterations", "slack_weight", "tol", "ftol", "observe_camera",
-               "recovery_turn_rate", "delay_frames", "focal_error", "pixel_variance")  # fmt: skip
-(P_LBX, P_LBY, P_UBX, P_UBY, P_A_M, P_A_N, P_FEATURE_HEIGHT, P_A, P_B, P_K, P_DT, P_CBF_RATE,
- P_MARGIN, P_ROBUST, P_DISCRETE, P_ITERATIONS, P_SLACK_WEIGHT, P_TOL, P_FTOL, P_OBSERVE_CAMERA,
- P_RECOVERY_TURN_RATE, P_DELAY_FRAMES, P_FOCAL_ERROR,
- P_PIXEL_VARIANCE) = range(len(PARAM_NAMES))  # fmt: skip
-
-
-def filter_params(opt: ShieldConfig, contract, cam: CameraParams, k: int, dt: float, box,
-                  ftol: float) -> np.ndarray:  # fmt: skip
-    """The kernels' parameter bundle (``PARAM_NAMES``) for the shield options ``opt`` and the
-    resolved ``[contract]`` (``pixel_variance``: the pixel noise's, rounding included)."""
-    var = contract.pixel_std**2 + (1.0 / 12.0 if contract.round_pixels else 0.0)
-    values = dict(zip(("lbx", "lby", "ubx", "uby"), box, strict=True), **cam._asdict(), k=k,
-                  dt=dt, cbf_rate=opt.cbf_rate, margin=opt.margin, robust=opt.robust,
-                  discrete=float(opt.condition == "discrete"), iterations=opt.iterations,
-                  slack_weight=opt.slack_weight, tol=QP_TOL, ftol=ftol,
-                  observe_camera=float(opt.observe == "camera"),
-                  recovery_turn_rate=opt.recovery_turn_rate, delay_frames=contract.delay_frames,
-                  focal_error=contract.focal_error, pixel_variance=var)  # fmt: skip
-    return np.array([values[name] for name in PARAM_NAMES], np.float64)
-
-
-@njit(inline="always")
-def _camera(prm):
-    """The barrier's camera and exponent: ``(a_m, a_n, feature_height, a, b, k)``."""
-    return prm[P_A_M], prm[P_A_N], prm[P_FEATURE_HEIGHT], prm[P_A], prm[P_B], int(prm[P_K])
-
-
-# ----------------------------------------------------------------------------- kernels
-# One follower's filter in three steps, each a scalar function over the batch arrays at index
-# ``i`` (indexing, not views: views cost reference counting). The exact path fuses them with
-# the compiled QP in one parallel kernel; the qpsolvers path runs the same steps as batch
-# kernels around a Python QP call. Per-follower state: r, wv (leader positions/velocities),
-# act (rows), target (the discrete condition's bound), u, best (g, anchor). ``ex_A, ex_b,
-# ex_act`` are the caller's extra rows (``SafetyFilter.filter``), K = ``ex_b.shape[1]`` per
-# follower (0: none).
-
-
-@njit(inline="always")
-def _extra_ok(i, ex_A, ex_b, ex_act, ux, uy, tol):
-    """Whether ``u`` meets follower ``i``'s active extra rows, to the QP's tolerance."""
-    for j in range(ex_b.shape[1]):
-        if ex_act[i, j]:
-            ax, ay, bj = ex_A[i, j, 0], ex_A[i, j, 1], ex_b[i, j]
-            if ax * ux + ay * uy - bj < -tol * (1.0 + abs(ax) + abs(ay) + abs(bj)):
-                return False
-    return True
-
-
-@njit(inline="always")
-def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid,
-               u, best):  # fmt: skip
-    """Sanitise the estimates, evaluate h and the discrete targets; start at the last input."""
-    a_m, a_n, hf, a, b, k = _camera(prm)
-    dt, cbf_rate, margin = prm[P_DT], prm[P_CBF_RATE], prm[P_MARGIN]
-    for s in range(2):
-        x, y, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
-        fin = math.isfinite(wx) and math.isfinite(wy)
-        if not fin:  # a broken estimate: assume a still leader, and report it
-            wx = wy = 0.0
-        # a row needs a finite point in front of the camera
-        ok = rows_in[i, s] and math.isfinite(x) and math.isfinite(y) and x > 0.0
-        act[i, s] = ok
-        vvalid[i, s] = vvalid_in[i, s] and fin and ok
-        if not ok:  # a placeholder in front of the camera keeps the row maths finite
-            x, y = 1.0, 0.0
-        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1] = x, y, wx, wy
-        h_est[i, s] = barrier_grad_point(x, y, a_m, a_n, hf, a, b, k)[0]
-        target[i, s] = discrete_target_point(h_est[i, s], cbf_rate, dt, margin)
-    u[i, 0] = min(max(u_last[i, 0], prm[P_LBX]), prm[P_UBX])
-    u[i, 1] = min(max(u_last[i, 1], prm[P_LBY]), prm[P_UBY])
-    best[i, 0], best[i, 1], best[i, 2] = -math.inf, u[i, 0], u[i, 1]
-
-
-@njit(inline="always")
-def _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act):
-    """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
-    (at its linearisation point a row is exact) and keeps in ``best`` the best point that meets
-    the extra rows (the safeguard's anchor: its segment to a QP solution meets them too)."""
-    a_m, a_n, hf, a, b, k = _camera(prm)
-    dt, robust = prm[P_DT], prm[P_ROBUST]
-    ux, uy = u[i, 0], u[i, 1]
-    T = step_terms(ux, uy, dt)  # shared by both rows
-    g = math.inf
-    for s in range(2):
-        A[i, s, 0], A[i, s, 1], rhs[i, s], hp[i, s] = discrete_row_terms(
-            r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], ux, uy, target[i, s], a_m, a_n,
-            hf, a, b, k, dt, P[i, s], V[i, s], robust, T,
-        )  # fmt: skip
-        if act[i, s]:
-            g = min(g, A[i, s, 0] * ux + A[i, s, 1] * uy - rhs[i, s])
-    if g > best[i, 0] and _extra_ok(i, ex_A, ex_b, ex_act, ux, uy, prm[P_TOL]):
-        best[i, 0], best[i, 1], best[i, 2] = g, ux, uy
-    return g
-
-
-@njit
-def _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
-    """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
-    writes the predicted barriers into ``hp[i]``."""
-    a_m, a_n, hf, a, b, k = _camera(prm)
-    dt, robust = prm[P_DT], prm[P_ROBUST]
-    g = math.inf
-    T = step_terms(ux, uy, dt)
-    for s in range(2):
-        gs, hp[i, s] = discrete_condition_terms(
-            r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf, a, b,
-            k, dt, P[i, s], V[i, s], robust, T,
-        )  # fmt: skip
-        if act[i, s]:
-            g = min(g, gs)
-    return g
-
-
-@njit
-def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
-    """After the linearisations: if the solution misses the exact condition by more than
-    ``ftol`` (the condition curves strongly near the image border and the linearisations did
-    not converge onto it), back off along the segment towards the safest point linearised at,
-    by bisection, to the nearest point where it holds; if no such point was seen keep the
-    least violating one and report the step as relaxed. Returns the status. (Both ends of the
-    segment meet the extra rows, so every point on it does: they are half-planes.)"""
-    if not (g < -prm[P_FTOL] and st == 0):
-        return st
-    ux, uy = u[i, 0], u[i, 1]
-    bx, by = best[i, 1], best[i, 2]
-    if best[i, 0] >= 0.0:
-        lo, hi = 0.0, 1.0  # fraction of the way from u to the anchor
-        for _ in range(16):  # to 1.5e-5 of the segment
-            mid = 0.5 * (lo + hi)
-            vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
-            if _condition_one(i, r, wv, P, V, act, target, vx, vy, prm, hp) >= 0.0:
-                hi = mid
-            else:
-                lo = mid
-        ux, uy = ux + hi * (bx - ux), uy + hi * (by - uy)
-    else:
-        ux, uy, st = bx, by, 1
-    u[i, 0], u[i, 1] = ux, uy
-    _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp)
-    a_m, a_n, hf, a, b, k = _camera(prm)
-    dt, robust = prm[P_DT], prm[P_ROBUST]
-    T = step_terms(ux, uy, dt)
-    for s in range(2):  # the reported slack: the exact condition's violation
-        slack[i, s] = 0.0
-        if st == 1 and act[i, s]:
-            slack[i, s] = max(0.0, -discrete_condition_terms(
-                r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], target[i, s], a_m, a_n, hf,
-                a, b, k, dt, P[i, s], V[i, s], robust, T)[0])  # fmt: skip
-    return st
-
-
-@njit(inline="always")
-def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action, h_pred):
-    """Outputs of one follower: status, correction, the normalised action, masked reports."""
-    ux, uy = u[i, 0], u[i, 1]
-    status[i] = st
-    delta[i] = math.sqrt((ux - u_nom[i, 0]) ** 2 + (uy - u_nom[i, 1]) ** 2)
-    # the normalised action the env applies (the inverse of its rescaling)
-    action[i, 0] = min(max(input_to_action_point(ux, prm[P_LBX], prm[P_UBX]), -1.0), 1.0)
-    action[i, 1] = min(max(input_to_action_point(uy, prm[P_LBY], prm[P_UBY]), -1.0), 1.0)
-    for s in range(2):
-        h_pred[i, s] = hp[i, s] if act[i, s] else 0.0
-        if not act[i, s]:
-            slack[i, s] = 0.0
-            h_est[i, s] = 0.0
-
-
-# The contract's bookkeeping around each follower's QP (module docstring, "The tightening" and
-# "Outside the contract"): before it, the velocity estimates' ages, the bound V on each
-# leader's unseen displacement and the recovery proposal; after it, the statuses, the
-# innovations against what the contract allows, and the state the next step needs.
-
-
-@njit(inline="always")
-def _unseen_displacement(j, w, known, a, speed, dt):
-    """The bound (m) on how far a leader may end up from where the constant-velocity
-    prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
-    ``w`` frames before that detection: ``SAFETY_FACTOR a dt^2 j (j + 1 + 2 w) / 2``; a leader
-    whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
-    dt)^2 / 2``. A ``j`` or ``w`` that is not finite (no track) counts as 1 or 0."""
-    j = j if math.isfinite(j) else 1.0
-    w = max(w, 0.0) if math.isfinite(w) else 0.0
-    if known:
-        return 0.5 * SAFETY_FACTOR * a * dt**2 * j * (j + 1.0 + 2.0 * w)
-    return speed * dt * j + 0.5 * a * (j * dt) ** 2
-
-
-@njit(inline="always")
-def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
-             innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
-             w_innov, u_nom):  # fmt: skip
-    """The proposed input ``u_prop`` (the action clipped and mapped), ages, the
-    unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
-    dt = prm[P_DT]
-    u_prop[i, 0] = action_to_input_point(action[i, 0], prm[P_LBX], prm[P_UBX])
-    u_prop[i, 1] = action_to_input_point(action[i, 1], prm[P_LBY], prm[P_UBY])
-    for s in range(2):
-        old = vel_age[i, s]
-        w_innov[i, s] = old - prev_age[i, s]  # the previous frame's, for its innovation
-        # the two-frame difference is refreshed by a detection right after a detection
-        if measured[i, s] and prev_age[i, s] == 0.0:
-            vel_age[i, s] = 0.0
-        else:
-            vel_age[i, s] = old + 1.0 if math.isfinite(age[i, s]) else math.inf
-        V[i, s] = 0.0
-        if prm[P_OBSERVE_CAMERA] != 0.0:
-            d = _unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
-                                     vel_age[i, s] - age[i, s], vknown[i, s], accel[i, s],
-                                     speed[i, s], dt)  # fmt: skip
-            V[i, s] = d * d
-    ux, uy = u_prop[i, 0], u_prop[i, 1]
-    if recovering:
-        ux = min(max(ux, prm[P_LBX]), prm[P_UBX])
-        uy = min(max(uy, prm[P_LBY]), prm[P_UBY])
-        for s in range(2):  # the first lost leader is the one looked for
-            if slot_mask[i, s] and not rows_in[i, s]:
-                # stop translating, turn towards its last estimated bearing (unknown: left)
-                rate = prm[P_RECOVERY_TURN_RATE]
-                b = bearing[i, s] if bearing_known[i, s] else math.inf
-                ux = min(max(0.0, prm[P_LBX]), prm[P_UBX])
-                uy = min(max(min(max(RECOVERY_GAIN * b, -rate), rate), prm[P_LBY]), prm[P_UBY])
-                break
-    u_nom[i, 0], u_nom[i, 1] = ux, uy
-
-
-@njit(inline="always")
-def _innovation_allowance(i, s, cam, r, u_last, w, age, prev_u, accel, speed):
-    """The largest innovation (px) the contract allows a detection of slot ``s`` after a gap
-    of ``g`` frames (the previous frame's age + 1; ``cam``: the filter's own intrinsics): the
-    leader's unpredictable displacement over the gap (``_unseen_displacement``) through the
-    pixel Jacobian, ``INNOVATION_SIGMAS`` standard deviations of the pixel noise (rounding
-    included) carried through the two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances),
-    and the calibration error's share: a focal length off by ``eps`` misplaces the follower's
-    own motion by up to ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` per frame where its input
-    changed by ``du``."""
-    dt = cam[P_DT]
-    x, y = r[i, s, 0], r[i, s, 1]
-    j00, j01, j10 = pixel_jacobian_point(x, y, cam[P_A_M], cam[P_A_N], cam[P_FEATURE_HEIGHT])
-    jn = math.sqrt(j00 * j00 + j01 * j01 + j10 * j10 + 0.0)
-    g = age + 1.0
-    e = _unseen_displacement(g, w, True, accel, speed, dt)
-    g = g if math.isfinite(g) else 1.0
-    du0, du1 = abs(u_last[i, 0] - prev_u[i, 0]), abs(u_last[i, 1] - prev_u[i, 1])
-    cal = cam[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g
-    noise = INNOVATION_SIGMAS * math.sqrt(cam[P_PIXEL_VARIANCE] * ((1.0 + g) ** 2 + g**2 + 1.0))
-    return jn * (e + cal) + noise + INNOVATION_FLOOR
-
-
-@njit(inline="always")
-def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
-              slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-              bearing_known, u, status, delta, innov, violated, coasting, lost, active,
-              a_nom):  # fmt: skip
-    """Statuses, innovations and the contract check, where the shield acted, the proposal as
-    an action; then what the next step needs: each leader's bearing (turned by the follower's
-    own turn over this step), the ages, the input."""
-    if recovering:  # the correction is measured from the policy's proposal
-        delta[i] = math.hypot(u[i, 0] - u_prop[i, 0], u[i, 1] - u_prop[i, 1])
-    any_coasting = any_lost = bad = False
-    for s in range(2):
-        lost[i, s] = slot_mask[i, s] and not act[i, s]
-        coasting[i, s] = act[i, s] and not measured[i, s]
-        any_lost, any_coasting = any_lost or lost[i, s], any_coasting or coasting[i, s]
-        innov[i, s] = math.hypot(innov_px[i, s, 0], innov_px[i, s, 1])
-        if prm[P_OBSERVE_CAMERA] != 0.0:
-            bad = bad or innov[i, s] > _innovation_allowance(
-                i, s, cam, r, u_last, w_innov[i, s], prev_age[i, s], prev_u, accel[i, s],
-                speed[i, s])  # fmt: skip
-    violated[i] = bad
-    if status[i] == _OPTIMAL:
-        if any_lost:
-            status[i] = _LOST
-        elif any_coasting:
-            status[i] = _COASTING
-    active[i] = delta[i] > ACTED or (status[i] != _OPTIMAL and status[i] != _COASTING)
-    a_nom[i, 0] = input_to_action_point(u_prop[i, 0], prm[P_LBX], prm[P_UBX])
-    a_nom[i, 1] = input_to_action_point(u_prop[i, 1], prm[P_LBY], prm[P_UBY])
-    for s in range(2):
-        b = bearing[i, s]
-        if act[i, s]:
-            b = math.atan2(rel[i, s, 1], rel[i, s, 0])
-            bearing_known[i, s] = True
-        b = b - u[i, 1] * prm[P_DT]
-        bearing[i, s] = math.atan2(math.sin(b), math.cos(b))  # wrapped
-        prev_age[i, s] = age[i, s]
-    prev_u[i, 0], prev_u[i, 1] = u_last[i, 0], u_last[i, 1]
-
-
-@njit
-def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
-              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
-              w_innov, u_nom):  # fmt: skip
-    for i in range(u_prop.shape[0]):
-        _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
-                 innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
-                 w_innov, u_nom)  # fmt: skip
-
-
-@njit
-def _post_many(prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
-               slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-               bearing_known, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
-               violated, coasting, lost, active, a_nom):  # fmt: skip
-    for i in range(u.shape[0]):
-        _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
-                  slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-                  bearing_known, u, status, delta, innov, violated, coasting, lost, active,
-                  a_nom)  # fmt: skip
-
-
-@chunked
-def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
-                   prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                   prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act,
-                   target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
-                   delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
-    """eq. (13) for N followers with the exact QP and the contract's bookkeeping, all steps
-    fused in one pass; see ``SafetyFilter``. ``prm``: ``filter_params``; each QP has the two
-    leader rows and the K extra rows. (Arrays positional: numba's parallel loops take them
-    so; the scalars are the one bundle ``prm``.)"""
-    n = u_nom.shape[0]
-    m = 2 + ex_b.shape[1]
-    lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
-    a_m, a_n, hf, a, b, k = _camera(prm)
-    discrete, iterations = prm[P_DISCRETE] != 0.0, int(prm[P_ITERATIONS])
-    slack_weight, tol, ftol = prm[P_SLACK_WEIGHT], prm[P_TOL], prm[P_FTOL]
-    cbf_rate, margin = prm[P_CBF_RATE], prm[P_MARGIN]
-    for chunk in prange(nchunks):  # followers are independent: split them over the cores
-        Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
-        work = workspace(m)
-        for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
-            _pre_one(i, prm, recovering, rows_in, vvalid_in, proposed, u_prop, age, measured,
-                     slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-                     bearing_known, V, w_innov, u_nom)  # fmt: skip
-            _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
-                       vvalid, u, best)  # fmt: skip
-            un, wn = u_nom[i, 0], u_nom[i, 1]
-            for s in range(2):
-                ai[s] = act[i, s]
-            for j in range(m - 2):  # fixed over the linearisations
-                Ai[2 + j, 0], Ai[2 + j, 1] = ex_A[i, j, 0], ex_A[i, j, 1]
-                bi[2 + j], ai[2 + j] = ex_b[i, j], ex_act[i, j]
-            st = 0
-            if not discrete:
-                for s in range(2):
-                    Ai[s, 0], Ai[s, 1], bi[s], _ = continuous_row_point(
-                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], a_m, a_n, hf, a, b, k,
-                        cbf_rate, margin)  # fmt: skip
-                u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby,
-                                                slack_weight, tol, si, work)  # fmt: skip
-                hp[i, 0] = hp[i, 1] = 0.0
-            else:
-                # the nominal itself meets the exact condition (the shield is idle): it is the
-                # optimum, no QP needed
-                cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-                g = _condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
-                if g >= 0.0 and _extra_ok(i, ex_A, ex_b, ex_act, cx, cy, tol):
-                    u[i, 0], u[i, 1] = cx, cy
-                    si[0] = si[1] = 0.0
-                    iters = -1
-                else:
-                    iters = iterations
-                for it in range(iters + 1):  # sequential linearisation of the condition
-                    g = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
-                                       ex_A, ex_b, ex_act)  # fmt: skip
-                    # done once a QP solution meets the exact condition, when the QP had to
-                    # relax, or when the budget is spent; g is then the condition at u
-                    if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
-                        break
-                    for s in range(2):
-                        Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
-                    nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight,
-                                            tol, si, work)  # fmt: skip
-                    if nux == u[i, 0] and nuy == u[i, 1]:  # linearised at its own solution
-                        break
-                    u[i, 0], u[i, 1] = nux, nuy
-            for s in range(2):
-                slack[i, s] = si[s]
-            if discrete:
-                st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
-            _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
-                        h_pred)  # fmt: skip
-            _post_one(i, prm, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
-                      measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
-                      bearing, bearing_known, u, status, delta, innov, violated, coasting,
-                      lost, active, a_nom)  # fmt: skip
-
-
-@njit
-def _setup_many(rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid, u,
-                best):  # fmt: skip
-    for i in range(rel.shape[0]):
-        _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
-                   vvalid, u, best)  # fmt: skip
-
-
-@njit
-def _linearise_many(idx, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act,
-                    g):  # fmt: skip
-    for i in idx:
-        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
-                              ex_act)  # fmt: skip
-
-
-@njit
-def _condition_many(r, wv, P, V, act, target, u, prm, ex_A, ex_b, ex_act, hp, g):
-    """The exact condition at ``u`` per follower, ``-inf`` where ``u`` misses an extra row."""
-    for i in range(u.shape[0]):
-        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], prm, hp)
-        if not _extra_ok(i, ex_A, ex_b, ex_act, u[i, 0], u[i, 1], prm[P_TOL]):
-            g[i] = -math.inf
-
-
-@njit
-def _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack, u_nom,
-                           h_est, status, delta, action, h_pred):  # fmt: skip
-    for i in range(u.shape[0]):
-        s_i = st[i]
-        if prm[P_DISCRETE] != 0.0:
-            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
-        _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, s_i, delta, action, h_pred)
