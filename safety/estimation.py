@@ -81,18 +81,22 @@ def decode_observation(obs: np.ndarray, model: FollowerModel) -> Measurement:
     n = int(np.prod(lead, dtype=np.int64))
     pixel, seen = np.empty(lead + (2, 2)), np.empty(lead + (2,), dtype=np.bool_)
     desired, u_last = np.empty(lead + (2,)), np.empty(lead + (2,))
-    _decode_kernel(
-        np.ascontiguousarray(obs, dtype=np.float64).reshape(n, obs.shape[-1]),
-        model.intr.a, model.intr.b, model.drive,
-        pixel.reshape(n, 2, 2), seen.reshape(n, 2), desired.reshape(n, 2), u_last.reshape(n, 2),
-    )  # fmt: skip
+    decode_flat(obs.reshape(n, OBS_DIM), model, pixel.reshape(n, 2, 2), seen.reshape(n, 2),
+                desired.reshape(n, 2), u_last.reshape(n, 2))  # fmt: skip
     return Measurement(
         pixel=pixel, seen=seen, desired=desired, slot_mask=desired > 0, u_last=u_last
     )
 
 
+def decode_flat(obs: np.ndarray, model: FollowerModel, pixel, seen, desired, u_last) -> None:
+    """``decode_observation`` of ``(n, OBS_DIM)`` observations into flat ``(n, 2, 2)``,
+    ``(n, 2)`` x 3 arrays (reused between steps by ``SafetyFilter``)."""
+    _decode_kernel(np.ascontiguousarray(obs, dtype=np.float64), model.intr.a, model.intr.b,
+                   model.drive.lower, model.drive.upper, pixel, seen, desired, u_last)  # fmt: skip
+
+
 @njit
-def _decode_kernel(obs, a, b, drive, pixel, seen, desired, u_last):
+def _decode_kernel(obs, a, b, lower, upper, pixel, seen, desired, u_last):
     """The inverse of ``FormationCore.observe``'s layout (see ``visform_env.core``)."""
     for i in range(obs.shape[0]):
         for s in range(2):
@@ -103,7 +107,7 @@ def _decode_kernel(obs, a, b, drive, pixel, seen, desired, u_last):
             desired[i, s] = obs[i, o + 3]
         for c in range(2):
             u_last[i, c] = action_to_input_point(
-                obs[i, 2 * SLOT_FEATURES + c], drive.lower[c], drive.upper[c]
+                obs[i, 2 * SLOT_FEATURES + c], lower[c], upper[c]
             )
 
 
@@ -178,6 +182,10 @@ class LeaderTracker:
         n = self._n = int(np.prod(self.batch_shape, dtype=np.int64))
         self._flat = self._views()
         self._chunks = chunk_count(n)
+        intr = model.intr
+        self._params = np.array([intr.a_m, intr.a_n, intr.feature_height, model.dt, model.delay,
+                                 method == "kalman", self._lam, self.coast, self.q,
+                                 self.pixel_var], np.float64)  # fmt: skip
 
     def _views(self) -> tuple[np.ndarray, ...]:
         """Flat views of the state for the kernel (the same memory as the state arrays)."""
@@ -239,33 +247,43 @@ class LeaderTracker:
 
     def update(self, meas: Measurement) -> Track:
         """Fold in a new frame; returns the estimates at the present time."""
-        model, n = self.model, self._n
+        n = self._n
         slot = self.batch_shape + (2,)
-        out_rel, out_vel = np.empty(slot + (2,)), np.empty(slot + (2,))
-        out_P = np.empty(slot + (4, 4))
-        measured, tracked = np.empty(slot, bool), np.empty(slot, bool)
-        vel_valid = np.empty(slot, bool)
-        innov = np.empty(slot + (2,))
-        _track_kernel(
+        out = (np.empty(slot + (2,)), np.empty(slot + (2,)), np.empty(slot + (4, 4)),
+               np.empty(slot, bool), np.empty(slot, bool), np.empty(slot, bool),
+               np.empty(slot + (2,)))  # fmt: skip
+        self.update_flat(
             _c(meas.pixel, np.float64).reshape(n, 2, 2), _c(meas.seen, np.bool_).reshape(n, 2),
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
-            *self._flat,
-            model.intr.a_m, model.intr.a_n, model.intr.feature_height, model.dt, model.delay,
-            self.method == "kalman", self._lam, float(self.coast), self.q, self.pixel_var,
-            out_rel.reshape(n, 2, 2), out_vel.reshape(n, 2, 2), out_P.reshape(n, 2, 4, 4),
-            measured.reshape(n, 2), tracked.reshape(n, 2), vel_valid.reshape(n, 2),
-            innov.reshape(n, 2, 2), self._chunks,
+            tuple(x.reshape((n,) + x.shape[len(self.batch_shape):]) for x in out),
         )  # fmt: skip
-        return Track(
-            rel_body=out_rel,
-            vel_body=out_vel,
-            cov=out_P,
-            measured=measured,
-            tracked=tracked,
-            vel_valid=vel_valid,
-            age=self._age.copy(),
-            innovation=innov,
-        )
+        rel, vel, P, measured, tracked, vel_valid, innov = out
+        return Track(rel_body=rel, vel_body=vel, cov=P, measured=measured, tracked=tracked,
+                     vel_valid=vel_valid, age=self._age.copy(), innovation=innov)  # fmt: skip
+
+    def update_flat(self, pixel, seen, slot_mask, u_last, out) -> None:
+        """``update`` on flat arrays: a frame ``(n, 2, 2)``, ``(n, 2)``, ``(n, 2)``, ``(n, 2)``
+        (float64, bool, bool, float64, contiguous) in, the estimates written into ``out``, flat
+        ``(rel, vel, cov, measured, tracked, vel_valid, innovation)`` (the ``Track`` fields);
+        the ages are ``age_flat``, the tracker's own, until the next frame. What
+        ``SafetyFilter`` calls every step, into buffers it reuses."""
+        _track_kernel(pixel, seen, slot_mask, u_last, *self._flat, self._params, *out,
+                      self._chunks)  # fmt: skip
+
+    @property
+    def age_flat(self) -> np.ndarray:
+        """Frames since each slot's last detection, ``(n, 2)``: the tracker's state itself."""
+        return self._flat[3]
+
+
+#: The tracker kernel's scalars, one float64 array (``LeaderTracker._params``) read by these
+#: names: the camera's intrinsics, ``dt``, the latency in frames, ``[estimator]``'s method
+#: (kalman or not), smoothing weight (negative: ``EXTRAPOLATE``), coast frames, ``accel_std``
+#: squared and the pixel noise variance.
+TRACK_PARAMS = ("a_m", "a_n", "feature_height", "dt", "delay", "kalman", "smoothing",
+                "coast_frames", "accel_var", "pixel_var")  # fmt: skip
+(T_A_M, T_A_N, T_FEATURE_HEIGHT, T_DT, T_DELAY, T_KALMAN, T_SMOOTHING, T_COAST_FRAMES, T_ACCEL_VAR,
+ T_PIXEL_VAR) = range(len(TRACK_PARAMS))  # fmt: skip
 
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:
@@ -275,15 +293,17 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
 @chunked
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
-    rel, vel, P, age, count, vvalid, diff, u_hist, fresh,
-    a_m, a_n, hf, dt, delay, kalman, lam, coast, q, pix_var,
+    rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm,
     out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov, nchunks,
 ):  # fmt: skip
     """One frame for N followers x 2 slots; state arrays are updated in place. ``out_innov``:
     the previous estimate's prediction of this frame's pixels minus the pixels observed,
     where a detection meets a track with a known velocity (NaN elsewhere; inf where the
-    prediction is behind the camera)."""
+    prediction is behind the camera). ``prm``: the scalars as one bundle, ``TRACK_PARAMS``."""
     n = pixel.shape[0]
+    a_m, a_n, hf, dt = prm[T_A_M], prm[T_A_N], prm[T_FEATURE_HEIGHT], prm[T_DT]
+    delay, kalman, lam = int(prm[T_DELAY]), prm[T_KALMAN] != 0.0, prm[T_SMOOTHING]
+    coast, q, pix_var = prm[T_COAST_FRAMES], prm[T_ACCEL_VAR], prm[T_PIXEL_VAR]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
         Rz = np.empty((2, 2))
         Pp = np.empty((4, 4))
