@@ -27,6 +27,15 @@ ROUNDING_SLACK = 1e-12
 BIG = 1e300
 # Inputs beyond this magnitude would overflow the arithmetic and count as non-finite.
 MAX_MAGNITUDE = 1e100
+# Up to this many rows the QPs are solved by enumerating candidates (the paper's two leaders:
+# its results stay bit for bit); more rows row by row (hard) and by Newton's method (slack).
+ENUMERATE_ROWS = 2
+# Newton steps of the slack QP before it settles for the best point so far (rounding only),
+# and how many of the first are taken in full without checking that they lower the cost (they
+# mostly do, and the check costs as much as a fifth of a step; they may cycle, the later
+# ones cannot).
+NEWTON_STEPS = 64
+PURE_NEWTON_STEPS = 2
 
 
 @njit(inline="always")
@@ -41,22 +50,39 @@ def _segment_interval(q, d, centre, half):
 
 
 @njit(inline="always")
-def hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
-    """Exact hard QP by candidate enumeration, every row loosened by the distance ``loosen``;
-    returns ``(ux, uy, feasible)``. Rows 0-2 of ``work`` hold the rows' ``a_x, a_y, b``; rows
-    3-9 are scratch. (Plain indexing, no array views: views cost reference counting.)"""
-    cx, cy = 0.5 * (lbx + ubx), 0.5 * (lby + uby)
-    hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
-    scale = abs(cx) + abs(cy) + hx + hy
-    for j in range(m):  # unit normals: row j reads n_j . u >= c_j (a distance)
+def _unit_rows(work, m, loosen, scale):
+    """Rows 3-7 of ``work`` from the rows in 0-2: the unit normal ``n_j`` (3, 4), the offset
+    ``c_j`` of ``n_j . u >= c_j`` loosened by ``loosen`` (5; a degenerate row reads
+    ``0 >= b_j - loosen``), minus the rounding slack a row may miss by (6), has a line (7)."""
+    for j in range(m):
         nrm = math.sqrt(work[0, j] * work[0, j] + work[1, j] * work[1, j])
         ok = nrm > DEGENERATE_ROW_NORM
         work[7, j] = 1.0 if ok else 0.0
         inv = 1.0 / nrm if ok else 1.0
-        work[5, j] = work[2, j] * inv - loosen  # degenerate rows: 0 >= b_j - loosen
-        work[6, j] = -ROUNDING_SLACK * (1.0 + abs(work[5, j]) + scale)  # a row holds up to rounding
+        work[5, j] = work[2, j] * inv - loosen
+        work[6, j] = -ROUNDING_SLACK * (1.0 + abs(work[5, j]) + scale)
         inv = inv if ok else 0.0
         work[3, j], work[4, j] = work[0, j] * inv, work[1, j] * inv
+
+
+@njit(inline="always")
+def hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
+    """Exact hard QP, every row loosened by the distance ``loosen``; returns
+    ``(ux, uy, feasible)``. Rows 0-2 of ``work`` hold the rows' ``a_x, a_y, b``; rows 3-9 are
+    scratch. Up to ``ENUMERATE_ROWS`` rows by candidate enumeration, more incrementally."""
+    if m <= ENUMERATE_ROWS:
+        return _hard_enumerate(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen)
+    return _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen)
+
+
+@njit(inline="always")
+def _hard_enumerate(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
+    """The hard QP by candidate enumeration (O(m^3)). (Plain indexing, no array views: views
+    cost reference counting.)"""
+    cx, cy = 0.5 * (lbx + ubx), 0.5 * (lby + uby)
+    hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
+    scale = abs(cx) + abs(cy) + hx + hy
+    _unit_rows(work, m, loosen, scale)  # row j reads n_j . u >= c_j (a distance)
     # costs relative to the box centre stay exact to rounding when u_nom is far away
     kx, ky = cx - 2.0 * u0x, cy - 2.0 * u0y
 
@@ -120,6 +146,65 @@ def hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
 
 
 @njit
+def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
+    """The hard QP row by row (O(m^2) at worst): the optimum over the box and rows ``< j``
+    either satisfies row ``j`` or moves onto its line, to the point of the line closest to
+    u_nom within the box and rows ``< j`` (an interval of the line parameter)."""
+    cx, cy = 0.5 * (lbx + ubx), 0.5 * (lby + uby)
+    hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
+    scale = abs(cx) + abs(cy) + hx + hy
+    _unit_rows(work, m, loosen, scale)
+    px, py = min(max(u0x, lbx), ubx), min(max(u0y, lby), uby)  # the optimum over the box
+    # lines parametrised and the box widened as in _hard_enumerate
+    hx = hx + 0.01 * ROUNDING_SLACK * (abs(cx) + hx)
+    hy = hy + 0.01 * ROUNDING_SLACK * (abs(cy) + hy)
+    ex, ey = u0x - cx, u0y - cy
+    # the most violated row first (likely active at the optimum, so later rows tend to hold)
+    first, worst = -1, 0.0
+    for j in range(m):
+        v = work[3, j] * px + work[4, j] * py - work[5, j] - work[6, j]
+        if v < worst:
+            first, worst = j, v
+    if first < 0:
+        return px, py, True  # the box projection satisfies every row
+    for p in range(m):
+        j = first if p == 0 else (p - 1 if p - 1 < first else p)  # rows in the order taken
+        if p > 0 and work[3, j] * px + work[4, j] * py - work[5, j] >= work[6, j]:
+            continue  # row j holds at the optimum so far: it stays the optimum
+        if work[7, j] == 0.0:  # a degenerate row that fails fails everywhere
+            return px, py, False
+        t = work[5, j] - work[3, j] * cx - work[4, j] * cy
+        qx, qy = cx + t * work[3, j], cy + t * work[4, j]
+        dx, dy = -work[4, j], work[3, j]
+        lox, hix = _segment_interval(qx, dx, cx, hx)
+        loy, hiy = _segment_interval(qy, dy, cy, hy)
+        lo, hi = max(lox, loy), min(hix, hiy)
+        wlo, whi = lo, hi  # the interval with every row taken before loosened by its slack
+        for q in range(p):  # row k on line j: g + s e >= 0
+            k = first if q == 0 else (q - 1 if q - 1 < first else q)
+            e = work[3, k] * dx + work[4, k] * dy
+            g = work[3, k] * qx + work[4, k] * qy - work[5, k]
+            if not abs(e) > PARALLEL_SIN:
+                if g < work[6, k]:  # a parallel row excludes the whole line
+                    return px, py, False
+                continue
+            inv = 1.0 / e
+            if e > 0.0:
+                lo, wlo = max(lo, -g * inv), max(wlo, (work[6, k] - g) * inv)
+            else:
+                hi, whi = min(hi, -g * inv), min(whi, (work[6, k] - g) * inv)
+        if not wlo <= whi:  # the line misses the polygon of the box and rows before: empty
+            return px, py, False
+        # the exact interval; if rounding emptied it, the points of the loosened one between
+        # its ends (the slack is for deciding feasibility, not for moving along near-parallel
+        # rows, as the enumeration does)
+        lo, hi = (lo, hi) if lo <= hi else (max(wlo, hi), min(whi, lo))
+        s = min(max(dx * ex + dy * ey, lo), hi)
+        px, py = min(max(qx + s * dx, lbx), ubx), min(max(qy + s * dy, lby), uby)
+    return px, py, True
+
+
+@njit
 def hopeless(work, m, lbx, lby, ubx, uby, loosen) -> bool:
     """Whether some row misses the whole box even loosened by ``loosen`` (then loosening
     cannot help; the same acceptance test as ``hard_qp``, with twice the slack)."""
@@ -141,57 +226,111 @@ def hopeless(work, m, lbx, lby, ubx, uby, loosen) -> bool:
 
 @njit
 def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight):
-    """Exact slack QP: ``min ||u - u0||^2 + w sum_j max(0, b_j - a_j u)^2`` over the box, with
-    ``w = slack_weight``.
+    """Exact slack QP: ``min F(u) = ||u - u0||^2 + w sum_j max(0, b_j - a_j u)^2`` over the box,
+    with ``w = slack_weight``. Rows 0-2 of ``work`` hold the rows, the others are scratch. Up to
+    ``ENUMERATE_ROWS`` rows by enumerating the pieces, more by Newton's method over pieces."""
+    if m <= ENUMERATE_ROWS:
+        return _relaxed_enumerate(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight)
+    return _relaxed_newton(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight)
 
-    Enumerates the rows treated as violated (all subsets) x the active box face (interior or
-    an edge; corners come from clamping), minimises each smooth piece in closed form, and
-    keeps the least true cost (compared a second time through ``F(u) - F(best)``, since
-    near-optimal candidates differ in ``F`` by less than its rounding). Rows 0-2 of ``work``
-    hold the rows, rows 3-5 are scratch of length ``5 * 2^m``.
-    """
+
+@njit(inline="always")
+def _piece_solve(work, nv, row, ox, oy, ex, ey, w):
+    """The smooth piece ``Q_V(u) = ||u - u0||^2 + w sum_{j in V} (b_j - a_j . u)^2`` of the
+    ``nv`` rows ``V`` listed in row 6 of ``work``: its minimiser over the plane, and
+    ``1 + w sum a_x^2``, ``1 + w sum a_y^2`` (its curvature along each axis, for the edges).
+    Computed as a step from a point ``o`` whose residuals ``r_j = b_j - a_j . o`` are in row
+    ``row`` of ``work``, ``e = u0 - o``: ``H (u - o) = e + w sum_V r_j a_j`` with
+    ``H = I + w sum_V a_j a_j^T``; the determinant and adjugate are expanded (Lagrange
+    identity) to avoid cancellation."""
+    sxx = syy = numx = numy = 0.0
+    for p in range(nv):
+        j = int(work[6, p])
+        sxx += w * work[0, j] * work[0, j]
+        syy += w * work[1, j] * work[1, j]
+        numx += w * work[row, j] * work[0, j]
+        numy += w * work[row, j] * work[1, j]
+    det = 1.0 + sxx + syy
+    for p in range(nv):
+        i = int(work[6, p])
+        for q in range(p + 1, nv):
+            j = int(work[6, q])
+            cross = work[0, i] * work[1, j] - work[1, i] * work[0, j]
+            wc = w * w * cross
+            det += wc * cross
+            numx += wc * (work[row, i] * work[1, j] - work[row, j] * work[1, i])
+            numy += wc * (work[row, j] * work[0, i] - work[row, i] * work[0, j])
+    if ex != 0.0 or ey != 0.0:  # adj(H) e, row by row
+        numx, numy = numx + ex, numy + ey
+        for p in range(nv):
+            j = int(work[6, p])
+            t = w * (work[1, j] * ex - work[0, j] * ey)
+            numx += work[1, j] * t
+            numy -= work[0, j] * t
+    return ox + numx / det, oy + numy / det, 1.0 + sxx, 1.0 + syy
+
+
+@njit(inline="always")
+def _piece_edge(work, nv, row, c, fixed, oc, of, ef, curv, w):
+    """The minimiser over the free coordinate ``f`` of ``Q_V`` on the line ``u_c = fixed``
+    (``c = 0``: x fixed; ``curv``: the curvature along ``f``), as a step from ``o`` (its
+    residuals in row ``row``, ``ef = u0_f - o_f``)."""
+    acc = ef
+    for p in range(nv):
+        j = int(work[6, p])
+        acc += w * work[1 - c, j] * (work[row, j] - work[c, j] * (fixed - oc))
+    return of + acc / curv
+
+
+@njit(inline="always")
+def _piece_edges(work, nv, k, cxx, cyy, u0x, u0y, lbx, lby, ubx, uby, w):
+    """Columns ``k..k+3`` of rows 4, 5 of ``work``: the minimisers of ``Q_V`` over the box
+    edges x = lbx, x = ubx, y = lby, y = uby, clipped into the box (``cxx``, ``cyy`` from
+    ``_piece_solve``). With the interior minimiser, the box minimiser of ``Q_V`` is the one of
+    least ``Q_V``; when the interior one is outside the box, the edge one of least ``Q_V``."""
+    work[4, k], work[5, k] = lbx, _piece_edge(work, nv, 3, 0, lbx, u0x, u0y, 0.0, cyy, w)
+    work[4, k + 1], work[5, k + 1] = ubx, _piece_edge(work, nv, 3, 0, ubx, u0x, u0y, 0.0, cyy, w)
+    work[4, k + 2], work[5, k + 2] = _piece_edge(work, nv, 3, 1, lby, u0y, u0x, 0.0, cxx, w), lby
+    work[4, k + 3], work[5, k + 3] = _piece_edge(work, nv, 3, 1, uby, u0y, u0x, 0.0, cxx, w), uby
+    for i in range(k, k + 4):
+        work[4, i], work[5, i] = min(max(work[4, i], lbx), ubx), min(max(work[5, i], lby), uby)
+
+
+@njit(inline="always")
+def _cost_change(work, m, px, py, bx, by, u0x, u0y, w):
+    """``F(p) - F(b)`` free of the cancellation of subtracting the two costs (near-optimal
+    points differ in ``F`` by less than its rounding)."""
+    dx, dy = px - bx, py - by
+    df = dx * (px + bx - 2.0 * u0x) + dy * (py + by - 2.0 * u0y)
+    for j in range(m):
+        step = work[0, j] * dx + work[1, j] * dy
+        vb = work[2, j] - work[0, j] * bx - work[1, j] * by
+        v = vb - step
+        rb, r = max(vb, 0.0), max(v, 0.0)
+        df += w * (-step if (v > 0.0 and vb > 0.0) else r - rb) * (r + rb)
+    return df
+
+
+@njit(inline="always")
+def _relaxed_enumerate(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight):
+    """The slack QP by enumeration (``5 2^m`` candidates): every subset ``V`` of rows treated
+    as violated x the active box face (interior or an edge; corners come from clipping); keeps
+    the least true cost. Rows 3-6 are scratch, rows 4-5 of length ``5 * 2^m``."""
     for j in range(m):
         work[3, j] = work[2, j] - work[0, j] * u0x - work[1, j] * u0y  # residuals at u_nom
     nc = (1 << m) * 5
-    k = 0
     for S in range(1 << m):
-        # piece: min ||u - u0||^2 + w sum_{j in S} (b_j - a_j . u)^2, i.e. H (u - u0) = g;
-        # the determinant and adjugate are expanded (Lagrange identity) to avoid cancellation
-        sxx = syy = numx = numy = 0.0
+        nv = 0
         for j in range(m):
             if S >> j & 1:
-                sxx += slack_weight * work[0, j] * work[0, j]
-                syy += slack_weight * work[1, j] * work[1, j]
-                numx += slack_weight * work[3, j] * work[0, j]
-                numy += slack_weight * work[3, j] * work[1, j]
-        det = 1.0 + sxx + syy
-        for i in range(m):
-            for j in range(i + 1, m):
-                if S >> i & 1 and S >> j & 1:
-                    cross = work[0, i] * work[1, j] - work[1, i] * work[0, j]
-                    wc = slack_weight * slack_weight * cross
-                    det += wc * cross
-                    numx += wc * (work[3, i] * work[1, j] - work[3, j] * work[1, i])
-                    numy += wc * (work[3, j] * work[0, i] - work[3, i] * work[0, j])
-        work[4, k], work[5, k] = u0x + numx / det, u0y + numy / det  # interior
-        k += 1
-        for fx in (lbx, ubx):  # an edge x = fx: minimise over y
-            acc = 0.0
-            for j in range(m):
-                if S >> j & 1:
-                    acc += slack_weight * work[1, j] * (work[3, j] - work[0, j] * (fx - u0x))
-            work[4, k], work[5, k] = fx, u0y + acc / (1.0 + syy)
-            k += 1
-        for fy in (lby, uby):
-            acc = 0.0
-            for j in range(m):
-                if S >> j & 1:
-                    acc += slack_weight * work[0, j] * (work[3, j] - work[1, j] * (fy - u0y))
-            work[4, k], work[5, k] = u0x + acc / (1.0 + sxx), fy
-            k += 1
+                work[6, nv] = j
+                nv += 1
+        k = 5 * S
+        ix, iy, cxx, cyy = _piece_solve(work, nv, 3, u0x, u0y, 0.0, 0.0, slack_weight)
+        work[4, k], work[5, k] = min(max(ix, lbx), ubx), min(max(iy, lby), uby)
+        _piece_edges(work, nv, k + 1, cxx, cyy, u0x, u0y, lbx, lby, ubx, uby, slack_weight)
     best, fbest = 0, math.inf
     for k in range(nc):
-        work[4, k], work[5, k] = min(max(work[4, k], lbx), ubx), min(max(work[5, k], lby), uby)
         dx, dy = work[4, k] - u0x, work[5, k] - u0y
         f = dx * dx + dy * dy
         for j in range(m):
@@ -201,24 +340,119 @@ def relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight):
             best, fbest = k, f
     bx, by = work[4, best], work[5, best]
     best2, dbest = best, 0.0
-    for k in range(nc):  # F(p) - F(best), free of cancellation
-        dx, dy = work[4, k] - bx, work[5, k] - by
-        df = dx * (work[4, k] + bx - 2.0 * u0x) + dy * (work[5, k] + by - 2.0 * u0y)
-        for j in range(m):
-            step = work[0, j] * dx + work[1, j] * dy
-            vb = work[2, j] - work[0, j] * bx - work[1, j] * by
-            v = vb - step
-            rb, r = max(vb, 0.0), max(v, 0.0)
-            df += slack_weight * (-step if (v > 0.0 and vb > 0.0) else r - rb) * (r + rb)
+    for k in range(nc):  # compared a second time through F(p) - F(best)
+        df = _cost_change(work, m, work[4, k], work[5, k], bx, by, u0x, u0y, slack_weight)
         if df < dbest:
             best2, dbest = k, df
     return work[4, best2], work[5, best2]
 
 
 @njit
+def _relaxed_newton(u0x, u0y, work, m, lbx, lby, ubx, uby, w):
+    """The slack QP by Newton's method over the pieces of F: from ``u`` (first ``clip(u0)``),
+    ``V`` = the rows violated at ``u``, ``p`` = the box minimiser of ``Q_V``; ``p`` is the
+    optimum if ``V`` is also its piece (the KKT conditions of F), else ``u`` moves to ``p`` if
+    that lowers ``F``, or to the least ``F`` on the segment to ``p`` (exact line search). Row 7
+    of ``work`` holds the residuals at ``u``, row 8 those at ``p``."""
+    ux, uy = min(max(u0x, lbx), ubx), min(max(u0y, lby), uby)
+    px, py = ux, uy
+    at_p = False  # u is the last p: its residuals are in row 8
+    for it in range(NEWTON_STEPS):
+        nv = 0
+        for j in range(m):
+            r = work[8, j] if at_p else work[2, j] - work[0, j] * ux - work[1, j] * uy
+            work[7, j] = r
+            work[6, nv] = j
+            nv += 1 if r > 0.0 else 0
+        # (steps from u, in the box: exact to rounding even for a far-away u_nom)
+        px, py, cxx, cyy = _piece_solve(work, nv, 7, ux, uy, u0x - ux, u0y - uy, w)
+        # outside the box, the minimiser is on an edge that the plane's one lies beyond (from
+        # any other edge a step towards it enters the box and lowers Q_V): the least Q_V there
+        ex, ey, edge = px, py, False
+        if px < lbx or px > ubx:
+            ex = lbx if px < lbx else ubx
+            ey = _piece_edge(work, nv, 7, 0, ex, ux, uy, u0y - uy, cyy, w)
+            ey, edge = min(max(ey, lby), uby), True
+        if py < lby or py > uby:
+            qy = lby if py < lby else uby
+            qx = _piece_edge(work, nv, 7, 1, qy, uy, ux, u0x - ux, cxx, w)
+            qx = min(max(qx, lbx), ubx)
+            if not edge or _piece_change(work, nv, qx, qy, ex, ey, u0x, u0y, w) < 0.0:
+                ex, ey = qx, qy
+        px, py = ex, ey
+        optimal = True  # p's violated rows are V, up to rounding
+        for j in range(m):
+            r = work[2, j] - work[0, j] * px - work[1, j] * py
+            work[8, j] = r
+            if r < 0.0 if work[7, j] > 0.0 else r > 0.0:  # beyond rounding?
+                size = abs(work[2, j]) + abs(work[0, j] * px) + abs(work[1, j] * py)
+                optimal = optimal and abs(r) <= ROUNDING_SLACK * size
+        if optimal:
+            return px, py
+        if it < PURE_NEWTON_STEPS or _cost_change(work, m, px, py, ux, uy, u0x, u0y, w) < 0.0:
+            ux, uy, at_p = px, py, True  # the full Newton step (lowers F, after the first few)
+            continue
+        t = _line_search(work, m, ux, uy, px - ux, py - uy, u0x, u0y, w)
+        nx = min(max(ux + t * (px - ux), lbx), ubx)
+        ny = min(max(uy + t * (py - uy), lby), uby)
+        if nx == ux and ny == uy:  # no progress left at this precision
+            break
+        ux, uy, at_p = nx, ny, False
+    if _cost_change(work, m, px, py, ux, uy, u0x, u0y, w) < 0.0:
+        return px, py
+    return ux, uy
+
+
+@njit(inline="always")
+def _piece_change(work, nv, px, py, bx, by, u0x, u0y, w):
+    """``Q_V(p) - Q_V(b)`` for the rows listed in row 6, free of cancellation."""
+    dx, dy = px - bx, py - by
+    dq = dx * (px + bx - 2.0 * u0x) + dy * (py + by - 2.0 * u0y)
+    for p in range(nv):
+        j = int(work[6, p])
+        step = work[0, j] * dx + work[1, j] * dy
+        vb = work[2, j] - work[0, j] * bx - work[1, j] * by
+        dq -= w * step * (2.0 * vb - step)
+    return dq
+
+
+@njit(inline="always")
+def _line_search(work, m, ux, uy, dx, dy, u0x, u0y, w):
+    """The ``t`` in [0, 1] minimising ``phi(t) = F(u + t d)``, convex and piecewise quadratic:
+    ``phi'/2 = alpha + beta t`` between the breakpoints ``t_j = r_j / g_j`` where a row changes
+    sign (``r_j``: its residual at ``u``, row 7; ``g_j = a_j . d``), walked in order; a row with
+    ``g_j > 0`` is violated before its breakpoint, one with ``g_j < 0`` after it. Rows 8, 9
+    get ``g_j`` and ``t_j``."""
+    beta0 = dx * dx + dy * dy
+    if not beta0 > 0.0:
+        return 0.0
+    alpha0 = (ux - u0x) * dx + (uy - u0y) * dy
+    for j in range(m):
+        g = work[0, j] * dx + work[1, j] * dy
+        work[8, j], work[9, j] = g, work[7, j] / g if g != 0.0 else math.inf
+    t = 0.0
+    for _ in range(m + 1):  # each pass passes a breakpoint
+        alpha, beta, nxt = alpha0, beta0, 1.0
+        for j in range(m):
+            g, tj = work[8, j], work[9, j]
+            if tj > t if g > 0.0 else (tj <= t if g < 0.0 else work[7, j] > 0.0):
+                alpha -= w * work[7, j] * g
+                beta += w * g * g
+            if tj > t:
+                nxt = min(nxt, tj)
+        root = -alpha / beta
+        if not root > t:  # (NaN only from overflow at absurd magnitudes)
+            return t
+        if root <= nxt or nxt >= 1.0:
+            return min(root, 1.0)
+        t = nxt
+    return t
+
+
+@njit
 def workspace(m: int) -> np.ndarray:
     """Scratch space for ``qp_point`` with ``m`` rows (allocate once, reuse)."""
-    return np.empty((10, max(m, 5 * (1 << m))))
+    return np.empty((10, max(m, 5 * (1 << min(m, ENUMERATE_ROWS)))))
 
 
 @njit

@@ -227,12 +227,10 @@ def clarabel_per_instance(u0, A, b, lb, ub):
     return QPResult(u=u, status=status, slack=slack), failed
 
 
-@SETTINGS
-@given(seed=st.integers(0, 2**32 - 1), m=st.sampled_from([0, 1, 2]))
-def test_exact_agrees_with_clarabel(seed, m):
-    rng = np.random.default_rng(seed)
-    n = 250
-    u0, A, b, lb, ub = random_instances(rng, n, m)
+def assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.97, tag=()):
+    """The exact solver's answers against Clarabel's on statuses away from the feasibility
+    boundary (which ``decided`` of the instances must be) and on solutions."""
+    n, m = b.shape
     exact = solve_cbf_qp(u0, A, b, lb, ub)
     ref, failed = clarabel_per_instance(u0, A, b, lb, ub)
     assert failed.sum() <= 2, f"Clarabel failed on {failed.sum()} of {n} instances"
@@ -250,9 +248,7 @@ def test_exact_agrees_with_clarabel(seed, m):
     # Status: compared away from the feasibility boundary (margin from an independent LP).
     margin = feasibility_margin(A, b, lb, ub)
     feasible, infeasible = margin > BAND, margin < -BAND
-    assert np.mean(feasible | infeasible) > 0.97  # the boundary band stays a sliver
-    if m > 0:  # both outcomes are exercised
-        assert np.any(feasible) and np.any(infeasible)
+    assert np.mean(feasible | infeasible) > decided  # the boundary band stays a sliver
     assert np.all(exact.status[feasible] == QPStatus.OPTIMAL)
     assert np.all(exact.status[infeasible] == QPStatus.RELAXED)
     assert np.all(ref.status[feasible & ok] == QPStatus.OPTIMAL)
@@ -268,9 +264,9 @@ def test_exact_agrees_with_clarabel(seed, m):
     # the exact answer is certified optimal on its own (KKT) and has the lower true
     # objective, i.e. the error is demonstrably Clarabel's.
     off = np.flatnonzero(same & (err > AGREE))
-    assert len(off) <= max(1, n // 100), (seed, m, off, err[off])
+    assert len(off) <= max(1, n // 100), (tag, off, err[off])
     for i in off:
-        assert err[i] <= 1e-4, (seed, m, i, err[i])
+        assert err[i] <= 1e-4, (tag, i, err[i])
         scale = 1.0 + np.linalg.norm(u0[i])
         if exact.status[i] == QPStatus.OPTIMAL:
             assert kkt_residual_hard(exact.u[i], u0[i], A[i], b[i], lb[i], ub[i]) <= 1e-9 * scale
@@ -288,6 +284,18 @@ def test_exact_agrees_with_clarabel(seed, m):
     slack_err = np.abs(exact.slack - ref.slack)[same]
     dist = np.linalg.norm(exact.u - ref.u, axis=-1)
     assert np.all(slack_err <= row_scale[same] * dist[same, None] + 1e-12)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), m=st.sampled_from([0, 1, 2]))
+def test_exact_agrees_with_clarabel(seed, m):
+    rng = np.random.default_rng(seed)
+    n = 250
+    u0, A, b, lb, ub = random_instances(rng, n, m)
+    if m > 0:  # both outcomes are exercised
+        margin = feasibility_margin(A, b, lb, ub)
+        assert np.any(margin > BAND) and np.any(margin < -BAND)
+    assert_agrees_with_clarabel(u0, A, b, lb, ub, tag=(seed, m))
 
 
 @SETTINGS

@@ -1,0 +1,260 @@
+"""Tests for the CBF-QP of eq. (13) with many rows (``safety.qp_kernel``'s row-by-row hard QP
+and Newton slack QP): against Clarabel, against the KKT conditions, against the enumeration
+it replaces, on degenerate geometry, and on a wide seeded grid."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import FUZZ_SCALE
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_qp import (
+    FEAS_TOL,
+    W,
+    assert_agrees_with_clarabel,
+    check_result_invariants,
+    feasibility_margin,
+    kkt_residual_hard,
+    random_instances,
+    relaxed_optimality_gap,
+)
+
+from safety import qp_kernel
+from safety.qp import QPStatus, solve_cbf_qp
+
+SETTINGS = settings(max_examples=12 * FUZZ_SCALE, deadline=None, database=None)
+
+
+def many_row_instances(rng: np.random.Generator, n: int, m: int, scaled: bool = False):
+    """``random_instances`` (random, axis-aligned, tiny and near-parallel rows) with rows
+    made degenerate on purpose: exact duplicates, parallel and antiparallel copies of an
+    earlier row (strips, some empty), rows through a box corner, zero rows; some nominal
+    inputs far away; with ``scaled``, whole instances scaled by 1e-3 .. 1e3."""
+    u0, A, b, lb, ub = random_instances(rng, n, m)
+    idx = np.arange(n)
+    half = 0.5 * (ub - lb).mean(axis=1)
+    for j in range(1, m):
+        kind = rng.integers(0, 9, n)
+        src = rng.integers(0, j, n)
+        a_src, b_src = A[idx, src], b[idx, src]
+        nrm = np.linalg.norm(a_src, axis=1)
+        s = 10.0 ** rng.uniform(-1, 1, n)
+        shift = rng.normal(0.0, 0.3, n) * half * nrm
+        new_a = np.select(
+            [c[:, None] for c in (kind == 0, kind == 1, kind == 2, kind == 4)],
+            [a_src, s[:, None] * a_src, -s[:, None] * a_src, 0.0 * a_src],
+            A[:, j].copy(),
+        )
+        corner = np.where(rng.random((n, 2)) < 0.5, lb, ub)
+        new_b = np.select(
+            [kind == 0, kind == 1, kind == 2, kind == 3, kind == 4],
+            [
+                b_src,
+                s * (b_src + shift),
+                -s * (b_src + np.abs(shift) * rng.choice([-1.0, 1.0], n)),
+                np.einsum("ij,ij->i", A[:, j], corner),
+                rng.choice([-0.5, 0.0, 0.5], n),
+            ],
+            b[:, j],
+        )
+        A[:, j], b[:, j] = new_a, new_b
+    far = rng.random(n) < 0.1
+    u0 = np.where(far[:, None], u0 + rng.normal(0.0, 1e3, (n, 2)), u0)
+    if scaled:
+        k = np.where(rng.random(n) < 0.5, 10.0 ** rng.uniform(-3, 3, n), 1.0)
+        u0, lb, ub, b = u0 * k[:, None], lb * k[:, None], ub * k[:, None], b * k[:, None]
+    return u0, A, b, lb, ub
+
+
+def enumerated(u0, A, b, lb, ub, w=W, tol=FEAS_TOL):
+    """The exact solution by the enumeration kernels (any m; 5 2^m candidates in the slack QP),
+    through the same stages as ``qp_point``: hard, loosened, slack."""
+    n, m = b.shape
+    u, status = np.empty((n, 2)), np.zeros(n, np.int8)
+    work = np.empty((10, max(m, 5 << m)))
+    for i in range(n):
+        work[0, :m], work[1, :m], work[2, :m] = A[i, :, 0], A[i, :, 1], b[i]
+        box = (lb[i, 0], lb[i, 1], ub[i, 0], ub[i, 1])
+        ux, uy, ok = qp_kernel._hard_enumerate(u0[i, 0], u0[i, 1], work, m, *box, 0.0)
+        if not ok and not qp_kernel.hopeless(work, m, *box, tol):
+            ux, uy, ok = qp_kernel._hard_enumerate(u0[i, 0], u0[i, 1], work, m, *box, tol)
+        if not ok:
+            status[i] = QPStatus.RELAXED
+            ux, uy = qp_kernel._relaxed_enumerate(u0[i, 0], u0[i, 1], work, m, *box, w)
+        u[i] = ux, uy
+    return u, status
+
+
+def assert_optimal(res, u0, A, b, lb, ub, tag=()):
+    """Every answer certified on its own: OPTIMAL ones by the hard QP's KKT conditions (and a
+    polygon nonempty up to feas_tol), RELAXED ones by the slack QP's (and an empty one)."""
+    check_result_invariants(res, u0, A, b, lb, ub)
+    margin = feasibility_margin(A, b, lb, ub)
+    for i in range(len(b)):
+        scale = 1.0 + np.linalg.norm(u0[i]) + np.abs(lb[i]).sum() + np.abs(ub[i]).sum()
+        if res.status[i] == QPStatus.OPTIMAL:
+            assert margin[i] >= -1.1 * FEAS_TOL - 1e-12 * scale, (tag, i, margin[i])
+            kkt = kkt_residual_hard(res.u[i], u0[i], A[i], b[i], lb[i], ub[i])
+            assert kkt <= 1e-8 * scale, (tag, i, kkt)
+        else:
+            assert res.status[i] == QPStatus.RELAXED
+            assert margin[i] < -0.5 * FEAS_TOL, (tag, i, margin[i])
+            gap = relaxed_optimality_gap(res.u[i], u0[i], A[i], b[i], lb[i], ub[i])
+            assert gap <= 1e-9 * scale, (tag, i, gap)
+
+
+# ---------------------------------------------------------------------------------------
+# Against Clarabel, the KKT conditions and the enumeration.
+# ---------------------------------------------------------------------------------------
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(0, 16))
+def test_many_rows_agree_with_clarabel(seed, m):
+    u0, A, b, lb, ub = many_row_instances(np.random.default_rng(seed), 100, m)
+    # rows through box corners and duplicated rows put more instances on the boundary
+    assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.8, tag=(seed, m))
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(3, 16))
+def test_many_rows_satisfy_kkt(seed, m):
+    rng = np.random.default_rng(seed)
+    u0, A, b, lb, ub = many_row_instances(rng, 100, m, scaled=True)
+    assert_optimal(solve_cbf_qp(u0, A, b, lb, ub), u0, A, b, lb, ub, tag=(seed, m))
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(3, 7))
+def test_many_rows_match_the_enumeration(seed, m):
+    """Two exact algorithms, one answer: the row-by-row hard QP and the Newton slack QP
+    against the enumeration of candidates (exponential, so up to 7 rows)."""
+    rng = np.random.default_rng(seed)
+    u0, A, b, lb, ub = many_row_instances(rng, 150, m, scaled=True)
+    res = solve_cbf_qp(u0, A, b, lb, ub)
+    u, status = enumerated(u0, A, b, lb, ub)
+    scale = 1.0 + np.abs(u0).max(axis=1) + np.abs(lb).max(axis=1) + np.abs(ub).max(axis=1)
+    # the status may differ only where the loosened polygon is empty or not by rounding
+    margin = feasibility_margin(A, b, lb, ub)
+    differ = res.status != status
+    assert np.all(np.abs(margin[differ] + FEAS_TOL) <= 1e-10 * scale[differ]), (seed, m)
+    err = np.max(np.abs(res.u - u), axis=1)[~differ] / scale[~differ]
+    assert np.all(err <= 1e-9), (seed, m, np.flatnonzero(~differ)[err > 1e-9], err.max())
+
+
+def test_wide_seeded_grid():
+    """Every answer certified optimal on its own on a grid of seeds and row counts not tuned
+    on, including the Newton slack QP's rare long runs (its answers are checked by KKT)."""
+    for m in (3, 4, 6, 8, 12, 16):
+        for seed in range(3 * FUZZ_SCALE):
+            rng = np.random.default_rng([m, seed])
+            u0, A, b, lb, ub = many_row_instances(rng, 200, m, scaled=True)
+            res = solve_cbf_qp(u0, A, b, lb, ub)
+            assert np.any(res.status == QPStatus.OPTIMAL) or m > 8
+            assert np.any(res.status == QPStatus.RELAXED)
+            assert_optimal(res, u0, A, b, lb, ub, tag=(seed, m))
+
+
+# ---------------------------------------------------------------------------------------
+# Worked examples, invariances and degenerate geometry.
+# ---------------------------------------------------------------------------------------
+
+
+def test_worked_examples_with_many_rows():
+    box = ([-5.0, -5.0], [5.0, 5.0])
+    # A triangle x >= 1, y >= 1, x + y <= 3 and u_nom = 0: the vertex (1, 1).
+    A = [[1.0, 0.0], [0.0, 1.0], [-1.0, -1.0]]
+    r = solve_cbf_qp([0.0, 0.0], A, [1.0, 1.0, -3.0], *box)
+    assert r.status == QPStatus.OPTIMAL
+    np.testing.assert_allclose(r.u, [1.0, 1.0], atol=1e-14)
+    # u_nom = (3, 3) beyond the hypotenuse: its projection (1.5, 1.5).
+    r = solve_cbf_qp([3.0, 3.0], A, [1.0, 1.0, -3.0], *box)
+    np.testing.assert_allclose(r.u, [1.5, 1.5], atol=1e-14)
+    # The same with five copies of each row and ten satisfied ones: the same answer.
+    many = np.array(A * 5 + [[0.3, -0.1]] * 10)
+    rhs = np.array([1.0, 1.0, -3.0] * 5 + [-9.0] * 10)
+    r = solve_cbf_qp([3.0, 3.0], many, rhs, *box)
+    np.testing.assert_allclose(r.u, [1.5, 1.5], atol=1e-14)
+    # x >= 1 against -x >= 1, and y >= 0.5: min x^2 + y^2 + w (1 - x)^2 + w (1 + x)^2
+    # + w (0.5 - y)^2 -> x = 0, y = 0.5 w / (1 + w); all three rows softened.
+    r = solve_cbf_qp([0.0, 0.0], [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]], [1.0, 1.0, 0.5], *box)
+    assert r.status == QPStatus.RELAXED
+    np.testing.assert_allclose(r.u, [0.0, 0.5 * W / (1 + W)], atol=1e-15)
+    np.testing.assert_allclose(r.slack, [1.0, 1.0, 0.5 / (1 + W)], atol=1e-14)
+
+
+def test_row_order_and_masked_rows_do_not_change_the_answer():
+    rng = np.random.default_rng(21)
+    n, m = 300, 8
+    u0, A, b, lb, ub = many_row_instances(rng, n, m)
+    res = solve_cbf_qp(u0, A, b, lb, ub)
+    perm = rng.permutation(m)
+    shuffled = solve_cbf_qp(u0, A[:, perm], b[:, perm], lb, ub)
+    margin = feasibility_margin(A, b, lb, ub)
+    decided = np.abs(margin + FEAS_TOL) > 1e-9
+    assert np.all((shuffled.status == res.status)[decided])
+    same = shuffled.status == res.status
+    np.testing.assert_allclose(shuffled.u[same], res.u[same], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(shuffled.slack[same][:, np.argsort(perm)], res.slack[same],
+                               rtol=0, atol=1e-8)  # fmt: skip
+    # Masked rows, whatever they hold, are absent rows (here: 3 of 11).
+    garbage_A = np.concatenate([A, np.full((n, 3, 2), np.nan)], axis=1)
+    garbage_b = np.concatenate([b, np.full((n, 3), np.inf)], axis=1)
+    mask = np.arange(m + 3) < m
+    masked = solve_cbf_qp(u0, garbage_A, garbage_b, lb, ub, np.broadcast_to(mask, (n, m + 3)))
+    np.testing.assert_array_equal(masked.status, res.status)
+    np.testing.assert_allclose(masked.u, res.u, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(masked.slack[:, m:], 0.0)
+
+
+@pytest.mark.parametrize("m", [3, 8, 16])
+def test_degenerate_rows_with_many_rows(m):
+    box = (np.array([-1.0, -1.0]), np.array([1.0, 1.0]))
+    # m copies of y >= 0.2 and of -y >= -0.2 (a zero-width strip): y = 0.2 exactly.
+    A = np.array([[0.0, 1.0], [0.0, -1.0]] * m)[:m]
+    b = np.array([0.2, -0.2] * m)[:m]
+    r = solve_cbf_qp([0.3, -0.9], A, b, *box)
+    assert r.status == QPStatus.OPTIMAL
+    np.testing.assert_allclose(r.u, [0.3, 0.2], atol=1e-15)
+    # Every row through the corner (1, 1) with the box on the wrong side: only the corner.
+    ang = np.linspace(0.1, 1.4, m)
+    A = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    r = solve_cbf_qp([0.0, 0.0], A, A @ [1.0, 1.0], *box)
+    assert r.status == QPStatus.OPTIMAL
+    np.testing.assert_allclose(r.u, [1.0, 1.0], atol=1e-12)
+    # The same corner, missed by 1e-10 (inside feas_tol) and by 1e-6 (beyond it).
+    r = solve_cbf_qp([0.0, 0.0], A, A @ [1.0, 1.0] + 1e-10, *box)
+    assert r.status == QPStatus.OPTIMAL
+    np.testing.assert_allclose(r.u, [1.0, 1.0], atol=2 * FEAS_TOL)
+    r = solve_cbf_qp([0.0, 0.0], A, A @ [1.0, 1.0] + 1e-6, *box)
+    assert r.status == QPStatus.RELAXED
+    assert relaxed_optimality_gap(r.u, np.zeros(2), A, A @ [1.0, 1.0] + 1e-6, *box) <= 1e-12
+    # Zero rows: 0 >= -1 holds and changes nothing; 0 >= 0.5 makes the QP relaxed.
+    zeros = np.zeros((m, 2))
+    r = solve_cbf_qp([3.0, 0.2], zeros, -np.ones(m), *box)
+    assert r.status == QPStatus.OPTIMAL
+    np.testing.assert_array_equal(r.u, [1.0, 0.2])
+    r = solve_cbf_qp([3.0, 0.2], zeros, np.full(m, 0.5), *box)
+    assert r.status == QPStatus.RELAXED
+    np.testing.assert_array_equal(r.u, [1.0, 0.2])
+    np.testing.assert_array_equal(r.slack, 0.5)
+
+
+def test_large_magnitudes_with_many_rows():
+    """As ``test_qp.test_magnitudes_beyond_the_limit_count_as_invalid`` for one row, with
+    the row repeated: the hopeless row's penalty dominates, the corner nearest to it."""
+    box = ([-1.0, -1.0], [1.0, 1.0])
+    A = np.tile([[1e40, 1e40]], (5, 1))
+    r = solve_cbf_qp([1e50, -1e50], A, np.full(5, 1e45), *box)
+    assert r.status == QPStatus.RELAXED
+    np.testing.assert_array_equal(r.u, [1.0, 1.0])
+    assert np.all(np.isfinite(r.slack))
+    r = solve_cbf_qp([1e200, 0.0], A, np.full(5, 1e45), *box)
+    assert r.status == QPStatus.INVALID
+
+
+def test_workspace_stays_small():
+    """The slack QP no longer enumerates 2^m pieces: its scratch space is linear in m."""
+    assert qp_kernel.workspace(16).size <= 10 * 20
+    assert qp_kernel.workspace(64).shape == (10, 64)
