@@ -1,4 +1,4 @@
-"""The CBF-QP safety filter, eq. (13), solved exactly in closed form or through qpsolvers.
+"""The CBF-QP safety filter, eq. (13), solved exactly (compiled) or through qpsolvers.
 
 For every follower the filter returns the input ``u = (v, omega)`` closest to the nominal
 input ``u_nom`` that satisfies the control-barrier-function rows of eq. (13) and the
@@ -8,14 +8,16 @@ actuator bounds::
                                         lb <= u <= ub  (actuator bounds, always hard)
 
 Row ``j`` is ``L_G h_j . u >= -alpha(h_j) - dh_j/dt``. The problem has two variables and
-one row per visible leader (at most two in the formations of the paper), so ``solver="exact"``
-solves it in closed form (compiled, ``safety.qp_kernel``), over any number of leading batch
-dimensions; any
-solver name in ``qpsolvers.available_solvers`` solves the same problems one at a time and
-is the reference the exact solver is tested against.
+one row per visible leader (two in the formations of the paper) plus any further rows a caller
+adds (a collision row per neighbour, say), so ``solver="exact"`` solves it exactly (compiled,
+``safety.qp_kernel``), over any number of leading batch dimensions: by enumerating candidates
+for up to two rows, and row by row (hard QP) and by Newton's method over pieces (relaxed QP)
+for more, both exact and a few passes over the rows in practice. Any solver name in
+``qpsolvers.available_solvers`` solves the same problems one at a time and is the reference
+the exact solver is tested against.
 
-Exact algorithm (hard QP). The feasible set is a convex polygon and the cost is strictly
-convex, so the optimum ``u*`` is unique. By the KKT conditions ``u* - u_nom`` is a
+Exact algorithm, up to two rows (hard QP). The feasible set is a convex polygon and the cost is
+strictly convex, so the optimum ``u*`` is unique. By the KKT conditions ``u* - u_nom`` is a
 nonnegative combination of the normals of a linearly independent set ``S`` of constraints
 active at ``u*`` (at most two in R^2), and ``u*`` minimises the cost over any set that
 contains the feasible polygon, lies inside the affine hull of ``S`` and obeys the
@@ -38,6 +40,26 @@ candidate. Lines are parametrised from their point nearest the box centre and co
 taken relative to it, so the arithmetic stays at the scale of the box even for a distant
 ``u_nom`` or an intersection of nearly parallel rows.
 
+Exact algorithm, more rows (hard QP, row by row). The enumeration costs O(m^3); instead the
+rows are added one at a time (as in Seidel's incremental linear programming). Let ``P_k`` be
+the polygon of the box and the first ``k`` rows taken and ``x_k`` its optimum (``x_0`` the
+box projection). If ``x_{k-1}`` satisfies row ``k`` it is also ``x_k``: it is the least cost
+over a larger set and lies in the smaller one. If not, either ``P_k`` is empty or ``x_k`` lies
+on row ``k``'s line: were it strictly inside the half-plane, the points of the segment from
+``x_k`` towards ``x_{k-1}`` next to ``x_k`` would be in ``P_k`` (it is convex) and cheaper
+(the cost is strictly convex and ``x_{k-1}`` is cheaper than ``x_k``). On the line
+``u = q + s d`` the box and each earlier row are an interval of ``s`` and the cost is a
+parabola in ``s`` with its vertex at ``s0 = d . (u_nom - q)``, so ``x_k`` is ``s0`` clamped to
+the intersection of the intervals. If that intersection is empty, ``P_k`` is empty: a point
+``y`` of ``P_k`` would make the segment from ``y`` to ``x_{k-1}`` (inside ``P_{k-1}``) cross
+the line inside ``P_{k-1}``. A row costs O(1) when it holds and O(k) when it moves the
+optimum, O(m^2) at worst; the row most violated at the box projection is taken first (it is
+likely active at the optimum, so the later rows tend to hold). Unit normals, degenerate and
+parallel rows, the line parametrisation and the rounding slack are as above; the slack only
+decides whether an interval is empty, the optimum is clamped to the exact one (so the slack
+never slides the optimum along two nearly parallel rows, which the enumeration's exact
+intersections do not either).
+
 Tolerance. If the polygon is empty, the same solver is run once more with every row loosened
 by the distance ``feas_tol`` (``a_j . u >= b_j - feas_tol ||a_j||``; a degenerate row then
 holds iff ``b_j <= feas_tol``). If that polygon is nonempty the status is ``OPTIMAL`` and
@@ -54,15 +76,46 @@ the actuator bounds kept hard::
 which is always feasible. The status is ``RELAXED`` and the reported ``slack`` is the row
 violation ``max(0, b - A u)`` of the returned input (for every status). With the optimal
 slack eliminated the cost is ``F(u) = ||u - u_nom||^2 + w sum_j max(0, b_j - a_j . u)^2``,
-convex, piecewise quadratic and continuously differentiable. The exact solver enumerates the
-set ``V`` of rows treated as violated (all ``2^m`` subsets) and the active box face
-(interior or one of the four edges; corners arise from clamping on an edge), minimises the
-smooth quadratic of each piece on its face in closed form, clamps into the box, evaluates
-the true ``F`` and keeps the least (comparing a second time through ``F(u) - F(best)``,
-since near-optimal candidates differ in ``F`` by less than its rounding). At the optimum the
-rows with positive violation and the active box face form one of these pieces, and rows with
-zero violation contribute neither value nor gradient, so the optimum is a candidate. The
-qpsolvers path runs the same three stages (hard, loosened, slack QP in the variables
+convex, piecewise quadratic and continuously differentiable. Where the rows with positive
+violation ``r_j = b_j - a_j . u`` are the set ``V``, ``F`` equals the strictly convex
+quadratic ``Q_V(u) = ||u - u_nom||^2 + w sum_{j in V} r_j^2``, and its gradient is
+``Q_V``'s: a row with ``r_j = 0`` contributes neither value nor gradient, in or out of
+``V``. So a point is the optimum iff it minimises ``Q_V`` over the box for ``V`` its own set
+of violated rows (the KKT conditions of the two problems coincide there). The box minimiser
+of ``Q_V`` is in closed form: the plane minimiser solves ``(I + w sum_V a_j a_j^T) (u - o) =
+(u_nom - o) + w sum_V r_j(o) a_j`` for any point ``o`` (the 2x2 determinant and adjugate
+expanded by Lagrange's identity, free of cancellation); the minimiser along a box edge is a
+ratio, clamped to the edge; if the plane minimiser is outside the box, the box minimiser is on
+an edge it lies beyond (from any other edge a step towards it enters the box and lowers
+``Q_V``), the one of least ``Q_V`` if there are two.
+
+For up to two rows the exact solver enumerates the set ``V`` (all ``2^m`` subsets) and the
+active box face (interior or one of the four edges; corners arise from clamping), minimises
+each ``Q_V`` on its face, clamps into the box, evaluates the true ``F`` and keeps the least
+(comparing a second time through ``F(u) - F(best)``, since near-optimal candidates differ in
+``F`` by less than its rounding). At the optimum the rows with positive violation and the
+active box face form one of these pieces, so the optimum is a candidate.
+
+For more rows (``2^m`` pieces would be hopeless at 16) it runs Newton's method over the
+pieces: from ``u`` (first the box projection of ``u_nom``), ``V`` = the rows violated at ``u``
+and ``p`` = the box minimiser of ``Q_V``, computed as a step from ``o = u`` so a far-away
+``u_nom`` costs no accuracy. If the rows violated at ``p`` are ``V`` (each residual's sign up
+to rounding, 1e-12 of its terms), ``p`` is the optimum and is returned. Otherwise ``d = p - u``
+is a descent direction of ``F``: ``Q_V`` matches ``F`` to first order at ``u`` and is
+strongly convex, so ``grad F(u) . d <= -2 ||d||^2``. The first two steps go to ``p``; later
+ones go to ``p`` if ``F(p) < F(u)`` (computed as a difference without cancellation) and
+otherwise to the exact minimiser of ``F`` on the segment, a convex piecewise quadratic in the
+step length whose derivative is linear between the breakpoints where a row changes sign
+(each changes once along a line; they are walked in order). From the third step on ``F``
+decreases strictly at each one and the exact line search drives the steps to zero, so ``u``
+approaches the optimum ``u*``; once every violated set lies between ``{r_j(u*) > 0}`` and
+``{r_j(u*) >= 0}``, ``u*`` itself is the box minimiser of ``Q_V`` and is accepted: the
+method ends after finitely many steps at the exact piece. Measured: 3.3 iterations (the last
+one accepting) on average and 8 at most over 4096 infeasible 16-row instances (those of
+``scripts/qp_speed.py``), 9 at most over 36 000 degenerate ones of 3-16 rows (those of
+``tests/test_qp_kernel.py``); after 64 (never met) it returns the better of ``u`` and ``p``.
+
+The qpsolvers path runs the same three stages (hard, loosened, slack QP in the variables
 ``(u, s)``), with the solver deciding feasibility.
 
 Non-finite input. An instance with NaN, inf or a magnitude above ``MAX_MAGNITUDE`` (1e100,
@@ -120,7 +173,7 @@ class QPResult:
 
 
 # ---------------------------------------------------------------------------------------
-# Input handling. The closed-form solver itself is ``safety.qp_kernel`` (compiled).
+# Input handling. The exact solver itself is ``safety.qp_kernel`` (compiled).
 # ---------------------------------------------------------------------------------------
 
 
@@ -181,7 +234,7 @@ def solve_cbf_qp(
         b: right-hand sides -alpha(h_j) - dh_j/dt, shape (..., m).
         lb, ub: finite actuator bounds broadcastable to (..., 2), lb <= ub.
         row_mask: bool (..., m), False drops the row (e.g. leader not seen); None keeps all.
-        solver: "exact" (closed form, vectorised) or a name in qpsolvers.available_solvers.
+        solver: "exact" (compiled, batched) or a name in qpsolvers.available_solvers.
         slack_weight: weight w of the squared slacks in the relaxed QP.
         feas_tol: distance by which the rows are loosened when their polygon is empty.
         solver_options: keyword arguments passed to qpsolvers.solve_problem.

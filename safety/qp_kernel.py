@@ -1,9 +1,12 @@
 """The exact CBF-QP of eq. (13) for one follower, compiled: the kernel behind ``safety.qp``.
 
 ``qp_point`` solves ``min ||u - u_nom||^2 s.t. A u >= b (active rows), lb <= u <= ub`` for two
-inputs and a few rows exactly, with the infeasibility policy of ``safety.qp`` (rows loosened by
-``tol``, then softened with a slack of weight ``slack_weight``, bounds always hard). See the
-module docstring of ``safety.qp`` for the algorithm; this is its only implementation.
+inputs and any number of rows exactly, with the infeasibility policy of ``safety.qp`` (rows
+loosened by ``tol``, then softened with a slack of weight ``slack_weight``, bounds always
+hard). See the module docstring of ``safety.qp`` for the algorithms; this is their only
+implementation. Longer than 400 lines because it holds both exact algorithms of each QP (the
+enumeration for up to two rows, whose results the paper's reproduction pins, and the scalable
+one for more) and they share their pieces.
 """
 
 from __future__ import annotations
@@ -147,9 +150,9 @@ def _hard_enumerate(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
 
 @njit
 def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
-    """The hard QP row by row (O(m^2) at worst): the optimum over the box and rows ``< j``
-    either satisfies row ``j`` or moves onto its line, to the point of the line closest to
-    u_nom within the box and rows ``< j`` (an interval of the line parameter)."""
+    """The hard QP row by row (O(m^2) at worst): the optimum over the box and the rows taken
+    before row ``j`` either satisfies row ``j`` or moves onto its line, to the point of the line
+    closest to u_nom within the box and those rows (an interval of the line parameter)."""
     cx, cy = 0.5 * (lbx + ubx), 0.5 * (lby + uby)
     hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
     scale = abs(cx) + abs(cy) + hx + hy
