@@ -157,6 +157,7 @@ def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
     hx, hy = 0.5 * (ubx - lbx), 0.5 * (uby - lby)
     scale = abs(cx) + abs(cy) + hx + hy
     _unit_rows(work, m, loosen, scale)
+    work[9, 0] = 0.0  # how much further loosening is known to leave the polygon empty
     px, py = min(max(u0x, lbx), ubx), min(max(u0y, lby), uby)  # the optimum over the box
     # lines parametrised and the box widened as in _hard_enumerate
     hx = hx + 0.01 * ROUNDING_SLACK * (abs(cx) + hx)
@@ -172,7 +173,8 @@ def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
         return px, py, True  # the box projection satisfies every row
     for p in range(m):
         j = first if p == 0 else (p - 1 if p - 1 < first else p)  # rows in the order taken
-        if p > 0 and work[3, j] * px + work[4, j] * py - work[5, j] >= work[6, j]:
+        held = work[3, j] * px + work[4, j] * py - work[5, j]
+        if p > 0 and held >= work[6, j]:
             continue  # row j holds at the optimum so far: it stays the optimum
         if work[7, j] == 0.0:  # a degenerate row that fails fails everywhere
             return px, py, False
@@ -182,6 +184,10 @@ def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
         lox, hix = _segment_interval(qx, dx, cx, hx)
         loy, hiy = _segment_interval(qy, dy, cy, hy)
         lo, hi = max(lox, loy), min(hix, hiy)
+        # the rates at which the interval's ends move along the line (0: not linearly)
+        rlo = abs(dx) if lox >= loy else abs(dy)
+        rhi = abs(dx) if hix <= hiy else abs(dy)
+        rlo, rhi = (rlo if rlo >= FLAT_DIRECTION else 0.0), (rhi if rhi >= FLAT_DIRECTION else 0.0)
         wlo, whi = lo, hi  # the interval with every row taken before loosened by its slack
         for q in range(p):  # row k on line j: g + s e >= 0
             k = first if q == 0 else (q - 1 if q - 1 < first else q)
@@ -192,11 +198,22 @@ def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
                     return px, py, False
                 continue
             inv = 1.0 / e
+            v = (work[6, k] - g) * inv
             if e > 0.0:
-                lo, wlo = max(lo, -g * inv), max(wlo, (work[6, k] - g) * inv)
+                lo = max(lo, -g * inv)
+                if v > wlo:
+                    wlo, rlo = v, e
             else:
-                hi, whi = min(hi, -g * inv), min(whi, (work[6, k] - g) * inv)
+                hi = min(hi, -g * inv)
+                if v < whi:
+                    whi, rhi = v, -e
         if not wlo <= whi:  # the line misses the polygon of the box and rows before: empty
+            # Loosening every row by L moves each end of the interval by at most 2 L / rate
+            # and leaves the optimum so far outside row j while L < its violation: the
+            # polygon stays empty (see safety.qp); half of that bound is recorded
+            if rlo > 0.0 and rhi > 0.0:
+                spread = 0.25 * (wlo - whi) * rlo * rhi / (rlo + rhi)
+                work[9, 0] = max(min(spread, 0.5 * (2.0 * work[6, j] - held)), 0.0)
             return px, py, False
         # the exact interval; if rounding emptied it, the points of the loosened one between
         # its ends (the slack is for deciding feasibility, not for moving along near-parallel
@@ -479,7 +496,10 @@ def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slac
     if finite:
         ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, 0.0)
         # an empty polygon: loosen the rows by the distance tol, then soften them
-        if not ok and not hopeless(work, m, lbx, lby, ubx, uby, tol):
+        # (known to stay empty loosened by tol, or a row misses the box: no loosened pass)
+        if not ok and not (m > ENUMERATE_ROWS and work[9, 0] > tol) and not hopeless(
+            work, m, lbx, lby, ubx, uby, tol
+        ):
             ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, tol)
         if not ok:
             status = RELAXED

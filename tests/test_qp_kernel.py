@@ -230,6 +230,18 @@ def test_degenerate_rows_with_many_rows(m):
     r = solve_cbf_qp([0.0, 0.0], A, A @ [1.0, 1.0] + 1e-6, *box)
     assert r.status == QPStatus.RELAXED
     assert relaxed_optimality_gap(r.u, np.zeros(2), A, A @ [1.0, 1.0] + 1e-6, *box) <= 1e-12
+    # A strip empty by less than feas_tol among satisfied rows is loosened, not relaxed;
+    # one empty by more is relaxed.
+    A = np.array([[0.0, 1.0], [0.0, -1.0]] + [[0.5, 0.5]] * (m - 2))
+    first = np.arange(m) == 0
+    b = np.array([0.2, -0.2] + [-5.0] * (m - 2)) + 5e-10 * first
+    r = solve_cbf_qp([0.3, -0.9], A, b, *box)
+    assert r.status == QPStatus.OPTIMAL
+    np.testing.assert_allclose(r.u, [0.3, 0.2], atol=2e-9)
+    b = b + 2.5e-9 * first
+    r = solve_cbf_qp([0.3, -0.9], A, b, *box)
+    assert r.status == QPStatus.RELAXED
+    assert relaxed_optimality_gap(r.u, np.array([0.3, -0.9]), A, b, *box) <= 1e-12
     # Zero rows: 0 >= -1 holds and changes nothing; 0 >= 0.5 makes the QP relaxed.
     zeros = np.zeros((m, 2))
     r = solve_cbf_qp([3.0, 0.2], zeros, -np.ones(m), *box)
