@@ -65,7 +65,15 @@ by the distance ``feas_tol`` (``a_j . u >= b_j - feas_tol ||a_j||``; a degenerat
 holds iff ``b_j <= feas_tol``). If that polygon is nonempty the status is ``OPTIMAL`` and
 ``u`` is its exact optimum, which violates the rows by at most ``feas_tol``; this keeps
 rounding-level infeasibility (a row through a box corner, a CBF row at an actuator limit)
-from flipping the status.
+from flipping the status. The second run is skipped when it cannot succeed: when a row misses
+the box even loosened, and (more than two rows) when the row-by-row run's proof of emptiness
+survives the loosening. That proof is an empty interval ``[lo, hi]``, ``lo > hi``, on row
+``k``'s line, with ``x_{k-1}`` outside row ``k``. Loosening every row by ``L`` moves the line by
+``L`` and each end of the interval by at most ``2 L / rate`` (``rate``: how fast the row or box
+side bounding that end moves along the line, ``|n_i . d|`` or ``|d_x|``, ``|d_y|``), and
+keeps ``x_{k-1}`` outside row ``k`` while ``L`` is below its violation; so for
+``L < (lo - hi) / (2 / rate_lo + 2 / rate_hi)`` the loosened polygon is empty too, by the same
+argument. Half of that bound is compared with ``feas_tol``.
 
 Infeasibility policy. If even the loosened polygon is empty, the CBF rows are softened and
 the actuator bounds kept hard::
@@ -124,6 +132,8 @@ beyond which the arithmetic could overflow) in ``u_nom`` or in an active row of 
 the other instances of the batch are unaffected and the call does not raise. Masked rows
 are ignored entirely, whatever they contain. Non-finite (or out-of-range) bounds or
 ``lb > ub`` are a configuration error and raise ``ValueError``.
+
+(Over 400 lines because this docstring is where the exact algorithms are derived, once.)
 """
 
 from __future__ import annotations
