@@ -36,6 +36,10 @@ class ModelError(ValueError):
     """A model file that is missing, corrupt or does not fit the scenario."""
 
 
+class MissingStatsWarning(UserWarning):
+    """A model loaded without the normalisation statistics it was trained with."""
+
+
 class LearnedPolicy(Policy):
     """Deterministic actions of an SB3 model, with its observation normalisation."""
 
@@ -183,13 +187,28 @@ def load_model(path: str | Path, trust: bool = False):
             train_config = json.loads(cfg.read_text())
         except json.JSONDecodeError as e:
             raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
+    if obs_rms is None and _trained_with(train_config, "normalize_obs", True):
+        warnings.warn(
+            f"{str(path)!r}: no vecnormalize.pkl beside it, so the model runs on unnormalised "
+            "observations; if it was trained with normalize_obs (the default) its actions are "
+            "not the trained ones",
+            MissingStatsWarning,
+            stacklevel=2,
+        )
     return model, obs_rms, clip_obs, train_config
+
+
+def _trained_with(train_config: dict | None, name: str, default):
+    """A ``TrainConfig`` field of a run's ``config.json`` (``default`` when not recorded)."""
+    train = train_config.get("train") if isinstance(train_config, dict) else None
+    return train.get(name, default) if isinstance(train, dict) else default
 
 
 def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
     """A policy factory ``env -> LearnedPolicy`` (the model is verified and loaded once, now;
-    ``trust`` as in ``load_model``)."""
-    model, obs_rms, clip_obs, _ = load_model(path, trust)
+    ``trust`` as in ``load_model``); a residual model's (``config.json``: ``train.policy =
+    "residual"``) adds the nominal controller's action (``train.residual.ResidualPolicy``)."""
+    model, obs_rms, clip_obs, train_config = load_model(path, trust)
     label = Path(path).parent.name if Path(path).suffix == ".zip" else Path(path).name
 
     def factory(env) -> LearnedPolicy:
@@ -197,4 +216,8 @@ def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
             env, model=model, obs_rms=obs_rms, clip_obs=clip_obs, label=f"ppo[{label}]"
         )
 
+    if _trained_with(train_config, "policy", "mlp") == "residual":  # train.residual
+        from train.residual import residual_factory
+
+        return residual_factory(factory)
     return factory

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.distribution import ScenarioDistribution, is_distribution, load_distribution
 from visform_env.io import (
     ManifestError,
     as_stored,
@@ -65,6 +66,7 @@ EVAL_METRICS = (
     "min_barrier",
     "violation_fraction",
     "return",
+    "episode_cost",
     "intervention_rate",
 )
 #: Largest seed: numpy's legacy global seeding (which stable-baselines3 calls) takes 32 bits.
@@ -86,6 +88,7 @@ def _real(x: object) -> bool:
 #: PPO is meaningful and memory stays bounded, not tuning advice.
 _TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "scenario": (str, (), None, "a bundled scenario name or a .toml path"),
+    "groups": (int, 1, 64, "an integer in [1, 64]"),
     "shield": (bool, None, None, "true or false"),
     "shield_penalty": (float, 0.0, 1e3, "a number in [0, 1000]"),
     "learn_from": (str, ("applied", "proposed"), None, "'applied' or 'proposed'"),
@@ -116,6 +119,12 @@ _TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "eval_seed": (int, 0, MAX_SEED, f"an integer in [0, {MAX_SEED}]"),
     "checkpoint_every": (int, 0, _BIG, "an integer >= 0 (0: never)"),
     "torch_threads": (int, 1, 1024, "an integer >= 1 (at most 1024)"),
+    "policy": (str, ("mlp", "residual"), None, "'mlp' or 'residual' (nominal + policy output)"),
+    "method": (str, ("ppo", "penalty", "lagrangian"), None, "'ppo', 'penalty' or 'lagrangian'"),
+    "cost_penalty": (float, 0.0, 1e3, "a number in [0, 1000]"),
+    "cost_limit": (float, 0.0, 1e6, "a number in [0, 10^6] (episode cost per follower)"),
+    "lagrangian_lr": (float, 0.0, 1e3, "a number in [0, 1000]"),
+    "lagrangian_init": (float, 0.0, 1e3, "a number in [0, 1000]"),
 }
 #: The checkpoint before the last, kept until a new one is complete.
 PREVIOUS = "checkpoint.prev"
@@ -141,7 +150,12 @@ class TrainConfig:
     """Every hyper-parameter, with its default, in one place (CLI flags map onto these); each
     field's meaning is its ``doc`` (``hp_docs()``)."""
 
-    scenario: str = _hp("paper_single", "scenario to train on: a bundled name or a .toml path")
+    scenario: str = _hp(
+        "paper_single",
+        "scenario to train on: a bundled name or a .toml path (one with a [distribution] table: "
+        "a scenario distribution, train.mixture)",
+    )
+    groups: int = _hp(8, "with a distribution: formation sizes side by side, copies each")
     sets: tuple[str, ...] = _hp(
         ("initial.random=true",), "scenario overrides section.field=value applied on top"
     )
@@ -175,6 +189,14 @@ class TrainConfig:
     eval_seed: int = _hp(10_000, "seed of the first evaluation episode (apart from training)")
     checkpoint_every: int = _hp(50_000, "steps between checkpoints (0: never)")
     torch_threads: int = _hp(1, "torch CPU threads")
+    policy: str = _hp("mlp", "'mlp' (the policy acts) or 'residual' (nominal eq. 14 + policy)")
+    method: str = _hp(
+        "ppo", "'ppo', 'penalty' (r - cost_penalty c) or 'lagrangian' (r - lambda c, learned)"
+    )
+    cost_penalty: float = _hp(1.0, "method=penalty: the fixed weight on the cost")
+    cost_limit: float = _hp(0.0, "method=lagrangian: the episode cost per follower allowed")
+    lagrangian_lr: float = _hp(0.05, "method=lagrangian: the multiplier's dual-ascent step")
+    lagrangian_init: float = _hp(0.0, "method=lagrangian: the multiplier's initial value")
 
     def __post_init__(self) -> None:
         def bad(name, expected):
@@ -209,10 +231,19 @@ class TrainConfig:
                 f"buffer holds that many steps of every follower), got {self.copies} x "
                 f"{self.n_steps} = {self.copies * self.n_steps:,}"
             )
+        if self.policy == "residual" and self.learn_from == "applied" and self.shield:
+            raise ValueError(
+                "train.learn_from='applied' with train.policy='residual': the buffer would hold "
+                "the applied action, not the policy's correction; use learn_from='proposed'"
+            )
         if self.eval_seed + self.eval_episodes - 1 > MAX_SEED:
             bad("eval_seed", f"an integer with eval_seed + eval_episodes - 1 <= {MAX_SEED}")
 
-    def scenario_config(self) -> ScenarioConfig:
+    def scenario_config(self) -> ScenarioConfig | ScenarioDistribution:
+        """The scenario trained on, or the distribution (``sets`` applied to its base)."""
+        if is_distribution(self.scenario):
+            dist = load_distribution(self.scenario)
+            return dataclasses.replace(dist, sets=dist.sets + tuple(self.sets))
         return load_scenario(self.scenario, self.sets)
 
     def to_dict(self) -> dict[str, Any]:
@@ -231,15 +262,22 @@ def hp_docs() -> dict[str, str]:
 def make_vec_env(cfg: TrainConfig, scenario: ScenarioConfig):
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from train.lagrangian import CostShapedVecEnv
+    from train.residual import ResidualVecEnv
     from train.vecenv import FormationVecEnv
 
-    venv = FormationVecEnv(
-        scenario,
-        cfg.copies,
-        shield=cfg.shield,
-        shield_penalty=cfg.shield_penalty if cfg.shield else 0.0,
-        seed=cfg.seed,
-    )
+    opts = {"shield": cfg.shield, "shield_penalty": cfg.shield_penalty if cfg.shield else 0.0}
+    if isinstance(scenario, ScenarioDistribution):
+        from train.mixture import MixtureVecEnv
+
+        venv = MixtureVecEnv(scenario, cfg.groups, cfg.copies, residual=cfg.policy == "residual",
+                             seed=cfg.seed, **opts)  # fmt: skip
+    else:
+        venv = FormationVecEnv(scenario, cfg.copies, seed=cfg.seed, **opts)
+        if cfg.policy == "residual":
+            venv = ResidualVecEnv(venv)
+    lam = {"penalty": cfg.cost_penalty, "lagrangian": cfg.lagrangian_init}.get(cfg.method, 0.0)
+    venv = CostShapedVecEnv(venv, lam)  # lam 0 (method=ppo): the reward unchanged
     return VecNormalize(
         venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma
     )
@@ -322,11 +360,15 @@ def _callbacks(
             venv = self.model.get_env().venv
             self.logger.record("safety/train_violations", venv.violations)
             self.logger.record("safety/train_violation_rate", venv.violations / max(1, venv.steps))
+            self.logger.record("safety/train_cost_rate", venv.cost / max(1, venv.steps))
 
         def _on_step(self) -> bool:
             return True
 
-    return [AppliedAction(), Periodic(), Safety()]
+    from train.lagrangian import LagrangianCallback
+
+    cost = LagrangianCallback(cfg.cost_limit, cfg.lagrangian_lr, cfg.method == "lagrangian")
+    return [AppliedAction(), Periodic(), Safety(), cost]
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -460,20 +502,25 @@ def load_checkpoint(folder: Path, trust: bool = False):
 def evaluate_during_training(
     model, cfg: TrainConfig, scenario: ScenarioConfig, out: Path, logger=None
 ) -> dict[str, float]:
-    """Held-out seeds, the metrics of ``visform run``, averaged; appended to ``eval.csv``."""
+    """Held-out seeds, the metrics of ``visform run``, averaged; appended to ``eval.csv``. A
+    distribution is evaluated on one scenario per group size, drawn with ``eval_seed``."""
     from baselines.rollout import episode_metrics, rollout
     from train.policy import LearnedPolicy
 
     vn = model.get_env()
     obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
     seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
-    rec = rollout(
-        scenario,
-        lambda env: LearnedPolicy.for_env(env, model=model, obs_rms=obs_rms, clip_obs=vn.clip_obs),
-        seeds,
-        shield=cfg.shield,
-    )
-    ms = [episode_metrics(rec, b) for b in range(len(seeds))]
+    def factory(env):
+        return LearnedPolicy.for_env(env, model=model, obs_rms=obs_rms, clip_obs=vn.clip_obs)
+
+    if cfg.policy == "residual":
+        from train.residual import residual_factory
+
+        factory = residual_factory(factory)
+    ms = []
+    for scen in eval_scenarios(cfg, scenario):
+        rec = rollout(scen, factory, seeds, shield=cfg.shield)
+        ms += [episode_metrics(rec, b) for b in range(len(seeds))]
     keys = EVAL_METRICS
     mean = {k: float(np.mean([m[k] for m in ms])) for k in keys}
     mean["num_timesteps"] = int(model.num_timesteps)
@@ -486,6 +533,17 @@ def evaluate_during_training(
     old = path.read_text() if path.is_file() else header
     write_text(path, old + line)
     return mean
+
+
+def eval_scenarios(cfg: TrainConfig, scenario) -> list[ScenarioConfig]:
+    """What the evaluations during training run on: the scenario, or for a distribution one
+    scenario per group size (``train.mixture.group_sizes``) drawn with ``eval_seed``."""
+    if not isinstance(scenario, ScenarioDistribution):
+        return [scenario]
+    from train.mixture import group_sizes
+
+    rng = np.random.default_rng(cfg.eval_seed)
+    return [scenario.sample(rng, n) for n in group_sizes(scenario, cfg.groups)]
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -654,6 +712,8 @@ def train(
     setattr(model, _WALL, wall)
     if int(model.num_timesteps) != resumed_at:  # else it is the checkpoint just loaded
         save_checkpoint(model, out / CHECKPOINT)
+    from train.lagrangian import find_cost_env
+
     vn = save_policy(model, out)
     write_manifest(out, [*POLICY_FILES, "config.json"], num_timesteps=int(model.num_timesteps))
     final = evaluate_during_training(model, cfg, scenario, out)
@@ -664,6 +724,9 @@ def train(
         "steps_per_second": model.num_timesteps / max(wall, 1e-9),
         "train_violations": int(venv.violations),
         "train_violation_rate": venv.violations / max(1, venv.steps),
+        # the safe-RL cost per follower-step (leaders out of view, info["cost"])
+        "train_cost_rate": venv.cost / max(1, venv.steps),
+        "cost_multiplier": float(find_cost_env(vn).lam),
         "final_eval": final,
     }
     write_json(out / "summary.json", summary)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
@@ -54,6 +54,34 @@ class _SlotVecEnv(VecEnv):
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        """``render_mode`` (None: SB3 asks) and whatever ``_attr`` gives, the same per slot."""
+        idx = self._get_indices(indices)
+        value = None if attr_name == "render_mode" else self._attr(attr_name)
+        return [value for _ in idx]
+
+    def _attr(self, attr_name: str) -> Any:
+        raise AttributeError(f"{type(self).__name__} does not support get_attr({attr_name!r})")
+
+
+class PicklableWrapper(VecEnvWrapper):
+    """A ``VecEnvWrapper`` that pickles with what it wraps (a checkpoint's ``env.pkl``): SB3's
+    wrapper keeps its class's members (a mappingproxy, not picklable), rebuilt on load."""
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("class_attributes", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        import inspect
+
+        self.__dict__.update(state)
+        self.class_attributes = dict(inspect.getmembers(self.__class__))
+
 
 class FormationVecEnv(_SlotVecEnv):
     def __init__(
@@ -81,6 +109,7 @@ class FormationVecEnv(_SlotVecEnv):
         self._start_counters()
         self.violations = 0  # follower-steps with a true barrier < 0, since construction
         self.steps = 0  # follower-steps since construction
+        self.cost = 0.0  # summed info["cost"] (leaders out of view) since construction
 
     # -- SB3 VecEnv API -----------------------------------------------------------------
 
@@ -121,6 +150,7 @@ class FormationVecEnv(_SlotVecEnv):
         self.episode_lengths += 1
         flat_applied = applied.reshape(n, 2).astype(np.float32)
         infos: list[dict[str, Any]] = []
+        self.cost += float(info["cost"].sum())
         cost = info["cost"].reshape(n).tolist()
         final = info.get("final_observation")
         for i in range(n):
@@ -132,12 +162,5 @@ class FormationVecEnv(_SlotVecEnv):
             infos.append(d)
         return obs.reshape(n, -1), rewards, dones, infos
 
-    def close(self) -> None:
-        pass
-
-    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        idx = self._get_indices(indices)
-        if attr_name == "render_mode":
-            return [None for _ in idx]
-        value = getattr(self.env, attr_name)
-        return [value for _ in idx]
+    def _attr(self, attr_name: str) -> Any:
+        return getattr(self.env, attr_name)

@@ -31,6 +31,8 @@ METRICS = (
     "time_to_formation",
     "formation_reached",
     "return",
+    # the safe-RL cost (leaders out of the image, summed over the episode, mean per follower)
+    "episode_cost",
     "intervention_rate",
     "mean_correction",
     "infeasible_steps",
@@ -154,6 +156,7 @@ _SHORT = {
     "time_to_formation": "t form (s)",
     "formation_reached": "reached",
     "return": "return",
+    "episode_cost": "cost",
     "intervention_rate": "interv.",
     "mean_correction": "correction",
     "infeasible_steps": "infeasible",

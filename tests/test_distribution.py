@@ -1,0 +1,116 @@
+"""``visform_env.distribution``: seeded, valid draws of whole scenarios, and bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from visform_env.batched import BatchedFormationEnv
+from visform_env.core import FormationCore
+from visform_env.distribution import (
+    DistributionError,
+    ScenarioDistribution,
+    is_distribution,
+    load_distribution,
+)
+
+BUNDLED = "visform_env/distributions/generalist.toml"
+
+
+@pytest.fixture(scope="module")
+def dist():
+    return ScenarioDistribution(pixel_std=(0.0, 1.0))
+
+
+def test_draws_are_seeded(dist):
+    a = [dist.sample(np.random.default_rng(7)).to_dict() for _ in range(2)]
+    assert a[0] == a[1]
+    b = dist.sample(np.random.default_rng(8)).to_dict()
+    assert b != a[0]
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_every_draw_is_a_valid_scenario_whose_followers_see_their_leaders(dist, seed):
+    rng = np.random.default_rng(seed)
+    cfg = dist.sample(rng)
+    n = len(cfg.formation_graph.names)
+    assert dist.robots[0] <= n <= dist.robots[1]
+    assert cfg.leader.trajectory in dist.trajectories
+    assert dist.speed[0] <= cfg.leader.speed <= dist.speed[1]
+    assert dist.pixel_std[0] <= cfg.noise.pixel_std <= dist.pixel_std[1]
+    assert cfg.initial.random
+    # the shape's own start is checked by FormationCore (it raises if a leader is unseen)
+    FormationCore(dataclasses.replace(cfg, initial=dataclasses.replace(cfg.initial, random=False)))
+    env = BatchedFormationEnv(cfg, 4)
+    env.reset(seed=seed)
+    assert np.all(env.state.visible[:, env.core.slot_mask])
+
+
+@pytest.mark.parametrize("robots", [3, 6, 10])
+def test_a_fixed_size(dist, robots):
+    cfg = dist.sample(np.random.default_rng(0), robots)
+    assert len(cfg.formation_graph.names) == robots
+
+
+def test_a_size_outside_the_range_is_refused(dist):
+    with pytest.raises(DistributionError, match="robots: expected a count"):
+        dist.sample(np.random.default_rng(0), 11)
+
+
+def test_a_distribution_that_cannot_draw_says_why():
+    # rows 0.5 m apart, no sideways offset: every robot is in line with those ahead
+    d = ScenarioDistribution(row_step=(0.5, 0.5), lateral=(0.0, 0.0), max_tries=5)
+    with pytest.raises(DistributionError, match="no valid scenario in 5 draws.*refused"):
+        d.sample(np.random.default_rng(0))
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [
+        ({"robots": (3, 70)}, "robots"),
+        ({"robots": (5, 3)}, "robots"),
+        ({"robots": (3.0, 5)}, "robots"),
+        ({"speed": (0.1, float("nan"))}, "speed"),
+        ({"row_step": (0.1, 1.0)}, "row_step"),
+        ({"trajectories": ("waypoints",)}, "trajectories"),
+        ({"trajectories": ()}, "trajectories"),
+        ({"max_tries": 0}, "max_tries"),
+        ({"base": ""}, "base"),
+        ({"sets": ("x",)}, "sets"),
+    ],
+)
+def test_bad_fields_are_named(kw, field):
+    with pytest.raises(DistributionError, match=f"distribution.{field}"):
+        ScenarioDistribution(**kw)
+
+
+def test_a_bad_base_scenario_is_named():
+    with pytest.raises(DistributionError, match="distribution.base.*unknown name 'nope'"):
+        ScenarioDistribution(base="nope")
+
+
+def test_the_bundled_distribution_loads(tmp_path):
+    d = load_distribution(BUNDLED)
+    assert d.name == "generalist" and d.robots == (3, 10)
+    assert is_distribution(BUNDLED)
+    assert not is_distribution("paper_triangle")
+    cfg = d.sample(np.random.default_rng(0))
+    assert cfg.episode.duration == 20.0  # the distribution's sets apply to its base
+
+
+def test_toml_errors_name_the_file_and_field(tmp_path):
+    p = tmp_path / "d.toml"
+    p.write_text("[distribution]\nrobots = [3, 5]\nwidth = 2\n")
+    with pytest.raises(DistributionError, match=r"d\.toml: distribution\.width: unknown field"):
+        load_distribution(p)
+    p.write_text("[distribution]\nrobots = [3, 99]\n")
+    with pytest.raises(DistributionError, match=r"d\.toml: distribution\.robots"):
+        load_distribution(p)
+    p.write_text("[formation]\nshape = 'v'\n")
+    with pytest.raises(DistributionError, match="no \\[distribution\\] table"):
+        load_distribution(p)
+    p.write_text("[distribution\n")
+    with pytest.raises(DistributionError, match="not valid TOML"):
+        load_distribution(p)

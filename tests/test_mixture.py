@@ -1,0 +1,71 @@
+"""``train.mixture``: a VecEnv over groups of formations drawn from a distribution, one shared
+observation space, redrawn when a group's episode ends; and training on a distribution."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from train.mixture import MixtureVecEnv, group_sizes  # noqa: E402
+from train.ppo import TrainConfig, train  # noqa: E402
+from visform_env.core import OBS_DIM  # noqa: E402
+from visform_env.distribution import ScenarioDistribution  # noqa: E402
+
+BUNDLED = "visform_env/distributions/generalist.toml"
+
+
+@pytest.fixture(scope="module")
+def dist():
+    return ScenarioDistribution(robots=(3, 5), sets=("episode.max_cycles=4",))
+
+
+def test_group_sizes_spread_over_the_range(dist):
+    assert group_sizes(dist, 3) == [3, 4, 5]
+    assert group_sizes(ScenarioDistribution(), 8) == list(range(3, 11))
+
+
+def test_slots_are_every_follower_of_every_group(dist):
+    env = MixtureVecEnv(dist, 3, 2, seed=0)
+    assert env.num_envs == 2 * (2 + 3 + 4)
+    assert env.observation_space.shape == (OBS_DIM,)
+    obs = env.reset()
+    assert obs.shape == (env.num_envs, OBS_DIM)
+
+
+def test_groups_are_redrawn_when_their_episode_ends_and_seeded(dist):
+    def run(seed):
+        env = MixtureVecEnv(dist, 3, 2, shield=True, seed=seed)
+        env.reset()
+        names, out = [], []
+        for _ in range(9):  # episodes of 4 steps: two redraws per group
+            obs, rew, done, infos = env.step(np.zeros((env.num_envs, 2)))
+            out.append(obs.copy())
+            names.append(tuple(g.config.to_dict()["leader"]["speed"] for g in env.groups))
+        return env, np.stack(out), names
+
+    env, obs, names = run(3)
+    assert env.redraws == 6
+    assert len(set(names)) == 3  # each end drew new leaders
+    assert env.steps == 9 * env.num_envs  # counted across retired groups
+    _, obs2, names2 = run(3)
+    np.testing.assert_array_equal(obs, obs2)
+    assert names == names2
+
+
+def test_bad_groups_is_refused(dist):
+    with pytest.raises(ValueError, match="groups: expected an integer >= 1"):
+        MixtureVecEnv(dist, 0, 1)
+
+
+def test_training_on_a_distribution(tmp_path):
+    cfg = TrainConfig(
+        scenario=BUNDLED, sets=("episode.max_cycles=16",), timesteps=600, copies=1, n_steps=16,
+        batch_size=176, n_epochs=1, eval_every=0, eval_episodes=1, checkpoint_every=0, groups=2,
+        policy="residual",
+    )  # fmt: skip
+    model, summary = train(cfg, tmp_path / "run", progress_bar=False)
+    assert summary["num_timesteps"] >= 600
+    assert summary["train_violations"] == 0
+    assert model.get_env().num_envs == 2 + 9  # a 3-robot and a 10-robot formation

@@ -1,0 +1,124 @@
+"""``train.residual``: the applied action is the nominal controller's plus the policy's, in
+training (``ResidualVecEnv``) and at evaluation (``ResidualPolicy``), and a residual run is
+loaded back as one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+from baselines.nominal import NominalController  # noqa: E402
+from baselines.policy import Policy  # noqa: E402
+from baselines.rollout import episode_metrics, rollout  # noqa: E402
+from train.ppo import TrainConfig, train  # noqa: E402
+from train.residual import ResidualPolicy, ResidualVecEnv, residual_action  # noqa: E402
+from train.vecenv import FormationVecEnv  # noqa: E402
+from visform_env.config import load_scenario  # noqa: E402
+
+SHORT = ("initial.random=true", "episode.duration=1.0", "episode.lost_timeout=100.0")
+
+
+@pytest.fixture(scope="module")
+def triangle():
+    return load_scenario("paper_triangle", SHORT)
+
+
+unit = st.floats(-3, 3, allow_nan=False)
+
+
+@given(arrays(float, (5, 2), elements=unit), arrays(float, (5, 2), elements=unit))
+def test_residual_action_is_the_clipped_sum(nominal, correction):
+    a = residual_action(nominal, correction)
+    np.testing.assert_array_equal(a, np.clip(nominal + correction, -1, 1))
+    assert np.all(np.abs(a) <= 1)
+
+
+class _Zero(Policy):
+    """A learned part that adds nothing."""
+
+    def act_batch(self, obs):
+        return np.zeros(obs.shape[:-1] + (2,), np.float32)
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_zero_correction_applies_the_nominal_controller(triangle, shield):
+    """ResidualVecEnv with a zero policy output steps exactly like the nominal controller
+    driving the same env, episode ends (tracker resets) included."""
+    copies = 3
+    res = ResidualVecEnv(FormationVecEnv(triangle, copies, shield=shield, seed=4))
+    ref = FormationVecEnv(triangle, copies, shield=shield, seed=4)
+    nominal = NominalController(triangle, ["R2", "R3"], num_envs=copies)
+    obs_r, obs_n = res.reset(), ref.reset()
+    F = ref.followers
+    ended_once = False
+    for _ in range(int(triangle.episode.steps * 1.5)):
+        a = nominal.act_batch(obs_n.reshape(copies, F, -1)).reshape(-1, 2)
+        obs_n, rew_n, done_n, info_n = ref.step(a)
+        obs_r, rew_r, done_r, info_r = res.step(np.zeros((copies * F, 2)))
+        np.testing.assert_array_equal(obs_r, obs_n)
+        np.testing.assert_array_equal(rew_r, rew_n)
+        for x, y in zip(info_r, info_n, strict=True):
+            np.testing.assert_array_equal(x["applied_action"], y["applied_action"])
+        if done_n.any():
+            ended_once = True
+            nominal.reset(done_n.reshape(copies, F).any(axis=1))
+    assert ended_once
+
+
+def test_residual_policy_with_zero_correction_is_the_nominal_controller(triangle):
+    seeds = [0, 1]
+    nominal = rollout(triangle, NominalController.for_env, seeds, shield=True)
+    residual = rollout(
+        triangle, lambda env: ResidualPolicy.for_env(env, learned=_Zero.for_env(env)), seeds,
+        shield=True,
+    )  # fmt: skip
+    for b in range(len(seeds)):
+        a, r = episode_metrics(nominal, b), episode_metrics(residual, b)
+        for key in ("final_formation_error", "rms_formation_error", "return", "episode_cost"):
+            assert a[key] == r[key], key
+
+
+def test_a_correction_moves_the_action(triangle):
+    """A constant correction shifts the applied action by it (before clipping)."""
+    res = ResidualVecEnv(FormationVecEnv(triangle, 1, seed=0))
+    obs = res.reset()
+    nominal = NominalController(triangle, ["R2", "R3"], num_envs=1)
+    expected = nominal.act_batch(obs.reshape(1, 2, -1)).reshape(-1, 2)
+    _, _, _, infos = res.step(np.full((2, 2), 0.25))
+    applied = np.stack([i["applied_action"] for i in infos])
+    np.testing.assert_allclose(applied, np.clip(expected + 0.25, -1, 1), atol=1e-6)
+
+
+def test_residual_and_applied_buffer_are_refused():
+    with pytest.raises(ValueError, match="learn_from='applied' with train.policy='residual'"):
+        TrainConfig(policy="residual", learn_from="applied")
+    with pytest.raises(ValueError, match="train.policy"):
+        TrainConfig(policy="resid")
+
+
+def test_step_before_reset_is_refused(triangle):
+    res = ResidualVecEnv(FormationVecEnv(triangle, 1, seed=0))
+    with pytest.raises(RuntimeError, match="before reset"):
+        res.step(np.zeros((2, 2)))
+
+
+def test_a_residual_run_is_loaded_as_residual(tmp_path):
+    from train.policy import load_learned_policy
+
+    cfg = TrainConfig(
+        scenario="paper_single", sets=SHORT, timesteps=256, copies=4, n_steps=64, batch_size=64,
+        n_epochs=1, eval_every=0, eval_episodes=1, checkpoint_every=0, policy="residual",
+    )  # fmt: skip
+    _, summary = train(cfg, tmp_path / "run", progress_bar=False)
+    assert summary["train_violations"] == 0
+    factory = load_learned_policy(tmp_path / "run" / "model.zip")
+    scen = load_scenario("paper_single", SHORT)
+    rec = rollout(scen, factory, [0], shield=True)
+    assert rec.length[0] > 0
+    policy = factory(type("E", (), {"config": scen, "possible_agents": ["R2"], "num_envs": 1}))
+    assert isinstance(policy, ResidualPolicy)

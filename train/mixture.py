@@ -1,0 +1,102 @@
+"""Training on a scenario distribution: one SB3 ``VecEnv`` over groups of different formations.
+
+Every follower observation has the same shape whatever the formation (``OBS_DIM``: two leader
+slots, a follower with one leader has the second masked), so one shared policy serves every
+follower of every formation. ``MixtureVecEnv`` holds ``groups`` ``FormationVecEnv``s side by
+side, one per formation size spread evenly over the distribution's ``robots`` range (3..10 with
+8 groups: one of each), each ``copies`` copies of a scenario drawn from the distribution
+(``visform_env.distribution``). The slots are the groups' slots in order. SB3 needs a fixed
+number of slots, so a group keeps its size; everything else (shape, leader trajectory and
+speed, start poses, camera noise) is drawn again each time the group's episode ends (its copies
+end together: episodes have one length, and a copy that terminates early on
+``episode.lost_timeout`` waits for the next common end to be redrawn, running on in the old
+scenario meanwhile). Drawing is seeded: the same seed, the same scenarios in the same order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from train.residual import ResidualVecEnv
+from train.vecenv import FormationVecEnv, _SlotVecEnv
+from visform_env.distribution import ScenarioDistribution
+
+
+def group_sizes(dist: ScenarioDistribution, groups: int) -> list[int]:
+    """Formation sizes (robots) of ``groups`` groups, evenly over ``dist.robots``."""
+    lo, hi = dist.robots
+    return [int(round(x)) for x in np.linspace(lo, hi, groups)]
+
+
+class MixtureVecEnv(_SlotVecEnv):
+    def __init__(
+        self,
+        dist: ScenarioDistribution,
+        groups: int,
+        copies: int,
+        *,
+        shield: bool = False,
+        shield_penalty: float = 0.0,
+        residual: bool = False,
+        seed: int | None = None,
+    ):
+        if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
+            raise ValueError(f"groups: expected an integer >= 1, got {groups!r}")
+        self.dist, self.copies = dist, copies
+        self._opts = {"shield": shield, "shield_penalty": shield_penalty}
+        self.residual = residual
+        self.rng = np.random.default_rng(seed)
+        self.sizes = group_sizes(dist, groups)
+        self.groups = [self._make(n) for n in self.sizes]
+        self.config = self.groups[0].config
+        first = self.groups[0]
+        super().__init__(sum(g.num_envs for g in self.groups), first.observation_space,
+                         first.action_space)  # fmt: skip
+        bounds = np.cumsum([0] + [g.num_envs for g in self.groups])
+        self.slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        self._retired = {"violations": 0, "steps": 0, "cost": 0.0}
+        self.redraws = 0
+        self._base_seed = seed
+        self._start_counters()
+
+    def _make(self, robots: int):
+        cfg = self.dist.sample(self.rng, robots)
+        env = FormationVecEnv(cfg, self.copies, seed=int(self.rng.integers(2**31)), **self._opts)
+        return ResidualVecEnv(env) if self.residual else env
+
+    # training counters summed over the groups, retired ones included
+    def _total(self, name: str):
+        return self._retired[name] + sum(getattr(g, name) for g in self.groups)
+
+    violations = property(lambda self: self._total("violations"))
+    steps = property(lambda self: self._total("steps"))
+    cost = property(lambda self: self._total("cost"))
+
+    def scenarios(self) -> list[str]:
+        """The groups' current scenarios' names (``<distribution>_<robots>``)."""
+        return [g.config.name for g in self.groups]
+
+    def reset(self) -> np.ndarray:
+        if self._base_seed is not None:  # a seed applies to the next reset only
+            self.rng = np.random.default_rng(self._base_seed)
+            self.groups = [self._make(n) for n in self.sizes]
+            self._base_seed = None
+        return np.concatenate([g.reset() for g in self.groups])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions)
+        for g, s in zip(self.groups, self.slices, strict=True):
+            g.step_async(actions[s])
+
+    def step_wait(self):
+        obs, rews, dones, infos = [], [], [], []
+        for k, g in enumerate(self.groups):
+            o, r, d, i = g.step_wait()
+            if d.all():  # every copy's episode ended: the next is in a new scenario
+                for name in self._retired:
+                    self._retired[name] += getattr(g, name)
+                g = self.groups[k] = self._make(self.sizes[k])
+                o = g.reset()
+                self.redraws += 1
+            obs.append(o), rews.append(r), dones.append(d), infos.extend(i)
+        return np.concatenate(obs), np.concatenate(rews), np.concatenate(dones), infos
