@@ -8,12 +8,15 @@ import numpy as np
 import pytest
 
 from visform_env.batched import BatchedFormationEnv
+from visform_env.config import load_scenario
 from visform_env.core import FormationCore
 from visform_env.distribution import (
     DistributionError,
     ScenarioDistribution,
     is_distribution,
     load_distribution,
+    scenario_toml,
+    write_heldout,
 )
 
 BUNDLED = "visform_env/distributions/generalist.toml"
@@ -114,3 +117,19 @@ def test_toml_errors_name_the_file_and_field(tmp_path):
     p.write_text("[distribution\n")
     with pytest.raises(DistributionError, match="not valid TOML"):
         load_distribution(p)
+
+
+@pytest.mark.parametrize("name", ["paper_triangle", "diamond_waypoints", "wedge10"])
+def test_scenario_toml_round_trips(tmp_path, name):
+    cfg = load_scenario(name)
+    (tmp_path / "s.toml").write_text(scenario_toml(cfg))
+    assert load_scenario(tmp_path / "s.toml").to_dict() == cfg.to_dict()
+
+
+def test_heldout_scenarios_are_written_and_load_back(tmp_path, dist):
+    paths = write_heldout(dist, [4, 7], 30_000, tmp_path)
+    again = write_heldout(dist, [4, 7], 30_000, tmp_path / "again")
+    for p, q, n in zip(paths, again, (4, 7), strict=True):
+        cfg = load_scenario(p)
+        assert len(cfg.formation_graph.names) == n
+        assert p.read_text() == q.read_text()  # seeded

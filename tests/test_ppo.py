@@ -13,6 +13,7 @@ import json
 import math
 import pickle
 import shutil
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -715,6 +716,27 @@ def test_bad_model_through_the_cli_is_a_message_not_a_traceback(kind, command, t
     assert "error:" in res.stderr and BAD[kind] in res.stderr
     assert "Traceback" not in res.output
     assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_a_model_without_its_statistics_warns(tmp_path, cli_run):
+    from train.policy import MissingStatsWarning
+    from visform_env.io import write_manifest
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    for name in ("model.zip", "config.json"):
+        shutil.copy(cli_run[0] / name, folder / name)
+    write_manifest(folder, ["model.zip", "config.json"])
+    with pytest.warns(MissingStatsWarning, match="no vecnormalize.pkl.*unnormalised"):
+        _, obs_rms, _, _ = load_model(folder / "model.zip")
+    assert obs_rms is None
+    data = json.loads((folder / "config.json").read_text())
+    data["train"]["normalize_obs"] = False  # trained without: nothing is missing
+    (folder / "config.json").write_text(json.dumps(data))
+    write_manifest(folder, ["model.zip", "config.json"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MissingStatsWarning)
+        load_model(folder / "model.zip")
 
 
 def test_a_folder_without_a_model(tmp_path):

@@ -461,7 +461,7 @@ def train(
         )
         if timesteps is None and not any(h.split("=")[0].strip() == "timesteps" for h in hp or ()):
             _note(f"--timesteps not given: training the default {cfg.timesteps:,} steps")
-    _config(cfg.scenario, list(cfg.sets))  # scenario errors before any work starts
+    cfg.scenario_config()  # scenario (or distribution) errors before any work starts
     _check_out(folder)
     summary = train_run(
         cfg, folder, resume=resume is not None, progress_bar=progress, trust=trust_model

@@ -250,3 +250,57 @@ def load_distribution(path: str | Path) -> ScenarioDistribution:
         return ScenarioDistribution(**_as_tuples(table))
     except ConfigError as e:
         raise DistributionError(f"{p}: {e}") from e
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)  # inf, -inf and nan are TOML too
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {v!r}")  # pragma: no cover - the schema has none
+
+
+def scenario_toml(cfg: ScenarioConfig) -> str:
+    """A scenario as a TOML file ``load_scenario`` reads back to an equal config (every field
+    written; unset optional fields left out), e.g. to keep a drawn held-out scenario."""
+    data = cfg.to_dict()
+    lines = [f"name = {_toml_value(data.pop('name'))}",
+             f"description = {_toml_value(data.pop('description'))}"]  # fmt: skip
+    for section, table in data.items():
+        lines.append(f"\n[{section}]")
+        nested = []
+        for key, value in table.items():
+            if value is None or (section == "formation" and not value and key != "scale"):
+                continue
+            if isinstance(value, dict):
+                nested.append((key, value))
+            else:
+                lines.append(f"{key} = {_toml_value(value)}")
+        for key, sub in nested:
+            lines.append(f"\n[{section}.{key}]")
+            lines += [f"{k} = {_toml_value(v)}" for k, v in sub.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_heldout(
+    dist: ScenarioDistribution, sizes: list[int], seed: int, folder: str | Path
+) -> list[Path]:
+    """One scenario per size in ``sizes``, drawn with ``seed`` (apart from training's seeds),
+    written as ``<folder>/heldout_<i>_<robots>.toml`` (atomically); returns the paths."""
+    from visform_env.io import write_text
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    paths = []
+    for i, n in enumerate(sizes):
+        name = f"heldout_{i}_{n}"
+        cfg = dist.sample(rng, n, name=name)
+        cfg = apply(cfg, {"description": f"drawn from distribution {dist.name!r}, seed {seed}"})
+        write_text(folder / f"{name}.toml", scenario_toml(cfg))
+        paths.append(folder / f"{name}.toml")
+    return paths
