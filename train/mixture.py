@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from train.lagrangian import CostShapedVecEnv
 from train.residual import ResidualVecEnv
 from train.vecenv import FormationVecEnv, _SlotVecEnv
+from visform_env.config import ScenarioConfig
 from visform_env.distribution import ScenarioDistribution
 
 
@@ -100,3 +102,28 @@ class MixtureVecEnv(_SlotVecEnv):
                 self.redraws += 1
             obs.append(o), rews.append(r), dones.append(d), infos.extend(i)
         return np.concatenate(obs), np.concatenate(rews), np.concatenate(dones), infos
+
+
+def slot_env(cfg, scenario: ScenarioConfig | ScenarioDistribution):
+    """The VecEnv chain of a ``TrainConfig`` ``cfg``: slots (``FormationVecEnv``, or
+    ``MixtureVecEnv`` for a distribution), ``ResidualVecEnv`` with ``policy="residual"``, then
+    ``CostShapedVecEnv`` (lambda 0 with ``method="ppo"``: the reward unchanged)."""
+    opts = {"shield": cfg.shield, "shield_penalty": cfg.shield_penalty if cfg.shield else 0.0}
+    residual = cfg.policy == "residual"
+    if isinstance(scenario, ScenarioDistribution):
+        venv = MixtureVecEnv(scenario, cfg.groups, cfg.copies, residual=residual, seed=cfg.seed,
+                             **opts)  # fmt: skip
+    else:
+        venv = FormationVecEnv(scenario, cfg.copies, seed=cfg.seed, **opts)
+        venv = ResidualVecEnv(venv) if residual else venv
+    lam = {"penalty": cfg.cost_penalty, "lagrangian": cfg.lagrangian_init}.get(cfg.method, 0.0)
+    return CostShapedVecEnv(venv, lam)
+
+
+def eval_scenarios(cfg, scenario: ScenarioConfig | ScenarioDistribution) -> list[ScenarioConfig]:
+    """What the evaluations during training run on: the scenario, or for a distribution one
+    scenario per group size (``group_sizes``) drawn with ``cfg.eval_seed``."""
+    if not isinstance(scenario, ScenarioDistribution):
+        return [scenario]
+    rng = np.random.default_rng(cfg.eval_seed)
+    return [scenario.sample(rng, n) for n in group_sizes(scenario, cfg.groups)]
