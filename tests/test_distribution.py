@@ -133,3 +133,20 @@ def test_heldout_scenarios_are_written_and_load_back(tmp_path, dist):
         cfg = load_scenario(p)
         assert len(cfg.formation_graph.names) == n
         assert p.read_text() == q.read_text()  # seeded
+
+
+def test_heldout_command_writes_loadable_scenarios_and_refuses_bad_sizes(tmp_path):
+    from typer.testing import CliRunner
+
+    from visform.cli import app
+
+    runner = CliRunner()
+    args = ["heldout", "--distribution", BUNDLED, "--seed", "5"]
+    res = runner.invoke(app, [*args, "--sizes", "4,5", "--out", str(tmp_path / "h")])
+    assert res.exit_code == 0, res.output
+    files = sorted((tmp_path / "h").glob("*.toml"))
+    assert [len(load_scenario(f).formation_graph.names) for f in files] == [4, 5]
+    for sizes, message in (("4,x", "expected integers"), ("12", "outside distribution.robots")):
+        res = runner.invoke(app, [*args, "--sizes", sizes, "--out", str(tmp_path / "bad")])
+        assert res.exit_code != 0 and message in res.stderr
+        assert not (tmp_path / "bad").exists()

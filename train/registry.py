@@ -3,9 +3,10 @@
 
 It extends the scripted grammar of ``baselines.registry`` (``nominal``, ``cbf``, ``random``,
 ``zero``, the ``+shield`` suffix) with trained PPO models: the bundled ones by name
-(``ppo_single``, ``ppo_triangle``: ``train/models/<run>/model.zip``) and any ``PATH/model.zip``
-or run folder. A name is parsed into a ``PolicyChoice`` before any work starts (models located
-and their files checked, not yet loaded); ``resolve_policy`` turns a name into a policy factory.
+(``ppo_single``, ``ppo_triangle``, ``generalist``: ``train/models/<run>/model.zip``) and any
+``PATH/model.zip`` or run folder. A name is parsed into a ``PolicyChoice`` before any work
+starts (models located and their files checked, not yet loaded); ``resolve_policy`` turns a
+name into a policy factory.
 """
 
 from __future__ import annotations
@@ -19,7 +20,12 @@ from pathlib import Path
 from baselines import registry as scripted
 from baselines.registry import SHIELD_SUFFIX, PolicyNameError
 
-SHIPPED_MODELS = {"ppo_single": "paper_single", "ppo_triangle": "paper_triangle"}
+SHIPPED_MODELS = {
+    "ppo_single": "paper_single",
+    "ppo_triangle": "paper_triangle",
+    # residual PPO on the scenario distribution visform_env/distributions/generalist.toml
+    "generalist": "generalist",
+}
 
 
 @dataclass(frozen=True)

@@ -196,3 +196,33 @@ def _identical_episodes(per: list[dict]) -> bool:
 
     first = key(per[0])
     return all(key(m) == first for m in per[1:])
+
+
+@_command()
+def heldout(
+    distribution: Annotated[Path, typer.Option(help="a .toml file with a [distribution] table")],
+    sizes: Annotated[
+        str, typer.Option(help="robots per scenario, comma-separated (one scenario each)")
+    ] = "4,6,8,10",
+    seed: Annotated[int, typer.Option(min=0, max=MAX_SEED, help="seed of the draws")] = 30_000,
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for the .toml files")] = Path(
+        "results/heldout"
+    ),
+) -> None:
+    """Draw held-out scenarios from a distribution (a seed training does not use) and write
+    each as a scenario .toml that --scenario and benchmark --scenarios accept."""
+    from visform_env.distribution import load_distribution, write_heldout
+
+    try:
+        counts = [int(s) for s in sizes.split(",") if s.strip()]
+    except ValueError:
+        _fail(f"--sizes {sizes!r}: expected integers separated by commas, e.g. 4,6,8,10")
+    if not counts:
+        _fail(f"--sizes {sizes!r}: expected at least one size")
+    dist = load_distribution(distribution)
+    for c in counts:  # every size checked before any file is written
+        if not dist.robots[0] <= c <= dist.robots[1]:
+            _fail(f"--sizes: {c} robots is outside distribution.robots {list(dist.robots)}")
+    _check_out(out)
+    for path in write_heldout(dist, counts, seed, out):
+        typer.echo(f"wrote {path}")

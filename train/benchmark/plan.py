@@ -58,6 +58,8 @@ DEFAULT_POLICIES = (
     "ppo_single+shield",
     "ppo_triangle",
     "ppo_triangle+shield",
+    "generalist",
+    "generalist+shield",
 )
 #: Policies the sweeps run, if selected and available.
 SWEEP_POLICIES = ("nominal", "cbf", "ppo_triangle+shield", "random+shield")
