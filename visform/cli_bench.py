@@ -64,7 +64,8 @@ def benchmark(
         list[str] | None,
         typer.Option(
             help="nominal, cbf, random+shield, ppo_single[+shield], ppo_triangle[+shield], "
-            "PATH/model.zip[+shield] (default: all of these that are available)"
+            "generalist[+shield], PATH/model.zip[+shield] (default: all of these that are "
+            "available)"
         ),
     ] = None,
     episodes: Annotated[
