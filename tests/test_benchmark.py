@@ -280,12 +280,14 @@ def test_missing_shipped_models(tmp_path, monkeypatch):
     plan = plan_benchmark(BenchmarkSpec(scenarios=("paper_triangle",)))
     assert [p.name for p in plan.policies] == ["nominal", "cbf", "random+shield"]
     assert [p.name for p in plan.sweep_policies] == ["nominal", "cbf", "random+shield"]
-    assert sum("unavailable" in n for n in plan.notes) == 4
+    assert sum("unavailable" in n for n in plan.notes) == 6
     assert plan.config["skipped"] == [
         "ppo_single",
         "ppo_single+shield",
         "ppo_triangle",
         "ppo_triangle+shield",
+        "generalist",
+        "generalist+shield",
     ]
     assert len(plan.cells) == 3 + 3 * sum(len(s.values) for s in bm.SWEEPS.values())
 

@@ -780,6 +780,22 @@ def test_shipped_model_loads_and_acts(name):
                                    atol=1e-6)  # fmt: skip
 
 
+@pytest.mark.parametrize("scenario", ["paper_single", "wedge10"])
+def test_shipped_generalist_is_residual_and_serves_any_formation(scenario):
+    from train.residual import ResidualPolicy
+
+    path = _shipped("generalist")
+    env = BatchedSafetyShield(BatchedFormationEnv(scenario, 2, autoreset=False))
+    pol = load_learned_policy(path)(env)
+    assert isinstance(pol, ResidualPolicy)  # config.json: train.policy = "residual"
+    obs, _ = env.reset(seed=0)
+    pol.reset()
+    for _ in range(5):
+        act = pol.act_batch(obs)
+        assert act.shape == (2, env.n_followers, 2) and np.all(np.abs(act) <= 1.0)
+        obs, *_ = env.step(act)
+
+
 def test_shipped_model_evaluates_through_the_cli(tmp_path):
     path = _shipped("paper_single")
     res = invoke("evaluate", "--policy", path, "--shield", "--episodes", 2, "--out", tmp_path)

@@ -515,7 +515,7 @@ def test_the_signing_key_is_private_made_once_and_an_edited_manifest_fails(tmp_p
     assert read_manifest(folder, trust=True)["files"]["a.pkl"]["bytes"] == 4
 
 
-@pytest.mark.parametrize("name", ["paper_single", "paper_triangle"])
+@pytest.mark.parametrize("name", ["paper_single", "paper_triangle", "generalist"])
 def test_shipped_models_carry_manifests_that_match(name):
     from visform_env.io import read_manifest
 

@@ -187,11 +187,13 @@ def load_model(path: str | Path, trust: bool = False):
             train_config = json.loads(cfg.read_text())
         except json.JSONDecodeError as e:
             raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
-    if obs_rms is None and _trained_with(train_config, "normalize_obs", True):
+    # a visform run (its config.json's train table) trained with normalize_obs needs its
+    # statistics; a model that does not say how it was trained is loaded as it is
+    if obs_rms is None and _trained_with(train_config, "normalize_obs", False):
         warnings.warn(
             f"{str(path)!r}: no vecnormalize.pkl beside it, so the model runs on unnormalised "
-            "observations; if it was trained with normalize_obs (the default) its actions are "
-            "not the trained ones",
+            "observations; it was trained with normalize_obs, so its actions are not the "
+            "trained ones",
             MissingStatsWarning,
             stacklevel=2,
         )
