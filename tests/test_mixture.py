@@ -69,3 +69,22 @@ def test_training_on_a_distribution(tmp_path):
     assert summary["num_timesteps"] >= 600
     assert summary["train_violations"] == 0
     assert model.get_env().num_envs == 2 + 9  # a 3-robot and a 10-robot formation
+
+
+def test_a_pickled_mixture_continues_as_the_original(dist):
+    """What a checkpoint's env.pkl holds: mid-episode, the copy steps on exactly as the
+    original, redraws included."""
+    import pickle
+
+    env = MixtureVecEnv(dist, 2, 1, residual=True, seed=1)
+    env.reset()
+    a = np.full((env.num_envs, 2), 0.1)
+    for _ in range(3):
+        env.step(a)
+    twin = pickle.loads(pickle.dumps(env))
+    for _ in range(6):  # past the episode end (4 steps): both redraw the same scenarios
+        o1, r1, d1, _ = env.step(a)
+        o2, r2, d2, _ = twin.step(a)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+    assert env.scenarios() == twin.scenarios() and env.redraws == twin.redraws > 0
