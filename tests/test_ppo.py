@@ -13,6 +13,7 @@ import json
 import math
 import pickle
 import shutil
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -718,6 +719,27 @@ def test_bad_model_through_the_cli_is_a_message_not_a_traceback(kind, command, t
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+def test_a_model_without_its_statistics_warns(tmp_path, cli_run):
+    from train.policy import MissingStatsWarning
+    from visform_env.io import write_manifest
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    for name in ("model.zip", "config.json"):
+        shutil.copy(cli_run[0] / name, folder / name)
+    write_manifest(folder, ["model.zip", "config.json"])
+    with pytest.warns(MissingStatsWarning, match="no vecnormalize.pkl.*unnormalised"):
+        _, obs_rms, _, _ = load_model(folder / "model.zip")
+    assert obs_rms is None
+    data = json.loads((folder / "config.json").read_text())
+    data["train"]["normalize_obs"] = False  # trained without: nothing is missing
+    (folder / "config.json").write_text(json.dumps(data))
+    write_manifest(folder, ["model.zip", "config.json"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MissingStatsWarning)
+        load_model(folder / "model.zip")
+
+
 def test_a_folder_without_a_model(tmp_path):
     with pytest.raises(ModelError, match="model file not found"):
         load_model(tmp_path)
@@ -756,6 +778,22 @@ def test_shipped_model_loads_and_acts(name):
         raw, _ = model.predict(want, deterministic=True)
         np.testing.assert_allclose(pol.act_batch(obs).reshape(-1, 2), np.clip(raw, -1, 1),
                                    atol=1e-6)  # fmt: skip
+
+
+@pytest.mark.parametrize("scenario", ["paper_single", "wedge10"])
+def test_shipped_generalist_is_residual_and_serves_any_formation(scenario):
+    from train.residual import ResidualPolicy
+
+    path = _shipped("generalist")
+    env = BatchedSafetyShield(BatchedFormationEnv(scenario, 2, autoreset=False))
+    pol = load_learned_policy(path)(env)
+    assert isinstance(pol, ResidualPolicy)  # config.json: train.policy = "residual"
+    obs, _ = env.reset(seed=0)
+    pol.reset()
+    for _ in range(5):
+        act = pol.act_batch(obs)
+        assert act.shape == (2, env.n_followers, 2) and np.all(np.abs(act) <= 1.0)
+        obs, *_ = env.step(act)
 
 
 def test_shipped_model_evaluates_through_the_cli(tmp_path):
