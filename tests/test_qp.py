@@ -227,13 +227,14 @@ def clarabel_per_instance(u0, A, b, lb, ub):
     return QPResult(u=u, status=status, slack=slack), failed
 
 
-def assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.97, tag=()):
+def assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.97, may_fail=2, tag=()):
     """The exact solver's answers against Clarabel's on statuses away from the feasibility
-    boundary (which ``decided`` of the instances must be) and on solutions."""
+    boundary (which ``decided`` of the instances must be) and on solutions; Clarabel may
+    fail on ``may_fail`` instances."""
     n, m = b.shape
     exact = solve_cbf_qp(u0, A, b, lb, ub)
     ref, failed = clarabel_per_instance(u0, A, b, lb, ub)
-    assert failed.sum() <= 2, f"Clarabel failed on {failed.sum()} of {n} instances"
+    assert failed.sum() <= may_fail, f"Clarabel failed on {failed.sum()} of {n} instances"
     ok = ~failed
     check_result_invariants(exact, u0, A, b, lb, ub)
     check_result_invariants(

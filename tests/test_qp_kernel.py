@@ -113,8 +113,9 @@ def assert_optimal(res, u0, A, b, lb, ub, tag=()):
 @given(seed=st.integers(0, 2**32 - 1), m=st.integers(0, 16))
 def test_many_rows_agree_with_clarabel(seed, m):
     u0, A, b, lb, ub = many_row_instances(np.random.default_rng(seed), 100, m)
-    # rows through box corners and duplicated rows put more instances on the boundary
-    assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.8, tag=(seed, m))
+    # rows through box corners and duplicated rows put more instances on the boundary, and
+    # make Clarabel stop short (MaxIterations) more often: 3 of 100 once in 800 seeds
+    assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.8, may_fail=4, tag=(seed, m))
 
 
 @SETTINGS
