@@ -3,8 +3,9 @@ backend's results.csv, resume, a worker dying mid-cell, sweeps as Ray tasks with
 simulated two-node cluster, and the errors before any work (Ray missing, an unsupported
 version, an unreachable address, a bad grid).
 
-One Ray session for the module (``ray.init(num_cpus=2)`` on loopback, ~5-7 s to start); the
-two-node cluster test runs last and starts its own."""
+One Ray session for the module (``ray.init(address="local", num_cpus=2)``: a new local Ray
+on loopback even when another runs on the machine, ~5-7 s to start); the two-node cluster
+test runs last and starts its own."""
 
 from __future__ import annotations
 
@@ -79,7 +80,7 @@ ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
 
 @pytest.fixture(scope="module")
 def session():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
 

@@ -92,7 +92,9 @@ def connect(address: str | None = None, num_cpus: int | None = None):
         return ray
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
     if address is None:  # local workers inherit this process's environment (PYTHONPATH)
-        kwargs["num_cpus"] = num_cpus
+        # "local", not None: ray.init() with no address joins a cluster someone else started
+        # on this machine with `ray start` (seen: a test run joined another user's cluster)
+        kwargs["address"], kwargs["num_cpus"] = "local", num_cpus
     else:
         kwargs["address"] = address
     ray.init(**kwargs)
