@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.distribution import ScenarioDistribution, is_distribution, load_distribution
 
 #: Largest seed: numpy's legacy global seeding (which stable-baselines3 calls) takes 32 bits.
 MAX_SEED = 2**32 - 1
@@ -33,6 +34,7 @@ def _real(x: object) -> bool:
 #: PPO is meaningful and memory stays bounded, not tuning advice.
 _TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "scenario": (str, (), None, "a bundled scenario name or a .toml path"),
+    "groups": (int, 1, 64, "an integer in [1, 64]"),
     "shield": (bool, None, None, "true or false"),
     "shield_penalty": (float, 0.0, 1e3, "a number in [0, 1000]"),
     "learn_from": (str, ("applied", "proposed"), None, "'applied' or 'proposed'"),
@@ -63,6 +65,12 @@ _TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "eval_seed": (int, 0, MAX_SEED, f"an integer in [0, {MAX_SEED}]"),
     "checkpoint_every": (int, 0, _BIG, "an integer >= 0 (0: never)"),
     "torch_threads": (int, 1, 1024, "an integer >= 1 (at most 1024)"),
+    "policy": (str, ("mlp", "residual"), None, "'mlp' or 'residual' (nominal + policy output)"),
+    "method": (str, ("ppo", "penalty", "lagrangian"), None, "'ppo', 'penalty' or 'lagrangian'"),
+    "cost_penalty": (float, 0.0, 1e3, "a number in [0, 1000]"),
+    "cost_limit": (float, 0.0, 1e6, "a number in [0, 10^6] (episode cost per follower)"),
+    "lagrangian_lr": (float, 0.0, 1e3, "a number in [0, 1000]"),
+    "lagrangian_init": (float, 0.0, 1e3, "a number in [0, 1000]"),
 }
 
 
@@ -76,7 +84,12 @@ class TrainConfig:
     """Every hyper-parameter, with its default, in one place (CLI flags map onto these); each
     field's meaning is its ``doc`` (``hp_docs()``)."""
 
-    scenario: str = _hp("paper_single", "scenario to train on: a bundled name or a .toml path")
+    scenario: str = _hp(
+        "paper_single",
+        "scenario to train on: a bundled name or a .toml path (one with a [distribution] table: "
+        "a scenario distribution, train.mixture)",
+    )
+    groups: int = _hp(8, "with a distribution: formation sizes side by side, copies each")
     sets: tuple[str, ...] = _hp(
         ("initial.random=true",), "scenario overrides section.field=value applied on top"
     )
@@ -110,6 +123,14 @@ class TrainConfig:
     eval_seed: int = _hp(10_000, "seed of the first evaluation episode (apart from training)")
     checkpoint_every: int = _hp(50_000, "steps between checkpoints (0: never)")
     torch_threads: int = _hp(1, "torch CPU threads")
+    policy: str = _hp("mlp", "'mlp' (the policy acts) or 'residual' (nominal eq. 14 + policy)")
+    method: str = _hp(
+        "ppo", "'ppo', 'penalty' (r - cost_penalty c) or 'lagrangian' (r - lambda c, learned)"
+    )
+    cost_penalty: float = _hp(1.0, "method=penalty: the fixed weight on the cost")
+    cost_limit: float = _hp(0.0, "method=lagrangian: the episode cost per follower allowed")
+    lagrangian_lr: float = _hp(0.05, "method=lagrangian: the multiplier's dual-ascent step")
+    lagrangian_init: float = _hp(0.0, "method=lagrangian: the multiplier's initial value")
 
     def __post_init__(self) -> None:
         def bad(name, expected):
@@ -144,10 +165,19 @@ class TrainConfig:
                 f"buffer holds that many steps of every follower), got {self.copies} x "
                 f"{self.n_steps} = {self.copies * self.n_steps:,}"
             )
+        if self.policy == "residual" and self.learn_from == "applied" and self.shield:
+            raise ValueError(
+                "train.learn_from='applied' with train.policy='residual': the buffer would hold "
+                "the applied action, not the policy's correction; use learn_from='proposed'"
+            )
         if self.eval_seed + self.eval_episodes - 1 > MAX_SEED:
             bad("eval_seed", f"an integer with eval_seed + eval_episodes - 1 <= {MAX_SEED}")
 
-    def scenario_config(self) -> ScenarioConfig:
+    def scenario_config(self) -> ScenarioConfig | ScenarioDistribution:
+        """The scenario trained on, or the distribution (``sets`` applied to its base)."""
+        if is_distribution(self.scenario):
+            dist = load_distribution(self.scenario)
+            return dataclasses.replace(dist, sets=dist.sets + tuple(self.sets))
         return load_scenario(self.scenario, self.sets)
 
     def to_dict(self) -> dict[str, Any]:

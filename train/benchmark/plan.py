@@ -31,6 +31,8 @@ METRICS = (
     "time_to_formation",
     "formation_reached",
     "return",
+    # the safe-RL cost (leaders out of the image, summed over the episode, mean per follower)
+    "episode_cost",
     "intervention_rate",
     "mean_correction",
     "infeasible_steps",
@@ -61,6 +63,8 @@ DEFAULT_POLICIES = (
     "ppo_single+shield",
     "ppo_triangle",
     "ppo_triangle+shield",
+    "generalist",
+    "generalist+shield",
 )
 #: Policies the sweeps run, if selected and available.
 SWEEP_POLICIES = ("nominal", "cbf", "ppo_triangle+shield", "random+shield")
@@ -159,6 +163,7 @@ _SHORT = {
     "time_to_formation": "t form (s)",
     "formation_reached": "reached",
     "return": "return",
+    "episode_cost": "cost",
     "intervention_rate": "interv.",
     "mean_correction": "correction",
     "infeasible_steps": "infeasible",
