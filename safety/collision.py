@@ -42,7 +42,9 @@ with ``s = 1/2``, ``w = 0``, ``Dj = 0`` for a follower and ``s = 1`` for the lea
 ``e(th) = (cos th, sin th)``, ``e_perp(th) = (-sin th, cos th)``. The guarantee: from
 ``h_ij >= 0`` at the start, a step on which both followers' QPs met their rows (the leader
 within its contract) leaves ``h_ij >= (1 - gamma dt) h_ij >= 0`` (``gamma dt <= 1``). A QP that had
-to soften its rows (``RELAXED``) voids it for that step, and so does a robot beyond the
+to soften its rows (``RELAXED``) voids it for that step, though it softens these rows last: the
+filter weighs them ``EXTRA_ROW_SCALE^2`` times the leaders' view-keeping rows, so collisions are
+prevented before view-keeping when both cannot hold (``safety.filter``). So does a robot beyond the
 ``sensing_range``: rows cover robots whose centres are within it, which the scenario checks is
 more than a step's worth of closing speed beyond ``rho`` (``visform_env.config``), so no robot
 enters range already inside its barrier. Positions come from a range sensor

@@ -66,8 +66,12 @@ error's share) the follower-step is flagged ``assumption_violated``: the guarant
 Extra rows (``filter(..., extra=(A, b, active))``; the shields' ``extra_rows``): any other
 linear constraint on a follower's input, ``A u >= b`` (issue 17's collision rows), joins the
 leaders' rows in every QP of the step, fixed over the linearisations and softened with them when
-the QP is infeasible; the discrete condition's safeguard only backs off towards points that meet
-them, so a feasible step's input always does.
+the QP is infeasible, but with priority: scaled by ``EXTRA_ROW_SCALE`` (same half-plane), their
+squared slack weighs ``EXTRA_ROW_SCALE^2`` times a leader row's, so when both cannot hold the
+relaxed input keeps robots apart before it keeps the leaders in view (the exact solver; a
+qpsolvers backend, for cross-checks, weighs them alike: its interior point fails on the slack QP
+so weighted). The discrete condition's safeguard only backs off towards points that meet them,
+so a feasible step's input always does.
 
 Input the filter cannot use. Arrays of the wrong shape or of a non-numeric dtype are a
 ``ValueError`` naming the expected shape, before any compiled code reads them. A follower whose
@@ -453,6 +457,8 @@ class SafetyFilter:
         ftol = prm[P_FTOL]
 
         def solve(idx):
+            # the extra rows unscaled: Clarabel fails on the slack QP with their priority's
+            # weights (EXTRA_ROW_SCALE; module docstring), so its relaxed inputs weigh all alike
             rows = np.concatenate([A[idx], ex_A[idx]], axis=1)
             bs = np.concatenate([rhs[idx], ex_b[idx]], axis=1)
             mask = np.concatenate([act[idx], ex_act[idx]], axis=1)

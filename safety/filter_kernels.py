@@ -39,6 +39,12 @@ _OPTIMAL, _COASTING, _LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(
 #: The most extra rows a follower's QP takes (``SafetyFilter.filter``'s ``extra``): the relaxed
 #: QP enumerates the subsets of its rows.
 MAX_EXTRA_ROWS = 8
+#: Extra rows (issue 17's collision rows) take priority over the leaders' view-keeping rows
+#: when the QP is infeasible: each enters the QP scaled by this factor, which leaves its
+#: half-plane (and so the hard QP) unchanged but weighs its squared slack ``EXTRA_ROW_SCALE^2
+#: = 1e6`` times a leader row's in the relaxed QP, so the relaxed input gives up view-keeping
+#: before it lets robots collide (a soft lexicographic priority: collisions first).
+EXTRA_ROW_SCALE = 1e3
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
 #: Factor on the derived bound of a leader's unpredicted displacement (the default shield's
@@ -403,8 +409,10 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
             for s in range(2):
                 ai[s] = act[i, s]
             for j in range(m - 2):  # fixed over the linearisations
-                Ai[2 + j, 0], Ai[2 + j, 1] = ex_A[i, j, 0], ex_A[i, j, 1]
-                bi[2 + j], ai[2 + j] = ex_b[i, j], ex_act[i, j]
+                # (scaled: the collision rows' priority in the relaxed QP, EXTRA_ROW_SCALE)
+                Ai[2 + j, 0] = EXTRA_ROW_SCALE * ex_A[i, j, 0]
+                Ai[2 + j, 1] = EXTRA_ROW_SCALE * ex_A[i, j, 1]
+                bi[2 + j], ai[2 + j] = EXTRA_ROW_SCALE * ex_b[i, j], ex_act[i, j]
             st = 0
             if not discrete:
                 for s in range(2):

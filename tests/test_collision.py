@@ -183,3 +183,22 @@ def test_shields_carry_the_rows_and_keep_bodies_apart():
             assert least >= cfg.collision.margin - 1e-9
         else:
             assert least < 0.0  # they do collide without the rows
+
+
+def test_relaxed_steps_keep_bodies_apart_in_a_dense_shape():
+    """The stress grid's ``dense10_2`` (ten robots about 1 m apart) under the shipped triangle
+    PPO policy: its neighbours' QPs relax (the leaders' rows cannot all hold) while two of them
+    close in; softening the collision rows alike with the leaders' rows let their bodies overlap
+    by 0.19 m from step 39. With the collision rows' priority in the relaxed QP
+    (``safety.filter_kernels.EXTRA_ROW_SCALE``) they stay apart."""
+    from baselines.rollout import episode_metrics, rollout
+    from safety.qp import QPStatus
+    from train.stress import _factory, plan_stress
+
+    variant = next(v for v in plan_stress() if v.name == "dense10_2")
+    cfg = load_scenario(variant.config(), {"episode.max_cycles": 60})
+    rec = rollout(cfg, _factory("ppo_triangle"), [0], shield=True)
+    n = int(rec.length[0])
+    assert (rec.status[:n, 0] == QPStatus.RELAXED).sum() > 20  # the case: relaxed steps
+    m = episode_metrics(rec, 0)
+    assert m["collisions"] == 0 and m["min_separation"] > 0.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from safety.filter import MAX_EXTRA_ROWS, SafetyFilter
-from safety.qp import FEASIBLE_STATUSES
+from safety.qp import FEASIBLE_STATUSES, QPStatus, solve_cbf_qp
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env import parallel_env
 from visform_env.batched import BatchedFormationEnv
@@ -142,3 +142,31 @@ def test_bad_extra_rows_are_named(extra, match):
     flt = SafetyFilter(cfg, (1, 2))
     with pytest.raises(ValueError, match=match):
         flt.filter(obs, np.zeros((1, 2, 2)), extra=extra)
+
+
+def test_relaxed_qp_keeps_extra_rows_before_the_leaders():
+    """The extra rows' priority (``EXTRA_ROW_SCALE``): on a step whose QP had to relax while
+    its extra rows alone could hold (the leaders' rows conflict with them), the applied input
+    meets the extra rows to a thousandth (without the priority they were softened alike with
+    the leaders' rows and missed by up to 0.45 on this grid)."""
+    cfg = load_scenario(SCENARIO)
+    env = BatchedFormationEnv(cfg, B, autoreset=False)
+    F = env.n_followers
+    flt = SafetyFilter(cfg, (B, F))
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    relaxed = 0
+    for _ in range(40):
+        action = rng.uniform(-1, 1, (B, F, 2))
+        A, b, active = random_rows(rng, (B, F), 3, flt.lb, flt.ub, infeasible=0.0)
+        res = flt.filter(obs, action, extra=(A, b, active))
+        for i, f in zip(*np.nonzero(res.status == QPStatus.RELAXED), strict=True):
+            alone = solve_cbf_qp(res.u_nominal[i, f], A[i, f], b[i, f], flt.lb, flt.ub,
+                                 row_mask=active[i, f])  # fmt: skip
+            if alone.status != QPStatus.OPTIMAL:
+                continue
+            relaxed += 1
+            miss = np.where(active[i, f], b[i, f] - A[i, f] @ res.u_safe[i, f], 0.0)
+            assert miss.max() <= 1e-3 * (1.0 + np.abs(b[i, f]).max())
+        obs, *_ = env.step(res.action)
+    assert relaxed > 50  # the leaders' rows conflicted with the extra rows often enough
