@@ -58,6 +58,7 @@ EVAL_METRICS = (
     "min_barrier",
     "violation_fraction",
     "return",
+    "episode_cost",
     "intervention_rate",
 )
 
@@ -67,15 +68,9 @@ EVAL_METRICS = (
 def make_vec_env(cfg: TrainConfig, scenario: ScenarioConfig):
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from train.vecenv import FormationVecEnv
+    from train.mixture import slot_env
 
-    venv = FormationVecEnv(
-        scenario,
-        cfg.copies,
-        shield=cfg.shield,
-        shield_penalty=cfg.shield_penalty if cfg.shield else 0.0,
-        seed=cfg.seed,
-    )
+    venv = slot_env(cfg, scenario)
     return VecNormalize(
         venv, norm_obs=cfg.normalize_obs, norm_reward=cfg.normalize_reward, gamma=cfg.gamma
     )
@@ -158,11 +153,15 @@ def _callbacks(
             venv = self.model.get_env().venv
             self.logger.record("safety/train_violations", venv.violations)
             self.logger.record("safety/train_violation_rate", venv.violations / max(1, venv.steps))
+            self.logger.record("safety/train_cost_rate", venv.cost / max(1, venv.steps))
 
         def _on_step(self) -> bool:
             return True
 
-    return [AppliedAction(), Periodic(), Safety()]
+    from train.lagrangian import LagrangianCallback
+
+    cost = LagrangianCallback(cfg.cost_limit, cfg.lagrangian_lr, cfg.method == "lagrangian")
+    return [AppliedAction(), Periodic(), Safety(), cost]
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -171,20 +170,25 @@ def _callbacks(
 def evaluate_during_training(
     model, cfg: TrainConfig, scenario: ScenarioConfig, out: Path, logger=None
 ) -> dict[str, float]:
-    """Held-out seeds, the metrics of ``visform run``, averaged; appended to ``eval.csv``."""
+    """Held-out seeds, the metrics of ``visform run``, averaged; appended to ``eval.csv``. A
+    distribution is evaluated on one scenario per group size (``eval_scenarios``)."""
     from baselines.rollout import episode_metrics, rollout
+    from train.mixture import eval_scenarios
     from train.policy import LearnedPolicy
+    from train.residual import residual_factory
 
     vn = model.get_env()
     obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
     seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
-    rec = rollout(
-        scenario,
-        lambda env: LearnedPolicy.for_env(env, model=model, obs_rms=obs_rms, clip_obs=vn.clip_obs),
-        seeds,
-        shield=cfg.shield,
-    )
-    ms = [episode_metrics(rec, b) for b in range(len(seeds))]
+
+    def factory(env):
+        return LearnedPolicy.for_env(env, model=model, obs_rms=obs_rms, clip_obs=vn.clip_obs)
+
+    factory = residual_factory(factory) if cfg.policy == "residual" else factory
+    ms = []
+    for scen in eval_scenarios(cfg, scenario):
+        rec = rollout(scen, factory, seeds, shield=cfg.shield)
+        ms += [episode_metrics(rec, b) for b in range(len(seeds))]
     keys = EVAL_METRICS
     mean = {k: float(np.mean([m[k] for m in ms])) for k in keys}
     mean["num_timesteps"] = int(model.num_timesteps)
@@ -329,6 +333,9 @@ def train(
         "steps_per_second": model.num_timesteps / max(wall, 1e-9),
         "train_violations": int(venv.violations),
         "train_violation_rate": venv.violations / max(1, venv.steps),
+        # the safe-RL cost per follower-step (leaders out of view, info["cost"])
+        "train_cost_rate": venv.cost / max(1, venv.steps),
+        "cost_multiplier": float(venv.lam),  # venv: train.lagrangian.CostShapedVecEnv
         "final_eval": final,
     }
     write_json(out / "summary.json", summary)
