@@ -23,6 +23,7 @@ from safety.filter import shield_active
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
+from visform_env.bodies import separation_metrics
 from visform_env.config import ScenarioConfig, check_recorded
 from visform_env.io import atomic_write
 
@@ -68,10 +69,12 @@ class Recording:
     rows: np.ndarray | None = None  # (T, B, F, 2) the shield imposed a CBF row for it
     lost: np.ndarray | None = None  # (T, B, F, 2) a leader that gave no row (QPStatus.LOST)
     assumption_violated: np.ndarray | None = None  # (T, B, F) an innovation beyond [contract]
+    occluded: np.ndarray | None = None  # (T+1, B, F, 2) another robot's body hid the leader
 
     def __post_init__(self) -> None:
         for name, shape in (("rows", self.slack.shape), ("lost", self.slack.shape),
-                            ("assumption_violated", self.delta.shape)):  # fmt: skip
+                            ("assumption_violated", self.delta.shape),
+                            ("occluded", self.seen.shape)):  # fmt: skip
             if getattr(self, name) is None:
                 setattr(self, name, np.zeros(shape, bool))
 
@@ -99,6 +102,7 @@ class Recording:
             barrier=np.zeros((T + 1, B, F, 2)),
             formation_error=np.zeros((T + 1, B, F, 2)),
             visible=np.zeros((T + 1, B, F, 2), bool),
+            occluded=np.zeros((T + 1, B, F, 2), bool),
             u_nominal=np.zeros((T, B, F, 2)),
             u_safe=np.zeros((T, B, F, 2)),
             delta=np.zeros((T, B, F)),
@@ -164,6 +168,7 @@ def _record_state(rec: Recording, env: BatchedFormationEnv, k: int) -> None:
     rec.barrier[k] = s.barrier
     rec.formation_error[k] = s.formation_error
     rec.visible[k] = s.visible
+    rec.occluded[k] = s.occluded
 
 
 def time_to_formation(err_max: np.ndarray, t: np.ndarray, threshold: float) -> float:
@@ -208,7 +213,21 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
         "max_time_to_reacquire": max_time_to_reacquire(rec, b),
         "wall_time_per_step": rec.wall_time / max(1, int(rec.length.max())) / rec.num_envs,
         "followers": F,
+        **body_metrics(rec, b),
     }
+
+
+def body_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
+    """Copy ``b``'s bodies over its episode (``visform_env.bodies``): ``collisions`` (pair-steps
+    with overlapping bodies), ``near_misses`` (pair-steps within ``collision.margin`` of
+    touching), ``min_separation`` (the least gap, m) and ``occluded_leader_steps`` (leader-steps
+    another robot's body hid). Steps after the reset state only, as the other counts."""
+    n = int(rec.length[b])
+    cfg = rec.config
+    radius, _ = cfg.bodies.arrays(tuple(cfg.formation_graph.names))
+    out = separation_metrics(rec.poses[1 : n + 1, b], radius, cfg.collision.margin)
+    out["occluded_leader_steps"] = int(np.count_nonzero(rec.occluded[1 : n + 1, b]))
+    return out
 
 
 def contract_violations(rec: Recording, b: int = 0) -> np.ndarray:

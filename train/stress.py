@@ -5,19 +5,23 @@ speaks about: the field of view (half-FOV 30-70 deg), the leader's speed (up to 
 limit) and every trajectory kind, start poses near the image border and close to the leader,
 random formations of 4-10 robots (``Formation.from_points``), pixel noise and rounding,
 dropout up to 50%, latency up to 4 frames, a focal length assumed 0.8-1.2x the true one, and
-time steps 0.02-0.1 s. Each variant runs behind the default shield with the nominal
-controller, a random policy and the bundled PPO policies. Each variant states its own
-``[contract]``: the camera's faults as its ``[noise]`` simulates them (the contract's default)
-and its leader's bounds as its trajectory needs them (``trajectory_bounds``, never below the
-defaults), so that every step of the grid is one the contract speaks about.
+time steps 0.02-0.1 s, and the bodies (issue 17): random dense shapes of 5-10 robots about
+1 m apart, the paper's triangle with occlusion and collision rows on, and every bundled
+scenario (occlusion and collision rows on beyond the paper's two). Each variant runs behind
+the default shield with the nominal controller, a random policy and the bundled PPO
+policies. Each variant states its own ``[contract]``: the camera's faults as its ``[noise]``
+simulates them (the contract's default) and its leader's bounds as its trajectory needs them
+(``trajectory_bounds``, never below the defaults), so that every step of the grid is one the
+contract speaks about.
 
 Per variant and policy it reports follower-steps, the steps within the contract (no
 innovation beyond it), the **violations**: follower-steps within the contract whose QP was
 feasible and still a leader with a row ended outside the image (true h < 0; the contract
 promises 0), and the relaxed (infeasible QP), coasting, lost and assumption-violated steps, the
-longest time to reacquire a lost leader, min h and the final formation error
-(``stress.csv``, ``stress.md``, written by ``train.stress_report``). It lives in ``train``
-because it runs the PPO policies.
+longest time to reacquire a lost leader, min h and the final formation error, and the
+bodies: **collisions** (pair-steps with overlapping bodies), near misses, occluded
+leader-steps and the least gap between bodies (``stress.csv``, ``stress.md``, written by
+``train.stress_report``). It lives in ``train`` because it runs the PPO policies.
 """
 
 from __future__ import annotations
@@ -42,8 +46,11 @@ PPO_MODELS = {"ppo_single": "paper_single", "ppo_triangle": "paper_triangle"}
 COLUMNS = (
     "variant", "scenario", "policy", "seeds", "follower_steps", "steps_in_contract",
     "violations", "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
-    "max_time_to_reacquire", "min_barrier", "final_formation_error", "overrides",
+    "max_time_to_reacquire", "min_barrier", "final_formation_error", "collisions", "near_misses",
+    "occluded_leader_steps", "min_separation", "overrides",
 )  # fmt: skip
+#: The body counts (issue 17), summed like the contract's counts.
+BODY_COUNTS = ("collisions", "near_misses", "occluded_leader_steps")
 
 
 @dataclass(frozen=True)
@@ -116,18 +123,33 @@ def _random_shape(rng: np.random.Generator, n: int) -> list[list[float]]:
     return pts
 
 
-def _shape_variant(rng: np.random.Generator, n: int, k: int) -> Variant | None:
-    """A random formation of ``n`` robots that ``Formation.from_points`` accepts and whose
-    seeded random start lets every follower see its leaders (None if 20 draws fail)."""
+def _dense_shape(rng: np.random.Generator, n: int) -> list[list[float]]:
+    """``n`` points about 1 m apart, the leader first, ranks of two to three behind it."""
+    pts = [[0.0, 0.0]]
+    for i in range(1, n):
+        rank, place = 1 + (i - 1) // 3, (i - 1) % 3 - 1
+        lateral = place * float(rng.uniform(0.9, 1.2)) + float(rng.uniform(-0.1, 0.1))
+        pts.append([-rank * float(rng.uniform(0.9, 1.2)), lateral])
+    return pts
+
+
+def _shape_variant(rng: np.random.Generator, n: int, k: int,
+                   dense: bool = False) -> Variant | None:  # fmt: skip
+    """A random formation of ``n`` robots (``dense``: about 1 m apart) that
+    ``Formation.from_points`` accepts and whose seeded random start lets every follower see its
+    leaders (None if 20 draws fail). Occlusion and collision rows are on (``v5``'s defaults)."""
     from visform_env.core import FormationCore
 
     for _ in range(20):
-        sets = (("formation.points", _random_shape(rng, n)), ("initial.random", True),
+        points = _dense_shape(rng, n) if dense else _random_shape(rng, n)
+        sets = (("formation.points", points), ("initial.random", True),
                 ("initial.position_std", 0.2), ("initial.heading_std_deg", 5.0),
                 ("leader.trajectory", "circle"), ("leader.center", [0.0, 12.0]),
                 ("leader.radius", 12.0), ("leader.start_angle_deg", -90.0),
                 ("leader.speed", float(rng.uniform(0.3, 0.8))))  # fmt: skip
-        v = Variant(f"shape{n}_{k}", "v5", sets)
+        if dense:
+            sets += (("initial.position_std", 0.05),)
+        v = Variant(f"{'dense' if dense else 'shape'}{n}_{k}", "v5", sets)
         try:
             cfg = v.config()
             core = FormationCore(cfg)
@@ -203,7 +225,14 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
             out.append(Variant(f"{v.name}_faults", v.scenario, v.sets + (
                 ("noise.pixel_std", 1.0), ("noise.dropout", 0.2),
                 ("noise.delay_frames", 1))))  # fmt: skip
-    for scen in ("random_triangle", "diamond_waypoints", "v5", "wedge10"):
+    for n, k in ((5, 0), (7, 1), (10, 2)):
+        v = _shape_variant(rng, n, k, dense=True)
+        if v is not None:
+            out.append(v)
+    # the paper's triangle with a camera that robots block, and collision rows
+    add("occlusion", "paper_triangle", **{"camera.occlusion": True, "collision.enabled": True})
+    for scen in ("random_triangle", "diamond_waypoints", "v5", "wedge10", "dense10",
+                 "crossing"):  # fmt: skip
         add("bundled", scen)
         add("combined", scen, **_COMBINED)
     return out
@@ -262,7 +291,8 @@ def run_job(job: Job) -> dict[str, Any]:
         cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, job.duration)})
     rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
     row = {k: 0 for k in COLUMNS[4:12]}
-    row.update(min_barrier=math.inf, final_formation_error=0.0)
+    row.update(min_barrier=math.inf, final_formation_error=0.0, min_separation=math.inf,
+               **dict.fromkeys(BODY_COUNTS, 0))  # fmt: skip
     for b in range(len(job.seeds)):
         n = int(rec.length[b])
         m = episode_metrics(rec, b)
@@ -278,6 +308,9 @@ def run_job(job: Job) -> dict[str, Any]:
                                            m["max_time_to_reacquire"])  # fmt: skip
         row["min_barrier"] = min(row["min_barrier"], m["min_barrier"])
         row["final_formation_error"] += m["final_formation_error"] / len(job.seeds)
+        for k in BODY_COUNTS:
+            row[k] += m[k]
+        row["min_separation"] = min(row["min_separation"], m["min_separation"])
     return {
         "variant": job.variant.name, "scenario": job.variant.scenario, "policy": job.policy,
         "seeds": len(job.seeds), **row,
@@ -299,15 +332,18 @@ def run_stress(
     policies: Sequence[str] = POLICIES,
     progress: Callable[[dict[str, Any]], None] | None = None,
     duration: float = DURATION,
+    only: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Every variant x policy of the grid; one row each, in the grid's order; full-grid
-    episodes last at most ``duration`` s."""
+    episodes last at most ``duration`` s. ``only``: the variants whose name starts with one of
+    these prefixes (an axis of ``AXES``), all if empty."""
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown:
         raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
     n_seeds = seeds if seeds is not None else (1 if quick else 2)
     todo = [Job(v, p, tuple(range(n_seeds)), quick, duration)
-            for v in plan_stress(quick) for p in policies]  # fmt: skip
+            for v in plan_stress(quick) if not only or v.name.startswith(tuple(only))
+            for p in policies]  # fmt: skip
     results: dict[int, dict[str, Any]] = {}
     if jobs <= 1:
         for i, job in enumerate(todo):

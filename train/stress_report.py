@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from train.stress import COLUMNS
+from train.stress import BODY_COUNTS, COLUMNS
 from visform_env.io import atomic_write
 
 
@@ -24,6 +24,9 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out["max_time_to_reacquire"] = max((float(r["max_time_to_reacquire"]) for r in rows),
                                        default=0.0)  # fmt: skip
     out["min_barrier"] = min((float(r["min_barrier"]) for r in rows), default=math.nan)
+    for k in BODY_COUNTS:
+        out[k] = sum(int(r[k]) for r in rows)
+    out["min_separation"] = min((float(r["min_separation"]) for r in rows), default=math.nan)
     return out
 
 
@@ -36,7 +39,9 @@ AXES = (("fov", "field of view 30-70 deg"), ("speed", "leader speed 0.3-1.5 m/s"
         ("focal", "focal scale 0.8-1.2"), ("dt", "dt 0.02 / 0.1 s"),
         ("combined", "combined faults"), ("fast_delayed", "fast + delay + dropout"),
         ("coarse_noisy", "dt 0.1 + noise + focal 0.8"), ("border", "start near the border"),
-        ("shape", "random 4-10 robot shapes"), ("bundled", "other bundled scenarios"))  # fmt: skip
+        ("shape", "random 4-10 robot shapes"), ("dense", "random dense shapes (~1 m)"),
+        ("occlusion", "occlusion + collision rows"),
+        ("bundled", "other bundled scenarios"))  # fmt: skip
 
 
 def axis_summary(rows: Sequence[dict[str, Any]]) -> list[tuple[str, dict[str, Any]]]:
@@ -59,10 +64,11 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
     t = totals(rows)
     head = ["variant", "scenario", "policy", "follower-steps", "in contract", "violations",
             "relaxed", "coasting", "lost", "out of contract", "reacquire (s)", "min h",
-            "final error (m)"]  # fmt: skip
+            "final error (m)", "collisions", "near misses", "occluded", "min gap (m)"]  # fmt: skip
     keys = ["variant", "scenario", "policy", "follower_steps", "steps_in_contract", "violations",
             "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
-            "max_time_to_reacquire", "min_barrier", "final_formation_error"]  # fmt: skip
+            "max_time_to_reacquire", "min_barrier", "final_formation_error", *BODY_COUNTS,
+            "min_separation"]  # fmt: skip
     lines = [
         "# Stress grid of the shield's contract",
         "",
@@ -75,15 +81,19 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         f"{t['coasting_steps']}, lost {t['lost_steps']} (longest time to reacquire "
         f"{t['max_time_to_reacquire']:.2f} s), out of contract {t['assumption_violated_steps']}"
         f"; least true h {t['min_barrier']:.3g} (below 0 only on relaxed, lost or out-of-contract "
-        "steps: anywhere else it would count as a violation).",
+        "steps: anywhere else it would count as a violation). **Collisions** (pair-steps with "
+        f"overlapping bodies): **{t['collisions']}**; near misses (within collision.margin) "
+        f"{t['near_misses']}; least gap between bodies {t['min_separation']:.3g} m; occluded "
+        f"leader-steps {t['occluded_leader_steps']}.",
         "",
         "| axis | runs | follower-steps | in contract | violations | relaxed | coasting | lost "
-        "| out of contract | reacquire (s) | min h |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| out of contract | reacquire (s) | min h | collisions | occluded | min gap (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
           f"{a['violations']} | {a['relaxed_steps']} | {a['coasting_steps']} | {a['lost_steps']} "
           f"| {a['assumption_violated_steps']} | {a['max_time_to_reacquire']:.2f} | "
-          f"{a['min_barrier']:.3g} |" for label, a in axis_summary(rows)),
+          f"{a['min_barrier']:.3g} | {a['collisions']} | {a['occluded_leader_steps']} | "
+          f"{a['min_separation']:.3g} |" for label, a in axis_summary(rows)),
         "",
         "Every variant and policy:",
         "",
