@@ -140,8 +140,17 @@ def test_many_rows_match_the_enumeration(seed, m):
     margin = feasibility_margin(A, b, lb, ub)
     differ = res.status != status
     assert np.all(np.abs(margin[differ] + FEAS_TOL) <= 1e-10 * scale[differ]), (seed, m)
-    err = np.max(np.abs(res.u - u), axis=1)[~differ] / scale[~differ]
-    assert np.all(err <= 1e-9), (seed, m, np.flatnonzero(~differ)[err > 1e-9], err.max())
+    err = np.max(np.abs(res.u - u), axis=1) / scale
+    off = np.flatnonzero(~differ & (err > 1e-9))
+    # a polygon that is a point or a sliver (margin 0 to rounding: seed 11213857, m = 4, four
+    # parallel rows) is empty or not by rounding: one algorithm loosens it by FEAS_TOL and the
+    # other does not, both OPTIMAL, up to ~1e-6 apart along the sliver. There the answer must
+    # be certified by the hard problem's own KKT conditions instead.
+    degenerate = np.abs(margin) <= 1e-10 * scale
+    for i in off:
+        assert degenerate[i], (seed, m, i, err[i])
+        kkt = kkt_residual_hard(res.u[i], u0[i], A[i], b[i], lb[i], ub[i])
+        assert kkt <= 1e-9 * scale[i], (seed, m, i, err[i], kkt)
 
 
 def test_wide_seeded_grid():
