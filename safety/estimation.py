@@ -14,6 +14,9 @@ the env never does, so it lives in the safety layer. ``decode_observation`` live
 env owns the layout (``visform_env.core.SLOT_FEATURES``, ``FormationCore.observe``), but reading
 it back is the follower's act, done with its ``FollowerModel`` (its own calibration and input
 box), and only the tracker's users need it.
+
+(Just over 400 lines: one job, what a follower knows of its leaders; the tracker's compiled
+kernel sits beside the class that owns its state.)
 """
 
 from __future__ import annotations

@@ -20,7 +20,9 @@ pytest.importorskip("stable_baselines3")
 from typer.testing import CliRunner  # noqa: E402
 
 import train.bench as bench  # noqa: E402
-from train.bench import BenchSpec, format_table, qp_instances, run_bench, targets  # noqa: E402
+import train.bench_report as bench_report  # noqa: E402
+from train.bench import BenchSpec, qp_instances, run_bench  # noqa: E402
+from train.bench_report import format_table, targets  # noqa: E402
 from visform.cli import app  # noqa: E402
 
 TARGETS = (
@@ -406,13 +408,14 @@ def test_update_readme_replaces_only_the_generated_block(tmp_path):
     res = _result()
     res["targets"] = targets(res, FULL)
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{bench.README_BEGIN}\nold figures\n{bench.README_END}\nafter\n")
-    bench.update_readme(res, readme)
+    begin, end = bench_report.README_BEGIN, bench_report.README_END
+    readme.write_text(f"intro\n{begin}\nold figures\n{end}\nafter\n")
+    bench_report.update_readme(res, readme)
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("after\n")
     assert "old figures" not in text
     assert "mpe2 1.2.0 simple_spread_v4 1,000 steps/s" in text and "targets:" in text
-    bench.update_readme(res, readme)  # idempotent: the block is found again
+    bench_report.update_readme(res, readme)  # idempotent: the block is found again
     assert readme.read_text() == text
 
 
@@ -420,7 +423,7 @@ def test_update_readme_without_the_block_names_the_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text("no block here\n")
     with pytest.raises(ValueError, match="no generated bench block"):
-        bench.update_readme(_result(), readme)
+        bench_report.update_readme(_result(), readme)
 
 
 def test_cli_bench_checks_the_readme_before_the_run(monkeypatch, tmp_path):

@@ -212,7 +212,8 @@ def bench(
     ] = None,
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, PeerError, readme_parts, run_bench, update_readme
+    from train.bench import BenchSpec, PeerError, run_bench
+    from train.bench_report import readme_parts, update_readme
 
     _check_out(out)
     if readme is not None:

@@ -7,6 +7,9 @@ orchestration over the pure functions of ``camera``, ``dynamics``, ``trajectorie
 
 Slots: each follower has two leader slots, its leaders in increasing index order; the first
 follower's second slot is empty (``slot_mask`` False) and reads as zeros everywhere.
+
+(Over 400 lines: one job, one step of the simulation and what it observes, for both envs; the
+equations are in the modules it orchestrates.)
 """
 
 from __future__ import annotations
