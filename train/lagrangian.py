@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
 from train.vecenv import PicklableWrapper
 
@@ -91,11 +92,7 @@ class CostShapedVecEnv(PicklableWrapper):
 
 def find_cost_env(venv) -> CostShapedVecEnv | None:
     """The ``CostShapedVecEnv`` in a chain of VecEnv wrappers, if any."""
-    while venv is not None:
-        if isinstance(venv, CostShapedVecEnv):
-            return venv
-        venv = getattr(venv, "venv", None)
-    return None
+    return unwrap_vec_wrapper(venv, CostShapedVecEnv)
 
 
 class LagrangianCallback(BaseCallback):
