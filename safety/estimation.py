@@ -293,7 +293,150 @@ def _c(x: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=dtype)
 
 
-@chunked
+@njit
+def _track_span(
+    lo, hi, pixel, seen_in, slot_mask, u_last,
+    rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm,
+    out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov,
+):  # fmt: skip
+    """Followers ``lo..hi-1`` of ``_track_kernel``: its serial path, and each chunk of its
+    parallel one (compiled once for both: ``jit.chunked``'s ``span``)."""
+    a_m, a_n, hf, dt = prm[T_A_M], prm[T_A_N], prm[T_FEATURE_HEIGHT], prm[T_DT]
+    delay, kalman, lam = int(prm[T_DELAY]), prm[T_KALMAN] != 0.0, prm[T_SMOOTHING]
+    coast, q, pix_var = prm[T_COAST_FRAMES], prm[T_ACCEL_VAR], prm[T_PIXEL_VAR]
+    Rz = np.empty((2, 2))
+    Pp = np.empty((4, 4))
+    Pn = np.empty((4, 4))
+    x = np.empty(4)
+    for i in range(lo, hi):
+        new_track = fresh[i]
+        for j in range(delay, 0, -1):
+            u_hist[j, i, 0], u_hist[j, i, 1] = u_hist[j - 1, i, 0], u_hist[j - 1, i, 1]
+        u_hist[0, i, 0] = 0.0 if new_track else u_last[i, 0]
+        u_hist[0, i, 1] = 0.0 if new_track else u_last[i, 1]
+        vm, wm = (
+            u_hist[delay, i, 0],
+            u_hist[delay, i, 1],
+        )  # input over the step before the frame
+        phi = wm * dt
+        for s in range(2):
+            mx, my, ok = backproject_point(pixel[i, s, 0], pixel[i, s, 1], a_m, a_n, hf)
+            # a corrupted (non-finite) pixel is no detection: it would poison the track
+            ok = ok and math.isfinite(mx) and math.isfinite(my)
+            seen = seen_in[i, s] and ok and slot_mask[i, s]
+            alive = age[i, s] < np.inf and not new_track  # a track from earlier frames
+            # the previous estimate carried to this frame's time by the relative kinematics
+            px, py = predict_point(
+                rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1], vm, wm, dt
+            )
+            # the same world velocity, seen from the frame turned by the follower's own turn
+            qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
+            dqx, dqy = rotate_to_body(diff[i, s, 0], diff[i, s, 1], phi)
+            ndx, ndy = dqx, dqy
+            out_innov[i, s, 0] = out_innov[i, s, 1] = math.nan
+            if seen and alive and vvalid[i, s]:
+                pm, pn, front = project_point(px, py, a_m, a_n, hf)
+                out_innov[i, s, 0] = pm - pixel[i, s, 0] if front else math.inf
+                out_innov[i, s, 1] = pn - pixel[i, s, 1] if front else math.inf
+            if kalman or not seen:  # the difference estimate replaces it when seen
+                propagate_covariance(P[i, s], phi, dt, q, Pp)
+            # measurement noise of the back-projected position, from the pixel noise
+            dx_dn, dy_dm, dy_dn = backproject_jacobian_point(mx, pixel[i, s, 0], a_m, a_n, hf)
+            Rz[0, 0] = pix_var * dx_dn * dx_dn
+            Rz[0, 1] = Rz[1, 0] = pix_var * dx_dn * dy_dn
+            Rz[1, 1] = pix_var * (dy_dm * dy_dm + dy_dn * dy_dn)
+            if kalman:
+                upd, first = seen and alive, seen and not alive
+                if upd:
+                    s00, s01 = Pp[0, 0] + Rz[0, 0], Pp[0, 1] + Rz[0, 1]
+                    s10, s11 = Pp[1, 0] + Rz[1, 0], Pp[1, 1] + Rz[1, 1]
+                    det = s00 * s11 - s01 * s10
+                    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+                    ex, ey = mx - px, my - py
+                    x[0], x[1], x[2], x[3] = px, py, qx, qy
+                    for r in range(4):  # K = P[:, :2] S^-1; x += K e; P -= K P[:2, :]
+                        k0 = Pp[r, 0] * i00 + Pp[r, 1] * i10
+                        k1 = Pp[r, 0] * i01 + Pp[r, 1] * i11
+                        x[r] += k0 * ex + k1 * ey
+                        for c in range(4):
+                            Pn[r, c] = Pp[r, c] - (k0 * Pp[0, c] + k1 * Pp[1, c])
+                    nrx, nry, nvx, nvy = x[0], x[1], x[2], x[3]
+                elif first:  # a new track starts at the measurement with a broad prior
+                    nrx, nry, nvx, nvy = mx, my, 0.0, 0.0
+                    _prior(Rz, Pn)
+                else:
+                    nrx, nry, nvx, nvy = px, py, qx, qy
+                    _copy44(Pp, Pn)
+                valid = alive and count[i, s] + seen >= 2
+            else:
+                both = seen and alive and age[i, s] == 0.0  # this frame and the previous one
+                coasting = alive and not both
+                if both:
+                    nvx, nvy = leader_velocity_point(
+                        rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm, dt
+                    )
+                    ndx, ndy = nvx, nvy
+                    if vvalid[i, s] and lam > 0.0:
+                        nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
+                    elif vvalid[i, s] and lam < 0.0:  # EXTRAPOLATE: 2 w_k - w_{k-1}
+                        nvx, nvy = 2.0 * nvx - dqx, 2.0 * nvy - dqy
+                    # covariance of a two-frame difference (both frames with noise Rz)
+                    for r in range(2):
+                        for c in range(2):
+                            Pn[r, c] = Rz[r, c]
+                            Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / dt
+                            Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (dt * dt)
+                elif coasting:
+                    nvx, nvy = qx, qy
+                else:
+                    nvx, nvy = 0.0, 0.0
+                if seen:
+                    nrx, nry = mx, my
+                    if not both:
+                        _prior(Rz, Pn)
+                else:
+                    nrx, nry = px, py
+                    _copy44(Pp, Pn)
+                valid = both or (coasting and vvalid[i, s])
+            a = 0.0 if seen else age[i, s] + 1.0
+            tracked = a < np.inf and a <= coast
+            if tracked:
+                count[i, s] += seen
+                rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
+                diff[i, s, 0], diff[i, s, 1] = ndx, ndy
+                for r in range(4):
+                    for c in range(4):
+                        P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
+                age[i, s] = a
+            else:
+                count[i, s] = 0
+                rel[i, s, 0] = rel[i, s, 1] = vel[i, s, 0] = vel[i, s, 1] = 0.0
+                diff[i, s, 0] = diff[i, s, 1] = 0.0
+                for p in range(4):
+                    for c in range(4):
+                        P[i, s, p, c] = 0.0
+                age[i, s] = np.inf
+            vvalid[i, s] = valid and tracked
+            out_measured[i, s] = seen
+            out_tracked[i, s] = tracked
+            out_vvalid[i, s] = vvalid[i, s]
+            # latency compensation: carry the estimate to now with the own inputs since
+            rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
+            _copy44(P[i, s], Pn)
+            for j in range(delay - 1, -1, -1):
+                v, w = u_hist[j, i, 0], u_hist[j, i, 1]
+                if tracked:
+                    rx, ry = predict_point(rx, ry, wx, wy, v, w, dt)
+                wx, wy = rotate_to_body(wx, wy, w * dt)
+                propagate_covariance(Pn, w * dt, dt, q, Pp)
+                _copy44(Pp, Pn)
+            out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
+            out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
+            _copy44(Pn, out_P[i, s])
+        fresh[i] = False
+
+
+@chunked(span=_track_span)
 def _track_kernel(
     pixel, seen_in, slot_mask, u_last,
     rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm,
@@ -302,142 +445,13 @@ def _track_kernel(
     """One frame for N followers x 2 slots; state arrays are updated in place. ``out_innov``:
     the previous estimate's prediction of this frame's pixels minus the pixels observed,
     where a detection meets a track with a known velocity (NaN elsewhere; inf where the
-    prediction is behind the camera). ``prm``: the scalars as one bundle, ``TRACK_PARAMS``."""
+    prediction is behind the camera). ``prm``: the scalars as one bundle, ``TRACK_PARAMS``.
+    The chunks over the threads are all there is here (``_track_span``)."""
     n = pixel.shape[0]
-    a_m, a_n, hf, dt = prm[T_A_M], prm[T_A_N], prm[T_FEATURE_HEIGHT], prm[T_DT]
-    delay, kalman, lam = int(prm[T_DELAY]), prm[T_KALMAN] != 0.0, prm[T_SMOOTHING]
-    coast, q, pix_var = prm[T_COAST_FRAMES], prm[T_ACCEL_VAR], prm[T_PIXEL_VAR]
     for chunk in prange(nchunks):  # followers are independent: split them over the cores
-        Rz = np.empty((2, 2))
-        Pp = np.empty((4, 4))
-        Pn = np.empty((4, 4))
-        x = np.empty(4)
-        for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
-            new_track = fresh[i]
-            for j in range(delay, 0, -1):
-                u_hist[j, i, 0], u_hist[j, i, 1] = u_hist[j - 1, i, 0], u_hist[j - 1, i, 1]
-            u_hist[0, i, 0] = 0.0 if new_track else u_last[i, 0]
-            u_hist[0, i, 1] = 0.0 if new_track else u_last[i, 1]
-            vm, wm = (
-                u_hist[delay, i, 0],
-                u_hist[delay, i, 1],
-            )  # input over the step before the frame
-            phi = wm * dt
-            for s in range(2):
-                mx, my, ok = backproject_point(pixel[i, s, 0], pixel[i, s, 1], a_m, a_n, hf)
-                # a corrupted (non-finite) pixel is no detection: it would poison the track
-                ok = ok and math.isfinite(mx) and math.isfinite(my)
-                seen = seen_in[i, s] and ok and slot_mask[i, s]
-                alive = age[i, s] < np.inf and not new_track  # a track from earlier frames
-                # the previous estimate carried to this frame's time by the relative kinematics
-                px, py = predict_point(
-                    rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1], vm, wm, dt
-                )
-                # the same world velocity, seen from the frame turned by the follower's own turn
-                qx, qy = rotate_to_body(vel[i, s, 0], vel[i, s, 1], phi)
-                dqx, dqy = rotate_to_body(diff[i, s, 0], diff[i, s, 1], phi)
-                ndx, ndy = dqx, dqy
-                out_innov[i, s, 0] = out_innov[i, s, 1] = math.nan
-                if seen and alive and vvalid[i, s]:
-                    pm, pn, front = project_point(px, py, a_m, a_n, hf)
-                    out_innov[i, s, 0] = pm - pixel[i, s, 0] if front else math.inf
-                    out_innov[i, s, 1] = pn - pixel[i, s, 1] if front else math.inf
-                if kalman or not seen:  # the difference estimate replaces it when seen
-                    propagate_covariance(P[i, s], phi, dt, q, Pp)
-                # measurement noise of the back-projected position, from the pixel noise
-                dx_dn, dy_dm, dy_dn = backproject_jacobian_point(mx, pixel[i, s, 0], a_m, a_n, hf)
-                Rz[0, 0] = pix_var * dx_dn * dx_dn
-                Rz[0, 1] = Rz[1, 0] = pix_var * dx_dn * dy_dn
-                Rz[1, 1] = pix_var * (dy_dm * dy_dm + dy_dn * dy_dn)
-                if kalman:
-                    upd, first = seen and alive, seen and not alive
-                    if upd:
-                        s00, s01 = Pp[0, 0] + Rz[0, 0], Pp[0, 1] + Rz[0, 1]
-                        s10, s11 = Pp[1, 0] + Rz[1, 0], Pp[1, 1] + Rz[1, 1]
-                        det = s00 * s11 - s01 * s10
-                        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-                        ex, ey = mx - px, my - py
-                        x[0], x[1], x[2], x[3] = px, py, qx, qy
-                        for r in range(4):  # K = P[:, :2] S^-1; x += K e; P -= K P[:2, :]
-                            k0 = Pp[r, 0] * i00 + Pp[r, 1] * i10
-                            k1 = Pp[r, 0] * i01 + Pp[r, 1] * i11
-                            x[r] += k0 * ex + k1 * ey
-                            for c in range(4):
-                                Pn[r, c] = Pp[r, c] - (k0 * Pp[0, c] + k1 * Pp[1, c])
-                        nrx, nry, nvx, nvy = x[0], x[1], x[2], x[3]
-                    elif first:  # a new track starts at the measurement with a broad prior
-                        nrx, nry, nvx, nvy = mx, my, 0.0, 0.0
-                        _prior(Rz, Pn)
-                    else:
-                        nrx, nry, nvx, nvy = px, py, qx, qy
-                        _copy44(Pp, Pn)
-                    valid = alive and count[i, s] + seen >= 2
-                else:
-                    both = seen and alive and age[i, s] == 0.0  # this frame and the previous one
-                    coasting = alive and not both
-                    if both:
-                        nvx, nvy = leader_velocity_point(
-                            rel[i, s, 0], rel[i, s, 1], mx, my, vm, wm, dt
-                        )
-                        ndx, ndy = nvx, nvy
-                        if vvalid[i, s] and lam > 0.0:
-                            nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
-                        elif vvalid[i, s] and lam < 0.0:  # EXTRAPOLATE: 2 w_k - w_{k-1}
-                            nvx, nvy = 2.0 * nvx - dqx, 2.0 * nvy - dqy
-                        # covariance of a two-frame difference (both frames with noise Rz)
-                        for r in range(2):
-                            for c in range(2):
-                                Pn[r, c] = Rz[r, c]
-                                Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / dt
-                                Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (dt * dt)
-                    elif coasting:
-                        nvx, nvy = qx, qy
-                    else:
-                        nvx, nvy = 0.0, 0.0
-                    if seen:
-                        nrx, nry = mx, my
-                        if not both:
-                            _prior(Rz, Pn)
-                    else:
-                        nrx, nry = px, py
-                        _copy44(Pp, Pn)
-                    valid = both or (coasting and vvalid[i, s])
-                a = 0.0 if seen else age[i, s] + 1.0
-                tracked = a < np.inf and a <= coast
-                if tracked:
-                    count[i, s] += seen
-                    rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1] = nrx, nry, nvx, nvy
-                    diff[i, s, 0], diff[i, s, 1] = ndx, ndy
-                    for r in range(4):
-                        for c in range(4):
-                            P[i, s, r, c] = 0.5 * (Pn[r, c] + Pn[c, r])
-                    age[i, s] = a
-                else:
-                    count[i, s] = 0
-                    rel[i, s, 0] = rel[i, s, 1] = vel[i, s, 0] = vel[i, s, 1] = 0.0
-                    diff[i, s, 0] = diff[i, s, 1] = 0.0
-                    for p in range(4):
-                        for c in range(4):
-                            P[i, s, p, c] = 0.0
-                    age[i, s] = np.inf
-                vvalid[i, s] = valid and tracked
-                out_measured[i, s] = seen
-                out_tracked[i, s] = tracked
-                out_vvalid[i, s] = vvalid[i, s]
-                # latency compensation: carry the estimate to now with the own inputs since
-                rx, ry, wx, wy = rel[i, s, 0], rel[i, s, 1], vel[i, s, 0], vel[i, s, 1]
-                _copy44(P[i, s], Pn)
-                for j in range(delay - 1, -1, -1):
-                    v, w = u_hist[j, i, 0], u_hist[j, i, 1]
-                    if tracked:
-                        rx, ry = predict_point(rx, ry, wx, wy, v, w, dt)
-                    wx, wy = rotate_to_body(wx, wy, w * dt)
-                    propagate_covariance(Pn, w * dt, dt, q, Pp)
-                    _copy44(Pp, Pn)
-                out_rel[i, s, 0], out_rel[i, s, 1] = rx, ry
-                out_vel[i, s, 0], out_vel[i, s, 1] = wx, wy
-                _copy44(Pn, out_P[i, s])
-            fresh[i] = False
+        _track_span(chunk * n // nchunks, (chunk + 1) * n // nchunks, pixel, seen_in, slot_mask,
+                    u_last, rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm, out_rel,
+                    out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov)  # fmt: skip
 
 
 @njit

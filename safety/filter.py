@@ -109,12 +109,12 @@ from safety.filter_kernels import (  # noqa: F401  (constants re-exported: the f
     RECOVERY_GAIN,
     SAFETY_FACTOR,
     _condition_many,
-    _filter_kernel,
     _linearise_many,
     _post_many,
     _pre_many,
     _safeguard_finish_many,
     _setup_many,
+    filter_kernel,
     filter_params,
 )
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
@@ -190,9 +190,10 @@ class SafetyFilter:
                              for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
         accel = np.where(follows, self.options.follower_leader_accel, contract.leader_accel)
         n = self._n = math.prod(self.batch_shape)
-        self._accel = np.ascontiguousarray(
-            np.broadcast_to(accel, self.batch_shape[:-1] + accel.shape)
-        ).reshape(n, 2)
+        # (copies: a broadcast view is read-only, and a read-only array is another type to the
+        # kernels, compiled again)
+        lead = self.batch_shape[:-1]
+        self._accel = np.broadcast_to(accel, lead + accel.shape).reshape(n, 2).copy()
         # recovery state: each leader's last estimated bearing, turned with the follower since
         self._bearing = np.zeros((n, 2))
         self._bearing_known = np.zeros((n, 2), bool)
@@ -201,9 +202,9 @@ class SafetyFilter:
         self._prev_u = np.zeros((n, 2))
         # the bound on each slot's leader speed when its velocity is not yet known (a following
         # leader: the robots' speed limit)
-        self._speed = np.ascontiguousarray(np.broadcast_to(
+        self._speed = np.broadcast_to(
             np.where(follows, max(abs(self.lb[0]), abs(self.ub[0])), contract.leader_speed),
-            self.batch_shape[:-1] + accel.shape)).reshape(n, 2)  # fmt: skip
+            self.batch_shape[:-1] + accel.shape).reshape(n, 2).copy()  # fmt: skip
         self._chunks = chunk_count(n)
         # a miss of the exact condition below ftol (the linearisation's curvature error) is
         # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
@@ -416,9 +417,10 @@ class SafetyFilter:
         outputs = (u, status, slack, h_est, h_pred, vvalid, act_out, delta, innov, violated,
                    coasting, lost, active, a_nom)  # fmt: skip
         if opt.solver == "exact":
-            _filter_kernel(rel_, vel_, P, rows_, vv_, action, u_prop, u_last, ex_A, ex_b, ex_act,
-                           prm, recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A,
-                           rhs, hp, best, *outputs, self._chunks)  # fmt: skip
+            kernel = filter_kernel(ex_b.shape[1])
+            kernel(rel_, vel_, P, rows_, vv_, action, u_prop, u_last, ex_A, ex_b, ex_act, prm,
+                   recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A, rhs, hp, best,
+                   *outputs, self._chunks)  # fmt: skip
         else:
             _pre_many(prm, recovering, rows_, vv_, action, u_prop, *contract, V, w_innov, u_nom)
             _setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,

@@ -23,11 +23,11 @@ from safety.barrier import (
     discrete_target_point,
 )
 from safety.qp import QPStatus
-from safety.qp_kernel import qp_point, workspace
+from safety.qp_kernel import qp_point, qp_point_few, workspace
 from visform_env.camera import CameraParams, pixel_jacobian_point
 from visform_env.config import ShieldConfig
 from visform_env.dynamics import action_to_input_point, input_to_action_point, step_terms
-from visform_env.jit import chunked, njit, prange
+from visform_env.jit import ChunkedKernel, chunked, njit, prange, variant
 
 #: A correction (physical input units) above which the shield counts as having acted.
 ACTED = 1e-9
@@ -386,9 +386,11 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
                    target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
                    delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
     """eq. (13) for N followers with the exact QP and the contract's bookkeeping, all steps
-    fused in one pass; see ``SafetyFilter``. ``prm``: ``filter_params``; each QP has the two
-    leader rows and the K extra rows. (Arrays positional: numba's parallel loops take them
-    so; the scalars are the one bundle ``prm``.)"""
+    fused in one pass per follower; see ``SafetyFilter``. ``prm``: ``filter_params``; each QP
+    has the two leader rows and the K extra rows. (Arrays positional: numba's parallel loops
+    take them so; the scalars are the one bundle ``prm``.) The follower's step is written
+    inside the parallel loop, not called from it: compiled as numba compiles a parallel
+    loop's body, the same step ran in 0.7x the core time at B = 4096."""
     n = u_nom.shape[0]
     m = 2 + ex_b.shape[1]
     lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
@@ -457,6 +459,16 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
                       measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
                       bearing, bearing_known, u, status, delta, innov, violated, coasting,
                       lost, active, a_nom)  # fmt: skip
+
+
+# The exact filter for steps without extra rows (two-row QPs): the same kernel calling
+# ``qp_point_few``, so a first run on such scenarios never compiles the many-row QP.
+_filter_kernel_few = ChunkedKernel(variant(_filter_kernel.py_func, "_few", qp_point=qp_point_few))
+
+
+def filter_kernel(extra_rows: int) -> ChunkedKernel:
+    """The exact filter kernel for QPs with ``extra_rows`` rows beyond the leaders' two."""
+    return _filter_kernel if extra_rows else _filter_kernel_few
 
 
 @njit

@@ -15,7 +15,7 @@ import math
 
 import numpy as np
 
-from visform_env.jit import njit
+from visform_env.jit import njit, variant
 
 OPTIMAL, RELAXED, INVALID = 0, 1, 2
 # A row whose normal is shorter than this has no line: it holds iff b <= 0 (before loosening).
@@ -68,7 +68,7 @@ def _unit_rows(work, m, loosen, scale):
         work[3, j], work[4, j] = work[0, j] * inv, work[1, j] * inv
 
 
-@njit(inline="always")
+@njit
 def hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
     """Exact hard QP, every row loosened by the distance ``loosen``; returns
     ``(ux, uy, feasible)``. Rows 0-2 of ``work`` hold the rows' ``a_x, a_y, b``; rows 3-9 are
@@ -78,7 +78,7 @@ def hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
     return _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen)
 
 
-@njit(inline="always")
+@njit
 def _hard_enumerate(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
     """The hard QP by candidate enumeration (O(m^3)). (Plain indexing, no array views: views
     cost reference counting.)"""
@@ -532,3 +532,10 @@ def qp_many(u0, A, b, active, lb, ub, slack_weight, tol, u, status, slack):
         )  # fmt: skip
         for j in range(m):
             slack[i, j] = si[j]
+
+
+#: ``qp_point`` for at most ``ENUMERATE_ROWS`` rows (the enumerations only, the same answers
+#: bit for bit): the filter kernel's QP when a step has no extra rows, which so never
+#: compiles the many-row algorithms (a fifth of a first run's compile time).
+qp_point_few = njit(variant(qp_point.py_func, "_few", hard_qp=_hard_enumerate,
+                            relaxed_qp=_relaxed_enumerate))  # fmt: skip

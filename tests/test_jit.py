@@ -113,3 +113,60 @@ def test_a_cold_cache_announces_the_compile_once_on_stderr(tmp_path):
     assert cold.stderr.count("compiling kernels (first run only, about") == 1, cold.stderr
     warm = _python(code, NUMBA_CACHE_DIR=str(tmp_path))
     assert warm.returncode == 0 and "compiling kernels" not in warm.stderr, warm.stderr
+
+
+@pytest.mark.parametrize("collision", [False, True])
+def test_the_shield_gives_the_same_bits_in_one_chunk_as_split_over_threads(collision):
+    """The tracker (``chunked(span=...)``: one chunk runs its span over every follower) and
+    the filter kernel (its two-row and many-row variants) agree bit for bit between the
+    serial path and the parallel one."""
+    import dataclasses
+
+    import numpy as np
+
+    from safety import estimation
+    from safety.shield import with_shield
+    from visform_env.batched import BatchedFormationEnv
+
+    assert estimation._track_kernel.span is not None
+    scenario, B = ("dense10", 8) if collision else ("paper_triangle", 64)
+    results = []
+    for nchunks in (1, 4):
+        env = with_shield(BatchedFormationEnv(scenario, B, noise={"pixel_std": 1.0,
+                                                                  "dropout": 0.1}), True)
+        env.filter._chunks = env.filter.tracker._chunks = nchunks
+        env.reset(seed=5)
+        rng = np.random.default_rng(2)
+        steps = []
+        for _ in range(20):
+            res = env.step(rng.uniform(-1, 1, (B, env.n_followers, 2)))[-1]["shield"]
+            steps.append({f.name: getattr(res, f.name) for f in dataclasses.fields(res)})
+        results.append(steps)
+    assert collision == bool(env.extra_rows is not None)
+    for one, split in zip(*results, strict=True):
+        for name, value in one.items():
+            np.testing.assert_array_equal(value, split[name], err_msg=name)
+
+
+def test_a_single_env_behind_the_shield_compiles_no_parallel_kernel(tmp_path):
+    """Below ``PARALLEL_MIN`` only serial paths run, so a first run of one env compiles no
+    parallel kernel; without extra rows, not the many-row QP either."""
+    r = _python("""
+        import numpy as np
+        import visform_env
+        from safety.shield import SafetyShield
+        from safety import estimation, filter_kernels, qp_kernel
+        from visform_env import core, occlusion
+        from visform_env.jit import ChunkedKernel
+        env = SafetyShield(visform_env.parallel_env("paper_triangle"))
+        env.reset(seed=0)
+        env.step({a: np.zeros(2, np.float32) for a in env.agents})
+        kernels = [k for mod in (estimation, filter_kernels, core, occlusion)
+                   for k in vars(mod).values() if isinstance(k, ChunkedKernel)]
+        print(sum(len(k.parallel.signatures) for k in kernels), len(kernels),
+              len(filter_kernels._filter_kernel.serial.signatures),
+              len(qp_kernel.qp_point.signatures))
+    """, NUMBA_CACHE_DIR=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
+    parallel, kernels, general, qp = map(int, r.stdout.split()[-4:])
+    assert kernels >= 5 and parallel == 0 and general == 0 and qp == 0, r.stdout

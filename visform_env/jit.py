@@ -52,9 +52,9 @@ CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
 #: no compiled kernel on disk for these sources at import: the first kernel call compiles
 COLD_CACHE = not CACHE_DIR.is_dir() or next(CACHE_DIR.rglob("*.nbi"), None) is None
 #: CPU seconds a first run spends compiling, as announced on a cold cache: measured on 2 cores
-#: (41 s of CPU for the single and the batched env behind the shield from an empty cache, and
-#: 41 s against 8 s warm for ``visform reproduce``; ``visform bench``'s ``compile`` figures)
-FIRST_RUN_COMPILE_S = 40
+#: (21 s of CPU for the single env behind the shield to take its first step from an empty
+#: cache; ``visform reproduce`` 29 s against 10 s warm; ``visform bench``'s ``compile``)
+FIRST_RUN_COMPILE_S = 20
 
 
 class CompileWatch(_event.Listener):
@@ -185,8 +185,12 @@ def _guard_cache_loading() -> None:
 
 _guard_cache_loading()
 
-#: compile once per machine and source version, release the GIL, strict IEEE maths
-njit = partial(numba.njit, cache=True, nogil=True, fastmath=False)
+#: compile once per machine and source version, release the GIL, strict IEEE maths; a float
+#: division by zero gives inf or NaN as in numpy (``error_model="numpy"``) instead of raising
+#: ZeroDivisionError out of a kernel: the model numba compiles ``parallel=True`` loops with,
+#: so a kernel's serial and parallel paths are the same code, and the serial one drops a zero
+#: test before every division (a third of the shield's per-follower time at B = 4096)
+njit = partial(numba.njit, cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 prange = numba.prange
 
@@ -204,30 +208,52 @@ def chunk_count(n: int) -> int:
     return min(n, 8 * numba.get_num_threads())
 
 
+def variant(fn: types.FunctionType, suffix: str, **names) -> types.FunctionType:
+    """A copy of the Python function ``fn`` named ``fn.__name__ + suffix`` whose global
+    ``names`` are replaced (compile it with ``njit``): one source, compiled into kernels that
+    differ only in the functions they call. A distinct name because numba keys its disk cache
+    on the qualified name: two compilations of one source would otherwise overwrite each
+    other. (The globals are copied when the variant is made: make it after every name it
+    uses is defined.)"""
+    glb = {**fn.__globals__, **names} if names else fn.__globals__
+    twin = types.FunctionType(fn.__code__, glb, fn.__name__ + suffix, fn.__defaults__,
+                              fn.__closure__)  # fmt: skip
+    twin.__qualname__ = fn.__qualname__ + suffix
+    twin.__module__, twin.__doc__ = fn.__module__, fn.__doc__
+    return twin
+
+
 class ChunkedKernel:
     """A kernel compiled twice from one source: ``parallel`` (its ``prange`` over chunks on the
     thread pool) and ``serial`` (``prange`` as ``range``, in the calling thread). A call whose
     last argument, the chunk count, is 1 runs the serial one: even a one-chunk parallel launch
     goes through the pool, and a single env's tiny kernels then cost what waking an idle core
-    costs (4x between an idle and a busy machine here), not what their maths costs."""
+    costs (4x between an idle and a busy machine here), not what their maths costs.
 
-    def __init__(self, fn: types.FunctionType):
-        self.py_func = fn
+    With ``span`` (a compiled ``span(lo, hi, *args)`` running items ``lo..hi-1`` of the
+    kernel's arguments ``args``, the chunk count left out), the parallel kernel is a loop of
+    ``span`` calls over the chunks and the serial path is ``span(0, n, *args)`` itself, ``n``
+    the first argument's length: the heavy body is compiled once, in ``span``, and the single
+    env never compiles a second copy of it (nor the parallel kernel, until a batch of
+    ``PARALLEL_MIN`` items or more is seen: numba compiles on first call)."""
+
+    def __init__(self, fn: types.FunctionType, span=None):
+        self.py_func, self.span = fn, span
         self.parallel = njit(parallel=True)(fn)
-        # a distinct function object and name: numba keys its disk cache on the qualified
-        # name, so the two compilations of one source would otherwise overwrite each other
-        twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_serial",
-                                  fn.__defaults__, fn.__closure__)  # fmt: skip
-        twin.__qualname__ = fn.__qualname__ + "_serial"
-        twin.__module__, twin.__doc__ = fn.__module__, fn.__doc__
-        self.serial = njit(twin)
+        if span is not None:
+            self.serial = lambda *args: span(0, args[0].shape[0], *args[:-1])
+        else:
+            self.serial = njit(variant(fn, "_serial"))
         self.__doc__, self.__name__ = fn.__doc__, fn.__name__
 
     def __call__(self, *args):
         return (self.serial if args[-1] == 1 else self.parallel)(*args)
 
 
-def chunked(fn: types.FunctionType) -> ChunkedKernel:
+def chunked(fn: types.FunctionType | None = None, *, span=None):
     """``njit(parallel=True)`` for a kernel whose last argument is its chunk count
-    (``chunk_count``), with a serial twin for one chunk (``ChunkedKernel``)."""
-    return ChunkedKernel(fn)
+    (``chunk_count``), with a serial path for one chunk (``ChunkedKernel``; ``span``: its
+    compiled body over a range of items). ``@chunked`` or ``@chunked(span=...)``."""
+    if fn is None:
+        return partial(ChunkedKernel, span=span)
+    return ChunkedKernel(fn, span)
