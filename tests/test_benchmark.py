@@ -636,3 +636,48 @@ def test_sigkilled_benchmark_leaves_no_worker_processes(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+# ----------------------------------------------------------------------------- seed groups
+
+
+def test_seed_group_pools_its_models_episodes(models, tmp_path):
+    """A folder of run folders is one policy: each model runs its equal consecutive share of
+    the seeds, and the pooled cell holds exactly the episodes each would give alone."""
+    group = tmp_path / "group"
+    for sub in ("a", "b"):
+        shutil.copytree(models.good.parent, group / sub)
+    choice = bm.parse_policy(f"{group}+shield")
+    assert choice.kind == "group" and choice.shield
+    assert [Path(p).parent.name for p, _ in choice.members] == ["a", "b"]
+    common = dict(scenarios=("paper_single",), sweeps=(), sets=("episode.duration=1",))
+    spec = BenchmarkSpec(policies=(f"{group}+shield",), episodes=4, **common)
+    pooled = run_benchmark(spec, tmp_path / "g", jobs=1, resume=False, progress=False, plots=False)
+    cell = json.loads(next((tmp_path / "g" / "cells").glob("*.json")).read_text())
+    assert [e["seed"] for e in cell["episodes"]] == [0, 1, 2, 3]
+    alone = BenchmarkSpec(policies=(f"{models.good}+shield",), seeds=(2, 3), episodes=2, **common)
+    run_benchmark(alone, tmp_path / "m", jobs=1, resume=False, progress=False, plots=False)
+    single = json.loads(next((tmp_path / "m" / "cells").glob("*.json")).read_text())
+    keep = [m for m in METRICS if m not in NONDETERMINISTIC]
+    assert [{m: e[m] for m in keep} for e in cell["episodes"][2:]] == [
+        {m: e[m] for m in keep} for e in single["episodes"]
+    ]
+    assert pooled[0]["episodes"] == 4
+    with pytest.raises(BenchmarkError, match="not a multiple of 2"):
+        plan_benchmark(BenchmarkSpec(policies=(str(group),), episodes=3, **common))
+
+
+def test_seed_group_with_mismatched_spaces_names_both_shapes(models, tmp_path):
+    from visform_env.core import OBS_DIM
+
+    group = tmp_path / "group"
+    shutil.copytree(models.good.parent, group / "a")
+    shutil.copytree(models.bad.parent, group / "b")
+    spec = BenchmarkSpec(scenarios=("paper_single",), policies=(str(group),), sweeps=())
+    with pytest.raises(ModelError, match="seed group") as e:
+        plan_benchmark(spec)
+    assert f"({OBS_DIM},)" in str(e.value) and "(3,)" in str(e.value)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ModelError, match="holds no model.zip"):
+        plan_benchmark(BenchmarkSpec(policies=(str(empty),), sweeps=()))

@@ -108,3 +108,25 @@ def test_cli_unknown_policy_lists_the_learned_names(tmp_path):
     res = CliRunner().invoke(app, ["evaluate", "--policy", "magic"])
     assert res.exit_code == 2
     assert "unknown policy 'magic'" in res.output and "ppo_single" in res.output
+
+
+def test_seed_group_orders_by_training_seed_and_is_benchmark_only(tmp_path):
+    """A folder of run folders parses as one group, its models in training-seed order (read
+    from each config.json); only the benchmark runs it."""
+    import shutil
+
+    from baselines.registry import PolicyNameError
+
+    src = shipped_model("ppo_single").parent
+    for sub, seed in (("x", 3), ("y", 1)):
+        shutil.copytree(src, tmp_path / "g" / "trials" / sub)
+        cfg = tmp_path / "g" / "trials" / sub / "config.json"
+        data = json.loads(cfg.read_text())
+        data["train"]["seed"] = seed
+        cfg.write_text(json.dumps(data))
+    choice = parse_policy(f"{tmp_path / 'g'}+shield")
+    assert choice.kind == "group" and choice.shield
+    assert [p.split("/")[-2] for p, _ in choice.members] == ["y", "x"]
+    assert choice.trained_on == "paper_single"
+    with pytest.raises(PolicyNameError, match="seed group of 2 models"):
+        resolve_policy(str(tmp_path / "g"))

@@ -87,23 +87,31 @@ def _model_path(path: Path) -> Path:
     return path
 
 
-def _inspect(path: Path) -> None:
-    """What can be checked without unpickling anything: the archive's ``data`` record and its
-    spaces' shapes (SB3 stores them readable next to the pickled space), and that
-    ``vecnormalize.pkl`` is one complete pickle stream (parsed, not run)."""
+def model_shapes(path: str | Path) -> tuple[tuple | None, tuple | None]:
+    """The observation and action spaces' shapes of an SB3 archive, read without unpickling
+    anything (SB3 stores them readable next to the pickled space); ``None`` where absent."""
+    path = _model_path(Path(path))
     try:
         with zipfile.ZipFile(path) as z:
             data = json.loads(z.read("data"))
-        obs, act = data["observation_space"], data["action_space"]
+        spaces = data["observation_space"], data["action_space"]
     except Exception as e:  # a damaged archive raises many kinds
         raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from None
-    shape = obs.get("_shape") if isinstance(obs, dict) else None
+    shapes = [s.get("_shape") if isinstance(s, dict) else None for s in spaces]
+    return tuple(tuple(s) if s is not None else None for s in shapes)  # type: ignore[return-value]
+
+
+def _inspect(path: Path) -> None:
+    """What can be checked without unpickling anything: the archive's ``data`` record and its
+    spaces' shapes, and that ``vecnormalize.pkl`` is one complete pickle stream (parsed, not
+    run)."""
+    shape, act_shape = model_shapes(path)
     if shape is not None and list(shape) != [OBS_DIM]:
         raise ModelError(
             f"{str(path)!r}: observation space of shape {tuple(shape)} does not fit visform's "
             f"({OBS_DIM},) follower observation"
         )
-    shape = act.get("_shape") if isinstance(act, dict) else None
+    shape = act_shape
     if shape is not None and list(shape) != [2]:
         raise ModelError(f"{str(path)!r}: action space of shape {tuple(shape)}, expected Box (2,)")
     stats = path.parent / "vecnormalize.pkl"

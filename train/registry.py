@@ -4,9 +4,13 @@
 It extends the scripted grammar of ``baselines.registry`` (``nominal``, ``cbf``, ``random``,
 ``zero``, the ``+shield`` suffix) with trained PPO models: the bundled ones by name
 (``ppo_single``, ``ppo_triangle``, ``generalist``: ``train/models/<run>/model.zip``) and any
-``PATH/model.zip`` or run folder. A name is parsed into a ``PolicyChoice`` before any work
-starts (models located and their files checked, not yet loaded); ``resolve_policy`` turns a
-name into a policy factory.
+``PATH/model.zip`` or run folder; and *seed groups* (for ``benchmark``): a folder without a
+``model.zip`` whose run subfolders (``DIR/*/`` or a sweep's ``DIR/trials/*/``) each hold one,
+the same method trained with different seeds, ordered by training seed; the benchmark splits
+a cell's episode seeds among them in equal consecutive parts and pools the episodes.
+
+A name is parsed into a ``PolicyChoice`` before any work starts (models located and their
+files checked, not yet loaded); ``resolve_policy`` turns a name into a policy factory.
 """
 
 from __future__ import annotations
@@ -30,9 +34,10 @@ SHIPPED_MODELS = {
 
 @dataclass(frozen=True)
 class PolicyChoice:
-    """A resolved policy: ``kind`` "scripted" (``base`` a registry name) or "model" (``base``
-    the model path); ``digest`` the model files' sha256; ``trained_on`` its training
-    scenario (from the run's config.json), if known."""
+    """A resolved policy: ``kind`` "scripted" (``base`` a registry name), "model" (``base``
+    the model path) or "group" (``base`` a seed group's folder, ``members`` its models);
+    ``digest`` the model files' sha256; ``trained_on`` its training scenario (from the run's
+    config.json), if known."""
 
     name: str
     kind: str
@@ -40,6 +45,8 @@ class PolicyChoice:
     shield: bool
     digest: str = ""
     trained_on: str = ""
+    #: a seed group's models (kind "group"): ``(model path, sha256)`` in training-seed order
+    members: tuple[tuple[str, str], ...] = ()
 
 
 class ModelUnavailable(ValueError):
@@ -99,7 +106,7 @@ def parse_policy(name: str) -> PolicyChoice:
     """A policy name as the table shows it -> ``PolicyChoice`` (models are located, not yet
     loaded). Raises ``PolicyNameError`` for unknown names, ``ModelUnavailable`` for a shipped
     model that does not exist, ``train.policy.ModelError`` for a bad model path."""
-    from train.policy import ModelError, _model_path
+    from train.policy import _model_path
 
     if not isinstance(name, str) or not name.strip():
         raise PolicyNameError(f"policy: expected a name, got {name!r}; valid: {policy_help()}")
@@ -116,19 +123,50 @@ def parse_policy(name: str) -> PolicyChoice:
                 "out or give a PATH/model.zip",
                 path,
             )
+    elif Path(base).is_dir() and not (Path(base) / "model.zip").exists():
+        return _seed_group(name, Path(base), shield)
     elif base.endswith(".zip") or Path(base).is_dir():
         path = Path(base)
     else:
         raise PolicyNameError(f"unknown policy {name!r}; valid: {policy_help()}")
     path = _model_path(path)  # ModelError: missing or not a zip archive
-    trained_on = SHIPPED_MODELS.get(base, "")
-    cfg = path.parent / "config.json"
-    if cfg.is_file():
-        try:
-            trained_on = _trained_on(json.loads(cfg.read_text()))
-        except (json.JSONDecodeError, AttributeError) as e:
-            raise ModelError(f"{str(cfg)!r} is not a training config: {e}") from e
+    trained_on = _run_config(path).get("scenario", SHIPPED_MODELS.get(base, ""))
     return PolicyChoice(name, "model", str(path), shield, _digest(path), trained_on)
+
+
+def _run_config(path: Path) -> dict:
+    """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
+    model (``{}`` without one); ``ModelError`` for an unreadable one."""
+    from train.policy import ModelError
+
+    cfg = path.parent / "config.json"
+    if not cfg.is_file():
+        return {}
+    try:
+        data = json.loads(cfg.read_text())
+        seed = data.get("train", {}).get("seed") if isinstance(data.get("train"), dict) else None
+        return {"scenario": _trained_on(data), "seed": seed}
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ModelError(f"{str(cfg)!r} is not a training config: {e}") from e
+
+
+def _seed_group(name: str, folder: Path, shield: bool) -> PolicyChoice:
+    """A folder of run folders (``DIR/*/model.zip``, or a sweep's ``DIR/trials/*/``) as one
+    policy, its models in training-seed order."""
+    from train.policy import ModelError, _model_path
+
+    paths = sorted(folder.glob("*/model.zip")) or sorted(folder.glob("trials/*/model.zip"))
+    if not paths:
+        raise ModelError(
+            f"policy {name!r}: {str(folder)!r} holds no model.zip, neither itself nor in run "
+            "subfolders (DIR/*/model.zip or DIR/trials/*/model.zip)"
+        )
+    runs = [(_model_path(p), _run_config(p)) for p in paths]
+    runs.sort(key=lambda r: (r[1].get("seed") is None, r[1].get("seed") or 0, str(r[0])))
+    members = tuple((str(p), _digest(p)) for p, _ in runs)
+    digest = hashlib.sha256("".join(d for _, d in members).encode()).hexdigest()
+    trained = sorted({c.get("scenario", "") for _, c in runs})
+    return PolicyChoice(name, "group", str(folder), shield, digest, ",".join(trained), members)
 
 
 def resolve_policy(
@@ -141,6 +179,12 @@ def resolve_policy(
     from train.policy import load_learned_policy
 
     choice = parse_policy(name)
+    if choice.kind == "group":
+        raise PolicyNameError(
+            f"policy {name!r} is a seed group of {len(choice.members)} models, which only "
+            "`visform benchmark` runs (each on a share of the episodes); give one member, e.g. "
+            f"{choice.members[0][0]!r}"
+        )
     shielded = choice.shield or shield
     if choice.kind == "scripted":
         factory = scripted.scripted_factory(choice.base, seed)

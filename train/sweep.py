@@ -37,7 +37,7 @@ from typing import Any
 
 from train.ppo import EVAL_METRICS, TrainConfig
 from train.sweep_report import RUN_METRICS, _row, write_outputs
-from visform_env.config import ConfigError, load_scenario, parse_override
+from visform_env.config import ConfigError, parse_override
 from visform_env.io import (
     as_stored,
     check_stored_config,
@@ -177,7 +177,7 @@ def plan_sweep(spec: SweepSpec, out: Path) -> SweepPlan:
         for seed in spec.seeds:
             try:
                 cfg = dataclasses.replace(spec.base, **changes, sets=tuple(sets), seed=seed)
-                load_scenario(cfg.scenario, cfg.sets)
+                cfg.scenario_config()  # a scenario, or a distribution (``[distribution]``)
             except ValueError as e:  # ConfigError included: it names section.field
                 raise SweepError(f"--grid ({label}): {e}") from None
             key = _hash(cfg.to_dict())

@@ -1,6 +1,7 @@
-"""``visform benchmark``, ``sweep``, ``bench`` and ``stress``: the commands that run grids.
+"""``visform benchmark``, ``sweep``, ``learned``, ``bench`` and ``stress``: the commands that
+run grids.
 
-``visform.cli`` imports this module, which adds the four to its ``app``; each grid is seeded,
+``visform.cli`` imports this module, which adds the five to its ``app``; each grid is seeded,
 and benchmark and sweep resume where an interrupted run stopped.
 """
 
@@ -199,6 +200,58 @@ def sweep(
         msg = "interrupted; finished trials are kept: rerun with --resume"
         raise KeyboardInterrupt(msg) from None
     typer.echo(f"wrote {out}/sweep.md, sweep.csv and sweep.png ({len(rows)} trials)")
+
+
+class _LearnedCommand(_ListOptionsCommand):
+    list_options = ("--methods", "--seeds", "--scenarios")
+
+
+@_command(cls=_LearnedCommand)
+def learned(
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
+        "results/learned"
+    ),
+    runs: Annotated[Path, typer.Option(help="where the models train (one sweep per method)")] = (
+        Path("runs/learned")
+    ),
+    methods: Annotated[
+        list[str] | None, typer.Option(help="methods to train and compare (default: all six)")
+    ] = None,
+    seeds: Annotated[list[int] | None, typer.Option(help="training seeds (default 0..4)")] = None,
+    timesteps: Annotated[int, typer.Option(help="environment steps per method and seed")] = (
+        300_000
+    ),
+    episodes: Annotated[
+        int, typer.Option(help="episodes per cell, split evenly among the seeds")
+    ] = 20,
+    scenarios: Annotated[
+        list[str] | None, typer.Option(help="scenarios (default: every bundled one)")
+    ] = None,
+    heldout: Annotated[
+        str, typer.Option(help="folder of held-out formations (*.toml); 'none' for none")
+    ] = "docs/heldout",
+    jobs: Annotated[int, typer.Option(help="benchmark worker processes")] = 1,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
+    ] = False,
+    progress: ProgressOpt = True,
+) -> None:
+    """PPO, residual PPO, PPO-penalty and PPO-Lagrangian (with and without the shield), each
+    trained on the generalist distribution for the same steps and seeds (trials resumed, never
+    retrained), benchmarked with nominal, cbf and the generalist: learned.md in --out."""
+    from train.learned import METHODS, LearnedSpec, run_learned
+
+    if jobs < 1:
+        _fail(f"--jobs: expected >= 1, got {jobs}")
+    _check_out(out)
+    spec = LearnedSpec(
+        methods=tuple(methods) if methods else tuple(METHODS),
+        seeds=tuple(seeds) if seeds else (0, 1, 2, 3, 4),
+        timesteps=timesteps, episodes=episodes, scenarios=tuple(scenarios or ()),
+        heldout=None if heldout == "none" else heldout,
+    )  # fmt: skip
+    run_learned(spec, runs, out, jobs, resume, progress, log=_note)
+    typer.echo(f"wrote {out}/learned.md, learned.json and the benchmark's results")
 
 
 @_command()

@@ -180,12 +180,22 @@ _SHORT = {
 
 
 def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = False) -> None:
-    """Load the model once (validating its files) and check it fits every scenario's
-    observation and action spaces."""
-    from train.policy import ModelError, load_model
+    """Load the model (each of a seed group's) once, validating its files; check a group's
+    models share their spaces and that they fit every scenario's observation and action."""
+    from train.policy import ModelError, load_model, model_shapes
     from visform_env.core import FormationCore
 
-    model, *_ = load_model(choice.base, trust)
+    paths = [m for m, _ in choice.members] or [choice.base]
+    shapes = [model_shapes(p) for p in paths]  # read, not unpickled: compared first
+    for path, shape in zip(paths[1:], shapes[1:], strict=True):
+        if shape != shapes[0]:
+            raise ModelError(
+                f"seed group {choice.name!r}: {paths[0]!r} has observation space {shapes[0][0]} "
+                f"/ action space {shapes[0][1]} but {path!r} has observation space {shape[0]} / "
+                f"action space {shape[1]}; a group's models must share their spaces"
+            )
+    for path in paths:  # each verified and loaded once
+        model, *_ = load_model(path, trust)
     obs_shape = getattr(model.observation_space, "shape", None)
     act_shape = getattr(model.action_space, "shape", None)
     for label, cfg in configs.items():
@@ -227,6 +237,8 @@ class Job:
     digest: str
     seeds: tuple[int, ...]
     cost: float
+    #: a seed group's models ``(path, sha256)``: each runs an equal consecutive share of seeds
+    members: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass
@@ -370,6 +382,13 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
             )
     if not policies:
         raise BenchmarkError("no policy to benchmark: " + "; ".join(notes))
+    for p in [*policies, *sweep_policies]:
+        if p.kind == "group" and len(seeds) % len(p.members):
+            raise BenchmarkError(
+                f"policy {p.name!r}: a seed group of {len(p.members)} models runs an equal "
+                f"share of the episodes each; {len(seeds)} episodes is not a multiple of "
+                f"{len(p.members)}"
+            )
 
     # sweep configurations (bad values fail here, before any work)
     sweep_configs: dict[tuple[str, Any], Any] = {}
@@ -379,7 +398,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
 
     # models: load each once and check it against every scenario it will run on
     for p in {q.name: q for q in [*policies, *sweep_policies]}.values():
-        if p.kind == "model":
+        if p.kind in ("model", "group"):
             on = {s: configs[s] for s in scenarios} if p.name in names else {}
             if p in sweep_policies:
                 on.update(
@@ -428,6 +447,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
                 p.digest,
                 tuple(seeds),
                 cost,
+                p.members,
             )
 
     for s in scenarios:
@@ -451,8 +471,8 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
         "sweeps": [{"name": s.name, "field": s.field, "values": list(s.values)} for s in sweeps],
         "metrics": list(METRICS),
         "scenario_digests": {k: _hash(c.to_dict()) for k, c in configs.items()},
-        "models": {n: p.digest for n, p in every.items() if p.kind == "model"},
-        "trained_on": {n: p.trained_on for n, p in every.items() if p.kind == "model"},
+        "models": {n: p.digest for n, p in every.items() if p.kind in ("model", "group")},
+        "trained_on": {n: p.trained_on for n, p in every.items() if p.kind in ("model", "group")},
         "skipped": [n.split(":", 1)[0] for n in notes if ": unavailable" in n],
         "cells": len(cells),
     }

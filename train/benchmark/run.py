@@ -101,7 +101,7 @@ def _init_worker(parent: int | None = None) -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
-@lru_cache(maxsize=4)
+@lru_cache(maxsize=8)
 def _learned_factory(path: str, digest: str) -> Callable:
     if _IN_WORKER:
         import torch
@@ -120,7 +120,8 @@ def _learned_factory(path: str, digest: str) -> Callable:
 
 
 def run_job(job: Job) -> dict[str, Any]:
-    """One rollout of ``job.seeds``: per-episode metrics (the worker's entry point)."""
+    """One rollout of ``job.seeds``: per-episode metrics (the worker's entry point). A seed
+    group's models each run an equal consecutive share of the seeds; the episodes pooled."""
     from baselines.registry import resolve_policy
     from baselines.rollout import episode_metrics, rollout
 
@@ -128,16 +129,23 @@ def run_job(job: Job) -> dict[str, Any]:
     if job.field:
         cfg = load_scenario(cfg, {job.field: job.value})
     if job.kind == "scripted":
-        factory, shielded, _ = resolve_policy(job.base, job.shield, 0)
+        parts = [(resolve_policy(job.base, job.shield, 0)[:2], job.seeds)]
     else:
-        factory, shielded = _learned_factory(job.base, job.digest), job.shield
-    rec = rollout(cfg, factory, list(job.seeds), shield=shielded)
-    episodes = []
-    for b, seed in enumerate(job.seeds):
-        m = episode_metrics(rec, b)
-        m["formation_reached"] = float(math.isfinite(m["time_to_formation"]))
-        episodes.append({"seed": seed, "steps": m["steps"], **{k: m[k] for k in METRICS}})
-    return {"episodes": episodes, "wall_time": rec.wall_time}
+        models = job.members or ((job.base, job.digest),)
+        share = len(job.seeds) // len(models)
+        parts = [
+            ((_learned_factory(path, digest), job.shield), job.seeds[i * share : (i + 1) * share])
+            for i, (path, digest) in enumerate(models)
+        ]
+    episodes, wall = [], 0.0
+    for (factory, shielded), seeds in parts:
+        rec = rollout(cfg, factory, list(seeds), shield=shielded)
+        wall += rec.wall_time
+        for b, seed in enumerate(seeds):
+            m = episode_metrics(rec, b)
+            m["formation_reached"] = float(math.isfinite(m["time_to_formation"]))
+            episodes.append({"seed": seed, "steps": m["steps"], **{k: m[k] for k in METRICS}})
+    return {"episodes": episodes, "wall_time": wall}
 
 
 def _execute(

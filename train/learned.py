@@ -1,0 +1,298 @@
+"""`visform learned`: the learned-policy table (issue 14): PPO, residual PPO and the safe-RL
+baselines, each trained for the same steps on the same scenario distribution over several
+seeds, then benchmarked with the scripted and shipped policies on every scenario.
+
+No machinery of its own: each method is one ``train.sweep`` (``METHODS``: the fields it sets,
+one grid axis each, on one shared base ``TrainConfig``), trained into ``runs/<method>/``
+(resumed: a finished trial is never retrained); each method's sweep folder is then one *seed
+group* policy of ``train.benchmark`` (its models split a cell's episode seeds into equal
+shares, so ``E`` episodes over ``S`` seeds are ``E/S`` per seed, pooled, on the same seeds as
+every other policy). The outputs are the benchmark's (``results.csv``, ``results.md``,
+``cells/``...) plus ``learned.md`` / ``learned.json``: the training cost rate of every seed
+(from each run's ``summary.json``), the table by scenario, and the issue's target checked.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from train.stats import mean_ci
+from visform_env.io import write_json, write_text
+
+
+class LearnedError(ValueError):
+    """A learned-policy table that cannot run as asked (unknown method, bad counts)."""
+
+
+@dataclass(frozen=True)
+class Method:
+    label: str
+    grid: tuple[str, ...]  # TrainConfig fields, one single-valued sweep axis each
+    shield: bool  # evaluated behind the shield (trained as its grid says)
+
+
+METHODS: dict[str, Method] = {
+    "ppo": Method("PPO", ("shield=false",), False),
+    "ppo_shield": Method("PPO + shield", ("shield=true",), True),
+    "residual_shield": Method("residual PPO + shield", ("policy=residual",), True),
+    "penalty": Method("PPO-penalty", ("method=penalty", "shield=false"), False),
+    "lagrangian": Method("PPO-Lagrangian", ("method=lagrangian", "shield=false"), False),
+    "lagrangian_shield": Method(
+        "PPO-Lagrangian + shield", ("method=lagrangian", "shield=true"), True
+    ),
+}
+#: The scripted and shipped policies the methods are set against, with their table labels.
+REFERENCES = {
+    "nominal": "nominal",
+    "cbf": "nominal + shield (cbf)",
+    "generalist": "generalist (shipped)",
+    "generalist+shield": "generalist + shield (shipped)",
+}
+#: The shipped generalist's recipe (train/models/README.md), shared by every method.
+HP = (
+    "groups=8",
+    "copies=2",
+    "batch_size=1408",
+    "learning_rate=1e-4",
+    "log_std_init=-1.5",
+    "eval_every=0",
+    "checkpoint_every=0",
+    "eval_episodes=4",
+)
+#: Table columns: (metric, heading).
+COLUMNS = (
+    ("final_formation_error", "final error (m)"),
+    ("rms_formation_error", "RMS error (m)"),
+    ("return", "return"),
+    ("episode_cost", "episode cost"),
+    ("intervention_rate", "interventions"),
+    ("violation_fraction", "out of view"),
+)
+
+
+@dataclass(frozen=True)
+class LearnedSpec:
+    methods: tuple[str, ...] = tuple(METHODS)
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    timesteps: int = 300_000
+    distribution: str = "visform_env/distributions/generalist.toml"
+    hp: tuple[str, ...] = HP
+    sets: tuple[str, ...] = ("initial.random=true",)
+    scenarios: tuple[str, ...] = ()  # () : every bundled scenario
+    heldout: str | None = "docs/heldout"  # a folder of held-out formations (*.toml)
+    episodes: int = 20
+    references: tuple[str, ...] = tuple(REFERENCES)
+
+    def __post_init__(self) -> None:
+        for name in ("methods", "seeds", "hp", "sets", "scenarios", "references"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise LearnedError(
+                f"methods: unknown {unknown or 'none given'}; valid: {', '.join(METHODS)}"
+            )
+        if len(set(self.methods)) != len(self.methods):
+            raise LearnedError(f"methods: one given twice in {list(self.methods)}")
+        if not self.seeds or self.episodes % len(self.seeds):
+            raise LearnedError(
+                f"episodes: {self.episodes} is not a multiple of the {len(self.seeds)} seeds "
+                "(every seed's model runs the same number of the episodes)"
+            )
+
+
+def _scenarios(spec: LearnedSpec) -> list[str]:
+    from visform_env.config import list_scenarios
+
+    out = list(spec.scenarios) or list(list_scenarios())
+    if spec.heldout is not None:
+        found = sorted(Path(spec.heldout).glob("*.toml"))
+        if not found:
+            raise LearnedError(f"heldout: no *.toml formation in {spec.heldout!r}")
+        out += [str(p) for p in found]
+    return out
+
+
+def sweep_specs(spec: LearnedSpec) -> dict[str, Any]:
+    """Each method's ``SweepSpec`` (validated: a bad field or value fails here)."""
+    from train.hparams import train_config_from
+    from train.sweep import SweepSpec
+
+    base = train_config_from(
+        None, scenario=spec.distribution, shield=True, timesteps=spec.timesteps,
+        sets=list(spec.sets), hp=spec.hp,
+    )  # fmt: skip
+    return {m: SweepSpec(METHODS[m].grid, spec.seeds, base) for m in spec.methods}
+
+
+def policy_names(spec: LearnedSpec, runs: Path) -> dict[str, str]:
+    """Benchmark policy name -> table label: references, then each method's seed group."""
+    names = {r: REFERENCES.get(r, r) for r in spec.references}
+    for m in spec.methods:
+        names[str(Path(runs) / m) + ("+shield" if METHODS[m].shield else "")] = METHODS[m].label
+    return names
+
+
+def training_record(runs: Path, method: str) -> dict[str, Any]:
+    """Per seed and pooled: steps, wall time, train cost and violation rates (``summary.json``
+    of each trial of the method's sweep)."""
+    import json
+
+    from train.registry import parse_policy
+
+    group = parse_policy(str(Path(runs) / method))
+    seeds = []
+    for path, _ in group.members:
+        folder = Path(path).parent
+        s = json.loads((folder / "summary.json").read_text())
+        c = json.loads((folder / "config.json").read_text())["train"]
+        seeds.append(
+            {
+                "seed": c["seed"],
+                "timesteps": s["num_timesteps"],
+                "wall_time_s": s["wall_time_s"],
+                "train_cost_rate": s["train_cost_rate"],
+                "train_violation_rate": s["train_violation_rate"],
+                "cost_multiplier": s.get("cost_multiplier", 0.0),
+            }
+        )
+    pooled = {
+        k: mean_ci([r[k] for r in seeds])
+        for k in ("train_cost_rate", "train_violation_rate", "wall_time_s", "cost_multiplier")
+    }
+    return {"method": method, "label": METHODS[method].label, "seeds": seeds, "pooled": pooled}
+
+
+def run_learned(
+    spec: LearnedSpec,
+    runs: Path,
+    out: Path,
+    jobs: int = 1,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Train what is missing, benchmark, write ``learned.md`` / ``learned.json`` in ``out``."""
+    from train.benchmark import BenchmarkSpec, run_benchmark
+    from train.sweep import run_sweep
+
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    sweeps = sweep_specs(spec)
+    scenarios = _scenarios(spec)
+    for m, sw in sweeps.items():  # resumed: a finished trial is never retrained
+        log(f"training {m} ({len(sw.seeds)} seeds x {spec.timesteps} steps) into {runs}/{m}")
+        run_sweep(sw, Path(runs) / m, resume=True, backend="local", progress=progress, log=log)
+    names = policy_names(spec, runs)
+    bench = BenchmarkSpec(
+        scenarios=tuple(scenarios), policies=tuple(names), episodes=spec.episodes,
+        sweeps=("none",), sets=spec.sets,
+    )  # fmt: skip
+    rows = run_benchmark(bench, out, jobs, resume, progress, log, plots=False)
+    training = {m: training_record(runs, m) for m in spec.methods}
+    result = {
+        "spec": {
+            "methods": list(spec.methods), "seeds": list(spec.seeds),
+            "timesteps": spec.timesteps, "distribution": spec.distribution,
+            "hp": list(spec.hp), "sets": list(spec.sets), "episodes": spec.episodes,
+        },
+        "training": training,
+        "labels": names,
+    }  # fmt: skip
+    write_json(Path(out) / "learned.json", result)
+    write_text(Path(out) / "learned.md", learned_markdown(result, rows))
+    return result
+
+
+def _f(x: float) -> str:
+    return "–" if x != x else f"{x:.3g}"
+
+
+def _ci(row: dict[str, Any], m: str) -> str:
+    return f"{_f(row[f'{m}_mean'])} [{_f(row[f'{m}_ci_low'])}, {_f(row[f'{m}_ci_high'])}]"
+
+
+def target_lines(rows: list[dict[str, Any]], labels: dict[str, str]) -> list[str]:
+    """Issue 14's target: generalist + shield at most cbf's final error on every scenario, RMS
+    lower, no step with a leader out of view; and the best policy per scenario."""
+    by = {(r["scenario"], r["policy"]): r for r in rows}
+    scen = list(dict.fromkeys(r["scenario"] for r in rows))
+    out = []
+    g, c = "generalist+shield", "cbf"
+    if all((s, g) in by and (s, c) in by for s in scen):
+        fin = [s for s in scen if by[s, g]["final_formation_error_mean"]
+               <= by[s, c]["final_formation_error_mean"]]  # fmt: skip
+        rms = [s for s in scen if by[s, g]["rms_formation_error_mean"]
+               < by[s, c]["rms_formation_error_mean"]]  # fmt: skip
+        view = sum(by[s, g]["violation_fraction_mean"] > 0 for s in scen)
+        met = len(fin) == len(rms) == len(scen) and view == 0
+        out.append(
+            f"- Target (generalist + shield: final error <= cbf's everywhere, RMS lower, never "
+            f"out of view): {'met' if met else 'not met'}. Final error at most cbf's on "
+            f"{len(fin)} of {len(scen)} scenarios ({', '.join(fin) or 'none'}); RMS lower on "
+            f"{len(rms)} ({', '.join(rms) or 'none'}); scenarios with out-of-view steps: {view}."
+        )
+    for s in scen:
+        cands = [r for r in rows if r["scenario"] == s]
+        best = min(cands, key=lambda r: r["final_formation_error_mean"])
+        safe = [r for r in cands if r["violation_fraction_mean"] == 0]
+        line = (
+            f"- {s}: lowest final error {labels[best['policy']]} "
+            f"({_ci(best, 'final_formation_error')} m)"
+        )
+        if safe:
+            bs = min(safe, key=lambda r: r["final_formation_error_mean"])
+            line += (
+                f"; lowest never out of view: {labels[bs['policy']]} "
+                f"({_f(bs['final_formation_error_mean'])} m)"
+            )
+        out.append(line + ".")
+    return out
+
+
+def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    labels, training, sp = result["labels"], result["training"], result["spec"]
+    lines = [
+        "# Learned policies",
+        "",
+        f"Every method trained on `{sp['distribution']}` for {sp['timesteps']} steps per seed, "
+        f"seeds {sp['seeds']} ({', '.join('--hp ' + h for h in sp['hp'])}); each seed's model "
+        f"runs {sp['episodes'] // len(sp['seeds'])} of the {sp['episodes']} episodes of a cell "
+        "(pooled). Mean and 95% interval; training figures over the seeds.",
+        "",
+        "## Training",
+        "",
+        "| method | train cost rate | train violation rate | final lambda | wall time/seed (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for t in training.values():
+        p = t["pooled"]
+        cells = [f"{_f(v[0])} [{_f(v[1])}, {_f(v[2])}]" for v in (
+            p["train_cost_rate"], p["train_violation_rate"], p["cost_multiplier"],
+            p["wall_time_s"])]  # fmt: skip
+        lines.append(f"| {t['label']} | " + " | ".join(cells) + " |")
+    policies = list(labels)
+    train_rate = {
+        n: training[m]["pooled"]["train_cost_rate"][0]
+        for n in policies for m in training if labels[n] == training[m]["label"]
+    }  # fmt: skip
+    scen = list(dict.fromkeys(r["scenario"] for r in rows))
+    by = {(r["scenario"], r["policy"]): r for r in rows}
+    lines += ["", "## Final / RMS formation error (m), means", ""]
+    lines += ["| scenario | " + " | ".join(labels[p] for p in policies) + " |"]
+    lines += ["|---" * (len(policies) + 1) + "|"]
+    for s in scen:
+        lines.append(f"| {s} | " + " | ".join(
+            f"{_f(by[s, p]['final_formation_error_mean'])} / "
+            f"{_f(by[s, p]['rms_formation_error_mean'])}" for p in policies) + " |")  # fmt: skip
+    lines += ["", "## Findings", "", *target_lines(rows, labels), "", "## Every column", ""]
+    head = ["scenario", "policy", *(h for _, h in COLUMNS), "train cost rate"]
+    lines += ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    for s in scen:
+        for p in policies:
+            r = by[s, p]
+            vals = [_ci(r, m) for m, _ in COLUMNS] + [_f(train_rate.get(p, float("nan")))]
+            lines.append(f"| {s} | {labels[p]} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
