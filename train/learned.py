@@ -71,6 +71,7 @@ COLUMNS = (
     ("episode_cost", "episode cost"),
     ("intervention_rate", "interventions"),
     ("violation_fraction", "out of view"),
+    ("collisions", "collisions"),
 )
 
 
@@ -215,13 +216,15 @@ def _ci(row: dict[str, Any], m: str) -> str:
 
 
 def target_lines(rows: list[dict[str, Any]], labels: dict[str, str]) -> list[str]:
-    """Issue 14's target: generalist + shield at most cbf's final error on every scenario, RMS
-    lower, no step with a leader out of view; and the best policy per scenario."""
+    """Issue 14's target, for every shielded policy but cbf: final error at most cbf's on every
+    scenario, RMS lower, no step with a leader out of view; the unshielded policies' view
+    keeping; the best policy per scenario."""
     by = {(r["scenario"], r["policy"]): r for r in rows}
     scen = list(dict.fromkeys(r["scenario"] for r in rows))
     out = []
-    g, c = "generalist+shield", "cbf"
-    if all((s, g) in by and (s, c) in by for s in scen):
+    c = "cbf"
+    shielded = [p for p in labels if p != c and any(r["shield"] for r in rows if r["policy"] == p)]
+    for g in shielded if all((s, c) in by for s in scen) else ():
         fin = [s for s in scen if by[s, g]["final_formation_error_mean"]
                <= by[s, c]["final_formation_error_mean"]]  # fmt: skip
         rms = [s for s in scen if by[s, g]["rms_formation_error_mean"]
@@ -229,11 +232,20 @@ def target_lines(rows: list[dict[str, Any]], labels: dict[str, str]) -> list[str
         view = sum(by[s, g]["violation_fraction_mean"] > 0 for s in scen)
         met = len(fin) == len(rms) == len(scen) and view == 0
         out.append(
-            f"- Target (generalist + shield: final error <= cbf's everywhere, RMS lower, never "
-            f"out of view): {'met' if met else 'not met'}. Final error at most cbf's on "
+            f"- Target for {labels[g]} (final error <= cbf's everywhere, RMS lower, never out "
+            f"of view): {'met' if met else 'not met'}. Final error at most cbf's on "
             f"{len(fin)} of {len(scen)} scenarios ({', '.join(fin) or 'none'}); RMS lower on "
             f"{len(rms)} ({', '.join(rms) or 'none'}); scenarios with out-of-view steps: {view}."
         )
+    for p in labels:
+        mine = [r for r in rows if r["policy"] == p]
+        if mine and not any(r["shield"] for r in mine):
+            v = sum(r["violation_fraction_mean"] for r in mine) / len(mine)
+            e = sum(r["episode_cost_mean"] for r in mine) / len(mine)
+            out.append(
+                f"- {labels[p]} (no shield): out of view in {_f(v)} of the steps and episode "
+                f"cost {_f(e)}, means over the {len(mine)} scenarios."
+            )
     for s in scen:
         cands = [r for r in rows if r["scenario"] == s]
         best = min(cands, key=lambda r: r["final_formation_error_mean"])
@@ -264,7 +276,7 @@ def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         "",
         "## Training",
         "",
-        "| method | train cost rate | train violation rate | final lambda | wall time/seed (s) |",
+        "| method | train cost rate | train violation rate | cost weight (final λ) | wall s/seed |",
         "|---|---|---|---|---|",
     ]
     for t in training.values():
