@@ -5,8 +5,8 @@ The spec (``BenchmarkSpec``: scenarios, policies, seeds, sweeps), the camera and
 sweep, value)`` each, keyed by a hash of what it computes) and the distinct rollouts (``Job``)
 behind them. Policy names go through ``train.registry``, the one grammar the CLI also uses.
 
-(A little over 400 lines: ``plan_benchmark`` is one validation pass of ~170 lines, every check
-before any work, that reads best whole, beside the spec types it validates.)
+(Near 500 lines: ``plan_benchmark`` is one validation pass of ~180 lines, every check before
+any work, that reads best whole, beside the spec types and the model checks it uses.)
 """
 
 from __future__ import annotations
