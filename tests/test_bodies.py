@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 import visform_env as ve
-from visform_env.bodies import first_overlap, pair_gaps, robot_gaps, separation_metrics
+from visform_env.bodies import (
+    first_overlap,
+    follower_separation,
+    pair_gaps,
+    robot_gaps,
+    separation_metrics,
+)
 from visform_env.config import ConfigError, load_scenario
 
 
@@ -23,6 +29,19 @@ def test_gaps_against_the_definition():
             assert gaps[b, k] == pytest.approx(want)
             assert full[b, i, j] == pytest.approx(want) and full[b, j, i] == pytest.approx(want)
         assert np.all(np.isinf(np.diagonal(full[b])))
+
+
+@pytest.mark.parametrize("batch", [1, 3, 300])  # 300: the parallel twin (jit.PARALLEL_MIN)
+def test_follower_separation_matches_the_gap_matrix(batch):
+    rng = np.random.default_rng(batch)
+    poses, radius = rng.uniform(0, 2, size=(batch, 6, 3)), rng.uniform(0.1, 0.4, size=6)
+    followers = np.array([1, 2, 4, 5])
+    gaps = robot_gaps(poses, radius)[:, followers]
+    least, hits = follower_separation(poses, radius, followers)
+    assert least.shape == hits.shape == (batch, 4) and hits.dtype == np.int64
+    np.testing.assert_array_equal(least, gaps.min(axis=-1))
+    np.testing.assert_array_equal(hits, np.count_nonzero(gaps < 0.0, axis=-1))
+    assert hits.sum() > 0  # the draw has overlapping bodies, so the count is exercised
 
 
 def test_separation_metrics_count_pair_steps():

@@ -13,7 +13,17 @@ barrier's safety margin, ``[collision]``, ``safety.collision``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from visform_env.jit import chunk_count, chunked, njit, prange
+
+
+@njit
+def gap_point(xi: float, yi: float, xj: float, yj: float, ri: float, rj: float) -> float:
+    """``g_ij = ||p_i - p_j|| - r_i - r_j`` (m) of one pair (the module's relation)."""
+    return math.hypot(xi - xj, yi - yj) - ri - rj
 
 
 def pair_index(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -55,6 +65,39 @@ def first_overlap(pos_world: np.ndarray, radius: np.ndarray,
     i, j = pair_index(np.asarray(pos_world).shape[-2])
     k = int(bad[0])
     return int(i[k]), int(j[k]), float(gaps[k])
+
+
+def follower_separation(poses: np.ndarray, radius: np.ndarray,
+                        followers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Each follower's least gap to any other robot ``(B, F)`` (m; ``inf`` alone) and how many
+    robots its body overlaps ``(B, F)`` int64, from poses ``(B, R, 3)``: the env's per-step
+    body metrics, one compiled pass (``robot_gaps`` would build ``(B, R, R)`` arrays every step:
+    18 ms a step at B = 4096 with 10 robots, against the shielded step's ~40 ms)."""
+    poses = np.ascontiguousarray(poses, dtype=np.float64)
+    followers = np.ascontiguousarray(followers, dtype=np.int64)
+    B = poses.shape[0]
+    gap_min = np.empty((B, followers.shape[0]))
+    overlaps = np.empty((B, followers.shape[0]), dtype=np.int64)
+    _separation_kernel(poses, np.ascontiguousarray(radius, dtype=np.float64), followers,
+                       gap_min, overlaps, chunk_count(B))  # fmt: skip
+    return gap_min, overlaps
+
+
+@chunked
+def _separation_kernel(poses, radius, followers, gap_min, overlaps, nchunks):
+    B, R = poses.shape[0], poses.shape[1]
+    for chunk in prange(nchunks):
+        for b in range(chunk * B // nchunks, (chunk + 1) * B // nchunks):
+            for f in range(followers.shape[0]):
+                i = followers[f]
+                least, hits = np.inf, 0
+                for j in range(R):
+                    if j != i:
+                        g = gap_point(poses[b, i, 0], poses[b, i, 1], poses[b, j, 0],
+                                      poses[b, j, 1], radius[i], radius[j])  # fmt: skip
+                        least = min(least, g)
+                        hits += g < 0.0
+                gap_min[b, f], overlaps[b, f] = least, hits
 
 
 def separation_metrics(poses: np.ndarray, radius: np.ndarray, margin: float) -> dict[str, float]:

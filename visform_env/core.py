@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from visform_env.bodies import first_overlap, robot_gaps
+from visform_env.bodies import first_overlap, follower_separation
 from visform_env.camera import (
     in_image,
     in_image_point,
@@ -355,8 +355,7 @@ class FormationCore(DrivenMixin):
     def separation(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
         """Each follower's least body gap to any other robot ``(B, F)`` (m, < 0: overlapping;
         ``visform_env.bodies``) and how many robots its body overlaps ``(B, F)`` int64."""
-        gaps = robot_gaps(state.poses, self.radius)[:, self.followers]  # (B, F, R)
-        return gaps.min(axis=-1), np.count_nonzero(gaps < 0.0, axis=-1)
+        return follower_separation(state.poses, self.radius, self.followers)
 
     def ground_truth(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
         """True ``rel_body`` ``(B, F, 2, 2)`` and each leader's world velocity in F_i (the
