@@ -74,9 +74,14 @@ def continuous_row_point(x, y, wx, wy, a_m, a_n, hf, a, b, k, gamma, margin):
 
 @njit
 def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> float:
-    """Lower bound on ``h(r_{k+1})``: ``eps + (1 - gamma dt)(h - eps)``, gamma dt capped at 1."""
+    """Lower bound on ``h(r_{k+1})``: ``max(0, eps + (1 - gamma dt)(h - eps))``, gamma dt capped
+    at 1. From ``h >= 0`` the discrete condition alone keeps ``h(r_{k+1}) >= 0``; from a leader
+    already outside (``h < -eps gamma dt / (1 - gamma dt)``: a relaxed step before, a leader
+    reacquired beyond the border) it would let ``h`` stay negative on a step the QP solves,
+    which the shield's promise (h >= 0 after every feasible step with a row, ``safety.filter``)
+    forbids: the bound is then 0, and a step that cannot reach it is RELAXED (issue 17)."""
     lam = max(0.0, 1.0 - gamma * dt)
-    return margin + lam * (h - margin)
+    return max(0.0, margin + lam * (h - margin))
 
 
 @njit(inline="always")
@@ -235,9 +240,9 @@ def continuous_row(
 
 
 def discrete_target(h: np.ndarray, gamma: float, dt: float, margin: float) -> np.ndarray:
-    """Lower bound on ``h(r_{k+1})``: ``eps + (1 - gamma dt)(h - eps)``, gamma dt capped at 1."""
+    """``discrete_target_point`` over arrays: ``max(0, eps + (1 - gamma dt)(h - eps))``."""
     lam = max(0.0, 1.0 - gamma * dt)
-    return margin + lam * (np.asarray(h, dtype=np.float64) - margin)
+    return np.maximum(0.0, margin + lam * (np.asarray(h, dtype=np.float64) - margin))
 
 
 def discrete_row(

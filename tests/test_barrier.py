@@ -337,6 +337,11 @@ def test_discrete_target():
     # gamma dt >= 1: the target is the margin itself
     assert discrete_target(np.array(0.8), 50.0, 0.05, 0.1) == pytest.approx(0.1)
     assert discrete_target(np.array(0.1), 2.0, 0.05, 0.1) == pytest.approx(0.1)
+    # from h < 0 the promise h >= 0 after the step still binds: the target is 0 (issue 17),
+    # and the recovery bound only where it is higher, just below h = 0
+    assert discrete_target(np.array(-0.3), 2.0, 0.05, 0.1) == 0.0
+    h0 = -0.1 * 0.1 / 0.9  # where eps + (1 - gamma dt)(h - eps) = 0
+    assert discrete_target(np.array(h0 + 1e-3), 2.0, 0.05, 0.1) == pytest.approx(0.9e-3)
 
 
 def h_next(r, w, u, dt, intr, k):
