@@ -63,6 +63,27 @@ allows (``filter_kernels._innovation_allowance``: ``e`` over the gap through the
 Jacobian, 4 standard deviations of the pixel noise through the two-frame prediction, the focal
 error's share) the follower-step is flagged ``assumption_violated``: the guarantee did not apply.
 
+A following leader's bound is checked on the step itself (issue 17). The innovation sees a
+leader's unpredicted motion one frame late, and not at all when that motion takes the leader
+out of the image, which is when it matters (``dense10``: a PPO-driven follower reversed from
+1.1 to -1.5 m/s in one step, 53 m/s^2, and the follower behind it lost it on a step reported
+optimal and within the contract). In sampled positions the assumption reads: the second
+difference ``|p_{k+1} - 2 p_k + p_{k-1}|`` of the leader's position is at most ``a dt^2``
+(``|acceleration| <= a`` implies it; summed over the prediction it gives exactly the ``e``
+above, before the factor 1.5). The shield applies every follower's input itself, so it knows
+this step's second difference of each following leader exactly, from that leader's input now
+and its last one (``filter_kernels.second_difference_point``, eq. 1). A row with a known
+velocity whose prediction spans a frame where the bound was exceeded (from the velocity's
+frame pair, ``delay + vel_age`` frames back, to this step) flags the follower-step
+``assumption_violated``, on the step whose guarantee it voids.
+
+A step that starts with a leader outside the safe set (``h < -eps gamma dt / (1 - gamma dt)``,
+after a relaxed step or a leader reacquired beyond the border) cannot promise ``h >= 0`` from
+the discrete condition as written, which then only asks ``h`` to recover at the rate
+``gamma``: its bound is ``max(0, .)`` (``safety.barrier.discrete_target_point``), so such a
+step either brings ``h`` back to 0 or is RELAXED (issue 17: a coasting step after a relaxed
+one, reported feasible, ended with ``h = -0.07``).
+
 Extra rows (``filter(..., extra=(A, b, active))``; the shields' ``extra_rows``): any other
 linear constraint on a follower's input, ``A u >= b`` (issue 17's collision rows), joins the
 leaders' rows in every QP of the step, fixed over the linearisations and softened with them when
@@ -110,6 +131,7 @@ from safety.filter_kernels import (  # noqa: F401  (constants re-exported: the f
     SAFETY_FACTOR,
     _condition_many,
     _filter_kernel,
+    _following_leaders_many,
     _linearise_many,
     _post_many,
     _pre_many,
@@ -204,6 +226,13 @@ class SafetyFilter:
         self._speed = np.ascontiguousarray(np.broadcast_to(
             np.where(follows, max(abs(self.lb[0]), abs(self.ub[0])), contract.leader_speed),
             self.batch_shape[:-1] + accel.shape)).reshape(n, 2)  # fmt: skip
+        # each slot's leader as a follower index of the same copy (-1: the scripted leader or
+        # no leader) and the frames since it last broke its acceleration bound (docstring)
+        index = {robot: k for k, robot in enumerate(f.followers)}
+        self._lead = np.array([[index.get(int(f.slot_leaders[i, s]), -1) if follows[i, s] else -1
+                                for s in range(2)] for i in range(len(f.followers))],
+                              np.intp).reshape(-1, 2)  # fmt: skip
+        self._break_age = np.full((n, 2), np.inf)
         self._chunks = chunk_count(n)
         # a miss of the exact condition below ftol (the linearisation's curvature error) is
         # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
@@ -236,15 +265,20 @@ class SafetyFilter:
             np.empty((n, 2)),  # u_nom: the proposal the QP starts from (recovery applied)
         )
 
-    _CONTRACT_STATE = ("_bearing", "_bearing_known", "_prev_age", "_vel_age", "_prev_u")
+    _CONTRACT_STATE = ("_bearing", "_bearing_known", "_prev_age", "_vel_age", "_prev_u",
+                       "_break_age")
 
     def contract_state(self) -> dict[str, np.ndarray]:
         """A copy of what the filter keeps between steps besides its tracker: the leaders' last
-        bearings (recovery), the ages and last input (unseen displacement, innovations)."""
+        bearings (recovery), the ages and last input (unseen displacement, innovations), the
+        frames since each following leader broke its bound."""
         return {k: getattr(self, k).copy() for k in self._CONTRACT_STATE}
 
     def set_contract_state(self, state: dict[str, np.ndarray]) -> None:
         for k in self._CONTRACT_STATE:
+            if k == "_break_age" and k not in state:  # a snapshot from before the check
+                self._break_age = np.full((self._n, 2), np.inf)
+                continue
             setattr(self, k, np.array(state[k], copy=True))
 
     def reset(self, mask: np.ndarray | None = None) -> None:
@@ -260,6 +294,7 @@ class SafetyFilter:
         self._prev_age[m] = np.inf
         self._vel_age[m] = np.inf
         self._prev_u[m] = 0.0
+        self._break_age[m] = np.inf
 
     def filter(
         self,
@@ -301,6 +336,14 @@ class SafetyFilter:
         res = self._filter(obs, action, truth, visible, extra)
         if bad is not None:
             self._brake(res, bad, proposed)
+        if self.options.observe == "camera" and self._lead.max() >= 0:
+            n = self._n
+            _following_leaders_many(
+                res.u_safe.reshape(n, 2), self._frame[3], self._lead, self.batch_shape[-1],
+                self._accel, self.model.dt, float(self.contract.delay_frames), self._vel_age,
+                res.rows.reshape(n, 2), res.velocity_valid.reshape(n, 2), self._break_age,
+                res.assumption_violated.reshape(n),
+            )  # fmt: skip
         return res
 
     def _checked(self, obs, action, truth, visible):

@@ -492,3 +492,47 @@ def _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, sl
         if prm[P_DISCRETE] != 0.0:
             s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
         _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, s_i, delta, action, h_pred)
+
+
+# ----------------------------------------------------------------------------- following leaders
+# The contract bounds a following leader's acceleration (``shield.follower_leader_accel``),
+# which no camera predicts; the shield applies that leader's input itself, so it checks the
+# bound on the step it concerns (``safety.filter``, "A following leader's bound").
+
+
+@njit(inline="always")
+def second_difference_point(v, omega, v_prev, omega_prev, dt):
+    """``|p_{k+1} - 2 p_k + p_{k-1}|`` (m) of a unicycle's position that moved with
+    ``(v_prev, omega_prev)`` over the last step and moves with ``(v, omega)`` over this one
+    (eq. 1 exactly: each displacement is ``step_terms``' chord, the last one turned into this
+    step's start frame by ``-omega_prev dt``)."""
+    T, Tp = step_terms(v, omega, dt), step_terms(v_prev, omega_prev, dt)
+    px = Tp.cos_phi * Tp.dx + Tp.sin_phi * Tp.dy
+    py = -Tp.sin_phi * Tp.dx + Tp.cos_phi * Tp.dy
+    return math.hypot(T.dx - px, T.dy - py)
+
+
+@njit
+def _following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_age, rows,
+                            vvalid, break_age, violated):  # fmt: skip
+    """For every follower ``i`` and slot ``s`` whose leader is the follower ``lead[i % F, s]``
+    of the same copy: that leader's second difference this step (its input ``u`` now, its
+    ``u_last`` before) against the contract's ``accel dt^2``; ``break_age`` counts the frames
+    since it was last exceeded. A row with a known velocity whose prediction spans such a frame
+    (``break_age <= delay + vel_age``: from the velocity's frame pair to the step's end) flags
+    the follower-step ``violated``: the guarantee's derivation does not apply to it."""
+    for i in range(u.shape[0]):
+        base = (i // n_followers) * n_followers
+        for s in range(2):
+            j = lead[i % n_followers, s]
+            if j < 0:
+                continue
+            L = base + j
+            d = second_difference_point(u[L, 0], u[L, 1], u_last[L, 0], u_last[L, 1], dt)
+            bound = accel[i, s] * dt * dt
+            if not d <= bound * (1.0 + 1e-6) + 1e-12:  # NaN counts as exceeded
+                break_age[i, s] = 0.0
+            else:
+                break_age[i, s] += 1.0
+            if rows[i, s] and vvalid[i, s] and break_age[i, s] <= delay + vel_age[i, s]:
+                violated[i] = True
