@@ -92,3 +92,40 @@ def test_guarantee_on_a_small_seeded_grid(scenario):
     cfg = load_scenario(scenario, {"episode.max_cycles": 150})
     rec = rollout(cfg, resolve_policy("random", True, 0)[0], [101, 102, 103], shield=True)
     assert sum(int(contract_violations(rec, b).sum()) for b in range(3)) == 0
+
+
+def run_triangle(r2_action):
+    """paper_triangle behind the shield, R2 driven by ``r2_action(k)``, R3 idle: R3's flags,
+    its row to R2 with a known velocity, and R2's true second differences (m), per step."""
+    cfg = load_scenario("paper_triangle", {"episode.max_cycles": 120})
+    f = cfg.formation_graph
+    r2 = f.followers[0]
+    slot = int(np.flatnonzero(f.slot_leaders[1] == r2)[0])
+    env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))
+    env.reset(seed=0)
+    pos, flagged, row = [env.unwrapped.state.poses[0, r2, :2].copy()], [], []
+    for k in range(120):
+        action = np.zeros((1, 2, 2))
+        action[0, 0] = r2_action(k)
+        *_, info = env.step(action)
+        res = info["shield"]
+        pos.append(env.unwrapped.state.poses[0, r2, :2].copy())
+        flagged.append(bool(res.assumption_violated[0, 1]))
+        row.append(bool(res.rows[0, 1, slot] and res.velocity_valid[0, 1, slot]))
+    p = np.array(pos)
+    second = np.r_[np.nan, np.hypot(*(p[2:] - 2 * p[1:-1] + p[:-2]).T)]  # at steps 1..
+    bound = cfg.shield.follower_leader_accel * cfg.episode.dt**2
+    return np.array(flagged), np.array(row), second, bound
+
+
+def test_following_leader_check_flags_its_jumps_and_no_smooth_motion():
+    # R2 reverses every 10 steps (2.4 m/s in one step): R3's step is flagged wherever R2's true
+    # second difference exceeds the contract's bound while R3 has a row to it
+    flagged, row, second, bound = run_triangle(lambda k: (0.8 if (k // 10) % 2 else -0.8, 0.0))
+    jumps = (second > 1.01 * bound) & row
+    assert jumps.sum() >= 5
+    assert flagged[jumps].all()
+    # R2 at a constant input: no flag at all (the innovation check agrees)
+    flagged, row, second, bound = run_triangle(lambda k: (0.3, 0.1))
+    assert row[20:].all() and not flagged[20:].any()
+    assert np.nanmax(second[20:]) < bound
