@@ -162,7 +162,7 @@ class FilterResult:
     coasting: np.ndarray  # (..., 2) a row from dead reckoning: the leader missed this frame
     lost: np.ndarray  # (..., 2) a leader that should be tracked gave no row
     innovation: np.ndarray  # (..., 2) |predicted - observed pixel| (px; NaN: no prediction)
-    assumption_violated: np.ndarray  # (...,) an innovation beyond what [contract] allows
+    assumption_violated: np.ndarray  # (...,) outside [contract]: an innovation, a leader's jump
     active: np.ndarray  # (...,) where the shield acted (``shield_active``)
     action_nominal: np.ndarray  # (..., 2) float32: u_nominal as a normalised action
 
@@ -313,7 +313,8 @@ class SafetyFilter:
         follower the inputs before and after (physical units), the correction, the QP status,
         the slack, which leaders gave a row, and the barrier believed now and predicted after
         the step; which rows coast and which leaders are lost (``QPStatus.COASTING`` /
-        ``LOST``), the innovations and whether one left the contract (``assumption_violated``).
+        ``LOST``), the innovations and whether the step left the contract (``assumption_violated``:
+        an innovation beyond it, or a following leader beyond its acceleration bound).
         Each call advances the leader tracks by one frame, so call it once per env
         step, in order, and ``reset`` where the env resets. ``truth`` and ``visible`` are for
         ``observe = "ground_truth"`` only (see the class docstring). Both shield wrappers

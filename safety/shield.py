@@ -29,7 +29,8 @@ env's ``leaders`` order:
 - ``barrier_estimate`` float64 ``(n,)``: h as the follower believes it (0 without a row) [zeros];
 - ``barrier_predicted`` float64 ``(n,)``: h predicted after the step (0 without a row) [zeros];
 - ``leaders_coasting``, ``leaders_lost`` int: how many leaders coast / are lost [0];
-- ``assumption_violated`` int: 1 when an innovation left ``[contract]``, so the shield's
+- ``assumption_violated`` int: 1 when an innovation left ``[contract]`` or a leader that is
+  itself a follower broke its acceleration bound on the step, so the shield's
   guarantee did not apply to the step [0].
 
 Extra rows (both wrappers; ``SafetyFilter.filter``'s ``extra``): ``extra_rows``, given at
