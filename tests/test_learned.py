@@ -110,3 +110,26 @@ def test_a_sweep_plans_on_a_distribution_and_names_a_bad_field(tmp_path):
     assert sets == ["noise.pixel_std=0", "noise.pixel_std=1"]
     with pytest.raises(SweepError, match="noise.bogus: unknown field"):
         plan_sweep(SweepSpec(("noise.bogus=1",), (0,), base), tmp_path)
+
+
+def test_ablation_counts_the_scenarios_each_side_wins():
+    from train.learned import ABLATIONS, ablation_lines
+
+    assert all(a in METHODS and b in METHODS for a, b in ABLATIONS.items())
+
+    def row(s, p, final, rms):
+        r = {"scenario": s, "policy": p}
+        for m, v in (("final_formation_error", final), ("rms_formation_error", rms)):
+            r.update({f"{m}_mean": v, f"{m}_ci_low": v - 0.1, f"{m}_ci_high": v + 0.1})
+        return r
+
+    rows = [row("s1", "a", 1.0, 0.5), row("s1", "b", 0.5, 0.6), row("s2", "a", 1.0, 0.5),
+            row("s2", "b", 2.0, 0.4), row("s3", "a", 1.0, 1.0), row("s3", "b", 0.9, 0.9),
+            row("s4", "a", 1.0, 1.0)]  # fmt: skip  (s4: no row of b, left out)
+    lines = ablation_lines(rows, "a", "b", "without", "with")
+    assert [ln.split(" | ")[0] for ln in lines[2:5]] == ["| s1", "| s2", "| s3"]
+    assert lines[2].endswith("| with / without |") and lines[3].endswith("| without / with |")
+    assert lines[-1] == (
+        "- Lower final error: with on 2 of 3 scenarios, without on 1; lower RMS error: with on "
+        "2, without on 1 (means; a tie counts for without)."
+    )

@@ -18,7 +18,8 @@ from visform_env.distribution import ScenarioDistribution, is_distribution, load
 #: Largest seed: numpy's legacy global seeding (which stable-baselines3 calls) takes 32 bits.
 MAX_SEED = 2**32 - 1
 #: Largest rollout (copies x n_steps): SB3's buffer holds this many steps of each follower,
-#: 18 float32 a step (10 observation, 2 action, 6 bookkeeping): 75 MB per follower.
+#: 18 float32 a step (10 observation, 2 action, 6 bookkeeping): 75 MB per follower (24 and
+#: 100 MB with ``observe="velocity"``'s 16).
 MAX_ROLLOUT = 2**20
 _BIG = 10**12
 
@@ -66,6 +67,7 @@ _TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "checkpoint_every": (int, 0, _BIG, "an integer >= 0 (0: never)"),
     "torch_threads": (int, 1, 1024, "an integer >= 1 (at most 1024)"),
     "policy": (str, ("mlp", "residual"), None, "'mlp' or 'residual' (nominal + policy output)"),
+    "observe": (str, ("env", "velocity"), None, "'env' or 'velocity' (train.observe)"),
     "method": (str, ("ppo", "penalty", "lagrangian"), None, "'ppo', 'penalty' or 'lagrangian'"),
     "cost_penalty": (float, 0.0, 1e3, "a number in [0, 1000]"),
     "cost_limit": (float, 0.0, 1e6, "a number in [0, 10^6] (episode cost per follower)"),
@@ -124,6 +126,11 @@ class TrainConfig:
     checkpoint_every: int = _hp(50_000, "steps between checkpoints (0: never)")
     torch_threads: int = _hp(1, "torch CPU threads")
     policy: str = _hp("mlp", "'mlp' (the policy acts) or 'residual' (nominal eq. 14 + policy)")
+    observe: str = _hp(
+        "env",
+        "'env' (the env's observation) or 'velocity' (plus the follower's own estimate of its "
+        "leaders' velocities from successive frames, train.observe)",
+    )
     method: str = _hp(
         "ppo", "'ppo', 'penalty' (r - cost_penalty c) or 'lagrangian' (r - lambda c, learned)"
     )
@@ -181,7 +188,20 @@ class TrainConfig:
         return load_scenario(self.scenario, self.sets)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every field, but those of ``LATER_FIELDS`` only when not at their default: what
+        ``config.json``, ``sweep.json`` and a sweep's trial keys hold, so runs recorded before
+        such a field existed keep their keys and still resume (a missing field reads back as
+        its default)."""
+        d = dataclasses.asdict(self)
+        for name in LATER_FIELDS:
+            if d[name] == _DEFAULTS[name]:
+                del d[name]
+        return d
+
+
+#: Fields added after runs and sweep trial keys were first recorded (see ``to_dict``).
+LATER_FIELDS = ("observe",)
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
 
 def hp_docs() -> dict[str, str]:

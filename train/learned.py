@@ -39,12 +39,17 @@ METHODS: dict[str, Method] = {
     "ppo": Method("PPO", ("shield=false",), False),
     "ppo_shield": Method("PPO + shield", ("shield=true",), True),
     "residual_shield": Method("residual PPO + shield", ("policy=residual",), True),
+    "residual_shield_velocity": Method(
+        "residual PPO + shield, velocity obs.", ("policy=residual", "observe=velocity"), True
+    ),
     "penalty": Method("PPO-penalty", ("method=penalty", "shield=false"), False),
     "lagrangian": Method("PPO-Lagrangian", ("method=lagrangian", "shield=false"), False),
     "lagrangian_shield": Method(
         "PPO-Lagrangian + shield", ("method=lagrangian", "shield=true"), True
     ),
 }
+#: Ablations (issue 14, item 3): method with an option -> the same method without it.
+ABLATIONS = {"residual_shield_velocity": "residual_shield"}
 #: The scripted and shipped policies the methods are set against, with their table labels.
 REFERENCES = {
     "nominal": "nominal",
@@ -264,6 +269,33 @@ def target_lines(rows: list[dict[str, Any]], labels: dict[str, str]) -> list[str
     return out
 
 
+def ablation_lines(rows: list[dict[str, Any]], a: str, b: str, la: str, lb: str) -> list[str]:
+    """Policy ``b`` (a method with an option) against ``a`` (without it), per scenario: final
+    and RMS error (mean and 95% interval), the lower mean of each, and how many each wins."""
+    by = {(r["scenario"], r["policy"]): r for r in rows}
+    scen = [s for s in dict.fromkeys(r["scenario"] for r in rows) if (s, a) in by and (s, b) in by]
+    out = [f"| scenario | final: {la} | final: {lb} | RMS: {la} | RMS: {lb} | lower final / RMS |",
+           "|---|---|---|---|---|---|"]  # fmt: skip
+    wins = {m: [0, 0] for m in ("final_formation_error", "rms_formation_error")}
+    for s in scen:
+        ra, rb = by[s, a], by[s, b]
+        won = []
+        for m in wins:
+            first = rb[f"{m}_mean"] < ra[f"{m}_mean"]
+            wins[m][first] += 1
+            won.append("with" if first else "without")
+        out.append(f"| {s} | {_ci(ra, 'final_formation_error')} | "
+                   f"{_ci(rb, 'final_formation_error')} | {_ci(ra, 'rms_formation_error')} | "
+                   f"{_ci(rb, 'rms_formation_error')} | {' / '.join(won)} |")  # fmt: skip
+    (fa, fb), (qa, qb) = wins["final_formation_error"], wins["rms_formation_error"]
+    out += [
+        "",
+        f"- Lower final error: {lb} on {fb} of {len(scen)} scenarios, {la} on {fa}; "
+        f"lower RMS error: {lb} on {qb}, {la} on {qa} (means; a tie counts for {la}).",
+    ]
+    return out
+
+
 def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     labels, training, sp = result["labels"], result["training"], result["spec"]
     lines = [
@@ -299,7 +331,14 @@ def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         lines.append(f"| {s} | " + " | ".join(
             f"{_f(by[s, p]['final_formation_error_mean'])} / "
             f"{_f(by[s, p]['rms_formation_error_mean'])}" for p in policies) + " |")  # fmt: skip
-    lines += ["", "## Findings", "", *target_lines(rows, labels), "", "## Every column", ""]
+    lines += ["", "## Findings", "", *target_lines(rows, labels)]
+    group = {label: p for p, label in labels.items()}
+    for with_, without in ABLATIONS.items():
+        a, b = METHODS[without].label, METHODS[with_].label
+        if a in group and b in group:
+            lines += ["", f"## Ablation: {b} against {a}", ""]
+            lines += ablation_lines(rows, group[a], group[b], a, b)
+    lines += ["", "## Every column", ""]
     head = ["scenario", "policy", *(h for _, h in COLUMNS), "train cost rate"]
     lines += ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for s in scen:

@@ -18,8 +18,9 @@ from __future__ import annotations
 import numpy as np
 
 from train.lagrangian import CostShapedVecEnv
+from train.observe import extra_dim
 from train.residual import ResidualVecEnv
-from train.vecenv import FormationVecEnv, _SlotVecEnv
+from train.vecenv import FormationVecEnv, VelocityObsVecEnv, _SlotVecEnv
 from visform_env.config import ScenarioConfig
 from visform_env.distribution import ScenarioDistribution
 
@@ -40,13 +41,14 @@ class MixtureVecEnv(_SlotVecEnv):
         shield: bool = False,
         shield_penalty: float = 0.0,
         residual: bool = False,
+        observe: str = "env",
         seed: int | None = None,
     ):
         if isinstance(groups, bool) or not isinstance(groups, int) or groups < 1:
             raise ValueError(f"groups: expected an integer >= 1, got {groups!r}")
         self.dist, self.copies = dist, copies
         self._opts = {"shield": shield, "shield_penalty": shield_penalty}
-        self.residual = residual
+        self.residual, self.observe = residual, observe
         self.rng = np.random.default_rng(seed)
         self.sizes = group_sizes(dist, groups)
         self.groups = [self._make(n) for n in self.sizes]
@@ -64,7 +66,7 @@ class MixtureVecEnv(_SlotVecEnv):
     def _make(self, robots: int):
         cfg = self.dist.sample(self.rng, robots)
         env = FormationVecEnv(cfg, self.copies, seed=int(self.rng.integers(2**31)), **self._opts)
-        return ResidualVecEnv(env) if self.residual else env
+        return _wrap(env, self.residual, self.observe)
 
     # training counters summed over the groups, retired ones included
     def _total(self, name: str):
@@ -104,18 +106,26 @@ class MixtureVecEnv(_SlotVecEnv):
         return np.concatenate(obs), np.concatenate(rews), np.concatenate(dones), infos
 
 
+def _wrap(venv: FormationVecEnv, residual: bool, observe: str):
+    """``ResidualVecEnv`` (its nominal controller reads the env's observation), then the
+    observation option's wrapper (``train.observe``) around it."""
+    venv = ResidualVecEnv(venv) if residual else venv
+    return VelocityObsVecEnv(venv) if extra_dim(observe) else venv
+
+
 def slot_env(cfg, scenario: ScenarioConfig | ScenarioDistribution):
     """The VecEnv chain of a ``TrainConfig`` ``cfg``: slots (``FormationVecEnv``, or
-    ``MixtureVecEnv`` for a distribution), ``ResidualVecEnv`` with ``policy="residual"``, then
-    ``CostShapedVecEnv`` (lambda 0 with ``method="ppo"``: the reward unchanged)."""
+    ``MixtureVecEnv`` for a distribution), ``ResidualVecEnv`` with ``policy="residual"``,
+    ``VelocityObsVecEnv`` with ``observe="velocity"``, then ``CostShapedVecEnv`` (lambda 0
+    with ``method="ppo"``: the reward unchanged)."""
     opts = {"shield": cfg.shield, "shield_penalty": cfg.shield_penalty if cfg.shield else 0.0}
     residual = cfg.policy == "residual"
     if isinstance(scenario, ScenarioDistribution):
-        venv = MixtureVecEnv(scenario, cfg.groups, cfg.copies, residual=residual, seed=cfg.seed,
-                             **opts)  # fmt: skip
+        venv = MixtureVecEnv(scenario, cfg.groups, cfg.copies, residual=residual,
+                             observe=cfg.observe, seed=cfg.seed, **opts)  # fmt: skip
     else:
         venv = FormationVecEnv(scenario, cfg.copies, seed=cfg.seed, **opts)
-        venv = ResidualVecEnv(venv) if residual else venv
+        venv = _wrap(venv, residual, cfg.observe)
     lam = {"penalty": cfg.cost_penalty, "lagrangian": cfg.lagrangian_init}.get(cfg.method, 0.0)
     return CostShapedVecEnv(venv, lam)
 

@@ -106,11 +106,8 @@ def _inspect(path: Path) -> None:
     spaces' shapes, and that ``vecnormalize.pkl`` is one complete pickle stream (parsed, not
     run)."""
     shape, act_shape = model_shapes(path)
-    if shape is not None and list(shape) != [OBS_DIM]:
-        raise ModelError(
-            f"{str(path)!r}: observation space of shape {tuple(shape)} does not fit visform's "
-            f"({OBS_DIM},) follower observation"
-        )
+    if shape is not None:
+        _check_obs_shape(path, tuple(shape), _run_config(path))
     shape = act_shape
     if shape is not None and list(shape) != [2]:
         raise ModelError(f"{str(path)!r}: action space of shape {tuple(shape)}, expected Box (2,)")
@@ -166,12 +163,8 @@ def load_model(path: str | Path, trust: bool = False):
         model = PPO.load(path, device="cpu")
     except Exception as e:  # SB3 raises many kinds for a damaged archive
         raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from e
-    shape = getattr(model.observation_space, "shape", None)
-    if shape != (OBS_DIM,):
-        raise ModelError(
-            f"{str(path)!r}: observation space {model.observation_space} does not fit visform's "
-            f"({OBS_DIM},) follower observation"
-        )
+    train_config = _run_config(path)
+    dim = _check_obs_shape(path, getattr(model.observation_space, "shape", None), train_config)
     if getattr(model.action_space, "shape", None) != (2,):
         raise ModelError(f"{str(path)!r}: action space {model.action_space}, expected Box (2,)")
     obs_rms, clip_obs = None, 10.0
@@ -184,17 +177,10 @@ def load_model(path: str | Path, trust: bool = False):
             clip_obs = float(vn.clip_obs)
         except Exception as e:
             raise ModelError(f"cannot read normalisation statistics {str(stats)!r}: {e}") from e
-        if obs_rms[0].shape != (OBS_DIM,):
+        if obs_rms[0].shape != (dim,):
             raise ModelError(
-                f"{str(stats)!r}: statistics of shape {obs_rms[0].shape}, expected ({OBS_DIM},)"
+                f"{str(stats)!r}: statistics of shape {obs_rms[0].shape}, expected ({dim},)"
             )
-    train_config = None
-    cfg = path.parent / "config.json"
-    if cfg.is_file():
-        try:
-            train_config = json.loads(cfg.read_text())
-        except json.JSONDecodeError as e:
-            raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
     # a visform run (its config.json's train table) trained with normalize_obs needs its
     # statistics; a model that does not say how it was trained is loaded as it is
     if obs_rms is None and _trained_with(train_config, "normalize_obs", False):
@@ -208,6 +194,36 @@ def load_model(path: str | Path, trust: bool = False):
     return model, obs_rms, clip_obs, train_config
 
 
+def _run_config(path: Path) -> dict | None:
+    """The ``config.json`` beside a model (plain JSON, safe to read before any unpickling);
+    None when there is none."""
+    cfg = Path(path).parent / "config.json"
+    if not cfg.is_file():
+        return None
+    try:
+        return json.loads(cfg.read_text())
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
+
+
+def _check_obs_shape(path: Path, shape, train_config: dict | None) -> int:
+    """The observation length the model's run says it observes (``train.observe``); a
+    ``ModelError`` naming both shapes when the model's space has another."""
+    from train.observe import observation_dim, observe_of
+
+    observe = observe_of(train_config)
+    try:
+        dim = observation_dim(observe)
+    except ValueError as e:
+        raise ModelError(f"{str(path.parent / 'config.json')!r}: {e}") from None
+    if shape != (dim,):
+        what = f"visform's ({OBS_DIM},) follower observation"
+        if dim != OBS_DIM:
+            what = f"the ({dim},) observation of its run's train.observe={observe!r}"
+        raise ModelError(f"{str(path)!r}: observation space of shape {shape} does not fit {what}")
+    return dim
+
+
 def _trained_with(train_config: dict | None, name: str, default):
     """A ``TrainConfig`` field of a run's ``config.json`` (``default`` when not recorded)."""
     train = train_config.get("train") if isinstance(train_config, dict) else None
@@ -217,7 +233,9 @@ def _trained_with(train_config: dict | None, name: str, default):
 def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
     """A policy factory ``env -> LearnedPolicy`` (the model is verified and loaded once, now;
     ``trust`` as in ``load_model``); a residual model's (``config.json``: ``train.policy =
-    "residual"``) adds the nominal controller's action (``train.residual.ResidualPolicy``)."""
+    "residual"``) adds the nominal controller's action (``train.residual.ResidualPolicy``), a
+    velocity-observing one's (``train.observe = "velocity"``) appends the follower's leader
+    velocity estimates to what it sees (``train.observe.VelocityObsPolicy``)."""
     model, obs_rms, clip_obs, train_config = load_model(path, trust)
     label = Path(path).parent.name if Path(path).suffix == ".zip" else Path(path).name
 
@@ -226,6 +244,9 @@ def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
             env, model=model, obs_rms=obs_rms, clip_obs=clip_obs, label=f"ppo[{label}]"
         )
 
+    from train.observe import observe_factory, observe_of
+
+    factory = observe_factory(factory, observe_of(train_config))  # train.observe
     if _trained_with(train_config, "policy", "mlp") == "residual":  # train.residual
         from train.residual import residual_factory
 

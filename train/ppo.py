@@ -174,6 +174,7 @@ def evaluate_during_training(
     distribution is evaluated on one scenario per group size (``eval_scenarios``)."""
     from baselines.rollout import episode_metrics, rollout
     from train.mixture import eval_scenarios
+    from train.observe import observe_factory
     from train.policy import LearnedPolicy
     from train.residual import residual_factory
 
@@ -184,6 +185,7 @@ def evaluate_during_training(
     def factory(env):
         return LearnedPolicy.for_env(env, model=model, obs_rms=obs_rms, clip_obs=vn.clip_obs)
 
+    factory = observe_factory(factory, cfg.observe)
     factory = residual_factory(factory) if cfg.policy == "residual" else factory
     ms = []
     for scen in eval_scenarios(cfg, scenario):

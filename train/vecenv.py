@@ -8,10 +8,13 @@ needs: ``TimeLimit.truncated`` (so a truncated episode is bootstrapped) and
 ``terminal_observation``; plus ``applied_action``, the action the env actually applied (the
 shield's output), which ``train.ppo`` feeds to the learner in place of the proposed one, and
 ``cost``, the follower's leaders out of view (the PettingZoo env's ``info["cost"]``).
+``VelocityObsVecEnv`` appends the followers' own leader-velocity estimates to the observations
+(``TrainConfig.observe = "velocity"``, ``train.observe``).
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,8 +23,10 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from safety.shield import with_shield
+from train.observe import VelocityObserver, bounds
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
+from visform_env.core import OBS_DIM
 
 
 class _SlotVecEnv(VecEnv):
@@ -164,3 +169,46 @@ class FormationVecEnv(_SlotVecEnv):
 
     def _attr(self, attr_name: str) -> Any:
         return getattr(self.env, attr_name)
+
+
+class VelocityObsVecEnv(PicklableWrapper):
+    """Appends each slot's velocity features to ``venv``'s observations (a
+    ``FormationVecEnv``, or a ``ResidualVecEnv`` around one: slot ``b * F + f`` is follower
+    ``f`` of copy ``b``); the tracks of a copy whose episode ended are forgotten before its
+    next episode's first frame. Each ended slot's ``terminal_observation`` gets the features
+    its own episode's tracks give (from a copy of the tracker, so the live copies' tracks see
+    each frame once)."""
+
+    def __init__(self, venv):
+        low, high = bounds("velocity")
+        super().__init__(venv, observation_space=spaces.Box(low, high, dtype=np.float32))
+        self.copies, self.followers = venv.copies, venv.followers
+        self.config = venv.config
+        self.observer = VelocityObserver(self.config, (self.copies, self.followers))
+
+    def _shape(self, obs: np.ndarray) -> np.ndarray:
+        return np.asarray(obs).reshape(self.copies, self.followers, OBS_DIM)
+
+    def reset(self) -> np.ndarray:
+        obs = self.venv.reset()
+        self.observer.reset()
+        return self.observer.augment(self._shape(obs)).reshape(self.num_envs, -1)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self.venv.step_async(actions)
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        obs = self._shape(obs)
+        ended = dones.reshape(self.copies, self.followers).any(axis=1)
+        if ended.any():  # the ended episodes' last frames, seen by their own tracks
+            last = obs.copy()
+            for i, info in enumerate(infos):
+                if "terminal_observation" in info:
+                    last[i // self.followers, i % self.followers] = info["terminal_observation"]
+            final = copy.deepcopy(self.observer).augment(last).reshape(self.num_envs, -1)
+            for i, info in enumerate(infos):
+                if "terminal_observation" in info:
+                    info["terminal_observation"] = final[i]
+            self.observer.reset(ended)
+        return self.observer.augment(obs).reshape(self.num_envs, -1), rewards, dones, infos

@@ -215,7 +215,7 @@ def learned(
         Path("runs/learned")
     ),
     methods: Annotated[
-        list[str] | None, typer.Option(help="methods to train and compare (default: all six)")
+        list[str] | None, typer.Option(help="methods to train and compare (default: all seven)")
     ] = None,
     seeds: Annotated[list[int] | None, typer.Option(help="training seeds (default 0..4)")] = None,
     timesteps: Annotated[int, typer.Option(help="environment steps per method and seed")] = (
@@ -236,9 +236,10 @@ def learned(
     ] = False,
     progress: ProgressOpt = True,
 ) -> None:
-    """PPO, residual PPO, PPO-penalty and PPO-Lagrangian (with and without the shield), each
-    trained on the generalist distribution for the same steps and seeds (trials resumed, never
-    retrained), benchmarked with nominal, cbf and the generalist: learned.md in --out."""
+    """PPO, residual PPO (also with the velocity observation), PPO-penalty and PPO-Lagrangian
+    (with and without the shield), each trained on the generalist distribution for the same
+    steps and seeds (trials resumed, never retrained), benchmarked with nominal, cbf and the
+    generalist: learned.md in --out, with the velocity-observation ablation."""
     from train.learned import METHODS, LearnedSpec, run_learned
 
     if jobs < 1:

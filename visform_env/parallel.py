@@ -73,6 +73,9 @@ class FormationEnv(ParallelEnv, EzPickle):
     They are the frame of ``noise.delay_frames`` steps ago, with ``noise.pixel_std`` px
     Gaussian noise and optional rounding; the last input is exact.
 
+    (A policy trained with ``--hp observe=velocity`` appends six values of its own, its
+    tracker's leader-velocity estimates; ``train.observe``. This space does not change.)
+
     ## Action space
 
     ``Box(-1, 1, (2,), float32)`` per agent, mapped linearly onto

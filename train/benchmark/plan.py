@@ -182,6 +182,7 @@ _SHORT = {
 def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = False) -> None:
     """Load the model (each of a seed group's) once, validating its files; check a group's
     models share their spaces and that they fit every scenario's observation and action."""
+    from train.observe import extra_dim, observe_of
     from train.policy import ModelError, load_model, model_shapes
     from visform_env.core import FormationCore
 
@@ -195,16 +196,20 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
                 f"action space {shape[1]}; a group's models must share their spaces"
             )
     for path in paths:  # each verified and loaded once
-        model, *_ = load_model(path, trust)
+        model, _, _, run = load_model(path, trust)
     obs_shape = getattr(model.observation_space, "shape", None)
     act_shape = getattr(model.action_space, "shape", None)
+    observe = observe_of(run)  # what the policy adds to the env's observation
+    extra = extra_dim(observe)
     for label, cfg in configs.items():
         core = FormationCore(cfg)
-        if obs_shape != core.obs_low.shape or act_shape != (2,):
+        want = (core.obs_low.shape[0] + extra,)
+        if obs_shape != want or act_shape != (2,):
+            added = f" + {extra} of train.observe={observe!r}" if extra else ""
             raise ModelError(
                 f"policy {choice.name!r}: the model's observation space {obs_shape} / action "
                 f"space {act_shape} does not fit scenario {label!r} (observation "
-                f"{core.obs_low.shape}, action (2,))"
+                f"{core.obs_low.shape}{added}, action (2,))"
             )
 
 
