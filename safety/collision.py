@@ -147,7 +147,7 @@ class CollisionRows:
     poses from the step's start state of the unwrapped env (``FormationEnv.state_`` or
     ``BatchedFormationEnv.state``) and returns ``(A, b, active)`` for the filter, shaped
     ``(F, K, ...)`` for the PettingZoo env (one copy) and ``(B, F, K, ...)`` for the batched
-    one. ``last_h`` keeps the step's barrier values ``(B, F, K)``."""
+    one."""
 
     def __init__(self, config: ScenarioConfig):
         c, robot, f = config.collision, config.robot, config.formation_graph
@@ -165,19 +165,17 @@ class CollisionRows:
         self.leader_step = 0.5 * config.resolved_contract.leader_accel * self.dt**2
         self.margin, self.sensing_range = c.margin, c.sensing_range
         self.cbf_rate = config.shield.cbf_rate
-        self.last_h: np.ndarray | None = None
 
     def rows(self, poses: np.ndarray,
              leader_vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """C3 for poses ``(B, R, 3)`` and the leader's velocity ``(B, 2)``: ``(A (B, F, K, 2),
         b (B, F, K), active (B, F, K))``."""
-        A, b, active, h = collision_rows(
+        A, b, active, _ = collision_rows(
             poses, self.followers, self.radius, self.lookahead, margin=self.margin,
             sensing_range=self.sensing_range, cbf_rate=self.cbf_rate, dt=self.dt,
             turn_error=self.turn_error, leader=self.leader, leader_vel=leader_vel,
             leader_step=self.leader_step,
         )  # fmt: skip
-        self.last_h = h
         return A, b, active
 
     def __call__(self, env: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -234,6 +234,8 @@ class SafetyFilter:
                                 for s in range(2)] for i in range(len(f.followers))],
                               np.intp).reshape(-1, 2)  # fmt: skip
         self._break_age = np.full((n, 2), np.inf)
+        # the check needs the camera's frames and a follower that leads another
+        self._check_following = self.options.observe == "camera" and bool((self._lead >= 0).any())
         self._chunks = chunk_count(n)
         # a miss of the exact condition below ftol (the linearisation's curvature error) is
         # accepted; were it accepted every step, h would settle ftol / (cbf_rate dt) below the
@@ -338,7 +340,7 @@ class SafetyFilter:
         res = self._filter(obs, action, truth, visible, extra)
         if bad is not None:
             self._brake(res, bad, proposed)
-        if self.options.observe == "camera" and self._lead.max() >= 0:
+        if self._check_following:
             n = self._n
             _following_leaders_many(
                 res.u_safe.reshape(n, 2), self._frame[3], self._lead, self.batch_shape[-1],
@@ -473,7 +475,7 @@ class SafetyFilter:
                                      prm, ex_A, ex_b, ex_act)  # fmt: skip
             _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack,
                                    u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
-            _post_many(prm, self._params, recovering, rel_, u_prop, u_last, r, act, w_innov,
+            _post_many(prm, recovering, rel_, u_prop, u_last, r, act, w_innov,
                        *contract, *outputs)  # fmt: skip
         return FilterResult(
             action=act_out.reshape(shape + (2,)),

@@ -295,30 +295,31 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
 
 
 @njit(inline="always")
-def _innovation_allowance(i, s, cam, r, u_last, w, age, prev_u, accel, speed):
+def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
     """The largest innovation (px) the contract allows a detection of slot ``s`` after a gap
-    of ``g`` frames (the previous frame's age + 1; ``cam``: the filter's own intrinsics): the
+    of ``g`` frames (the previous frame's age + 1; ``prm``: the camera mode's bundle, with the
+    filter's own intrinsics): the
     leader's unpredictable displacement over the gap (``_unseen_displacement``) through the
     pixel Jacobian, ``INNOVATION_SIGMAS`` standard deviations of the pixel noise (rounding
     included) carried through the two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances),
     and the calibration error's share: a focal length off by ``eps`` misplaces the follower's
     own motion by up to ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` per frame where its input
     changed by ``du``."""
-    dt = cam[P_DT]
+    dt = prm[P_DT]
     x, y = r[i, s, 0], r[i, s, 1]
-    j00, j01, j10 = pixel_jacobian_point(x, y, cam[P_A_M], cam[P_A_N], cam[P_FEATURE_HEIGHT])
+    j00, j01, j10 = pixel_jacobian_point(x, y, prm[P_A_M], prm[P_A_N], prm[P_FEATURE_HEIGHT])
     jn = math.sqrt(j00 * j00 + j01 * j01 + j10 * j10 + 0.0)
     g = age + 1.0
     e = _unseen_displacement(g, w, True, accel, speed, dt)
     g = g if math.isfinite(g) else 1.0
     du0, du1 = abs(u_last[i, 0] - prev_u[i, 0]), abs(u_last[i, 1] - prev_u[i, 1])
-    cal = cam[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g
-    noise = INNOVATION_SIGMAS * math.sqrt(cam[P_PIXEL_VARIANCE] * ((1.0 + g) ** 2 + g**2 + 1.0))
+    cal = prm[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g
+    noise = INNOVATION_SIGMAS * math.sqrt(prm[P_PIXEL_VARIANCE] * ((1.0 + g) ** 2 + g**2 + 1.0))
     return jn * (e + cal) + noise + INNOVATION_FLOOR
 
 
 @njit(inline="always")
-def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
+def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
               slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
               bearing_known, u, status, delta, innov, violated, coasting, lost, active,
               a_nom):  # fmt: skip
@@ -335,7 +336,7 @@ def _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age
         innov[i, s] = math.hypot(innov_px[i, s, 0], innov_px[i, s, 1])
         if prm[P_OBSERVE_CAMERA] != 0.0:
             bad = bad or innov[i, s] > _innovation_allowance(
-                i, s, cam, r, u_last, w_innov[i, s], prev_age[i, s], prev_u, accel[i, s],
+                i, s, prm, r, u_last, w_innov[i, s], prev_age[i, s], prev_u, accel[i, s],
                 speed[i, s])  # fmt: skip
     violated[i] = bad
     if status[i] == _OPTIMAL:
@@ -368,12 +369,12 @@ def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, s
 
 
 @njit
-def _post_many(prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
+def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
                bearing_known, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
                violated, coasting, lost, active, a_nom):  # fmt: skip
     for i in range(u.shape[0]):
-        _post_one(i, prm, cam, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
+        _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                   slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
                   bearing_known, u, status, delta, innov, violated, coasting, lost, active,
                   a_nom)  # fmt: skip
@@ -455,7 +456,7 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
                 st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
             _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
                         h_pred)  # fmt: skip
-            _post_one(i, prm, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
+            _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
                       measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
                       bearing, bearing_known, u, status, delta, innov, violated, coasting,
                       lost, active, a_nom)  # fmt: skip
