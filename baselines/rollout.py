@@ -102,7 +102,6 @@ class Recording:
             barrier=np.zeros((T + 1, B, F, 2)),
             formation_error=np.zeros((T + 1, B, F, 2)),
             visible=np.zeros((T + 1, B, F, 2), bool),
-            occluded=np.zeros((T + 1, B, F, 2), bool),
             u_nominal=np.zeros((T, B, F, 2)),
             u_safe=np.zeros((T, B, F, 2)),
             delta=np.zeros((T, B, F)),

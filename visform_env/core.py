@@ -233,13 +233,14 @@ class FormationCore(DrivenMixin):
         if idx is None and self.delay:  # a step: the delay line moves on by one frame
             state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
             state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
-        # an occluded leader is not detected, as a missed frame (visible: the field of view's)
-        detectable = state.visible & ~state.occluded if self.occlusion else state.visible
+        # an occluded leader is not detected, as a missed frame (visible: the field of view's;
+        # occluded stays all False with camera.occlusion off)
         if idx is None and not (noise.any or noise.round_pixels):
             # the common case, a perfect camera: one pass, no temporaries
-            _capture_kernel(pixel, detectable, state.pixel_hist[:, 0], state.seen_hist[:, 0])
+            _capture_kernel(pixel, state.visible, state.occluded, state.pixel_hist[:, 0],
+                            state.seen_hist[:, 0])  # fmt: skip
             return
-        seen = detectable.copy()
+        seen = state.visible & ~state.occluded if self.occlusion else state.visible.copy()
         if noise.any:
             # each copy draws from its own generator so copies match single envs seed for seed
             todo = range(state.num_envs) if idx is None else idx
@@ -420,12 +421,13 @@ def _sense_kernel(poses, followers, slot_leaders, slot_mask, slot_distance,
 
 
 @njit
-def _capture_kernel(pixel, visible, pixel_out, seen_out):
-    """A perfect camera's frame: the true pixels where the leader is in view, else zero."""
+def _capture_kernel(pixel, visible, occluded, pixel_out, seen_out):
+    """A perfect camera's frame: the true pixels where the leader is in view and not hidden by
+    another body, else zero."""
     for b in range(pixel.shape[0]):
         for f in range(pixel.shape[1]):
             for s in range(2):
-                v = visible[b, f, s]
+                v = visible[b, f, s] and not occluded[b, f, s]
                 seen_out[b, f, s] = v
                 pixel_out[b, f, s, 0] = pixel[b, f, s, 0] if v else 0.0
                 pixel_out[b, f, s, 1] = pixel[b, f, s, 1] if v else 0.0
