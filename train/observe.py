@@ -58,8 +58,9 @@ def observation_dim(observe: str) -> int:
 def observe_of(run_config: dict | None) -> str:
     """``train.observe`` of a run's ``config.json`` (``"env"`` when not recorded: a run from
     before the option, or a model that does not say how it was trained)."""
-    train = run_config.get("train") if isinstance(run_config, dict) else None
-    return train.get("observe", "env") if isinstance(train, dict) else "env"
+    from train.policy import _trained_with  # (train.policy imports this module)
+
+    return _trained_with(run_config, "observe", "env")
 
 
 def bounds(observe: str) -> tuple[np.ndarray, np.ndarray]:

@@ -137,15 +137,14 @@ def parse_policy(name: str) -> PolicyChoice:
 def _run_config(path: Path) -> dict:
     """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
     model (``{}`` without one); ``ModelError`` for an unreadable one."""
-    from train.policy import ModelError
+    from train.policy import ModelError, _trained_with
 
     cfg = path.parent / "config.json"
     if not cfg.is_file():
         return {}
     try:
         data = json.loads(cfg.read_text())
-        seed = data.get("train", {}).get("seed") if isinstance(data.get("train"), dict) else None
-        return {"scenario": _trained_on(data), "seed": seed}
+        return {"scenario": _trained_on(data), "seed": _trained_with(data, "seed", None)}
     except (json.JSONDecodeError, AttributeError) as e:
         raise ModelError(f"{str(cfg)!r} is not a training config: {e}") from e
 

@@ -143,12 +143,10 @@ def _shape_variant(rng: np.random.Generator, n: int, k: int,
     for _ in range(20):
         points = _dense_shape(rng, n) if dense else _random_shape(rng, n)
         sets = (("formation.points", points), ("initial.random", True),
-                ("initial.position_std", 0.2), ("initial.heading_std_deg", 5.0),
+                ("initial.position_std", 0.05 if dense else 0.2), ("initial.heading_std_deg", 5.0),
                 ("leader.trajectory", "circle"), ("leader.center", [0.0, 12.0]),
                 ("leader.radius", 12.0), ("leader.start_angle_deg", -90.0),
                 ("leader.speed", float(rng.uniform(0.3, 0.8))))  # fmt: skip
-        if dense:
-            sets += (("initial.position_std", 0.05),)
         v = Variant(f"{'dense' if dense else 'shape'}{n}_{k}", "v5", sets)
         try:
             cfg = v.config()
@@ -332,18 +330,15 @@ def run_stress(
     policies: Sequence[str] = POLICIES,
     progress: Callable[[dict[str, Any]], None] | None = None,
     duration: float = DURATION,
-    only: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Every variant x policy of the grid; one row each, in the grid's order; full-grid
-    episodes last at most ``duration`` s. ``only``: the variants whose name starts with one of
-    these prefixes (an axis of ``AXES``), all if empty."""
+    episodes last at most ``duration`` s."""
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown:
         raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
     n_seeds = seeds if seeds is not None else (1 if quick else 2)
     todo = [Job(v, p, tuple(range(n_seeds)), quick, duration)
-            for v in plan_stress(quick) if not only or v.name.startswith(tuple(only))
-            for p in policies]  # fmt: skip
+            for v in plan_stress(quick) for p in policies]  # fmt: skip
     results: dict[int, dict[str, Any]] = {}
     if jobs <= 1:
         for i, job in enumerate(todo):

@@ -101,7 +101,9 @@ def _init_worker(parent: int | None = None) -> None:
         sys.modules["torch"].set_num_threads(1)
 
 
-@lru_cache(maxsize=8)
+# every model of `visform learned`'s table (7 seed groups of 5 and the generalist, 36) stays
+# loaded in a worker: its jobs run sorted by cost, so a smaller cache reloaded groups in turn
+@lru_cache(maxsize=64)
 def _learned_factory(path: str, digest: str) -> Callable:
     if _IN_WORKER:
         import torch
