@@ -167,6 +167,15 @@ class FilterResult:
     action_nominal: np.ndarray  # (..., 2) float32: u_nominal as a normalised action
 
 
+def _result(**fields: np.ndarray) -> FilterResult:
+    """``FilterResult(**fields)`` without the frozen dataclass's ``__init__``, which sets each
+    of the 16 fields through ``object.__setattr__`` (3.5 us a step against 0.8 us so): the same
+    instance, its ``__dict__`` filled at once."""
+    res = object.__new__(FilterResult)
+    res.__dict__.update(fields)
+    return res
+
+
 def shield_active(delta: np.ndarray, status: np.ndarray) -> np.ndarray:
     """Where the shield acted: it changed the input, its QP was not feasible, or it ran its
     recovery for a lost leader (a coasting step with the input unchanged is not acting)."""
@@ -247,6 +256,7 @@ class SafetyFilter:
         self._params_truth = filter_params(opt, contract, self.intr_true.params, self.k, dt,
                                            self._box, ftol)  # fmt: skip
         self._no_extra = (np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), np.bool_))
+        self._bad = np.empty(n, np.bool_)  # the followers with unusable input (``_checked``)
         # the decoded frame and the tracker's estimates, reused between calls (the result's
         # arrays are fresh every call)
         self._frame = (np.empty((n, 2, 2)), np.empty((n, 2), np.bool_), np.empty((n, 2)),
@@ -337,16 +347,14 @@ class SafetyFilter:
         proposed = action
         obs, action, bad = self._checked(obs, action, truth, visible)
         extra = self._extra_rows(extra)
-        res = self._filter(obs, action, truth, visible, extra)
+        res, (u, rows, vvalid, violated) = self._filter(obs, action, truth, visible, extra)
         if bad is not None:
             self._brake(res, bad, proposed)
         if self._check_following:
-            n = self._n
             _following_leaders_many(
-                res.u_safe.reshape(n, 2), self._frame[3], self._lead, self.batch_shape[-1],
-                self._accel, self.model.dt, float(self.contract.delay_frames), self._vel_age,
-                res.rows.reshape(n, 2), res.velocity_valid.reshape(n, 2), self._break_age,
-                res.assumption_violated.reshape(n),
+                u, self._frame[3], self._lead, self.batch_shape[-1], self._accel, self.model.dt,
+                float(self.contract.delay_frames), self._vel_age, rows, vvalid, self._break_age,
+                violated,
             )  # fmt: skip
         return res
 
@@ -365,7 +373,7 @@ class SafetyFilter:
         if visible is not None:
             _real("visible", visible, bs + (2,), bs)
         obs, action = np.ascontiguousarray(obs), np.ascontiguousarray(action)
-        bad = np.empty(self._n, np.bool_)
+        bad = self._bad
         if not _unusable_kernel(obs.reshape(-1, OBS_DIM), action.reshape(-1, 2), _OBS_LOW,
                                 _OBS_HIGH, bad):  # fmt: skip
             return obs, action, None
@@ -425,7 +433,10 @@ class SafetyFilter:
         res.action_nominal.reshape(self._n, 2)[bad] = self.model.input_to_action(u_nom)
         res.active.reshape(self._n)[bad] = True  # INVALID: the shield acted
 
-    def _filter(self, obs, action, truth, visible, extra) -> FilterResult:
+    def _filter(self, obs, action, truth, visible, extra):
+        """The filter on checked input: ``(result, (u_safe, rows, velocity_valid,
+        assumption_violated))``, the four also flat, ``(n, 2)`` and ``(n,)`` (views of the
+        result's arrays), for the following-leader check."""
         opt, model, n, shape = self.options, self.model, self._n, self.batch_shape
         f64, b1 = np.float64, np.bool_
         pixel, seen, desired, u_last = self._frame  # buffers reused between calls
@@ -448,7 +459,7 @@ class SafetyFilter:
         # with recovery, a follower with a lost leader gets the recovery proposal, and then
         # every follower's proposal is clipped to the box and its correction measured with hypot
         # from the policy's proposal (as the filter always did)
-        recovering = bool(opt.recovery) and bool(np.any(slot_mask > rows_))
+        recovering = bool(opt.recovery) and bool((slot_mask > rows_).any())
         u_prop, a_nom, active = np.empty((n, 2)), np.empty((n, 2), np.float32), np.empty(n, b1)
         r, wv, target, A, rhs, hp, best, V, w_innov, u_nom = self._work  # reused between calls
         contract = (age, measured, slot_mask, innov_px, self._accel, self._speed, self._vel_age,
@@ -477,24 +488,26 @@ class SafetyFilter:
                                    u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
             _post_many(prm, recovering, rel_, u_prop, u_last, r, act, w_innov,
                        *contract, *outputs)  # fmt: skip
-        return FilterResult(
-            action=act_out.reshape(shape + (2,)),
-            u_nominal=u_prop.reshape(shape + (2,)),
-            u_safe=u.reshape(shape + (2,)),
+        s2 = shape + (2,)
+        res = _result(
+            action=act_out.reshape(s2),
+            u_nominal=u_prop.reshape(s2),
+            u_safe=u.reshape(s2),
             delta=delta.reshape(shape),
             status=status.reshape(shape),
-            slack=slack.reshape(shape + (2,)),
-            rows=act.reshape(shape + (2,)),
-            barrier_est=h_est.reshape(shape + (2,)),
-            barrier_pred=h_pred.reshape(shape + (2,)),
-            velocity_valid=vvalid.reshape(shape + (2,)),
-            coasting=coasting.reshape(shape + (2,)),
-            lost=lost.reshape(shape + (2,)),
-            innovation=innov.reshape(shape + (2,)),
+            slack=slack.reshape(s2),
+            rows=act.reshape(s2),
+            barrier_est=h_est.reshape(s2),
+            barrier_pred=h_pred.reshape(s2),
+            velocity_valid=vvalid.reshape(s2),
+            coasting=coasting.reshape(s2),
+            lost=lost.reshape(s2),
+            innovation=innov.reshape(s2),
             assumption_violated=violated.reshape(shape),
             active=active.reshape(shape),
-            action_nominal=a_nom.reshape(shape + (2,)),
+            action_nominal=a_nom.reshape(s2),
         )
+        return res, (u, act, vvalid, violated)
 
     def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, prm,
                     ex_A, ex_b, ex_act):  # fmt: skip

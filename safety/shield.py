@@ -94,12 +94,6 @@ class SafetyShield(BaseParallelWrapper):
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
-        # each agent's leader slots, as a slice where contiguous (a view, not a copy, of the
-        # filter's fresh per-step arrays) and as a list
-        self._slot_views = [
-            (slice(int(s[0]), int(s[-1]) + 1) if np.all(np.diff(s) == 1) else s, s.tolist())
-            for s in base._slots
-        ]
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -158,30 +152,34 @@ class SafetyShield(BaseParallelWrapper):
 
     def _add_infos(self, res: FilterResult, base, infos: dict) -> None:
         """The shield's per-agent entries (see the module docstring). The result's arrays are
-        fresh every step, so the entries may be views of them."""
+        fresh every step, so the entries may be views of them; the per-leader ones are each
+        agent's span of one gather over all agents (``FormationEnv._infos``'s layout)."""
+        flat, span, index = base._slot_flat, base._slot_span, base._index
         active = res.active[0].tolist()
         delta = res.delta[0].tolist()
         status = res.status[0].tolist()
-        nominal = res.action_nominal[0]
-        action, slack, rows = res.action[0], res.slack[0], res.rows[0]
-        h_est, h_pred = res.barrier_est[0], res.barrier_pred[0]
-        coasting, lost = res.coasting[0].sum(axis=-1).tolist(), res.lost[0].sum(axis=-1).tolist()
+        nominal, action = res.action_nominal[0], res.action[0]
+        slack, rows = res.slack.take(flat), res.rows.take(flat)
+        out_of_view = ~rows
+        h_est, h_pred = res.barrier_est.take(flat), res.barrier_pred.take(flat)
+        # per follower, how many of its two slots coast / are lost (bools add up to ints)
+        coasting = [a + b for a, b in res.coasting[0].tolist()]
+        lost = [a + b for a, b in res.lost[0].tolist()]
         violated = res.assumption_violated[0].tolist()
         for agent, info in infos.items():
-            i = base._index[agent]
-            slots = self._slot_views[i][0]
-            gave_row = rows[i, slots].copy()
+            i = index[agent]
+            j = span[i]
             info.update({
                 "shield_active": active[i],
                 "action_nominal": nominal[i],
                 "action_safe": action[i],
                 "shield_delta": delta[i],
                 "qp_status": status[i],
-                "slack": slack[i, slots],
-                "shield_rows": gave_row,
-                "leaders_out_of_view": ~gave_row,
-                "barrier_estimate": h_est[i, slots],
-                "barrier_predicted": h_pred[i, slots],
+                "slack": slack[j],
+                "shield_rows": rows[j],
+                "leaders_out_of_view": out_of_view[j],
+                "barrier_estimate": h_est[j],
+                "barrier_predicted": h_pred[j],
                 "leaders_coasting": coasting[i],
                 "leaders_lost": lost[i],
                 "assumption_violated": int(violated[i]),
@@ -189,11 +187,11 @@ class SafetyShield(BaseParallelWrapper):
 
     def _add_reset_infos(self, base, infos: dict) -> None:
         """The same keys at reset, with the neutral values of a shield that has not acted."""
-        seen = base.core.measurement(base.state_)[1][0]
+        out_of_view = ~base.core.measurement(base.state_)[1][0].take(base._slot_flat)
         for agent, info in infos.items():
             i = base._index[agent]
-            slots = self._slot_views[i][0]
-            n = len(self._slot_views[i][1])
+            j = base._slot_span[i]
+            n = j.stop - j.start
             info.update({
                 "shield_active": False,
                 "action_nominal": np.zeros(2, dtype=np.float32),
@@ -202,7 +200,7 @@ class SafetyShield(BaseParallelWrapper):
                 "qp_status": int(QPStatus.OPTIMAL),
                 "slack": np.zeros(n),
                 "shield_rows": np.zeros(n, dtype=bool),
-                "leaders_out_of_view": ~seen[i, slots],
+                "leaders_out_of_view": out_of_view[j],
                 "barrier_estimate": np.zeros(n),
                 "barrier_predicted": np.zeros(n),
                 "leaders_coasting": 0,
@@ -271,7 +269,10 @@ class BatchedSafetyShield:
         proposed = base.validate_actions(actions)  # the caller's actions, before the filter's
         extra = _extra(self.extra_rows, base, ())
         res = _filter(self.filter, base.core, base.state, self._obs, proposed, extra)
-        obs, rewards, terminated, truncated, info = self.env.step(res.action)
+        if self.env is base:  # validated already: straight to the physics
+            obs, rewards, terminated, truncated, info = base._step_array(res.action)
+        else:
+            obs, rewards, terminated, truncated, info = self.env.step(res.action)
         info["shield"] = res
         if base.autoreset:
             done = terminated | truncated

@@ -93,7 +93,13 @@ class BatchedFormationEnv:
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-        actions = self.validate_actions(actions)
+        return self._step_array(self.validate_actions(actions))
+
+    def _step_array(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """``step`` for actions that ``validate_actions`` passed (the shield's: it checks the
+        caller's, and then applies its own)."""
         frozen = np.flatnonzero(self._done) if not self.autoreset else ()
         if len(frozen):  # ended copies stay as they ended: keep their state and generators
             kept = {

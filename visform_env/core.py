@@ -351,7 +351,10 @@ class FormationCore(DrivenMixin):
     def cost(self, state: SimState) -> np.ndarray:
         """The safe-RL cost ``(B, F)`` int64: how many of each follower's leaders are out of its
         image now (true camera; the count the reward's visibility term weighs)."""
-        return np.count_nonzero(self.slot_mask & ~state.visible, axis=-1)
+        out = self.slot_mask > state.visible  # a leader in the slot, not in view
+        # the count over the two slots as one add: np.count_nonzero(..., axis=-1), a reduction
+        # over an axis of length two, took 6x as long at B = 4096 (and 2.5x at B = 1)
+        return np.add(out[..., 0], out[..., 1], dtype=np.intp)
 
     def separation(self, state: SimState) -> tuple[np.ndarray, np.ndarray]:
         """Each follower's least body gap to any other robot ``(B, F)`` (m, < 0: overlapping;

@@ -190,6 +190,13 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self._slots = [np.flatnonzero(m) for m in self.core.slot_mask]  # each agent's leaders
+        # the infos' per-leader entries of all agents in one gather per array (a fresh copy
+        # every step, ``_infos``): every agent's leader slots as flat indices into the state's
+        # ``(1, F, 2)`` arrays, and each agent's span of the gathered entries
+        self._slot_flat = np.concatenate([2 * i + s for i, s in enumerate(self._slots)])
+        ends = np.cumsum([len(s) for s in self._slots]).tolist()
+        self._slot_span = [slice(e - len(s), e) for e, s in zip(ends, self._slots, strict=True)]
+        self._leaders_flat = np.concatenate(self.core.leader_index)
         low, high = self.core.obs_low, self.core.obs_high
         # one space object per agent (each seeds its own sampler), built once, the same object
         # on every call
@@ -259,8 +266,9 @@ class FormationEnv(ParallelEnv, EzPickle):
             self._trail.append(self.state_.poses[0].copy())
         obs = self._observations()
         infos = self._infos(truncated=trunc)
-        agents = self.agents
-        rew = dict(zip(agents, rewards[0, [self._index[a] for a in agents]].tolist(), strict=True))
+        agents, index = self.agents, self._index
+        reward = rewards[0].tolist()
+        rew = {a: reward[index[a]] for a in agents}
         terms = dict.fromkeys(agents, term)
         truncs = dict.fromkeys(agents, trunc)
         if term or trunc:
@@ -326,18 +334,24 @@ class FormationEnv(ParallelEnv, EzPickle):
         s, core = self.state_, self.core
         cost = core.cost(s)[0].tolist()
         sep, hits = (x[0].tolist() for x in core.separation(s))
+        # one gather (a copy: fresh arrays every step) per array for all agents; each agent's
+        # entries are its span of it
+        flat, span = self._slot_flat, self._slot_span
+        barrier, error = s.barrier.take(flat), s.formation_error.take(flat)
+        visible, occluded = s.visible.take(flat), s.occluded.take(flat)
+        leaders, poses = self._leaders_flat.copy(), s.poses[0].take(core.followers, axis=0)
         out = {}
         for a in self.agents:
             i = self._index[a]
-            slots = self._slots[i]  # integer indexing copies: fresh arrays every step
+            j = span[i]
             out[a] = {
-                "barrier": s.barrier[0, i, slots],
-                "formation_error": s.formation_error[0, i, slots],
-                "visible": s.visible[0, i, slots],
-                "leaders": core.leader_index[i].copy(),
-                "pose": s.poses[0, core.followers[i]].copy(),
+                "barrier": barrier[j],
+                "formation_error": error[j],
+                "visible": visible[j],
+                "leaders": leaders[j],
+                "pose": poses[i],
                 "cost": cost[i],
-                "occluded": s.occluded[0, i, slots],
+                "occluded": occluded[j],
                 "min_separation": sep[i],
                 "collisions": hits[i],
                 "TimeLimit.truncated": truncated,
