@@ -315,9 +315,7 @@ class FormationCore(DrivenMixin):
         state.t += self.drive.dt
         state.steps += 1
         pos, heading, vel = leader_state(self.config.leader, state.t)
-        state.poses[:, self.leader, :2] = pos
-        state.poses[:, self.leader, 2] = heading
-        state.vel_world[:, self.leader] = vel
+        _place_leader_kernel(state.poses, state.vel_world, self.leader, pos, heading, vel)
         pixel = self._sense(state)
         self._capture(state, pixel, rngs, None)
         w = self.config.reward
@@ -421,6 +419,17 @@ def _sense_kernel(poses, followers, slot_leaders, slot_mask, slot_distance,
                         visible[b, f, s] = False
                         barrier[b, f, s] = 0.0
                         ferr[b, f, s] = 0.0
+
+
+@njit
+def _place_leader_kernel(poses, vel_world, leader, pos, heading, vel):
+    """The scripted leader's rows of ``poses`` and ``vel_world`` from its trajectory
+    (``leader_state``): one pass, where numpy's three strided assignments took 70 us a step at
+    B = 4096."""
+    for b in range(poses.shape[0]):
+        poses[b, leader, 0], poses[b, leader, 1] = pos[b, 0], pos[b, 1]
+        poses[b, leader, 2] = heading[b]
+        vel_world[b, leader, 0], vel_world[b, leader, 1] = vel[b, 0], vel[b, 1]
 
 
 @njit
