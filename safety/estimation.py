@@ -43,7 +43,7 @@ from visform_env.dynamics import (
     predict_point,
     propagate_covariance,
 )
-from visform_env.jit import chunk_count, chunked, njit, prange
+from visform_env.jit import borrowed, chunk_count, chunked, njit, prange
 
 
 @dataclass(frozen=True)
@@ -300,7 +300,14 @@ def _track_span(
     out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov,
 ):  # fmt: skip
     """Followers ``lo..hi-1`` of ``_track_kernel``: its serial path, and each chunk of its
-    parallel one (compiled once for both: ``jit.chunked``'s ``span``)."""
+    parallel one (compiled once for both: ``jit.chunked``'s ``span``). The arrays are
+    borrowed (``jit.borrowed``)."""
+    pixel, seen_in, slot_mask, u_last = borrowed(pixel), borrowed(seen_in), borrowed(slot_mask), borrowed(u_last)
+    rel, vel, P, age, count = borrowed(rel), borrowed(vel), borrowed(P), borrowed(age), borrowed(count)
+    vvalid, diff, u_hist, fresh = borrowed(vvalid), borrowed(diff), borrowed(u_hist), borrowed(fresh)
+    prm, out_rel, out_vel, out_P = borrowed(prm), borrowed(out_rel), borrowed(out_vel), borrowed(out_P)
+    out_measured, out_tracked = borrowed(out_measured), borrowed(out_tracked)
+    out_vvalid, out_innov = borrowed(out_vvalid), borrowed(out_innov)
     a_m, a_n, hf, dt = prm[T_A_M], prm[T_A_N], prm[T_FEATURE_HEIGHT], prm[T_DT]
     delay, kalman, lam = int(prm[T_DELAY]), prm[T_KALMAN] != 0.0, prm[T_SMOOTHING]
     coast, q, pix_var = prm[T_COAST_FRAMES], prm[T_ACCEL_VAR], prm[T_PIXEL_VAR]

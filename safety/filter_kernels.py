@@ -27,7 +27,7 @@ from safety.qp_kernel import qp_point, qp_point_few, workspace
 from visform_env.camera import CameraParams, pixel_jacobian_point
 from visform_env.config import ShieldConfig
 from visform_env.dynamics import action_to_input_point, input_to_action_point, step_terms
-from visform_env.jit import ChunkedKernel, chunked, njit, prange, variant
+from visform_env.jit import ChunkedKernel, borrowed, chunked, njit, prange, variant
 
 #: A correction (physical input units) above which the shield counts as having acted.
 ACTED = 1e-9
@@ -380,91 +380,124 @@ def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measu
                   a_nom)  # fmt: skip
 
 
-@chunked
-def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
-                   prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                   prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act,
-                   target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
-                   delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
-    """eq. (13) for N followers with the exact QP and the contract's bookkeeping, all steps
-    fused in one pass per follower; see ``SafetyFilter``. ``prm``: ``filter_params``; each QP
-    has the two leader rows and the K extra rows. (Arrays positional: numba's parallel loops
-    take them so; the scalars are the one bundle ``prm``.) The follower's step is written
-    inside the parallel loop, not called from it: compiled as numba compiles a parallel
-    loop's body, the same step ran in 0.7x the core time at B = 4096."""
-    n = u_nom.shape[0]
+@njit
+def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b,
+                 ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
+                 prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act, target, A,
+                 rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
+                 violated, coasting, lost, active, a_nom):  # fmt: skip
+    """eq. (13) for the followers ``lo..hi-1`` with the exact QP and the contract's
+    bookkeeping, all steps fused in one pass per follower; see ``SafetyFilter``. ``prm``:
+    ``filter_params``; each QP has the two leader rows and the K extra rows. (Arrays
+    positional: numba's parallel loops take them so; the scalars are the one bundle ``prm``.)
+    The arrays are borrowed (``jit.borrowed``): the step's inlined helpers copy them."""
+    rel, vel, P, rows_in = borrowed(rel), borrowed(vel), borrowed(P), borrowed(rows_in)
+    vvalid_in, proposed, u_prop = borrowed(vvalid_in), borrowed(proposed), borrowed(u_prop)
+    u_last, ex_A, ex_b, ex_act = borrowed(u_last), borrowed(ex_A), borrowed(ex_b), borrowed(ex_act)
+    prm, age, measured = borrowed(prm), borrowed(age), borrowed(measured)
+    slot_mask, innov_px, accel = borrowed(slot_mask), borrowed(innov_px), borrowed(accel)
+    speed, vel_age, prev_age = borrowed(speed), borrowed(vel_age), borrowed(prev_age)
+    prev_u, bearing, bearing_known = borrowed(prev_u), borrowed(bearing), borrowed(bearing_known)
+    V, w_innov, u_nom, r = borrowed(V), borrowed(w_innov), borrowed(u_nom), borrowed(r)
+    wv, act, target, A = borrowed(wv), borrowed(act), borrowed(target), borrowed(A)
+    rhs, hp, best, u = borrowed(rhs), borrowed(hp), borrowed(best), borrowed(u)
+    status, slack, h_est = borrowed(status), borrowed(slack), borrowed(h_est)
+    h_pred, vvalid, action = borrowed(h_pred), borrowed(vvalid), borrowed(action)
+    delta, innov, violated = borrowed(delta), borrowed(innov), borrowed(violated)
+    coasting, lost, active = borrowed(coasting), borrowed(lost), borrowed(active)
+    a_nom = borrowed(a_nom)
     m = 2 + ex_b.shape[1]
     lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
     a_m, a_n, hf, a, b, k = _camera(prm)
     discrete, iterations = prm[P_DISCRETE] != 0.0, int(prm[P_ITERATIONS])
     slack_weight, tol, ftol = prm[P_SLACK_WEIGHT], prm[P_TOL], prm[P_FTOL]
     cbf_rate, margin = prm[P_CBF_RATE], prm[P_MARGIN]
-    for chunk in prange(nchunks):  # followers are independent: split them over the cores
-        Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
-        work = workspace(m)
-        for i in range(chunk * n // nchunks, (chunk + 1) * n // nchunks):
-            _pre_one(i, prm, recovering, rows_in, vvalid_in, proposed, u_prop, age, measured,
-                     slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-                     bearing_known, V, w_innov, u_nom)  # fmt: skip
-            _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
-                       vvalid, u, best)  # fmt: skip
-            un, wn = u_nom[i, 0], u_nom[i, 1]
+    Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
+    work = workspace(m)
+    for i in range(lo, hi):
+        _pre_one(i, prm, recovering, rows_in, vvalid_in, proposed, u_prop, age, measured,
+                 slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
+                 bearing_known, V, w_innov, u_nom)  # fmt: skip
+        _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
+                   vvalid, u, best)  # fmt: skip
+        un, wn = u_nom[i, 0], u_nom[i, 1]
+        for s in range(2):
+            ai[s] = act[i, s]
+        for j in range(m - 2):  # fixed over the linearisations
+            # (scaled: the collision rows' priority in the relaxed QP, EXTRA_ROW_SCALE)
+            Ai[2 + j, 0] = EXTRA_ROW_SCALE * ex_A[i, j, 0]
+            Ai[2 + j, 1] = EXTRA_ROW_SCALE * ex_A[i, j, 1]
+            bi[2 + j], ai[2 + j] = EXTRA_ROW_SCALE * ex_b[i, j], ex_act[i, j]
+        st = 0
+        if not discrete:
             for s in range(2):
-                ai[s] = act[i, s]
-            for j in range(m - 2):  # fixed over the linearisations
-                # (scaled: the collision rows' priority in the relaxed QP, EXTRA_ROW_SCALE)
-                Ai[2 + j, 0] = EXTRA_ROW_SCALE * ex_A[i, j, 0]
-                Ai[2 + j, 1] = EXTRA_ROW_SCALE * ex_A[i, j, 1]
-                bi[2 + j], ai[2 + j] = EXTRA_ROW_SCALE * ex_b[i, j], ex_act[i, j]
-            st = 0
-            if not discrete:
-                for s in range(2):
-                    Ai[s, 0], Ai[s, 1], bi[s], _ = continuous_row_point(
-                        r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], a_m, a_n, hf, a, b, k,
-                        cbf_rate, margin)  # fmt: skip
-                u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby,
-                                                slack_weight, tol, si, work)  # fmt: skip
-                hp[i, 0] = hp[i, 1] = 0.0
+                Ai[s, 0], Ai[s, 1], bi[s], _ = continuous_row_point(
+                    r[i, s, 0], r[i, s, 1], wv[i, s, 0], wv[i, s, 1], a_m, a_n, hf, a, b, k,
+                    cbf_rate, margin)  # fmt: skip
+            u[i, 0], u[i, 1], st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby,
+                                            slack_weight, tol, si, work)  # fmt: skip
+            hp[i, 0] = hp[i, 1] = 0.0
+        else:
+            # the nominal itself meets the exact condition (the shield is idle): it is the
+            # optimum, no QP needed
+            cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
+            g = _condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
+            if g >= 0.0 and _extra_ok(i, ex_A, ex_b, ex_act, cx, cy, tol):
+                u[i, 0], u[i, 1] = cx, cy
+                si[0] = si[1] = 0.0
+                iters = -1
             else:
-                # the nominal itself meets the exact condition (the shield is idle): it is the
-                # optimum, no QP needed
-                cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-                g = _condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
-                if g >= 0.0 and _extra_ok(i, ex_A, ex_b, ex_act, cx, cy, tol):
-                    u[i, 0], u[i, 1] = cx, cy
-                    si[0] = si[1] = 0.0
-                    iters = -1
-                else:
-                    iters = iterations
-                for it in range(iters + 1):  # sequential linearisation of the condition
-                    g = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
-                                       ex_A, ex_b, ex_act)  # fmt: skip
-                    # done once a QP solution meets the exact condition, when the QP had to
-                    # relax, or when the budget is spent; g is then the condition at u
-                    if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
-                        break
-                    for s in range(2):
-                        Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
-                    nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight,
-                                            tol, si, work)  # fmt: skip
-                    if nux == u[i, 0] and nuy == u[i, 1]:  # linearised at its own solution
-                        break
-                    u[i, 0], u[i, 1] = nux, nuy
-            for s in range(2):
-                slack[i, s] = si[s]
-            if discrete:
-                st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
-            _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
-                        h_pred)  # fmt: skip
-            _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
-                      measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
-                      bearing, bearing_known, u, status, delta, innov, violated, coasting,
-                      lost, active, a_nom)  # fmt: skip
+                iters = iterations
+            for it in range(iters + 1):  # sequential linearisation of the condition
+                g = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
+                                   ex_A, ex_b, ex_act)  # fmt: skip
+                # done once a QP solution meets the exact condition, when the QP had to
+                # relax, or when the budget is spent; g is then the condition at u
+                if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
+                    break
+                for s in range(2):
+                    Ai[s, 0], Ai[s, 1], bi[s] = A[i, s, 0], A[i, s, 1], rhs[i, s]
+                nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight,
+                                        tol, si, work)  # fmt: skip
+                if nux == u[i, 0] and nuy == u[i, 1]:  # linearised at its own solution
+                    break
+                u[i, 0], u[i, 1] = nux, nuy
+        for s in range(2):
+            slack[i, s] = si[s]
+        if discrete:
+            st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
+        _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
+                    h_pred)  # fmt: skip
+        _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
+                  measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
+                  bearing, bearing_known, u, status, delta, innov, violated, coasting,
+                  lost, active, a_nom)  # fmt: skip
+
+
+@chunked(span=_filter_span)
+def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
+                   prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
+                   prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act, target,
+                   A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
+                   violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
+    """``_filter_span`` over all N followers, split into ``nchunks`` chunks over the cores
+    (followers are independent)."""
+    n = u_nom.shape[0]
+    for chunk in prange(nchunks):
+        _filter_span(chunk * n // nchunks, (chunk + 1) * n // nchunks, rel, vel, P, rows_in,
+                     vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act, prm, recovering, age,
+                     measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
+                     bearing, bearing_known, V, w_innov, u_nom, r, wv, act, target, A, rhs, hp,
+                     best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated,
+                     coasting, lost, active, a_nom)  # fmt: skip
 
 
 # The exact filter for steps without extra rows (two-row QPs): the same kernel calling
 # ``qp_point_few``, so a first run on such scenarios never compiles the many-row QP.
-_filter_kernel_few = ChunkedKernel(variant(_filter_kernel.py_func, "_few", qp_point=qp_point_few))
+_filter_span_few = njit(variant(_filter_span.py_func, "_few", qp_point=qp_point_few))
+_filter_kernel_few = ChunkedKernel(
+    variant(_filter_kernel.py_func, "_few", _filter_span=_filter_span_few), span=_filter_span_few
+)
 
 
 def filter_kernel(extra_rows: int) -> ChunkedKernel:

@@ -164,9 +164,45 @@ def test_a_single_env_behind_the_shield_compiles_no_parallel_kernel(tmp_path):
         kernels = [k for mod in (estimation, filter_kernels, core, occlusion)
                    for k in vars(mod).values() if isinstance(k, ChunkedKernel)]
         print(sum(len(k.parallel.signatures) for k in kernels), len(kernels),
-              len(filter_kernels._filter_kernel.serial.signatures),
+              len(filter_kernels._filter_span.signatures),
               len(qp_kernel.qp_point.signatures))
     """, NUMBA_CACHE_DIR=str(tmp_path))
     assert r.returncode == 0, r.stderr[-2000:]
     parallel, kernels, general, qp = map(int, r.stdout.split()[-4:])
     assert kernels >= 5 and parallel == 0 and general == 0 and qp == 0, r.stdout
+
+
+def test_a_borrowed_array_is_the_same_memory_and_keeps_no_reference():
+    """``jit.borrowed``: reads and writes go to the caller's array, strides included (a
+    non-contiguous view), and calling a kernel that borrows leaves the array's Python
+    reference count where it was; anything but an array is a typing error."""
+    import numba
+    import numpy as np
+
+    from visform_env.jit import borrowed
+
+    @numba.njit
+    def double_first_column(a):
+        view = borrowed(a)
+        total = 0.0
+        for i in range(view.shape[0]):
+            view[i, 0] *= 2.0
+            total += view[i, 1]
+        return total, view.shape[0], view.strides[0]
+
+    base = np.arange(24.0).reshape(6, 4)
+    view = base[::2, 1:]  # rows 0, 2, 4; columns 1..3
+    before = sys.getrefcount(view)
+    for _ in range(100):
+        total, rows, stride = double_first_column(view)
+    assert (total, rows, stride) == (2.0 + 10.0 + 18.0, 3, view.strides[0])
+    np.testing.assert_array_equal(base[::2, 1], np.array([1.0, 9.0, 17.0]) * 2.0**100)
+    np.testing.assert_array_equal(base[1::2], np.arange(24.0).reshape(6, 4)[1::2])
+    assert sys.getrefcount(view) == before
+
+    @numba.njit
+    def not_an_array(x):
+        return borrowed(x)
+
+    with pytest.raises(numba.errors.TypingError, match="borrowed takes an array"):
+        not_an_array(1.0)

@@ -45,7 +45,11 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
 
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
+from numba.core import cgutils  # noqa: E402
 from numba.core import event as _event  # noqa: E402
+from numba.core import types as nbtypes  # noqa: E402
+from numba.extending import intrinsic  # noqa: E402
+from numba.np.arrayobj import make_array  # noqa: E402
 
 #: the folder numba caches compiled kernels in
 CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
@@ -194,6 +198,29 @@ _guard_cache_loading()
 njit = partial(numba.njit, cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 prange = numba.prange
+
+
+@intrinsic
+def borrowed(typingctx, array):
+    """``array`` as a borrowed reference: the same data, shape and strides with numba's
+    reference-counted owner (the meminfo) left out, so that copying it counts nothing.
+
+    Inside a kernel every copy of an array (each argument of an inlined helper, each call)
+    takes and releases a reference, an atomic add on a count the array's other copies share:
+    in the safety filter's serial path these were a third of the time per follower, while
+    the same step inside a parallel loop paid nothing (numba hands a parallel loop's body
+    its arrays without owners). Only for an array some caller owns for the whole call (a
+    kernel's argument): a borrowed array must not be returned or kept."""
+    if not isinstance(array, nbtypes.Array):
+        raise numba.errors.TypingError(f"borrowed takes an array, not {array}")
+
+    def codegen(context, builder, sig, args):
+        view = make_array(sig.args[0])(context, builder, args[0])
+        view.meminfo = cgutils.get_null_value(view.meminfo.type)
+        return view._getvalue()
+
+    return array(array), codegen
+
 
 #: Below this many items a kernel runs in one chunk, in the calling thread (``chunked``): waking
 #: the other threads costs more. Measured on 2 cores (``visform bench``'s crossover figures):
