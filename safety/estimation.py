@@ -302,10 +302,11 @@ def _track_span(
     """Followers ``lo..hi-1`` of ``_track_kernel``: its serial path, and each chunk of its
     parallel one (compiled once for both: ``jit.chunked``'s ``span``). The arrays are
     borrowed (``jit.borrowed``)."""
-    pixel, seen_in, slot_mask, u_last = borrowed(pixel), borrowed(seen_in), borrowed(slot_mask), borrowed(u_last)
-    rel, vel, P, age, count = borrowed(rel), borrowed(vel), borrowed(P), borrowed(age), borrowed(count)
-    vvalid, diff, u_hist, fresh = borrowed(vvalid), borrowed(diff), borrowed(u_hist), borrowed(fresh)
-    prm, out_rel, out_vel, out_P = borrowed(prm), borrowed(out_rel), borrowed(out_vel), borrowed(out_P)
+    pixel, seen_in, slot_mask = borrowed(pixel), borrowed(seen_in), borrowed(slot_mask)
+    u_last, rel, vel, P = borrowed(u_last), borrowed(rel), borrowed(vel), borrowed(P)
+    age, count, vvalid, diff = borrowed(age), borrowed(count), borrowed(vvalid), borrowed(diff)
+    u_hist, fresh, prm = borrowed(u_hist), borrowed(fresh), borrowed(prm)
+    out_rel, out_vel, out_P = borrowed(out_rel), borrowed(out_vel), borrowed(out_P)
     out_measured, out_tracked = borrowed(out_measured), borrowed(out_tracked)
     out_vvalid, out_innov = borrowed(out_vvalid), borrowed(out_innov)
     a_m, a_n, hf, dt = prm[T_A_M], prm[T_A_N], prm[T_FEATURE_HEIGHT], prm[T_DT]

@@ -494,9 +494,9 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
 
 # The exact filter for steps without extra rows (two-row QPs): the same kernel calling
 # ``qp_point_few``, so a first run on such scenarios never compiles the many-row QP.
-_filter_span_few = njit(variant(_filter_span.py_func, "_few", qp_point=qp_point_few))
+_filter_span_few = njit(variant(_filter_span, "_few", qp_point=qp_point_few))
 _filter_kernel_few = ChunkedKernel(
-    variant(_filter_kernel.py_func, "_few", _filter_span=_filter_span_few), span=_filter_span_few
+    variant(_filter_kernel, "_few", _filter_span=_filter_span_few), span=_filter_span_few
 )
 
 

@@ -537,5 +537,5 @@ def qp_many(u0, A, b, active, lb, ub, slack_weight, tol, u, status, slack):
 #: ``qp_point`` for at most ``ENUMERATE_ROWS`` rows (the enumerations only, the same answers
 #: bit for bit): the filter kernel's QP when a step has no extra rows, which so never
 #: compiles the many-row algorithms (a fifth of a first run's compile time).
-qp_point_few = njit(variant(qp_point.py_func, "_few", hard_qp=_hard_enumerate,
+qp_point_few = njit(variant(qp_point, "_few", hard_qp=_hard_enumerate,
                             relaxed_qp=_relaxed_enumerate))  # fmt: skip

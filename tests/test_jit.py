@@ -206,3 +206,25 @@ def test_a_borrowed_array_is_the_same_memory_and_keeps_no_reference():
 
     with pytest.raises(numba.errors.TypingError, match="borrowed takes an array"):
         not_an_array(1.0)
+
+
+def test_plain_python_mode_still_runs_the_shield():
+    """``NUMBA_DISABLE_JIT=1`` (debugging) runs the kernels as Python, ``jit.borrowed``
+    included: the same bits as compiled, on a few shielded steps."""
+    code = """
+        import numpy as np
+        from safety.shield import with_shield
+        from visform_env.batched import BatchedFormationEnv
+        env = with_shield(BatchedFormationEnv("paper_triangle", 2), True)
+        env.reset(seed=0)
+        rng = np.random.default_rng(1)
+        for _ in range(3):
+            out = env.step(rng.uniform(-1, 1, (2, 2, 2)))
+        res = out[-1]["shield"]
+        print(res.action.tobytes().hex(), res.barrier_pred.tobytes().hex())
+    """
+    plain = _python(code, NUMBA_DISABLE_JIT="1")
+    assert plain.returncode == 0, plain.stderr[-2000:]
+    compiled = _python(code)
+    assert compiled.returncode == 0, compiled.stderr[-2000:]
+    assert plain.stdout.split()[-2:] == compiled.stdout.split()[-2:]

@@ -222,6 +222,12 @@ def borrowed(typingctx, array):
     return array(array), codegen
 
 
+if numba.config.DISABLE_JIT:  # plain Python has no reference counts to drop (nor intrinsics)
+
+    def borrowed(array):  # noqa: F811
+        return array
+
+
 #: Below this many items a kernel runs in one chunk, in the calling thread (``chunked``): waking
 #: the other threads costs more. Measured on 2 cores (``visform bench``'s crossover figures):
 #: the filter kernel breaks even with 2 chunks at about 256 followers.
@@ -236,13 +242,14 @@ def chunk_count(n: int) -> int:
     return min(n, 8 * numba.get_num_threads())
 
 
-def variant(fn: types.FunctionType, suffix: str, **names) -> types.FunctionType:
-    """A copy of the Python function ``fn`` named ``fn.__name__ + suffix`` whose global
-    ``names`` are replaced (compile it with ``njit``): one source, compiled into kernels that
-    differ only in the functions they call. A distinct name because numba keys its disk cache
-    on the qualified name: two compilations of one source would otherwise overwrite each
-    other. (The globals are copied when the variant is made: make it after every name it
-    uses is defined.)"""
+def variant(fn, suffix: str, **names) -> types.FunctionType:
+    """A copy of the Python function ``fn`` (or of a compiled one's ``py_func``) named
+    ``fn.__name__ + suffix`` whose global ``names`` are replaced (compile it with ``njit``):
+    one source, compiled into kernels that differ only in the functions they call. A distinct
+    name because numba keys its disk cache on the qualified name: two compilations of one
+    source would otherwise overwrite each other. (The globals are copied when the variant is
+    made: make it after every name it uses is defined.)"""
+    fn = getattr(fn, "py_func", fn)  # a dispatcher, or with NUMBA_DISABLE_JIT the function
     glb = {**fn.__globals__, **names} if names else fn.__globals__
     twin = types.FunctionType(fn.__code__, glb, fn.__name__ + suffix, fn.__defaults__,
                               fn.__closure__)  # fmt: skip
