@@ -9,6 +9,13 @@ shares of followers the shield corrected (``FilterResult.active``) and of each Q
 
     PYTHONPATH=$PWD python scripts/shield_profile.py
     PYTHONPATH=$PWD python scripts/shield_profile.py --batch 1024 --steps 40
+    PYTHONPATH=$PWD python scripts/shield_profile.py --count --batch 256
+
+``--count`` says how often each piece of the filter's step runs instead (in a subprocess with
+``NUMBA_DISABLE_JIT=1``, so the kernels are Python functions whose calls can be counted; the
+same bits as compiled, slower): per follower-step, how many QPs the sequential linearisation
+solved, whether the safeguard's bisection ran, and how often the exact condition was
+evaluated.
 
 Run it from a checkout whose ``safety`` you want to time (``PYTHONPATH`` picks it).
 """
@@ -16,7 +23,11 @@ Run it from a checkout whose ``safety`` you want to time (``PYTHONPATH`` picks i
 from __future__ import annotations
 
 import argparse
+import collections
+import os
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -40,11 +51,83 @@ def _timed(kernel, into: list[int]):
     return run
 
 
+def _count(batch: int, steps: int) -> None:
+    """The ``--count`` report (run with ``NUMBA_DISABLE_JIT=1``): wraps the functions the
+    filter's span calls, in the span's own globals, with counters per follower index."""
+    import safety.filter_kernels as fk
+
+    span = fk._filter_span_few  # paper_triangle has no extra rows
+    calls: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    bisected = collections.Counter()
+
+    def counted(name, fn, index):
+        def run(*a):
+            calls[name][a[index]] += 1
+            return fn(*a)
+
+        return run
+
+    def safeguard(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
+        if g < -prm[fk.P_FTOL] and st == 0 and best[i, 0] >= 0.0:
+            bisected[i] += 1
+        return fk._safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
+
+    glb = span.__globals__
+    glb["_condition_one"] = counted("condition", fk._condition_one, 0)
+    glb["_safeguard_one"] = safeguard
+    fk._condition_one = glb["_condition_one"]  # also the calls from inside the safeguard
+    counted_qp, current = collections.Counter(), [0]  # QPs per follower; the one linearised
+
+    def qp(*a):
+        counted_qp[current[0]] += 1
+        return fk.qp_point_few(*a)
+
+    glb["qp_point"] = qp
+    linearise = fk._linearise_one
+
+    def linearise_one(i, *a):
+        current[0] = i
+        return linearise(i, *a)
+
+    glb["_linearise_one"] = linearise_one
+    env = with_shield(BatchedFormationEnv("paper_triangle", batch), True)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    qps, checks, bis, n = [], [], [], batch * env.n_followers
+    for t in range(steps):
+        for c in (calls["condition"], counted_qp, bisected):
+            c.clear()
+        with np.errstate(all="ignore"):  # as compiled: inf - inf is NaN without a warning
+            env.step(rng.uniform(-1, 1, (batch, env.n_followers, 2)))
+        if t >= WARMUP:
+            qps.append(np.array([counted_qp[i] for i in range(n)]))
+            checks.append(np.array([calls["condition"][i] for i in range(n)]))
+            bis.append(np.array([bisected[i] for i in range(n)]))
+    qps, checks, bis = np.concatenate(qps), np.concatenate(checks), np.concatenate(bis)
+    print(f"{len(qps)} follower-steps of paper_triangle at B = {batch}, uniform random actions")
+    print(f"no QP (the proposal meets the exact condition) {np.mean(qps == 0):.1%}")
+    hist = np.bincount(qps)
+    print("QPs solved per follower-step", ", ".join(f"{k}: {v / len(qps):.1%}"
+                                                 for k, v in enumerate(hist) if v))  # fmt: skip
+    print(f"QPs per corrected follower-step: mean {qps[qps > 0].mean():.2f}, max {qps.max()}")
+    print(f"bisection ran {np.mean(bis > 0):.2%} of follower-steps")
+    print(f"exact condition evaluations: mean {checks.mean():.2f} per follower-step, "
+          f"max {checks.max()}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=4096)
     ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--count", action="store_true", help="count calls instead of timing")
     args = ap.parse_args()
+    if args.count:
+        if os.environ.get("NUMBA_DISABLE_JIT") != "1":
+            cmd = [sys.executable, __file__, "--count", "--batch", str(args.batch), "--steps",
+                   str(args.steps)]  # fmt: skip
+            raise SystemExit(subprocess.call(cmd, env={**os.environ, "NUMBA_DISABLE_JIT": "1"}))
+        _count(args.batch, args.steps)
+        return
     times: dict[str, list[int]] = {"tracker kernel": [], "filter kernel": [], "step": []}
     estimation._track_kernel = _timed(estimation._track_kernel, times["tracker kernel"])
     pick = flt.filter_kernel
