@@ -45,7 +45,11 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
 
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
+from numba.core import cgutils  # noqa: E402
 from numba.core import event as _event  # noqa: E402
+from numba.core import types as nbtypes  # noqa: E402
+from numba.extending import intrinsic  # noqa: E402
+from numba.np.arrayobj import make_array  # noqa: E402
 
 #: the folder numba caches compiled kernels in
 CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
@@ -195,6 +199,35 @@ njit = partial(numba.njit, cache=True, nogil=True, fastmath=False, error_model="
 
 prange = numba.prange
 
+
+@intrinsic
+def borrowed(typingctx, array):
+    """``array`` as a borrowed reference: the same data, shape and strides with numba's
+    reference-counted owner (the meminfo) left out, so that copying it counts nothing.
+
+    Inside a kernel every copy of an array (each argument of an inlined helper, each call)
+    takes and releases a reference, an atomic add on a count the array's other copies share:
+    in the safety filter's serial path these were a third of the time per follower, while
+    the same step inside a parallel loop paid nothing (numba hands a parallel loop's body
+    its arrays without owners). Only for an array some caller owns for the whole call (a
+    kernel's argument): a borrowed array must not be returned or kept."""
+    if not isinstance(array, nbtypes.Array):
+        raise numba.errors.TypingError(f"borrowed takes an array, not {array}")
+
+    def codegen(context, builder, sig, args):
+        view = make_array(sig.args[0])(context, builder, args[0])
+        view.meminfo = cgutils.get_null_value(view.meminfo.type)
+        return view._getvalue()
+
+    return array(array), codegen
+
+
+if numba.config.DISABLE_JIT:  # plain Python has no reference counts to drop (nor intrinsics)
+
+    def borrowed(array):  # noqa: F811
+        return array
+
+
 #: Below this many items a kernel runs in one chunk, in the calling thread (``chunked``): waking
 #: the other threads costs more. Measured on 2 cores (``visform bench``'s crossover figures):
 #: the filter kernel breaks even with 2 chunks at about 256 followers.
@@ -209,13 +242,14 @@ def chunk_count(n: int) -> int:
     return min(n, 8 * numba.get_num_threads())
 
 
-def variant(fn: types.FunctionType, suffix: str, **names) -> types.FunctionType:
-    """A copy of the Python function ``fn`` named ``fn.__name__ + suffix`` whose global
-    ``names`` are replaced (compile it with ``njit``): one source, compiled into kernels that
-    differ only in the functions they call. A distinct name because numba keys its disk cache
-    on the qualified name: two compilations of one source would otherwise overwrite each
-    other. (The globals are copied when the variant is made: make it after every name it
-    uses is defined.)"""
+def variant(fn, suffix: str, **names) -> types.FunctionType:
+    """A copy of the Python function ``fn`` (or of a compiled one's ``py_func``) named
+    ``fn.__name__ + suffix`` whose global ``names`` are replaced (compile it with ``njit``):
+    one source, compiled into kernels that differ only in the functions they call. A distinct
+    name because numba keys its disk cache on the qualified name: two compilations of one
+    source would otherwise overwrite each other. (The globals are copied when the variant is
+    made: make it after every name it uses is defined.)"""
+    fn = getattr(fn, "py_func", fn)  # a dispatcher, or with NUMBA_DISABLE_JIT the function
     glb = {**fn.__globals__, **names} if names else fn.__globals__
     twin = types.FunctionType(fn.__code__, glb, fn.__name__ + suffix, fn.__defaults__,
                               fn.__closure__)  # fmt: skip
