@@ -14,7 +14,7 @@ import visform_env
 from baselines.nominal import NominalController
 from baselines.registry import resolve_policy
 from baselines.rollout import episode_metrics, rollout
-from safety.filter import SafetyFilter, shield_active
+from safety.filter import FilterResult, SafetyFilter, _result, shield_active
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -462,3 +462,16 @@ def test_reset_mask_restarts_tracks_of_masked_copies():
     env.filter.reset(np.array([True, False]))
     obs, _, _, _, info = env.step(act)
     np.testing.assert_array_equal(info["shield"].velocity_valid[:, 0, 0], [False, True])
+
+
+def test_the_result_is_the_dataclass_its_fields_make():
+    """The filter fills its result's ``__dict__`` at once (``_result``), skipping the frozen
+    dataclass's ``__init__``: the same object, equal, still frozen."""
+    rng = np.random.default_rng(0)
+    fields = {f.name: rng.normal(size=3) for f in dataclasses.fields(FilterResult)}
+    fast = _result(**fields)
+    slow = FilterResult(**fields)
+    assert type(fast) is FilterResult and list(vars(fast)) == list(vars(slow))
+    assert all(getattr(fast, k) is v is getattr(slow, k) for k, v in fields.items())
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        fast.action = None

@@ -99,3 +99,34 @@ def test_slot_infos_pads_per_leader_entries_to_the_two_slots(shield):
             assert not info["visible"][~mask].any() and not info["barrier"][~mask].any()
         assert signature(infos["R2"]) == signature(infos["R3"])  # one shape for all agents
         _, _, _, _, infos = padded.step({a: rng.uniform(-1, 1, 2) for a in padded.agents})
+
+
+def _scribble(x):
+    """Overwrite every array in ``x`` (a dict of arrays and numbers) in place."""
+    for v in x.values():
+        if isinstance(v, np.ndarray):
+            v[...] = 1 if v.dtype.kind in "biu" else np.nan
+
+
+@pytest.mark.parametrize("shield", [False, True])
+@pytest.mark.parametrize("scenario", ["paper_triangle", "dense10"])
+def test_returned_arrays_are_the_callers(scenario, shield):
+    """What a step returns shares no memory with the env, the shield, other agents or other
+    steps: a caller that writes into every observation and info array it gets sees the same
+    episode as one that does not (each agent's entries compared before any of it is written)."""
+    envs = [visform_env.parallel_env(scenario, max_cycles=25) for _ in range(2)]
+    if shield:
+        envs = [SafetyShield(e) for e in envs]
+    (obs, infos), (obs_ref, infos_ref) = (e.reset(seed=2) for e in envs)
+    rng = np.random.default_rng(3)
+    while envs[1].agents:
+        for a in envs[1].possible_agents:
+            np.testing.assert_array_equal(obs[a], obs_ref[a])
+            assert infos[a].keys() == infos_ref[a].keys()
+            for k, v in infos_ref[a].items():
+                np.testing.assert_array_equal(infos[a][k], v, err_msg=f"{a} {k}")
+            obs[a][...] = np.nan
+            _scribble(infos[a])
+        act = {a: rng.uniform(-1, 1, 2) for a in envs[1].agents}
+        obs, _, _, _, infos = envs[0].step(act)
+        obs_ref, _, _, _, infos_ref = envs[1].step(act)
