@@ -138,6 +138,7 @@ from safety.filter_kernels import (  # noqa: F401  (constants re-exported: the f
     _setup_many,
     filter_kernel,
     filter_params,
+    settle_bearings,
 )
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
 from visform_env.config import ScenarioConfig, ShieldConfig
@@ -219,6 +220,9 @@ class SafetyFilter:
         # recovery state: each leader's last estimated bearing, turned with the follower since
         self._bearing = np.zeros((n, 2))
         self._bearing_known = np.zeros((n, 2), bool)
+        # a detection's (x, y) and the turn rate after it, until its bearing is worked out
+        # (filter_kernels._bearing_of; NaN: none pending)
+        self._sighting = np.full((n, 2, 3), np.nan)
         self._prev_age = np.full((n, 2), np.inf)
         self._vel_age = np.full((n, 2), np.inf)  # frames since the last two-frame difference
         self._prev_u = np.zeros((n, 2))
@@ -275,6 +279,9 @@ class SafetyFilter:
         """A copy of what the filter keeps between steps besides its tracker: the leaders' last
         bearings (recovery), the ages and last input (unseen displacement, innovations), the
         frames since each following leader broke its bound."""
+        # pending bearings worked out first (the same bits as later), so the bearings are all
+        # a snapshot needs of them
+        settle_bearings(self._bearing, self._sighting, self.model.dt)
         return {k: getattr(self, k).copy() for k in self._CONTRACT_STATE}
 
     def set_contract_state(self, state: dict[str, np.ndarray]) -> None:
@@ -283,6 +290,7 @@ class SafetyFilter:
                 self._break_age = np.full((self._n, 2), np.inf)
                 continue
             setattr(self, k, np.array(state[k], copy=True))
+        self._sighting[:] = np.nan  # the snapshot's bearings are worked out
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
@@ -294,6 +302,7 @@ class SafetyFilter:
                                 self.batch_shape).reshape(self._n)  # fmt: skip
         self._bearing[m] = 0.0
         self._bearing_known[m] = False
+        self._sighting[m] = np.nan
         self._prev_age[m] = np.inf
         self._vel_age[m] = np.inf
         self._prev_u[m] = 0.0
@@ -452,7 +461,8 @@ class SafetyFilter:
         u_prop, a_nom, active = np.empty((n, 2)), np.empty((n, 2), np.float32), np.empty(n, b1)
         r, wv, target, A, rhs, hp, best, V, w_innov, u_nom = self._work  # reused between calls
         contract = (age, measured, slot_mask, innov_px, self._accel, self._speed, self._vel_age,
-                    self._prev_age, self._prev_u, self._bearing, self._bearing_known)  # fmt: skip
+                    self._prev_age, self._prev_u, self._bearing, self._bearing_known,
+                    self._sighting)  # fmt: skip
         act, coasting, lost = np.empty((n, 2), b1), np.empty((n, 2), b1), np.empty((n, 2), b1)
         u, status, slack = np.empty((n, 2)), np.empty(n, np.int8), np.zeros((n, 2))
         vvalid, h_est, h_pred = np.empty((n, 2), b1), np.empty((n, 2)), np.empty((n, 2))

@@ -257,8 +257,32 @@ def _unseen_displacement(j, w, known, a, speed, dt):
 
 
 @njit(inline="always")
+def _bearing_of(i, s, bearing, sighting, dt):
+    """Slot ``s``'s last estimated bearing (rad, wrapped), turned with the follower since: a
+    detection leaves ``sighting[i, s]`` = its ``(x, y)`` and the follower's turn rate over that
+    step, and the bearing is worked out from it here, on the first step that needs it (a lost
+    leader's recovery, a step without a row), with the arithmetic of every step in turn
+    (``atan2(y, x) - omega dt``, wrapped): the same bits as updating it each step, without the
+    two arctangents and a sine and cosine per leader on the steps that see it."""
+    x = sighting[i, s, 0]
+    if x == x:  # pending (NaN: nothing new since the bearing was last worked out)
+        b = math.atan2(sighting[i, s, 1], x) - sighting[i, s, 2] * dt
+        bearing[i, s] = math.atan2(math.sin(b), math.cos(b))
+        sighting[i, s, 0] = math.nan
+    return bearing[i, s]
+
+
+@njit
+def settle_bearings(bearing, sighting, dt):
+    """Work out every pending bearing (``_bearing_of``) in place, ``(N, 2)`` and ``(N, 2, 3)``."""
+    for i in range(bearing.shape[0]):
+        for s in range(2):
+            _bearing_of(i, s, bearing, sighting, dt)
+
+
+@njit(inline="always")
 def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
-             innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
+             innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V,
              w_innov, u_nom):  # fmt: skip
     """The proposed input ``u_prop`` (the action clipped and mapped), ages, the
     unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
@@ -287,7 +311,7 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
             if slot_mask[i, s] and not rows_in[i, s]:
                 # stop translating, turn towards its last estimated bearing (unknown: left)
                 rate = prm[P_RECOVERY_TURN_RATE]
-                b = bearing[i, s] if bearing_known[i, s] else math.inf
+                b = _bearing_of(i, s, bearing, sighting, dt) if bearing_known[i, s] else math.inf
                 ux = min(max(0.0, prm[P_LBX]), prm[P_UBX])
                 uy = min(max(min(max(RECOVERY_GAIN * b, -rate), rate), prm[P_LBY]), prm[P_UBY])
                 break
@@ -321,7 +345,7 @@ def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
 @njit(inline="always")
 def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
               slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-              bearing_known, u, status, delta, innov, violated, coasting, lost, active,
+              bearing_known, sighting, u, status, delta, innov, violated, coasting, lost, active,
               a_nom):  # fmt: skip
     """Statuses, innovations and the contract check, where the shield acted, the proposal as
     an action; then what the next step needs: each leader's bearing (turned by the follower's
@@ -348,44 +372,45 @@ def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, mea
     a_nom[i, 0] = input_to_action_point(u_prop[i, 0], prm[P_LBX], prm[P_UBX])
     a_nom[i, 1] = input_to_action_point(u_prop[i, 1], prm[P_LBY], prm[P_UBY])
     for s in range(2):
-        b = bearing[i, s]
-        if act[i, s]:
-            b = math.atan2(rel[i, s, 1], rel[i, s, 0])
+        if act[i, s]:  # its bearing from this detection, worked out when needed
+            sighting[i, s, 0], sighting[i, s, 1] = rel[i, s, 0], rel[i, s, 1]
+            sighting[i, s, 2] = u[i, 1]
             bearing_known[i, s] = True
-        b = b - u[i, 1] * prm[P_DT]
-        bearing[i, s] = math.atan2(math.sin(b), math.cos(b))  # wrapped
+        else:
+            b = _bearing_of(i, s, bearing, sighting, prm[P_DT]) - u[i, 1] * prm[P_DT]
+            bearing[i, s] = math.atan2(math.sin(b), math.cos(b))  # wrapped
         prev_age[i, s] = age[i, s]
     prev_u[i, 0], prev_u[i, 1] = u_last[i, 0], u_last[i, 1]
 
 
 @njit
-def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
-              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
-              w_innov, u_nom):  # fmt: skip
+def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask, innov_px,
+              accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov,
+              u_nom):  # fmt: skip
     for i in range(u_prop.shape[0]):
         _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
-                 innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, V,
-                 w_innov, u_nom)  # fmt: skip
+                 innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known,
+                 sighting, V, w_innov, u_nom)  # fmt: skip
 
 
 @njit
-def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
-               slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-               bearing_known, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
-               violated, coasting, lost, active, a_nom):  # fmt: skip
+def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured, slot_mask,
+               innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting,
+               u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated, coasting,
+               lost, active, a_nom):  # fmt: skip
     for i in range(u.shape[0]):
         _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                   slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-                  bearing_known, u, status, delta, innov, violated, coasting, lost, active,
-                  a_nom)  # fmt: skip
+                  bearing_known, sighting, u, status, delta, innov, violated, coasting, lost,
+                  active, a_nom)  # fmt: skip
 
 
 @njit
 def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b,
                  ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                 prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act, target, A,
-                 rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
-                 violated, coasting, lost, active, a_nom):  # fmt: skip
+                 prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv, act,
+                 target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta,
+                 innov, violated, coasting, lost, active, a_nom):  # fmt: skip
     """eq. (13) for the followers ``lo..hi-1`` with the exact QP and the contract's
     bookkeeping, all steps fused in one pass per follower; see ``SafetyFilter``. ``prm``:
     ``filter_params``; each QP has the two leader rows and the K extra rows. (Arrays
@@ -398,6 +423,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
     slot_mask, innov_px, accel = borrowed(slot_mask), borrowed(innov_px), borrowed(accel)
     speed, vel_age, prev_age = borrowed(speed), borrowed(vel_age), borrowed(prev_age)
     prev_u, bearing, bearing_known = borrowed(prev_u), borrowed(bearing), borrowed(bearing_known)
+    sighting = borrowed(sighting)
     V, w_innov, u_nom, r = borrowed(V), borrowed(w_innov), borrowed(u_nom), borrowed(r)
     wv, act, target, A = borrowed(wv), borrowed(act), borrowed(target), borrowed(A)
     rhs, hp, best, u = borrowed(rhs), borrowed(hp), borrowed(best), borrowed(u)
@@ -417,7 +443,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
     for i in range(lo, hi):
         _pre_one(i, prm, recovering, rows_in, vvalid_in, proposed, u_prop, age, measured,
                  slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
-                 bearing_known, V, w_innov, u_nom)  # fmt: skip
+                 bearing_known, sighting, V, w_innov, u_nom)  # fmt: skip
         _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                    vvalid, u, best)  # fmt: skip
         un, wn = u_nom[i, 0], u_nom[i, 1]
@@ -470,16 +496,16 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
                     h_pred)  # fmt: skip
         _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
                   measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
-                  bearing, bearing_known, u, status, delta, innov, violated, coasting,
+                  bearing, bearing_known, sighting, u, status, delta, innov, violated, coasting,
                   lost, active, a_nom)  # fmt: skip
 
 
 @chunked(span=_filter_span)
 def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
                    prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                   prev_age, prev_u, bearing, bearing_known, V, w_innov, u_nom, r, wv, act, target,
-                   A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
-                   violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
+                   prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv,
+                   act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
+                   delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
     """``_filter_span`` over all N followers, split into ``nchunks`` chunks over the cores
     (followers are independent)."""
     n = u_nom.shape[0]
@@ -487,9 +513,9 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
         _filter_span(chunk * n // nchunks, (chunk + 1) * n // nchunks, rel, vel, P, rows_in,
                      vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act, prm, recovering, age,
                      measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
-                     bearing, bearing_known, V, w_innov, u_nom, r, wv, act, target, A, rhs, hp,
-                     best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated,
-                     coasting, lost, active, a_nom)  # fmt: skip
+                     bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv, act, target, A,
+                     rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
+                     violated, coasting, lost, active, a_nom)  # fmt: skip
 
 
 # The exact filter for steps without extra rows (two-row QPs): the same kernel calling

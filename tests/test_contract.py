@@ -210,6 +210,34 @@ def test_recovery_turns_towards_the_last_bearing():
     assert abs(res.u_safe[0, 0, 1]) <= cfg.shield.recovery_turn_rate
 
 
+def test_a_pending_bearing_worked_out_early_gives_the_same_bits():
+    """A detection leaves its leader's bearing pending until a step needs it
+    (``filter_kernels._bearing_of``); ``contract_state()`` (a snapshot) works every pending one
+    out first. Two shields fed the same frames and actions, one of them snapshotted every step,
+    give the same inputs bit for bit, through thousands of recoveries from lost leaders
+    (heavy dropout: the recovery turn reads the bearing)."""
+    from safety.shield import with_shield
+    from visform_env.batched import BatchedFormationEnv
+
+    envs = [with_shield(BatchedFormationEnv("paper_triangle", 64,
+                                            overrides={"noise.dropout": 0.9}), True)
+            for _ in range(2)]  # fmt: skip
+    for env in envs:
+        env.reset(seed=4)
+    rng = np.random.default_rng(0)
+    lost = pending = 0
+    for _ in range(60):
+        action = rng.uniform(-1, 1, (64, 2, 2))
+        a, b = (env.step(action)[-1]["shield"] for env in envs)
+        pending += int(np.isfinite(envs[1].filter._sighting[..., 0]).sum())
+        envs[1].filter.contract_state()
+        assert np.isnan(envs[1].filter._sighting[..., 0]).all()  # x: NaN, none pending
+        lost += int(a.lost.sum())
+        for field in ("u_safe", "action", "status", "barrier_pred"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+    assert lost > 1000 and pending > 1000
+
+
 def test_innovation_beyond_the_contract_is_flagged():
     """A leader that jumps 20 px between frames (far beyond what 1 m/s^2 allows) is flagged; the
     clean paper run never is."""
