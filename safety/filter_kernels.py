@@ -349,7 +349,7 @@ def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, mea
               a_nom):  # fmt: skip
     """Statuses, innovations and the contract check, where the shield acted, the proposal as
     an action; then what the next step needs: each leader's bearing (turned by the follower's
-    own turn over this step), the ages, the input."""
+    own turn over this step; from a detection, pending: ``_bearing_of``), the ages, the input."""
     if recovering:  # the correction is measured from the policy's proposal
         delta[i] = math.hypot(u[i, 0] - u_prop[i, 0], u[i, 1] - u_prop[i, 1])
     any_coasting = any_lost = bad = False
