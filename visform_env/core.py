@@ -109,6 +109,7 @@ class FormationCore(DrivenMixin):
         )
         self.leader_names = tuple(tuple(f.names[j] for j in row) for row in self.leader_index)
         self.intr_true = config.camera.intrinsics()
+        self._cam = self.intr_true.params  # the kernels' bundle, built once
         self.k = config.barrier.k
         self.drive = config.drive()
         self.max_steps = config.episode.steps
@@ -212,7 +213,7 @@ class FormationCore(DrivenMixin):
     def _sense(self, state: SimState) -> np.ndarray:
         """Ground truth after a reset or step; returns the true pixels ``(B, F, 2, 2)``."""
         pixel = np.empty(state.rel_body.shape)
-        cam = self.intr_true.params
+        cam = self._cam
         _sense_kernel(
             state.poses, self.followers, self.slot_leaders, self.slot_mask, self.slot_distance,
             cam.a_m, cam.a_n, cam.feature_height, cam.a, cam.b, self.k,
@@ -321,13 +322,13 @@ class FormationCore(DrivenMixin):
         w = self.config.reward
         rewards = np.empty(state.lost.shape)
         terminated = np.empty(state.num_envs, dtype=np.bool_)
+        truncated = np.empty(state.num_envs, dtype=np.bool_)
         _outcome_kernel(
             state.formation_error, state.visible, self.slot_mask, action, w.formation,
             w.visibility, w.effort, self.drive.dt, float(self.config.episode.lost_timeout),
-            state.lost, rewards, terminated,
+            state.lost, state.steps, self.max_steps, rewards, terminated, truncated,
         )  # fmt: skip
-        truncated = state.steps >= self.max_steps
-        return rewards, terminated, truncated & ~terminated
+        return rewards, terminated, truncated
 
     # ------------------------------------------------------------------ outputs
 
@@ -447,8 +448,10 @@ def _capture_kernel(pixel, visible, occluded, pixel_out, seen_out):
 
 @njit
 def _outcome_kernel(ferr, visible, slot_mask, action, w_form, w_vis, w_eff, dt, timeout,
-                    lost, reward, terminated):  # fmt: skip
-    """Reward (``RewardConfig``) and the time each follower has missed a leader."""
+                    lost, steps, max_steps, reward, terminated, truncated):  # fmt: skip
+    """Reward (``RewardConfig``), the time each follower has missed a leader, and how each
+    copy's episode ends: terminated (a leader lost beyond ``timeout``) or else truncated
+    (``max_steps`` reached)."""
     for b in range(ferr.shape[0]):
         terminated[b] = False
         for f in range(ferr.shape[1]):
@@ -463,6 +466,7 @@ def _outcome_kernel(ferr, visible, slot_mask, action, w_form, w_vis, w_eff, dt, 
             lost[b, f] = 0.0 if missing == 0 else lost[b, f] + dt
             if lost[b, f] > timeout:
                 terminated[b] = True
+        truncated[b] = steps[b] >= max_steps and not terminated[b]
 
 
 @njit
