@@ -144,7 +144,11 @@ class SafetyShield(BaseParallelWrapper):
         return obs, rewards, terms, truncs, infos
 
     def _stack(self, obs: dict) -> np.ndarray:
+        """The observations as the filter takes them, ``(1, F, OBS_DIM)``, a copy (the caller
+        may write into what it got)."""
         base = self.env.unwrapped
+        if self.env is base and len(obs) == base.core.n_followers:  # every row of _last_obs
+            return base._last_obs[None].copy()
         out = np.zeros((1, base.core.n_followers, base.core.obs_low.shape[0]), dtype=np.float32)
         for agent, o in obs.items():
             out[0, base._index[agent]] = o

@@ -7,6 +7,7 @@ start, end, versions). Users pin a version through ``visform_env.visform_v0``.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -209,6 +210,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.state_ = self.core.new_state(1)
         self.np_random, _ = seeding.np_random()
         self._was_reset = False
+        self._last_obs: np.ndarray | None = None  # _observations' array
         self._renderer = None
         self._trail: list[np.ndarray] = []
 
@@ -322,10 +324,13 @@ class FormationEnv(ParallelEnv, EzPickle):
             if type(act) is not np.ndarray or act.shape != (2,) or act.dtype.kind not in "fiu":
                 return None
         out = np.array(acts, dtype=np.float64)
-        return out if np.isfinite(out).all() else None
+        # any NaN or inf makes the sum non-finite (finite actions whose sum overflows only take
+        # the full check): one reduction instead of isfinite and all
+        return out if math.isfinite(out.sum()) else None
 
     def _observations(self) -> dict[str, np.ndarray]:
-        obs = self.core.observe(self.state_)[0]
+        # the (F, OBS_DIM) array the returned rows are views of, for the shield to copy
+        obs = self._last_obs = self.core.observe(self.state_)[0]
         return {a: obs[self._index[a]] for a in self.agents}
 
     def _infos(self, truncated: bool) -> dict[str, dict[str, Any]]:
