@@ -147,14 +147,14 @@ def training_record(runs: Path, method: str) -> dict[str, Any]:
     of each trial of the method's sweep)."""
     import json
 
-    from train.registry import parse_policy
+    from train.policy import run_config
+    from train.registry import seed_group_runs
 
-    group = parse_policy(str(Path(runs) / method))
+    folder = Path(runs) / method
     seeds = []
-    for path, _ in group.members:
-        folder = Path(path).parent
-        s = json.loads((folder / "summary.json").read_text())
-        c = json.loads((folder / "config.json").read_text())["train"]
+    for path, _ in seed_group_runs(str(folder), folder):  # the benchmark's order, not hashed
+        s = json.loads((path.parent / "summary.json").read_text())
+        c = run_config(path)["train"]  # read once: the benchmark's checks read it before
         seeds.append(
             {
                 "seed": c["seed"],

@@ -14,6 +14,7 @@ warning.
 
 from __future__ import annotations
 
+import functools
 import json
 import pickle
 import pickletools
@@ -87,6 +88,29 @@ def _model_path(path: Path) -> Path:
     return path
 
 
+def _once_per_version(read: Callable[[Path], object]) -> Callable[[Path], object]:
+    """``read(path)`` once per process per version of the file: cached on the resolved path,
+    mtime, ctime, size and inode, so a file written again (a re-trained run) is read anew. The
+    benchmark asks for each model's config in ``parse_policy``, its checks and the worker's
+    load. A failed read is not cached. The result is shared: callers must not modify it."""
+
+    @functools.lru_cache(maxsize=256)
+    def cached(resolved: str, _version: tuple[int, ...]):
+        return read(Path(resolved))
+
+    @functools.wraps(read)
+    def reader(path: Path):
+        st = path.stat()
+        return cached(str(path.resolve()), (st.st_mtime_ns, st.st_ctime_ns, st.st_size, st.st_ino))
+
+    return reader
+
+
+@_once_per_version
+def _read_json(path: Path):
+    return json.loads(path.read_text())
+
+
 def model_shapes(path: str | Path) -> tuple[tuple | None, tuple | None]:
     """The observation and action spaces' shapes of an SB3 archive, read without unpickling
     anything (SB3 stores them readable next to the pickled space); ``None`` where absent."""
@@ -107,7 +131,7 @@ def _inspect(path: Path) -> None:
     run)."""
     shape, act_shape = model_shapes(path)
     if shape is not None:
-        _check_obs_shape(path, tuple(shape), _run_config(path))
+        _check_obs_shape(path, tuple(shape), run_config(path))
     shape = act_shape
     if shape is not None and list(shape) != [2]:
         raise ModelError(f"{str(path)!r}: action space of shape {tuple(shape)}, expected Box (2,)")
@@ -163,7 +187,7 @@ def load_model(path: str | Path, trust: bool = False):
         model = PPO.load(path, device="cpu")
     except Exception as e:  # SB3 raises many kinds for a damaged archive
         raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from e
-    train_config = _run_config(path)
+    train_config = run_config(path)
     dim = _check_obs_shape(path, getattr(model.observation_space, "shape", None), train_config)
     if getattr(model.action_space, "shape", None) != (2,):
         raise ModelError(f"{str(path)!r}: action space {model.action_space}, expected Box (2,)")
@@ -194,14 +218,16 @@ def load_model(path: str | Path, trust: bool = False):
     return model, obs_rms, clip_obs, train_config
 
 
-def _run_config(path: Path) -> dict | None:
+def run_config(path: str | Path) -> dict | None:
     """The ``config.json`` beside a model (plain JSON, safe to read before any unpickling);
-    None when there is none."""
+    None when there is none. The one reader of a run's config on the model side (registry,
+    checks, loading, ``visform learned``), read once per version of the file
+    (``_once_per_version``): the dict is shared, do not modify it."""
     cfg = Path(path).parent / "config.json"
     if not cfg.is_file():
         return None
     try:
-        return json.loads(cfg.read_text())
+        return _read_json(cfg)
     except json.JSONDecodeError as e:
         raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
 

@@ -16,7 +16,6 @@ files checked, not yet loaded); ``resolve_policy`` turns a name into a policy fa
 from __future__ import annotations
 
 import hashlib
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,22 +135,25 @@ def parse_policy(name: str) -> PolicyChoice:
 
 def _run_config(path: Path) -> dict:
     """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
-    model (``{}`` without one); ``ModelError`` for an unreadable one."""
-    from train.policy import ModelError, _trained_with
+    model (``{}`` without one; read by ``train.policy.run_config``); ``ModelError`` for an
+    unreadable one."""
+    from train.policy import ModelError, _trained_with, run_config
 
-    cfg = path.parent / "config.json"
-    if not cfg.is_file():
-        return {}
     try:
-        data = json.loads(cfg.read_text())
+        data = run_config(path)
+        if data is None:
+            return {}
         return {"scenario": _trained_on(data), "seed": _trained_with(data, "seed", None)}
-    except (json.JSONDecodeError, AttributeError) as e:
-        raise ModelError(f"{str(cfg)!r} is not a training config: {e}") from e
+    except (ModelError, AttributeError) as e:  # not JSON (ModelError from it), or not a dict
+        cause = e.__cause__ if isinstance(e, ModelError) else e
+        cfg = path.parent / "config.json"
+        raise ModelError(f"{str(cfg)!r} is not a training config: {cause}") from cause
 
 
-def _seed_group(name: str, folder: Path, shield: bool) -> PolicyChoice:
-    """A folder of run folders (``DIR/*/model.zip``, or a sweep's ``DIR/trials/*/``) as one
-    policy, its models in training-seed order."""
+def seed_group_runs(name: str, folder: Path) -> list[tuple[Path, dict]]:
+    """A seed group's model files (``DIR/*/model.zip``, or a sweep's ``DIR/trials/*/``), each
+    with its ``_run_config``, in training-seed order; ``ModelError`` naming policy ``name``
+    when there is none. Nothing is hashed (``visform learned`` lists the runs with it)."""
     from train.policy import ModelError, _model_path
 
     paths = sorted(folder.glob("*/model.zip")) or sorted(folder.glob("trials/*/model.zip"))
@@ -162,6 +164,13 @@ def _seed_group(name: str, folder: Path, shield: bool) -> PolicyChoice:
         )
     runs = [(_model_path(p), _run_config(p)) for p in paths]
     runs.sort(key=lambda r: (r[1].get("seed") is None, r[1].get("seed") or 0, str(r[0])))
+    return runs
+
+
+def _seed_group(name: str, folder: Path, shield: bool) -> PolicyChoice:
+    """A folder of run folders (``seed_group_runs``) as one policy, its models in
+    training-seed order."""
+    runs = seed_group_runs(name, folder)
     members = tuple((str(p), _digest(p)) for p, _ in runs)
     digest = hashlib.sha256("".join(d for _, d in members).encode()).hexdigest()
     trained = sorted({c.get("scenario", "") for _, c in runs})
