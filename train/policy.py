@@ -91,7 +91,7 @@ def _model_path(path: Path) -> Path:
 def _once_per_version(read: Callable[[Path], object]) -> Callable[[Path], object]:
     """``read(path)`` once per process per version of the file: cached on the resolved path,
     mtime, ctime, size and inode, so a file written again (a re-trained run) is read anew. The
-    benchmark asks for each model's config in ``parse_policy``, its checks and the worker's
+    benchmark asks for each model's files in ``parse_policy``, its checks and the worker's
     load. A failed read is not cached. The result is shared: callers must not modify it."""
 
     @functools.lru_cache(maxsize=256)
@@ -107,6 +107,14 @@ def _once_per_version(read: Callable[[Path], object]) -> Callable[[Path], object
 
 
 @_once_per_version
+def _archive_spaces(path: Path) -> tuple:
+    """The ``data`` record's observation and action spaces of an SB3 archive (plain JSON)."""
+    with zipfile.ZipFile(path) as z:
+        data = json.loads(z.read("data"))
+    return data["observation_space"], data["action_space"]
+
+
+@_once_per_version
 def _read_json(path: Path):
     return json.loads(path.read_text())
 
@@ -116,9 +124,7 @@ def model_shapes(path: str | Path) -> tuple[tuple | None, tuple | None]:
     anything (SB3 stores them readable next to the pickled space); ``None`` where absent."""
     path = _model_path(Path(path))
     try:
-        with zipfile.ZipFile(path) as z:
-            data = json.loads(z.read("data"))
-        spaces = data["observation_space"], data["action_space"]
+        spaces = _archive_spaces(path)
     except Exception as e:  # a damaged archive raises many kinds
         raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from None
     shapes = [s.get("_shape") if isinstance(s, dict) else None for s in spaces]

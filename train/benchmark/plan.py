@@ -181,13 +181,15 @@ _SHORT = {
 
 def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = False) -> None:
     """Load the model (each of a seed group's) once, validating its files; check a group's
-    models share their spaces and that they fit every scenario's observation and action."""
+    models share their spaces and that they fit every scenario's observation and action
+    (the env's observation is the same for every scenario: ``observation_bounds``)."""
     from train.observe import extra_dim, observe_of
     from train.policy import ModelError, load_model, model_shapes
-    from visform_env.core import FormationCore
+    from visform_env.core import observation_bounds
 
     paths = [m for m, _ in choice.members] or [choice.base]
-    shapes = [model_shapes(p) for p in paths]  # read, not unpickled: compared first
+    # read, not unpickled: compared first (load_model's own check reuses this read)
+    shapes = [model_shapes(p) for p in paths]
     for path, shape in zip(paths[1:], shapes[1:], strict=True):
         if shape != shapes[0]:
             raise ModelError(
@@ -201,16 +203,16 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
     act_shape = getattr(model.action_space, "shape", None)
     observe = observe_of(run)  # what the policy adds to the env's observation
     extra = extra_dim(observe)
-    for label, cfg in configs.items():
-        core = FormationCore(cfg)
-        want = (core.obs_low.shape[0] + extra,)
-        if obs_shape != want or act_shape != (2,):
-            added = f" + {extra} of train.observe={observe!r}" if extra else ""
-            raise ModelError(
-                f"policy {choice.name!r}: the model's observation space {obs_shape} / action "
-                f"space {act_shape} does not fit scenario {label!r} (observation "
-                f"{core.obs_low.shape}{added}, action (2,))"
-            )
+    env_shape = observation_bounds()[0].shape
+    want = (env_shape[0] + extra,)
+    if configs and (obs_shape != want or act_shape != (2,)):
+        label = next(iter(configs))  # the first scenario it does not fit is every one
+        added = f" + {extra} of train.observe={observe!r}" if extra else ""
+        raise ModelError(
+            f"policy {choice.name!r}: the model's observation space {obs_shape} / action "
+            f"space {act_shape} does not fit scenario {label!r} (observation "
+            f"{env_shape}{added}, action (2,))"
+        )
 
 
 # ----------------------------------------------------------------------------- plan
