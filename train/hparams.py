@@ -76,9 +76,10 @@ _TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
 }
 
 
-def _hp(default: Any, doc: str) -> Any:
-    """A ``TrainConfig`` field with its one-line documentation (``hp_docs``)."""
-    return dataclasses.field(default=default, metadata={"doc": doc})
+def _hp(default: Any, doc: str, later: bool = False) -> Any:
+    """A ``TrainConfig`` field with its one-line documentation (``hp_docs``); ``later`` marks
+    a field added after runs and sweep trial keys were first recorded (``to_dict``)."""
+    return dataclasses.field(default=default, metadata={"doc": doc, "later": later})
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,7 @@ class TrainConfig:
         "env",
         "'env' (the env's observation) or 'velocity' (plus the follower's own estimate of its "
         "leaders' velocities from successive frames, train.observe)",
+        later=True,
     )
     method: str = _hp(
         "ppo", "'ppo', 'penalty' (r - cost_penalty c) or 'lagrangian' (r - lambda c, learned)"
@@ -188,20 +190,15 @@ class TrainConfig:
         return load_scenario(self.scenario, self.sets)
 
     def to_dict(self) -> dict[str, Any]:
-        """Every field, but those of ``LATER_FIELDS`` only when not at their default: what
+        """Every field, but the ``later`` ones (``_hp``) only when not at their default: what
         ``config.json``, ``sweep.json`` and a sweep's trial keys hold, so runs recorded before
         such a field existed keep their keys and still resume (a missing field reads back as
         its default)."""
         d = dataclasses.asdict(self)
-        for name in LATER_FIELDS:
-            if d[name] == _DEFAULTS[name]:
-                del d[name]
+        for f in dataclasses.fields(self):
+            if f.metadata["later"] and d[f.name] == f.default:
+                del d[f.name]
         return d
-
-
-#: Fields added after runs and sweep trial keys were first recorded (see ``to_dict``).
-LATER_FIELDS = ("observe",)
-_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
 
 
 def hp_docs() -> dict[str, str]:
