@@ -40,7 +40,7 @@ from visform_env.config_shield import BarrierConfig, ShieldConfig
 from visform_env.contract import Contract, ContractConfig, resolve_contract
 from visform_env.dynamics import Drive
 from visform_env.shapes import build_formation
-from visform_env.trajectories import leader_state, waypoint_pieces
+from visform_env.trajectories import leader_state, trajectory_bounds, waypoint_pieces
 
 TRAJECTORIES = ("circle", "line", "figure_eight", "waypoints", "stationary")
 #: Upper bound of the desired-distance observation feature (m), the same for every scenario.
@@ -342,7 +342,10 @@ class ScenarioConfig:
         formation = self.formation.build()
         object.__setattr__(self, "_formation", formation)
         check_recorded(self.episode.steps, len(formation.names), 1, "")
-        object.__setattr__(self, "_contract", resolve_contract(self))
+        # the leader's largest speed, acceleration and turn rate, which the contract and the
+        # collision range checks both read (one figure-eight sampling per build)
+        bounds = trajectory_bounds(self.leader)
+        object.__setattr__(self, "_contract", resolve_contract(self, bounds))
         followers = ", ".join(formation.names[i] for i in formation.followers)
         for name, _ in self.initial.poses:
             _check(
@@ -351,7 +354,7 @@ class ScenarioConfig:
                 name,
                 f"a follower's name, one of {followers} (the leader's pose comes from [leader])",
             )
-        check_bodies(self)
+        check_bodies(self, leader_speed=bounds[0])
 
     def drive(self) -> Drive:
         """The followers' input box and control period, the one place ``episode.dt`` is read

@@ -18,7 +18,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from visform_env.checks import _bounded, _check, _finite
-from visform_env.trajectories import trajectory_bounds
 
 if TYPE_CHECKING:  # pragma: no cover
     from visform_env.config import ScenarioConfig
@@ -106,8 +105,9 @@ def clearance(config: ScenarioConfig, start: bool = False) -> float:
     return c.margin + (4.0 if start else 2.0) * c.lookahead if c.enabled else 0.0
 
 
-def check_bodies(config: ScenarioConfig) -> None:
-    """The scenario-wide checks of ``[bodies]`` and ``[collision]`` (the module docstring)."""
+def check_bodies(config: ScenarioConfig, leader_speed: float) -> None:
+    """The scenario-wide checks of ``[bodies]`` and ``[collision]`` (the module docstring);
+    ``leader_speed`` is the leader's largest speed (``trajectory_bounds``)."""
     f = config.formation_graph
     names = tuple(f.names)
     for entry in config.bodies.robots:
@@ -141,7 +141,6 @@ def check_bodies(config: ScenarioConfig) -> None:
         return
     r = config.robot
     point_speed = math.hypot(max(r.v_max, -r.v_min), c.lookahead * r.omega_max)
-    leader_speed = trajectory_bounds(config.leader)[0]
     closing = (point_speed + max(point_speed, leader_speed)) * config.episode.dt
     need = 2.0 * float(radius.max()) + extra + closing
     _check(

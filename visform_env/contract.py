@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from visform_env.checks import _check, _finite, _int
-from visform_env.trajectories import trajectory_bounds
 
 if TYPE_CHECKING:
     from visform_env.config import ScenarioConfig
@@ -96,9 +95,10 @@ class Contract:
         return max(abs(1.0 - self.focal_scale_min), abs(1.0 - self.focal_scale_max))
 
 
-def resolve_contract(config: ScenarioConfig) -> Contract:
+def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, float]) -> Contract:
     """The scenario's contract with its unset camera fields taken from ``[noise]``, checked
-    against the scenario: a scenario that breaks its own contract fails naming the field."""
+    against the scenario (``leader_bounds``: ``trajectory_bounds`` of its leader, which the
+    caller computes once): a scenario that breaks its own contract fails naming the field."""
     c, noise = config.contract, config.noise
     pick = lambda v, default: default if v is None else v  # noqa: E731
     out = Contract(
@@ -114,7 +114,7 @@ def resolve_contract(config: ScenarioConfig) -> Contract:
         focal_scale_max=pick(c.focal_scale_max, max(noise.focal_scale, 1.0)),
         max_dt=c.max_dt,
     )
-    speed, accel, turn = trajectory_bounds(config.leader)
+    speed, accel, turn = leader_bounds
     slack = 1e-9  # sampled bounds of an exactly bounded path may round above the bound
     for name, value, bound in (
         ("leader_speed", speed, out.leader_speed),
