@@ -115,20 +115,16 @@ import numpy as np
 
 from safety.barrier import continuous_row_point
 from safety.estimation import FollowerModel, LeaderTracker, decode_flat
-from safety.filter_kernels import (  # noqa: F401  (constants re-exported: the filter's API)
+from safety.filter_kernels import (
     _COASTING,
     _OPTIMAL,
     ACTED,
-    INNOVATION_FLOOR,
-    INNOVATION_SIGMAS,
     MAX_EXTRA_ROWS,
     P_A_M,
     P_DISCRETE,
     P_FTOL,
     P_K,
     QP_TOL,
-    RECOVERY_GAIN,
-    SAFETY_FACTOR,
     _condition_many,
     _following_leaders_many,
     _linearise_many,
