@@ -229,14 +229,25 @@ def body_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
     return out
 
 
-def contract_violations(rec: Recording, b: int = 0) -> np.ndarray:
-    """Follower-steps ``(n, F)`` of copy ``b`` on which the shield's promise broke: its QP was
-    feasible, no innovation left the contract, and still a leader with a row ended the step
-    outside the image (true h < 0). Zero is what the contract promises."""
+def in_contract(rec: Recording, b: int = 0) -> np.ndarray:
+    """Follower-steps ``(n, F)`` of copy ``b`` within the shield's contract: its QP was
+    feasible and no innovation left the contract."""
     n = int(rec.length[b])
-    feasible = np.isin(rec.status[:n, b], FEASIBLE_STATUSES) & ~rec.assumption_violated[:n, b]
-    broke = np.any(rec.rows[:n, b] & (rec.barrier[1 : n + 1, b] < 0.0), axis=-1)
-    return feasible & broke
+    return np.isin(rec.status[:n, b], FEASIBLE_STATUSES) & ~rec.assumption_violated[:n, b]
+
+
+def outside_safe_set(rec: Recording, b: int = 0) -> np.ndarray:
+    """Follower-steps ``(n, F)`` of copy ``b`` that ended with a leader with a row outside the
+    image (true h < 0)."""
+    n = int(rec.length[b])
+    return np.any(rec.rows[:n, b] & (rec.barrier[1 : n + 1, b] < 0.0), axis=-1)
+
+
+def contract_violations(rec: Recording, b: int = 0) -> np.ndarray:
+    """Follower-steps ``(n, F)`` of copy ``b`` on which the shield's promise broke: within the
+    contract (``in_contract``) and still a leader with a row ended the step outside the image
+    (``outside_safe_set``). Zero is what the contract promises."""
+    return in_contract(rec, b) & outside_safe_set(rec, b)
 
 
 def max_time_to_reacquire(rec: Recording, b: int = 0) -> float:

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from baselines.rollout import contract_violations, episode_metrics, rollout
+from baselines.rollout import episode_metrics, in_contract, outside_safe_set, rollout
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from train.stress import _COMBINED, Variant, _factory, plan_stress
 from visform_env.batched import BatchedFormationEnv
@@ -65,17 +65,18 @@ def cell(v: Variant, policy: str, seeds) -> dict[str, int]:
     row["seeds"] = len(seeds)
     for b in range(len(seeds)):
         n = int(rec.length[b])
+        m = episode_metrics(rec, b)  # contract_violations, occluded leader-steps, collisions
         st, av = rec.status[:n, b], rec.assumption_violated[:n, b]
-        out = np.any(rec.rows[:n, b] & (rec.barrier[1 : n + 1, b] < 0.0), axis=-1)
+        out = outside_safe_set(rec, b)
         feasible = np.isin(st, FEASIBLE_STATUSES)
         row["follower_steps"] += st.size
-        row["in_contract"] += int((feasible & ~av).sum())
+        row["in_contract"] += int(in_contract(rec, b).sum())
         row["h_below_0"] += int(out.sum())
         row["relaxed"] += int((out & (st == QPStatus.RELAXED)).sum())
         row["out_of_contract"] += int((out & feasible & av).sum())
-        row["violations"] += int(contract_violations(rec, b).sum())
-        row["occluded"] += int(rec.occluded[1 : n + 1, b].sum())
-        row["collisions"] += int(episode_metrics(rec, b)["collisions"])
+        row["violations"] += m["contract_violations"]
+        row["occluded"] += m["occluded_leader_steps"]
+        row["collisions"] += int(m["collisions"])
     return row
 
 
