@@ -130,3 +130,29 @@ def test_seed_group_orders_by_training_seed_and_is_benchmark_only(tmp_path):
     assert choice.trained_on == "paper_single"
     with pytest.raises(PolicyNameError, match="seed group of 2 models"):
         resolve_policy(str(tmp_path / "g"))
+
+
+def test_a_rewritten_config_is_read_anew_and_a_damaged_one_named(tmp_path):
+    """``train.policy.run_config`` reads a run's config.json once per version of the file: a
+    re-trained run's new config (another seed) reorders its group within one process; a
+    damaged one is a ``ModelError`` naming the file, in the registry's words and the
+    loader's."""
+    import shutil
+
+    from train.policy import load_model
+
+    src = shipped_model("ppo_single").parent
+    for sub, seed in (("a", 1), ("b", 2)):
+        shutil.copytree(src, tmp_path / "g" / sub)
+        cfg = tmp_path / "g" / sub / "config.json"
+        cfg.write_text(json.dumps({**json.loads(cfg.read_text()), "train": {"seed": seed}}))
+    order = lambda: [p.split("/")[-2] for p, _ in parse_policy(str(tmp_path / "g")).members]  # noqa: E731
+    assert order() == ["a", "b"]
+    (tmp_path / "g" / "a" / "config.json").write_text(json.dumps({"train": {"seed": 30}}))
+    assert order() == ["b", "a"]
+    bad = tmp_path / "g" / "b" / "config.json"
+    bad.write_text("{not json")
+    with pytest.raises(ModelError, match=r"config.json' is not a training config: Expecting"):
+        parse_policy(str(tmp_path / "g" / "b"))
+    with pytest.raises(ModelError, match=r"config.json' is not valid JSON: Expecting"):
+        load_model(tmp_path / "g" / "b", trust=True)
