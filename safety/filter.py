@@ -40,7 +40,7 @@ carries the detection over ``j = 1 + D + age`` frames (the delay multiplies the 
 leader moves unseen), along which ``|integral w - w^ j dt| <= a dt (W + 1/2) j dt + a (j
 dt)^2 / 2``, so the leader ends up within
 
-    e = a dt^2 j (j + 1 + 2 W) / 2        (x SAFETY_FACTOR = 1.5; 1.5 a dt^2 at j = 1)
+    e = a dt^2 j (j + 1 + 2 W) / 2    (x filter_kernels.SAFETY_FACTOR = 1.5; 1.5 a dt^2 at j = 1)
 
 of where the constant-velocity model puts it; a leader whose velocity is not known yet is
 predicted still and ends up within ``v_max dt j + a (j dt)^2 / 2``. The discrete condition
@@ -438,7 +438,7 @@ class SafetyFilter:
         res.action_nominal.reshape(self._n, 2)[bad] = self.model.input_to_action(u_nom)
         res.active.reshape(self._n)[bad] = True  # INVALID: the shield acted
 
-    def _filter(self, obs, action, truth, visible, extra):
+    def _filter(self, obs, action, truth, visible, extra) -> FilterResult:
         """The filter on checked input: ``(result, (u_safe, rows, velocity_valid,
         assumption_violated))``, the four also flat, ``(n, 2)`` and ``(n,)`` (views of the
         result's arrays), for the following-leader check."""

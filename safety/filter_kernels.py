@@ -273,7 +273,7 @@ def _bearing_of(i, s, bearing, sighting, dt):
 
 
 @njit
-def settle_bearings(bearing, sighting, dt):
+def settle_bearings(bearing: np.ndarray, sighting: np.ndarray, dt: float) -> None:
     """Work out every pending bearing (``_bearing_of``) in place, ``(N, 2)`` and ``(N, 2, 3)``."""
     for i in range(bearing.shape[0]):
         for s in range(2):

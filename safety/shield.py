@@ -273,7 +273,12 @@ class BatchedSafetyShield:
         proposed = base.validate_actions(actions)  # the caller's actions, before the filter's
         extra = _extra(self.extra_rows, base, ())
         res = _filter(self.filter, base.core, base.state, self._obs, proposed, extra)
-        if self.env is base:  # validated already: straight to the physics
+        if not np.isfinite(res.action.sum()):  # the filter promises finite actions: a bug
+            b, f = np.argwhere(~np.isfinite(res.action))[0][:2]
+            raise RuntimeError(f"shield: a non-finite action {res.action[b, f]} for copy {b}, "
+                               f"follower {base.possible_agents[f]} (a bug in the filter)")
+        if self.env is base and type(base).step is BatchedFormationEnv.step:
+            # the caller's actions validated already, the filter's finite: to the physics
             obs, rewards, terminated, truncated, info = base._step_array(res.action)
         else:
             obs, rewards, terminated, truncated, info = self.env.step(res.action)

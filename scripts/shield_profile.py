@@ -91,6 +91,9 @@ def _count(batch: int, steps: int) -> None:
 
     glb["_linearise_one"] = linearise_one
     env = with_shield(BatchedFormationEnv("paper_triangle", batch), True)
+    # the counters follow the discrete condition's sequential QP (a continuous one solves
+    # without linearising), and the bisection's test mirrors _safeguard_one's first line
+    assert env.filter.options.condition == "discrete"
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     qps, checks, bis, n = [], [], [], batch * env.n_followers

@@ -353,3 +353,28 @@ def test_numpy_integer_seed():
     obs, _ = env.reset(seed=np.int64(3))
     ref, _ = BatchedFormationEnv("random_triangle", 2).reset(seed=3)
     np.testing.assert_array_equal(obs, ref)
+
+
+def test_a_non_finite_action_from_the_filter_stops_before_the_physics(monkeypatch):
+    """The batched shield hands the filter's actions to the physics without the env's own
+    check (the caller's were checked): a non-finite one, which would be a filter bug, is an
+    error naming the copy and the follower instead of a NaN pose."""
+    import dataclasses
+
+    import safety.shield as shield_module
+
+    env = with_shield(BatchedFormationEnv("paper_triangle", 3), True)
+    env.reset(seed=0)
+    real = shield_module._filter
+
+    def broken(*args):
+        res = real(*args)
+        action = res.action.copy()
+        action[2, 1, 0] = np.nan
+        return dataclasses.replace(res, action=action)
+
+    monkeypatch.setattr(shield_module, "_filter", broken)
+    before = env.env.unwrapped.state.poses.copy()
+    with pytest.raises(RuntimeError, match=r"non-finite action .* copy 2, follower R3"):
+        env.step(np.zeros((3, 2, 2)))
+    np.testing.assert_array_equal(env.env.unwrapped.state.poses, before)

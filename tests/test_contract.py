@@ -299,3 +299,47 @@ def test_every_variant_of_the_full_grid_starts():
         cfg = v.config()
         core = FormationCore(cfg)
         core.reset(core.new_state(2), [np.random.default_rng(0), np.random.default_rng(1)])
+
+
+@pytest.mark.parametrize("solver", ["exact", "clarabel"])
+def test_the_lazy_bearing_is_the_per_step_update(solver):
+    """What ``contract_state()`` reports as each leader's bearing is the per-step recurrence
+    the filter used to run (``atan2`` of the estimate on a step with the leader's row, turned
+    by ``-omega dt`` and wrapped on every step), computed here in Python from the estimates,
+    rows and inputs of each step: through episode resets, a partial ``reset(mask)`` and a
+    snapshot restored mid-run, on the exact and the qpsolvers paths."""
+    from safety.shield import with_shield
+    from visform_env.batched import BatchedFormationEnv
+
+    B = 6 if solver == "exact" else 3
+    env = with_shield(BatchedFormationEnv("paper_triangle", B, overrides={
+        "noise.dropout": 0.8, "shield.solver": solver, "episode.duration": 2.0}), True)  # fmt: skip
+    filt, dt = env.filter, env.env.unwrapped.config.episode.dt
+    env.reset(seed=2)
+    n = B * 2
+    eager = np.zeros((n, 2))
+    rng = np.random.default_rng(5)
+    checked = 0
+    for t in range(60):
+        *_, terminated, truncated, info = env.step(rng.uniform(-1, 1, (B, 2, 2)))
+        res = info["shield"]
+        rel, rows = filt._track[0], res.rows.reshape(n, 2)
+        omega = res.u_safe.reshape(n, 2)[:, 1]
+        for i in range(n):
+            for s in range(2):
+                b = math.atan2(rel[i, s, 1], rel[i, s, 0]) if rows[i, s] else eager[i, s]
+                b = b - omega[i] * dt
+                eager[i, s] = math.atan2(math.sin(b), math.cos(b))
+        eager[np.repeat(terminated | truncated, 2)] = 0.0  # autoreset: the filter resets too
+        if t == 20:
+            filt.reset(np.arange(B) % 2 == 0)
+            eager[np.repeat(np.arange(B) % 2 == 0, 2)] = 0.0
+        if t == 35:
+            filt.set_contract_state(filt.contract_state())
+        if t % 7 != 6:  # between checks the detections' bearings stay pending
+            continue
+        state = filt.contract_state()
+        known = state["_bearing_known"]
+        np.testing.assert_array_equal(state["_bearing"][known], eager[known], err_msg=f"step {t}")
+        checked += int(known.sum())
+    assert checked > 50

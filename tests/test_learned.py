@@ -133,3 +133,20 @@ def test_ablation_counts_the_scenarios_each_side_wins():
         "- Lower final error: with on 2 of 3 scenarios, without on 1; lower RMS error: with on "
         "2, without on 1 (means; a tie counts for without)."
     )
+
+
+def test_a_run_without_its_training_config_is_named(tmp_path):
+    """``training_record`` on a method folder whose run lost its config.json: a ModelError
+    naming the file, not a TypeError from deep inside."""
+    import zipfile
+
+    from train.learned import training_record
+    from train.policy import ModelError
+
+    run = tmp_path / "ppo" / "trials" / "t0"
+    run.mkdir(parents=True)
+    with zipfile.ZipFile(run / "model.zip", "w") as z:
+        z.writestr("data", "{}")
+    (run / "summary.json").write_text(json.dumps({"num_timesteps": 1}))
+    with pytest.raises(ModelError, match=r"t0/config.json.*no training config"):
+        training_record(tmp_path, "ppo")

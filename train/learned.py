@@ -147,14 +147,18 @@ def training_record(runs: Path, method: str) -> dict[str, Any]:
     of each trial of the method's sweep)."""
     import json
 
-    from train.policy import run_config
+    from train.policy import ModelError, run_config
     from train.registry import seed_group_runs
 
     folder = Path(runs) / method
     seeds = []
     for path, _ in seed_group_runs(str(folder), folder):  # the benchmark's order, not hashed
         s = json.loads((path.parent / "summary.json").read_text())
-        c = run_config(path)["train"]  # read once: the benchmark's checks read it before
+        data = run_config(path)
+        if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
+            raise ModelError(f"{str(path.parent / 'config.json')!r}: no training config (a "
+                             "'train' table) beside the model")  # fmt: skip
+        c = data["train"]
         seeds.append(
             {
                 "seed": c["seed"],

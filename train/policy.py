@@ -92,7 +92,8 @@ def _once_per_version(read: Callable[[Path], object]) -> Callable[[Path], object
     """``read(path)`` once per process per version of the file: cached on the resolved path,
     mtime, ctime, size and inode, so a file written again (a re-trained run) is read anew. The
     benchmark asks for each model's files in ``parse_policy``, its checks and the worker's
-    load. A failed read is not cached. The result is shared: callers must not modify it."""
+    load. A failed read is not cached. The result is shared: only for immutable results (or
+    ones kept private to this module)."""
 
     @functools.lru_cache(maxsize=256)
     def cached(resolved: str, _version: tuple[int, ...]):
@@ -112,11 +113,6 @@ def _archive_spaces(path: Path) -> tuple:
     with zipfile.ZipFile(path) as z:
         data = json.loads(z.read("data"))
     return data["observation_space"], data["action_space"]
-
-
-@_once_per_version
-def _read_json(path: Path):
-    return json.loads(path.read_text())
 
 
 def model_shapes(path: str | Path) -> tuple[tuple | None, tuple | None]:
@@ -227,13 +223,13 @@ def load_model(path: str | Path, trust: bool = False):
 def run_config(path: str | Path) -> dict | None:
     """The ``config.json`` beside a model (plain JSON, safe to read before any unpickling);
     None when there is none. The one reader of a run's config on the model side (registry,
-    checks, loading, ``visform learned``), read once per version of the file
-    (``_once_per_version``): the dict is shared, do not modify it."""
+    checks, loading, ``visform learned``). Read afresh on every call (a few kB): each caller
+    gets its own dict, and a file rewritten within one timestamp tick is never read stale."""
     cfg = Path(path).parent / "config.json"
     if not cfg.is_file():
         return None
     try:
-        return _read_json(cfg)
+        return json.loads(cfg.read_text())
     except json.JSONDecodeError as e:
         raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
 

@@ -24,6 +24,7 @@ import os
 import sys
 import time
 import types
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
@@ -242,7 +243,7 @@ def chunk_count(n: int) -> int:
     return min(n, 8 * numba.get_num_threads())
 
 
-def variant(fn, suffix: str, **names) -> types.FunctionType:
+def variant(fn: Callable, suffix: str, **names) -> types.FunctionType:
     """A copy of the Python function ``fn`` (or of a compiled one's ``py_func``) named
     ``fn.__name__ + suffix`` whose global ``names`` are replaced (compile it with ``njit``):
     one source, compiled into kernels that differ only in the functions they call. A distinct
