@@ -57,10 +57,10 @@ CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
 #: no compiled kernel on disk for these sources at import: the first kernel call compiles
 COLD_CACHE = not CACHE_DIR.is_dir() or next(CACHE_DIR.rglob("*.nbi"), None) is None
 #: CPU seconds a first run spends compiling, as announced on a cold cache: measured on 2 cores
-#: (22 s of CPU for the single env behind the shield to take its first step from an empty
-#: cache, ~20 s of it compiling; ``visform reproduce`` 29 s against 8 s warm; ``visform
-#: bench``'s ``compile``)
-FIRST_RUN_COMPILE_S = 20
+#: (the single env behind the shield took its first step from an empty cache after 24.8 and
+#: 28.6 s, 23.6 and 26.7 s of it compiling; ``visform reproduce`` 36.0 s against 8.9 s warm;
+#: ``visform bench``'s ``compile``)
+FIRST_RUN_COMPILE_S = 25
 
 
 class CompileWatch(_event.Listener):
