@@ -438,7 +438,9 @@ class SafetyFilter:
         res.action_nominal.reshape(self._n, 2)[bad] = self.model.input_to_action(u_nom)
         res.active.reshape(self._n)[bad] = True  # INVALID: the shield acted
 
-    def _filter(self, obs, action, truth, visible, extra) -> FilterResult:
+    def _filter(
+        self, obs, action, truth, visible, extra
+    ) -> tuple[FilterResult, tuple[np.ndarray, ...]]:
         """The filter on checked input: ``(result, (u_safe, rows, velocity_valid,
         assumption_violated))``, the four also flat, ``(n, 2)`` and ``(n,)`` (views of the
         result's arrays), for the following-leader check."""
