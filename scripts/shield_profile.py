@@ -57,56 +57,51 @@ def _count(batch: int, steps: int) -> None:
     import safety.filter_kernels as fk
 
     span = fk._filter_span_few  # paper_triangle has no extra rows
-    calls: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
-    bisected = collections.Counter()
+    # per follower index: exact-condition evaluations, QPs, bisections
+    checks, qps_of, bisected = collections.Counter(), collections.Counter(), collections.Counter()
+    condition, safeguard, linearise = fk._condition_one, fk._safeguard_one, fk._linearise_one
+    current = [0]  # the follower the QP is solved for: the one linearised last
 
-    def counted(name, fn, index):
-        def run(*a):
-            calls[name][a[index]] += 1
-            return fn(*a)
+    def condition_one(i, *a):
+        checks[i] += 1
+        return condition(i, *a)
 
-        return run
-
-    def safeguard(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
-        if g < -prm[fk.P_FTOL] and st == 0 and best[i, 0] >= 0.0:
+    def safeguard_one(i, *a):
+        before = checks[i]
+        status = safeguard(i, *a)
+        if checks[i] - before > 1:  # more than its final evaluation: it bisected
             bisected[i] += 1
-        return fk._safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
-
-    glb = span.__globals__
-    glb["_condition_one"] = counted("condition", fk._condition_one, 0)
-    glb["_safeguard_one"] = safeguard
-    fk._condition_one = glb["_condition_one"]  # also the calls from inside the safeguard
-    counted_qp, current = collections.Counter(), [0]  # QPs per follower; the one linearised
-
-    def qp(*a):
-        counted_qp[current[0]] += 1
-        return fk.qp_point_few(*a)
-
-    glb["qp_point"] = qp
-    linearise = fk._linearise_one
+        return status
 
     def linearise_one(i, *a):
         current[0] = i
         return linearise(i, *a)
 
-    glb["_linearise_one"] = linearise_one
+    def qp(*a):
+        qps_of[current[0]] += 1
+        return fk.qp_point_few(*a)
+
+    glb = span.__globals__
+    glb.update(_condition_one=condition_one, _safeguard_one=safeguard_one,
+               _linearise_one=linearise_one, qp_point=qp)  # fmt: skip
+    fk._condition_one = condition_one  # also the calls from inside the safeguard
     env = with_shield(BatchedFormationEnv("paper_triangle", batch), True)
     # the counters follow the discrete condition's sequential QP (a continuous one solves
-    # without linearising), and the bisection's test mirrors _safeguard_one's first line
+    # without linearising)
     assert env.filter.options.condition == "discrete"
     env.reset(seed=0)
     rng = np.random.default_rng(0)
-    qps, checks, bis, n = [], [], [], batch * env.n_followers
+    qps, evals, bis, n = [], [], [], batch * env.n_followers
     for t in range(steps):
-        for c in (calls["condition"], counted_qp, bisected):
+        for c in (checks, qps_of, bisected):
             c.clear()
         with np.errstate(all="ignore"):  # as compiled: inf - inf is NaN without a warning
             env.step(rng.uniform(-1, 1, (batch, env.n_followers, 2)))
         if t >= WARMUP:
-            qps.append(np.array([counted_qp[i] for i in range(n)]))
-            checks.append(np.array([calls["condition"][i] for i in range(n)]))
+            qps.append(np.array([qps_of[i] for i in range(n)]))
+            evals.append(np.array([checks[i] for i in range(n)]))
             bis.append(np.array([bisected[i] for i in range(n)]))
-    qps, checks, bis = np.concatenate(qps), np.concatenate(checks), np.concatenate(bis)
+    qps, evals, bis = np.concatenate(qps), np.concatenate(evals), np.concatenate(bis)
     print(f"{len(qps)} follower-steps of paper_triangle at B = {batch}, uniform random actions")
     print(f"no QP (the proposal meets the exact condition) {np.mean(qps == 0):.1%}")
     hist = np.bincount(qps)
@@ -114,8 +109,8 @@ def _count(batch: int, steps: int) -> None:
                                                  for k, v in enumerate(hist) if v))  # fmt: skip
     print(f"QPs per corrected follower-step: mean {qps[qps > 0].mean():.2f}, max {qps.max()}")
     print(f"bisection ran {np.mean(bis > 0):.2%} of follower-steps")
-    print(f"exact condition evaluations: mean {checks.mean():.2f} per follower-step, "
-          f"max {checks.max()}")  # fmt: skip
+    print(f"exact condition evaluations: mean {evals.mean():.2f} per follower-step, "
+          f"max {evals.max()}")  # fmt: skip
 
 
 def main() -> None:
