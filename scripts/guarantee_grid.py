@@ -1,7 +1,7 @@
 """The shield's visibility guarantee on a wide seeded grid of the dense scenarios (issue 17).
 
 Not a test (minutes of CPU): runs ``dense10`` and ``wedge10`` (bundled, and with issue 11's
-combined camera faults) and the stress grid's random dense shapes (``train.stress``:
+combined camera faults) and the stress grid's random dense shapes (``train.stress.run``:
 ``dense5_0``, ``dense7_1``, ``dense10_2``) with the random policy and both bundled PPO
 policies behind the default shield, full-length episodes, on seeds the benchmark (0..9) and the
 stress grid (0, 1) do not use, and prints per cell the follower-steps, those feasible and
@@ -24,7 +24,7 @@ import numpy as np
 
 from baselines.rollout import episode_metrics, in_contract, outside_safe_set, rollout
 from safety.qp import FEASIBLE_STATUSES, QPStatus
-from train.stress import _COMBINED, Variant, _factory, plan_stress
+from train.stress.run import _COMBINED, Variant, _factory, plan_stress
 from visform_env.batched import BatchedFormationEnv
 
 POLICIES = ("random", "ppo_single", "ppo_triangle")

@@ -1,4 +1,4 @@
-"""``train.bench`` (``visform bench``): the quick benchmark run in-process, the targets on
+"""``train.bench.run`` (``visform bench``): the quick benchmark run in-process, the targets on
 known numbers, the QP instances, and the command's wiring."""
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ pytest.importorskip("stable_baselines3")
 
 from typer.testing import CliRunner  # noqa: E402
 
-import train.bench as bench  # noqa: E402
-import train.bench_report as bench_report  # noqa: E402
-from train.bench import BenchSpec, qp_instances, run_bench  # noqa: E402
-from train.bench_report import format_table, targets  # noqa: E402
+import train.bench.report as bench_report  # noqa: E402
+import train.bench.run as bench  # noqa: E402
+from train.bench.report import format_table, targets  # noqa: E402
+from train.bench.run import BenchSpec, qp_instances, run_bench  # noqa: E402
 from visform.cli import app  # noqa: E402
 
 TARGETS = (

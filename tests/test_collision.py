@@ -193,7 +193,7 @@ def test_relaxed_steps_keep_bodies_apart_in_a_dense_shape():
     (``safety.filter_kernels.EXTRA_ROW_SCALE``) they stay apart."""
     from baselines.rollout import episode_metrics, rollout
     from safety.qp import QPStatus
-    from train.stress import _factory, plan_stress
+    from train.stress.run import _factory, plan_stress
 
     variant = next(v for v in plan_stress() if v.name == "dense10_2")
     cfg = load_scenario(variant.config(), {"episode.max_cycles": 60})

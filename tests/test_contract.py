@@ -265,8 +265,8 @@ def test_stress_quick_reports_no_violation(tmp_path):
 
     from typer.testing import CliRunner
 
-    from train.stress import COLUMNS
-    from train.stress_report import totals
+    from train.stress.report import totals
+    from train.stress.run import COLUMNS
     from visform.cli import app
 
     res = CliRunner().invoke(app, ["stress", "--quick", "--out", str(tmp_path),
@@ -286,7 +286,7 @@ def test_stress_quick_reports_no_violation(tmp_path):
 def test_every_variant_of_the_full_grid_starts():
     """Each variant of ``visform stress`` builds within its contract and resets (its followers
     see their leaders at the start), so the full grid runs to the end."""
-    from train.stress import plan_stress
+    from train.stress.run import plan_stress
     from visform_env.core import FormationCore
 
     variants = plan_stress()

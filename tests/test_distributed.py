@@ -23,7 +23,7 @@ import train.distributed as dist
 from train.benchmark import NONDETERMINISTIC, BenchmarkSpec, plan_benchmark, read_results
 from train.benchmark import run_benchmark as run_bench
 from train.ppo import TrainConfig
-from train.sweep import SweepError, SweepSpec, plan_sweep, run_sweep
+from train.sweep.run import SweepError, SweepSpec, plan_sweep, run_sweep
 from visform.cli import app
 from visform_env.config import ConfigError
 

@@ -102,7 +102,7 @@ def test_cli_names_an_unknown_method(tmp_path):
 def test_a_sweep_plans_on_a_distribution_and_names_a_bad_field(tmp_path):
     """``visform sweep`` takes a scenario distribution (``[distribution]``) as its scenario;
     a scenario field it does not have fails before any work, naming it."""
-    from train.sweep import SweepError, SweepSpec, plan_sweep
+    from train.sweep.run import SweepError, SweepSpec, plan_sweep
 
     base = sweep_specs(TINY)["ppo"].base
     plan = plan_sweep(SweepSpec(("noise.pixel_std=0,1",), (0,), base), tmp_path)

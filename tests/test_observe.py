@@ -139,7 +139,7 @@ RESIDUAL_SHIELD_SEED0 = "d39edf45255cde41"
 
 def test_keys_of_runs_from_before_the_option_are_unchanged():
     from train.learned import LearnedSpec, sweep_specs
-    from train.sweep import plan_sweep
+    from train.sweep.run import plan_sweep
 
     specs = sweep_specs(LearnedSpec(methods=("residual_shield", "residual_shield_velocity")))
     old = plan_sweep(specs["residual_shield"], "unused").trials

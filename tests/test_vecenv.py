@@ -1,5 +1,5 @@
 """``train.vecenv``: the SB3 ``VecEnv`` over the batched env (slot ``b * F + f``); and the speed
-bench's per-env path over PettingZoo envs and timing wrapper (``train.bench_vecenv``), checked
+bench's per-env path over PettingZoo envs and timing wrapper (``train.bench.vecenv``), checked
 against it."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize  # noqa: E402
 
 from safety.shield import BatchedSafetyShield  # noqa: E402
-from train.bench_vecenv import PettingZooVecEnv, TimedVecEnv  # noqa: E402
+from train.bench.vecenv import PettingZooVecEnv, TimedVecEnv  # noqa: E402
 from train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
 from visform_env.config import load_scenario  # noqa: E402

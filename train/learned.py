@@ -2,7 +2,7 @@
 baselines, each trained for the same steps on the same scenario distribution over several
 seeds, then benchmarked with the scripted and shipped policies on every scenario.
 
-No machinery of its own: each method is one ``train.sweep`` (``METHODS``: the fields it sets,
+No machinery of its own: each method is one ``train.sweep.run`` (``METHODS``: the fields it sets,
 one grid axis each, on one shared base ``TrainConfig``), trained into ``runs/<method>/``
 (resumed: a finished trial is never retrained); each method's sweep folder is then one *seed
 group* policy of ``train.benchmark`` (its models split a cell's episode seeds into equal
@@ -125,7 +125,7 @@ def _scenarios(spec: LearnedSpec) -> list[str]:
 def sweep_specs(spec: LearnedSpec) -> dict[str, Any]:
     """Each method's ``SweepSpec`` (validated: a bad field or value fails here)."""
     from train.hparams import train_config_from
-    from train.sweep import SweepSpec
+    from train.sweep.run import SweepSpec
 
     base = train_config_from(
         None, scenario=spec.distribution, shield=True, timesteps=spec.timesteps,
@@ -187,7 +187,7 @@ def run_learned(
 ) -> dict[str, Any]:
     """Train what is missing, benchmark, write ``learned.md`` / ``learned.json`` in ``out``."""
     from train.benchmark import BenchmarkSpec, run_benchmark
-    from train.sweep import run_sweep
+    from train.sweep.run import run_sweep
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
     sweeps = sweep_specs(spec)

@@ -30,7 +30,7 @@ from visform_env.core import OBS_DIM
 
 
 class _SlotVecEnv(VecEnv):
-    """What ``FormationVecEnv`` and the speed bench's ``train.bench_vecenv.PettingZooVecEnv``
+    """What ``FormationVecEnv`` and the speed bench's ``train.bench.vecenv.PettingZooVecEnv``
     share: one slot per follower per copy, SB3's seeding convention, the
     end-of-episode entries of a slot's info, and no per-slot attribute access."""
 

@@ -182,7 +182,7 @@ def sweep(
     """Train one PPO run per grid point and seed (this project's batched trainer), each
     trial's held-out evaluation in sweep.csv, sweep.md and sweep.png in --out."""
     from train.ppo import train_config_from
-    from train.sweep import SweepSpec, run_sweep
+    from train.sweep.run import SweepSpec, run_sweep
 
     if cpus is not None and cpus < 1:
         _fail(f"--cpus: expected >= 1, got {cpus}")
@@ -266,8 +266,8 @@ def bench(
     ] = None,
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, PeerError, run_bench
-    from train.bench_report import readme_parts, update_readme
+    from train.bench.report import readme_parts, update_readme
+    from train.bench.run import BenchSpec, PeerError, run_bench
 
     _check_out(out)
     if readme is not None:
@@ -303,8 +303,8 @@ def stress(
     """The shield's contract on a wide seeded grid of scenario variants x policies behind the
     shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
     stress.csv and stress.md. Exits 1 if a feasible step within the contract lost a leader."""
-    from train.stress import POLICIES, run_stress
-    from train.stress_report import totals, write_outputs
+    from train.stress.report import totals, write_outputs
+    from train.stress.run import POLICIES, run_stress
 
     if jobs < 1:
         _fail(f"--jobs: expected >= 1, got {jobs}")

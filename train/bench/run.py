@@ -13,7 +13,7 @@ recorded with its package version and scenario (a peer that is installed but can
 measured is an error, never a ``nan``); PPO training throughput on the batched path
 against a per-env path, and the share of training time spent in the environment.
 
-Its outputs (the targets, the table, the README block) are ``train.bench_report``'s. Over 400
+Its outputs (the targets, the table, the README block) are ``train.bench.report``'s. Over 400
 lines because it is one job, the measurements of one run: each figure a short timed function
 beside the helper that builds what it times.
 """
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from train.bench_report import format_table, targets
+from train.bench.report import format_table, targets
 from visform_env.io import write_json
 
 SCENARIO = "paper_triangle"
@@ -521,7 +521,7 @@ def bench_compile(spec: BenchSpec) -> dict[str, Any]:
 
     if spec.quick:
         return {"measured": False, "note": "quick mode: not measured"}
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]  # the checkout: train/bench/run.py
     out: dict[str, Any] = {"measured": True}
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": str(root)}
@@ -543,7 +543,7 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
     per copy, stepped in a Python loop), with the share of the time spent in the env."""
     from stable_baselines3 import PPO
 
-    from train.bench_vecenv import PettingZooVecEnv, TimedVecEnv
+    from train.bench.vecenv import PettingZooVecEnv, TimedVecEnv
     from train.ppo import TrainConfig
     from train.vecenv import FormationVecEnv
     from visform_env.config import load_scenario

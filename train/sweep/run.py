@@ -12,7 +12,7 @@ uses). The driver records a finished trial in ``out/trials/<key>.json`` (atomica
 skips trials with a record and reruns the others from scratch (a trial is the unit of work,
 as a cell is in the benchmark). Outputs: ``sweep.csv``, ``sweep.md``, ``sweep.png`` and
 ``sweep.json`` (the configuration, which a resumed sweep must match); the outputs are
-``train.sweep_report``'s.
+``train.sweep.report``'s.
 
 Why plain Ray tasks and not Ray Tune: the sweep is a fixed grid (no search algorithm), no
 trial is stopped early (no scheduler: the trainer reports one final evaluation), and the
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from train.ppo import EVAL_METRICS, TrainConfig
-from train.sweep_report import RUN_METRICS, _row, write_outputs
+from train.sweep.report import RUN_METRICS, _row, write_outputs
 from visform_env.config import ConfigError, parse_override
 from visform_env.io import (
     as_stored,

@@ -1,5 +1,5 @@
 """A sweep's outputs: ``sweep.csv``, ``sweep.md`` and ``sweep.png`` from its trials' records
-(``train.sweep`` plans and runs the trials).
+(``train.sweep.run`` plans and runs the trials).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from train.ppo import EVAL_METRICS
 from visform_env.io import atomic_write, save_figure, write_text
 
 if TYPE_CHECKING:
-    from train.sweep import SweepPlan
+    from train.sweep.run import SweepPlan
 
 RUN_METRICS = ("num_timesteps", "train_violations", "wall_time_s", "steps_per_second")
 

@@ -1,5 +1,5 @@
 """``visform stress``'s outputs: the grid's totals, per axis, as ``stress.csv`` and
-``stress.md`` (``train.stress`` plans and runs the grid).
+``stress.md`` (``train.stress.run`` plans and runs the grid).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from train.stress import BODY_COUNTS, COLUMNS
+from train.stress.run import BODY_COUNTS, COLUMNS
 from visform_env.io import atomic_write
 
 

@@ -21,7 +21,7 @@ promises 0), and the relaxed (infeasible QP), coasting, lost and assumption-viol
 longest time to reacquire a lost leader, min h and the final formation error, and the
 bodies: **collisions** (pair-steps with overlapping bodies), near misses, occluded
 leader-steps and the least gap between bodies (``stress.csv``, ``stress.md``, written by
-``train.stress_report``). It lives in ``train`` because it runs the PPO policies.
+``train.stress.report``). It lives in ``train`` because it runs the PPO policies.
 """
 
 from __future__ import annotations
