@@ -28,9 +28,9 @@ from baselines.analysis import (
 from baselines.registry import resolve_policy
 from baselines.reproduce_report import reproduction_markdown
 from baselines.rollout import Recording, episode_metrics, rollout, write_timeseries
-from visform_env.config import load_scenario
 from visform_env.io import write_json, write_text
 from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
+from visform_env.scenario import load_scenario
 
 TIMING_FILE = "timing.json"
 

@@ -70,9 +70,10 @@ from safety.collision import with_collision_rows
 from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import ConfigError, ScenarioConfig, ShieldConfig, load_scenario
+from visform_env.config import ConfigError, ScenarioConfig, ShieldConfig
 from visform_env.gym_env import FormationGymEnv
 from visform_env.parallel import FormationEnv
+from visform_env.scenario import load_scenario
 
 #: ``extra_rows(env) -> (A, b, active)`` or None: the step's extra QP rows (module docstring)
 ExtraRows = Callable[[Any], "tuple[np.ndarray, np.ndarray, np.ndarray] | None"]

@@ -217,7 +217,8 @@ SCENARIO_BOUNDS = [
 
 @pytest.mark.parametrize(("item", "field", "expected"), SCENARIO_BOUNDS)
 def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field, expected):
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
+    from visform_env.scenario import load_scenario
 
     with pytest.raises(ConfigError) as exc:
         load_scenario("paper_single", [item])
@@ -226,7 +227,8 @@ def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field
 
 
 def test_episode_steps_times_robots_within_the_memory_budget():
-    from visform_env.config import MAX_RECORDED, ConfigError, check_recorded, load_scenario
+    from visform_env.config import MAX_RECORDED, ConfigError, check_recorded
+    from visform_env.scenario import load_scenario
 
     # wedge10: 10 robots x the longest episode is exactly the budget
     load_scenario("wedge10", ["episode.max_cycles=1000000"])
@@ -237,7 +239,8 @@ def test_episode_steps_times_robots_within_the_memory_budget():
 def test_rollout_copies_within_the_memory_budget():
     from baselines.registry import resolve_policy
     from baselines.rollout import rollout
-    from visform_env.config import MAX_RECORDED, load_scenario
+    from visform_env.config import MAX_RECORDED
+    from visform_env.scenario import load_scenario
 
     cfg = load_scenario("wedge10", ["episode.max_cycles=1000000"])
     factory, shielded, _ = resolve_policy("zero", False, 0)
@@ -248,14 +251,15 @@ def test_rollout_copies_within_the_memory_budget():
 
 
 def test_every_bundled_scenario_is_within_the_bounds():
-    from visform_env.config import list_scenarios, load_scenario
+    from visform_env.scenario import list_scenarios, load_scenario
 
     for name in list_scenarios():
         load_scenario(name)
 
 
 def test_set_value_with_a_newline_is_an_error():
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
+    from visform_env.scenario import load_scenario
 
     with pytest.raises(ConfigError, match="line break"):
         load_scenario("paper_single", ["leader.speed=0.5\nepisode.duration=1"])
@@ -270,7 +274,8 @@ def test_set_value_with_a_newline_is_an_error():
     ids=["bom", "invalid-utf8"],
 )
 def test_scenario_file_encoding_errors_name_the_file(tmp_path, content, message):
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
+    from visform_env.scenario import load_scenario
 
     path = tmp_path / "mine.toml"
     path.write_bytes(content)

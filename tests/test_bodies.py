@@ -16,7 +16,8 @@ from visform_env.bodies import (
     robot_gaps,
     separation_metrics,
 )
-from visform_env.config import ConfigError, load_scenario
+from visform_env.config import ConfigError
+from visform_env.scenario import load_scenario
 
 
 def test_gaps_against_the_definition():

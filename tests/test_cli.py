@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from baselines.rollout import HEADLINE_METRICS
 from visform.cli import app
-from visform_env.config import list_scenarios
+from visform_env.scenario import list_scenarios
 
 runner = CliRunner()
 

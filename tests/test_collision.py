@@ -18,8 +18,8 @@ from safety.collision import (
     reference_points,
     step_turn_error,
 )
-from visform_env.config import load_scenario
 from visform_env.dynamics import unicycle_step
+from visform_env.scenario import load_scenario
 
 SETTINGS = settings(max_examples=80, deadline=None, database=None)
 V_MAX, OMEGA_MAX, L, DT, GAMMA, MARGIN = 1.5, 2.0, 0.1, 0.05, 2.0, 0.05

@@ -9,7 +9,6 @@ import pytest
 
 import visform_env
 from visform_env.config import (
-    SCENARIO_DIR,
     SECTIONS,
     BarrierConfig,
     CameraConfig,
@@ -25,6 +24,9 @@ from visform_env.config import (
     RobotConfig,
     ScenarioConfig,
     ShieldConfig,
+)
+from visform_env.scenario import (
+    SCENARIO_DIR,
     apply,
     list_scenarios,
     load_scenario,

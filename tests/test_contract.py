@@ -14,7 +14,8 @@ from baselines.rollout import contract_violations, episode_metrics, rollout
 from safety.filter import SafetyFilter
 from safety.qp import QPStatus
 from safety.shield import SafetyShield
-from visform_env.config import ConfigError, LeaderConfig, load_scenario
+from visform_env.config import ConfigError, LeaderConfig
+from visform_env.scenario import load_scenario
 from visform_env.trajectories import leader_state, trajectory_bounds
 
 # --------------------------------------------------------------------------- bad input

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import load_scenario
 from visform_env.core import FormationCore
 from visform_env.distribution import (
     DistributionError,
@@ -18,6 +17,7 @@ from visform_env.distribution import (
     scenario_toml,
     write_heldout,
 )
+from visform_env.scenario import load_scenario
 
 BUNDLED = "visform_env/distributions/generalist.toml"
 

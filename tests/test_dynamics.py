@@ -378,8 +378,8 @@ def test_action_map_ends_and_clipping():
 
 
 def test_scenario_drive_is_the_one_reader_of_dt():
-    from visform_env.config import load_scenario
     from visform_env.core import FormationCore
+    from visform_env.scenario import load_scenario
 
     cfg = load_scenario("paper_single", ["episode.dt=0.02", "robot.v_min=-0.5"])
     drive = cfg.drive()

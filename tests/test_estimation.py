@@ -13,8 +13,8 @@ from safety.estimation import (
     decode_observation,
 )
 from visform_env.camera import backproject
-from visform_env.config import load_scenario
 from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
+from visform_env.scenario import load_scenario
 
 #: a leader on a straight line at constant velocity, followed by R2 from behind
 LINE = {

@@ -19,8 +19,8 @@ from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.camera import MIN_DEPTH
-from visform_env.config import load_scenario
 from visform_env.core import SLOT_FEATURES, FormationCore
+from visform_env.scenario import load_scenario
 
 SEEDS = [0, 1, 2]
 NOISE = {

@@ -12,7 +12,7 @@ from safety.qp import FEASIBLE_STATUSES, QPStatus, solve_cbf_qp
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env import parallel_env
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import load_scenario
+from visform_env.scenario import load_scenario
 
 B, SCENARIO = 16, "paper_triangle"
 

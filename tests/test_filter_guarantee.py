@@ -23,8 +23,8 @@ from safety.filter_kernels import second_difference_point
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import load_scenario
 from visform_env.dynamics import unicycle_step_point
+from visform_env.scenario import load_scenario
 
 DATA = Path(__file__).parent / "data"
 

@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import visform_env
+import visform_env.scenario
 from safety.shield import GymSafetyShield, SafetyShield
 from visform_env.gym_env import FormationGymEnv
 from visform_env.registration import camel
@@ -43,7 +44,7 @@ def test_the_shield_wrapper_keeps_makes_wrappers_and_adds_its_infos():
 
 
 def test_generic_id_takes_a_scenario_file_and_overrides(tmp_path):
-    src = visform_env.config.scenario_path("paper_single").read_text()
+    src = visform_env.scenario.scenario_path("paper_single").read_text()
     path = tmp_path / "mine.toml"
     path.write_text(src)
     env = gymnasium.make("visform/Formation-v0", scenario=str(path), leader={"speed": 0.5})

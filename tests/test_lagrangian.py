@@ -20,7 +20,7 @@ from train.lagrangian import (  # noqa: E402
 )
 from train.ppo import TrainConfig, train  # noqa: E402
 from train.vecenv import FormationVecEnv  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 SHORT = ("initial.random=true", "episode.duration=1.0", "episode.lost_timeout=100.0")
 FAST = (

@@ -128,3 +128,119 @@ def test_the_distribution_ships_every_package():
         for init in (ROOT / pkg).rglob("__init__.py")
     }
     assert found <= listed, f"pyproject.toml's packages miss {sorted(found - listed)}"
+
+
+#: Known file circles still open on other branches this session, as the sorted modules of each
+#: circle: ``visform/cli.py`` <-> ``cli_bench.py`` / ``cli_train.py`` is being opened on the
+#: CLI's branch (issue 27 item 9). The final form of this tuple is empty.
+ALLOWED_CIRCLES: tuple[frozenset[str], ...] = (
+    frozenset({"visform.cli", "visform.cli_bench", "visform.cli_train"}),
+)
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def module_name(path: Path, root: Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def run_time_imports(path: Path, modules: set[str], root: Path = ROOT) -> set[str]:
+    """The project modules ``path`` imports at run time: at module level and lazily inside
+    functions, not under ``if TYPE_CHECKING:`` (a type-only import runs nowhere, so it closes
+    no circle). ``from pkg import name`` names the submodule ``pkg.name`` when there is one."""
+    own = module_name(path, root)
+    package = own if path.name == "__init__.py" else own.rpartition(".")[0]
+    found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and _is_type_checking(node.test):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name in modules)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                if sub in modules:
+                    found.add(sub)
+                elif target in modules:
+                    found.add(target)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(ast.parse(path.read_text(encoding="utf-8"), filename=str(path)))
+    found.discard(own)
+    return found
+
+
+def import_circles(files: list[Path], root: Path = ROOT) -> list[frozenset[str]]:
+    """The strongly connected components of more than one module in the run-time import graph
+    (Tarjan's algorithm): each is a set of files that import one another round a circle."""
+    modules = {module_name(p, root): p for p in files}
+    graph = {m: sorted(run_time_imports(p, set(modules), root)) for m, p in modules.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[frozenset[str]] = []
+
+    def strongconnect(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                strongconnect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.add(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                circles.append(frozenset(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            strongconnect(v)
+    return circles
+
+
+def test_no_file_imports_itself_round_a_circle():
+    """No circle of run-time imports between files (lazy ones count: a lazy import dodges the
+    circle at import time and keeps it in the design); type-only imports are exempt."""
+    circles = [
+        c for c in import_circles([p for p, _ in layer_files()]) if c not in ALLOWED_CIRCLES
+    ]
+    assert not circles, "import circles between files:\n" + "\n".join(
+        " <-> ".join(sorted(c)) for c in circles
+    )
+
+
+def test_the_circle_check_sees_lazy_imports_and_spares_type_only_ones(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from pkg.b import f\n")
+    (pkg / "b.py").write_text("def f():\n    from pkg import a\n")
+    (pkg / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                              "    from pkg.d import g\n")  # fmt: skip
+    (pkg / "d.py").write_text("from . import c\n")
+    files = sorted(pkg.rglob("*.py"))
+    assert import_circles(files, tmp_path) == [frozenset({"pkg.a", "pkg.b"})]

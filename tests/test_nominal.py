@@ -8,7 +8,7 @@ import pytest
 
 import visform_env
 from baselines.nominal import NominalController, nominal_input
-from visform_env.config import load_scenario
+from visform_env.scenario import load_scenario
 
 # --------------------------------------------------------------------------- eq. (14)
 

@@ -33,8 +33,8 @@ from train.observe import (  # noqa: E402
 from train.ppo import train  # noqa: E402
 from train.residual import ResidualPolicy, ResidualVecEnv  # noqa: E402
 from train.vecenv import FormationVecEnv, VelocityObsVecEnv  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 SHORT = ("initial.random=true", "episode.duration=1.0", "episode.lost_timeout=100.0")
 

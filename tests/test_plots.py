@@ -11,7 +11,6 @@ from PIL import Image
 
 from baselines.nominal import NominalController
 from baselines.rollout import rollout
-from visform_env.config import load_scenario
 from visform_env.plots import (
     BARRIER_PLOT_FLOOR,
     plot_barrier,
@@ -19,6 +18,7 @@ from visform_env.plots import (
     plot_trajectory,
     robot_colors,
 )
+from visform_env.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from baselines.nominal import NominalController
 from baselines.policy import Policy, RandomPolicy, ZeroPolicy
 from baselines.registry import SCRIPTED, policy_names, resolve_policy
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import load_scenario
 from visform_env.core import OBS_DIM
+from visform_env.scenario import load_scenario
 
 
 def test_random_policy_is_seeded_and_in_range():

@@ -35,8 +35,8 @@ from train.policy import LearnedPolicy, ModelError, load_learned_policy, load_mo
 from train.ppo import CHECKPOINT, TrainConfig, train, train_config_from  # noqa: E402
 from visform.cli import app  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 runner = CliRunner()
 

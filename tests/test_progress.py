@@ -10,7 +10,7 @@ from stable_baselines3 import PPO  # noqa: E402
 
 from train.progress import TqdmCallback  # noqa: E402
 from train.vecenv import FormationVecEnv  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 
 def test_the_bar_counts_every_environment_step(capsys):

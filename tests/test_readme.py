@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 import visform_env
-from visform_env.config import ScenarioConfig, tomllib
+from visform_env.config import ScenarioConfig
+from visform_env.scenario import tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
 FENCE = re.compile(r"^```python\n(.*?)^```", re.S | re.M)

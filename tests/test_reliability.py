@@ -23,8 +23,8 @@ from conftest import FUZZ_SCALE
 
 from safety.filter import SafetyFilter
 from safety.qp import QPStatus
-from visform_env.config import load_scenario
 from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
+from visform_env.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from baselines.analysis import fmt_intervals, negative_intervals
 from baselines.rollout import Recording
 from visform.cli import app
-from visform_env.config import load_scenario
+from visform_env.scenario import load_scenario
 
 FIGURES = [
     "fig2_nominal_trajectory.png",

@@ -24,7 +24,7 @@ from baselines.registry import resolve_policy
 from baselines.rollout import rollout
 from safety.barrier import BARRIER_FLOOR, describe_barrier, true_barrier
 from visform_env.camera import backproject, project
-from visform_env.config import load_scenario
+from visform_env.scenario import load_scenario
 
 
 @pytest.fixture(scope="module")

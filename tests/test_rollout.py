@@ -21,7 +21,7 @@ from baselines.rollout import (
     write_timeseries,
 )
 from safety.qp import QPStatus
-from visform_env.config import load_scenario
+from visform_env.scenario import load_scenario
 
 
 def synthetic(scenario: str, T: int, B: int = 1, shielded: bool = True) -> Recording:

@@ -14,7 +14,8 @@ import visform_env
 from baselines.nominal import NominalController
 from safety.qp import QPStatus
 from safety.shield import SafetyShield
-from visform_env.config import ConfigError, load_scenario
+from visform_env.config import ConfigError
+from visform_env.scenario import load_scenario
 
 INFO_KEYS = {
     "shield_active",

@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from visform_env.config import LeaderConfig, load_scenario
+from visform_env.config import LeaderConfig
+from visform_env.scenario import load_scenario
 from visform_env.trajectories import leader_state
 
 SQUARE = ((0.0, 0.0), (4.0, 0.0), (4.0, 3.0), (0.0, 3.0))

@@ -18,8 +18,8 @@ from safety.shield import BatchedSafetyShield  # noqa: E402
 from train.bench.vecenv import PettingZooVecEnv, TimedVecEnv  # noqa: E402
 from train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 # random initial poses, so a new episode's first observation differs from the last one's
 RANDOM = ("initial.random=true",)

@@ -12,8 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.config import ScenarioConfig
 from visform_env.distribution import ScenarioDistribution, is_distribution, load_distribution
+from visform_env.scenario import load_scenario
 
 #: Largest seed: numpy's legacy global seeding (which stable-baselines3 calls) takes 32 bits.
 MAX_SEED = 2**32 - 1
@@ -217,7 +218,7 @@ def train_config_from(
     """A ``TrainConfig`` from a run's ``config.json`` (to resume) or from ``base``, then
     ``fields`` (None values ignored), ``sets`` (scenario overrides, appended) and ``hp``
     (``"name=value"`` strings, the value read as TOML)."""
-    from visform_env.config import parse_override
+    from visform_env.scenario import parse_override
 
     if saved is not None:
         saved = Path(saved)

@@ -111,7 +111,7 @@ class LearnedSpec:
 
 
 def _scenarios(spec: LearnedSpec) -> list[str]:
-    from visform_env.config import list_scenarios
+    from visform_env.scenario import list_scenarios
 
     out = list(spec.scenarios) or list(list_scenarios())
     if spec.heldout is not None:

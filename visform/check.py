@@ -35,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from visform_env.config import ConfigError, ScenarioConfig, load_scenario
+from visform_env.config import ConfigError, ScenarioConfig
+from visform_env.scenario import load_scenario
 
 OK, FAILED, SKIPPED = "ok", "FAILED", "skipped"
 

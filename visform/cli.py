@@ -192,7 +192,7 @@ def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
 
 
 def _config(scenario: str, sets: list[str] | None):
-    from visform_env.config import load_scenario
+    from visform_env.scenario import load_scenario
 
     return load_scenario(scenario, sets or ())
 
@@ -200,7 +200,7 @@ def _config(scenario: str, sets: list[str] | None):
 @_command()
 def scenarios() -> None:
     """List the bundled scenarios, one line each."""
-    from visform_env.config import list_scenarios, load_scenario
+    from visform_env.scenario import list_scenarios, load_scenario
 
     for name, desc in list_scenarios().items():
         cfg = load_scenario(name)

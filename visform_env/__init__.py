@@ -10,12 +10,13 @@ Importing the package registers its envs with Gymnasium
 
 from __future__ import annotations
 
-from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load_scenario
+from visform_env.config import ConfigError, ScenarioConfig
 
 # the env's module is ``parallel``, not ``env``, so that importing it never shadows the
 # ``env()`` factory below, which PettingZoo's tools call
 from visform_env.parallel import FormationEnv
 from visform_env.registration import register_gymnasium, register_pettingzoo
+from visform_env.scenario import list_scenarios, load_scenario
 
 #: visform's own package, not PyPI's of the same name (checked by ``import visform``)
 __visform__ = True

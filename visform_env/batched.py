@@ -33,8 +33,9 @@ from typing import Any
 import numpy as np
 from gymnasium.utils import seeding
 
-from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.config import ScenarioConfig
 from visform_env.core import FormationCore, check_seed
+from visform_env.scenario import load_scenario
 
 
 class BatchedFormationEnv:

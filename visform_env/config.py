@@ -5,8 +5,8 @@ fields are reachable from Python (``parallel_env(scenario, leader={"speed": 1.0}
 the command line (``--set leader.speed=1.0``); all three paths end in ``dataclasses.replace``
 (``visform_env.scenario``, the TOML loader), so ``__post_init__`` validates every value however
 it arrived. Errors name the field, the value and what was expected. Degrees appear only here,
-at the user-facing edge. The loader's names (``load_scenario``, ``list_scenarios``, ...) are
-re-exported here, so ``from visform_env.config import load_scenario`` keeps working.
+at the user-facing edge. The loader (``load_scenario``, ``list_scenarios``, ...) is
+``visform_env.scenario``'s, which imports this module (never the other way round).
 
 The sensing sections live in ``visform_env.config_sensing``, the shield's in
 ``visform_env.config_shield``, the contract in ``visform_env.contract``, the checks in
@@ -396,17 +396,3 @@ SECTIONS = {f.name: f.type for f in dataclasses.fields(ScenarioConfig)}
 
 #: fields that were renamed: ``{(section, old): new}``; the old name is refused naming the new
 RENAMED = {("shield", "gamma"): "cbf_rate"}
-
-
-#: the loader's names, kept importable from here (``visform_env.scenario`` imports this module,
-#: so they are looked up on first use rather than imported at the top)
-_LOADER = ("SCENARIO_DIR", "apply", "list_scenarios", "load_scenario", "overrides_to_data",
-           "parse_override", "scenario_path", "tomllib")  # fmt: skip
-
-
-def __getattr__(name: str) -> Any:
-    if name in _LOADER:
-        from visform_env import scenario
-
-        return getattr(scenario, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -40,9 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from visform_env.config import TRAJECTORIES, ConfigError, ScenarioConfig, tomllib
+from visform_env.config import TRAJECTORIES, ConfigError, ScenarioConfig
 from visform_env.formation import Formation, FormationError
-from visform_env.scenario import apply, load_scenario, read_scenario_text
+from visform_env.scenario import apply, load_scenario, read_scenario_text, tomllib
 
 #: Trajectories a distribution may draw (waypoints need a path, not a range).
 DRAWABLE = tuple(t for t in TRAJECTORIES if t != "waypoints")

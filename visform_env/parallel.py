@@ -16,8 +16,9 @@ from gymnasium import spaces
 from gymnasium.utils import EzPickle, seeding
 from pettingzoo import ParallelEnv
 
-from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.config import ScenarioConfig
 from visform_env.core import FormationCore, check_seed
+from visform_env.scenario import load_scenario
 from visform_env.snapshot import EnvSnapshot, check_snapshot
 
 

@@ -17,7 +17,7 @@ PettingZoo (``pettingzoo.make("parallel" | "aec", id)``, PettingZoo >= 1.28 has 
 
 from __future__ import annotations
 
-from visform_env.config import list_scenarios
+from visform_env.scenario import list_scenarios
 
 NAMESPACE = "visform"
 GYM_ENTRY = "visform_env.gym_env:FormationGymEnv"

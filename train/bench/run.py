@@ -330,7 +330,7 @@ def _traced_peak(B: int, shield: bool) -> int:
 
 
 def bench_envs(spec: BenchSpec) -> dict[str, Any]:
-    from visform_env.config import load_scenario
+    from visform_env.scenario import load_scenario
 
     robots = len(load_scenario(SCENARIO).formation_graph.names)
     out: dict[str, Any] = {"scenario": SCENARIO, "robots": robots, "followers": robots - 1}
@@ -546,7 +546,7 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
     from train.bench.vecenv import PettingZooVecEnv, TimedVecEnv
     from train.ppo import TrainConfig
     from train.vecenv import FormationVecEnv
-    from visform_env.config import load_scenario
+    from visform_env.scenario import load_scenario
 
     cfg = TrainConfig(scenario=SCENARIO, copies=spec.ppo_copies)
     scen = load_scenario(SCENARIO, cfg.sets)

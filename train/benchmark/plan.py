@@ -20,7 +20,8 @@ from typing import Any
 
 from baselines.registry import PolicyNameError
 from train.registry import ModelUnavailable, PolicyChoice, parse_policy
-from visform_env.config import ConfigError, list_scenarios, load_scenario, tomllib
+from visform_env.config import ConfigError
+from visform_env.scenario import list_scenarios, load_scenario, tomllib
 
 #: Per-episode metrics, in table order (``episode_metrics`` plus ``formation_reached``).
 METRICS = (

@@ -39,8 +39,8 @@ from train.benchmark.plan import (
 )
 from train.benchmark.report import IQM_PARTS, write_outputs
 from train.stats import iqm_ci
-from visform_env.config import load_scenario
 from visform_env.io import as_stored, check_stored_config, write_json
+from visform_env.scenario import load_scenario
 
 
 class WorkerError(RuntimeError):

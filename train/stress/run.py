@@ -36,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from visform_env.config import ConfigError, ScenarioConfig, load_scenario
+from visform_env.config import ConfigError, ScenarioConfig
+from visform_env.scenario import load_scenario
 
 #: The policies of the grid; every one runs behind the shield.
 POLICIES = ("nominal", "random", "ppo_single", "ppo_triangle")
@@ -91,7 +92,7 @@ def contract_for(loose: ScenarioConfig, sets: dict[str, Any]) -> ScenarioConfig:
 
 
 def _bundled(name: str) -> bool:
-    from visform_env.config import list_scenarios
+    from visform_env.scenario import list_scenarios
 
     return name in list_scenarios()
 

@@ -37,12 +37,13 @@ from typing import Any
 
 from train.ppo import EVAL_METRICS, TrainConfig
 from train.sweep.report import RUN_METRICS, _row, write_outputs
-from visform_env.config import ConfigError, parse_override
+from visform_env.config import ConfigError
 from visform_env.io import (
     as_stored,
     check_stored_config,
     write_json,
 )
+from visform_env.scenario import parse_override
 
 BACKENDS = ("local", "ray")
 _TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
