@@ -33,6 +33,7 @@ import numpy as np
 
 from baselines.policy import Policy
 from safety.estimation import LeaderTracker, decode_observation
+from train.run_folder import trained_with
 from visform_env.core import OBS_DIM, observation_bounds
 
 #: ``TrainConfig.observe`` values.
@@ -58,9 +59,7 @@ def observation_dim(observe: str) -> int:
 def observe_of(run_config: dict | None) -> str:
     """``train.observe`` of a run's ``config.json`` (``"env"`` when not recorded: a run from
     before the option, or a model that does not say how it was trained)."""
-    from train.policy import _trained_with  # (train.policy imports this module)
-
-    return _trained_with(run_config, "observe", "env")
+    return trained_with(run_config, "observe", "env")
 
 
 def bounds(observe: str) -> tuple[np.ndarray, np.ndarray]:

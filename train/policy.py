@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.policy import Policy
+from train.run_folder import trained_with as _trained_with
 from visform_env.core import OBS_DIM
 from visform_env.io import ManifestError, UntrustedError, read_manifest
 
@@ -250,12 +251,6 @@ def _check_obs_shape(path: Path, shape, train_config: dict | None) -> int:
             what = f"the ({dim},) observation of its run's train.observe={observe!r}"
         raise ModelError(f"{str(path)!r}: observation space of shape {shape} does not fit {what}")
     return dim
-
-
-def _trained_with(train_config: dict | None, name: str, default):
-    """A ``TrainConfig`` field of a run's ``config.json`` (``default`` when not recorded)."""
-    train = train_config.get("train") if isinstance(train_config, dict) else None
-    return train.get(name, default) if isinstance(train, dict) else default
 
 
 def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:

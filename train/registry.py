@@ -137,7 +137,8 @@ def _run_config(path: Path) -> dict:
     """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
     model (``{}`` without one; read by ``train.policy.run_config``); ``ModelError`` for an
     unreadable one."""
-    from train.policy import ModelError, _trained_with, run_config
+    from train.policy import ModelError, run_config
+    from train.run_folder import trained_with as _trained_with
 
     try:
         data = run_config(path)
