@@ -23,25 +23,25 @@ class ConfigError(ValueError):
     """A scenario value that is missing, of the wrong type or out of range."""
 
 
-def _fail(path: str, value: Any, expected: str) -> None:
+def fail(path: str, value: Any, expected: str) -> None:
     raise ConfigError(f"{path}: expected {expected}, got {value!r}")
 
 
-def _check(cond: bool, path: str, value: Any, expected: str) -> None:
+def check(cond: bool, path: str, value: Any, expected: str) -> None:
     if not cond:
-        _fail(path, value, expected)
+        fail(path, value, expected)
 
 
-def _finite(x: float) -> bool:
+def is_finite(x: float) -> bool:
     """A finite real number (``True``/``False`` are not numbers here)."""
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _int(x: object) -> bool:
+def is_int(x: object) -> bool:
     return isinstance(x, int) and not isinstance(x, bool)
 
 
-def _bounded(
+def bounded(
     value: Any,
     path: str,
     lo: float,
@@ -54,20 +54,20 @@ def _bounded(
 ) -> None:
     """``lo <= value <= hi`` (``lo < value`` with ``open_lo``), finite (an integer with
     ``integer``), or a ``ConfigError``: ``expected`` says the lower bound, the upper is added."""
-    ok = (_int(value) if integer else _finite(value)) and (
+    ok = (is_int(value) if integer else is_finite(value)) and (
         (lo < value if open_lo else lo <= value) and value <= hi
     )
     top = str(int(hi)) if integer else f"{hi:g}"
-    _check(ok, path, value, f"{expected} and at most {top}" + (f" {unit}" if unit else ""))
+    check(ok, path, value, f"{expected} and at most {top}" + (f" {unit}" if unit else ""))
 
 
-def _point(p: Any, n: int = 2) -> bool:
+def is_point(p: Any, n: int = 2) -> bool:
     """``n`` finite numbers, the first two (x, y) within ``MAX_COORDINATE``; a third (a heading
     in degrees) within ``MAX_DEGREES``."""
     return (
         isinstance(p, (tuple, list))
         and len(p) == n
-        and all(_finite(c) for c in p)
+        and all(is_finite(c) for c in p)
         and all(abs(c) <= MAX_COORDINATE for c in p[:2])
         and all(abs(c) <= MAX_DEGREES for c in p[2:])
     )

@@ -29,10 +29,10 @@ from visform_env.checks import (
     MAX_COORDINATE,
     MAX_DEGREES,
     ConfigError,
-    _bounded,
-    _check,
-    _finite,
-    _point,
+    bounded,
+    check,
+    is_finite,
+    is_point,
 )
 from visform_env.config_bodies import BodiesConfig, CollisionConfig, check_bodies
 from visform_env.config_sensing import CameraConfig, EstimatorConfig, NoiseConfig
@@ -63,14 +63,14 @@ class RobotConfig:
     omega_max: float = 2.0
 
     def __post_init__(self) -> None:
-        _bounded(self.v_max, "robot.v_max", 0, 100, "> 0 (m/s)", "m/s", open_lo=True)
-        _check(
-            _finite(self.v_min) and -100 <= self.v_min < self.v_max,
+        bounded(self.v_max, "robot.v_max", 0, 100, "> 0 (m/s)", "m/s", open_lo=True)
+        check(
+            is_finite(self.v_min) and -100 <= self.v_min < self.v_max,
             "robot.v_min",
             self.v_min,
             f"< robot.v_max = {self.v_max} (m/s) and at least -100",
         )
-        _bounded(self.omega_max, "robot.omega_max", 0, 100, "> 0 (rad/s)", "rad/s", open_lo=True)
+        bounded(self.omega_max, "robot.omega_max", 0, 100, "> 0 (rad/s)", "rad/s", open_lo=True)
 
     @property
     def lower(self) -> tuple[float, float]:
@@ -109,45 +109,45 @@ class LeaderConfig:
     turn_rate: float = math.inf
 
     def __post_init__(self) -> None:
-        _check(
+        check(
             self.trajectory in TRAJECTORIES,
             "leader.trajectory",
             self.trajectory,
             f"one of {', '.join(TRAJECTORIES)}",
         )
-        _bounded(self.speed, "leader.speed", 0, 100, ">= 0 (m/s)", "m/s")
-        _bounded(self.radius, "leader.radius", 0, MAX_COORDINATE, "> 0 (m)", "m", open_lo=True)
-        _bounded(self.size, "leader.size", 0, MAX_COORDINATE, "> 0 (m)", "m", open_lo=True)
-        _check(
-            (_finite(self.turn_rate) or self.turn_rate == math.inf) and self.turn_rate > 0,
+        bounded(self.speed, "leader.speed", 0, 100, ">= 0 (m/s)", "m/s")
+        bounded(self.radius, "leader.radius", 0, MAX_COORDINATE, "> 0 (m)", "m", open_lo=True)
+        bounded(self.size, "leader.size", 0, MAX_COORDINATE, "> 0 (m)", "m", open_lo=True)
+        check(
+            (is_finite(self.turn_rate) or self.turn_rate == math.inf) and self.turn_rate > 0,
             "leader.turn_rate",
             self.turn_rate,
             "> 0 (rad/s; inf: sharp corners)",
         )
         for name in ("start_angle_deg", "heading_deg"):
-            _bounded(
+            bounded(
                 getattr(self, name), f"leader.{name}", -MAX_DEGREES, MAX_DEGREES,
                 f"a finite angle (degrees) >= {-MAX_DEGREES:g}", "deg",
             )  # fmt: skip
         within = f"finite numbers (m) within +-{MAX_COORDINATE:g}"
         for name in ("center", "start"):
             v = getattr(self, name)
-            _check(_point(v), f"leader.{name}", v, f"[x, y] with {within}")
-        _check(
-            all(_point(p) for p in self.waypoints),
+            check(is_point(v), f"leader.{name}", v, f"[x, y] with {within}")
+        check(
+            all(is_point(p) for p in self.waypoints),
             "leader.waypoints",
             self.waypoints,
             f"a list of [x, y] with {within}",
         )
         for name in ("clockwise", "loop"):
-            _check(
+            check(
                 isinstance(getattr(self, name), bool),
                 f"leader.{name}",
                 getattr(self, name),
                 "true or false",
             )
         if self.trajectory == "waypoints":
-            _check(
+            check(
                 len(self.waypoints) >= 2,
                 "leader.waypoints",
                 self.waypoints,
@@ -156,7 +156,7 @@ class LeaderConfig:
             pairs = list(zip(self.waypoints[:-1], self.waypoints[1:], strict=True))
             if self.loop:
                 pairs.append((self.waypoints[-1], self.waypoints[0]))
-            _check(
+            check(
                 all(p != q for p, q in pairs),
                 "leader.waypoints",
                 self.waypoints,
@@ -186,13 +186,13 @@ class FormationConfig:
 
     def __post_init__(self) -> None:
         given = [n for n in ("shape", "points", "edges") if getattr(self, n)]
-        _check(
+        check(
             len(given) == 1,
             "formation",
             given or "nothing",
             "exactly one of shape, points or edges",
         )
-        _bounded(self.scale, "formation.scale", 0, 10_000, "> 0", open_lo=True)
+        bounded(self.scale, "formation.scale", 0, 10_000, "> 0", open_lo=True)
 
     def build(self):
         """The validated ``Formation`` (Proposition 1), built by ``shapes.build_formation``."""
@@ -202,7 +202,7 @@ class FormationConfig:
             raise ConfigError(f"formation: {e}") from e
         for e, (i, j) in enumerate(f.edges):
             # the observation's distance feature is bounded so every scenario shares one space
-            _check(
+            check(
                 f.distances[e] <= MAX_DISTANCE,
                 f"formation: edge {f.names[i]} -> {f.names[j]}",
                 f.distances[e],
@@ -225,18 +225,18 @@ class InitialConfig:
     max_tries: int = 200
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.random, bool), "initial.random", self.random, "true or false")
+        check(isinstance(self.random, bool), "initial.random", self.random, "true or false")
         for name, pose in self.poses:
-            _check(
-                _point(pose, 3),
+            check(
+                is_point(pose, 3),
                 f"initial.poses.{name}",
                 pose,
                 f"[x, y, heading_deg] with finite numbers, x and y within +-{MAX_COORDINATE:g} m, "
                 f"the heading within +-{MAX_DEGREES:g} deg",
             )
-        _bounded(self.position_std, "initial.position_std", 0, 100, ">= 0 (m)", "m")
-        _bounded(self.heading_std_deg, "initial.heading_std_deg", 0, 360, ">= 0 (degrees)", "deg")
-        _bounded(self.max_tries, "initial.max_tries", 1, 100_000, "an integer >= 1", integer=True)
+        bounded(self.position_std, "initial.position_std", 0, 100, ">= 0 (m)", "m")
+        bounded(self.heading_std_deg, "initial.heading_std_deg", 0, 360, ">= 0 (degrees)", "deg")
+        bounded(self.max_tries, "initial.max_tries", 1, 100_000, "an integer >= 1", integer=True)
 
 
 @dataclass(frozen=True)
@@ -249,14 +249,14 @@ class EpisodeConfig:
     lost_timeout: float = math.inf
 
     def __post_init__(self) -> None:
-        _check(
-            _finite(self.dt) and 1e-4 <= self.dt <= 1,
+        check(
+            is_finite(self.dt) and 1e-4 <= self.dt <= 1,
             "episode.dt",
             self.dt,
             "a step in (0, 1] s and at least 0.0001 s",
         )
-        _bounded(self.duration, "episode.duration", 0, 100_000, "> 0 (s)", "s", open_lo=True)
-        _bounded(
+        bounded(self.duration, "episode.duration", 0, 100_000, "> 0 (s)", "s", open_lo=True)
+        bounded(
             self.max_cycles,
             "episode.max_cycles",
             0,
@@ -264,7 +264,7 @@ class EpisodeConfig:
             "an integer >= 0 (0: duration / dt)",
             integer=True,
         )
-        _check(
+        check(
             isinstance(self.lost_timeout, (int, float))
             and not isinstance(self.lost_timeout, bool)
             and self.lost_timeout > 0,
@@ -272,7 +272,7 @@ class EpisodeConfig:
             self.lost_timeout,
             "> 0 s (inf: never terminate)",
         )
-        _check(
+        check(
             self.steps <= MAX_EPISODE_STEPS,
             "episode.duration / episode.dt",
             f"{self.duration:g} / {self.dt:g} = {self.duration / self.dt:.6g} steps",
@@ -296,7 +296,7 @@ class RewardConfig:
     def __post_init__(self) -> None:
         for name in ("formation", "visibility", "effort"):
             v = getattr(self, name)
-            _bounded(v, f"reward.{name}", 0, 1e6, "a weight >= 0")
+            bounded(v, f"reward.{name}", 0, 1e6, "a weight >= 0")
 
 
 @dataclass(frozen=True)
@@ -307,8 +307,8 @@ class ControllerConfig:
     feedforward: bool = False
 
     def __post_init__(self) -> None:
-        _bounded(self.gain, "controller.gain", 0, 1000, "> 0", open_lo=True)
-        _check(
+        bounded(self.gain, "controller.gain", 0, 1000, "> 0", open_lo=True)
+        check(
             isinstance(self.feedforward, bool),
             "controller.feedforward",
             self.feedforward,
@@ -348,7 +348,7 @@ class ScenarioConfig:
         object.__setattr__(self, "_contract", resolve_contract(self, bounds))
         followers = ", ".join(formation.names[i] for i in formation.followers)
         for name, _ in self.initial.poses:
-            _check(
+            check(
                 name in formation.names and name != formation.names[formation.leader],
                 f"initial.poses.{name}",
                 name,

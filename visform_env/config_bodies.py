@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from visform_env.checks import _bounded, _check, _finite
+from visform_env.checks import bounded, check, is_finite
 
 if TYPE_CHECKING:  # pragma: no cover
     from visform_env.config import ScenarioConfig
@@ -40,13 +40,13 @@ class BodiesConfig:
     robots: tuple[tuple[str, float, float], ...] = ()
 
     def __post_init__(self) -> None:
-        _bounded(self.radius, "bodies.radius", 0, 100, "a radius > 0 (m)", "m", open_lo=True)
-        _bounded(self.height, "bodies.height", 0, 100, "a height > 0 (m)", "m", open_lo=True)
-        _bounded(self.camera_height, "bodies.camera_height", 0, 100, "a height >= 0 (m)", "m")
+        bounded(self.radius, "bodies.radius", 0, 100, "a radius > 0 (m)", "m", open_lo=True)
+        bounded(self.height, "bodies.height", 0, 100, "a height > 0 (m)", "m", open_lo=True)
+        bounded(self.camera_height, "bodies.camera_height", 0, 100, "a height >= 0 (m)", "m")
         for entry in self.robots:
             name = entry[0] if entry else "?"
-            _check(
-                len(entry) == 3 and all(_finite(x) and 0 < x <= 100 for x in entry[1:]),
+            check(
+                len(entry) == 3 and all(is_finite(x) and 0 < x <= 100 for x in entry[1:]),
                 f"bodies.robots.{name}",
                 entry,
                 "[name, radius, height] with a radius and a height > 0 (m) and at most 100",
@@ -80,20 +80,20 @@ class CollisionConfig:
     lookahead: float = 0.1
 
     def __post_init__(self) -> None:
-        _check(isinstance(self.enabled, bool), "collision.enabled", self.enabled, "true or false")
-        _bounded(self.margin, "collision.margin", 0, 100, "a distance >= 0 (m)", "m")
-        _bounded(
+        check(isinstance(self.enabled, bool), "collision.enabled", self.enabled, "true or false")
+        bounded(self.margin, "collision.margin", 0, 100, "a distance >= 0 (m)", "m")
+        bounded(
             self.sensing_range, "collision.sensing_range", 0, 1000, "a range > 0 (m)", "m",
             open_lo=True,
         )  # fmt: skip
-        _check(
+        check(
             self.sensing in SENSING,
             "collision.sensing",
             self.sensing,
             "'ground_truth' (a range sensor; the only sensing implemented)",
         )
-        _bounded(self.lookahead, "collision.lookahead", 0, 10, "a distance > 0 (m)", "m",
-                 open_lo=True)  # fmt: skip
+        bounded(self.lookahead, "collision.lookahead", 0, 10, "a distance > 0 (m)", "m",
+                open_lo=True)  # fmt: skip
 
 
 def clearance(config: ScenarioConfig, start: bool = False) -> float:
@@ -111,14 +111,14 @@ def check_bodies(config: ScenarioConfig, leader_speed: float) -> None:
     f = config.formation_graph
     names = tuple(f.names)
     for entry in config.bodies.robots:
-        _check(entry[0] in names, f"bodies.robots.{entry[0]}", entry[0],
-               f"a robot's name, one of {', '.join(names)}")  # fmt: skip
+        check(entry[0] in names, f"bodies.robots.{entry[0]}", entry[0],
+              f"a robot's name, one of {', '.join(names)}")  # fmt: skip
     radius, _ = config.bodies.arrays(names)
     extra = clearance(config)
     why = " + the collision margin and lookaheads" if extra else ""
     for e, (i, j) in enumerate(f.edges):
         need = radius[i] + radius[j] + extra
-        _check(
+        check(
             f.distances[e] >= need,
             f"formation: edge {f.edge_name(e)}",
             f.distances[e],
@@ -129,7 +129,7 @@ def check_bodies(config: ScenarioConfig, leader_speed: float) -> None:
         for j in range(i + 1, len(names)):
             gap = float(np.hypot(*(pos[i] - pos[j])))
             need = radius[i] + radius[j] + extra
-            _check(
+            check(
                 gap >= need,
                 f"formation: robots {names[i]} and {names[j]}",
                 round(gap, 4),
@@ -143,14 +143,14 @@ def check_bodies(config: ScenarioConfig, leader_speed: float) -> None:
     point_speed = math.hypot(max(r.v_max, -r.v_min), c.lookahead * r.omega_max)
     closing = (point_speed + max(point_speed, leader_speed)) * config.episode.dt
     need = 2.0 * float(radius.max()) + extra + closing
-    _check(
+    check(
         c.sensing_range > need,
         "collision.sensing_range",
         c.sensing_range,
         f"a range > {need:.3g} m (two bodies, the margin and lookaheads, and one step of "
         "closing speed: a robot must not enter range inside the barrier)",
     )
-    _check(
+    check(
         config.shield.cbf_rate * config.episode.dt <= 1.0,
         "shield.cbf_rate",
         config.shield.cbf_rate,

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from visform_env.camera import Intrinsics
-from visform_env.checks import _bounded, _check, _finite, _int
+from visform_env.checks import bounded, check, is_finite, is_int
 
 
 @dataclass(frozen=True)
@@ -30,24 +30,24 @@ class CameraConfig:
     def __post_init__(self) -> None:
         for name in ("width", "height"):
             v = getattr(self, name)
-            _check(
-                _int(v) and 2 <= v <= 8192 and v % 2 == 0,
+            check(
+                is_int(v) and 2 <= v <= 8192 and v % 2 == 0,
                 f"camera.{name}",
                 v,
                 "an even integer >= 2 (pixels) and at most 8192",
             )
-        _check(
-            _finite(self.fov_deg) and 0 < self.fov_deg < 90,
+        check(
+            is_finite(self.fov_deg) and 0 < self.fov_deg < 90,
             "camera.fov_deg",
             self.fov_deg,
             "a half field of view in (0, 90) degrees",
         )
-        _bounded(
+        bounded(
             self.feature_height, "camera.feature_height", 0, 100, "a height > 0 (m)", "m",
             open_lo=True,
         )  # fmt: skip
-        _check(isinstance(self.occlusion, bool), "camera.occlusion", self.occlusion,
-               "true or false")  # fmt: skip
+        check(isinstance(self.occlusion, bool), "camera.occlusion", self.occlusion,
+              "true or false")  # fmt: skip
 
     def intrinsics(self, focal_scale: float = 1.0) -> Intrinsics:
         return Intrinsics.from_fov(
@@ -68,30 +68,30 @@ class NoiseConfig:
     delay_frames: int = 0
 
     def __post_init__(self) -> None:
-        _bounded(
+        bounded(
             self.pixel_std, "noise.pixel_std", 0, 1000, "a standard deviation >= 0 (pixels)",
             "pixels",
         )  # fmt: skip
-        _check(
+        check(
             isinstance(self.round_pixels, bool),
             "noise.round_pixels",
             self.round_pixels,
             "true or false",
         )
-        _check(
-            _finite(self.dropout) and 0 <= self.dropout < 1,
+        check(
+            is_finite(self.dropout) and 0 <= self.dropout < 1,
             "noise.dropout",
             self.dropout,
             "a probability in [0, 1)",
         )
-        _check(
-            _finite(self.focal_scale) and 0.1 <= self.focal_scale <= 10,
+        check(
+            is_finite(self.focal_scale) and 0.1 <= self.focal_scale <= 10,
             "noise.focal_scale",
             self.focal_scale,
             "a ratio in [0.1, 10]",
         )
-        _check(
-            _int(self.delay_frames) and 0 <= self.delay_frames <= 100,
+        check(
+            is_int(self.delay_frames) and 0 <= self.delay_frames <= 100,
             "noise.delay_frames",
             self.delay_frames,
             "an integer in [0, 100]",
@@ -123,23 +123,23 @@ class EstimatorConfig:
     coast_frames: int = 5
 
     def __post_init__(self) -> None:
-        _check(
+        check(
             self.method in ("difference", "kalman", "extrapolate"),
             "estimator.method",
             self.method,
             "'difference', 'kalman' or 'extrapolate'",
         )
-        _check(
-            _finite(self.smoothing) and 0 <= self.smoothing < 1,
+        check(
+            is_finite(self.smoothing) and 0 <= self.smoothing < 1,
             "estimator.smoothing",
             self.smoothing,
             "a weight in [0, 1)",
         )
-        _bounded(
+        bounded(
             self.accel_std, "estimator.accel_std", 0, 1000, "> 0 (m/s^2)", "m/s^2", open_lo=True
         )
-        _check(
-            _int(self.coast_frames) and 0 <= self.coast_frames <= 1000,
+        check(
+            is_int(self.coast_frames) and 0 <= self.coast_frames <= 1000,
             "estimator.coast_frames",
             self.coast_frames,
             "an integer in [0, 1000]",

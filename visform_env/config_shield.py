@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from visform_env.checks import _bounded, _check, _finite, _int
+from visform_env.checks import bounded, check, is_finite, is_int
 
 SOLVER_EXACT = "exact"
 
@@ -21,8 +21,8 @@ class BarrierConfig:
     k: int = 4
 
     def __post_init__(self) -> None:
-        _check(
-            _int(self.k)
+        check(
+            is_int(self.k)
             and not isinstance(self.k, bool)
             and self.k >= 2
             and self.k % 2 == 0
@@ -70,54 +70,54 @@ class ShieldConfig:
     recovery_turn_rate: float = 1.0
 
     def __post_init__(self) -> None:
-        _bounded(
+        bounded(
             self.cbf_rate, "shield.cbf_rate", 0, 1000, "alpha(h) = cbf_rate h with cbf_rate > 0",
             "1/s", open_lo=True,
         )  # fmt: skip
-        _check(
-            _finite(self.margin) and 0 <= self.margin < 1,
+        check(
+            is_finite(self.margin) and 0 <= self.margin < 1,
             "shield.margin",
             self.margin,
             "a barrier margin in [0, 1)",
         )
-        _check(
+        check(
             self.condition in ("discrete", "continuous"),
             "shield.condition",
             self.condition,
             "'discrete' or 'continuous'",
         )
-        _check(
-            _int(self.iterations) and 1 <= self.iterations <= 10,
+        check(
+            is_int(self.iterations) and 1 <= self.iterations <= 10,
             "shield.iterations",
             self.iterations,
             "an integer in [1, 10]",
         )
-        _check(
+        check(
             isinstance(self.solver, str) and self.solver != "",
             "shield.solver",
             self.solver,
             "'exact' or a qpsolvers solver name",
         )
-        _bounded(self.slack_weight, "shield.slack_weight", 0, 1e12, "> 0", open_lo=True)
-        _check(
+        bounded(self.slack_weight, "shield.slack_weight", 0, 1e12, "> 0", open_lo=True)
+        check(
             self.observe in ("camera", "ground_truth"),
             "shield.observe",
             self.observe,
             "'camera' or 'ground_truth'",
         )
-        _check(
-            _finite(self.robust) and 0 <= self.robust <= 10,
+        check(
+            is_finite(self.robust) and 0 <= self.robust <= 10,
             "shield.robust",
             self.robust,
             "a number of standard deviations in [0, 10]",
         )
-        _bounded(
+        bounded(
             self.follower_leader_accel, "shield.follower_leader_accel", 0, 1000,
             ">= 0 (m/s^2, 0: off)", "m/s^2",
         )  # fmt: skip
-        _check(isinstance(self.recovery, bool), "shield.recovery", self.recovery, "true or false")
-        _check(
-            _finite(self.recovery_turn_rate) and self.recovery_turn_rate > 0,
+        check(isinstance(self.recovery, bool), "shield.recovery", self.recovery, "true or false")
+        check(
+            is_finite(self.recovery_turn_rate) and self.recovery_turn_rate > 0,
             "shield.recovery_turn_rate",
             self.recovery_turn_rate,
             "> 0 (rad/s)",

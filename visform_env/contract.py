@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from visform_env.checks import _check, _finite, _int
+from visform_env.checks import check, is_finite, is_int
 
 if TYPE_CHECKING:
     from visform_env.config import ScenarioConfig
@@ -46,10 +46,10 @@ class ContractConfig:
         for name, unit in (("leader_speed", "m/s"), ("leader_accel", "m/s^2"),
                            ("leader_turn_rate", "rad/s")):  # fmt: skip
             v = getattr(self, name)
-            _check(_finite(v) and v >= 0, f"contract.{name}", v, f"a bound >= 0 ({unit})")
+            check(is_finite(v) and v >= 0, f"contract.{name}", v, f"a bound >= 0 ({unit})")
         if self.pixel_std is not None:
-            _check(
-                _finite(self.pixel_std) and self.pixel_std >= 0,
+            check(
+                is_finite(self.pixel_std) and self.pixel_std >= 0,
                 "contract.pixel_std",
                 self.pixel_std,
                 "a standard deviation >= 0 (pixels)",
@@ -57,16 +57,18 @@ class ContractConfig:
         for name in ("missed_frames", "delay_frames"):
             v = getattr(self, name)
             if v is not None:
-                _check(_int(v) and 0 <= v <= 100, f"contract.{name}", v, "an integer in [0, 100]")
+                check(is_int(v) and 0 <= v <= 100, f"contract.{name}", v, "an integer in [0, 100]")
         for name in ("focal_scale_min", "focal_scale_max"):
             v = getattr(self, name)
             if v is not None:
-                _check(_finite(v) and 0.1 <= v <= 10, f"contract.{name}", v, "a ratio in [0.1, 10]")
+                check(
+                    is_finite(v) and 0.1 <= v <= 10, f"contract.{name}", v, "a ratio in [0.1, 10]"
+                )
         lo, hi = self.focal_scale_min, self.focal_scale_max
         if lo is not None and hi is not None:
-            _check(lo <= hi, "contract.focal_scale_min", lo, f"<= contract.focal_scale_max = {hi}")
-        _check(
-            _finite(self.max_dt) and 0 < self.max_dt <= 1,
+            check(lo <= hi, "contract.focal_scale_min", lo, f"<= contract.focal_scale_max = {hi}")
+        check(
+            is_finite(self.max_dt) and 0 < self.max_dt <= 1,
             "contract.max_dt",
             self.max_dt,
             "a step in (0, 1] s",
@@ -121,39 +123,39 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         ("leader_accel", accel, out.leader_accel),
         ("leader_turn_rate", turn, out.leader_turn_rate),
     ):
-        _check(
+        check(
             value <= bound * (1 + slack) + slack,
             f"contract.{name}",
             bound,
             f"a bound >= the scenario's leader ({config.leader.trajectory}) {value:.4g}"
             + ("; its corners are sharp: set leader.turn_rate" if math.isinf(value) else ""),
         )
-    _check(
+    check(
         noise.pixel_std <= out.pixel_std,
         "contract.pixel_std",
         out.pixel_std,
         f"a bound >= noise.pixel_std = {noise.pixel_std}",
     )
-    _check(
+    check(
         noise.delay_frames <= out.delay_frames,
         "contract.delay_frames",
         out.delay_frames,
         f"a bound >= noise.delay_frames = {noise.delay_frames}",
     )
-    _check(
+    check(
         out.missed_frames <= config.estimator.coast_frames,
         "contract.missed_frames",
         out.missed_frames,
         f"at most estimator.coast_frames = {config.estimator.coast_frames} (the tracker "
         "drops a leader after that many missed frames)",
     )
-    _check(
+    check(
         out.focal_scale_min <= noise.focal_scale <= out.focal_scale_max,
         "contract.focal_scale_min",
         (out.focal_scale_min, out.focal_scale_max),
         f"a range holding noise.focal_scale = {noise.focal_scale}",
     )
-    _check(
+    check(
         config.episode.dt <= out.max_dt,
         "contract.max_dt",
         out.max_dt,

@@ -21,8 +21,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from visform_env.checks import _fail
-from visform_env.config import RENAMED, SECTIONS, ConfigError, ScenarioConfig, _check
+from visform_env.checks import fail
+from visform_env.config import RENAMED, SECTIONS, ConfigError, ScenarioConfig, check
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
@@ -34,21 +34,21 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
     """Convert TOML data to the annotated field type, or fail naming ``path``."""
     origin = typing.get_origin(tp)
     if tp is type(None):
-        _check(value is None, path, value, "unset")
+        check(value is None, path, value, "unset")
         return value
     if tp is bool:
-        _check(isinstance(value, bool), path, value, "true or false")
+        check(isinstance(value, bool), path, value, "true or false")
         return value
     if tp is int:
-        _check(isinstance(value, int) and not isinstance(value, bool), path, value, "an integer")
+        check(isinstance(value, int) and not isinstance(value, bool), path, value, "an integer")
         return value
     if tp is float:
-        _check(
+        check(
             isinstance(value, (int, float)) and not isinstance(value, bool), path, value, "a number"
         )
         return float(value)
     if tp is str:
-        _check(isinstance(value, str), path, value, "a string")
+        check(isinstance(value, str), path, value, "a string")
         return value
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
@@ -59,19 +59,19 @@ def _convert(value: Any, tp: Any, path: str) -> Any:
                 continue
         named = [getattr(a, "__name__", str(a)) for a in args if a is not type(None)]
         unset = " (or left unset)" if len(named) < len(args) else ""
-        _fail(path, value, " or ".join(named) + unset)
+        fail(path, value, " or ".join(named) + unset)
     if origin is tuple:
         args = typing.get_args(tp)
         if path.endswith("initial.poses"):
-            _check(isinstance(value, Mapping), path, value, "a table {name = [x, y, heading_deg]}")
+            check(isinstance(value, Mapping), path, value, "a table {name = [x, y, heading_deg]}")
             return tuple(
                 (str(k), _convert(v, tuple[float, float, float], f"{path}.{k}"))
                 for k, v in value.items()
             )
-        _check(isinstance(value, (list, tuple)), path, value, "a list")
+        check(isinstance(value, (list, tuple)), path, value, "a list")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_convert(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
-        _check(len(value) == len(args), path, value, f"a list of {len(args)} values")
+        check(len(value) == len(args), path, value, f"a list of {len(args)} values")
         return tuple(
             _convert(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args, strict=True))
         )
@@ -116,7 +116,7 @@ def apply(config: ScenarioConfig, data: Mapping[str, Any]) -> ScenarioConfig:
         if key in ("name", "description"):
             changes[key] = _convert(value, str, key)
         elif key in SECTIONS:
-            _check(isinstance(value, Mapping), key, value, f"a table [{key}]")
+            check(isinstance(value, Mapping), key, value, f"a table [{key}]")
             changes[key] = _replace_section(getattr(config, key), key, value)
         else:
             raise ConfigError(
