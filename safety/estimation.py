@@ -270,8 +270,8 @@ class LeaderTracker:
         ``(rel, vel, cov, measured, tracked, vel_valid, innovation)`` (the ``Track`` fields);
         the ages are ``age_flat``, the tracker's own, until the next frame. What
         ``SafetyFilter`` calls every step, into buffers it reuses."""
-        _track_kernel(pixel, seen, slot_mask, u_last, *self._flat, self._params, *out,
-                      self._chunks)  # fmt: skip
+        track_kernel(pixel, seen, slot_mask, u_last, *self._flat, self._params, *out,
+                     self._chunks)  # fmt: skip
 
     @property
     def age_flat(self) -> np.ndarray:
@@ -299,7 +299,7 @@ def _track_span(
     rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm,
     out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov,
 ):  # fmt: skip
-    """Followers ``lo..hi-1`` of ``_track_kernel``: its serial path, and each chunk of its
+    """Followers ``lo..hi-1`` of ``track_kernel``: its serial path, and each chunk of its
     parallel one (compiled once for both: ``jit.chunked``'s ``span``). The arrays are
     borrowed (``jit.borrowed``)."""
     pixel, seen_in, slot_mask = borrowed(pixel), borrowed(seen_in), borrowed(slot_mask)
@@ -445,7 +445,7 @@ def _track_span(
 
 
 @chunked(span=_track_span)
-def _track_kernel(
+def track_kernel(
     pixel, seen_in, slot_mask, u_last,
     rel, vel, P, age, count, vvalid, diff, u_hist, fresh, prm,
     out_rel, out_vel, out_P, out_measured, out_tracked, out_vvalid, out_innov, nchunks,

@@ -116,27 +116,27 @@ import numpy as np
 from safety.barrier import continuous_row_point
 from safety.estimation import FollowerModel, LeaderTracker, decode_flat
 from safety.filter_kernels import (
-    _COASTING,
-    _OPTIMAL,
     ACTED,
+    COASTING,
     MAX_EXTRA_ROWS,
+    OPTIMAL,
     P_A_M,
     P_DISCRETE,
     P_FTOL,
     P_K,
     QP_TOL,
-    _condition_many,
-    _following_leaders_many,
-    _linearise_many,
-    _post_many,
-    _pre_many,
-    _safeguard_finish_many,
-    _setup_many,
+    condition_many,
     filter_kernel,
     filter_params,
+    following_leaders_many,
+    linearise_many,
+    post_many,
+    pre_many,
+    safeguard_finish_many,
     settle_bearings,
+    setup_many,
 )
-from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
+from safety.qp import QPStatus, solve_cbf_qp, validate_solver
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.jit import chunk_count, njit
@@ -164,7 +164,7 @@ class FilterResult:
     action_nominal: np.ndarray  # (..., 2) float32: u_nominal as a normalised action
 
 
-def _result(**fields: np.ndarray) -> FilterResult:
+def filter_result(**fields: np.ndarray) -> FilterResult:
     """``FilterResult(**fields)`` without the frozen dataclass's ``__init__``, which sets each
     of the 16 fields through ``object.__setattr__`` (3.5 us a step against 0.8 us so): the same
     instance, its ``__dict__`` filled at once."""
@@ -176,7 +176,7 @@ def _result(**fields: np.ndarray) -> FilterResult:
 def shield_active(delta: np.ndarray, status: np.ndarray) -> np.ndarray:
     """Where the shield acted: it changed the input, its QP was not feasible, or it ran its
     recovery for a lost leader (a coasting step with the input unchanged is not acting)."""
-    return (delta > ACTED) | ((status != _OPTIMAL) & (status != _COASTING))
+    return (delta > ACTED) | ((status != OPTIMAL) & (status != COASTING))
 
 
 
@@ -196,7 +196,7 @@ class SafetyFilter:
         options: ShieldConfig | None = None,
     ):
         self.options = config.shield if options is None else options
-        _validate_solver(self.options.solver, None)
+        validate_solver(self.options.solver, None)
         self.model = FollowerModel.from_config(config)
         self.k = config.barrier.k
         self.batch_shape = tuple(batch_shape)
@@ -356,7 +356,7 @@ class SafetyFilter:
         if bad is not None:
             self._brake(res, bad, proposed)
         if self._check_following:
-            _following_leaders_many(
+            following_leaders_many(
                 u, self._frame[3], self._lead, self.batch_shape[-1], self._accel, self.model.dt,
                 float(self.contract.delay_frames), self._vel_age, rows, vvalid, self._break_age,
                 violated,
@@ -487,17 +487,17 @@ class SafetyFilter:
                    recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A, rhs, hp, best,
                    *outputs, self._chunks)  # fmt: skip
         else:
-            _pre_many(prm, recovering, rows_, vv_, action, u_prop, *contract, V, w_innov, u_nom)
-            _setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,
-                        best)  # fmt: skip
+            pre_many(prm, recovering, rows_, vv_, action, u_prop, *contract, V, w_innov, u_nom)
+            setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,
+                       best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
                                      prm, ex_A, ex_b, ex_act)  # fmt: skip
-            _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack,
-                                   u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
-            _post_many(prm, recovering, rel_, u_prop, u_last, r, act, w_innov,
-                       *contract, *outputs)  # fmt: skip
+            safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack,
+                                  u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
+            post_many(prm, recovering, rel_, u_prop, u_last, r, act, w_innov,
+                      *contract, *outputs)  # fmt: skip
         s2 = shape + (2,)
-        res = _result(
+        res = filter_result(
             action=act_out.reshape(s2),
             u_nominal=u_prop.reshape(s2),
             u_safe=u.reshape(s2),
@@ -548,13 +548,13 @@ class SafetyFilter:
             return g, st
         # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
         nominal = np.clip(u_nom, self.lb, self.ub)
-        _condition_many(r, wv, P, V, act, target, nominal, prm, ex_A, ex_b, ex_act, hp, g)
+        condition_many(r, wv, P, V, act, target, nominal, prm, ex_A, ex_b, ex_act, hp, g)
         idle = g >= 0.0
         u[idle] = nominal[idle]
         todo = np.flatnonzero(~idle)
         for it in range(opt.iterations + 1):
-            _linearise_many(todo, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
-                            ex_act, g)  # fmt: skip
+            linearise_many(todo, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
+                           ex_act, g)  # fmt: skip
             if it > 0:
                 todo = todo[(g[todo] < -ftol) & (st[todo] == 0)]
             if it == opt.iterations or todo.size == 0:

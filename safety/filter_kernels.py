@@ -34,7 +34,7 @@ ACTED = 1e-9
 
 
 # IntEnum members cost microseconds in an array compare
-_OPTIMAL, _COASTING, _LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(QPStatus.LOST)
+OPTIMAL, COASTING, LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(QPStatus.LOST)
 
 #: The most extra rows a follower's QP takes (``SafetyFilter.filter``'s ``extra``): the relaxed
 #: QP enumerates the subsets of its rows.
@@ -143,7 +143,7 @@ def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target,
 
 
 @njit(inline="always")
-def _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act):
+def linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act):
     """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
     (at its linearisation point a row is exact) and keeps in ``best`` the best point that meets
     the extra rows (the safeguard's anchor: its segment to a QP solution meets them too)."""
@@ -165,7 +165,7 @@ def _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, 
 
 
 @njit
-def _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
+def condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
     """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
     writes the predicted barriers into ``hp[i]``."""
     a_m, a_n, hf, a, b, k = _camera(prm)
@@ -183,7 +183,7 @@ def _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
 
 
 @njit
-def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
+def safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
     """After the linearisations: if the solution misses the exact condition by more than
     ``ftol`` (the condition curves strongly near the image border and the linearisations did
     not converge onto it), back off along the segment towards the safest point linearised at,
@@ -199,7 +199,7 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
         for _ in range(16):  # to 1.5e-5 of the segment
             mid = 0.5 * (lo + hi)
             vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
-            if _condition_one(i, r, wv, P, V, act, target, vx, vy, prm, hp) >= 0.0:
+            if condition_one(i, r, wv, P, V, act, target, vx, vy, prm, hp) >= 0.0:
                 hi = mid
             else:
                 lo = mid
@@ -207,7 +207,7 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
     else:
         ux, uy, st = bx, by, 1
     u[i, 0], u[i, 1] = ux, uy
-    _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp)
+    condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp)
     a_m, a_n, hf, a, b, k = _camera(prm)
     dt, robust = prm[P_DT], prm[P_ROBUST]
     T = step_terms(ux, uy, dt)
@@ -363,12 +363,12 @@ def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, mea
                 i, s, prm, r, u_last, w_innov[i, s], prev_age[i, s], prev_u, accel[i, s],
                 speed[i, s])  # fmt: skip
     violated[i] = bad
-    if status[i] == _OPTIMAL:
+    if status[i] == OPTIMAL:
         if any_lost:
-            status[i] = _LOST
+            status[i] = LOST
         elif any_coasting:
-            status[i] = _COASTING
-    active[i] = delta[i] > ACTED or (status[i] != _OPTIMAL and status[i] != _COASTING)
+            status[i] = COASTING
+    active[i] = delta[i] > ACTED or (status[i] != OPTIMAL and status[i] != COASTING)
     a_nom[i, 0] = input_to_action_point(u_prop[i, 0], prm[P_LBX], prm[P_UBX])
     a_nom[i, 1] = input_to_action_point(u_prop[i, 1], prm[P_LBY], prm[P_UBY])
     for s in range(2):
@@ -384,9 +384,9 @@ def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, mea
 
 
 @njit
-def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask, innov_px,
-              accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov,
-              u_nom):  # fmt: skip
+def pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask, innov_px,
+             accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov,
+             u_nom):  # fmt: skip
     for i in range(u_prop.shape[0]):
         _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
                  innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known,
@@ -394,10 +394,10 @@ def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, s
 
 
 @njit
-def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured, slot_mask,
-               innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting,
-               u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated, coasting,
-               lost, active, a_nom):  # fmt: skip
+def post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured, slot_mask,
+              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting,
+              u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated, coasting,
+              lost, active, a_nom):  # fmt: skip
     for i in range(u.shape[0]):
         _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                   slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
@@ -467,7 +467,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
             # the nominal itself meets the exact condition (the shield is idle): it is the
             # optimum, no QP needed
             cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-            g = _condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
+            g = condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
             if g >= 0.0 and _extra_ok(i, ex_A, ex_b, ex_act, cx, cy, tol):
                 u[i, 0], u[i, 1] = cx, cy
                 si[0] = si[1] = 0.0
@@ -475,8 +475,8 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
             else:
                 iters = iterations
             for it in range(iters + 1):  # sequential linearisation of the condition
-                g = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
-                                   ex_A, ex_b, ex_act)  # fmt: skip
+                g = linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
+                                  ex_A, ex_b, ex_act)  # fmt: skip
                 # done once a QP solution meets the exact condition, when the QP had to
                 # relax, or when the budget is spent; g is then the condition at u
                 if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
@@ -491,7 +491,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
         for s in range(2):
             slack[i, s] = si[s]
         if discrete:
-            st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
+            st = safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
         _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
                     h_pred)  # fmt: skip
         _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
@@ -520,9 +520,9 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex
 
 # The exact filter for steps without extra rows (two-row QPs): the same kernel calling
 # ``qp_point_few``, so a first run on such scenarios never compiles the many-row QP.
-_filter_span_few = njit(variant(_filter_span, "_few", qp_point=qp_point_few))
+filter_span_few = njit(variant(_filter_span, "_few", qp_point=qp_point_few))
 _filter_kernel_few = ChunkedKernel(
-    variant(_filter_kernel, "_few", _filter_span=_filter_span_few), span=_filter_span_few
+    variant(_filter_kernel, "_few", _filter_span=filter_span_few), span=filter_span_few
 )
 
 
@@ -532,37 +532,37 @@ def filter_kernel(extra_rows: int) -> ChunkedKernel:
 
 
 @njit
-def _setup_many(rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid, u,
-                best):  # fmt: skip
+def setup_many(rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid, u,
+               best):  # fmt: skip
     for i in range(rel.shape[0]):
         _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                    vvalid, u, best)  # fmt: skip
 
 
 @njit
-def _linearise_many(idx, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act,
-                    g):  # fmt: skip
+def linearise_many(idx, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act,
+                   g):  # fmt: skip
     for i in idx:
-        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
-                              ex_act)  # fmt: skip
+        g[i] = linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
+                             ex_act)  # fmt: skip
 
 
 @njit
-def _condition_many(r, wv, P, V, act, target, u, prm, ex_A, ex_b, ex_act, hp, g):
+def condition_many(r, wv, P, V, act, target, u, prm, ex_A, ex_b, ex_act, hp, g):
     """The exact condition at ``u`` per follower, ``-inf`` where ``u`` misses an extra row."""
     for i in range(u.shape[0]):
-        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], prm, hp)
+        g[i] = condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], prm, hp)
         if not _extra_ok(i, ex_A, ex_b, ex_act, u[i, 0], u[i, 1], prm[P_TOL]):
             g[i] = -math.inf
 
 
 @njit
-def _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack, u_nom,
-                           h_est, status, delta, action, h_pred):  # fmt: skip
+def safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack, u_nom,
+                          h_est, status, delta, action, h_pred):  # fmt: skip
     for i in range(u.shape[0]):
         s_i = st[i]
         if prm[P_DISCRETE] != 0.0:
-            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
+            s_i = safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
         _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, s_i, delta, action, h_pred)
 
 
@@ -585,8 +585,8 @@ def second_difference_point(v, omega, v_prev, omega_prev, dt):
 
 
 @njit
-def _following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_age, rows,
-                            vvalid, break_age, violated):  # fmt: skip
+def following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_age, rows,
+                           vvalid, break_age, violated):  # fmt: skip
     """For every follower ``i`` and slot ``s`` whose leader is the follower ``lead[i % F, s]``
     of the same copy: that leader's second difference this step (its input ``u`` now, its
     ``u_last`` before) against the contract's ``accel dt^2``; ``break_age`` counts the frames

@@ -210,7 +210,7 @@ def _check_bounds(lb: np.ndarray, ub: np.ndarray) -> None:
         )
 
 
-def _validate_solver(solver: str, solver_options: Mapping[str, Any] | None) -> None:
+def validate_solver(solver: str, solver_options: Mapping[str, Any] | None) -> None:
     if solver == "exact":
         if solver_options:
             raise ValueError(
@@ -252,7 +252,7 @@ def solve_cbf_qp(
     Leading batch dimensions of all inputs broadcast against each other. See the module
     docstring for the algorithm and the infeasibility and non-finite-input policies.
     """
-    _validate_solver(solver, solver_options)
+    validate_solver(solver, solver_options)
     if not 0 < slack_weight <= MAX_MAGNITUDE:
         raise ValueError(
             f"slack_weight must be finite, > 0 and <= {MAX_MAGNITUDE:g}, got {slack_weight!r}"

@@ -56,10 +56,10 @@ def _count(batch: int, steps: int) -> None:
     filter's span calls, in the span's own globals, with counters per follower index."""
     import safety.filter_kernels as fk
 
-    span = fk._filter_span_few  # paper_triangle has no extra rows
+    span = fk.filter_span_few  # paper_triangle has no extra rows
     # per follower index: exact-condition evaluations, QPs, bisections
     checks, qps_of, bisected = collections.Counter(), collections.Counter(), collections.Counter()
-    condition, safeguard, linearise = fk._condition_one, fk._safeguard_one, fk._linearise_one
+    condition, safeguard, linearise = fk.condition_one, fk.safeguard_one, fk.linearise_one
     current = [0]  # the follower the QP is solved for: the one linearised last
 
     def condition_one(i, *a):
@@ -82,9 +82,9 @@ def _count(batch: int, steps: int) -> None:
         return fk.qp_point_few(*a)
 
     glb = span.__globals__
-    glb.update(_condition_one=condition_one, _safeguard_one=safeguard_one,
-               _linearise_one=linearise_one, qp_point=qp)  # fmt: skip
-    fk._condition_one = condition_one  # also the calls from inside the safeguard
+    glb.update(condition_one=condition_one, safeguard_one=safeguard_one,
+               linearise_one=linearise_one, qp_point=qp)  # fmt: skip
+    fk.condition_one = condition_one  # also the calls from inside the safeguard
     env = with_shield(BatchedFormationEnv("paper_triangle", batch), True)
     # the counters follow the discrete condition's sequential QP (a continuous one solves
     # without linearising)
@@ -127,7 +127,7 @@ def main() -> None:
         _count(args.batch, args.steps)
         return
     times: dict[str, list[int]] = {"tracker kernel": [], "filter kernel": [], "step": []}
-    estimation._track_kernel = _timed(estimation._track_kernel, times["tracker kernel"])
+    estimation.track_kernel = _timed(estimation.track_kernel, times["tracker kernel"])
     pick = flt.filter_kernel
     flt.filter_kernel = lambda extra: _timed(pick(extra), times["filter kernel"])
     env = with_shield(BatchedFormationEnv("paper_triangle", args.batch), True)

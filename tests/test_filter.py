@@ -14,7 +14,7 @@ import visform_env
 from baselines.nominal import NominalController
 from baselines.registry import resolve_policy
 from baselines.rollout import episode_metrics, rollout
-from safety.filter import FilterResult, SafetyFilter, _result, shield_active
+from safety.filter import FilterResult, SafetyFilter, filter_result, shield_active
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -465,11 +465,11 @@ def test_reset_mask_restarts_tracks_of_masked_copies():
 
 
 def test_the_result_is_the_dataclass_its_fields_make():
-    """The filter fills its result's ``__dict__`` at once (``_result``), skipping the frozen
+    """The filter fills its result's ``__dict__`` at once (``filter_result``), skipping the frozen
     dataclass's ``__init__``: the same object, equal, still frozen."""
     rng = np.random.default_rng(0)
     fields = {f.name: rng.normal(size=3) for f in dataclasses.fields(FilterResult)}
-    fast = _result(**fields)
+    fast = filter_result(**fields)
     slow = FilterResult(**fields)
     assert type(fast) is FilterResult and list(vars(fast)) == list(vars(slow))
     assert all(getattr(fast, k) is v is getattr(slow, k) for k, v in fields.items())

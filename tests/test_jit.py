@@ -104,7 +104,7 @@ def test_a_cold_cache_announces_the_compile_once_on_stderr(tmp_path):
     code = """
         import numpy as np
         from visform_env.camera import project
-        from visform_env.config import load_scenario
+        from visform_env.scenario import load_scenario
         project(np.ones((3, 2)), load_scenario("paper_triangle").camera.intrinsics())
         print("ok")
     """
@@ -128,7 +128,7 @@ def test_the_shield_gives_the_same_bits_in_one_chunk_as_split_over_threads(colli
     from safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
-    assert estimation._track_kernel.span is not None
+    assert estimation.track_kernel.span is not None
     scenario, B = ("dense10", 8) if collision else ("paper_triangle", 64)
     results = []
     for nchunks in (1, 4):
