@@ -24,7 +24,7 @@ import numpy as np
 
 from baselines.rollout import episode_metrics, in_contract, outside_safe_set, rollout
 from safety.qp import FEASIBLE_STATUSES, QPStatus
-from train.stress.run import _COMBINED, Variant, _factory, plan_stress
+from train.stress.run import COMBINED_FAULTS, Variant, plan_stress, policy_factory
 from visform_env.batched import BatchedFormationEnv
 
 POLICIES = ("random", "ppo_single", "ppo_triangle")
@@ -40,7 +40,7 @@ def variants() -> list[Variant]:
     out = []
     for scen in ("dense10", "wedge10"):
         out.append(Variant("bundled", scen))
-        out.append(Variant("combined", scen, tuple(_COMBINED.items())))
+        out.append(Variant("combined", scen, tuple(COMBINED_FAULTS.items())))
     out += [v for v in plan_stress() if v.name.startswith("dense")]
     return out
 
@@ -60,7 +60,7 @@ def startable(cfg, seeds) -> list[int]:
 def cell(v: Variant, policy: str, seeds) -> dict[str, int]:
     cfg = v.config()
     seeds = startable(cfg, seeds)
-    rec = rollout(cfg, _factory(policy), seeds, shield=True)
+    rec = rollout(cfg, policy_factory(policy), seeds, shield=True)
     row = dict.fromkeys(KEYS, 0)
     row["seeds"] = len(seeds)
     for b in range(len(seeds)):

@@ -193,11 +193,11 @@ def test_relaxed_steps_keep_bodies_apart_in_a_dense_shape():
     (``safety.filter_kernels.EXTRA_ROW_SCALE``) they stay apart."""
     from baselines.rollout import episode_metrics, rollout
     from safety.qp import QPStatus
-    from train.stress.run import _factory, plan_stress
+    from train.stress.run import plan_stress, policy_factory
 
     variant = next(v for v in plan_stress() if v.name == "dense10_2")
     cfg = load_scenario(variant.config(), {"episode.max_cycles": 60})
-    rec = rollout(cfg, _factory("ppo_triangle"), [0], shield=True)
+    rec = rollout(cfg, policy_factory("ppo_triangle"), [0], shield=True)
     n = int(rec.length[0])
     assert (rec.status[:n, 0] == QPStatus.RELAXED).sum() > 20  # the case: relaxed steps
     m = episode_metrics(rec, 0)

@@ -20,7 +20,7 @@ import numpy as np
 from train.lagrangian import CostShapedVecEnv
 from train.observe import extra_dim
 from train.residual import ResidualVecEnv
-from train.vecenv import FormationVecEnv, VelocityObsVecEnv, _SlotVecEnv
+from train.vecenv import FormationVecEnv, SlotVecEnv, VelocityObsVecEnv
 from visform_env.config import ScenarioConfig
 from visform_env.distribution import ScenarioDistribution
 
@@ -31,7 +31,7 @@ def group_sizes(dist: ScenarioDistribution, groups: int) -> list[int]:
     return [int(round(x)) for x in np.linspace(lo, hi, groups)]
 
 
-class MixtureVecEnv(_SlotVecEnv):
+class MixtureVecEnv(SlotVecEnv):
     def __init__(
         self,
         dist: ScenarioDistribution,

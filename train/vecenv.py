@@ -29,7 +29,7 @@ from visform_env.config import ScenarioConfig
 from visform_env.core import OBS_DIM
 
 
-class _SlotVecEnv(VecEnv):
+class SlotVecEnv(VecEnv):
     """What ``FormationVecEnv`` and the speed bench's ``train.bench.vecenv.PettingZooVecEnv``
     share: one slot per follower per copy, SB3's seeding convention, the
     end-of-episode entries of a slot's info, and no per-slot attribute access."""
@@ -88,7 +88,7 @@ class PicklableWrapper(VecEnvWrapper):
         self.class_attributes = dict(inspect.getmembers(self.__class__))
 
 
-class FormationVecEnv(_SlotVecEnv):
+class FormationVecEnv(SlotVecEnv):
     def __init__(
         self,
         config: ScenarioConfig,

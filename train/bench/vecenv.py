@@ -14,11 +14,11 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from train.vecenv import _SlotVecEnv
+from train.vecenv import SlotVecEnv
 from visform_env.config import ScenarioConfig
 
 
-class PettingZooVecEnv(_SlotVecEnv):
+class PettingZooVecEnv(SlotVecEnv):
     """The per-env path: ``copies`` PettingZoo envs (behind ``SafetyShield`` if asked), each
     follower a slot, stepped one env at a time in Python. Works with any visform parallel env
     (and wrappers); ``FormationVecEnv`` is the same interface on the batched core."""

@@ -171,7 +171,7 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
         add("baseline", "paper_triangle")
         add("speed1.5", "paper_triangle", **{"leader.speed": 1.5})
         add("dropout0.5", "paper_triangle", **{"noise.dropout": 0.5})
-        add("combined", "paper_triangle", **_COMBINED)
+        add("combined", "paper_triangle", **COMBINED_FAULTS)
         return out
     for scen in ("paper_single", "paper_triangle"):
         for fov in (30.0, 40.0, 50.0, 60.0, 70.0):
@@ -202,7 +202,7 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
             add(f"focal{s:g}", scen, **{"noise.focal_scale": s})
         for dt in (0.02, 0.1):
             add(f"dt{dt:g}", scen, **{"episode.dt": dt})
-        add("combined", scen, **_COMBINED)
+        add("combined", scen, **COMBINED_FAULTS)
         add("combined_hard", scen, **{"noise.pixel_std": 2.0, "noise.round_pixels": True,
                                       "noise.dropout": 0.5, "noise.delay_frames": 4,
                                       "noise.focal_scale": 1.2, "leader.speed": 1.2})  # fmt: skip
@@ -233,7 +233,7 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
     for scen in ("random_triangle", "diamond_waypoints", "v5", "wedge10", "dense10",
                  "crossing"):  # fmt: skip
         add("bundled", scen)
-        add("combined", scen, **_COMBINED)
+        add("combined", scen, **COMBINED_FAULTS)
     return out
 
 
@@ -241,8 +241,8 @@ def plan_stress(quick: bool = False, seed: int = 0) -> list[Variant]:
 #: perturbation): the paper's start poses suit only the paper's leader and camera.
 _SHAPE_START = {"initial.poses": {}, "initial.random": True}
 #: Issue 11's combined faults.
-_COMBINED = {"noise.pixel_std": 1.0, "noise.round_pixels": True, "noise.dropout": 0.2,
-             "noise.delay_frames": 2, "noise.focal_scale": 0.9}  # fmt: skip
+COMBINED_FAULTS = {"noise.pixel_std": 1.0, "noise.round_pixels": True, "noise.dropout": 0.2,
+                   "noise.delay_frames": 2, "noise.focal_scale": 0.9}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- running
@@ -265,7 +265,7 @@ class Job:
 
 
 @cache
-def _factory(policy: str) -> Callable:
+def policy_factory(policy: str) -> Callable:
     """The policy's factory; a PPO model is loaded once per process."""
     from baselines.registry import resolve_policy
 
@@ -288,7 +288,7 @@ def run_job(job: Job) -> dict[str, Any]:
         cfg = load_scenario(cfg, {"episode.max_cycles": QUICK_STEPS})
     else:
         cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, job.duration)})
-    rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
+    rec = rollout(cfg, policy_factory(job.policy), list(job.seeds), shield=True)
     row = {k: 0 for k in COLUMNS[4:12]}
     row.update(min_barrier=math.inf, final_formation_error=0.0, min_separation=math.inf,
                **dict.fromkeys(BODY_COUNTS, 0))  # fmt: skip

@@ -22,7 +22,7 @@ def csv_columns(plan: SweepPlan) -> list[str]:
     return ["trial", *(a.name for a in plan.axes), "seed", *EVAL_METRICS, *RUN_METRICS]
 
 
-def _row(plan: SweepPlan, rec: dict[str, Any]) -> dict[str, Any]:
+def trial_row(plan: SweepPlan, rec: dict[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"trial": rec["key"]}
     row.update({name: value for name, value in rec["params"]})
     row["seed"] = rec["seed"]

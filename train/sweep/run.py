@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from train.ppo import EVAL_METRICS, TrainConfig
-from train.sweep.report import RUN_METRICS, _row, write_outputs
+from train.sweep.report import RUN_METRICS, trial_row, write_outputs
 from visform_env.config import ConfigError
 from visform_env.io import (
     as_stored,
@@ -301,6 +301,6 @@ def run_sweep(
                 done(t, run_trial(t))
     finally:
         bar.close()
-    rows = [_row(plan, records[t.key]) for t in plan.trials]
+    rows = [trial_row(plan, records[t.key]) for t in plan.trials]
     write_outputs(plan, rows, out)
     return rows
