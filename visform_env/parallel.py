@@ -240,6 +240,25 @@ class FormationEnv(ParallelEnv, EzPickle):
     def time(self) -> float:
         return float(self.state_.t[0])
 
+    @property
+    def was_reset(self) -> bool:
+        """Whether ``reset()`` has run (``step()`` refuses before it); a snapshot carries it."""
+        return self._was_reset
+
+    @was_reset.setter
+    def was_reset(self, value: bool) -> None:
+        self._was_reset = bool(value)
+
+    @property
+    def trail(self) -> list[np.ndarray]:
+        """The leader's poses since the reset, the path ``render()`` draws (a snapshot carries
+        it)."""
+        return self._trail
+
+    @trail.setter
+    def trail(self, poses: list[np.ndarray]) -> None:
+        self._trail = list(poses)
+
     # ----------------------------------------------------------------- API
 
     def reset(self, seed: int | None = None, options: dict | None = None):

@@ -53,9 +53,9 @@ class EnvSnapshot:
             sim=_copy_sim(env.state_),
             rng=copy.deepcopy(env.np_random.bit_generator.state),
             live=tuple(env.agents),
-            was_reset=env._was_reset,
+            was_reset=env.was_reset,
             max_steps=env.core.max_steps,
-            trail=tuple(p.copy() for p in env._trail),
+            trail=tuple(p.copy() for p in env.trail),
         )
 
     def restore(self, env: FormationEnv) -> None:
@@ -80,9 +80,9 @@ class EnvSnapshot:
             env.np_random = np.random.Generator(getattr(np.random, self.rng["bit_generator"])())
         env.np_random.bit_generator.state = copy.deepcopy(self.rng)
         env.agents = list(self.live)
-        env._was_reset = self.was_reset
+        env.was_reset = self.was_reset
         env.core.max_steps = self.max_steps
-        env._trail = [p.copy() for p in self.trail]
+        env.trail = [p.copy() for p in self.trail]
 
 
 def check_snapshot(value: object) -> EnvSnapshot:
