@@ -244,3 +244,76 @@ def test_the_circle_check_sees_lazy_imports_and_spares_type_only_ones(tmp_path):
     (pkg / "d.py").write_text("from . import c\n")
     files = sorted(pkg.rglob("*.py"))
     assert import_circles(files, tmp_path) == [frozenset({"pkg.a", "pkg.b"})]
+
+
+#: Private names still imported across modules on other branches this session, as
+#: ``(importing file, "module.name")``: the CLI's shared helpers (issue 27 item 9 moves them into
+#: a module of their own with public names) and the names issue 26's files own (train.policy,
+#: train.checkpoints, train.registry, train.benchmark.plan). The final form of this tuple is empty.
+ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = (
+    ("train/benchmark/plots.py", "train.benchmark.plan._SHORT"),
+    ("train/benchmark/plots.py", "train.benchmark.plan._unique"),
+    ("train/benchmark/report.py", "train.benchmark.plan._SHORT"),
+    ("train/benchmark/run.py", "train.registry._digest"),
+    ("train/ppo.py", "train.checkpoints._WALL"),
+    ("train/registry.py", "train.policy._model_path"),
+    *(("visform/cli_bench.py", f"visform.cli.{n}")
+      for n in ("_Command", "_check_out", "_command", "_fail", "_note")),
+    *(("visform/cli_train.py", f"visform.cli.{n}")
+      for n in ("_check_out", "_command", "_config", "_fail", "_note", "_policy")),
+)
+
+
+def private_imports(path: Path, modules: set[str]) -> list[tuple[int, str]]:
+    """``(line, "module.name")`` for each private name (``_x``, not ``__x__``) ``path`` imports
+    from another module of the project. A private *module* (``from visform import _layers``)
+    is its package's own file, not a name inside a module, and is not counted."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+        if not (isinstance(node, ast.ImportFrom) and node.module and node.level == 0):
+            continue
+        if node.module.split(".")[0] not in LAYERS:
+            continue
+        for alias in node.names:
+            name = alias.name
+            private = name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+            if private and f"{node.module}.{name}" not in modules:
+                found.append((node.lineno, f"{node.module}.{name}"))
+    return found
+
+
+def test_no_private_name_is_imported_across_modules():
+    """A name another module needs is public (or the use moves into the module that owns it):
+    a private one may change without notice, and its importer breaks. Tests and scripts too."""
+    files = [p for p, _ in layer_files()]
+    modules = {module_name(p) for p in files}
+    found = []
+    for path in files + sorted((ROOT / "tests").glob("*.py")) + sorted(
+        (ROOT / "scripts").glob("*.py")
+    ):
+        rel = path.relative_to(ROOT).as_posix()
+        for line, name in private_imports(path, modules):
+            if (rel, name) not in ALLOWED_PRIVATE:
+                found.append(f"{rel}:{line}: imports {name}")
+    assert not found, "private names imported across modules:\n" + "\n".join(found)
+
+
+def test_the_private_allow_list_is_still_needed():
+    """Each allowed private import is still there: an entry its branch fixed must go."""
+    files = [p for p, _ in layer_files()]
+    modules = {module_name(p) for p in files}
+    seen = {
+        (path.relative_to(ROOT).as_posix(), name)
+        for path in files
+        for _, name in private_imports(path, modules)
+    }
+    assert not set(ALLOWED_PRIVATE) - seen, sorted(set(ALLOWED_PRIVATE) - seen)
+
+
+def test_the_private_check_sees_names_and_spares_dunders_and_modules(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text("from visform_env.checks import _fail, ConfigError\n"
+                    "from visform import __version__, _layers\nfrom numpy import _x\n")  # fmt: skip
+    assert private_imports(path, {"visform._layers"}) == [
+        (1, "visform_env.checks._fail")
+    ]
