@@ -7,6 +7,7 @@ lazy import up the layers is still a dependency up the layers; it only hides the
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -317,3 +318,13 @@ def test_the_private_check_sees_names_and_spares_dunders_and_modules(tmp_path):
     assert private_imports(path, {"visform._layers"}) == [
         (1, "visform_env.checks._fail")
     ]
+
+
+def test_the_design_notes_cite_files_that_exist():
+    """Every ``pkg/file.py`` path docs/design.md and CONTRIBUTING.md cite is a file here."""
+    path = re.compile(r"`((?:" + "|".join(LAYERS) + r")/[\w/]+\.py)`")
+    cited = set()
+    for doc in ("docs/design.md", "CONTRIBUTING.md"):
+        cited |= set(path.findall((ROOT / doc).read_text(encoding="utf-8")))
+    missing = sorted(p for p in cited if not (ROOT / p).is_file())
+    assert cited and not missing, f"cited but not in the tree: {missing}"
