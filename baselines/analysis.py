@@ -319,7 +319,7 @@ def calibration_analysis(recs: dict[str, Recording], last_s: float = 5.0) -> lis
             core = FormationCore(cfg)
             for name, fi, s, d in _edge_rows(rec):
                 e = rec.formation_error[: n + 1, 0, fi, s]
-                tail = e[max(0, n - int(round(last_s / cfg.episode.dt))) :]
+                tail = e[max(0, n - int(round(last_s / cfg.drive().dt))) :]
                 pred = None
                 if core.slot_mask[fi].sum() == 1 and core.slot_leaders[fi, s] == 0:
                     x, y = calibrated_steady_state(
@@ -354,7 +354,7 @@ def r3_unsettled(recs: dict[str, Recording]) -> dict:
 
     long = recs["triangle_cbf_focal0.8_long"]
     rec = recs["triangle_cbf_focal0.8"]
-    n, dt = int(rec.length[0]), rec.config.episode.dt
+    n, dt = int(rec.length[0]), rec.config.drive().dt
     k0 = n - int(round(10.0 / dt))
     fi, s = next((fi, s) for name, fi, s, _ in _edge_rows(rec) if name == "R3->R1")
     windows = []

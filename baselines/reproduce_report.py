@@ -226,7 +226,7 @@ def reproduction_markdown(
         f"- Nominal controller eq. (14), gain K = {single.controller.gain}, camera-only "
         f"(leaders reconstructed from pixels, dead reckoning while out of view); limits "
         f"v in [{single.robot.v_min}, {single.robot.v_max}] m/s, |omega| <= "
-        f"{single.robot.omega_max} rad/s; dt = {single.episode.dt} s.",
+        f"{single.robot.omega_max} rad/s; dt = {single.drive().dt} s.",
         f"- Shield: discrete-time CBF on the exact one-step prediction, alpha(h) = gamma h with "
         f"gamma = {single.shield.cbf_rate}, margin {single.shield.margin}, robust tightening "
         f"{single.shield.robust} sigma, exact QP solver; leader velocity by two-frame "
@@ -269,7 +269,7 @@ def reproduction_markdown(
         f"triangle {fin(tri_fin_ff)}.",
         *_fig4a_lines(analysis["fig4a"]),
         "- Eq. (13) as written (continuous time, no margin), its input held over a "
-        f"{single.episode.dt} s step: "
+        f"{single.drive().dt} s step: "
         + _continuous_outcome("paper_single", cont)
         + "; "
         + _continuous_outcome("paper_triangle", cont_tri)
@@ -300,7 +300,7 @@ def reproduction_markdown(
     ]
     for name, m in metrics.items():
         rec = recs[name]
-        behind = float(behind_camera(rec)[1:].sum() * rec.config.episode.dt)
+        behind = float(behind_camera(rec)[1:].sum() * rec.config.drive().dt)
         lines.append(
             f"| {name} | {m['min_barrier']:.4g} | {m['violation_fraction']:.3f} | "
             f"{m['final_formation_error']:.3f} | {m['rms_formation_error']:.3f} | "

@@ -261,7 +261,7 @@ def max_time_to_reacquire(rec: Recording, b: int = 0) -> float:
         for x in col:
             run = run + 1 if x else 0
             longest = max(longest, run)
-    return longest * rec.config.episode.dt
+    return longest * rec.config.drive().dt
 
 
 def _edge_labels(config: ScenarioConfig) -> list[tuple[int, int, str]]:

@@ -157,7 +157,7 @@ class CollisionRows:
         self.radius, _ = config.bodies.arrays(names)
         self.lookahead = np.full(len(names), c.lookahead)
         self.lookahead[self.leader] = 0.0  # the scripted leader keeps its centre
-        self.dt = config.episode.dt
+        self.dt = config.drive().dt
         v_max = max(robot.v_max, -robot.v_min)
         self.turn_error = np.array([step_turn_error(v_max, robot.omega_max, ahead, self.dt)
                                     for ahead in self.lookahead])  # fmt: skip

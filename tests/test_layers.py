@@ -328,3 +328,35 @@ def test_the_design_notes_cite_files_that_exist():
         cited |= set(path.findall((ROOT / doc).read_text(encoding="utf-8")))
     missing = sorted(p for p in cited if not (ROOT / p).is_file())
     assert cited and not missing, f"cited but not in the tree: {missing}"
+
+
+#: ``episode.dt`` readers still on other branches: the CLI's render message (issue 27 item 9's
+#: branch owns visform/cli*.py). The final form of this tuple is empty.
+ALLOWED_DT_READERS = ("visform/cli.py",)
+
+
+def dt_reads(path: Path) -> list[int]:
+    """Lines of ``path`` that read ``<something>.episode.dt`` (code, not text)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    return [
+        node.lineno
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Attribute) and node.attr == "dt"
+        and isinstance(node.value, ast.Attribute) and node.value.attr == "episode"
+    ]  # fmt: skip
+
+
+def test_episode_dt_is_read_in_one_place():
+    """The control period has one reader, ``ScenarioConfig.drive()`` (``Drive.dt``), which
+    hands it down: the env, the tracker, the filter, the collision rows, the rollouts and the
+    scenario's own checks take it from there."""
+    readers = {
+        f"{path.relative_to(ROOT).as_posix()}:{line}"
+        for path in [p for p, _ in layer_files()] + sorted((ROOT / "scripts").glob("*.py"))
+        if path.relative_to(ROOT).as_posix() not in ALLOWED_DT_READERS
+        for line in dt_reads(path)
+    }
+    owner = {f"visform_env/config.py:{line}" for line in dt_reads(ROOT / "visform_env/config.py")}
+    assert len(owner) == 1, owner  # drive()
+    assert readers == owner, f"episode.dt read outside ScenarioConfig.drive(): {readers - owner}"
+    assert all(dt_reads(ROOT / p) for p in ALLOWED_DT_READERS), "drop the fixed allow-list entry"

@@ -358,7 +358,8 @@ class ScenarioConfig:
 
     def drive(self) -> Drive:
         """The followers' input box and control period, the one place ``episode.dt`` is read
-        for the maths (the env, the tracker and the filter all take it from here)."""
+        (the env, the tracker, the filter, the collision rows, the rollouts' metrics and the
+        scenario's own checks all take it from here; ``tests/test_layers.py`` checks it)."""
         return Drive(np.array(self.robot.lower), np.array(self.robot.upper), self.episode.dt)
 
     @property

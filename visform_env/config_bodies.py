@@ -141,7 +141,8 @@ def check_bodies(config: ScenarioConfig, leader_speed: float) -> None:
         return
     r = config.robot
     point_speed = math.hypot(max(r.v_max, -r.v_min), c.lookahead * r.omega_max)
-    closing = (point_speed + max(point_speed, leader_speed)) * config.episode.dt
+    dt = config.drive().dt
+    closing = (point_speed + max(point_speed, leader_speed)) * dt
     need = 2.0 * float(radius.max()) + extra + closing
     check(
         c.sensing_range > need,
@@ -151,9 +152,9 @@ def check_bodies(config: ScenarioConfig, leader_speed: float) -> None:
         "closing speed: a robot must not enter range inside the barrier)",
     )
     check(
-        config.shield.cbf_rate * config.episode.dt <= 1.0,
+        config.shield.cbf_rate * dt <= 1.0,
         "shield.cbf_rate",
         config.shield.cbf_rate,
-        f"at most 1 / episode.dt = {1.0 / config.episode.dt:.3g} with [collision] on (the "
+        f"at most 1 / episode.dt = {1.0 / dt:.3g} with [collision] on (the "
         "discrete barrier (1 - cbf_rate dt) h must stay >= 0)",
     )

@@ -155,10 +155,11 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         (out.focal_scale_min, out.focal_scale_max),
         f"a range holding noise.focal_scale = {noise.focal_scale}",
     )
+    dt = config.drive().dt
     check(
-        config.episode.dt <= out.max_dt,
+        dt <= out.max_dt,
         "contract.max_dt",
         out.max_dt,
-        f"a bound >= episode.dt = {config.episode.dt}",
+        f"a bound >= episode.dt = {dt}",
     )
     return out
