@@ -144,10 +144,9 @@ def collision_rows(
 
 class CollisionRows:
     """A scenario's collision rows as the shields take them: ``rows(env)`` reads the robots'
-    poses from the step's start state of the unwrapped env (``FormationEnv.state_`` or
-    ``BatchedFormationEnv.state``) and returns ``(A, b, active)`` for the filter, shaped
-    ``(F, K, ...)`` for the PettingZoo env (one copy) and ``(B, F, K, ...)`` for the batched
-    one."""
+    poses from the step's start state of the unwrapped env (its ``sim_state``) and returns
+    ``(A, b, active)`` for the filter, shaped ``(F, K, ...)`` for the PettingZoo env (one copy)
+    and ``(B, F, K, ...)`` for the batched one."""
 
     def __init__(self, config: ScenarioConfig):
         c, robot, f = config.collision, config.robot, config.formation_graph
@@ -179,8 +178,8 @@ class CollisionRows:
         return A, b, active
 
     def __call__(self, env: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        single = hasattr(env, "state_")
-        state = env.state_ if single else env.state
+        state = env.sim_state
+        single = hasattr(env, "state_")  # FormationEnv: one copy, returned without its axis
         A, b, active = self.rows(state.poses, state.vel_world[:, self.leader])
         return (A[0], b[0], active[0]) if single else (A, b, active)
 

@@ -133,12 +133,12 @@ class SafetyShield(BaseParallelWrapper):
             )
         proposed = base.validate_actions(actions)
         extra = _extra(self.extra_rows, base, (1,))
-        res = _filter(self.filter, base.core, base.state_, self._obs, proposed[None], extra)
+        res = _filter(self.filter, base.core, base.sim_state, self._obs, proposed[None], extra)
         self.last_result = res
         if self.env is base:  # validated already: straight to the physics
-            obs, rewards, terms, truncs, infos = base._step_array(res.action[0].astype(np.float64))
+            obs, rewards, terms, truncs, infos = base.step_array(res.action[0].astype(np.float64))
         else:
-            safe = {a: res.action[0, base._index[a]] for a in actions}
+            safe = {a: res.action[0, base.agent_index[a]] for a in actions}
             obs, rewards, terms, truncs, infos = self.env.step(safe)
         self._add_infos(res, base, infos)
         self._obs = self._stack(obs)
@@ -148,18 +148,18 @@ class SafetyShield(BaseParallelWrapper):
         """The observations as the filter takes them, ``(1, F, OBS_DIM)``, a copy (the caller
         may write into what it got)."""
         base = self.env.unwrapped
-        if self.env is base and len(obs) == base.core.n_followers:  # every row of _last_obs
-            return base._last_obs[None].copy()
+        if self.env is base and len(obs) == base.core.n_followers:  # every row of obs_array
+            return base.obs_array[None].copy()
         out = np.zeros((1, base.core.n_followers, base.core.obs_low.shape[0]), dtype=np.float32)
         for agent, o in obs.items():
-            out[0, base._index[agent]] = o
+            out[0, base.agent_index[agent]] = o
         return out
 
     def _add_infos(self, res: FilterResult, base, infos: dict) -> None:
         """The shield's per-agent entries (see the module docstring). The result's arrays are
         fresh every step, so the entries may be views of them; the per-leader ones are each
-        agent's span of one gather over all agents (``FormationEnv._infos``'s layout)."""
-        flat, span, index = base._slot_flat, base._slot_span, base._index
+        agent's span of one gather over all agents (``FormationEnv.slot_flat``)."""
+        flat, span, index = base.slot_flat, base.slot_span, base.agent_index
         active = res.active[0].tolist()
         delta = res.delta[0].tolist()
         status = res.status[0].tolist()
@@ -192,10 +192,10 @@ class SafetyShield(BaseParallelWrapper):
 
     def _add_reset_infos(self, base, infos: dict) -> None:
         """The same keys at reset, with the neutral values of a shield that has not acted."""
-        out_of_view = ~base.core.measurement(base.state_)[1][0].take(base._slot_flat)
+        out_of_view = ~base.core.measurement(base.sim_state)[1][0].take(base.slot_flat)
         for agent, info in infos.items():
-            i = base._index[agent]
-            j = base._slot_span[i]
+            i = base.agent_index[agent]
+            j = base.slot_span[i]
             n = j.stop - j.start
             info.update({
                 "shield_active": False,
@@ -273,14 +273,14 @@ class BatchedSafetyShield:
         base = self.env.unwrapped
         proposed = base.validate_actions(actions)  # the caller's actions, before the filter's
         extra = _extra(self.extra_rows, base, ())
-        res = _filter(self.filter, base.core, base.state, self._obs, proposed, extra)
+        res = _filter(self.filter, base.core, base.sim_state, self._obs, proposed, extra)
         if not np.isfinite(res.action.sum()):  # the filter promises finite actions: a bug
             b, f = np.argwhere(~np.isfinite(res.action))[0][:2]
             raise RuntimeError(f"shield: a non-finite action {res.action[b, f]} for copy {b}, "
                                f"follower {base.possible_agents[f]} (a bug in the filter)")
         if self.env is base and type(base).step is BatchedFormationEnv.step:
             # the caller's actions validated already, the filter's finite: to the physics
-            obs, rewards, terminated, truncated, info = base._step_array(res.action)
+            obs, rewards, terminated, truncated, info = base.step_array(res.action)
         else:
             obs, rewards, terminated, truncated, info = self.env.step(res.action)
         info["shield"] = res

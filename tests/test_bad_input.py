@@ -100,7 +100,7 @@ def test_every_train_field_has_a_check():
 
     import train.hparams as hparams
 
-    checked = set(hparams._TRAIN_FIELDS) | {"sets", "net_arch"}
+    checked = set(hparams.TRAIN_FIELDS) | {"sets", "net_arch"}
     assert checked == {f.name for f in dataclasses.fields(TrainConfig)}
 
 

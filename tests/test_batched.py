@@ -361,11 +361,9 @@ def test_a_non_finite_action_from_the_filter_stops_before_the_physics(monkeypatc
     error naming the copy and the follower instead of a NaN pose."""
     import dataclasses
 
-    import safety.shield as shield_module
-
     env = with_shield(BatchedFormationEnv("paper_triangle", 3), True)
     env.reset(seed=0)
-    real = shield_module._filter
+    real = env.filter.filter
 
     def broken(*args):
         res = real(*args)
@@ -373,7 +371,7 @@ def test_a_non_finite_action_from_the_filter_stops_before_the_physics(monkeypatc
         action[2, 1, 0] = np.nan
         return dataclasses.replace(res, action=action)
 
-    monkeypatch.setattr(shield_module, "_filter", broken)
+    monkeypatch.setattr(env.filter, "filter", broken)
     before = env.env.unwrapped.state.poses.copy()
     with pytest.raises(RuntimeError, match=r"non-finite action .* copy 2, follower R3"):
         env.step(np.zeros((3, 2, 2)))

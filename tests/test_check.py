@@ -69,7 +69,7 @@ def test_a_broken_toml_fails_by_field_and_exits_2(tmp_path):
 
 
 def test_a_nondeterministic_episode_is_caught(monkeypatch):
-    real = check_mod._episode
+    real = check_mod.episode_trace
     calls = []
 
     def drifting(cfg, seed, steps):
@@ -81,7 +81,7 @@ def test_a_nondeterministic_episode_is_caught(monkeypatch):
             rewards[agent] = rewards[agent] + 1e-9
         return trace
 
-    monkeypatch.setattr(check_mod, "_episode", drifting)
+    monkeypatch.setattr(check_mod, "episode_trace", drifting)
     report = check_scenario("paper_single", seeds=(0,), api_cycles=10, raise_on_failure=False)
     det = next(r for r in report.results if r.name == "determinism")
     assert det.status == FAILED

@@ -94,7 +94,7 @@ def test_slot_infos_pads_per_leader_entries_to_the_two_slots(shield):
                     assert info[key].shape == (2,), key
             assert info["leaders"][~mask].tolist() == [-1] * int((~mask).sum())
             base = env.unwrapped
-            h = base.state_.barrier[0, base._index[a]]
+            h = base.state_.barrier[0, base.agent_index[a]]
             np.testing.assert_array_equal(info["barrier"][mask], h[mask])
             assert not info["visible"][~mask].any() and not info["barrier"][~mask].any()
         assert signature(infos["R2"]) == signature(infos["R3"])  # one shape for all agents

@@ -77,7 +77,7 @@ def test_one_chunk_runs_the_serial_twin_with_the_parallel_numbers():
     from visform_env import core
     from visform_env.jit import ChunkedKernel
 
-    kernel = core._advance_kernel
+    kernel = core.advance_kernel
     assert isinstance(kernel, ChunkedKernel)
     rng = np.random.default_rng(0)
     B, followers, lower, upper = 64, np.array([1, 2]), np.array([-1.0, -2.0]), np.array([1.0, 2.0])

@@ -126,11 +126,13 @@ class _FakeModel:
 
 
 @pytest.mark.parametrize("cost, limit, direction", [(5.0, 1.0, 1), (0.0, 1.0, -1)])
-def test_callback_moves_lambda_with_the_episode_cost(triangle, cost, limit, direction):
+def test_callback_moves_lambda_with_the_episode_cost(triangle, cost, limit, direction,
+                                                     monkeypatch):
     env = CostShapedVecEnv(FormationVecEnv(triangle, 1, seed=0), lam=1.0)
     cb = LagrangianCallback(limit, lr=0.1)
     cb.model = _FakeModel(env)
-    env._ended = [cost, cost]
+    ended = iter([[cost, cost]])  # two slots' episodes ended, then none
+    monkeypatch.setattr(env, "pop_episode_costs", lambda: next(ended, []))
     cb.on_rollout_end()
     assert np.sign(env.lam - 1.0) == direction
     assert cb.model.records["cost/lambda"] == env.lam

@@ -92,10 +92,10 @@ def test_infos_describe_the_correction():
         proposal = pol.act(obs)
         if k % 3 == 0:  # sometimes propose something reckless, beyond the action range too
             proposal = {a: rng.uniform(-1.5, 1.5, 2).astype(np.float32) for a in env.agents}
-        barrier_before = {a: base.state_.barrier[0, base._index[a]].copy() for a in env.agents}
+        barrier_before = {a: base.state_.barrier[0, base.agent_index[a]].copy() for a in env.agents}
         obs, _, _, _, infos = env.step(proposal)
         for a, info in infos.items():
-            i = base._index[a]
+            i = base.agent_index[a]
             assert INFO_KEYS <= set(info)
             n_leaders = len(info["leaders"])
             # the proposal, clipped to the action range, and what the env applied

@@ -34,7 +34,7 @@ def _real(x: object) -> bool:
 #: floats a range written "(low, high]" in the expectation excludes ``low``; for strings
 #: ``low`` lists the allowed values (empty: any non-empty text). The ranges are those where
 #: PPO is meaningful and memory stays bounded, not tuning advice.
-_TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
+TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "scenario": (str, (), None, "a bundled scenario name or a .toml path"),
     "groups": (int, 1, 64, "an integer in [1, 64]"),
     "shield": (bool, None, None, "true or false"),
@@ -146,7 +146,7 @@ class TrainConfig:
         def bad(name, expected):
             raise ValueError(f"train.{name}: expected {expected}, got {getattr(self, name)!r}")
 
-        for name, (kind, lo, hi, what) in _TRAIN_FIELDS.items():
+        for name, (kind, lo, hi, what) in TRAIN_FIELDS.items():
             v = getattr(self, name)
             if kind is bool:
                 ok = isinstance(v, bool)

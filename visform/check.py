@@ -165,7 +165,7 @@ def _gymnasium(cfg: ScenarioConfig) -> str:
     return "bare env"
 
 
-def _episode(cfg: ScenarioConfig, seed: int, steps: int) -> list[Any]:
+def episode_trace(cfg: ScenarioConfig, seed: int, steps: int) -> list[Any]:
     """Everything one seeded episode returns, step by step, with seeded random actions."""
     import visform_env
 
@@ -204,8 +204,8 @@ def _first_difference(x: list[Any], y: list[Any]) -> str:
 
 
 def _determinism(cfg: ScenarioConfig, seed: int, steps: int) -> str:
-    first = _episode(cfg, seed, steps)
-    second = _episode(cfg, seed, steps)
+    first = episode_trace(cfg, seed, steps)
+    second = episode_trace(cfg, seed, steps)
     if not _same(first, second):
         raise AssertionError(
             f"seed {seed} twice, different episodes: {_first_difference(first, second)}"

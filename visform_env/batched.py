@@ -34,7 +34,7 @@ import numpy as np
 from gymnasium.utils import seeding
 
 from visform_env.config import ScenarioConfig
-from visform_env.core import FormationCore, check_seed
+from visform_env.core import FormationCore, SimState, check_seed
 from visform_env.scenario import load_scenario
 
 
@@ -72,6 +72,12 @@ class BatchedFormationEnv:
     def unwrapped(self) -> BatchedFormationEnv:
         return self
 
+    @property
+    def sim_state(self) -> SimState:
+        """The simulation state of the ``B`` copies (``state``), under the name
+        ``FormationEnv`` gives its one copy."""
+        return self.state
+
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
         if seed is not None:
@@ -94,9 +100,9 @@ class BatchedFormationEnv:
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-        return self._step_array(self.validate_actions(actions))
+        return self.step_array(self.validate_actions(actions))
 
-    def _step_array(
+    def step_array(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """``step`` for actions that ``validate_actions`` passed (the shield's: it checks the

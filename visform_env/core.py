@@ -309,7 +309,7 @@ class FormationCore(DrivenMixin):
         Returns ``(rewards (B, F), terminated (B,), truncated (B,))``.
         """
         action = np.ascontiguousarray(action, dtype=np.float64)  # float32 would compute in f32
-        _advance_kernel(
+        advance_kernel(
             state.poses, action, self.followers, self.drive.lower, self.drive.upper, self.drive.dt,
             state.vel_world, state.u_last, chunk_count(state.num_envs),
         )  # fmt: skip
@@ -372,7 +372,7 @@ class FormationCore(DrivenMixin):
 
 
 @chunked
-def _advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last, nchunks):
+def advance_kernel(poses, action, followers, lower, upper, dt, vel_world, u_last, nchunks):
     """Normalised actions (clipped) to (v, omega), then eq. (1) exactly, for every follower.
     (Parallel kernels take numbers and arrays only: numba's parallel loops cannot pass a
     bundle such as ``Drive`` into their chunks.)"""

@@ -17,7 +17,7 @@ from gymnasium.utils import EzPickle, seeding
 from pettingzoo import ParallelEnv
 
 from visform_env.config import ScenarioConfig
-from visform_env.core import FormationCore, check_seed
+from visform_env.core import FormationCore, SimState, check_seed
 from visform_env.scenario import load_scenario
 from visform_env.snapshot import EnvSnapshot, check_snapshot
 
@@ -259,6 +259,39 @@ class FormationEnv(ParallelEnv, EzPickle):
     def trail(self, poses: list[np.ndarray]) -> None:
         self._trail = list(poses)
 
+    # ----------------------------------------------------------------- arrays
+    # The env as arrays over all agents at once, for code that filters or records every agent
+    # in one pass (``safety.shield.SafetyShield``, ``visform_env.slot_infos``): read them, do
+    # not write them. ``BatchedFormationEnv`` has ``sim_state`` and ``step_array`` too.
+
+    @property
+    def sim_state(self) -> SimState:
+        """The simulation state, one copy (``FormationCore``'s ``(1, ...)`` arrays); the same
+        object as ``state_``, under the name ``BatchedFormationEnv`` gives its ``B`` copies."""
+        return self.state_
+
+    @property
+    def agent_index(self) -> Mapping[str, int]:
+        """Each agent's row in the ``(F, ...)`` arrays (``possible_agents`` order)."""
+        return self._index
+
+    @property
+    def slot_flat(self) -> np.ndarray:
+        """Every agent's leader slots as flat indices into the state's ``(1, F, 2)`` per-slot
+        arrays, agent after agent: one ``take`` gathers all agents' per-leader entries."""
+        return self._slot_flat
+
+    @property
+    def slot_span(self) -> list[slice]:
+        """Per agent (by ``agent_index``), its span of a ``take(slot_flat)`` gather."""
+        return self._slot_span
+
+    @property
+    def obs_array(self) -> np.ndarray | None:
+        """The last observations as one ``(F, OBS_DIM)`` float32 array, whose rows the returned
+        observation dict holds as views; None before the first reset."""
+        return self._last_obs
+
     # ----------------------------------------------------------------- API
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -278,10 +311,11 @@ class FormationEnv(ParallelEnv, EzPickle):
             raise RuntimeError(
                 "step() called after the episode ended (all agents are done); call reset()"
             )
-        return self._step_array(self.validate_actions(actions))
+        return self.step_array(self.validate_actions(actions))
 
-    def _step_array(self, action: np.ndarray):
-        """``step`` for an already validated ``(F, 2)`` action array."""
+    def step_array(self, action: np.ndarray):
+        """``step`` for an ``(F, 2)`` action array ``validate_actions`` already passed (the
+        shield's: it checks the caller's actions, then applies its own)."""
         rewards, terminated, truncated = self.core.step(self.state_, action[None], [self.np_random])
         term, trunc = bool(terminated[0]), bool(truncated[0])
         if self.render_mode is not None:  # the path drawn by render()

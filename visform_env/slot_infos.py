@@ -34,7 +34,8 @@ class SlotInfos(BaseParallelWrapper):
     def __init__(self, env):
         super().__init__(env)
         base = env.unwrapped
-        self._mask = {a: base.core.slot_mask[base._index[a]].copy() for a in base.possible_agents}
+        mask, index = base.core.slot_mask, base.agent_index
+        self._mask = {a: mask[index[a]].copy() for a in base.possible_agents}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
