@@ -14,6 +14,15 @@ import pytest
 FUZZ_SCALE = int(os.environ.get("VISFORM_FUZZ_SCALE", "1"))
 
 
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` deselects: it must see the added marks
+def pytest_collection_modifyitems(config, items):
+    """A test that trains or starts Ray is slow too, so ``pytest -m "not slow"`` (the fast tier,
+    CONTRIBUTING.md) leaves it out without every such test carrying two marks."""
+    for item in items:
+        if item.get_closest_marker("training") or item.get_closest_marker("ray"):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _signing_key(tmp_path_factory):
     """Manifests signed in the tests use a key of their own, not the account's

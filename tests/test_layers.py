@@ -320,6 +320,98 @@ def test_the_private_check_sees_names_and_spares_dunders_and_modules(tmp_path):
     ]
 
 
+#: ``x._name`` reads that stay: other libraries' internals the project reaches into on purpose
+#: (numba's cache index in ``visform_env/jit.py``, SB3's ``_last_obs`` rollout buffer, both
+#: pinned in constraints.txt) and test doubles put where a private member stands (a fake
+#: pyplot, a misspelt name the wrapper must refuse). Underscored public APIs (namedtuple's
+#: ``_fields``/``_asdict``/``_replace``, ``os._exit``) are not private and are not listed.
+THIRD_PARTY_READS: frozenset[tuple[str, str]] = frozenset({
+    ("visform_env/jit.py", "files._load_data"),
+    ("visform_env/jit.py", "files._load_index"),
+    ("visform_env/jit.py", "guarded_load_overload._visform_guarded"),
+    ("visform_env/jit.py", "self._cache_file._index_path"),
+    ("visform_env/jit.py", "view._getvalue"),
+    ("train/ppo.py", "self.model._last_obs"),
+    ("tests/test_ppo.py", "model._last_obs"),
+    ("tests/test_ppo.py", "loaded._last_obs"),
+    ("tests/test_ppo.py", "model._last_episode_starts"),
+    ("tests/test_ppo.py", "loaded._last_episode_starts"),
+    ("tests/test_ppo.py", "model._n_updates"),
+    ("tests/test_reliability.py", "model._last_obs"),
+    ("tests/test_rendering.py", "renderer._plt"),
+    ("tests/test_batched.py", "shielded._obs_typo"),
+})
+
+#: Private members still read from outside their class on other branches this session:
+#: the filter's and the QP kernel's (issue 23's branch owns safety/filter.py and
+#: safety/qp_kernel.py), train.ppo's and the benchmark run's (issue 26's branch). The final
+#: form of this tuple is empty.
+ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
+    ("tests/test_contract.py", "envs[1].filter._sighting"),
+    ("tests/test_contract.py", "filt._track"),
+    ("tests/test_jit.py", "env.filter._chunks"),
+    ("tests/test_jit.py", "env.filter.tracker._chunks"),
+    ("tests/test_qp_kernel.py", "qp_kernel._hard_enumerate"),
+    ("tests/test_qp_kernel.py", "qp_kernel._relaxed_enumerate"),
+    ("tests/test_ppo.py", "ppo._callbacks"),
+    ("tests/test_ppo.py", "ppo._schedule"),
+    ("tests/test_benchmark.py", "bm_run._cell_digest"),
+)
+
+#: underscored names that are public APIs (namedtuple's, the os module's)
+PUBLIC_UNDERSCORED = frozenset({"_fields", "_asdict", "_replace", "_make", "_field_defaults",
+                                "_exit"})  # fmt: skip
+
+
+def private_reads(path: Path) -> list[tuple[int, str]]:
+    """``(line, "x._name")`` for each private attribute ``path`` reads or writes on something
+    other than ``self`` / ``cls``: another object's or another module's member."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+        if not isinstance(node, ast.Attribute):
+            continue
+        name = node.attr
+        if not name.startswith("_") or name.startswith("__") or name in PUBLIC_UNDERSCORED:
+            continue
+        owner = ast.unparse(node.value)
+        if owner not in ("self", "cls"):
+            found.append((node.lineno, f"{owner}.{name}"))
+    return found
+
+
+def _reading_files() -> list[Path]:
+    return [p for p, _ in layer_files()] + sorted((ROOT / "tests").glob("*.py")) + sorted(
+        (ROOT / "scripts").glob("*.py"))  # fmt: skip
+
+
+def test_no_private_member_is_read_from_outside():
+    """No module reads another object's or module's private members (``base._index``,
+    ``core._kernel``): what others need is a public, documented name. Tests and scripts too;
+    a test double that must stand where a private member is says so in THIRD_PARTY_READS."""
+    allowed = THIRD_PARTY_READS | set(ALLOWED_PRIVATE_READS)
+    found = [
+        f"{path.relative_to(ROOT).as_posix()}:{line}: reads {expr}"
+        for path in _reading_files()
+        for line, expr in private_reads(path)
+        if (path.relative_to(ROOT).as_posix(), expr) not in allowed
+    ]
+    assert not found, "private members read from outside:\n" + "\n".join(found)
+
+
+def test_the_private_read_lists_are_still_needed():
+    seen = {(p.relative_to(ROOT).as_posix(), e) for p in _reading_files() for _, e in
+            private_reads(p)}  # fmt: skip
+    gone = (THIRD_PARTY_READS | set(ALLOWED_PRIVATE_READS)) - seen
+    assert not gone, f"drop the fixed entries: {sorted(gone)}"
+
+
+def test_the_private_read_check_sees_other_objects_only(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text("class A:\n    def f(self, env):\n        self._x = env._index\n"
+                    "        return cls._y, p._fields, mod.sub._k\n")  # fmt: skip
+    assert private_reads(path) == [(3, "env._index"), (4, "mod.sub._k")]
+
+
 def test_the_design_notes_cite_files_that_exist():
     """Every ``pkg/file.py`` path docs/design.md and CONTRIBUTING.md cite is a file here."""
     path = re.compile(r"`((?:" + "|".join(LAYERS) + r")/[\w/]+\.py)`")
@@ -360,3 +452,69 @@ def test_episode_dt_is_read_in_one_place():
     assert len(owner) == 1, owner  # drive()
     assert readers == owner, f"episode.dt read outside ScenarioConfig.drive(): {readers - owner}"
     assert all(dt_reads(ROOT / p) for p in ALLOWED_DT_READERS), "drop the fixed allow-list entry"
+
+
+def test_ci_runs_the_readme_test_command():
+    """``.ci/run`` runs exactly the README's install-and-test command (the whole suite, every
+    tier, with the 25 slowest tests printed), so what the README promises is what CI checks."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    command = next(line for line in readme.splitlines()
+                   if line.startswith("pip install") and "-c constraints.txt" in line)  # fmt: skip
+    assert command.endswith("python -m pytest --durations=25"), command
+    assert " -m " not in command.split("pytest", 1)[1], "the README's command runs every tier"
+    assert command in (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+
+
+def test_the_test_markers_are_registered_and_strict():
+    """``--strict-markers``: a misspelt ``@pytest.mark.slwo`` is an error, not a silent test in
+    the fast tier."""
+    ini = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert "--strict-markers" in ini["addopts"].split()
+    assert {m.split(":")[0] for m in ini["markers"]} == {"slow", "training", "ray"}
+
+
+def test_contributing_states_the_layer_order_this_test_enforces():
+    """The layer diagram CONTRIBUTING.md draws is ``LAYERS``, in order."""
+    text = (ROOT / "CONTRIBUTING.md").read_text(encoding="utf-8")
+    drawn = re.search(r"^\s+(\w+(?:\s+<-\s+\w+)+)\s*$", text, re.M)
+    assert drawn, "CONTRIBUTING.md draws no layer diagram"
+    assert tuple(re.split(r"\s+<-\s+", drawn.group(1))) == LAYERS
+
+
+#: ``"#abc"`` / ``"#aabbcc"`` in a string of its own: a colour written as a hex value
+HEX_COLOUR = re.compile(r"""["']#(?:[0-9a-fA-F]{3}){1,2}["']""")
+
+
+def test_hex_colours_live_only_in_the_palette():
+    """CONTRIBUTING.md: every hex colour is in ``visform_env/palette.py``; figures import it."""
+    found = [
+        f"{path.relative_to(ROOT).as_posix()}:{n}: {m.group(0)}"
+        for path in [p for p, _ in layer_files()] + sorted((ROOT / "scripts").glob("*.py"))
+        if path.relative_to(ROOT).as_posix() != "visform_env/palette.py"
+        for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+        for m in HEX_COLOUR.finditer(line)
+    ]
+    assert not found, "hex colours outside visform_env/palette.py:\n" + "\n".join(found)
+
+
+#: the modules whose frozen ``*Config`` dataclasses are the parameters a user writes
+CONFIG_MODULES = ("visform_env/config.py", "visform_env/config_sensing.py",
+                  "visform_env/config_bodies.py", "visform_env/config_shield.py",
+                  "visform_env/contract.py", "train/hparams.py")  # fmt: skip
+
+
+def test_every_config_dataclass_is_frozen_and_validates_itself():
+    """CONTRIBUTING.md: each ``*Config`` is a frozen dataclass with its own ``__post_init__``,
+    so a bad value is refused however the object is built (TOML, ``replace``, the CLI)."""
+    seen, bad = [], []
+    for rel in CONFIG_MODULES:
+        for node in ast.parse((ROOT / rel).read_text(encoding="utf-8")).body:
+            if not (isinstance(node, ast.ClassDef) and node.name.endswith("Config")):
+                continue
+            seen.append(node.name)
+            frozen = any("dataclass(frozen=True)" in ast.unparse(d) for d in node.decorator_list)
+            post = any(isinstance(m, ast.FunctionDef) and m.name == "__post_init__"
+                       for m in node.body)  # fmt: skip
+            if not (frozen and post):
+                bad.append(f"{rel}: {node.name} (frozen={frozen}, __post_init__={post})")
+    assert len(seen) >= 15 and not bad, bad

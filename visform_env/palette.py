@@ -5,6 +5,10 @@ of ``visform_env.rendering``): the leader near-black, follower ``f`` the ``f``-t
 ``FOLLOWERS``. Followers avoid green and red because those mean something: the renderer's
 formation-error scale runs green to red, and red (``ALERT``) marks a leader out of view or the
 barrier's zero level. Series that are not robots (the benchmark's policies) take tab10 in order.
+
+Every colour written as a hex value lives here (``tests/test_layers.py`` checks it); neutral
+greys (``"0.6"``), white, black and ``"none"`` for grids, axes and outlines are written by name
+where they are drawn.
 """
 
 from __future__ import annotations
@@ -42,6 +46,12 @@ FOLLOWERS = (
 ALERT = "#d62728"
 #: A camera cone with every leader in view.
 IN_VIEW = "#1f77b4"
+#: The image plane's background in the renderer's camera panel (a near-white blue-grey).
+IMAGE_PLANE = "#f5f6f8"
+#: A sweep report's bars of a grid point's mean, its seeds' dots, its barrier's zero level.
+SWEEP_MEAN = "#9ab"
+SWEEP_SEED = "#234"
+SWEEP_ZERO = "#c33"
 
 
 def follower_color(f: int) -> str:

@@ -49,7 +49,7 @@ from visform_env.bodies import robot_gaps
 from visform_env.camera import project
 from visform_env.core import FormationCore, SimState
 from visform_env.io import atomic_write
-from visform_env.palette import ALERT, LEADER, follower_color
+from visform_env.palette import ALERT, IMAGE_PLANE, LEADER, follower_color
 from visform_env.trajectories import leader_state
 
 #: |formation error| (m) at the red end of the edge colour scale (green is 0).
@@ -386,7 +386,7 @@ class Renderer:
         ax.set_ylim(_IMAGE_MARGIN * b, -_IMAGE_MARGIN * b)  # n points down
         ax.set_aspect("auto")
         ax.set_axis_off()
-        ax.add_patch(Rectangle((-a, -b), 2 * a, 2 * b, fc="#f5f6f8", ec=colour, lw=2.0, zorder=0))
+        ax.add_patch(Rectangle((-a, -b), 2 * a, 2 * b, fc=IMAGE_PLANE, ec=colour, lw=2.0, zorder=0))
         ax.plot([-a, a], [0, 0], color="0.85", lw=0.6, zorder=1)
         ax.plot([0, 0], [-b, b], color="0.85", lw=0.6, zorder=1)
         ax.plot(*_superellipse(a, b, core.k).T, ls="--", color="0.45", lw=1.2, zorder=2)

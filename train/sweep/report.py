@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from train.ppo import EVAL_METRICS
 from visform_env.io import atomic_write, save_figure, write_text
+from visform_env.palette import SWEEP_MEAN, SWEEP_SEED, SWEEP_ZERO
 
 if TYPE_CHECKING:
     from train.sweep.run import SweepPlan
@@ -94,13 +95,13 @@ def plot_sweep(plan: SweepPlan, rows: list[dict[str, Any]], path: Path) -> Path:
         ax = fig.add_subplot(2, 1, k + 1)
         for i, group in enumerate(points.values()):
             ys = [float(r[m]) for r in group]
-            ax.bar(i, sum(ys) / len(ys), color="#9ab", width=0.6)
-            ax.plot([i] * len(ys), ys, "o", color="#234", ms=4)
+            ax.bar(i, sum(ys) / len(ys), color=SWEEP_MEAN, width=0.6)
+            ax.plot([i] * len(ys), ys, "o", color=SWEEP_SEED, ms=4)
         ax.set_ylabel(title)
         ax.set_xticks(range(len(points)))
         ax.set_xticklabels(list(points) if k == 1 else [], rotation=20, ha="right", fontsize=8)
         if m == "min_barrier":
-            ax.axhline(0.0, color="#c33", lw=0.8)
+            ax.axhline(0.0, color=SWEEP_ZERO, lw=0.8)
     fig.tight_layout()
     return save_figure(fig, path)
 
