@@ -79,6 +79,7 @@ def assert_close_vec(got, want, rtol=1e-5, atol=1e-9):
 # --------------------------------------------------------------------------- imports
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("module", ["safety.barrier", "safety.shield"])
 def test_safety_modules_import_first(module):
     """safety.barrier uses visform_env's maths and visform_env's env uses safety.barrier: either
@@ -348,6 +349,7 @@ def h_next(r, w, u, dt, intr, k):
     return h_ref(predict_relative(r, w, np.asarray(u, float), dt), intr, k)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     rm=st.floats(-0.95, 0.95),
@@ -427,6 +429,7 @@ def test_discrete_row_holds_exactly_at_the_linearisation_point():
         assert (float(A @ u0) >= float(b)) == (h_pred >= target) or abs(h_pred - target) < 1e-12
 
 
+@pytest.mark.slow
 def test_displacement_bound_tightening():
     """``e2`` in the row and condition terms (the shield's bound on a following leader's
     manoeuvre): with ``kappa > 0`` it is the covariance widened by ``e2 / kappa^2`` in r; with
@@ -482,6 +485,7 @@ def test_array_functions_reject_a_bad_k(k):
             call()
 
 
+@pytest.mark.slow
 def test_barrier_of_eq12_lives_in_the_env_layer():
     """The env reports the true barrier without importing the safety layer; safety.barrier
     re-exports the same functions, not copies."""

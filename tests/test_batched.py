@@ -113,12 +113,14 @@ def run_equivalence(case, seeds, *, shield=False, max_cycles=None, tol=TOL, dtyp
     return batched
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_batched_matches_single_envs_for_a_whole_episode(case):
     batched = run_equivalence(case, seeds=[3, 17, 99])
     assert batched.core.max_steps == visform_env.load_scenario(SCENARIO_OF[case]).episode.steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_batched_shield_matches_safety_shield(case):
     run_equivalence(case, seeds=[3, 5, 6, 17, 99], shield=True, max_cycles=150)

@@ -67,6 +67,7 @@ def quick(tmp_path_factory):
     return out, res, lines
 
 
+@pytest.mark.slow
 def test_bench_json_is_strict_json_with_every_section(quick):
     out, res, _ = quick
     data = _strict_json(out / "bench.json")

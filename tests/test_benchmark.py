@@ -72,6 +72,7 @@ def full(tmp_path_factory) -> Path:
 # ----------------------------------------------------------------------------- end to end
 
 
+@pytest.mark.slow
 def test_small_benchmark_writes_every_output(full):
     for name in ("results.csv", "results.md", "benchmark.json", "sweep_pixel_noise.png"):
         assert (full / name).is_file(), name
@@ -216,6 +217,7 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_table(full, tmp_pa
     )
 
 
+@pytest.mark.slow
 def test_same_seeds_same_table_also_in_parallel(full, tmp_path):
     out = tmp_path / "again"
     run_benchmark(SMALL, out, jobs=2, resume=False, progress=False, plots=False)  # spawned workers
@@ -391,6 +393,7 @@ def test_transfer_paragraph_without_learned_policies():
 # ----------------------------------------------------------------------------- CLI
 
 
+@pytest.mark.slow
 def test_cli_benchmark(tmp_path):
     from typer.testing import CliRunner
 
@@ -413,6 +416,7 @@ def test_cli_benchmark(tmp_path):
     assert bad.exit_code == 2 and "unknown policy 'bogus'" in bad.output
 
 
+@pytest.mark.slow
 def test_cli_list_options_also_repeat(tmp_path):
     """``--policies a --policies b`` is the same as ``--policies a b``."""
     from typer.testing import CliRunner
@@ -496,6 +500,7 @@ def test_a_second_run_on_a_busy_out_folder_fails_clearly(tmp_path, monkeypatch):
     assert not (out / "cells").exists()
 
 
+@pytest.mark.slow
 def test_the_lock_is_released_by_a_killed_holder(tmp_path, full):
     """A stale lock file (its holder SIGKILLed) does not block the next run."""
     out = tmp_path / "stale"
@@ -595,6 +600,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"  # a zombie has ended; only its reaping is pending
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 def test_sigkilled_benchmark_leaves_no_worker_processes(tmp_path):
     out = tmp_path / "killed"

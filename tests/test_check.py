@@ -27,6 +27,7 @@ SCENARIOS = Path(visform.__file__).resolve().parents[1] / "visform_env" / "scena
 BROKEN = '[formation]\nshape = "triangle"\n\n[leader]\nspeed = "fast"\n'
 
 
+@pytest.mark.slow
 def test_a_bundled_scenario_passes_every_check():
     report = check_scenario("paper_single", seeds=(0, 1), api_cycles=30)
     assert [r.name for r in report.results] == CHECKS

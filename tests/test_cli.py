@@ -108,6 +108,7 @@ def test_nominal_without_shield_differs(tmp_path):
     assert m["shield"] is False and m["policy"] == "nominal" and m["shield_interventions"] == 0
 
 
+@pytest.mark.slow
 def test_set_changes_the_run(tmp_path):
     base, slow = tmp_path / "base", tmp_path / "slow"
     assert invoke("run", "--out", str(base), *SHORT).exit_code == 0
@@ -174,6 +175,7 @@ def test_render_writes_a_gif(tmp_path):
     assert f"wrote {out}" in res.stdout
 
 
+@pytest.mark.slow
 def test_render_covers_the_whole_episode_by_default(tmp_path):
     out = tmp_path / "whole.gif"
     res = invoke("render", "--scenario", "paper_single", "--out", str(out), "--every", "40")

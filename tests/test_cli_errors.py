@@ -185,6 +185,7 @@ def _saved_run(folder: Path) -> Path:
     return folder
 
 
+@pytest.mark.training
 @pytest.mark.parametrize(
     ("args", "named"),
     [
@@ -205,6 +206,7 @@ def test_resume_refuses_options_that_contradict_the_saved_run(tmp_path, args, na
     _one_error_line(res, "contradict", named)
 
 
+@pytest.mark.training
 def test_resume_accepts_options_that_agree(tmp_path, monkeypatch):
     import train.ppo
 

@@ -284,6 +284,7 @@ def test_stress_quick_reports_no_violation(tmp_path):
     assert "visform stress --quick" in md and "**0**" in md
 
 
+@pytest.mark.slow
 def test_every_variant_of_the_full_grid_starts():
     """Each variant of ``visform stress`` builds within its contract and resets (its followers
     see their leaders at the start), so the full grid runs to the end."""
@@ -302,6 +303,7 @@ def test_every_variant_of_the_full_grid_starts():
         core.reset(core.new_state(2), [np.random.default_rng(0), np.random.default_rng(1)])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["exact", "clarabel"])
 def test_the_lazy_bearing_is_the_per_step_update(solver):
     """What ``contract_state()`` reports as each leader's bearing is the per-step recurrence

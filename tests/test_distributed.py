@@ -174,6 +174,7 @@ def test_grid_values_with_brackets_and_scenario_fields():
 # ----------------------------------------------------------------------------- benchmark
 
 
+@pytest.mark.ray
 def test_ray_backend_gives_the_local_results(session, local_run, tmp_path):
     out = tmp_path / "ray"
     rows = run_bench(SPEC, out, 2, False, progress=False, plots=False, backend="ray")
@@ -198,6 +199,7 @@ def test_ray_backend_gives_the_local_results(session, local_run, tmp_path):
     assert _deterministic(rows2) == _deterministic(rows)
 
 
+@pytest.mark.ray
 def test_a_worker_dying_mid_cell_is_retried_never_duplicated(session, local_run, tmp_path,
                                                              monkeypatch):  # fmt: skip
     markers = tmp_path / "markers"
@@ -225,6 +227,7 @@ def test_a_worker_dying_mid_cell_is_retried_never_duplicated(session, local_run,
     assert _deterministic(mine) == _deterministic(local)
 
 
+@pytest.mark.ray
 def test_a_worker_dying_every_time_is_a_clear_error(session, tmp_path):
     def always_die(item):
         os._exit(1)
@@ -235,6 +238,7 @@ def test_a_worker_dying_every_time_is_a_clear_error(session, tmp_path):
     assert seen == []
 
 
+@pytest.mark.ray
 def test_a_failing_cell_raises_its_own_error(session):
     def bad(item):
         raise KeyError(f"cell {item}")
@@ -246,6 +250,7 @@ def test_a_failing_cell_raises_its_own_error(session):
 # ----------------------------------------------------------------------------- sweep
 
 
+@pytest.mark.ray
 def test_sweep_on_ray_with_resume(session, tmp_path):
     spec = SweepSpec(("learning_rate=1e-3,3e-4",), seeds=(0,), base=TINY)
     out = tmp_path / "sweep"
@@ -285,6 +290,7 @@ def test_sweep_on_ray_with_resume(session, tmp_path):
 # ----------------------------------------------------------------------------- two nodes
 
 
+@pytest.mark.ray
 def test_cells_spread_over_two_nodes(tmp_path):
     from ray.cluster_utils import Cluster
 

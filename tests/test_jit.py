@@ -29,6 +29,7 @@ def _python(code: str, **env: str) -> subprocess.CompletedProcess:
                           text=True, env=environ, timeout=600, cwd=ROOT)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_fresh_process_runs_kernels_on_tbb_threads():
     from importlib.metadata import PackageNotFoundError, distribution
 
@@ -44,12 +45,14 @@ def test_a_fresh_process_runs_kernels_on_tbb_threads():
     assert Path(lib).name.startswith("libtbb")
 
 
+@pytest.mark.slow
 def test_a_fresh_process_never_picks_openmp():
     r = _python(STEP + "import numba\nprint(numba.threading_layer())\n")
     assert r.returncode == 0, r.stderr
     assert r.stdout.split()[-1] in ("tbb", "workqueue")
 
 
+@pytest.mark.slow
 def test_two_threads_may_step_batched_envs_at_once():
     """Under workqueue this aborts the process ("Nested parallel kernel launch detected");
     the default layer must not."""
@@ -100,6 +103,7 @@ def test_one_chunk_runs_the_serial_twin_with_the_parallel_numbers():
     assert calls == [1]  # only the one-chunk call ran the serial twin
 
 
+@pytest.mark.slow
 def test_a_cold_cache_announces_the_compile_once_on_stderr(tmp_path):
     code = """
         import numpy as np
@@ -115,6 +119,7 @@ def test_a_cold_cache_announces_the_compile_once_on_stderr(tmp_path):
     assert warm.returncode == 0 and "compiling kernels" not in warm.stderr, warm.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("collision", [False, True])
 def test_the_shield_gives_the_same_bits_in_one_chunk_as_split_over_threads(collision):
     """The tracker (``chunked(span=...)``: one chunk runs its span over every follower) and

@@ -142,6 +142,7 @@ def test_callback_moves_lambda_with_the_episode_cost(triangle, cost, limit, dire
     assert env.lam == before
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("method", ["penalty", "lagrangian"])
 def test_methods_train_and_report_cost(tmp_path, method):
     cfg = TrainConfig(

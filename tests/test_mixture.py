@@ -59,6 +59,7 @@ def test_bad_groups_is_refused(dist):
         MixtureVecEnv(dist, 0, 1)
 
 
+@pytest.mark.training
 def test_training_on_a_distribution(tmp_path):
     cfg = TrainConfig(
         scenario=BUNDLED, sets=("episode.max_cycles=16",), timesteps=600, copies=1, n_steps=16,

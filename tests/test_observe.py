@@ -167,6 +167,7 @@ def velocity_run(tmp_path_factory):
     return out
 
 
+@pytest.mark.training
 def test_a_loaded_velocity_run_reapplies_the_option(velocity_run, triangle):
     from train.policy import LearnedPolicy, load_learned_policy, model_shapes
 
@@ -183,6 +184,7 @@ def test_a_loaded_velocity_run_reapplies_the_option(velocity_run, triangle):
     assert rec.length[0] == triangle.episode.steps
 
 
+@pytest.mark.training
 def test_a_model_whose_run_does_not_say_velocity_is_refused_naming_both_shapes(
     velocity_run, tmp_path
 ):
@@ -196,6 +198,7 @@ def test_a_model_whose_run_does_not_say_velocity_is_refused_naming_both_shapes(
         load_model(bare / "model.zip")
 
 
+@pytest.mark.training
 def test_benchmark_accepts_a_velocity_model(velocity_run):
     from train.benchmark import BenchmarkSpec
     from train.benchmark.plan import plan_benchmark

@@ -124,6 +124,7 @@ def runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("name", ["shield", "plain"])
 def test_a_run_writes_every_file(runs, name):
     cfg, folder, model, summary = runs[name]
@@ -151,6 +152,7 @@ def test_a_run_writes_every_file(runs, name):
     assert all(len(line.split(",")) == len(lines[0].split(",")) for line in lines)
 
 
+@pytest.mark.training
 def test_shield_in_the_loop_means_no_training_violations(runs):
     _, _, _, summary = runs["shield"]
     assert summary["train_violations"] == 0
@@ -159,12 +161,14 @@ def test_shield_in_the_loop_means_no_training_violations(runs):
     assert summary["final_eval"]["intervention_rate"] > 0.0  # the shield did work
 
 
+@pytest.mark.training
 def test_without_shield_nothing_is_filtered(runs):
     _, folder, _, summary = runs["plain"]
     assert summary["final_eval"]["intervention_rate"] == 0.0
     assert json.loads((folder / "config.json").read_text())["train"]["shield"] is False
 
 
+@pytest.mark.training
 def test_saved_model_and_stats_are_the_trained_ones(runs):
     cfg, folder, model, _ = runs["shield"]
     loaded, obs_rms, clip_obs, train_config = load_model(folder / "model.zip")
@@ -178,6 +182,7 @@ def test_saved_model_and_stats_are_the_trained_ones(runs):
     assert load_model(folder)[0].observation_space.shape == (OBS_DIM,)
 
 
+@pytest.mark.training
 def test_learned_policy_normalises_with_the_training_statistics(runs):
     _, folder, model, _ = runs["shield"]
     with (folder / "vecnormalize.pkl").open("rb") as fh:
@@ -264,6 +269,7 @@ def resumed(tmp_path_factory):
     return res
 
 
+@pytest.mark.training
 def test_ctrl_c_keeps_a_checkpoint_and_says_how_to_resume(resumed):
     msg = resumed["interrupt_message"]
     folder = resumed["interrupted_folder"]
@@ -273,6 +279,7 @@ def test_ctrl_c_keeps_a_checkpoint_and_says_how_to_resume(resumed):
     assert "summary.json" not in resumed["interrupted_files"]
 
 
+@pytest.mark.training
 def test_resume_continues_from_the_checkpoint(resumed):
     res = resumed["cli"]
     assert res.exit_code == 0, res.output
@@ -286,12 +293,14 @@ def test_resume_continues_from_the_checkpoint(resumed):
     assert steps[-1] == N
 
 
+@pytest.mark.training
 def test_resume_after_ctrl_c_equals_the_uninterrupted_run(resumed):
     assert resumed["resumed"] is not None
     diff = _max_diff(_params(resumed["whole"]), _params(resumed["resumed"]))
     assert max(diff.values()) <= 1e-6, diff
 
 
+@pytest.mark.training
 def test_half_then_resume_equals_the_whole_run(resumed):
     """Constant learning rate: a linear schedule runs to zero at the configured total, so a
     run configured for N/2 and extended to N follows another schedule by design."""
@@ -308,6 +317,7 @@ def finished(tmp_path_factory):
     return model, ppo.load_checkpoint(folder / CHECKPOINT), cfg
 
 
+@pytest.mark.training
 def test_checkpoint_restores_the_last_observation(finished):
     model, loaded, _ = finished
     assert loaded._last_obs is not None
@@ -315,12 +325,14 @@ def test_checkpoint_restores_the_last_observation(finished):
     np.testing.assert_array_equal(loaded._last_episode_starts, model._last_episode_starts)
 
 
+@pytest.mark.training
 def test_checkpoint_restores_the_reward_normalisation_state(finished):
     model, loaded, _ = finished
     assert np.any(model.get_env().returns != 0)  # mid-episode (512 steps, 40-step episodes)
     np.testing.assert_array_equal(loaded.get_env().returns, model.get_env().returns)
 
 
+@pytest.mark.training
 def test_checkpoint_restores_parameters_env_counters_and_stats(finished):
     model, loaded, _ = finished
     assert loaded.num_timesteps == model.num_timesteps
@@ -332,6 +344,7 @@ def test_checkpoint_restores_parameters_env_counters_and_stats(finished):
     np.testing.assert_array_equal(a.venv.env.state.poses, b.venv.env.state.poses)
 
 
+@pytest.mark.training
 def test_resume_of_a_run_with_an_infinite_field(tmp_path):
     cfg = tiny(sets=SHORT, timesteps=ROLLOUT, eval_every=0, checkpoint_every=ROLLOUT)
     train(cfg, tmp_path / "run", progress_bar=False)
@@ -345,6 +358,7 @@ def test_resume_of_a_run_with_an_infinite_field(tmp_path):
 # ----------------------------------------------------------------------------- refusals
 
 
+@pytest.mark.training
 @pytest.mark.parametrize(
     "change, field",
     [
@@ -363,6 +377,7 @@ def test_resume_refuses_another_configuration(runs, change, field):
     assert (folder / "config.json").read_text() == before  # refused before touching anything
 
 
+@pytest.mark.training
 def test_resume_names_only_the_differing_fields(runs):
     cfg, folder, _, _ = runs["shield"]
     with pytest.raises(ValueError) as exc:
@@ -371,6 +386,7 @@ def test_resume_names_only_the_differing_fields(runs):
     assert differences == ["train.seed: was 0, now 3"]
 
 
+@pytest.mark.training
 def test_resume_refuses_a_folder_that_is_not_a_run(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no config.json"):
@@ -382,6 +398,7 @@ def test_resume_refuses_a_folder_that_is_not_a_run(tmp_path):
     assert "no config.json" in res.stderr and "Traceback" not in res.output
 
 
+@pytest.mark.training
 def test_resume_refuses_a_run_without_a_complete_checkpoint(runs, tmp_path):
     _, folder, _, _ = runs["shield"]
     (tmp_path / "run").mkdir()
@@ -390,6 +407,7 @@ def test_resume_refuses_a_run_without_a_complete_checkpoint(runs, tmp_path):
         train(runs["shield"][0], tmp_path / "run", resume=True, progress_bar=False)
 
 
+@pytest.mark.training
 def test_a_new_run_refuses_a_folder_with_a_run(runs):
     cfg, folder, _, _ = runs["shield"]
     before = (folder / "summary.json").read_text()
@@ -398,6 +416,7 @@ def test_a_new_run_refuses_a_folder_with_a_run(runs):
     assert (folder / "summary.json").read_text() == before
 
 
+@pytest.mark.training
 def test_ctrl_c_without_checkpoints_is_still_a_keyboard_interrupt(tmp_path, monkeypatch):
     def learn(*args, **kwargs):
         raise KeyboardInterrupt
@@ -407,6 +426,7 @@ def test_ctrl_c_without_checkpoints_is_still_a_keyboard_interrupt(tmp_path, monk
         train(tiny(checkpoint_every=0), tmp_path / "run", progress_bar=False)
 
 
+@pytest.mark.training
 def test_ctrl_c_in_the_cli_exits_130_with_the_resume_hint(tmp_path, monkeypatch):
     save = ppo.save_checkpoint
 
@@ -474,6 +494,7 @@ def _record(tmp_path, monkeypatch, **kw) -> list[dict]:
     return rec.rollouts
 
 
+@pytest.mark.training
 def test_buffer_holds_the_applied_action_and_its_log_prob(tmp_path, monkeypatch):
     for r in _record(tmp_path, monkeypatch, shield=True, learn_from="applied"):
         np.testing.assert_array_equal(r["actions"], r["applied"].reshape(r["actions"].shape))
@@ -482,6 +503,7 @@ def test_buffer_holds_the_applied_action_and_its_log_prob(tmp_path, monkeypatch)
         assert corrected.any(), "the shield should correct some random proposals"
 
 
+@pytest.mark.training
 def test_learn_from_proposed_keeps_the_sampled_action(tmp_path, monkeypatch):
     for r in _record(tmp_path, monkeypatch, shield=True, learn_from="proposed"):
         np.testing.assert_array_equal(r["actions"], r["step_actions"].reshape(r["actions"].shape))
@@ -490,6 +512,7 @@ def test_learn_from_proposed_keeps_the_sampled_action(tmp_path, monkeypatch):
         assert np.abs(flat - r["applied"].reshape(-1, 2)).max() > 1e-3
 
 
+@pytest.mark.training
 def test_without_shield_the_buffer_is_untouched(tmp_path, monkeypatch):
     for r in _record(tmp_path, monkeypatch, shield=False, learn_from="applied"):
         np.testing.assert_array_equal(r["actions"], r["step_actions"].reshape(r["actions"].shape))
@@ -567,6 +590,7 @@ def test_train_config_from_refuses_unknown_hp_names():
         train_config_from(None, hp=["n_steps"])
 
 
+@pytest.mark.training
 def test_train_config_round_trips_through_config_json(runs):
     cfg, folder, _, _ = runs["shield"]
     assert train_config_from(folder / "config.json") == cfg
@@ -595,6 +619,7 @@ def cli_run(tmp_path_factory):
     return out, res
 
 
+@pytest.mark.training
 def test_cli_train(cli_run):
     out, res = cli_run
     assert res.exit_code == 0, res.output
@@ -607,6 +632,7 @@ def test_cli_train(cli_run):
     assert json.loads((out / "summary.json").read_text())["train_violations"] == 0
 
 
+@pytest.mark.training
 def test_cli_train_refuses_unknown_hp(tmp_path):
     res = invoke("train", "--hp", "nsteps=64", "--no-progress", "--out", tmp_path / "x")
     assert res.exit_code == 2
@@ -614,6 +640,7 @@ def test_cli_train_refuses_unknown_hp(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.training
 def test_cli_evaluate_writes_aggregate_metrics(cli_run, tmp_path):
     out, _ = cli_run
     res = invoke("evaluate", "--policy", out / "model.zip", "--shield", "--scenario",
@@ -631,6 +658,7 @@ def test_cli_evaluate_writes_aggregate_metrics(cli_run, tmp_path):
     assert m["aggregate"]["violation_fraction"]["mean"] == 0.0
 
 
+@pytest.mark.training
 def test_cli_run_with_a_learned_policy(cli_run, tmp_path):
     out, _ = cli_run
     res = invoke("run", "--policy", out / "model.zip", "--shield", "--set",
@@ -696,6 +724,7 @@ BAD = {
 }
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("kind", list(BAD))
 def test_bad_model_files_raise_model_error(kind, tmp_path, cli_run):
     path = _bad_model(kind, tmp_path, cli_run[0] / "model.zip")
@@ -706,6 +735,7 @@ def test_bad_model_files_raise_model_error(kind, tmp_path, cli_run):
         load_learned_policy(path)
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("kind", ["missing", "random_bytes", "zip_not_sb3", "pendulum_obs"])
 @pytest.mark.parametrize("command", ["run", "evaluate"])
 def test_bad_model_through_the_cli_is_a_message_not_a_traceback(kind, command, tmp_path,
@@ -719,6 +749,7 @@ def test_bad_model_through_the_cli_is_a_message_not_a_traceback(kind, command, t
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+@pytest.mark.training
 def test_a_model_without_its_statistics_warns(tmp_path, cli_run):
     from train.policy import MissingStatsWarning
     from visform_env.io import write_manifest

@@ -13,6 +13,7 @@ from train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
 
 
+@pytest.mark.training
 def test_the_bar_counts_every_environment_step(capsys):
     venv = FormationVecEnv(load_scenario("paper_single"), 4, seed=0)
     model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, n_epochs=1, device="cpu", seed=0)

@@ -209,6 +209,7 @@ def _eval_steps(folder: Path) -> list[int]:
     return [int(line.split(",")[0]) for line in path.read_text().splitlines()[1:]]
 
 
+@pytest.mark.training
 def test_a_kill_at_every_file_boundary_resumes_from_the_newest_complete_checkpoint(reference):
     snaps, states = reference["snapshots"], reference["states"]
     labels = [label for label, _ in snaps]
@@ -241,6 +242,7 @@ DAMAGES = [(n, d) for d in ("truncate", "remove", "stale") for n in CKPT_NAMES
            if (n, d) != ("eval.csv", "stale")]  # fmt: skip
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("name, damage", DAMAGES)
 def test_a_damaged_checkpoint_file_is_refused_by_name_and_the_previous_one_used(
     reference, tmp_path, name, damage
@@ -272,6 +274,7 @@ def _resume_to_the_end(src: Path, dest: Path) -> tuple:
         return train(tiny(), dest, resume=True, progress_bar=False)
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("at", ["before rename checkpoint", "during write model.zip",
                                 "after the manifest"])  # fmt: skip
 def test_after_a_kill_and_resume_the_run_equals_the_uninterrupted_one(reference, tmp_path, at):
@@ -292,6 +295,7 @@ def test_after_a_kill_and_resume_the_run_equals_the_uninterrupted_one(reference,
     assert on_disk["num_timesteps"] == N and on_disk["final_eval"] == want["final_eval"]
 
 
+@pytest.mark.training
 def test_a_kill_at_every_file_boundary_of_the_run_end_is_finished_by_resume(reference, tmp_path):
     """Killed after the final checkpoint, while the policy files, their manifest, the last
     evaluation, the summary and the curve are written: resume writes what is missing, and
@@ -320,6 +324,7 @@ def test_a_kill_at_every_file_boundary_of_the_run_end_is_finished_by_resume(refe
             assert torch.equal(v, loaded.policy.state_dict()[k]), (label, k)
 
 
+@pytest.mark.training
 def test_resuming_a_finished_run_changes_nothing(reference, tmp_path):
     folder = tmp_path / "run"
     shutil.copytree(reference["folder"], folder)
@@ -330,6 +335,7 @@ def test_resuming_a_finished_run_changes_nothing(reference, tmp_path):
     assert int(model.num_timesteps) == N
 
 
+@pytest.mark.training
 def test_a_run_killed_before_its_first_checkpoint_is_restartable(reference, tmp_path):
     folder = tmp_path / "run"
     folder.mkdir()
@@ -341,6 +347,7 @@ def test_a_run_killed_before_its_first_checkpoint_is_restartable(reference, tmp_
     assert summary["final_eval"] == reference["summary"]["final_eval"]
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("name", ["model.zip", "vecnormalize.pkl", "config.json"])
 def test_truncated_run_files_give_one_error_naming_the_file(reference, tmp_path, name):
     folder = tmp_path / "run"
@@ -396,6 +403,7 @@ def _hostile_folder(reference, tmp_path: Path, where: str) -> tuple[Path, Path]:
     return folder, marker
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("where", ["vecnormalize.pkl", "model.zip"])
 def test_a_pickle_payload_in_an_untrusted_model_is_not_run(reference, tmp_path, where):
     from typer.testing import CliRunner
@@ -427,6 +435,7 @@ def test_a_pickle_payload_in_an_untrusted_model_is_not_run(reference, tmp_path, 
     assert marker.read_text() == "ran"
 
 
+@pytest.mark.training
 def test_resume_refuses_a_checkpoint_signed_elsewhere_before_unpickling(reference, tmp_path):
     folder, marker = tmp_path / "run", tmp_path / "marker"
     shutil.copytree(reference["folder"], folder)
@@ -449,6 +458,7 @@ def _foreign_key(monkeypatch, tmp_path):
     monkeypatch.setenv("VISFORM_KEY_FILE", str(tmp_path / "other.key"))
 
 
+@pytest.mark.training
 def test_a_model_from_elsewhere_runs_with_the_flag_and_a_warning(reference, tmp_path,
                                                                   monkeypatch):  # fmt: skip
     from typer.testing import CliRunner
@@ -471,6 +481,7 @@ def test_a_model_from_elsewhere_runs_with_the_flag_and_a_warning(reference, tmp_
     assert (tmp_path / "b" / "metrics.json").is_file()
 
 
+@pytest.mark.training
 def test_resume_of_a_copied_run_needs_the_flag(reference, tmp_path, monkeypatch):
     folder = tmp_path / "run"
     shutil.copytree(reference["snapshots"][-1][1], folder)  # killed after the checkpoint at K

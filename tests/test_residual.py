@@ -107,6 +107,7 @@ def test_step_before_reset_is_refused(triangle):
         res.step(np.zeros((2, 2)))
 
 
+@pytest.mark.training
 def test_a_residual_run_is_loaded_as_residual(tmp_path):
     from train.policy import load_learned_policy
 

@@ -74,6 +74,8 @@ def test_same_rollout_under_any_pythonhashseed():
 
 # RLlib registers its env wrapper with gymnasium on every build; a build earlier in this process
 # (the README's snippet) makes this one warn about re-registering it
+@pytest.mark.ray
+@pytest.mark.training
 @pytest.mark.filterwarnings("ignore:.*Overriding environment rllib-multi-agent-env-v0")
 def test_two_iterations_of_rllib_ppo_with_the_safety_metrics():
     import ray

@@ -244,6 +244,7 @@ def test_a_seed_applies_once(triangle):
 # ----------------------------------------------------------------------------- SB3 API
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("normalize", [False, True], ids=["raw", "vecnormalize"])
 def test_sb3_ppo_learns_on_it(single, normalize):
     venv = FormationVecEnv(single, 2, shield=True, seed=0)
@@ -253,6 +254,7 @@ def test_sb3_ppo_learns_on_it(single, normalize):
     assert model.num_timesteps == 64
 
 
+@pytest.mark.training
 def test_sb3_ppo_learns_on_the_per_env_path(single):
     venv = PettingZooVecEnv(single, 2, shield=True, seed=0)
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=32, n_epochs=1, device="cpu", seed=0)
