@@ -287,6 +287,7 @@ def assert_agrees_with_clarabel(u0, A, b, lb, ub, decided=0.97, may_fail=2, tag=
     assert np.all(slack_err <= row_scale[same] * dist[same, None] + 1e-12)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), m=st.sampled_from([0, 1, 2]))
 def test_exact_agrees_with_clarabel(seed, m):
@@ -340,6 +341,7 @@ def single_instance(draw):
     return u0, A, b, lo, lo + width
 
 
+@pytest.mark.slow
 @settings(max_examples=400 * FUZZ_SCALE, deadline=None, database=None)
 @given(single_instance())
 def test_exact_single_instances_kkt(instance):

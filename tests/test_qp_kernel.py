@@ -109,6 +109,7 @@ def assert_optimal(res, u0, A, b, lb, ub, tag=()):
 # ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), m=st.integers(0, 16))
 def test_many_rows_agree_with_clarabel(seed, m):
@@ -126,6 +127,7 @@ def test_many_rows_satisfy_kkt(seed, m):
     assert_optimal(solve_cbf_qp(u0, A, b, lb, ub), u0, A, b, lb, ub, tag=(seed, m))
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), m=st.integers(3, 7))
 def test_many_rows_match_the_enumeration(seed, m):
@@ -153,6 +155,7 @@ def test_many_rows_match_the_enumeration(seed, m):
         assert kkt <= 1e-9 * scale[i], (seed, m, i, err[i], kkt)
 
 
+@pytest.mark.slow
 def test_wide_seeded_grid():
     """Every answer certified optimal on its own on a grid of seeds and row counts not tuned
     on, including the Newton slack QP's rare long runs (its answers are checked by KKT)."""

@@ -38,6 +38,7 @@ def test_the_readme_has_python_blocks():
     assert len(blocks()) >= 8
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::UserWarning:torchrl")
 @pytest.mark.filterwarnings("ignore::DeprecationWarning:torchrl")
 @pytest.mark.parametrize("code", blocks())

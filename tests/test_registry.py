@@ -56,6 +56,7 @@ def test_scripted_names_parse_as_in_baselines():
     assert type(factory(visform_env.parallel_env("paper_single"))) is NominalController
 
 
+@pytest.mark.slow
 def test_bundled_model_names():
     assert set(SHIPPED_MODELS) <= set(policy_names())
     choice = parse_policy("ppo_single+shield")
@@ -80,6 +81,7 @@ def test_model_path_label_and_bad_files(tmp_path):
         resolve_policy(str(junk))
 
 
+@pytest.mark.slow
 def test_scripted_grammar_does_not_import_train():
     code = (
         "import sys, baselines.registry, baselines.reproduce; "
@@ -89,6 +91,7 @@ def test_scripted_grammar_does_not_import_train():
     assert out.stdout.strip() == "[]"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "shielded"), [("ppo_single", False), ("ppo_single+shield", True)])
 def test_cli_evaluate_a_bundled_model(tmp_path, name, shielded):
     from typer.testing import CliRunner

@@ -666,6 +666,7 @@ def _cached_call(tmp_path: Path) -> subprocess.CompletedProcess:
                           env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_damaged_compile_cache_entry_is_removed_and_recompiled(tmp_path):
     """Each damage in turn on a real cache entry of a function compiled by ``visform_env.jit``;
     each later process runs, says once what it removed, and leaves a good entry behind."""

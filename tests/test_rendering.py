@@ -53,6 +53,7 @@ def triangle_frames() -> list[np.ndarray]:
         env.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["paper_single", "paper_triangle"])
 def test_rgb_array_frames(scenario, triangle_frames):
     if scenario == "paper_triangle":
@@ -168,6 +169,7 @@ def test_rgb_array_leaves_pyplot_alone():
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=60)
 
 
+@pytest.mark.slow
 def test_save_gif_round_trip(tmp_path, triangle_frames):
     path = save_gif(triangle_frames, tmp_path / "episode.gif", fps=10)
     assert path == tmp_path / "episode.gif"
@@ -183,6 +185,7 @@ def test_save_gif_round_trip(tmp_path, triangle_frames):
     assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # not the temp file's private mode
 
 
+@pytest.mark.slow
 def test_save_gif_is_atomic(tmp_path, monkeypatch, triangle_frames):
     path = tmp_path / "episode.gif"
     path.write_bytes(b"previous")

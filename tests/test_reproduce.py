@@ -51,6 +51,7 @@ def _strict(text: str):
     return json.loads(text, parse_constant=reject)
 
 
+@pytest.mark.slow
 def test_reproduce_writes_figures_and_a_truthful_report(tmp_path):
     out = tmp_path / "repro"
     res = CliRunner().invoke(app, ["reproduce", "--out", str(out)])
@@ -116,6 +117,7 @@ def test_reproduce_writes_figures_and_a_truthful_report(tmp_path):
         assert (out / name).is_file(), name
 
 
+@pytest.mark.slow
 def test_reproduce_twice_gives_the_same_bytes(tmp_path):
     """Rerunning the README's main command leaves a checkout clean: every file but the
     untracked wall-time file is byte-identical between two runs, figures included."""

@@ -25,6 +25,7 @@ from train.rllib_env import (  # noqa: E402
 TRIANGLE = {"scenario": "paper_triangle", "sets": ["episode.duration=2"]}
 
 
+@pytest.mark.slow
 def test_env_creator_builds_the_shield_and_a_fixed_agent_order():
     env = env_creator(TRIANGLE)
     assert isinstance(env.env, SafetyShield)
@@ -49,6 +50,7 @@ def test_env_creator_builds_the_shield_and_a_fixed_agent_order():
         env_creator({"scenrio": "paper_triangle"})
 
 
+@pytest.mark.slow
 def test_same_rollout_under_any_pythonhashseed():
     code = (
         "import numpy as np\n"
