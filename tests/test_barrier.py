@@ -376,6 +376,7 @@ def test_discrete_row_is_linearised_prediction(rm, rn, w, u0, dt, target, k, cam
     assert float(b) == pytest.approx(float(A @ u0) - (h_pred - target), rel=1e-12, abs=1e-12)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     rm=st.floats(-0.9, 0.9),

@@ -81,6 +81,7 @@ def test_bench_json_is_strict_json_with_every_section(quick):
     assert data["training"]["batched"]["steps"] >= BenchSpec.make(True).ppo_steps
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("section", ["qp", "env", "training"])
 def test_bench_figures_are_positive_and_finite(quick, section):
     _, res, _ = quick

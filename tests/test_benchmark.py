@@ -123,6 +123,7 @@ def test_small_benchmark_writes_every_output(full):
     assert "µs/step" in md and "excluded" in md  # the wall-time caveat
 
 
+@pytest.mark.slow
 def test_cell_intervals_are_the_t_intervals_of_the_episodes(full):
     rows = {(r["policy"], r["sweep"], r["value"]): r for r in read_results(full / "results.csv")}
     for path in (full / "cells").glob("*.json"):
@@ -229,6 +230,7 @@ def test_same_seeds_same_table_also_in_parallel(full, tmp_path):
 # ----------------------------------------------------------------------------- bad input
 
 
+@pytest.mark.slow
 def test_unknown_policy_lists_the_valid_ones(tmp_path):
     spec = BenchmarkSpec(scenarios=("paper_single",), policies=("nominal", "bogus"), sweeps=())
     with pytest.raises(BenchmarkError, match=r"unknown policy 'bogus'.*nominal, cbf"):

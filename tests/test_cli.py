@@ -56,6 +56,7 @@ def test_scenarios_lists_every_bundled_scenario():
     assert "paper_single" in names and "paper_triangle" in names
 
 
+@pytest.mark.slow
 def test_run_writes_metrics_timeseries_and_plots(cbf_run):
     out, res = cbf_run
     for name in RUN_FILES:
@@ -81,6 +82,7 @@ def test_run_writes_metrics_timeseries_and_plots(cbf_run):
     assert lines[0].startswith("t,R1_x,R1_y,R1_theta,R2_x")
 
 
+@pytest.mark.slow
 def test_nominal_with_shield_equals_cbf(cbf_run, tmp_path):
     cbf_out, _ = cbf_run
     res = invoke(
@@ -101,6 +103,7 @@ def test_nominal_with_shield_equals_cbf(cbf_run, tmp_path):
     assert (cbf_out / "timeseries.csv").read_bytes() == (tmp_path / "timeseries.csv").read_bytes()
 
 
+@pytest.mark.slow
 def test_nominal_without_shield_differs(tmp_path):
     res = invoke("run", "--policy", "nominal", "--out", str(tmp_path), *SHORT)
     assert res.exit_code == 0, res.output
@@ -163,6 +166,7 @@ def test_unknown_policy_lists_valid_names(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_render_writes_a_gif(tmp_path):
     out = tmp_path / "x.gif"
     res = invoke("render", "--scenario", "paper_single", "--out", str(out), "--steps", "10")

@@ -165,6 +165,7 @@ def test_every_long_command_has_progress_flags(command):
     assert opt.opts == ["--progress"] and opt.secondary_opts == ["--no-progress"]
 
 
+@pytest.mark.slow
 def test_no_progress_prints_no_bar(tmp_path):
     res = invoke("run", "--out", tmp_path, "--no-progress", *SHORT)
     assert res.exit_code == 0, res.output

@@ -18,6 +18,10 @@ from visform_env.core import INITIAL_BARRIER_MIN, OBS_DIM
 from visform_env.dynamics import unicycle_step
 
 SCENARIOS = sorted(visform_env.list_scenarios())
+#: the scenarios whose seeded whole-episode checks take a second or more of CPU (ten robots, long
+#: waypoint tracks): those runs are in the slow tier, the other scenarios' in the fast one
+LONG = {"dense10", "wedge10", "diamond_waypoints", "v5"}
+TIERED = [pytest.param(n, marks=pytest.mark.slow) if n in LONG else n for n in SCENARIOS]
 RANDOM_INITIAL = [n for n in SCENARIOS if visform_env.load_scenario(n).initial.random]
 NOISE = {"pixel_std": 1.0, "dropout": 0.1}
 INFO_KEYS = {
@@ -91,7 +95,7 @@ def test_aec_api(pz_test, name):
     pz_test.api_test(visform_env.env(name, max_cycles=40), num_cycles=40)
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name", TIERED)
 def test_parallel_seed(pz_test, name):
     pz_test.parallel_seed_test(lambda: visform_env.parallel_env(name))
 
@@ -113,7 +117,7 @@ def test_parallel_api_with_noise(pz_test, name):
 # ------------------------------------------------------------------ determinism
 
 
-@pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.parametrize("name", TIERED)
 def test_full_episode_deterministic_with_noise(name):
     a = run_episode(visform_env.parallel_env(name, noise=NOISE), seed=7, action_seed=1)
     b = run_episode(visform_env.parallel_env(name, noise=NOISE), seed=7, action_seed=1)
@@ -580,3 +584,8 @@ def test_action_space_seeding_is_per_agent():
         samples.append(env.action_space("R3").sample())
     np.testing.assert_array_equal(samples[0], samples[1])
 
+
+
+def test_the_slow_tier_names_bundled_scenarios():
+    """``LONG`` names scenarios that exist: a renamed one would silently enter the fast tier."""
+    assert LONG <= set(SCENARIOS), LONG - set(SCENARIOS)

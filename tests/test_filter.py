@@ -137,6 +137,7 @@ def test_ground_truth_ablation_is_safe():
 # --------------------------------------------------------------------------- solvers, batching
 
 
+@pytest.mark.slow
 def test_clarabel_agrees_with_exact_along_an_episode():
     cfg = load_scenario("paper_single")
     env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))

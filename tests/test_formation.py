@@ -315,6 +315,7 @@ coords = st.floats(-10, 10, allow_nan=False, allow_infinity=False, allow_subnorm
 point_sets = st.lists(st.tuples(coords, coords), min_size=2, max_size=7)
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None)
 @given(point_sets)
 def test_from_points_builds_valid_formations(points):

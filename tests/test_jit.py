@@ -153,6 +153,7 @@ def test_the_shield_gives_the_same_bits_in_one_chunk_as_split_over_threads(colli
             np.testing.assert_array_equal(value, split[name], err_msg=name)
 
 
+@pytest.mark.slow
 def test_a_single_env_behind_the_shield_compiles_no_parallel_kernel(tmp_path):
     """Below ``PARALLEL_MIN`` only serial paths run, so a first run of one env compiles no
     parallel kernel; without extra rows, not the many-row QP either."""
@@ -213,6 +214,7 @@ def test_a_borrowed_array_is_the_same_memory_and_keeps_no_reference():
         not_an_array(1.0)
 
 
+@pytest.mark.slow
 def test_plain_python_mode_still_runs_the_shield():
     """``NUMBA_DISABLE_JIT=1`` (debugging) runs the kernels as Python, ``jit.borrowed``
     included: the same bits as compiled, on a few shielded steps."""

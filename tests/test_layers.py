@@ -7,6 +7,7 @@ lazy import up the layers is still a dependency up the layers; it only hides the
 from __future__ import annotations
 
 import ast
+import functools
 import re
 import sys
 from pathlib import Path
@@ -28,10 +29,17 @@ ALLOWED: tuple[tuple[str, str], ...] = (
 )
 
 
+@functools.cache
+def parse(path: Path) -> ast.Module:
+    """``path``'s syntax tree, parsed once per session: a dozen checks here walk every file,
+    and parsing them anew each time was most of this module's run time."""
+    return ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+
+
 def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
     """``(line, module)`` for every import in ``path`` of a layer above ``own``."""
     rank = LAYERS.index(own)
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    tree = parse(path)
     found = []
     for node in ast.walk(tree):  # every node: function bodies and TYPE_CHECKING blocks too
         if isinstance(node, ast.Import):
@@ -180,7 +188,7 @@ def run_time_imports(path: Path, modules: set[str], root: Path = ROOT) -> set[st
         for child in ast.iter_child_nodes(node):
             visit(child)
 
-    visit(ast.parse(path.read_text(encoding="utf-8"), filename=str(path)))
+    visit(parse(path))
     found.discard(own)
     return found
 
@@ -270,7 +278,7 @@ def private_imports(path: Path, modules: set[str]) -> list[tuple[int, str]]:
     from another module of the project. A private *module* (``from visform import _layers``)
     is its package's own file, not a name inside a module, and is not counted."""
     found = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+    for node in ast.walk(parse(path)):
         if not (isinstance(node, ast.ImportFrom) and node.module and node.level == 0):
             continue
         if node.module.split(".")[0] not in LAYERS:
@@ -367,7 +375,7 @@ def private_reads(path: Path) -> list[tuple[int, str]]:
     """``(line, "x._name")`` for each private attribute ``path`` reads or writes on something
     other than ``self`` / ``cls``: another object's or another module's member."""
     found = []
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+    for node in ast.walk(parse(path)):
         if not isinstance(node, ast.Attribute):
             continue
         name = node.attr
@@ -429,7 +437,7 @@ ALLOWED_DT_READERS = ("visform/cli.py",)
 
 def dt_reads(path: Path) -> list[int]:
     """Lines of ``path`` that read ``<something>.episode.dt`` (code, not text)."""
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    tree = parse(path)
     return [
         node.lineno
         for node in ast.walk(tree)

@@ -44,6 +44,7 @@ def test_every_method_is_a_valid_sweep_on_the_distribution():
         assert sw.grid == METHODS[m].grid
 
 
+@pytest.mark.training
 def test_tiny_run_trains_benchmarks_and_writes_the_table(done):
     out = done / "out"
     result = json.loads((out / "learned.json").read_text())
@@ -63,6 +64,7 @@ def test_tiny_run_trains_benchmarks_and_writes_the_table(done):
     assert not ppo["shield"] and [e["seed"] for e in ppo["episodes"]] == [0, 1]
 
 
+@pytest.mark.training
 def test_resume_trains_nothing_again(done):
     trials = sorted((done / "runs").glob("*/trials/*/model.zip"))
     assert len(trials) == 4

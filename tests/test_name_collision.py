@@ -45,6 +45,7 @@ def test_a_foreign_module_already_imported_is_named(monkeypatch):
     assert "pip uninstall baselines" in str(err.value)
 
 
+@pytest.mark.slow
 def test_import_visform_refuses_pypis_safety_on_the_path(tmp_path):
     """A foreign ``safety`` distribution, installed where Python finds it before ours (the same
     outcome as pip overwriting ``safety/__init__.py``): a clear ImportError naming it."""

@@ -4,6 +4,7 @@ the line of sight, and the env: an occluded leader reads as a missed detection."
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -41,6 +42,7 @@ def test_planar_limit_and_height():
     assert not occluded_point(0, 0, 0.2, 2, 0, 0.7, 3.0, 0.0, 0.2, 10.0)  # behind the leader
 
 
+@pytest.mark.slow
 def test_array_form_and_env():
     """Three robots in a row: the middle one hides the leader from the last; the env reports it
     in info["occluded"] and as a missed detection (seen flag 0), but not as out of view."""

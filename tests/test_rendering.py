@@ -159,6 +159,7 @@ def test_human_mode_updates_an_interactive_window():
     assert fake.calls == ["figure", "show", "pause", "pause", "close"]
 
 
+@pytest.mark.slow
 def test_rgb_array_leaves_pyplot_alone():
     code = (
         "import sys, visform_env\n"
@@ -221,6 +222,7 @@ def test_save_gif_rejects_bad_input(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_pettingzoo_render_test():
     with warnings.catch_warnings():
         # pettingzoo.test imports old-API classic envs, which warn on import

@@ -121,6 +121,7 @@ def test_general_steady_state_agrees_with_the_closed_form_for_one_leader(s):
     assert match[0]["max_real_eig"] < 0  # the single follower settles there, as measured
 
 
+@pytest.mark.slow
 def test_r3_settles_only_where_a_stable_steady_state_is_in_view():
     cfg = load_scenario("paper_triangle")
     half_fov = math.radians(cfg.camera.fov_deg)

@@ -67,12 +67,14 @@ def test_version_is_the_distributions():
     assert len(parts) >= 2 and parts[0].isdigit(), visform.__version__
 
 
+@pytest.mark.slow
 def test_import_visform_does_not_import_torch():
     code = "import sys, visform; print('torch' in sys.modules, 'stable_baselines3' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
 
 
+@pytest.mark.slow
 def test_python_dash_m_visform_runs_the_cli():
     out = subprocess.run(
         [sys.executable, "-m", "visform", "scenarios"], capture_output=True, text=True, check=True
