@@ -107,6 +107,7 @@ def _spread_scenario() -> str | None:
     return None
 
 
+@pytest.mark.slow
 def test_bench_measured_mpe2_when_its_spread_scenario_imports(quick):
     _, res, lines = quick
     peer = res["peers"]["mpe2"]
@@ -122,6 +123,7 @@ def test_bench_measured_mpe2_when_its_spread_scenario_imports(quick):
     assert f"mpe2 {peer['version']} {name}" in lines[-1] and "nan" not in lines[-1]
 
 
+@pytest.mark.slow
 def test_bench_measured_vmas_when_it_imports(quick):
     _, res, _ = quick
     peer = res["peers"]["vmas"]
@@ -203,6 +205,7 @@ def test_cli_bench_reports_a_peer_error_in_one_line(monkeypatch, tmp_path):
     assert "error: mpe2 9.9.0 is installed" in r.output and "Traceback" not in r.output
 
 
+@pytest.mark.slow
 def test_bench_targets_are_all_there_with_a_bool(quick):
     out, res, lines = quick
     data = _strict_json(out / "bench.json")

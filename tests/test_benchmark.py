@@ -169,6 +169,7 @@ def test_mean_ci_nan_and_small_samples():
 # ----------------------------------------------------------------------------- resume
 
 
+@pytest.mark.slow
 def test_resume_after_an_interruption_gives_the_uninterrupted_table(full, tmp_path, monkeypatch):
     out = tmp_path / "interrupted"
     calls = {"n": 0}
@@ -257,6 +258,7 @@ def test_unknown_scenario_and_sweep_and_spec_values(tmp_path):
         run_benchmark(SMALL, tmp_path / "out", jobs=0, resume=False, progress=False)
 
 
+@pytest.mark.slow
 def test_out_folder_of_a_different_configuration(full):
     before = _snapshot(full)
     other = BenchmarkSpec(**{**SMALL.__dict__, "episodes": 3})
@@ -456,6 +458,7 @@ def test_cli_list_options_also_repeat(tmp_path):
     assert meta["episodes"] == 2
 
 
+@pytest.mark.slow
 def test_copy_of_a_finished_run_resumes_without_work(full, tmp_path, monkeypatch):
     out = tmp_path / "copy"
     shutil.copytree(full, out)
@@ -465,6 +468,7 @@ def test_copy_of_a_finished_run_resumes_without_work(full, tmp_path, monkeypatch
     assert read_results(out / "results.csv") == read_results(full / "results.csv")
 
 
+@pytest.mark.slow
 def test_results_carry_the_iqm_of_each_cells_episodes(full):
     """The IQM columns are the 25%-trimmed mean of the cell's cached episodes (what rliable's
     ``aggregate_iqm`` computes), inside their bootstrap interval."""
@@ -543,6 +547,7 @@ def test_out_naming_a_file_is_refused(tmp_path):
 # ----------------------------------------------------------------------------- cell hashes
 
 
+@pytest.mark.slow
 def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch):
     out = tmp_path / "corrupt"
     shutil.copytree(full, out)

@@ -30,6 +30,7 @@ def test_every_layer_carries_the_marker():
     _layers.check_layers()  # no error on this checkout
 
 
+@pytest.mark.slow
 def test_a_foreign_module_already_imported_is_named(monkeypatch):
     fake = types.ModuleType("baselines")
     fake.__file__ = "/somewhere/site-packages/baselines/__init__.py"
