@@ -339,6 +339,7 @@ def test_model_that_does_not_fit_and_broken_files(models, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_learned_policy_cells_and_transfer_paragraph(models, tmp_path):
     """A model runs on every scenario; results.md compares it on its training scenario (from
     its config.json) with the others."""
@@ -654,6 +655,7 @@ def test_sigkilled_benchmark_leaves_no_worker_processes(tmp_path):
 # ----------------------------------------------------------------------------- seed groups
 
 
+@pytest.mark.slow
 def test_seed_group_pools_its_models_episodes(models, tmp_path):
     """A folder of run folders is one policy: each model runs its equal consecutive share of
     the seeds, and the pooled cell holds exactly the episodes each would give alone."""

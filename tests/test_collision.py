@@ -98,6 +98,7 @@ def test_reciprocal_rows_keep_the_discrete_condition(x1, y1, t1, x2, y2, t2, dat
     assert _h(nxt, 1, 2) >= (1 - GAMMA * DT) * h0 - 1e-9
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(coord, coord, angle, st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), angle,
        st.floats(0.0, 1.0), speed, turn)  # fmt: skip
@@ -185,6 +186,7 @@ def test_shields_carry_the_rows_and_keep_bodies_apart():
             assert least < 0.0  # they do collide without the rows
 
 
+@pytest.mark.slow
 def test_relaxed_steps_keep_bodies_apart_in_a_dense_shape():
     """The stress grid's ``dense10_2`` (ten robots about 1 m apart) under the shipped triangle
     PPO policy: its neighbours' QPs relax (the leaders' rows cannot all hold) while two of them

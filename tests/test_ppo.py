@@ -788,6 +788,7 @@ def _shipped(name: str) -> Path:
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper_single", "paper_triangle"])
 def test_shipped_model_loads_and_acts(name):
     path = _shipped(name)
@@ -827,6 +828,7 @@ def test_shipped_generalist_is_residual_and_serves_any_formation(scenario):
         obs, *_ = env.step(act)
 
 
+@pytest.mark.slow
 def test_shipped_model_evaluates_through_the_cli(tmp_path):
     path = _shipped("paper_single")
     res = invoke("evaluate", "--policy", path, "--shield", "--episodes", 2, "--out", tmp_path)
