@@ -77,6 +77,30 @@ velocity whose prediction spans a frame where the bound was exceeded (from the v
 frame pair, ``delay + vel_age`` frames back, to this step) flags the follower-step
 ``assumption_violated``, on the step whose guarantee it voids.
 
+The shield enforces its following leaders' bound (issue 23). The check above only reports a
+broken bound; nothing kept a follower that leads another within it (``paper_triangle``, random
+policy: R2's applied input broke it on 421 of 599 steps, up to 58.5 m/s^2, voiding R3's
+promise). So every follower that leads another follower takes its input, in its own QP, from
+the rate box around its last applied input (``filter_kernels.rate_box_point``, derived there:
+``|v - v_p| <= dv``, ``|omega - omega_p| <= dw`` with ``dt dv + (|v_p| + dv) dt^2 dw / 2``
+within what the steady turn ``d0`` leaves of ``follower_leader_accel dt^2``), intersected
+with the actuator box: linear, in the QP's box, so the exact and the qpsolvers paths and the
+single and batched shields share it (``SafetyFilter.input_box``). The box always holds the
+last input, so it never empties the QP; ``visform_env.contract`` refuses a bound below what
+holding the robots' fastest steady turn needs plus twice the leader's acceleration.
+
+Which rows give way first. The rate box is hard, as the actuator bounds are; when the QP is
+infeasible the leaders' view-keeping rows are softened first, the extra (collision) rows
+last (``EXTRA_ROW_SCALE``). Why: a follower's own rows speak for one follower-step and are
+reported (RELAXED) on it; its rate box speaks for every follower behind it, whose rows (and
+whose followers' rows) rest on the bound for ``delay + velocity age`` frames each, so giving
+it up would void several promises to keep one, and silently for them. A follower that cannot
+brake or turn as a collision row wants within its rate box has its collision row softened
+(``RELAXED``, counted as every relaxed step); the measured grids count the collisions. The
+check above stays as a backstop: with the box it flags a step only if the box's derivation
+were wrong, or where the input applied is not the shield's (the braking input of ``INVALID``
+followers is clipped to the box too).
+
 A step that starts with a leader outside the safe set (``h < -eps gamma dt / (1 - gamma dt)``,
 after a relaxed step or a leader reacquired beyond the border) cannot promise ``h >= 0`` from
 the discrete condition as written, which then only asks ``h`` to recover at the rate
@@ -98,7 +122,8 @@ Input the filter cannot use. Arrays of the wrong shape or of a non-numeric dtype
 ``ValueError`` naming the expected shape, before any compiled code reads them. A follower whose
 proposed action is not finite, or whose observation is not finite or lies outside the
 observation space (``visform_env.core.observation_bounds``: a pixel beyond the image cannot
-come from the camera), gets status ``INVALID`` and the braking input ``clip((0, 0), lb, ub)``,
+come from the camera), gets status ``INVALID`` and the braking input ``(0, 0)`` clipped to its box
+(the actuator bounds, within the rate box of a follower that leads another),
 no rows and zero slack and barriers; its frame reaches the tracker as a frame without
 detections (as a dropped frame would). The other followers are unaffected.
 
@@ -134,6 +159,7 @@ from safety.filter_kernels import (
     _setup_many,
     filter_kernel,
     filter_params,
+    rate_box_many,
     settle_bearings,
 )
 from safety.qp import QPStatus, _validate_solver, solve_cbf_qp
@@ -243,6 +269,13 @@ class SafetyFilter:
                                 for s in range(2)] for i in range(len(f.followers))],
                               np.intp).reshape(-1, 2)  # fmt: skip
         self._break_age = np.full((n, 2), np.inf)
+        # the followers that lead another follower: their QP box is the rate box around their
+        # last input (``filter_kernels.rate_box_point``) that keeps the bound their followers'
+        # rows assume (module docstring, "The shield enforces its following leaders' bound")
+        leads = np.zeros(len(f.followers), bool)
+        leads[self._lead[self._lead >= 0]] = True
+        self._leads = np.broadcast_to(leads, self.batch_shape).reshape(n).copy()
+        self._box_work = np.empty((n, 4))
         # the check needs the camera's frames and a follower that leads another
         self._check_following = self.options.observe == "camera" and bool((self._lead >= 0).any())
         self._chunks = chunk_count(n)
@@ -277,6 +310,14 @@ class SafetyFilter:
             np.empty((n, 2)),  # w_innov: the velocity estimate's age at the previous frame
             np.empty((n, 2)),  # u_nom: the proposal the QP starts from (recovery applied)
         )
+
+    @property
+    def input_box(self) -> np.ndarray:
+        """Each follower's QP box of the last step, ``(*batch_shape, 4)`` = ``(v_lo, omega_lo,
+        v_hi, omega_hi)``: the actuator bounds, within the rate box around its last input for a
+        follower that leads another (``filter_kernels.rate_box_point``). Hard, as the actuator
+        bounds: a relaxed QP softens the leaders' rows first, then the extra rows, never it."""
+        return self._box_work.reshape(self.batch_shape + (4,)).copy()
 
     _CONTRACT_STATE = ("_bearing", "_bearing_known", "_prev_age", "_vel_age", "_prev_u",
                        "_break_age")
@@ -418,9 +459,11 @@ class SafetyFilter:
 
     def _brake(self, res: FilterResult, bad: np.ndarray, proposed) -> None:
         """The documented answer to unusable input, for the followers ``bad`` (``proposed``:
-        the actions as given, reported as ``u_nominal``)."""
-        lb, ub = np.asarray(self.lb, float), np.asarray(self.ub, float)
-        brake = np.clip(0.0, lb, ub)
+        the actions as given, reported as ``u_nominal``). The braking input is ``(0, 0)``
+        clipped to the follower's QP box of the step: a follower that leads another brakes
+        within its rate box, so its followers' contract holds through it."""
+        box = self._box_work[bad]
+        brake = np.clip(0.0, box[:, :2], box[:, 2:])
         nb = len(self.batch_shape)
         flat = {k: getattr(res, k).reshape((self._n,) + getattr(res, k).shape[nb:])
                 for k in ("action", "u_safe", "delta", "status", "slack", "rows", "barrier_est",
@@ -479,11 +522,13 @@ class SafetyFilter:
         innov, violated = np.empty((n, 2)), np.empty(n, b1)
         prm = self._params_truth if opt.observe == "ground_truth" else self._params
         ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
+        box = self._box_work  # each follower's QP box (rate box where it leads another)
+        rate_box_many(u_last, self._leads, prm, float(opt.follower_leader_accel), box)
         outputs = (u, status, slack, h_est, h_pred, vvalid, act_out, delta, innov, violated,
                    coasting, lost, active, a_nom)  # fmt: skip
         if opt.solver == "exact":
             kernel = filter_kernel(ex_b.shape[1])
-            kernel(rel_, vel_, P, rows_, vv_, action, u_prop, u_last, ex_A, ex_b, ex_act, prm,
+            kernel(rel_, vel_, P, rows_, vv_, action, u_prop, u_last, box, ex_A, ex_b, ex_act, prm,
                    recovering, *contract, V, w_innov, u_nom, r, wv, act, target, A, rhs, hp, best,
                    *outputs, self._chunks)  # fmt: skip
         else:
@@ -491,7 +536,7 @@ class SafetyFilter:
             _setup_many(rel_, vel_, rows_, vv_, u_last, prm, r, wv, act, target, h_est, vvalid, u,
                         best)  # fmt: skip
             g, st = self._general_qp(u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack,
-                                     prm, ex_A, ex_b, ex_act)  # fmt: skip
+                                     prm, box, ex_A, ex_b, ex_act)  # fmt: skip
             _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack,
                                    u_nom, h_est, status, delta, act_out, h_pred)  # fmt: skip
             _post_many(prm, recovering, rel_, u_prop, u_last, r, act, w_innov,
@@ -518,7 +563,7 @@ class SafetyFilter:
         return res, (u, act, vvalid, violated)
 
     def _general_qp(self, u_nom, r, wv, P, V, act, target, u, A, rhs, hp, best, slack, prm,
-                    ex_A, ex_b, ex_act):  # fmt: skip
+                    box, ex_A, ex_b, ex_act):  # fmt: skip
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
         cross-checks): the same steps, the QP solved in Python."""
         opt, n = self.options, u.shape[0]
@@ -531,7 +576,7 @@ class SafetyFilter:
             rows = np.concatenate([A[idx], ex_A[idx]], axis=1)
             bs = np.concatenate([rhs[idx], ex_b[idx]], axis=1)
             mask = np.concatenate([act[idx], ex_act[idx]], axis=1)
-            res = solve_cbf_qp(u_nom[idx], rows, bs, self.lb, self.ub, row_mask=mask,
+            res = solve_cbf_qp(u_nom[idx], rows, bs, box[idx, :2], box[idx, 2:], row_mask=mask,
                                solver=opt.solver, slack_weight=opt.slack_weight)  # fmt: skip
             return res.u, res.status, res.slack[:, :2]
 
@@ -547,7 +592,7 @@ class SafetyFilter:
             hp[:] = 0.0
             return g, st
         # the nominal itself meets the exact condition: it is the optimum (as in the kernel)
-        nominal = np.clip(u_nom, self.lb, self.ub)
+        nominal = np.clip(u_nom, box[:, :2], box[:, 2:])
         _condition_many(r, wv, P, V, act, target, nominal, prm, ex_A, ex_b, ex_act, hp, g)
         idle = g >= 0.0
         u[idle] = nominal[idle]

@@ -406,11 +406,11 @@ def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measu
 
 
 @njit
-def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b,
-                 ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                 prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv, act,
-                 target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta,
-                 innov, violated, coasting, lost, active, a_nom):  # fmt: skip
+def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, box, ex_A,
+                 ex_b, ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed,
+                 vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r,
+                 wv, act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid,
+                 action, delta, innov, violated, coasting, lost, active, a_nom):  # fmt: skip
     """eq. (13) for the followers ``lo..hi-1`` with the exact QP and the contract's
     bookkeeping, all steps fused in one pass per follower; see ``SafetyFilter``. ``prm``:
     ``filter_params``; each QP has the two leader rows and the K extra rows. (Arrays
@@ -419,6 +419,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
     rel, vel, P, rows_in = borrowed(rel), borrowed(vel), borrowed(P), borrowed(rows_in)
     vvalid_in, proposed, u_prop = borrowed(vvalid_in), borrowed(proposed), borrowed(u_prop)
     u_last, ex_A, ex_b, ex_act = borrowed(u_last), borrowed(ex_A), borrowed(ex_b), borrowed(ex_act)
+    box = borrowed(box)
     prm, age, measured = borrowed(prm), borrowed(age), borrowed(measured)
     slot_mask, innov_px, accel = borrowed(slot_mask), borrowed(innov_px), borrowed(accel)
     speed, vel_age, prev_age = borrowed(speed), borrowed(vel_age), borrowed(prev_age)
@@ -433,7 +434,6 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
     coasting, lost, active = borrowed(coasting), borrowed(lost), borrowed(active)
     a_nom = borrowed(a_nom)
     m = 2 + ex_b.shape[1]
-    lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
     a_m, a_n, hf, a, b, k = _camera(prm)
     discrete, iterations = prm[P_DISCRETE] != 0.0, int(prm[P_ITERATIONS])
     slack_weight, tol, ftol = prm[P_SLACK_WEIGHT], prm[P_TOL], prm[P_FTOL]
@@ -447,6 +447,8 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
         _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                    vvalid, u, best)  # fmt: skip
         un, wn = u_nom[i, 0], u_nom[i, 1]
+        # the QP's box: the actuators', within the rate box of a follower that leads another
+        lbx, lby, ubx, uby = box[i, 0], box[i, 1], box[i, 2], box[i, 3]
         for s in range(2):
             ai[s] = act[i, s]
         for j in range(m - 2):  # fixed over the linearisations
@@ -501,18 +503,19 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
 
 
 @chunked(span=_filter_span)
-def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
-                   prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                   prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv,
-                   act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
-                   delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
+def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, box, ex_A, ex_b,
+                   ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed,
+                   vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom,
+                   r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid,
+                   action, delta, innov, violated, coasting, lost, active, a_nom,
+                   nchunks):  # fmt: skip
     """``_filter_span`` over all N followers, split into ``nchunks`` chunks over the cores
     (followers are independent)."""
     n = u_nom.shape[0]
     for chunk in prange(nchunks):
         _filter_span(chunk * n // nchunks, (chunk + 1) * n // nchunks, rel, vel, P, rows_in,
-                     vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act, prm, recovering, age,
-                     measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
+                     vvalid_in, proposed, u_prop, u_last, box, ex_A, ex_b, ex_act, prm, recovering,
+                     age, measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
                      bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv, act, target, A,
                      rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
                      violated, coasting, lost, active, a_nom)  # fmt: skip
@@ -582,6 +585,58 @@ def second_difference_point(v, omega, v_prev, omega_prev, dt):
     px = Tp.cos_phi * Tp.dx + Tp.sin_phi * Tp.dy
     py = -Tp.sin_phi * Tp.dx + Tp.cos_phi * Tp.dy
     return math.hypot(T.dx - px, T.dy - py)
+
+
+#: Relative room the rate box leaves below ``follower_leader_accel dt^2`` (the float32 action
+#: the env applies differs from the QP's input by ~1e-7 of the range).
+RATE_BOX_ROOM = 1e-4
+
+
+@njit(inline="always")
+def rate_box_point(vp, wp, lbx, lby, ubx, uby, accel, dt):
+    """The box ``(lbx, lby, ubx, uby)`` of inputs ``u = (v, omega)`` a follower that leads
+    another may take after ``u_p = (vp, wp)`` so that its position's second difference
+    (``second_difference_point``) stays within ``accel dt^2``, the bound its followers' rows
+    assume (``safety.filter``, "A following leader's bound"); intersected with the actuator box.
+
+    Derivation. This step's displacement in its start frame is ``D(u) = v dt f(omega dt)`` with
+    ``f(phi) = int_0^1 e^{i phi s} ds`` (eq. 1: ``step_terms``' chord), so ``|f| <= 1`` and
+    ``|f'| <= int_0^1 s ds = 1/2``: ``|dD/dv| <= dt`` and ``|dD/domega| <= |v| dt^2 / 2``. The
+    second difference is ``|D(u) - R(-omega_p dt) D(u_p)| <= d0 + |D(u) - D(u_p)|`` with
+    ``d0 = |D(u_p) - R(-omega_p dt) D(u_p)|`` the steady turn's (exact, from
+    ``second_difference_point(u_p, u_p)``; ``4 |v_p| sin^2(omega_p dt / 2) / |omega_p|``), and
+    along the segment from ``u_p`` to ``u`` (mean value) ``|D(u) - D(u_p)| <= dt dv + (|v_p| +
+    dv) dt^2 dw / 2`` for ``|v - v_p| <= dv``, ``|omega - omega_p| <= dw``. Any ``(dv, dw)`` with
+    ``dt dv + (|v_p| + dv) dt^2 dw / 2 <= B = accel dt^2 (1 - RATE_BOX_ROOM) - d0`` keeps the
+    bound; of two such choices the one allowing the larger ``dv`` is taken: ``dw`` the whole
+    turn-rate range ``W`` (no turn-rate limit, ``dv = (B - |v_p| dt^2 W / 2) / (dt + dt^2 W /
+    2)``) or the budget split evenly (``dv = B / (2 dt)``, ``dw = B / ((|v_p| + dv) dt^2)``).
+    ``u_p`` is always inside (the box is never empty); ``B < 0`` (a steady turn beyond the bound,
+    which ``visform_env.contract`` refuses for the robots' limits) leaves only ``u_p``."""
+    vp, wp = min(max(vp, lbx), ubx), min(max(wp, lby), uby)
+    d0 = second_difference_point(vp, wp, vp, wp, dt)
+    budget = max(accel * dt * dt * (1.0 - RATE_BOX_ROOM) - d0, 0.0)
+    W = uby - lby
+    av = abs(vp)
+    dv = budget / (2.0 * dt)
+    dw = budget / ((av + dv) * dt * dt) if av + dv > 0.0 else W
+    dv_free = (budget - av * dt * dt * W / 2.0) / (dt + dt * dt * W / 2.0)
+    if dv_free >= dv:
+        dv, dw = dv_free, W
+    return (max(lbx, vp - dv), max(lby, wp - dw), min(ubx, vp + dv), min(uby, wp + dw))
+
+
+@njit
+def rate_box_many(u_last, leads, prm, accel, box):
+    """Each follower's QP box ``(n, 4)``: ``rate_box_point`` around its last input where it leads
+    another follower (``leads``) and ``accel > 0``, the actuator box elsewhere."""
+    lbx, lby, ubx, uby, dt = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY], prm[P_DT]
+    for i in range(box.shape[0]):
+        if leads[i] and accel > 0.0:
+            box[i, 0], box[i, 1], box[i, 2], box[i, 3] = rate_box_point(
+                u_last[i, 0], u_last[i, 1], lbx, lby, ubx, uby, accel, dt)  # fmt: skip
+        else:
+            box[i, 0], box[i, 1], box[i, 2], box[i, 3] = lbx, lby, ubx, uby
 
 
 @njit

@@ -44,6 +44,11 @@ from visform_env.trajectories import leader_state, trajectory_bounds
         ({"episode.dt": 0.2}, "contract.max_dt"),
         ({"leader.trajectory": "waypoints", "leader.waypoints": [[0, 0], [5, 0], [5, 5]]},
          "contract.leader_accel"),  # sharp corners: an unbounded acceleration
+        # a following leaders' bound the shield cannot enforce (issue 23): below the steady
+        # turn at the robots' limits (3.0 m/s^2) plus twice the leader's acceleration (2.0)
+        ({"shield.follower_leader_accel": 4.9}, "shield.follower_leader_accel"),
+        ({"contract.leader_accel": 3.6}, "shield.follower_leader_accel"),
+        ({"robot.v_max": 5.0}, "shield.follower_leader_accel"),
     ],  # fmt: skip
 )
 def test_bad_contract_fails_naming_the_field_before_any_step(sets, field):

@@ -15,6 +15,7 @@ from baselines.nominal import NominalController
 from baselines.registry import resolve_policy
 from baselines.rollout import episode_metrics, rollout
 from safety.filter import FilterResult, SafetyFilter, _result, shield_active
+from safety.filter_kernels import rate_box_point, second_difference_point
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -186,29 +187,41 @@ def test_batched_filter_equals_per_env_shield():
     assert active > 20
 
 
-def test_follower_leader_bound_tightens_only_rows_to_a_following_leader():
+def test_follower_leader_bound_tightens_rows_to_a_following_leader_and_boxes_it():
     """``shield.follower_leader_accel`` widens the position uncertainty of a leader that is
-    itself a follower (R3's R2), never of the formation's leader: on the same frames and random
-    proposals R2's input is unchanged and R3's differs; exact and Clarabel agree with it on."""
+    itself a follower (R3's R2), never of the formation's leader, and the shield enforces it
+    on that leader (issue 23): R2's input stays in the rate box around its last input
+    (``rate_box_point``), so its second difference stays within ``a dt^2``, where without the
+    bound it left it; R3's input differs; exact and Clarabel agree with the bound on."""
     cfg = load_scenario("paper_triangle", {"episode.max_cycles": 80})
-    assert cfg.shield.follower_leader_accel > 0
+    a, dt = cfg.shield.follower_leader_accel, cfg.episode.dt
+    assert a > 0
     env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))
     no_bound = load_scenario(cfg, shield={"follower_leader_accel": 0}).shield
     loose = SafetyFilter(cfg, (1, 2), no_bound)
     clarabel = SafetyFilter(cfg, (1, 2), load_scenario(cfg, shield={"solver": "clarabel"}).shield)
+    lo, hi = loose.lb, loose.ub
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
-    r3_differs = 0
+    r3_differs = loose_breaks = 0
+    u_prev = np.zeros(2)
     for _ in range(80):
         action = rng.uniform(-1, 1, (1, 2, 2))
         ref, ref_cl = loose.filter(obs, action), clarabel.filter(obs, action)
         obs, _, _, _, info = env.step(action)
         res = info["shield"]
-        np.testing.assert_array_equal(res.u_safe[0, 0], ref.u_safe[0, 0])
+        u2 = res.u_safe[0, 0]
+        box = rate_box_point(*u_prev, lo[0], lo[1], hi[0], hi[1], a, dt)
+        assert box[0] - 1e-12 <= u2[0] <= box[2] + 1e-12
+        assert box[1] - 1e-12 <= u2[1] <= box[3] + 1e-12
+        assert second_difference_point(*u2, *u_prev, dt) <= a * dt**2
+        r = ref.u_safe[0, 0]
+        loose_breaks += second_difference_point(*r, *u_prev, dt) > a * dt**2
         np.testing.assert_array_equal(ref_cl.status, res.status)
         np.testing.assert_allclose(ref_cl.u_safe, res.u_safe, atol=1e-5)
         r3_differs += int(np.any(res.u_safe[0, 1] != ref.u_safe[0, 1]))
-    assert r3_differs > 10
+        u_prev = loose.model.action_to_input(res.action[0, 0].astype(np.float64))  # as applied
+    assert r3_differs > 10 and loose_breaks > 10
 
 
 def test_filter_batch_shape_must_end_in_the_followers():

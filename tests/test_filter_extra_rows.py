@@ -161,7 +161,8 @@ def test_relaxed_qp_keeps_extra_rows_before_the_leaders():
         A, b, active = random_rows(rng, (B, F), 3, flt.lb, flt.ub, infeasible=0.0)
         res = flt.filter(obs, action, extra=(A, b, active))
         for i, f in zip(*np.nonzero(res.status == QPStatus.RELAXED), strict=True):
-            alone = solve_cbf_qp(res.u_nominal[i, f], A[i, f], b[i, f], flt.lb, flt.ub,
+            box = flt.input_box[i, f]  # a follower that leads another: its rate box (hard)
+            alone = solve_cbf_qp(res.u_nominal[i, f], A[i, f], b[i, f], box[:2], box[2:],
                                  row_mask=active[i, f])  # fmt: skip
             if alone.status != QPStatus.OPTIMAL:
                 continue

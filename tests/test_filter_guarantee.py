@@ -19,11 +19,16 @@ import pytest
 
 from baselines.registry import resolve_policy
 from baselines.rollout import contract_violations, rollout
-from safety.filter_kernels import second_difference_point
+from safety.filter_kernels import (
+    _following_leaders_many,
+    rate_box_point,
+    second_difference_point,
+)
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import load_scenario
+from visform_env.contract import steady_turn_accel
 from visform_env.dynamics import unicycle_step_point
 
 DATA = Path(__file__).parent / "data"
@@ -51,15 +56,24 @@ def kept_promise(res, h_after, f: int) -> bool:
     return not (feasible and np.any(res.rows[0, f] & (h_after[f] < 0.0)))
 
 
-def test_following_leader_reversal_is_out_of_contract():
-    # the leader of slot 1 (robot 6, follower 5) reverses from 1.14 to -1.5 m/s in one step
-    # (53 m/s^2 against shield.follower_leader_accel = 10) and leaves the image of follower 6,
-    # whose QP is feasible: before the fix, status OPTIMAL, within the contract, h = -0.03
+def test_following_leader_reversal_is_boxed_by_its_own_shield():
+    # the leader of slot 1 (robot 6, follower 5) was proposed to reverse from 1.14 to -1.5 m/s
+    # in one step (53 m/s^2 against shield.follower_leader_accel = 10) and left the image of
+    # follower 6, whose QP was feasible: before issue 17, OPTIMAL and within the contract with
+    # h = -0.03; after it, flagged out of contract. Since issue 23 the shield enforces the
+    # bound on follower 5 itself (its rate box): its applied input keeps the second difference
+    # within a dt^2, and follower 6's promise holds
     res, h, env = replay("dense10_ppo_single_seed5.npz", 5)
-    assert h[6, 1] < 0.0 and res.rows[0, 6, 1]  # the situation is the recorded one
-    assert res.status[0, 6] == QPStatus.OPTIMAL
-    assert res.assumption_violated[0, 6]  # the leader broke the contract on this very step
+    cfg, flt = env.unwrapped.config, env.filter
+    a, dt = cfg.shield.follower_leader_accel, cfg.episode.dt
+    data = np.load(DATA / "dense10_ppo_single_seed5.npz")
+    last = flt.model.action_to_input(data["applied"][-2][5].astype(np.float64))
+    proposed = flt.model.action_to_input(data["proposed"][-1][5].astype(np.float64))
+    assert second_difference_point(*proposed, *last, dt) > 4 * a * dt**2  # the reversal
+    applied = res.u_safe[0, 5]
+    assert second_difference_point(*applied, *last, dt) <= a * dt**2
     assert kept_promise(res, h, 6)
+    assert not res.assumption_violated[0, 6]
 
 
 def test_coasting_after_a_relaxed_step_does_not_claim_the_promise():
@@ -95,21 +109,22 @@ def test_guarantee_on_a_small_seeded_grid(scenario):
 
 
 def run_triangle(r2_action):
-    """paper_triangle behind the shield, R2 driven by ``r2_action(k)``, R3 idle: R3's flags,
+    """paper_triangle behind the shield, R2 proposed ``r2_action(k)``, R3 idle: R3's flags,
     its row to R2 with a known velocity, and R2's true second differences (m), per step."""
     cfg = load_scenario("paper_triangle", {"episode.max_cycles": 120})
     f = cfg.formation_graph
     r2 = f.followers[0]
     slot = int(np.flatnonzero(f.slot_leaders[1] == r2)[0])
     env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))
-    env.reset(seed=0)
-    pos, flagged, row = [env.unwrapped.state.poses[0, r2, :2].copy()], [], []
+    base = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    pos, flagged, row = [base.state.poses[0, r2, :2].copy()], [], []
     for k in range(120):
         action = np.zeros((1, 2, 2))
         action[0, 0] = r2_action(k)
-        *_, info = env.step(action)
-        res = info["shield"]
-        pos.append(env.unwrapped.state.poses[0, r2, :2].copy())
+        res = env.filter.filter(obs, action)  # (no collision rows in paper_triangle)
+        obs, *_ = base.step(res.action)
+        pos.append(base.state.poses[0, r2, :2].copy())
         flagged.append(bool(res.assumption_violated[0, 1]))
         row.append(bool(res.rows[0, 1, slot] and res.velocity_valid[0, 1, slot]))
     p = np.array(pos)
@@ -119,13 +134,62 @@ def run_triangle(r2_action):
 
 
 def test_following_leader_check_flags_its_jumps_and_no_smooth_motion():
-    # R2 reverses every 10 steps (2.4 m/s in one step): R3's step is flagged wherever R2's true
-    # second difference exceeds the contract's bound while R3 has a row to it
+    # the check behind the rate box (a backstop: with the box it cannot fire unless the box's
+    # derivation is wrong): a following leader's input that jumps flags the follower behind it,
+    # for the frames its prediction spans (delay + velocity age), and a smooth one does not
+    dt, a = 0.05, 10.0
+    lead = np.array([[-1, -1], [0, -1]], np.intp)  # follower 1's slot 0 is follower 0
+    accel = np.full((2, 2), a)
+    rows = vvalid = np.ones((2, 2), bool)
+    vel_age = np.zeros((2, 2))
+    for u0, expect in (((-0.8, 0.0), True), ((0.75, 0.0), False)):
+        u, u_last = np.array([u0, [0.0, 0.0]]), np.array([[0.8, 0.0], [0.0, 0.0]])
+        brk, violated = np.full((2, 2), np.inf), np.zeros(2, bool)
+        _following_leaders_many(u, u_last, lead, 2, accel, dt, 1.0, vel_age, rows, vvalid, brk,
+                                violated)  # fmt: skip
+        assert violated[1] == expect and not violated[0]
+        # one frame later, still within the delay's span: flagged again; two later: not
+        violated[:] = False
+        _following_leaders_many(u_last * 0 + u, u, lead, 2, accel, dt, 1.0, vel_age, rows,
+                                vvalid, brk, violated)  # fmt: skip
+        assert violated[1] == expect
+        violated[:] = False
+        _following_leaders_many(u, u, lead, 2, accel, dt, 1.0, vel_age, rows, vvalid, brk,
+                                violated)  # fmt: skip
+        assert not violated[1]
+    # R2 proposed to reverse every 10 steps (2.4 m/s in one step) through its shield: its rate
+    # box keeps every step within the bound (issue 23), and nothing is flagged
     flagged, row, second, bound = run_triangle(lambda k: (0.8 if (k // 10) % 2 else -0.8, 0.0))
-    jumps = (second > 1.01 * bound) & row
-    assert jumps.sum() >= 5
-    assert flagged[jumps].all()
+    assert np.nanmax(second) <= bound * (1 + 1e-6) and not flagged.any()
     # R2 at a constant input: no flag at all (the innovation check agrees)
     flagged, row, second, bound = run_triangle(lambda k: (0.3, 0.1))
     assert row[20:].all() and not flagged[20:].any()
     assert np.nanmax(second[20:]) < bound
+
+
+def test_rate_box_implies_the_following_leaders_bound():
+    # rate_box_point's derivation, brute force: every input in the box around any last input
+    # (turning hard, reversing, at the limits) keeps the second difference within a dt^2, for
+    # bounds from just above the steady turn's need to far above it, dt 0.02-0.1
+    rng = np.random.default_rng(23)
+    worst = 0.0
+    for _ in range(20_000):
+        dt = rng.uniform(0.02, 0.1)
+        vmax, wmax = rng.uniform(0.3, 2.0), rng.uniform(0.5, 3.0)
+        need = steady_turn_accel(vmax, wmax, dt)
+        a = need * rng.uniform(1.01, 5.0)
+        vp, wp = rng.uniform(-vmax, vmax), rng.uniform(-wmax, wmax)
+        lo_v, lo_w, hi_v, hi_w = rate_box_point(vp, wp, -vmax, -wmax, vmax, wmax, a, dt)
+        assert lo_v <= vp <= hi_v and lo_w <= wp <= hi_w  # never empty: the last input is in
+        # the box's corners and random points inside
+        c = rng.uniform(size=2) if rng.uniform() < 0.5 else rng.integers(0, 2, 2).astype(float)
+        v, w = lo_v + c[0] * (hi_v - lo_v), lo_w + c[1] * (hi_w - lo_w)
+        worst = max(worst, second_difference_point(v, w, vp, wp, dt) / (a * dt * dt))
+    assert worst <= 1.0
+    assert worst > 0.5  # the box is not needlessly small
+
+
+def test_steady_turn_accel_is_the_held_inputs_second_difference():
+    for v, w, dt in ((1.5, 2.0, 0.05), (-0.7, -1.3, 0.1), (1.0, 1e-12, 0.05), (0.0, 2.0, 0.05)):
+        assert steady_turn_accel(v, w, dt) * dt**2 == pytest.approx(
+            second_difference_point(v, w, v, w, dt), rel=1e-9, abs=1e-15)

@@ -66,8 +66,10 @@ class Variant:
                             dict(self.sets))  # fmt: skip
 
 
+# (the following leaders' bound off: it must exceed twice the leader's acceleration bound,
+# ``visform_env.contract.station_keeping_accel``; this config only gives the leader's bounds)
 _LOOSE = {"contract.leader_speed": 1e9, "contract.leader_accel": 1e9,
-          "contract.leader_turn_rate": 1e9}  # fmt: skip
+          "contract.leader_turn_rate": 1e9, "shield.follower_leader_accel": 0.0}  # fmt: skip
 
 
 def _loose(sets: dict[str, Any]) -> dict[str, Any]:

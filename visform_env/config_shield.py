@@ -49,7 +49,10 @@ class ShieldConfig:
     (m/s^2) bounds how hard a leader that is itself a follower may manoeuvre between two frames:
     the discrete condition is tightened against a displacement of up to ``1.5 a dt^2`` of those
     leaders, whose next move a camera cannot predict (0: off; combined with ``robust``, see
-    ``safety.barrier.barrier_tightening``). Without it a manoeuvring R2 pushed R3's barrier
+    ``safety.barrier.barrier_tightening``), and the shield enforces it on every follower that
+    leads another, with a rate box around its last input (``safety.filter_kernels.
+    rate_box_point``); ``visform_env.contract`` refuses a bound below what that box needs
+    (``station_keeping_accel``). Without it a manoeuvring R2 pushed R3's barrier
     below zero on random_triangle (1 seed in 10, nominal controller); with 10 m/s^2 no
     violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in barrier units:
     with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge. With ``recovery``

@@ -80,7 +80,6 @@ class Contract:
     leader_speed: float
     leader_accel: float
     leader_turn_rate: float
-    follower_accel: float
     pixel_std: float
     round_pixels: bool
     missed_frames: int
@@ -95,6 +94,30 @@ class Contract:
         return max(abs(1.0 - self.focal_scale_min), abs(1.0 - self.focal_scale_max))
 
 
+def steady_turn_accel(v: float, omega: float, dt: float) -> float:
+    """The second difference of a unicycle's sampled position, divided by ``dt^2`` (m/s^2),
+    while it holds the input ``(v, omega)``: each step's chord ``2 |v| sin(|omega| dt / 2) /
+    |omega|`` turns by ``omega dt``, so the difference is ``4 |v| sin^2(omega dt / 2) /
+    (|omega| dt^2)`` (``|v omega|`` to first order: the centripetal acceleration)."""
+    x = 0.5 * abs(omega) * dt
+    if x < 1e-8:
+        return abs(v) * abs(omega)
+    return 2.0 * abs(v) * math.sin(x) ** 2 / (x * dt)
+
+
+def station_keeping_accel(config: ScenarioConfig) -> float:
+    """The least ``shield.follower_leader_accel`` (m/s^2) the shield can enforce on a follower
+    that leads another (``safety.filter_kernels.rate_box_point``): the steady turn at the
+    robots' limits (holding any input must stay within the bound, or the rate box around it
+    holds no input that does), plus twice the scripted leader's acceleration bound, so that
+    from any input the rate box leaves a speed change of at least ``contract.leader_accel``
+    per second (half the budget beyond the turn goes to the speed): the follower can keep
+    station behind a leader that manoeuvres as the contract allows."""
+    r = config.robot
+    turn = steady_turn_accel(max(abs(r.v_min), abs(r.v_max)), r.omega_max, config.episode.dt)
+    return turn + 2.0 * config.contract.leader_accel
+
+
 def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, float]) -> Contract:
     """The scenario's contract with its unset camera fields taken from ``[noise]``, checked
     against the scenario (``leader_bounds``: ``trajectory_bounds`` of its leader, which the
@@ -105,7 +128,6 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         leader_speed=c.leader_speed,
         leader_accel=c.leader_accel,
         leader_turn_rate=c.leader_turn_rate,
-        follower_accel=config.shield.follower_leader_accel,
         pixel_std=pick(c.pixel_std, noise.pixel_std),
         round_pixels=noise.round_pixels,
         missed_frames=pick(c.missed_frames, config.estimator.coast_frames),
@@ -152,6 +174,18 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         "contract.focal_scale_min",
         (out.focal_scale_min, out.focal_scale_max),
         f"a range holding noise.focal_scale = {noise.focal_scale}",
+    )
+    a = config.shield.follower_leader_accel
+    need = station_keeping_accel(config)
+    _check(
+        a == 0 or a >= need,
+        "shield.follower_leader_accel",
+        a,
+        f">= {need:.4g} m/s^2 (or 0: off), what robot.v_max/v_min = "
+        f"{config.robot.v_max}/{config.robot.v_min}, robot.omega_max = {config.robot.omega_max}"
+        f" and contract.leader_accel = {config.contract.leader_accel} need for a follower that "
+        "leads another to keep station within it (a steady turn at the limits plus twice the "
+        "leader's acceleration)",
     )
     _check(
         config.episode.dt <= out.max_dt,
