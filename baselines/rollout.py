@@ -20,7 +20,7 @@ import numpy as np
 
 from baselines.policy import Policy
 from safety.filter import shield_active
-from safety.qp import FEASIBLE_STATUSES, QPStatus
+from safety.qp import QPStatus
 from safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.bodies import separation_metrics
@@ -209,6 +209,8 @@ def episode_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
         "lost_steps": int((status == QPStatus.LOST).sum()),
         "assumption_violated_steps": int(rec.assumption_violated[:n, b].sum()),
         "contract_violations": int(contract_violations(rec, b).sum()),
+        "steps_in_contract": int(in_contract(rec, b).sum()),
+        **{f"out_of_contract_{k}": int(v.sum()) for k, v in contract_causes(rec, b).items()},
         "max_time_to_reacquire": max_time_to_reacquire(rec, b),
         "wall_time_per_step": rec.wall_time / max(1, int(rec.length.max())) / rec.num_envs,
         "followers": F,
@@ -229,23 +231,60 @@ def body_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
     return out
 
 
+#: Why a follower-step is outside the contract, each step attributed to the first that applies
+#: (``contract_causes``): its input was unusable (INVALID), its QP relaxed, a leader it should
+#: track gave no row while another robot's body hid it (occlusion: set aside from the coverage
+#: shares until the line-of-sight barrier lands), a leader gave no row otherwise (missed for
+#: more than ``contract.missed_frames`` frames, or never seen yet: LOST), or an assumption broke
+#: (an innovation beyond the contract, a following leader beyond its bound).
+CONTRACT_CAUSES = ("invalid", "relaxed", "occluded", "lost", "assumption")
+#: Statuses of a step within the contract: the QP was feasible and every leader the follower
+#: should track gave a row (LOST is feasible but promises nothing about the lost leader).
+CONTRACT_STATUSES = (QPStatus.OPTIMAL, QPStatus.COASTING)
+
+
 def in_contract(rec: Recording, b: int = 0) -> np.ndarray:
     """Follower-steps ``(n, F)`` of copy ``b`` within the shield's contract: its QP was
-    feasible and no innovation left the contract."""
+    feasible, every leader it should track gave a row (status OPTIMAL or COASTING: a LOST step
+    is out, the contract's missed-frames bound broke) and no assumption was seen to break."""
     n = int(rec.length[b])
-    return np.isin(rec.status[:n, b], FEASIBLE_STATUSES) & ~rec.assumption_violated[:n, b]
+    return np.isin(rec.status[:n, b], CONTRACT_STATUSES) & ~rec.assumption_violated[:n, b]
+
+
+def contract_causes(rec: Recording, b: int = 0) -> dict[str, np.ndarray]:
+    """Copy ``b``'s follower-steps ``(n, F)`` outside the contract, by cause
+    (``CONTRACT_CAUSES``, disjoint; together the complement of ``in_contract``). A lost step
+    counts as occluded when a lost leader was hidden by a body on any frame its track could
+    still have coasted over (the step's frame and the ``missed_frames + delay_frames + 1``
+    before it)."""
+    n = int(rec.length[b])
+    st, av = rec.status[:n, b], rec.assumption_violated[:n, b]
+    c = rec.config.resolved_contract
+    win = c.missed_frames + c.delay_frames + 1
+    occ = rec.occluded[: n + 1, b]  # (n+1, F, 2), frame k = the state step k starts from
+    # any occlusion over frames k - win .. k, per slot: a running window over the cumulative sum
+    csum = np.concatenate([np.zeros((1,) + occ.shape[1:], np.int64), np.cumsum(occ, axis=0)])
+    k = np.arange(n)
+    hidden = (csum[k + 1] - csum[np.maximum(k - win, 0)]) > 0  # (n, F, 2)
+    invalid = st == QPStatus.INVALID
+    relaxed = st == QPStatus.RELAXED
+    lost = st == QPStatus.LOST
+    occluded = lost & np.any(rec.lost[:n, b] & hidden, axis=-1)
+    lost = lost & ~occluded
+    assumption = np.isin(st, CONTRACT_STATUSES) & av
+    return dict(zip(CONTRACT_CAUSES, (invalid, relaxed, occluded, lost, assumption), strict=True))
 
 
 def outside_safe_set(rec: Recording, b: int = 0) -> np.ndarray:
-    """Follower-steps ``(n, F)`` of copy ``b`` that ended with a leader with a row outside the
-    image (true h < 0)."""
+    """Follower-steps ``(n, F)`` of copy ``b`` that ended with a leader it should keep in view
+    outside the image (true h < 0), whether or not the shield still had a row for it."""
     n = int(rec.length[b])
-    return np.any(rec.rows[:n, b] & (rec.barrier[1 : n + 1, b] < 0.0), axis=-1)
+    return np.any(rec.slot_mask & (rec.barrier[1 : n + 1, b] < 0.0), axis=-1)
 
 
 def contract_violations(rec: Recording, b: int = 0) -> np.ndarray:
     """Follower-steps ``(n, F)`` of copy ``b`` on which the shield's promise broke: within the
-    contract (``in_contract``) and still a leader with a row ended the step outside the image
+    contract (``in_contract``) and still a leader ended the step outside the image
     (``outside_safe_set``). Zero is what the contract promises."""
     return in_contract(rec, b) & outside_safe_set(rec, b)
 

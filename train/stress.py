@@ -47,8 +47,11 @@ COLUMNS = (
     "variant", "scenario", "policy", "seeds", "follower_steps", "steps_in_contract",
     "violations", "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
     "max_time_to_reacquire", "min_barrier", "final_formation_error", "collisions", "near_misses",
-    "occluded_leader_steps", "min_separation", "overrides",
+    "occluded_leader_steps", "min_separation", "out_invalid", "out_relaxed", "out_occluded",
+    "out_lost", "out_assumption", "exceeds", "overrides",
 )  # fmt: skip
+#: The out-of-contract counts by cause (``baselines.rollout.CONTRACT_CAUSES``).
+CAUSE_COUNTS = ("out_invalid", "out_relaxed", "out_occluded", "out_lost", "out_assumption")
 #: The body counts (issue 17), summed like the contract's counts.
 BODY_COUNTS = ("collisions", "near_misses", "occluded_leader_steps")
 
@@ -281,7 +284,13 @@ def _factory(policy: str) -> Callable:
 
 def run_job(job: Job) -> dict[str, Any]:
     """One variant x policy: every seed's episode behind the shield, summed up."""
-    from baselines.rollout import contract_violations, episode_metrics, rollout
+    from baselines.rollout import (
+        contract_causes,
+        contract_violations,
+        episode_metrics,
+        in_contract,
+        rollout,
+    )
     from safety.qp import QPStatus
 
     cfg = job.variant.config()
@@ -292,13 +301,15 @@ def run_job(job: Job) -> dict[str, Any]:
     rec = rollout(cfg, _factory(job.policy), list(job.seeds), shield=True)
     row = {k: 0 for k in COLUMNS[4:12]}
     row.update(min_barrier=math.inf, final_formation_error=0.0, min_separation=math.inf,
-               **dict.fromkeys(BODY_COUNTS, 0))  # fmt: skip
+               **dict.fromkeys(BODY_COUNTS, 0), **dict.fromkeys(CAUSE_COUNTS, 0))  # fmt: skip
     for b in range(len(job.seeds)):
         n = int(rec.length[b])
         m = episode_metrics(rec, b)
         F = rec.slot_mask.shape[0]
         row["follower_steps"] += n * F
-        row["steps_in_contract"] += int((~rec.assumption_violated[:n, b]).sum())
+        row["steps_in_contract"] += int(in_contract(rec, b).sum())
+        for cause, out in contract_causes(rec, b).items():
+            row[f"out_{cause}"] += int(out.sum())
         row["violations"] += int(contract_violations(rec, b).sum())
         row["relaxed_steps"] += int((rec.status[:n, b] == QPStatus.RELAXED).sum())
         row["coasting_steps"] += m["coasting_steps"]
@@ -313,9 +324,22 @@ def run_job(job: Job) -> dict[str, Any]:
         row["min_separation"] = min(row["min_separation"], m["min_separation"])
     return {
         "variant": job.variant.name, "scenario": job.variant.scenario, "policy": job.policy,
-        "seeds": len(job.seeds), **row,
+        "seeds": len(job.seeds), **row, "exceeds": exceeds(job.variant),
         "overrides": "; ".join(f"{k}={v}" for k, v in job.variant.sets),
     }  # fmt: skip
+
+
+def exceeds(variant: Variant) -> str:
+    """The contract's bounds a variant is built to exceed (``""``: none), by what it sets: a
+    dropout rate whose runs of misses outlast ``contract.missed_frames`` (``P(run > M) =
+    p^(M+1)`` per detection at rate ``p``, above 1e-3 counted as built to exceed it). The rest
+    of the grid states a contract covering what it simulates (``contract_for``); occlusion,
+    which no contract term bounds yet, is counted by its own cause (``out_occluded``)."""
+    cfg = variant.config()
+    p, m = float(cfg.noise.dropout), cfg.resolved_contract.missed_frames
+    if p > 0 and p ** (m + 1) > 1e-3:
+        return f"missed_frames (dropout {p:g}: P(run > {m}) = {p ** (m + 1):.2g})"
+    return ""
 
 
 def _init_worker() -> None:

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from train.stress import BODY_COUNTS, COLUMNS
+from train.stress import BODY_COUNTS, CAUSE_COUNTS, COLUMNS
 from visform_env.io import atomic_write
 
 
@@ -24,10 +24,18 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     out["max_time_to_reacquire"] = max((float(r["max_time_to_reacquire"]) for r in rows),
                                        default=0.0)  # fmt: skip
     out["min_barrier"] = min((float(r["min_barrier"]) for r in rows), default=math.nan)
-    for k in BODY_COUNTS:
+    for k in (*BODY_COUNTS, *CAUSE_COUNTS):
         out[k] = sum(int(r[k]) for r in rows)
+    out["in_contract_share"] = share(out)
     out["min_separation"] = min((float(r["min_separation"]) for r in rows), default=math.nan)
     return out
+
+
+def share(r: dict[str, Any]) -> float:
+    """The share of follower-steps within the contract, occlusion-caused losses set aside
+    (``baselines.rollout.CONTRACT_CAUSES``)."""
+    steps = int(r["follower_steps"]) - int(r["out_occluded"])
+    return int(r["steps_in_contract"]) / steps if steps else math.nan
 
 
 #: What each variant varies, by the start of its name (the grid's axes).
@@ -62,36 +70,44 @@ def _fmt(v: Any) -> str:
 
 def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
     t = totals(rows)
-    head = ["variant", "scenario", "policy", "follower-steps", "in contract", "violations",
-            "relaxed", "coasting", "lost", "out of contract", "reacquire (s)", "min h",
-            "final error (m)", "collisions", "near misses", "occluded", "min gap (m)"]  # fmt: skip
-    keys = ["variant", "scenario", "policy", "follower_steps", "steps_in_contract", "violations",
-            "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
-            "max_time_to_reacquire", "min_barrier", "final_formation_error", *BODY_COUNTS,
-            "min_separation"]  # fmt: skip
+    head = ["variant", "scenario", "policy", "follower-steps", "in contract", "share",
+            "violations", "out: relaxed", "out: occluded", "out: lost", "out: assumption",
+            "out: invalid", "coasting", "reacquire (s)", "min h", "final error (m)",
+            "collisions", "near misses", "occluded", "min gap (m)", "built to exceed"]  # fmt: skip
+    keys = ["variant", "scenario", "policy", "follower_steps", "steps_in_contract", "share",
+            "violations", "out_relaxed", "out_occluded", "out_lost", "out_assumption",
+            "out_invalid", "coasting_steps", "max_time_to_reacquire", "min_barrier",
+            "final_formation_error", *BODY_COUNTS, "min_separation", "exceeds"]  # fmt: skip
     lines = [
         "# Stress grid of the shield's contract",
         "",
         f"`{command}`",
         "",
         f"{t['variants']} variants x policies = {t['runs']} runs, {t['follower_steps']} "
-        f"follower-steps, {t['steps_in_contract']} within the contract. **Violations** (a "
-        f"feasible step within the contract that still ended with a leader out of the image): "
-        f"**{t['violations']}**. Relaxed (infeasible QP) {t['relaxed_steps']}, coasting "
-        f"{t['coasting_steps']}, lost {t['lost_steps']} (longest time to reacquire "
-        f"{t['max_time_to_reacquire']:.2f} s), out of contract {t['assumption_violated_steps']}"
-        f"; least true h {t['min_barrier']:.3g} (below 0 only on relaxed, lost or out-of-contract "
-        "steps: anywhere else it would count as a violation). **Collisions** (pair-steps with "
+        f"follower-steps, {t['steps_in_contract']} within the contract (docs/contract.md: "
+        f"feasible, every leader with a row, no assumption seen to break): "
+        f"**{t['in_contract_share']:.2%}** of those not lost to occlusion. **Violations** (a "
+        f"step within the contract that still ended with a leader it should keep in view out of "
+        f"the image, with a row or not): **{t['violations']}**. Out of contract, by cause: "
+        f"relaxed (infeasible QP) {t['out_relaxed']}, a leader lost to occlusion "
+        f"{t['out_occluded']} (set aside from the share), lost otherwise {t['out_lost']} "
+        f"(longest time to reacquire {t['max_time_to_reacquire']:.2f} s), an assumption seen to "
+        f"break {t['out_assumption']}, unusable input {t['out_invalid']}; coasting (in "
+        f"contract) {t['coasting_steps']}; least true h {t['min_barrier']:.3g} (below 0 only on "
+        "out-of-contract steps: anywhere else it would count as a violation). Variants built "
+        "to exceed a bound say which in the last column. **Collisions** (pair-steps with "
         f"overlapping bodies): **{t['collisions']}**; near misses (within collision.margin) "
         f"{t['near_misses']}; least gap between bodies {t['min_separation']:.3g} m; occluded "
         f"leader-steps {t['occluded_leader_steps']}.",
         "",
-        "| axis | runs | follower-steps | in contract | violations | relaxed | coasting | lost "
-        "| out of contract | reacquire (s) | min h | collisions | occluded | min gap (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| axis | runs | follower-steps | in contract | share | violations | out: relaxed "
+        "| out: occluded | out: lost | out: assumption | reacquire (s) | min h | collisions "
+        "| occluded | min gap (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
-          f"{a['violations']} | {a['relaxed_steps']} | {a['coasting_steps']} | {a['lost_steps']} "
-          f"| {a['assumption_violated_steps']} | {a['max_time_to_reacquire']:.2f} | "
+          f"{a['in_contract_share']:.2%} | {a['violations']} | {a['out_relaxed']} | "
+          f"{a['out_occluded']} | {a['out_lost']} "
+          f"| {a['out_assumption']} | {a['max_time_to_reacquire']:.2f} | "
           f"{a['min_barrier']:.3g} | {a['collisions']} | {a['occluded_leader_steps']} | "
           f"{a['min_separation']:.3g} |" for label, a in axis_summary(rows)),
         "",
@@ -101,6 +117,7 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         "|" + "---|" * len(head),
     ]
     for r in rows:
+        r = {**r, "share": f"{share(r):.2%}"}
         lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + " |")
     return "\n".join(lines) + "\n"
 
