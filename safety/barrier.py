@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from visform_env.camera import Intrinsics, pixel_jacobian_point, project_point
+from visform_env.camera import MIN_DEPTH, Intrinsics, pixel_jacobian_point, project_point
 from visform_env.dynamics import flat_batch, predict_jacobian_terms, predict_terms, step_terms
 from visform_env.image import (  # noqa: F401  (re-exported: the barrier's users import it here)
     BARRIER_FLOOR,
@@ -84,20 +84,54 @@ def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> f
     return max(0.0, margin + lam * (h - margin))
 
 
+#: The displacement term's cap: ``h <= 1`` and the target is ``>= 0``, so a tightening above 1
+#: already fails the condition; capped, it keeps the QP's numbers finite (a disc reaching
+#: behind the camera, ``disc_gradient_bound`` = inf).
+TIGHTENING_CAP = 2.0
+
+
+@njit(inline="always")
+def disc_gradient_bound(px, py, e, a_m, a_n, hf, a, b, k):
+    """An upper bound on ``|grad_r h|`` over the disc of radius ``e`` around ``(px, py)``, for
+    the pinhole camera of eq. (6) and the barrier of eq. (12); ``inf`` if the disc reaches
+    ``x <= MIN_DEPTH`` (no projection there).
+
+    Derivation. With ``m = -a_m y / x`` and ``n = -a_n h_f / x``, ``dm/dx = -m / x``,
+    ``dn/dx = -n / x``, ``dm/dy = -a_m / x`` and ``dn/dy = 0``, so
+
+        dh/dx = (k / x) ((m/a)^k + (n/b)^k),      dh/dy = (k a_m / (a x)) (m/a)^(k-1)
+
+    (k even: both terms of ``dh/dx`` are >= 0, no cancellation to lose). On the disc
+    ``x >= x0 = px - e`` and ``|y| <= |py| + e``, so ``|m| <= M = a_m (|py| + e) / x0`` and
+    ``|n| <= N = a_n h_f / x0``, and each partial is at most its value at those bounds:
+    ``|dh/dx| <= k ((M/a)^k + (N/b)^k) / x0``, ``|dh/dy| <= k a_m (M/a)^(k-1) / (a x0)``;
+    ``|grad h|`` is at most their hypotenuse. By the mean value theorem on the segment from
+    ``p`` to any ``p + d``, ``|d| <= e`` (inside the disc, which is convex),
+    ``h(p + d) >= h(p) - e * disc_gradient_bound(p, e)``: a bound, not a first-order
+    estimate."""
+    x0 = px - e
+    if not x0 > MIN_DEPTH:
+        return math.inf
+    M = a_m * (abs(py) + e) / x0 / a
+    N = a_n * hf / x0 / b
+    gx = k * (ipow(M, k) + ipow(N, k)) / x0
+    gy = k * a_m * ipow(M, k - 1) / (a * x0)
+    return math.hypot(gx, gy)
+
+
 @njit(inline="always")
 def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P,
-                       follower_leader_var, robust, T):  # fmt: skip
+                       displacement, robust, T):  # fmt: skip
     """``discrete_row_point`` with the step's ``step_terms(v0, w0, dt)`` ``T`` precomputed and a
-    bound ``sqrt(follower_leader_var)`` on an unpredictable displacement of the leader
+    bound ``displacement`` (m) on an unpredictable displacement of the leader
     (``barrier_tightening``)."""
     nx, ny, j00, j01, j10, j11 = predict_jacobian_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     A0, A1 = gx * j00 + gy * j10, gx * j01 + gy * j11
     rhs = A0 * v0 + A1 * w0 - (h - target)
-    if robust > 0.0 or follower_leader_var > 0.0:
-        rhs += barrier_tightening(
-            gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, follower_leader_var
-        )
+    if robust > 0.0 or displacement > 0.0:
+        rhs += barrier_tightening(gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, displacement,
+                                  nx, ny, a_m, a_n, hf, a, b, k)  # fmt: skip
     return A0, A1, rhs, h
 
 
@@ -116,40 +150,47 @@ def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, 
 
 
 @njit(inline="always")
-def barrier_tightening(gx, gy, c, s, dt, P, robust, follower_leader_var) -> float:
-    """How much the discrete condition is tightened: ``sqrt(robust^2 g.Sigma_r+.g + V |g'|^2)``
-    with ``V = follower_leader_var``.
+def barrier_tightening(gx, gy, c, s, dt, P, robust, displacement, nx, ny, a_m, a_n, hf, a, b,
+                       k) -> float:  # fmt: skip
+    """How much the discrete condition is tightened at the prediction ``(nx, ny)``:
+    ``robust sqrt(g.Sigma_r+.g) + min(e G, TIGHTENING_CAP)``, ``e = displacement``,
+    ``G = disc_gradient_bound(nx, ny, e)``.
 
     ``Sigma_r+ = F[:2] P F[:2]^T`` is the covariance of the predicted position from the
     covariance ``P`` (4x4) of ``(r, w)`` (``visform_env.dynamics.fill_transition``; ``c, s`` are
-    the cosine and sine of the turn), ``g`` the barrier's gradient at the prediction and ``g'``
-    that gradient in the frame before the turn. The first term is ``robust`` standard deviations
-    of the predicted barrier (a robust CBF against the follower's own estimation error); the
-    second, ``sqrt(V) |g'|``, bounds to first order what a displacement of the leader by up to
-    ``sqrt(V)`` that no camera predicts can do to it (the shield's ``follower_leader_accel``:
-    ``V = (1.5 a dt^2)^2``). With ``robust > 0`` it is ``robust`` standard deviations for the
-    covariance ``P + (V / robust^2) diag(1, 1, 0, 0)``."""
+    the cosine and sine of the turn) and ``g`` the barrier's gradient at the prediction: the
+    first term is ``robust`` standard deviations of the predicted barrier (a robust CBF
+    against the follower's own estimation error, first order in it; docs/contract.md states
+    the probability it stands for). The second bounds what a displacement of the leader by up
+    to ``e`` that no camera predicts (the contract's bound, ``filter_kernels.
+    _unseen_displacement``) can do to ``h``: ``e`` times the bound on ``|grad h|`` over the
+    disc of radius ``e`` around the prediction, which holds for every such displacement (the
+    first-order ``1.5 e |g|`` it replaces did not: issue 23). The two add: the displacement is a
+    worst case, the noise the probabilistic part."""
     e, f = gx * c - gy * s, gx * s + gy * c  # g . F[:2] = (e, f, e dt, f dt)
     fx = (e, f, e * dt, f * dt)
     var = 0.0
     for i in range(4):
         for j in range(4):
             var += fx[i] * P[i, j] * fx[j]
-    return math.sqrt(max(robust * robust * var + follower_leader_var * (e * e + f * f), 0.0))
+    out = robust * math.sqrt(max(var, 0.0))
+    if displacement > 0.0:
+        out += min(displacement * disc_gradient_bound(nx, ny, displacement, a_m, a_n, hf, a, b,
+                                                      k), TIGHTENING_CAP)  # fmt: skip
+    return out
 
 
 @njit(inline="always")
 def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
-                             follower_leader_var, robust, T):  # fmt: skip
+                             displacement, robust, T):  # fmt: skip
     """The exact discrete-time condition for the step ``T`` (``step_terms``), not linearised:
-    ``(h(r+) - target - robust sigma, h(r+))``."""
+    ``(h(r+) - target - tightening, h(r+))``."""
     nx, ny = predict_terms(x, y, wx, wy, dt, T)
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     g = h - target
-    if robust > 0.0 or follower_leader_var > 0.0:
-        g -= barrier_tightening(
-            gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, follower_leader_var
-        )
+    if robust > 0.0 or displacement > 0.0:
+        g -= barrier_tightening(gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, displacement, nx,
+                                ny, a_m, a_n, hf, a, b, k)  # fmt: skip
     return g, h
 
 

@@ -40,14 +40,18 @@ carries the detection over ``j = 1 + D + age`` frames (the delay multiplies the 
 leader moves unseen), along which ``|integral w - w^ j dt| <= a dt (W + 1/2) j dt + a (j
 dt)^2 / 2``, so the leader ends up within
 
-    e = a dt^2 j (j + 1 + 2 W) / 2    (x filter_kernels.SAFETY_FACTOR = 1.5; 1.5 a dt^2 at j = 1)
+    e = a dt^2 j (j + 1 + 2 W) / 2    (a dt^2 at j = 1, W = 0)
 
 of where the constant-velocity model puts it; a leader whose velocity is not known yet is
 predicted still and ends up within ``v_max dt j + a (j dt)^2 / 2``. The discrete condition
-is tightened by ``e |grad h|`` (first order in the barrier; ``barrier_tightening``, inside the
-compiled kernels, which the single and batched shields share), on top of ``robust``
-standard deviations of the predicted barrier from the tracker's covariance, which carries
-the pixel noise (and rounding, 1/12 px^2). A leader missed for longer than ``missed_frames``
+is tightened by ``e G``, ``G`` a bound on ``|grad h|`` over the disc of radius ``e`` around
+the prediction (``safety.barrier.disc_gradient_bound``, derived there for the pinhole model:
+a bound for every displacement up to ``e``, issue 23; the first-order ``1.5 e |grad h|`` at
+the prediction it replaces let 33-58 of ~390,000 sampled accepted steps end with ``h < 0``;
+``barrier_tightening``, inside the compiled kernels, which the single and batched shields
+share), plus ``robust`` standard deviations of the predicted barrier from the tracker's
+covariance, which carries the pixel noise (and rounding, 1/12 px^2; the probability this
+stands for: docs/contract.md). A leader missed for longer than ``missed_frames``
 gets no row: the step is LOST, never a silent OPTIMAL, and with ``shield.recovery`` the
 follower's proposal becomes "stop translating, turn towards the leader's last estimated
 bearing at up to ``recovery_turn_rate``" until it is seen again (its other leader's row
@@ -306,7 +310,7 @@ class SafetyFilter:
             np.empty((n, 2)),
             np.empty((n, 2)),
             np.empty((n, 3)),
-            np.empty((n, 2)),  # V: the squared bound on each leader's unseen displacement
+            np.empty((n, 2)),  # V: the bound (m) on each leader's unseen displacement
             np.empty((n, 2)),  # w_innov: the velocity estimate's age at the previous frame
             np.empty((n, 2)),  # u_nom: the proposal the QP starts from (recovery applied)
         )

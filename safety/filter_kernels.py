@@ -47,12 +47,13 @@ MAX_EXTRA_ROWS = 8
 EXTRA_ROW_SCALE = 1e3
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
-#: Factor on the derived bound of a leader's unpredicted displacement (the default shield's
-#: earlier follower-leader bound, ``1.5 a dt^2``, is this at one frame): the bound is first
-#: order in the barrier, and the factor covers its curvature over the displacement.
-SAFETY_FACTOR = 1.5
 #: Standard deviations of the pixel noise an innovation may reach within the contract.
 INNOVATION_SIGMAS = 4.0
+#: Factor on the unseen displacement in the innovation allowance: it maps ``e`` to pixels
+#: through the pixel Jacobian, to first order, and this covers the projection's curvature over
+#: it (a detector of broken assumptions: too small a factor flags steps the contract covers).
+#: The shield's tightening needs no such factor (``barrier.disc_gradient_bound``).
+INNOVATION_CURVATURE = 1.5
 #: Innovation (px) always allowed: the float32 observation's rounding and the linearisation.
 INNOVATION_FLOOR = 0.05
 #: Recovery turn rate per radian of bearing (1/s), before the ``recovery_turn_rate`` clip.
@@ -246,13 +247,15 @@ def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, acti
 def _unseen_displacement(j, w, known, a, speed, dt):
     """The bound (m) on how far a leader may end up from where the constant-velocity
     prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
-    ``w`` frames before that detection: ``SAFETY_FACTOR a dt^2 j (j + 1 + 2 w) / 2``; a leader
+    ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``safety.filter``,
+    "The tightening derived from them"; exact, no factor: ``barrier.disc_gradient_bound``
+    carries the barrier's curvature over it); a leader
     whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
     dt)^2 / 2``. A ``j`` or ``w`` that is not finite (no track) counts as 1 or 0."""
     j = j if math.isfinite(j) else 1.0
     w = max(w, 0.0) if math.isfinite(w) else 0.0
     if known:
-        return 0.5 * SAFETY_FACTOR * a * dt**2 * j * (j + 1.0 + 2.0 * w)
+        return 0.5 * a * dt**2 * j * (j + 1.0 + 2.0 * w)
     return speed * dt * j + 0.5 * a * (j * dt) ** 2
 
 
@@ -285,7 +288,7 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V,
              w_innov, u_nom):  # fmt: skip
     """The proposed input ``u_prop`` (the action clipped and mapped), ages, the
-    unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
+    unseen-displacement bound ``V`` (m) and the QP's proposal ``u_nom``."""
     dt = prm[P_DT]
     u_prop[i, 0] = action_to_input_point(action[i, 0], prm[P_LBX], prm[P_UBX])
     u_prop[i, 1] = action_to_input_point(action[i, 1], prm[P_LBY], prm[P_UBY])
@@ -302,7 +305,7 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
             d = _unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
                                      vel_age[i, s] - age[i, s], vknown[i, s], accel[i, s],
                                      speed[i, s], dt)  # fmt: skip
-            V[i, s] = d * d
+            V[i, s] = d
     ux, uy = u_prop[i, 0], u_prop[i, 1]
     if recovering:
         ux = min(max(ux, prm[P_LBX]), prm[P_UBX])
@@ -334,7 +337,7 @@ def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
     j00, j01, j10 = pixel_jacobian_point(x, y, prm[P_A_M], prm[P_A_N], prm[P_FEATURE_HEIGHT])
     jn = math.sqrt(j00 * j00 + j01 * j01 + j10 * j10 + 0.0)
     g = age + 1.0
-    e = _unseen_displacement(g, w, True, accel, speed, dt)
+    e = INNOVATION_CURVATURE * _unseen_displacement(g, w, True, accel, speed, dt)
     g = g if math.isfinite(g) else 1.0
     du0, du1 = abs(u_last[i, 0] - prev_u[i, 0]), abs(u_last[i, 1] - prev_u[i, 1])
     cal = prm[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g

@@ -428,12 +428,17 @@ def test_discrete_row_holds_exactly_at_the_linearisation_point():
 
 
 def test_displacement_bound_tightening():
-    """``e2`` in the row and condition terms (the shield's bound on a following leader's
-    manoeuvre): with ``kappa > 0`` it is the covariance widened by ``e2 / kappa^2`` in r; with
-    ``kappa = 0`` it tightens by ``sqrt(e2) |grad h|`` at the prediction, the first-order worst
-    case of a displacement of the leader by ``sqrt(e2)``."""
-    from safety.barrier import barrier_grad_point, discrete_condition_terms, discrete_row_terms
-    from visform_env.dynamics import predict_terms, step_terms
+    """``displacement`` ``e`` in the row and condition terms (the contract's bound on a leader's
+    unpredicted motion): the tightening is ``robust`` standard deviations of the predicted
+    barrier plus ``e`` times ``disc_gradient_bound`` at the prediction (issue 23: a bound over
+    the disc, added to the noise's term), the same in the row and the exact condition."""
+    from safety.barrier import (
+        barrier_grad_point,
+        disc_gradient_bound,
+        discrete_condition_terms,
+        discrete_row_terms,
+    )
+    from visform_env.dynamics import fill_transition, predict_terms, step_terms
 
     rng = np.random.default_rng(3)
     i = INTR_DEFAULT
@@ -442,28 +447,51 @@ def test_displacement_bound_tightening():
     for _ in range(50):
         L = rng.normal(size=(4, 4)) * 0.05
         P = L @ L.T
-        e2, kappa = float(rng.uniform(0.0, 0.01)), float(rng.uniform(0.5, 3.0))
-        wide = P + np.diag([1.0, 1.0, 0.0, 0.0]) * e2 / kappa**2
+        e, kappa = float(rng.uniform(0.0, 0.1)), float(rng.uniform(0.5, 3.0))
         x, y = rng.uniform(1.0, 5.0), rng.uniform(-1.0, 1.0)
         wx, wy = rng.normal(size=2)
         v, w = rng.uniform(-1.5, 1.5), rng.uniform(-2.0, 2.0)
         T = step_terms(v, w, dt)
-        row = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, e2, kappa, T)
-        ref = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, wide, 0.0, kappa, T)
-        np.testing.assert_allclose(row, ref, rtol=1e-12, atol=1e-14)
-        cond = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, e2, kappa, T)
-        ref = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, wide, 0.0, kappa, T)
-        np.testing.assert_allclose(cond, ref, rtol=1e-12, atol=1e-14)
-        # without the robust term: the deterministic first-order bound
         nx, ny = predict_terms(x, y, wx, wy, dt, T)
         _, gx, gy = barrier_grad_point(nx, ny, *cam, 4)
-        bound = math.sqrt(e2) * math.hypot(gx, gy)
+        F = np.zeros((4, 4))
+        fill_transition(math.atan2(T.sin_phi, T.cos_phi), dt, F)
+        g4 = np.array([gx, gy]) @ F[:2]
+        sigma = math.sqrt(g4 @ P @ g4)
+        G = disc_gradient_bound(nx, ny, e, *cam, 4)
+        assert G >= math.hypot(gx, gy) * (1 - 1e-12)  # it bounds the gradient at the centre
+        want = kappa * sigma + e * G
         g0, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, 0.0, 0.0, T)
-        g1, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, e2, 0.0, T)
-        assert g0 - g1 == pytest.approx(bound, rel=1e-9, abs=1e-15)
+        g1, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, e, kappa, T)
+        assert g0 - g1 == pytest.approx(want, rel=1e-9, abs=1e-15)
         r0 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, 0.0, 0.0, T)
-        r1 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, e2, 0.0, T)
-        assert r1[2] - r0[2] == pytest.approx(bound, rel=1e-9, abs=1e-15)
+        r1 = discrete_row_terms(x, y, wx, wy, v, w, 0.3, *cam, 4, dt, P, e, kappa, T)
+        assert r1[2] - r0[2] == pytest.approx(want, rel=1e-9, abs=1e-15)
+
+
+def test_disc_gradient_bound_bounds_every_gradient_on_the_disc_and_is_tight_at_zero():
+    """``disc_gradient_bound`` against the gradient sampled over its disc (border, close range,
+    k = 2, 4, 8), and equal to ``|grad h|`` at the centre as the radius shrinks."""
+    from safety.barrier import barrier_grad_point, disc_gradient_bound
+
+    rng = np.random.default_rng(23)
+    i = INTR_DEFAULT
+    cam = (i.a_m, i.a_n, i.feature_height, i.a, i.b)
+    for k in (2, 4, 8):
+        for _ in range(300):
+            r = point_from_ratios(rng.uniform(-1.0, 1.0), rng.uniform(-1.0, -0.1), i)
+            e = float(rng.uniform(0.0, 0.3)) * r[0]
+            G = disc_gradient_bound(r[0], r[1], e, *cam, k)
+            ang = rng.uniform(0, 2 * math.pi, 64)
+            rad = e * np.sqrt(rng.uniform(0, 1, 64))
+            for t, q in zip(ang, rad, strict=True):
+                _, gx, gy = barrier_grad_point(r[0] + q * math.cos(t), r[1] + q * math.sin(t),
+                                               *cam, k)  # fmt: skip
+                assert math.hypot(gx, gy) <= G * (1 + 1e-12)
+        _, gx, gy = barrier_grad_point(2.0, 0.3, *cam, k)
+        assert disc_gradient_bound(2.0, 0.3, 1e-9, *cam, k) == pytest.approx(math.hypot(gx, gy),
+                                                                             rel=1e-6)  # fmt: skip
+    assert disc_gradient_bound(0.5, 0.0, 0.5, *cam, 4) == math.inf  # reaches the camera plane
 
 
 @pytest.mark.parametrize("k", [3, 0, 4.0, True])

@@ -19,8 +19,10 @@ import pytest
 
 from baselines.registry import resolve_policy
 from baselines.rollout import contract_violations, rollout
+from safety.barrier import barrier_point, discrete_condition_terms, discrete_target_point
 from safety.filter_kernels import (
     _following_leaders_many,
+    _unseen_displacement,
     rate_box_point,
     second_difference_point,
 )
@@ -29,7 +31,8 @@ from safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import load_scenario
 from visform_env.contract import steady_turn_accel
-from visform_env.dynamics import unicycle_step_point
+from visform_env.dynamics import predict_terms, step_terms, unicycle_step_point
+from visform_env.jit import njit
 
 DATA = Path(__file__).parent / "data"
 
@@ -193,3 +196,85 @@ def test_steady_turn_accel_is_the_held_inputs_second_difference():
     for v, w, dt in ((1.5, 2.0, 0.05), (-0.7, -1.3, 0.1), (1.0, 1e-12, 0.05), (0.0, 2.0, 0.05)):
         assert steady_turn_accel(v, w, dt) * dt**2 == pytest.approx(
             second_difference_point(v, w, v, w, dt), rel=1e-9, abs=1e-15)
+
+
+@njit
+def _brute_force_tightening(seed, n_accept, a_m, a_n, hf, a, b, k, dt, gamma, margin, max_j,
+                            max_w):  # fmt: skip
+    """One-step cases near the image border and at close range that the tightened discrete
+    condition accepts (robust 0: the displacement's part), each leader then displaced by the
+    contract's whole ``e`` in 64 directions around the prediction: ``(accepted, sampled,
+    failures, least h)``."""
+    np.random.seed(seed)
+    P = np.zeros((4, 4))
+    accepted = sampled = failures = 0
+    least = np.inf
+    while accepted < n_accept:
+        sampled += 1
+        rm = np.random.uniform(-1.0, 1.0)
+        rn = np.random.uniform(-1.0, -0.3)  # -1: the image's bottom edge, the closest range
+        x = a_n * hf / (-rn * b)
+        y = -rm * a * x / a_m
+        h = barrier_point(-a_m * y / x, -a_n * hf / x, a, b, k)
+        if h < 0.0:
+            continue
+        target = discrete_target_point(h, gamma, dt, margin)
+        j = float(np.random.randint(1, max_j + 1))
+        w_age = float(np.random.randint(0, max_w + 1))
+        known = np.random.uniform(0.0, 1.0) < 0.8
+        acc = 10.0 if np.random.uniform(0.0, 1.0) < 0.5 else 1.0  # following / scripted leader
+        e = _unseen_displacement(j, w_age, known, acc, 1.5, dt)
+        wx, wy = np.random.uniform(-1.5, 1.5), np.random.uniform(-1.5, 1.5)
+        v, om = np.random.uniform(-1.5, 1.5), np.random.uniform(-2.0, 2.0)
+        T = step_terms(v, om, dt)
+        g, _ = discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P, e,
+                                        0.0, T)  # fmt: skip
+        if not g >= 0.0:
+            continue
+        accepted += 1
+        nx, ny = predict_terms(x, y, wx, wy, dt, T)
+        for q in range(64):
+            t = 2.0 * np.pi * q / 64.0
+            px, py = nx + e * np.cos(t), ny + e * np.sin(t)
+            hq = barrier_point(-a_m * py / px, -a_n * hf / px, a, b, k) if px > 0 else -np.inf
+            least = min(least, hq)
+            if hq < 0.0:
+                failures += 1
+                break
+    return accepted, sampled, failures, least
+
+
+def test_tightening_is_a_bound_on_100000_accepted_border_steps():
+    # issue 23: the first-order tightening 1.5 e |grad h| let 33-58 of ~390,000 such steps end
+    # with h < 0 (j up to 10, velocity estimates 10 frames old, following leaders). j up to
+    # 1 + max delay (4) + missed frames (5); velocity estimates up to 10 frames old
+    cfg = load_scenario("paper_single")
+    i = cfg.camera.intrinsics()
+    opt = cfg.shield
+    accepted, sampled, failures, least = _brute_force_tightening(
+        23, 100_000, i.a_m, i.a_n, i.feature_height, i.a, i.b, cfg.barrier.k, cfg.episode.dt,
+        opt.cbf_rate, opt.margin, 10, 10)  # fmt: skip
+    assert accepted == 100_000 and sampled > accepted
+    assert failures == 0 and least >= 0.0
+
+
+def test_issue_23_example_state_is_no_longer_accepted_or_stays_inside():
+    # r = (0.4709, 0.2756), leader velocity estimate (0.934, 0.118), follower input
+    # (-1.417, 0.072), e = 0.1375: the first-order check accepted (g = +0.0157) and the allowed
+    # displacement gave h = -0.173
+    cfg = load_scenario("paper_single")
+    i = cfg.camera.intrinsics()
+    cam = (i.a_m, i.a_n, i.feature_height, i.a, i.b)
+    k, dt = cfg.barrier.k, cfg.episode.dt
+    x, y, wx, wy, v, om, e = 0.4709, 0.2756, 0.934, 0.118, -1.417, 0.072, 0.1375
+    h = barrier_point(-i.a_m * y / x, -i.a_n * i.feature_height / x, i.a, i.b, k)
+    target = discrete_target_point(h, cfg.shield.cbf_rate, dt, cfg.shield.margin)
+    T = step_terms(v, om, dt)
+    g, _ = discrete_condition_terms(x, y, wx, wy, target, *cam, k, dt, np.zeros((4, 4)), e, 0.0,
+                                    T)  # fmt: skip
+    nx, ny = predict_terms(x, y, wx, wy, dt, T)
+    t = np.linspace(0, 2 * np.pi, 721)
+    px, py = nx + e * np.cos(t), ny + e * np.sin(t)
+    least = np.min(1 - (i.a_m * py / px / i.a) ** k - (i.a_n * i.feature_height / px / i.b) ** k)
+    assert least < 0.0  # the allowed displacement does leave the image
+    assert g < 0.0  # so the bound rejects the step
