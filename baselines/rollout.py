@@ -236,8 +236,10 @@ def body_metrics(rec: Recording, b: int = 0) -> dict[str, float]:
 #: track gave no row while another robot's body hid it (occlusion: set aside from the coverage
 #: shares until the line-of-sight barrier lands), a leader gave no row otherwise (missed for
 #: more than ``contract.missed_frames`` frames, or never seen yet: LOST), or an assumption broke
-#: (an innovation beyond the contract, a following leader beyond its bound).
-CONTRACT_CAUSES = ("invalid", "relaxed", "occluded", "lost", "assumption")
+#: (an innovation beyond the contract, a following leader beyond its bound), or the tracker is
+#: not the one the tightening is derived for (``estimator.method`` other than the two-frame
+#: ``difference``, with the camera observed: docs/contract.md).
+CONTRACT_CAUSES = ("invalid", "relaxed", "occluded", "lost", "assumption", "tracker")
 #: Statuses of a step within the contract: the QP was feasible and every leader the follower
 #: should track gave a row (LOST is feasible but promises nothing about the lost leader).
 CONTRACT_STATUSES = (QPStatus.OPTIMAL, QPStatus.COASTING)
@@ -248,7 +250,13 @@ def in_contract(rec: Recording, b: int = 0) -> np.ndarray:
     feasible, every leader it should track gave a row (status OPTIMAL or COASTING: a LOST step
     is out, the contract's missed-frames bound broke) and no assumption was seen to break."""
     n = int(rec.length[b])
-    return np.isin(rec.status[:n, b], CONTRACT_STATUSES) & ~rec.assumption_violated[:n, b]
+    ok = np.isin(rec.status[:n, b], CONTRACT_STATUSES) & ~rec.assumption_violated[:n, b]
+    return ok & _derived_tracker(rec.config)
+
+
+def _derived_tracker(cfg: ScenarioConfig) -> bool:
+    """Whether the contract's tightening is derived for the scenario's tracker."""
+    return cfg.estimator.method == "difference" or cfg.shield.observe != "camera"
 
 
 def contract_causes(rec: Recording, b: int = 0) -> dict[str, np.ndarray]:
@@ -272,7 +280,9 @@ def contract_causes(rec: Recording, b: int = 0) -> dict[str, np.ndarray]:
     occluded = lost & np.any(rec.lost[:n, b] & hidden, axis=-1)
     lost = lost & ~occluded
     assumption = np.isin(st, CONTRACT_STATUSES) & av
-    return dict(zip(CONTRACT_CAUSES, (invalid, relaxed, occluded, lost, assumption), strict=True))
+    tracker = np.isin(st, CONTRACT_STATUSES) & ~av & (not _derived_tracker(rec.config))
+    return dict(zip(CONTRACT_CAUSES, (invalid, relaxed, occluded, lost, assumption, tracker),
+                    strict=True))  # fmt: skip
 
 
 def outside_safe_set(rec: Recording, b: int = 0) -> np.ndarray:

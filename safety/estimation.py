@@ -217,7 +217,7 @@ class LeaderTracker:
     @classmethod
     def from_config(cls, config: ScenarioConfig, batch_shape, coast_frames: int | None = -1):
         """The tracker ``[estimator]`` describes; ``coast_frames=-1`` takes it from there."""
-        est, noise = config.estimator, config.noise
+        est = config.estimator
         return cls(
             FollowerModel.from_config(config),
             batch_shape,
@@ -225,7 +225,9 @@ class LeaderTracker:
             smoothing=est.smoothing,
             coast_frames=est.coast_frames if coast_frames == -1 else coast_frames,
             accel_std=est.accel_std,
-            pixel_var=noise.pixel_std**2 + (1 / 12 if noise.round_pixels else 0.0),
+            # the contract's (its one owner): the shield's tightening and innovation allowance
+            # read the same number
+            pixel_var=config.resolved_contract.pixel_variance,
         )
 
     def reset(self, mask: np.ndarray | None = None) -> None:

@@ -80,7 +80,7 @@ def filter_params(opt: ShieldConfig, contract, cam: CameraParams, k: int, dt: fl
                   ftol: float) -> np.ndarray:  # fmt: skip
     """The kernels' parameter bundle (``PARAM_NAMES``) for the shield options ``opt`` and the
     resolved ``[contract]`` (``pixel_variance``: the pixel noise's, rounding included)."""
-    var = contract.pixel_std**2 + (1.0 / 12.0 if contract.round_pixels else 0.0)
+    var = contract.pixel_variance  # its one owner: the tracker reads the same
     values = dict(zip(("lbx", "lby", "ubx", "uby"), box, strict=True), **cam._asdict(), k=k,
                   dt=dt, cbf_rate=opt.cbf_rate, margin=opt.margin, robust=opt.robust,
                   discrete=float(opt.condition == "discrete"), iterations=opt.iterations,

@@ -48,10 +48,11 @@ COLUMNS = (
     "violations", "relaxed_steps", "coasting_steps", "lost_steps", "assumption_violated_steps",
     "max_time_to_reacquire", "min_barrier", "final_formation_error", "collisions", "near_misses",
     "occluded_leader_steps", "min_separation", "out_invalid", "out_relaxed", "out_occluded",
-    "out_lost", "out_assumption", "exceeds", "overrides",
+    "out_lost", "out_assumption", "out_tracker", "exceeds", "overrides",
 )  # fmt: skip
 #: The out-of-contract counts by cause (``baselines.rollout.CONTRACT_CAUSES``).
-CAUSE_COUNTS = ("out_invalid", "out_relaxed", "out_occluded", "out_lost", "out_assumption")
+CAUSE_COUNTS = ("out_invalid", "out_relaxed", "out_occluded", "out_lost", "out_assumption",
+                "out_tracker")
 #: The body counts (issue 17), summed like the contract's counts.
 BODY_COUNTS = ("collisions", "near_misses", "occluded_leader_steps")
 

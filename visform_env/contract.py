@@ -16,6 +16,10 @@ if TYPE_CHECKING:
     from visform_env.config import ScenarioConfig
 
 
+#: The variance (px^2) of rounding to whole pixels: uniform on a pixel's width, 1/12.
+ROUNDING_VARIANCE = 1.0 / 12.0
+
+
 @dataclass(frozen=True)
 class ContractConfig:
     """The assumptions under which the shield promises ``h >= 0`` for every leader whose QP was
@@ -87,6 +91,13 @@ class Contract:
     focal_scale_min: float
     focal_scale_max: float
     max_dt: float
+
+    @property
+    def pixel_variance(self) -> float:
+        """The pixel noise's variance (px^2) the contract covers, rounding's included
+        (``ROUNDING_VARIANCE``): the one owner of the number the tracker's covariance and the
+        shield's innovation allowance both use."""
+        return self.pixel_std**2 + (ROUNDING_VARIANCE if self.round_pixels else 0.0)
 
     @property
     def focal_error(self) -> float:
