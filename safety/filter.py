@@ -21,9 +21,11 @@ acceleration over a step, the last linearisation's error, the velocity estimate'
 Infeasibility never raises: the QP softens the CBF rows with a slack (actuator bounds stay
 hard, ``safety.qp``) and reports it.
 
-The contract (``[contract]``, ``visform_env.config.ContractConfig``; README, "The contract").
-The shield promises ``h >= 0`` after every step, for every leader that gave a row, on every
-step whose QP was feasible (status OPTIMAL, COASTING or LOST), provided that: the scripted
+The contract (``[contract]``, ``visform_env.config.ContractConfig``; docs/contract.md).
+The shield promises ``h >= 0`` after every step within the contract for every leader the
+follower should keep in view: status OPTIMAL or COASTING (feasible, and every such leader gave
+a row: a LOST step promises nothing, its missed-frames bound broke), no assumption seen to
+break, the two-frame difference tracker (``baselines.rollout.in_contract``), provided that: the scripted
 leader's acceleration is at most ``a_L`` (centripetal included: speed x turn rate), a
 following leader's at most ``shield.follower_leader_accel``, its speed at most
 ``leader_speed`` (the robots' limit for a following leader); pixel noise has a standard

@@ -23,7 +23,7 @@ ROUNDING_VARIANCE = 1.0 / 12.0
 @dataclass(frozen=True)
 class ContractConfig:
     """The assumptions under which the shield promises ``h >= 0`` for every leader whose QP was
-    feasible (``safety.filter`` derives the tightening from them; README, "The contract").
+    feasible (``safety.filter`` derives the tightening from them; docs/contract.md).
 
     The scripted leader: speed at most ``leader_speed`` (m/s), acceleration (centripetal
     included) at most ``leader_accel`` (m/s^2), heading rate at most ``leader_turn_rate``
