@@ -25,8 +25,8 @@ The contract (``[contract]``, ``visform_env.config.ContractConfig``; docs/contra
 The shield promises ``h >= 0`` after every step within the contract for every leader the
 follower should keep in view: status OPTIMAL or COASTING (feasible, and every such leader gave
 a row: a LOST step promises nothing, its missed-frames bound broke), no assumption seen to
-break, the two-frame difference tracker (``baselines.rollout.in_contract``), provided that: the scripted
-leader's acceleration is at most ``a_L`` (centripetal included: speed x turn rate), a
+break, the two-frame difference tracker (``baselines.rollout.in_contract``), provided that:
+the scripted leader's acceleration is at most ``a_L`` (centripetal included: speed x turn rate), a
 following leader's at most ``shield.follower_leader_accel``, its speed at most
 ``leader_speed`` (the robots' limit for a following leader); pixel noise has a standard
 deviation of at most ``pixel_std``; at most ``missed_frames`` consecutive frames are missed;
