@@ -163,7 +163,7 @@ def barrier_tightening(gx, gy, c, s, dt, P, robust, displacement, nx, ny, a_m, a
     against the follower's own estimation error, first order in it; docs/contract.md states
     the probability it stands for). The second bounds what a displacement of the leader by up
     to ``e`` that no camera predicts (the contract's bound, ``filter_kernels.
-    _unseen_displacement``) can do to ``h``: ``e`` times the bound on ``|grad h|`` over the
+    unseen_displacement``) can do to ``h``: ``e`` times the bound on ``|grad h|`` over the
     disc of radius ``e`` around the prediction, which holds for every such displacement (the
     first-order ``1.5 e |g|`` it replaces did not: issue 23). The two add: the displacement is a
     worst case, the noise the probabilistic part."""

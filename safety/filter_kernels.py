@@ -34,7 +34,7 @@ ACTED = 1e-9
 
 
 # IntEnum members cost microseconds in an array compare
-_OPTIMAL, _COASTING, _LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(QPStatus.LOST)
+OPTIMAL, COASTING, LOST = int(QPStatus.OPTIMAL), int(QPStatus.COASTING), int(QPStatus.LOST)
 
 #: The most extra rows a follower's QP takes (``SafetyFilter.filter``'s ``extra``): the relaxed
 #: QP enumerates the subsets of its rows.
@@ -144,7 +144,7 @@ def _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target,
 
 
 @njit(inline="always")
-def _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act):
+def linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act):
     """The discrete condition's rows linearised at ``u[i]``; returns the exact condition there
     (at its linearisation point a row is exact) and keeps in ``best`` the best point that meets
     the extra rows (the safeguard's anchor: its segment to a QP solution meets them too)."""
@@ -166,7 +166,7 @@ def _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, 
 
 
 @njit
-def _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
+def condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
     """The exact one-step condition at ``u`` (least over the rows; ``inf`` without any);
     writes the predicted barriers into ``hp[i]``."""
     a_m, a_n, hf, a, b, k = _camera(prm)
@@ -184,7 +184,7 @@ def _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp):
 
 
 @njit
-def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
+def safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
     """After the linearisations: if the solution misses the exact condition by more than
     ``ftol`` (the condition curves strongly near the image border and the linearisations did
     not converge onto it), back off along the segment towards the safest point linearised at,
@@ -200,7 +200,7 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
         for _ in range(16):  # to 1.5e-5 of the segment
             mid = 0.5 * (lo + hi)
             vx, vy = ux + mid * (bx - ux), uy + mid * (by - uy)
-            if _condition_one(i, r, wv, P, V, act, target, vx, vy, prm, hp) >= 0.0:
+            if condition_one(i, r, wv, P, V, act, target, vx, vy, prm, hp) >= 0.0:
                 hi = mid
             else:
                 lo = mid
@@ -208,7 +208,7 @@ def _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack):
     else:
         ux, uy, st = bx, by, 1
     u[i, 0], u[i, 1] = ux, uy
-    _condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp)
+    condition_one(i, r, wv, P, V, act, target, ux, uy, prm, hp)
     a_m, a_n, hf, a, b, k = _camera(prm)
     dt, robust = prm[P_DT], prm[P_ROBUST]
     T = step_terms(ux, uy, dt)
@@ -244,7 +244,7 @@ def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, acti
 
 
 @njit(inline="always")
-def _unseen_displacement(j, w, known, a, speed, dt):
+def unseen_displacement(j, w, known, a, speed, dt):
     """The bound (m) on how far a leader may end up from where the constant-velocity
     prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
     ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``safety.filter``,
@@ -302,7 +302,7 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
             vel_age[i, s] = old + 1.0 if math.isfinite(age[i, s]) else math.inf
         V[i, s] = 0.0
         if prm[P_OBSERVE_CAMERA] != 0.0:
-            d = _unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
+            d = unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
                                      vel_age[i, s] - age[i, s], vknown[i, s], accel[i, s],
                                      speed[i, s], dt)  # fmt: skip
             V[i, s] = d
@@ -326,7 +326,7 @@ def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
     """The largest innovation (px) the contract allows a detection of slot ``s`` after a gap
     of ``g`` frames (the previous frame's age + 1; ``prm``: the camera mode's bundle, with the
     filter's own intrinsics): the
-    leader's unpredictable displacement over the gap (``_unseen_displacement``) through the
+    leader's unpredictable displacement over the gap (``unseen_displacement``) through the
     pixel Jacobian, ``INNOVATION_SIGMAS`` standard deviations of the pixel noise (rounding
     included) carried through the two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances),
     and the calibration error's share: a focal length off by ``eps`` misplaces the follower's
@@ -337,7 +337,7 @@ def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
     j00, j01, j10 = pixel_jacobian_point(x, y, prm[P_A_M], prm[P_A_N], prm[P_FEATURE_HEIGHT])
     jn = math.sqrt(j00 * j00 + j01 * j01 + j10 * j10 + 0.0)
     g = age + 1.0
-    e = INNOVATION_CURVATURE * _unseen_displacement(g, w, True, accel, speed, dt)
+    e = INNOVATION_CURVATURE * unseen_displacement(g, w, True, accel, speed, dt)
     g = g if math.isfinite(g) else 1.0
     du0, du1 = abs(u_last[i, 0] - prev_u[i, 0]), abs(u_last[i, 1] - prev_u[i, 1])
     cal = prm[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g
@@ -366,12 +366,12 @@ def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, mea
                 i, s, prm, r, u_last, w_innov[i, s], prev_age[i, s], prev_u, accel[i, s],
                 speed[i, s])  # fmt: skip
     violated[i] = bad
-    if status[i] == _OPTIMAL:
+    if status[i] == OPTIMAL:
         if any_lost:
-            status[i] = _LOST
+            status[i] = LOST
         elif any_coasting:
-            status[i] = _COASTING
-    active[i] = delta[i] > ACTED or (status[i] != _OPTIMAL and status[i] != _COASTING)
+            status[i] = COASTING
+    active[i] = delta[i] > ACTED or (status[i] != OPTIMAL and status[i] != COASTING)
     a_nom[i, 0] = input_to_action_point(u_prop[i, 0], prm[P_LBX], prm[P_UBX])
     a_nom[i, 1] = input_to_action_point(u_prop[i, 1], prm[P_LBY], prm[P_UBY])
     for s in range(2):
@@ -387,9 +387,9 @@ def _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, mea
 
 
 @njit
-def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask, innov_px,
-              accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov,
-              u_nom):  # fmt: skip
+def pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask, innov_px,
+             accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov,
+             u_nom):  # fmt: skip
     for i in range(u_prop.shape[0]):
         _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured, slot_mask,
                  innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known,
@@ -397,10 +397,10 @@ def _pre_many(prm, recovering, rows_in, vknown, action, u_prop, age, measured, s
 
 
 @njit
-def _post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured, slot_mask,
-               innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting,
-               u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated, coasting,
-               lost, active, a_nom):  # fmt: skip
+def post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured, slot_mask,
+              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting,
+              u, status, slack, h_est, h_pred, vvalid, action, delta, innov, violated, coasting,
+              lost, active, a_nom):  # fmt: skip
     for i in range(u.shape[0]):
         _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measured,
                   slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u, bearing,
@@ -472,7 +472,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
             # the nominal itself meets the exact condition (the shield is idle): it is the
             # optimum, no QP needed
             cx, cy = min(max(un, lbx), ubx), min(max(wn, lby), uby)
-            g = _condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
+            g = condition_one(i, r, wv, P, V, act, target, cx, cy, prm, hp)
             if g >= 0.0 and _extra_ok(i, ex_A, ex_b, ex_act, cx, cy, tol):
                 u[i, 0], u[i, 1] = cx, cy
                 si[0] = si[1] = 0.0
@@ -480,8 +480,8 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
             else:
                 iters = iterations
             for it in range(iters + 1):  # sequential linearisation of the condition
-                g = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
-                                   ex_A, ex_b, ex_act)  # fmt: skip
+                g = linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best,
+                                  ex_A, ex_b, ex_act)  # fmt: skip
                 # done once a QP solution meets the exact condition, when the QP had to
                 # relax, or when the budget is spent; g is then the condition at u
                 if (it > 0 and (g >= -ftol or st != 0)) or it == iters:
@@ -496,7 +496,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
         for s in range(2):
             slack[i, s] = si[s]
         if discrete:
-            st = _safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
+            st = safeguard_one(i, r, wv, P, V, act, target, u, g, st, best, prm, hp, slack)
         _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, action,
                     h_pred)  # fmt: skip
         _post_one(i, prm, recovering, rel, u_prop, u_last, r, act, w_innov, age,
@@ -526,9 +526,9 @@ def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, bo
 
 # The exact filter for steps without extra rows (two-row QPs): the same kernel calling
 # ``qp_point_few``, so a first run on such scenarios never compiles the many-row QP.
-_filter_span_few = njit(variant(_filter_span, "_few", qp_point=qp_point_few))
+filter_span_few = njit(variant(_filter_span, "_few", qp_point=qp_point_few))
 _filter_kernel_few = ChunkedKernel(
-    variant(_filter_kernel, "_few", _filter_span=_filter_span_few), span=_filter_span_few
+    variant(_filter_kernel, "_few", _filter_span=filter_span_few), span=filter_span_few
 )
 
 
@@ -538,37 +538,37 @@ def filter_kernel(extra_rows: int) -> ChunkedKernel:
 
 
 @njit
-def _setup_many(rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid, u,
-                best):  # fmt: skip
+def setup_many(rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est, vvalid, u,
+               best):  # fmt: skip
     for i in range(rel.shape[0]):
         _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                    vvalid, u, best)  # fmt: skip
 
 
 @njit
-def _linearise_many(idx, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act,
-                    g):  # fmt: skip
+def linearise_many(idx, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b, ex_act,
+                   g):  # fmt: skip
     for i in idx:
-        g[i] = _linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
-                              ex_act)  # fmt: skip
+        g[i] = linearise_one(i, r, wv, P, V, act, target, u, prm, A, rhs, hp, best, ex_A, ex_b,
+                             ex_act)  # fmt: skip
 
 
 @njit
-def _condition_many(r, wv, P, V, act, target, u, prm, ex_A, ex_b, ex_act, hp, g):
+def condition_many(r, wv, P, V, act, target, u, prm, ex_A, ex_b, ex_act, hp, g):
     """The exact condition at ``u`` per follower, ``-inf`` where ``u`` misses an extra row."""
     for i in range(u.shape[0]):
-        g[i] = _condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], prm, hp)
+        g[i] = condition_one(i, r, wv, P, V, act, target, u[i, 0], u[i, 1], prm, hp)
         if not _extra_ok(i, ex_A, ex_b, ex_act, u[i, 0], u[i, 1], prm[P_TOL]):
             g[i] = -math.inf
 
 
 @njit
-def _safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack, u_nom,
-                           h_est, status, delta, action, h_pred):  # fmt: skip
+def safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, slack, u_nom,
+                          h_est, status, delta, action, h_pred):  # fmt: skip
     for i in range(u.shape[0]):
         s_i = st[i]
         if prm[P_DISCRETE] != 0.0:
-            s_i = _safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
+            s_i = safeguard_one(i, r, wv, P, V, act, target, u, g[i], s_i, best, prm, hp, slack)
         _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, s_i, delta, action, h_pred)
 
 
@@ -643,8 +643,8 @@ def rate_box_many(u_last, leads, prm, accel, box):
 
 
 @njit
-def _following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_age, rows,
-                            vvalid, break_age, violated):  # fmt: skip
+def following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_age, rows,
+                           vvalid, break_age, violated):  # fmt: skip
     """For every follower ``i`` and slot ``s`` whose leader is the follower ``lead[i % F, s]``
     of the same copy: that leader's second difference this step (its input ``u`` now, its
     ``u_last`` before) against the contract's ``accel dt^2``; ``break_age`` counts the frames

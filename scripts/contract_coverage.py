@@ -41,7 +41,7 @@ from baselines.rollout import (
 )
 from safety.filter_kernels import rate_box_point
 from safety.qp import QPStatus
-from train.stress import _factory
+from train.stress.run import policy_factory
 from visform_env.config import load_scenario
 
 SCENARIOS = ("paper_triangle", "v5", "wedge10", "dense10")
@@ -63,7 +63,7 @@ def rate_box_binding(rec, b: int) -> int:
     leads = sorted({index[int(f.slot_leaders[i, s])] for i in range(len(f.followers))
                     for s in range(2) if f.slot_mask[i, s] and int(f.slot_leaders[i, s]) in index})
     lb, ub = cfg.robot.lower, cfg.robot.upper
-    a, dt = cfg.shield.follower_leader_accel, cfg.episode.dt
+    a, dt = cfg.shield.follower_leader_accel, cfg.drive().dt
     n, count = int(rec.length[b]), 0
     for L in leads:
         for t in np.flatnonzero(rec.status[:n, b, L] == QPStatus.RELAXED):
@@ -81,7 +81,7 @@ def rate_box_binding(rec, b: int) -> int:
 def run(scenario: str, faults: bool, steps: int, copies: int, first_seed: int) -> dict:
     sets = {"episode.max_cycles": steps // copies, **(FAULTS if faults else {})}
     cfg = load_scenario(scenario, sets)
-    rec = rollout(cfg, _factory("random"), list(range(first_seed, first_seed + copies)),
+    rec = rollout(cfg, policy_factory("random"), list(range(first_seed, first_seed + copies)),
                   shield=True)  # fmt: skip
     row = {"follower_steps": 0, "in_contract": 0, "violations": 0, "collisions": 0,
            "rate_box_binding": 0, **{c: 0 for c in contract_causes(rec, 0)}}  # fmt: skip

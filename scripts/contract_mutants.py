@@ -34,8 +34,8 @@ K, B, C, D = ("safety/filter_kernels.py", "safety/barrier.py", "visform_env/cont
               "visform_env/dynamics.py")  # fmt: skip
 #: (name, file, line as written, mutated line): the issue's five, and the new terms'.
 MUTANTS = (
-    ("delay dropped from j", K, "d = _unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],",
-     "d = _unseen_displacement(1.0 + age[i, s],"),
+    ("delay dropped from j", K, "d = unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],",
+     "d = unseen_displacement(1.0 + age[i, s],"),
     ("margin dropped from the discrete target", B,
      "return max(0.0, margin + lam * (h - margin))", "return max(0.0, lam * h)"),
     ("rounding variance dropped", C, "ROUNDING_VARIANCE = 1.0 / 12.0", "ROUNDING_VARIANCE = 0.0"),

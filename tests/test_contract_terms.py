@@ -15,7 +15,7 @@ import pytest
 from safety.barrier import discrete_target, discrete_target_point
 from safety.estimation import PIXEL_STD_FLOOR, LeaderTracker
 from safety.filter import SafetyFilter
-from safety.filter_kernels import P_PIXEL_VARIANCE, _unseen_displacement
+from safety.filter_kernels import P_PIXEL_VARIANCE, unseen_displacement
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import load_scenario
 from visform_env.contract import ROUNDING_VARIANCE
@@ -25,16 +25,16 @@ from visform_env.dynamics import step_terms
 @pytest.mark.parametrize("a, dt", [(1.0, 0.05), (10.0, 0.05), (2.5, 0.1)])
 def test_unseen_displacement_is_its_formula(a, dt):
     # e = a dt^2 j (j + 1 + 2 W) / 2: a dt^2 at j = 1, W = 0 (one frame, fresh velocity)
-    assert _unseen_displacement(1.0, 0.0, True, a, 1.5, dt) == pytest.approx(a * dt**2, rel=1e-15)
+    assert unseen_displacement(1.0, 0.0, True, a, 1.5, dt) == pytest.approx(a * dt**2, rel=1e-15)
     # a delay of D frames with the leader seen now: j = 1 + D
     for delay, factor in ((1, 3.0), (2, 6.0), (4, 15.0)):
-        e = _unseen_displacement(1.0 + delay, 0.0, True, a, 1.5, dt)
+        e = unseen_displacement(1.0 + delay, 0.0, True, a, 1.5, dt)
         assert e == pytest.approx(factor * a * dt**2, rel=1e-15)
     # a velocity estimate W frames old adds a dt^2 j W
-    assert _unseen_displacement(3.0, 2.0, True, a, 1.5, dt) == pytest.approx(
+    assert unseen_displacement(3.0, 2.0, True, a, 1.5, dt) == pytest.approx(
         a * dt**2 * 3 * (3 + 1 + 4) / 2, rel=1e-15)
     # velocity unknown: predicted still, v_max dt j + a (j dt)^2 / 2
-    assert _unseen_displacement(2.0, 0.0, False, a, 1.5, dt) == pytest.approx(
+    assert unseen_displacement(2.0, 0.0, False, a, 1.5, dt) == pytest.approx(
         1.5 * dt * 2 + a * (2 * dt) ** 2 / 2, rel=1e-15)
 
 
@@ -51,7 +51,7 @@ def test_the_filter_predicts_over_one_plus_the_delay(delay):
         obs, *_ = env.step(res.action)
     assert res.velocity_valid[0, 0, 0] and res.rows[0, 0, 0]
     V = flt._work[7]  # the unseen-displacement bound of each slot this step
-    a, dt = cfg.contract.leader_accel, cfg.episode.dt
+    a, dt = cfg.contract.leader_accel, cfg.drive().dt
     assert V[0, 0] == pytest.approx(a * dt**2 * (1 + delay) * (2 + delay) / 2, rel=1e-12)
 
 

@@ -21,18 +21,18 @@ from baselines.registry import resolve_policy
 from baselines.rollout import contract_violations, rollout
 from safety.barrier import barrier_point, discrete_condition_terms, discrete_target_point
 from safety.filter_kernels import (
-    _following_leaders_many,
-    _unseen_displacement,
+    following_leaders_many,
     rate_box_point,
     second_difference_point,
+    unseen_displacement,
 )
 from safety.qp import FEASIBLE_STATUSES, QPStatus
 from safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import load_scenario
 from visform_env.contract import steady_turn_accel
 from visform_env.dynamics import predict_terms, step_terms, unicycle_step_point
 from visform_env.jit import njit
+from visform_env.scenario import load_scenario
 
 DATA = Path(__file__).parent / "data"
 
@@ -68,7 +68,7 @@ def test_following_leader_reversal_is_boxed_by_its_own_shield():
     # within a dt^2, and follower 6's promise holds
     res, h, env = replay("dense10_ppo_single_seed5.npz", 5)
     cfg, flt = env.unwrapped.config, env.filter
-    a, dt = cfg.shield.follower_leader_accel, cfg.episode.dt
+    a, dt = cfg.shield.follower_leader_accel, cfg.drive().dt
     data = np.load(DATA / "dense10_ppo_single_seed5.npz")
     last = flt.model.action_to_input(data["applied"][-2][5].astype(np.float64))
     proposed = flt.model.action_to_input(data["proposed"][-1][5].astype(np.float64))
@@ -132,7 +132,7 @@ def run_triangle(r2_action):
         row.append(bool(res.rows[0, 1, slot] and res.velocity_valid[0, 1, slot]))
     p = np.array(pos)
     second = np.r_[np.nan, np.hypot(*(p[2:] - 2 * p[1:-1] + p[:-2]).T)]  # at steps 1..
-    bound = cfg.shield.follower_leader_accel * cfg.episode.dt**2
+    bound = cfg.shield.follower_leader_accel * cfg.drive().dt**2
     return np.array(flagged), np.array(row), second, bound
 
 
@@ -148,16 +148,16 @@ def test_following_leader_check_flags_its_jumps_and_no_smooth_motion():
     for u0, expect in (((-0.8, 0.0), True), ((0.75, 0.0), False)):
         u, u_last = np.array([u0, [0.0, 0.0]]), np.array([[0.8, 0.0], [0.0, 0.0]])
         brk, violated = np.full((2, 2), np.inf), np.zeros(2, bool)
-        _following_leaders_many(u, u_last, lead, 2, accel, dt, 1.0, vel_age, rows, vvalid, brk,
+        following_leaders_many(u, u_last, lead, 2, accel, dt, 1.0, vel_age, rows, vvalid, brk,
                                 violated)  # fmt: skip
         assert violated[1] == expect and not violated[0]
         # one frame later, still within the delay's span: flagged again; two later: not
         violated[:] = False
-        _following_leaders_many(u_last * 0 + u, u, lead, 2, accel, dt, 1.0, vel_age, rows,
+        following_leaders_many(u_last * 0 + u, u, lead, 2, accel, dt, 1.0, vel_age, rows,
                                 vvalid, brk, violated)  # fmt: skip
         assert violated[1] == expect
         violated[:] = False
-        _following_leaders_many(u, u, lead, 2, accel, dt, 1.0, vel_age, rows, vvalid, brk,
+        following_leaders_many(u, u, lead, 2, accel, dt, 1.0, vel_age, rows, vvalid, brk,
                                 violated)  # fmt: skip
         assert not violated[1]
     # R2 proposed to reverse every 10 steps (2.4 m/s in one step) through its shield: its rate
@@ -223,7 +223,7 @@ def _brute_force_tightening(seed, n_accept, a_m, a_n, hf, a, b, k, dt, gamma, ma
         w_age = float(np.random.randint(0, max_w + 1))
         known = np.random.uniform(0.0, 1.0) < 0.8
         acc = 10.0 if np.random.uniform(0.0, 1.0) < 0.5 else 1.0  # following / scripted leader
-        e = _unseen_displacement(j, w_age, known, acc, 1.5, dt)
+        e = unseen_displacement(j, w_age, known, acc, 1.5, dt)
         wx, wy = np.random.uniform(-1.5, 1.5), np.random.uniform(-1.5, 1.5)
         v, om = np.random.uniform(-1.5, 1.5), np.random.uniform(-2.0, 2.0)
         T = step_terms(v, om, dt)
@@ -252,7 +252,7 @@ def test_tightening_is_a_bound_on_100000_accepted_border_steps():
     i = cfg.camera.intrinsics()
     opt = cfg.shield
     accepted, sampled, failures, least = _brute_force_tightening(
-        23, 100_000, i.a_m, i.a_n, i.feature_height, i.a, i.b, cfg.barrier.k, cfg.episode.dt,
+        23, 100_000, i.a_m, i.a_n, i.feature_height, i.a, i.b, cfg.barrier.k, cfg.drive().dt,
         opt.cbf_rate, opt.margin, 10, 10)  # fmt: skip
     assert accepted == 100_000 and sampled > accepted
     assert failures == 0 and least >= 0.0
@@ -265,7 +265,7 @@ def test_issue_23_example_state_is_no_longer_accepted_or_stays_inside():
     cfg = load_scenario("paper_single")
     i = cfg.camera.intrinsics()
     cam = (i.a_m, i.a_n, i.feature_height, i.a, i.b)
-    k, dt = cfg.barrier.k, cfg.episode.dt
+    k, dt = cfg.barrier.k, cfg.drive().dt
     x, y, wx, wy, v, om, e = 0.4709, 0.2756, 0.934, 0.118, -1.417, 0.072, 0.1375
     h = barrier_point(-i.a_m * y / x, -i.a_n * i.feature_height / x, i.a, i.b, k)
     target = discrete_target_point(h, cfg.shield.cbf_rate, dt, cfg.shield.margin)

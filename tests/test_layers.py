@@ -7,6 +7,7 @@ lazy import up the layers is still a dependency up the layers; it only hides the
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -128,3 +129,234 @@ def test_the_distribution_ships_every_package():
         for init in (ROOT / pkg).rglob("__init__.py")
     }
     assert found <= listed, f"pyproject.toml's packages miss {sorted(found - listed)}"
+
+
+#: Known file circles still open on other branches this session, as the sorted modules of each
+#: circle: ``visform/cli.py`` <-> ``cli_bench.py`` / ``cli_train.py`` is being opened on the
+#: CLI's branch (issue 27 item 9). The final form of this tuple is empty.
+ALLOWED_CIRCLES: tuple[frozenset[str], ...] = (
+    frozenset({"visform.cli", "visform.cli_bench", "visform.cli_train"}),
+)
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def module_name(path: Path, root: Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def run_time_imports(path: Path, modules: set[str], root: Path = ROOT) -> set[str]:
+    """The project modules ``path`` imports at run time: at module level and lazily inside
+    functions, not under ``if TYPE_CHECKING:`` (a type-only import runs nowhere, so it closes
+    no circle). ``from pkg import name`` names the submodule ``pkg.name`` when there is one."""
+    own = module_name(path, root)
+    package = own if path.name == "__init__.py" else own.rpartition(".")[0]
+    found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and _is_type_checking(node.test):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name in modules)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                if sub in modules:
+                    found.add(sub)
+                elif target in modules:
+                    found.add(target)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(ast.parse(path.read_text(encoding="utf-8"), filename=str(path)))
+    found.discard(own)
+    return found
+
+
+def import_circles(files: list[Path], root: Path = ROOT) -> list[frozenset[str]]:
+    """The strongly connected components of more than one module in the run-time import graph
+    (Tarjan's algorithm): each is a set of files that import one another round a circle."""
+    modules = {module_name(p, root): p for p in files}
+    graph = {m: sorted(run_time_imports(p, set(modules), root)) for m, p in modules.items()}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[frozenset[str]] = []
+
+    def strongconnect(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                strongconnect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.add(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                circles.append(frozenset(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            strongconnect(v)
+    return circles
+
+
+def test_no_file_imports_itself_round_a_circle():
+    """No circle of run-time imports between files (lazy ones count: a lazy import dodges the
+    circle at import time and keeps it in the design); type-only imports are exempt."""
+    circles = [
+        c for c in import_circles([p for p, _ in layer_files()]) if c not in ALLOWED_CIRCLES
+    ]
+    assert not circles, "import circles between files:\n" + "\n".join(
+        " <-> ".join(sorted(c)) for c in circles
+    )
+
+
+def test_the_circle_check_sees_lazy_imports_and_spares_type_only_ones(tmp_path):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from pkg.b import f\n")
+    (pkg / "b.py").write_text("def f():\n    from pkg import a\n")
+    (pkg / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                              "    from pkg.d import g\n")  # fmt: skip
+    (pkg / "d.py").write_text("from . import c\n")
+    files = sorted(pkg.rglob("*.py"))
+    assert import_circles(files, tmp_path) == [frozenset({"pkg.a", "pkg.b"})]
+
+
+#: Private names still imported across modules on other branches this session, as
+#: ``(importing file, "module.name")``: the CLI's shared helpers (issue 27 item 9 moves them into
+#: a module of their own with public names) and the names issue 26's files own (train.policy,
+#: train.checkpoints, train.registry, train.benchmark.plan). The final form of this tuple is empty.
+ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = (
+    ("train/benchmark/plots.py", "train.benchmark.plan._SHORT"),
+    ("train/benchmark/plots.py", "train.benchmark.plan._unique"),
+    ("train/benchmark/report.py", "train.benchmark.plan._SHORT"),
+    ("train/benchmark/run.py", "train.registry._digest"),
+    ("train/ppo.py", "train.checkpoints._WALL"),
+    ("train/registry.py", "train.policy._model_path"),
+    *(("visform/cli_bench.py", f"visform.cli.{n}")
+      for n in ("_Command", "_check_out", "_command", "_fail", "_note")),
+    *(("visform/cli_train.py", f"visform.cli.{n}")
+      for n in ("_check_out", "_command", "_config", "_fail", "_note", "_policy")),
+)
+
+
+def private_imports(path: Path, modules: set[str]) -> list[tuple[int, str]]:
+    """``(line, "module.name")`` for each private name (``_x``, not ``__x__``) ``path`` imports
+    from another module of the project. A private *module* (``from visform import _layers``)
+    is its package's own file, not a name inside a module, and is not counted."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+        if not (isinstance(node, ast.ImportFrom) and node.module and node.level == 0):
+            continue
+        if node.module.split(".")[0] not in LAYERS:
+            continue
+        for alias in node.names:
+            name = alias.name
+            private = name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+            if private and f"{node.module}.{name}" not in modules:
+                found.append((node.lineno, f"{node.module}.{name}"))
+    return found
+
+
+def test_no_private_name_is_imported_across_modules():
+    """A name another module needs is public (or the use moves into the module that owns it):
+    a private one may change without notice, and its importer breaks. Tests and scripts too."""
+    files = [p for p, _ in layer_files()]
+    modules = {module_name(p) for p in files}
+    found = []
+    for path in files + sorted((ROOT / "tests").glob("*.py")) + sorted(
+        (ROOT / "scripts").glob("*.py")
+    ):
+        rel = path.relative_to(ROOT).as_posix()
+        for line, name in private_imports(path, modules):
+            if (rel, name) not in ALLOWED_PRIVATE:
+                found.append(f"{rel}:{line}: imports {name}")
+    assert not found, "private names imported across modules:\n" + "\n".join(found)
+
+
+def test_the_private_allow_list_is_still_needed():
+    """Each allowed private import is still there: an entry its branch fixed must go."""
+    files = [p for p, _ in layer_files()]
+    modules = {module_name(p) for p in files}
+    seen = {
+        (path.relative_to(ROOT).as_posix(), name)
+        for path in files
+        for _, name in private_imports(path, modules)
+    }
+    assert not set(ALLOWED_PRIVATE) - seen, sorted(set(ALLOWED_PRIVATE) - seen)
+
+
+def test_the_private_check_sees_names_and_spares_dunders_and_modules(tmp_path):
+    path = tmp_path / "mod.py"
+    path.write_text("from visform_env.checks import _fail, ConfigError\n"
+                    "from visform import __version__, _layers\nfrom numpy import _x\n")  # fmt: skip
+    assert private_imports(path, {"visform._layers"}) == [
+        (1, "visform_env.checks._fail")
+    ]
+
+
+def test_the_design_notes_cite_files_that_exist():
+    """Every ``pkg/file.py`` path docs/design.md and CONTRIBUTING.md cite is a file here."""
+    path = re.compile(r"`((?:" + "|".join(LAYERS) + r")/[\w/]+\.py)`")
+    cited = set()
+    for doc in ("docs/design.md", "CONTRIBUTING.md"):
+        cited |= set(path.findall((ROOT / doc).read_text(encoding="utf-8")))
+    missing = sorted(p for p in cited if not (ROOT / p).is_file())
+    assert cited and not missing, f"cited but not in the tree: {missing}"
+
+
+#: ``episode.dt`` readers still on other branches: the CLI's render message (issue 27 item 9's
+#: branch owns visform/cli*.py). The final form of this tuple is empty.
+ALLOWED_DT_READERS = ("visform/cli.py",)
+
+
+def dt_reads(path: Path) -> list[int]:
+    """Lines of ``path`` that read ``<something>.episode.dt`` (code, not text)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    return [
+        node.lineno
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Attribute) and node.attr == "dt"
+        and isinstance(node.value, ast.Attribute) and node.value.attr == "episode"
+    ]  # fmt: skip
+
+
+def test_episode_dt_is_read_in_one_place():
+    """The control period has one reader, ``ScenarioConfig.drive()`` (``Drive.dt``), which
+    hands it down: the env, the tracker, the filter, the collision rows, the rollouts and the
+    scenario's own checks take it from there."""
+    readers = {
+        f"{path.relative_to(ROOT).as_posix()}:{line}"
+        for path in [p for p, _ in layer_files()] + sorted((ROOT / "scripts").glob("*.py"))
+        if path.relative_to(ROOT).as_posix() not in ALLOWED_DT_READERS
+        for line in dt_reads(path)
+    }
+    owner = {f"visform_env/config.py:{line}" for line in dt_reads(ROOT / "visform_env/config.py")}
+    assert len(owner) == 1, owner  # drive()
+    assert readers == owner, f"episode.dt read outside ScenarioConfig.drive(): {readers - owner}"
+    assert all(dt_reads(ROOT / p) for p in ALLOWED_DT_READERS), "drop the fixed allow-list entry"

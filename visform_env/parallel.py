@@ -16,8 +16,9 @@ from gymnasium import spaces
 from gymnasium.utils import EzPickle, seeding
 from pettingzoo import ParallelEnv
 
-from visform_env.config import ScenarioConfig, load_scenario
+from visform_env.config import ScenarioConfig
 from visform_env.core import FormationCore, check_seed
+from visform_env.scenario import load_scenario
 from visform_env.snapshot import EnvSnapshot, check_snapshot
 
 
@@ -238,6 +239,25 @@ class FormationEnv(ParallelEnv, EzPickle):
     @property
     def time(self) -> float:
         return float(self.state_.t[0])
+
+    @property
+    def was_reset(self) -> bool:
+        """Whether ``reset()`` has run (``step()`` refuses before it); a snapshot carries it."""
+        return self._was_reset
+
+    @was_reset.setter
+    def was_reset(self, value: bool) -> None:
+        self._was_reset = bool(value)
+
+    @property
+    def trail(self) -> list[np.ndarray]:
+        """The leader's poses since the reset, the path ``render()`` draws (a snapshot carries
+        it)."""
+        return self._trail
+
+    @trail.setter
+    def trail(self, poses: list[np.ndarray]) -> None:
+        self._trail = list(poses)
 
     # ----------------------------------------------------------------- API
 
