@@ -190,6 +190,15 @@ def test_rate_box_implies_the_following_leaders_bound():
         worst = max(worst, second_difference_point(v, w, vp, wp, dt) / (a * dt * dt))
     assert worst <= 1.0
     assert worst > 0.5  # the box is not needlessly small
+    # at the limits, turning hard, with a bound just above the steady turn's: the box's corners
+    # (what the steady turn d0 leaves of the budget is nearly nothing there)
+    for vmax, wmax, dt in ((1.5, 2.0, 0.05), (1.0, 3.0, 0.1)):
+        a = 1.01 * steady_turn_accel(vmax, wmax, dt)
+        for vp, wp in ((vmax, wmax), (-vmax, wmax), (vmax, -wmax)):
+            lo_v, lo_w, hi_v, hi_w = rate_box_point(vp, wp, -vmax, -wmax, vmax, wmax, a, dt)
+            for v in (lo_v, hi_v):
+                for w in (lo_w, hi_w):
+                    assert second_difference_point(v, w, vp, wp, dt) <= a * dt * dt
 
 
 def test_steady_turn_accel_is_the_held_inputs_second_difference():
