@@ -184,6 +184,10 @@ def test_rate_box_implies_the_following_leaders_bound():
         vp, wp = rng.uniform(-vmax, vmax), rng.uniform(-wmax, wmax)
         lo_v, lo_w, hi_v, hi_w = rate_box_point(vp, wp, -vmax, -wmax, vmax, wmax, a, dt)
         assert lo_v <= vp <= hi_v and lo_w <= wp <= hi_w  # never empty: the last input is in
+        # the derivation's own condition on the half-widths (clipping only narrows them)
+        dv, dw = max(vp - lo_v, hi_v - vp), max(wp - lo_w, hi_w - wp)
+        d0 = second_difference_point(vp, wp, vp, wp, dt)
+        assert dt * dv + (abs(vp) + dv) * dt * dt * dw / 2 <= a * dt * dt - d0 + 1e-15
         # the box's corners and random points inside
         c = rng.uniform(size=2) if rng.uniform() < 0.5 else rng.integers(0, 2, 2).astype(float)
         v, w = lo_v + c[0] * (hi_v - lo_v), lo_w + c[1] * (hi_w - lo_w)

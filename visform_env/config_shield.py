@@ -47,7 +47,7 @@ class ShieldConfig:
     ``robust`` tightens the discrete condition by that many standard deviations of the
     predicted barrier, from the estimator's covariance (0: off). ``follower_leader_accel``
     (m/s^2) bounds how hard a leader that is itself a follower may manoeuvre between two frames:
-    the discrete condition is tightened against a displacement of up to ``1.5 a dt^2`` of those
+    the discrete condition is tightened against a displacement of up to ``a dt^2`` a frame of those
     leaders, whose next move a camera cannot predict (0: off; combined with ``robust``, see
     ``safety.barrier.barrier_tightening``), and the shield enforces it on every follower that
     leads another, with a rate box around its last input (``safety.filter_kernels.
