@@ -42,7 +42,7 @@ from baselines.rollout import (
 from safety.filter_kernels import rate_box_point
 from safety.qp import QPStatus
 from train.stress.run import policy_factory
-from visform_env.config import load_scenario
+from visform_env.scenario import load_scenario
 
 SCENARIOS = ("paper_triangle", "v5", "wedge10", "dense10")
 #: Camera faults within the contract's bounds (the contract covers what ``[noise]`` simulates;

@@ -17,9 +17,9 @@ from safety.estimation import PIXEL_STD_FLOOR, LeaderTracker
 from safety.filter import SafetyFilter
 from safety.filter_kernels import P_PIXEL_VARIANCE, unseen_displacement
 from visform_env.batched import BatchedFormationEnv
-from visform_env.config import load_scenario
 from visform_env.contract import ROUNDING_VARIANCE
 from visform_env.dynamics import step_terms
+from visform_env.scenario import load_scenario
 
 
 @pytest.mark.parametrize("a, dt", [(1.0, 0.05), (10.0, 0.05), (2.5, 0.1)])
