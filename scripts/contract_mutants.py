@@ -4,6 +4,9 @@ Not a test and not in CI (minutes). Each mutant (``MUTANTS``: file, the line as 
 mutated line) is applied to a copy of the checkout in a temporary folder and the targeted tests
 (``TESTS``) run there with ``NUMBA_DISABLE_JIT=1`` (no recompile per mutant); a mutant is killed
 when they fail. Prints each mutant's fate and the score; exits 1 below ``--min-score``.
+"second difference: last step not turned" is an equivalent mutant: the chord of a step at
+constant input lies at half its turn, so turning it back by the whole turn leaves its
+forward component unchanged (``cos(phi) dx + sin(phi) dy = dx``); it survives by design.
 
     PYTHONPATH=$PWD python scripts/contract_mutants.py
 """
