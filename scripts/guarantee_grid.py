@@ -6,7 +6,8 @@ combined camera faults) and the stress grid's random dense shapes (``train.stres
 policies behind the default shield, full-length episodes, on seeds the benchmark (0..9) and the
 stress grid (0, 1) do not use, and prints per cell the follower-steps, those feasible and
 within the contract, the steps that ended with a leader with a row outside the safe set (true
-h < 0) split by what the shield reported (relaxed, out of contract, or feasible and within it:
+h < 0, any leader the follower should keep in view) split by what the shield reported (relaxed,
+otherwise out of contract, or within it:
 the **violations**, which the contract promises are 0), occluded leader-steps and collisions.
 Exits 1 if any violation.
 
@@ -20,17 +21,16 @@ import argparse
 import sys
 import time
 
-import numpy as np
-
 from baselines.rollout import episode_metrics, in_contract, outside_safe_set, rollout
-from safety.qp import FEASIBLE_STATUSES, QPStatus
+from safety.qp import QPStatus
 from train.stress.run import COMBINED_FAULTS, Variant, plan_stress, policy_factory
 from visform_env.batched import BatchedFormationEnv
 
 POLICIES = ("random", "ppo_single", "ppo_triangle")
 #: Columns: follower-steps; of them feasible and within the contract; steps that ended with a
 #: leader with a row outside the safe set (h < 0), and how the shield reported those: relaxed,
-#: out of contract (``assumption_violated``), or feasible and within it (the violations);
+#: out of contract otherwise (lost, flagged, invalid: ``baselines.rollout.CONTRACT_CAUSES``),
+#: or within it (the violations);
 #: occluded leader-steps; collisions (pair-steps).
 KEYS = ("follower_steps", "in_contract", "h_below_0", "relaxed", "out_of_contract",
         "violations", "occluded", "collisions")  # fmt: skip
@@ -66,14 +66,15 @@ def cell(v: Variant, policy: str, seeds) -> dict[str, int]:
     for b in range(len(seeds)):
         n = int(rec.length[b])
         m = episode_metrics(rec, b)  # contract_violations, occluded leader-steps, collisions
-        st, av = rec.status[:n, b], rec.assumption_violated[:n, b]
+        st = rec.status[:n, b]
         out = outside_safe_set(rec, b)
-        feasible = np.isin(st, FEASIBLE_STATUSES)
         row["follower_steps"] += st.size
-        row["in_contract"] += int(in_contract(rec, b).sum())
+        inside = in_contract(rec, b)
+        row["in_contract"] += int(inside.sum())
         row["h_below_0"] += int(out.sum())
         row["relaxed"] += int((out & (st == QPStatus.RELAXED)).sum())
-        row["out_of_contract"] += int((out & feasible & av).sum())
+        # the rest out of the contract: LOST, flagged, unusable input (relaxed counted above)
+        row["out_of_contract"] += int((out & ~inside & (st != QPStatus.RELAXED)).sum())
         row["violations"] += m["contract_violations"]
         row["occluded"] += m["occluded_leader_steps"]
         row["collisions"] += int(m["collisions"])
