@@ -5,9 +5,9 @@ combined camera faults) and the stress grid's random dense shapes (``train.stres
 ``dense5_0``, ``dense7_1``, ``dense10_2``) with the random policy and both bundled PPO
 policies behind the default shield, full-length episodes, on seeds the benchmark (0..9) and the
 stress grid (0, 1) do not use, and prints per cell the follower-steps, those feasible and
-within the contract, the steps that ended with a leader with a row outside the safe set (true
-h < 0, any leader the follower should keep in view) split by what the shield reported (relaxed,
-otherwise out of contract, or within it:
+within the contract, the steps that ended with a leader outside the safe set (true h < 0, any
+leader the follower should keep in view, with a row or not) split by what the shield reported
+(relaxed, otherwise out of contract, or within it:
 the **violations**, which the contract promises are 0), occluded leader-steps and collisions.
 Exits 1 if any violation.
 
