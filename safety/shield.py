@@ -47,6 +47,13 @@ collision rows (``safety.collision.CollisionRows``) first, before the caller's.
 ``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks
 (and its recovery state).
 
+``SafetyShield.state()`` is the env's global state (``visform_env.global_state``) followed by
+what each follower's filter believes, ``SHIELD_STATE`` per follower and leader slot, slot 1
+then 2, followers in ``possible_agents`` order: ``h_estimate`` (the barrier the follower
+estimates from its camera and tracker, as ``barrier_estimate``; 0 without a row) and
+``tracked`` (1 when the leader gave a CBF row), both from the last step's filter (0 at
+reset and in an empty slot); ``state_space`` is the env's with ``4 F`` more entries.
+
 ``GymSafetyShield``: the same around the single-follower Gymnasium env.
 
 ``BatchedSafetyShield``: the same ``reset``/``step`` as the batched env, whose ``info`` gains
@@ -71,10 +78,13 @@ from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ConfigError, ScenarioConfig, ShieldConfig, load_scenario
+from visform_env.global_state import state_names
 from visform_env.gym_env import FormationGymEnv
 from visform_env.parallel import FormationEnv
 
 #: ``extra_rows(env) -> (A, b, active)`` or None: the step's extra QP rows (module docstring)
+#: ``SafetyShield.state()``'s entries per follower and leader slot, after the env's (docstring)
+SHIELD_STATE = ("h_estimate", "tracked")
 ExtraRows = Callable[[Any], "tuple[np.ndarray, np.ndarray, np.ndarray] | None"]
 
 
@@ -94,35 +104,49 @@ class SafetyShield(BaseParallelWrapper):
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
+        n = base.core.n_followers
+        self._estimate = np.zeros((n, 2, len(SHIELD_STATE)), dtype=np.float32)
+        inner = env.state_space
+        self.state_space = gymnasium.spaces.Box(
+            -np.inf, np.inf, (inner.shape[0] + self._estimate.size,), np.float32
+        )
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
+        self._started(obs, infos)
+        return obs, infos
+
+    def _started(self, obs: dict, infos: dict) -> None:
+        """After the env's reset: fresh leader tracks, the first observation the filter will
+        read and the reset's neutral info entries (also ``GymSafetyShield``'s reset)."""
         self.filter.reset()
         self._obs = self._stack(obs)
+        self._estimate[:] = 0.0
         self._add_reset_infos(self.env.unwrapped, infos)
-        return obs, infos
 
     def get_state(self) -> ShieldSnapshot:
         """The env's ``get_state()`` plus the filter's leader tracks and last observation."""
-        return ShieldSnapshot(
-            self.env.get_state(),
-            copy.deepcopy(self.filter.tracker),
-            None if self._obs is None else self._obs.copy(),
-            self.filter.contract_state(),
-        )
+        return _capture(self, self._estimate.copy())
 
     def set_state(self, snapshot: ShieldSnapshot) -> None:
-        if not isinstance(snapshot, ShieldSnapshot):
-            raise TypeError(
-                f"SafetyShield.set_state: expected the snapshot its get_state() returns, got "
-                f"{type(snapshot).__name__}"
-            )
-        self.env.set_state(snapshot.env)
-        self.filter.tracker = copy.deepcopy(snapshot.tracker)
-        self.filter.set_contract_state(snapshot.contract_state)
-        self._obs = None if snapshot.obs is None else snapshot.obs.copy()
+        _restore(self, snapshot)
+        np.copyto(self._estimate, snapshot.estimate)
 
     def step(self, actions):
+        base = self.env.unwrapped
+        res = self._propose(actions)
+        if self.env is base:  # validated already: straight to the physics
+            obs, rewards, terms, truncs, infos = base._step_array(res.action[0].astype(np.float64))
+        else:
+            safe = {a: res.action[0, base._index[a]] for a in actions}
+            obs, rewards, terms, truncs, infos = self.env.step(safe)
+        self._stepped(res, obs, infos)
+        return obs, rewards, terms, truncs, infos
+
+    def _propose(self, actions: Mapping[str, Any]) -> FilterResult:
+        """The filter's answer to the caller's ``actions`` (checked first), from the state the
+        step starts from; the caller then steps the env with ``res.action`` and hands what
+        it returned to ``_stepped`` (also ``GymSafetyShield``'s step)."""
         base = self.env.unwrapped
         if self._obs is None:
             raise RuntimeError("step() called before reset()")
@@ -134,14 +158,24 @@ class SafetyShield(BaseParallelWrapper):
         extra = _extra(self.extra_rows, base, (1,))
         res = _filter(self.filter, base.core, base.state_, self._obs, proposed[None], extra)
         self.last_result = res
-        if self.env is base:  # validated already: straight to the physics
-            obs, rewards, terms, truncs, infos = base._step_array(res.action[0].astype(np.float64))
-        else:
-            safe = {a: res.action[0, base._index[a]] for a in actions}
-            obs, rewards, terms, truncs, infos = self.env.step(safe)
-        self._add_infos(res, base, infos)
+        return res
+
+    def _stepped(self, res: FilterResult, obs: dict, infos: dict) -> None:
+        self._add_infos(res, self.env.unwrapped, infos)
         self._obs = self._stack(obs)
-        return obs, rewards, terms, truncs, infos
+        self._estimate[..., 0] = res.barrier_est[0]
+        self._estimate[..., 1] = res.rows[0]
+
+    def state(self) -> np.ndarray:
+        """The env's global state, then the filter's per-leader estimates (module docstring)."""
+        return np.concatenate([self.env.state(), self._estimate.ravel()])
+
+    def state_names(self) -> tuple[str, ...]:
+        """The name of every entry of ``state()``, e.g. ``"R3.slot2.h_estimate"``."""
+        core = self.env.unwrapped.core
+        agents = [core.names[i] for i in core.followers]
+        own = [f"{a}.slot{s + 1}.{k}" for a in agents for s in range(2) for k in SHIELD_STATE]
+        return state_names(core) + tuple(own)
 
     def _stack(self, obs: dict) -> np.ndarray:
         """The observations as the filter takes them, ``(1, F, OBS_DIM)``, a copy (the caller
@@ -164,7 +198,7 @@ class SafetyShield(BaseParallelWrapper):
         status = res.status[0].tolist()
         nominal, action = res.action_nominal[0], res.action[0]
         slack, rows = res.slack.take(flat), res.rows.take(flat)
-        out_of_view = ~rows
+        out_of_view = base._slot_real > rows  # a real leader without a row (not a padded slot)
         h_est, h_pred = res.barrier_est.take(flat), res.barrier_pred.take(flat)
         # per follower, how many of its two slots coast / are lost (bools add up to ints)
         coasting = [a + b for a, b in res.coasting[0].tolist()]
@@ -191,7 +225,8 @@ class SafetyShield(BaseParallelWrapper):
 
     def _add_reset_infos(self, base, infos: dict) -> None:
         """The same keys at reset, with the neutral values of a shield that has not acted."""
-        out_of_view = ~base.core.measurement(base.state_)[1][0].take(base._slot_flat)
+        seen = base.core.measurement(base.state_)[1][0].take(base._slot_flat)
+        out_of_view = base._slot_real > seen  # a real leader not detected (not a padded slot)
         for agent, info in infos.items():
             i = base._index[agent]
             j = base._slot_span[i]
@@ -222,6 +257,32 @@ class ShieldSnapshot:
     tracker: Any
     obs: np.ndarray | None
     contract_state: dict[str, np.ndarray]  # SafetyFilter.contract_state()
+    # the filter's per-leader estimates in ``state()``, (F, 2, 2); None for the batched shield
+    estimate: np.ndarray | None = None
+
+
+def _capture(shield, estimate: np.ndarray | None = None) -> ShieldSnapshot:
+    """Either shield's snapshot: its env's, the filter's tracks and contract state, the last
+    observation the filter will read."""
+    return ShieldSnapshot(
+        shield.env.get_state(),
+        copy.deepcopy(shield.filter.tracker),
+        None if shield._obs is None else shield._obs.copy(),
+        shield.filter.contract_state(),
+        estimate,
+    )
+
+
+def _restore(shield, snapshot: ShieldSnapshot) -> None:
+    if not isinstance(snapshot, ShieldSnapshot):
+        raise TypeError(
+            f"{type(shield).__name__}.set_state: expected the snapshot its get_state() returns, "
+            f"got {type(snapshot).__name__}"
+        )
+    shield.env.set_state(snapshot.env)
+    shield.filter.tracker = copy.deepcopy(snapshot.tracker)
+    shield.filter.set_contract_state(snapshot.contract_state)
+    shield._obs = None if snapshot.obs is None else snapshot.obs.copy()
 
 
 class BatchedSafetyShield:
@@ -266,6 +327,14 @@ class BatchedSafetyShield:
         self._obs = obs
         return obs, info
 
+    def get_state(self) -> ShieldSnapshot:
+        """The env's ``get_state()`` plus the filter's leader tracks, contract state and the
+        last observation, for every copy: ``set_state`` continues bit for bit."""
+        return _capture(self)
+
+    def set_state(self, snapshot: ShieldSnapshot) -> None:
+        _restore(self, snapshot)
+
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -291,14 +360,19 @@ class BatchedSafetyShield:
         return obs, rewards, terminated, truncated, info
 
 
-class GymSafetyShield(gymnasium.Wrapper):
+class GymSafetyShield(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """The safety filter on the single-follower Gymnasium env (``visform/PaperSingle-v0``):
 
         env = GymSafetyShield(gymnasium.make("visform/PaperSingle-v0"))
 
-    It puts a ``SafetyShield`` (``options`` as there) around the PettingZoo env that the
-    ``FormationGymEnv`` inside drives, so every wrapper ``gymnasium.make`` added stays in place;
-    the infos gain the shield's entries."""
+    An ordinary Gymnasium wrapper: every step it filters the caller's action (a
+    ``SafetyShield``'s filter, ``options`` as there, reading the PettingZoo env inside
+    ``env.unwrapped``) and passes the safe action on through ``env`` and every wrapper
+    ``gymnasium.make`` added, which stay in place; the env it is given is not changed. The
+    infos gain the shield's entries. It records its constructor arguments, so ``env.spec``
+    rebuilds it and Gymnasium's ``check_env`` runs on it. ``get_state()`` / ``set_state()``
+    are the shield's (the env's snapshot and the leader tracks); reach them through outer
+    wrappers with ``env.get_wrapper_attr("get_state")``."""
 
     def __init__(self, env: gymnasium.Env, **options: Any):
         inner = env.unwrapped
@@ -306,11 +380,46 @@ class GymSafetyShield(gymnasium.Wrapper):
             raise TypeError(
                 f"GymSafetyShield wraps visform's Gymnasium env, got {type(inner).__name__}"
             )
-        if isinstance(inner.parallel_env, SafetyShield):
+        if _gym_shielded(env):
             raise ValueError("GymSafetyShield: this env is behind a shield already")
-        super().__init__(env)
+        gymnasium.utils.RecordConstructorArgs.__init__(self, **options)
+        gymnasium.Wrapper.__init__(self, env)
+        # the filter's own view of the PettingZoo env; the steps go through ``env``
         self.shield = SafetyShield(inner.parallel_env, **options)
-        inner.parallel_env = self.shield
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.shield._started(self._agent_dict(obs), self._agent_dict(info))
+        return obs, info
+
+    def step(self, action):
+        agent = self.env.unwrapped.agent
+        res = self.shield._propose({agent: np.asarray(action)})
+        safe = res.action[0, 0]  # float32 (2,), within the action space
+        obs, reward, terminated, truncated, info = self.env.step(safe)
+        self.shield._stepped(res, self._agent_dict(obs), self._agent_dict(info))
+        return obs, reward, terminated, truncated, info
+
+    def _agent_dict(self, value: Any) -> dict:
+        return {self.env.unwrapped.agent: value}
+
+    def get_state(self) -> ShieldSnapshot:
+        """The shield's snapshot (``SafetyShield.get_state``)."""
+        return self.shield.get_state()
+
+    def set_state(self, snapshot: ShieldSnapshot) -> None:
+        self.shield.set_state(snapshot)
+        inner = self.env.unwrapped
+        inner._np_random = inner.parallel_env.unwrapped.np_random
+
+
+def _gym_shielded(env: gymnasium.Env) -> bool:
+    """Whether a ``GymSafetyShield`` is in ``env``'s wrapper chain already."""
+    while isinstance(env, gymnasium.Wrapper):
+        if isinstance(env, GymSafetyShield):
+            return True
+        env = env.env
+    return False
 
 
 def with_shield(

@@ -378,3 +378,72 @@ def test_a_non_finite_action_from_the_filter_stops_before_the_physics(monkeypatc
     with pytest.raises(RuntimeError, match=r"non-finite action .* copy 2, follower R3"):
         env.step(np.zeros((3, 2, 2)))
     np.testing.assert_array_equal(env.env.unwrapped.state.poses, before)
+
+
+@pytest.mark.parametrize("autoreset", [True, False])
+@pytest.mark.parametrize("shield", [False, True])
+def test_get_state_set_state_continues_bit_for_bit(shield, autoreset):
+    """A snapshot taken mid-run, restored after the run went on (across automatic resets, or
+    copies that ended and froze), gives the same future: observations, rewards, flags, infos
+    and the global state, bit for bit; with the shield its tracks and contract state too."""
+
+    env = with_shield(
+        BatchedFormationEnv(
+            "paper_triangle", 8, autoreset=autoreset, noise={"pixel_std": 1.0},
+            episode={"max_cycles": 15},
+        ),
+        shield,
+    )  # fmt: skip
+    env.reset(seed=[3 * b for b in range(8)])
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (40, 8, 2, 2))
+    for a in acts[:10]:
+        env.step(a)
+    snap = env.get_state()
+
+    def future():
+        out = []
+        for a in acts[10:]:
+            if not autoreset and env.unwrapped._done.all():
+                break
+            obs, rew, term, trunc, info = env.step(a)
+            out.append((obs.copy(), rew.copy(), term.copy(), trunc.copy(),
+                        info["barrier"].copy(), env.unwrapped.global_state()))  # fmt: skip
+        return out
+
+    first = future()
+    env.set_state(snap)
+    again = future()
+    assert len(first) == len(again) and len(first) >= 5  # the run crossed ends at step 15
+    for x, y in zip(first, again, strict=True):
+        for p, q in zip(x, y, strict=True):
+            np.testing.assert_array_equal(p, q)
+    with pytest.raises(TypeError, match="set_state: expected"):
+        env.set_state(object())
+
+
+def test_set_state_refuses_another_batch_or_scenario():
+    env = BatchedFormationEnv("paper_triangle", 4)
+    env.reset(seed=0)
+    for other in (BatchedFormationEnv("paper_triangle", 2), BatchedFormationEnv("paper_single", 4)):
+        other.reset(seed=0)
+        with pytest.raises(ValueError, match="copies of"):
+            env.set_state(other.get_state())
+    delayed = BatchedFormationEnv("paper_triangle", 4, noise={"delay_frames": 2})
+    delayed.reset(seed=0)
+    with pytest.raises(ValueError, match="pixel_hist"):
+        env.set_state(delayed.get_state())
+
+
+def test_global_state_matches_the_pettingzoo_envs():
+    env = BatchedFormationEnv("paper_triangle", 3)
+    env.reset(seed=5)
+    rng = np.random.default_rng(1)
+    pz = visform_env.parallel_env("paper_triangle")
+    pz.reset(seed=6)  # copy 1 is seeded 5 + 1
+    assert env.global_state().shape == (3, env.state_dim)
+    for _ in range(5):
+        a = rng.uniform(-1, 1, (3, 2, 2))
+        env.step(a)
+        pz.step({"R2": a[1, 0], "R3": a[1, 1]})
+        np.testing.assert_array_equal(env.global_state()[1], pz.state())

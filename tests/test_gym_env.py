@@ -19,19 +19,28 @@ def shielded(env, shield: bool):
     return GymSafetyShield(env) if shield else env
 
 
+@pytest.mark.filterwarnings("ignore:.*is different from the unwrapped version")
 @pytest.mark.parametrize("shield", [False, True])
 def test_gymnasium_and_sb3_checkers_pass(shield):
     env = gymnasium.make("visform/PaperSingle-v0")
-    check_env(shielded(env, shield).unwrapped)
+    check_env(env.unwrapped)
+    # the wrapper itself, not only what it wraps: its spec rebuilds it (RecordConstructorArgs)
+    check_env(shielded(gymnasium.make("visform/PaperSingle-v0"), shield))
     env = gymnasium.make("visform/Formation-v0", scenario="paper_single")
     sb3_check_env(shielded(env, shield))
 
 
 def test_the_shield_wrapper_keeps_makes_wrappers_and_adds_its_infos():
-    env = GymSafetyShield(gymnasium.make("visform/PaperSingle-v0"), cbf_rate=1.0)
-    assert isinstance(env.unwrapped.parallel_env, SafetyShield)
-    assert env.unwrapped.parallel_env.options.cbf_rate == 1.0
+    made = gymnasium.make("visform/PaperSingle-v0")
+    inner = made.unwrapped.parallel_env
+    env = GymSafetyShield(made, cbf_rate=1.0)
+    assert made.unwrapped.parallel_env is inner  # the env it was given is left as it was
+    assert not isinstance(inner, SafetyShield)
+    assert env.shield.options.cbf_rate == 1.0
     assert "PassiveEnvChecker" in str(env) or "OrderEnforcing" in str(env)
+    spec = env.spec.additional_wrappers[-1]
+    assert spec.name == "GymSafetyShield" and spec.kwargs == {"cbf_rate": 1.0}
+    assert gymnasium.make(env.spec).shield.options.cbf_rate == 1.0  # the spec rebuilds it
     _, info = env.reset(seed=0)
     assert info["qp_status"] == 0 and not info["shield_active"]
     acted = False
@@ -90,11 +99,17 @@ def test_same_episode_as_the_pettingzoo_env(shield):
 def test_gymnasium_env_branches_from_a_snapshot():
     env = GymSafetyShield(FormationGymEnv(noise={"pixel_std": 1.0}))
     env.reset(seed=0)
-    snap = env.unwrapped.get_state()
+    snap = env.get_state()  # the shield's: the env's snapshot and the leader tracks
     acts = np.random.default_rng(1).uniform(-1, 1, (30, 2))
-    first = [env.step(a)[0] for a in acts]
-    env.unwrapped.set_state(snap)
-    np.testing.assert_array_equal(first, [env.step(a)[0] for a in acts])
+    first = [env.step(a) for a in acts]
+    env.set_state(snap)
+    again = [env.step(a) for a in acts]
+    np.testing.assert_array_equal([s[0] for s in first], [s[0] for s in again])
+    assert [s[4]["action_safe"].tolist() for s in first] == [
+        s[4]["action_safe"].tolist() for s in again
+    ]
+    outer = gymnasium.wrappers.RecordEpisodeStatistics(env)  # through an outer wrapper
+    assert type(outer.get_wrapper_attr("get_state")()).__name__ == "ShieldSnapshot"
 
 
 @pytest.mark.parametrize("kind", ["parallel", "aec"])

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from train.bench_report import format_table, targets
+from train.extras import require
 from visform_env.io import write_json
 
 SCENARIO = "paper_triangle"
@@ -575,6 +576,7 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
 
 
 def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] = print) -> dict:
+    require("train", "visform bench (its PPO figures)")
     import numba
     import torch
 

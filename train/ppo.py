@@ -41,6 +41,7 @@ from train.checkpoints import (
     save_checkpoint,
     save_policy,
 )
+from train.extras import require
 from train.hparams import TrainConfig, read_run_config, train_config_from
 from visform_env.config import ScenarioConfig
 from visform_env.io import (
@@ -221,6 +222,7 @@ def train(
     """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
     checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
     resumes a run whose checkpoint was signed elsewhere (a copied folder)."""
+    require("train", "training")
     import torch
     from stable_baselines3 import PPO
 

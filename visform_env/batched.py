@@ -35,6 +35,8 @@ from gymnasium.utils import seeding
 
 from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.core import FormationCore, check_seed
+from visform_env.global_state import global_state, state_dim
+from visform_env.snapshot import BatchedSnapshot
 
 
 class BatchedFormationEnv:
@@ -70,6 +72,31 @@ class BatchedFormationEnv:
     @property
     def unwrapped(self) -> BatchedFormationEnv:
         return self
+
+    @property
+    def state_dim(self) -> int:
+        """The length of each copy's global state (``global_state``)."""
+        return state_dim(self.core)
+
+    def global_state(self) -> np.ndarray:
+        """Every copy's global state ``(B, state_dim)`` float32, the PettingZoo env's
+        ``state()`` (``visform_env.global_state``), a fresh array."""
+        return global_state(self.core, self.state)
+
+    def get_state(self) -> BatchedSnapshot:
+        """A copy of every copy's simulation, random generator and episode flags that
+        ``set_state`` restores: the same actions then give the same future, bit for bit."""
+        return BatchedSnapshot.capture(self)
+
+    def set_state(self, snapshot: BatchedSnapshot) -> None:
+        """Restore a ``get_state()`` snapshot of an env of the same scenario and ``num_envs``
+        (copied in, so one snapshot can seed many branches)."""
+        if not isinstance(snapshot, BatchedSnapshot):
+            raise TypeError(
+                f"set_state: expected the BatchedSnapshot that get_state() returns, got "
+                f"{type(snapshot).__name__}"
+            )
+        snapshot.restore(self)
 
     def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
         """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""

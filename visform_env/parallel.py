@@ -18,6 +18,7 @@ from pettingzoo import ParallelEnv
 
 from visform_env.config import ScenarioConfig, load_scenario
 from visform_env.core import FormationCore, check_seed
+from visform_env.global_state import global_state, state_dim
 from visform_env.snapshot import EnvSnapshot, check_snapshot
 
 
@@ -47,6 +48,8 @@ class FormationEnv(ParallelEnv, EzPickle):
     | ``render_mode`` | ``None`` | ``None``, ``"human"`` (a window) or ``"rgb_array"`` (frames) |
     | ``max_cycles`` | ``None`` | episode length in steps (>= 1), as ``episode.max_cycles`` |
     | ``overrides`` | ``()`` | dotted: ``{"leader.speed": 1.2}`` or ``["leader.speed=1.2"]`` |
+    | ``agent_names`` | ``"robots"`` | ``R2, R3, ...``; ``"pettingzoo"``: ``follower_0, ...`` |
+    | ``padded_infos`` | ``False`` | per-leader infos padded to two slots, plus ``leader_mask`` |
     | ``**sections`` | | whole tables: ``leader={"speed": 1.2}``, ``noise={"pixel_std": 1.0}`` |
 
     Every value is validated (``visform_env.config``); a bad one raises ``ConfigError``
@@ -125,9 +128,38 @@ class FormationEnv(ParallelEnv, EzPickle):
     frame), ``barrier_estimate`` and ``barrier_predicted`` (float64 ``(n_j,)``: ``h`` as the
     follower believes it now, and predicted after the step; 0 without a row).
 
-    Per-leader shapes differ between agents with one leader and with two;
-    ``visform_env.slot_infos.SlotInfos`` pads them to the two observation slots (plus
-    ``leader_mask``) for tools that stack all agents into one batch.
+    Per-leader shapes differ between agents with one leader and with two. With
+    ``padded_infos=True`` every per-leader entry (the env's and the shield's) has the two
+    observation slots, ``(2,)``, for every agent, and each info gains ``leader_mask`` (bool
+    ``(2,)``, True for a real leader): one shape across agents, as tools that stack all
+    agents into one batch (a TorchRL group, a shared policy) need. An empty slot reads 0,
+    False, and -1 for ``leaders``. (``visform_env.slot_infos.SlotInfos`` pads an env built
+    without the option, from outside.)
+
+    With ``agent_names="pettingzoo"`` the agents are ``follower_0, follower_1, ...`` (the
+    followers ``R2, R3, ...`` in that order); the robots keep their names everywhere else
+    (``leader_names``, ``core.names``, the state's entries, the renders).
+
+    ## Global state
+
+    ``state()`` is PettingZoo's global state for a centralised critic: one float32 vector of
+    ground truth within ``state_space`` (``Box(-inf, inf, (1 + 5 R + 10 F,))`` for ``R``
+    robots, ``F`` followers; 21 entries on ``paper_single``, 36 on ``paper_triangle``).
+    ``visform_env.global_state.state_names(env.core)`` names each entry, in this order:
+
+    | entries | value | frame, units |
+    |---|---|---|
+    | 1 | ``steps / max_steps`` | the episode's elapsed fraction (1 at truncation) |
+    | 5 per robot, ``R1`` first | ``x, y, theta, vx, vy`` | world frame; m, rad in [-pi, pi), m/s |
+    | 2 per follower | last applied ``v, omega`` | physical units, m/s and rad/s |
+    | 4 per follower and slot | ``rel_x, rel_y, h, real`` | see below |
+
+    ``rel_x, rel_y``: the slot's leader in its follower's body frame (x forward, y left, m);
+    ``h``: the true barrier (eq. 12); ``real``: 1 for a real leader, and all four are 0 in a
+    follower's empty slot.
+    The leader's velocity is its current one on its trajectory, a follower's its velocity over
+    the last step. Behind ``SafetyShield``, ``state()`` and ``state_space`` also carry the
+    filter's per-leader estimates (what each follower believes: ``safety.shield``).
 
     ## Snapshots
 
@@ -135,7 +167,7 @@ class FormationEnv(ParallelEnv, EzPickle):
     loss timers, the camera's delay line, time, step count, the random generator, the live
     agents) and ``set_state(s)`` restores it, so a planner can branch from a state; behind
     ``SafetyShield`` the snapshot also holds the filter's leader tracks. ``copy.deepcopy``
-    copies the state. PettingZoo's ``state()`` (a global-observation array) is not provided.
+    copies the state. (``state()`` is the global-state vector above, not a snapshot.)
 
     ## Starting state
 
@@ -173,9 +205,19 @@ class FormationEnv(ParallelEnv, EzPickle):
         render_mode: str | None = None,
         max_cycles: int | None = None,
         overrides: Mapping[str, Any] | tuple[str, ...] = (),
+        *,
+        agent_names: str = "robots",
+        padded_infos: bool = False,
         **sections: Mapping[str, Any],
     ):
-        EzPickle.__init__(self, scenario, render_mode, max_cycles, overrides, **sections)
+        EzPickle.__init__(
+            self, scenario, render_mode, max_cycles, overrides, agent_names=agent_names,
+            padded_infos=padded_infos, **sections,
+        )  # fmt: skip
+        if agent_names not in AGENT_NAMES:
+            raise ValueError(f"agent_names: expected one of {AGENT_NAMES}, got {agent_names!r}")
+        if not isinstance(padded_infos, bool):
+            raise ValueError(f"padded_infos: expected True or False, got {padded_infos!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode: expected one of {self.metadata['render_modes']} or None, "
@@ -187,17 +229,27 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.config = config
         self.core = FormationCore(config)
         self.render_mode = render_mode
-        self.possible_agents = list(self.core.agents)
+        if agent_names == "pettingzoo":
+            self.possible_agents = [f"follower_{i}" for i in range(self.core.n_followers)]
+        else:
+            self.possible_agents = list(self.core.agents)
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        self._slots = [np.flatnonzero(m) for m in self.core.slot_mask]  # each agent's leaders
+        self.padded_infos = padded_infos
+        # each agent's leaders' slots: its real ones, or both slots when the infos are padded
+        mask = self.core.slot_mask
+        self._slots = [np.arange(2) if padded_infos else np.flatnonzero(m) for m in mask]
         # the infos' per-leader entries of all agents in one gather per array (a fresh copy
         # every step, ``_infos``): every agent's leader slots as flat indices into the state's
         # ``(1, F, 2)`` arrays, and each agent's span of the gathered entries
         self._slot_flat = np.concatenate([2 * i + s for i, s in enumerate(self._slots)])
         ends = np.cumsum([len(s) for s in self._slots]).tolist()
         self._slot_span = [slice(e - len(s), e) for e, s in zip(ends, self._slots, strict=True)]
-        self._leaders_flat = np.concatenate(self.core.leader_index)
+        # per gathered entry: a real leader (False only in a padded slot), its robot index
+        self._slot_real = mask.ravel().take(self._slot_flat)
+        self._leaders_flat = np.where(self._slot_real, self.core.slot_leaders.ravel(), -1).take(
+            self._slot_flat
+        ) if padded_infos else np.concatenate(self.core.leader_index)
         low, high = self.core.obs_low, self.core.obs_high
         # one space object per agent (each seeds its own sampler), built once, the same object
         # on every call
@@ -207,6 +259,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         self.action_spaces = {
             a: spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32) for a in self.possible_agents
         }
+        self.state_space = spaces.Box(-np.inf, np.inf, (state_dim(self.core),), np.float32)
         self.state_ = self.core.new_state(1)
         self.np_random, _ = seeding.np_random()
         self._was_reset = False
@@ -345,6 +398,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         barrier, error = s.barrier.take(flat), s.formation_error.take(flat)
         visible, occluded = s.visible.take(flat), s.occluded.take(flat)
         leaders, poses = self._leaders_flat.copy(), s.poses[0].take(core.followers, axis=0)
+        real = self._slot_real.copy()
         out = {}
         for a in self.agents:
             i = self._index[a]
@@ -361,7 +415,18 @@ class FormationEnv(ParallelEnv, EzPickle):
                 "collisions": hits[i],
                 "TimeLimit.truncated": truncated,
             }
+            if self.padded_infos:
+                out[a]["leader_mask"] = real[j]
         return out
+
+    def state(self) -> np.ndarray:
+        """The global state ``(state_dim,)`` float32 (``visform_env.global_state``'s layout:
+        every robot's world pose and velocity, the followers' last inputs, each leader in its
+        follower's body frame and the true barriers), a fresh array, for a centralised
+        critic; within ``state_space``."""
+        if not self._was_reset:
+            raise RuntimeError("state() called before reset()")
+        return global_state(self.core, self.state_)[0]
 
     def leader_names(self, agent: str) -> tuple[str, ...]:
         """The names of ``agent``'s leaders, in the order of its per-leader info entries
@@ -374,7 +439,7 @@ class FormationEnv(ParallelEnv, EzPickle):
         """A copy of the whole simulation (robots, camera delay line, loss timers, step count,
         random generator, live agents) that ``set_state`` restores, so a planner can branch:
         after ``set_state(s)`` the same actions give the same future as from where ``s`` was
-        taken. Not PettingZoo's ``state()`` (a global observation array, not provided)."""
+        taken. Not PettingZoo's ``state()`` (the global-state vector a critic reads)."""
         return EnvSnapshot.capture(self)
 
     def set_state(self, snapshot: EnvSnapshot) -> None:
@@ -409,6 +474,11 @@ class FormationEnv(ParallelEnv, EzPickle):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+#: ``agent_names``: the robots' names (``R2, R3, ...``, the default) or PettingZoo's style
+#: (``follower_0, follower_1, ...``, in the same order).
+AGENT_NAMES = ("robots", "pettingzoo")
 
 
 def _max_cycles(value: object) -> int:

@@ -1,4 +1,5 @@
-"""Snapshots of a PettingZoo env's whole simulation, so planners and MPC baselines can branch.
+"""Snapshots of a PettingZoo env's whole simulation, so planners and MPC baselines can branch
+(and ``BatchedSnapshot``, the batched env's: every copy at once).
 
 ``FormationEnv.get_state()`` returns an ``EnvSnapshot``; ``set_state(snapshot)`` puts it back.
 A snapshot owns copies of everything the future depends on: every array of ``SimState``
@@ -25,6 +26,7 @@ import numpy as np
 from visform_env.core import SimState
 
 if TYPE_CHECKING:  # pragma: no cover
+    from visform_env.batched import BatchedFormationEnv
     from visform_env.parallel import FormationEnv
 
 
@@ -65,14 +67,7 @@ class EnvSnapshot:
                 f"set_state: the snapshot is of scenario {self.scenario!r} with agents "
                 f"{list(self.agents)}; this env ({env.config.name!r}) has {env.possible_agents}"
             )
-        for f in dataclasses.fields(SimState):
-            have, want = getattr(env.state_, f.name), getattr(self.sim, f.name)
-            if have.shape != want.shape:
-                raise ValueError(
-                    f"set_state: snapshot field {f.name} has shape {want.shape}, this env's "
-                    f"{have.shape} (scenario {self.scenario!r} vs {env.config.name!r}: a "
-                    "different formation or camera delay)"
-                )
+        _check_sim(env.state_, self.sim, self.scenario, env.config.name)
         for f in dataclasses.fields(SimState):
             np.copyto(getattr(env.state_, f.name), getattr(self.sim, f.name))
         bit_gen = env.np_random.bit_generator
@@ -85,13 +80,79 @@ class EnvSnapshot:
         env._trail = [p.copy() for p in self.trail]
 
 
+@dataclass(frozen=True)
+class BatchedSnapshot:
+    """The state of one ``BatchedFormationEnv``: every copy's simulation and random generator,
+    the last observation, which copies ended (``autoreset=False``) and the episode length."""
+
+    scenario: str
+    agents: tuple[str, ...]
+    sim: SimState  # (B, ...) arrays
+    rngs: tuple[dict[str, Any], ...]  # each copy's ``bit_generator.state``
+    obs: np.ndarray | None
+    done: np.ndarray  # (B,) ended, with how: (terminated, truncated)
+    ended: tuple[np.ndarray, np.ndarray]
+    max_steps: int
+
+    @classmethod
+    def capture(cls, env: BatchedFormationEnv) -> BatchedSnapshot:
+        return cls(
+            scenario=env.config.name,
+            agents=tuple(env.possible_agents),
+            sim=_copy_sim(env.state),
+            rngs=tuple(copy.deepcopy(r.bit_generator.state) for r in env.rngs),
+            obs=None if env._obs is None else env._obs.copy(),
+            done=env._done.copy(),
+            ended=(env._ended[0].copy(), env._ended[1].copy()),
+            max_steps=env.core.max_steps,
+        )
+
+    def restore(self, env: BatchedFormationEnv) -> None:
+        """Copy this snapshot into ``env`` (the same formation, camera delay and ``num_envs``)."""
+        if tuple(env.possible_agents) != self.agents or env.num_envs != len(self.rngs):
+            raise ValueError(
+                f"set_state: the snapshot is of {len(self.rngs)} copies of {self.scenario!r} "
+                f"with agents {list(self.agents)}; this env has {env.num_envs} copies of "
+                f"{env.config.name!r} with {env.possible_agents}"
+            )
+        _check_sim(env.state, self.sim, self.scenario, env.config.name)
+        for f in dataclasses.fields(SimState):
+            np.copyto(getattr(env.state, f.name), getattr(self.sim, f.name))
+        env.rngs = [_generator(st) for st in self.rngs]
+        env._obs = None if self.obs is None else self.obs.copy()
+        np.copyto(env._done, self.done)
+        for have, want in zip(env._ended, self.ended, strict=True):
+            np.copyto(have, want)
+        env.core.max_steps = self.max_steps
+
+
+def _check_sim(have: SimState, want: SimState, scenario: str, other: str) -> None:
+    """Every array of a snapshot's ``SimState`` has this env's shape, else a ``ValueError``
+    naming the field."""
+    for f in dataclasses.fields(SimState):
+        a, b = getattr(have, f.name), getattr(want, f.name)
+        if a.shape != b.shape:
+            raise ValueError(
+                f"set_state: snapshot field {f.name} has shape {b.shape}, this env's "
+                f"{a.shape} (scenario {scenario!r} vs {other!r}: a different formation or "
+                "camera delay)"
+            )
+
+
+def _generator(state: dict[str, Any]) -> np.random.Generator:
+    """A generator in the bit-generator state ``state`` (a copy)."""
+    gen = np.random.Generator(getattr(np.random, state["bit_generator"])())
+    gen.bit_generator.state = copy.deepcopy(state)
+    return gen
+
+
 def check_snapshot(value: object) -> EnvSnapshot:
     """``set_state``'s argument check: a clear error for anything but a snapshot."""
     if isinstance(value, EnvSnapshot):
         return value
     hint = ""
     if isinstance(value, np.ndarray):
-        hint = " (an array is what PettingZoo's state() would return, which this env does not)"
+        hint = " (an array is what PettingZoo's state() returns: the global state, not a snapshot)"
     raise TypeError(
         f"set_state: expected the EnvSnapshot that get_state() returns, got "
         f"{type(value).__name__}{hint}"

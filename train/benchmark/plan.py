@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from baselines.registry import PolicyNameError
+from train.extras import missing
 from train.registry import ModelUnavailable, PolicyChoice, parse_policy
 from visform_env.config import ConfigError, list_scenarios, load_scenario, tomllib
 
@@ -366,7 +367,14 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
         out = []
         for name in _unique(names):
             try:
-                out.append(parse_policy(name))
+                choice = parse_policy(name)
+                if not explicit and choice.kind in ("model", "group") and missing("train"):
+                    notes.append(
+                        f"{name}: unavailable, skipped (a trained model needs "
+                        f"{' and '.join(missing('train'))}: pip install 'visform[train]')"
+                    )
+                    continue
+                out.append(choice)
             except ModelUnavailable as e:
                 if explicit:
                     raise
