@@ -321,9 +321,16 @@ class BatchedSafetyShield:
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
         return getattr(self.env, name)
 
-    def reset(self, seed: int | Any = None) -> tuple[np.ndarray, dict]:
-        obs, info = self.env.reset(seed=seed)
-        self.filter.reset()
+    def reset(
+        self, seed: int | Any = None, mask: np.ndarray | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """The env's ``reset`` (``mask``: only those copies), and fresh leader tracks for the
+        copies it reset."""
+        if mask is None:
+            obs, info = self.env.reset(seed=seed)
+        else:
+            obs, info = self.env.reset(seed=seed, mask=mask)
+        self.filter.reset(None if mask is None else np.asarray(mask))
         self._obs = obs
         return obs, info
 

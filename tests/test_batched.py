@@ -447,3 +447,20 @@ def test_global_state_matches_the_pettingzoo_envs():
         env.step(a)
         pz.step({"R2": a[1, 0], "R3": a[1, 1]})
         np.testing.assert_array_equal(env.global_state()[1], pz.state())
+
+
+@pytest.mark.parametrize("shield", [False, True])
+def test_reset_mask_resets_only_those_copies(shield):
+    env = with_shield(BatchedFormationEnv("paper_triangle", 3, autoreset=False), shield)
+    env.reset(seed=0)
+    for _ in range(4):
+        env.step(np.zeros((3, 2, 2)))
+    before = env.unwrapped.state.poses.copy()
+    obs, info = env.reset(mask=np.array([False, True, False]))
+    assert env.unwrapped.state.steps.tolist() == [4, 0, 4]
+    np.testing.assert_array_equal(env.unwrapped.state.poses[[0, 2]], before[[0, 2]])
+    assert obs.shape == (3, 2, OBS_DIM) and info["cost"].shape == (3, 2)
+    with pytest.raises(ValueError, match="a seed or a mask, not both"):
+        env.reset(seed=1, mask=np.ones(3, bool))
+    with pytest.raises(ValueError, match=r"mask must be a bool array of shape \(3,\)"):
+        env.reset(mask=np.ones(2, bool))

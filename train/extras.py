@@ -14,7 +14,7 @@ import importlib.util
 EXTRAS: dict[str, tuple[str, ...]] = {
     "train": ("torch", "stable_baselines3"),
     "bench": ("mpe2", "vmas"),
-    "marl": ("torchrl", "tensordict"),
+    "marl": ("torch", "torchrl", "tensordict"),
 }
 
 

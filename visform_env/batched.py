@@ -98,8 +98,24 @@ class BatchedFormationEnv:
             )
         snapshot.restore(self)
 
-    def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
-        """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
+    def reset(
+        self, seed: int | Sequence[int] | None = None, mask: np.ndarray | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy.
+        ``mask`` (bool ``(B,)``) resets only those copies, each from its own generator (as an
+        automatic reset does; no ``seed`` then), the others left as they are; the returned
+        observation and info are every copy's."""
+        if mask is not None:
+            if seed is not None:
+                raise ValueError("reset: a seed or a mask, not both (a masked reset draws each "
+                                 "copy's start from its own generator)")  # fmt: skip
+            idx = np.flatnonzero(_check_mask(mask, self.num_envs))
+            self.core.reset(self.state, self.rngs, idx)
+            self._done[idx] = False
+            for flags in self._ended:
+                flags[idx] = False
+            self._obs = self.core.observe(self.state)
+            return self._obs, self._info()
         if seed is not None:
             if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
                 seeds = [check_seed(seed) + b for b in range(self.num_envs)]
@@ -197,3 +213,14 @@ class BatchedFormationEnv:
         out["cost"] = self.core.cost(s)  # fresh: leaders out of view per follower, (B, F)
         out["min_separation"], out["collisions"] = self.core.separation(s)  # fresh, (B, F)
         return out
+
+
+def _check_mask(mask: object, num_envs: int) -> np.ndarray:
+    """``reset``'s mask as a bool ``(B,)`` array, else a ``ValueError`` naming it."""
+    arr = np.asarray(mask)
+    if arr.dtype != np.bool_ or arr.shape != (num_envs,):
+        raise ValueError(
+            f"reset: mask must be a bool array of shape ({num_envs},), got {arr.dtype} "
+            f"{arr.shape}"
+        )
+    return arr
