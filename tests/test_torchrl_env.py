@@ -16,7 +16,12 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")  # torchrl's import warns about backends it does not find
     torch = pytest.importorskip("torch")
     pytest.importorskip("torchrl")
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torch import nn
+    from torchrl.collectors import Collector
     from torchrl.envs.utils import check_env_specs
+    from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+    from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
     from train.torchrl_env import GROUP, VisformTorchRLEnv
 
@@ -90,3 +95,58 @@ def test_reset_mask_resets_only_those_copies():
     with pytest.raises(ValueError, match="non-finite action"):
         td[GROUP, "action"] = torch.full((4, 2, 2), float("nan"))
         env.step(td)
+
+
+def test_a_tiny_mappo_run_with_a_critic_on_the_global_state():
+    """Two MAPPO iterations from TorchRL's own parts (BenchMARL has no release for torchrl
+    0.15): a shared actor on each follower's observation, a centralised critic on ``"state"``,
+    GAE on the group's reward and done keys, the shield on. Seconds, not a learning claim."""
+    torch.manual_seed(0)
+    env = VisformTorchRLEnv("paper_triangle", 16, shield=True, episode={"max_cycles": 20})
+    F, S = env.core.n_followers, env.observation_spec["state"].shape[-1]
+    obs_dim = env.observation_spec[GROUP, "observation"].shape[-1]
+    actor_net = nn.Sequential(
+        MultiAgentMLP(obs_dim, 4, n_agents=F, centralised=False, share_params=True, depth=1,
+                      num_cells=32),  # fmt: skip
+        NormalParamExtractor(),
+    )
+    policy = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=[(GROUP, "observation")],
+                         out_keys=[(GROUP, "loc"), (GROUP, "scale")]),  # fmt: skip
+        in_keys=[(GROUP, "loc"), (GROUP, "scale")],
+        out_keys=[(GROUP, "action")],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=True,
+    )
+    critic = TensorDictModule(
+        nn.Sequential(nn.Linear(S, 32), nn.Tanh(), nn.Linear(32, F), nn.Unflatten(-1, (F, 1))),
+        in_keys=["state"],
+        out_keys=[(GROUP, "state_value")],
+    )
+    loss = ClipPPOLoss(policy, critic, normalize_advantage=False)
+    loss.set_keys(reward=(GROUP, "reward"), action=(GROUP, "action"),
+                  value=(GROUP, "state_value"), done=(GROUP, "done"),
+                  terminated=(GROUP, "terminated"))  # fmt: skip
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=0.99, lmbda=0.95)
+    opt = torch.optim.Adam(loss.parameters(), 3e-4)
+    before = [p.detach().clone() for p in critic.parameters()]
+    collector = Collector(env, policy, frames_per_batch=16 * 20, total_frames=16 * 40,
+                          auto_register_policy_transforms=False)  # fmt: skip
+    batches = 0
+    for batch in collector:
+        assert batch["next", GROUP, "reward"].shape == (16, 20, F, 1)
+        assert batch["next", "done"][:, -1].all()  # every copy's episode ended in the batch
+        with torch.no_grad():
+            loss.value_estimator(batch, params=loss.critic_network_params,
+                                 target_params=loss.target_critic_network_params)  # fmt: skip
+        out = loss(batch.reshape(-1))
+        total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+        assert torch.isfinite(total)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        batches += 1
+    collector.shutdown()
+    assert batches == 2
+    assert any(not torch.equal(a, b) for a, b in zip(before, critic.parameters(), strict=True))
