@@ -28,7 +28,7 @@ from visform_env.parallel import FormationEnv
 
 class FormationGymEnv(gymnasium.Env):
     """The arguments are ``FormationEnv``'s. ``parallel_env`` is the PettingZoo env it drives
-    (``GymSafetyShield`` puts the shield around it)."""
+    (``GymSafetyShield``'s filter reads it; the shield does not replace it)."""
 
     metadata = FormationEnv.metadata
 
@@ -66,8 +66,9 @@ class FormationGymEnv(gymnasium.Env):
         self.parallel_env.close()
 
     def get_state(self):
-        """The PettingZoo env's snapshot (with the shield's tracks when shielded); see
-        ``FormationEnv.get_state``."""
+        """The PettingZoo env's snapshot (``FormationEnv.get_state``). Behind
+        ``GymSafetyShield`` take the wrapper's ``get_state()``, which adds the filter's leader
+        tracks."""
         return self.parallel_env.get_state()
 
     def set_state(self, snapshot) -> None:
