@@ -14,7 +14,8 @@ from baselines.rollout import contract_violations, episode_metrics, rollout
 from safety.filter import SafetyFilter
 from safety.qp import QPStatus
 from safety.shield import SafetyShield
-from visform_env.config import ConfigError, LeaderConfig, load_scenario
+from visform_env.config import ConfigError, LeaderConfig
+from visform_env.scenario import load_scenario
 from visform_env.trajectories import leader_state, trajectory_bounds
 
 # --------------------------------------------------------------------------- bad input
@@ -265,8 +266,8 @@ def test_stress_quick_reports_no_violation(tmp_path):
 
     from typer.testing import CliRunner
 
-    from train.stress import COLUMNS
-    from train.stress_report import totals
+    from train.stress.report import totals
+    from train.stress.run import COLUMNS
     from visform.cli import app
 
     res = CliRunner().invoke(app, ["stress", "--quick", "--out", str(tmp_path),
@@ -286,7 +287,7 @@ def test_stress_quick_reports_no_violation(tmp_path):
 def test_every_variant_of_the_full_grid_starts():
     """Each variant of ``visform stress`` builds within its contract and resets (its followers
     see their leaders at the start), so the full grid runs to the end."""
-    from train.stress import plan_stress
+    from train.stress.run import plan_stress
     from visform_env.core import FormationCore
 
     variants = plan_stress()
