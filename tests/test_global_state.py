@@ -106,6 +106,11 @@ def test_padded_infos_have_one_shape_across_agents_and_match_slot_infos(shield):
                     np.testing.assert_array_equal(info[key], ref[agent][key], err_msg=key)
 
 
+def test_slot_infos_refuses_an_env_padded_already():
+    with pytest.raises(ValueError, match="pads its infos already"):
+        SlotInfos(SafetyShield(visform_env.parallel_env("paper_triangle", padded_infos=True)))
+
+
 def test_pettingzoo_agent_names_give_the_same_episode():
     plain = visform_env.parallel_env("paper_triangle", max_cycles=20)
     named = visform_env.parallel_env("paper_triangle", max_cycles=20, agent_names="pettingzoo")

@@ -7,6 +7,8 @@ group, for a shared policy) need one shape for all. This wrapper pads those entr
 two slots of the observation, in slot order, and adds ``leader_mask`` (bool ``(2,)``, True for
 a real leader). Empty slots read as the simulation stores them: 0 for numbers, False for flags
 and -1 for ``leaders``. Wrap it outside ``SafetyShield`` so the shield's entries are padded too.
+An env built with ``padded_infos=True`` gives the same infos itself (and this wrapper refuses
+it).
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ class SlotInfos(BaseParallelWrapper):
     def __init__(self, env):
         super().__init__(env)
         base = env.unwrapped
+        if getattr(base, "padded_infos", False):
+            raise ValueError("SlotInfos: this env pads its infos already (padded_infos=True)")
         self._mask = {a: base.core.slot_mask[base._index[a]].copy() for a in base.possible_agents}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
