@@ -47,12 +47,13 @@ MAX_EXTRA_ROWS = 8
 EXTRA_ROW_SCALE = 1e3
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
-#: Factor on the derived bound of a leader's unpredicted displacement (the default shield's
-#: earlier follower-leader bound, ``1.5 a dt^2``, is this at one frame): the bound is first
-#: order in the barrier, and the factor covers its curvature over the displacement.
-SAFETY_FACTOR = 1.5
 #: Standard deviations of the pixel noise an innovation may reach within the contract.
 INNOVATION_SIGMAS = 4.0
+#: Factor on the unseen displacement in the innovation allowance: it maps ``e`` to pixels
+#: through the pixel Jacobian, to first order, and this covers the projection's curvature over
+#: it (a detector of broken assumptions: too small a factor flags steps the contract covers).
+#: The shield's tightening needs no such factor (``barrier.disc_gradient_bound``).
+INNOVATION_CURVATURE = 1.5
 #: Innovation (px) always allowed: the float32 observation's rounding and the linearisation.
 INNOVATION_FLOOR = 0.05
 #: Recovery turn rate per radian of bearing (1/s), before the ``recovery_turn_rate`` clip.
@@ -79,7 +80,7 @@ def filter_params(opt: ShieldConfig, contract, cam: CameraParams, k: int, dt: fl
                   ftol: float) -> np.ndarray:  # fmt: skip
     """The kernels' parameter bundle (``PARAM_NAMES``) for the shield options ``opt`` and the
     resolved ``[contract]`` (``pixel_variance``: the pixel noise's, rounding included)."""
-    var = contract.pixel_std**2 + (1.0 / 12.0 if contract.round_pixels else 0.0)
+    var = contract.pixel_variance  # its one owner: the tracker reads the same
     values = dict(zip(("lbx", "lby", "ubx", "uby"), box, strict=True), **cam._asdict(), k=k,
                   dt=dt, cbf_rate=opt.cbf_rate, margin=opt.margin, robust=opt.robust,
                   discrete=float(opt.condition == "discrete"), iterations=opt.iterations,
@@ -243,16 +244,18 @@ def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, acti
 
 
 @njit(inline="always")
-def _unseen_displacement(j, w, known, a, speed, dt):
+def unseen_displacement(j, w, known, a, speed, dt):
     """The bound (m) on how far a leader may end up from where the constant-velocity
     prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
-    ``w`` frames before that detection: ``SAFETY_FACTOR a dt^2 j (j + 1 + 2 w) / 2``; a leader
+    ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``safety.filter``,
+    "The tightening derived from them"; exact, no factor: ``barrier.disc_gradient_bound``
+    carries the barrier's curvature over it); a leader
     whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
     dt)^2 / 2``. A ``j`` or ``w`` that is not finite (no track) counts as 1 or 0."""
     j = j if math.isfinite(j) else 1.0
     w = max(w, 0.0) if math.isfinite(w) else 0.0
     if known:
-        return 0.5 * SAFETY_FACTOR * a * dt**2 * j * (j + 1.0 + 2.0 * w)
+        return 0.5 * a * dt**2 * j * (j + 1.0 + 2.0 * w)
     return speed * dt * j + 0.5 * a * (j * dt) ** 2
 
 
@@ -285,7 +288,7 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
              innov_px, accel, speed, vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V,
              w_innov, u_nom):  # fmt: skip
     """The proposed input ``u_prop`` (the action clipped and mapped), ages, the
-    unseen-displacement bound ``V`` (squared) and the QP's proposal ``u_nom``."""
+    unseen-displacement bound ``V`` (m) and the QP's proposal ``u_nom``."""
     dt = prm[P_DT]
     u_prop[i, 0] = action_to_input_point(action[i, 0], prm[P_LBX], prm[P_UBX])
     u_prop[i, 1] = action_to_input_point(action[i, 1], prm[P_LBY], prm[P_UBY])
@@ -299,10 +302,10 @@ def _pre_one(i, prm, recovering, rows_in, vknown, action, u_prop, age, measured,
             vel_age[i, s] = old + 1.0 if math.isfinite(age[i, s]) else math.inf
         V[i, s] = 0.0
         if prm[P_OBSERVE_CAMERA] != 0.0:
-            d = _unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
+            d = unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age[i, s],
                                      vel_age[i, s] - age[i, s], vknown[i, s], accel[i, s],
                                      speed[i, s], dt)  # fmt: skip
-            V[i, s] = d * d
+            V[i, s] = d
     ux, uy = u_prop[i, 0], u_prop[i, 1]
     if recovering:
         ux = min(max(ux, prm[P_LBX]), prm[P_UBX])
@@ -323,7 +326,7 @@ def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
     """The largest innovation (px) the contract allows a detection of slot ``s`` after a gap
     of ``g`` frames (the previous frame's age + 1; ``prm``: the camera mode's bundle, with the
     filter's own intrinsics): the
-    leader's unpredictable displacement over the gap (``_unseen_displacement``) through the
+    leader's unpredictable displacement over the gap (``unseen_displacement``) through the
     pixel Jacobian, ``INNOVATION_SIGMAS`` standard deviations of the pixel noise (rounding
     included) carried through the two-frame prediction (``(1 + g)^2 + g^2 + 1`` variances),
     and the calibration error's share: a focal length off by ``eps`` misplaces the follower's
@@ -334,7 +337,7 @@ def _innovation_allowance(i, s, prm, r, u_last, w, age, prev_u, accel, speed):
     j00, j01, j10 = pixel_jacobian_point(x, y, prm[P_A_M], prm[P_A_N], prm[P_FEATURE_HEIGHT])
     jn = math.sqrt(j00 * j00 + j01 * j01 + j10 * j10 + 0.0)
     g = age + 1.0
-    e = _unseen_displacement(g, w, True, accel, speed, dt)
+    e = INNOVATION_CURVATURE * unseen_displacement(g, w, True, accel, speed, dt)
     g = g if math.isfinite(g) else 1.0
     du0, du1 = abs(u_last[i, 0] - prev_u[i, 0]), abs(u_last[i, 1] - prev_u[i, 1])
     cal = prm[P_FOCAL_ERROR] * (du0 + math.sqrt(2.0) * math.hypot(x, y) * du1) * dt * g
@@ -406,11 +409,11 @@ def post_many(prm, recovering, rel, u_prop, u_last, r, act, w_innov, age, measur
 
 
 @njit
-def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b,
-                 ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                 prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv, act,
-                 target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta,
-                 innov, violated, coasting, lost, active, a_nom):  # fmt: skip
+def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, box, ex_A,
+                 ex_b, ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed,
+                 vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r,
+                 wv, act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid,
+                 action, delta, innov, violated, coasting, lost, active, a_nom):  # fmt: skip
     """eq. (13) for the followers ``lo..hi-1`` with the exact QP and the contract's
     bookkeeping, all steps fused in one pass per follower; see ``SafetyFilter``. ``prm``:
     ``filter_params``; each QP has the two leader rows and the K extra rows. (Arrays
@@ -419,6 +422,7 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
     rel, vel, P, rows_in = borrowed(rel), borrowed(vel), borrowed(P), borrowed(rows_in)
     vvalid_in, proposed, u_prop = borrowed(vvalid_in), borrowed(proposed), borrowed(u_prop)
     u_last, ex_A, ex_b, ex_act = borrowed(u_last), borrowed(ex_A), borrowed(ex_b), borrowed(ex_act)
+    box = borrowed(box)
     prm, age, measured = borrowed(prm), borrowed(age), borrowed(measured)
     slot_mask, innov_px, accel = borrowed(slot_mask), borrowed(innov_px), borrowed(accel)
     speed, vel_age, prev_age = borrowed(speed), borrowed(vel_age), borrowed(prev_age)
@@ -433,7 +437,6 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
     coasting, lost, active = borrowed(coasting), borrowed(lost), borrowed(active)
     a_nom = borrowed(a_nom)
     m = 2 + ex_b.shape[1]
-    lbx, lby, ubx, uby = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY]
     a_m, a_n, hf, a, b, k = _camera(prm)
     discrete, iterations = prm[P_DISCRETE] != 0.0, int(prm[P_ITERATIONS])
     slack_weight, tol, ftol = prm[P_SLACK_WEIGHT], prm[P_TOL], prm[P_FTOL]
@@ -447,6 +450,8 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
         _setup_one(i, rel, vel, rows_in, vvalid_in, u_last, prm, r, wv, act, target, h_est,
                    vvalid, u, best)  # fmt: skip
         un, wn = u_nom[i, 0], u_nom[i, 1]
+        # the QP's box: the actuators', within the rate box of a follower that leads another
+        lbx, lby, ubx, uby = box[i, 0], box[i, 1], box[i, 2], box[i, 3]
         for s in range(2):
             ai[s] = act[i, s]
         for j in range(m - 2):  # fixed over the linearisations
@@ -501,18 +506,19 @@ def _filter_span(lo, hi, rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_la
 
 
 @chunked(span=_filter_span)
-def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act,
-                   prm, recovering, age, measured, slot_mask, innov_px, accel, speed, vel_age,
-                   prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv,
-                   act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action,
-                   delta, innov, violated, coasting, lost, active, a_nom, nchunks):  # fmt: skip
+def _filter_kernel(rel, vel, P, rows_in, vvalid_in, proposed, u_prop, u_last, box, ex_A, ex_b,
+                   ex_act, prm, recovering, age, measured, slot_mask, innov_px, accel, speed,
+                   vel_age, prev_age, prev_u, bearing, bearing_known, sighting, V, w_innov, u_nom,
+                   r, wv, act, target, A, rhs, hp, best, u, status, slack, h_est, h_pred, vvalid,
+                   action, delta, innov, violated, coasting, lost, active, a_nom,
+                   nchunks):  # fmt: skip
     """``_filter_span`` over all N followers, split into ``nchunks`` chunks over the cores
     (followers are independent)."""
     n = u_nom.shape[0]
     for chunk in prange(nchunks):
         _filter_span(chunk * n // nchunks, (chunk + 1) * n // nchunks, rel, vel, P, rows_in,
-                     vvalid_in, proposed, u_prop, u_last, ex_A, ex_b, ex_act, prm, recovering, age,
-                     measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
+                     vvalid_in, proposed, u_prop, u_last, box, ex_A, ex_b, ex_act, prm, recovering,
+                     age, measured, slot_mask, innov_px, accel, speed, vel_age, prev_age, prev_u,
                      bearing, bearing_known, sighting, V, w_innov, u_nom, r, wv, act, target, A,
                      rhs, hp, best, u, status, slack, h_est, h_pred, vvalid, action, delta, innov,
                      violated, coasting, lost, active, a_nom)  # fmt: skip
@@ -582,6 +588,58 @@ def second_difference_point(v, omega, v_prev, omega_prev, dt):
     px = Tp.cos_phi * Tp.dx + Tp.sin_phi * Tp.dy
     py = -Tp.sin_phi * Tp.dx + Tp.cos_phi * Tp.dy
     return math.hypot(T.dx - px, T.dy - py)
+
+
+#: Relative room the rate box leaves below ``follower_leader_accel dt^2`` (the float32 action
+#: the env applies differs from the QP's input by ~1e-7 of the range).
+RATE_BOX_ROOM = 1e-4
+
+
+@njit(inline="always")
+def rate_box_point(vp, wp, lbx, lby, ubx, uby, accel, dt):
+    """The box ``(lbx, lby, ubx, uby)`` of inputs ``u = (v, omega)`` a follower that leads
+    another may take after ``u_p = (vp, wp)`` so that its position's second difference
+    (``second_difference_point``) stays within ``accel dt^2``, the bound its followers' rows
+    assume (``safety.filter``, "A following leader's bound"); intersected with the actuator box.
+
+    Derivation. This step's displacement in its start frame is ``D(u) = v dt f(omega dt)`` with
+    ``f(phi) = int_0^1 e^{i phi s} ds`` (eq. 1: ``step_terms``' chord), so ``|f| <= 1`` and
+    ``|f'| <= int_0^1 s ds = 1/2``: ``|dD/dv| <= dt`` and ``|dD/domega| <= |v| dt^2 / 2``. The
+    second difference is ``|D(u) - R(-omega_p dt) D(u_p)| <= d0 + |D(u) - D(u_p)|`` with
+    ``d0 = |D(u_p) - R(-omega_p dt) D(u_p)|`` the steady turn's (exact, from
+    ``second_difference_point(u_p, u_p)``; ``4 |v_p| sin^2(omega_p dt / 2) / |omega_p|``), and
+    along the segment from ``u_p`` to ``u`` (mean value) ``|D(u) - D(u_p)| <= dt dv + (|v_p| +
+    dv) dt^2 dw / 2`` for ``|v - v_p| <= dv``, ``|omega - omega_p| <= dw``. Any ``(dv, dw)`` with
+    ``dt dv + (|v_p| + dv) dt^2 dw / 2 <= B = accel dt^2 (1 - RATE_BOX_ROOM) - d0`` keeps the
+    bound; of two such choices the one allowing the larger ``dv`` is taken: ``dw`` the whole
+    turn-rate range ``W`` (no turn-rate limit, ``dv = (B - |v_p| dt^2 W / 2) / (dt + dt^2 W /
+    2)``) or the budget split evenly (``dv = B / (2 dt)``, ``dw = B / ((|v_p| + dv) dt^2)``).
+    ``u_p`` is always inside (the box is never empty); ``B < 0`` (a steady turn beyond the bound,
+    which ``visform_env.contract`` refuses for the robots' limits) leaves only ``u_p``."""
+    vp, wp = min(max(vp, lbx), ubx), min(max(wp, lby), uby)
+    d0 = second_difference_point(vp, wp, vp, wp, dt)
+    budget = max(accel * dt * dt * (1.0 - RATE_BOX_ROOM) - d0, 0.0)
+    W = uby - lby
+    av = abs(vp)
+    dv = budget / (2.0 * dt)
+    dw = budget / ((av + dv) * dt * dt) if av + dv > 0.0 else W
+    dv_free = (budget - av * dt * dt * W / 2.0) / (dt + dt * dt * W / 2.0)
+    if dv_free >= dv:
+        dv, dw = dv_free, W
+    return (max(lbx, vp - dv), max(lby, wp - dw), min(ubx, vp + dv), min(uby, wp + dw))
+
+
+@njit
+def rate_box_many(u_last, leads, prm, accel, box):
+    """Each follower's QP box ``(n, 4)``: ``rate_box_point`` around its last input where it leads
+    another follower (``leads``) and ``accel > 0``, the actuator box elsewhere."""
+    lbx, lby, ubx, uby, dt = prm[P_LBX], prm[P_LBY], prm[P_UBX], prm[P_UBY], prm[P_DT]
+    for i in range(box.shape[0]):
+        if leads[i] and accel > 0.0:
+            box[i, 0], box[i, 1], box[i, 2], box[i, 3] = rate_box_point(
+                u_last[i, 0], u_last[i, 1], lbx, lby, ubx, uby, accel, dt)  # fmt: skip
+        else:
+            box[i, 0], box[i, 1], box[i, 2], box[i, 3] = lbx, lby, ubx, uby
 
 
 @njit
