@@ -352,8 +352,8 @@ THIRD_PARTY_READS: frozenset[tuple[str, str]] = frozenset({
 
 #: Private members still read from outside their class on other branches this session:
 #: the filter's and the QP kernel's (issue 23's branch owns safety/filter.py and
-#: safety/qp_kernel.py), train.ppo's and the benchmark run's (issue 26's branch). The final
-#: form of this tuple is empty.
+#: safety/qp_kernel.py), train.ppo's and the benchmark run's (issue 26's branch), and those
+#: below. The final form of this tuple is empty.
 ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
     ("tests/test_contract.py", "envs[1].filter._sighting"),
     ("tests/test_contract.py", "filt._track"),
@@ -364,6 +364,19 @@ ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
     ("tests/test_ppo.py", "ppo._callbacks"),
     ("tests/test_ppo.py", "ppo._schedule"),
     ("tests/test_benchmark.py", "bm_run._cell_digest"),
+    # landed on main with issue 27 (batched snapshots, GymSafetyShield over SafetyShield) and
+    # issue 23 (the filter's terms) while this check was being written: their branches own them
+    ("visform_env/snapshot.py", "env._obs"),
+    ("visform_env/snapshot.py", "env._done"),
+    ("visform_env/snapshot.py", "env._ended"),
+    ("safety/shield.py", "shield._obs"),
+    ("safety/shield.py", "inner._np_random"),
+    ("safety/shield.py", "self.shield._started"),
+    ("safety/shield.py", "self.shield._propose"),
+    ("safety/shield.py", "self.shield._stepped"),
+    ("tests/test_batched.py", "env.unwrapped._done"),
+    ("tests/test_contract_terms.py", "flt._work"),
+    ("tests/test_contract_terms.py", "flt._params"),
 )
 
 #: underscored names that are public APIs (namedtuple's, the os module's)
