@@ -97,6 +97,7 @@ def test_reset_mask_resets_only_those_copies():
         env.step(td)
 
 
+@pytest.mark.training
 def test_a_tiny_mappo_run_with_a_critic_on_the_global_state():
     """Two MAPPO iterations from TorchRL's own parts (BenchMARL has no release for torchrl
     0.15): a shared actor on each follower's observation, a centralised critic on ``"state"``,
