@@ -378,6 +378,7 @@ def test_bench_spec_make():
     assert q.ppo_steps < BenchSpec().ppo_steps
 
 
+@pytest.mark.slow
 def test_bench_qp_with_small_sizes():
     spec = BenchSpec(quick=True, repeats=1, batch_sizes=(1, 8), qp_sizes=(1, 64))
     out = bench.bench_qp(spec)

@@ -32,7 +32,8 @@ def test_gaps_against_the_definition():
         assert np.all(np.isinf(np.diagonal(full[b])))
 
 
-@pytest.mark.parametrize("batch", [1, 3, 300])  # 300: the parallel twin (jit.PARALLEL_MIN)
+# 300: the parallel twin (jit.PARALLEL_MIN), slow: its compile or cache load is most of the cost
+@pytest.mark.parametrize("batch", [1, 3, pytest.param(300, marks=pytest.mark.slow)])
 def test_follower_separation_matches_the_gap_matrix(batch):
     rng = np.random.default_rng(batch)
     poses, radius = rng.uniform(0, 2, size=(batch, 6, 3)), rng.uniform(0.1, 0.4, size=6)

@@ -181,6 +181,7 @@ def _world_setup(rng, n):
     return pose, leader, vel_world, u
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dt", [0.05, 0.3])
 def test_predict_relative_matches_world_simulation(dt):
     rng = np.random.default_rng(4)

@@ -47,6 +47,7 @@ def test_require_names_the_missing_modules_and_the_extra(monkeypatch):
         missing("gpu")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "args",
     [

@@ -257,6 +257,7 @@ def _brute_force_tightening(seed, n_accept, a_m, a_n, hf, a, b, k, dt, gamma, ma
     return accepted, sampled, failures, least
 
 
+@pytest.mark.slow
 def test_tightening_is_a_bound_on_100000_accepted_border_steps():
     # issue 23: the first-order tightening 1.5 e |grad h| let 33-58 of ~390,000 such steps end
     # with h < 0 (j up to 10, velocity estimates 10 frames old, following leaders). j up to

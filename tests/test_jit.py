@@ -74,6 +74,7 @@ def test_two_threads_may_step_batched_envs_at_once():
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_one_chunk_runs_the_serial_twin_with_the_parallel_numbers():
     import numpy as np
 
