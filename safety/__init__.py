@@ -8,9 +8,6 @@ from safety.filter import FilterResult, SafetyFilter
 from safety.qp import QPStatus, solve_cbf_qp
 from safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
 
-#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
-__visform__ = True
-
 __all__ = [
     "BatchedSafetyShield",
     "FilterResult",

@@ -18,13 +18,24 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
-#: lowest first: a package may import the ones before it, never the ones after it
+#: the layers' folders, lowest first: a package may import the ones before it, never the ones
+#: after it (``safety/`` is the package ``visform.safety``, ... : ``visform._layers``)
 LAYERS = ("visform_env", "safety", "baselines", "train", "visform")
+
+
+def layer_of(module: str) -> str | None:
+    """The layer (folder) of an imported module's dotted name, ``None`` outside the project:
+    ``visform.safety.qp`` is in ``safety``, ``visform.cli`` in ``visform``. A bare ``safety.qp``
+    counts as ``safety`` too: ``test_name_collision`` forbids those names on their own."""
+    parts = module.split(".")
+    if parts[0] == "visform" and len(parts) > 1 and parts[1] in LAYERS[1:4]:
+        return parts[1]
+    return parts[0] if parts[0] in LAYERS else None
+
 
 #: Known offenders, ``(file, imported module)``, still on this branch while issue 10's other
 #: parts land. The final form of this tuple is empty: remove an entry once its import is gone.
-ALLOWED: tuple[tuple[str, str], ...] = (
-)
+ALLOWED: tuple[tuple[str, str], ...] = ()
 
 
 def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
@@ -40,8 +51,8 @@ def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
         else:  # a relative import stays inside its own package
             continue
         for module in modules:
-            top = module.split(".")[0]
-            if top in LAYERS and LAYERS.index(top) > rank:
+            layer = layer_of(module)
+            if layer is not None and LAYERS.index(layer) > rank:
                 found.append((node.lineno, module))
     return found
 
@@ -62,9 +73,8 @@ def test_no_import_runs_up_the_layers():
         rel = path.relative_to(ROOT).as_posix()
         for line, module in upward_imports(path, pkg):
             if (rel, module) not in ALLOWED:
-                offences.append(
-                    f"{rel}:{line}: imports {module} ({pkg} is below {module.split('.')[0]})"
-                )
+                above = layer_of(module)
+                offences.append(f"{rel}:{line}: imports {module} ({pkg} is below {above})")
     assert not offences, (
         "imports up the layers " + " <- ".join(LAYERS) + ":\n" + "\n".join(offences)
     )
@@ -73,7 +83,7 @@ def test_no_import_runs_up_the_layers():
 def test_the_allow_list_names_real_files():
     for rel, module in ALLOWED:
         assert (ROOT / rel).is_file(), rel
-        assert module.split(".")[0] in LAYERS, module
+        assert layer_of(module) is not None, module
 
 
 @pytest.mark.parametrize(
@@ -93,7 +103,7 @@ def test_the_check_sees_every_kind_of_import(tmp_path, source):
     found = upward_imports(path, "safety")
     assert len(found) == 1
     line, module = found[0]
-    assert module.split(".")[0] in ("train", "visform")
+    assert layer_of(module) in ("train", "visform")
     assert source.splitlines()[line - 1].strip().startswith(("import", "from"))
 
 
@@ -118,13 +128,26 @@ def test_contributing_lists_every_module():
 
 
 def test_the_distribution_ships_every_package():
-    """``pip install .`` (not editable) installs only the packages pyproject lists: a
-    subpackage missing there works in the editable checkout and is absent for users."""
-    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
-        "packages"])  # fmt: skip
+    """``pip install .`` (not editable) installs only the packages pyproject lists, each from
+    the folder its ``package-dir`` names: a subpackage missing there works in the checkout and
+    is absent for users."""
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folder_of = {name: folder for name, folder in setuptools.get("package-dir", {}).items()}
+
+    def folder(package: str) -> str:
+        """The folder setuptools takes ``package`` from (the longest mapped prefix)."""
+        parts = package.split(".")
+        for n in range(len(parts), 0, -1):
+            head = ".".join(parts[:n])
+            if head in folder_of:
+                return "/".join([folder_of[head], *parts[n:]])
+        return "/".join(parts)
+
+    listed = {folder(p) for p in setuptools["packages"]}
     found = {
-        ".".join(init.parent.relative_to(ROOT).parts)
+        init.parent.relative_to(ROOT).as_posix()
         for pkg in LAYERS
         for init in (ROOT / pkg).rglob("__init__.py")
     }
-    assert found <= listed, f"pyproject.toml's packages miss {sorted(found - listed)}"
+    assert found <= listed, f"pyproject.toml's packages miss the folders {sorted(found - listed)}"
+    assert listed <= found, f"pyproject.toml lists packages with no folder {sorted(listed - found)}"

@@ -60,6 +60,26 @@ def test_the_face_exports_the_top_level_api():
     assert visform.Formation.__module__ == "visform_env.formation"
     assert callable(visform.cli.main)
     assert set(visform.__all__) <= set(dir(visform))
+    assert set(visform.__all__) == {*visform._EXPORTS, "__version__"}
+
+
+def test_every_public_name_resolves_on_first_use():
+    """The face is lazy: ``import visform`` imports no layer above ``visform_env`` nor the CLI,
+    and each name of ``__all__`` then imports its module and is that module's object."""
+    code = (
+        "import sys, importlib, visform\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('visform.', 'safety', 'baselines',"
+        " 'train', 'typer'))))\n"
+        "for name, module in visform._EXPORTS.items():\n"
+        "    value = getattr(visform, name)\n"
+        "    mod = importlib.import_module(module)\n"
+        "    assert value is (mod if name == 'cli' else getattr(mod, name)), name\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.splitlines() == ["['visform._layers', 'visform._version']", "ok"]
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        visform.nothing  # noqa: B018
 
 
 def test_version_is_the_distributions():

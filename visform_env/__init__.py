@@ -17,9 +17,6 @@ from visform_env.config import ConfigError, ScenarioConfig, list_scenarios, load
 from visform_env.parallel import FormationEnv
 from visform_env.registration import register_gymnasium, register_pettingzoo
 
-#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
-__visform__ = True
-
 __all__ = [
     "ConfigError",
     "FormationEnv",
