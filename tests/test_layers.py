@@ -110,7 +110,8 @@ def test_the_check_sees_every_kind_of_import(tmp_path, source):
 def test_the_check_allows_imports_down_and_relative(tmp_path):
     path = tmp_path / "mod.py"
     path.write_text(
-        "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\nimport safety.qp\n"
+        "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\n"
+        "import safety.qp\n"
     )
     assert upward_imports(path, "safety") == []
 
