@@ -46,7 +46,7 @@ def test_cli_check_on_a_toml_copy_of_a_bundled_scenario(tmp_path):
     shutil.copy(SCENARIOS / "paper_triangle.toml", path)
     res = CliRunner().invoke(app, ["check", str(path), "--seeds", "1"])
     assert res.exit_code == 0, res.output
-    assert res.output.splitlines()[0] == f"visform check {path}"
+    assert res.stdout.splitlines()[0] == f"visform check {path}"
     assert "gymnasium check_env: 2 followers" in res.output  # skipped, and says why
     assert res.output.rstrip().endswith("all checks passed")
     assert "Passed API test" not in res.output  # PettingZoo's own prints stay out

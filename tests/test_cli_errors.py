@@ -5,7 +5,9 @@ the conventions every command shares (default scenario, out folders, progress, v
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
 from collections import namedtuple
 from pathlib import Path
 
@@ -81,15 +83,15 @@ def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
 
     monkeypatch.setattr(baselines.rollout, "rollout", lambda *a, **k: pytest.fail("work ran"))
     # os.access, not chmod: the tests may run as root, for whom every folder is writable
-    real = cli.os.access
-    monkeypatch.setattr(cli.os, "access", lambda p, mode: Path(p) != tmp_path and real(p, mode))
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != tmp_path and real(p, mode))
     _one_error_line(invoke("run", "--out", tmp_path / "a" / "b", *SHORT), "not writable")
     assert not (tmp_path / "a").exists()
 
 
 def test_full_disk_fails_before_any_work(tmp_path, monkeypatch):
     usage = namedtuple("usage", "total used free")
-    monkeypatch.setattr(cli.shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 2**20, 2**20))
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 2**20, 2**20))
     res = invoke("benchmark", "--policies", "cbf", "--out", tmp_path / "b", "--jobs", "1")
     _one_error_line(res, "1.0 MB free", f"{cli.MIN_FREE_MB} MB")
     assert not (tmp_path / "b").exists()

@@ -47,7 +47,8 @@ def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
         if isinstance(node, ast.Import):
             modules = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            modules = [node.module]
+            # each name may be a module itself: ``from visform import train`` is visform.train
+            modules = [f"{node.module}.{alias.name}" for alias in node.names]
         else:  # a relative import stays inside its own package
             continue
         for module in modules:
@@ -95,6 +96,8 @@ def test_the_allow_list_names_real_files():
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n    from train.ppo import TrainConfig\n",
         "class A:\n    def m(self):\n        import visform.cli as c\n",
+        "from visform import train\n",
+        "from visform.train import ppo\n",
     ],
 )
 def test_the_check_sees_every_kind_of_import(tmp_path, source):

@@ -155,7 +155,7 @@ def test_foreign_packages_first_on_the_path_break_nothing(tmp_path):
         "assert safety.FOREIGN and baselines.FOREIGN and train.FOREIGN\n"
         "env = SafetyShield(visform.parallel_env('paper_triangle'))\n"
         "obs, _ = env.reset(seed=0)\n"
-        "ctrl = NominalController(env.unwrapped.core)\n"
+        "assert NominalController.__module__ == 'visform.baselines.nominal'\n"
         "env.step({a: np.zeros(2, np.float32) for a in env.agents})\n"
         "assert TrainConfig().scenario\n"
         "print('ok', visform.SafetyShield is SafetyShield)\n"

@@ -574,7 +574,18 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- the run
 
 
-def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] = print) -> dict:
+#: The parts of a bench run, in order (``run_bench``'s ``progress`` names each as it starts).
+PHASES = ("QP", "environments", "peers", "first-run compile", "PPO training")
+
+
+def run_bench(
+    spec: BenchSpec,
+    out_dir: str | Path,
+    log: Callable[[str], None] = print,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Every measurement of ``spec``, written to ``out_dir/bench.json``; ``log`` gets each
+    part's name and the final table, ``progress`` each part's name (``PHASES``) as it starts."""
     import numba
     import torch
 
@@ -592,19 +603,22 @@ def run_bench(spec: BenchSpec, out_dir: str | Path, log: Callable[[str], None] =
         },  # fmt: skip
         "spec": spec.__dict__,
     }
-    log("QP ...")
-    res["qp"] = bench_qp(spec)
-    log("environments ...")
-    res["env"] = bench_envs(spec)
-    log("peers ...")
-    res["peers"] = {
-        "mpe2": bench_mpe2(spec.repeats),
-        "vmas": bench_vmas(spec.repeats, 256 if spec.quick else 1024),
-    }
-    log("first-run compile ...")
-    res["compile"] = bench_compile(spec)
-    log("PPO training ...")
-    res["training"] = bench_training(spec)
+    parts = {
+        "QP": ("qp", lambda: bench_qp(spec)),
+        "environments": ("env", lambda: bench_envs(spec)),
+        "peers": ("peers", lambda: {
+            "mpe2": bench_mpe2(spec.repeats),
+            "vmas": bench_vmas(spec.repeats, 256 if spec.quick else 1024),
+        }),
+        "first-run compile": ("compile", lambda: bench_compile(spec)),
+        "PPO training": ("training", lambda: bench_training(spec)),
+    }  # fmt: skip
+    for phase in PHASES:
+        log(f"{phase} ...")
+        if progress is not None:
+            progress(phase)
+        key, measure = parts[phase]
+        res[key] = measure()
     res["machine"]["threading_layer"] = numba.threading_layer()  # known once a kernel ran
     res["targets"] = targets(res, spec)
     write_json(out_dir / "bench.json", res)

@@ -326,19 +326,31 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "N
 def run_stress(
     quick: bool = False,
     jobs: int = 1,
-    seeds: int | None = None,
+    seeds: int | Sequence[int] | None = None,
     policies: Sequence[str] = POLICIES,
     progress: Callable[[dict[str, Any]], None] | None = None,
     duration: float = DURATION,
+    sets: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Every variant x policy of the grid; one row each, in the grid's order; full-grid
-    episodes last at most ``duration`` s."""
+    episodes last at most ``duration`` s. ``seeds``: each run's episode seeds, or their count
+    (seeds 0..N-1; default 2, quick 1). ``sets``: dotted overrides (``"a.b=v"``) applied to
+    every variant after its own."""
+    from visform_env.scenario import parse_override
+
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown:
         raise ValueError(f"stress: unknown policies {unknown}; expected some of {POLICIES}")
-    n_seeds = seeds if seeds is not None else (1 if quick else 2)
-    todo = [Job(v, p, tuple(range(n_seeds)), quick, duration)
-            for v in plan_stress(quick) for p in policies]  # fmt: skip
+    if seeds is None:
+        seeds = 1 if quick else 2
+    chosen = tuple(range(seeds)) if isinstance(seeds, int) else tuple(int(s) for s in seeds)
+    if not chosen:
+        raise ValueError("stress: seeds: expected at least one seed")
+    extra = tuple((f"{sec}.{name}", value) for sec, name, value in map(parse_override, sets))
+    variants = [Variant(v.name, v.scenario, (*v.sets, *extra)) for v in plan_stress(quick)]
+    if extra:
+        variants[0].config()  # a bad override fails here, naming the field, before any run
+    todo = [Job(v, p, chosen, quick, duration) for v in variants for p in policies]
     results: dict[int, dict[str, Any]] = {}
     if jobs <= 1:
         for i, job in enumerate(todo):

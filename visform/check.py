@@ -39,6 +39,16 @@ from visform_env.config import ConfigError, ScenarioConfig, load_scenario
 
 OK, FAILED, SKIPPED = "ok", "FAILED", "skipped"
 
+#: Every check, in the order they run (module docstring).
+CHECKS = (
+    "load",
+    "pettingzoo parallel_api_test",
+    "pettingzoo api_test",
+    "gymnasium check_env",
+    "determinism",
+    "shielded rollout",
+)
+
 #: PettingZoo's api_test advises "agent_0"-style names; visform's robots are R1..RN on purpose.
 _NAMING_ADVICE = "We recommend agents to be named"
 
@@ -258,10 +268,12 @@ def check_scenario(
     seeds: Sequence[int] = (0, 1, 2),
     api_cycles: int = 60,
     raise_on_failure: bool = True,
+    progress: Callable[[str], None] | None = None,
 ) -> CheckReport:
     """Run every check (module docstring) on a bundled name, a TOML path or a config.
 
     ``seeds``: the shielded rollouts' seeds (the first also seeds the determinism check).
+    ``progress``: called with each check's name (``CHECKS``) once it has run or been skipped.
     Raises ``ScenarioCheckError`` (an ``AssertionError``, so pytest shows the report) when a
     check fails, unless ``raise_on_failure=False``; returns the report either way otherwise.
     """
@@ -279,30 +291,28 @@ def check_scenario(
         cfg = load_scenario(scenario)
         return f"{cfg.name}: {len(cfg.formation_graph.names)} robots, {cfg.episode.steps} steps"
 
-    report.results.append(_run("load", load))
+    def add(result: CheckResult) -> None:
+        report.results.append(result)
+        if progress is not None:
+            progress(result.name)
+
+    add(_run("load", load))
     if cfg is None:
-        report.results.extend(
-            CheckResult(n, SKIPPED, "the scenario did not load")
-            for n in (
-                "pettingzoo parallel_api_test",
-                "pettingzoo api_test",
-                "gymnasium check_env",
-                "determinism",
-                "shielded rollout",
-            )
-        )
+        for name in CHECKS[1:]:
+            add(CheckResult(name, SKIPPED, "the scenario did not load"))
     else:
-        checks: list[tuple[str, Callable[[], str]]] = [
-            ("pettingzoo parallel_api_test", lambda: _parallel_api(cfg, api_cycles)),
-            ("pettingzoo api_test", lambda: _aec_api(cfg, api_cycles)),
-            ("gymnasium check_env", lambda: _gymnasium(cfg)),
-            ("determinism", lambda: _determinism(cfg, seeds[0], cfg.episode.steps)),
-            ("shielded rollout", lambda: _shielded_rollout(cfg, seeds)),
-        ]
-        report.results.extend(_run(name, check) for name, check in checks)
+        checks: dict[str, Callable[[], str]] = {
+            "pettingzoo parallel_api_test": lambda: _parallel_api(cfg, api_cycles),
+            "pettingzoo api_test": lambda: _aec_api(cfg, api_cycles),
+            "gymnasium check_env": lambda: _gymnasium(cfg),
+            "determinism": lambda: _determinism(cfg, seeds[0], cfg.episode.steps),
+            "shielded rollout": lambda: _shielded_rollout(cfg, seeds),
+        }
+        for name in CHECKS[1:]:
+            add(_run(name, checks[name]))
     if raise_on_failure and not report.ok:
         raise ScenarioCheckError(report)
     return report
 
 
-__all__ = ["CheckReport", "CheckResult", "ScenarioCheckError", "check_scenario"]
+__all__ = ["CHECKS", "CheckReport", "CheckResult", "ScenarioCheckError", "check_scenario"]

@@ -1,122 +1,63 @@
 """The ``visform`` command line. Every ``--set section.field=value`` maps onto the scenario's
 frozen dataclasses (``visform_env.config``), exactly as TOML files and Python keywords do.
 
-Conventions shared by every command: the default scenario is ``DEFAULT_SCENARIO``; output goes
-to ``results/<command>`` unless ``--out`` says otherwise, and ``--out`` is checked (a folder,
+Conventions shared by every command (``visform.cli_common``, where the shared options and
+error handling live): the default scenario is ``DEFAULT_SCENARIO``; output goes to
+``results/<command>`` unless ``--out`` says otherwise, and ``--out`` is checked (a folder,
 writable, space left) before any work; long work shows a progress bar (``--progress/
---no-progress``). A user's mistake (a bad value, file or folder) ends in one ``error:`` line on
-stderr and exit status 2; anything else is a bug, reported in one line with exit status 1, its
-traceback shown with ``visform --debug ...``. The commands that learn and evaluate are in
-``visform.cli_train``, those that run grids in ``visform.cli_bench``; both register on ``app``.
+--no-progress``); ``--seeds`` is a list of seeds and ``--jobs/-j`` every core by default. Exit
+status 0 when done, 1 for a bug (one line; the traceback with ``visform --debug ...``), 2 for
+a user's mistake (one ``error:`` line on stderr), 3 when a check or the stress grid found a
+failure, 130 when interrupted. This module holds the app and the light commands; the commands
+that learn and evaluate are in ``visform.cli_train``, those that run grids in
+``visform.cli_bench``, each a ``Commands`` list this module registers on ``app``.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from train.hparams import MAX_SEED
+from visform import cli_bench, cli_train
+from visform.cli_common import (
+    DEFAULT_SCENARIO,
+    EXIT_FOUND,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    MIN_FREE_MB,
+    POLICY_HELP,
+    SEEDS_HELP,
+    Commands,
+    ProgressOpt,
+    ScenarioOpt,
+    SeedOpt,
+    SetOpt,
+    TrustOpt,
+    check_out,
+    fail,
+    list_options,
+    load_config,
+    parse_seeds,
+    resolve_policy,
+)
+
+__all__ = ["DEFAULT_SCENARIO", "MIN_FREE_MB", "app", "main"]
 
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
-    help="visform: vision-based formation control under camera FOV limits, with a CBF shield.",
+    help="visform: vision-based formation control under camera FOV limits, with a CBF shield. "
+    "Exit status: 0 done, 1 a bug, 2 a user's mistake, 3 a check or the stress grid found a "
+    "failure, 130 interrupted.",
     pretty_exceptions_enable=False,
     rich_markup_mode=None,  # usage errors as plain lines ("Error: ..."), not a drawn box
 )
 
-#: The scenario every command runs when ``--scenario`` is not given.
-DEFAULT_SCENARIO = "paper_single"
-#: Free space an output folder must have before a command starts (MB): the largest output of
-#: one command (a training run's checkpoints and logs) is a few MB; this leaves a wide margin.
-MIN_FREE_MB = 64
-
-ScenarioOpt = Annotated[str, typer.Option("--scenario", "-s", help="bundled name or .toml path")]
-SetOpt = Annotated[
-    list[str] | None,
-    typer.Option("--set", help="override a scenario field: section.field=value (repeatable)"),
-]
-SeedOpt = Annotated[int, typer.Option("--seed", min=0, max=MAX_SEED, help="episode seed")]
-ProgressOpt = Annotated[
-    bool, typer.Option("--progress/--no-progress", help="show a progress bar on stderr")
-]
-BackendOpt = Annotated[
-    str,
-    typer.Option(help="local (processes here) or ray (Ray tasks: the distributed extra)"),
-]
-AddressOpt = Annotated[
-    str | None,
-    typer.Option(help="the Ray cluster's head, HOST:PORT or auto (default: a local Ray)"),
-]
-POLICY_HELP = "nominal, cbf, random, zero, ppo_single, ppo_triangle or PATH/model.zip (+shield)"
-TrustOpt = Annotated[
-    bool,
-    typer.Option(
-        "--trust-model",
-        help="load a model not verified as shipped or trained here (its pickles can run code)",
-    ),
-]
-
-
-def _fail(msg: str) -> None:
-    typer.secho(f"error: {msg}", err=True, fg="red")
-    raise typer.Exit(2)
-
-
-def _note(msg: str) -> None:
-    typer.secho(f"note: {msg}", err=True, fg="yellow")
-
-
-#: What a user's mistake raises: the project's own errors (``ConfigError``, ``BenchmarkError``,
-#: ``ModelError``, ... are ``ValueError``s), bad files and folders (``OSError``) and a worker of
-#: the benchmark (or a Ray task's, too often) that died (its message says what to do).
-def _user_errors() -> tuple[type[BaseException], ...]:
-    from train.benchmark.run import WorkerError
-    from train.distributed import WorkerLost
-
-    return (ValueError, OSError, WorkerError, WorkerLost)
-
-
-def _message(e: BaseException) -> str:
-    if isinstance(e, OSError) and e.strerror:
-        where = f": {e.filename!s}" if e.filename else ""
-        return f"{e.strerror}{where}"
-    return str(e) or type(e).__name__
-
-
-def _debug(ctx: typer.Context) -> bool:
-    return bool((ctx.find_root().obj or {}).get("debug")) or bool(os.environ.get("VISFORM_DEBUG"))
-
-
-class _Command(typer.core.TyperCommand):
-    """Every command runs through ``invoke``: user mistakes become one ``error:`` line and
-    exit 2, an interrupt exit 130, a bug one line and exit 1 (``--debug``: the traceback)."""
-
-    def invoke(self, ctx: typer.Context):
-        try:
-            return super().invoke(ctx)
-        except (typer.Exit, typer.Abort):
-            raise
-        except KeyboardInterrupt as e:
-            typer.secho(str(e) or "interrupted", err=True, fg="yellow")
-            raise typer.Exit(130) from None
-        except Exception as e:
-            if _debug(ctx) or type(e).__module__.startswith("typer"):  # typer's usage errors
-                raise
-            if isinstance(e, _user_errors()):
-                _fail(_message(e))
-            typer.secho(
-                f"error: internal error ({type(e).__name__}: {e}); this is a bug, please "
-                "report it with the traceback from `visform --debug ...`",
-                err=True,
-                fg="red",
-            )
-            raise typer.Exit(1) from None
+#: The light commands, defined here; the others are ``cli_train``'s and ``cli_bench``'s.
+commands = Commands()
 
 
 def _version(value: bool) -> None:
@@ -147,57 +88,7 @@ def _root(
     ctx.obj = {"debug": debug}
 
 
-def _command(**kwargs):
-    kwargs.setdefault("cls", _Command)
-    return app.command(**kwargs)
-
-
-def _check_out(out: Path, kind: str = "folder") -> None:
-    """Refuse an ``--out`` that cannot be written, before any work: a file where a folder is
-    expected (or the reverse), a folder without write permission, a disk nearly full."""
-    out = Path(out)
-    if kind == "folder" and out.exists() and not out.is_dir():
-        _fail(f"--out {str(out)!r} is a file, expected a folder")
-    if kind == "file" and out.is_dir():
-        _fail(f"--out {str(out)!r} is a folder, expected a file name")
-    parent = out if kind == "folder" else out.parent
-    existing = parent
-    while not existing.exists():
-        if existing.parent == existing:
-            break
-        existing = existing.parent
-    if not existing.is_dir():
-        _fail(f"--out {str(out)!r}: {str(existing)!r} is a file, so no folder can be made there")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        _fail(f"--out {str(out)!r}: {str(existing)!r} is not writable")
-    try:
-        free = shutil.disk_usage(existing).free
-    except OSError:  # the free space cannot be known here: the write itself will tell
-        return
-    if free < MIN_FREE_MB * 2**20:
-        _fail(
-            f"--out {str(out)!r}: only {free / 2**20:.1f} MB free on its disk, need at least "
-            f"{MIN_FREE_MB} MB"
-        )
-
-
-def _policy(policy: str, shield: bool, seed: int, trust: bool = False):
-    """``train.registry.resolve_policy``, its errors as a CLI error."""
-    from train.registry import resolve_policy
-
-    try:
-        return resolve_policy(policy, shield, seed, trust)
-    except (ValueError, FileNotFoundError) as e:
-        _fail(str(e))
-
-
-def _config(scenario: str, sets: list[str] | None):
-    from visform_env.config import load_scenario
-
-    return load_scenario(scenario, sets or ())
-
-
-@_command()
+@commands.command()
 def scenarios() -> None:
     """List the bundled scenarios, one line each."""
     from visform_env.config import list_scenarios, load_scenario
@@ -208,24 +99,49 @@ def scenarios() -> None:
         typer.echo(f"{name:<20} {n:>2} robots  {desc}")
 
 
-@_command()
+@commands.command(cls=list_options("--seeds"))
 def check(
-    scenario: Annotated[str, typer.Argument(help="bundled name or .toml path")],
+    scenario_arg: Annotated[
+        str | None,
+        typer.Argument(
+            metavar="[SCENARIO]", help="the scenario, as --scenario (kept for older scripts)"
+        ),
+    ] = None,
+    scenario: ScenarioOpt = DEFAULT_SCENARIO,
     seeds: Annotated[
-        int, typer.Option("--seeds", help="seeds of the shielded rollouts (0..N-1)", min=1)
-    ] = 3,
+        list[str] | None,
+        typer.Option(metavar="SEEDS", help=f"the shielded rollouts' {SEEDS_HELP} (default 0..2)"),
+    ] = None,
+    progress: ProgressOpt = True,
 ) -> None:
     """Check a scenario: PettingZoo's and Gymnasium's API tests, a seeded determinism check
-    and shielded rollouts; prints each result and exits 2 if any failed."""
-    from visform.check import check_scenario
+    and shielded rollouts; prints each result and exits 3 if any failed (2 if the scenario
+    does not load)."""
+    from tqdm import tqdm
 
-    report = check_scenario(scenario, seeds=range(seeds), raise_on_failure=False)
+    from visform.check import CHECKS, check_scenario
+
+    if scenario_arg is not None:
+        if scenario != DEFAULT_SCENARIO and scenario != scenario_arg:
+            fail(f"two scenarios: {scenario_arg!r} and --scenario {scenario!r}; give one")
+        scenario = scenario_arg
+    chosen = parse_seeds(seeds) or (0, 1, 2)
+    with tqdm(total=len(CHECKS), desc=f"check {scenario}", unit="check",
+              disable=not progress) as bar:  # fmt: skip
+
+        def done(name: str) -> None:
+            bar.set_postfix_str(name)
+            bar.update()
+
+        report = check_scenario(scenario, seeds=chosen, raise_on_failure=False, progress=done)
     typer.echo(report.format())
+    if report.results[0].status != "ok":  # the file did not load: the user's mistake
+        raise typer.Exit(EXIT_USAGE)
     if not report.ok:
-        raise typer.Exit(2)
+        raise typer.Exit(EXIT_FOUND)
 
 
-@_command()
+@commands.command()
 def render(
     scenario: ScenarioOpt = DEFAULT_SCENARIO,
     out: Annotated[Path, typer.Option("--out", "-o", help="output .gif")] = Path(
@@ -252,12 +168,12 @@ def render(
     from visform_env.rendering import Renderer, save_gif
 
     if out.suffix.lower() != ".gif":
-        _fail(f"--out must end in .gif, got {str(out)!r}")
+        fail(f"--out must end in .gif, got {str(out)!r}")
     if every < 1 or steps < 0:
-        _fail("--every must be >= 1 and --steps >= 0")
-    cfg = _config(scenario, sets)
-    factory, shielded, _ = _policy(policy, shield, seed, trust_model)
-    _check_out(out, "file")
+        fail("--every must be >= 1 and --steps >= 0")
+    cfg = load_config(scenario, sets)
+    factory, shielded, _ = resolve_policy(policy, shield, seed, trust_model)
+    check_out(out, "file")
     env = FormationEnv(cfg)
     if shielded:
         env = SafetyShield(env)
@@ -290,7 +206,7 @@ def render(
     typer.echo(f"wrote {out} ({len(frames)} frames over {k * cfg.episode.dt:g} s, {fps} fps)")
 
 
-@_command()
+@commands.command()
 def run(
     scenario: ScenarioOpt = DEFAULT_SCENARIO,
     policy: Annotated[str, typer.Option(help=POLICY_HELP)] = "cbf",
@@ -307,9 +223,9 @@ def run(
     from visform_env.io import write_json
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
-    cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed, trust_model)
-    _check_out(out)
+    cfg = load_config(scenario, sets)
+    factory, shielded, label = resolve_policy(policy, shield, seed, trust_model)
+    check_out(out)
     from tqdm import tqdm
 
     desc = f"{label} on {cfg.name}"
@@ -349,7 +265,7 @@ def run(
     typer.echo(f"wrote {out}/")
 
 
-@_command()
+@commands.command()
 def reproduce(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
         "results/reproduce"
@@ -362,7 +278,7 @@ def reproduce(
     from baselines.reproduce import reproduce as run_reproduce
     from safety.barrier import describe_barrier
 
-    _check_out(out)
+    check_out(out)
     bar = tqdm(total=1, desc="reproduce", unit="run", disable=not progress)
 
     def report(name: str, i: int, n: int) -> None:
@@ -383,10 +299,9 @@ def reproduce(
     typer.echo(f"wrote {out}/REPRODUCTION.md and figures")
 
 
-# the heavier commands live beside this module; importing them registers them on ``app``, in
-# this order (``--help`` lists commands as registered)
-from visform import cli_train  # noqa: E402, F401, I001
-from visform import cli_bench  # noqa: E402, F401, I001
+# ``--help`` lists the commands as registered: the light ones, then training's, then the grids'
+for group in (commands, cli_train.commands, cli_bench.commands):
+    group.register(app)
 
 
 def main() -> None:
@@ -394,7 +309,7 @@ def main() -> None:
         app()
     except KeyboardInterrupt:  # pragma: no cover - outside a command (while parsing)
         typer.secho("interrupted", err=True, fg="yellow")
-        sys.exit(130)
+        sys.exit(EXIT_INTERRUPTED)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,58 +1,45 @@
 """``visform benchmark``, ``sweep``, ``learned``, ``bench`` and ``stress``: the commands that
 run grids.
 
-``visform.cli`` imports this module, which adds the five to its ``app``; each grid is seeded,
-and benchmark and sweep resume where an interrupted run stopped.
+``visform.cli`` registers ``commands`` on its app; each grid is seeded, and benchmark and sweep
+resume where an interrupted run stopped. Their options mean the same everywhere
+(``visform.cli_common``): ``--seeds`` a list, ``--jobs/-j`` every core by default,
+``--backend local`` by default.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from visform.cli import (
+from visform.cli_common import (
+    DEFAULT_BACKEND,
+    EXIT_FOUND,
+    SEEDS_HELP,
     AddressOpt,
     BackendOpt,
+    Commands,
+    JobsOpt,
     ProgressOpt,
     ScenarioOpt,
     SetOpt,
     TrustOpt,
-    _check_out,
-    _Command,
-    _command,
-    _fail,
-    _note,
-    app,
+    check_out,
+    fail,
+    jobs_or_all,
+    list_options,
+    note,
+    parse_seeds,
+    seeds_text,
 )
 
-
-class _ListOptionsCommand(_Command):
-    """Lets benchmark's list options take several values after one flag
-    (``--policies nominal cbf``) as well as repeated flags; the next ``-...`` ends a list."""
-
-    list_options = ("--scenarios", "--policies", "--seeds", "--sweeps")
-
-    def make_parser(self, ctx):
-        parser = super().make_parser(ctx)
-        for flag in self.list_options:
-            opt = getattr(parser, "_long_opt", {}).get(flag)
-            if opt is None:  # pragma: no cover - click internals changed: repeat the flag
-                continue
-
-            def process(value, state, _process=opt.process):
-                _process(value, state)
-                while state.rargs and not state.rargs[0].startswith("-"):
-                    _process(state.rargs.pop(0), state)
-
-            opt.process = process
-        return parser
+commands = Commands()
 
 
-@_command(cls=_ListOptionsCommand)
+@commands.command(cls=list_options("--scenarios", "--policies", "--seeds", "--sweeps"))
 def benchmark(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
         "results/benchmark"
@@ -73,7 +60,8 @@ def benchmark(
         int | None, typer.Option(help="episodes per cell (default 20, or one per --seeds)")
     ] = None,
     seeds: Annotated[
-        list[int] | None, typer.Option(help="episode seeds (default 0..episodes-1)")
+        list[str] | None,
+        typer.Option(metavar="SEEDS", help=f"episode {SEEDS_HELP} (default 0..episodes-1)"),
     ] = None,
     sweeps: Annotated[
         list[str] | None,
@@ -85,22 +73,14 @@ def benchmark(
     sweep_scenario: Annotated[str, typer.Option(help="the scenario the sweeps vary")] = (
         "paper_triangle"
     ),
-    jobs: Annotated[
-        int | None,
-        typer.Option(
-            "--jobs",
-            "-j",
-            help="parallel processes, or the local Ray's CPUs with --backend ray (default: all "
-            "cores; 1: in-process)",
-        ),
-    ] = None,
+    jobs: JobsOpt = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
     sets: SetOpt = None,
     trust_model: TrustOpt = False,
     progress: ProgressOpt = True,
-    backend: BackendOpt = "local",
+    backend: BackendOpt = DEFAULT_BACKEND,
     address: AddressOpt = None,
 ) -> None:
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
@@ -108,13 +88,12 @@ def benchmark(
     with --backend ray)."""
     from train.benchmark import BASE, BenchmarkSpec, run_benchmark
 
-    n_jobs = jobs if jobs is not None else (os.cpu_count() or 1)
-    if n_jobs < 1:
-        _fail(f"--jobs: expected >= 1, got {n_jobs}")
+    n_jobs = jobs_or_all(jobs)
+    seeds = parse_seeds(seeds)
     if episodes is None:
         episodes = len(seeds) if seeds else 20
 
-    _check_out(out)
+    check_out(out)
     spec = BenchmarkSpec(
         scenarios=tuple(scenarios) if scenarios else None,
         policies=tuple(policies) if policies else None,
@@ -127,7 +106,7 @@ def benchmark(
     )
     try:
         rows = run_benchmark(
-            spec, out, n_jobs, resume, progress=progress, log=_note, backend=backend,
+            spec, out, n_jobs, resume, progress=progress, log=note, backend=backend,
             address=address,
         )  # fmt: skip
     except KeyboardInterrupt:
@@ -144,11 +123,7 @@ def benchmark(
     typer.echo(f"wrote {out}/results.md, results.csv, benchmark.json and plots ({len(rows)} cells)")
 
 
-class _SweepCommand(_ListOptionsCommand):
-    list_options = ("--grid", "--seeds")
-
-
-@_command(cls=_SweepCommand)
+@commands.command(cls=list_options("--grid", "--seeds"))
 def sweep(
     grid: Annotated[
         list[str],
@@ -158,7 +133,9 @@ def sweep(
         ),
     ],
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path("results/sweep"),
-    seeds: Annotated[list[int] | None, typer.Option(help="training seeds (default 0)")] = None,
+    seeds: Annotated[
+        list[str] | None, typer.Option(metavar="SEEDS", help=f"training {SEEDS_HELP} (default 0)")
+    ] = (None),
     scenario: ScenarioOpt = "paper_single",
     shield: Annotated[bool, typer.Option("--shield/--no-shield", help="CBF in the loop")] = True,
     timesteps: Annotated[int | None, typer.Option(help="environment steps per trial")] = None,
@@ -171,11 +148,23 @@ def sweep(
         bool, typer.Option("--resume", help="continue the sweep in --out (finished trials)")
     ] = False,
     backend: Annotated[
-        str, typer.Option(help="ray (Ray tasks; the distributed extra) or local (in-process)")
-    ] = "ray",
+        str,
+        typer.Option(
+            help="local (trials one after another, in-process) or ray (trials as Ray tasks, in "
+            "parallel; the distributed extra)"
+        ),
+    ] = DEFAULT_BACKEND,
     address: AddressOpt = None,
-    cpus: Annotated[
-        int | None, typer.Option(help="CPUs of the local Ray (default: all); not with --address")
+    jobs: Annotated[
+        int | None,
+        typer.Option(
+            "--jobs",
+            "-j",
+            "--cpus",
+            min=1,
+            help="with --backend ray: the local Ray's CPUs (default: every core); not with "
+            "--address (--cpus: the old name)",
+        ),
     ] = None,
     progress: ProgressOpt = True,
 ) -> None:
@@ -184,17 +173,17 @@ def sweep(
     from train.ppo import train_config_from
     from train.sweep import SweepSpec, run_sweep
 
-    if cpus is not None and cpus < 1:
-        _fail(f"--cpus: expected >= 1, got {cpus}")
-    _check_out(out)
+    if jobs is not None and backend == "local" and jobs > 1:
+        fail(f"--jobs {jobs}: --backend local runs the trials one at a time; use --backend ray")
+    check_out(out)
     base = train_config_from(
         None, scenario=scenario, shield=shield, timesteps=timesteps, sets=sets, hp=hp or ()
     )
-    spec = SweepSpec(grid=tuple(grid), seeds=tuple(seeds) if seeds else (0,), base=base)
+    spec = SweepSpec(grid=tuple(grid), seeds=parse_seeds(seeds) or (0,), base=base)
     try:
         rows = run_sweep(
-            spec, out, resume=resume, backend=backend, address=address, num_cpus=cpus,
-            progress=progress, log=_note,
+            spec, out, resume=resume, backend=backend, address=address, num_cpus=jobs,
+            progress=progress, log=note,
         )  # fmt: skip
     except KeyboardInterrupt:
         msg = "interrupted; finished trials are kept: rerun with --resume"
@@ -202,11 +191,7 @@ def sweep(
     typer.echo(f"wrote {out}/sweep.md, sweep.csv and sweep.png ({len(rows)} trials)")
 
 
-class _LearnedCommand(_ListOptionsCommand):
-    list_options = ("--methods", "--seeds", "--scenarios")
-
-
-@_command(cls=_LearnedCommand)
+@commands.command(cls=list_options("--methods", "--seeds", "--scenarios"))
 def learned(
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
         "results/learned"
@@ -217,7 +202,10 @@ def learned(
     methods: Annotated[
         list[str] | None, typer.Option(help="methods to train and compare (default: all seven)")
     ] = None,
-    seeds: Annotated[list[int] | None, typer.Option(help="training seeds (default 0..4)")] = None,
+    seeds: Annotated[
+        list[str] | None,
+        typer.Option(metavar="SEEDS", help=f"training {SEEDS_HELP} (default 0..4)"),
+    ] = None,
     timesteps: Annotated[int, typer.Option(help="environment steps per method and seed")] = (
         300_000
     ),
@@ -230,10 +218,18 @@ def learned(
     heldout: Annotated[
         str, typer.Option(help="folder of held-out formations (*.toml); 'none' for none")
     ] = "docs/heldout",
-    jobs: Annotated[int, typer.Option(help="benchmark worker processes")] = 1,
+    jobs: JobsOpt = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="continue the benchmark in --out (cached cells)")
     ] = False,
+    sets: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="override a field of every training and benchmark scenario: section.field="
+            "value (repeatable; after the default initial.random=true)",
+        ),
+    ] = None,
     progress: ProgressOpt = True,
 ) -> None:
     """PPO, residual PPO (also with the velocity observation), PPO-penalty and PPO-Lagrangian
@@ -242,20 +238,19 @@ def learned(
     generalist: learned.md in --out, with the velocity-observation ablation."""
     from train.learned import METHODS, LearnedSpec, run_learned
 
-    if jobs < 1:
-        _fail(f"--jobs: expected >= 1, got {jobs}")
-    _check_out(out)
+    check_out(out)
     spec = LearnedSpec(
         methods=tuple(methods) if methods else tuple(METHODS),
-        seeds=tuple(seeds) if seeds else (0, 1, 2, 3, 4),
+        seeds=parse_seeds(seeds) or (0, 1, 2, 3, 4),
         timesteps=timesteps, episodes=episodes, scenarios=tuple(scenarios or ()),
         heldout=None if heldout == "none" else heldout,
+        sets=(*LearnedSpec.sets, *(sets or ())),
     )  # fmt: skip
-    run_learned(spec, runs, out, jobs, resume, progress, log=_note)
+    run_learned(spec, runs, out, jobs_or_all(jobs), resume, progress, log=note)
     typer.echo(f"wrote {out}/learned.md, learned.json and the benchmark's results")
 
 
-@_command()
+@commands.command()
 def bench(
     quick: Annotated[bool, typer.Option(help="small sizes (for tests), not the targets")] = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = (
@@ -264,77 +259,98 @@ def bench(
     readme: Annotated[
         Path | None, typer.Option(help="also regenerate this README's performance figures")
     ] = None,
+    progress: ProgressOpt = True,
 ) -> None:
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
-    from train.bench import BenchSpec, PeerError, run_bench
+    from tqdm import tqdm
+
+    from train.bench import PHASES, BenchSpec, PeerError, run_bench
     from train.bench_report import readme_parts, update_readme
 
-    _check_out(out)
+    check_out(out)
     if readme is not None:
         try:
             readme_parts(readme)  # a README without the block fails now, not after the run
         except ValueError as e:
-            _fail(str(e))
+            fail(str(e))
+    bar = tqdm(total=len(PHASES), desc="bench", unit="part", disable=not progress)
+
+    def started(phase: str) -> None:
+        bar.n = PHASES.index(phase)
+        bar.set_postfix_str(phase)  # refreshes
+
     try:
-        res = run_bench(BenchSpec.make(quick), out, log=typer.echo)
+        res = run_bench(BenchSpec.make(quick), out, log=bar.write, progress=started)
+        bar.n = bar.total
     except PeerError as e:  # a peer library missing or broken: the user's environment
-        _fail(str(e))
+        fail(str(e))
+    finally:
+        bar.close()
     if readme is not None:
         update_readme(res, readme)
     typer.echo(f"wrote {out}/bench.json" + (f" and {readme}'s figures" if readme else ""))
 
 
-@app.command()
+@commands.command(cls=list_options("--seeds", "--policies"))
 def stress(
     quick: Annotated[bool, typer.Option(help="a handful of variants (seconds), for tests")] = False,
     out: Annotated[Path, typer.Option("--out", "-o", help="output folder")] = Path(
         "results/stress"
     ),
-    jobs: Annotated[int, typer.Option("--jobs", "-j", help="parallel processes")] = 1,
+    jobs: JobsOpt = None,
     seeds: Annotated[
-        int | None, typer.Option(help="episodes per variant and policy (default 2; quick 1)")
+        list[str] | None,
+        typer.Option(
+            metavar="SEEDS", help=f"every run's episode {SEEDS_HELP} (default 0..1; quick 0)"
+        ),
     ] = None,
     policies: Annotated[
         list[str] | None,
         typer.Option(help="nominal, random, ppo_single, ppo_triangle (default: all four)"),
     ] = None,
     duration: Annotated[float, typer.Option(help="longest episode of the full grid (s)")] = 15.0,
+    sets: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="override a field of every variant: section.field=value (repeatable; after the "
+            "variant's own overrides)",
+        ),
+    ] = None,
 ) -> None:
     """The shield's contract on a wide seeded grid of scenario variants x policies behind the
     shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
-    stress.csv and stress.md. Exits 1 if a feasible step within the contract lost a leader."""
+    stress.csv and stress.md. Exits 3 if a feasible step within the contract lost a leader."""
     from train.stress import POLICIES, run_stress
     from train.stress_report import totals, write_outputs
 
-    if jobs < 1:
-        _fail(f"--jobs: expected >= 1, got {jobs}")
     if not (math.isfinite(duration) and duration > 0):
-        _fail(f"--duration: expected a time > 0 s, got {duration}")
-    try:
-        done = []
+        fail(f"--duration: expected a time > 0 s, got {duration}")
+    chosen = parse_seeds(seeds)
+    check_out(out)
+    done = []
 
-        def progress(row: dict) -> None:
-            done.append(row)
-            typer.echo(
-                f"[{len(done)}] {row['scenario']} {row['variant']} {row['policy']}: "
-                f"violations {row['violations']}, lost {row['lost_steps']}",
-                err=True,
-            )
-
-        rows = run_stress(
-            quick,
-            jobs,
-            seeds,
-            tuple(policies) if policies else POLICIES,
-            progress=progress,
-            duration=duration,
+    def progress(row: dict) -> None:
+        done.append(row)
+        typer.echo(
+            f"[{len(done)}] {row['scenario']} {row['variant']} {row['policy']}: "
+            f"violations {row['violations']}, lost {row['lost_steps']}",
+            err=True,
         )
+
+    try:
+        rows = run_stress(
+            quick, jobs_or_all(jobs), chosen, tuple(policies) if policies else POLICIES,
+            progress=progress, duration=duration, sets=tuple(sets or ()),
+        )  # fmt: skip
     except ValueError as e:
-        _fail(str(e))
+        fail(str(e))
     command = "visform stress" + (" --quick" if quick else "")
+    if chosen is not None or not quick:
+        command += f" --seeds {seeds_text(chosen or (0, 1))}"
     if not quick:
-        command += f" --seeds {seeds or 2} --duration {duration:g}"
-        command += f" --jobs {jobs}" if jobs > 1 else ""
+        command += f" --duration {duration:g}"
+    command += "".join(f" --set {s}" for s in sets or ())
     command += f" --out {out}"
     write_outputs(rows, out, command)
     t = totals(rows)
@@ -345,4 +361,4 @@ def stress(
     )
     typer.echo(f"wrote {out}/stress.md and stress.csv")
     if t["violations"]:
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_FOUND)

@@ -1,7 +1,9 @@
-"""``visform train`` and ``visform evaluate``: learning a policy and measuring one.
+"""``visform train``, ``visform evaluate`` and ``visform heldout``: learning a policy, measuring
+one, and drawing the held-out formations a generalist is measured on.
 
-Both join ``visform.cli``'s ``app`` when that module imports this one, and follow its
-conventions: ``--out`` checked before any work, a user's mistake ends in one ``error:`` line.
+``visform.cli`` registers ``commands`` on its app; they follow its conventions
+(``visform.cli_common``): ``--out`` checked before any work, a user's mistake ends in one
+``error:`` line.
 """
 
 from __future__ import annotations
@@ -12,21 +14,23 @@ from typing import Annotated
 import typer
 
 from train.hparams import MAX_SEED, TrainConfig
-from visform.cli import (
+from visform.cli_common import (
     DEFAULT_SCENARIO,
     POLICY_HELP,
+    Commands,
     ProgressOpt,
     ScenarioOpt,
     SeedOpt,
     SetOpt,
     TrustOpt,
-    _check_out,
-    _command,
-    _config,
-    _fail,
-    _note,
-    _policy,
+    check_out,
+    fail,
+    load_config,
+    note,
+    resolve_policy,
 )
+
+commands = Commands()
 
 #: ``train`` options a saved run fixes: with ``--resume`` they must be left out or agree.
 _RUN_FIXED = {"scenario": "scenario", "shield": "shield", "seed": "seed"}
@@ -53,14 +57,14 @@ def _check_resume(ctx: typer.Context, saved, out: Path, resume: Path, sets, hp) 
     if _explicit(ctx, "out") and Path(out).resolve() != Path(resume).resolve():
         wrong.append(f"--out {str(out)!r} (--resume continues in {str(resume)!r})")
     if wrong:
-        _fail(
+        fail(
             f"--resume {str(resume)!r} continues the saved run as it was configured; these "
             f"options contradict it: {'; '.join(wrong)}. Drop them (only --timesteps may "
             "change, to extend the run), or start a new run with another --out"
         )
 
 
-@_command()
+@commands.command()
 def train(
     ctx: typer.Context,
     scenario: ScenarioOpt = TrainConfig.scenario,
@@ -105,9 +109,9 @@ def train(
             hp=hp or (),
         )
         if timesteps is None and not any(h.split("=")[0].strip() == "timesteps" for h in hp or ()):
-            _note(f"--timesteps not given: training the default {cfg.timesteps:,} steps")
+            note(f"--timesteps not given: training the default {cfg.timesteps:,} steps")
     cfg.scenario_config()  # scenario (or distribution) errors before any work starts
-    _check_out(folder)
+    check_out(folder)
     summary = train_run(
         cfg, folder, resume=resume is not None, progress_bar=progress, trust=trust_model
     )
@@ -121,7 +125,7 @@ def train(
     typer.echo(f"wrote {folder}/model.zip")
 
 
-@_command()
+@commands.command()
 def evaluate(
     policy: Annotated[str, typer.Option(help=POLICY_HELP)],
     scenario: ScenarioOpt = DEFAULT_SCENARIO,
@@ -141,12 +145,12 @@ def evaluate(
     from visform_env.io import write_json
 
     if episodes < 1:
-        _fail(f"--episodes: expected >= 1, got {episodes}")
+        fail(f"--episodes: expected >= 1, got {episodes}")
     if seed + episodes - 1 > MAX_SEED:
-        _fail(f"--seed {seed} + --episodes {episodes}: the last seed exceeds {MAX_SEED}")
-    cfg = _config(scenario, sets)
-    factory, shielded, label = _policy(policy, shield, seed, trust_model)
-    _check_out(out)
+        fail(f"--seed {seed} + --episodes {episodes}: the last seed exceeds {MAX_SEED}")
+    cfg = load_config(scenario, sets)
+    factory, shielded, label = resolve_policy(policy, shield, seed, trust_model)
+    check_out(out)
     seeds = list(range(seed, seed + episodes))
     from tqdm import tqdm
 
@@ -155,7 +159,7 @@ def evaluate(
         rec = rollout(cfg, factory, seeds, shield=shielded, progress=lambda k: bar.update(1))
     per = [episode_metrics(rec, b) for b in range(episodes)]
     if episodes > 1 and _identical_episodes(per):
-        _note(
+        note(
             f"all {episodes} episodes are identical (the scenario, its start and the policy "
             "are deterministic), so every interval has zero width; --set initial.random=true "
             "(or camera noise) makes the seeds matter"
@@ -198,7 +202,7 @@ def _identical_episodes(per: list[dict]) -> bool:
     return all(key(m) == first for m in per[1:])
 
 
-@_command()
+@commands.command()
 def heldout(
     distribution: Annotated[Path, typer.Option(help="a .toml file with a [distribution] table")],
     sizes: Annotated[
@@ -208,6 +212,7 @@ def heldout(
     out: Annotated[Path, typer.Option("--out", "-o", help="folder for the .toml files")] = Path(
         "results/heldout"
     ),
+    progress: ProgressOpt = True,
 ) -> None:
     """Draw held-out scenarios from a distribution (a seed training does not use) and write
     each as a scenario .toml that --scenario and benchmark --scenarios accept."""
@@ -216,13 +221,17 @@ def heldout(
     try:
         counts = [int(s) for s in sizes.split(",") if s.strip()]
     except ValueError:
-        _fail(f"--sizes {sizes!r}: expected integers separated by commas, e.g. 4,6,8,10")
+        fail(f"--sizes {sizes!r}: expected integers separated by commas, e.g. 4,6,8,10")
     if not counts:
-        _fail(f"--sizes {sizes!r}: expected at least one size")
+        fail(f"--sizes {sizes!r}: expected at least one size")
     dist = load_distribution(distribution)
     for c in counts:  # every size checked before any file is written
         if not dist.robots[0] <= c <= dist.robots[1]:
-            _fail(f"--sizes: {c} robots is outside distribution.robots {list(dist.robots)}")
-    _check_out(out)
-    for path in write_heldout(dist, counts, seed, out):
+            fail(f"--sizes: {c} robots is outside distribution.robots {list(dist.robots)}")
+    check_out(out)
+    from tqdm import tqdm
+
+    with tqdm(total=len(counts), desc="heldout", unit="scenario", disable=not progress) as bar:
+        paths = write_heldout(dist, counts, seed, out, progress=lambda path: bar.update())
+    for path in paths:
         typer.echo(f"wrote {path}")

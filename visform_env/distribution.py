@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -287,10 +288,15 @@ def scenario_toml(cfg: ScenarioConfig) -> str:
 
 
 def write_heldout(
-    dist: ScenarioDistribution, sizes: list[int], seed: int, folder: str | Path
+    dist: ScenarioDistribution,
+    sizes: list[int],
+    seed: int,
+    folder: str | Path,
+    progress: Callable[[Path], None] | None = None,
 ) -> list[Path]:
     """One scenario per size in ``sizes``, drawn with ``seed`` (apart from training's seeds),
-    written as ``<folder>/heldout_<i>_<robots>.toml`` (atomically); returns the paths."""
+    written as ``<folder>/heldout_<i>_<robots>.toml`` (atomically); returns the paths.
+    ``progress`` is called with each path once it is written."""
     from visform_env.io import write_text
 
     folder = Path(folder)
@@ -303,4 +309,6 @@ def write_heldout(
         cfg = apply(cfg, {"description": f"drawn from distribution {dist.name!r}, seed {seed}"})
         write_text(folder / f"{name}.toml", scenario_toml(cfg))
         paths.append(folder / f"{name}.toml")
+        if progress is not None:
+            progress(paths[-1])
     return paths
