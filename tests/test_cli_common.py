@@ -194,18 +194,20 @@ def test_stress_passes_seeds_sets_and_jobs_and_exits_3_on_a_violation(monkeypatc
 
     written = {}
     monkeypatch.setattr(train.stress, "run_stress", run_stress)
-    monkeypatch.setattr(train.stress_report, "write_outputs", lambda rows, out, cmd: written
-                        .update(command=cmd))  # fmt: skip
-    monkeypatch.setattr(train.stress_report, "totals", lambda rows: dict.fromkeys(
-        ("runs", "follower_steps", "steps_in_contract", "violations", "relaxed_steps",
-         "lost_steps", "assumption_violated_steps"), 1))  # fmt: skip
+    report = train.stress_report
+    counts = ("runs", "follower_steps", "steps_in_contract", "violations", "relaxed_steps",
+              "lost_steps", "assumption_violated_steps")  # fmt: skip
+    monkeypatch.setattr(report, "write_outputs", lambda r, o, cmd: written.update(command=cmd))
+    monkeypatch.setattr(report, "totals", lambda rows: dict.fromkeys(counts, 1))
     res = runner.invoke(app, ["stress", "--seeds", "0..2", "--set", "camera.fov_deg=60",
                               "-j", "2", "--out", tmp_path / "s"])  # fmt: skip
     assert res.exit_code == EXIT_FOUND, res.output
-    assert seen == {"quick": False, "jobs": 2, "seeds": (0, 1, 2),
-                    "policies": train.stress.POLICIES, "sets": ("camera.fov_deg=60",)}  # fmt: skip
+    every = train.stress.POLICIES
+    assert seen == {"quick": False, "jobs": 2, "seeds": (0, 1, 2), "policies": every,
+                    "sets": ("camera.fov_deg=60",)}  # fmt: skip
+    out = tmp_path / "s"
     assert written["command"] == (
-        f"visform stress --seeds 0..2 --duration 15 --set camera.fov_deg=60 --out {tmp_path / 's'}"
+        f"visform stress --seeds 0..2 --duration 15 --set camera.fov_deg=60 --out {out}"
     )
     assert "[1] paper_triangle v nominal: violations 1, lost 0" in res.stderr
 
