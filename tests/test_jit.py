@@ -115,6 +115,57 @@ def test_a_cold_cache_announces_the_compile_once_on_stderr(tmp_path):
     assert warm.returncode == 0 and "compiling kernels" not in warm.stderr, warm.stderr
 
 
+def test_another_installs_kernels_leave_the_cache_cold(tmp_path):
+    """Issue 27: a fresh install next to another one (same sources, so the same cache folder)
+    compiled for 27.5 s without a word. Numba files kernels by the source's own folder: only
+    this install's subfolders count, and only indexes newer than their module."""
+    from numba.core.caching import UserProvidedCacheLocator
+
+    from visform_env import jit
+
+    sources = jit.kernel_sources()
+    folders = {p.parent for p in sources}
+    assert len(folders) == 2 and any(p.name == "filter_kernels.py" for p in sources)
+    assert all("njit" in p.read_text() for p in sources)
+    cache = tmp_path / "numba"
+    assert sorted(jit.uncached(cache, sources)) == sorted(folders)  # nothing at all
+
+    def index(source: Path, fake_folder: Path | None = None) -> Path:
+        where = str((fake_folder or source.parent) / source.name)
+        sub = cache / UserProvidedCacheLocator.get_suitable_cache_subpath(where)
+        sub.mkdir(parents=True, exist_ok=True)
+        path = sub / f"{source.stem}.kernel-1.py311.nbi"
+        path.write_bytes(b"")
+        return path
+
+    elsewhere = tmp_path / "other-venv" / "site-packages"
+    for source in sources:  # another install's every kernel
+        index(source, elsewhere / source.parent.name)
+    assert sorted(jit.uncached(cache, sources)) == sorted(folders)
+    core = next(p for p in sources if p.name == "core.py")
+    stale = index(core)
+    os.utime(stale, (core.stat().st_mtime - 10,) * 2)  # older than its source: numba drops it
+    assert len(jit.uncached(cache, sources)) == 2
+    index(core)  # this install's env kernels: only the safety layer's are missing
+    assert jit.uncached(cache, sources) == [ROOT / "safety"]
+    index(next(p for p in sources if p.name == "filter_kernels.py"))
+    assert jit.uncached(cache, sources) == []
+
+
+def test_the_safety_layer_is_found_where_it_is_installed(tmp_path, monkeypatch):
+    """Checkout: ``safety/`` beside ``visform_env/``; wheel: ``visform/safety/``, before a
+    foreign top-level ``safety`` (PyPI's) that may sit beside it."""
+    from visform_env import jit
+
+    assert jit.source_dirs() == (ROOT / "visform_env", ROOT / "safety")
+    site = tmp_path / "site-packages"
+    for folder in ("visform/safety", "safety"):  # ours, and PyPI's beside it
+        (site / folder).mkdir(parents=True)
+        (site / folder / "filter_kernels.py").write_text("")
+    monkeypatch.setattr(jit, "_ROOT", site)
+    assert jit.source_dirs()[1] == site / "visform" / "safety"
+
+
 @pytest.mark.parametrize("collision", [False, True])
 def test_the_shield_gives_the_same_bits_in_one_chunk_as_split_over_threads(collision):
     """The tracker (``chunked(span=...)``: one chunk runs its span over every follower) and

@@ -29,17 +29,57 @@ from functools import partial
 from pathlib import Path
 
 _ROOT = Path(__file__).resolve().parent.parent
-_SOURCES = ("visform_env", "safety")
+
+
+def source_dirs() -> tuple[Path, ...]:
+    """The folders of the packages that hold compiled code: this one and the safety layer,
+    which is ``visform/safety/`` in an installed visform and ``safety/`` in a checkout (never a
+    foreign top-level ``safety`` beside an installed visform: docs/packaging.md)."""
+    for safety in (_ROOT / "visform" / "safety", _ROOT / "safety"):
+        if (safety / "filter_kernels.py").is_file():
+            return (Path(__file__).resolve().parent, safety)
+    return (Path(__file__).resolve().parent,)  # pragma: no cover - a partial install
+
+
+def kernel_sources(dirs: tuple[Path, ...] | None = None) -> list[Path]:
+    """The modules that define compiled kernels (they use this module's ``njit``)."""
+    return [
+        path
+        for folder in (dirs if dirs is not None else source_dirs())
+        for path in sorted(folder.glob("*.py"))
+        if path.name != "jit.py" and "njit" in path.read_text(encoding="utf-8")
+    ]
 
 
 def _cache_dir() -> str:
     digest = hashlib.sha256()
-    for pkg in _SOURCES:
-        for path in sorted((_ROOT / pkg).glob("*.py")):
+    for folder in source_dirs():
+        for path in sorted(folder.glob("*.py")):
             digest.update(path.name.encode())
             digest.update(path.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
     return str(base / "visform" / "numba" / digest.hexdigest()[:16])
+
+
+def uncached(cache_dir: Path, sources: list[Path]) -> list[Path]:
+    """The folders of ``sources`` (kernel modules) of which no compiled kernel is in
+    ``cache_dir``: the first call of their kernels compiles.
+
+    Numba files a module's kernels under a subfolder named by the module's own folder
+    (``<folder>_<sha1 of its absolute path>``, ``UserProvidedCacheLocator``), so two installs
+    of the same sources share ``cache_dir`` (it is keyed by their digest) but not their
+    kernels: a folder holding another install's kernels is no help to this one. A folder
+    counts as cached when an index of a kernel of one of its modules is at least as new as
+    that module (numba drops an index whose source stamp has changed)."""
+    from numba.core.caching import UserProvidedCacheLocator
+
+    fresh: dict[Path, bool] = {}
+    for path in sources:
+        sub = Path(cache_dir) / UserProvidedCacheLocator.get_suitable_cache_subpath(str(path))
+        ok = any(i.stat().st_mtime >= path.stat().st_mtime
+                 for i in sub.glob(f"{path.stem}.*.nbi"))  # fmt: skip
+        fresh[path.parent] = fresh.get(path.parent, False) or ok
+    return [folder for folder, ok in fresh.items() if not ok]
 
 
 if "NUMBA_CACHE_DIR" not in os.environ:
@@ -54,13 +94,15 @@ from numba.np.arrayobj import make_array  # noqa: E402
 
 #: the folder numba caches compiled kernels in
 CACHE_DIR = Path(os.environ["NUMBA_CACHE_DIR"])
-#: no compiled kernel on disk for these sources at import: the first kernel call compiles
-COLD_CACHE = not CACHE_DIR.is_dir() or next(CACHE_DIR.rglob("*.nbi"), None) is None
-#: CPU seconds a first run spends compiling, as announced on a cold cache: measured on 2 cores
-#: (the single env behind the shield took its first step from an empty cache after 24.8 and
-#: 28.6 s, 23.6 and 26.7 s of it compiling; ``visform reproduce`` 36.0 s against 8.9 s warm;
-#: ``visform bench``'s ``compile``)
-FIRST_RUN_COMPILE_S = 25
+#: a package of THIS install (visform_env, the safety layer) has no compiled kernel on disk
+#: (``uncached``; another install's kernels in the same folder do not count): its first
+#: kernel calls compile, and the first compile says so
+COLD_CACHE = bool(uncached(CACHE_DIR, kernel_sources()))
+#: CPU seconds a first run spends compiling, as announced on a cold cache: the single env
+#: behind the shield took its first step from an empty cache after 28.6 s of CPU time on 2
+#: cores (86.9 s of wall time compiling under a load average of 9; earlier quiet runs: 24.8
+#: and 28.6 s to the first step); ``visform bench``'s ``compile`` measures it per run
+FIRST_RUN_COMPILE_S = 30
 
 
 class CompileWatch(_event.Listener):
@@ -78,7 +120,8 @@ class CompileWatch(_event.Listener):
             if self.announce:
                 self.announce = False
                 print(f"visform: compiling kernels (first run only, about {FIRST_RUN_COMPILE_S}"
-                      f" s; cached in {CACHE_DIR})", file=sys.stderr, flush=True)  # fmt: skip
+                      f" s of CPU time; cached in {CACHE_DIR})", file=sys.stderr,
+                      flush=True)  # fmt: skip
             self._t0 = time.perf_counter()
         self._depth += 1
 
