@@ -172,7 +172,7 @@ def test_foreign_packages_first_on_the_path_break_nothing(tmp_path):
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert cli.returncode == 0, cli.stderr
-    assert cli.stdout.splitlines()[0].startswith("paper_")
+    assert "paper_triangle" in cli.stdout.split()
 
 
 def test_another_checkouts_editable_finder_does_not_win(tmp_path):
