@@ -14,7 +14,6 @@ every other policy). The outputs are the benchmark's (``results.csv``, ``results
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Any
 
 from train.stats import mean_ci
 from visform_env.io import write_json, write_text
+from visform_env.logs import get_logger
 
 
 class LearnedError(ValueError):
@@ -189,7 +189,7 @@ def run_learned(
     from train.benchmark import BenchmarkSpec, run_benchmark
     from train.sweep import run_sweep
 
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or get_logger(__name__).info
     sweeps = sweep_specs(spec)
     scenarios = _scenarios(spec)
     for m, sw in sweeps.items():  # resumed: a finished trial is never retrained

@@ -29,7 +29,6 @@ import hashlib
 import itertools
 import json
 import shutil
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +42,7 @@ from visform_env.io import (
     check_stored_config,
     write_json,
 )
+from visform_env.logs import get_logger
 
 BACKENDS = ("local", "ray")
 _TRAIN_FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
@@ -253,7 +253,7 @@ def run_sweep(
     ``backend="ray"``: each trial a Ray task reserving ``torch_threads`` CPUs (one trial per
     worker slot), on a local Ray of ``num_cpus`` CPUs or the cluster at ``address``;
     ``"local"``: one trial after another in this process."""
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or get_logger(__name__).info
     if backend not in BACKENDS:
         raise SweepError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "ray":

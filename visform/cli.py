@@ -38,6 +38,7 @@ from visform.cli_common import (
     TrustOpt,
     check_out,
     fail,
+    install_log_handler,
     list_options,
     load_config,
     parse_seeds,
@@ -86,6 +87,7 @@ def _root(
 ) -> None:
     """visform: vision-based formation control under camera FOV limits, with a CBF shield."""
     ctx.obj = {"debug": debug}
+    install_log_handler()
 
 
 @commands.command()

@@ -23,6 +23,7 @@ default, ``1`` in-process; ``--backend`` is ``local`` by default everywhere.
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import sys
@@ -33,6 +34,7 @@ from typing import Annotated, Any
 import typer
 
 from train.hparams import MAX_SEED
+from visform_env.logs import ROOT as ROOT_LOGGER
 
 #: The scenario every command runs when ``--scenario`` is not given.
 DEFAULT_SCENARIO = "paper_single"
@@ -94,6 +96,30 @@ def fail(msg: str) -> None:
 def note(msg: str) -> None:
     """One ``note:`` line on stderr."""
     typer.secho(f"note: {msg}", err=True, fg="yellow")
+
+
+class _Stderr(logging.Handler):
+    """visform's log records as plain lines on whatever ``sys.stderr`` is at the time (a test
+    runner swaps it per command)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            typer.echo(self.format(record), err=True)
+        except Exception:  # pragma: no cover - logging must never end the command
+            self.handleError(record)
+
+
+def install_log_handler() -> None:
+    """Show the library's ``visform`` log records (``visform_env.logs``) from ``INFO`` up on
+    stderr, as bare messages, as the library printed them before (once per process)."""
+    logger = logging.getLogger(ROOT_LOGGER)
+    if not any(isinstance(h, _Stderr) for h in logger.handlers):
+        handler = _Stderr()
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        logger.addHandler(handler)
+        logger.propagate = False  # a root handler set up by the caller would print it twice
+    if logger.level == logging.NOTSET:
+        logger.setLevel(logging.INFO)
 
 
 def jobs_or_all(jobs: int | None) -> int:

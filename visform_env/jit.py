@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import sys
 import time
 import types
 from collections.abc import Callable
@@ -85,6 +84,10 @@ def uncached(cache_dir: Path, sources: list[Path]) -> list[Path]:
 if "NUMBA_CACHE_DIR" not in os.environ:
     os.environ["NUMBA_CACHE_DIR"] = _cache_dir()
 
+from visform_env.logs import get_logger  # noqa: E402
+
+_log = get_logger(__name__)
+
 import numba  # noqa: E402  (reads NUMBA_CACHE_DIR on import)
 from numba.core import cgutils  # noqa: E402
 from numba.core import event as _event  # noqa: E402
@@ -119,9 +122,8 @@ class CompileWatch(_event.Listener):
         if self._depth == 0:
             if self.announce:
                 self.announce = False
-                print(f"visform: compiling kernels (first run only, about {FIRST_RUN_COMPILE_S}"
-                      f" s of CPU time; cached in {CACHE_DIR})", file=sys.stderr,
-                      flush=True)  # fmt: skip
+                _log.warning("visform: compiling kernels (first run only, about %d s of CPU "
+                             "time; cached in %s)", FIRST_RUN_COMPILE_S, CACHE_DIR)  # fmt: skip
             self._t0 = time.perf_counter()
         self._depth += 1
 
@@ -189,10 +191,8 @@ def _discard(path: str, error: BaseException) -> None:
         os.remove(path)
     except FileNotFoundError:
         pass
-    sys.stderr.write(
-        f"visform: removed a damaged numba cache file {path} ({type(error).__name__}: "
-        f"{error}); compiling again\n"
-    )
+    _log.warning("visform: removed a damaged numba cache file %s (%s: %s); compiling again",
+                 path, type(error).__name__, error)  # fmt: skip
 
 
 def _guard_cache_loading() -> None:

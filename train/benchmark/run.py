@@ -41,6 +41,7 @@ from train.benchmark.report import IQM_PARTS, write_outputs
 from train.stats import iqm_ci
 from visform_env.config import load_scenario
 from visform_env.io import as_stored, check_stored_config, write_json
+from visform_env.logs import get_logger
 
 
 class WorkerError(RuntimeError):
@@ -367,7 +368,7 @@ def run_benchmark(
         check_address(address)
     elif address is not None:
         raise BenchmarkError("--address needs --backend ray")
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or get_logger(__name__).info
     out = Path(out)
     plan = plan_benchmark(spec)
     with out_lock(out):  # first: a running benchmark is named as such, not as "results"
