@@ -120,10 +120,11 @@ class FormationEnv(ParallelEnv, EzPickle):
     the input or its QP was not plainly optimal), ``action_nominal`` and ``action_safe``
     (float32 ``(2,)``, normalised), ``shield_delta`` (float, ``||u* - u_hat||`` in physical
     units), ``qp_status`` (int, a ``safety.qp.QPStatus`` code: 0 optimal, 1 relaxed, 2
-    invalid), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and ``leaders_out_of_view`` (bool
-    ``(n_j,)``: the leader did / did not give a CBF row; at reset, not detected in the first
-    frame), ``barrier_estimate`` and ``barrier_predicted`` (float64 ``(n_j,)``: ``h`` as the
-    follower believes it now, and predicted after the step; 0 without a row).
+    invalid, 3 coasting, 4 lost), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and
+    ``leaders_out_of_view`` (bool ``(n_j,)``: the leader did / did not give a CBF row; at
+    reset, not detected in the first frame), ``barrier_estimate`` and ``barrier_predicted``
+    (float64 ``(n_j,)``: ``h`` as the follower believes it now, and predicted after the step;
+    0 without a row).
 
     Per-leader shapes differ between agents with one leader and with two;
     ``visform_env.slot_infos.SlotInfos`` pads them to the two observation slots (plus
