@@ -387,7 +387,7 @@ def test_cli_bench_quick_runs_the_quick_spec(tmp_path, monkeypatch):
     through the CLI would double this file's time)."""
     seen = {}
 
-    def fake(spec, out, log=print):
+    def fake(spec, out, log=print, progress=None):
         seen.update(spec=spec, out=out)
         log("table")
         return {}
