@@ -40,7 +40,7 @@ def _cold_run(tmp_path: Path, before: str) -> subprocess.CompletedProcess:
     code = before + textwrap.dedent("""
         import numpy as np
         from visform_env.camera import project
-        from visform_env.config import load_scenario
+        from visform_env.scenario import load_scenario
         project(np.ones((3, 2)), load_scenario("paper_triangle").camera.intrinsics())
     """)
     env = {**os.environ, "PYTHONPATH": str(REPO), "NUMBA_CACHE_DIR": str(tmp_path)}

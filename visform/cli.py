@@ -93,7 +93,7 @@ def _root(
 @commands.command()
 def scenarios() -> None:
     """List the bundled scenarios, one line each."""
-    from visform_env.config import list_scenarios, load_scenario
+    from visform_env.scenario import list_scenarios, load_scenario
 
     for name, desc in list_scenarios().items():
         cfg = load_scenario(name)
@@ -205,7 +205,7 @@ def render(
     renderer.close()
     fps = max(1, round(base.metadata["render_fps"] / every))
     save_gif(frames, out, fps=fps)
-    typer.echo(f"wrote {out} ({len(frames)} frames over {k * cfg.episode.dt:g} s, {fps} fps)")
+    typer.echo(f"wrote {out} ({len(frames)} frames over {k * cfg.drive().dt:g} s, {fps} fps)")
 
 
 @commands.command()

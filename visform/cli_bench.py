@@ -171,7 +171,7 @@ def sweep(
     """Train one PPO run per grid point and seed (this project's batched trainer), each
     trial's held-out evaluation in sweep.csv, sweep.md and sweep.png in --out."""
     from train.ppo import train_config_from
-    from train.sweep import SweepSpec, run_sweep
+    from train.sweep.run import SweepSpec, run_sweep
 
     if jobs is not None and backend == "local" and jobs > 1:
         fail(f"--jobs {jobs}: --backend local runs the trials one at a time; use --backend ray")
@@ -264,8 +264,8 @@ def bench(
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
     from tqdm import tqdm
 
-    from train.bench import PHASES, BenchSpec, PeerError, run_bench
-    from train.bench_report import readme_parts, update_readme
+    from train.bench.report import readme_parts, update_readme
+    from train.bench.run import PHASES, BenchSpec, PeerError, run_bench
 
     check_out(out)
     if readme is not None:
@@ -321,8 +321,8 @@ def stress(
     """The shield's contract on a wide seeded grid of scenario variants x policies behind the
     shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
     stress.csv and stress.md. Exits 3 if a feasible step within the contract lost a leader."""
-    from train.stress import POLICIES, run_stress
-    from train.stress_report import totals, write_outputs
+    from train.stress.report import totals, write_outputs
+    from train.stress.run import POLICIES, run_stress
 
     if not (math.isfinite(duration) and duration > 0):
         fail(f"--duration: expected a time > 0 s, got {duration}")

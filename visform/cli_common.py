@@ -315,6 +315,6 @@ def resolve_policy(policy: str, shield: bool, seed: int, trust: bool = False):
 
 def load_config(scenario: str, sets: list[str] | None):
     """The scenario with the ``--set`` overrides applied (its errors are user errors)."""
-    from visform_env.config import load_scenario
+    from visform_env.scenario import load_scenario
 
     return load_scenario(scenario, sets or ())
