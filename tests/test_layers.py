@@ -26,8 +26,9 @@ LAYERS = ("visform_env", "safety", "baselines", "train", "visform")
 
 def layer_of(module: str) -> str | None:
     """The layer (folder) of an imported module's dotted name, ``None`` outside the project:
-    ``visform.safety.qp`` is in ``safety``, ``visform.cli`` in ``visform``. A bare ``safety.qp``
-    counts as ``safety`` too: ``test_name_collision`` forbids those names on their own."""
+    ``visform.safety.qp`` is in ``safety``, ``visform.cli`` in ``visform``. A module under a bare
+    layer name counts as that layer too: ``test_name_collision`` forbids those names on their
+    own."""
     parts = module.split(".")
     if parts[0] == "visform" and len(parts) > 1 and parts[1] in LAYERS[1:4]:
         return parts[1]
@@ -35,9 +36,10 @@ def layer_of(module: str) -> str | None:
 
 
 def import_name(module: str) -> str:
-    """A module's dotted name as Python imports it: ``safety.qp`` (the folder's path) is
-    ``visform.safety.qp``; every other name stays. Both spellings compare alike while the
-    imports' rename (docs/packaging.md) is pending."""
+    """A module's dotted name as Python imports it: the file safety/qp.py is
+    ``visform.safety.qp``, whether its importer spells it with the bare layer name or not (both
+    compare alike while the imports' rename, docs/packaging.md, is pending); every other name
+    stays."""
     return f"visform.{module}" if module.split(".")[0] in LAYERS[1:4] else module
 
 
@@ -282,8 +284,8 @@ def test_the_circle_check_sees_lazy_imports_and_spares_type_only_ones(tmp_path):
 
 #: Private names still imported across modules on other branches this session, as
 #: ``(importing file, "module.name")`` by import name: the names issue 26's files own
-#: (train.policy, train.checkpoints, train.registry, train.benchmark.plan). The final form of
-#: this tuple is empty.
+#: (train/policy.py, train/checkpoints.py, train/registry.py, train/benchmark/plan.py). The
+#: final form of this tuple is empty.
 ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = (
     ("train/benchmark/plots.py", "visform.train.benchmark.plan._SHORT"),
     ("train/benchmark/plots.py", "visform.train.benchmark.plan._unique"),
