@@ -63,8 +63,8 @@ def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
         else:  # a relative import stays inside its own package
             continue
         for module in modules:
-            top = module.split(".")[0]
-            if top in LAYERS and LAYERS.index(top) > rank:
+            layer = layer_of(module)
+            if layer is not None and LAYERS.index(layer) > rank:
                 found.append((node.lineno, module))
     return found
 
