@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from train.bench.report import format_table, targets
+from train.extras import require
 from visform_env.io import write_json
 
 SCENARIO = "paper_triangle"
@@ -586,6 +587,7 @@ def run_bench(
 ) -> dict:
     """Every measurement of ``spec``, written to ``out_dir/bench.json``; ``log`` gets each
     part's name and the final table, ``progress`` each part's name (``PHASES``) as it starts."""
+    require("train", "visform bench (its PPO figures)")
     import numba
     import torch
 
