@@ -35,7 +35,13 @@ from visform_env.checks import (
     _point,
 )
 from visform_env.config_bodies import BodiesConfig, CollisionConfig, check_bodies
-from visform_env.config_sensing import CameraConfig, EstimatorConfig, NoiseConfig
+from visform_env.config_sensing import (
+    CameraConfig,
+    EstimatorConfig,
+    ImageConfig,
+    NoiseConfig,
+    check_image,
+)
 from visform_env.config_shield import BarrierConfig, ShieldConfig
 from visform_env.contract import Contract, ContractConfig, resolve_contract
 from visform_env.dynamics import Drive
@@ -337,6 +343,7 @@ class ScenarioConfig:
     contract: ContractConfig = field(default_factory=ContractConfig)
     bodies: BodiesConfig = field(default_factory=BodiesConfig)
     collision: CollisionConfig = field(default_factory=CollisionConfig)
+    image: ImageConfig = field(default_factory=ImageConfig)
 
     def __post_init__(self) -> None:
         formation = self.formation.build()
@@ -355,6 +362,7 @@ class ScenarioConfig:
                 f"a follower's name, one of {followers} (the leader's pose comes from [leader])",
             )
         check_bodies(self, leader_speed=bounds[0])
+        check_image(self)
 
     def drive(self) -> Drive:
         """The followers' input box and control period, the one place ``episode.dt`` is read

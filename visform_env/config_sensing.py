@@ -1,4 +1,4 @@
-"""The scenario's sensing sections: ``[camera]``, ``[noise]`` and ``[estimator]``.
+"""The scenario's sensing sections: ``[camera]``, ``[noise]``, ``[estimator]`` and ``[image]``.
 
 Part of the schema of ``visform_env.config`` (which assembles ``ScenarioConfig``), validated in
 the same way; degrees appear only here, at the user-facing edge.
@@ -6,10 +6,15 @@ the same way; degrees appear only here, at the user-facing edge.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from visform_env.camera import Intrinsics
 from visform_env.checks import _bounded, _check, _finite, _int
+
+if TYPE_CHECKING:  # pragma: no cover
+    from visform_env.config import ScenarioConfig
 
 
 @dataclass(frozen=True)
@@ -144,3 +149,146 @@ class EstimatorConfig:
             self.coast_frames,
             "an integer in [0, 1000]",
         )
+
+
+#: OpenCV's predefined marker dictionaries (``cv2.aruco.DICT_*``): name -> (bits per side,
+#: markers). Listed here so that a scenario is validated without importing OpenCV.
+DICTIONARIES = {
+    **{f"DICT_{n}X{n}_{k}": (n, k) for n in (4, 5, 6, 7) for k in (50, 100, 250, 1000)},
+    "DICT_ARUCO_ORIGINAL": (5, 1024),
+    "DICT_APRILTAG_16h5": (4, 30),
+    "DICT_APRILTAG_25h9": (5, 35),
+    "DICT_APRILTAG_36h10": (6, 2320),
+    "DICT_APRILTAG_36h11": (6, 587),
+    "DICT_ARUCO_MIP_36h12": (6, 250),
+}
+SENSING_MODES = ("projection", "detector")
+OBSERVATION_MODES = ("pixels", "image")
+COLORS = ("gray", "rgb")
+#: Least image pixels per marker cell at the largest range for ``sensing = "detector"``
+#: (docs/vision.md: below this the grid of scripts/detector_grid.py misses most markers).
+MIN_CELL_PX = 1.5
+
+
+@dataclass(frozen=True)
+class ImageConfig:
+    """Rendered camera images (``visform_env.camera_image``) and what reads them.
+
+    The image is the ``[camera]``'s view sampled at ``width`` x ``height`` pixels: the same
+    optical centre (``bodies.camera_height`` above the ground), heading, field of view and
+    feature height as the pixel model, eqs. (3) to (6), so a pixel of the image is
+    ``camera.width / width`` of the model's pixels across (``camera.height / height`` down).
+    Every robot carries the marker ``id = its index`` of the OpenCV ``dictionary``, a square of
+    side ``marker_size`` (m, the black border included) centred on its feature point and facing
+    the viewer. ``sensing = "detector"`` feeds OpenCV's ArUco detector's marker centres to the
+    tracker and the shield instead of the exact projection; ``observation = "image"`` gives each
+    follower its image (uint8, channel first) instead of the pixel coordinates. ``noise_std``
+    (grey levels), ``blur_sigma`` (image pixels) and ``lighting`` (a brightness gain drawn
+    uniformly in ``1 +- lighting`` each frame) degrade the image; ``supersample`` renders
+    ``supersample^2`` rays a pixel (anti-aliasing). ``max_range`` (m) is the largest range at
+    which the detector must read a marker (0: 1.5 x the largest desired distance)."""
+
+    sensing: str = "projection"
+    observation: str = "pixels"
+    width: int = 160
+    height: int = 120
+    color: str = "gray"
+    dictionary: str = "DICT_4X4_50"
+    marker_size: float = 0.3
+    max_range: float = 0.0
+    supersample: int = 1
+    noise_std: float = 0.0
+    blur_sigma: float = 0.0
+    lighting: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self.sensing in SENSING_MODES, "image.sensing", self.sensing,
+               "'projection' (the exact eq. 6) or 'detector' (ArUco on rendered images)")
+        _check(self.observation in OBSERVATION_MODES, "image.observation", self.observation,
+               "'pixels' (the leaders' pixel coordinates) or 'image' (the camera image)")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            _check(_int(v) and 16 <= v <= 2048, f"image.{name}", v,
+                   "an integer in [16, 2048] (pixels)")  # fmt: skip
+        _check(self.color in COLORS, "image.color", self.color, "'gray' or 'rgb'")
+        _check(
+            self.dictionary in DICTIONARIES,
+            "image.dictionary",
+            self.dictionary,
+            "an OpenCV ArUco dictionary: " + ", ".join(DICTIONARIES),
+        )
+        _bounded(self.marker_size, "image.marker_size", 0, 10, "a side > 0 (m)", "m",
+                 open_lo=True)  # fmt: skip
+        _bounded(self.max_range, "image.max_range", 0, 1000, "a range >= 0 (m; 0: automatic)",
+                 "m")  # fmt: skip
+        _check(_int(self.supersample) and 1 <= self.supersample <= 4, "image.supersample",
+               self.supersample, "an integer in [1, 4]")  # fmt: skip
+        _bounded(self.noise_std, "image.noise_std", 0, 255, "a standard deviation >= 0 (grey "
+                 "levels)", "grey levels")  # fmt: skip
+        _bounded(self.blur_sigma, "image.blur_sigma", 0, 20, "a Gaussian sigma >= 0 (pixels)",
+                 "pixels")  # fmt: skip
+        _check(_finite(self.lighting) and 0 <= self.lighting < 1, "image.lighting",
+               self.lighting, "a gain range in [0, 1)")  # fmt: skip
+
+    @property
+    def channels(self) -> int:
+        return 1 if self.color == "gray" else 3
+
+    @property
+    def rendered(self) -> bool:
+        """Whether the env renders images at all (the detector or image observations)."""
+        return self.sensing == "detector" or self.observation == "image"
+
+    @property
+    def cells(self) -> int:
+        """Cells across a marker: its bits and the one-cell black border on each side."""
+        return DICTIONARIES[self.dictionary][0] + 2
+
+
+def image_range(config: ScenarioConfig) -> float:
+    """``image.max_range``, or 1.5 x the largest desired distance when it is 0 (m)."""
+    img = config.image
+    if img.max_range > 0:
+        return img.max_range
+    return 1.5 * max(config.formation_graph.distances)
+
+
+def check_image(config: ScenarioConfig) -> None:
+    """``[image]`` against the rest of the scenario, before any step: enough markers in the
+    dictionary for the robots; with the detector, a marker at least ``MIN_CELL_PX`` image
+    pixels a cell at the largest range, clear of the bodies' tops, and no ``[noise]`` on top
+    of the image's own (the detector's errors are the camera's)."""
+    img = config.image
+    if not img.rendered:
+        return
+    robots = len(config.formation_graph.names)
+    size = DICTIONARIES[img.dictionary][1]
+    _check(robots <= size, "image.dictionary", img.dictionary,
+           f"a dictionary of at least {robots} markers (one a robot; it has {size})")  # fmt: skip
+    if img.sensing != "detector":
+        return
+    intr = config.camera.intrinsics()
+    rng = image_range(config)
+    # image pixels the marker's side covers at the largest range, across and down
+    side = img.marker_size / rng * min(intr.a_m * img.width / config.camera.width,
+                                       intr.a_n * img.height / config.camera.height)  # fmt: skip
+    need = MIN_CELL_PX * img.cells
+    if side < need:
+        scale = math.ceil(need / side * img.width)
+        _check(False, "image.width", img.width,
+               f"an image large enough to read a {img.marker_size:g} m marker at "
+               f"{rng:.2f} m (the largest range): it covers {side:.1f} px there, at least "
+               f"{need:.0f} px ({MIN_CELL_PX:g} a cell) needed; width >= {scale} or a larger "
+               "image.marker_size")  # fmt: skip
+    from visform_env.camera_image import marker_half_extent
+
+    bottom = config.bodies.camera_height + intr.feature_height - marker_half_extent(img)
+    tallest = float(config.bodies.arrays(config.formation_graph.names)[1].max())
+    _check(bottom > tallest, "image.marker_size", img.marker_size,
+           f"a marker (with its white margin) clear of the bodies' tops: it reaches down to "
+           f"{bottom:.2f} m, the tallest body is {tallest:.2f} m (bodies.height)")  # fmt: skip
+    for name in ("pixel_std", "dropout"):
+        _check(getattr(config.noise, name) == 0, f"noise.{name}", getattr(config.noise, name),
+               "0 with image.sensing = 'detector' (the image's noise is image.noise_std)")
+    _check(not config.noise.round_pixels, "noise.round_pixels", True,
+           "false with image.sensing = 'detector' (detections are sub-pixel already)")  # fmt: skip

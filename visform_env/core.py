@@ -79,6 +79,8 @@ class SimState:
     visible: np.ndarray  # (B, F, 2) true: in front and inside the image
     formation_error: np.ndarray  # (B, F, 2) ||r|| - d, 0 in empty slots
     occluded: np.ndarray  # (B, F, 2) another robot's body hides the leader (camera.occlusion)
+    # (B, F, C, H, W) uint8 the newest camera images ([image] rendered; else C = H = W = 0)
+    images: np.ndarray
 
     @property
     def num_envs(self) -> int:
@@ -120,6 +122,13 @@ class FormationCore(DrivenMixin):
         self.start_clearance = clearance(config, start=True)
         # with two robots nothing can stand between a camera and its leader
         self.occlusion = config.camera.occlusion and self.n_robots > 2
+        self.imager = self.detector = None
+        if config.image.rendered:  # OpenCV is imported only here (the vision extra)
+            from visform_env.camera_image import ImageCamera, MarkerDetector
+
+            self.imager = ImageCamera(config, self.names, self.followers, self.leader)
+            if config.image.sensing == "detector":
+                self.detector = MarkerDetector(self.imager)
         self._base_poses = self._formation_poses()
         self._check_initial_bodies()
         self._check_initial_view()
@@ -234,6 +243,11 @@ class FormationCore(DrivenMixin):
         if idx is None and self.delay:  # a step: the delay line moves on by one frame
             state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
             state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
+        if self.imager is not None:
+            images = self._render(state, rngs, idx)
+            if self.detector is not None:  # the detector's frame replaces the projection's
+                self._detect(state, images, idx)
+                return
         # an occluded leader is not detected, as a missed frame (visible: the field of view's;
         # occluded stays all False with camera.occlusion off)
         if idx is None and not (noise.any or noise.round_pixels):
@@ -264,7 +278,29 @@ class FormationCore(DrivenMixin):
             state.pixel_hist[idx] = pixel[idx][:, None]
             state.seen_hist[idx] = seen[idx][:, None]
 
+    def _render(self, state: SimState, rngs, idx: np.ndarray | None) -> np.ndarray:
+        """The camera images of the copies ``idx`` (all if None), kept in ``state.images``."""
+        todo = np.arange(state.num_envs) if idx is None else idx
+        images = self.imager.render(state.poses[todo], [rngs[b] for b in todo])
+        state.images[todo] = images
+        return images
+
+    def _detect(self, state: SimState, images: np.ndarray, idx: np.ndarray | None) -> None:
+        """The ArUco detector's centres and detections as the frame (``image.sensing``)."""
+        pixel, seen = self.detector.detect(images, self.slot_leaders, self.slot_mask)
+        if idx is None:
+            state.pixel_hist[:, 0] = pixel
+            state.seen_hist[:, 0] = seen
+        else:  # a reset: the delay line holds only this first frame
+            state.pixel_hist[idx] = pixel[:, None]
+            state.seen_hist[idx] = seen[:, None]
+
     # ------------------------------------------------------------------ reset / step
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """``(C, H, W)`` of a follower's camera image (all 0 when none is rendered)."""
+        return (0, 0, 0) if self.imager is None else self.imager.shape
 
     def new_state(self, num_envs: int) -> SimState:
         B, R, F, D = num_envs, self.n_robots, self.n_followers, self.delay
@@ -282,6 +318,7 @@ class FormationCore(DrivenMixin):
             visible=np.zeros((B, F, 2), dtype=bool),
             formation_error=np.zeros((B, F, 2)),
             occluded=np.zeros((B, F, 2), dtype=bool),
+            images=np.zeros((B, F) + self.image_shape, dtype=np.uint8),
         )
 
     def reset(self, state: SimState, rngs, idx: np.ndarray | None = None) -> None:
