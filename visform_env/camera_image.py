@@ -118,9 +118,10 @@ def body_colours(n: int, leader: int) -> np.ndarray:
 
 @njit
 def _render_frame(poses, b, i, radius, height, colour, tex, cz, hf, a_m, a_n, sx, sy,
-                  half, ss, gain, gray, frame, labels, want_labels, ts, tm, um, ok_m):  # fmt: skip
-    """One follower's frame into ``frame`` ``(H, W, C)`` float (0..255, before noise)."""
-    H, W = frame.shape[0], frame.shape[1]
+                  half, ss, gain, gray, frame, labels, want_labels, ts, tm, um, ok_m, cand):
+    """One follower's frame into ``frame`` ``(W, H, C)`` float (0..255, before noise): stored
+    column-major, the order the kernel fills it in (a column's rays share their hits)."""
+    W, H = frame.shape[0], frame.shape[1]
     R = poses.shape[1]
     px, py, th = poses[b, i, 0], poses[b, i, 1], poses[b, i, 2]
     c, s = math.cos(th), math.sin(th)
@@ -134,11 +135,15 @@ def _render_frame(poses, b, i, radius, height, colour, tex, cz, hf, a_m, a_n, sx
     inv_ss = 1.0 / ss
     w_sub = inv_ss * inv_ss
     frame[:] = 0.0
+    rows = np.empty(H * ss)  # each row's ray height rz = -n / a_n
+    for v in range(H * ss):
+        rows[v] = -((v + 0.5) * inv_ss - H / 2.0) / sy / a_n
     for u in range(W * ss):
         m = ((u + 0.5) * inv_ss - W / 2.0) / sx
         ry = -m / a_m  # the ray (1, ry, rz): y left
         a2 = 1.0 + ry * ry
         wx, wy = c - s * ry, s + c * ry  # its horizontal direction in the world
+        nc = 0  # robots this column's rays can meet (most columns meet none)
         for k in range(R):
             ts[k] = np.inf
             ok_m[k] = False
@@ -165,10 +170,13 @@ def _render_frame(poses, b, i, radius, height, colour, tex, cz, hf, a_m, a_n, sx
                     uc = (t - qx[k]) * ny - (t * ry - qy[k]) * nx
                     if abs(uc) <= half:
                         tm[k], um[k], ok_m[k] = t, uc, True
+            if ok_m[k] or ts[k] < np.inf or cz > height[k]:
+                cand[nc] = k
+                nc += 1
         col = u // ss
+        fade = GROUND_FADE / math.sqrt(a2)  # the ground's fade distance along this column
         for v in range(H * ss):
-            n = ((v + 0.5) * inv_ss - H / 2.0) / sy
-            rz = -n / a_n
+            rz = rows[v]
             best = np.inf
             label = LABEL_SKY
             r0, g0, b0 = SKY[0], SKY[1], SKY[2]
@@ -176,7 +184,7 @@ def _render_frame(poses, b, i, radius, height, colour, tex, cz, hf, a_m, a_n, sx
                 t = -cz / rz
                 best = t
                 label = LABEL_GROUND
-                if t * math.sqrt(a2) > GROUND_FADE:
+                if t > fade:
                     r0 = 0.5 * (GROUND[0][0] + GROUND[1][0])
                     g0 = 0.5 * (GROUND[0][1] + GROUND[1][1])
                     b0 = 0.5 * (GROUND[0][2] + GROUND[1][2])
@@ -184,9 +192,8 @@ def _render_frame(poses, b, i, radius, height, colour, tex, cz, hf, a_m, a_n, sx
                     gx, gy = px + t * wx, py + t * wy
                     sq = int(math.floor(gx) + math.floor(gy)) % 2
                     r0, g0, b0 = GROUND[sq][0], GROUND[sq][1], GROUND[sq][2]
-            for k in range(R):
-                if k == i:
-                    continue
+            for q in range(nc):
+                k = cand[q]
                 t = ts[k]
                 if t < best:
                     z = cz + t * rz
@@ -219,18 +226,19 @@ def _render_frame(poses, b, i, radius, height, colour, tex, cz, hf, a_m, a_n, sx
                         r0, g0, b0 = lvl, lvl, lvl
             row = v // ss
             if gray:
-                frame[row, col, 0] += w_sub * gain * (0.299 * r0 + 0.587 * g0 + 0.114 * b0)
+                frame[col, row, 0] += w_sub * gain * (0.299 * r0 + 0.587 * g0 + 0.114 * b0)
             else:
-                frame[row, col, 0] += w_sub * gain * r0
-                frame[row, col, 1] += w_sub * gain * g0
-                frame[row, col, 2] += w_sub * gain * b0
+                frame[col, row, 0] += w_sub * gain * r0
+                frame[col, row, 1] += w_sub * gain * g0
+                frame[col, row, 2] += w_sub * gain * b0
             if want_labels and (u % ss) == ss // 2 and (v % ss) == ss // 2:
                 labels[row, col] = label
 
 
 @njit
 def _blur_frame(frame, kernel, tmp):
-    """Separable Gaussian blur of ``frame`` ``(H, W, C)`` in place (edges clamped)."""
+    """Separable Gaussian blur of ``frame`` ``(W, H, C)`` (or ``(H, W, C)``: the same blur) in
+    place, edges clamped."""
     H, W, C = frame.shape
     r = kernel.shape[0] // 2
     for y in range(H):
@@ -258,10 +266,11 @@ def _render_kernel(poses, followers, radius, height, colour, tex, cz, hf, a_m, a
     R = poses.shape[1]
     N = B * F
     for chunk in prange(nchunks):
-        frame = np.empty((H, W, C))
-        tmp = np.empty((H, W, C))
+        frame = np.empty((W, H, C))
+        tmp = np.empty((W, H, C))
         ts, tm, um = np.empty(R), np.empty(R), np.empty(R)
         ok_m = np.empty(R, dtype=np.bool_)
+        cand = np.empty(R, dtype=np.intp)
         lab = labels[0, 0]
         for idx in range(chunk * N // nchunks, (chunk + 1) * N // nchunks):
             b, f = idx // F, idx % F
@@ -269,13 +278,13 @@ def _render_kernel(poses, followers, radius, height, colour, tex, cz, hf, a_m, a
                 lab = labels[b, f]
             _render_frame(poses, b, followers[f], radius, height, colour, tex, cz, hf, a_m,
                           a_n, sx, sy, half, ss, gain[b, f], gray, frame, lab, want_labels,
-                          ts, tm, um, ok_m)  # fmt: skip
+                          ts, tm, um, ok_m, cand)  # fmt: skip
             if kernel.shape[0] > 1:
                 _blur_frame(frame, kernel, tmp)
             for y in range(H):
                 for x in range(W):
                     for ch in range(C):
-                        out[b, f, ch, y, x] = min(max(frame[y, x, ch] + 0.5, 0.0), 255.0)
+                        out[b, f, ch, y, x] = min(max(frame[x, y, ch] + 0.5, 0.0), 255.0)
 
 
 def gaussian_kernel(sigma: float) -> np.ndarray:
