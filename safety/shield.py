@@ -147,6 +147,8 @@ class SafetyShield(BaseParallelWrapper):
         """The observations as the filter takes them, ``(1, F, OBS_DIM)``, a copy (the caller
         may write into what it got)."""
         base = self.env.unwrapped
+        if base.core.image_obs:  # the policy sees images; the filter the camera's coordinates
+            return base._last_obs[None].copy()
         if self.env is base and len(obs) == base.core.n_followers:  # every row of _last_obs
             return base._last_obs[None].copy()
         out = np.zeros((1, base.core.n_followers, base.core.obs_low.shape[0]), dtype=np.float32)
@@ -263,8 +265,14 @@ class BatchedSafetyShield:
     def reset(self, seed: int | Any = None) -> tuple[np.ndarray, dict]:
         obs, info = self.env.reset(seed=seed)
         self.filter.reset()
-        self._obs = obs
+        self._obs = self._measured(obs)
         return obs, info
+
+    def _measured(self, obs: np.ndarray) -> np.ndarray:
+        """The filter's input: the env's observations, or with image observations the camera's
+        coordinates (``FormationCore.observe``), never what the policy sees."""
+        base = self.env.unwrapped
+        return base.core.observe(base.state) if base.core.image_obs else obs
 
     def step(
         self, actions: np.ndarray
@@ -287,7 +295,7 @@ class BatchedSafetyShield:
             done = terminated | truncated
             if done.any():  # the env reset these copies: so do their leader tracks
                 self.filter.reset(done)
-        self._obs = obs
+        self._obs = self._measured(obs)
         return obs, rewards, terminated, truncated, info
 
 

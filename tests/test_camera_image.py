@@ -211,3 +211,36 @@ def test_detector_refuses_pixel_noise_on_top():
     with pytest.raises(ConfigError, match=r"noise\.pixel_std"):
         load_scenario("paper_single", image={"sensing": "detector", "width": 640,
                                              "height": 480}, noise={"pixel_std": 1.0})  # fmt: skip
+
+
+def test_image_observations_and_the_shield_reads_coordinates():
+    """image.observation = "image": a uint8 channel-first Box for every agent and copy, the
+    Gymnasium env passes check_env, and the shield's filter gets the camera's coordinates
+    (``FormationCore.observe``), not the images."""
+    from gymnasium.utils.env_checker import check_env
+
+    from safety.shield import BatchedSafetyShield, GymSafetyShield
+    from visform_env.batched import BatchedFormationEnv
+    from visform_env.gym_env import FormationGymEnv
+
+    image = {"observation": "image", "sensing": "detector", "width": 640, "height": 480,
+             "obs_width": 84, "obs_height": 84}  # fmt: skip
+    env = FormationGymEnv("paper_single", image=image)
+    assert env.observation_space.shape == (1, 84, 84)
+    assert env.observation_space.dtype == np.uint8
+    check_env(FormationGymEnv("paper_single", image={"observation": "image", "width": 84,
+                                                     "height": 84}), skip_render_check=True)
+    shielded = GymSafetyShield(env)
+    obs, _ = shielded.reset(seed=0)
+    assert obs.shape == (1, 84, 84) and obs.dtype == np.uint8 and obs.std() > 0
+    _, _, _, _, info = shielded.step(np.zeros(2, np.float32))
+    assert info["shield_rows"].all()  # the leader seen by the detector gave a row
+    cfg = load_scenario("paper_triangle", image=image)
+    benv = BatchedSafetyShield(BatchedFormationEnv(cfg, 2))
+    bobs, _ = benv.reset(seed=1)
+    assert bobs.shape == (2, 2, 1, 84, 84) and bobs.dtype == np.uint8
+    base = benv.unwrapped
+    assert np.array_equal(benv._obs, base.core.observe(base.state))
+    bobs2, *_ = benv.step(np.zeros((2, 2, 2), np.float32))
+    assert bobs2.shape == bobs.shape
+    assert np.array_equal(benv._obs, base.core.observe(base.state))

@@ -87,7 +87,7 @@ class BatchedFormationEnv:
         self._done[:] = False
         for flags in self._ended:
             flags[:] = False
-        self._obs = self.core.observe(self.state)
+        self._obs = self.core.observation(self.state)
         return self._obs, self._info()
 
     def step(
@@ -115,7 +115,7 @@ class BatchedFormationEnv:
                 self.rngs[b].bit_generator.state = st
             rewards[frozen] = 0.0
             terminated[frozen], truncated[frozen] = self._ended[0][frozen], self._ended[1][frozen]
-        obs = self.core.observe(self.state)
+        obs = self.core.observation(self.state)
         done = terminated | truncated
         resetting = self.autoreset and done.any()
         info = self._info(copy=resetting)
@@ -125,7 +125,7 @@ class BatchedFormationEnv:
             info["final_observation"] = obs  # fresh from observe(); obs is rebound below
             idx = np.flatnonzero(done)
             self.core.reset(self.state, self.rngs, idx)
-            obs = self.core.observe(self.state)
+            obs = self.core.observation(self.state)
         else:
             new = done & ~self._done
             self._ended[0][new], self._ended[1][new] = terminated[new], truncated[new]

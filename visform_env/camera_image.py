@@ -45,6 +45,7 @@ maps what it finds back into the model's centred pixels, by robot.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numba
@@ -306,8 +307,12 @@ def frame_chunks(frames: int) -> int:
 class ImageCamera:
     """A scenario's camera images: ``render(poses)`` gives ``(B, F, C, H, W)`` uint8."""
 
-    def __init__(self, config, names: tuple[str, ...], followers: np.ndarray, leader: int):
+    def __init__(self, config, names: tuple[str, ...], followers: np.ndarray, leader: int,
+                 size: tuple[int, int] | None = None):  # fmt: skip
+        """``size``: ``(width, height)`` instead of ``[image]``'s (the observed image's)."""
         img, cam = config.image, config.camera
+        if size is not None:
+            img = dataclasses.replace(img, width=size[0], height=size[1])
         self.image = img
         self.intr = cam.intrinsics()
         self.followers = np.asarray(followers, dtype=np.intp)

@@ -166,8 +166,9 @@ SENSING_MODES = ("projection", "detector")
 OBSERVATION_MODES = ("pixels", "image")
 COLORS = ("gray", "rgb")
 #: Least image pixels per marker cell at the largest range for ``sensing = "detector"``
-#: (docs/vision.md: below this the grid of scripts/detector_grid.py misses most markers).
-MIN_CELL_PX = 1.5
+#: (docs/vision/detector_grid.md: on clean images OpenCV's ArUco detector read 92% of the
+#: unhidden markers at 1.75 px a cell and all from 2.2 px, 69% at 1.4 px; blur needs 3.5 px)
+MIN_CELL_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -186,7 +187,10 @@ class ImageConfig:
     (grey levels), ``blur_sigma`` (image pixels) and ``lighting`` (a brightness gain drawn
     uniformly in ``1 +- lighting`` each frame) degrade the image; ``supersample`` renders
     ``supersample^2`` rays a pixel (anti-aliasing). ``max_range`` (m) is the largest range at
-    which the detector must read a marker (0: 1.5 x the largest desired distance)."""
+    which the detector must read a marker (0: 1.5 x the largest desired distance).
+    ``obs_width`` x ``obs_height`` is the size of the observed image when it differs from the
+    detector's (0: the same; e.g. 84 x 84 observations beside a 640 x 480 detector image: the
+    same camera rendered twice)."""
 
     sensing: str = "projection"
     observation: str = "pixels"
@@ -200,6 +204,8 @@ class ImageConfig:
     noise_std: float = 0.0
     blur_sigma: float = 0.0
     lighting: float = 0.0
+    obs_width: int = 0
+    obs_height: int = 0
 
     def __post_init__(self) -> None:
         _check(self.sensing in SENSING_MODES, "image.sensing", self.sensing,
@@ -210,6 +216,12 @@ class ImageConfig:
             v = getattr(self, name)
             _check(_int(v) and 16 <= v <= 2048, f"image.{name}", v,
                    "an integer in [16, 2048] (pixels)")  # fmt: skip
+        for name in ("obs_width", "obs_height"):
+            v = getattr(self, name)
+            _check(_int(v) and (v == 0 or 16 <= v <= 2048), f"image.{name}", v,
+                   "0 (the image's size) or an integer in [16, 2048] (pixels)")  # fmt: skip
+        _check((self.obs_width == 0) == (self.obs_height == 0), "image.obs_height",
+               self.obs_height, "set with image.obs_width (both 0 or both sizes)")  # fmt: skip
         _check(self.color in COLORS, "image.color", self.color, "'gray' or 'rgb'")
         _check(
             self.dictionary in DICTIONARIES,

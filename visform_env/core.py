@@ -79,7 +79,7 @@ class SimState:
     visible: np.ndarray  # (B, F, 2) true: in front and inside the image
     formation_error: np.ndarray  # (B, F, 2) ||r|| - d, 0 in empty slots
     occluded: np.ndarray  # (B, F, 2) another robot's body hides the leader (camera.occlusion)
-    # (B, F, C, H, W) uint8 the newest camera images ([image] rendered; else C = H = W = 0)
+    # (B, F, C, H, W) uint8 the newest observed images (image.observation; else C = H = W = 0)
     images: np.ndarray
 
     @property
@@ -122,13 +122,20 @@ class FormationCore(DrivenMixin):
         self.start_clearance = clearance(config, start=True)
         # with two robots nothing can stand between a camera and its leader
         self.occlusion = config.camera.occlusion and self.n_robots > 2
-        self.imager = self.detector = None
-        if config.image.rendered:  # OpenCV is imported only here (the vision extra)
+        # the detector's camera and the observed images' (the same unless image.obs_width)
+        self.imager = self.obs_imager = self.detector = None
+        img = config.image
+        if img.rendered:  # OpenCV is imported only here (the vision extra)
             from visform_env.camera_image import ImageCamera, MarkerDetector
 
             self.imager = ImageCamera(config, self.names, self.followers, self.leader)
-            if config.image.sensing == "detector":
+            if img.sensing == "detector":
                 self.detector = MarkerDetector(self.imager)
+            if img.observation == "image":
+                same = img.obs_width in (0, img.width) and img.obs_height in (0, img.height)
+                self.obs_imager = self.imager if same else ImageCamera(
+                    config, self.names, self.followers, self.leader,
+                    (img.obs_width, img.obs_height))  # fmt: skip
         self._base_poses = self._formation_poses()
         self._check_initial_bodies()
         self._check_initial_view()
@@ -244,8 +251,14 @@ class FormationCore(DrivenMixin):
             state.pixel_hist[:, 1:] = state.pixel_hist[:, :-1]
             state.seen_hist[:, 1:] = state.seen_hist[:, :-1]
         if self.imager is not None:
-            images = self._render(state, rngs, idx)
+            todo = np.arange(state.num_envs) if idx is None else idx
+            images = None
+            if self.obs_imager is not None:
+                images = self._render(self.obs_imager, state, rngs, todo)
+                state.images[todo] = images
             if self.detector is not None:  # the detector's frame replaces the projection's
+                if self.obs_imager is not self.imager:
+                    images = self._render(self.imager, state, rngs, todo)
                 self._detect(state, images, idx)
                 return
         # an occluded leader is not detected, as a missed frame (visible: the field of view's;
@@ -278,12 +291,9 @@ class FormationCore(DrivenMixin):
             state.pixel_hist[idx] = pixel[idx][:, None]
             state.seen_hist[idx] = seen[idx][:, None]
 
-    def _render(self, state: SimState, rngs, idx: np.ndarray | None) -> np.ndarray:
-        """The camera images of the copies ``idx`` (all if None), kept in ``state.images``."""
-        todo = np.arange(state.num_envs) if idx is None else idx
-        images = self.imager.render(state.poses[todo], [rngs[b] for b in todo])
-        state.images[todo] = images
-        return images
+    def _render(self, camera, state: SimState, rngs, todo: np.ndarray) -> np.ndarray:
+        """``camera``'s images of the copies ``todo`` (each copy's noise from its generator)."""
+        return camera.render(state.poses[todo], [rngs[b] for b in todo])
 
     def _detect(self, state: SimState, images: np.ndarray, idx: np.ndarray | None) -> None:
         """The ArUco detector's centres and detections as the frame (``image.sensing``)."""
@@ -299,8 +309,8 @@ class FormationCore(DrivenMixin):
 
     @property
     def image_shape(self) -> tuple[int, int, int]:
-        """``(C, H, W)`` of a follower's camera image (all 0 when none is rendered)."""
-        return (0, 0, 0) if self.imager is None else self.imager.shape
+        """``(C, H, W)`` of a follower's observed image (all 0 without image observations)."""
+        return (0, 0, 0) if self.obs_imager is None else self.obs_imager.shape
 
     def new_state(self, num_envs: int) -> SimState:
         B, R, F, D = num_envs, self.n_robots, self.n_followers, self.delay
@@ -374,8 +384,20 @@ class FormationCore(DrivenMixin):
         not detected) and detections ``(B, F, 2)``, ``noise.delay_frames`` frames old."""
         return state.pixel_hist[:, self.delay], state.seen_hist[:, self.delay]
 
+    @property
+    def image_obs(self) -> bool:
+        """Whether the envs hand each follower its camera image (``image.observation``)."""
+        return self.config.image.observation == "image"
+
+    def observation(self, state: SimState) -> np.ndarray:
+        """What the envs hand the policy: ``observe``'s coordinates, or with ``image.observation
+        = "image"`` each follower's newest camera image ``(B, F, C, H, W)`` uint8 (channel first,
+        as SB3's and TorchRL's CNNs take it; a copy). The shield reads ``observe`` either way."""
+        return state.images.copy() if self.image_obs else self.observe(state)
+
     def observe(self, state: SimState) -> np.ndarray:
-        """Observations ``(B, F, OBS_DIM)`` float32: per slot (m/a, n/b, seen, d), own (v, w)."""
+        """The measurement as the shield and the coordinate policies take it: ``(B, F,
+        OBS_DIM)`` float32, per slot (m/a, n/b, seen, d), own (v, w)."""
         pixel, seen = self.measurement(state)
         obs = np.empty((state.num_envs, self.n_followers, OBS_DIM), dtype=np.float32)
         _observe_kernel(

@@ -202,8 +202,10 @@ class FormationEnv(ParallelEnv, EzPickle):
         # one space object per agent (each seeds its own sampler), built once, the same object
         # on every call
         self.observation_spaces = {
-            a: spaces.Box(low, high, dtype=np.float32) for a in self.possible_agents
-        }
+            a: spaces.Box(0, 255, self.core.image_shape, dtype=np.uint8) if self.core.image_obs
+            else spaces.Box(low, high, dtype=np.float32)
+            for a in self.possible_agents
+        }  # fmt: skip
         self.action_spaces = {
             a: spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32) for a in self.possible_agents
         }
@@ -331,6 +333,8 @@ class FormationEnv(ParallelEnv, EzPickle):
     def _observations(self) -> dict[str, np.ndarray]:
         # the (F, OBS_DIM) array the returned rows are views of, for the shield to copy
         obs = self._last_obs = self.core.observe(self.state_)[0]
+        if self.core.image_obs:  # each follower's camera image; the shield still reads obs
+            obs = self.core.observation(self.state_)[0]
         return {a: obs[self._index[a]] for a in self.agents}
 
     def _infos(self, truncated: bool) -> dict[str, dict[str, Any]]:
