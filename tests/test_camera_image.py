@@ -244,3 +244,30 @@ def test_image_observations_and_the_shield_reads_coordinates():
     bobs2, *_ = benv.step(np.zeros((2, 2, 2), np.float32))
     assert bobs2.shape == bobs.shape
     assert np.array_equal(benv._obs, base.core.observe(base.state))
+
+
+def test_render_camera_beside_the_view(tmp_path):
+    """``visform render --camera R2`` writes frames with the follower's image joined on the
+    right; a name that is no follower fails before the episode, naming it."""
+    from PIL import Image
+    from typer.testing import CliRunner
+
+    from visform.cli import app
+    from visform_env.camera_image import beside
+
+    frame = np.zeros((100, 50, 3), np.uint8)
+    joined = beside(frame, np.full((10, 20, 3), 7, np.uint8), gap=4)
+    assert joined.shape == (100, 50 + 4 + 200, 3) and (joined[:, 54:] == 7).all()
+    out = tmp_path / "a.gif"
+    runner = CliRunner()
+    plain = runner.invoke(app, ["render", "--scenario", "paper_single", "--steps", "2",
+                                "--out", str(tmp_path / "b.gif"), "--no-progress"])  # fmt: skip
+    res = runner.invoke(app, ["render", "--scenario", "paper_single", "--steps", "2", "--out",
+                              str(out), "--camera", "R2", "--no-progress"])  # fmt: skip
+    assert plain.exit_code == 0 and res.exit_code == 0, res.output
+    w_plain, h = Image.open(tmp_path / "b.gif").size
+    w, h2 = Image.open(out).size
+    assert h2 == h and w > w_plain + h  # a 4:3 image scaled to the frame's height
+    bad = runner.invoke(app, ["render", "--scenario", "paper_single", "--camera", "R7", "--out",
+                              str(tmp_path / "c.gif"), "--no-progress"])  # fmt: skip
+    assert bad.exit_code != 0 and "R7" in bad.output and "R2" in bad.output

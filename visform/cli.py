@@ -239,6 +239,8 @@ def render(
     sets: SetOpt = None,
     progress: ProgressOpt = True,
     trust_model: TrustOpt = False,
+    camera: Annotated[str | None, typer.Option(
+        help="a follower whose rendered camera image ([image]) is drawn beside the view")] = None,
 ) -> None:
     """Write an animation (GIF) of one episode (the whole episode unless --steps), random
     actions by default. The world view's limits are fixed over the whole animation."""
@@ -259,6 +261,13 @@ def render(
     factory, shielded, _ = _policy(policy, shield, seed, trust_model)
     _check_out(out, "file")
     env = FormationEnv(cfg)
+    if camera is not None:  # before the episode: a wrong name fails at once
+        from visform_env.camera_image import beside, follower_index, follower_views
+
+        try:
+            follower_index(env.core, camera)
+        except ValueError as e:
+            _fail(str(e))
     if shielded:
         env = SafetyShield(env)
     pol = factory(env)
@@ -285,6 +294,9 @@ def render(
     renderer.fix_view(poses[..., :2])
     frames = [renderer.draw(state, poses[:n]) for state, n in shots]
     renderer.close()
+    if camera is not None:
+        views = follower_views(cfg, base.core, camera, np.stack([s.poses[0] for s, _ in shots]))
+        frames = [beside(fr, v) for fr, v in zip(frames, views, strict=True)]
     fps = max(1, round(base.metadata["render_fps"] / every))
     save_gif(frames, out, fps=fps)
     typer.echo(f"wrote {out} ({len(frames)} frames over {k * cfg.episode.dt:g} s, {fps} fps)")

@@ -433,3 +433,37 @@ def diagonal_crossing(quad: np.ndarray) -> np.ndarray:
         return quad.mean(axis=0)
     t = ((p1[0] - p0[0]) * d2[1] - (p1[1] - p0[1]) * d2[0]) / den
     return p0 + t * d1
+
+
+def follower_index(core, agent: str) -> int:
+    """``agent``'s index among the followers of ``core``, or a ``ValueError`` naming it."""
+    if agent not in core.agents:
+        raise ValueError(f"--camera: {agent!r} is no follower of {core.config.name!r}; "
+                         f"followers: {', '.join(core.agents)}")  # fmt: skip
+    return core.agents.index(agent)
+
+
+def follower_views(config, core, agent: str, poses: np.ndarray) -> np.ndarray:
+    """``agent``'s RGB camera images ``(T, H, W, 3)`` uint8 at the poses ``(T, R, 3)`` of one
+    copy (``[image]``'s size; ``visform render --camera``), or a ``ValueError`` naming the
+    follower when ``agent`` is none."""
+    f = follower_index(core, agent)
+    rgb = dataclasses.replace(config, image=dataclasses.replace(config.image, color="rgb"))
+    cam = ImageCamera(rgb, core.names, core.followers[f : f + 1], core.leader)
+    rngs = None
+    if config.image.lighting > 0 or config.image.noise_std > 0:
+        rngs = [np.random.default_rng([0, t]) for t in range(poses.shape[0])]
+    return cam.render(poses, rngs)[:, 0].transpose(0, 2, 3, 1)
+
+
+def beside(frame: np.ndarray, image: np.ndarray, gap: int = 8) -> np.ndarray:
+    """``image`` ``(h, w, 3)`` scaled (nearest pixel) to the height of ``frame`` ``(H, W, 3)``
+    and joined to its right, on white: the top-down view and what the follower sees."""
+    H = frame.shape[0]
+    h, w = image.shape[:2]
+    scale = H / h
+    rows = np.minimum((np.arange(H) / scale).astype(np.intp), h - 1)
+    cols = np.minimum((np.arange(max(1, round(w * scale))) / scale).astype(np.intp), w - 1)
+    big = image[rows][:, cols]
+    pad = np.full((H, gap, 3), 255, np.uint8)
+    return np.concatenate((frame[..., :3], pad, big), axis=1)
