@@ -265,8 +265,10 @@ def test_render_camera_beside_the_view(tmp_path):
     res = runner.invoke(app, ["render", "--scenario", "paper_single", "--steps", "2", "--out",
                               str(out), "--camera", "R2", "--no-progress"])  # fmt: skip
     assert plain.exit_code == 0 and res.exit_code == 0, res.output
-    w_plain, h = Image.open(tmp_path / "b.gif").size
-    w, h2 = Image.open(out).size
+    with Image.open(tmp_path / "b.gif") as im:
+        w_plain, h = im.size
+    with Image.open(out) as im:
+        w, h2 = im.size
     assert h2 == h and w > w_plain + h  # a 4:3 image scaled to the frame's height
     bad = runner.invoke(app, ["render", "--scenario", "paper_single", "--camera", "R7", "--out",
                               str(tmp_path / "c.gif"), "--no-progress"])  # fmt: skip
