@@ -33,8 +33,8 @@ from train.observe import (  # noqa: E402
 from train.ppo import train  # noqa: E402
 from train.residual import ResidualPolicy, ResidualVecEnv  # noqa: E402
 from train.vecenv import FormationVecEnv, VelocityObsVecEnv  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 SHORT = ("initial.random=true", "episode.duration=1.0", "episode.lost_timeout=100.0")
 
@@ -139,7 +139,7 @@ RESIDUAL_SHIELD_SEED0 = "d39edf45255cde41"
 
 def test_keys_of_runs_from_before_the_option_are_unchanged():
     from train.learned import LearnedSpec, sweep_specs
-    from train.sweep import plan_sweep
+    from train.sweep.run import plan_sweep
 
     specs = sweep_specs(LearnedSpec(methods=("residual_shield", "residual_shield_velocity")))
     old = plan_sweep(specs["residual_shield"], "unused").trials

@@ -1,5 +1,5 @@
 """A sweep's outputs: ``sweep.csv``, ``sweep.md`` and ``sweep.png`` from its trials' records
-(``train.sweep`` plans and runs the trials).
+(``train.sweep.run`` plans and runs the trials).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from train.ppo import EVAL_METRICS
 from visform_env.io import atomic_write, save_figure, write_text
 
 if TYPE_CHECKING:
-    from train.sweep import SweepPlan
+    from train.sweep.run import SweepPlan
 
 RUN_METRICS = ("num_timesteps", "train_violations", "wall_time_s", "steps_per_second")
 
@@ -22,7 +22,7 @@ def csv_columns(plan: SweepPlan) -> list[str]:
     return ["trial", *(a.name for a in plan.axes), "seed", *EVAL_METRICS, *RUN_METRICS]
 
 
-def _row(plan: SweepPlan, rec: dict[str, Any]) -> dict[str, Any]:
+def trial_row(plan: SweepPlan, rec: dict[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"trial": rec["key"]}
     row.update({name: value for name, value in rec["params"]})
     row["seed"] = rec["seed"]
