@@ -17,7 +17,6 @@ from visform_env.camera_image import (  # noqa: E402
     ImageCamera,
     MarkerDetector,
     diagonal_crossing,
-    marker_half_extent,
 )
 from visform_env.checks import ConfigError  # noqa: E402
 from visform_env.config import load_scenario  # noqa: E402
@@ -59,7 +58,7 @@ def test_marker_centre_is_the_projected_feature_point():
     poses = _grid_poses(core, seed=11, count=24, spread=0.4)
     pixel, visible = _truth(core, poses)
     rel = core._rel_body(poses)
-    half = marker_half_extent(cfg.image)
+    half = cfg.image.half_extent
     hidden = occluded(poses, core.followers, core.slot_leaders, core.slot_mask, core.radius,
                       core.body_height, cfg.bodies.camera_height, cfg.camera.feature_height)
     _, labels = cam.render(poses, labels=True)

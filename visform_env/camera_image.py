@@ -51,7 +51,7 @@ import math
 import numba
 import numpy as np
 
-from visform_env.config_sensing import DICTIONARIES, ImageConfig
+from visform_env.config_sensing import DICTIONARIES
 from visform_env.jit import chunked, njit, prange
 
 #: grey levels of the scene (0..255) before lighting and noise
@@ -63,12 +63,6 @@ GROUND_FADE = 25.0
 #: labels of ``render_images(..., labels=...)``: sky, ground; robot k's body is k, its marker
 #: ``LABEL_MARKER + k``
 LABEL_SKY, LABEL_GROUND, LABEL_MARKER = -2, -1, 1000
-
-
-def marker_half_extent(img: ImageConfig) -> float:
-    """Half the side (m) of the marker's square with its one-cell white margin."""
-    cells = img.cells
-    return 0.5 * img.marker_size * (cells + 2) / cells
 
 
 def _cv2():
@@ -323,7 +317,7 @@ class ImageCamera:
         # image pixels per model pixel, across and down
         self.sx = img.width / cam.width
         self.sy = img.height / cam.height
-        self.half = marker_half_extent(img)
+        self.half = img.half_extent
         self.kernel = gaussian_kernel(img.blur_sigma)
         self.shape = (img.channels, img.height, img.width)
 

@@ -208,38 +208,38 @@ class ImageConfig:
     obs_height: int = 0
 
     def __post_init__(self) -> None:
-        _check(self.sensing in SENSING_MODES, "image.sensing", self.sensing,
+        check(self.sensing in SENSING_MODES, "image.sensing", self.sensing,
                "'projection' (the exact eq. 6) or 'detector' (ArUco on rendered images)")
-        _check(self.observation in OBSERVATION_MODES, "image.observation", self.observation,
+        check(self.observation in OBSERVATION_MODES, "image.observation", self.observation,
                "'pixels' (the leaders' pixel coordinates) or 'image' (the camera image)")
         for name in ("width", "height"):
             v = getattr(self, name)
-            _check(_int(v) and 16 <= v <= 2048, f"image.{name}", v,
+            check(is_int(v) and 16 <= v <= 2048, f"image.{name}", v,
                    "an integer in [16, 2048] (pixels)")  # fmt: skip
         for name in ("obs_width", "obs_height"):
             v = getattr(self, name)
-            _check(_int(v) and (v == 0 or 16 <= v <= 2048), f"image.{name}", v,
+            check(is_int(v) and (v == 0 or 16 <= v <= 2048), f"image.{name}", v,
                    "0 (the image's size) or an integer in [16, 2048] (pixels)")  # fmt: skip
-        _check((self.obs_width == 0) == (self.obs_height == 0), "image.obs_height",
+        check((self.obs_width == 0) == (self.obs_height == 0), "image.obs_height",
                self.obs_height, "set with image.obs_width (both 0 or both sizes)")  # fmt: skip
-        _check(self.color in COLORS, "image.color", self.color, "'gray' or 'rgb'")
-        _check(
+        check(self.color in COLORS, "image.color", self.color, "'gray' or 'rgb'")
+        check(
             self.dictionary in DICTIONARIES,
             "image.dictionary",
             self.dictionary,
             "an OpenCV ArUco dictionary: " + ", ".join(DICTIONARIES),
         )
-        _bounded(self.marker_size, "image.marker_size", 0, 10, "a side > 0 (m)", "m",
+        bounded(self.marker_size, "image.marker_size", 0, 10, "a side > 0 (m)", "m",
                  open_lo=True)  # fmt: skip
-        _bounded(self.max_range, "image.max_range", 0, 1000, "a range >= 0 (m; 0: automatic)",
+        bounded(self.max_range, "image.max_range", 0, 1000, "a range >= 0 (m; 0: automatic)",
                  "m")  # fmt: skip
-        _check(_int(self.supersample) and 1 <= self.supersample <= 4, "image.supersample",
+        check(is_int(self.supersample) and 1 <= self.supersample <= 4, "image.supersample",
                self.supersample, "an integer in [1, 4]")  # fmt: skip
-        _bounded(self.noise_std, "image.noise_std", 0, 255, "a standard deviation >= 0 (grey "
+        bounded(self.noise_std, "image.noise_std", 0, 255, "a standard deviation >= 0 (grey "
                  "levels)", "grey levels")  # fmt: skip
-        _bounded(self.blur_sigma, "image.blur_sigma", 0, 20, "a Gaussian sigma >= 0 (pixels)",
+        bounded(self.blur_sigma, "image.blur_sigma", 0, 20, "a Gaussian sigma >= 0 (pixels)",
                  "pixels")  # fmt: skip
-        _check(_finite(self.lighting) and 0 <= self.lighting < 1, "image.lighting",
+        check(is_finite(self.lighting) and 0 <= self.lighting < 1, "image.lighting",
                self.lighting, "a gain range in [0, 1)")  # fmt: skip
 
     @property
@@ -250,6 +250,11 @@ class ImageConfig:
     def rendered(self) -> bool:
         """Whether the env renders images at all (the detector or image observations)."""
         return self.sensing == "detector" or self.observation == "image"
+
+    @property
+    def half_extent(self) -> float:
+        """Half the side (m) of the marker's square with its one-cell white margin."""
+        return 0.5 * self.marker_size * (self.cells + 2) / self.cells
 
     @property
     def cells(self) -> int:
@@ -275,7 +280,7 @@ def check_image(config: ScenarioConfig) -> None:
         return
     robots = len(config.formation_graph.names)
     size = DICTIONARIES[img.dictionary][1]
-    _check(robots <= size, "image.dictionary", img.dictionary,
+    check(robots <= size, "image.dictionary", img.dictionary,
            f"a dictionary of at least {robots} markers (one a robot; it has {size})")  # fmt: skip
     if img.sensing != "detector":
         return
@@ -287,20 +292,18 @@ def check_image(config: ScenarioConfig) -> None:
     need = MIN_CELL_PX * img.cells
     if side < need:
         scale = math.ceil(need / side * img.width)
-        _check(False, "image.width", img.width,
+        check(False, "image.width", img.width,
                f"an image large enough to read a {img.marker_size:g} m marker at "
                f"{rng:.2f} m (the largest range): it covers {side:.1f} px there, at least "
                f"{need:.0f} px ({MIN_CELL_PX:g} a cell) needed; width >= {scale} or a larger "
                "image.marker_size")  # fmt: skip
-    from visform_env.camera_image import marker_half_extent
-
-    bottom = config.bodies.camera_height + intr.feature_height - marker_half_extent(img)
+    bottom = config.bodies.camera_height + intr.feature_height - img.half_extent
     tallest = float(config.bodies.arrays(config.formation_graph.names)[1].max())
-    _check(bottom > tallest, "image.marker_size", img.marker_size,
+    check(bottom > tallest, "image.marker_size", img.marker_size,
            f"a marker (with its white margin) clear of the bodies' tops: it reaches down to "
            f"{bottom:.2f} m, the tallest body is {tallest:.2f} m (bodies.height)")  # fmt: skip
     for name in ("pixel_std", "dropout"):
-        _check(getattr(config.noise, name) == 0, f"noise.{name}", getattr(config.noise, name),
+        check(getattr(config.noise, name) == 0, f"noise.{name}", getattr(config.noise, name),
                "0 with image.sensing = 'detector' (the image's noise is image.noise_std)")
-    _check(not config.noise.round_pixels, "noise.round_pixels", True,
+    check(not config.noise.round_pixels, "noise.round_pixels", True,
            "false with image.sensing = 'detector' (detections are sub-pixel already)")  # fmt: skip
