@@ -31,10 +31,10 @@ import numpy as np
 
 from visform_env.camera import in_image, project, relative_body
 from visform_env.camera_image import ImageCamera, MarkerDetector
-from visform_env.config import load_scenario
 from visform_env.core import FormationCore
 from visform_env.io import atomic_write
 from visform_env.occlusion import occluded
+from visform_env.scenario import load_scenario
 
 RANGES = (1.0, 2.0, 3.0, 4.5)
 BEARINGS = (-0.9, -0.5, 0.0, 0.5, 0.9)  # of the half field of view

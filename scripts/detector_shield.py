@@ -27,8 +27,8 @@ import numpy as np
 
 from baselines.registry import resolve_policy
 from baselines.rollout import contract_violations, episode_metrics, in_contract, rollout
-from visform_env.config import load_scenario
 from visform_env.io import atomic_write
+from visform_env.scenario import load_scenario
 
 SCENARIOS = ("paper_single", "paper_triangle", "v5", "dense10")
 #: marker sides (m) other than [image]'s 0.3: v5's 4.2 m edge puts its largest range at 6.3 m,

@@ -7,15 +7,15 @@ Trains SB3's PPO with ``CnnPolicy`` on the Gymnasium env of paper_single with
 ``image.observation = "image"`` (84 x 84 grey, channel first) behind ``GymSafetyShield`` for
 ``--minutes`` of wall-clock time, then PPO with ``MlpPolicy`` on the pixel coordinates (the
 default observation) for the same number of env steps. The shield reads the camera's
-coordinates in both (``FormationCore.observe``), never the policy's input. Training senses with
-the exact projection (``image.sensing = "projection"``: the 640 x 480 detector would cost
-~30 ms a step); each policy is then evaluated deterministically on ``--eval-seeds`` seeded
-episodes with both sensing modes (``detector``: OpenCV's ArUco on 640 x 480 images, the
-observed 84 x 84 image rendered beside it), as is the paper's method (``cbf``). Reported: RMS
-formation error (m), in-contract violations (follower-steps inside the contract that ended
-with a leader with a row outside the image, ``baselines.rollout.contract_violations``'s
-definition), the in-contract share, env steps and training time. Writes
-``image_policy.md``.
+coordinates in both (``FormationCore.observe``), never the policy's input. Training senses
+with the exact projection (``image.sensing = "projection"``: the 640 x 480 detector cost
+~18 ms a step on paper_single here). Each policy is then evaluated deterministically on
+``--eval-seeds`` seeded episodes with both sensing modes (``detector``: OpenCV's ArUco on
+640 x 480 images, the observed 84 x 84 image rendered beside it), as is the paper's method
+(``cbf``). Reported: RMS formation error (m), in-contract violations (follower-steps inside
+the contract that ended with a leader with a row outside the image,
+``baselines.rollout.contract_violations``'s definition), the in-contract share, env steps and
+training time. Writes ``image_policy.md``.
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def evaluate(act, image: dict | None, seeds: list[int]) -> dict:
 def cbf_row(seeds: list[int], sensing: str) -> dict:
     from baselines.registry import resolve_policy
     from baselines.rollout import contract_violations, episode_metrics, in_contract, rollout
-    from visform_env.config import load_scenario
+    from visform_env.scenario import load_scenario
 
     cfg = load_scenario("paper_single", **sections({"sensing": sensing, "width": 640,
                                                     "height": 480}))  # fmt: skip

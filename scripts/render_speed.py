@@ -18,8 +18,8 @@ import numba
 import numpy as np
 
 from visform_env.camera_image import ImageCamera
-from visform_env.config import load_scenario
 from visform_env.core import FormationCore
+from visform_env.scenario import load_scenario
 
 
 def measure(scenario: str, width: int, height: int, copies: int, repeats: int,

@@ -19,9 +19,9 @@ from visform_env.camera_image import (  # noqa: E402
     diagonal_crossing,
 )
 from visform_env.checks import ConfigError  # noqa: E402
-from visform_env.config import load_scenario  # noqa: E402
 from visform_env.core import FormationCore  # noqa: E402
 from visform_env.occlusion import occluded  # noqa: E402
+from visform_env.scenario import load_scenario  # noqa: E402
 
 
 def _grid_poses(core: FormationCore, seed: int, count: int, spread: float) -> np.ndarray:
