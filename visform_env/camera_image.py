@@ -38,9 +38,10 @@ A ray's hits on the cylinders and markers depend only on its column (the horizon
 the ray), so the kernel computes them once a column and decides each pixel by the ray's
 height there: per pixel a few comparisons a robot.
 
-``render_images`` is the batched kernel's array form; ``ImageCamera`` holds a scenario's
-arrays and renders a ``SimState``; ``MarkerDetector`` runs OpenCV's ArUco detector on images and
-maps what it finds back into the model's centred pixels, by robot.
+``ImageCamera`` holds a scenario's arrays and renders poses ``(B, R, 3)`` with the batched
+kernel (``render``); ``MarkerDetector`` runs OpenCV's ArUco detector on images and maps what it
+finds back into the model's centred pixels, by robot; ``follower_views`` and ``beside`` are
+``visform render --camera``'s.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ GROUND = ((120.0, 125.0, 110.0), (100.0, 105.0, 92.0))
 MARKER_BLACK, MARKER_WHITE = 20.0, 235.0
 #: beyond this ground distance (m) the checkerboard is drawn as its mean (anti-aliasing)
 GROUND_FADE = 25.0
-#: labels of ``render_images(..., labels=...)``: sky, ground; robot k's body is k, its marker
+#: labels of ``ImageCamera.render(..., labels=True)``: sky, ground; robot k's body is k, its marker
 #: ``LABEL_MARKER + k``
 LABEL_SKY, LABEL_GROUND, LABEL_MARKER = -2, -1, 1000
 
