@@ -183,7 +183,8 @@ class ImageConfig:
     side ``marker_size`` (m, the black border included) centred on its feature point and facing
     the viewer. ``sensing = "detector"`` feeds OpenCV's ArUco detector's marker centres to the
     tracker and the shield instead of the exact projection; ``observation = "image"`` gives each
-    follower its image (uint8, channel first) instead of the pixel coordinates. ``noise_std``
+    follower its newest image (uint8, channel first; ``noise.delay_frames`` delays only the
+    coordinates) instead of the pixel coordinates. ``noise_std``
     (grey levels), ``blur_sigma`` (image pixels) and ``lighting`` (a brightness gain drawn
     uniformly in ``1 +- lighting`` each frame) degrade the image; ``supersample`` renders
     ``supersample^2`` rays a pixel (anti-aliasing). ``max_range`` (m) is the largest range at
