@@ -35,7 +35,9 @@ from gymnasium.utils import seeding
 
 from visform_env.config import ScenarioConfig
 from visform_env.core import FormationCore, check_seed
+from visform_env.global_state import global_state, state_dim
 from visform_env.scenario import load_scenario
+from visform_env.snapshot import BatchedSnapshot
 
 
 class BatchedFormationEnv:
@@ -72,8 +74,49 @@ class BatchedFormationEnv:
     def unwrapped(self) -> BatchedFormationEnv:
         return self
 
-    def reset(self, seed: int | Sequence[int] | None = None) -> tuple[np.ndarray, dict]:
-        """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy."""
+    @property
+    def state_dim(self) -> int:
+        """The length of each copy's global state (``global_state``)."""
+        return state_dim(self.core)
+
+    def global_state(self) -> np.ndarray:
+        """Every copy's global state ``(B, state_dim)`` float32, the PettingZoo env's
+        ``state()`` (``visform_env.global_state``), a fresh array."""
+        return global_state(self.core, self.state)
+
+    def get_state(self) -> BatchedSnapshot:
+        """A copy of every copy's simulation, random generator and episode flags that
+        ``set_state`` restores: the same actions then give the same future, bit for bit."""
+        return BatchedSnapshot.capture(self)
+
+    def set_state(self, snapshot: BatchedSnapshot) -> None:
+        """Restore a ``get_state()`` snapshot of an env of the same scenario and ``num_envs``
+        (copied in, so one snapshot can seed many branches)."""
+        if not isinstance(snapshot, BatchedSnapshot):
+            raise TypeError(
+                f"set_state: expected the BatchedSnapshot that get_state() returns, got "
+                f"{type(snapshot).__name__}"
+            )
+        snapshot.restore(self)
+
+    def reset(
+        self, seed: int | Sequence[int] | None = None, mask: np.ndarray | None = None
+    ) -> tuple[np.ndarray, dict]:
+        """Reset all copies; ``seed`` an int (copy b gets ``seed + b``) or one seed per copy.
+        ``mask`` (bool ``(B,)``) resets only those copies, each from its own generator (as an
+        automatic reset does; no ``seed`` then), the others left as they are; the returned
+        observation and info are every copy's."""
+        if mask is not None:
+            if seed is not None:
+                raise ValueError("reset: a seed or a mask, not both (a masked reset draws each "
+                                 "copy's start from its own generator)")  # fmt: skip
+            idx = np.flatnonzero(_check_mask(mask, self.num_envs))
+            self.core.reset(self.state, self.rngs, idx)
+            self._done[idx] = False
+            for flags in self._ended:
+                flags[idx] = False
+            self._obs = self.core.observation(self.state)
+            return self._obs, self._info()
         if seed is not None:
             if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
                 seeds = [check_seed(seed) + b for b in range(self.num_envs)]
@@ -171,3 +214,14 @@ class BatchedFormationEnv:
         out["cost"] = self.core.cost(s)  # fresh: leaders out of view per follower, (B, F)
         out["min_separation"], out["collisions"] = self.core.separation(s)  # fresh, (B, F)
         return out
+
+
+def _check_mask(mask: object, num_envs: int) -> np.ndarray:
+    """``reset``'s mask as a bool ``(B,)`` array, else a ``ValueError`` naming it."""
+    arr = np.asarray(mask)
+    if arr.dtype != np.bool_ or arr.shape != (num_envs,):
+        raise ValueError(
+            f"reset: mask must be a bool array of shape ({num_envs},), got {arr.dtype} "
+            f"{arr.shape}"
+        )
+    return arr
