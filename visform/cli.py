@@ -185,7 +185,7 @@ def render(
         try:
             follower_index(env.core, camera)
         except ValueError as e:
-            _fail(str(e))
+            fail(str(e))
     if shielded:
         env = SafetyShield(env)
     pol = factory(env)
