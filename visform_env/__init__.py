@@ -18,9 +18,6 @@ from visform_env.parallel import FormationEnv
 from visform_env.registration import register_gymnasium, register_pettingzoo
 from visform_env.scenario import list_scenarios, load_scenario
 
-#: visform's own package, not PyPI's of the same name (checked by ``import visform``)
-__visform__ = True
-
 __all__ = [
     "ConfigError",
     "FormationEnv",

@@ -124,10 +124,11 @@ class FormationEnv(ParallelEnv, EzPickle):
     the input or its QP was not plainly optimal), ``action_nominal`` and ``action_safe``
     (float32 ``(2,)``, normalised), ``shield_delta`` (float, ``||u* - u_hat||`` in physical
     units), ``qp_status`` (int, a ``safety.qp.QPStatus`` code: 0 optimal, 1 relaxed, 2
-    invalid), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and ``leaders_out_of_view`` (bool
-    ``(n_j,)``: the leader did / did not give a CBF row; at reset, not detected in the first
-    frame), ``barrier_estimate`` and ``barrier_predicted`` (float64 ``(n_j,)``: ``h`` as the
-    follower believes it now, and predicted after the step; 0 without a row).
+    invalid, 3 coasting, 4 lost), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and
+    ``leaders_out_of_view`` (bool ``(n_j,)``: the leader did / did not give a CBF row; at
+    reset, not detected in the first frame), ``barrier_estimate`` and ``barrier_predicted``
+    (float64 ``(n_j,)``: ``h`` as the follower believes it now, and predicted after the step;
+    0 without a row).
 
     Per-leader shapes differ between agents with one leader and with two. With
     ``padded_infos=True`` every per-leader entry (the env's and the shield's) has the two
@@ -255,8 +256,10 @@ class FormationEnv(ParallelEnv, EzPickle):
         # one space object per agent (each seeds its own sampler), built once, the same object
         # on every call
         self.observation_spaces = {
-            a: spaces.Box(low, high, dtype=np.float32) for a in self.possible_agents
-        }
+            a: spaces.Box(0, 255, self.core.image_shape, dtype=np.uint8) if self.core.image_obs
+            else spaces.Box(low, high, dtype=np.float32)
+            for a in self.possible_agents
+        }  # fmt: skip
         self.action_spaces = {
             a: spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32) for a in self.possible_agents
         }
@@ -347,8 +350,10 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     @property
     def obs_array(self) -> np.ndarray | None:
-        """The last observations as one ``(F, OBS_DIM)`` float32 array, whose rows the returned
-        observation dict holds as views; None before the first reset."""
+        """The last observations as the shield reads them, one ``(F, OBS_DIM)`` float32 array of
+        the camera's coordinates: the returned observation dict's rows are views of it (with
+        image observations the dict holds images and this the coordinates behind them); None
+        before the first reset."""
         return self._last_obs
 
     # ----------------------------------------------------------------- API
@@ -444,6 +449,8 @@ class FormationEnv(ParallelEnv, EzPickle):
     def _observations(self) -> dict[str, np.ndarray]:
         # the (F, OBS_DIM) array the returned rows are views of, for the shield to copy
         obs = self._last_obs = self.core.observe(self.state_)[0]
+        if self.core.image_obs:  # each follower's camera image; the shield still reads obs
+            obs = self.core.observation(self.state_)[0]
         return {a: obs[self._index[a]] for a in self.agents}
 
     def _infos(self, truncated: bool) -> dict[str, dict[str, Any]]:

@@ -29,7 +29,6 @@ import hashlib
 import itertools
 import json
 import shutil
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +42,7 @@ from visform_env.io import (
     check_stored_config,
     write_json,
 )
+from visform_env.logs import get_logger
 from visform_env.scenario import parse_override
 
 BACKENDS = ("local", "ray")
@@ -254,7 +254,7 @@ def run_sweep(
     ``backend="ray"``: each trial a Ray task reserving ``torch_threads`` CPUs (one trial per
     worker slot), on a local Ray of ``num_cpus`` CPUs or the cluster at ``address``;
     ``"local"``: one trial after another in this process."""
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or get_logger(__name__).info
     if backend not in BACKENDS:
         raise SweepError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "ray":
