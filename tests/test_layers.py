@@ -409,6 +409,12 @@ ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
     ("tests/test_batched.py", "env.unwrapped._done"),
     ("tests/test_contract_terms.py", "flt._work"),
     ("tests/test_contract_terms.py", "flt._params"),
+    # and with issue 31 (the camera images' tests) and issue 27 (the face's export list)
+    ("tests/test_camera_image.py", "core._sense"),
+    ("tests/test_camera_image.py", "core._rel_body"),
+    ("tests/test_camera_image.py", "core._base_poses"),
+    ("tests/test_camera_image.py", "benv._obs"),
+    ("tests/test_versioned.py", "visform._EXPORTS"),
 )
 
 #: underscored names that are public APIs (namedtuple's, the os module's)
