@@ -272,6 +272,7 @@ def test_bench_shows_a_progress_bar(monkeypatch, tmp_path):
     assert "QP ..." in res.stdout
 
 
+@pytest.mark.slow
 def test_a_closed_pipe_ends_quietly_with_status_0():
     """``visform scenarios | head -1``: the reader is gone before the command writes."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}

@@ -265,6 +265,7 @@ def test_innovation_beyond_the_contract_is_flagged():
 # --------------------------------------------------------------------------- stress
 
 
+@pytest.mark.slow
 def test_stress_quick_reports_no_violation(tmp_path):
     """``visform stress --quick``: issue 11's cases and a baseline behind the shield."""
     import csv

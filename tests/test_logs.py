@@ -10,6 +10,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 from visform.cli_common import install_log_handler
 from visform_env.logs import ROOT, get_logger
 
@@ -48,6 +50,7 @@ def _cold_run(tmp_path: Path, before: str) -> subprocess.CompletedProcess:
                           env=env, timeout=600, cwd=REPO)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_worker_silences_the_cold_cache_notice_with_one_line(tmp_path):
     quiet = _cold_run(tmp_path / "a", "import logging\nlogging.getLogger('visform')"
                       ".setLevel(logging.ERROR)\n")  # fmt: skip

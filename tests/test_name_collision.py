@@ -175,6 +175,7 @@ def test_foreign_packages_first_on_the_path_break_nothing(tmp_path):
     assert "paper_triangle" in cli.stdout.split()
 
 
+@pytest.mark.slow
 def test_another_checkouts_editable_finder_does_not_win(tmp_path):
     """An editable install's finder (appended to ``sys.meta_path``) pointing at another tree:
     ``visform.safety`` still comes from the tree ``visform`` came from."""
@@ -200,6 +201,7 @@ def test_another_checkouts_editable_finder_does_not_win(tmp_path):
     assert Path(run.stdout.strip()) == ROOT / "safety" / "__init__.py"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git for the tracked files")
 def test_the_wheel_installs_the_layers_under_visform(tmp_path):
     """The wheel ``pip install .`` installs: ``visform/safety/...`` and no top-level
