@@ -45,8 +45,9 @@ SHORT = ("initial.random=true", "episode.duration=2.0")
 # outright (see test_resume_of_a_run_with_an_infinite_field), which would hide everything else
 # the resume tests check. 100 s never fires in a 2 s episode.
 FINITE = SHORT + ("episode.lost_timeout=100.0",)
-RUN_FILES = ("model.zip", "vecnormalize.pkl", "config.json", "eval.csv", "summary.json")
-CKPT_FILES = ("model.zip", "vecnormalize.pkl", "env.pkl", "rng.pkl", "manifest.json")
+RUN_FILES = ("model.zip", "vecnormalize.json", "config.json", "eval.csv", "summary.json")
+CKPT_FILES = ("model.zip", "vecnormalize.json", "env.json", "env.npz", "state.json", "state.npz",
+              "manifest.json")  # fmt: skip
 ROLLOUT = 4 * 64  # copies x n_steps x followers (paper_single: one follower)
 
 
@@ -71,7 +72,9 @@ def invoke(*args: str):
 
 
 def _params(model) -> dict:
-    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+    """A learner's (or a loaded policy's) weights."""
+    policy = getattr(model, "policy", model)
+    return {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
 
 def _max_diff(a: dict, b: dict) -> dict[str, float]:
@@ -180,8 +183,7 @@ def test_saved_model_and_stats_are_the_trained_ones(runs):
 
 def test_learned_policy_normalises_with_the_training_statistics(runs):
     _, folder, model, _ = runs["shield"]
-    with (folder / "vecnormalize.pkl").open("rb") as fh:
-        vn = pickle.load(fh)
+    vn = model.get_env()  # the statistics it was trained with (vecnormalize.json holds them)
     env = BatchedFormationEnv(load_scenario("paper_single", SHORT), 3)
     pol = load_learned_policy(folder / "model.zip")(env)
     assert isinstance(pol, LearnedPolicy)
@@ -216,15 +218,15 @@ class _Spy:
         self.loaded: dict | None = None
         save, load = ppo.save_checkpoint, ppo.load_checkpoint
 
-        def spy_save(model, folder):
-            save(model, folder)
+        def spy_save(model, folder, *identity):
+            save(model, folder, *identity)
             if model.num_timesteps == self.at and self.saved is None:
                 self.saved = _snapshot(model)
                 if interrupt:
                     raise KeyboardInterrupt
 
-        def spy_load(folder):
-            model = load(folder)
+        def spy_load(folder, *args):
+            model = load(folder, *args)
             self.loaded = _snapshot(model)
             return model
 
@@ -305,7 +307,7 @@ def finished(tmp_path_factory):
     cfg = resume_cfg(eval_every=0)
     folder = tmp_path_factory.mktemp("finished")
     model, _ = train(cfg, folder, progress_bar=False)
-    return model, ppo.load_checkpoint(folder / CHECKPOINT), cfg
+    return model, ppo.load_checkpoint(folder / CHECKPOINT, cfg), cfg
 
 
 def test_checkpoint_restores_the_last_observation(finished):
@@ -410,8 +412,8 @@ def test_ctrl_c_without_checkpoints_is_still_a_keyboard_interrupt(tmp_path, monk
 def test_ctrl_c_in_the_cli_exits_130_with_the_resume_hint(tmp_path, monkeypatch):
     save = ppo.save_checkpoint
 
-    def save_then_interrupt(model, folder):
-        save(model, folder)
+    def save_then_interrupt(model, folder, *identity):
+        save(model, folder, *identity)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ppo, "save_checkpoint", save_then_interrupt)
@@ -599,7 +601,7 @@ def test_cli_train(cli_run):
     out, res = cli_run
     assert res.exit_code == 0, res.output
     assert "trained 2048 steps" in res.stdout and "model.zip" in res.stdout
-    for f in ("model.zip", "vecnormalize.pkl", "config.json", "summary.json"):
+    for f in ("model.zip", "vecnormalize.json", "config.json", "summary.json"):
         assert (out / f).is_file(), f
     train_cfg = json.loads((out / "config.json").read_text())["train"]
     assert train_cfg["copies"] == 4 and train_cfg["n_steps"] == 64 and train_cfg["shield"]
@@ -680,7 +682,7 @@ def _bad_model(kind: str, folder: Path, good: Path) -> Path:
         PPO("MlpPolicy", _BoxEnv(OBS_DIM, 3), n_steps=64, batch_size=64, device="cpu").save(path)
     elif kind == "bad_stats":
         shutil.copy(good, path)
-        (path.parent / "vecnormalize.pkl").write_bytes(b"garbage")
+        (path.parent / "vecnormalize.json").write_bytes(b"garbage")
     return path
 
 
@@ -728,7 +730,7 @@ def test_a_model_without_its_statistics_warns(tmp_path, cli_run):
     for name in ("model.zip", "config.json"):
         shutil.copy(cli_run[0] / name, folder / name)
     write_manifest(folder, ["model.zip", "config.json"])
-    with pytest.warns(MissingStatsWarning, match="no vecnormalize.pkl.*unnormalised"):
+    with pytest.warns(MissingStatsWarning, match="no vecnormalize.json.*unnormalised"):
         _, obs_rms, _, _ = load_model(folder / "model.zip")
     assert obs_rms is None
     data = json.loads((folder / "config.json").read_text())
@@ -769,7 +771,7 @@ def test_shipped_model_loads_and_acts(name):
         assert act.shape == (2, env.n_followers, 2) and act.dtype == np.float32
         assert np.isfinite(act).all() and np.all(np.abs(act) <= 1.0)
         obs, *_ = env.step(act)
-    if (path.parent / "vecnormalize.pkl").is_file():
+    if (path.parent / "vecnormalize.json").is_file():
         assert obs_rms is not None
         mean, var = obs_rms
         flat = obs.reshape(-1, OBS_DIM)

@@ -41,8 +41,8 @@ from visform_env.io import MANIFEST, ManifestError, write_manifest  # noqa: E402
 ROLLOUT = 4 * 64
 N = 3 * ROLLOUT  # checkpoints at 0, 256, 512 and the final one at 768
 K = 2 * ROLLOUT  # the checkpoint the faults hit: the one that rotates a complete one away
-CKPT_NAMES = ("model.zip", "vecnormalize.pkl", "env.pkl", "returns.npy", "rng.pkl", "eval.csv",
-              MANIFEST)  # fmt: skip
+CKPT_NAMES = ("model.zip", "vecnormalize.json", "env.json", "env.npz", "state.json", "state.npz",
+              "eval.csv", MANIFEST)  # fmt: skip
 TIMING = ("wall_time_s", "steps_per_second")
 
 
@@ -110,8 +110,8 @@ def reference(tmp_path_factory):
     states: dict[int, dict] = {}
     save = ppo.save_checkpoint
 
-    def recording_save(model, folder):
-        save(model, folder)
+    def recording_save(model, folder, identity=None):
+        save(model, folder, identity)
         states.setdefault(int(model.num_timesteps), _state(model))
 
     mp.setattr(ppo, "save_checkpoint", recording_save)
@@ -173,11 +173,11 @@ def reference(tmp_path_factory):
     mp.setattr(Path, "rename", hook(Path.rename, dir_op("rename")))
     mp.setattr(Path, "mkdir", hook(Path.mkdir, dir_op("mkdir")))
 
-    def faulted_save(model, folder):
+    def faulted_save(model, folder, identity=None):
         n = int(model.num_timesteps)
         if n == K:
             phase.append("checkpoint")
-        save(model, folder)
+        save(model, folder, identity)
         if n == K:
             snap("after the manifest")
             phase.clear()
@@ -197,7 +197,7 @@ def _resume_state(folder: Path) -> tuple[int, dict, list[str]]:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", CheckpointWarning)
         chosen, manifest = ppo.latest_checkpoint(folder)
-        model = ppo.load_checkpoint(chosen)
+        model = ppo.load_checkpoint(chosen, tiny())
     msgs = [str(w.message) for w in caught if issubclass(w.category, CheckpointWarning)]
     return int(manifest["num_timesteps"]), _state(model), msgs
 
@@ -220,7 +220,7 @@ def test_a_kill_at_every_file_boundary_resumes_from_the_newest_complete_checkpoi
     assert [lb for lb in labels if lb.startswith("before write")] == [
         f"before write {n}" for n in writes
     ]
-    assert len(snaps) == 3 + 2 * len(writes) + 1 == 18
+    assert len(snaps) == 3 + 2 * len(writes) + 1 == 20
     for label, folder in snaps:
         step, state, msgs = _resume_state(folder)
         # only once its manifest is written is the new checkpoint the one to resume from
@@ -259,10 +259,10 @@ def test_a_damaged_checkpoint_file_is_refused_by_name_and_the_previous_one_used(
     _assert_same_state(state, reference["states"][K - ROLLOUT])
     assert len(msgs) == 1 and str(target) in msgs[0]
     # with the previous checkpoint damaged as well, resume refuses, naming both
-    (folder / PREVIOUS / "rng.pkl").write_bytes(b"")
+    (folder / PREVIOUS / "state.npz").write_bytes(b"")
     with pytest.raises(ValueError, match="no complete checkpoint") as exc:
         ppo.latest_checkpoint(folder)
-    assert str(folder / PREVIOUS / "rng.pkl") in str(exc.value)
+    assert str(folder / PREVIOUS / "state.npz") in str(exc.value)
 
 
 def _resume_to_the_end(src: Path, dest: Path) -> tuple:
@@ -298,7 +298,7 @@ def test_a_kill_at_every_file_boundary_of_the_run_end_is_finished_by_resume(refe
     the folder is then the uninterrupted run's."""
     ref = reference["folder"]
     labels = [label for label, _ in reference["end"]]
-    written = ["model.zip", "vecnormalize.pkl", MANIFEST, "eval.csv", "summary.json",
+    written = ["model.zip", "vecnormalize.json", MANIFEST, "eval.csv", "summary.json",
                "training_curve.png"]  # fmt: skip
     assert labels == [f"{w} write {n}" for n in written for w in ("before", "during")] + [
         "finished"

@@ -5,64 +5,107 @@ Checkpoints (every ``checkpoint_every`` steps, at rollout boundaries) hold the m
 optimiser, the normalisation statistics, the env state, every random generator and
 ``eval.csv`` as it stood, so ``--resume`` continues exactly where the checkpoint left off. Each
 is a folder whose signed manifest (``visform_env.io.write_manifest``: SHA-256 of every file,
-the step, the training wall time so far) is written last; the one before it is kept as
-``checkpoint.prev`` until the new one is complete. Resume verifies the manifest before it
-unpickles anything and falls back to the previous checkpoint if the last one does not match
-(a kill between two files, a truncated or replaced file), so a kill at any moment loses at
-most the steps since the last complete checkpoint, and ``eval.csv`` (evaluations on a
-schedule of absolute steps) and ``summary.json`` come out as in an uninterrupted run. A run
-killed before its first checkpoint has nothing to resume; the same command without
-``--resume`` starts it again.
+the run's id, its configuration's digest, the step, the training wall time so far) is written
+last; the one before it is kept as ``checkpoint.prev`` until the new one is complete. Resume
+verifies the manifest, falls back to the previous checkpoint if the last one does not match
+(a kill between two files, a truncated or replaced file), and refuses a checkpoint of another
+run (its id and config digest are signed), so a kill at any moment loses at most the steps
+since the last complete checkpoint, and ``eval.csv`` (evaluations on a schedule of absolute
+steps) and ``summary.json`` come out as in an uninterrupted run. A run killed before its first
+checkpoint has nothing to resume; the same command without ``--resume`` starts it again.
+
+No pickle: the model is SB3's archive read for its weights only (``train.policy.read_archive``)
+into a PPO built from the run's configuration; the env's state is data (``train.envstate``);
+the random generators' states are JSON and arrays. The files are read once and the verified
+bytes are what is restored.
 """
 
 from __future__ import annotations
 
-import pickle
+import json
 import random
 import shutil
 import time
 import warnings
+from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from visform_env.io import ManifestError, atomic_write, read_manifest, write_manifest
+from train.envstate import capture, load_arrays, restore, save_arrays
+from train.runfolder import MODEL, STATS
+from visform_env.io import ManifestError, atomic_write, parse_json, verify_folder, write_manifest
 
 CHECKPOINT = "checkpoint"
 #: The checkpoint before the last, kept until a new one is complete.
 PREVIOUS = "checkpoint.prev"
-#: What a checkpoint folder holds besides its manifest (and ``eval.csv`` once there is one).
-CHECKPOINT_FILES = ("model.zip", "vecnormalize.pkl", "env.pkl", "returns.npy", "rng.pkl")
-#: What a trained policy is; the run folder's manifest covers these and ``config.json``.
-POLICY_FILES = ("model.zip", "vecnormalize.pkl")
+#: What a checkpoint folder holds besides its manifest (and ``eval.csv`` once there is one):
+#: the model, its statistics, the env's state (``train.envstate``), the learner's own state
+#: and the random generators (JSON + arrays).
+CHECKPOINT_FILES = (MODEL, STATS, "env.json", "env.npz", "state.json", "state.npz")
 #: Attribute on the model carrying the training wall time so far (s) into a checkpoint.
-_WALL = "_visform_wall_s"
+WALL = "_visform_wall_s"
+_WALL = WALL
+#: The learner's attributes a checkpoint restores (the rest is the run's configuration).
+_COUNTERS = ("num_timesteps", "_total_timesteps", "_num_timesteps_at_start", "_episode_num",
+             "_current_progress_remaining", "_n_updates")  # fmt: skip
+_ARRAYS = ("_last_obs", "_last_episode_starts", "_last_original_obs")
+_BUFFERS = ("ep_info_buffer", "ep_success_buffer")
 
 
 class CheckpointWarning(UserWarning):
     """The last checkpoint was refused and an earlier one is used."""
 
 
+def _write_bytes(path: Path, blob: bytes) -> None:
+    atomic_write(path, lambda fh: fh.write(blob), "wb")
+
+
 def save_policy(model, folder: Path):
-    """What a trained policy is: ``model.zip`` and its ``vecnormalize.pkl``, each atomic;
+    """What a trained policy is: ``model.zip`` and its ``vecnormalize.json``, each atomic;
     returns the VecNormalize."""
+    from train.policy import write_stats
+
     vn = model.get_env()
-    atomic_write(folder / "model.zip", lambda fh: model.save(fh, exclude=[_WALL]), mode="wb")
-    atomic_write(folder / "vecnormalize.pkl", lambda fh: pickle.dump(vn, fh), "wb")
+    atomic_write(folder / MODEL, lambda fh: model.save(fh, exclude=[WALL]), mode="wb")
+    atomic_write(folder / STATS, lambda fh: write_stats(vn, fh))
     return vn
 
 
-def save_checkpoint(model, folder: Path) -> None:
-    """Model (with optimiser), VecNormalize, env state, RNG states and the run's ``eval.csv``
-    (``folder.parent``) into a fresh ``folder``, the signed manifest last, so a checkpoint is
-    complete exactly when its manifest matches. A complete checkpoint already in ``folder`` is
-    kept as ``checkpoint.prev`` until then."""
+def _learner_state(model) -> tuple[dict, dict[str, np.ndarray]]:
+    """The learner's own state beside its archive: counters, last observations, episode
+    buffers and every random generator (JSON data and arrays)."""
     import torch
 
+    arrays = {"torch_rng": torch.get_rng_state().numpy()}
+    for name in _ARRAYS:
+        value = getattr(model, name, None)
+        if value is not None:
+            arrays[name] = np.asarray(value)
+    legacy = np.random.get_state()
+    arrays["numpy_keys"] = legacy[1]
+    version, internal, gauss = random.getstate()
+    data = {
+        "counters": {k: getattr(model, k) for k in _COUNTERS},
+        "buffers": {k: None if getattr(model, k) is None else list(getattr(model, k))
+                    for k in _BUFFERS},  # fmt: skip
+        "numpy_rng": [legacy[0], int(legacy[2]), int(legacy[3]), float(legacy[4])],
+        "python_rng": [version, list(internal), gauss],
+    }
+    return data, arrays
+
+
+def save_checkpoint(model, folder: Path, identity: dict[str, Any] | None = None) -> None:
+    """Model (with optimiser), statistics, env state, RNG states and the run's ``eval.csv``
+    (``folder.parent``) into a fresh ``folder``, the signed manifest last, holding
+    ``identity`` (the run's id and config digest, ``train.ppo``), so a checkpoint is complete
+    exactly when its manifest matches. A complete checkpoint already in ``folder`` is kept as
+    ``checkpoint.prev`` until then."""
     prev = folder.with_name(PREVIOUS)
     if folder.is_dir():
         try:  # complete is enough here (a resumed copy is signed elsewhere)
-            read_manifest(folder, CHECKPOINT_FILES, trust=True)
+            verify_folder(folder, CHECKPOINT_FILES, trust=True)
         except ManifestError:  # an incomplete write: the previous checkpoint is the good one
             shutil.rmtree(folder)
         else:
@@ -70,38 +113,39 @@ def save_checkpoint(model, folder: Path) -> None:
             folder.rename(prev)
     folder.mkdir(parents=True)
     vn = save_policy(model, folder)
-    atomic_write(folder / "env.pkl", lambda fh: pickle.dump(vn.venv, fh), "wb")
-    atomic_write(folder / "returns.npy", lambda fh: np.save(fh, vn.returns), "wb")
-    rng = {
-        "torch": torch.get_rng_state(),
-        "numpy": np.random.get_state(),
-        "python": random.getstate(),
-    }
-    atomic_write(folder / "rng.pkl", lambda fh: pickle.dump(rng, fh), "wb")
+    tree, arrays = capture(vn)
+    atomic_write(folder / "env.json", lambda fh: fh.write(json.dumps(tree, allow_nan=False)))
+    _write_bytes(folder / "env.npz", save_arrays(arrays))
+    data, arrays = _learner_state(model)
+    atomic_write(folder / "state.json", lambda fh: fh.write(json.dumps(data, allow_nan=False)))
+    _write_bytes(folder / "state.npz", save_arrays(arrays))
     names = list(CHECKPOINT_FILES)
     evals = folder.parent / "eval.csv"
     if evals.is_file():  # the evaluations before this step (those at it come after)
-        text = evals.read_bytes()
-        atomic_write(folder / "eval.csv", lambda fh: fh.write(text), "wb")
+        _write_bytes(folder / "eval.csv", evals.read_bytes())
         names.append("eval.csv")
     write_manifest(
-        folder, names, num_timesteps=int(model.num_timesteps),
-        wall_time_s=float(getattr(model, _WALL, 0.0)), time=time.time(),
+        folder, names, **(identity or {}), num_timesteps=int(model.num_timesteps),
+        wall_time_s=float(getattr(model, WALL, 0.0)), time=time.time(),
     )  # fmt: skip
 
 
-def latest_checkpoint(out: Path, trust: bool = False) -> tuple[Path, dict]:
+def latest_checkpoint(
+    out: Path, trust: bool = False, identity: dict[str, Any] | None = None
+) -> tuple[Path, dict]:
     """``(folder, manifest)`` of the newest checkpoint of run ``out`` that matches its
     manifest (``checkpoint``, else ``checkpoint.prev`` with a ``CheckpointWarning`` saying why
     the last one was refused); ``ValueError`` naming each refused file if there is none.
-    ``trust`` accepts a manifest signed elsewhere (the files must still match it)."""
+    ``trust`` accepts a manifest signed elsewhere (the files must still match it);
+    ``identity`` (``{"run_id": ..., "config_digest": ...}``) must be the manifest's: a
+    checkpoint of another run is refused, naming both."""
     reasons = []
     for name in (CHECKPOINT, PREVIOUS):
         folder = out / name
         if name == PREVIOUS and not folder.is_dir():
             continue
         try:
-            manifest = read_manifest(folder, CHECKPOINT_FILES, trust=trust)
+            manifest = verify_folder(folder, CHECKPOINT_FILES, trust, identity).manifest
         except ManifestError as e:
             reasons.append(str(e))
             continue
@@ -124,45 +168,59 @@ def latest_checkpoint(out: Path, trust: bool = False) -> tuple[Path, dict]:
     raise ValueError(f"--resume {str(out)!r}: no complete checkpoint: " + "; ".join(reasons) + hint)
 
 
-def load_checkpoint(folder: Path, trust: bool = False):
-    """The model of the checkpoint in ``folder``, with its env, statistics and the global
-    RNG states restored; the manifest is verified (and, unless ``trust``, its signature)
-    before anything is unpickled."""
+def load_checkpoint(folder: Path, cfg, trust: bool = False,
+                    identity: dict[str, Any] | None = None):  # fmt: skip
+    """The model of the checkpoint in ``folder`` for the run of ``TrainConfig`` ``cfg``, with
+    its env, statistics and the global RNG states restored. The files are read once and
+    verified (and, unless ``trust``, the signature; ``identity`` as in ``latest_checkpoint``);
+    the env and the learner are built by ``train.ppo`` from ``cfg`` and the verified values
+    copied in. Nothing is unpickled."""
     import torch
-    from stable_baselines3 import PPO
 
-    manifest = read_manifest(folder, CHECKPOINT_FILES, trust=trust)
+    from train.policy import read_archive
+    from train.ppo import make_vec_env, new_model
 
-    def unpickle(name):
-        with (folder / name).open("rb") as fh:
-            return pickle.load(fh)
+    verified = verify_folder(folder, CHECKPOINT_FILES, trust, identity)
+    name = MODEL
 
     def damaged(name, e):
         return ValueError(f"checkpoint file {str(folder / name)!r} cannot be read: "
                           f"{type(e).__name__}: {e}")  # fmt: skip
 
-    name = "env.pkl"
     try:
-        venv = unpickle(name)
-        name = "vecnormalize.pkl"
-        vn = unpickle(name)
-        vn.set_venv(venv)
-        # VecNormalize does not pickle its running returns, and set_venv zeroes them
-        name = "returns.npy"
-        vn.returns = np.load(folder / name)
-        # keep the episodes in flight: the checkpoint holds the env state and the last
-        # observation
-        name = "model.zip"
-        model = PPO.load(folder / name, env=vn, device="cpu", force_reset=False)
-        name = "rng.pkl"
-        rng = unpickle(name)
-        torch.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
-        random.setstate(rng["python"])
+        _, policy_state, optimizer_state = read_archive(verified[MODEL], folder / MODEL)
+        name = "state.json"
+        state = parse_json(verified["state.json"], folder / name, ValueError)
+        name = "state.npz"
+        arrays = load_arrays(verified["state.npz"])
+        name = "env.json"
+        tree = parse_json(verified["env.json"], folder / name, ValueError)
+        name = "env.npz"
+        env_arrays = load_arrays(verified["env.npz"])
+        name = "env.json"
+        vn = make_vec_env(cfg, cfg.scenario_config())
+        model = new_model(cfg, vn, folder.parent)  # seeds the env: its state comes after
+        restore(vn, tree, env_arrays)
+        name = MODEL
+        model.policy.load_state_dict(policy_state, strict=True)
+        if optimizer_state is None:
+            raise ValueError("the archive holds no optimiser state")
+        model.policy.optimizer.load_state_dict(optimizer_state)
+        name = "state.json"
+        for k in _COUNTERS:
+            setattr(model, k, state["counters"][k])
+        for k in _ARRAYS:
+            setattr(model, k, arrays[k].copy() if k in arrays else None)
+        for k in _BUFFERS:
+            items = state["buffers"][k]
+            window = model._stats_window_size
+            setattr(model, k, None if items is None else deque(items, maxlen=window))
+        torch.set_rng_state(torch.from_numpy(arrays["torch_rng"].copy()))
+        kind, pos, has_gauss, cached = state["numpy_rng"]
+        np.random.set_state((kind, arrays["numpy_keys"], pos, has_gauss, cached))
+        version, internal, gauss = state["python_rng"]
+        random.setstate((version, tuple(internal), gauss))
     except Exception as e:  # matches its manifest, yet unreadable: another library version
         raise damaged(name, e) from e
-    setattr(model, _WALL, float(manifest.get("wall_time_s", 0.0)))
+    setattr(model, WALL, float(verified.manifest.get("wall_time_s", 0.0)))
     return model
-
-
-# ----------------------------------------------------------------------------- evaluation

@@ -65,7 +65,12 @@ class MixtureVecEnv(_SlotVecEnv):
 
     def _make(self, robots: int):
         cfg = self.dist.sample(self.rng, robots)
-        env = FormationVecEnv(cfg, self.copies, seed=int(self.rng.integers(2**31)), **self._opts)
+        return self.group_for(cfg, seed=int(self.rng.integers(2**31)))
+
+    def group_for(self, cfg: ScenarioConfig, seed: int | None = None):
+        """A group of ``copies`` copies of scenario ``cfg`` (``train.envstate`` rebuilds a
+        checkpoint's groups with it)."""
+        env = FormationVecEnv(cfg, self.copies, seed=seed, **self._opts)
         return _wrap(env, self.residual, self.observe)
 
     # training counters summed over the groups, retired ones included

@@ -58,9 +58,9 @@ def observation_dim(observe: str) -> int:
 def observe_of(run_config: dict | None) -> str:
     """``train.observe`` of a run's ``config.json`` (``"env"`` when not recorded: a run from
     before the option, or a model that does not say how it was trained)."""
-    from train.policy import _trained_with  # (train.policy imports this module)
+    from train.runfolder import trained_with
 
-    return _trained_with(run_config, "observe", "env")
+    return trained_with(run_config, "observe", "env")
 
 
 def bounds(observe: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,23 +1,31 @@
-"""A trained PPO model as a visform ``Policy``: loaded from ``model.zip`` and its stats.
+"""A trained PPO model as a visform ``Policy``: its weights, statistics and config, verified.
 
-A training run's folder holds ``model.zip`` (SB3), ``vecnormalize.pkl`` (observation
-normalisation statistics) and ``config.json`` (the resolved training configuration). Loading
-checks each before any work starts and says what is wrong with which file.
+A training run's folder holds ``model.zip`` (the archive SB3 writes), ``vecnormalize.json``
+(observation normalisation statistics) and ``config.json`` (the resolved training
+configuration), under a ``manifest.json`` (``visform_env.io``). Loading reads each file once,
+verifies those bytes against the manifest and builds the policy from them, so a file swapped
+after the check is never the one used; it checks each before any work starts and says what is
+wrong with which file.
 
-Trust. ``model.zip`` and ``vecnormalize.pkl`` are pickles, and unpickling runs whatever code
-the file names. So a model is opened only when its folder's ``manifest.json``
-(``visform_env.io.read_manifest``) matches its files and it is either one of the shipped models
-(``train/models/*``) or was written by visform on this account (a signed manifest). Anything
-else, a model from elsewhere, loads only with ``trust=True`` (``--trust-model``), with a
-warning.
+Nothing is unpickled. SB3's archive holds cloudpickled entries (the policy class, schedules,
+spaces): they are never opened. The policy is rebuilt by this code (``ActorCriticPolicy`` with
+the plain ``net_arch`` / ``log_std_init`` of the archive's JSON ``data`` entry) and its weights
+read with ``torch.load(weights_only=True)``, which accepts tensors and plain containers only.
+So loading a model from elsewhere cannot run its code; the trust decision is about provenance.
+
+Provenance. A model loads without a flag when its manifest is signed on this account (trained
+here) or its files are one of the shipped models, pinned by their SHA-256 in ``SHIPPED`` (not
+by where they lie). Anything else, a model from elsewhere, loads only with ``trust=True``
+(``--trust-model``: "I accept an unsigned model"), with a warning. An older folder with a
+``vecnormalize.pkl`` is refused: ``visform convert-model OLD NEW`` converts it
+(``train.convert``).
 """
 
 from __future__ import annotations
 
-import functools
+import hashlib
+import io
 import json
-import pickle
-import pickletools
 import warnings
 import zipfile
 from collections.abc import Callable
@@ -26,15 +34,43 @@ from pathlib import Path
 import numpy as np
 
 from baselines.policy import Policy
+from train.runfolder import (
+    MODEL,
+    OLD_STATS,
+    STATS,
+    ModelError,
+    model_path,
+    run_config,
+    trained_with,
+)
 from visform_env.core import OBS_DIM
-from visform_env.io import ManifestError, UntrustedError, read_manifest
+from visform_env.io import ManifestError, Verified, parse_json, read_file, verify_folder
 
-#: The shipped models: trusted where they are, once their manifests match.
-SHIPPED_DIR = Path(__file__).resolve().parent / "models"
+__all__ = ["SHIPPED", "LearnedPolicy", "MissingStatsWarning", "ModelError", "load_learned_policy",
+           "load_model", "model_shapes", "policy_digest", "run_config", "verify_model"]  # fmt: skip
 
+#: The shipped models (``train/models/<name>``), pinned by the SHA-256 of their files: a folder
+#: whose files are these, wherever it is, is the shipped model; any other needs a signature.
+SHIPPED: dict[str, dict[str, str]] = {
+    "paper_single": {
+        "model.zip": "b2486063a209240e25b2080774a7ab5d03ac4ef8900cbe09e6e82a3297d7c233",
+        "vecnormalize.json": "c267dcdbaf3458d2521e78b24e3f2ed3bf225bed4112b31cd11e7afc1fb7fe80",
+        "config.json": "53cbdf5af23e438b1db2797d2fd5fd7bdc60d56d290d6dac5591d7b6c6c2c5d6",
+    },
+    "paper_triangle": {
+        "model.zip": "6e33655ea13a464cbcd5ce574740470fcb38bacb0bdefe4ed4497e6c54fc7621",
+        "vecnormalize.json": "34c8eda5470b684bb1ccc38f7f77f1dfc3abee9999bc4236e6078c938112a1d5",
+        "config.json": "5a7b132b0e3e8099bd630d1f5a781a406cb2fb608e5dd178c190f1c3905a9e82",
+    },
+    "generalist": {
+        "model.zip": "d922a3fd2e56490ed35e803120911ecf487dbcce01ebbd8ea9831cce2939cf9d",
+        "vecnormalize.json": "0e16514fafec458f87063a88b5689ca054b954732e2630931714d8563f845ecb",
+        "config.json": "6208425868cc4684bb7793a34e94cb576b89adf68806071a4e1e0a5a34de6b9c",
+    },
+}
 
-class ModelError(ValueError):
-    """A model file that is missing, corrupt or does not fit the scenario."""
+#: ``policy_kwargs`` the pickle-free loader rebuilds (what ``visform train`` sets).
+_POLICY_KWARGS = ("net_arch", "log_std_init")
 
 
 class MissingStatsWarning(UserWarning):
@@ -77,161 +113,251 @@ class LearnedPolicy(Policy):
         return np.clip(action, -1.0, 1.0).reshape(obs.shape[:-1] + (2,)).astype(np.float32)
 
 
-def _model_path(path: Path) -> Path:
-    path = Path(path)
-    if path.is_dir():
-        path = path / "model.zip"
-    if not path.is_file():
-        raise ModelError(f"model file not found: {str(path)!r}")
-    if not zipfile.is_zipfile(path):
-        raise ModelError(f"{str(path)!r} is not an SB3 model (not a zip archive)")
-    return path
+
+# ----------------------------------------------------------------------------- reading
 
 
-def _once_per_version(read: Callable[[Path], object]) -> Callable[[Path], object]:
-    """``read(path)`` once per process per version of the file: cached on the resolved path,
-    mtime, ctime, size and inode, so a file written again (a re-trained run) is read anew. The
-    benchmark asks for each model's files in ``parse_policy``, its checks and the worker's
-    load. A failed read is not cached. The result is shared: only for immutable results (or
-    ones kept private to this module)."""
-
-    @functools.lru_cache(maxsize=256)
-    def cached(resolved: str, _version: tuple[int, ...]):
-        return read(Path(resolved))
-
-    @functools.wraps(read)
-    def reader(path: Path):
-        st = path.stat()
-        return cached(str(path.resolve()), (st.st_mtime_ns, st.st_ctime_ns, st.st_size, st.st_ino))
-
-    return reader
+def policy_digest(files: dict[str, bytes]) -> str:
+    """SHA-256 of a model's policy files (``model.zip``, ``vecnormalize.json``): what the
+    benchmark plans with and its workers check the verified bytes against."""
+    h = hashlib.sha256()
+    for name in (MODEL, STATS):
+        if name in files:
+            h.update(name.encode())
+            h.update(files[name])
+    return h.hexdigest()
 
 
-@_once_per_version
-def _archive_spaces(path: Path) -> tuple:
-    """The ``data`` record's observation and action spaces of an SB3 archive (plain JSON)."""
-    with zipfile.ZipFile(path) as z:
-        data = json.loads(z.read("data"))
-    return data["observation_space"], data["action_space"]
+def read_archive(blob: bytes, where: Path) -> tuple[dict, dict, dict | None]:
+    """``(data, policy state_dict, optimizer state_dict or None)`` of an SB3 archive's bytes:
+    its JSON ``data`` entry and its weights (``torch.load(weights_only=True)``: tensors and
+    plain containers only); no pickled entry is opened."""
+    import torch
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(blob)) as z:
+            data = parse_json(z.read("data"), f"{where}:data", ModelError)
+            names = set(z.namelist())
+
+            def weights(name):
+                return torch.load(io.BytesIO(z.read(name)), map_location="cpu", weights_only=True)
+
+            policy = weights("policy.pth")
+            optimizer = weights("policy.optimizer.pth") if "policy.optimizer.pth" in names else None
+    except ModelError:
+        raise
+    except Exception as e:  # a damaged archive raises many kinds
+        raise ModelError(f"cannot load {str(where)!r}: {type(e).__name__}: {e}") from None
+    if not isinstance(data, dict) or not isinstance(policy, dict):
+        raise ModelError(f"cannot load {str(where)!r}: not an SB3 archive of a policy")
+    return data, policy, optimizer
+
+
+def _spaces(data: dict) -> tuple:
+    return tuple(
+        tuple(s["_shape"]) if isinstance(s, dict) and isinstance(s.get("_shape"), list) else None
+        for s in (data.get("observation_space"), data.get("action_space"))
+    )
 
 
 def model_shapes(path: str | Path) -> tuple[tuple | None, tuple | None]:
-    """The observation and action spaces' shapes of an SB3 archive, read without unpickling
-    anything (SB3 stores them readable next to the pickled space); ``None`` where absent."""
-    path = _model_path(Path(path))
+    """The observation and action spaces' shapes of an SB3 archive, read from its JSON
+    ``data`` entry (SB3 stores them readable next to the pickled space); ``None`` where
+    absent. A check before loading: the load itself reads the verified bytes again."""
+    path = model_path(path)
     try:
-        spaces = _archive_spaces(path)
+        with zipfile.ZipFile(io.BytesIO(read_file(path))) as z:
+            data = json.loads(z.read("data"))
     except Exception as e:  # a damaged archive raises many kinds
         raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from None
-    shapes = [s.get("_shape") if isinstance(s, dict) else None for s in spaces]
-    return tuple(tuple(s) if s is not None else None for s in shapes)  # type: ignore[return-value]
+    return _spaces(data if isinstance(data, dict) else {})  # type: ignore[return-value]
+
+
+def policy_kwargs(data: dict, where: Path) -> dict:
+    """The archive's ``policy_kwargs`` as plain data; ``ModelError`` for any this loader does
+    not rebuild (an activation function or a feature extractor is only stored pickled)."""
+    raw = data.get("policy_kwargs") or {}
+    if not isinstance(raw, dict):
+        raise ModelError(f"{str(where)!r}: policy_kwargs is not a table")
+    kwargs = {k: v for k, v in raw.items() if not k.startswith(":")}
+    other = sorted(set(kwargs) - set(_POLICY_KWARGS))
+    if other:
+        raise ModelError(
+            f"{str(where)!r}: policy_kwargs {other} cannot be rebuilt without unpickling (the "
+            f"loader rebuilds {', '.join(_POLICY_KWARGS)})"
+        )
+    return kwargs
+
+
+def build_policy(data: dict, state: dict, where: Path, obs_dim: int):
+    """SB3's ``ActorCriticPolicy`` for an archive: built by this code, its weights loaded from
+    ``state`` (every key, no other), in inference mode. The global torch RNG is left as it
+    was (building initialises weights that are then replaced)."""
+    import torch
+    from gymnasium import spaces
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    obs_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
+    act_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    with torch.random.fork_rng(devices=[]):
+        policy = ActorCriticPolicy(obs_space, act_space, lambda _: 0.0,
+                                   **policy_kwargs(data, where))  # fmt: skip
+    try:
+        policy.load_state_dict(state, strict=True)
+    except (RuntimeError, TypeError) as e:
+        raise ModelError(f"cannot load {str(where)!r}: weights do not fit: {e}") from None
+    policy.set_training_mode(False)
+    return policy
+
+
+def read_stats(blob: bytes, where: Path) -> dict:
+    """``vecnormalize.json``: ``{"obs_mean", "obs_var" (float64 arrays), "clip_obs",
+    "epsilon", ...}`` checked finite; ``ModelError`` naming the file otherwise."""
+    try:
+        data = parse_json(blob, where, ModelError)
+    except ModelError as e:
+        raise ModelError(f"cannot read normalisation statistics: {e}") from None
+    try:
+        out = dict(data)
+        out["obs_mean"] = np.asarray(data["obs_rms"]["mean"], dtype=np.float64)
+        out["obs_var"] = np.asarray(data["obs_rms"]["var"], dtype=np.float64)
+        out["clip_obs"] = float(data["clip_obs"])
+        out["epsilon"] = float(data["epsilon"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelError(f"cannot read normalisation statistics {str(where)!r}: {e!r}") from None
+    for k in ("obs_mean", "obs_var", "clip_obs", "epsilon"):
+        if not np.all(np.isfinite(out[k])):
+            raise ModelError(f"{str(where)!r}: {k} is not finite")
+    return out
+
+
+def write_stats(vn, fh) -> None:
+    """A ``VecNormalize``'s statistics as ``vecnormalize.json`` (floats written exactly)."""
+    from visform_env.io import jsonable
+
+    data = {
+        "format": 1,
+        "norm_obs": bool(vn.norm_obs),
+        "norm_reward": bool(vn.norm_reward),
+        "clip_obs": float(vn.clip_obs),
+        "clip_reward": float(vn.clip_reward),
+        "gamma": float(vn.gamma),
+        "epsilon": float(vn.epsilon),
+        "obs_rms": {"mean": vn.obs_rms.mean, "var": vn.obs_rms.var,
+                    "count": float(vn.obs_rms.count)},  # fmt: skip
+        "ret_rms": {"mean": vn.ret_rms.mean, "var": vn.ret_rms.var,
+                    "count": float(vn.ret_rms.count)},  # fmt: skip
+    }
+    fh.write(json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+
+
+# ----------------------------------------------------------------------------- verifying
+
+
+def _shipped_name(files: dict[str, bytes]) -> str | None:
+    """The shipped model whose pinned hashes these files are, if any."""
+    have = {n: hashlib.sha256(b).hexdigest() for n, b in files.items()}
+    for name, pinned in SHIPPED.items():
+        if all(have.get(n) == h for n, h in pinned.items()):
+            return name
+    return None
 
 
 def _inspect(path: Path) -> None:
-    """What can be checked without unpickling anything: the archive's ``data`` record and its
-    spaces' shapes, and that ``vecnormalize.pkl`` is one complete pickle stream (parsed, not
-    run)."""
+    """What can be said of a model's files before their provenance, for a message naming the
+    real problem: the archive's spaces against its run's config, the statistics' form. (A
+    check only: loading uses the verified bytes.)"""
     shape, act_shape = model_shapes(path)
     if shape is not None:
         _check_obs_shape(path, tuple(shape), run_config(path))
-    shape = act_shape
-    if shape is not None and list(shape) != [2]:
-        raise ModelError(f"{str(path)!r}: action space of shape {tuple(shape)}, expected Box (2,)")
-    stats = path.parent / "vecnormalize.pkl"
+    if act_shape is not None and tuple(act_shape) != (2,):
+        raise ModelError(f"{str(path)!r}: action space of shape {act_shape}, expected Box (2,)")
+    stats = path.parent / STATS
     if stats.is_file():
-        try:
-            ops = list(pickletools.genops(stats.read_bytes()))
-            if not ops or ops[-1][0].name != "STOP":
-                raise ValueError("no end of pickle")
-        except Exception as e:
-            raise ModelError(
-                f"cannot read normalisation statistics {str(stats)!r}: not a complete pickle ({e})"
-            ) from None
+        read_stats(read_file(stats), stats)
 
 
-def verify_model(path: str | Path, trust: bool = False) -> Path:
-    """The model file of ``path`` once its folder may be unpickled (see the module notes);
-    ``ModelError`` otherwise. With ``trust`` an unverified model passes, with a warning."""
-    path = _model_path(Path(path))
+def verify_model(path: str | Path, trust: bool = False) -> Verified:
+    """The verified files of the model at ``path`` (``Verified``: the manifest and the bytes
+    read, which the caller uses), once its folder may be loaded (see the module notes);
+    ``ModelError`` otherwise. With ``trust`` an unsigned model passes, with a warning. The
+    folder is resolved (a symbolic link to it is followed, then its files verified); a file
+    that is itself a link is refused."""
+    path = model_path(path)
+    folder = path.resolve().parent
+    if (folder / OLD_STATS).exists() and not (folder / STATS).exists():
+        raise ModelError(
+            f"{str(path)!r} is in the older format with pickled statistics ({OLD_STATS}), "
+            f"which visform no longer loads; convert it once with: visform convert-model "
+            f"{path.parent} NEW_FOLDER"
+        )
     _inspect(path)
-    folder = path.parent
-    required = tuple(n for n in (path.name, "vecnormalize.pkl") if (folder / n).is_file())
-    shipped = folder.resolve().parent == SHIPPED_DIR
+    required = tuple(n for n in (MODEL, STATS, "config.json") if (folder / n).exists())
     try:
-        read_manifest(folder, required, trust=shipped)
+        verified = verify_folder(folder, required, trust=True)
+        if _shipped_name(verified.files) is None:
+            verified.require_signature()
     except ManifestError as e:
         if not trust:
-            hint = "" if isinstance(e, UntrustedError) else "; loading it unpickles code from it"
             raise ModelError(
-                f"refusing to load {str(path)!r}: {e}{hint}. Only if you trust where it came "
-                "from: pass --trust-model (Python: trust=True)"
+                f"refusing to load {str(path)!r}: {e}. Only if you accept a model from "
+                "elsewhere: pass --trust-model (Python: trust=True); nothing in it is run either "
+                "way, the flag accepts its provenance"
             ) from None
         warnings.warn(
-            f"loading the unverified model {str(path)!r} because you trust it ({e}); its "
-            "pickles can run arbitrary code",
+            f"loading the unverified model {str(path)!r} because you accept it ({e})",
             UserWarning,
             stacklevel=3,
         )
-    return path
-
-
-def load_model(path: str | Path, trust: bool = False):
-    """``(model, obs_rms or None, clip_obs, train_config dict or None)`` from a model path,
-    verified first (``verify_model``; ``trust`` loads an unverified model)."""
-    path = verify_model(path, trust)
-    try:
-        from stable_baselines3 import PPO
-    except ImportError as e:  # the [train] extra is not installed
-        raise ModelError(
-            f"loading {str(path)!r} needs stable-baselines3 and torch: pip install 'visform[train]'"
-        ) from e
-    try:
-        model = PPO.load(path, device="cpu")
-    except Exception as e:  # SB3 raises many kinds for a damaged archive
-        raise ModelError(f"cannot load {str(path)!r}: {type(e).__name__}: {e}") from e
-    train_config = run_config(path)
-    dim = _check_obs_shape(path, getattr(model.observation_space, "shape", None), train_config)
-    if getattr(model.action_space, "shape", None) != (2,):
-        raise ModelError(f"{str(path)!r}: action space {model.action_space}, expected Box (2,)")
-    obs_rms, clip_obs = None, 10.0
-    stats = path.parent / "vecnormalize.pkl"
-    if stats.is_file():
         try:
-            with stats.open("rb") as fh:
-                vn = pickle.load(fh)
-            obs_rms = (np.asarray(vn.obs_rms.mean), np.asarray(vn.obs_rms.var))
-            clip_obs = float(vn.clip_obs)
-        except Exception as e:
-            raise ModelError(f"cannot read normalisation statistics {str(stats)!r}: {e}") from e
-        if obs_rms[0].shape != (dim,):
+            verified = verify_folder(folder, required, trust=True)
+        except ManifestError:  # no manifest, or not matching: the files as they are, read once
+            files = {n: read_file(folder / n) for n in required}
+            verified = Verified(folder, {}, files)
+    return verified
+
+
+def load_model(path: str | Path, trust: bool = False, digest: str | None = None):
+    """``(policy, obs_rms or None, clip_obs, train_config dict or None)`` from a model path,
+    verified first (``verify_model``; ``trust`` accepts an unsigned model) and built from the
+    bytes verified. ``digest``: the ``policy_digest`` those bytes must have (the benchmark's
+    plan), else ``ModelError``."""
+    verified = verify_model(path, trust)
+    path = model_path(path)
+    if digest is not None and policy_digest(verified.files) != digest:
+        raise ModelError(f"{str(path)!r} changed since the benchmark was planned")
+    folder = verified.folder
+    cfg_blob = verified.get("config.json")
+    train_config = None
+    if cfg_blob is not None:
+        train_config = parse_json(cfg_blob, folder / "config.json", ModelError)
+    data, state, _ = read_archive(verified[MODEL], path)
+    obs_shape, act_shape = _spaces(data)
+    dim = _check_obs_shape(path, obs_shape, train_config)
+    if act_shape != (2,):
+        raise ModelError(f"{str(path)!r}: action space of shape {act_shape}, expected Box (2,)")
+    policy = build_policy(data, state, path, dim)
+    obs_rms, clip_obs = None, 10.0
+    if verified.get(STATS) is not None:
+        stats = read_stats(verified[STATS], folder / STATS)
+        obs_rms = (stats["obs_mean"], stats["obs_var"])
+        clip_obs = stats["clip_obs"]
+        if stats["obs_mean"].shape != (dim,):
             raise ModelError(
-                f"{str(stats)!r}: statistics of shape {obs_rms[0].shape}, expected ({dim},)"
+                f"{str(folder / STATS)!r}: statistics of shape {stats['obs_mean'].shape}, "
+                f"expected ({dim},)"
             )
     # a visform run (its config.json's train table) trained with normalize_obs needs its
     # statistics; a model that does not say how it was trained is loaded as it is
-    if obs_rms is None and _trained_with(train_config, "normalize_obs", False):
+    if obs_rms is None and trained_with(train_config, "normalize_obs", False):
         warnings.warn(
-            f"{str(path)!r}: no vecnormalize.pkl beside it, so the model runs on unnormalised "
+            f"{str(path)!r}: no {STATS} beside it, so the model runs on unnormalised "
             "observations; it was trained with normalize_obs, so its actions are not the "
             "trained ones",
             MissingStatsWarning,
             stacklevel=2,
         )
-    return model, obs_rms, clip_obs, train_config
-
-
-def run_config(path: str | Path) -> dict | None:
-    """The ``config.json`` beside a model (plain JSON, safe to read before any unpickling);
-    None when there is none. The one reader of a run's config on the model side (registry,
-    checks, loading, ``visform learned``). Read afresh on every call (a few kB): each caller
-    gets its own dict, and a file rewritten within one timestamp tick is never read stale."""
-    cfg = Path(path).parent / "config.json"
-    if not cfg.is_file():
-        return None
-    try:
-        return json.loads(cfg.read_text())
-    except json.JSONDecodeError as e:
-        raise ModelError(f"{str(cfg)!r} is not valid JSON: {e}") from e
+    return policy, obs_rms, clip_obs, train_config
 
 
 def _check_obs_shape(path: Path, shape, train_config: dict | None) -> int:
@@ -252,19 +378,15 @@ def _check_obs_shape(path: Path, shape, train_config: dict | None) -> int:
     return dim
 
 
-def _trained_with(train_config: dict | None, name: str, default):
-    """A ``TrainConfig`` field of a run's ``config.json`` (``default`` when not recorded)."""
-    train = train_config.get("train") if isinstance(train_config, dict) else None
-    return train.get(name, default) if isinstance(train, dict) else default
-
-
-def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
+def load_learned_policy(path: str | Path, trust: bool = False, digest: str | None = None
+                        ) -> Callable:  # fmt: skip
     """A policy factory ``env -> LearnedPolicy`` (the model is verified and loaded once, now;
-    ``trust`` as in ``load_model``); a residual model's (``config.json``: ``train.policy =
-    "residual"``) adds the nominal controller's action (``train.residual.ResidualPolicy``), a
-    velocity-observing one's (``train.observe = "velocity"``) appends the follower's leader
-    velocity estimates to what it sees (``train.observe.VelocityObsPolicy``)."""
-    model, obs_rms, clip_obs, train_config = load_model(path, trust)
+    ``trust`` and ``digest`` as in ``load_model``); a residual model's (``config.json``:
+    ``train.policy = "residual"``) adds the nominal controller's action
+    (``train.residual.ResidualPolicy``), a velocity-observing one's (``train.observe =
+    "velocity"``) appends the follower's leader velocity estimates to what it sees
+    (``train.observe.VelocityObsPolicy``)."""
+    model, obs_rms, clip_obs, train_config = load_model(path, trust, digest)
     label = Path(path).parent.name if Path(path).suffix == ".zip" else Path(path).name
 
     def factory(env) -> LearnedPolicy:
@@ -275,8 +397,13 @@ def load_learned_policy(path: str | Path, trust: bool = False) -> Callable:
     from train.observe import observe_factory, observe_of
 
     factory = observe_factory(factory, observe_of(train_config))  # train.observe
-    if _trained_with(train_config, "policy", "mlp") == "residual":  # train.residual
+    if trained_with(train_config, "policy", "mlp") == "residual":  # train.residual
         from train.residual import residual_factory
 
         return residual_factory(factory)
     return factory
+
+
+# kept importable under their old names for callers outside this module's owner's files
+_model_path = model_path
+_trained_with = trained_with

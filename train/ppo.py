@@ -22,8 +22,10 @@ exactly where it left off, behind a signed manifest written last.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
+import uuid
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,10 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from train.checkpoints import (
-    _WALL,
     CHECKPOINT,
-    POLICY_FILES,
     PREVIOUS,
+    WALL,
     CheckpointWarning,
     latest_checkpoint,
     load_checkpoint,
@@ -42,6 +43,7 @@ from train.checkpoints import (
     save_policy,
 )
 from train.hparams import TrainConfig, read_run_config, train_config_from
+from train.runfolder import POLICY_FILES
 from visform_env.config import ScenarioConfig
 from visform_env.io import (
     as_stored,
@@ -89,7 +91,7 @@ def _first_due(start: int, every: int, rollout: int, minimum: int) -> int:
 
 def _callbacks(
     cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step: int, clock=None,
-    resumed: bool = False,
+    resumed: bool = False, identity: dict | None = None,
 ):  # fmt: skip
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -134,8 +136,8 @@ def _callbacks(
             n = self.model.num_timesteps
             if cfg.checkpoint_every and n >= self.next_ckpt:
                 if clock is not None:
-                    setattr(self.model, _WALL, clock())
-                save_checkpoint(self.model, out / CHECKPOINT)
+                    setattr(self.model, WALL, clock())
+                save_checkpoint(self.model, out / CHECKPOINT, identity)
                 while self.next_ckpt <= n:
                     self.next_ckpt += cfg.checkpoint_every
             if self.next_eval is not None and n >= self.next_eval:
@@ -208,6 +210,46 @@ def evaluate_during_training(
 # ----------------------------------------------------------------------------- the loop
 
 
+def new_model(cfg: TrainConfig, env, out: Path):
+    """The PPO learner of ``cfg`` on ``env``: a fresh run's, and the one a checkpoint's state
+    is copied into (``train.checkpoints.load_checkpoint``), so both are built alike."""
+    from stable_baselines3 import PPO
+
+    return PPO(
+        "MlpPolicy",
+        env,
+        n_steps=cfg.n_steps,
+        batch_size=cfg.batch_size,
+        n_epochs=cfg.n_epochs,
+        learning_rate=_schedule(cfg),
+        gamma=cfg.gamma,
+        gae_lambda=cfg.gae_lambda,
+        clip_range=cfg.clip_range,
+        ent_coef=cfg.ent_coef,
+        vf_coef=cfg.vf_coef,
+        max_grad_norm=cfg.max_grad_norm,
+        seed=cfg.seed,
+        policy_kwargs={"net_arch": list(cfg.net_arch), "log_std_init": cfg.log_std_init},
+        tensorboard_log=str(out / "tb"),
+        device="cpu",
+        verbose=0,
+    )
+
+
+#: ``config.json``'s key naming the run (kept across resumes, signed into every checkpoint).
+RUN_ID = "run_id"
+
+
+def config_digest(resolved: dict) -> str:
+    """SHA-256 of a run's resolved configuration as stored, without what a resume may change
+    (``train.timesteps``) and without the run's id: signed into its checkpoints."""
+    data = as_stored(resolved)
+    data.pop(RUN_ID, None)
+    data.get("train", {}).pop("timesteps", None)
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def _holds_a_run(out: Path) -> bool:
     """More than a ``config.json`` (a run killed before its first checkpoint holds nothing
     else worth keeping, and may be started again)."""
@@ -222,7 +264,6 @@ def train(
     checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
     resumes a run whose checkpoint was signed elsewhere (a copied folder)."""
     import torch
-    from stable_baselines3 import PPO
 
     out = Path(out)
     scenario = cfg.scenario_config()
@@ -235,14 +276,16 @@ def train(
             raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
         old = read_run_config(saved)
         mine = as_stored(resolved)  # as config.json holds it
-        diff = _config_diff(old, mine, ignore={"train.timesteps"})
+        diff = _config_diff(old, mine, ignore={"train.timesteps", RUN_ID})
         if diff:
             raise ValueError(
                 f"--resume {str(out)!r}: that run used a different configuration: "
                 + "; ".join(diff)
             )
-        folder, manifest = latest_checkpoint(out, trust)
-        model = load_checkpoint(folder) if not trust else load_checkpoint(folder, trust=True)
+        resolved[RUN_ID] = old.get(RUN_ID)
+        identity = {RUN_ID: resolved[RUN_ID], "config_digest": config_digest(resolved)}
+        folder, manifest = latest_checkpoint(out, trust, identity)
+        model = load_checkpoint(folder, cfg, trust, identity)
         resumed_at = int(model.num_timesteps)
         done = _finished_summary(out, resumed_at, cfg.timesteps)
         if done is not None:  # a finished run: nothing to add, nothing to rewrite
@@ -260,37 +303,20 @@ def train(
             )
         out.mkdir(parents=True, exist_ok=True)
         (out / "eval.csv").unlink(missing_ok=True)  # a run killed before its first checkpoint
-        env = make_vec_env(cfg, scenario)
-        model = PPO(
-            "MlpPolicy",
-            env,
-            n_steps=cfg.n_steps,
-            batch_size=cfg.batch_size,
-            n_epochs=cfg.n_epochs,
-            learning_rate=_schedule(cfg),
-            gamma=cfg.gamma,
-            gae_lambda=cfg.gae_lambda,
-            clip_range=cfg.clip_range,
-            ent_coef=cfg.ent_coef,
-            vf_coef=cfg.vf_coef,
-            max_grad_norm=cfg.max_grad_norm,
-            seed=cfg.seed,
-            policy_kwargs={"net_arch": list(cfg.net_arch), "log_std_init": cfg.log_std_init},
-            tensorboard_log=str(out / "tb"),
-            device="cpu",
-            verbose=0,
-        )
+        resolved[RUN_ID] = uuid.uuid4().hex
+        identity = {RUN_ID: resolved[RUN_ID], "config_digest": config_digest(resolved)}
+        model = new_model(cfg, make_vec_env(cfg, scenario), out)
     write_json(out / "config.json", resolved)
     start = int(model.num_timesteps)
     remaining = cfg.timesteps - start
     # training wall time across sessions: what the checkpoint had, plus this session's
-    before = float(getattr(model, _WALL, 0.0))
+    before = float(getattr(model, WALL, 0.0))
     t0 = time.perf_counter()
 
     def clock() -> float:
         return before + time.perf_counter() - t0
 
-    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume)
+    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume, identity=identity)
     if progress_bar:
         from train.progress import TqdmCallback
 
@@ -322,11 +348,12 @@ def train(
             f"{manifest['num_timesteps']}) is in {out / CHECKPOINT}; continue with: visform "
             f"train --resume {out}"
         )
-    setattr(model, _WALL, wall)
+    setattr(model, WALL, wall)
     if int(model.num_timesteps) != resumed_at:  # else it is the checkpoint just loaded
-        save_checkpoint(model, out / CHECKPOINT)
+        save_checkpoint(model, out / CHECKPOINT, identity)
     vn = save_policy(model, out)
-    write_manifest(out, [*POLICY_FILES, "config.json"], num_timesteps=int(model.num_timesteps))
+    write_manifest(out, [*POLICY_FILES, "config.json"], **identity,
+                   num_timesteps=int(model.num_timesteps))  # fmt: skip
     final = evaluate_during_training(model, cfg, scenario, out)
     venv = vn.venv
     summary = {

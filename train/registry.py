@@ -76,13 +76,18 @@ def policy_help() -> str:
     return f"{', '.join(policy_names())} (each but cbf optionally {SHIELD_SUFFIX})"
 
 
-def _digest(path: Path) -> str:
-    h = hashlib.sha256()
-    for p in (path, path.parent / "vecnormalize.pkl"):
-        if p.is_file():
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
+def model_digest(path: Path) -> str:
+    """``train.policy.policy_digest`` of the model files beside ``path`` as they are now: what
+    the benchmark plans with (its workers compare it with the bytes they verify)."""
+    from train.policy import policy_digest
+    from train.runfolder import POLICY_FILES
+    from visform_env.io import read_file
+
+    folder = path.resolve().parent
+    return policy_digest({n: read_file(folder / n) for n in POLICY_FILES if (folder / n).is_file()})
+
+
+_digest = model_digest
 
 
 def _scenario_label(s: str) -> str:
@@ -105,7 +110,7 @@ def parse_policy(name: str) -> PolicyChoice:
     """A policy name as the table shows it -> ``PolicyChoice`` (models are located, not yet
     loaded). Raises ``PolicyNameError`` for unknown names, ``ModelUnavailable`` for a shipped
     model that does not exist, ``train.policy.ModelError`` for a bad model path."""
-    from train.policy import _model_path
+    from train.runfolder import model_path
 
     if not isinstance(name, str) or not name.strip():
         raise PolicyNameError(f"policy: expected a name, got {name!r}; valid: {policy_help()}")
@@ -128,22 +133,22 @@ def parse_policy(name: str) -> PolicyChoice:
         path = Path(base)
     else:
         raise PolicyNameError(f"unknown policy {name!r}; valid: {policy_help()}")
-    path = _model_path(path)  # ModelError: missing or not a zip archive
+    path = model_path(path)  # ModelError: missing or not a zip archive
     trained_on = _run_config(path).get("scenario", SHIPPED_MODELS.get(base, ""))
-    return PolicyChoice(name, "model", str(path), shield, _digest(path), trained_on)
+    return PolicyChoice(name, "model", str(path), shield, model_digest(path), trained_on)
 
 
 def _run_config(path: Path) -> dict:
     """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
     model (``{}`` without one; read by ``train.policy.run_config``); ``ModelError`` for an
     unreadable one."""
-    from train.policy import ModelError, _trained_with, run_config
+    from train.runfolder import ModelError, run_config, trained_with
 
     try:
         data = run_config(path)
         if data is None:
             return {}
-        return {"scenario": _trained_on(data), "seed": _trained_with(data, "seed", None)}
+        return {"scenario": _trained_on(data), "seed": trained_with(data, "seed", None)}
     except (ModelError, AttributeError) as e:  # not JSON (ModelError from it), or not a dict
         cause = e.__cause__ if isinstance(e, ModelError) else e
         cfg = path.parent / "config.json"
@@ -154,7 +159,7 @@ def seed_group_runs(name: str, folder: Path) -> list[tuple[Path, dict]]:
     """A seed group's model files (``DIR/*/model.zip``, or a sweep's ``DIR/trials/*/``), each
     with its ``_run_config``, in training-seed order; ``ModelError`` naming policy ``name``
     when there is none. Nothing is hashed (``visform learned`` lists the runs with it)."""
-    from train.policy import ModelError, _model_path
+    from train.runfolder import ModelError, model_path
 
     paths = sorted(folder.glob("*/model.zip")) or sorted(folder.glob("trials/*/model.zip"))
     if not paths:
@@ -162,7 +167,7 @@ def seed_group_runs(name: str, folder: Path) -> list[tuple[Path, dict]]:
             f"policy {name!r}: {str(folder)!r} holds no model.zip, neither itself nor in run "
             "subfolders (DIR/*/model.zip or DIR/trials/*/model.zip)"
         )
-    runs = [(_model_path(p), _run_config(p)) for p in paths]
+    runs = [(model_path(p), _run_config(p)) for p in paths]
     runs.sort(key=lambda r: (r[1].get("seed") is None, r[1].get("seed") or 0, str(r[0])))
     return runs
 
@@ -171,7 +176,7 @@ def _seed_group(name: str, folder: Path, shield: bool) -> PolicyChoice:
     """A folder of run folders (``seed_group_runs``) as one policy, its models in
     training-seed order."""
     runs = seed_group_runs(name, folder)
-    members = tuple((str(p), _digest(p)) for p, _ in runs)
+    members = tuple((str(p), model_digest(p)) for p, _ in runs)
     digest = hashlib.sha256("".join(d for _, d in members).encode()).hexdigest()
     trained = sorted({c.get("scenario", "") for _, c in runs})
     return PolicyChoice(name, "group", str(folder), shield, digest, ",".join(trained), members)

@@ -226,3 +226,16 @@ def heldout(
     _check_out(out)
     for path in write_heldout(dist, counts, seed, out):
         typer.echo(f"wrote {path}")
+
+
+@_command(name="convert-model")
+def convert_model(
+    old: Annotated[Path, typer.Argument(help="an older visform's model folder (with .pkl)")],
+    new: Annotated[Path, typer.Argument(help="the folder to write (must not exist)")],
+) -> None:
+    """Convert an older model folder (pickled statistics) into the current, pickle-free one.
+    Nothing in OLD is run (its pickle is read as data); NEW is signed on this account, so only
+    convert a model you accept (the same decision as --trust-model)."""
+    from train.convert import convert_model as convert
+
+    typer.echo(f"wrote {convert(old, new)}")

@@ -8,8 +8,11 @@ import json
 import math
 import os
 import secrets
+import stat
 import tempfile
+import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +36,11 @@ def atomic_write(path: str | Path, write: Callable[[Any], None], mode: str = "w"
         with os.fdopen(fd, mode, **kwargs) as fh:
             write(fh)
         os.replace(tmp, path)
+    except OSError as e:  # a full disk, a read-only folder: the message names the file
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename is None:
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -117,11 +125,21 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
 # folder complete and consistent: a file written after the manifest (a kill between two files),
 # truncated, missing or from another folder no longer matches it. The manifest is also signed
 # (HMAC-SHA256) with a key private to this user, so a folder from elsewhere, whose manifest
-# anyone could have written, is recognisable as not made here: its pickles are not opened
-# unless the caller says it trusts them.
+# anyone could have written, is recognisable as not made here. The signature covers every
+# field of the manifest, so the identity a caller records in it (a run's id, its config's
+# hash, the step) is signed too and a folder of another run is refused by name.
+#
+# Read once, verify those bytes, use those bytes: ``verify_folder`` reads each file once (never
+# through a symbolic link), hashes the bytes it read and returns them; the caller parses those
+# very bytes, so a file swapped on disk after the check is never the one used. Nothing in a
+# verified folder is ever unpickled (docs/security.md): the signature decides provenance only.
 
 MANIFEST = "manifest.json"
-MANIFEST_FORMAT = 1
+#: 2: the pickle-free layout (``vecnormalize.json``, ``env_state.*``, ``rng.json``); a format-1
+#: folder holds pickles and is converted by ``visform convert-model``, never loaded.
+MANIFEST_FORMAT = 2
+#: Environment variable naming the signing key file.
+KEY_ENV = "VISFORM_KEY_FILE"
 
 
 class ManifestError(ValueError):
@@ -132,104 +150,229 @@ class UntrustedError(ManifestError):
     """A folder whose manifest matches its files but was not signed on this account."""
 
 
+class SigningKeyError(ValueError):
+    """The signing key cannot be used (a folder, unreadable, damaged)."""
+
+
+class KeyPermissionWarning(UserWarning):
+    """The signing key is readable by other users, who could then sign folders as this one."""
+
+
 def sha256_file(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return hashlib.sha256(read_file(path)).hexdigest()
+
+
+def read_file(path: str | Path) -> bytes:
+    """The bytes of the regular file ``path``, read once; a symbolic link is refused
+    (``ManifestError``), so what is verified is the file in the folder, not what a link points
+    to at some later moment."""
+    path = Path(path)
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError:
+        if path.is_symlink():
+            msg = f"{str(path)!r} is a symbolic link; refused (copy the file)"
+            raise ManifestError(msg) from None
+        raise
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            raise ManifestError(f"{str(path)!r} is not a regular file")
+        return fh.read()
+
+
+def parse_json(data: bytes, where: str | Path, error: type[Exception] = ManifestError) -> Any:
+    """``data`` (UTF-8 JSON) parsed; ``error`` naming ``where`` for anything else, a document
+    nested too deeply for the parser included (a ``RecursionError`` otherwise)."""
+    try:
+        return json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise error(f"{str(where)!r} is damaged (not valid JSON: {e})") from None
+    except RecursionError:
+        raise error(f"{str(where)!r} is damaged (JSON nested too deeply to read)") from None
 
 
 def key_path() -> Path:
     """The signing key: ``$VISFORM_KEY_FILE``, else ``$XDG_DATA_HOME/visform/manifest.key``."""
-    if os.environ.get("VISFORM_KEY_FILE"):
-        return Path(os.environ["VISFORM_KEY_FILE"])
+    if os.environ.get(KEY_ENV):
+        return Path(os.environ[KEY_ENV])
     base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
     return base / "visform" / "manifest.key"
 
 
-def _signing_key() -> bytes:
-    """This account's key, made on first use (private file; a second process racing to make
-    it gets the first one's: the key is linked into place only when completely written)."""
-    path = key_path()
-    if not path.is_file():
+def _key_where(path: Path) -> str:
+    return f"{KEY_ENV}={str(path)!r}" if os.environ.get(KEY_ENV) else f"signing key {str(path)!r}"
+
+
+def _make_key(path: Path) -> None:
+    """A new private key at ``path`` (a second process racing to make it gets the first
+    one's: the key is linked into place only when completely written)."""
+    try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".manifest.key.", dir=path.parent)  # mode 0600
+    except OSError as e:
+        raise OSError(e.errno, f"cannot make the signing key: {e.strerror}", str(path)) from e
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(secrets.token_hex(32).encode())
         try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(secrets.token_hex(32).encode())
-            try:
-                os.link(tmp, path)
-            except FileExistsError:
-                pass
-        finally:
-            Path(tmp).unlink(missing_ok=True)
-    key = path.read_bytes().strip()
+            os.link(tmp, path)
+        except FileExistsError:
+            pass
+    except OSError as e:
+        raise OSError(e.errno, f"cannot make the signing key: {e.strerror}", str(path)) from e
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def signing_key(create: bool = True) -> bytes | None:
+    """This account's key; made on first use only when ``create`` (signing). A verification
+    passes ``create=False``: with no key nothing was signed here, and None is returned. A key
+    other users can read is used with a ``KeyPermissionWarning`` (they could sign as you)."""
+    path = key_path()
+    if path.is_dir():
+        raise SigningKeyError(
+            f"{_key_where(path)} is a folder; it must name the key file itself (e.g. "
+            f"{str(path / 'manifest.key')!r})"
+        )
+    if not path.exists():
+        if not create:
+            return None
+        _make_key(path)
+    mode = path.stat().st_mode
+    if mode & 0o077:
+        warnings.warn(
+            f"{_key_where(path)} is readable or writable by other users (mode "
+            f"{stat.S_IMODE(mode):04o}): they can sign folders as you; chmod 600 {path}",
+            KeyPermissionWarning,
+            stacklevel=3,
+        )
+    key = read_file(path).strip()
     if len(key) < 32:
-        raise ManifestError(f"signing key {str(path)!r} is damaged (remove it to make a new one)")
+        raise SigningKeyError(f"{_key_where(path)} is damaged (remove it to make a new one)")
     return key
 
 
-def _signature(data: dict) -> str:
+def record_signature(data: dict, create: bool = True) -> str | None:
+    """HMAC-SHA256 of ``data`` without its ``signature`` field (canonical JSON) under this
+    account's key; None when there is no key and ``create`` is False."""
+    key = signing_key(create)
+    if key is None:
+        return None
     body = {k: v for k, v in data.items() if k != "signature"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
-    return hmac.new(_signing_key(), text, hashlib.sha256).hexdigest()
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    return hmac.new(key, text, hashlib.sha256).hexdigest()
+
+
+def signed_here(data: dict) -> bool:
+    """Whether ``data`` carries this account's signature (never makes a key)."""
+    signature = data.get("signature") if isinstance(data, dict) else None
+    if not isinstance(signature, str):
+        return False
+    want = record_signature(data, create=False)
+    return want is not None and hmac.compare_digest(signature.encode(), want.encode())
 
 
 def write_manifest(
     folder: str | Path, names: list[str] | tuple[str, ...], sign: bool = True, **extra: Any
 ) -> Path:
     """Hash ``names`` (files in ``folder``) into a ``manifest.json``, signed unless ``sign`` is
-    False (the shipped models: trusted by where they are), written atomically and after every
-    file it lists; ``extra`` (JSON data) is recorded with them."""
+    False (the shipped models: pinned by their hashes in the source), written atomically and
+    after every file it lists; ``extra`` (JSON data: the run's identity, the step) is recorded
+    with them and covered by the signature."""
     folder = Path(folder)
-    files = {n: {"sha256": sha256_file(folder / n), "bytes": (folder / n).stat().st_size}
-             for n in names}  # fmt: skip
+    files = {}
+    for n in names:
+        blob = read_file(folder / n)
+        files[n] = {"sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob)}
     data = as_stored({"format": MANIFEST_FORMAT, **extra, "files": files})
     if sign:
-        data["signature"] = _signature(data)
+        data["signature"] = record_signature(data)
     return write_json(folder / MANIFEST, data)
 
 
-def read_manifest(folder: str | Path, required: tuple[str, ...] = (), trust: bool = False) -> dict:
-    """The manifest of ``folder`` once every file it lists (and every name in ``required``)
-    matches it; raises ``ManifestError`` naming the first file that does not. Unless ``trust``,
-    the manifest must also carry this account's signature (``UntrustedError`` otherwise).
-    Reads no file but the manifest and the hashed bytes: nothing is unpickled."""
+@dataclass(frozen=True)
+class Verified:
+    """A folder's manifest and the bytes of every file it lists, as they were verified."""
+
+    folder: Path
+    manifest: dict
+    files: dict[str, bytes]
+
+    def __getitem__(self, name: str) -> bytes:
+        return self.files[name]
+
+    def get(self, name: str) -> bytes | None:
+        return self.files.get(name)
+
+    @property
+    def signed(self) -> bool:
+        return signed_here(self.manifest)
+
+    def require_signature(self) -> None:
+        """``UntrustedError`` unless the manifest carries this account's signature."""
+        if not self.signed:
+            raise UntrustedError(
+                f"{str(self.folder)!r} was not written by visform on this account (its "
+                "manifest is not signed here)"
+            )
+
+
+def verify_folder(
+    folder: str | Path,
+    required: tuple[str, ...] = (),
+    trust: bool = False,
+    expect: dict[str, Any] | None = None,
+) -> Verified:
+    """Read the manifest of ``folder`` and every file it lists (each once, never through a
+    symbolic link), check the bytes read against it and return them (``Verified``); raises
+    ``ManifestError`` naming the first file that does not match, or a name of ``required`` the
+    manifest does not list. Unless ``trust``, the manifest must carry this account's signature
+    (``UntrustedError``). ``expect``: manifest fields that must have these values (a run's
+    identity), a mismatch named with both values."""
     folder = Path(folder)
     path = folder / MANIFEST
     if not path.is_file():
         raise ManifestError(f"{str(path)!r}: missing (the folder is incomplete or not verified)")
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ManifestError(f"{str(path)!r} is damaged (not valid JSON: {e})") from None
+    data = parse_json(read_file(path), path)
     files = data.get("files") if isinstance(data, dict) else None
-    if not isinstance(files, dict) or data.get("format") != MANIFEST_FORMAT:
-        raise ManifestError(f"{str(path)!r} lists no file hashes (an older or foreign manifest)")
+    if not isinstance(files, dict) or not isinstance(data.get("format"), int):
+        raise ManifestError(f"{str(path)!r} lists no file hashes (a foreign manifest)")
+    if data["format"] != MANIFEST_FORMAT:
+        raise ManifestError(
+            f"{str(path)!r} is of format {data['format']} (a folder holding pickles, from an "
+            f"older visform); convert it with: visform convert-model {folder} NEW_FOLDER"
+        )
     for name in required:
         if name not in files:
             raise ManifestError(f"{str(path)!r} does not list {name!r}")
+    blobs = {}
     for name, rec in files.items():
         f = folder / name
-        if Path(name).name != name or not isinstance(rec, dict):
+        if not isinstance(name, str) or Path(name).name != name or not isinstance(rec, dict):
             raise ManifestError(f"{str(path)!r}: bad entry {name!r}")
-        if not f.is_file():
+        if not f.is_file() and not f.is_symlink():
             raise ManifestError(f"{str(f)!r}: missing (listed in {str(path)!r})")
-        if f.stat().st_size != rec.get("bytes") or sha256_file(f) != rec.get("sha256"):
+        blob = read_file(f)
+        if len(blob) != rec.get("bytes") or hashlib.sha256(blob).hexdigest() != rec.get("sha256"):
             raise ManifestError(
                 f"{str(f)!r} does not match {str(path)!r} (truncated, changed, or written "
                 "after the manifest)"
             )
-    signature = data.get("signature")
-    if trust:  # the caller vouches for the source: the key is not needed (nor made)
-        return data
-    if not (
-        isinstance(signature, str)
-        and hmac.compare_digest(signature.encode(), _signature(data).encode())
-    ):
-        raise UntrustedError(
-            f"{str(folder)!r} was not written by visform on this account (its manifest is not "
-            "signed here); its pickle files can run arbitrary code when loaded"
-        )
-    return data
+        blobs[name] = blob
+    verified = Verified(folder, data, blobs)
+    if not trust:  # the caller vouches for the source otherwise: no key needed (nor made)
+        verified.require_signature()
+    for key, want in (expect or {}).items():
+        if data.get(key) != want:
+            raise ManifestError(
+                f"{str(folder)!r} belongs to {key} {data.get(key)!r}, not to {want!r} (a folder "
+                "of another run); refused"
+            )
+    return verified
+
+
+def read_manifest(folder: str | Path, required: tuple[str, ...] = (), trust: bool = False) -> dict:
+    """``verify_folder(...).manifest``: for callers that need to know a folder is complete
+    and use none of its files."""
+    return verify_folder(folder, required, trust).manifest

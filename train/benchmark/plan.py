@@ -121,7 +121,8 @@ class BenchmarkSpec:
     sweep_scenario: str = "paper_triangle"
     sweep_policies: tuple[str, ...] | None = None
     sets: tuple[str, ...] = ()
-    #: load models that are not verified (``train.policy.load_model``: their pickles run code)
+    #: accept models that are not signed here (``train.policy.load_model``; nothing in a model
+    #: is run either way)
     trust_models: bool = False
 
     def __post_init__(self) -> None:
@@ -187,7 +188,8 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
     from train.policy import ModelError, load_model, model_shapes
     from visform_env.core import observation_bounds
 
-    paths = [m for m, _ in choice.members] or [choice.base]
+    members = choice.members or ((choice.base, choice.digest),)
+    paths = [m for m, _ in members]
     # read, not unpickled: compared first (load_model's own check reuses this read)
     shapes = [model_shapes(p) for p in paths]
     for path, shape in zip(paths[1:], shapes[1:], strict=True):
@@ -197,8 +199,8 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
                 f"/ action space {shapes[0][1]} but {path!r} has observation space {shape[0]} / "
                 f"action space {shape[1]}; a group's models must share their spaces"
             )
-    for path in paths:  # each verified and loaded once
-        model, _, _, run = load_model(path, trust)
+    for path, digest in members:  # each verified and loaded once, from the bytes planned
+        model, _, _, run = load_model(path, trust, digest)
     obs_shape = getattr(model.observation_space, "shape", None)
     act_shape = getattr(model.action_space, "shape", None)
     observe = observe_of(run)  # what the policy adds to the env's observation
@@ -246,6 +248,8 @@ class Job:
     cost: float
     #: a seed group's models ``(path, sha256)``: each runs an equal consecutive share of seeds
     members: tuple[tuple[str, str], ...] = ()
+    #: accept unsigned models (the spec's ``trust_models``): the worker verifies again
+    trust: bool = False
 
 
 @dataclass
@@ -455,6 +459,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
                 tuple(seeds),
                 cost,
                 p.members,
+                spec.trust_models,
             )
 
     for s in scenarios:

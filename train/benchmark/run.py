@@ -104,21 +104,19 @@ def _init_worker(parent: int | None = None) -> None:
 # every model of `visform learned`'s table (7 seed groups of 5 and the generalist, 36) stays
 # loaded in a worker: its jobs run sorted by cost, so a smaller cache reloaded groups in turn
 @lru_cache(maxsize=64)
-def _learned_factory(path: str, digest: str) -> Callable:
+def _learned_factory(path: str, digest: str, trust: bool = False) -> Callable:
     if _IN_WORKER:
         import torch
 
         torch.set_num_threads(1)
-    from train.policy import ModelError, load_learned_policy
-    from train.registry import _digest
+    from train.policy import load_learned_policy
 
-    # the planning process verified these very bytes (``plan._check_model``), or was told to
-    # trust them; a file changed since is refused
-    if _digest(Path(path)) != digest:
-        raise ModelError(f"{path!r} changed since the benchmark was planned")
-    with warnings.catch_warnings():  # the planning process said so once already
+    # verified again here, with this account's key, from the bytes this process reads once:
+    # a file swapped since the plan is refused (its signature, or the planned digest of the
+    # bytes, no longer fits), never loaded
+    with warnings.catch_warnings():  # the planning process warned once already
         warnings.simplefilter("ignore", UserWarning)
-        return load_learned_policy(path, trust=True)
+        return load_learned_policy(path, trust=trust, digest=digest)
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -136,7 +134,8 @@ def run_job(job: Job) -> dict[str, Any]:
         models = job.members or ((job.base, job.digest),)
         share = len(job.seeds) // len(models)
         parts = [
-            ((_learned_factory(path, digest), job.shield), job.seeds[i * share : (i + 1) * share])
+            ((_learned_factory(path, digest, job.trust), job.shield),
+             job.seeds[i * share : (i + 1) * share])
             for i, (path, digest) in enumerate(models)
         ]
     episodes, wall = [], 0.0
