@@ -317,7 +317,7 @@ def test_a_kill_at_every_file_boundary_of_the_run_end_is_finished_by_resume(refe
         assert png == (ref / "training_curve.png").read_bytes(), label
         loaded = load_model(folder)[0]  # the policy files match their (signed) manifest
         for k, v in reference["model"].policy.state_dict().items():
-            assert torch.equal(v, loaded.policy.state_dict()[k]), (label, k)
+            assert torch.equal(v, loaded.state_dict()[k]), (label, k)
 
 
 def test_resuming_a_finished_run_changes_nothing(reference, tmp_path):
@@ -341,7 +341,7 @@ def test_a_run_killed_before_its_first_checkpoint_is_restartable(reference, tmp_
     assert summary["final_eval"] == reference["summary"]["final_eval"]
 
 
-@pytest.mark.parametrize("name", ["model.zip", "vecnormalize.pkl", "config.json"])
+@pytest.mark.parametrize("name", ["model.zip", "vecnormalize.json", "config.json"])
 def test_truncated_run_files_give_one_error_naming_the_file(reference, tmp_path, name):
     folder = tmp_path / "run"
     shutil.copytree(reference["folder"], folder)
@@ -360,6 +360,8 @@ def test_truncated_run_files_give_one_error_naming_the_file(reference, tmp_path,
 
 
 # ============================================================================ trust
+# An attacker who can write into a model or run folder but does not hold the signing key:
+# nothing they write is ever executed (nothing is unpickled), and what they swap in is refused.
 
 
 class _Payload:
@@ -372,75 +374,109 @@ class _Payload:
         return (exec, (f"with open({self.marker!r}, 'w') as fh: fh.write('ran')",))
 
 
+POLICY = ("model.zip", "vecnormalize.json", "config.json")
+
+
+def _zip_with(src: Path, dest: Path, **entries: bytes) -> None:
+    """``src``'s archive with ``entries`` replaced (a JSON ``data`` or a weights file)."""
+    with zipfile.ZipFile(src) as z:
+        items = {n: z.read(n) for n in z.namelist()}
+    items.update(entries)
+    with zipfile.ZipFile(dest, "w") as z:
+        for n, b in items.items():
+            z.writestr(n, b)
+
+
 def _hostile_folder(reference, tmp_path: Path, where: str) -> tuple[Path, Path]:
-    """A copy of a trained model's folder with a payload in ``vecnormalize.pkl`` or in the
-    cloudpickled learning-rate schedule inside ``model.zip``, and a manifest that matches
-    the files (anyone can write one) but was not signed on this account."""
+    """A copy of a trained model's folder with a pickle payload in the cloudpickled
+    learning-rate schedule of ``model.zip``'s data, as its weights file ``policy.pth``, or as
+    an older layout's ``vecnormalize.pkl``; with a manifest that matches the files (anyone can
+    write one) but is not signed on this account."""
     folder, marker = tmp_path / "elsewhere", tmp_path / "marker"
     folder.mkdir()
-    for n in ("model.zip", "vecnormalize.pkl", "config.json"):
+    for n in POLICY:
         shutil.copy(reference["folder"] / n, folder / n)
     blob = pickle.dumps(_Payload(marker))
-    if where == "vecnormalize.pkl":
-        (folder / where).write_bytes(blob)
-    else:
+    names = list(POLICY)
+    if where == "lr_schedule":
         with zipfile.ZipFile(reference["folder"] / "model.zip") as z:
-            items = {n: z.read(n) for n in z.namelist()}
-        data = json.loads(items["data"])
+            data = json.loads(z.read("data"))
         data["lr_schedule"][":serialized:"] = base64.b64encode(blob).decode()
-        items["data"] = json.dumps(data).encode()
-        with zipfile.ZipFile(folder / "model.zip", "w") as z:
-            for n, b in items.items():
-                z.writestr(n, b)
-    write_manifest(folder, ["model.zip", "vecnormalize.pkl", "config.json"], sign=False)
+        _zip_with(reference["folder"] / "model.zip", folder / "model.zip",
+                  data=json.dumps(data).encode())  # fmt: skip
+    elif where == "policy.pth":
+        _zip_with(reference["folder"] / "model.zip", folder / "model.zip",
+                  **{"policy.pth": blob})  # fmt: skip
+    else:  # an older folder: pickled statistics
+        (folder / "vecnormalize.json").unlink()
+        (folder / "vecnormalize.pkl").write_bytes(blob)
+        names = ["model.zip", "vecnormalize.pkl", "config.json"]
+    write_manifest(folder, names, sign=False)
     return folder, marker
 
 
-@pytest.mark.parametrize("where", ["vecnormalize.pkl", "model.zip"])
-def test_a_pickle_payload_in_an_untrusted_model_is_not_run(reference, tmp_path, where):
+@pytest.mark.parametrize("where", ["lr_schedule", "policy.pth", "vecnormalize.pkl"])
+def test_a_pickle_payload_in_a_model_is_never_run_even_with_the_flag(reference, tmp_path, where):
     from typer.testing import CliRunner
 
     from visform.cli import app
 
     folder, marker = _hostile_folder(reference, tmp_path, where)
-    with pytest.raises(ModelError, match="--trust-model"):
+    refusal = "convert-model" if where == "vecnormalize.pkl" else "--trust-model"
+    with pytest.raises(ModelError, match=refusal):
         load_model(folder / "model.zip")
-    (folder / MANIFEST).unlink()  # no manifest at all: the same
-    with pytest.raises(ModelError, match="--trust-model"):
-        load_model(folder)
     runner = CliRunner()
     model = str(folder / "model.zip")
     for args in (["run", "--policy", model, "--set", "episode.duration=1"],
                  ["evaluate", "--policy", model, "--episodes", "1"],
                  ["benchmark", "--policies", model, "--scenarios", "paper_single",
                   "--episodes", "1", "--sweeps", "none", "--jobs", "1"]):  # fmt: skip
-        res = runner.invoke(app, [*args, "--out", str(tmp_path / args[0])])
-        assert res.exit_code == 2, res.output
-        assert "--trust-model" in res.stderr and "Traceback" not in res.output
-    assert not marker.exists(), "the payload ran"
-    # the flag is what opens it (and the payload is live): a warning, then the pickle runs
-    with pytest.warns(UserWarning, match="arbitrary code"):
+        for flag in ([], ["--trust-model"]):
+            with warnings.catch_warnings():  # the flag's warning (said once, not an error)
+                warnings.simplefilter("ignore", UserWarning)
+                res = runner.invoke(app, [*args, *flag, "--out", str(tmp_path / args[0])])
+            if where == "lr_schedule" and flag:  # the payload is in an entry never opened
+                assert res.exit_code == 0, res.output
+            else:
+                assert res.exit_code == 2, res.output
+                assert "Traceback" not in res.output
+    # the flag accepts the provenance; it does not open a pickle
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
         try:
             load_model(folder / "model.zip", trust=True)
-        except ModelError:
-            pass  # the payload is not a real VecNormalize / schedule
-    assert marker.read_text() == "ran"
+        except ModelError as e:  # weights_only refuses the payload; the old layout is refused
+            assert where != "lr_schedule", e
+    if where == "vecnormalize.pkl":  # nor does converting it: the unpickler knows no exec
+        from train.convert import convert_model
+
+        with pytest.raises(ModelError, match="refuses builtins.exec"):
+            convert_model(folder, tmp_path / "converted")
+        assert not (tmp_path / "converted").exists()
+    assert not marker.exists(), "the payload ran"
 
 
-def test_resume_refuses_a_checkpoint_signed_elsewhere_before_unpickling(reference, tmp_path):
+def _identity(manifest: dict) -> dict:
+    """What a checkpoint's manifest records besides its files (to write it again)."""
+    return {k: v for k, v in manifest.items() if k not in ("files", "format", "signature")}
+
+
+def test_resume_refuses_a_checkpoint_signed_elsewhere(reference, tmp_path):
     folder, marker = tmp_path / "run", tmp_path / "marker"
     shutil.copytree(reference["folder"], folder)
     for name in (CHECKPOINT, PREVIOUS):
         ckpt = folder / name
-        (ckpt / "env.pkl").write_bytes(pickle.dumps(_Payload(marker)))
-        names = list(json.loads((ckpt / MANIFEST).read_text())["files"])
-        write_manifest(ckpt, names, sign=False, num_timesteps=N)
+        (ckpt / "state.npz").write_bytes(pickle.dumps(_Payload(marker)))
+        m = json.loads((ckpt / MANIFEST).read_text())
+        write_manifest(ckpt, list(m["files"]), sign=False, **_identity(m))
     (folder / "summary.json").unlink()  # so that resume has something to do
     with pytest.raises(ValueError, match="not written by visform on this account"):
         train(tiny(), folder, resume=True, progress_bar=False)
-    assert not marker.exists()
     with pytest.raises(ManifestError):
-        ppo.load_checkpoint(folder / CHECKPOINT)
+        ppo.load_checkpoint(folder / CHECKPOINT, tiny())
+    # accepted as a copied run, the payload is still data nobody unpickles
+    with pytest.raises(ValueError, match="state.npz"):
+        ppo.load_checkpoint(folder / CHECKPOINT, tiny(), trust=True)
     assert not marker.exists()
 
 
@@ -459,13 +495,13 @@ def test_a_model_from_elsewhere_runs_with_the_flag_and_a_warning(reference, tmp_
     shutil.copytree(reference["folder"], folder)
     key = os.environ["VISFORM_KEY_FILE"]
     _foreign_key(monkeypatch, tmp_path)
-    write_manifest(folder, ["model.zip", "vecnormalize.pkl", "config.json"])
+    write_manifest(folder, list(POLICY))
     monkeypatch.setenv("VISFORM_KEY_FILE", key)
     runner = CliRunner()
     args = ["run", "--policy", str(folder), "--set", "episode.duration=1", "--out"]
     refused = runner.invoke(app, [*args, str(tmp_path / "a")])
     assert refused.exit_code == 2 and "not written by visform on this account" in refused.stderr
-    with pytest.warns(UserWarning, match="unverified model.*arbitrary code"):
+    with pytest.warns(UserWarning, match="unverified model"):
         trusted = runner.invoke(app, [*args, str(tmp_path / "b"), "--trust-model"])
     assert trusted.exit_code == 0, trusted.output
     assert (tmp_path / "b" / "metrics.json").is_file()
@@ -478,8 +514,7 @@ def test_resume_of_a_copied_run_needs_the_flag(reference, tmp_path, monkeypatch)
     _foreign_key(monkeypatch, tmp_path)
     for name in (CHECKPOINT, PREVIOUS):
         m = json.loads((folder / name / MANIFEST).read_text())
-        write_manifest(folder / name, list(m["files"]), num_timesteps=m["num_timesteps"],
-                       wall_time_s=m["wall_time_s"])  # fmt: skip
+        write_manifest(folder / name, list(m["files"]), **_identity(m))
     monkeypatch.setenv("VISFORM_KEY_FILE", key)
     with pytest.raises(ValueError, match="resume with --trust-model"):
         train(tiny(), folder, resume=True, progress_bar=False)
@@ -499,43 +534,221 @@ def test_the_signing_key_is_private_made_once_and_an_edited_manifest_fails(tmp_p
     monkeypatch.setenv("VISFORM_KEY_FILE", str(key))
     folder = tmp_path / "f"
     folder.mkdir()
-    (folder / "a.pkl").write_bytes(b"good")
-    write_manifest(folder, ["a.pkl"], num_timesteps=3)
+    (folder / "a.bin").write_bytes(b"good")
+    write_manifest(folder, ["a.bin"], num_timesteps=3)
     assert key.stat().st_mode & 0o777 == 0o600
     first = key.read_bytes()
     assert read_manifest(folder)["num_timesteps"] == 3
     assert key.read_bytes() == first
     # replacing a file and editing its hash into the manifest: the signature no longer fits
-    (folder / "a.pkl").write_bytes(b"evil")
+    (folder / "a.bin").write_bytes(b"evil")
     m = json.loads((folder / MANIFEST).read_text())
-    m["files"]["a.pkl"]["sha256"] = hashlib.sha256(b"evil").hexdigest()
+    m["files"]["a.bin"]["sha256"] = hashlib.sha256(b"evil").hexdigest()
     (folder / MANIFEST).write_text(json.dumps(m))
     with pytest.raises(UntrustedError, match="not written by visform on this account"):
         read_manifest(folder)
-    assert read_manifest(folder, trust=True)["files"]["a.pkl"]["bytes"] == 4
+    assert read_manifest(folder, trust=True)["files"]["a.bin"]["bytes"] == 4
 
 
 @pytest.mark.parametrize("name", ["paper_single", "paper_triangle", "generalist"])
-def test_shipped_models_carry_manifests_that_match(name):
+def test_shipped_models_are_pinned_by_hash_and_load_without_a_flag(name):
+    from train.policy import SHIPPED
     from visform_env.io import read_manifest
 
     folder = ROOT / "train" / "models" / name
-    data = read_manifest(folder, ("model.zip", "vecnormalize.pkl", "config.json"), trust=True)
-    assert set(data["files"]) == {"model.zip", "vecnormalize.pkl", "config.json"}
-    load_model(folder / "model.zip")  # verified by where it is: no flag, no warning
+    data = read_manifest(folder, POLICY, trust=True)
+    assert set(data["files"]) == set(POLICY) and "signature" not in data
+    assert {n: f["sha256"] for n, f in data["files"].items()} == SHIPPED[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # verified by its hashes: no flag, no warning
+        load_model(folder / "model.zip")
 
 
-def test_a_changed_shipped_model_is_refused(tmp_path, monkeypatch):
+@pytest.mark.parametrize("name", ["paper_single", "paper_triangle", "generalist"])
+def test_shipped_models_act_bit_identically_to_their_pickled_originals(name):
+    """The actions (and the unclipped means) of the pickle-free loader on seeded observations
+    equal those the pickled originals gave through ``PPO.load`` and ``pickle.load`` (recorded
+    by the loader of main a23ccaa in ``tests/data/shipped_actions.npz``)."""
+    from train.policy import LearnedPolicy
+
+    ref = np.load(ROOT / "tests" / "data" / "shipped_actions.npz")
+    policy, (mean, var), clip, _ = load_model(ROOT / "train" / "models" / name)
+    obs = ref[f"{name}_obs"]
+    x = np.clip((obs - mean) / np.sqrt(var + 1e-8), -clip, clip)
+    actions, _ = policy.predict(x, deterministic=True)
+    np.testing.assert_array_equal(actions, ref[f"{name}_actions"])
+    with torch.no_grad():
+        means = policy.get_distribution(torch.as_tensor(x.astype(np.float32))).distribution.mean
+    np.testing.assert_array_equal(means.numpy(), ref[f"{name}_means"])
+    assert len(obs) == 256 and np.abs(ref[f"{name}_actions"]).max() > 0
+    cfg = load_scenario(name if name != "generalist" else "paper_triangle")
+    lp = LearnedPolicy(cfg, ["R2"], model=policy, obs_rms=(mean, var), clip_obs=clip)
+    np.testing.assert_array_equal(lp.act_batch(obs[:, None])[:, 0], np.clip(actions, -1, 1))
+
+
+def test_a_shipped_model_is_its_hashes_not_its_location(tmp_path, monkeypatch):
     import train.policy as policy
 
-    copy = tmp_path / "models" / "paper_single"
-    shutil.copytree(ROOT / "train" / "models" / "paper_single", copy)
-    monkeypatch.setattr(policy, "SHIPPED_DIR", (tmp_path / "models").resolve())
-    load_model(copy)
-    stats = copy / "vecnormalize.pkl"
-    stats.write_bytes(stats.read_bytes() + b"\x00")
-    with pytest.raises(ModelError, match="does not match"):
+    src = ROOT / "train" / "models" / "paper_single"
+    copy = tmp_path / "anywhere" / "paper_single"
+    shutil.copytree(src, copy)
+    load_model(copy)  # the same bytes elsewhere: still the shipped model
+    link = tmp_path / "link"
+    link.symlink_to(src, target_is_directory=True)
+    load_model(link)  # a link to the folder: resolved, its files verified
+    stats = copy / "vecnormalize.json"
+    data = json.loads(stats.read_text())
+    data["obs_rms"]["mean"][0] += 1.0
+    stats.write_text(json.dumps(data))
+    write_manifest(copy, list(POLICY), sign=False)  # a matching unsigned manifest: not enough
+    with pytest.raises(ModelError, match="not written by visform on this account"):
         load_model(copy)
+    # a folder put where the shipped models are is not one of them either
+    monkeypatch.setattr(policy, "SHIPPED", {"paper_single": dict(policy.SHIPPED["paper_single"])})
+    planted = ROOT / "train" / "models" / f".planted-{os.getpid()}"
+    shutil.copytree(copy, planted)
+    try:
+        with pytest.raises(ModelError, match="not written by visform on this account"):
+            load_model(planted)
+    finally:
+        shutil.rmtree(planted)
+    # a file that is itself a link is refused (what it points to could change later)
+    linked = tmp_path / "linked"
+    shutil.copytree(src, linked)
+    (linked / "model.zip").unlink()
+    (linked / "model.zip").symlink_to(src / "model.zip")
+    with pytest.raises(ModelError, match="symbolic link"):
+        load_model(linked)
+
+
+def test_convert_model_keeps_the_actions_and_signs_the_copy(reference, tmp_path):
+    """An older folder (a VecNormalize pickle beside the archive) converted: the statistics
+    are the pickled ones exactly, the converted model's actions are PPO.load's."""
+    from stable_baselines3 import PPO
+    from typer.testing import CliRunner
+
+    from visform.cli import app
+
+    old = tmp_path / "old"
+    old.mkdir()
+    for n in ("model.zip", "config.json"):
+        shutil.copy(reference["folder"] / n, old / n)
+    vn = reference["model"].get_env()
+    venv, vn.venv = vn.venv, None
+    try:
+        (old / "vecnormalize.pkl").write_bytes(pickle.dumps(vn))
+    finally:
+        vn.venv = venv
+    write_manifest(old, ["model.zip", "vecnormalize.pkl", "config.json"])
+    with pytest.raises(ModelError, match="convert-model"):
+        load_model(old)
+    res = CliRunner().invoke(app, ["convert-model", str(old), str(tmp_path / "new")])
+    assert res.exit_code == 0, res.output
+    policy, (mean, var), clip, _ = load_model(tmp_path / "new")  # signed here: no flag
+    np.testing.assert_array_equal(mean, vn.obs_rms.mean)
+    np.testing.assert_array_equal(var, vn.obs_rms.var)
+    obs = np.random.default_rng(3).standard_normal((64, OBS_DIM)).astype(np.float32)
+    want, _ = PPO.load(old / "model.zip", device="cpu").predict(obs, deterministic=True)
+    got, _ = policy.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(got, want)
+    again = CliRunner().invoke(app, ["convert-model", str(old), str(tmp_path / "new")])
+    assert again.exit_code == 2 and "already exists" in again.stderr
+
+
+# ---------------------------------------------------------------- read once, use those bytes
+
+
+def test_a_file_swapped_after_verification_is_never_the_one_used(reference, tmp_path,
+                                                                monkeypatch):  # fmt: skip
+    """A swapper that replaces the files right after they are verified: the model loaded is
+    the verified one (its weights, its statistics), not what lies on disk afterwards."""
+    import train.policy as policy
+
+    folder = tmp_path / "run"
+    shutil.copytree(reference["folder"], folder)
+    other = ROOT / "train" / "models" / "paper_single"
+    real = policy.verify_folder
+
+    def verify_then_swap(*args, **kwargs):
+        verified = real(*args, **kwargs)
+        for n in ("model.zip", "vecnormalize.json"):
+            shutil.copy(other / n, folder / n)
+        return verified
+
+    monkeypatch.setattr(policy, "verify_folder", verify_then_swap)
+    loaded, (mean, _), _, _ = load_model(folder)
+    for k, v in reference["model"].policy.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k
+    np.testing.assert_array_equal(mean, reference["model"].get_env().obs_rms.mean)
+    assert (folder / "model.zip").read_bytes() == (other / "model.zip").read_bytes()
+
+
+def test_a_checkpoint_swapped_after_verification_is_never_the_one_restored(reference, tmp_path,
+                                                                          monkeypatch):  # fmt: skip
+    import train.checkpoints as checkpoints
+
+    folder = tmp_path / "run"
+    shutil.copytree(reference["snapshots"][-1][1], folder)  # checkpoints at K and K - ROLLOUT
+    real = checkpoints.verify_folder
+
+    def verify_then_swap(path, *args, **kwargs):
+        verified = real(path, *args, **kwargs)
+        if Path(path).name == CHECKPOINT:
+            for n in CKPT_NAMES[:-2]:
+                shutil.copy(folder / PREVIOUS / n, folder / CHECKPOINT / n)
+        return verified
+
+    monkeypatch.setattr(checkpoints, "verify_folder", verify_then_swap)
+    model = ppo.load_checkpoint(folder / CHECKPOINT, tiny())
+    _assert_same_state(_state(model), reference["states"][K])
+
+
+def test_a_checkpoint_of_another_run_is_refused_naming_both(reference, tmp_path):
+    """Two runs of one configuration: the other run's (signed, complete) checkpoints swapped
+    into this run's folder are refused, by run id."""
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    shutil.copytree(reference["snapshots"][-1][1], ours)
+    cfg = tiny(timesteps=K)
+    train(cfg, theirs, progress_bar=False)
+    for name in (CHECKPOINT, PREVIOUS):
+        shutil.rmtree(ours / name)
+        shutil.copytree(theirs / name, ours / name)
+    mine = json.loads((ours / "config.json").read_text())["run_id"]
+    other = json.loads((theirs / "config.json").read_text())["run_id"]
+    assert mine != other
+    with pytest.raises(ValueError, match="another run") as exc:
+        train(tiny(), ours, resume=True, progress_bar=False)
+    assert mine in str(exc.value) and other in str(exc.value)
+
+
+# ---------------------------------------------------------------- no pickle on a load path
+
+#: The modules that read models, checkpoints, statistics and benchmark cells.
+LOAD_PATHS = ("train/policy.py", "train/checkpoints.py", "train/envstate.py", "train/runfolder.py",
+              "train/registry.py", "train/benchmark/plan.py", "train/benchmark/run.py",
+              "train/ppo.py", "visform_env/io.py", "train/learned.py")  # fmt: skip
+
+
+def test_no_load_path_unpickles():
+    import re
+
+    found = []
+    for rel in LOAD_PATHS:
+        text = (ROOT / rel).read_text()
+        for pattern in (r"pickle\.loads?\(", r"Unpickler", r"PPO\.load\(", r"import cloudpickle",
+                        r"cloudpickle\.", r"allow_pickle=True",
+                        r"\.load_from_zip_file\("):  # fmt: skip
+            found += [f"{rel}: {pattern}" for _ in re.finditer(pattern, text)]
+        for line in text.splitlines():
+            if "torch.load(" in line and "weights_only=True" not in line:
+                found.append(f"{rel}: torch.load without weights_only=True: {line.strip()}")
+            if "np.load(" in line and "allow_pickle=False" not in line:
+                found.append(f"{rel}: np.load without allow_pickle=False: {line.strip()}")
+    assert found == []
+    # the one unpickler left is the converter's, which resolves no callable but numpy's
+    from train.convert import _NUMPY
+
+    assert {name for _, name in _NUMPY} == {"_reconstruct", "scalar", "ndarray", "dtype"}
 
 
 # ============================================================================ the filter
