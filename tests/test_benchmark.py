@@ -4,6 +4,7 @@ corrupt cached cells recomputed with a notice)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -294,29 +295,54 @@ def test_missing_shipped_models(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory) -> types.SimpleNamespace:
-    """Two untrained SB3 models: one that fits visform's observation space, one that does not."""
+    """Untrained SB3 models: two that fit visform's observation space, one that does not."""
     import gymnasium as gym
     from stable_baselines3 import PPO
 
     from visform_env.core import OBS_DIM
     from visform_env.io import write_manifest
 
-    def make(folder: Path, dim: int) -> Path:
+    def make(folder: Path, dim: int, seed: int = 0) -> Path:
         class Env(gym.Env):
             observation_space = gym.spaces.Box(-1.0, 1.0, (dim,), np.float32)
             action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
 
         folder.mkdir(parents=True)
-        PPO("MlpPolicy", Env(), n_steps=8, batch_size=8, device="cpu", seed=0).save(
+        PPO("MlpPolicy", Env(), n_steps=8, batch_size=8, device="cpu", seed=seed).save(
             folder / "model.zip"
         )
         (folder / "config.json").write_text(json.dumps({"scenario": "paper_single"}))
-        # a model made here: its signed manifest is what lets the benchmark unpickle it
+        # a model made here: its signed manifest is what lets the benchmark load it
         write_manifest(folder, ["model.zip", "config.json"])
         return folder / "model.zip"
 
     root = tmp_path_factory.mktemp("models")
-    return types.SimpleNamespace(good=make(root / "good", OBS_DIM), bad=make(root / "bad", 3))
+    return types.SimpleNamespace(good=make(root / "good", OBS_DIM), bad=make(root / "bad", 3),
+                                 other=make(root / "other", OBS_DIM, seed=1))  # fmt: skip
+
+
+def test_the_worker_verifies_the_model_again_and_refuses_a_swap(models, tmp_path, monkeypatch):
+    """Files swapped between the plan and the worker: the worker verifies with the key and
+    compares the planned digest with the bytes it verified, so neither an unsigned file nor
+    another signed model is run in the planned one's place."""
+    from visform_env.io import write_manifest
+
+    folder = tmp_path / "m"
+    shutil.copytree(models.good.parent, folder)
+    plan = plan_benchmark(BenchmarkSpec(scenarios=("paper_single",), episodes=1, sweeps=(),
+                                        policies=(str(folder / "model.zip"),)))  # fmt: skip
+    (job,) = plan.jobs.values()
+    bm_run._learned_factory.cache_clear()
+    shutil.copy(models.other.parent / "model.zip", folder / "model.zip")  # unsigned now
+    with pytest.raises(ModelError, match="--trust-model"):
+        bm_run.run_job(job)
+    write_manifest(folder, ["model.zip", "config.json"])  # signed, yet another model
+    bm_run._learned_factory.cache_clear()
+    with pytest.raises(ModelError, match="changed since the benchmark was planned"):
+        bm_run.run_job(job)
+    shutil.copytree(models.good.parent, folder, dirs_exist_ok=True)  # the planned bytes again
+    bm_run._learned_factory.cache_clear()
+    assert len(bm_run.run_job(job)["episodes"]) == 1
 
 
 def test_model_that_does_not_fit_and_broken_files(models, tmp_path):
@@ -546,8 +572,15 @@ def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch)
     cells[0].write_text(json.dumps(edited))
     cells[1].write_text(cells[1].read_text()[:100])
     stripped = json.loads(cells[2].read_text())
-    del stripped["sha256"]
+    del stripped["signature"]
     cells[2].write_text(json.dumps(stripped))
+    # a result faked by someone without the key: edited, its plain SHA-256 recomputed
+    faked = json.loads(cells[3].read_text())
+    faked["aggregate"]["min_barrier"]["mean"] = 4242.0
+    body = {k: v for k, v in faked.items() if k != "signature"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    faked["signature"] = hashlib.sha256(text.encode()).hexdigest()
+    cells[3].write_text(json.dumps(faked))
 
     calls = []
     real = bm_run.run_job
@@ -557,18 +590,21 @@ def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch)
         SMALL, out, jobs=1, resume=True, progress=False, plots=False, log=notes.append
     )
     corrupt = [n for n in notes if "corrupt" in n]
-    assert len(corrupt) == 3, notes
-    assert any(cells[0].name in n and "checksum mismatch" in n for n in corrupt)
+    assert len(corrupt) == 4, notes
+    assert any(cells[0].name in n and "signature mismatch" in n for n in corrupt)
     assert any(cells[1].name in n and "unreadable" in n for n in corrupt)
-    assert any(cells[2].name in n and "no checksum" in n for n in corrupt)
-    assert 1 <= len(calls) <= 3  # only the rollouts behind the three cells
+    assert any(cells[2].name in n and "no signature" in n for n in corrupt)
+    assert any(cells[3].name in n and "signature mismatch" in n for n in corrupt)
+    assert 1 <= len(calls) <= 4  # only the rollouts behind the four cells
     assert len(rows) == 6
     assert _deterministic(read_results(out / "results.csv")) == _deterministic(
         read_results(full / "results.csv")
     )
-    for p in cells[:3]:  # rewritten whole, with a checksum that holds
+    assert read_results(out / "results.csv")  # no min_barrier of 4242 in it
+    assert all(r["min_barrier_mean"] != 4242.0 for r in read_results(out / "results.csv"))
+    for p in cells[:4]:  # rewritten whole, with a signature that holds
         rec = json.loads(p.read_text())
-        assert rec["sha256"] == bm_run._cell_digest(rec)
+        assert rec["signature"] == bm_run._cell_signature(rec)
     # a clean resume reports nothing and runs nothing
     notes.clear()
     monkeypatch.setattr(bm_run, "run_job", lambda job: pytest.fail("no cell should run"))

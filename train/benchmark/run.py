@@ -6,8 +6,9 @@ so an interrupted benchmark resumes where it stopped and produces the same table
 
 Reliability: workers end when the benchmark process dies (a ``SIGKILL`` leaves no orphans);
 one benchmark at a time per out folder (``out/.lock``, held for the whole run, released by the
-OS when the holder dies); every cell file carries the SHA-256 of its content, and a cell that
-fails the check on resume is recomputed with a notice.
+OS when the holder dies); every cell file carries an HMAC of its content under this account's
+signing key (``visform_env.io``), and a cell that fails the check on resume (damaged, edited,
+or written elsewhere) is recomputed with a notice.
 
 (Just over 400 lines: one job, running cells so that a kill at any moment resumes to the same
 table; the pool, the cache and the lock serve that together.)
@@ -16,7 +17,6 @@ table; the pool, the cache and the lock serve that together.)
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import os
@@ -40,7 +40,15 @@ from train.benchmark.plan import (
 from train.benchmark.report import IQM_PARTS, write_outputs
 from train.stats import iqm_ci
 from visform_env.config import load_scenario
-from visform_env.io import as_stored, check_stored_config, write_json
+from visform_env.io import (
+    as_stored,
+    check_stored_config,
+    parse_json,
+    read_file,
+    record_signature,
+    signed_here,
+    write_json,
+)
 
 
 class WorkerError(RuntimeError):
@@ -230,34 +238,36 @@ def _cell_record(cell: Cell, result: dict[str, Any], seeds: list[int]) -> dict[s
     }
 
 
-def _cell_digest(rec: dict[str, Any]) -> str:
-    """SHA-256 of a cell record as stored (canonical JSON, without its own ``sha256``)."""
-    body = {k: v for k, v in as_stored(rec).items() if k != "sha256"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
+def _cell_signature(rec: dict[str, Any]) -> str:
+    """HMAC-SHA256 of a cell record as stored (canonical JSON, without its ``signature``)
+    under this account's key (``visform_env.io.record_signature``): a cell edited and
+    re-hashed by someone without the key no longer fits it."""
+    return record_signature(as_stored(rec))
 
 
 def _write_cell(path: Path, rec: dict[str, Any]) -> dict[str, Any]:
-    """Write a cell record with its SHA-256; returns the record as resume will read it."""
-    write_json(path, {**rec, "sha256": _cell_digest(rec)})
+    """Write a cell record with its signature; returns the record as resume will read it."""
+    write_json(path, {**rec, "signature": _cell_signature(rec)})
     return json.loads(path.read_text())
 
 
 def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> tuple[dict[str, Any] | None, str]:
     """The cached record of ``cell`` and ``""``, or ``None`` and why it cannot be used
-    (``""`` when there is no file: nothing to report)."""
-    if not path.exists():
+    (``""`` when there is no file: nothing to report). The file is read once and the bytes
+    checked are the bytes used."""
+    if not path.exists() and not path.is_symlink():
         return None, ""
     try:
-        rec = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        rec = parse_json(read_file(path), path)
+    except (OSError, ValueError) as e:
         return None, f"unreadable ({type(e).__name__})"
-    if not isinstance(rec, dict) or "sha256" not in rec:
-        return None, "no checksum"
-    if rec["sha256"] != _cell_digest(rec):
-        return None, "checksum mismatch"
+    if not isinstance(rec, dict) or "signature" not in rec:
+        return None, "no signature"
+    if not signed_here(rec):
+        return None, "signature mismatch (edited, or not written on this account)"
     if rec.get("key") != cell.key or rec.get("seeds") != seeds:
-        return None, "written for another cell or other seeds"
+        return None, (f"written for another cell or other seeds (cell {rec.get('key')!r}, not "
+                      f"{cell.key!r})")  # fmt: skip
     if not all(m in rec.get("aggregate", {}) for m in METRICS):
         return None, "metrics missing"
     return rec, ""
