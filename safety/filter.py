@@ -413,6 +413,12 @@ class SafetyFilter:
         if active.shape != bs + (K,) or active.dtype != np.bool_:
             raise ValueError(f"filter: extra active must be bool of shape {bs + (K,)}, got "
                              f"{active.dtype} {active.shape}")  # fmt: skip
+        bad = active & ~(np.isfinite(np.asarray(A, float)).all(axis=-1)
+                         & np.isfinite(np.asarray(b, float)))  # fmt: skip
+        if bad.any():  # a non-finite row would be dropped silently by the QP
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"filter: extra row {where} (batch index + row) is active but not "
+                             "finite (A or b is nan/inf); give finite rows or mark it inactive")
         return (_c(A, np.float64).reshape(n, K, 2), _c(b, np.float64).reshape(n, K),
                 _c(active, np.bool_).reshape(n, K))  # fmt: skip
 
@@ -601,6 +607,8 @@ def _real(name: str, x, shape: tuple[int, ...], batch_shape: tuple[int, ...]) ->
             f"filter: {name} has shape {arr.shape}; expected {shape} (the filter's batch_shape "
             f"{batch_shape} + {shape[len(batch_shape) :]})"
         )
-    return arr if arr.dtype.kind == "f" else arr.astype(np.float64)  # float32 stays (a copy costs)
+    if arr.dtype in (np.float32, np.float64):  # float32 stays (a copy costs)
+        return arr
+    return arr.astype(np.float64)  # ints, bools, float16 (the kernels take float32/64 only)
 
 

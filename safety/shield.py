@@ -85,7 +85,7 @@ class SafetyShield(BaseParallelWrapper):
 
     def __init__(self, env, extra_rows: ExtraRows | None = None, **options: Any):
         super().__init__(env)
-        base = env.unwrapped
+        base = getattr(env, "unwrapped", env)
         if not isinstance(base, FormationEnv):
             raise TypeError(f"SafetyShield wraps visform envs, got {type(base).__name__}")
         # the scenario's collision rows ([collision]) come first (see the module docstring)

@@ -50,3 +50,30 @@ def pz_test() -> types.SimpleNamespace:
         parallel_api_test=parallel_api_test,
         parallel_seed_test=parallel_seed_test,
     )
+
+
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (Linux ``/proc``; a zombie has ended, only its reaping is
+    pending)."""
+    from pathlib import Path
+
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def sigkill_and_survivors(proc, kids: set[int], wait_s: float = 10.0) -> list[int]:
+    """SIGKILL ``proc``, then the ``kids`` still alive ``wait_s`` s later (none, if they die
+    with their parent)."""
+    import signal
+    import time
+
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    t0 = time.monotonic()
+    while any(alive(k) for k in kids) and time.monotonic() - t0 < wait_s:
+        time.sleep(0.05)
+    print(f"children gone {time.monotonic() - t0:.2f} s after the SIGKILL")
+    return [k for k in kids if alive(k)]

@@ -277,3 +277,82 @@ def test_scenario_file_encoding_errors_name_the_file(tmp_path, content, message)
     with pytest.raises(ConfigError, match=message) as exc:
         load_scenario(path)
     assert str(path) in str(exc.value)
+
+
+# ----------------------------------------------------------------------------- issue 26 item 8
+
+
+@pytest.mark.parametrize(
+    "override, field",
+    [("contract.pixel_std=1e308", "contract.pixel_std"),
+     ("formation.min_angle_deg=nan", "formation.min_angle_deg"),
+     ("formation.min_angle_deg=-5", "formation.min_angle_deg"),
+     ("formation.max_angle_deg=inf", "formation.max_angle_deg"),
+     ("formation.max_angle_deg=1e9", "formation.max_angle_deg"),
+     ('formation.min_angle_deg="20"', "formation.min_angle_deg"),
+     ("formation.min_angle_deg=120", "formation.max_angle_deg")],
+)  # fmt: skip
+def test_out_of_range_fields_are_config_errors_naming_the_field(override, field):
+    from typer.testing import CliRunner
+
+    from visform.cli import app
+    from visform_env.config import ConfigError, load_scenario
+
+    with pytest.raises(ConfigError, match=re.escape(field)):
+        load_scenario("paper_triangle", [override])
+    args = ["run", "--scenario", "paper_triangle", "--set", override, "--out", "/nonexistent/x"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2 and field in res.stderr, res.output
+
+
+def test_from_points_refuses_angle_bounds_that_are_not_numbers():
+    pts = [(0.0, 0.0), (-1.0, 1.0), (-1.0, -1.0)]
+    with pytest.raises(FormationError, match="must be numbers"):
+        Formation.from_points(pts, min_angle_deg="20")
+    with pytest.raises(FormationError, match="must be numbers"):
+        Formation.from_points(pts, max_angle_deg=None)
+
+
+def test_float16_actions_are_cast_not_a_numba_error():
+    from safety.filter import SafetyFilter
+    from visform_env.config import load_scenario
+    from visform_env.core import FormationCore
+
+    cfg = load_scenario("paper_triangle")
+    core = FormationCore(cfg)
+    state = core.new_state(2)
+    core.reset(state, [np.random.default_rng(i) for i in range(2)])
+    obs = core.observe(state)
+    action = np.full((2, 2, 2), 0.25)
+    want = SafetyFilter(cfg, (2, 2)).filter(obs, action).action
+    got = SafetyFilter(cfg, (2, 2)).filter(obs.astype(np.float16), action.astype(np.float16))
+    assert got.action.shape == (2, 2, 2) and np.isfinite(got.action).all()
+    np.testing.assert_allclose(got.action, want, atol=1e-2)
+
+
+def test_a_shield_around_something_else_is_its_type_error():
+    from safety.shield import SafetyShield
+
+    with pytest.raises(TypeError, match="SafetyShield wraps visform envs, got object"):
+        SafetyShield(object())
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_extra_rows_are_refused_not_dropped(bad):
+    from safety.filter import SafetyFilter
+    from visform_env.config import load_scenario
+    from visform_env.core import FormationCore
+
+    cfg = load_scenario("paper_single")
+    core = FormationCore(cfg)
+    state = core.new_state(1)
+    core.reset(state, [np.random.default_rng(0)])
+    obs = core.observe(state)
+    A = np.array([[[[1.0, 0.0]]]])
+    b = np.array([[[bad]]])
+    active = np.ones((1, 1, 1), bool)
+    filt = SafetyFilter(cfg, (1, 1))
+    with pytest.raises(ValueError, match=r"extra row \(0, 0, 0\).*not finite"):
+        filt.filter(obs, np.zeros((1, 1, 2)), extra=(A, b, active))
+    # inactive, it is not a constraint: accepted
+    filt.filter(obs, np.zeros((1, 1, 2)), extra=(A, b, np.zeros((1, 1, 1), bool)))

@@ -9,7 +9,6 @@ import json
 import math
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import alive, sigkill_and_survivors
 
 import train.benchmark as bm
 import train.benchmark.run as bm_run
@@ -623,12 +623,7 @@ def _children(pid: int) -> set[int]:
     return kids
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state != "Z"  # a zombie has ended; only its reaping is pending
+_alive = alive
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
@@ -659,13 +654,7 @@ def test_sigkilled_benchmark_leaves_no_worker_processes(tmp_path):
             time.sleep(0.05)
         kids |= _children(proc.pid)
         assert len(kids) >= 2, kids  # two workers (and the resource tracker)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        t0 = time.monotonic()
-        while any(_alive(k) for k in kids) and time.monotonic() - t0 < 10:
-            time.sleep(0.05)
-        left = [k for k in kids if _alive(k)]
-        print(f"children gone {time.monotonic() - t0:.2f} s after the SIGKILL")
+        left = sigkill_and_survivors(proc, kids)
         assert not left, f"orphans still alive 10 s after the SIGKILL: {left}"
         assert len(list(out.glob("cells/*.json"))) < 20  # it was killed mid-run
     finally:

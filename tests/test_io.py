@@ -153,3 +153,99 @@ def test_overwrite_keeps_the_file_mode(tmp_path):
     os.chmod(path, 0o644)
     atomic_write(path, lambda fh: fh.write("new"))
     assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+# --------------------------------------------------------------------------- the signing key
+
+
+def _signed_folder(tmp_path):
+    from visform_env.io import write_manifest
+
+    folder = tmp_path / "f"
+    folder.mkdir(exist_ok=True)
+    (folder / "a.bin").write_bytes(b"data")
+    write_manifest(folder, ["a.bin"], step=1)
+    return folder
+
+
+def test_a_key_others_can_read_is_used_with_a_warning(tmp_path, monkeypatch):
+    from visform_env.io import KeyPermissionWarning, read_manifest
+
+    key = tmp_path / "k" / "manifest.key"
+    monkeypatch.setenv("VISFORM_KEY_FILE", str(key))
+    folder = _signed_folder(tmp_path)
+    os.chmod(key, 0o644)
+    with pytest.warns(KeyPermissionWarning, match=r"mode 0644.*chmod 600"):
+        read_manifest(folder)
+
+
+def test_verifying_never_makes_a_key(tmp_path, monkeypatch):
+    from visform_env.io import UntrustedError, read_manifest, write_manifest
+
+    folder = tmp_path / "f"
+    folder.mkdir()
+    (folder / "a.bin").write_bytes(b"data")
+    write_manifest(folder, ["a.bin"], sign=False)
+    key = tmp_path / "home" / ".local" / "share" / "visform" / "manifest.key"
+    monkeypatch.delenv("VISFORM_KEY_FILE")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("XDG_DATA_HOME", raising=False)
+    with pytest.raises(UntrustedError):
+        read_manifest(folder)
+    assert not key.exists() and not key.parent.exists()
+
+
+def test_a_key_variable_naming_a_folder_names_the_variable(tmp_path, monkeypatch):
+    from visform_env.io import SigningKeyError, write_manifest
+
+    monkeypatch.setenv("VISFORM_KEY_FILE", str(tmp_path))
+    (tmp_path / "a.bin").write_bytes(b"x")
+    with pytest.raises(SigningKeyError, match=r"VISFORM_KEY_FILE=.* is a folder"):
+        write_manifest(tmp_path, ["a.bin"])
+
+
+def test_a_full_disk_names_the_file(tmp_path, monkeypatch):
+    import errno
+    import tempfile
+
+    from visform_env.io import write_manifest
+
+    def full(fh):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left") as exc:
+        atomic_write(tmp_path / "out.json", full)
+    assert exc.value.filename == str(tmp_path / "out.json")
+    key = tmp_path / "k" / "manifest.key"
+    monkeypatch.setenv("VISFORM_KEY_FILE", str(key))
+
+    def no_space(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tempfile, "mkstemp", no_space)
+    (tmp_path / "a.bin").write_bytes(b"x")
+    with pytest.raises(OSError, match="No space left") as exc:
+        write_manifest(tmp_path, ["a.bin"])
+    assert exc.value.filename == str(key)
+
+
+def test_a_deeply_nested_manifest_is_a_clear_error(tmp_path):
+    from visform_env.io import MANIFEST, ManifestError, read_manifest
+
+    (tmp_path / MANIFEST).write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ManifestError, match="nested too deeply"):
+        read_manifest(tmp_path, trust=True)
+
+
+def test_verified_bytes_are_the_bytes_read_and_links_are_refused(tmp_path):
+    from visform_env.io import ManifestError, verify_folder, write_manifest
+
+    folder = _signed_folder(tmp_path)
+    assert verify_folder(folder)["a.bin"] == b"data"
+    (tmp_path / "elsewhere.bin").write_bytes(b"data")
+    (folder / "a.bin").unlink()
+    (folder / "a.bin").symlink_to(tmp_path / "elsewhere.bin")
+    with pytest.raises(ManifestError, match="symbolic link"):
+        verify_folder(folder)
+    with pytest.raises(ManifestError, match="symbolic link"):
+        write_manifest(folder, ["a.bin"])

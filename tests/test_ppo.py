@@ -13,6 +13,9 @@ import json
 import math
 import pickle
 import shutil
+import subprocess
+import sys
+import time
 import warnings
 import zipfile
 from pathlib import Path
@@ -812,3 +815,29 @@ def test_hp_docs_cover_every_train_config_field():
     assert list(docs) == [f.name for f in dataclasses.fields(TrainConfig)]
     assert all(isinstance(d, str) and d.strip() for d in docs.values())
     assert "discount" in docs["gamma"]
+
+
+def test_a_second_run_into_a_folder_in_use_is_refused_at_once(tmp_path):
+    """Two ``visform train`` into one --out: the second is refused before any work, naming
+    the first's pid (the lock is the OS's: released when its holder exits or dies)."""
+    import fcntl
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; fh = open(sys.argv[1], 'a+'); "
+        "fcntl.flock(fh, fcntl.LOCK_EX); fh.write('4242\\n'); fh.flush(); time.sleep(60)"),
+        str(out / ".lock")])  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while not (out / ".lock").exists() or not (out / ".lock").read_text():
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        with pytest.raises(ValueError, match=r"in use by another training run \(pid 4242\)"):
+            train(tiny(timesteps=ROLLOUT), out, progress_bar=False)
+        assert not (out / "config.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    with open(out / ".lock") as fh:  # released with its holder
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -47,6 +47,7 @@ from train.runfolder import POLICY_FILES
 from visform_env.config import ScenarioConfig
 from visform_env.io import (
     as_stored,
+    folder_lock,
     read_manifest,
     write_json,
     write_manifest,
@@ -256,13 +257,8 @@ def _holds_a_run(out: Path) -> bool:
     return any((out / n).exists() for n in (CHECKPOINT, PREVIOUS, "model.zip", "summary.json"))
 
 
-def train(
-    cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
-    trust: bool = False,
-):  # fmt: skip
-    """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
-    checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
-    resumes a run whose checkpoint was signed elsewhere (a copied folder)."""
+def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust: bool):
+    """``train`` with the folder's lock held."""
     import torch
 
     out = Path(out)
@@ -396,6 +392,24 @@ def train_run(
 ) -> dict:  # fmt: skip
     """``train`` for the command line: returns the summary only."""
     return train(cfg, out, resume=resume, progress_bar=progress_bar, trust=trust)[1]
+
+
+def train(
+    cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
+    trust: bool = False,
+):  # fmt: skip
+    """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
+    checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
+    resumes a run whose checkpoint was signed elsewhere (a copied folder). One run at a time
+    per folder: ``out/.lock`` is held throughout (a second ``visform train`` into it is
+    refused at once, naming the holder's pid)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a file, expected a folder")
+    if resume and not (out / "config.json").is_file():
+        raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
+    with folder_lock(out, "training run"):
+        return _train(cfg, out, resume, progress_bar, trust)
 
 
 def _schedule(cfg: TrainConfig):

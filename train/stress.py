@@ -316,7 +316,13 @@ def run_job(job: Job) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int | None = None) -> None:
+    """A worker: one thread each, and it ends when the stress process ``parent`` dies, even by
+    ``SIGKILL`` (the benchmark's ``_die_with_parent``)."""
+    if parent is not None:
+        from train.benchmark.run import _die_with_parent
+
+        _die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})
 
 
@@ -353,7 +359,8 @@ def run_stress(
         os.environ.update({k: "1" for k in _THREAD_VARS})  # inherited by the spawned workers
         try:
             with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_init_worker) as pool:  # fmt: skip
+                                     initializer=_init_worker,
+                                     initargs=(os.getpid(),)) as pool:  # fmt: skip
                 futures = {pool.submit(run_job, job): i for i, job in enumerate(todo)}
                 for fut, i in futures.items():
                     results[i] = fut.result()

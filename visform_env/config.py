@@ -193,6 +193,13 @@ class FormationConfig:
             "exactly one of shape, points or edges",
         )
         _bounded(self.scale, "formation.scale", 0, 10_000, "> 0", open_lo=True)
+        # the bearing limits of a drawn or named shape (degrees at the user's edge)
+        _bounded(self.min_angle_deg, "formation.min_angle_deg", 0, 180, "> 0", "deg",
+                 open_lo=True)  # fmt: skip
+        _bounded(self.max_angle_deg, "formation.max_angle_deg", 0, 180, "> 0", "deg",
+                 open_lo=True)  # fmt: skip
+        _check(self.min_angle_deg < self.max_angle_deg, "formation.max_angle_deg",
+               self.max_angle_deg, f"more than min_angle_deg ({self.min_angle_deg!r})")  # fmt: skip
 
     def build(self):
         """The validated ``Formation`` (Proposition 1), built by ``shapes.build_formation``."""

@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from visform_env.checks import _check, _finite, _int
+from visform_env.checks import _bounded, _check, _finite, _int
 
 if TYPE_CHECKING:
     from visform_env.config import ScenarioConfig
@@ -47,13 +47,9 @@ class ContractConfig:
                            ("leader_turn_rate", "rad/s")):  # fmt: skip
             v = getattr(self, name)
             _check(_finite(v) and v >= 0, f"contract.{name}", v, f"a bound >= 0 ({unit})")
-        if self.pixel_std is not None:
-            _check(
-                _finite(self.pixel_std) and self.pixel_std >= 0,
-                "contract.pixel_std",
-                self.pixel_std,
-                "a standard deviation >= 0 (pixels)",
-            )
+        if self.pixel_std is not None:  # noise.pixel_std's range: a larger bound overflows
+            _bounded(self.pixel_std, "contract.pixel_std", 0, 1000,
+                     "a standard deviation >= 0 (pixels)", "pixels")  # fmt: skip
         for name in ("missed_frames", "delay_frames"):
             v = getattr(self, name)
             if v is not None:

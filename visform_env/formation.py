@@ -472,10 +472,13 @@ class Formation:
         names = _check_names(names)
         if len(names) != n:
             raise FormationError(f"{n} points but {len(names)} names")
-        lo, hi = float(min_angle_deg), float(max_angle_deg)
+        bounds = (min_angle_deg, max_angle_deg)
+        numbers = all(isinstance(v, (int, float, np.integer, np.floating))
+                      and not isinstance(v, bool) for v in bounds)  # fmt: skip
+        lo, hi = (float(min_angle_deg), float(max_angle_deg)) if numbers else (math.nan, math.nan)
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi <= 180):
             raise FormationError(
-                f"angle bounds must satisfy 0 < min_angle_deg < max_angle_deg "
+                f"angle bounds must be numbers with 0 < min_angle_deg < max_angle_deg "
                 f"<= 180, got [{min_angle_deg!r}, {max_angle_deg!r}]"
             )
         edges: list[tuple[int, int]] = [(1, 0)]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -11,7 +12,7 @@ import secrets
 import stat
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,6 +87,42 @@ def check_stored_config(
             f"--out {str(out)!r} holds {what} of a different configuration (differs "
             f"in: {', '.join(keys)}); use another --out"
         )
+
+
+@contextlib.contextmanager
+def folder_lock(out: Path, what: str, error: type[Exception] = ValueError) -> Iterator[None]:
+    """Hold ``out/.lock`` for the whole run so a second run on the same folder fails at once
+    (``error`` naming the ``what`` that holds it and its pid): it would duplicate the work and
+    race on the files. The OS releases the lock when its holder exits or is killed, so a stale
+    lock file never blocks a later run."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / ".lock"
+    fh = open(path, "a+")  # noqa: SIM115 - held open for the whole run
+    try:
+        try:
+            if os.name == "nt":  # pragma: no cover - no fcntl on Windows
+                import msvcrt
+
+                msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
+            else:
+                import fcntl
+
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            raise error(
+                f"--out {str(out)!r} is in use by another {what} (pid {holder}); wait for it "
+                "to finish or choose another --out"
+            ) from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
 
 
 def write_json(path: str | Path, data: Any) -> Path:

@@ -43,6 +43,7 @@ from visform_env.config import load_scenario
 from visform_env.io import (
     as_stored,
     check_stored_config,
+    folder_lock,
     parse_json,
     read_file,
     record_signature,
@@ -276,37 +277,11 @@ def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> tuple[dict[str, An
 @contextlib.contextmanager
 def out_lock(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` for the whole run so a second benchmark on the same folder fails at
-    once (it would duplicate the work and race on the files). The OS releases the lock when
-    its holder exits or is killed, so a stale lock file never blocks a later run."""
+    once (``visform_env.io.folder_lock``)."""
     if out.exists() and not out.is_dir():
         raise BenchmarkError(f"--out {str(out)!r} is a file, expected a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / ".lock"
-    fh = open(path, "a+")  # noqa: SIM115 - held open for the whole run
-    try:
-        try:
-            if os.name == "nt":  # pragma: no cover - no fcntl on Windows
-                import msvcrt
-
-                msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
-            else:
-                import fcntl
-
-                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.seek(0)
-            holder = fh.read().strip() or "unknown"
-            raise BenchmarkError(
-                f"--out {str(out)!r} is in use by another benchmark (pid {holder}); wait for "
-                "it to finish or choose another --out"
-            ) from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
+    with folder_lock(out, "benchmark", BenchmarkError):
         yield
-    finally:
-        fh.close()
 
 
 def _row(rec: dict[str, Any]) -> dict[str, Any]:
