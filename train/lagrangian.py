@@ -17,8 +17,8 @@ leaders out of its image after the step (``train.vecenv``). ``method`` in ``Trai
 
 Convention: the reward the learner maximises is ``r - lambda * c`` (never ``(r - lambda c) /
 (1 + lambda)``); ``lambda`` is logged as ``cost/lambda`` with the episode cost behind it
-(``cost/episode_cost``) and lives in ``CostShapedVecEnv`` (pickled with the env into a
-checkpoint, so a resumed run continues with it).
+(``cost/episode_cost``) and lives in ``CostShapedVecEnv`` (recorded with the env's state in a
+checkpoint, ``train.envstate``, so a resumed run continues with it).
 """
 
 from __future__ import annotations

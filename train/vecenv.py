@@ -73,8 +73,9 @@ class _SlotVecEnv(VecEnv):
 
 
 class PicklableWrapper(VecEnvWrapper):
-    """A ``VecEnvWrapper`` that pickles with what it wraps (a checkpoint's ``env.pkl``): SB3's
-    wrapper keeps its class's members (a mappingproxy, not picklable), rebuilt on load."""
+    """A ``VecEnvWrapper`` that pickles with what it wraps (for copies and Ray; a checkpoint
+    records its values instead, ``train.envstate``): SB3's wrapper keeps its class's members
+    (a mappingproxy, not picklable), rebuilt on load."""
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
