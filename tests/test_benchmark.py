@@ -581,6 +581,8 @@ def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch)
     text = json.dumps(body, sort_keys=True, separators=(",", ":"))
     faked["signature"] = hashlib.sha256(text.encode()).hexdigest()
     cells[3].write_text(json.dumps(faked))
+    # another cell's (signed, intact) record under this cell's name
+    cells[4].write_text(cells[5].read_text())
 
     calls = []
     real = bm_run.run_job
@@ -590,19 +592,21 @@ def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch)
         SMALL, out, jobs=1, resume=True, progress=False, plots=False, log=notes.append
     )
     corrupt = [n for n in notes if "corrupt" in n]
-    assert len(corrupt) == 4, notes
+    assert len(corrupt) == 5, notes
     assert any(cells[0].name in n and "signature mismatch" in n for n in corrupt)
     assert any(cells[1].name in n and "unreadable" in n for n in corrupt)
     assert any(cells[2].name in n and "no signature" in n for n in corrupt)
     assert any(cells[3].name in n and "signature mismatch" in n for n in corrupt)
-    assert 1 <= len(calls) <= 4  # only the rollouts behind the four cells
+    assert any(cells[4].name in n and "another cell" in n and cells[5].stem in n
+               and cells[4].stem in n for n in corrupt)  # fmt: skip
+    assert 1 <= len(calls) <= 5  # only the rollouts behind the five cells
     assert len(rows) == 6
     assert _deterministic(read_results(out / "results.csv")) == _deterministic(
         read_results(full / "results.csv")
     )
     assert read_results(out / "results.csv")  # no min_barrier of 4242 in it
     assert all(r["min_barrier_mean"] != 4242.0 for r in read_results(out / "results.csv"))
-    for p in cells[:4]:  # rewritten whole, with a signature that holds
+    for p in cells[:5]:  # rewritten whole, with a signature that holds
         rec = json.loads(p.read_text())
         assert rec["signature"] == bm_run._cell_signature(rec)
     # a clean resume reports nothing and runs nothing

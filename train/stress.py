@@ -318,11 +318,11 @@ def run_job(job: Job) -> dict[str, Any]:
 
 def _init_worker(parent: int | None = None) -> None:
     """A worker: one thread each, and it ends when the stress process ``parent`` dies, even by
-    ``SIGKILL`` (the benchmark's ``_die_with_parent``)."""
+    ``SIGKILL`` (the benchmark's ``die_with_parent``)."""
     if parent is not None:
-        from train.benchmark.run import _die_with_parent
+        from train.benchmark.run import die_with_parent
 
-        _die_with_parent(parent)
+        die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})
 
 

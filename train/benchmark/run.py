@@ -78,7 +78,7 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _die_with_parent(parent: int, poll_s: float = 0.2) -> None:
+def die_with_parent(parent: int, poll_s: float = 0.2) -> None:
     """End this worker when the benchmark process ``parent`` dies, even by ``SIGKILL`` (which
     runs no clean-up in the parent). Linux: the kernel sends ``SIGKILL`` on the parent's death
     (``PR_SET_PDEATHSIG``); everywhere: a daemon thread sees the parent change and exits."""
@@ -104,7 +104,7 @@ def _init_worker(parent: int | None = None) -> None:
     global _IN_WORKER
     _IN_WORKER = True
     if parent is not None:
-        _die_with_parent(parent)
+        die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})
     if "torch" in sys.modules:  # pragma: no cover - torch is imported lazily, with the model
         sys.modules["torch"].set_num_threads(1)
