@@ -212,14 +212,14 @@ def resume_cfg(**kw) -> TrainConfig:
 
 
 class _Spy:
-    """Wraps ``save_checkpoint``/``load_checkpoint``: snapshots at a step, or a Ctrl-C right
+    """Wraps ``save_checkpoint``/``restore_checkpoint``: snapshots at a step, or a Ctrl-C right
     after the checkpoint at that step is written."""
 
     def __init__(self, mp: pytest.MonkeyPatch, at: int, interrupt: bool = False):
         self.at, self.interrupt = at, interrupt
         self.saved: dict | None = None
         self.loaded: dict | None = None
-        save, load = ppo.save_checkpoint, ppo.load_checkpoint
+        save, load = ppo.save_checkpoint, ppo.restore_checkpoint
 
         def spy_save(model, folder, *identity):
             save(model, folder, *identity)
@@ -229,12 +229,12 @@ class _Spy:
                     raise KeyboardInterrupt
 
         def spy_load(folder, *args):
-            model = load(folder, *args)
+            model, verified = load(folder, *args)
             self.loaded = _snapshot(model)
-            return model
+            return model, verified
 
         mp.setattr(ppo, "save_checkpoint", spy_save)
-        mp.setattr(ppo, "load_checkpoint", spy_load)
+        mp.setattr(ppo, "restore_checkpoint", spy_load)
 
 
 @pytest.fixture(scope="module")

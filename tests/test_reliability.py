@@ -701,6 +701,22 @@ def test_a_checkpoint_swapped_after_verification_is_never_the_one_restored(refer
     monkeypatch.setattr(checkpoints, "verify_folder", verify_then_swap)
     model = ppo.load_checkpoint(folder / CHECKPOINT, tiny())
     _assert_same_state(_state(model), reference["states"][K])
+    # through a resume: the evaluations restored are the verified ones, not a forged eval.csv
+    folder = tmp_path / "resumed"
+    shutil.copytree(reference["snapshots"][-1][1], folder)
+
+    def verify_then_forge(path, *args, **kwargs):
+        verified = real(path, *args, **kwargs)
+        forged = Path(path) / "eval.csv"
+        if forged.is_file():
+            forged.write_text(forged.read_text().replace(",", ",4242", 3))
+        return verified
+
+    monkeypatch.setattr(checkpoints, "verify_folder", verify_then_forge)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CheckpointWarning)
+        train(tiny(), folder, resume=True, progress_bar=False)
+    assert (folder / "eval.csv").read_text() == (reference["folder"] / "eval.csv").read_text()
 
 
 def test_a_checkpoint_of_another_run_is_refused_naming_both(reference, tmp_path):

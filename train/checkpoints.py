@@ -170,7 +170,15 @@ def latest_checkpoint(
 
 def load_checkpoint(folder: Path, cfg, trust: bool = False,
                     identity: dict[str, Any] | None = None):  # fmt: skip
-    """The model of the checkpoint in ``folder`` for the run of ``TrainConfig`` ``cfg``, with
+    """``restore_checkpoint(...)``'s model."""
+    return restore_checkpoint(folder, cfg, trust, identity)[0]
+
+
+def restore_checkpoint(folder: Path, cfg, trust: bool = False,
+                       identity: dict[str, Any] | None = None):  # fmt: skip
+    """``(model, verified)``: the model of the checkpoint in ``folder`` for the run of
+    ``TrainConfig`` ``cfg`` and the checkpoint's verified files (its ``eval.csv`` is restored
+    from them, not read again), with
     its env, statistics and the global RNG states restored. The files are read once and
     verified (and, unless ``trust``, the signature; ``identity`` as in ``latest_checkpoint``);
     the env and the learner are built by ``train.ppo`` from ``cfg`` and the verified values
@@ -223,4 +231,4 @@ def load_checkpoint(folder: Path, cfg, trust: bool = False,
     except Exception as e:  # matches its manifest, yet unreadable: another library version
         raise damaged(name, e) from e
     setattr(model, WALL, float(verified.manifest.get("wall_time_s", 0.0)))
-    return model
+    return model, verified

@@ -38,7 +38,8 @@ from train.checkpoints import (
     WALL,
     CheckpointWarning,
     latest_checkpoint,
-    load_checkpoint,
+    load_checkpoint,  # noqa: F401 - part of this module's interface (ppo.load_checkpoint)
+    restore_checkpoint,
     save_checkpoint,
     save_policy,
 )
@@ -281,15 +282,16 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         resolved[RUN_ID] = old.get(RUN_ID)
         identity = {RUN_ID: resolved[RUN_ID], "config_digest": config_digest(resolved)}
         folder, manifest = latest_checkpoint(out, trust, identity)
-        model = load_checkpoint(folder, cfg, trust, identity)
+        model, verified = restore_checkpoint(folder, cfg, trust, identity)
         resumed_at = int(model.num_timesteps)
         done = _finished_summary(out, resumed_at, cfg.timesteps)
         if done is not None:  # a finished run: nothing to add, nothing to rewrite
             return model, done
-        # the evaluations before the checkpoint, as they stood when it was written
-        evals = folder / "eval.csv"
-        if evals.is_file():
-            write_text(out / "eval.csv", evals.read_text())
+        # the evaluations before the checkpoint, as they stood when it was written (the bytes
+        # verified with it)
+        evals = verified.get("eval.csv")
+        if evals is not None:
+            write_text(out / "eval.csv", evals.decode("utf-8"))
         else:
             (out / "eval.csv").unlink(missing_ok=True)
     else:
