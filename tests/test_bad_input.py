@@ -12,6 +12,7 @@ import pytest
 import visform
 from train.hparams import MAX_ROLLOUT, MAX_SEED
 from train.ppo import TrainConfig, train_config_from
+from visform_env.config import load_scenario
 from visform_env.formation import MAX_COORDINATE, Formation, FormationError
 
 # ----------------------------------------------------------------------------- seeds
@@ -217,7 +218,7 @@ SCENARIO_BOUNDS = [
 
 @pytest.mark.parametrize(("item", "field", "expected"), SCENARIO_BOUNDS)
 def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field, expected):
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
 
     with pytest.raises(ConfigError) as exc:
         load_scenario("paper_single", [item])
@@ -255,7 +256,7 @@ def test_every_bundled_scenario_is_within_the_bounds():
 
 
 def test_set_value_with_a_newline_is_an_error():
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
 
     with pytest.raises(ConfigError, match="line break"):
         load_scenario("paper_single", ["leader.speed=0.5\nepisode.duration=1"])
@@ -270,7 +271,7 @@ def test_set_value_with_a_newline_is_an_error():
     ids=["bom", "invalid-utf8"],
 )
 def test_scenario_file_encoding_errors_name_the_file(tmp_path, content, message):
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
 
     path = tmp_path / "mine.toml"
     path.write_bytes(content)
@@ -296,7 +297,7 @@ def test_out_of_range_fields_are_config_errors_naming_the_field(override, field)
     from typer.testing import CliRunner
 
     from visform.cli import app
-    from visform_env.config import ConfigError, load_scenario
+    from visform_env.config import ConfigError
 
     with pytest.raises(ConfigError, match=re.escape(field)):
         load_scenario("paper_triangle", [override])
@@ -315,7 +316,6 @@ def test_from_points_refuses_angle_bounds_that_are_not_numbers():
 
 def test_float16_actions_are_cast_not_a_numba_error():
     from safety.filter import SafetyFilter
-    from visform_env.config import load_scenario
     from visform_env.core import FormationCore
 
     cfg = load_scenario("paper_triangle")
@@ -340,7 +340,6 @@ def test_a_shield_around_something_else_is_its_type_error():
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_non_finite_extra_rows_are_refused_not_dropped(bad):
     from safety.filter import SafetyFilter
-    from visform_env.config import load_scenario
     from visform_env.core import FormationCore
 
     cfg = load_scenario("paper_single")

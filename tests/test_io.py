@@ -185,7 +185,8 @@ def test_verifying_never_makes_a_key(tmp_path, monkeypatch):
     folder = tmp_path / "f"
     folder.mkdir()
     (folder / "a.bin").write_bytes(b"data")
-    write_manifest(folder, ["a.bin"], sign=False)
+    monkeypatch.setenv("VISFORM_KEY_FILE", str(tmp_path / "elsewhere.key"))
+    write_manifest(folder, ["a.bin"])  # signed, on another account
     key = tmp_path / "home" / ".local" / "share" / "visform" / "manifest.key"
     monkeypatch.delenv("VISFORM_KEY_FILE")
     monkeypatch.setenv("HOME", str(tmp_path / "home"))

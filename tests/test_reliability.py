@@ -705,17 +705,22 @@ def test_a_checkpoint_swapped_after_verification_is_never_the_one_restored(refer
     folder = tmp_path / "resumed"
     shutil.copytree(reference["snapshots"][-1][1], folder)
 
+    calls = []
+
     def verify_then_forge(path, *args, **kwargs):
         verified = real(path, *args, **kwargs)
         forged = Path(path) / "eval.csv"
-        if forged.is_file():
+        calls.append(path)
+        if len(calls) == 2 and forged.is_file():  # choosing it, then restoring it: after that
             forged.write_text(forged.read_text().replace(",", ",4242", 3))
+            calls.append(forged.read_text())
         return verified
 
     monkeypatch.setattr(checkpoints, "verify_folder", verify_then_forge)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CheckpointWarning)
         train(tiny(), folder, resume=True, progress_bar=False)
+    assert "4242" in calls[2]  # the forgery was there when the run continued
     assert (folder / "eval.csv").read_text() == (reference["folder"] / "eval.csv").read_text()
 
 
