@@ -12,8 +12,8 @@ import pytest
 import visform
 from train.hparams import MAX_ROLLOUT, MAX_SEED
 from train.ppo import TrainConfig, train_config_from
-from visform_env.config import load_scenario
 from visform_env.formation import MAX_COORDINATE, Formation, FormationError
+from visform_env.scenario import load_scenario
 
 # ----------------------------------------------------------------------------- seeds
 
@@ -219,6 +219,7 @@ SCENARIO_BOUNDS = [
 @pytest.mark.parametrize(("item", "field", "expected"), SCENARIO_BOUNDS)
 def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field, expected):
     from visform_env.config import ConfigError
+    from visform_env.scenario import load_scenario
 
     with pytest.raises(ConfigError) as exc:
         load_scenario("paper_single", [item])
@@ -227,7 +228,8 @@ def test_every_scenario_field_is_bounded_with_the_range_in_the_error(item, field
 
 
 def test_episode_steps_times_robots_within_the_memory_budget():
-    from visform_env.config import MAX_RECORDED, ConfigError, check_recorded, load_scenario
+    from visform_env.config import MAX_RECORDED, ConfigError, check_recorded
+    from visform_env.scenario import load_scenario
 
     # wedge10: 10 robots x the longest episode is exactly the budget
     load_scenario("wedge10", ["episode.max_cycles=1000000"])
@@ -238,7 +240,8 @@ def test_episode_steps_times_robots_within_the_memory_budget():
 def test_rollout_copies_within_the_memory_budget():
     from baselines.registry import resolve_policy
     from baselines.rollout import rollout
-    from visform_env.config import MAX_RECORDED, load_scenario
+    from visform_env.config import MAX_RECORDED
+    from visform_env.scenario import load_scenario
 
     cfg = load_scenario("wedge10", ["episode.max_cycles=1000000"])
     factory, shielded, _ = resolve_policy("zero", False, 0)
@@ -249,7 +252,7 @@ def test_rollout_copies_within_the_memory_budget():
 
 
 def test_every_bundled_scenario_is_within_the_bounds():
-    from visform_env.config import list_scenarios, load_scenario
+    from visform_env.scenario import list_scenarios, load_scenario
 
     for name in list_scenarios():
         load_scenario(name)
@@ -257,6 +260,7 @@ def test_every_bundled_scenario_is_within_the_bounds():
 
 def test_set_value_with_a_newline_is_an_error():
     from visform_env.config import ConfigError
+    from visform_env.scenario import load_scenario
 
     with pytest.raises(ConfigError, match="line break"):
         load_scenario("paper_single", ["leader.speed=0.5\nepisode.duration=1"])
@@ -272,6 +276,7 @@ def test_set_value_with_a_newline_is_an_error():
 )
 def test_scenario_file_encoding_errors_name_the_file(tmp_path, content, message):
     from visform_env.config import ConfigError
+    from visform_env.scenario import load_scenario
 
     path = tmp_path / "mine.toml"
     path.write_bytes(content)

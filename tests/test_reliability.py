@@ -23,8 +23,8 @@ from conftest import FUZZ_SCALE
 
 from safety.filter import SafetyFilter
 from safety.qp import QPStatus
-from visform_env.config import load_scenario
 from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
+from visform_env.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -745,7 +745,7 @@ def test_a_checkpoint_of_another_run_is_refused_naming_both(reference, tmp_path)
 # ---------------------------------------------------------------- no pickle on a load path
 
 #: The modules that read models, checkpoints, statistics and benchmark cells.
-LOAD_PATHS = ("train/policy.py", "train/checkpoints.py", "train/envstate.py", "train/runfolder.py",
+LOAD_PATHS = ("train/policy.py", "train/checkpoints.py", "train/envstate.py", "train/run_folder.py",
               "train/registry.py", "train/benchmark/plan.py", "train/benchmark/run.py",
               "train/ppo.py", "visform_env/io.py", "train/learned.py")  # fmt: skip
 
@@ -767,9 +767,9 @@ def test_no_load_path_unpickles():
                 found.append(f"{rel}: np.load without allow_pickle=False: {line.strip()}")
     assert found == []
     # the one unpickler left is the converter's, which resolves no callable but numpy's
-    from train.convert import _NUMPY
+    from train.convert import NUMPY_NAMES
 
-    assert {name for _, name in _NUMPY} == {"_reconstruct", "scalar", "ndarray", "dtype"}
+    assert {name for _, name in NUMPY_NAMES} == {"_reconstruct", "scalar", "ndarray", "dtype"}
 
 
 # ============================================================================ the filter

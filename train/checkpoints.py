@@ -28,13 +28,14 @@ import shutil
 import time
 import warnings
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from train.envstate import capture, load_arrays, restore, save_arrays
-from train.runfolder import MODEL, STATS
+from train.run_folder import MODEL, STATS
 from visform_env.io import ManifestError, atomic_write, parse_json, verify_folder, write_manifest
 
 CHECKPOINT = "checkpoint"
@@ -168,25 +169,18 @@ def latest_checkpoint(
     raise ValueError(f"--resume {str(out)!r}: no complete checkpoint: " + "; ".join(reasons) + hint)
 
 
-def load_checkpoint(folder: Path, cfg, trust: bool = False,
-                    identity: dict[str, Any] | None = None):  # fmt: skip
-    """``restore_checkpoint(...)``'s model."""
-    return restore_checkpoint(folder, cfg, trust, identity)[0]
-
-
-def restore_checkpoint(folder: Path, cfg, trust: bool = False,
+def restore_checkpoint(folder: Path, build: Callable[[], tuple[Any, Any]], trust: bool = False,
                        identity: dict[str, Any] | None = None):  # fmt: skip
-    """``(model, verified)``: the model of the checkpoint in ``folder`` for the run of
-    ``TrainConfig`` ``cfg`` and the checkpoint's verified files (its ``eval.csv`` is restored
-    from them, not read again), with
+    """``(model, verified)``: the model of the checkpoint in ``folder`` and the checkpoint's
+    verified files (its ``eval.csv`` is restored from them, not read again), with
     its env, statistics and the global RNG states restored. The files are read once and
     verified (and, unless ``trust``, the signature; ``identity`` as in ``latest_checkpoint``);
-    the env and the learner are built by ``train.ppo`` from ``cfg`` and the verified values
-    copied in. Nothing is unpickled."""
+    ``build()`` returns the run's env and learner, built from its configuration as a fresh run
+    builds them (``train.ppo.load_checkpoint``), and the verified values are copied in. Nothing
+    is unpickled."""
     import torch
 
     from train.policy import read_archive
-    from train.ppo import make_vec_env, new_model
 
     verified = verify_folder(folder, CHECKPOINT_FILES, trust, identity)
     name = MODEL
@@ -206,8 +200,7 @@ def restore_checkpoint(folder: Path, cfg, trust: bool = False,
         name = "env.npz"
         env_arrays = load_arrays(verified["env.npz"])
         name = "env.json"
-        vn = make_vec_env(cfg, cfg.scenario_config())
-        model = new_model(cfg, vn, folder.parent)  # seeds the env: its state comes after
+        vn, model = build()  # building the learner seeds the env: its state comes after
         restore(vn, tree, env_arrays)
         name = MODEL
         model.policy.load_state_dict(policy_state, strict=True)

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from train.runfolder import MODEL, OLD_STATS, STATS, ModelError, model_path
+from train.run_folder import MODEL, OLD_STATS, STATS, ModelError, model_path
 from visform_env.io import atomic_write, write_manifest
 
 #: Names the converter's unpickler resolves: numpy's data constructors (they build arrays and
 #: scalars from bytes, nothing else).
-_NUMPY = {
+NUMPY_NAMES = {
     ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
     ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
     ("numpy", "ndarray"), ("numpy", "dtype"),
@@ -69,7 +69,7 @@ def _record(*args, **kwargs) -> _Record:
 
 class _DataUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
-        if (module, name) in _NUMPY:
+        if (module, name) in NUMPY_NAMES:
             return super().find_class(module, name)
         if (module, name) in _RECORDS:
             return type(name, (_Record,), {})

@@ -33,6 +33,7 @@ import numpy as np
 
 from baselines.policy import Policy
 from safety.estimation import LeaderTracker, decode_observation
+from train.run_folder import trained_with
 from visform_env.core import OBS_DIM, observation_bounds
 
 #: ``TrainConfig.observe`` values.
@@ -58,8 +59,6 @@ def observation_dim(observe: str) -> int:
 def observe_of(run_config: dict | None) -> str:
     """``train.observe`` of a run's ``config.json`` (``"env"`` when not recorded: a run from
     before the option, or a model that does not say how it was trained)."""
-    from train.runfolder import trained_with
-
     return trained_with(run_config, "observe", "env")
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.policy import Policy
-from train.runfolder import (
+from train.run_folder import (
     MODEL,
     OLD_STATS,
     STATS,

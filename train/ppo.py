@@ -38,13 +38,12 @@ from train.checkpoints import (
     WALL,
     CheckpointWarning,
     latest_checkpoint,
-    load_checkpoint,  # noqa: F401 - part of this module's interface (ppo.load_checkpoint)
     restore_checkpoint,
     save_checkpoint,
     save_policy,
 )
 from train.hparams import TrainConfig, read_run_config, train_config_from
-from train.runfolder import POLICY_FILES
+from train.run_folder import POLICY_FILES
 from visform_env.config import ScenarioConfig
 from visform_env.io import (
     as_stored,
@@ -214,7 +213,7 @@ def evaluate_during_training(
 
 def new_model(cfg: TrainConfig, env, out: Path):
     """The PPO learner of ``cfg`` on ``env``: a fresh run's, and the one a checkpoint's state
-    is copied into (``train.checkpoints.load_checkpoint``), so both are built alike."""
+    is copied into (``load_checkpoint``), so both are built alike."""
     from stable_baselines3 import PPO
 
     return PPO(
@@ -236,6 +235,23 @@ def new_model(cfg: TrainConfig, env, out: Path):
         device="cpu",
         verbose=0,
     )
+
+
+def load_checkpoint(folder: Path, cfg: TrainConfig, trust: bool = False,
+                    identity: dict | None = None):  # fmt: skip
+    """The learner of the checkpoint in ``folder`` of a run of ``cfg``, everything restored
+    (``train.checkpoints.restore_checkpoint``; ``trust`` and ``identity`` as there)."""
+    return restore_checkpoint(folder, _builder(cfg, folder.parent), trust, identity)[0]
+
+
+def _builder(cfg: TrainConfig, out: Path):
+    """What a checkpoint's state is copied into: the env and learner a fresh run builds."""
+
+    def build():
+        vn = make_vec_env(cfg, cfg.scenario_config())
+        return vn, new_model(cfg, vn, out)
+
+    return build
 
 
 #: ``config.json``'s key naming the run (kept across resumes, signed into every checkpoint).
@@ -282,7 +298,7 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         resolved[RUN_ID] = old.get(RUN_ID)
         identity = {RUN_ID: resolved[RUN_ID], "config_digest": config_digest(resolved)}
         folder, manifest = latest_checkpoint(out, trust, identity)
-        model, verified = restore_checkpoint(folder, cfg, trust, identity)
+        model, verified = restore_checkpoint(folder, _builder(cfg, out), trust, identity)
         resumed_at = int(model.num_timesteps)
         done = _finished_summary(out, resumed_at, cfg.timesteps)
         if done is not None:  # a finished run: nothing to add, nothing to rewrite

@@ -80,7 +80,7 @@ def model_digest(path: Path) -> str:
     """``train.policy.policy_digest`` of the model files beside ``path`` as they are now: what
     the benchmark plans with (its workers compare it with the bytes they verify)."""
     from train.policy import policy_digest
-    from train.runfolder import POLICY_FILES
+    from train.run_folder import POLICY_FILES
     from visform_env.io import read_file
 
     folder = path.resolve().parent
@@ -110,7 +110,7 @@ def parse_policy(name: str) -> PolicyChoice:
     """A policy name as the table shows it -> ``PolicyChoice`` (models are located, not yet
     loaded). Raises ``PolicyNameError`` for unknown names, ``ModelUnavailable`` for a shipped
     model that does not exist, ``train.policy.ModelError`` for a bad model path."""
-    from train.runfolder import model_path
+    from train.run_folder import model_path
 
     if not isinstance(name, str) or not name.strip():
         raise PolicyNameError(f"policy: expected a name, got {name!r}; valid: {policy_help()}")
@@ -142,7 +142,7 @@ def _run_config(path: Path) -> dict:
     """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
     model (``{}`` without one; read by ``train.policy.run_config``); ``ModelError`` for an
     unreadable one."""
-    from train.runfolder import ModelError, run_config, trained_with
+    from train.run_folder import ModelError, run_config, trained_with
 
     try:
         data = run_config(path)
@@ -159,7 +159,7 @@ def seed_group_runs(name: str, folder: Path) -> list[tuple[Path, dict]]:
     """A seed group's model files (``DIR/*/model.zip``, or a sweep's ``DIR/trials/*/``), each
     with its ``_run_config``, in training-seed order; ``ModelError`` naming policy ``name``
     when there is none. Nothing is hashed (``visform learned`` lists the runs with it)."""
-    from train.runfolder import ModelError, model_path
+    from train.run_folder import ModelError, model_path
 
     paths = sorted(folder.glob("*/model.zip")) or sorted(folder.glob("trials/*/model.zip"))
     if not paths:

@@ -20,7 +20,8 @@ from typing import Any
 
 from baselines.registry import PolicyNameError
 from train.registry import ModelUnavailable, PolicyChoice, parse_policy
-from visform_env.config import ConfigError, list_scenarios, load_scenario, tomllib
+from visform_env.config import ConfigError
+from visform_env.scenario import list_scenarios, load_scenario, tomllib
 
 #: Per-episode metrics, in table order (``episode_metrics`` plus ``formation_reached``).
 METRICS = (
@@ -156,7 +157,7 @@ class BenchmarkSpec:
 
 
 #: Column headings of the tables and the wall-time axis (units included).
-_SHORT = {
+SHORT = {
     "violation_fraction": "violations",
     "min_barrier": "min h",
     "final_formation_error": "final err (m)",
@@ -309,7 +310,7 @@ def _resolve_sweeps(items: tuple[str | Sweep, ...] | None) -> list[Sweep]:
     return list(out.values())
 
 
-def _unique(items: Sequence[str]) -> list[str]:
+def unique(items: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(items))
 
 
@@ -360,7 +361,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
         return label
 
     requested_scenarios = list(spec.scenarios) if spec.scenarios else list(list_scenarios())
-    scenarios = _unique([add_scenario(s) for s in _unique(requested_scenarios)])
+    scenarios = unique([add_scenario(s) for s in unique(requested_scenarios)])
 
     sweeps = _resolve_sweeps(spec.sweeps)
     sweep_scenario = add_scenario(spec.sweep_scenario) if sweeps else ""
@@ -368,7 +369,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
     # policies
     def resolve(names: Sequence[str], explicit: bool) -> list[PolicyChoice]:
         out = []
-        for name in _unique(names):
+        for name in unique(names):
             try:
                 out.append(parse_policy(name))
             except ModelUnavailable as e:

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from train.benchmark.plan import _SHORT, Sweep, _unique
+from train.benchmark.plan import SHORT, Sweep, unique
 from visform_env.io import save_figure
 from visform_env.palette import series_colors
 
@@ -21,8 +21,8 @@ def plot_bars(base: list[dict[str, Any]], metric: str, path: Path) -> Path:
     from matplotlib.figure import Figure
     from matplotlib.patches import Patch
 
-    scenarios = _unique([r["scenario"] for r in base])
-    policies = _unique([r["policy"] for r in base])
+    scenarios = unique([r["scenario"] for r in base])
+    policies = unique([r["policy"] for r in base])
     colors = series_colors(policies)
     scale = 1e6 if metric == "wall_time_per_step" else 1.0
     cols = min(3, max(1, len(scenarios)))
@@ -48,7 +48,7 @@ def plot_bars(base: list[dict[str, Any]], metric: str, path: Path) -> Path:
         ax.tick_params(axis="y", labelsize=7)
     for ax in axes[len(scenarios) :]:
         ax.set_visible(False)
-    label = _SHORT[metric] if metric == "wall_time_per_step" else metric
+    label = SHORT[metric] if metric == "wall_time_per_step" else metric
     fig.supylabel(label, fontsize=9)
     fig.suptitle(f"{metric} (mean, 95% CI; each scenario on its own scale)", fontsize=10)
     fig.legend(
@@ -73,7 +73,7 @@ def plot_sweep(rows: list[dict[str, Any]], sweep: Sweep, path: Path) -> Path:
     with its 95% CI band."""
     from matplotlib.figure import Figure
 
-    policies = _unique([r["policy"] for r in rows])
+    policies = unique([r["policy"] for r in rows])
     colors = series_colors(policies)
     fig = Figure(figsize=(10.0, 4.0))
     axes = fig.subplots(1, 2)

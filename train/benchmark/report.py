@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from train.benchmark.plan import _SHORT, BASE, ID_COLUMNS, METRICS, Plan
+from train.benchmark.plan import BASE, ID_COLUMNS, METRICS, SHORT, Plan
 from train.benchmark.plots import plot_bars, plot_sweep
 from visform_env.io import atomic_write, write_text
 
@@ -128,7 +128,7 @@ def results_markdown(plan: Plan, rows: list[dict[str, Any]]) -> str:
     parts += ["", "## Base scenarios", ""]
     parts.append(
         _md_table(
-            ["scenario", "policy", *(_SHORT[m] for m in METRICS)],
+            ["scenario", "policy", *(SHORT[m] for m in METRICS)],
             [[r["scenario"], r["policy"], *_metric_cells(r, METRICS)] for r in base],
         )
     )
@@ -151,7 +151,7 @@ def results_markdown(plan: Plan, rows: list[dict[str, Any]]) -> str:
             f"## Sweep: {s.name} (`{s.field}`, {s.label or s.field}) on {plan.sweep_scenario}",
             "",
             _md_table(
-                ["policy", s.field, *(_SHORT[m] for m in sweep_metrics)],
+                ["policy", s.field, *(SHORT[m] for m in sweep_metrics)],
                 [
                     [r["policy"], _csv_value(r["value"]), *_metric_cells(r, sweep_metrics)]
                     for r in sw

@@ -1,8 +1,9 @@
-"""A training run's folder on the model side: where its model is, its ``config.json``, and a
-field of its training configuration; the error every model check raises.
+"""A training run's folder as the model side reads it: where its model is, its ``config.json``
+and the fields of it, the files a policy is, and the error every model check raises.
 
-Plain JSON and paths only: nothing here opens the model itself (``train.policy`` does, from
-verified bytes).
+Below every module that asks how a model was trained (``train.policy``, ``train.observe``,
+``train.registry``), so none of them imports another for it. Plain JSON and paths only:
+nothing here opens the model itself (``train.policy`` does, from verified bytes).
 """
 
 from __future__ import annotations
