@@ -744,16 +744,21 @@ def test_a_checkpoint_of_another_run_is_refused_naming_both(reference, tmp_path)
 
 # ---------------------------------------------------------------- no pickle on a load path
 
-#: The modules that read models, checkpoints, statistics and benchmark cells.
-LOAD_PATHS = ("train/policy.py", "train/checkpoints.py", "train/envstate.py", "train/run_folder.py",
-              "train/registry.py", "train/benchmark/plan.py", "train/benchmark/run.py",
-              "train/ppo.py", "visform_env/io.py", "train/learned.py")  # fmt: skip
+#: Every module of the library: none reads a file through pickle (models, checkpoints,
+#: statistics, benchmark cells, sweeps). The converter's unpickler is checked on its own.
+LOAD_PATHS = tuple(sorted(
+    p.relative_to(ROOT).as_posix()
+    for pkg in ("visform_env", "safety", "baselines", "train", "visform")
+    for p in (ROOT / pkg).rglob("*.py")
+    if p.relative_to(ROOT).as_posix() != "train/convert.py"
+))  # fmt: skip
 
 
 def test_no_load_path_unpickles():
     import re
 
     found = []
+    assert "train/policy.py" in LOAD_PATHS and "train/checkpoints.py" in LOAD_PATHS
     for rel in LOAD_PATHS:
         text = (ROOT / rel).read_text()
         for pattern in (r"pickle\.loads?\(", r"Unpickler", r"PPO\.load\(", r"import cloudpickle",
