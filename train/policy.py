@@ -322,6 +322,9 @@ def load_model(path: str | Path, trust: bool = False, digest: str | None = None)
     verified first (``verify_model``; ``trust`` accepts an unsigned model) and built from the
     bytes verified. ``digest``: the ``policy_digest`` those bytes must have (the benchmark's
     plan), else ``ModelError``."""
+    from train.extras import require
+
+    require("train", f"loading the model {str(path)!r}")
     verified = verify_model(path, trust)
     path = model_path(path)
     if digest is not None and policy_digest(verified.files) != digest:

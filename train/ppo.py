@@ -42,6 +42,7 @@ from train.checkpoints import (
     save_checkpoint,
     save_policy,
 )
+from train.extras import require
 from train.hparams import TrainConfig, read_run_config, train_config_from
 from train.run_folder import POLICY_FILES
 from visform_env.config import ScenarioConfig
@@ -421,6 +422,7 @@ def train(
     resumes a run whose checkpoint was signed elsewhere (a copied folder). One run at a time
     per folder: ``out/.lock`` is held throughout (a second ``visform train`` into it is
     refused at once, naming the holder's pid)."""
+    require("train", "training")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r} is a file, expected a folder")
