@@ -16,10 +16,14 @@ if TYPE_CHECKING:
     from visform_env.config import ScenarioConfig
 
 
+#: The variance (px^2) of rounding to whole pixels: uniform on a pixel's width, 1/12.
+ROUNDING_VARIANCE = 1.0 / 12.0
+
+
 @dataclass(frozen=True)
 class ContractConfig:
     """The assumptions under which the shield promises ``h >= 0`` for every leader whose QP was
-    feasible (``safety.filter`` derives the tightening from them; README, "The contract").
+    feasible (``safety.filter`` derives the tightening from them; docs/contract.md).
 
     The scripted leader: speed at most ``leader_speed`` (m/s), acceleration (centripetal
     included) at most ``leader_accel`` (m/s^2), heading rate at most ``leader_turn_rate``
@@ -78,7 +82,6 @@ class Contract:
     leader_speed: float
     leader_accel: float
     leader_turn_rate: float
-    follower_accel: float
     pixel_std: float
     round_pixels: bool
     missed_frames: int
@@ -88,9 +91,40 @@ class Contract:
     max_dt: float
 
     @property
+    def pixel_variance(self) -> float:
+        """The pixel noise's variance (px^2) the contract covers, rounding's included
+        (``ROUNDING_VARIANCE``): the one owner of the number the tracker's covariance and the
+        shield's innovation allowance both use."""
+        return self.pixel_std**2 + (ROUNDING_VARIANCE if self.round_pixels else 0.0)
+
+    @property
     def focal_error(self) -> float:
         """The largest relative error of the assumed focal length, ``max |1 - s|``."""
         return max(abs(1.0 - self.focal_scale_min), abs(1.0 - self.focal_scale_max))
+
+
+def steady_turn_accel(v: float, omega: float, dt: float) -> float:
+    """The second difference of a unicycle's sampled position, divided by ``dt^2`` (m/s^2),
+    while it holds the input ``(v, omega)``: each step's chord ``2 |v| sin(|omega| dt / 2) /
+    |omega|`` turns by ``omega dt``, so the difference is ``4 |v| sin^2(omega dt / 2) /
+    (|omega| dt^2)`` (``|v omega|`` to first order: the centripetal acceleration)."""
+    x = 0.5 * abs(omega) * dt
+    if x < 1e-8:
+        return abs(v) * abs(omega)
+    return 2.0 * abs(v) * math.sin(x) ** 2 / (x * dt)
+
+
+def station_keeping_accel(config: ScenarioConfig) -> float:
+    """The least ``shield.follower_leader_accel`` (m/s^2) the shield can enforce on a follower
+    that leads another (``safety.filter_kernels.rate_box_point``): the steady turn at the
+    robots' limits (holding any input must stay within the bound, or the rate box around it
+    holds no input that does), plus twice the scripted leader's acceleration bound, so that
+    from any input the rate box leaves a speed change of at least ``contract.leader_accel``
+    per second (half the budget beyond the turn goes to the speed): the follower can keep
+    station behind a leader that manoeuvres as the contract allows."""
+    r = config.robot
+    turn = steady_turn_accel(max(abs(r.v_min), abs(r.v_max)), r.omega_max, config.drive().dt)
+    return turn + 2.0 * config.contract.leader_accel
 
 
 def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, float]) -> Contract:
@@ -103,7 +137,6 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         leader_speed=c.leader_speed,
         leader_accel=c.leader_accel,
         leader_turn_rate=c.leader_turn_rate,
-        follower_accel=config.shield.follower_leader_accel,
         pixel_std=pick(c.pixel_std, noise.pixel_std),
         round_pixels=noise.round_pixels,
         missed_frames=pick(c.missed_frames, config.estimator.coast_frames),
@@ -150,6 +183,18 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         "contract.focal_scale_min",
         (out.focal_scale_min, out.focal_scale_max),
         f"a range holding noise.focal_scale = {noise.focal_scale}",
+    )
+    a = config.shield.follower_leader_accel
+    need = station_keeping_accel(config)
+    check(
+        a == 0 or a >= need,
+        "shield.follower_leader_accel",
+        a,
+        f">= {need:.4g} m/s^2 (or 0: off), what robot.v_max/v_min = "
+        f"{config.robot.v_max}/{config.robot.v_min}, robot.omega_max = {config.robot.omega_max}"
+        f" and contract.leader_accel = {config.contract.leader_accel} need for a follower that "
+        "leads another to keep station within it (a steady turn at the limits plus twice the "
+        "leader's acceleration)",
     )
     dt = config.drive().dt
     check(
