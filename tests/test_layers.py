@@ -19,8 +19,29 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
-#: lowest first: a package may import the ones before it, never the ones after it
+#: the layers' folders, lowest first: a package may import the ones before it, never the ones
+#: after it (``safety/`` is the package ``visform.safety``, ... : ``visform._layers``)
 LAYERS = ("visform_env", "safety", "baselines", "train", "visform")
+
+
+def layer_of(module: str) -> str | None:
+    """The layer (folder) of an imported module's dotted name, ``None`` outside the project:
+    ``visform.safety.qp`` is in ``safety``, ``visform.cli`` in ``visform``. A module under a bare
+    layer name counts as that layer too: ``test_name_collision`` forbids those names on their
+    own."""
+    parts = module.split(".")
+    if parts[0] == "visform" and len(parts) > 1 and parts[1] in LAYERS[1:4]:
+        return parts[1]
+    return parts[0] if parts[0] in LAYERS else None
+
+
+def import_name(module: str) -> str:
+    """A module's dotted name as Python imports it: the file safety/qp.py is
+    ``visform.safety.qp``, whether its importer spells it with the bare layer name or not (both
+    compare alike while the imports' rename, docs/packaging.md, is pending); every other name
+    stays."""
+    return f"visform.{module}" if module.split(".")[0] in LAYERS[1:4] else module
+
 
 #: Known offenders, ``(file, imported module)``, still on this branch while issue 10's other
 #: parts land. The final form of this tuple is empty: remove an entry once its import is gone.
@@ -37,12 +58,13 @@ def upward_imports(path: Path, own: str) -> list[tuple[int, str]]:
         if isinstance(node, ast.Import):
             modules = [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            modules = [node.module]
+            # each name may be a module itself: ``from visform import train`` is visform.train
+            modules = [f"{node.module}.{alias.name}" for alias in node.names]
         else:  # a relative import stays inside its own package
             continue
         for module in modules:
-            top = module.split(".")[0]
-            if top in LAYERS and LAYERS.index(top) > rank:
+            layer = layer_of(module)
+            if layer is not None and LAYERS.index(layer) > rank:
                 found.append((node.lineno, module))
     return found
 
@@ -63,9 +85,8 @@ def test_no_import_runs_up_the_layers():
         rel = path.relative_to(ROOT).as_posix()
         for line, module in upward_imports(path, pkg):
             if (rel, module) not in ALLOWED:
-                offences.append(
-                    f"{rel}:{line}: imports {module} ({pkg} is below {module.split('.')[0]})"
-                )
+                above = layer_of(module)
+                offences.append(f"{rel}:{line}: imports {module} ({pkg} is below {above})")
     assert not offences, (
         "imports up the layers " + " <- ".join(LAYERS) + ":\n" + "\n".join(offences)
     )
@@ -74,7 +95,7 @@ def test_no_import_runs_up_the_layers():
 def test_the_allow_list_names_real_files():
     for rel, module in ALLOWED:
         assert (ROOT / rel).is_file(), rel
-        assert module.split(".")[0] in LAYERS, module
+        assert layer_of(module) is not None, module
 
 
 @pytest.mark.parametrize(
@@ -86,6 +107,8 @@ def test_the_allow_list_names_real_files():
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n    from train.ppo import TrainConfig\n",
         "class A:\n    def m(self):\n        import visform.cli as c\n",
+        "from visform import train\n",
+        "from visform.train import ppo\n",
     ],
 )
 def test_the_check_sees_every_kind_of_import(tmp_path, source):
@@ -94,14 +117,15 @@ def test_the_check_sees_every_kind_of_import(tmp_path, source):
     found = upward_imports(path, "safety")
     assert len(found) == 1
     line, module = found[0]
-    assert module.split(".")[0] in ("train", "visform")
+    assert layer_of(module) in ("train", "visform")
     assert source.splitlines()[line - 1].strip().startswith(("import", "from"))
 
 
 def test_the_check_allows_imports_down_and_relative(tmp_path):
     path = tmp_path / "mod.py"
     path.write_text(
-        "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\nimport safety.qp\n"
+        "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\n"
+        "import safety.qp\n"
     )
     assert upward_imports(path, "safety") == []
 
@@ -119,24 +143,34 @@ def test_contributing_lists_every_module():
 
 
 def test_the_distribution_ships_every_package():
-    """``pip install .`` (not editable) installs only the packages pyproject lists: a
-    subpackage missing there works in the editable checkout and is absent for users."""
-    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
-        "packages"])  # fmt: skip
+    """``pip install .`` (not editable) installs only the packages pyproject lists, each from
+    the folder its ``package-dir`` names: a subpackage missing there works in the checkout and
+    is absent for users."""
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    folder_of = {name: folder for name, folder in setuptools.get("package-dir", {}).items()}
+
+    def folder(package: str) -> str:
+        """The folder setuptools takes ``package`` from (the longest mapped prefix)."""
+        parts = package.split(".")
+        for n in range(len(parts), 0, -1):
+            head = ".".join(parts[:n])
+            if head in folder_of:
+                return "/".join([folder_of[head], *parts[n:]])
+        return "/".join(parts)
+
+    listed = {folder(p) for p in setuptools["packages"]}
     found = {
-        ".".join(init.parent.relative_to(ROOT).parts)
+        init.parent.relative_to(ROOT).as_posix()
         for pkg in LAYERS
         for init in (ROOT / pkg).rglob("__init__.py")
     }
-    assert found <= listed, f"pyproject.toml's packages miss {sorted(found - listed)}"
+    assert found <= listed, f"pyproject.toml's packages miss the folders {sorted(found - listed)}"
+    assert listed <= found, f"pyproject.toml lists packages with no folder {sorted(listed - found)}"
 
 
 #: Known file circles still open on other branches this session, as the sorted modules of each
-#: circle: ``visform/cli.py`` <-> ``cli_bench.py`` / ``cli_train.py`` is being opened on the
-#: CLI's branch (issue 27 item 9). The final form of this tuple is empty.
-ALLOWED_CIRCLES: tuple[frozenset[str], ...] = (
-    frozenset({"visform.cli", "visform.cli_bench", "visform.cli_train"}),
-)
+#: circle. The final form of this tuple is empty.
+ALLOWED_CIRCLES: tuple[frozenset[str], ...] = ()
 
 
 def _is_type_checking(test: ast.expr) -> bool:
@@ -146,8 +180,9 @@ def _is_type_checking(test: ast.expr) -> bool:
 
 
 def module_name(path: Path, root: Path = ROOT) -> str:
+    """The module a file is, by its import name (``safety/qp.py`` is ``visform.safety.qp``)."""
     parts = list(path.relative_to(root).with_suffix("").parts)
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+    return import_name(".".join(parts[:-1] if parts[-1] == "__init__" else parts))
 
 
 def run_time_imports(path: Path, modules: set[str], root: Path = ROOT) -> set[str]:
@@ -164,13 +199,13 @@ def run_time_imports(path: Path, modules: set[str], root: Path = ROOT) -> set[st
                 visit(child)
             return
         if isinstance(node, ast.Import):
-            found.update(a.name for a in node.names if a.name in modules)
+            found.update(import_name(a.name) for a in node.names if import_name(a.name) in modules)
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")[: len(package.split(".")) - node.level + 1]
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
-                target = node.module or ""
+                target = import_name(node.module or "")
             for alias in node.names:
                 sub = f"{target}.{alias.name}"
                 if sub in modules:
@@ -248,14 +283,9 @@ def test_the_circle_check_sees_lazy_imports_and_spares_type_only_ones(tmp_path):
 
 
 #: Private names still imported across modules on other branches this session, as
-#: ``(importing file, "module.name")``: the CLI's shared helpers (issue 27 item 9 moves them into
-#: a module of their own with public names). The final form of this tuple is empty.
-ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = (
-    *(("visform/cli_bench.py", f"visform.cli.{n}")
-      for n in ("_Command", "_check_out", "_command", "_fail", "_note")),
-    *(("visform/cli_train.py", f"visform.cli.{n}")
-      for n in ("_check_out", "_command", "_config", "_fail", "_note", "_policy")),
-)
+#: ``(importing file, "module.name")`` by import name: none left (issue 26's files made the
+#: names they share public).
+ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = ()
 
 
 def private_imports(path: Path, modules: set[str]) -> list[tuple[int, str]]:
@@ -268,11 +298,12 @@ def private_imports(path: Path, modules: set[str]) -> list[tuple[int, str]]:
             continue
         if node.module.split(".")[0] not in LAYERS:
             continue
+        module = import_name(node.module)
         for alias in node.names:
             name = alias.name
             private = name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
-            if private and f"{node.module}.{name}" not in modules:
-                found.append((node.lineno, f"{node.module}.{name}"))
+            if private and f"{module}.{name}" not in modules:
+                found.append((node.lineno, f"{module}.{name}"))
     return found
 
 
@@ -323,9 +354,8 @@ def test_the_design_notes_cite_files_that_exist():
     assert cited and not missing, f"cited but not in the tree: {missing}"
 
 
-#: ``episode.dt`` readers still on other branches: the CLI's render message (issue 27 item 9's
-#: branch owns visform/cli*.py). The final form of this tuple is empty.
-ALLOWED_DT_READERS = ("visform/cli.py",)
+#: ``episode.dt`` readers still on other branches. The final form of this tuple is empty.
+ALLOWED_DT_READERS: tuple[str, ...] = ()
 
 
 def dt_reads(path: Path) -> list[int]:

@@ -49,6 +49,7 @@ from visform_env.io import (
     signed_here,
     write_json,
 )
+from visform_env.logs import get_logger
 from visform_env.scenario import load_scenario
 
 
@@ -351,7 +352,7 @@ def run_benchmark(
         check_address(address)
     elif address is not None:
         raise BenchmarkError("--address needs --backend ray")
-    log = log or (lambda msg: print(msg, file=sys.stderr))
+    log = log or get_logger(__name__).info
     out = Path(out)
     plan = plan_benchmark(spec)
     with out_lock(out):  # first: a running benchmark is named as such, not as "results"
