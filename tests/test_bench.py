@@ -11,6 +11,7 @@ import json
 import math
 import warnings
 from numbers import Real
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -417,6 +418,18 @@ def test_update_readme_replaces_only_the_generated_block(tmp_path):
     assert "mpe2 1.2.0 simple_spread_v4 1,000 steps/s" in text and "targets:" in text
     bench_report.update_readme(res, readme)  # idempotent: the block is found again
     assert readme.read_text() == text
+
+
+def test_the_performance_page_holds_the_generated_block():
+    """``visform bench --readme docs/performance.md`` (the page's own command) finds its block
+    there, once (the README links to the page instead of carrying the figures)."""
+    root = Path(__file__).resolve().parent.parent
+    page = root / "docs" / "performance.md"
+    head, tail = bench_report.readme_parts(page)
+    text = page.read_text(encoding="utf-8")
+    assert text.count(bench_report.README_BEGIN) == 1 and text.count(bench_report.README_END) == 1
+    assert "--readme docs/performance.md" in head and "targets:" in text
+    assert bench_report.README_BEGIN not in (root / "README.md").read_text(encoding="utf-8")
 
 
 def test_update_readme_without_the_block_names_the_markers(tmp_path):

@@ -1,12 +1,15 @@
 """Every ```python block of README.md and docs/*.md runs, each in a fresh namespace (with the
 Agg matplotlib backend). A block whose first line is ``# requires: MODULE`` is skipped, naming
-the module and the import error, when that module does not import. Also: the README's
-``visform`` commands parse, and the newcomer files (LICENSE, CITATION.cff, the example
-scenario) exist and say what they must."""
+the module and the import error, when that module does not import. Also: the ``visform``
+commands of the README and the docs pages parse; every page of mkdocs.yml's nav exists, the
+README's and the pages' links resolve, and the API reference has a page for every public
+module; the newcomer files (LICENSE, CITATION.cff, the example scenario) exist and say what
+they must."""
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import os
 import re
 import shlex
@@ -56,9 +59,16 @@ def test_snippet_runs(code, monkeypatch, tmp_path):
 BASH = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
 
 
+def pages() -> list[Path]:
+    """README.md and the hand-written pages (docs/*.md; what the commands generate in docs/'s
+    subfolders is checked by the commands' own tests)."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
 def commands() -> list:
-    """Every ``visform ...`` command of the README's bash blocks (not run: they are long jobs)."""
-    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    """Every ``visform ...`` command of the bash blocks of the README and the docs pages (not
+    run: they are long jobs)."""
+    text = "\n".join(p.read_text(encoding="utf-8") for p in pages())
     out = []
     for m in BASH.finditer(text):
         for line in m.group(1).splitlines():
@@ -70,7 +80,9 @@ def commands() -> list:
 
 
 def test_the_readme_names_commands():
-    assert len(commands()) >= 3
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len([m for m in BASH.finditer(readme) if "visform " in m.group(1)]) >= 3
+    assert len(commands()) >= 10
 
 
 @pytest.mark.parametrize("args", commands())
@@ -127,3 +139,92 @@ def test_example_scenario_loads_and_names_every_field():
             shown = f.name in data[section.name] or re.search(commented, text, re.M)
             assert shown, f"{section.name}.{f.name} not in the example"
     assert os.path.basename(path) in (ROOT / "README.md").read_text()
+
+
+# ------------------------------------------------------------------ the documentation site
+
+
+def nav_pages(nav) -> list[str]:
+    """Every page a ``nav`` (mkdocs.yml's, nested lists of ``{title: page or list}``) names."""
+    out = []
+    for item in nav:
+        value = next(iter(item.values())) if isinstance(item, dict) else item
+        out.extend(nav_pages(value) if isinstance(value, list) else [value])
+    return out
+
+
+def mkdocs_config() -> dict:
+    yaml = pytest.importorskip("yaml")
+
+    class Loader(yaml.SafeLoader):  # mkdocs.yml may carry mkdocs' own tags (!ENV, ...)
+        pass
+
+    Loader.add_multi_constructor("!", lambda loader, suffix, node: None)
+    return yaml.load((ROOT / "mkdocs.yml").read_text(encoding="utf-8"), Loader=Loader)
+
+
+def test_every_nav_page_exists():
+    config = mkdocs_config()
+    listed = nav_pages(config["nav"])
+    assert "index.md" in listed and "api/index.md" in listed
+    missing = [page for page in listed if not (ROOT / "docs" / page).is_file()]
+    assert not missing, f"mkdocs.yml's nav names pages that docs/ does not have: {missing}"
+    # and every hand-written page is in it: none is built but unreachable from the nav
+    written = {p.name for p in (ROOT / "docs").glob("*.md")}
+    assert written <= set(listed), sorted(written - set(listed))
+
+
+#: a Markdown link or image target, up to an anchor or a title
+LINK = re.compile(r"\]\(([^)\s#]+)(?:#[^)\s]*)?(?:\s+\"[^\"]*\")?\)")
+
+
+def local_links(path: Path) -> list[str]:
+    text = FENCE.sub("", path.read_text(encoding="utf-8"))  # code is not prose
+    return [t for t in LINK.findall(text) if "://" not in t and not t.startswith("mailto:")]
+
+
+@pytest.mark.parametrize("path", pages(), ids=lambda p: p.name)
+def test_links_resolve(path):
+    """Every relative link of the README and the docs pages names a file of the checkout (the
+    site's strict build checks the pages' links again, and their anchors)."""
+    links = local_links(path)
+    if path.name == "README.md":
+        assert len(links) >= 15 and "docs/contract.md" in links
+    generated = {ROOT / "docs" / load_hook().page_path(m) for m in api_modules()}
+    broken = [t for t in links
+              if not (path.parent / t).exists() and (path.parent / t).resolve() not in generated]
+    assert not broken, f"{path.name}: links to nothing: {broken}"
+
+
+def load_hook():
+    """docs/api_pages.py, the mkdocs hook that generates the API reference."""
+    spec = importlib.util.spec_from_file_location("api_pages", ROOT / "docs" / "api_pages.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def api_modules() -> list[str]:
+    hook = load_hook()
+    return [m for layer in hook.LAYERS for m in hook.modules(layer)]
+
+
+def test_the_api_reference_has_a_page_for_every_public_module():
+    hook = load_hook()
+    public = set()
+    for pkg in hook.LAYERS:
+        for p in (ROOT / pkg).rglob("*.py"):
+            parts = p.relative_to(ROOT).with_suffix("").parts
+            parts = parts[:-1] if parts[-1] == "__init__" else parts
+            if not any(x.startswith("_") for x in parts):
+                public.add(".".join(parts))
+    paged = set(api_modules())
+    assert paged == public and len(paged) > 70
+    for m in sorted(paged):
+        text = hook.page_text(m)
+        assert f"::: {m}\n" in text, m
+    # a package re-exports by link, not a second copy: every name visform exports is linked
+    text = hook.page_text("visform")
+    for name in ("SafetyShield", "parallel_env", "BatchedFormationEnv", "check_scenario"):
+        assert f"[`{name}`][" in text, name
+    assert "[`load_scenario`][visform_env.scenario.load_scenario]" in text  # through __getattr__
