@@ -196,6 +196,19 @@ def test_links_resolve(path):
     assert not broken, f"{path.name}: links to nothing: {broken}"
 
 
+def test_the_home_page_includes_readme_sections_that_exist():
+    """docs/index.md includes the README's install, quick start and env card (pymdownx.snippets,
+    ``--8<-- "README.md:NAME"``): each section is marked in the README, once, start before end."""
+    home = (ROOT / "docs" / "index.md").read_text(encoding="utf-8")
+    names = re.findall(r'^--8<-- "README\.md:(\w+)"$', home, re.M)
+    assert set(names) == {"commands", "quickstart", "card"}
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    for name in names:
+        start, end = f"<!-- --8<-- [start:{name}] -->", f"<!-- --8<-- [end:{name}] -->"
+        assert readme.count(start) == 1 and readme.count(end) == 1, name
+        assert readme.index(start) < readme.index(end), name
+
+
 def load_hook():
     """docs/api_pages.py, the mkdocs hook that generates the API reference."""
     spec = importlib.util.spec_from_file_location("api_pages", ROOT / "docs" / "api_pages.py")
