@@ -241,3 +241,15 @@ def test_the_api_reference_has_a_page_for_every_public_module():
     for name in ("SafetyShield", "parallel_env", "BatchedFormationEnv", "check_scenario"):
         assert f"[`{name}`][" in text, name
     assert "[`load_scenario`][visform_env.scenario.load_scenario]" in text  # through __getattr__
+
+
+def test_the_hook_serves_figures_from_outside_docs():
+    """A page may show a figure the commands write beside their code (train/models/): the hook
+    serves it under its repository path and drops the ``../`` from the page's link."""
+    hook = load_hook()
+    text = "![a](../train/models/paper_single/training_curve.png) [b](env.md) ![c](../nowhere.png)"
+    assert hook.outside_targets("learned.md", text) == {
+        "../train/models/paper_single/training_curve.png":
+            "train/models/paper_single/training_curve.png"}  # fmt: skip
+    assert hook.outside_targets("sub/page.md", "![a](../../CITATION.cff)") == {
+        "../../CITATION.cff": "CITATION.cff"}  # fmt: skip
