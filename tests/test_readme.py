@@ -196,17 +196,21 @@ def test_links_resolve(path):
     assert not broken, f"{path.name}: links to nothing: {broken}"
 
 
-def test_the_home_page_includes_readme_sections_that_exist():
-    """docs/index.md includes the README's install, quick start and env card (pymdownx.snippets,
-    ``--8<-- "README.md:NAME"``): each section is marked in the README, once, start before end."""
-    home = (ROOT / "docs" / "index.md").read_text(encoding="utf-8")
-    names = re.findall(r'^--8<-- "README\.md:(\w+)"$', home, re.M)
-    assert set(names) == {"commands", "quickstart", "card"}
+def test_the_pages_include_readme_sections_that_exist():
+    """Pages include the README's install, quick start, env card, scenario table, Gymnasium
+    snippet, reproduction table and CLI synopsis (pymdownx.snippets, ``--8<-- "README.md:NAME"``)
+    rather than copy them: each section is marked in the README once, start before end."""
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    for name in names:
+    included = set()
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        included.update(re.findall(r'^--8<-- "README\.md:(\w+)"$', page.read_text("utf-8"), re.M))
+    assert {"commands", "quickstart", "card", "synopsis"} <= included
+    for name in included:
         start, end = f"<!-- --8<-- [start:{name}] -->", f"<!-- --8<-- [end:{name}] -->"
         assert readme.count(start) == 1 and readme.count(end) == 1, name
         assert readme.index(start) < readme.index(end), name
+    marked = set(re.findall(r"<!-- --8<-- \[start:(\w+)\] -->", readme))
+    assert marked == included, "a README section is marked for a page that does not include it"
 
 
 def load_hook():
