@@ -23,6 +23,7 @@ nav:
   - Home: index.md
   - Getting started:
       - Installation: install.md
+      - Packaging and import names: packaging.md
       - Using visform from Python: usage.md
       - Scenarios: scenarios.md
       - Observations, actions, rewards, infos: env.md
