@@ -34,6 +34,7 @@ nav:
       - The model and its choices: model.md
       - The contract: contract.md
       - Bodies, occlusion and collisions: bodies.md
+      - Camera images and a marker detector: vision.md
   - Results:
       - Reproduction of the paper: reproduction.md
       - Learned policies: learned.md
@@ -44,6 +45,9 @@ nav:
       - "Generated: benchmark results": benchmark/results.md
       - "Generated: learned-policy table": learned/learned.md
       - "Generated: learned-policy metrics": learned/results.md
+      - "Generated: the detector grid": vision/detector_grid.md
+      - "Generated: the shield with the detector": vision/detector_shield.md
+      - "Generated: the image policy": vision/image_policy.md
   - Operations:
       - Scaling out on Ray: ray.md
       - Reliability: reliability.md

@@ -49,7 +49,12 @@ def source(module: str) -> Path:
 def top_level(module: str) -> tuple[dict[str, str], set[str]]:
     """What a module's top level imports (``{name: dotted target}``) and defines."""
     imported, defined = {}, set()
-    for node in ast.parse(source(module).read_text(encoding="utf-8")).body:
+    body = ast.parse(source(module).read_text(encoding="utf-8")).body
+    # a lazy face (PEP 562 ``__getattr__``) names its targets under ``if TYPE_CHECKING:``
+    for node in list(body):
+        if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
+            body.extend(node.body)
+    for node in body:
         if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             for alias in node.names:
                 imported[alias.asname or alias.name] = f"{node.module}.{alias.name}"
