@@ -82,7 +82,8 @@ TrustOpt = Annotated[
     bool,
     typer.Option(
         "--trust-model",
-        help="load a model not verified as shipped or trained here (accepts its unsigned provenance; nothing in it is ever run)",
+        help="load a model not verified as shipped or trained here (accepts its unsigned "
+        "provenance; nothing in it is ever run)",
     ),
 ]
 
