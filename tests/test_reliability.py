@@ -920,7 +920,10 @@ def test_a_damaged_compile_cache_entry_is_removed_and_recompiled(tmp_path):
         healed = _cached_call(tmp_path)
         assert healed.returncode == 0, (damage, healed.stderr)
         assert healed.stdout.strip() == "41.0", damage
-        notes = [line for line in healed.stderr.splitlines() if line.strip()]
+        # the cold-cache notice is about visform's own kernels, which this fresh cache folder
+        # never holds (jit.uncached): it is not a note about the damage
+        notes = [line for line in healed.stderr.splitlines()
+                 if line.strip() and "compiling kernels (first run only" not in line]
         assert len(notes) == 1, (damage, healed.stderr)
         assert notes[0].startswith("visform: removed a damaged numba cache file"), damage
         assert path.name in notes[0] or path.suffix == ".nbc", damage
