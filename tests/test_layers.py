@@ -291,17 +291,9 @@ def test_the_circle_check_sees_lazy_imports_and_spares_type_only_ones(tmp_path):
 
 
 #: Private names still imported across modules on other branches this session, as
-#: ``(importing file, "module.name")`` by import name: the names issue 26's files own
-#: (train/policy.py, train/checkpoints.py, train/registry.py, train/benchmark/plan.py). The
-#: final form of this tuple is empty.
-ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = (
-    ("train/benchmark/plots.py", "visform.train.benchmark.plan._SHORT"),
-    ("train/benchmark/plots.py", "visform.train.benchmark.plan._unique"),
-    ("train/benchmark/report.py", "visform.train.benchmark.plan._SHORT"),
-    ("train/benchmark/run.py", "visform.train.registry._digest"),
-    ("train/ppo.py", "visform.train.checkpoints._WALL"),
-    ("train/registry.py", "visform.train.policy._model_path"),
-)
+#: ``(importing file, "module.name")`` by import name: none left (issue 26's files made the
+#: names they share public).
+ALLOWED_PRIVATE: tuple[tuple[str, str], ...] = ()
 
 
 def private_imports(path: Path, modules: set[str]) -> list[tuple[int, str]]:
@@ -372,6 +364,7 @@ THIRD_PARTY_READS: frozenset[tuple[str, str]] = frozenset({
     ("visform_env/jit.py", "self._cache_file._index_path"),
     ("visform_env/jit.py", "view._getvalue"),
     ("train/ppo.py", "self.model._last_obs"),
+    ("train/checkpoints.py", "model._stats_window_size"),
     ("tests/test_ppo.py", "model._last_obs"),
     ("tests/test_ppo.py", "loaded._last_obs"),
     ("tests/test_ppo.py", "model._last_episode_starts"),
@@ -395,7 +388,8 @@ ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
     ("tests/test_qp_kernel.py", "qp_kernel._relaxed_enumerate"),
     ("tests/test_ppo.py", "ppo._callbacks"),
     ("tests/test_ppo.py", "ppo._schedule"),
-    ("tests/test_benchmark.py", "bm_run._cell_digest"),
+    ("tests/test_benchmark.py", "bm_run._learned_factory"),
+    ("tests/test_benchmark.py", "bm_run._cell_signature"),
     # landed on main with issue 27 (batched snapshots, GymSafetyShield over SafetyShield) and
     # issue 23 (the filter's terms) while this check was being written: their branches own them
     ("visform_env/snapshot.py", "env._obs"),
@@ -513,14 +507,17 @@ def test_episode_dt_is_read_in_one_place():
 
 
 def test_ci_runs_the_readme_test_command():
-    """``.ci/run`` runs exactly the README's install-and-test command (the whole suite, every
-    tier, with the 25 slowest tests printed), so what the README promises is what CI checks."""
+    """``.ci/run`` runs the README's install-and-test command (the whole suite, every tier, with
+    the 25 slowest tests printed), so what the README promises is what CI checks."""
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     command = next(line for line in readme.splitlines()
                    if line.startswith("pip install") and "-c constraints.txt" in line)  # fmt: skip
     assert command.endswith("python -m pytest --durations=25"), command
     assert " -m " not in command.split("pytest", 1)[1], "the README's command runs every tier"
-    assert command in (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8").strip().splitlines()[-1]
+    install, _, tests = command.partition(" && python -m pytest")
+    # the same install and lint, the same test run last (.ci/run builds the docs site between)
+    assert ci.startswith(install + " && ") and ci.endswith(" && python -m pytest" + tests), ci
 
 
 def test_the_test_markers_are_registered_and_strict():

@@ -13,6 +13,9 @@ import json
 import math
 import pickle
 import shutil
+import subprocess
+import sys
+import time
 import warnings
 import zipfile
 from pathlib import Path
@@ -45,8 +48,9 @@ SHORT = ("initial.random=true", "episode.duration=2.0")
 # outright (see test_resume_of_a_run_with_an_infinite_field), which would hide everything else
 # the resume tests check. 100 s never fires in a 2 s episode.
 FINITE = SHORT + ("episode.lost_timeout=100.0",)
-RUN_FILES = ("model.zip", "vecnormalize.pkl", "config.json", "eval.csv", "summary.json")
-CKPT_FILES = ("model.zip", "vecnormalize.pkl", "env.pkl", "rng.pkl", "manifest.json")
+RUN_FILES = ("model.zip", "vecnormalize.json", "config.json", "eval.csv", "summary.json")
+CKPT_FILES = ("model.zip", "vecnormalize.json", "env.json", "env.npz", "state.json", "state.npz",
+              "manifest.json")  # fmt: skip
 ROLLOUT = 4 * 64  # copies x n_steps x followers (paper_single: one follower)
 
 
@@ -71,7 +75,9 @@ def invoke(*args: str):
 
 
 def _params(model) -> dict:
-    return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+    """A learner's (or a loaded policy's) weights."""
+    policy = getattr(model, "policy", model)
+    return {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
 
 def _max_diff(a: dict, b: dict) -> dict[str, float]:
@@ -185,8 +191,7 @@ def test_saved_model_and_stats_are_the_trained_ones(runs):
 @pytest.mark.training
 def test_learned_policy_normalises_with_the_training_statistics(runs):
     _, folder, model, _ = runs["shield"]
-    with (folder / "vecnormalize.pkl").open("rb") as fh:
-        vn = pickle.load(fh)
+    vn = model.get_env()  # the statistics it was trained with (vecnormalize.json holds them)
     env = BatchedFormationEnv(load_scenario("paper_single", SHORT), 3)
     pol = load_learned_policy(folder / "model.zip")(env)
     assert isinstance(pol, LearnedPolicy)
@@ -212,29 +217,29 @@ def resume_cfg(**kw) -> TrainConfig:
 
 
 class _Spy:
-    """Wraps ``save_checkpoint``/``load_checkpoint``: snapshots at a step, or a Ctrl-C right
+    """Wraps ``save_checkpoint``/``restore_checkpoint``: snapshots at a step, or a Ctrl-C right
     after the checkpoint at that step is written."""
 
     def __init__(self, mp: pytest.MonkeyPatch, at: int, interrupt: bool = False):
         self.at, self.interrupt = at, interrupt
         self.saved: dict | None = None
         self.loaded: dict | None = None
-        save, load = ppo.save_checkpoint, ppo.load_checkpoint
+        save, load = ppo.save_checkpoint, ppo.restore_checkpoint
 
-        def spy_save(model, folder):
-            save(model, folder)
+        def spy_save(model, folder, *identity):
+            save(model, folder, *identity)
             if model.num_timesteps == self.at and self.saved is None:
                 self.saved = _snapshot(model)
                 if interrupt:
                     raise KeyboardInterrupt
 
-        def spy_load(folder):
-            model = load(folder)
+        def spy_load(folder, *args):
+            model, verified = load(folder, *args)
             self.loaded = _snapshot(model)
-            return model
+            return model, verified
 
         mp.setattr(ppo, "save_checkpoint", spy_save)
-        mp.setattr(ppo, "load_checkpoint", spy_load)
+        mp.setattr(ppo, "restore_checkpoint", spy_load)
 
 
 @pytest.fixture(scope="module")
@@ -314,7 +319,7 @@ def finished(tmp_path_factory):
     cfg = resume_cfg(eval_every=0)
     folder = tmp_path_factory.mktemp("finished")
     model, _ = train(cfg, folder, progress_bar=False)
-    return model, ppo.load_checkpoint(folder / CHECKPOINT), cfg
+    return model, ppo.load_checkpoint(folder / CHECKPOINT, cfg), cfg
 
 
 @pytest.mark.training
@@ -430,8 +435,8 @@ def test_ctrl_c_without_checkpoints_is_still_a_keyboard_interrupt(tmp_path, monk
 def test_ctrl_c_in_the_cli_exits_130_with_the_resume_hint(tmp_path, monkeypatch):
     save = ppo.save_checkpoint
 
-    def save_then_interrupt(model, folder):
-        save(model, folder)
+    def save_then_interrupt(model, folder, *identity):
+        save(model, folder, *identity)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(ppo, "save_checkpoint", save_then_interrupt)
@@ -624,7 +629,7 @@ def test_cli_train(cli_run):
     out, res = cli_run
     assert res.exit_code == 0, res.output
     assert "trained 2048 steps" in res.stdout and "model.zip" in res.stdout
-    for f in ("model.zip", "vecnormalize.pkl", "config.json", "summary.json"):
+    for f in ("model.zip", "vecnormalize.json", "config.json", "summary.json"):
         assert (out / f).is_file(), f
     train_cfg = json.loads((out / "config.json").read_text())["train"]
     assert train_cfg["copies"] == 4 and train_cfg["n_steps"] == 64 and train_cfg["shield"]
@@ -708,7 +713,7 @@ def _bad_model(kind: str, folder: Path, good: Path) -> Path:
         PPO("MlpPolicy", _BoxEnv(OBS_DIM, 3), n_steps=64, batch_size=64, device="cpu").save(path)
     elif kind == "bad_stats":
         shutil.copy(good, path)
-        (path.parent / "vecnormalize.pkl").write_bytes(b"garbage")
+        (path.parent / "vecnormalize.json").write_bytes(b"garbage")
     return path
 
 
@@ -759,7 +764,7 @@ def test_a_model_without_its_statistics_warns(tmp_path, cli_run):
     for name in ("model.zip", "config.json"):
         shutil.copy(cli_run[0] / name, folder / name)
     write_manifest(folder, ["model.zip", "config.json"])
-    with pytest.warns(MissingStatsWarning, match="no vecnormalize.pkl.*unnormalised"):
+    with pytest.warns(MissingStatsWarning, match="no vecnormalize.json.*unnormalised"):
         _, obs_rms, _, _ = load_model(folder / "model.zip")
     assert obs_rms is None
     data = json.loads((folder / "config.json").read_text())
@@ -801,7 +806,7 @@ def test_shipped_model_loads_and_acts(name):
         assert act.shape == (2, env.n_followers, 2) and act.dtype == np.float32
         assert np.isfinite(act).all() and np.all(np.abs(act) <= 1.0)
         obs, *_ = env.step(act)
-    if (path.parent / "vecnormalize.pkl").is_file():
+    if (path.parent / "vecnormalize.json").is_file():
         assert obs_rms is not None
         mean, var = obs_rms
         flat = obs.reshape(-1, OBS_DIM)
@@ -843,3 +848,29 @@ def test_hp_docs_cover_every_train_config_field():
     assert list(docs) == [f.name for f in dataclasses.fields(TrainConfig)]
     assert all(isinstance(d, str) and d.strip() for d in docs.values())
     assert "discount" in docs["gamma"]
+
+
+def test_a_second_run_into_a_folder_in_use_is_refused_at_once(tmp_path):
+    """Two ``visform train`` into one --out: the second is refused before any work, naming
+    the first's pid (the lock is the OS's: released when its holder exits or dies)."""
+    import fcntl
+
+    out = tmp_path / "run"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; fh = open(sys.argv[1], 'a+'); "
+        "fcntl.flock(fh, fcntl.LOCK_EX); fh.write('4242\\n'); fh.flush(); time.sleep(60)"),
+        str(out / ".lock")])  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while not (out / ".lock").exists() or not (out / ".lock").read_text():
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        with pytest.raises(ValueError, match=r"in use by another training run \(pid 4242\)"):
+            train(tiny(timesteps=ROLLOUT), out, progress_bar=False)
+        assert not (out / "config.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    with open(out / ".lock") as fh:  # released with its holder
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)

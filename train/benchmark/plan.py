@@ -123,7 +123,8 @@ class BenchmarkSpec:
     sweep_scenario: str = "paper_triangle"
     sweep_policies: tuple[str, ...] | None = None
     sets: tuple[str, ...] = ()
-    #: load models that are not verified (``train.policy.load_model``: their pickles run code)
+    #: accept models that are not signed here (``train.policy.load_model``; nothing in a model
+    #: is run either way)
     trust_models: bool = False
 
     def __post_init__(self) -> None:
@@ -157,7 +158,7 @@ class BenchmarkSpec:
 
 
 #: Column headings of the tables and the wall-time axis (units included).
-_SHORT = {
+SHORT = {
     "violation_fraction": "violations",
     "min_barrier": "min h",
     "final_formation_error": "final err (m)",
@@ -189,7 +190,8 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
     from train.policy import ModelError, load_model, model_shapes
     from visform_env.core import observation_bounds
 
-    paths = [m for m, _ in choice.members] or [choice.base]
+    members = choice.members or ((choice.base, choice.digest),)
+    paths = [m for m, _ in members]
     # read, not unpickled: compared first (load_model's own check reuses this read)
     shapes = [model_shapes(p) for p in paths]
     for path, shape in zip(paths[1:], shapes[1:], strict=True):
@@ -199,8 +201,8 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
                 f"/ action space {shapes[0][1]} but {path!r} has observation space {shape[0]} / "
                 f"action space {shape[1]}; a group's models must share their spaces"
             )
-    for path in paths:  # each verified and loaded once
-        model, _, _, run = load_model(path, trust)
+    for path, digest in members:  # each verified and loaded once, from the bytes planned
+        model, _, _, run = load_model(path, trust, digest)
     obs_shape = getattr(model.observation_space, "shape", None)
     act_shape = getattr(model.action_space, "shape", None)
     observe = observe_of(run)  # what the policy adds to the env's observation
@@ -248,6 +250,8 @@ class Job:
     cost: float
     #: a seed group's models ``(path, sha256)``: each runs an equal consecutive share of seeds
     members: tuple[tuple[str, str], ...] = ()
+    #: accept unsigned models (the spec's ``trust_models``): the worker verifies again
+    trust: bool = False
 
 
 @dataclass
@@ -307,7 +311,7 @@ def _resolve_sweeps(items: tuple[str | Sweep, ...] | None) -> list[Sweep]:
     return list(out.values())
 
 
-def _unique(items: Sequence[str]) -> list[str]:
+def unique(items: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(items))
 
 
@@ -358,7 +362,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
         return label
 
     requested_scenarios = list(spec.scenarios) if spec.scenarios else list(list_scenarios())
-    scenarios = _unique([add_scenario(s) for s in _unique(requested_scenarios)])
+    scenarios = unique([add_scenario(s) for s in unique(requested_scenarios)])
 
     sweeps = _resolve_sweeps(spec.sweeps)
     sweep_scenario = add_scenario(spec.sweep_scenario) if sweeps else ""
@@ -366,7 +370,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
     # policies
     def resolve(names: Sequence[str], explicit: bool) -> list[PolicyChoice]:
         out = []
-        for name in _unique(names):
+        for name in unique(names):
             try:
                 choice = parse_policy(name)
                 if not explicit and choice.kind in ("model", "group") and missing("train"):
@@ -464,6 +468,7 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
                 tuple(seeds),
                 cost,
                 p.members,
+                spec.trust_models,
             )
 
     for s in scenarios:

@@ -6,8 +6,9 @@ so an interrupted benchmark resumes where it stopped and produces the same table
 
 Reliability: workers end when the benchmark process dies (a ``SIGKILL`` leaves no orphans);
 one benchmark at a time per out folder (``out/.lock``, held for the whole run, released by the
-OS when the holder dies); every cell file carries the SHA-256 of its content, and a cell that
-fails the check on resume is recomputed with a notice.
+OS when the holder dies); every cell file carries an HMAC of its content under this account's
+signing key (``visform_env.io``), and a cell that fails the check on resume (damaged, edited,
+or written elsewhere) is recomputed with a notice.
 
 (Just over 400 lines: one job, running cells so that a kill at any moment resumes to the same
 table; the pool, the cache and the lock serve that together.)
@@ -16,7 +17,6 @@ table; the pool, the cache and the lock serve that together.)
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import os
@@ -39,7 +39,16 @@ from train.benchmark.plan import (
 )
 from train.benchmark.report import IQM_PARTS, write_outputs
 from train.stats import iqm_ci
-from visform_env.io import as_stored, check_stored_config, write_json
+from visform_env.io import (
+    as_stored,
+    check_stored_config,
+    folder_lock,
+    parse_json,
+    read_file,
+    record_signature,
+    signed_here,
+    write_json,
+)
 from visform_env.logs import get_logger
 from visform_env.scenario import load_scenario
 
@@ -70,7 +79,7 @@ def _single_threaded_children() -> Iterator[None]:
                 os.environ[k] = v
 
 
-def _die_with_parent(parent: int, poll_s: float = 0.2) -> None:
+def die_with_parent(parent: int, poll_s: float = 0.2) -> None:
     """End this worker when the benchmark process ``parent`` dies, even by ``SIGKILL`` (which
     runs no clean-up in the parent). Linux: the kernel sends ``SIGKILL`` on the parent's death
     (``PR_SET_PDEATHSIG``); everywhere: a daemon thread sees the parent change and exits."""
@@ -96,7 +105,7 @@ def _init_worker(parent: int | None = None) -> None:
     global _IN_WORKER
     _IN_WORKER = True
     if parent is not None:
-        _die_with_parent(parent)
+        die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})
     if "torch" in sys.modules:  # pragma: no cover - torch is imported lazily, with the model
         sys.modules["torch"].set_num_threads(1)
@@ -105,21 +114,19 @@ def _init_worker(parent: int | None = None) -> None:
 # every model of `visform learned`'s table (7 seed groups of 5 and the generalist, 36) stays
 # loaded in a worker: its jobs run sorted by cost, so a smaller cache reloaded groups in turn
 @lru_cache(maxsize=64)
-def _learned_factory(path: str, digest: str) -> Callable:
+def _learned_factory(path: str, digest: str, trust: bool = False) -> Callable:
     if _IN_WORKER:
         import torch
 
         torch.set_num_threads(1)
-    from train.policy import ModelError, load_learned_policy
-    from train.registry import _digest
+    from train.policy import load_learned_policy
 
-    # the planning process verified these very bytes (``plan._check_model``), or was told to
-    # trust them; a file changed since is refused
-    if _digest(Path(path)) != digest:
-        raise ModelError(f"{path!r} changed since the benchmark was planned")
-    with warnings.catch_warnings():  # the planning process said so once already
+    # verified again here, with this account's key, from the bytes this process reads once:
+    # a file swapped since the plan is refused (its signature, or the planned digest of the
+    # bytes, no longer fits), never loaded
+    with warnings.catch_warnings():  # the planning process warned once already
         warnings.simplefilter("ignore", UserWarning)
-        return load_learned_policy(path, trust=True)
+        return load_learned_policy(path, trust=trust, digest=digest)
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -137,7 +144,8 @@ def run_job(job: Job) -> dict[str, Any]:
         models = job.members or ((job.base, job.digest),)
         share = len(job.seeds) // len(models)
         parts = [
-            ((_learned_factory(path, digest), job.shield), job.seeds[i * share : (i + 1) * share])
+            ((_learned_factory(path, digest, job.trust), job.shield),
+             job.seeds[i * share : (i + 1) * share])
             for i, (path, digest) in enumerate(models)
         ]
     episodes, wall = [], 0.0
@@ -232,34 +240,36 @@ def _cell_record(cell: Cell, result: dict[str, Any], seeds: list[int]) -> dict[s
     }
 
 
-def _cell_digest(rec: dict[str, Any]) -> str:
-    """SHA-256 of a cell record as stored (canonical JSON, without its own ``sha256``)."""
-    body = {k: v for k, v in as_stored(rec).items() if k != "sha256"}
-    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
+def _cell_signature(rec: dict[str, Any]) -> str:
+    """HMAC-SHA256 of a cell record as stored (canonical JSON, without its ``signature``)
+    under this account's key (``visform_env.io.record_signature``): a cell edited and
+    re-hashed by someone without the key no longer fits it."""
+    return record_signature(as_stored(rec))
 
 
 def _write_cell(path: Path, rec: dict[str, Any]) -> dict[str, Any]:
-    """Write a cell record with its SHA-256; returns the record as resume will read it."""
-    write_json(path, {**rec, "sha256": _cell_digest(rec)})
+    """Write a cell record with its signature; returns the record as resume will read it."""
+    write_json(path, {**rec, "signature": _cell_signature(rec)})
     return json.loads(path.read_text())
 
 
 def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> tuple[dict[str, Any] | None, str]:
     """The cached record of ``cell`` and ``""``, or ``None`` and why it cannot be used
-    (``""`` when there is no file: nothing to report)."""
-    if not path.exists():
+    (``""`` when there is no file: nothing to report). The file is read once and the bytes
+    checked are the bytes used."""
+    if not path.exists() and not path.is_symlink():
         return None, ""
     try:
-        rec = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        rec = parse_json(read_file(path), path)
+    except (OSError, ValueError) as e:
         return None, f"unreadable ({type(e).__name__})"
-    if not isinstance(rec, dict) or "sha256" not in rec:
-        return None, "no checksum"
-    if rec["sha256"] != _cell_digest(rec):
-        return None, "checksum mismatch"
+    if not isinstance(rec, dict) or "signature" not in rec:
+        return None, "no signature"
+    if not signed_here(rec):
+        return None, "signature mismatch (edited, or not written on this account)"
     if rec.get("key") != cell.key or rec.get("seeds") != seeds:
-        return None, "written for another cell or other seeds"
+        return None, (f"written for another cell or other seeds (cell {rec.get('key')!r}, not "
+                      f"{cell.key!r})")  # fmt: skip
     if not all(m in rec.get("aggregate", {}) for m in METRICS):
         return None, "metrics missing"
     return rec, ""
@@ -268,37 +278,11 @@ def _load_cached(path: Path, cell: Cell, seeds: list[int]) -> tuple[dict[str, An
 @contextlib.contextmanager
 def out_lock(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` for the whole run so a second benchmark on the same folder fails at
-    once (it would duplicate the work and race on the files). The OS releases the lock when
-    its holder exits or is killed, so a stale lock file never blocks a later run."""
+    once (``visform_env.io.folder_lock``)."""
     if out.exists() and not out.is_dir():
         raise BenchmarkError(f"--out {str(out)!r} is a file, expected a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / ".lock"
-    fh = open(path, "a+")  # noqa: SIM115 - held open for the whole run
-    try:
-        try:
-            if os.name == "nt":  # pragma: no cover - no fcntl on Windows
-                import msvcrt
-
-                msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
-            else:
-                import fcntl
-
-                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.seek(0)
-            holder = fh.read().strip() or "unknown"
-            raise BenchmarkError(
-                f"--out {str(out)!r} is in use by another benchmark (pid {holder}); wait for "
-                "it to finish or choose another --out"
-            ) from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
+    with folder_lock(out, "benchmark", BenchmarkError):
         yield
-    finally:
-        fh.close()
 
 
 def _row(rec: dict[str, Any]) -> dict[str, Any]:
