@@ -850,6 +850,7 @@ def test_hp_docs_cover_every_train_config_field():
     assert "discount" in docs["gamma"]
 
 
+@pytest.mark.training
 def test_a_second_run_into_a_folder_in_use_is_refused_at_once(tmp_path):
     """Two ``visform train`` into one --out: the second is refused before any work, naming
     the first's pid (the lock is the OS's: released when its holder exits or dies)."""

@@ -470,6 +470,7 @@ def _identity(manifest: dict) -> dict:
     return {k: v for k, v in manifest.items() if k not in ("files", "format", "signature")}
 
 
+@pytest.mark.training
 def test_resume_refuses_a_checkpoint_signed_elsewhere(reference, tmp_path):
     folder, marker = tmp_path / "run", tmp_path / "marker"
     shutil.copytree(reference["folder"], folder)
@@ -632,6 +633,7 @@ def test_a_shipped_model_is_its_hashes_not_its_location(tmp_path, monkeypatch):
         load_model(linked)
 
 
+@pytest.mark.training
 def test_convert_model_keeps_the_actions_and_signs_the_copy(reference, tmp_path):
     """An older folder (a VecNormalize pickle beside the archive) converted: the statistics
     are the pickled ones exactly, the converted model's actions are PPO.load's."""
@@ -669,6 +671,7 @@ def test_convert_model_keeps_the_actions_and_signs_the_copy(reference, tmp_path)
 # ---------------------------------------------------------------- read once, use those bytes
 
 
+@pytest.mark.training
 def test_a_file_swapped_after_verification_is_never_the_one_used(reference, tmp_path,
                                                                 monkeypatch):  # fmt: skip
     """A swapper that replaces the files right after they are verified: the model loaded is
@@ -694,6 +697,7 @@ def test_a_file_swapped_after_verification_is_never_the_one_used(reference, tmp_
     assert (folder / "model.zip").read_bytes() == (other / "model.zip").read_bytes()
 
 
+@pytest.mark.training
 def test_a_checkpoint_swapped_after_verification_is_never_the_one_restored(reference, tmp_path,
                                                                           monkeypatch):  # fmt: skip
     import train.checkpoints as checkpoints
@@ -735,6 +739,7 @@ def test_a_checkpoint_swapped_after_verification_is_never_the_one_restored(refer
     assert (folder / "eval.csv").read_text() == (reference["folder"] / "eval.csv").read_text()
 
 
+@pytest.mark.training
 def test_a_checkpoint_of_another_run_is_refused_naming_both(reference, tmp_path):
     """Two runs of one configuration: the other run's (signed, complete) checkpoints swapped
     into this run's folder are refused, by run id."""
