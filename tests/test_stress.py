@@ -33,6 +33,7 @@ def _descendants(pid: int) -> set[int]:
 _alive = alive
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 def test_sigkilled_stress_run_leaves_no_worker_processes(tmp_path):
     script = tmp_path / "stress.py"
