@@ -320,4 +320,7 @@ def test_the_readme_synopsis_lists_every_command():
     block = text[text.index("visform [--version] [--debug] COMMAND ...") :].split("```")[0]
     listed = {line.split()[1] for line in block.splitlines()[1:] if line.startswith("visform ")}
     assert listed == set(commands())
-    assert "exit status" in text.lower() and "`3`" in text
+    # the exit statuses are documented on the command-line page the README links to
+    page = (ROOT / "docs" / "cli.md").read_text(encoding="utf-8")
+    assert "docs/cli.md" in text
+    assert "exit status" in page.lower() and "`3`" in page
