@@ -13,9 +13,9 @@ import math
 
 import numpy as np
 
-from baselines.nominal import NominalController, nominal_input
-from baselines.rollout import Recording
-from safety.barrier import BARRIER_FLOOR, barrier_point
+from visform.baselines.nominal import NominalController, nominal_input
+from visform.baselines.rollout import Recording
+from visform.safety.barrier import BARRIER_FLOOR, barrier_point
 from visform_env.camera import relative_body
 from visform_env.config import ScenarioConfig
 
@@ -350,7 +350,7 @@ def r3_unsettled(recs: dict[str, Recording]) -> dict:
     """Why R3 does not settle with a miscalibrated camera: its errors per 10 s of the long run
     at focal scale 0.8; at the end of the 30 s run how close R1 came and how much the shield
     was steering R3; and R3's steady states (``triangle_r3_steady_states``) per focal scale."""
-    from safety.filter import shield_active
+    from visform.safety.filter import shield_active
 
     long = recs["triangle_cbf_focal0.8_long"]
     rec = recs["triangle_cbf_focal0.8"]

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from baselines.policy import Policy
-from safety.estimation import FollowerModel, LeaderTracker, decode_observation
+from visform.baselines.policy import Policy
+from visform.safety.estimation import FollowerModel, LeaderTracker, decode_observation
 
 
 def nominal_input(

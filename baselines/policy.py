@@ -78,7 +78,7 @@ class ZeroPolicy(Policy):
     name = "zero"
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
-        from safety.estimation import FollowerModel
+        from visform.safety.estimation import FollowerModel
 
         model = FollowerModel.from_config(self.config)
         zero = model.input_to_action(np.zeros(2))

@@ -2,8 +2,8 @@
 
 A name is a base name, optionally followed by ``+shield``: run the policy behind the CBF safety
 filter (eq. (13)). ``cbf`` is the nominal controller (eq. (14)) already behind that filter, so
-``cbf+shield`` is refused rather than silently meaning ``cbf``. ``train.registry`` extends this
-grammar with the learned policies; the command line and the benchmark resolve names through
+``cbf+shield`` is refused rather than silently meaning ``cbf``. ``visform.train.registry`` extends
+this grammar with the learned policies; the command line and the benchmark resolve names through
 that one, the paper reproduction (scripted policies only) through this one. Nothing here imports
 ``train``: the layers point one way.
 """
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from baselines.nominal import NominalController
-from baselines.policy import Policy, RandomPolicy, ZeroPolicy
+from visform.baselines.nominal import NominalController
+from visform.baselines.policy import Policy, RandomPolicy, ZeroPolicy
 
 #: name -> (class, whether the name itself implies the shield)
 SCRIPTED: dict[str, tuple[type[Policy], bool]] = {

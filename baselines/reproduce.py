@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-from baselines.analysis import (
+from visform.baselines.analysis import (
     CALIBRATION_SCALES,
     LONG_RUN,
     TrueNominal,
@@ -25,9 +25,9 @@ from baselines.analysis import (
     fig4a_analysis,
     r3_unsettled,
 )
-from baselines.registry import resolve_policy
-from baselines.reproduce_report import reproduction_markdown
-from baselines.rollout import Recording, episode_metrics, rollout, write_timeseries
+from visform.baselines.registry import resolve_policy
+from visform.baselines.reproduce_report import reproduction_markdown
+from visform.baselines.rollout import Recording, episode_metrics, rollout, write_timeseries
 from visform_env.io import write_json, write_text
 from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 from visform_env.scenario import load_scenario

@@ -1,11 +1,11 @@
 """REPRODUCTION.md: the paper's claims beside what ``visform reproduce`` measured, and the
-explanations of ``baselines.analysis`` in words."""
+explanations of ``visform.baselines.analysis`` in words."""
 
 from __future__ import annotations
 
 import math
 
-from baselines.analysis import (
+from visform.baselines.analysis import (
     LONG_RUN,
     PREDICTION_TOLERANCE,
     behind_camera,
@@ -14,8 +14,8 @@ from baselines.analysis import (
     fmt_intervals,
     negative_intervals,
 )
-from baselines.rollout import Recording
-from safety.barrier import BARRIER_FLOOR, describe_barrier
+from visform.baselines.rollout import Recording
+from visform.safety.barrier import BARRIER_FLOOR, describe_barrier
 
 
 def _continuous_outcome(name: str, m: dict) -> str:

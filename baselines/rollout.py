@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from baselines.policy import Policy
-from safety.filter import shield_active
-from safety.qp import QPStatus
-from safety.shield import with_shield
+from visform.baselines.policy import Policy
+from visform.safety.filter import shield_active
+from visform.safety.qp import QPStatus
+from visform.safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.bodies import separation_metrics
 from visform_env.config import ScenarioConfig, check_recorded

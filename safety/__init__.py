@@ -4,9 +4,9 @@ wrappers that put it in front of visform's envs (``SafetyShield``, ``GymSafetySh
 
 from __future__ import annotations
 
-from safety.filter import FilterResult, SafetyFilter
-from safety.qp import QPStatus, solve_cbf_qp
-from safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
+from visform.safety.filter import FilterResult, SafetyFilter
+from visform.safety.qp import QPStatus, solve_cbf_qp
+from visform.safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
 
 __all__ = [
     "BatchedSafetyShield",

@@ -12,7 +12,8 @@ With the relative kinematics ``r' = M(r) u + w`` (docs/design.md), eq. (13) read
 
 ``continuous_row`` builds that row with ``alpha(h) = gamma (h - margin)``. ``discrete_row``
 builds the discrete-time condition ``h(r_{k+1}) >= eps + (1 - gamma dt)(h(r_k) - eps)`` on the
-exact one-step prediction, linearised in ``u`` around a point ``u0`` (see ``safety.filter``).
+exact one-step prediction, linearised in ``u`` around a point ``u0`` (see
+``visform.safety.filter``).
 
 Each relation is one scalar function compiled with numba (``*_point``); the array functions
 apply it over any leading batch dimensions.
@@ -78,8 +79,9 @@ def discrete_target_point(h: float, gamma: float, dt: float, margin: float) -> f
     at 1. From ``h >= 0`` the discrete condition alone keeps ``h(r_{k+1}) >= 0``; from a leader
     already outside (``h < -eps gamma dt / (1 - gamma dt)``: a relaxed step before, a leader
     reacquired beyond the border) it would let ``h`` stay negative on a step the QP solves,
-    which the shield's promise (h >= 0 after every feasible step with a row, ``safety.filter``)
-    forbids: the bound is then 0, and a step that cannot reach it is RELAXED (issue 17)."""
+    which the shield's promise (h >= 0 after every feasible step with a row,
+    ``visform.safety.filter``) forbids: the bound is then 0, and a step that cannot reach it is
+    RELAXED (issue 17)."""
     lam = max(0.0, 1.0 - gamma * dt)
     return max(0.0, margin + lam * (h - margin))
 

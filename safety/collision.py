@@ -44,15 +44,15 @@ with ``s = 1/2``, ``w = 0``, ``Dj = 0`` for a follower and ``s = 1`` for the lea
 within its contract) leaves ``h_ij >= (1 - gamma dt) h_ij >= 0`` (``gamma dt <= 1``). A QP that had
 to soften its rows (``RELAXED``) voids it for that step, though it softens these rows last: the
 filter weighs them ``EXTRA_ROW_SCALE^2`` times the leaders' view-keeping rows, so collisions are
-prevented before view-keeping when both cannot hold (``safety.filter``). So does a robot beyond the
-``sensing_range``: rows cover robots whose centres are within it, which the scenario checks is
-more than a step's worth of closing speed beyond ``rho`` (``visform_env.config``), so no robot
-enters range already inside its barrier. Positions come from a range sensor
+prevented before view-keeping when both cannot hold (``visform.safety.filter``). So does a robot
+beyond the ``sensing_range``: rows cover robots whose centres are within it, which the scenario
+checks is more than a step's worth of closing speed beyond ``rho`` (``visform_env.config``), so no
+robot enters range already inside its barrier. Positions come from a range sensor
 (``collision.sensing = "ground_truth"``: the true positions of the robots in range).
 
 ``collision_rows`` evaluates C1 to C3 for every follower of B copies; the nearest
 ``MAX_ROWS`` robots in range give rows when more are. ``CollisionRows`` is the shields'
-``extra_rows`` callable of a scenario with ``[collision]`` on (``safety.shield``).
+``extra_rows`` callable of a scenario with ``[collision]`` on (``visform.safety.shield``).
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from safety.filter import MAX_EXTRA_ROWS
+from visform.safety.filter import MAX_EXTRA_ROWS
 from visform_env.config import ScenarioConfig
 
 #: Rows per follower at most: the filter's budget of extra rows.

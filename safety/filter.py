@@ -1,8 +1,8 @@
 """The visibility safety filter: eq. (13) for every follower, from what its camera shows.
 
 For each follower the filter reconstructs its leaders' relative positions and velocities
-(``safety.estimation``), builds one CBF row per leader currently in view, and projects the
-proposed input onto the safe set with the QP of ``safety.qp``.
+(``visform.safety.estimation``), builds one CBF row per leader currently in view, and projects the
+proposed input onto the safe set with the QP of ``visform.safety.qp``.
 
 Discrete-time safety. Eq. (13) is a continuous-time condition; held over a finite step ``dt``
 it lets ``h`` dip below zero while the constraint is active (the curvature of ``h`` along the
@@ -19,13 +19,13 @@ acceleration over a step, the last linearisation's error, the velocity estimate'
 ``condition = "continuous"`` is eq. (13) as written, with ``alpha(h) = cbf_rate (h - margin)``.
 
 Infeasibility never raises: the QP softens the CBF rows with a slack (actuator bounds stay
-hard, ``safety.qp``) and reports it.
+hard, ``visform.safety.qp``) and reports it.
 
 The contract (``[contract]``, ``visform_env.config.ContractConfig``; docs/contract.md).
 The shield promises ``h >= 0`` after every step within the contract for every leader the
 follower should keep in view: status OPTIMAL or COASTING (feasible, and every such leader gave
 a row: a LOST step promises nothing, its missed-frames bound broke), no assumption seen to
-break, the two-frame difference tracker (``baselines.rollout.in_contract``), provided that:
+break, the two-frame difference tracker (``visform.baselines.rollout.in_contract``), provided that:
 the scripted leader's acceleration is at most ``a_L`` (centripetal included: speed x turn rate), a
 following leader's at most ``shield.follower_leader_accel``, its speed at most
 ``leader_speed`` (the robots' limit for a following leader); pixel noise has a standard
@@ -47,7 +47,7 @@ dt)^2 / 2``, so the leader ends up within
 of where the constant-velocity model puts it; a leader whose velocity is not known yet is
 predicted still and ends up within ``v_max dt j + a (j dt)^2 / 2``. The discrete condition
 is tightened by ``e G``, ``G`` a bound on ``|grad h|`` over the disc of radius ``e`` around
-the prediction (``safety.barrier.disc_gradient_bound``, derived there for the pinhole model:
+the prediction (``visform.safety.barrier.disc_gradient_bound``, derived there for the pinhole model:
 a bound for every displacement up to ``e``, issue 23; the first-order ``1.5 e |grad h|`` at
 the prediction it replaces let 33-58 of ~390,000 sampled accepted steps end with ``h < 0``;
 ``barrier_tightening``, inside the compiled kernels, which the single and batched shields
@@ -110,7 +110,7 @@ followers is clipped to the box too).
 A step that starts with a leader outside the safe set (``h < -eps gamma dt / (1 - gamma dt)``,
 after a relaxed step or a leader reacquired beyond the border) cannot promise ``h >= 0`` from
 the discrete condition as written, which then only asks ``h`` to recover at the rate
-``gamma``: its bound is ``max(0, .)`` (``safety.barrier.discrete_target_point``), so such a
+``gamma``: its bound is ``max(0, .)`` (``visform.safety.barrier.discrete_target_point``), so such a
 step either brings ``h`` back to 0 or is RELAXED (issue 17: a coasting step after a relaxed
 one, reported feasible, ended with ``h = -0.07``).
 
@@ -133,8 +133,8 @@ come from the camera), gets status ``INVALID`` and the braking input ``(0, 0)`` 
 no rows and zero slack and barriers; its frame reaches the tracker as a frame without
 detections (as a dropped frame would). The other followers are unaffected.
 
-The compiled kernels are in ``safety.filter_kernels``. Over 400 lines: about a hundred are this
-derivation of the contract; the rest is the one class, its result and its input checks.
+The compiled kernels are in ``visform.safety.filter_kernels``. Over 400 lines: about a hundred are
+this derivation of the contract; the rest is the one class, its result and its input checks.
 """
 
 from __future__ import annotations
@@ -144,9 +144,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safety.barrier import continuous_row_point
-from safety.estimation import FollowerModel, LeaderTracker, decode_flat
-from safety.filter_kernels import (
+from visform.safety.barrier import continuous_row_point
+from visform.safety.estimation import FollowerModel, LeaderTracker, decode_flat
+from visform.safety.filter_kernels import (
     ACTED,
     COASTING,
     MAX_EXTRA_ROWS,
@@ -168,7 +168,7 @@ from safety.filter_kernels import (
     settle_bearings,
     setup_many,
 )
-from safety.qp import QPStatus, solve_cbf_qp, validate_solver
+from visform.safety.qp import QPStatus, solve_cbf_qp, validate_solver
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.jit import chunk_count, njit
@@ -383,7 +383,7 @@ class SafetyFilter:
         Each call advances the leader tracks by one frame, so call it once per env
         step, in order, and ``reset`` where the env resets. ``truth`` and ``visible`` are for
         ``observe = "ground_truth"`` only (see the class docstring). Both shield wrappers
-        (``safety.shield``) drive the filter through this call alone. Arrays of another
+        (``visform.safety.shield``) drive the filter through this call alone. Arrays of another
         shape or a non-numeric dtype are a ``ValueError``; a follower with a non-finite action
         or an observation outside the observation space gets status ``INVALID`` and the braking
         input (see the module docstring), the others are unaffected.

@@ -1,12 +1,13 @@
-"""The safety filter's compiled kernels: one follower's step of ``safety.filter.SafetyFilter``
-(the contract's bookkeeping, the discrete condition's sequential QP with its safeguard, the
-outputs) as scalar functions over the batch arrays, fused into one parallel kernel for the
-exact QP, and run as batch kernels around a Python QP call for the qpsolvers backends.
+"""The safety filter's compiled kernels: one follower's step of
+``visform.safety.filter.SafetyFilter`` (the contract's bookkeeping, the discrete condition's
+sequential QP with its safeguard, the outputs) as scalar functions over the batch arrays, fused into
+one parallel kernel for the exact QP, and run as batch kernels around a Python QP call for the
+qpsolvers backends.
 
 Over 400 lines because it is one job: the steps of one follower's filter, which the fused
 kernel inlines into a single pass (split apart they would be a module per step of one loop).
-The maths is in ``safety.barrier`` and ``safety.qp_kernel``; the derivations of the tightening
-and the contract are in ``safety.filter``'s docstring.
+The maths is in ``visform.safety.barrier`` and ``visform.safety.qp_kernel``; the derivations of the
+tightening and the contract are in ``visform.safety.filter``'s docstring.
 """
 
 from __future__ import annotations
@@ -15,15 +16,15 @@ import math
 
 import numpy as np
 
-from safety.barrier import (
+from visform.safety.barrier import (
     barrier_grad_point,
     continuous_row_point,
     discrete_condition_terms,
     discrete_row_terms,
     discrete_target_point,
 )
-from safety.qp import QPStatus
-from safety.qp_kernel import qp_point, qp_point_few, workspace
+from visform.safety.qp import QPStatus
+from visform.safety.qp_kernel import qp_point, qp_point_few, workspace
 from visform_env.camera import CameraParams, pixel_jacobian_point
 from visform_env.config import ShieldConfig
 from visform_env.dynamics import action_to_input_point, input_to_action_point, step_terms
@@ -247,7 +248,7 @@ def _finish_one(i, u, u_nom, prm, act, h_est, hp, slack, status, st, delta, acti
 def unseen_displacement(j, w, known, a, speed, dt):
     """The bound (m) on how far a leader may end up from where the constant-velocity
     prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
-    ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``safety.filter``,
+    ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``visform.safety.filter``,
     "The tightening derived from them"; exact, no factor: ``barrier.disc_gradient_bound``
     carries the barrier's curvature over it); a leader
     whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
@@ -575,7 +576,7 @@ def safeguard_finish_many(r, wv, P, V, act, target, u, g, st, best, prm, hp, sla
 # ----------------------------------------------------------------------------- following leaders
 # The contract bounds a following leader's acceleration (``shield.follower_leader_accel``),
 # which no camera predicts; the shield applies that leader's input itself, so it checks the
-# bound on the step it concerns (``safety.filter``, "A following leader's bound").
+# bound on the step it concerns (``visform.safety.filter``, "A following leader's bound").
 
 
 @njit(inline="always")
@@ -600,7 +601,8 @@ def rate_box_point(vp, wp, lbx, lby, ubx, uby, accel, dt):
     """The box ``(lbx, lby, ubx, uby)`` of inputs ``u = (v, omega)`` a follower that leads
     another may take after ``u_p = (vp, wp)`` so that its position's second difference
     (``second_difference_point``) stays within ``accel dt^2``, the bound its followers' rows
-    assume (``safety.filter``, "A following leader's bound"); intersected with the actuator box.
+    assume (``visform.safety.filter``, "A following leader's bound"); intersected with the actuator
+    box.
 
     Derivation. This step's displacement in its start frame is ``D(u) = v dt f(omega dt)`` with
     ``f(phi) = int_0^1 e^{i phi s} ds`` (eq. 1: ``step_terms``' chord), so ``|f| <= 1`` and

@@ -10,9 +10,9 @@ actuator bounds::
 Row ``j`` is ``L_G h_j . u >= -alpha(h_j) - dh_j/dt``. The problem has two variables and
 one row per visible leader (two in the formations of the paper) plus any further rows a caller
 adds (a collision row per neighbour, say), so ``solver="exact"`` solves it exactly (compiled,
-``safety.qp_kernel``), over any number of leading batch dimensions: by enumerating candidates
-for up to two rows, and row by row (hard QP) and by Newton's method over pieces (relaxed QP)
-for more, both exact and a few passes over the rows in practice. Any solver name in
+``visform.safety.qp_kernel``), over any number of leading batch dimensions: by enumerating
+candidates for up to two rows, and row by row (hard QP) and by Newton's method over pieces (relaxed
+QP) for more, both exact and a few passes over the rows in practice. Any solver name in
 ``qpsolvers.available_solvers`` solves the same problems one at a time and is the reference
 the exact solver is tested against.
 
@@ -148,7 +148,7 @@ from typing import Any
 import numpy as np
 import qpsolvers
 
-from safety.qp_kernel import DEGENERATE_ROW_NORM, MAX_MAGNITUDE, qp_many
+from visform.safety.qp_kernel import DEGENERATE_ROW_NORM, MAX_MAGNITUDE, qp_many
 
 Rows = list  # one component array per row (the qpsolvers path)
 
@@ -156,8 +156,8 @@ __all__ = ["MAX_MAGNITUDE", "QPStatus", "QPResult", "solve_cbf_qp"]
 
 
 class QPStatus(enum.IntEnum):
-    """Outcome of one CBF-QP, eq. (13), and of the step around it (``safety.filter``): a step
-    whose QP was feasible is ``COASTING`` when a leader's row rests on dead reckoning (missed
+    """Outcome of one CBF-QP, eq. (13), and of the step around it (``visform.safety.filter``): a
+    step whose QP was feasible is ``COASTING`` when a leader's row rests on dead reckoning (missed
     in this frame) and ``LOST`` when a leader that should be tracked gave no row at all (the
     shield then runs its recovery; no guarantee holds for that leader). ``solve_cbf_qp`` itself
     returns only the first three."""
@@ -183,7 +183,7 @@ class QPResult:
 
 
 # ---------------------------------------------------------------------------------------
-# Input handling. The exact solver itself is ``safety.qp_kernel`` (compiled).
+# Input handling. The exact solver itself is ``visform.safety.qp_kernel`` (compiled).
 # ---------------------------------------------------------------------------------------
 
 

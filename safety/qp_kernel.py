@@ -1,9 +1,9 @@
-"""The exact CBF-QP of eq. (13) for one follower, compiled: the kernel behind ``safety.qp``.
+"""The exact CBF-QP of eq. (13) for one follower, compiled: the kernel behind ``visform.safety.qp``.
 
 ``qp_point`` solves ``min ||u - u_nom||^2 s.t. A u >= b (active rows), lb <= u <= ub`` for two
-inputs and any number of rows exactly, with the infeasibility policy of ``safety.qp`` (rows
+inputs and any number of rows exactly, with the infeasibility policy of ``visform.safety.qp`` (rows
 loosened by ``tol``, then softened with a slack of weight ``slack_weight``, bounds always
-hard). See the module docstring of ``safety.qp`` for the algorithms; this is their only
+hard). See the module docstring of ``visform.safety.qp`` for the algorithms; this is their only
 implementation. Longer than 400 lines because it holds both exact algorithms of each QP (the
 enumeration for up to two rows, whose results the paper's reproduction pins, and the scalable
 one for more) and they share their pieces.
@@ -210,7 +210,7 @@ def _hard_incremental(u0x, u0y, work, m, lbx, lby, ubx, uby, loosen):
         if not wlo <= whi:  # the line misses the polygon of the box and rows before: empty
             # Loosening every row by L moves each end of the interval by at most 2 L / rate
             # and leaves the optimum so far outside row j while L < its violation: the
-            # polygon stays empty (see safety.qp); half of that bound is recorded
+            # polygon stays empty (see visform.safety.qp); half of that bound is recorded
             if rlo > 0.0 and rhi > 0.0:
                 spread = 0.25 * (wlo - whi) * rlo * rhi / (rlo + rhi)
                 work[9, 0] = max(min(spread, 0.5 * (2.0 * work[6, j] - held)), 0.0)

@@ -19,7 +19,7 @@ env's ``leaders`` order:
 - ``action_nominal``, ``action_safe`` float32 ``(2,)``: the proposed (clipped) and the applied
   normalised action [zeros];
 - ``shield_delta`` float: ``||u* - u_hat||`` in physical units [0.0];
-- ``qp_status`` int: a ``safety.qp.QPStatus`` code, 0 optimal, 1 relaxed (the CBF rows were
+- ``qp_status`` int: a ``visform.safety.qp.QPStatus`` code, 0 optimal, 1 relaxed (the CBF rows were
   softened), 2 invalid (non-finite input, braking), 3 coasting (a leader's row rests on dead
   reckoning), 4 lost (a leader that should be tracked gave no row; the recovery runs) [0];
 - ``slack`` float64 ``(n,)``: the softening of each leader's row [zeros];
@@ -39,10 +39,11 @@ active)`` or None, called with the unwrapped env before every step's filter, so 
 state the step starts from. It returns rows ``A . u >= b`` on each follower's input ``u = (v,
 omega)`` where ``active``: ``A (F, K, 2)``, ``b (F, K)``, ``active (F, K)`` bool for
 ``SafetyShield`` (per agent in the env's ``possible_agents`` order) and ``(B, F, K, 2)``,
-``(B, F, K)``, ``(B, F, K)`` for ``BatchedSafetyShield``, ``K <= safety.filter.MAX_EXTRA_ROWS``.
-Each follower's QP then holds them with its visibility rows, and the applied input meets them
-whenever its status is OPTIMAL, COASTING or LOST. A scenario with ``[collision]`` on puts its
-collision rows (``safety.collision.CollisionRows``) first, before the caller's.
+``(B, F, K)``, ``(B, F, K)`` for ``BatchedSafetyShield``, ``K <=
+visform.safety.filter.MAX_EXTRA_ROWS``. Each follower's QP then holds them with its visibility rows,
+and the applied input meets them whenever its status is OPTIMAL, COASTING or LOST. A scenario with
+``[collision]`` on puts its collision rows (``visform.safety.collision.CollisionRows``) first,
+before the caller's.
 
 ``get_state()`` / ``set_state()`` extend the env's snapshot with the filter's leader tracks
 (and its recovery state).
@@ -73,9 +74,9 @@ import gymnasium
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
-from safety.collision import with_collision_rows
-from safety.filter import FilterResult, SafetyFilter
-from safety.qp import QPStatus
+from visform.safety.collision import with_collision_rows
+from visform.safety.filter import FilterResult, SafetyFilter
+from visform.safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ConfigError, ScenarioConfig, ShieldConfig
 from visform_env.global_state import state_names

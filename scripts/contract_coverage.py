@@ -7,11 +7,11 @@ Not a test (minutes of CPU). Two parts:
    ``wedge10`` and ``dense10``, with a perfect camera and with faults within the contract's
    bounds (``FAULTS``: pixel noise 1 px, 10% dropout, 2 frames of delay; the contract takes
    them from ``[noise]``). Per run: follower-steps, those within the contract
-   (``baselines.rollout.in_contract``) and their share with occlusion-caused losses set aside,
-   the out-of-contract steps by cause (``CONTRACT_CAUSES``), the violations (a leader outside
+   (``visform.baselines.rollout.in_contract``) and their share with occlusion-caused losses set
+   aside, the out-of-contract steps by cause (``CONTRACT_CAUSES``), the violations (a leader outside
    the image on a step within the contract, with a row or not), collisions, and the relaxed
    steps of followers that lead another on which their rate box was binding (the row that
-   never gives way: ``safety.filter``, "Which rows give way first").
+   never gives way: ``visform.safety.filter``, "Which rows give way first").
 2. With ``--stress DIR`` (a ``visform stress`` output), the grid's shares from its
    ``stress.csv``: variants with a perfect camera, with faults within the contract's bounds,
    and those built to exceed one (the ``exceeds`` column), per policy.
@@ -32,16 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.rollout import (
+from visform.baselines.rollout import (
     contract_causes,
     contract_violations,
     episode_metrics,
     in_contract,
     rollout,
 )
-from safety.filter_kernels import rate_box_point
-from safety.qp import QPStatus
-from train.stress.run import policy_factory
+from visform.safety.filter_kernels import rate_box_point
+from visform.safety.qp import QPStatus
+from visform.train.stress.run import policy_factory
 from visform_env.scenario import load_scenario
 
 SCENARIOS = ("paper_triangle", "v5", "wedge10", "dense10")

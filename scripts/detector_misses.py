@@ -19,8 +19,8 @@ import collections
 
 import numpy as np
 
-from baselines.registry import resolve_policy
-from baselines.rollout import rollout
+from visform.baselines.registry import resolve_policy
+from visform.baselines.rollout import rollout
 from visform_env.camera import project, relative_body
 from visform_env.camera_image import LABEL_MARKER, ImageCamera
 from visform_env.core import FormationCore

@@ -6,9 +6,9 @@ For each scenario (paper_single, paper_triangle, v5, dense10) and sensing mode
 (``projection``: eq. (6)'s exact pixels; ``detector``: OpenCV's ArUco detector on 640 x 480
 rendered images, ``visform_env.camera_image``; 0.3 m markers, 0.4 m on v5), the paper's
 method (``cbf``) and a random policy behind the shield (``random+shield``), ``--seeds``
-seeded episodes each (``baselines.rollout``).
+seeded episodes each (``visform.baselines.rollout``).
 Reported per row, over all follower-steps: ``violations`` (in-contract follower-steps that
-ended with a leader with a row outside the image, ``baselines.rollout.contract_violations``;
+ended with a leader with a row outside the image, ``visform.baselines.rollout.contract_violations``;
 the contract promises 0), ``coverage`` (the in-contract share, ``in_contract``), the RMS
 formation error (m), the least true barrier, the detector's missed frames (a leader in view
 and unoccluded per the pixel model, not detected) and the longest run of them. The detector
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.registry import resolve_policy
-from baselines.rollout import contract_violations, episode_metrics, in_contract, rollout
+from visform.baselines.registry import resolve_policy
+from visform.baselines.rollout import contract_violations, episode_metrics, in_contract, rollout
 from visform_env.io import atomic_write
 from visform_env.scenario import load_scenario
 

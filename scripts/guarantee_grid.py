@@ -1,7 +1,7 @@
 """The shield's visibility guarantee on a wide seeded grid of the dense scenarios (issue 17).
 
 Not a test (minutes of CPU): runs ``dense10`` and ``wedge10`` (bundled, and with issue 11's
-combined camera faults) and the stress grid's random dense shapes (``train.stress.run``:
+combined camera faults) and the stress grid's random dense shapes (``visform.train.stress.run``:
 ``dense5_0``, ``dense7_1``, ``dense10_2``) with the random policy and both bundled PPO
 policies behind the default shield, full-length episodes, on seeds the benchmark (0..9) and the
 stress grid (0, 1) do not use, and prints per cell the follower-steps, those feasible and
@@ -21,16 +21,16 @@ import argparse
 import sys
 import time
 
-from baselines.rollout import episode_metrics, in_contract, outside_safe_set, rollout
-from safety.qp import QPStatus
-from train.stress.run import COMBINED_FAULTS, Variant, plan_stress, policy_factory
+from visform.baselines.rollout import episode_metrics, in_contract, outside_safe_set, rollout
+from visform.safety.qp import QPStatus
+from visform.train.stress.run import COMBINED_FAULTS, Variant, plan_stress, policy_factory
 from visform_env.batched import BatchedFormationEnv
 
 POLICIES = ("random", "ppo_single", "ppo_triangle")
 #: Columns: follower-steps; of them feasible and within the contract; steps that ended with a
 #: leader with a row outside the safe set (h < 0), and how the shield reported those: relaxed,
-#: out of contract otherwise (lost, flagged, invalid: ``baselines.rollout.CONTRACT_CAUSES``),
-#: or within it (the violations);
+#: out of contract otherwise (lost, flagged, invalid:
+#: ``visform.baselines.rollout.CONTRACT_CAUSES``), or within it (the violations);
 #: occluded leader-steps; collisions (pair-steps).
 KEYS = ("follower_steps", "in_contract", "h_below_0", "relaxed", "out_of_contract",
         "violations", "occluded", "collisions")  # fmt: skip

@@ -14,8 +14,8 @@ with the exact projection (``image.sensing = "projection"``: the 640 x 480 detec
 640 x 480 images, the observed 84 x 84 image rendered beside it), as is the paper's method
 (``cbf``). Reported: RMS formation error (m), in-contract violations (follower-steps inside
 the contract that ended with a leader with a row outside the image,
-``baselines.rollout.contract_violations``'s definition), the in-contract share, env steps and
-training time. Writes ``image_policy.md``.
+``visform.baselines.rollout.contract_violations``'s definition), the in-contract share, env steps
+and training time. Writes ``image_policy.md``.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from safety.qp import FEASIBLE_STATUSES
-from safety.shield import GymSafetyShield
+from visform.safety.qp import FEASIBLE_STATUSES
+from visform.safety.shield import GymSafetyShield
 from visform_env.gym_env import FormationGymEnv
 from visform_env.io import atomic_write
 
@@ -77,8 +77,8 @@ def evaluate(act, image: dict | None, seeds: list[int]) -> dict:
 
 
 def cbf_row(seeds: list[int], sensing: str) -> dict:
-    from baselines.registry import resolve_policy
-    from baselines.rollout import contract_violations, episode_metrics, in_contract, rollout
+    from visform.baselines.registry import resolve_policy
+    from visform.baselines.rollout import contract_violations, episode_metrics, in_contract, rollout
     from visform_env.scenario import load_scenario
 
     cfg = load_scenario("paper_single", **sections({"sensing": sensing, "width": 640,

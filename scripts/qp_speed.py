@@ -87,8 +87,8 @@ def main() -> None:
 
     import numba
 
-    from safety.qp import QPStatus, solve_cbf_qp
-    from safety.qp_kernel import qp_many
+    from visform.safety.qp import QPStatus, solve_cbf_qp
+    from visform.safety.qp_kernel import qp_many
 
     print(f"numba threads {numba.get_num_threads()}; ns per QP ({'wall' if args.wall else 'CPU'} "
           f"time), median of {args.repeats}")

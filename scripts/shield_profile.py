@@ -1,8 +1,8 @@
 """Where the batched shield's time goes: CPU ns per follower-step of the tracker kernel, the
 filter kernel and the whole shielded step, and how many followers the QP corrects.
 
-Not a test (timings vary with the machine and its load): wraps ``safety.estimation``'s
-tracker kernel and ``safety.filter``'s filter kernel with ``time.process_time_ns`` (the CPU
+Not a test (timings vary with the machine and its load): wraps ``visform.safety.estimation``'s
+tracker kernel and ``visform.safety.filter``'s filter kernel with ``time.process_time_ns`` (the CPU
 time of every thread of the process), steps ``paper_triangle`` behind the shield at batch
 ``B`` with uniform random actions and prints medians over the steps after a warm-up, and the
 shares of followers the shield corrected (``FilterResult.active``) and of each QP status.
@@ -32,10 +32,10 @@ import time
 
 import numpy as np
 
-import safety.estimation as estimation
-import safety.filter as flt
-from safety.qp import QPStatus
-from safety.shield import with_shield
+import visform.safety.estimation as estimation
+import visform.safety.filter as flt
+from visform.safety.qp import QPStatus
+from visform.safety.shield import with_shield
 from visform_env.batched import BatchedFormationEnv
 
 WARMUP = 5
@@ -54,7 +54,7 @@ def _timed(kernel, into: list[int]):
 def _count(batch: int, steps: int) -> None:
     """The ``--count`` report (run with ``NUMBA_DISABLE_JIT=1``): wraps the functions the
     filter's span calls, in the span's own globals, with counters per follower index."""
-    import safety.filter_kernels as fk
+    import visform.safety.filter_kernels as fk
 
     span = fk.filter_span_few  # paper_triangle has no extra rows
     # per follower index: exact-condition evaluations, QPs, bisections

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import visform
-from train.hparams import MAX_ROLLOUT, MAX_SEED
-from train.ppo import TrainConfig, train_config_from
+from visform.train.hparams import MAX_ROLLOUT, MAX_SEED
+from visform.train.ppo import TrainConfig, train_config_from
 from visform_env.formation import MAX_COORDINATE, Formation, FormationError
 from visform_env.scenario import load_scenario
 
@@ -99,7 +99,7 @@ def test_rollout_size_is_bounded_with_the_budget_in_the_error():
 def test_every_train_field_has_a_check():
     import dataclasses
 
-    import train.hparams as hparams
+    import visform.train.hparams as hparams
 
     checked = set(hparams.TRAIN_FIELDS) | {"sets", "net_arch"}
     assert checked == {f.name for f in dataclasses.fields(TrainConfig)}
@@ -159,8 +159,8 @@ def test_an_ended_copy_is_not_simulated_or_rewarded_without_autoreset():
 
 def test_freezing_leaves_the_rollout_metrics_unchanged():
     """A rollout of copies of different lengths: each copy's metrics equal its own episode."""
-    from baselines.registry import resolve_policy
-    from baselines.rollout import episode_metrics, rollout
+    from visform.baselines.registry import resolve_policy
+    from visform.baselines.rollout import episode_metrics, rollout
 
     # a follower that stands still loses its leader, at a time that depends on the start
     sets = ["episode.duration=10", "episode.lost_timeout=0.2", "initial.random=true"]
@@ -238,8 +238,8 @@ def test_episode_steps_times_robots_within_the_memory_budget():
 
 
 def test_rollout_copies_within_the_memory_budget():
-    from baselines.registry import resolve_policy
-    from baselines.rollout import rollout
+    from visform.baselines.registry import resolve_policy
+    from visform.baselines.rollout import rollout
     from visform_env.config import MAX_RECORDED
     from visform_env.scenario import load_scenario
 
@@ -320,7 +320,7 @@ def test_from_points_refuses_angle_bounds_that_are_not_numbers():
 
 
 def test_float16_actions_are_cast_not_a_numba_error():
-    from safety.filter import SafetyFilter
+    from visform.safety.filter import SafetyFilter
     from visform_env.core import FormationCore
 
     cfg = load_scenario("paper_triangle")
@@ -336,7 +336,7 @@ def test_float16_actions_are_cast_not_a_numba_error():
 
 
 def test_a_shield_around_something_else_is_its_type_error():
-    from safety.shield import SafetyShield
+    from visform.safety.shield import SafetyShield
 
     with pytest.raises(TypeError, match="SafetyShield wraps visform envs, got object"):
         SafetyShield(object())
@@ -344,7 +344,7 @@ def test_a_shield_around_something_else_is_its_type_error():
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_non_finite_extra_rows_are_refused_not_dropped(bad):
-    from safety.filter import SafetyFilter
+    from visform.safety.filter import SafetyFilter
     from visform_env.core import FormationCore
 
     cfg = load_scenario("paper_single")

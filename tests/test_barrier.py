@@ -1,5 +1,5 @@
 """The pixel-space barrier, eq. (12), and the CBF rows built on it (eq. 13, and the discrete-time
-condition of safety.filter): values and gradients against independent formulas and central
+condition of visform.safety.filter): values and gradients against independent formulas and central
 finite differences, the floored "true" barrier, k validation."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safety.barrier import (
+from visform.safety.barrier import (
     BARRIER_FLOOR,
     barrier,
     barrier_and_grad,
@@ -80,10 +80,10 @@ def assert_close_vec(got, want, rtol=1e-5, atol=1e-9):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("module", ["safety.barrier", "safety.shield"])
+@pytest.mark.parametrize("module", ["visform.safety.barrier", "visform.safety.shield"])
 def test_safety_modules_import_first(module):
-    """safety.barrier uses visform_env's maths and visform_env's env uses safety.barrier: either
-    package must be importable first (a fresh interpreter)."""
+    """visform.safety.barrier uses visform_env's maths and visform_env's env uses
+    visform.safety.barrier: either package must be importable first (a fresh interpreter)."""
     proc = subprocess.run(
         [sys.executable, "-c", f"import {module}"],
         cwd=ROOT,
@@ -436,7 +436,7 @@ def test_displacement_bound_tightening():
     unpredicted motion): the tightening is ``robust`` standard deviations of the predicted
     barrier plus ``e`` times ``disc_gradient_bound`` at the prediction (issue 23: a bound over
     the disc, added to the noise's term), the same in the row and the exact condition."""
-    from safety.barrier import (
+    from visform.safety.barrier import (
         barrier_grad_point,
         disc_gradient_bound,
         discrete_condition_terms,
@@ -476,7 +476,7 @@ def test_displacement_bound_tightening():
 def test_disc_gradient_bound_bounds_every_gradient_on_the_disc_and_is_tight_at_zero():
     """``disc_gradient_bound`` against the gradient sampled over its disc (border, close range,
     k = 2, 4, 8), and equal to ``|grad h|`` at the centre as the radius shrinks."""
-    from safety.barrier import barrier_grad_point, disc_gradient_bound
+    from visform.safety.barrier import barrier_grad_point, disc_gradient_bound
 
     rng = np.random.default_rng(23)
     i = INTR_DEFAULT
@@ -516,9 +516,9 @@ def test_array_functions_reject_a_bad_k(k):
 
 @pytest.mark.slow
 def test_barrier_of_eq12_lives_in_the_env_layer():
-    """The env reports the true barrier without importing the safety layer; safety.barrier
+    """The env reports the true barrier without importing the safety layer; visform.safety.barrier
     re-exports the same functions, not copies."""
-    import safety.barrier as sb
+    import visform.safety.barrier as sb
     import visform_env.image as im
 
     for name in ("barrier", "barrier_point", "true_barrier", "true_barrier_point",
@@ -527,7 +527,8 @@ def test_barrier_of_eq12_lives_in_the_env_layer():
     code = (
         "import sys, visform_env, visform_env.core, visform_env.parallel, visform_env.batched, "
         "visform_env.scenario; "
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'safety', 'baselines', 'train'}))"
+        "print(sorted({'.'.join(m.split('.')[:2]) for m in sys.modules}"
+        " & {'visform.safety', 'visform.baselines', 'visform.train'}))"
     )
     root = Path(__file__).resolve().parent.parent
     env = {**os.environ, "PYTHONPATH": str(root)}

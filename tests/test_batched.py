@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import BatchedSafetyShield, SafetyShield, with_shield
+from visform.safety.shield import BatchedSafetyShield, SafetyShield, with_shield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.core import OBS_DIM
 

@@ -1,5 +1,5 @@
-"""``train.bench.run`` (``visform bench``): the quick benchmark run in-process, the targets on
-known numbers, the QP instances, and the command's wiring."""
+"""``visform.train.bench.run`` (``visform bench``): the quick benchmark run in-process, the targets
+on known numbers, the QP instances, and the command's wiring."""
 
 from __future__ import annotations
 
@@ -20,11 +20,11 @@ pytest.importorskip("stable_baselines3")
 
 from typer.testing import CliRunner  # noqa: E402
 
-import train.bench.report as bench_report  # noqa: E402
-import train.bench.run as bench  # noqa: E402
-from train.bench.report import format_table, targets  # noqa: E402
-from train.bench.run import BenchSpec, qp_instances, run_bench  # noqa: E402
+import visform.train.bench.report as bench_report  # noqa: E402
+import visform.train.bench.run as bench  # noqa: E402
 from visform.cli import app  # noqa: E402
+from visform.train.bench.report import format_table, targets  # noqa: E402
+from visform.train.bench.run import BenchSpec, qp_instances, run_bench  # noqa: E402
 
 TARGETS = (
     "qp_speedup_vs_qpsolvers_clarabel",

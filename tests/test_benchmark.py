@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 from conftest import alive, sigkill_and_survivors
 
-import train.benchmark as bm
-import train.benchmark.run as bm_run
-import train.registry as registry
-from train.benchmark import (
+import visform.train.benchmark as bm
+import visform.train.benchmark.run as bm_run
+import visform.train.registry as registry
+from visform.train.benchmark import (
     METRICS,
     NONDETERMINISTIC,
     BenchmarkError,
@@ -33,9 +33,9 @@ from train.benchmark import (
     read_results,
     run_benchmark,
 )
-from train.benchmark.run import out_lock
-from train.policy import ModelError
-from train.stats import aggregate, mean_ci
+from visform.train.benchmark.run import out_lock
+from visform.train.policy import ModelError
+from visform.train.stats import aggregate, mean_ci
 from visform_env.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -501,7 +501,7 @@ def test_results_carry_the_iqm_of_each_cells_episodes(full):
     ``aggregate_iqm`` computes), inside their bootstrap interval."""
     from scipy import stats
 
-    from train.benchmark.report import IQM_PARTS
+    from visform.train.benchmark.report import IQM_PARTS
 
     rows = read_results(full / "results.csv")
     cells = [json.loads(p.read_text()) for p in (full / "cells").glob("*.json")]
@@ -542,7 +542,7 @@ def test_the_lock_is_released_by_a_killed_holder(tmp_path, full):
         [
             sys.executable,
             "-c",
-            "import sys, time; from pathlib import Path; from train.benchmark.run import "
+            "import sys, time; from pathlib import Path; from visform.train.benchmark.run import "
             "out_lock\nwith out_lock(Path(sys.argv[1])):\n print('held', flush=True); "
             "time.sleep(60)",
             str(out),

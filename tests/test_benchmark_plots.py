@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-import train.benchmark.plots as plots
-from train.benchmark.plan import Sweep
+import visform.train.benchmark.plots as plots
+from visform.train.benchmark.plan import Sweep
 
 
 @pytest.fixture

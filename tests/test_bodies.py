@@ -92,8 +92,8 @@ def test_overlapping_start_names_the_robots():
 
 
 def test_infos_and_metrics_carry_the_bodies():
-    from baselines.registry import resolve_policy
-    from baselines.rollout import episode_metrics, rollout
+    from visform.baselines.registry import resolve_policy
+    from visform.baselines.rollout import episode_metrics, rollout
 
     env = ve.parallel_env("dense10")
     _, infos = env.reset(seed=0)

@@ -218,7 +218,7 @@ def test_image_observations_and_the_shield_reads_coordinates():
     (``FormationCore.observe``), not the images."""
     from gymnasium.utils.env_checker import check_env
 
-    from safety.shield import BatchedSafetyShield, GymSafetyShield
+    from visform.safety.shield import BatchedSafetyShield, GymSafetyShield
     from visform_env.batched import BatchedFormationEnv
     from visform_env.gym_env import FormationGymEnv
 

@@ -91,7 +91,7 @@ def test_a_nondeterministic_episode_is_caught(monkeypatch):
 
 
 def test_a_violation_after_a_feasible_qp_and_a_nan_are_caught(monkeypatch):
-    import baselines.rollout as rollout_mod
+    import visform.baselines.rollout as rollout_mod
 
     real = rollout_mod.rollout
 

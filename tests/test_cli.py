@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from baselines.rollout import HEADLINE_METRICS
+from visform.baselines.rollout import HEADLINE_METRICS
 from visform.cli import app
 from visform_env.scenario import list_scenarios
 

@@ -180,8 +180,8 @@ def test_check_exits_3_on_a_failed_check(monkeypatch):
 
 
 def test_stress_passes_seeds_sets_and_jobs_and_exits_3_on_a_violation(monkeypatch, tmp_path):
-    import train.stress.report
-    import train.stress.run
+    import visform.train.stress.report
+    import visform.train.stress.run
 
     seen = {}
 
@@ -193,8 +193,8 @@ def test_stress_passes_seeds_sets_and_jobs_and_exits_3_on_a_violation(monkeypatc
         return [row]
 
     written = {}
-    monkeypatch.setattr(train.stress.run, "run_stress", run_stress)
-    report = train.stress.report
+    monkeypatch.setattr(visform.train.stress.run, "run_stress", run_stress)
+    report = visform.train.stress.report
     counts = ("runs", "follower_steps", "steps_in_contract", "violations", "relaxed_steps",
               "lost_steps", "assumption_violated_steps")  # fmt: skip
     monkeypatch.setattr(report, "write_outputs", lambda r, o, cmd: written.update(command=cmd))
@@ -202,7 +202,7 @@ def test_stress_passes_seeds_sets_and_jobs_and_exits_3_on_a_violation(monkeypatc
     res = runner.invoke(app, ["stress", "--seeds", "0..2", "--set", "camera.fov_deg=60",
                               "-j", "2", "--out", tmp_path / "s"])  # fmt: skip
     assert res.exit_code == EXIT_FOUND, res.output
-    every = train.stress.run.POLICIES
+    every = visform.train.stress.run.POLICIES
     assert seen == {"quick": False, "jobs": 2, "seeds": (0, 1, 2), "policies": every,
                     "sets": ("camera.fov_deg=60",)}  # fmt: skip
     out = tmp_path / "s"
@@ -215,7 +215,7 @@ def test_stress_passes_seeds_sets_and_jobs_and_exits_3_on_a_violation(monkeypatc
 def test_stress_applies_sets_and_seed_lists_to_the_grid(monkeypatch):
     """The library side: ``--set`` lands in every variant after its own overrides, and a list
     of seeds is each job's seeds (a count still means 0..N-1)."""
-    import train.stress.run as stress
+    import visform.train.stress.run as stress
 
     jobs = []
     monkeypatch.setattr(stress, "run_job", lambda job: jobs.append(job) or {"job": job})
@@ -231,10 +231,10 @@ def test_stress_applies_sets_and_seed_lists_to_the_grid(monkeypatch):
 
 
 def test_learned_takes_jobs_set_and_seeds(monkeypatch, tmp_path):
-    import train.learned
+    import visform.train.learned
 
     seen = {}
-    monkeypatch.setattr(train.learned, "run_learned", lambda spec, runs, out, jobs, *a, **k:
+    monkeypatch.setattr(visform.train.learned, "run_learned", lambda spec, runs, out, jobs, *a, **k:
                         seen.update(spec=spec, jobs=jobs))  # fmt: skip
     res = runner.invoke(app, ["learned", "-j", "3", "--seeds", "0..1", "--set",
                               "episode.duration=5", "--out", tmp_path / "l"])  # fmt: skip
@@ -256,18 +256,18 @@ def test_heldout_shows_a_progress_bar(tmp_path):
 
 
 def test_bench_shows_a_progress_bar(monkeypatch, tmp_path):
-    import train.bench.run
+    import visform.train.bench.run
 
     def run_bench(spec, out, log, progress):
-        for phase in train.bench.run.PHASES:
+        for phase in visform.train.bench.run.PHASES:
             progress(phase)
             log(f"{phase} ...")
         return {}
 
-    monkeypatch.setattr(train.bench.run, "run_bench", run_bench)
+    monkeypatch.setattr(visform.train.bench.run, "run_bench", run_bench)
     res = runner.invoke(app, ["bench", "--quick", "--out", tmp_path / "b"])
     assert res.exit_code == EXIT_OK, res.output
-    n = len(train.bench.run.PHASES)
+    n = len(visform.train.bench.run.PHASES)
     assert f"{n}/{n}" in res.stderr and "PPO training" in res.stderr
     assert "QP ..." in res.stdout
 

@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 import visform.cli as cli
-from train.ppo import TrainConfig
 from visform._version import __version__
 from visform.cli import DEFAULT_SCENARIO, app
+from visform.train.ppo import TrainConfig
 
 runner = CliRunner()
 SHORT = ["--set", "episode.duration=1"]
@@ -65,9 +65,11 @@ def test_bad_seed_is_a_usage_error(tmp_path, seed):
 
 
 def test_out_naming_a_file_fails_before_any_work(tmp_path, monkeypatch):
-    import baselines.rollout
+    import visform.baselines.rollout
 
-    monkeypatch.setattr(baselines.rollout, "rollout", lambda *a, **k: pytest.fail("work ran"))
+    monkeypatch.setattr(
+        visform.baselines.rollout, "rollout", lambda *a, **k: pytest.fail("work ran")
+    )
     f = tmp_path / "file"
     f.write_text("keep me")
     _one_error_line(invoke("run", "--out", f, *SHORT), "is a file", str(f))
@@ -79,9 +81,11 @@ def test_out_naming_a_file_fails_before_any_work(tmp_path, monkeypatch):
 
 
 def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
-    import baselines.rollout
+    import visform.baselines.rollout
 
-    monkeypatch.setattr(baselines.rollout, "rollout", lambda *a, **k: pytest.fail("work ran"))
+    monkeypatch.setattr(
+        visform.baselines.rollout, "rollout", lambda *a, **k: pytest.fail("work ran")
+    )
     # os.access, not chmod: the tests may run as root, for whom every folder is writable
     real = os.access
     monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != tmp_path and real(p, mode))
@@ -112,12 +116,12 @@ def test_an_oserror_during_the_work_is_one_line(tmp_path, monkeypatch):
 
 
 def test_a_bug_is_exit_1_in_one_line_and_debug_shows_the_traceback(tmp_path, monkeypatch):
-    import baselines.rollout
+    import visform.baselines.rollout
 
     def bug(*a, **k):
         raise TypeError("an internal mistake")
 
-    monkeypatch.setattr(baselines.rollout, "rollout", bug)
+    monkeypatch.setattr(visform.baselines.rollout, "rollout", bug)
     res = invoke("run", "--out", tmp_path / "x", "--no-progress", *SHORT)
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit)
     assert "internal error (TypeError: an internal mistake)" in res.stderr
@@ -211,7 +215,7 @@ def test_resume_refuses_options_that_contradict_the_saved_run(tmp_path, args, na
 
 @pytest.mark.training
 def test_resume_accepts_options_that_agree(tmp_path, monkeypatch):
-    import train.ppo
+    import visform.train.ppo
 
     run = _saved_run(tmp_path / "run")
     seen = {}
@@ -220,7 +224,7 @@ def test_resume_accepts_options_that_agree(tmp_path, monkeypatch):
         seen.update(cfg=cfg, folder=folder, resume=resume)
         raise KeyboardInterrupt("stopped by the test")
 
-    monkeypatch.setattr(train.ppo, "train_run", fake_train_run)
+    monkeypatch.setattr(visform.train.ppo, "train_run", fake_train_run)
     res = invoke("train", "--resume", run, "--seed", "3", "--scenario", "paper_single")
     assert res.exit_code == 130 and "stopped by the test" in res.stderr
     assert seen["resume"] and seen["cfg"].seed == 3 and seen["folder"] == run
@@ -229,12 +233,12 @@ def test_resume_accepts_options_that_agree(tmp_path, monkeypatch):
 
 
 def test_train_without_timesteps_says_how_many(tmp_path, monkeypatch):
-    import train.ppo
+    import visform.train.ppo
 
     def fake_train_run(cfg, folder, resume, progress_bar, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(train.ppo, "train_run", fake_train_run)
+    monkeypatch.setattr(visform.train.ppo, "train_run", fake_train_run)
     res = invoke("train", "--out", tmp_path / "t", "--no-progress")
     assert f"training the default {TrainConfig.timesteps:,} steps" in res.stderr
     res = invoke("train", "--out", tmp_path / "t", "--timesteps", "100", "--no-progress")

@@ -1,5 +1,5 @@
-"""The collision rows (safety.collision): the row's gradient against finite differences of the
-barrier along the exact unicycle motion, and the discrete-time guarantee on random pairs (both
+"""The collision rows (visform.safety.collision): the row's gradient against finite differences of
+the barrier along the exact unicycle motion, and the discrete-time guarantee on random pairs (both
 followers meeting their reciprocal rows, or a follower against a leader at its speed bound)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safety.collision import (
+from visform.safety.collision import (
     MAX_ROWS,
     CollisionRows,
     collision_rows,
@@ -145,8 +145,8 @@ def test_shields_carry_the_rows_and_keep_bodies_apart():
     shield (its default extra rows, the batched and the PettingZoo wrapper alike) they do not,
     and the applied inputs meet every active row on feasible steps."""
     import visform_env as ve
-    from safety.qp import FEASIBLE_STATUSES
-    from safety.shield import BatchedSafetyShield, SafetyShield
+    from visform.safety.qp import FEASIBLE_STATUSES
+    from visform.safety.shield import BatchedSafetyShield, SafetyShield
     from visform_env.batched import BatchedFormationEnv
     from visform_env.bodies import pair_gaps
 
@@ -192,10 +192,10 @@ def test_relaxed_steps_keep_bodies_apart_in_a_dense_shape():
     PPO policy: its neighbours' QPs relax (the leaders' rows cannot all hold) while two of them
     close in; softening the collision rows alike with the leaders' rows let their bodies overlap
     by 0.19 m from step 39. With the collision rows' priority in the relaxed QP
-    (``safety.filter_kernels.EXTRA_ROW_SCALE``) they stay apart."""
-    from baselines.rollout import episode_metrics, rollout
-    from safety.qp import QPStatus
-    from train.stress.run import plan_stress, policy_factory
+    (``visform.safety.filter_kernels.EXTRA_ROW_SCALE``) they stay apart."""
+    from visform.baselines.rollout import episode_metrics, rollout
+    from visform.safety.qp import QPStatus
+    from visform.train.stress.run import plan_stress, policy_factory
 
     variant = next(v for v in plan_stress() if v.name == "dense10_2")
     cfg = load_scenario(variant.config(), {"episode.max_cycles": 60})

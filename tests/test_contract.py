@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import visform_env
-from baselines.nominal import NominalController
-from baselines.rollout import contract_violations, episode_metrics, rollout
-from safety.filter import SafetyFilter
-from safety.qp import QPStatus
-from safety.shield import SafetyShield
+from visform.baselines.nominal import NominalController
+from visform.baselines.rollout import contract_violations, episode_metrics, rollout
+from visform.safety.filter import SafetyFilter
+from visform.safety.qp import QPStatus
+from visform.safety.shield import SafetyShield
 from visform_env.config import ConfigError, LeaderConfig
 from visform_env.scenario import load_scenario
 from visform_env.trajectories import leader_state, trajectory_bounds
@@ -222,7 +222,7 @@ def test_a_pending_bearing_worked_out_early_gives_the_same_bits():
     out first. Two shields fed the same frames and actions, one of them snapshotted every step,
     give the same inputs bit for bit, through thousands of recoveries from lost leaders
     (heavy dropout: the recovery turn reads the bearing)."""
-    from safety.shield import with_shield
+    from visform.safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     envs = [with_shield(BatchedFormationEnv("paper_triangle", 64,
@@ -272,9 +272,9 @@ def test_stress_quick_reports_no_violation(tmp_path):
 
     from typer.testing import CliRunner
 
-    from train.stress.report import totals
-    from train.stress.run import COLUMNS
     from visform.cli import app
+    from visform.train.stress.report import totals
+    from visform.train.stress.run import COLUMNS
 
     res = CliRunner().invoke(app, ["stress", "--quick", "--out", str(tmp_path),
                                    "--policies", "nominal", "--policies", "random"])  # fmt: skip
@@ -294,7 +294,7 @@ def test_stress_quick_reports_no_violation(tmp_path):
 def test_every_variant_of_the_full_grid_starts():
     """Each variant of ``visform stress`` builds within its contract and resets (its followers
     see their leaders at the start), so the full grid runs to the end."""
-    from train.stress.run import plan_stress
+    from visform.train.stress.run import plan_stress
     from visform_env.core import FormationCore
 
     variants = plan_stress()
@@ -317,7 +317,7 @@ def test_the_lazy_bearing_is_the_per_step_update(solver):
     by ``-omega dt`` and wrapped on every step), computed here in Python from the estimates,
     rows and inputs of each step: through episode resets, a partial ``reset(mask)`` and a
     snapshot restored mid-run, on the exact and the qpsolvers paths."""
-    from safety.shield import with_shield
+    from visform.safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     B = 6 if solver == "exact" else 3

@@ -12,10 +12,10 @@ import math
 import numpy as np
 import pytest
 
-from safety.barrier import discrete_target, discrete_target_point
-from safety.estimation import PIXEL_STD_FLOOR, LeaderTracker
-from safety.filter import SafetyFilter
-from safety.filter_kernels import P_PIXEL_VARIANCE, unseen_displacement
+from visform.safety.barrier import discrete_target, discrete_target_point
+from visform.safety.estimation import PIXEL_STD_FLOOR, LeaderTracker
+from visform.safety.filter import SafetyFilter
+from visform.safety.filter_kernels import P_PIXEL_VARIANCE, unseen_displacement
 from visform_env.batched import BatchedFormationEnv
 from visform_env.contract import ROUNDING_VARIANCE
 from visform_env.dynamics import step_terms

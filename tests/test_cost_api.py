@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import GymSafetyShield, SafetyShield
+from visform.safety.shield import GymSafetyShield, SafetyShield
 from visform_env.cost_api import SafetyGymnasiumStep, SafetyParallelStep
 
 

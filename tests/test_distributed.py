@@ -1,4 +1,4 @@
-"""Ray as a backend (``train.distributed``): benchmark cells as Ray tasks give the local
+"""Ray as a backend (``visform.train.distributed``): benchmark cells as Ray tasks give the local
 backend's results.csv, resume, a worker dying mid-cell, sweeps as Ray tasks with resume, a
 simulated two-node cluster, and the errors before any work (Ray missing, an unsupported
 version, an unreachable address, a bad grid).
@@ -18,13 +18,13 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import train.benchmark.run as bm_run
-import train.distributed as dist
-from train.benchmark import NONDETERMINISTIC, BenchmarkSpec, plan_benchmark, read_results
-from train.benchmark import run_benchmark as run_bench
-from train.ppo import TrainConfig
-from train.sweep.run import SweepError, SweepSpec, plan_sweep, run_sweep
+import visform.train.benchmark.run as bm_run
+import visform.train.distributed as dist
 from visform.cli import app
+from visform.train.benchmark import NONDETERMINISTIC, BenchmarkSpec, plan_benchmark, read_results
+from visform.train.benchmark import run_benchmark as run_bench
+from visform.train.ppo import TrainConfig
+from visform.train.sweep.run import SweepError, SweepSpec, plan_sweep, run_sweep
 from visform_env.config import ConfigError
 
 ray = pytest.importorskip(

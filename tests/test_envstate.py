@@ -1,4 +1,4 @@
-"""A training env's state as data (``train.envstate``): recorded mid-episode, copied into an
+"""A training env's state as data (``visform.train.envstate``): recorded mid-episode, copied into an
 env the code builds from the same configuration, the copy steps on exactly as the original."""
 
 from __future__ import annotations
@@ -10,9 +10,9 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from train.envstate import StateError, capture, load_arrays, restore, save_arrays  # noqa: E402
-from train.hparams import TrainConfig  # noqa: E402
-from train.ppo import make_vec_env  # noqa: E402
+from visform.train.envstate import StateError, capture, load_arrays, restore, save_arrays  # noqa: E402
+from visform.train.hparams import TrainConfig  # noqa: E402
+from visform.train.ppo import make_vec_env  # noqa: E402
 
 SHORT = ("initial.random=true", "episode.duration=1.0", "noise.pixel_std=0.5")
 CHAINS = {

@@ -1,4 +1,4 @@
-"""What a follower can know (safety.estimation): decoding its observation, and tracking its
+"""What a follower can know (visform.safety.estimation): decoding its observation, and tracking its
 leaders' relative positions and velocities from successive frames and its own odometry."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safety.estimation import (
+from visform.safety.estimation import (
     FollowerModel,
     LeaderTracker,
     Measurement,

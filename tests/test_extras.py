@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-import train.benchmark.plan as plan_module
-from train.benchmark import BenchmarkSpec, plan_benchmark
-from train.extras import EXTRAS, MissingExtra, missing, require
+import visform.train.benchmark.plan as plan_module
+from visform.train.benchmark import BenchmarkSpec, plan_benchmark
+from visform.train.extras import EXTRAS, MissingExtra, missing, require
 
 ROOT = Path(__file__).resolve().parents[1]
 

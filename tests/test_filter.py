@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 import visform_env
-from baselines.nominal import NominalController
-from baselines.registry import resolve_policy
-from baselines.rollout import episode_metrics, rollout
-from safety.filter import FilterResult, SafetyFilter, filter_result, shield_active
-from safety.filter_kernels import rate_box_point, second_difference_point
-from safety.qp import FEASIBLE_STATUSES, QPStatus
-from safety.shield import BatchedSafetyShield, SafetyShield
+from visform.baselines.nominal import NominalController
+from visform.baselines.registry import resolve_policy
+from visform.baselines.rollout import episode_metrics, rollout
+from visform.safety.filter import FilterResult, SafetyFilter, filter_result, shield_active
+from visform.safety.filter_kernels import rate_box_point, second_difference_point
+from visform.safety.qp import FEASIBLE_STATUSES, QPStatus
+from visform.safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.camera import MIN_DEPTH
 from visform_env.core import SLOT_FEATURES, FormationCore
@@ -93,7 +93,7 @@ def test_nominal_alone_loses_the_leader(scenario):
 
 def test_continuous_condition_violates_on_the_triangle():
     """Eq. (13) as written, held over dt = 0.05 s, lets h fall below zero although every QP
-    was feasible: why safety.filter defaults to the discrete condition."""
+    was feasible: why visform.safety.filter defaults to the discrete condition."""
     cfg = load_scenario("paper_triangle")
     rec = rollout(cfg, nominal_factory, [0], shield={"condition": "continuous", "margin": 0.0})
     bad = unsafe_after_optimal(rec)

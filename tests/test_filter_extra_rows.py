@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safety.filter import MAX_EXTRA_ROWS, SafetyFilter
-from safety.qp import FEASIBLE_STATUSES, QPStatus, solve_cbf_qp
-from safety.shield import BatchedSafetyShield, SafetyShield
+from visform.safety.filter import MAX_EXTRA_ROWS, SafetyFilter
+from visform.safety.qp import FEASIBLE_STATUSES, QPStatus, solve_cbf_qp
+from visform.safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env import parallel_env
 from visform_env.batched import BatchedFormationEnv
 from visform_env.scenario import load_scenario

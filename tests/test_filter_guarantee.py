@@ -17,17 +17,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from baselines.registry import resolve_policy
-from baselines.rollout import contract_violations, rollout
-from safety.barrier import barrier_point, discrete_condition_terms, discrete_target_point
-from safety.filter_kernels import (
+from visform.baselines.registry import resolve_policy
+from visform.baselines.rollout import contract_violations, rollout
+from visform.safety.barrier import barrier_point, discrete_condition_terms, discrete_target_point
+from visform.safety.filter_kernels import (
     following_leaders_many,
     rate_box_point,
     second_difference_point,
     unseen_displacement,
 )
-from safety.qp import FEASIBLE_STATUSES, QPStatus
-from safety.shield import BatchedSafetyShield
+from visform.safety.qp import FEASIBLE_STATUSES, QPStatus
+from visform.safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.contract import steady_turn_accel
 from visform_env.dynamics import predict_terms, step_terms, unicycle_step_point

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import SHIELD_STATE, SafetyShield
+from visform.safety.shield import SHIELD_STATE, SafetyShield
 from visform_env.global_state import state_names
 from visform_env.slot_infos import PER_LEADER_KEYS, SlotInfos
 

@@ -11,7 +11,7 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import visform_env
 import visform_env.scenario
-from safety.shield import GymSafetyShield, SafetyShield
+from visform.safety.shield import GymSafetyShield, SafetyShield
 from visform_env.gym_env import FormationGymEnv
 from visform_env.registration import camel
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import SafetyShield
+from visform.safety.shield import SafetyShield
 from visform_env.batched import BatchedFormationEnv
 from visform_env.slot_infos import PER_LEADER_KEYS, SlotInfos
 

@@ -1,4 +1,4 @@
-"""``train.stats.iqm_ci``: the interquartile mean and its bootstrap interval."""
+"""``visform.train.stats.iqm_ci``: the interquartile mean and its bootstrap interval."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from train.stats import iqm_ci, mean_ci
+from visform.train.stats import iqm_ci, mean_ci
 
 
 def test_iqm_is_the_mean_of_the_middle_half():

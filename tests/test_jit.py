@@ -181,8 +181,8 @@ def test_the_shield_gives_the_same_bits_in_one_chunk_as_split_over_threads(colli
 
     import numpy as np
 
-    from safety import estimation
-    from safety.shield import with_shield
+    from visform.safety import estimation
+    from visform.safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     assert estimation.track_kernel.span is not None
@@ -212,8 +212,8 @@ def test_a_single_env_behind_the_shield_compiles_no_parallel_kernel(tmp_path):
     r = _python("""
         import numpy as np
         import visform_env
-        from safety.shield import SafetyShield
-        from safety import estimation, filter_kernels, qp_kernel
+        from visform.safety.shield import SafetyShield
+        from visform.safety import estimation, filter_kernels, qp_kernel
         from visform_env import core, occlusion
         from visform_env.jit import ChunkedKernel
         env = SafetyShield(visform_env.parallel_env("paper_triangle"))
@@ -272,7 +272,7 @@ def test_plain_python_mode_still_runs_the_shield():
     included: the same bits as compiled, on a few shielded steps."""
     code = """
         import numpy as np
-        from safety.shield import with_shield
+        from visform.safety.shield import with_shield
         from visform_env.batched import BatchedFormationEnv
         env = with_shield(BatchedFormationEnv("paper_triangle", 2), True)
         env.reset(seed=0)

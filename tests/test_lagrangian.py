@@ -1,5 +1,5 @@
-"""``train.lagrangian``: the multiplier's dual ascent, the cost-shaped reward, the callback, and
-the penalty and Lagrangian methods through ``train.ppo``."""
+"""``visform.train.lagrangian``: the multiplier's dual ascent, the cost-shaped reward, the callback,
+and the penalty and Lagrangian methods through ``visform.train.ppo``."""
 
 from __future__ import annotations
 
@@ -12,14 +12,14 @@ pytest.importorskip("stable_baselines3")
 from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from train.lagrangian import (  # noqa: E402
+from visform.train.lagrangian import (  # noqa: E402
     CostShapedVecEnv,
     LagrangianCallback,
     find_cost_env,
     update_multiplier,
 )
-from train.ppo import TrainConfig, train  # noqa: E402
-from train.vecenv import FormationVecEnv  # noqa: E402
+from visform.train.ppo import TrainConfig, train  # noqa: E402
+from visform.train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
 
 SHORT = ("initial.random=true", "episode.duration=1.0", "episode.lost_timeout=100.0")

@@ -109,11 +109,11 @@ def test_the_allow_list_names_real_files():
 @pytest.mark.parametrize(
     "source",
     [
-        "import train.ppo\n",
-        "from train import ppo\n",
-        "def f():\n    from train.policy import LearnedPolicy\n",
+        "import visform.train.ppo\n",
+        "from visform.train import ppo\n",
+        "def f():\n    from visform.train.policy import LearnedPolicy\n",
         "from typing import TYPE_CHECKING\n"
-        "if TYPE_CHECKING:\n    from train.ppo import TrainConfig\n",
+        "if TYPE_CHECKING:\n    from visform.train.ppo import TrainConfig\n",
         "class A:\n    def m(self):\n        import visform.cli as c\n",
         "from visform import train\n",
         "from visform.train import ppo\n",
@@ -133,7 +133,7 @@ def test_the_check_allows_imports_down_and_relative(tmp_path):
     path = tmp_path / "mod.py"
     path.write_text(
         "import numpy\nfrom visform_env.core import OBS_DIM\nfrom . import qp\n"
-        "import safety.qp\n"
+        "import visform.safety.qp\n"
     )
     assert upward_imports(path, "safety") == []
 
@@ -377,7 +377,7 @@ THIRD_PARTY_READS: frozenset[tuple[str, str]] = frozenset({
 
 #: Private members still read from outside their class on other branches this session:
 #: the filter's and the QP kernel's (issue 23's branch owns safety/filter.py and
-#: safety/qp_kernel.py), train.ppo's and the benchmark run's (issue 26's branch), and those
+#: safety/qp_kernel.py), visform.train.ppo's and the benchmark run's (issue 26's branch), and those
 #: below. The final form of this tuple is empty.
 ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
     ("tests/test_contract.py", "envs[1].filter._sighting"),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from train.learned import METHODS, LearnedError, LearnedSpec, run_learned, sweep_specs
+from visform.train.learned import METHODS, LearnedError, LearnedSpec, run_learned, sweep_specs
 
 #: a few hundred steps on 2 formation sizes, 16-step episodes
 TINY_HP = (
@@ -104,7 +104,7 @@ def test_cli_names_an_unknown_method(tmp_path):
 def test_a_sweep_plans_on_a_distribution_and_names_a_bad_field(tmp_path):
     """``visform sweep`` takes a scenario distribution (``[distribution]``) as its scenario;
     a scenario field it does not have fails before any work, naming it."""
-    from train.sweep.run import SweepError, SweepSpec, plan_sweep
+    from visform.train.sweep.run import SweepError, SweepSpec, plan_sweep
 
     base = sweep_specs(TINY)["ppo"].base
     plan = plan_sweep(SweepSpec(("noise.pixel_std=0,1",), (0,), base), tmp_path)
@@ -115,7 +115,7 @@ def test_a_sweep_plans_on_a_distribution_and_names_a_bad_field(tmp_path):
 
 
 def test_ablation_counts_the_scenarios_each_side_wins():
-    from train.learned import ABLATIONS, ablation_lines
+    from visform.train.learned import ABLATIONS, ablation_lines
 
     assert all(a in METHODS and b in METHODS for a, b in ABLATIONS.items())
 
@@ -142,8 +142,8 @@ def test_a_run_without_its_training_config_is_named(tmp_path):
     naming the file, not a TypeError from deep inside."""
     import zipfile
 
-    from train.learned import training_record
-    from train.policy import ModelError
+    from visform.train.learned import training_record
+    from visform.train.policy import ModelError
 
     run = tmp_path / "ppo" / "trials" / "t0"
     run.mkdir(parents=True)

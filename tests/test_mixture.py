@@ -1,5 +1,5 @@
-"""``train.mixture``: a VecEnv over groups of formations drawn from a distribution, one shared
-observation space, redrawn when a group's episode ends; and training on a distribution."""
+"""``visform.train.mixture``: a VecEnv over groups of formations drawn from a distribution, one
+shared observation space, redrawn when a group's episode ends; and training on a distribution."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from train.mixture import MixtureVecEnv, group_sizes  # noqa: E402
-from train.ppo import TrainConfig, train  # noqa: E402
+from visform.train.mixture import MixtureVecEnv, group_sizes  # noqa: E402
+from visform.train.ppo import TrainConfig, train  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
 from visform_env.distribution import ScenarioDistribution  # noqa: E402
 

@@ -28,12 +28,6 @@ else:  # pragma: no cover
 ROOT = Path(__file__).resolve().parents[1]
 BARE = ("safety", "baselines", "train")
 
-#: The tests that hold once every import says ``visform.safety`` (not ``safety``), ...:
-#: /work/coord/rename/apply.sh renames the imports and deletes this marker and its uses.
-PENDING_RENAME = pytest.mark.xfail(
-    strict=True, reason="the imports still name the bare safety/baselines/train (rename pending)"
-)
-
 
 def test_the_finder_maps_the_layers_to_the_folders_beside_visform():
     assert _layers.source_root() == ROOT
@@ -105,7 +99,6 @@ def bare_imports(path: Path) -> list[str]:
     return found
 
 
-@PENDING_RENAME
 def test_no_file_imports_a_bare_layer_name():
     """Library, tests and scripts alike: a bare ``import safety`` would take PyPI's."""
     offences = [
@@ -140,7 +133,6 @@ def foreign_site(root: Path) -> Path:
     return site
 
 
-@PENDING_RENAME
 def test_foreign_packages_first_on_the_path_break_nothing(tmp_path):
     """PyPI's three names first on ``sys.path`` (the same outcome as pip installing them into
     visform's site-packages): the top-level API, each layer and the CLI still run visform's

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from baselines.nominal import NominalController, nominal_input
+from visform.baselines.nominal import NominalController, nominal_input
 from visform_env.scenario import load_scenario
 
 # --------------------------------------------------------------------------- eq. (14)
@@ -219,7 +219,7 @@ def test_feedforward_holds_the_relative_position_at_the_desired_distance(angle):
 
 
 def test_feedforward_reduces_the_steady_state_error():
-    from baselines.rollout import episode_metrics, rollout
+    from visform.baselines.rollout import episode_metrics, rollout
 
     errs = {}
     for ff in (False, True):

@@ -16,12 +16,12 @@ from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra.numpy import arrays  # noqa: E402
 
-from baselines.nominal import NominalController  # noqa: E402
-from baselines.policy import Policy  # noqa: E402
-from baselines.rollout import rollout  # noqa: E402
-from safety.estimation import LeaderTracker, decode_observation  # noqa: E402
-from train.hparams import TrainConfig  # noqa: E402
-from train.observe import (  # noqa: E402
+from visform.baselines.nominal import NominalController  # noqa: E402
+from visform.baselines.policy import Policy  # noqa: E402
+from visform.baselines.rollout import rollout  # noqa: E402
+from visform.safety.estimation import LeaderTracker, decode_observation  # noqa: E402
+from visform.train.hparams import TrainConfig  # noqa: E402
+from visform.train.observe import (  # noqa: E402
     VEL_BOUND,
     VelocityObserver,
     VelocityObsPolicy,
@@ -30,9 +30,9 @@ from train.observe import (  # noqa: E402
     observe_of,
     velocity_features,
 )
-from train.ppo import train  # noqa: E402
-from train.residual import ResidualPolicy, ResidualVecEnv  # noqa: E402
-from train.vecenv import FormationVecEnv, VelocityObsVecEnv  # noqa: E402
+from visform.train.ppo import train  # noqa: E402
+from visform.train.residual import ResidualPolicy, ResidualVecEnv  # noqa: E402
+from visform.train.vecenv import FormationVecEnv, VelocityObsVecEnv  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
 
@@ -138,8 +138,8 @@ RESIDUAL_SHIELD_SEED0 = "d39edf45255cde41"
 
 
 def test_keys_of_runs_from_before_the_option_are_unchanged():
-    from train.learned import LearnedSpec, sweep_specs
-    from train.sweep.run import plan_sweep
+    from visform.train.learned import LearnedSpec, sweep_specs
+    from visform.train.sweep.run import plan_sweep
 
     specs = sweep_specs(LearnedSpec(methods=("residual_shield", "residual_shield_velocity")))
     old = plan_sweep(specs["residual_shield"], "unused").trials
@@ -169,7 +169,7 @@ def velocity_run(tmp_path_factory):
 
 @pytest.mark.training
 def test_a_loaded_velocity_run_reapplies_the_option(velocity_run, triangle):
-    from train.policy import LearnedPolicy, load_learned_policy, model_shapes
+    from visform.train.policy import LearnedPolicy, load_learned_policy, model_shapes
 
     assert model_shapes(velocity_run)[0] == (OBS_DIM + 6,)
     assert json.loads((velocity_run / "config.json").read_text())["train"]["observe"] == "velocity"
@@ -188,7 +188,7 @@ def test_a_loaded_velocity_run_reapplies_the_option(velocity_run, triangle):
 def test_a_model_whose_run_does_not_say_velocity_is_refused_naming_both_shapes(
     velocity_run, tmp_path
 ):
-    from train.policy import ModelError, load_model
+    from visform.train.policy import ModelError, load_model
 
     bare = tmp_path / "bare"
     bare.mkdir()
@@ -200,8 +200,8 @@ def test_a_model_whose_run_does_not_say_velocity_is_refused_naming_both_shapes(
 
 @pytest.mark.training
 def test_benchmark_accepts_a_velocity_model(velocity_run):
-    from train.benchmark import BenchmarkSpec
-    from train.benchmark.plan import plan_benchmark
+    from visform.train.benchmark import BenchmarkSpec
+    from visform.train.benchmark.plan import plan_benchmark
 
     spec = BenchmarkSpec(scenarios=("paper_triangle",), policies=(str(velocity_run),),
                          episodes=1, sweeps=("none",))  # fmt: skip

@@ -67,8 +67,8 @@ def test_shield_treats_an_occluded_leader_as_a_missed_detection():
     """Behind the shield an occluded leader gives no detection: never seen, it is out of view
     at reset and lost after a step (the contract's answer to missed frames), while the
     unoccluded leader keeps its row."""
-    from safety.qp import QPStatus
-    from safety.shield import SafetyShield
+    from visform.safety.qp import QPStatus
+    from visform.safety.shield import SafetyShield
 
     env = SafetyShield(ve.parallel_env(
         "paper_triangle",

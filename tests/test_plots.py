@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from baselines.nominal import NominalController
-from baselines.rollout import rollout
+from visform.baselines.nominal import NominalController
+from visform.baselines.rollout import rollout
 from visform_env.plots import (
     BARRIER_PLOT_FLOOR,
     plot_barrier,

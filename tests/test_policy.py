@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import visform_env
-from baselines.nominal import NominalController
-from baselines.policy import Policy, RandomPolicy, ZeroPolicy
-from baselines.registry import SCRIPTED, policy_names, resolve_policy
+from visform.baselines.nominal import NominalController
+from visform.baselines.policy import Policy, RandomPolicy, ZeroPolicy
+from visform.baselines.registry import SCRIPTED, policy_names, resolve_policy
 from visform_env.batched import BatchedFormationEnv
 from visform_env.core import OBS_DIM
 from visform_env.scenario import load_scenario

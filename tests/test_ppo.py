@@ -1,6 +1,6 @@
-"""``train.ppo`` (PPO behind the shield: files, checkpoints, resume, Ctrl-C, the applied-action
-callback, the configuration), ``train.policy`` (loading models, bad input) and the ``train``,
-``evaluate`` and ``run`` commands on a trained model.
+"""``visform.train.ppo`` (PPO behind the shield: files, checkpoints, resume, Ctrl-C, the
+applied-action callback, the configuration), ``train.policy`` (loading models, bad input) and the
+``train``, ``evaluate`` and ``run`` commands on a trained model.
 
 Budgets are tiny: paper_single (one follower) with 2 s episodes, 4 copies, 64-step rollouts, so
 a rollout is 256 steps and a run of 1024-2048 steps takes a second or two."""
@@ -31,12 +31,12 @@ from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
-import train.hparams as hparams  # noqa: E402
-import train.ppo as ppo  # noqa: E402
-from safety.shield import BatchedSafetyShield  # noqa: E402
-from train.policy import LearnedPolicy, ModelError, load_learned_policy, load_model  # noqa: E402
-from train.ppo import CHECKPOINT, TrainConfig, train, train_config_from  # noqa: E402
+import visform.train.hparams as hparams  # noqa: E402
+import visform.train.ppo as ppo  # noqa: E402
 from visform.cli import app  # noqa: E402
+from visform.safety.shield import BatchedSafetyShield  # noqa: E402
+from visform.train.policy import LearnedPolicy, ModelError, load_learned_policy, load_model  # noqa: E402
+from visform.train.ppo import CHECKPOINT, TrainConfig, train, train_config_from  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
@@ -756,7 +756,7 @@ def test_bad_model_through_the_cli_is_a_message_not_a_traceback(kind, command, t
 
 @pytest.mark.training
 def test_a_model_without_its_statistics_warns(tmp_path, cli_run):
-    from train.policy import MissingStatsWarning
+    from visform.train.policy import MissingStatsWarning
     from visform_env.io import write_manifest
 
     folder = tmp_path / "run"
@@ -819,7 +819,7 @@ def test_shipped_model_loads_and_acts(name):
 
 @pytest.mark.parametrize("scenario", ["paper_single", "wedge10"])
 def test_shipped_generalist_is_residual_and_serves_any_formation(scenario):
-    from train.residual import ResidualPolicy
+    from visform.train.residual import ResidualPolicy
 
     path = _shipped("generalist")
     env = BatchedSafetyShield(BatchedFormationEnv(scenario, 2, autoreset=False))

@@ -1,4 +1,4 @@
-"""``train.progress.TqdmCallback``: training's progress bar is tqdm, as everywhere else."""
+"""``visform.train.progress.TqdmCallback``: training's progress bar is tqdm, as everywhere else."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ pytest.importorskip("stable_baselines3")
 
 from stable_baselines3 import PPO  # noqa: E402
 
-from train.progress import TqdmCallback  # noqa: E402
-from train.vecenv import FormationVecEnv  # noqa: E402
+from visform.train.progress import TqdmCallback  # noqa: E402
+from visform.train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
 
 

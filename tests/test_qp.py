@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog, nnls
 
-from safety.qp import QPResult, QPStatus, solve_cbf_qp
+from visform.safety.qp import QPResult, QPStatus, solve_cbf_qp
 
 # Clarabel's defaults leave errors up to ~3e-5 where a bound is active with a near-zero
 # multiplier. These bring it to <= 6e-7 on all but ~1 in 10^4 instances (see below);

@@ -1,5 +1,5 @@
-"""Tests for the CBF-QP of eq. (13) with many rows (``safety.qp_kernel``'s row-by-row hard QP
-and Newton slack QP): against Clarabel, against the KKT conditions, against the enumeration
+"""Tests for the CBF-QP of eq. (13) with many rows (``visform.safety.qp_kernel``'s row-by-row hard
+QP and Newton slack QP): against Clarabel, against the KKT conditions, against the enumeration
 it replaces, on degenerate geometry, and on a wide seeded grid."""
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from test_qp import (
     relaxed_optimality_gap,
 )
 
-from safety import qp_kernel
-from safety.qp import QPStatus, solve_cbf_qp
+from visform.safety import qp_kernel
+from visform.safety.qp import QPStatus, solve_cbf_qp
 
 SETTINGS = settings(max_examples=12 * FUZZ_SCALE, deadline=None, database=None)
 

@@ -1,5 +1,5 @@
-"""``train.registry``: the one policy-name grammar of ``run``, ``render``, ``evaluate`` and
-``benchmark`` (scripted names from ``baselines.registry`` plus the learned policies)."""
+"""``visform.train.registry``: the one policy-name grammar of ``run``, ``render``, ``evaluate`` and
+``benchmark`` (scripted names from ``visform.baselines.registry`` plus the learned policies)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,10 @@ import pytest
 pytest.importorskip("stable_baselines3")
 
 import visform_env  # noqa: E402
-from baselines.nominal import NominalController  # noqa: E402
-from train.policy import LearnedPolicy, ModelError  # noqa: E402
-from train.registry import (  # noqa: E402
+from visform.baselines.nominal import NominalController  # noqa: E402
+from visform.cli import app  # noqa: E402
+from visform.train.policy import LearnedPolicy, ModelError  # noqa: E402
+from visform.train.registry import (  # noqa: E402
     SHIPPED_MODELS,
     PolicyChoice,
     parse_policy,
@@ -22,7 +23,6 @@ from train.registry import (  # noqa: E402
     resolve_policy,
     shipped_model,
 )
-from visform.cli import app  # noqa: E402
 
 
 def test_unknown_policy_lists_valid_names():
@@ -84,8 +84,8 @@ def test_model_path_label_and_bad_files(tmp_path):
 @pytest.mark.slow
 def test_scripted_grammar_does_not_import_train():
     code = (
-        "import sys, baselines.registry, baselines.reproduce; "
-        "print([m for m in sys.modules if m == 'train' or m.startswith('train.')])"
+        "import sys, visform.baselines.registry, visform.baselines.reproduce; "
+        "print([m for m in sys.modules if m == 'visform.train' or m.startswith('visform.train.')])"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -118,7 +118,7 @@ def test_seed_group_orders_by_training_seed_and_is_benchmark_only(tmp_path):
     from each config.json); only the benchmark runs it."""
     import shutil
 
-    from baselines.registry import PolicyNameError
+    from visform.baselines.registry import PolicyNameError
 
     src = shipped_model("ppo_single").parent
     for sub, seed in (("x", 3), ("y", 1)):
@@ -136,13 +136,13 @@ def test_seed_group_orders_by_training_seed_and_is_benchmark_only(tmp_path):
 
 
 def test_a_rewritten_config_is_read_anew_and_a_damaged_one_named(tmp_path):
-    """``train.policy.run_config`` reads a run's config.json once per version of the file: a
+    """``visform.train.policy.run_config`` reads a run's config.json once per version of the file: a
     re-trained run's new config (another seed) reorders its group within one process; a
     damaged one is a ``ModelError`` naming the file, in the registry's words and the
     loader's."""
     import shutil
 
-    from train.policy import load_model
+    from visform.train.policy import load_model
 
     src = shipped_model("ppo_single").parent
     for sub, seed in (("a", 1), ("b", 2)):

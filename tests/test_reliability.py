@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from conftest import FUZZ_SCALE
 
-from safety.filter import SafetyFilter
-from safety.qp import QPStatus
+from visform.safety.filter import SafetyFilter
+from visform.safety.qp import QPStatus
 from visform_env.core import OBS_DIM, SLOT_FEATURES, FormationCore
 from visform_env.scenario import load_scenario
 
@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parent.parent
 torch = pytest.importorskip("torch")
 pytest.importorskip("stable_baselines3")
 
-import train.ppo as ppo  # noqa: E402
-from train.policy import ModelError, load_model  # noqa: E402
-from train.ppo import CHECKPOINT, PREVIOUS, CheckpointWarning, TrainConfig, train  # noqa: E402
+import visform.train.ppo as ppo  # noqa: E402
+from visform.train.policy import ModelError, load_model  # noqa: E402
+from visform.train.ppo import CHECKPOINT, PREVIOUS, CheckpointWarning, TrainConfig, train  # noqa: E402
 from visform_env.io import MANIFEST, ManifestError, write_manifest  # noqa: E402
 
 ROLLOUT = 4 * 64
@@ -103,8 +103,8 @@ def reference(tmp_path_factory):
     summary.json and the curve): before each directory operation and each file write, in the
     middle of each file write (its temporary file left behind, as a kill leaves it) and after
     the last. A copy of the folder at such a moment is what a kill then would leave."""
-    import train.checkpoints as checkpoints
-    import train.curves as curves
+    import visform.train.checkpoints as checkpoints
+    import visform.train.curves as curves
 
     mp = pytest.MonkeyPatch()
     states: dict[int, dict] = {}
@@ -456,7 +456,7 @@ def test_a_pickle_payload_in_a_model_is_never_run_even_with_the_flag(reference, 
         except ModelError as e:  # weights_only refuses the payload; the old layout is refused
             assert where != "lr_schedule", e
     if where == "vecnormalize.pkl":  # nor does converting it: the unpickler knows no exec
-        from train.convert import convert_model
+        from visform.train.convert import convert_model
 
         with pytest.raises(ModelError, match="refuses builtins.exec"):
             convert_model(folder, tmp_path / "converted")
@@ -564,7 +564,7 @@ def test_the_signing_key_is_private_made_once_and_an_edited_manifest_fails(tmp_p
 
 @pytest.mark.parametrize("name", ["paper_single", "paper_triangle", "generalist"])
 def test_shipped_models_are_pinned_by_hash_and_load_without_a_flag(name):
-    from train.policy import SHIPPED
+    from visform.train.policy import SHIPPED
     from visform_env.io import read_manifest
 
     folder = ROOT / "train" / "models" / name
@@ -581,7 +581,7 @@ def test_shipped_models_act_bit_identically_to_their_pickled_originals(name):
     """The actions (and the unclipped means) of the pickle-free loader on seeded observations
     equal those the pickled originals gave through ``PPO.load`` and ``pickle.load`` (recorded
     by the loader of main a23ccaa in ``tests/data/shipped_actions.npz``)."""
-    from train.policy import LearnedPolicy
+    from visform.train.policy import LearnedPolicy
 
     ref = np.load(ROOT / "tests" / "data" / "shipped_actions.npz")
     policy, (mean, var), clip, _ = load_model(ROOT / "train" / "models" / name)
@@ -599,7 +599,7 @@ def test_shipped_models_act_bit_identically_to_their_pickled_originals(name):
 
 
 def test_a_shipped_model_is_its_hashes_not_its_location(tmp_path, monkeypatch):
-    import train.policy as policy
+    import visform.train.policy as policy
 
     src = ROOT / "train" / "models" / "paper_single"
     copy = tmp_path / "anywhere" / "paper_single"
@@ -676,7 +676,7 @@ def test_a_file_swapped_after_verification_is_never_the_one_used(reference, tmp_
                                                                 monkeypatch):  # fmt: skip
     """A swapper that replaces the files right after they are verified: the model loaded is
     the verified one (its weights, its statistics), not what lies on disk afterwards."""
-    import train.policy as policy
+    import visform.train.policy as policy
 
     folder = tmp_path / "run"
     shutil.copytree(reference["folder"], folder)
@@ -700,7 +700,7 @@ def test_a_file_swapped_after_verification_is_never_the_one_used(reference, tmp_
 @pytest.mark.training
 def test_a_checkpoint_swapped_after_verification_is_never_the_one_restored(reference, tmp_path,
                                                                           monkeypatch):  # fmt: skip
-    import train.checkpoints as checkpoints
+    import visform.train.checkpoints as checkpoints
 
     folder = tmp_path / "run"
     shutil.copytree(reference["snapshots"][-1][1], folder)  # checkpoints at K and K - ROLLOUT
@@ -788,7 +788,7 @@ def test_no_load_path_unpickles():
                 found.append(f"{rel}: np.load without allow_pickle=False: {line.strip()}")
     assert found == []
     # the one unpickler left is the converter's, which resolves no callable but numpy's
-    from train.convert import NUMPY_NAMES
+    from visform.train.convert import NUMPY_NAMES
 
     assert {name for _, name in NUMPY_NAMES} == {"_reconstruct", "scalar", "ndarray", "dtype"}
 
@@ -819,7 +819,7 @@ def test_wrong_shapes_are_refused_with_the_expected_shape(obs_shape, act_shape, 
 
 
 def test_the_decoder_refuses_rows_of_another_length():
-    from safety.estimation import FollowerModel, decode_observation
+    from visform.safety.estimation import FollowerModel, decode_observation
 
     model = FollowerModel.from_config(load_scenario("paper_single"))
     with pytest.raises(ValueError, match=rf"expected \(\.\.\., {OBS_DIM}\)"):

@@ -11,8 +11,8 @@ import pytest
 from PIL import Image
 from typer.testing import CliRunner
 
-from baselines.analysis import fmt_intervals, negative_intervals
-from baselines.rollout import Recording
+from visform.baselines.analysis import fmt_intervals, negative_intervals
+from visform.baselines.rollout import Recording
 from visform.cli import app
 from visform_env.scenario import load_scenario
 
@@ -121,7 +121,7 @@ def test_reproduce_writes_figures_and_a_truthful_report(tmp_path):
 def test_reproduce_twice_gives_the_same_bytes(tmp_path):
     """Rerunning the README's main command leaves a checkout clean: every file but the
     untracked wall-time file is byte-identical between two runs, figures included."""
-    from baselines.reproduce import TIMING_FILE, reproduce
+    from visform.baselines.reproduce import TIMING_FILE, reproduce
 
     a, b = tmp_path / "a", tmp_path / "b"
     reproduce(a)

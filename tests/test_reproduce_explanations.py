@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from baselines.analysis import (
+from visform.baselines.analysis import (
     TrueNominal,
     blind_barrier,
     calibrated_steady_state,
@@ -20,9 +20,9 @@ from baselines.analysis import (
     follower_steady_states,
     triangle_r3_steady_states,
 )
-from baselines.registry import resolve_policy
-from baselines.rollout import rollout
-from safety.barrier import BARRIER_FLOOR, describe_barrier, true_barrier
+from visform.baselines.registry import resolve_policy
+from visform.baselines.rollout import rollout
+from visform.safety.barrier import BARRIER_FLOOR, describe_barrier, true_barrier
 from visform_env.camera import backproject, project
 from visform_env.scenario import load_scenario
 

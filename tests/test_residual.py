@@ -1,4 +1,4 @@
-"""``train.residual``: the applied action is the nominal controller's plus the policy's, in
+"""``visform.train.residual``: the applied action is the nominal controller's plus the policy's, in
 training (``ResidualVecEnv``) and at evaluation (``ResidualPolicy``), and a residual run is
 loaded back as one."""
 
@@ -12,12 +12,12 @@ from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra.numpy import arrays  # noqa: E402
 
-from baselines.nominal import NominalController  # noqa: E402
-from baselines.policy import Policy  # noqa: E402
-from baselines.rollout import episode_metrics, rollout  # noqa: E402
-from train.ppo import TrainConfig, train  # noqa: E402
-from train.residual import ResidualPolicy, ResidualVecEnv, residual_action  # noqa: E402
-from train.vecenv import FormationVecEnv  # noqa: E402
+from visform.baselines.nominal import NominalController  # noqa: E402
+from visform.baselines.policy import Policy  # noqa: E402
+from visform.baselines.rollout import episode_metrics, rollout  # noqa: E402
+from visform.train.ppo import TrainConfig, train  # noqa: E402
+from visform.train.residual import ResidualPolicy, ResidualVecEnv, residual_action  # noqa: E402
+from visform.train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
 
 SHORT = ("initial.random=true", "episode.duration=1.0", "episode.lost_timeout=100.0")
@@ -109,7 +109,7 @@ def test_step_before_reset_is_refused(triangle):
 
 @pytest.mark.training
 def test_a_residual_run_is_loaded_as_residual(tmp_path):
-    from train.policy import load_learned_policy
+    from visform.train.policy import load_learned_policy
 
     cfg = TrainConfig(
         scenario="paper_single", sets=SHORT, timesteps=256, copies=4, n_steps=64, batch_size=64,

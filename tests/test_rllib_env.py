@@ -1,5 +1,5 @@
-"""RLlib interop (``train.rllib_env``): the env creator with the shield inside, a fixed agent
-order whatever ``PYTHONHASHSEED`` is, the shared policy, the safety metrics callback and a
+"""RLlib interop (``visform.train.rllib_env``): the env creator with the shield inside, a fixed
+agent order whatever ``PYTHONHASHSEED`` is, the shared policy, the safety metrics callback and a
 2-iteration RLlib PPO run. Needs the ``rllib`` extra (part of ``dev``)."""
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import pytest
 
 pytest.importorskip("ray.rllib", reason="RLlib is the rllib extra: pip install '.[rllib]'")
 
-from safety.shield import SafetyShield  # noqa: E402
-from train.rllib_env import (  # noqa: E402
+from visform.safety.shield import SafetyShield  # noqa: E402
+from visform.train.rllib_env import (  # noqa: E402
     ENV_NAME,
     SHARED_POLICY,
     env_creator,
@@ -54,7 +54,7 @@ def test_env_creator_builds_the_shield_and_a_fixed_agent_order():
 def test_same_rollout_under_any_pythonhashseed():
     code = (
         "import numpy as np\n"
-        "from train.rllib_env import env_creator\n"
+        "from visform.train.rllib_env import env_creator\n"
         "env = env_creator({'scenario': 'paper_triangle', 'sets': ['episode.duration=1']})\n"
         "obs, _ = env.reset(seed=0)\n"
         "out = [list(obs)]\n"

@@ -10,9 +10,9 @@ import os
 import numpy as np
 import pytest
 
-from baselines.nominal import NominalController
-from baselines.policy import ZeroPolicy
-from baselines.rollout import (
+from visform.baselines.nominal import NominalController
+from visform.baselines.policy import ZeroPolicy
+from visform.baselines.rollout import (
     FORMATION_THRESHOLD,
     Recording,
     episode_metrics,
@@ -20,7 +20,7 @@ from baselines.rollout import (
     time_to_formation,
     write_timeseries,
 )
-from safety.qp import QPStatus
+from visform.safety.qp import QPStatus
 from visform_env.scenario import load_scenario
 
 

@@ -11,9 +11,9 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec
 
 import visform_env
-from baselines.nominal import NominalController
-from safety.qp import QPStatus
-from safety.shield import SafetyShield
+from visform.baselines.nominal import NominalController
+from visform.safety.qp import QPStatus
+from visform.safety.shield import SafetyShield
 from visform_env.config import ConfigError
 from visform_env.scenario import load_scenario
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import visform_env
-from safety.shield import SafetyShield
+from visform.safety.shield import SafetyShield
 
 NOISY = {"pixel_std": 1.0, "dropout": 0.2, "delay_frames": 2}
 

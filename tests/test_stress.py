@@ -1,4 +1,4 @@
-"""``visform stress``'s process pool (``train.stress.run``): its workers end with it."""
+"""``visform stress``'s process pool (``visform.train.stress.run``): its workers end with it."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ _alive = alive
 def test_sigkilled_stress_run_leaves_no_worker_processes(tmp_path):
     script = tmp_path / "stress.py"
     script.write_text(textwrap.dedent("""
-        from train.stress.run import run_stress
+        from visform.train.stress.run import run_stress
         if __name__ == "__main__":
             run_stress(quick=True, jobs=2)
     """))

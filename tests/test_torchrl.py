@@ -9,7 +9,7 @@ import warnings
 import pytest
 
 import visform_env
-from safety.shield import SafetyShield
+from visform.safety.shield import SafetyShield
 from visform_env.slot_infos import SlotInfos
 
 with warnings.catch_warnings():

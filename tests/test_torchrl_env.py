@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 
-from safety.shield import BatchedSafetyShield
+from visform.safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
 
 with warnings.catch_warnings():
@@ -23,7 +23,7 @@ with warnings.catch_warnings():
     from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
     from torchrl.objectives import ClipPPOLoss, ValueEstimators
 
-    from train.torchrl_env import GROUP, VisformTorchRLEnv
+    from visform.train.torchrl_env import GROUP, VisformTorchRLEnv
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::UserWarning:torchrl"),

@@ -1,6 +1,6 @@
-"""``train.vecenv``: the SB3 ``VecEnv`` over the batched env (slot ``b * F + f``); and the speed
-bench's per-env path over PettingZoo envs and timing wrapper (``train.bench.vecenv``), checked
-against it."""
+"""``visform.train.vecenv``: the SB3 ``VecEnv`` over the batched env (slot ``b * F + f``); and the
+speed bench's per-env path over PettingZoo envs and timing wrapper (``visform.train.bench.vecenv``),
+checked against it."""
 
 from __future__ import annotations
 
@@ -14,9 +14,9 @@ pytest.importorskip("stable_baselines3")
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize  # noqa: E402
 
-from safety.shield import BatchedSafetyShield  # noqa: E402
-from train.bench.vecenv import PettingZooVecEnv, TimedVecEnv  # noqa: E402
-from train.vecenv import FormationVecEnv  # noqa: E402
+from visform.safety.shield import BatchedSafetyShield  # noqa: E402
+from visform.train.bench.vecenv import PettingZooVecEnv, TimedVecEnv  # noqa: E402
+from visform.train.vecenv import FormationVecEnv  # noqa: E402
 from visform_env.batched import BatchedFormationEnv  # noqa: E402
 from visform_env.core import OBS_DIM  # noqa: E402
 from visform_env.scenario import load_scenario  # noqa: E402
@@ -333,7 +333,7 @@ def _continue_after_pickle(cfg, shield: bool, steps: int = 30):
 
 
 def test_pickled_env_continues_identically_without_shield(triangle5):
-    """``train.ppo`` checkpoints the env by pickling it (``env.pkl``)."""
+    """``visform.train.ppo`` checkpoints the env by pickling it (``env.pkl``)."""
     assert _continue_after_pickle(triangle5, shield=False) == 0.0
 
 

@@ -56,7 +56,7 @@ def test_the_face_exports_the_top_level_api():
     assert isinstance(shielded.filter, visform.SafetyFilter)
     batched = visform.BatchedSafetyShield(visform.BatchedFormationEnv("paper_triangle", 2))
     assert isinstance(batched.filter, visform.SafetyFilter)
-    assert visform.NominalController.__module__ == "baselines.nominal"
+    assert visform.NominalController.__module__ == "visform.baselines.nominal"
     assert visform.Formation.__module__ == "visform_env.formation"
     assert callable(visform.cli.main)
     assert set(visform.__all__) <= set(dir(visform))

@@ -14,10 +14,10 @@ since the last complete checkpoint, and ``eval.csv`` (evaluations on a schedule 
 steps) and ``summary.json`` come out as in an uninterrupted run. A run killed before its first
 checkpoint has nothing to resume; the same command without ``--resume`` starts it again.
 
-No pickle: the model is SB3's archive read for its weights only (``train.policy.read_archive``)
-into a PPO built from the run's configuration; the env's state is data (``train.envstate``);
-the random generators' states are JSON and arrays. The files are read once and the verified
-bytes are what is restored.
+No pickle: the model is SB3's archive read for its weights only
+(``visform.train.policy.read_archive``) into a PPO built from the run's configuration; the env's
+state is data (``visform.train.envstate``); the random generators' states are JSON and arrays. The
+files are read once and the verified bytes are what is restored.
 """
 
 from __future__ import annotations
@@ -34,15 +34,15 @@ from typing import Any
 
 import numpy as np
 
-from train.envstate import capture, load_arrays, restore, save_arrays
-from train.run_folder import MODEL, STATS
+from visform.train.envstate import capture, load_arrays, restore, save_arrays
+from visform.train.run_folder import MODEL, STATS
 from visform_env.io import ManifestError, atomic_write, parse_json, verify_folder, write_manifest
 
 CHECKPOINT = "checkpoint"
 #: The checkpoint before the last, kept until a new one is complete.
 PREVIOUS = "checkpoint.prev"
 #: What a checkpoint folder holds besides its manifest (and ``eval.csv`` once there is one):
-#: the model, its statistics, the env's state (``train.envstate``), the learner's own state
+#: the model, its statistics, the env's state (``visform.train.envstate``), the learner's own state
 #: and the random generators (JSON + arrays).
 CHECKPOINT_FILES = (MODEL, STATS, "env.json", "env.npz", "state.json", "state.npz")
 #: Attribute on the model carrying the training wall time so far (s) into a checkpoint.
@@ -66,7 +66,7 @@ def _write_bytes(path: Path, blob: bytes) -> None:
 def save_policy(model, folder: Path):
     """What a trained policy is: ``model.zip`` and its ``vecnormalize.json``, each atomic;
     returns the VecNormalize."""
-    from train.policy import write_stats
+    from visform.train.policy import write_stats
 
     vn = model.get_env()
     atomic_write(folder / MODEL, lambda fh: model.save(fh, exclude=[WALL]), mode="wb")
@@ -100,9 +100,9 @@ def _learner_state(model) -> tuple[dict, dict[str, np.ndarray]]:
 def save_checkpoint(model, folder: Path, identity: dict[str, Any] | None = None) -> None:
     """Model (with optimiser), statistics, env state, RNG states and the run's ``eval.csv``
     (``folder.parent``) into a fresh ``folder``, the signed manifest last, holding
-    ``identity`` (the run's id and config digest, ``train.ppo``), so a checkpoint is complete
-    exactly when its manifest matches. A complete checkpoint already in ``folder`` is kept as
-    ``checkpoint.prev`` until then."""
+    ``identity`` (the run's id and config digest, ``visform.train.ppo``), so a checkpoint is
+    complete exactly when its manifest matches. A complete checkpoint already in ``folder`` is kept
+    as ``checkpoint.prev`` until then."""
     prev = folder.with_name(PREVIOUS)
     if folder.is_dir():
         try:  # complete is enough here (a resumed copy is signed elsewhere)
@@ -176,11 +176,11 @@ def restore_checkpoint(folder: Path, build: Callable[[], tuple[Any, Any]], trust
     its env, statistics and the global RNG states restored. The files are read once and
     verified (and, unless ``trust``, the signature; ``identity`` as in ``latest_checkpoint``);
     ``build()`` returns the run's env and learner, built from its configuration as a fresh run
-    builds them (``train.ppo.load_checkpoint``), and the verified values are copied in. Nothing
-    is unpickled."""
+    builds them (``visform.train.ppo.load_checkpoint``), and the verified values are copied in.
+    Nothing is unpickled."""
     import torch
 
-    from train.policy import read_archive
+    from visform.train.policy import read_archive
 
     verified = verify_folder(folder, CHECKPOINT_FILES, trust, identity)
     name = MODEL

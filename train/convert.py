@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.run_folder import MODEL, OLD_STATS, STATS, ModelError, model_path
+from visform.train.run_folder import MODEL, OLD_STATS, STATS, ModelError, model_path
 from visform_env.io import atomic_write, write_manifest
 
 #: Names the converter's unpickler resolves: numpy's data constructors (they build arrays and
@@ -109,7 +109,7 @@ def convert_model(old: str | Path, new: str | Path, sign: bool = True) -> Path:
     """Convert the model folder ``old`` (``model.zip`` + ``vecnormalize.pkl``) into ``new``
     (which must not exist yet); returns ``new / "model.zip"``. ``old`` is left as it was. The
     new manifest is signed on this account unless ``sign`` is False (the shipped models, which
-    ``train.policy.SHIPPED`` pins by hash instead)."""
+    ``visform.train.policy.SHIPPED`` pins by hash instead)."""
     from visform_env.io import read_file, write_json
 
     src = model_path(old).parent

@@ -130,7 +130,7 @@ def run_tasks(
     tasks cancelled. Returns ``{item index: node id}``."""
     ray = require_ray()
     if not ray.is_initialized():  # pragma: no cover - a programming error
-        raise RuntimeError("run_tasks: call train.distributed.connect() first")
+        raise RuntimeError("run_tasks: call visform.train.distributed.connect() first")
     remote = ray.remote(_call)
     threads = cpus if callable(cpus) else (lambda _item, n=cpus: n)
     pending: dict[Any, int] = {}

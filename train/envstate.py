@@ -7,14 +7,14 @@ So the state is *data only*: ``capture`` walks the object graph of a live env ch
 down its values (arrays into an ``.npz`` without object arrays, everything else JSON); the
 classes are recorded by name only to check the shape of the graph. ``restore`` builds nothing
 from the file: the env chain is built again from the run's configuration by the same code that
-built it in the first place (``train.ppo.make_vec_env``), and the recorded values are copied
+built it in the first place (``visform.train.ppo.make_vec_env``), and the recorded values are copied
 into it, attribute by attribute, in place (so views into an array stay views). A file whose
 graph differs from the one the code builds (another class, another length, an object where
 data is expected) is refused, naming the attribute path.
 
 Configurations (frozen dataclasses) are not state: they come from the run's ``config.json``.
-The one exception is a scenario-distribution run (``train.mixture.MixtureVecEnv``), whose groups
-are redrawn during training: its groups' scenarios are recorded (plain data) and the groups
+The one exception is a scenario-distribution run (``visform.train.mixture.MixtureVecEnv``), whose
+groups are redrawn during training: its groups' scenarios are recorded (plain data) and the groups
 rebuilt from them before the values are copied in.
 """
 
@@ -176,7 +176,7 @@ def _find_config(node: dict) -> Any:
 def restore(fresh: Any, tree: dict, arrays: dict[str, np.ndarray]) -> None:
     """Copy the recorded values into ``fresh`` (the env chain the run's configuration builds),
     in place; ``StateError`` naming the attribute path where the recording does not fit."""
-    from train.mixture import MixtureVecEnv
+    from visform.train.mixture import MixtureVecEnv
 
     def array(node: dict, path: str) -> np.ndarray:
         if node.get("a") not in arrays:

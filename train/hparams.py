@@ -91,7 +91,7 @@ class TrainConfig:
     scenario: str = _hp(
         "paper_single",
         "scenario to train on: a bundled name or a .toml path (one with a [distribution] table: "
-        "a scenario distribution, train.mixture)",
+        "a scenario distribution, visform.train.mixture)",
     )
     groups: int = _hp(8, "with a distribution: formation sizes side by side, copies each")
     sets: tuple[str, ...] = _hp(

@@ -1,7 +1,7 @@
 """Constrained-RL baselines on SB3's PPO: a fixed cost penalty and PPO-Lagrangian.
 
 The cost is the safe-RL one of every visform env: ``info["cost"]``, a follower's number of
-leaders out of its image after the step (``train.vecenv``). ``method`` in ``TrainConfig``:
+leaders out of its image after the step (``visform.train.vecenv``). ``method`` in ``TrainConfig``:
 
 - ``"ppo"``: the scenario's reward as it is (which already holds ``-reward.visibility * cost``,
   weight 1 by default; set ``reward.visibility=0`` for a reward without it).
@@ -18,7 +18,7 @@ leaders out of its image after the step (``train.vecenv``). ``method`` in ``Trai
 Convention: the reward the learner maximises is ``r - lambda * c`` (never ``(r - lambda c) /
 (1 + lambda)``); ``lambda`` is logged as ``cost/lambda`` with the episode cost behind it
 (``cost/episode_cost``) and lives in ``CostShapedVecEnv`` (recorded with the env's state in a
-checkpoint, ``train.envstate``, so a resumed run continues with it).
+checkpoint, ``visform.train.envstate``, so a resumed run continues with it).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import unwrap_vec_wrapper
 
-from train.vecenv import PicklableWrapper
+from visform.train.vecenv import PicklableWrapper
 
 #: ``TrainConfig.method`` values.
 METHODS = ("ppo", "penalty", "lagrangian")

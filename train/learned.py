@@ -2,10 +2,10 @@
 baselines, each trained for the same steps on the same scenario distribution over several
 seeds, then benchmarked with the scripted and shipped policies on every scenario.
 
-No machinery of its own: each method is one ``train.sweep.run`` (``METHODS``: the fields it sets,
-one grid axis each, on one shared base ``TrainConfig``), trained into ``runs/<method>/``
+No machinery of its own: each method is one ``visform.train.sweep.run`` (``METHODS``: the fields it
+sets, one grid axis each, on one shared base ``TrainConfig``), trained into ``runs/<method>/``
 (resumed: a finished trial is never retrained); each method's sweep folder is then one *seed
-group* policy of ``train.benchmark`` (its models split a cell's episode seeds into equal
+group* policy of ``visform.train.benchmark`` (its models split a cell's episode seeds into equal
 shares, so ``E`` episodes over ``S`` seeds are ``E/S`` per seed, pooled, on the same seeds as
 every other policy). The outputs are the benchmark's (``results.csv``, ``results.md``,
 ``cells/``...) plus ``learned.md`` / ``learned.json``: the training cost rate of every seed
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from train.stats import mean_ci
+from visform.train.stats import mean_ci
 from visform_env.io import write_json, write_text
 from visform_env.logs import get_logger
 
@@ -124,8 +124,8 @@ def _scenarios(spec: LearnedSpec) -> list[str]:
 
 def sweep_specs(spec: LearnedSpec) -> dict[str, Any]:
     """Each method's ``SweepSpec`` (validated: a bad field or value fails here)."""
-    from train.hparams import train_config_from
-    from train.sweep.run import SweepSpec
+    from visform.train.hparams import train_config_from
+    from visform.train.sweep.run import SweepSpec
 
     base = train_config_from(
         None, scenario=spec.distribution, shield=True, timesteps=spec.timesteps,
@@ -147,8 +147,8 @@ def training_record(runs: Path, method: str) -> dict[str, Any]:
     of each trial of the method's sweep)."""
     import json
 
-    from train.policy import ModelError, run_config
-    from train.registry import seed_group_runs
+    from visform.train.policy import ModelError, run_config
+    from visform.train.registry import seed_group_runs
 
     folder = Path(runs) / method
     seeds = []
@@ -186,8 +186,8 @@ def run_learned(
     log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Train what is missing, benchmark, write ``learned.md`` / ``learned.json`` in ``out``."""
-    from train.benchmark import BenchmarkSpec, run_benchmark
-    from train.sweep.run import run_sweep
+    from visform.train.benchmark import BenchmarkSpec, run_benchmark
+    from visform.train.sweep.run import run_sweep
 
     log = log or get_logger(__name__).info
     sweeps = sweep_specs(spec)

@@ -17,10 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from train.lagrangian import CostShapedVecEnv
-from train.observe import extra_dim
-from train.residual import ResidualVecEnv
-from train.vecenv import FormationVecEnv, SlotVecEnv, VelocityObsVecEnv
+from visform.train.lagrangian import CostShapedVecEnv
+from visform.train.observe import extra_dim
+from visform.train.residual import ResidualVecEnv
+from visform.train.vecenv import FormationVecEnv, SlotVecEnv, VelocityObsVecEnv
 from visform_env.config import ScenarioConfig
 from visform_env.distribution import ScenarioDistribution
 
@@ -68,7 +68,7 @@ class MixtureVecEnv(SlotVecEnv):
         return self.group_for(cfg, seed=int(self.rng.integers(2**31)))
 
     def group_for(self, cfg: ScenarioConfig, seed: int | None = None):
-        """A group of ``copies`` copies of scenario ``cfg`` (``train.envstate`` rebuilds a
+        """A group of ``copies`` copies of scenario ``cfg`` (``visform.train.envstate`` rebuilds a
         checkpoint's groups with it)."""
         env = FormationVecEnv(cfg, self.copies, seed=seed, **self._opts)
         return _wrap(env, self.residual, self.observe)

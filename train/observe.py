@@ -3,8 +3,8 @@ plus the follower's own estimate of its leaders' velocities from successive fram
 
 ``observe = "env"`` (the default): the env's ``(OBS_DIM,)`` observation as it is
 (``visform_env.parallel``'s card). ``observe = "velocity"``: the follower runs the leader
-tracker a real follower has (``safety.estimation.LeaderTracker``, Sec. 3.2: two frames and its
-odometry, its own motion removed by the relative kinematics; the scenario's ``[estimator]``),
+tracker a real follower has (``visform.safety.estimation.LeaderTracker``, Sec. 3.2: two frames and
+its odometry, its own motion removed by the relative kinematics; the scenario's ``[estimator]``),
 and ``VEL_FEATURES`` values per leader slot are appended, so ``OBS_DIM + 6``:
 
     | index | value | range | meaning |
@@ -21,19 +21,19 @@ can spike); a slot without a valid estimate (empty, never seen twice, lost longe
 
 The env never computes this (the tracker is the safety layer's, and the env's observation space
 is one fixed shape per agent), so it is added here, on the training side: ``VelocityObsVecEnv``
-(``train.vecenv``) around each ``FormationVecEnv`` (outside ``ResidualVecEnv``, whose nominal
-controller reads the env's observation) in training, and ``VelocityObsPolicy`` around the
+(``visform.train.vecenv``) around each ``FormationVecEnv`` (outside ``ResidualVecEnv``, whose
+nominal controller reads the env's observation) in training, and ``VelocityObsPolicy`` around the
 learned policy when a model whose ``config.json`` says ``train.observe = "velocity"`` is
-loaded (``train.policy.load_learned_policy``), each frame folded in once, in the same order.
+loaded (``visform.train.policy.load_learned_policy``), each frame folded in once, in the same order.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from baselines.policy import Policy
-from safety.estimation import LeaderTracker, decode_observation
-from train.run_folder import trained_with
+from visform.baselines.policy import Policy
+from visform.safety.estimation import LeaderTracker, decode_observation
+from visform.train.run_folder import trained_with
 from visform_env.core import OBS_DIM, observation_bounds
 
 #: ``TrainConfig.observe`` values.

@@ -18,7 +18,7 @@ here) or its files are one of the shipped models, pinned by their SHA-256 in ``S
 by where they lie). Anything else, a model from elsewhere, loads only with ``trust=True``
 (``--trust-model``: "I accept an unsigned model"), with a warning. An older folder with a
 ``vecnormalize.pkl`` is refused: ``visform convert-model OLD NEW`` converts it
-(``train.convert``).
+(``visform.train.convert``).
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from baselines.policy import Policy
-from train.run_folder import (
+from visform.baselines.policy import Policy
+from visform.train.run_folder import (
     MODEL,
     OLD_STATS,
     STATS,
@@ -322,7 +322,7 @@ def load_model(path: str | Path, trust: bool = False, digest: str | None = None)
     verified first (``verify_model``; ``trust`` accepts an unsigned model) and built from the
     bytes verified. ``digest``: the ``policy_digest`` those bytes must have (the benchmark's
     plan), else ``ModelError``."""
-    from train.extras import require
+    from visform.train.extras import require
 
     require("train", f"loading the model {str(path)!r}")
     verified = verify_model(path, trust)
@@ -366,7 +366,7 @@ def load_model(path: str | Path, trust: bool = False, digest: str | None = None)
 def _check_obs_shape(path: Path, shape, train_config: dict | None) -> int:
     """The observation length the model's run says it observes (``train.observe``); a
     ``ModelError`` naming both shapes when the model's space has another."""
-    from train.observe import observation_dim, observe_of
+    from visform.train.observe import observation_dim, observe_of
 
     observe = observe_of(train_config)
     try:
@@ -386,9 +386,9 @@ def load_learned_policy(path: str | Path, trust: bool = False, digest: str | Non
     """A policy factory ``env -> LearnedPolicy`` (the model is verified and loaded once, now;
     ``trust`` and ``digest`` as in ``load_model``); a residual model's (``config.json``:
     ``train.policy = "residual"``) adds the nominal controller's action
-    (``train.residual.ResidualPolicy``), a velocity-observing one's (``train.observe =
+    (``visform.train.residual.ResidualPolicy``), a velocity-observing one's (``train.observe =
     "velocity"``) appends the follower's leader velocity estimates to what it sees
-    (``train.observe.VelocityObsPolicy``)."""
+    (``visform.train.observe.VelocityObsPolicy``)."""
     model, obs_rms, clip_obs, train_config = load_model(path, trust, digest)
     label = Path(path).parent.name if Path(path).suffix == ".zip" else Path(path).name
 
@@ -397,11 +397,11 @@ def load_learned_policy(path: str | Path, trust: bool = False, digest: str | Non
             env, model=model, obs_rms=obs_rms, clip_obs=clip_obs, label=f"ppo[{label}]"
         )
 
-    from train.observe import observe_factory, observe_of
+    from visform.train.observe import observe_factory, observe_of
 
     factory = observe_factory(factory, observe_of(train_config))  # train.observe
-    if trained_with(train_config, "policy", "mlp") == "residual":  # train.residual
-        from train.residual import residual_factory
+    if trained_with(train_config, "policy", "mlp") == "residual":  # visform.train.residual
+        from visform.train.residual import residual_factory
 
         return residual_factory(factory)
     return factory

@@ -2,7 +2,7 @@
 
 Read top to bottom: the environment (every follower of every copy a slot of one ``VecEnv``, one
 shared policy), the callbacks (checkpoints, evaluation, applied actions), the evaluation and
-the loop; the hyper-parameters (``TrainConfig``) are ``train.hparams``'s.
+the loop; the hyper-parameters (``TrainConfig``) are ``visform.train.hparams``'s.
 
 The shield in the loop. With ``shield=True`` every proposed action passes the CBF-QP before
 the env applies it, so exploration itself never leaves the safe set. The learner sees the
@@ -16,8 +16,8 @@ steps, against 0.007 m and 9% for "proposed", so it is an option, not the defaul
 ``shield_penalty`` subtracts ``w * ||a_safe - a_proposed||`` from the reward, which teaches the
 policy to propose actions the shield need not correct (default 0.1; 0 turns it off).
 
-Checkpoints are ``train.checkpoints``'s: each holds everything ``--resume`` needs to continue
-exactly where it left off, behind a signed manifest written last.
+Checkpoints are ``visform.train.checkpoints``'s: each holds everything ``--resume`` needs to
+continue exactly where it left off, behind a signed manifest written last.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.checkpoints import (
+from visform.train.checkpoints import (
     CHECKPOINT,
     PREVIOUS,
     WALL,
@@ -42,9 +42,9 @@ from train.checkpoints import (
     save_checkpoint,
     save_policy,
 )
-from train.extras import require
-from train.hparams import TrainConfig, read_run_config, train_config_from
-from train.run_folder import POLICY_FILES
+from visform.train.extras import require
+from visform.train.hparams import TrainConfig, read_run_config, train_config_from
+from visform.train.run_folder import POLICY_FILES
 from visform_env.config import ScenarioConfig
 from visform_env.io import (
     as_stored,
@@ -72,7 +72,7 @@ EVAL_METRICS = (
 def make_vec_env(cfg: TrainConfig, scenario: ScenarioConfig):
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from train.mixture import slot_env
+    from visform.train.mixture import slot_env
 
     venv = slot_env(cfg, scenario)
     return VecNormalize(
@@ -162,7 +162,7 @@ def _callbacks(
         def _on_step(self) -> bool:
             return True
 
-    from train.lagrangian import LagrangianCallback
+    from visform.train.lagrangian import LagrangianCallback
 
     cost = LagrangianCallback(cfg.cost_limit, cfg.lagrangian_lr, cfg.method == "lagrangian")
     return [AppliedAction(), Periodic(), Safety(), cost]
@@ -176,11 +176,11 @@ def evaluate_during_training(
 ) -> dict[str, float]:
     """Held-out seeds, the metrics of ``visform run``, averaged; appended to ``eval.csv``. A
     distribution is evaluated on one scenario per group size (``eval_scenarios``)."""
-    from baselines.rollout import episode_metrics, rollout
-    from train.mixture import eval_scenarios
-    from train.observe import observe_factory
-    from train.policy import LearnedPolicy
-    from train.residual import residual_factory
+    from visform.baselines.rollout import episode_metrics, rollout
+    from visform.train.mixture import eval_scenarios
+    from visform.train.observe import observe_factory
+    from visform.train.policy import LearnedPolicy
+    from visform.train.residual import residual_factory
 
     vn = model.get_env()
     obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
@@ -241,7 +241,7 @@ def new_model(cfg: TrainConfig, env, out: Path):
 def load_checkpoint(folder: Path, cfg: TrainConfig, trust: bool = False,
                     identity: dict | None = None):  # fmt: skip
     """The learner of the checkpoint in ``folder`` of a run of ``cfg``, everything restored
-    (``train.checkpoints.restore_checkpoint``; ``trust`` and ``identity`` as there)."""
+    (``visform.train.checkpoints.restore_checkpoint``; ``trust`` and ``identity`` as there)."""
     return restore_checkpoint(folder, _builder(cfg, folder.parent), trust, identity)[0]
 
 
@@ -333,7 +333,7 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
 
     callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume, identity=identity)
     if progress_bar:
-        from train.progress import TqdmCallback
+        from visform.train.progress import TqdmCallback
 
         callbacks.append(TqdmCallback(cfg.timesteps, start, desc=f"train {cfg.scenario}"))
     interrupted = False
@@ -379,11 +379,11 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         "train_violation_rate": venv.violations / max(1, venv.steps),
         # the safe-RL cost per follower-step (leaders out of view, info["cost"])
         "train_cost_rate": venv.cost / max(1, venv.steps),
-        "cost_multiplier": float(venv.lam),  # venv: train.lagrangian.CostShapedVecEnv
+        "cost_multiplier": float(venv.lam),  # venv: visform.train.lagrangian.CostShapedVecEnv
         "final_eval": final,
     }
     write_json(out / "summary.json", summary)
-    from train.curves import plot_training_curve
+    from visform.train.curves import plot_training_curve
 
     plot_training_curve(out, out / "training_curve.png", title=f"PPO on {cfg.scenario}")
     return model, summary

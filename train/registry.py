@@ -1,7 +1,7 @@
 """Policies by name, learned ones included: what ``--policy`` (``run``, ``render``,
 ``evaluate``) and ``--policies`` (``benchmark``) accept.
 
-It extends the scripted grammar of ``baselines.registry`` (``nominal``, ``cbf``, ``random``,
+It extends the scripted grammar of ``visform.baselines.registry`` (``nominal``, ``cbf``, ``random``,
 ``zero``, the ``+shield`` suffix) with trained PPO models: the bundled ones by name
 (``ppo_single``, ``ppo_triangle``, ``generalist``: ``train/models/<run>/model.zip``) and any
 ``PATH/model.zip`` or run folder; and *seed groups* (for ``benchmark``): a folder without a
@@ -20,8 +20,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from baselines import registry as scripted
-from baselines.registry import SHIELD_SUFFIX, PolicyNameError
+from visform.baselines import registry as scripted
+from visform.baselines.registry import SHIELD_SUFFIX, PolicyNameError
 
 SHIPPED_MODELS = {
     "ppo_single": "paper_single",
@@ -58,8 +58,7 @@ class ModelUnavailable(ValueError):
 
 def models_dir() -> Path:
     """Where the shipped models live: ``train/models`` of the installed package."""
-    import train
-
+    from visform import train
     return Path(train.__file__).parent / "models"
 
 
@@ -77,10 +76,10 @@ def policy_help() -> str:
 
 
 def model_digest(path: Path) -> str:
-    """``train.policy.policy_digest`` of the model files beside ``path`` as they are now: what
-    the benchmark plans with (its workers compare it with the bytes they verify)."""
-    from train.policy import policy_digest
-    from train.run_folder import POLICY_FILES
+    """``visform.train.policy.policy_digest`` of the model files beside ``path`` as they are now:
+    what the benchmark plans with (its workers compare it with the bytes they verify)."""
+    from visform.train.policy import policy_digest
+    from visform.train.run_folder import POLICY_FILES
     from visform_env.io import read_file
 
     folder = path.resolve().parent
@@ -95,7 +94,7 @@ def _scenario_label(s: str) -> str:
 
 
 def _trained_on(config: dict) -> str:
-    """The training scenario's name from a run's ``config.json`` (``train.ppo`` writes
+    """The training scenario's name from a run's ``config.json`` (``visform.train.ppo`` writes
     ``{"train": {"scenario": name, ...}, "scenario": {resolved fields}}``)."""
     train = config.get("train")
     if isinstance(train, dict) and isinstance(train.get("scenario"), str):
@@ -109,8 +108,8 @@ def _trained_on(config: dict) -> str:
 def parse_policy(name: str) -> PolicyChoice:
     """A policy name as the table shows it -> ``PolicyChoice`` (models are located, not yet
     loaded). Raises ``PolicyNameError`` for unknown names, ``ModelUnavailable`` for a shipped
-    model that does not exist, ``train.policy.ModelError`` for a bad model path."""
-    from train.run_folder import model_path
+    model that does not exist, ``visform.train.policy.ModelError`` for a bad model path."""
+    from visform.train.run_folder import model_path
 
     if not isinstance(name, str) or not name.strip():
         raise PolicyNameError(f"policy: expected a name, got {name!r}; valid: {policy_help()}")
@@ -140,9 +139,9 @@ def parse_policy(name: str) -> PolicyChoice:
 
 def _run_config(path: Path) -> dict:
     """``{"scenario": trained on, "seed": training seed}`` from the ``config.json`` beside a
-    model (``{}`` without one; read by ``train.policy.run_config``); ``ModelError`` for an
+    model (``{}`` without one; read by ``visform.train.policy.run_config``); ``ModelError`` for an
     unreadable one."""
-    from train.run_folder import ModelError, run_config, trained_with
+    from visform.train.run_folder import ModelError, run_config, trained_with
 
     try:
         data = run_config(path)
@@ -159,7 +158,7 @@ def seed_group_runs(name: str, folder: Path) -> list[tuple[Path, dict]]:
     """A seed group's model files (``DIR/*/model.zip``, or a sweep's ``DIR/trials/*/``), each
     with its ``_run_config``, in training-seed order; ``ModelError`` naming policy ``name``
     when there is none. Nothing is hashed (``visform learned`` lists the runs with it)."""
-    from train.run_folder import ModelError, model_path
+    from visform.train.run_folder import ModelError, model_path
 
     paths = sorted(folder.glob("*/model.zip")) or sorted(folder.glob("trials/*/model.zip"))
     if not paths:
@@ -188,8 +187,8 @@ def resolve_policy(
     """``(factory(env) -> Policy, shielded, label)`` for any policy name; ``shield`` adds the
     filter as the ``+shield`` suffix does. A model is loaded (and its files verified and
     validated) now, before any work starts; ``trust`` loads one that is not verified
-    (``train.policy.load_model``)."""
-    from train.policy import load_learned_policy
+    (``visform.train.policy.load_model``)."""
+    from visform.train.policy import load_learned_policy
 
     choice = parse_policy(name)
     if choice.kind == "group":

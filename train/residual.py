@@ -2,8 +2,8 @@
 
 ``policy = "residual"`` in ``TrainConfig`` (``--hp policy=residual``). Each follower's nominal
 action is eq. (14) computed from its own camera measurements, exactly as
-``baselines.nominal.NominalController`` computes it (the same class, with its leader tracker),
-and the policy learns a correction on top of it:
+``visform.baselines.nominal.NominalController`` computes it (the same class, with its leader
+tracker), and the policy learns a correction on top of it:
 
     a_applied = clip(a_nominal(o_t) + a_policy(o_t), -1, 1)     (normalised actions)
 
@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from baselines.nominal import NominalController
-from baselines.policy import Policy
-from train.vecenv import PicklableWrapper
+from visform.baselines.nominal import NominalController
+from visform.baselines.policy import Policy
+from visform.train.vecenv import PicklableWrapper
 
 #: ``TrainConfig.policy`` values.
 POLICIES = ("mlp", "residual")
@@ -35,8 +35,8 @@ def residual_action(nominal: np.ndarray, correction: np.ndarray) -> np.ndarray:
 class ResidualVecEnv(PicklableWrapper):
     """Adds the nominal action to every slot's action before ``venv`` steps.
 
-    ``venv`` is a ``train.vecenv.FormationVecEnv`` (slot ``b * F + f`` is follower ``f`` of copy
-    ``b``); one ``NominalController`` holds the trackers of all its followers, reset per copy
+    ``venv`` is a ``visform.train.vecenv.FormationVecEnv`` (slot ``b * F + f`` is follower ``f`` of
+    copy ``b``); one ``NominalController`` holds the trackers of all its followers, reset per copy
     when that copy's episode ends (the env resets it itself)."""
 
     def __init__(self, venv):

@@ -2,13 +2,13 @@
 policy shared by the followers, and the safety metrics as an RLlib callback.
 
 RLlib is the interoperability path, not the fast one: one env runner samples a few hundred
-env-steps/s here against ~15k for ``train.ppo``'s batched trainer (README, "Scaling out").
+env-steps/s here against ~15k for ``visform.train.ppo``'s batched trainer (README, "Scaling out").
 Needs the ``rllib`` extra (``pip install 'visform[rllib]'``, which pins gymnasium 1.2.2).
 
 Usage (the test runs exactly this for two iterations)::
 
     from ray.tune.registry import register_env
-    from train.rllib_env import ENV_NAME, ppo_config, env_creator
+    from visform.train.rllib_env import ENV_NAME, ppo_config, env_creator
 
     register_env(ENV_NAME, env_creator)
     algo = ppo_config({"scenario": "paper_triangle"}).build_algo()
@@ -32,7 +32,7 @@ import numpy as np
 from ray.rllib.callbacks.callbacks import RLlibCallback
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-from safety.shield import SafetyShield
+from visform.safety.shield import SafetyShield
 from visform_env import parallel_env
 
 ENV_NAME = "visform"
@@ -96,7 +96,7 @@ def env_creator(env_config: Mapping[str, Any] | None = None) -> VisformMultiAgen
 
 
 def policy_mapping_fn(agent_id: str, *args: Any, **kwargs: Any) -> str:
-    """Every follower acts with the one shared policy (as in ``train.ppo``)."""
+    """Every follower acts with the one shared policy (as in ``visform.train.ppo``)."""
     return SHARED_POLICY
 
 

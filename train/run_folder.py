@@ -2,7 +2,7 @@
 and the fields of it, the files a policy is, and the error every model check raises.
 
 Below every module that asks how a model was trained (``train.policy``, ``train.observe``,
-``train.registry``), so none of them imports another for it. Plain JSON and paths only:
+``visform.train.registry``), so none of them imports another for it. Plain JSON and paths only:
 nothing here opens the model itself (``train.policy`` does, from verified bytes).
 """
 

@@ -37,8 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from safety.shield import with_shield
-from train.extras import require
+from visform.safety.shield import with_shield
+from visform.train.extras import require
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
 

@@ -6,7 +6,7 @@ The copies step together in numpy (``BatchedFormationEnv``), optionally behind t
 safety filter, and reset themselves when their episode ends. Each slot's info carries what SB3
 needs: ``TimeLimit.truncated`` (so a truncated episode is bootstrapped) and
 ``terminal_observation``; plus ``applied_action``, the action the env actually applied (the
-shield's output), which ``train.ppo`` feeds to the learner in place of the proposed one, and
+shield's output), which ``visform.train.ppo`` feeds to the learner in place of the proposed one, and
 ``cost``, the follower's leaders out of view (the PettingZoo env's ``info["cost"]``).
 ``VelocityObsVecEnv`` appends the followers' own leader-velocity estimates to the observations
 (``TrainConfig.observe = "velocity"``, ``train.observe``).
@@ -22,17 +22,18 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from safety.shield import with_shield
-from train.observe import VelocityObserver, bounds
+from visform.safety.shield import with_shield
+from visform.train.observe import VelocityObserver, bounds
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
 from visform_env.core import OBS_DIM
 
 
 class SlotVecEnv(VecEnv):
-    """What ``FormationVecEnv`` and the speed bench's ``train.bench.vecenv.PettingZooVecEnv``
-    share: one slot per follower per copy, SB3's seeding convention, the
-    end-of-episode entries of a slot's info, and no per-slot attribute access."""
+    """What ``FormationVecEnv`` and the speed bench's
+    ``visform.train.bench.vecenv.PettingZooVecEnv`` share: one slot per follower per copy, SB3's
+    seeding convention, the end-of-episode entries of a slot's info, and no per-slot attribute
+    access."""
 
     def _start_counters(self) -> None:
         self.episode_returns = np.zeros(self.num_envs)
@@ -74,7 +75,7 @@ class SlotVecEnv(VecEnv):
 
 class PicklableWrapper(VecEnvWrapper):
     """A ``VecEnvWrapper`` that pickles with what it wraps (for copies and Ray; a checkpoint
-    records its values instead, ``train.envstate``): SB3's wrapper keeps its class's members
+    records its values instead, ``visform.train.envstate``): SB3's wrapper keeps its class's members
     (a mappingproxy, not picklable), rebuilt on load."""
 
     def __getstate__(self) -> dict[str, Any]:

@@ -33,15 +33,15 @@ from visform._version import __version__
 #: Each public name -> the module that defines it (``cli`` is a module itself).
 _EXPORTS = {
     "BatchedFormationEnv": "visform_env.batched",
-    "BatchedSafetyShield": "safety.shield",
+    "BatchedSafetyShield": "visform.safety.shield",
     "ConfigError": "visform_env.config",
-    "FilterResult": "safety.filter",
+    "FilterResult": "visform.safety.filter",
     "Formation": "visform_env.formation",
     "FormationGymEnv": "visform_env.gym_env",
-    "GymSafetyShield": "safety.shield",
-    "NominalController": "baselines.nominal",
-    "SafetyFilter": "safety.filter",
-    "SafetyShield": "safety.shield",
+    "GymSafetyShield": "visform.safety.shield",
+    "NominalController": "visform.baselines.nominal",
+    "SafetyFilter": "visform.safety.filter",
+    "SafetyShield": "visform.safety.shield",
     "ScenarioCheckError": "visform.check",
     "ScenarioConfig": "visform_env.config",
     "check_scenario": "visform.check",
@@ -53,11 +53,11 @@ _EXPORTS = {
 }
 
 if TYPE_CHECKING:  # what the names are, for type checkers and IDEs
-    from baselines.nominal import NominalController
-    from safety.filter import FilterResult, SafetyFilter
-    from safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
     from visform import cli
+    from visform.baselines.nominal import NominalController
     from visform.check import ScenarioCheckError, check_scenario
+    from visform.safety.filter import FilterResult, SafetyFilter
+    from visform.safety.shield import BatchedSafetyShield, GymSafetyShield, SafetyShield
     from visform_env import env, list_scenarios, load_scenario, parallel_env
     from visform_env.batched import BatchedFormationEnv
     from visform_env.config import ConfigError, ScenarioConfig

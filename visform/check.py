@@ -224,9 +224,9 @@ def _determinism(cfg: ScenarioConfig, seed: int, steps: int) -> str:
 
 
 def _shielded_rollout(cfg: ScenarioConfig, seeds: Sequence[int]) -> str:
-    from baselines.registry import resolve_policy
-    from baselines.rollout import rollout
-    from safety.qp import QPStatus
+    from visform.baselines.registry import resolve_policy
+    from visform.baselines.rollout import rollout
+    from visform.safety.qp import QPStatus
 
     notes, problems = [], []
     for name in ("cbf", "random+shield"):

@@ -167,7 +167,7 @@ def render(
     import numpy as np
     from tqdm import tqdm
 
-    from safety.shield import SafetyShield
+    from visform.safety.shield import SafetyShield
     from visform_env.parallel import FormationEnv
     from visform_env.rendering import Renderer, save_gif
 
@@ -233,7 +233,12 @@ def run(
     progress: ProgressOpt = True,
 ) -> None:
     """One episode: metrics.json, timeseries.csv and plots in --out."""
-    from baselines.rollout import HEADLINE_METRICS, episode_metrics, rollout, write_timeseries
+    from visform.baselines.rollout import (
+        HEADLINE_METRICS,
+        episode_metrics,
+        rollout,
+        write_timeseries,
+    )
     from visform_env.io import write_json
     from visform_env.plots import plot_barrier, plot_formation_error, plot_trajectory
 
@@ -267,7 +272,7 @@ def run(
             progress=progress,
             trust_model=trust_model,
         )
-    from safety.barrier import describe_barrier
+    from visform.safety.barrier import describe_barrier
 
     for key in HEADLINE_METRICS:
         if key == "min_barrier":
@@ -289,8 +294,8 @@ def reproduce(
     """Regenerate the paper's Figs. 2-6 and REPRODUCTION.md."""
     from tqdm import tqdm
 
-    from baselines.reproduce import reproduce as run_reproduce
-    from safety.barrier import describe_barrier
+    from visform.baselines.reproduce import reproduce as run_reproduce
+    from visform.safety.barrier import describe_barrier
 
     check_out(out)
     bar = tqdm(total=1, desc="reproduce", unit="run", disable=not progress)

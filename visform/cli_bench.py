@@ -86,7 +86,7 @@ def benchmark(
     """Every policy on every scenario and under camera imperfections, mean and 95% interval
     per cell: results.csv, results.md, plots and benchmark.json in --out (cells as Ray tasks
     with --backend ray)."""
-    from train.benchmark import BASE, BenchmarkSpec, run_benchmark
+    from visform.train.benchmark import BASE, BenchmarkSpec, run_benchmark
 
     n_jobs = jobs_or_all(jobs)
     seeds = parse_seeds(seeds)
@@ -170,8 +170,8 @@ def sweep(
 ) -> None:
     """Train one PPO run per grid point and seed (this project's batched trainer), each
     trial's held-out evaluation in sweep.csv, sweep.md and sweep.png in --out."""
-    from train.ppo import train_config_from
-    from train.sweep.run import SweepSpec, run_sweep
+    from visform.train.ppo import train_config_from
+    from visform.train.sweep.run import SweepSpec, run_sweep
 
     if jobs is not None and backend == "local" and jobs > 1:
         fail(f"--jobs {jobs}: --backend local runs the trials one at a time; use --backend ray")
@@ -236,7 +236,7 @@ def learned(
     (with and without the shield), each trained on the generalist distribution for the same
     steps and seeds (trials resumed, never retrained), benchmarked with nominal, cbf and the
     generalist: learned.md in --out, with the velocity-observation ablation."""
-    from train.learned import METHODS, LearnedSpec, run_learned
+    from visform.train.learned import METHODS, LearnedSpec, run_learned
 
     check_out(out)
     spec = LearnedSpec(
@@ -264,8 +264,8 @@ def bench(
     """Speed: the QP, the envs, the peers (MPE2, VMAS) and PPO throughput, with the targets."""
     from tqdm import tqdm
 
-    from train.bench.report import readme_parts, update_readme
-    from train.bench.run import PHASES, BenchSpec, PeerError, run_bench
+    from visform.train.bench.report import readme_parts, update_readme
+    from visform.train.bench.run import PHASES, BenchSpec, PeerError, run_bench
 
     check_out(out)
     if readme is not None:
@@ -321,8 +321,8 @@ def stress(
     """The shield's contract on a wide seeded grid of scenario variants x policies behind the
     shield: violations (must be 0), relaxed, lost and out-of-contract steps per variant, in
     stress.csv and stress.md. Exits 3 if a feasible step within the contract lost a leader."""
-    from train.stress.report import totals, write_outputs
-    from train.stress.run import POLICIES, run_stress
+    from visform.train.stress.report import totals, write_outputs
+    from visform.train.stress.run import POLICIES, run_stress
 
     if not (math.isfinite(duration) and duration > 0):
         fail(f"--duration: expected a time > 0 s, got {duration}")

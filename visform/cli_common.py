@@ -33,7 +33,7 @@ from typing import Annotated, Any
 
 import typer
 
-from train.hparams import MAX_SEED
+from visform.train.hparams import MAX_SEED
 from visform_env.logs import ROOT as ROOT_LOGGER
 
 #: The scenario every command runs when ``--scenario`` is not given.
@@ -168,8 +168,8 @@ def seeds_text(seeds: Sequence[int]) -> str:
 #: ``ModelError``, ... are ``ValueError``s), bad files and folders (``OSError``) and a worker of
 #: the benchmark (or a Ray task's, too often) that died (its message says what to do).
 def user_errors() -> tuple[type[BaseException], ...]:
-    from train.benchmark.run import WorkerError
-    from train.distributed import WorkerLost
+    from visform.train.benchmark.run import WorkerError
+    from visform.train.distributed import WorkerLost
 
     return (ValueError, OSError, WorkerError, WorkerLost)
 
@@ -305,8 +305,8 @@ def check_out(out: Path, kind: str = "folder") -> None:
 
 
 def resolve_policy(policy: str, shield: bool, seed: int, trust: bool = False):
-    """``train.registry.resolve_policy``, its errors as a CLI error."""
-    from train.registry import resolve_policy as resolve
+    """``visform.train.registry.resolve_policy``, its errors as a CLI error."""
+    from visform.train.registry import resolve_policy as resolve
 
     try:
         return resolve(policy, shield, seed, trust)

@@ -13,7 +13,6 @@ from typing import Annotated
 
 import typer
 
-from train.hparams import MAX_SEED, TrainConfig
 from visform.cli_common import (
     DEFAULT_SCENARIO,
     POLICY_HELP,
@@ -29,6 +28,7 @@ from visform.cli_common import (
     note,
     resolve_policy,
 )
+from visform.train.hparams import MAX_SEED, TrainConfig
 
 commands = Commands()
 
@@ -92,7 +92,7 @@ def train(
     progress: ProgressOpt = True,
 ) -> None:
     """Train PPO (stable-baselines3), one policy shared by all followers."""
-    from train.ppo import train_config_from, train_run
+    from visform.train.ppo import train_config_from, train_run
 
     folder = resume or out
     if resume is not None:
@@ -140,8 +140,8 @@ def evaluate(
     progress: ProgressOpt = True,
 ) -> None:
     """Metrics over many episodes: mean and 95% interval."""
-    from baselines.rollout import episode_metrics, rollout
-    from train.stats import aggregate
+    from visform.baselines.rollout import episode_metrics, rollout
+    from visform.train.stats import aggregate
     from visform_env.io import write_json
 
     if episodes < 1:
@@ -245,6 +245,6 @@ def convert_model(
     """Convert an older model folder (pickled statistics) into the current, pickle-free one.
     Nothing in OLD is run (its pickle is read as data); NEW is signed on this account, so only
     convert a model you accept (the same decision as --trust-model)."""
-    from train.convert import convert_model as convert
+    from visform.train.convert import convert_model as convert
 
     typer.echo(f"wrote {convert(old, new)}")

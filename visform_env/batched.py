@@ -17,11 +17,12 @@ its image (as the PettingZoo env's per-agent ``cost``); ``info["occluded"]`` ``(
 leaders another robot's body hides, ``info["min_separation"]`` ``(B, F)`` each follower's least
 body gap (m) and ``info["collisions"]`` ``(B, F)`` how many bodies its body overlaps.
 
-This is not an SB3 ``VecEnv``: ``train.vecenv.FormationVecEnv`` is that interface on this env
-(one slot per follower per copy).
+This is not an SB3 ``VecEnv``: ``visform.train.vecenv.FormationVecEnv`` is that interface on this
+env (one slot per follower per copy).
 
-The safety filter is not part of the env: wrap it, ``safety.shield.BatchedSafetyShield(env)``,
-as ``safety.shield.SafetyShield`` wraps the PettingZoo env.
+The safety filter is not part of the env: wrap it,
+``visform.safety.shield.BatchedSafetyShield(env)``, as ``visform.safety.shield.SafetyShield`` wraps
+the PettingZoo env.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ the gap of a pair is
     g_ij = ||p_i - p_j|| - r_i - r_j        (< 0: the bodies overlap),
 
 and a near miss is a pair within ``margin`` of touching, ``0 <= g_ij < margin`` (the collision
-barrier's safety margin, ``[collision]``, ``safety.collision``).
+barrier's safety margin, ``[collision]``, ``visform.safety.collision``).
 """
 
 from __future__ import annotations

@@ -54,8 +54,8 @@ MAX_DISTANCE = 100.0
 #: Longest episode (steps). With ``MAX_RECORDED`` it bounds what a rollout allocates.
 MAX_EPISODE_STEPS = 1_000_000
 #: Memory budget of a recorded rollout: episode steps x robots x copies at most this many. A
-#: recorded copy-robot-step is at most 157 bytes (``baselines.rollout.Recording``: 24 for the
-#: pose, 133 per follower), so the budget is about 1.6 GB; ``episode.max_cycles=10^9`` asked
+#: recorded copy-robot-step is at most 157 bytes (``visform.baselines.rollout.Recording``: 24 for
+#: the pose, 133 per follower), so the budget is about 1.6 GB; ``episode.max_cycles=10^9`` asked
 #: for 67 GiB and ended in a MemoryError.
 MAX_RECORDED = 10_000_000
 

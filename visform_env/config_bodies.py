@@ -1,5 +1,5 @@
 """The scenario's physical sections: ``[bodies]`` (robot sizes) and ``[collision]`` (the shield's
-collision rows, ``safety.collision``), and the checks that tie them to the formation.
+collision rows, ``visform.safety.collision``), and the checks that tie them to the formation.
 
 Part of the schema of ``visform_env.config`` (which assembles ``ScenarioConfig``), validated in
 the same way. ``check_bodies`` runs when a scenario is built, before any step: a per-robot
@@ -64,7 +64,7 @@ class BodiesConfig:
 
 @dataclass(frozen=True)
 class CollisionConfig:
-    """The collision rows of the shield (``safety.collision``): a barrier keeping every two
+    """The collision rows of the shield (``visform.safety.collision``): a barrier keeping every two
     bodies at least ``margin`` (m) apart, for the robots within ``sensing_range`` (m) of a
     follower, whose positions a range sensor gives (``sensing = "ground_truth"``); each
     follower is represented by a point ``lookahead`` (m) ahead of its axle, which its input
@@ -99,7 +99,7 @@ class CollisionConfig:
 def clearance(config: ScenarioConfig, start: bool = False) -> float:
     """What two robots' centres must keep beyond the sum of their radii: the collision rows'
     margin and both lookaheads with ``[collision]`` on (their barrier C2 is on the points ahead
-    of the axles, ``safety.collision``), else 0. At the ``start`` the barrier must hold
+    of the axles, ``visform.safety.collision``), else 0. At the ``start`` the barrier must hold
     whatever the headings: the points may sit a lookahead closer each, ``margin + 4 l``."""
     c = config.collision
     return c.margin + (4.0 if start else 2.0) * c.lookahead if c.enabled else 0.0

@@ -110,7 +110,7 @@ class NoiseConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """How a follower tracks its leaders from its images (``safety.estimation``).
+    """How a follower tracks its leaders from its images (``visform.safety.estimation``).
 
     ``method = "difference"``: the leader velocity from two successive frames and odometry
     (Sec. 3.2), optionally smoothed (``smoothing`` = weight of the previous estimate);

@@ -35,7 +35,7 @@ class BarrierConfig:
 
 @dataclass(frozen=True)
 class ShieldConfig:
-    """The CBF-QP of eq. (13); see ``safety.filter`` for the meaning of each field.
+    """The CBF-QP of eq. (13); see ``visform.safety.filter`` for the meaning of each field.
 
     ``cbf_rate`` is the rate of the class-K function ``alpha(h) = cbf_rate h`` (the paper's
     gamma; renamed so it is not mistaken for PPO's discount ``train.gamma``; ``shield.gamma`` is
@@ -49,8 +49,8 @@ class ShieldConfig:
     (m/s^2) bounds how hard a leader that is itself a follower may manoeuvre between two frames:
     the discrete condition is tightened against a displacement of up to ``a dt^2`` a frame of those
     leaders, whose next move a camera cannot predict (0: off; combined with ``robust``, see
-    ``safety.barrier.barrier_tightening``), and the shield enforces it on every follower that
-    leads another, with a rate box around its last input (``safety.filter_kernels.
+    ``visform.safety.barrier.barrier_tightening``), and the shield enforces it on every follower
+    that leads another, with a rate box around its last input (``visform.safety.filter_kernels.
     rate_box_point``); ``visform_env.contract`` refuses a bound below what that box needs
     (``station_keeping_accel``). Without it a manoeuvring R2 pushed R3's barrier
     below zero on random_triangle (1 seed in 10, nominal controller); with 10 m/s^2 no

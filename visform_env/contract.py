@@ -23,7 +23,7 @@ ROUNDING_VARIANCE = 1.0 / 12.0
 @dataclass(frozen=True)
 class ContractConfig:
     """The assumptions under which the shield promises ``h >= 0`` for every leader whose QP was
-    feasible (``safety.filter`` derives the tightening from them; docs/contract.md).
+    feasible (``visform.safety.filter`` derives the tightening from them; docs/contract.md).
 
     The scripted leader: speed at most ``leader_speed`` (m/s), acceleration (centripetal
     included) at most ``leader_accel`` (m/s^2), heading rate at most ``leader_turn_rate``
@@ -116,7 +116,7 @@ def steady_turn_accel(v: float, omega: float, dt: float) -> float:
 
 def station_keeping_accel(config: ScenarioConfig) -> float:
     """The least ``shield.follower_leader_accel`` (m/s^2) the shield can enforce on a follower
-    that leads another (``safety.filter_kernels.rate_box_point``): the steady turn at the
+    that leads another (``visform.safety.filter_kernels.rate_box_point``): the steady turn at the
     robots' limits (holding any input must stay within the bound, or the rate box around it
     holds no input that does), plus twice the scripted leader's acceleration bound, so that
     from any input the rate box leaves a speed change of at least ``contract.leader_accel``

@@ -11,7 +11,7 @@ for Safety-Gymnasium runs unchanged:
     obs, reward, cost, terminated, truncated, info = env.step(env.action_space.sample())
 
 ``SafetyGymnasiumStep`` wraps the single-follower Gymnasium env (bare or behind
-``safety.shield.GymSafetyShield``: put it outermost, since its step returns six values);
+``visform.safety.shield.GymSafetyShield``: put it outermost, since its step returns six values);
 ``SafetyParallelStep`` the PettingZoo parallel env, whose step returns ``costs`` a dict per
 agent, as Safety-Gymnasium's multi-agent envs do. ``reset`` is unchanged and ``info`` keeps
 ``"cost"``; the cost counts what the reward's visibility term weighs, so it is 0 at every

@@ -7,8 +7,8 @@ Layout: the env card's "Global state" table (``visform_env.parallel.FormationEnv
 The leader's ``vx, vy`` is its current velocity on its trajectory, a follower's its velocity
 over the last step (``SimState.vel_world``). This is the simulation's truth, not what a
 follower sees (the pixels of ``observe``): a critic may use it in training, a policy that
-acts on it is not vision-based. ``safety.shield.SafetyShield.state()`` appends the filter's
-per-leader estimates (``safety.shield.SHIELD_STATE``).
+acts on it is not vision-based. ``visform.safety.shield.SafetyShield.state()`` appends the filter's
+per-leader estimates (``visform.safety.shield.SHIELD_STATE``).
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ tool apply. Registered on import of ``visform_env`` (``visform_env.registration`
     env = gymnasium.make("visform/Formation-v0", scenario="my_scenario.toml")
 
 The safety filter is a wrapper one layer up, as for the other envs:
-``safety.shield.GymSafetyShield(env)``. A scenario with more than one follower is refused with
-its followers named: use the PettingZoo env (``visform_env.parallel_env``) or
-``train.vecenv.FormationVecEnv`` for those.
+``visform.safety.shield.GymSafetyShield(env)``. A scenario with more than one follower is refused
+with its followers named: use the PettingZoo env (``visform_env.parallel_env``) or
+``visform.train.vecenv.FormationVecEnv`` for those.
 """
 
 from __future__ import annotations

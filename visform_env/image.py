@@ -5,7 +5,7 @@
 ``h >= 0`` keeps the feature point inside a superellipse inscribed in the image (k = 2 an
 ellipse; larger k approaches the image rectangle). ``h`` is a function of the pixel coordinates
 alone, so it belongs with the camera: the env reports it as ground truth (``core``), and the
-safety layer (``safety.barrier``) builds the CBF terms of eq. (13) on top of it.
+safety layer (``visform.safety.barrier``) builds the CBF terms of eq. (13) on top of it.
 
 Each relation is one scalar function compiled with numba (``*_point``); the array functions
 apply it over any leading batch dimensions.

@@ -33,8 +33,8 @@ class FormationEnv(ParallelEnv, EzPickle):
     earlier robots). A follower observes its leaders' feature points in its image and its
     own last input, and chooses a normalised ``(v, omega)``. It must reach its desired
     distances without letting a leader leave the image: the visibility barrier
-    ``h = 1 - (m/a)^k - (n/b)^k`` (eq. 12) must stay >= 0. ``safety.shield.SafetyShield`` wraps
-    this env with the paper's CBF-QP (eq. 13) that enforces it.
+    ``h = 1 - (m/a)^k - (n/b)^k`` (eq. 12) must stay >= 0. ``visform.safety.shield.SafetyShield``
+    wraps this env with the paper's CBF-QP (eq. 13) that enforces it.
 
     The physics is ``visform_env.core.FormationCore`` at one copy: exact unicycle steps
     (eq. 1) of ``episode.dt`` s with the action held (zero-order hold), the leader on its
@@ -123,7 +123,7 @@ class FormationEnv(ParallelEnv, EzPickle):
     shield has not acted: zeros, False, status 0): ``shield_active`` (bool: the shield changed
     the input or its QP was not plainly optimal), ``action_nominal`` and ``action_safe``
     (float32 ``(2,)``, normalised), ``shield_delta`` (float, ``||u* - u_hat||`` in physical
-    units), ``qp_status`` (int, a ``safety.qp.QPStatus`` code: 0 optimal, 1 relaxed, 2
+    units), ``qp_status`` (int, a ``visform.safety.qp.QPStatus`` code: 0 optimal, 1 relaxed, 2
     invalid, 3 coasting, 4 lost), ``slack`` (float64 ``(n_j,)``), ``shield_rows`` and
     ``leaders_out_of_view`` (bool ``(n_j,)``: the leader did / did not give a CBF row; at
     reset, not detected in the first frame), ``barrier_estimate`` and ``barrier_predicted``
@@ -161,7 +161,7 @@ class FormationEnv(ParallelEnv, EzPickle):
     follower's empty slot.
     The leader's velocity is its current one on its trajectory, a follower's its velocity over
     the last step. Behind ``SafetyShield``, ``state()`` and ``state_space`` also carry the
-    filter's per-leader estimates (what each follower believes: ``safety.shield``).
+    filter's per-leader estimates (what each follower believes: ``visform.safety.shield``).
 
     ## Snapshots
 
@@ -317,8 +317,8 @@ class FormationEnv(ParallelEnv, EzPickle):
 
     # ----------------------------------------------------------------- arrays
     # The env as arrays over all agents at once, for code that filters or records every agent
-    # in one pass (``safety.shield.SafetyShield``, ``visform_env.slot_infos``): read them, do
-    # not write them. ``BatchedFormationEnv`` has ``sim_state`` and ``step_array`` too.
+    # in one pass (``visform.safety.shield.SafetyShield``, ``visform_env.slot_infos``): read them,
+    # do not write them. ``BatchedFormationEnv`` has ``sim_state`` and ``step_array`` too.
 
     @property
     def sim_state(self) -> SimState:

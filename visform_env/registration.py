@@ -6,7 +6,7 @@ Gymnasium (single-follower scenarios, ``visform_env.gym_env``):
 - ``visform/PaperSingle-v0``: the paper's first simulation;
 - ``visform/Formation-v0``: any single-follower scenario, ``scenario=`` a bundled name or a
   TOML path; keyword arguments as ``FormationGymEnv`` (``overrides=...``, ``noise={...}``).
-  The shield: ``safety.shield.GymSafetyShield(gymnasium.make(...))``.
+  The shield: ``visform.safety.shield.GymSafetyShield(gymnasium.make(...))``.
 
 PettingZoo (``pettingzoo.make("parallel" | "aec", id)``, PettingZoo >= 1.28 has a registry):
 

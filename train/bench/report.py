@@ -1,7 +1,7 @@
 """``visform bench``'s outputs: the targets checked, the table printed, the README block.
 
-What ``train.bench.run`` measured (its ``bench.json`` dictionary) in, text out: each target a figure
-or ratio of the same run with whether it is met, the plain-text table, and the README's
+What ``visform.train.bench.run`` measured (its ``bench.json`` dictionary) in, text out: each target
+a figure or ratio of the same run with whether it is met, the plain-text table, and the README's
 generated performance block between its two markers, rewritten atomically.
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from train.bench.run import BenchSpec
+    from visform.train.bench.run import BenchSpec
 
 
 def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:

@@ -13,8 +13,8 @@ recorded with its package version and scenario (a peer that is installed but can
 measured is an error, never a ``nan``); PPO training throughput on the batched path
 against a per-env path, and the share of training time spent in the environment.
 
-Its outputs (the targets, the table, the README block) are ``train.bench.report``'s. Over 400
-lines because it is one job, the measurements of one run: each figure a short timed function
+Its outputs (the targets, the table, the README block) are ``visform.train.bench.report``'s. Over
+400 lines because it is one job, the measurements of one run: each figure a short timed function
 beside the helper that builds what it times.
 """
 
@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from train.bench.report import format_table, targets
-from train.extras import require
+from visform.train.bench.report import format_table, targets
+from visform.train.extras import require
 from visform_env.io import write_json
 
 SCENARIO = "paper_triangle"
@@ -115,7 +115,7 @@ QP_ROWS, QP_ROWS_N = (2, 4, 8), 4096
 def bench_qp_rows(spec: BenchSpec) -> dict[str, Any]:
     """The exact QP batched at ``QP_ROWS_N`` instances per call, ns per QP, for each row count
     of ``QP_ROWS``, through the public ``solve_cbf_qp`` (and the share that was infeasible)."""
-    from safety.qp import QPStatus, solve_cbf_qp
+    from visform.safety.qp import QPStatus, solve_cbf_qp
 
     n = 1024 if spec.quick else QP_ROWS_N
     out: dict[str, Any] = {"instances": n, "ns_per_qp": {}, "relaxed_share": {}}
@@ -130,7 +130,7 @@ def bench_qp_rows(spec: BenchSpec) -> dict[str, Any]:
 
 
 def bench_qp(spec: BenchSpec) -> dict[str, Any]:
-    from safety.qp import solve_cbf_qp
+    from visform.safety.qp import solve_cbf_qp
 
     k = 200 if spec.quick else 2000  # instances for the one-at-a-time path
     kq = 20 if spec.quick else 200  # instances for the (slow) Clarabel paths
@@ -187,7 +187,7 @@ def _clarabel_direct(u, A, b, lb, ub, repeats: int) -> float:
 
 def _single_env(shield: bool):
     import visform_env
-    from safety.shield import SafetyShield
+    from visform.safety.shield import SafetyShield
 
     env = visform_env.parallel_env(SCENARIO)
     if shield:
@@ -253,7 +253,7 @@ def _parallel_env_rate(env, acts: list[dict], repeats: int, n: int) -> float:
 
 
 def _batched_env(B: int, shield: bool):
-    from safety.shield import with_shield
+    from visform.safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     env = with_shield(BatchedFormationEnv(SCENARIO, B), shield)
@@ -315,7 +315,7 @@ def bench_crossover(spec: BenchSpec) -> dict[str, Any]:
 
 def _traced_peak(B: int, shield: bool) -> int:
     """Peak traced memory (bytes) of building the batched env and stepping it a few times."""
-    from safety.shield import with_shield
+    from visform.safety.shield import with_shield
     from visform_env.batched import BatchedFormationEnv
 
     rng = np.random.default_rng(0)
@@ -414,7 +414,7 @@ def mpe2_spread() -> tuple[str, Any, str] | None:
             if e.name != f"mpe2.{name}":  # the scenario is there, something it needs is not
                 raise PeerError(f"mpe2 {version}: mpe2.{name} does not import: {e}") from e
     raise PeerError(f"mpe2 {version} is installed but has none of {', '.join(MPE2_SPREAD)}; "
-                    "add its spread scenario to train.bench.MPE2_SPREAD")  # fmt: skip
+                    "add its spread scenario to visform.train.bench.MPE2_SPREAD")  # fmt: skip
 
 
 def _measured(peer: dict[str, Any], key: str, measure: Callable[[], float]) -> dict[str, Any]:
@@ -493,7 +493,7 @@ import json, time
 t0 = time.perf_counter()
 import numpy as np
 import visform_env, visform_env.jit as jit
-from safety.shield import SafetyShield, with_shield
+from visform.safety.shield import SafetyShield, with_shield
 from visform_env.batched import BatchedFormationEnv
 env = SafetyShield(visform_env.parallel_env("paper_triangle"))
 env.reset(seed=0)
@@ -544,9 +544,9 @@ def bench_training(spec: BenchSpec) -> dict[str, Any]:
     per copy, stepped in a Python loop), with the share of the time spent in the env."""
     from stable_baselines3 import PPO
 
-    from train.bench.vecenv import PettingZooVecEnv, TimedVecEnv
-    from train.ppo import TrainConfig
-    from train.vecenv import FormationVecEnv
+    from visform.train.bench.vecenv import PettingZooVecEnv, TimedVecEnv
+    from visform.train.ppo import TrainConfig
+    from visform.train.vecenv import FormationVecEnv
     from visform_env.scenario import load_scenario
 
     cfg = TrainConfig(scenario=SCENARIO, copies=spec.ppo_copies)

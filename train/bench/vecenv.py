@@ -1,4 +1,4 @@
-"""The speed bench's VecEnvs (``visform bench`` only; training uses ``train.vecenv``).
+"""The speed bench's VecEnvs (``visform bench`` only; training uses ``visform.train.vecenv``).
 
 ``PettingZooVecEnv`` is the per-env path PPO's throughput is compared against: the same slot
 layout as ``FormationVecEnv`` (slot ``b * F + f`` is follower ``f`` of copy ``b``) over ``copies``
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
-from train.vecenv import SlotVecEnv
+from visform.train.vecenv import SlotVecEnv
 from visform_env.config import ScenarioConfig
 
 
@@ -25,7 +25,7 @@ class PettingZooVecEnv(SlotVecEnv):
 
     def __init__(self, config: ScenarioConfig, num_copies: int, *, shield: bool = False,
                  seed: int | None = None, make_env=None):  # fmt: skip
-        from safety.shield import SafetyShield
+        from visform.safety.shield import SafetyShield
         from visform_env.parallel import FormationEnv
 
         make = make_env or (lambda: FormationEnv(config))

@@ -2,9 +2,9 @@
 
 Which controller keeps its leaders in view and holds the formation best, at what cost, when
 the camera is imperfect? A *cell* is one ``(scenario, policy, sweep, value)``: ``E`` seeded
-episodes stepped together by ``baselines.rollout.rollout`` and summarised per metric by a mean
-and a Student-t 95% interval (``train.stats.aggregate``). Base cells cross the scenarios with
-the policies; sweep cells vary one camera or leader field of ``sweep_scenario``.
+episodes stepped together by ``visform.baselines.rollout.rollout`` and summarised per metric by a
+mean and a Student-t 95% interval (``visform.train.stats.aggregate``). Base cells cross the
+scenarios with the policies; sweep cells vary one camera or leader field of ``sweep_scenario``.
 
 Cells run in parallel processes and are cached one JSON file each under ``out/cells`` (keyed by
 a hash of what the cell computes), so an interrupted benchmark resumes where it stopped and
@@ -13,10 +13,10 @@ produces the same table. ``out`` then receives ``results.csv``, ``results.md``, 
 
 One module per job: ``plan`` (the spec, sweeps, cells and seeds, validated before any work),
 ``run`` (the process pool, the cell cache, resume), ``report`` (the CSV, the markdown tables
-and their prose) and ``plots`` (the figures). Policy names are ``train.registry``'s.
+and their prose) and ``plots`` (the figures). Policy names are ``visform.train.registry``'s.
 """
 
-from train.benchmark.plan import (
+from visform.train.benchmark.plan import (
     BASE,
     DEFAULT_POLICIES,
     ID_COLUMNS,
@@ -33,8 +33,8 @@ from train.benchmark.plan import (
     package_version,
     plan_benchmark,
 )
-from train.benchmark.plots import plot_bars, plot_sweep
-from train.benchmark.report import (
+from visform.train.benchmark.plots import plot_bars, plot_sweep
+from visform.train.benchmark.report import (
     VIEW_TOLERANCE,
     calibration_paragraph,
     csv_columns,
@@ -44,8 +44,8 @@ from train.benchmark.report import (
     transfer_paragraph,
     write_outputs,
 )
-from train.benchmark.run import WorkerError, check_out_dir, run_benchmark, run_job
-from train.registry import (
+from visform.train.benchmark.run import WorkerError, check_out_dir, run_benchmark, run_job
+from visform.train.registry import (
     SHIPPED_MODELS,
     ModelUnavailable,
     PolicyChoice,

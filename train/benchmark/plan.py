@@ -3,7 +3,7 @@
 The spec (``BenchmarkSpec``: scenarios, policies, seeds, sweeps), the camera and leader sweeps
 (``SWEEPS``), and ``plan_benchmark``, which resolves it into cells (one ``(scenario, policy,
 sweep, value)`` each, keyed by a hash of what it computes) and the distinct rollouts (``Job``)
-behind them. Policy names go through ``train.registry``, the one grammar the CLI also uses.
+behind them. Policy names go through ``visform.train.registry``, the one grammar the CLI also uses.
 
 (Near 500 lines: ``plan_benchmark`` is one validation pass of ~180 lines, every check before
 any work, that reads best whole, beside the spec types and the model checks it uses.)
@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from baselines.registry import PolicyNameError
-from train.extras import missing
-from train.registry import ModelUnavailable, PolicyChoice, parse_policy
+from visform.baselines.registry import PolicyNameError
+from visform.train.extras import missing
+from visform.train.registry import ModelUnavailable, PolicyChoice, parse_policy
 from visform_env.config import ConfigError
 from visform_env.scenario import list_scenarios, load_scenario, tomllib
 
@@ -123,8 +123,8 @@ class BenchmarkSpec:
     sweep_scenario: str = "paper_triangle"
     sweep_policies: tuple[str, ...] | None = None
     sets: tuple[str, ...] = ()
-    #: accept models that are not signed here (``train.policy.load_model``; nothing in a model
-    #: is run either way)
+    #: accept models that are not signed here (``visform.train.policy.load_model``; nothing in a
+    #: model is run either way)
     trust_models: bool = False
 
     def __post_init__(self) -> None:
@@ -186,8 +186,8 @@ def _check_model(choice: PolicyChoice, configs: dict[str, Any], trust: bool = Fa
     """Load the model (each of a seed group's) once, validating its files; check a group's
     models share their spaces and that they fit every scenario's observation and action
     (the env's observation is the same for every scenario: ``observation_bounds``)."""
-    from train.observe import extra_dim, observe_of
-    from train.policy import ModelError, load_model, model_shapes
+    from visform.train.observe import extra_dim, observe_of
+    from visform.train.policy import ModelError, load_model, model_shapes
     from visform_env.core import observation_bounds
 
     members = choice.members or ((choice.base, choice.digest),)

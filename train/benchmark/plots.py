@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from train.benchmark.plan import SHORT, Sweep, unique
+from visform.train.benchmark.plan import SHORT, Sweep, unique
 from visform_env.io import save_figure
 from visform_env.palette import series_colors
 

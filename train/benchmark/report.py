@@ -1,5 +1,5 @@
 """The benchmark's outputs: ``results.csv``, ``results.md`` (tables and the prose read off them)
-and, through ``train.benchmark.plots``, the figures, all written atomically."""
+and, through ``visform.train.benchmark.plots``, the figures, all written atomically."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from train.benchmark.plan import BASE, ID_COLUMNS, METRICS, SHORT, Plan
-from train.benchmark.plots import plot_bars, plot_sweep
+from visform.train.benchmark.plan import BASE, ID_COLUMNS, METRICS, SHORT, Plan
+from visform.train.benchmark.plots import plot_bars, plot_sweep
 from visform_env.io import atomic_write, write_text
 
 #: A policy "keeps the view" under a sweep value if its violation fraction rises by at most this.
@@ -20,7 +20,7 @@ VIEW_TOLERANCE = 0.01
 
 
 #: Per metric, after the mean and its Student-t interval: the interquartile mean and its
-#: bootstrap interval (``train.stats.iqm_ci``).
+#: bootstrap interval (``visform.train.stats.iqm_ci``).
 IQM_PARTS = ("iqm", "iqm_ci_low", "iqm_ci_high")
 
 
@@ -262,7 +262,7 @@ def calibration_paragraph(rows: list[dict[str, Any]]) -> str:
     """What the focal-length sweep measured, per policy, from the numbers: whether the leaders
     stayed in view and whether the formation was still reached (final error below
     ``FORMATION_THRESHOLD``) at each focal_scale."""
-    from baselines.rollout import FORMATION_THRESHOLD as thr
+    from visform.baselines.rollout import FORMATION_THRESHOLD as thr
 
     by_policy: dict[str, list[dict[str, Any]]] = {}
     for r in rows:

@@ -29,7 +29,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from train.benchmark.plan import (
+from visform.train.benchmark.plan import (
     METRICS,
     BenchmarkError,
     BenchmarkSpec,
@@ -37,8 +37,8 @@ from train.benchmark.plan import (
     Job,
     plan_benchmark,
 )
-from train.benchmark.report import IQM_PARTS, write_outputs
-from train.stats import iqm_ci
+from visform.train.benchmark.report import IQM_PARTS, write_outputs
+from visform.train.stats import iqm_ci
 from visform_env.io import (
     as_stored,
     check_stored_config,
@@ -57,7 +57,7 @@ class WorkerError(RuntimeError):
     """A worker process died (finished cells stay cached)."""
 
 
-#: How cells execute: processes on this machine, or Ray tasks (``train.distributed``).
+#: How cells execute: processes on this machine, or Ray tasks (``visform.train.distributed``).
 BACKENDS = ("local", "ray")
 _IN_WORKER = False
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -119,7 +119,7 @@ def _learned_factory(path: str, digest: str, trust: bool = False) -> Callable:
         import torch
 
         torch.set_num_threads(1)
-    from train.policy import load_learned_policy
+    from visform.train.policy import load_learned_policy
 
     # verified again here, with this account's key, from the bytes this process reads once:
     # a file swapped since the plan is refused (its signature, or the planned digest of the
@@ -132,8 +132,8 @@ def _learned_factory(path: str, digest: str, trust: bool = False) -> Callable:
 def run_job(job: Job) -> dict[str, Any]:
     """One rollout of ``job.seeds``: per-episode metrics (the worker's entry point). A seed
     group's models each run an equal consecutive share of the seeds; the episodes pooled."""
-    from baselines.registry import resolve_policy
-    from baselines.rollout import episode_metrics, rollout
+    from visform.baselines.registry import resolve_policy
+    from visform.baselines.rollout import episode_metrics, rollout
 
     cfg = load_scenario(job.source, job.sets)
     if job.field:
@@ -171,7 +171,7 @@ def _execute(
     ``address``); ``done`` is called in this process as each finishes."""
     jobs = sorted(jobs, key=lambda j: -j.cost)
     if backend == "ray":
-        from train.distributed import connect, run_tasks
+        from visform.train.distributed import connect, run_tasks
 
         connect(address, num_cpus=n_jobs if address is None else None)
         run_tasks(run_job, jobs, done)
@@ -221,7 +221,7 @@ def _from_json(x: Any) -> Any:
 
 
 def _cell_record(cell: Cell, result: dict[str, Any], seeds: list[int]) -> dict[str, Any]:
-    from train.stats import aggregate
+    from visform.train.stats import aggregate
 
     per = [{k: float(_from_json(e[k])) for k in METRICS} for e in result["episodes"]]
     return {
@@ -346,7 +346,7 @@ def run_benchmark(
     if backend not in BACKENDS:
         raise BenchmarkError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "ray":
-        from train.distributed import check_address, require_ray
+        from visform.train.distributed import check_address, require_ray
 
         require_ray()
         check_address(address)

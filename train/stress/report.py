@@ -1,5 +1,5 @@
 """``visform stress``'s outputs: the grid's totals, per axis, as ``stress.csv`` and
-``stress.md`` (``train.stress.run`` plans and runs the grid).
+``stress.md`` (``visform.train.stress.run`` plans and runs the grid).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from train.stress.run import BODY_COUNTS, CAUSE_COUNTS, COLUMNS
+from visform.train.stress.run import BODY_COUNTS, CAUSE_COUNTS, COLUMNS
 from visform_env.io import atomic_write
 
 
@@ -33,7 +33,7 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def share(r: dict[str, Any]) -> float:
     """The share of follower-steps within the contract, occlusion-caused losses set aside
-    (``baselines.rollout.CONTRACT_CAUSES``)."""
+    (``visform.baselines.rollout.CONTRACT_CAUSES``)."""
     steps = int(r["follower_steps"]) - int(r["out_occluded"])
     return int(r["steps_in_contract"]) / steps if steps else math.nan
 

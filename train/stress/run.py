@@ -21,7 +21,7 @@ promises 0), and the relaxed (infeasible QP), coasting, lost and assumption-viol
 longest time to reacquire a lost leader, min h and the final formation error, and the
 bodies: **collisions** (pair-steps with overlapping bodies), near misses, occluded
 leader-steps and the least gap between bodies (``stress.csv``, ``stress.md``, written by
-``train.stress.report``). It lives in ``train`` because it runs the PPO policies.
+``visform.train.stress.report``). It lives in ``train`` because it runs the PPO policies.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ COLUMNS = (
     "occluded_leader_steps", "min_separation", "out_invalid", "out_relaxed", "out_occluded",
     "out_lost", "out_assumption", "out_tracker", "exceeds", "overrides",
 )  # fmt: skip
-#: The out-of-contract counts by cause (``baselines.rollout.CONTRACT_CAUSES``).
+#: The out-of-contract counts by cause (``visform.baselines.rollout.CONTRACT_CAUSES``).
 CAUSE_COUNTS = ("out_invalid", "out_relaxed", "out_occluded", "out_lost", "out_assumption",
                 "out_tracker")
 #: The body counts (issue 17), summed like the contract's counts.
@@ -273,11 +273,11 @@ class Job:
 @cache
 def policy_factory(policy: str) -> Callable:
     """The policy's factory; a PPO model is loaded once per process."""
-    from baselines.registry import resolve_policy
+    from visform.baselines.registry import resolve_policy
 
     if policy in PPO_MODELS:
-        import train
-        from train.policy import load_learned_policy
+        from visform import train
+        from visform.train.policy import load_learned_policy
 
         path = Path(train.__file__).parent / "models" / PPO_MODELS[policy] / "model.zip"
         return load_learned_policy(path)
@@ -286,14 +286,14 @@ def policy_factory(policy: str) -> Callable:
 
 def run_job(job: Job) -> dict[str, Any]:
     """One variant x policy: every seed's episode behind the shield, summed up."""
-    from baselines.rollout import (
+    from visform.baselines.rollout import (
         contract_causes,
         contract_violations,
         episode_metrics,
         in_contract,
         rollout,
     )
-    from safety.qp import QPStatus
+    from visform.safety.qp import QPStatus
 
     cfg = job.variant.config()
     if job.quick:
@@ -348,7 +348,7 @@ def _init_worker(parent: int | None = None) -> None:
     """A worker: one thread each, and it ends when the stress process ``parent`` dies, even by
     ``SIGKILL`` (the benchmark's ``die_with_parent``)."""
     if parent is not None:
-        from train.benchmark.run import die_with_parent
+        from visform.train.benchmark.run import die_with_parent
 
         die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})

@@ -1,5 +1,5 @@
 """A sweep's outputs: ``sweep.csv``, ``sweep.md`` and ``sweep.png`` from its trials' records
-(``train.sweep.run`` plans and runs the trials).
+(``visform.train.sweep.run`` plans and runs the trials).
 """
 
 from __future__ import annotations
@@ -9,12 +9,12 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from train.ppo import EVAL_METRICS
+from visform.train.ppo import EVAL_METRICS
 from visform_env.io import atomic_write, save_figure, write_text
 from visform_env.palette import SWEEP_MEAN, SWEEP_SEED, SWEEP_ZERO
 
 if TYPE_CHECKING:
-    from train.sweep.run import SweepPlan
+    from visform.train.sweep.run import SweepPlan
 
 RUN_METRICS = ("num_timesteps", "train_violations", "wall_time_s", "steps_per_second")
 
@@ -60,7 +60,7 @@ def sweep_markdown(plan: SweepPlan, rows: list[dict[str, Any]]) -> str:
     lines = [
         "# Sweep",
         "",
-        f"Trainer: `train.ppo` on `{base.scenario}`, {base.timesteps} steps per trial, "
+        f"Trainer: `visform.train.ppo` on `{base.scenario}`, {base.timesteps} steps per trial, "
         f"shield {'on' if base.shield else 'off'}; seeds {list(plan.spec.seeds)}; final "
         f"evaluation on {base.eval_episodes} held-out episodes (seeds from {base.eval_seed}). "
         "Each value: the mean over seeds, with the lowest and highest seed in brackets.",

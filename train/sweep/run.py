@@ -1,5 +1,5 @@
-"""Hyper-parameter and scenario sweeps over this project's trainer (``train.ppo``), one trial
-per grid point and seed, run in-process or as Ray tasks (``train.distributed``).
+"""Hyper-parameter and scenario sweeps over this project's trainer (``visform.train.ppo``), one
+trial per grid point and seed, run in-process or as Ray tasks (``visform.train.distributed``).
 
 A grid axis is ``name=v1,v2,...``: ``name`` a ``TrainConfig`` field (``learning_rate``,
 ``net_arch``, ...) or a scenario field ``section.field`` (``noise.pixel_std``), values read
@@ -12,7 +12,7 @@ uses). The driver records a finished trial in ``out/trials/<key>.json`` (atomica
 skips trials with a record and reruns the others from scratch (a trial is the unit of work,
 as a cell is in the benchmark). Outputs: ``sweep.csv``, ``sweep.md``, ``sweep.png`` and
 ``sweep.json`` (the configuration, which a resumed sweep must match); the outputs are
-``train.sweep.report``'s.
+``visform.train.sweep.report``'s.
 
 Why plain Ray tasks and not Ray Tune: the sweep is a fixed grid (no search algorithm), no
 trial is stopped early (no scheduler: the trainer reports one final evaluation), and the
@@ -34,8 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from train.ppo import EVAL_METRICS, TrainConfig
-from train.sweep.report import RUN_METRICS, trial_row, write_outputs
+from visform.train.ppo import EVAL_METRICS, TrainConfig
+from visform.train.sweep.report import RUN_METRICS, trial_row, write_outputs
 from visform_env.config import ConfigError
 from visform_env.io import (
     as_stored,
@@ -132,7 +132,7 @@ def parse_axis(item: str) -> Axis:
         raise SweepError(f"--grid {item!r}: an empty value; expected NAME=v1,v2,...")
     if len(set(raws)) != len(raws):
         raise SweepError(f"--grid {item!r}: a value given twice")
-    prefix = "" if scenario else "train."
+    prefix = "" if scenario else "visform.train."
     values = []
     for r in raws:
         try:
@@ -196,7 +196,7 @@ def plan_sweep(spec: SweepSpec, out: Path) -> SweepPlan:
 def run_trial(trial: Trial) -> dict[str, Any]:
     """Train one trial into its folder (a partial one, from an interrupted or retried attempt,
     is started again) and return the trainer's summary (the worker's entry point)."""
-    from train.ppo import train
+    from visform.train.ppo import train
 
     folder = Path(trial.folder)
     if folder.exists():
@@ -258,7 +258,7 @@ def run_sweep(
     if backend not in BACKENDS:
         raise SweepError(f"backend: expected one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "ray":
-        from train.distributed import check_address, require_ray
+        from visform.train.distributed import check_address, require_ray
 
         require_ray("visform sweep --backend ray")
         check_address(address)
@@ -292,7 +292,7 @@ def run_sweep(
 
     try:
         if backend == "ray" and pending:
-            from train.distributed import connect, run_tasks
+            from visform.train.distributed import connect, run_tasks
 
             connect(address, num_cpus=num_cpus if address is None else None)
             run_tasks(run_trial, pending, done, cpus=lambda t: t.config.torch_threads)
