@@ -23,6 +23,24 @@ NAV_TITLE = "API reference"
 FOLDER = "api"
 
 
+#: the layers installed under ``visform.`` (``visform.safety`` is the folder ``safety/``,
+#: docs/packaging.md): the pages name modules by folder, which griffe loads statically
+MAPPED = ("safety", "baselines", "train")
+
+
+def folder_module(module: str) -> str:
+    """``module`` by its folder (``visform.safety.filter`` -> ``safety.filter``)."""
+    head, _, rest = module.partition(".")
+    if head == "visform" and rest.split(".")[0] in MAPPED:
+        return rest
+    return module
+
+
+def import_name(module: str) -> str:
+    """``module`` as users import it (``safety.filter`` -> ``visform.safety.filter``)."""
+    return f"visform.{module}" if module.split(".")[0] in MAPPED else module
+
+
 def modules(layer: str) -> list[str]:
     """Dotted names of the layer's public modules, the package itself first."""
     names = []
@@ -57,7 +75,7 @@ def top_level(module: str) -> tuple[dict[str, str], set[str]]:
     for node in body:
         if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             for alias in node.names:
-                imported[alias.asname or alias.name] = f"{node.module}.{alias.name}"
+                imported[alias.asname or alias.name] = f"{folder_module(node.module)}.{alias.name}"
         elif isinstance(node, (ast.FunctionDef, ast.ClassDef)):
             defined.add(node.name)
         elif isinstance(node, (ast.Assign, ast.AnnAssign)):
@@ -114,7 +132,7 @@ def page_text(module: str) -> str:
     """A module's page: its docstring and every public member. A package's page documents what
     its ``__init__`` defines and links each name it re-exports to the module that defines it,
     so nothing is documented twice."""
-    head = f"# `{module}`\n\n::: {module}\n"
+    head = f"# `{import_name(module)}`\n\n::: {module}\n"
     if source(module).name != "__init__.py":
         return head
     local, imported = exports(module)

@@ -115,10 +115,10 @@ class SafetyShield(BaseParallelWrapper):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
-        self._started(obs, infos)
+        self.on_reset(obs, infos)
         return obs, infos
 
-    def _started(self, obs: dict, infos: dict) -> None:
+    def on_reset(self, obs: dict, infos: dict) -> None:
         """After the env's reset: fresh leader tracks, the first observation the filter will
         read and the reset's neutral info entries (also ``GymSafetyShield``'s reset)."""
         self.filter.reset()
@@ -128,27 +128,28 @@ class SafetyShield(BaseParallelWrapper):
 
     def get_state(self) -> ShieldSnapshot:
         """The env's ``get_state()`` plus the filter's leader tracks and last observation."""
-        return _capture(self, self._estimate.copy())
+        return _capture(self, self._obs, self._estimate.copy())
 
     def set_state(self, snapshot: ShieldSnapshot) -> None:
-        _restore(self, snapshot)
+        self._obs = _restore(self, snapshot)
         np.copyto(self._estimate, snapshot.estimate)
 
     def step(self, actions):
         base = self.env.unwrapped
-        res = self._propose(actions)
+        res = self.propose(actions)
         if self.env is base:  # validated already: straight to the physics
             obs, rewards, terms, truncs, infos = base.step_array(res.action[0].astype(np.float64))
         else:
             safe = {a: res.action[0, base.agent_index[a]] for a in actions}
             obs, rewards, terms, truncs, infos = self.env.step(safe)
-        self._stepped(res, obs, infos)
+        self.on_step(res, obs, infos)
         return obs, rewards, terms, truncs, infos
 
-    def _propose(self, actions: Mapping[str, Any]) -> FilterResult:
+    def propose(self, actions: Mapping[str, Any]) -> FilterResult:
         """The filter's answer to the caller's ``actions`` (checked first), from the state the
         step starts from; the caller then steps the env with ``res.action`` and hands what
-        it returned to ``_stepped`` (also ``GymSafetyShield``'s step)."""
+        it returned to ``on_step``. The three hooks ``on_reset``, ``propose`` and ``on_step``
+        are public for a wrapper that steps the env itself (``GymSafetyShield``)."""
         base = self.env.unwrapped
         if self._obs is None:
             raise RuntimeError("step() called before reset()")
@@ -162,7 +163,7 @@ class SafetyShield(BaseParallelWrapper):
         self.last_result = res
         return res
 
-    def _stepped(self, res: FilterResult, obs: dict, infos: dict) -> None:
+    def on_step(self, res: FilterResult, obs: dict, infos: dict) -> None:
         self._add_infos(res, self.env.unwrapped, infos)
         self._obs = self._stack(obs)
         self._estimate[..., 0] = res.barrier_est[0]
@@ -265,19 +266,21 @@ class ShieldSnapshot:
     estimate: np.ndarray | None = None
 
 
-def _capture(shield, estimate: np.ndarray | None = None) -> ShieldSnapshot:
-    """Either shield's snapshot: its env's, the filter's tracks and contract state, the last
-    observation the filter will read."""
+def _capture(shield, obs: np.ndarray | None, estimate: np.ndarray | None = None) -> ShieldSnapshot:
+    """Either shield's snapshot: its env's, the filter's tracks and contract state, ``obs``
+    (the last observation the filter will read)."""
     return ShieldSnapshot(
         shield.env.get_state(),
         copy.deepcopy(shield.filter.tracker),
-        None if shield._obs is None else shield._obs.copy(),
+        None if obs is None else obs.copy(),
         shield.filter.contract_state(),
         estimate,
     )
 
 
-def _restore(shield, snapshot: ShieldSnapshot) -> None:
+def _restore(shield, snapshot: ShieldSnapshot) -> np.ndarray | None:
+    """Put ``snapshot`` back into either shield's env and filter; returns the observation the
+    filter reads next (a copy), for the shield to keep."""
     if not isinstance(snapshot, ShieldSnapshot):
         raise TypeError(
             f"{type(shield).__name__}.set_state: expected the snapshot its get_state() returns, "
@@ -286,7 +289,7 @@ def _restore(shield, snapshot: ShieldSnapshot) -> None:
     shield.env.set_state(snapshot.env)
     shield.filter.tracker = copy.deepcopy(snapshot.tracker)
     shield.filter.set_contract_state(snapshot.contract_state)
-    shield._obs = None if snapshot.obs is None else snapshot.obs.copy()
+    return None if snapshot.obs is None else snapshot.obs.copy()
 
 
 class BatchedSafetyShield:
@@ -347,10 +350,10 @@ class BatchedSafetyShield:
     def get_state(self) -> ShieldSnapshot:
         """The env's ``get_state()`` plus the filter's leader tracks, contract state and the
         last observation, for every copy: ``set_state`` continues bit for bit."""
-        return _capture(self)
+        return _capture(self, self._obs)
 
     def set_state(self, snapshot: ShieldSnapshot) -> None:
-        _restore(self, snapshot)
+        self._obs = _restore(self, snapshot)
 
     def step(
         self, actions: np.ndarray
@@ -406,15 +409,15 @@ class GymSafetyShield(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self.shield._started(self._agent_dict(obs), self._agent_dict(info))
+        self.shield.on_reset(self._agent_dict(obs), self._agent_dict(info))
         return obs, info
 
     def step(self, action):
         agent = self.env.unwrapped.agent
-        res = self.shield._propose({agent: np.asarray(action)})
+        res = self.shield.propose({agent: np.asarray(action)})
         safe = res.action[0, 0]  # float32 (2,), within the action space
         obs, reward, terminated, truncated, info = self.env.step(safe)
-        self.shield._stepped(res, self._agent_dict(obs), self._agent_dict(info))
+        self.shield.on_step(res, self._agent_dict(obs), self._agent_dict(info))
         return obs, reward, terminated, truncated, info
 
     def _agent_dict(self, value: Any) -> dict:
@@ -427,7 +430,7 @@ class GymSafetyShield(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     def set_state(self, snapshot: ShieldSnapshot) -> None:
         self.shield.set_state(snapshot)
         inner = self.env.unwrapped
-        inner._np_random = inner.parallel_env.unwrapped.np_random
+        inner.np_random = inner.parallel_env.unwrapped.np_random
 
 
 def _gym_shielded(env: gymnasium.Env) -> bool:

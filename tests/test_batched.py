@@ -404,7 +404,7 @@ def test_get_state_set_state_continues_bit_for_bit(shield, autoreset):
     def future():
         out = []
         for a in acts[10:]:
-            if not autoreset and env.unwrapped._done.all():
+            if not autoreset and env.unwrapped.episode_flags()[1].all():
                 break
             obs, rew, term, trunc, info = env.step(a)
             out.append((obs.copy(), rew.copy(), term.copy(), trunc.copy(),

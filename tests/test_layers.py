@@ -390,17 +390,8 @@ ALLOWED_PRIVATE_READS: tuple[tuple[str, str], ...] = (
     ("tests/test_ppo.py", "ppo._schedule"),
     ("tests/test_benchmark.py", "bm_run._learned_factory"),
     ("tests/test_benchmark.py", "bm_run._cell_signature"),
-    # landed on main with issue 27 (batched snapshots, GymSafetyShield over SafetyShield) and
-    # issue 23 (the filter's terms) while this check was being written: their branches own them
-    ("visform_env/snapshot.py", "env._obs"),
-    ("visform_env/snapshot.py", "env._done"),
-    ("visform_env/snapshot.py", "env._ended"),
-    ("safety/shield.py", "shield._obs"),
-    ("safety/shield.py", "inner._np_random"),
-    ("safety/shield.py", "self.shield._started"),
-    ("safety/shield.py", "self.shield._propose"),
-    ("safety/shield.py", "self.shield._stepped"),
-    ("tests/test_batched.py", "env.unwrapped._done"),
+    # white-box tests of the filter's terms (issue 23): they read the kernels' own work and
+    # parameter blocks, which no public accessor should expose
     ("tests/test_contract_terms.py", "flt._work"),
     ("tests/test_contract_terms.py", "flt._params"),
     # and with issue 31 (the camera images' tests) and issue 27 (the face's export list)

@@ -205,6 +205,26 @@ class BatchedFormationEnv:
             raise RuntimeError("step() called after every copy's episode ended; call reset()")
         return actions
 
+    def episode_flags(self) -> tuple[np.ndarray | None, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """Copies of what a snapshot carries besides the simulation: the last observation
+        (``None`` before a reset), each copy's ended flag and how it ended
+        (``(terminated, truncated)``)."""
+        return (
+            None if self._obs is None else self._obs.copy(),
+            self._done.copy(),
+            (self._ended[0].copy(), self._ended[1].copy()),
+        )
+
+    def set_episode_flags(
+        self, obs: np.ndarray | None, done: np.ndarray, ended: tuple[np.ndarray, np.ndarray]
+    ) -> None:
+        """Put back what ``episode_flags`` returned (copied in; the arguments stay the
+        caller's)."""
+        self._obs = None if obs is None else np.array(obs)
+        np.copyto(self._done, done)
+        for have, want in zip(self._ended, ended, strict=True):
+            np.copyto(have, want)
+
     def _info(self, copy: bool = True) -> dict[str, Any]:
         """Ground truth per copy. Without ``copy`` the arrays are the state's own, valid until
         the next ``step``; a step that resets copies must copy them first."""

@@ -96,14 +96,15 @@ class BatchedSnapshot:
 
     @classmethod
     def capture(cls, env: BatchedFormationEnv) -> BatchedSnapshot:
+        obs, done, ended = env.episode_flags()
         return cls(
             scenario=env.config.name,
             agents=tuple(env.possible_agents),
             sim=_copy_sim(env.state),
             rngs=tuple(copy.deepcopy(r.bit_generator.state) for r in env.rngs),
-            obs=None if env._obs is None else env._obs.copy(),
-            done=env._done.copy(),
-            ended=(env._ended[0].copy(), env._ended[1].copy()),
+            obs=obs,
+            done=done,
+            ended=ended,
             max_steps=env.core.max_steps,
         )
 
@@ -119,10 +120,7 @@ class BatchedSnapshot:
         for f in dataclasses.fields(SimState):
             np.copyto(getattr(env.state, f.name), getattr(self.sim, f.name))
         env.rngs = [_generator(st) for st in self.rngs]
-        env._obs = None if self.obs is None else self.obs.copy()
-        np.copyto(env._done, self.done)
-        for have, want in zip(env._ended, self.ended, strict=True):
-            np.copyto(have, want)
+        env.set_episode_flags(self.obs, self.done, self.ended)
         env.core.max_steps = self.max_steps
 
 
