@@ -19,8 +19,7 @@ import pickle
 import shutil
 from pathlib import Path
 
-import numpy as np
-
+from visform.train.policy import stats_data
 from visform.train.run_folder import MODEL, OLD_STATS, STATS, ModelError, model_path
 from visform_env.io import atomic_write, write_manifest
 
@@ -85,21 +84,7 @@ def read_old_stats(blob: bytes, where: Path) -> dict:
     """The statistics of an old ``vecnormalize.pkl``'s bytes as ``vecnormalize.json`` data,
     read without running anything from them."""
     try:
-        vn = _DataUnpickler(io.BytesIO(blob)).load()
-        obs, ret = vn.obs_rms, vn.ret_rms
-        data = {
-            "format": 1,
-            "norm_obs": bool(vn.norm_obs),
-            "norm_reward": bool(vn.norm_reward),
-            "clip_obs": float(vn.clip_obs),
-            "clip_reward": float(vn.clip_reward),
-            "gamma": float(vn.gamma),
-            "epsilon": float(vn.epsilon),
-            "obs_rms": {"mean": np.asarray(obs.mean, np.float64),
-                        "var": np.asarray(obs.var, np.float64), "count": float(obs.count)},
-            "ret_rms": {"mean": np.asarray(ret.mean, np.float64),
-                        "var": np.asarray(ret.var, np.float64), "count": float(ret.count)},
-        }  # fmt: skip
+        data = stats_data(_DataUnpickler(io.BytesIO(blob)).load())
     except Exception as e:  # a damaged or hostile pickle raises many kinds
         raise ModelError(f"cannot convert {str(where)!r}: {type(e).__name__}: {e}") from None
     return data

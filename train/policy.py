@@ -231,11 +231,15 @@ def read_stats(blob: bytes, where: Path) -> dict:
     return out
 
 
-def write_stats(vn, fh) -> None:
-    """A ``VecNormalize``'s statistics as ``vecnormalize.json`` (floats written exactly)."""
-    from visform_env.io import jsonable
+def stats_data(vn) -> dict:
+    """A ``VecNormalize``'s statistics (or an old pickle's, read as data) as the
+    ``vecnormalize.json`` fields."""
 
-    data = {
+    def rms(stats) -> dict:
+        return {"mean": np.asarray(stats.mean, np.float64),
+                "var": np.asarray(stats.var, np.float64), "count": float(stats.count)}  # fmt: skip
+
+    return {
         "format": 1,
         "norm_obs": bool(vn.norm_obs),
         "norm_reward": bool(vn.norm_reward),
@@ -243,12 +247,16 @@ def write_stats(vn, fh) -> None:
         "clip_reward": float(vn.clip_reward),
         "gamma": float(vn.gamma),
         "epsilon": float(vn.epsilon),
-        "obs_rms": {"mean": vn.obs_rms.mean, "var": vn.obs_rms.var,
-                    "count": float(vn.obs_rms.count)},  # fmt: skip
-        "ret_rms": {"mean": vn.ret_rms.mean, "var": vn.ret_rms.var,
-                    "count": float(vn.ret_rms.count)},  # fmt: skip
+        "obs_rms": rms(vn.obs_rms),
+        "ret_rms": rms(vn.ret_rms),
     }
-    fh.write(json.dumps(jsonable(data), indent=1, allow_nan=False) + "\n")
+
+
+def write_stats(vn, fh) -> None:
+    """A ``VecNormalize``'s statistics as ``vecnormalize.json`` (floats written exactly)."""
+    from visform_env.io import jsonable
+
+    fh.write(json.dumps(jsonable(stats_data(vn)), indent=1, allow_nan=False) + "\n")
 
 
 # ----------------------------------------------------------------------------- verifying
