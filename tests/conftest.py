@@ -73,6 +73,24 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid``, children of children included (Linux ``/proc``; a process
+    that ends while it is read is skipped)."""
+    from pathlib import Path
+
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = {int(k) for k in (task / "children").read_text().split()}
+            except OSError:
+                continue
+            todo += list(kids - out)
+            out |= kids
+    return out
+
+
 def sigkill_and_survivors(proc, kids: set[int], wait_s: float = 10.0) -> list[int]:
     """SIGKILL ``proc``, then the ``kids`` still alive ``wait_s`` s later (none, if they die
     with their parent)."""

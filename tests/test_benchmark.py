@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import alive, sigkill_and_survivors
+from conftest import descendants, sigkill_and_survivors
 
 import visform.train.benchmark as bm
 import visform.train.benchmark.run as bm_run
@@ -632,17 +632,6 @@ def test_corrupt_cells_are_recomputed_with_a_notice(full, tmp_path, monkeypatch)
 # ----------------------------------------------------------------------------- orphans
 
 
-def _children(pid: int) -> set[int]:
-    kids = set()
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        with open(task / "children") as fh:
-            kids |= {int(p) for p in fh.read().split()}
-    return kids
-
-
-_alive = alive
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
 def test_sigkilled_benchmark_leaves_no_worker_processes(tmp_path):
@@ -664,13 +653,11 @@ def test_sigkilled_benchmark_leaves_no_worker_processes(tmp_path):
         deadline = time.monotonic() + 240
         # kill while the workers compute: the first cell is written, more are pending
         while not list(out.glob("cells/*.json")):
-            kids |= _children(proc.pid)
-            for k in list(kids):
-                kids |= _children(k) if _alive(k) else set()
+            kids |= descendants(proc.pid)
             assert proc.poll() is None, "the benchmark ended before it could be killed"
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        kids |= _children(proc.pid)
+        kids |= descendants(proc.pid)
         assert len(kids) >= 2, kids  # two workers (and the resource tracker)
         left = sigkill_and_survivors(proc, kids)
         assert not left, f"orphans still alive 10 s after the SIGKILL: {left}"

@@ -11,26 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import alive, sigkill_and_survivors
+from conftest import alive, descendants, sigkill_and_survivors
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def _descendants(pid: int) -> set[int]:
-    out, todo = set(), [pid]
-    while todo:
-        p = todo.pop()
-        for task in Path(f"/proc/{p}/task").glob("*"):
-            try:
-                kids = {int(k) for k in (task / "children").read_text().split()}
-            except OSError:
-                continue
-            todo += list(kids - out)
-            out |= kids
-    return out
-
-
-_alive = alive
 
 
 @pytest.mark.slow
@@ -50,15 +33,15 @@ def test_sigkilled_stress_run_leaves_no_worker_processes(tmp_path):
         deadline = time.monotonic() + 120
         while len(kids) < 2:  # two workers (and the resource tracker) spawned
             assert proc.poll() is None and time.monotonic() < deadline
-            kids |= _descendants(proc.pid)
+            kids |= descendants(proc.pid)
             time.sleep(0.05)
         time.sleep(8.0)  # the workers import and run their initialiser
-        kids |= _descendants(proc.pid)
+        kids |= descendants(proc.pid)
         left = sigkill_and_survivors(proc, kids)
         assert not left, f"workers still alive 10 s after the SIGKILL: {left}"
     finally:  # no orphan left behind by a failure either
-        for k in kids | (_descendants(proc.pid) if proc.poll() is None else set()):
-            if _alive(k):
+        for k in kids | (descendants(proc.pid) if proc.poll() is None else set()):
+            if alive(k):
                 os.kill(k, signal.SIGKILL)
         if proc.poll() is None:
             proc.kill()
