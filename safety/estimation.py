@@ -141,7 +141,8 @@ PIXEL_STD_FLOOR = 0.01
 class LeaderTracker:
     """Relative positions and leader velocities from successive frames and odometry.
 
-    ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity),
+    ``method``: ``"difference"`` (two frames, Sec. 3.2, exact for a leader of constant velocity;
+    after missed frames, the detections on either side of the gap: ``gap_velocity_point``),
     ``"extrapolate"`` (the two-frame velocity extrapolated to the middle of the next step by its
     change since the previous pair, ``2 w_k - w_{k-1}``: exact to first order for a leader of
     constant acceleration, at about five times the difference's noise variance; its covariance
@@ -402,21 +403,27 @@ def _track_span(lo, hi, pixel, seen_in, slot_mask, u_last, state, P, u_hist, fre
                     _copy44(Pp, Pn)
                 valid = alive and state[i, s, TS_COUNT] + seen >= 2
             else:
-                both = seen and alive and age == 0.0  # this frame and the previous one
+                # this frame and the track's last detection, g = age + 1 frames apart
+                both = seen and alive
                 coasting = alive and not both
                 if both:
-                    nvx, nvy = leader_velocity_terms(rx0, ry0, mx, my, dt, T, c_phi, s_phi)
+                    g = age + 1.0
+                    if age == 0.0:  # the previous frame: the two-frame difference
+                        nvx, nvy = leader_velocity_terms(rx0, ry0, mx, my, dt, T, c_phi, s_phi)
+                    else:  # after a gap: its mean velocity (``gap_velocity_point``)
+                        nvx, nvy = gap_velocity_point(qx, qy, mx - px, my - py, g * dt)
                     ndx, ndy = nvx, nvy
                     if vvalid and lam > 0.0:
                         nvx, nvy = lam * qx + (1 - lam) * nvx, lam * qy + (1 - lam) * nvy
                     elif vvalid and lam < 0.0:  # EXTRAPOLATE: 2 w_k - w_{k-1}
                         nvx, nvy = 2.0 * nvx - dqx, 2.0 * nvy - dqy
-                    # covariance of a two-frame difference (both frames with noise Rz)
+                    # covariance of a difference over g frames (both frames with noise Rz)
+                    gdt = g * dt
                     for r in range(2):
                         for c in range(2):
                             Pn[r, c] = Rz[r, c]
-                            Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / dt
-                            Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (dt * dt)
+                            Pn[r, c + 2] = Pn[r + 2, c] = Rz[r, c] / gdt
+                            Pn[r + 2, c + 2] = 2.0 * Rz[r, c] / (gdt * gdt)
                 elif coasting:
                     nvx, nvy = qx, qy
                 else:
@@ -496,6 +503,30 @@ def _turned(x, y, c, s):
     """``camera.rotate_to_body(x, y, phi)`` with ``c, s = cos(phi), sin(phi)`` given (the same
     bits): the tracker turns both leaders' vectors by the follower's one turn."""
     return c * x + s * y, -s * x + c * y
+
+
+@njit(inline="always")
+def gap_velocity_point(qx, qy, ex, ey, span):
+    """A leader's mean world velocity (in ``F_i`` now) between its last detection and this
+    one, ``span = g dt`` apart (``g >= 2`` frames: missed ones between), from the track coasted
+    over the gap with the old velocity estimate ``(qx, qy)`` (turned into ``F_i`` now) and this
+    detection's miss of it, ``(ex, ey)`` = detected minus coasted position.
+
+    Derivation. One step of the relative kinematics, ``r+ = R(-phi) (r + w dt - dp(u))`` with
+    ``w+ = R(-phi) w`` (``dynamics.predict_point``), is affine in ``(r, w)``, and a constant
+    world velocity adds ``w+ dt`` in the new frame each step: over the gap the coasted position
+    is ``Phi(r_0) + g dt q`` (``Phi``: the follower's own motion, the same for the truth), and
+    the detection is ``Phi(r_0) + g dt w_mean`` (``w_mean``: the leader's mean world velocity
+    over the gap, in ``F_i`` now). So ``w_mean = q + e / (g dt)`` exactly, whatever ``q`` was
+    (0 for a track of one detection). At ``g = 1`` it is ``leader_velocity_terms``' two-frame
+    difference, which the tracker keeps there (the same bits as before).
+
+    Why (issue 23). The mean velocity over the gap errs by at most ``a g dt / 2`` at the new
+    detection, the error of a two-frame difference ``(g - 1) / 2`` frames old: the tightening's
+    velocity age ``W = (g - 1) / 2`` (``filter_kernels._pre_one``) instead of the old estimate's
+    ``W + g``; after a single missed frame with 2 frames of delay (``j = 3``) that is 37% less
+    of the unseen displacement ``e`` (``j + 1 + 2 W``: 5 instead of 8)."""
+    return qx + ex / span, qy + ey / span
 
 
 @njit(inline="always")

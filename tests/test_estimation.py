@@ -155,6 +155,43 @@ def test_difference_on_the_circle_is_the_chord_velocity():
         assert err <= bound * 1.01 + 1e-9
 
 
+@pytest.mark.parametrize("setup, actions", [(LINE, wiggle), (CENTRE, turn_with_circle)])
+def test_after_a_gap_the_velocity_is_the_mean_over_it(setup, actions):
+    """A detection after ``g - 1`` missed frames refreshes the velocity with the mean over the
+    gap (``gap_velocity_point``): exact for the line leader, within ``a g dt / 2`` of the
+    current velocity on the circle (``a``: its centripetal acceleration), what the
+    tightening's ``W = (g - 1) / 2`` assumes; a track of one detection gets its first velocity
+    from the gap too."""
+    cfg = load_scenario("paper_single", **setup)
+    core = FormationCore(cfg)
+    state = core.new_state(1)
+    rngs = [np.random.default_rng(0)]
+    core.reset(state, rngs)
+    tracker = LeaderTracker.from_config(cfg, (1, 1))
+    dt, accel = cfg.episode.dt, 0.9 * 0.3
+    # seen on frame 0 only, then gaps of 1, 2 and 4 missed frames between detections
+    seen_at = {0, 3, 4, 5, 8, 9, 14, 15}
+    last, checked = None, 0
+    for k in range(16):
+        meas = exact_measurement(core, state)
+        meas.seen[...] &= k in seen_at
+        track = tracker.update(meas)
+        rel, vel = core.ground_truth(state)
+        if k in seen_at and last is not None:
+            g = k - last
+            err = np.linalg.norm(track.vel_body[0, 0, 0] - vel[0, 0, 0])
+            assert track.vel_valid[0, 0, 0]
+            if setup is LINE:
+                assert err < 1e-9
+            else:
+                assert err <= accel * g * dt / 2 * 1.01 + 1e-9
+            checked += g > 1
+        if k in seen_at:
+            last = k
+        core.step(state, actions(k)[None], rngs)
+    assert checked == 3
+
+
 def test_kalman_converges_to_the_truth():
     cfg = load_scenario("paper_single", **LINE)
     out = run_tracker(cfg, 150, wiggle, method="kalman")

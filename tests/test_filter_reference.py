@@ -214,9 +214,9 @@ def rotate(x, y, phi):
 @np.errstate(all="ignore")
 def reference_track(frame, state, P, u_hist, fresh, prm, flags):
     """One tracker frame in numpy (``estimation.LeaderTracker``: the back-projection, the
-    relative kinematics' prediction, the two-frame difference with its smoothing or
-    extrapolation, or the Kalman update, then the latency compensation): the new state and
-    covariance, and the output blocks ``(est, P, flags)``."""
+    relative kinematics' prediction, the two-frame difference (over a gap: its mean velocity)
+    with its smoothing or extrapolation, or the Kalman update, then the latency compensation):
+    the new state and covariance, and the output blocks ``(est, P, flags)``."""
     T = {name: prm[i] for i, name in enumerate(est_mod.TRACK_PARAMS)}
     delay, kalman = int(flags[est_mod.TI_DELAY]), bool(flags[est_mod.TI_KALMAN])
     a_m, a_n, hf, dt = T["a_m"], T["a_n"], T["feature_height"], np.float64(T["dt"])
@@ -265,8 +265,9 @@ def reference_track(frame, state, P, u_hist, fresh, prm, flags):
         nd = np.stack([dqx, dqy], -1)
         valid = alive & (count + seen >= 2)
     else:
-        both = seen & alive & (age == 0.0)
+        both = seen & alive  # this detection and the track's last, g frames apart
         coasting = alive & ~both
+        g = np.where(both, age + 1.0, 1.0)
         # the leader's world velocity from its two positions and the follower's motion (the
         # inverse of the prediction, Sec. 3.2)
         ddx, ddy, c_, s_ = np_step_terms(vm, wm, dt)
@@ -274,6 +275,11 @@ def reference_track(frame, state, P, u_hist, fresh, prm, flags):
         ey = np.sin(phi) * mx + np.cos(phi) * my + ddy - ry
         wx, wy = rotate(ex, ey, phi)
         wx, wy = wx / dt, wy / dt
+        # after a gap: the mean velocity over it, the old estimate plus the coasted track's miss
+        # over the gap's length (``estimation.gap_velocity_point``)
+        gap = both & (age > 0.0)
+        wx = np.where(gap, qx + (mx - px) / (g * dt), wx)
+        wy = np.where(gap, qy + (my - py) / (g * dt), wy)
         nd = np.where(both[..., None], np.stack([wx, wy], -1), np.stack([dqx, dqy], -1))
         if lam > 0:
             wx = np.where(vv, lam * qx + (1 - lam) * wx, wx)
@@ -284,8 +290,9 @@ def reference_track(frame, state, P, u_hist, fresh, prm, flags):
                       np.where(coasting[..., None], np.stack([qx, qy], -1), 0.0))  # fmt: skip
         pos = np.where(seen[..., None], np.stack([mx, my], -1), np.stack([px, py], -1))
         nr = np.concatenate([pos, nv], -1)
-        dcov = np.concatenate([np.concatenate([Rz, Rz / dt], -1),
-                               np.concatenate([Rz / dt, 2 * Rz / dt**2], -1)], -2)  # fmt: skip
+        gdt = (g * dt)[..., None, None]
+        dcov = np.concatenate([np.concatenate([Rz, Rz / gdt], -1),
+                               np.concatenate([Rz / gdt, 2 * Rz / gdt**2], -1)], -2)  # fmt: skip
         Pn = np.where(seen[..., None, None], np.where(both[..., None, None], dcov, prior), Pp)
         valid = both | (coasting & vv)
     # the velocity projected onto the contract's speed disc, its covariance's velocity block
