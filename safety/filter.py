@@ -37,7 +37,10 @@ The tightening derived from them. Let the leader's last detection be ``age`` fra
 (frames of the measurement's time; 0 when seen now), measured D frames late, and let its
 velocity estimate ``w^`` be the two-frame difference of a pair ``W`` frames older than that
 detection. The difference is the mean velocity over its frame pair, so at the pair's time
-``|w^ - w| <= a dt / 2``, and ``W`` frames later ``<= a dt (W + 1/2)``. The prediction
+``|w^ - w| <= a dt / 2``, and ``W`` frames later ``<= a dt (W + 1/2)``. (The tracker refreshes
+it at every detection of a track: after ``g - 1`` missed frames with the mean over the gap,
+``visform.safety.estimation.gap_velocity_point``, within ``a g dt / 2`` of the velocity at the
+detection: ``W = (g - 1) / 2``.) The prediction
 carries the detection over ``j = 1 + D + age`` frames (the delay multiplies the horizon the
 leader moves unseen), along which ``|integral w - w^ j dt| <= a dt (W + 1/2) j dt + a (j
 dt)^2 / 2``, so the leader ends up within

@@ -365,7 +365,8 @@ def _finish_one(i, work, out, o, o32, prm, st):
 def unseen_displacement(j, w, known, a, speed, dt):
     """The bound (m) on how far a leader may end up from where the constant-velocity
     prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
-    ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``visform.safety.filter``,
+    ``w`` frames before that detection (``(g - 1) / 2`` for the mean over a gap of ``g``
+    frames): ``a dt^2 j (j + 1 + 2 w) / 2`` (``visform.safety.filter``,
     "The tightening derived from them"; exact, no factor: ``barrier.disc_gradient_bound``
     carries the barrier's curvature over it); a leader
     whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
@@ -414,9 +415,12 @@ def _pre_one(i, prm, flags, est, tfl, slot_mask, action, state, work, out, o, o3
         old = state[i, S_VEL_AGE + s]
         prev = state[i, S_PREV_AGE + s]
         work[i, W_W_INNOV + s] = old - prev  # the previous frame's, for its innovation
-        # the two-frame difference is refreshed by a detection right after a detection
-        if tfl[i, s, TF_MEASURED] and prev == 0.0:
-            state[i, S_VEL_AGE + s] = 0.0
+        # every detection of a track refreshes the velocity: right after a detection the
+        # two-frame difference (W = 0), after g - 1 = prev missed frames the mean over the gap,
+        # as old as a two-frame difference (g - 1) / 2 frames old (``estimation.
+        # gap_velocity_point``)
+        if tfl[i, s, TF_MEASURED] and math.isfinite(prev):
+            state[i, S_VEL_AGE + s] = 0.5 * prev
         else:
             state[i, S_VEL_AGE + s] = old + 1.0 if math.isfinite(age) else math.inf
         work[i, W_V + s] = 0.0
@@ -738,7 +742,8 @@ def following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_a
     of the same copy: that leader's second difference this step (its input ``u`` now, its
     ``u_last`` before) against the contract's ``accel dt^2``; ``break_age`` counts the frames
     since it was last exceeded. A row with a known velocity whose prediction spans such a frame
-    (``break_age <= delay + vel_age``: from the velocity's frame pair to the step's end) flags
+    (``break_age <= delay + 2 vel_age``: from the velocity's first frame to the step's end,
+    with room to spare where it rests on no gap) flags
     the follower-step ``violated``: the guarantee's derivation does not apply to it."""
     for i in range(u.shape[0]):
         base = (i // n_followers) * n_followers
@@ -753,5 +758,7 @@ def following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_a
                 break_age[i, s] = 0.0
             else:
                 break_age[i, s] += 1.0
-            if rows[i, s] and vvalid[i, s] and break_age[i, s] <= delay + vel_age[i, s]:
+            # (2 vel_age: the velocity's W = vel_age - age rests on the gap difference's
+            # g - 1 = 2 W frames before the detection too; at most 2 vel_age - age of them)
+            if rows[i, s] and vvalid[i, s] and break_age[i, s] <= delay + 2.0 * vel_age[i, s]:
                 violated[i] = True

@@ -39,13 +39,19 @@ TARGETS = {
     "visform_env/contract.py": ("Contract.focal_error", "steady_turn_accel",
                                 "station_keeping_accel"),
     "visform_env/dynamics.py": ("step_terms",),
-    "safety/estimation.py": ("bound_speed_point",),
+    "safety/estimation.py": ("bound_speed_point", "gap_velocity_point"),
 }  # fmt: skip
-#: The tests that pin those terms: ``contract_mutants``' and the tracker's speed bound's.
+#: The tests that pin those terms: ``contract_mutants``', the tracker's speed bound's and its
+#: gap difference's.
 MUTMUT_TESTS = (*TESTS, "tests/test_estimation.py::"
-                "test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_the_bound")
-#: One line outside those functions that carries a term: the horizon ``j = 1 + D + age``.
-LINES = {"safety/filter_kernels.py": ("d = unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age",)}
+                "test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_the_bound",
+                "tests/test_estimation.py::test_after_a_gap_the_velocity_is_the_mean_over_it")
+#: Lines outside those functions that carry a term: the horizon ``j = 1 + D + age`` and the
+#: velocity age ``W = (g - 1) / 2`` a detection after a gap leaves (``filter_kernels._pre_one``).
+LINES = {"safety/filter_kernels.py": (
+    "1.0 + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,",
+    "state[i, S_VEL_AGE + s] = 0.5 * prev",
+)}  # fmt: skip
 
 
 def target_lines(path: Path, names: tuple[str, ...], lines: tuple[str, ...] = ()) -> list[int]:

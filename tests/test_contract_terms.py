@@ -16,6 +16,7 @@ from visform.safety.barrier import discrete_target, discrete_target_point
 from visform.safety.estimation import PIXEL_STD_FLOOR, LeaderTracker
 from visform.safety.filter import SafetyFilter
 from visform.safety.filter_kernels import P_PIXEL_VARIANCE, W_V, unseen_displacement
+from visform.safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
 from visform_env.camera import ROUNDING_VARIANCE
 from visform_env.dynamics import step_terms
@@ -53,6 +54,34 @@ def test_the_filter_predicts_over_one_plus_the_delay(delay):
     V = flt._work[:, W_V : W_V + 2]  # the unseen-displacement bound of each slot this step
     a, dt = cfg.contract.leader_accel, cfg.drive().dt
     assert V[0, 0] == pytest.approx(a * dt**2 * (1 + delay) * (2 + delay) / 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("delay", [1, 2, 4])
+def test_a_missed_frame_lengthens_the_horizon_and_the_gap_difference_refreshes_the_velocity(delay):
+    # j = 1 + D + age through the filter's own bookkeeping: the leader's detection dropped from
+    # one frame (age 1 there, its velocity one frame older than the last detection: W = 0),
+    # then seen again (age 0, the velocity the mean over the 2-frame gap: W = (g - 1) / 2 = 1/2)
+    cfg = load_scenario("paper_single", {"noise.delay_frames": delay})
+    env = BatchedFormationEnv(cfg, 1, autoreset=False)
+    flt = SafetyFilter(cfg, (1, 1))
+    obs, _ = env.reset(seed=0)
+    a, dt = cfg.contract.leader_accel, cfg.drive().dt
+    for k in range(delay + 8):
+        missed = k == delay + 6
+        seen_now = obs.copy()
+        if missed:  # the frame without its detection (as a dropped frame arrives)
+            seen_now[..., 2] = 0.0
+        res = flt.filter(seen_now, np.zeros((1, 1, 2)))
+        V = flt._work[0, W_V]
+        if missed:
+            assert res.rows[0, 0, 0] and res.status[0, 0] == QPStatus.COASTING
+            j = 1 + delay + 1
+            assert V == pytest.approx(a * dt**2 * j * (j + 1) / 2, rel=1e-12)
+        elif k == delay + 7:  # seen again: W = 1/2
+            j = 1 + delay
+            assert res.velocity_valid[0, 0, 0] and res.rows[0, 0, 0]
+            assert V == pytest.approx(a * dt**2 * j * (j + 1 + 1.0) / 2, rel=1e-12)
+        obs, *_ = env.step(res.action)
 
 
 def test_compiled_discrete_target_is_its_formula():

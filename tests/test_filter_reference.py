@@ -123,8 +123,10 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
     # before the QP: the proposal, ages, V, recovery
     u_prop = lo + 0.5 * (np.clip(action, -1, 1) + 1) * (hi - lo)
     w_innov = st["vel_age"] - st["prev_age"]
-    refresh = measured & (st["prev_age"] == 0.0)
-    vel_age = np.where(refresh, 0.0, np.where(np.isfinite(age), st["vel_age"] + 1.0, np.inf))
+    # a detection of a track refreshes the velocity: W = (g - 1) / 2 after g - 1 missed frames
+    refresh = measured & np.isfinite(st["prev_age"])
+    vel_age = np.where(refresh, 0.5 * np.where(refresh, st["prev_age"], 0.0),
+                       np.where(np.isfinite(age), st["vel_age"] + 1.0, np.inf))  # fmt: skip
     V = np.zeros_like(age)
     if F_["observe_camera"]:
         V = np_unseen(1.0 + P_["delay_frames"] + age, vel_age - age, vknown, st["accel"],
