@@ -60,10 +60,13 @@ stands for: docs/contract.md). A leader missed for longer than ``missed_frames``
 gets no row: the step is LOST, never a silent OPTIMAL, and with ``shield.recovery`` the
 follower's proposal becomes "stop translating, turn towards the leader's last estimated
 bearing at up to ``recovery_turn_rate``" until it is seen again (its other leader's row
-still holds). A focal length off by ``eps`` leaves ``h`` exact now (pixels are re-projected
-with the same intrinsics) and misplaces only the follower's own motion in the prediction,
-by ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` for an input change ``du`` between frames: the
-margin absorbs it (measured: the stress grid's focal-scale variants), and the innovation
+still holds; while that one is in view, "back up" instead of "stop": backing turns every
+bearing towards the optical axis, so a follower between its two leaders, which its other
+row keeps from turning, still brings the lost one into view: ``filter_kernels.
+RECOVERY_BACK_SPEED``). A focal length off by ``eps`` leaves ``h`` exact now (pixels are
+re-projected with the same intrinsics) and misplaces only the follower's own motion in the
+prediction, by ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` for an input change ``du`` between
+frames: the margin absorbs it (measured: the stress grid's focal-scale variants), and the innovation
 check below allows for it.
 
 Outside the contract the shield says so: each detection that meets a track with a known

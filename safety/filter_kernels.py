@@ -72,6 +72,12 @@ INNOVATION_CURVATURE = 1.5
 INNOVATION_FLOOR = 0.05
 #: Recovery turn rate per radian of bearing (1/s), before the ``recovery_turn_rate`` clip.
 RECOVERY_GAIN = 2.0
+#: Reverse speed (m/s) of a recovery while the follower's other leader is still in view: backing
+#: up turns every bearing towards the optical axis (a point at ``(x, y)`` in ``F_i`` goes to
+#: ``(x + d, y)``), so a lost leader beside or behind it comes into view while the other stays
+#: (issue 23: on ``dense10`` a follower sitting between its two leaders, 185 deg apart, had
+#: the turn towards the lost one held back by the other's row for thousands of steps).
+RECOVERY_BACK_SPEED = 0.3
 
 
 
@@ -433,11 +439,15 @@ def _pre_one(i, prm, flags, est, tfl, slot_mask, action, state, work, out, o, o3
         uy = min(max(uy, prm[P_LBY]), prm[P_UBY])
         for s in range(2):  # the first lost leader is the one looked for
             if slot_mask[i, s] and not _rows_in(i, s, est, tfl, prm):
-                # stop translating, turn towards its last estimated bearing (unknown: left)
+                # stop translating (or back up), turn towards its last estimated bearing
+                # (unknown: left)
                 rate = prm[P_RECOVERY_TURN_RATE]
                 known = state[i, S_BEARING_KNOWN + s] != 0.0
                 b = _bearing_of(i, s, state, dt) if known else math.inf
-                ux = min(max(0.0, prm[P_LBX]), prm[P_UBX])
+                # (between its leaders: back up while the other one keeps its row)
+                o = 1 - s
+                back = slot_mask[i, o] and _rows_in(i, o, est, tfl, prm)
+                ux = min(max(-RECOVERY_BACK_SPEED if back else 0.0, prm[P_LBX]), prm[P_UBX])
                 uy = min(max(min(max(RECOVERY_GAIN * b, -rate), rate), prm[P_LBY]), prm[P_UBY])
                 break
     work[i, W_U_NOM], work[i, W_U_NOM + 1] = ux, uy

@@ -147,9 +147,11 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
                      bearing[np.arange(len(first)), first], np.inf)  # fmt: skip
         rate = P_["recovery_turn_rate"]
         turn = np.clip(np.clip(fk.RECOVERY_GAIN * b, -rate, rate), lo[1], hi[1])
-        u_nom = np.where(any_lost[:, None],
-                         np.stack([np.full_like(turn, np.clip(0.0, lo[0], hi[0])), turn], -1),
-                         u_nom)  # fmt: skip
+        # between its leaders (the other one still gives a row): back up instead of stopping
+        idx = np.arange(len(first))
+        back = slot_mask[idx, 1 - first] & rows_in[idx, 1 - first]
+        speed = np.clip(np.where(back, -fk.RECOVERY_BACK_SPEED, 0.0), lo[0], hi[0])
+        u_nom = np.where(any_lost[:, None], np.stack([speed, turn], -1), u_nom)
     # the rows
     x, y, wx, wy = est[..., 0], est[..., 1], est[..., 2], est[..., 3]
     fin = np.isfinite(wx) & np.isfinite(wy)

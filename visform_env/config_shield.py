@@ -58,7 +58,9 @@ class ShieldConfig:
     with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge. With ``recovery``
     a follower that has lost a leader (no row) is proposed, instead of its policy's input, to
     stop translating and turn towards the leader's last estimated bearing at up to
-    ``recovery_turn_rate`` (rad/s) until it sees it again; its other leader's row still holds."""
+    ``recovery_turn_rate`` (rad/s) until it sees it again; its other leader's row still holds
+    (and while it does, the follower backs up instead of stopping: ``visform.safety.
+    filter_kernels.RECOVERY_BACK_SPEED``)."""
 
     cbf_rate: float = 2.0
     margin: float = 0.05
