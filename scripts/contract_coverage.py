@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from visform.baselines.rollout import (
+    CONTRACT_CAUSES,
     contract_causes,
     contract_violations,
     episode_metrics,
@@ -44,6 +45,7 @@ from visform.safety.filter_kernels import rate_box_point
 from visform.safety.qp import QPStatus
 from visform.train.stress.run import policy_factory
 from visform_env.scenario import load_scenario
+from visform_env.tables import markdown_table
 
 SCENARIOS = ("paper_triangle", "v5", "wedge10", "dense10")
 #: Camera faults within the contract's bounds (the contract covers what ``[noise]`` simulates;
@@ -52,6 +54,11 @@ FAULTS = {"noise.pixel_std": 1.0, "noise.dropout": 0.1, "noise.delay_frames": 2}
 #: Camera fields of the stress grid's overrides: a variant setting none has a perfect camera.
 CAMERA_FIELDS = ("noise.pixel_std", "noise.round_pixels", "noise.dropout", "noise.delay_frames",
                  "noise.focal_scale")  # fmt: skip
+
+
+#: The ``--stress`` table's columns (``stress_shares``).
+STRESS_HEAD = ("stress grid", "policy", "runs", "follower-steps", "in contract", "share",
+               "violations", "collisions")  # fmt: skip
 
 
 def rate_box_binding(rec, b: int) -> int:
@@ -106,8 +113,6 @@ def share(in_contract: int, steps: int, occluded: int) -> str:
 def stress_shares(path: Path) -> list[str]:
     """The stress grid's coverage by camera class and policy, from its ``stress.csv``."""
     rows = list(csv.DictReader(open(path / "stress.csv", newline="")))
-    out = ["| stress grid | policy | runs | follower-steps | in contract | share | violations "
-           "| collisions |", "|---|---|---|---|---|---|---|---|"]
     total = {}
     for r in rows:
         if r.get("exceeds"):
@@ -124,10 +129,9 @@ def stress_shares(path: Path) -> list[str]:
             t[3] += int(r["out_occluded"])
             t[4] += int(r["violations"])
             t[5] += int(r["collisions"])
-    for (cls, pol), t in sorted(total.items()):
-        out.append(f"| {cls} | {pol} | {t[0]} | {t[1]} | {t[2]} | {share(t[2], t[1], t[3])} | "
-                   f"{t[4]} | {t[5]} |")
-    return out
+    return markdown_table(STRESS_HEAD, ([cls, pol, str(t[0]), str(t[1]), str(t[2]),
+                                         share(t[2], t[1], t[3]), str(t[4]), str(t[5])]
+                                        for (cls, pol), t in sorted(total.items())))  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -147,25 +151,23 @@ def main(argv: list[str] | None = None) -> int:
         bad += sum(int(x.split("|")[-3]) + int(x.split("|")[-2]) for x in lines[2:]
                    if "| all |" in x)  # fmt: skip
         print()
-    causes = None
-    for scen in args.scenarios:
+    head = ("scenario", "camera", "follower-steps", "in contract", "share",
+            *(f"out: {c}" for c in CONTRACT_CAUSES), "violations", "collisions",
+            "relaxed, rate box binding")  # fmt: skip
+    for k, scen in enumerate(args.scenarios):
         for faults in (False, True):
             row = run(scen, faults, args.steps, args.copies, args.first_seed)
-            if causes is None:
-                causes = [k for k in row if k not in ("follower_steps", "in_contract",
-                          "violations", "collisions", "rate_box_binding")]  # fmt: skip
+            cells = [scen, "faults" if faults else "perfect", str(row["follower_steps"]),
+                     str(row["in_contract"]),
+                     share(row["in_contract"], row["follower_steps"], row["occluded"]),
+                     *(str(row[c]) for c in CONTRACT_CAUSES), str(row["violations"]),
+                     str(row["collisions"]), str(row["rate_box_binding"])]  # fmt: skip
+            lines = markdown_table(head, [cells])
+            if k == 0 and not faults:  # the header once, each row as soon as it is measured
                 print(f"random policy, {args.steps} steps a run ({args.copies} copies, seeds "
                       f"{args.first_seed}..{args.first_seed + args.copies - 1}); faults: {FAULTS}")
-                print("| scenario | camera | follower-steps | in contract | share | "
-                      + " | ".join(f"out: {c}" for c in causes)
-                      + " | violations | collisions | relaxed, rate box binding |")
-                print("|---" * (9 + len(causes)) + "|")
-            print(f"| {scen} | {'faults' if faults else 'perfect'} | {row['follower_steps']} | "
-                  f"{row['in_contract']} | "
-                  f"{share(row['in_contract'], row['follower_steps'], row['occluded'])} | "
-                  + " | ".join(str(row[c]) for c in causes)
-                  + f" | {row['violations']} | {row['collisions']} | {row['rate_box_binding']} |",
-                  flush=True)  # fmt: skip
+                print("\n".join(lines[:2]))
+            print(lines[2], flush=True)
             bad += row["violations"] + row["collisions"]
     print(f"{time.perf_counter() - start:.0f} s")
     return 1 if bad else 0

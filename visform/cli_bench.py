@@ -346,7 +346,8 @@ def stress(
     ] = None,
     policies: Annotated[
         list[str] | None,
-        typer.Option(help="nominal, random, ppo_single, ppo_triangle (default: all four)"),
+        typer.Option(help="nominal, random, ppo_single, ppo_triangle, chase_nearest, chase_leader "
+                     "(default: all six)"),
     ] = None,
     duration: Annotated[float, typer.Option(help="longest episode of the full grid (s)")] = 15.0,
     sets: Annotated[

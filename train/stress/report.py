@@ -63,6 +63,21 @@ def axis_summary(rows: Sequence[dict[str, Any]]) -> list[tuple[str, dict[str, An
     return out
 
 
+#: The per-axis table's columns (``axis_row``).
+AXIS_HEAD = ("axis", "runs", "follower-steps", "in contract", "share", "violations",
+             "out: relaxed", "out: occluded", "out: lost", "out: assumption", "reacquire (s)",
+             "min h", "collisions", "occluded", "min gap (m)")  # fmt: skip
+
+
+def axis_row(label: str, a: dict[str, Any]) -> list[str]:
+    """One axis's ``totals`` as the cells of ``AXIS_HEAD``."""
+    return [label, str(a["runs"]), str(a["follower_steps"]), str(a["steps_in_contract"]),
+            f"{a['in_contract_share']:.2%}", str(a["violations"]), str(a["out_relaxed"]),
+            str(a["out_occluded"]), str(a["out_lost"]), str(a["out_assumption"]),
+            f"{a['max_time_to_reacquire']:.2f}", f"{a['min_barrier']:.3g}", str(a["collisions"]),
+            str(a["occluded_leader_steps"]), f"{a['min_separation']:.3g}"]  # fmt: skip
+
+
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -101,16 +116,7 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         f"{t['near_misses']}; least gap between bodies {t['min_separation']:.3g} m; occluded "
         f"leader-steps {t['occluded_leader_steps']}.",
         "",
-        "| axis | runs | follower-steps | in contract | share | violations | out: relaxed "
-        "| out: occluded | out: lost | out: assumption | reacquire (s) | min h | collisions "
-        "| occluded | min gap (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-        *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
-          f"{a['in_contract_share']:.2%} | {a['violations']} | {a['out_relaxed']} | "
-          f"{a['out_occluded']} | {a['out_lost']} "
-          f"| {a['out_assumption']} | {a['max_time_to_reacquire']:.2f} | "
-          f"{a['min_barrier']:.3g} | {a['collisions']} | {a['occluded_leader_steps']} | "
-          f"{a['min_separation']:.3g} |" for label, a in axis_summary(rows)),
+        *markdown_table(AXIS_HEAD, (axis_row(label, a) for label, a in axis_summary(rows))),
         "",
         "Every variant and policy:",
         "",
