@@ -15,7 +15,11 @@ from visform.baselines.nominal import NominalController
 from visform.baselines.registry import resolve_policy
 from visform.baselines.rollout import episode_metrics, rollout
 from visform.safety.filter import FilterResult, SafetyFilter, filter_result, shield_active
-from visform.safety.filter_kernels import rate_box_point, second_difference_point
+from visform.safety.filter_kernels import (
+    RECOVERY_BACK_SPEED,
+    rate_box_point,
+    second_difference_point,
+)
 from visform.safety.qp import FEASIBLE_STATUSES, QPStatus
 from visform.safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -446,6 +450,11 @@ def test_out_of_view_leader_gives_no_row_and_is_reported():
     # R3 lost R2: never silent (issue 11), R2 keeps a plain OPTIMAL
     np.testing.assert_array_equal(res.status[0], [QPStatus.OPTIMAL, QPStatus.LOST])
     np.testing.assert_array_equal(res.lost[0], [[False, False], [False, True]])
+    # R3's recovery with R1 still in view: back up (every bearing turns towards the optical
+    # axis) and turn (left: no bearing of R2 was ever seen), R1's row holding
+    assert res.u_safe[0, r3, 0] == pytest.approx(-RECOVERY_BACK_SPEED, abs=1e-6)
+    assert 0 < res.u_safe[0, r3, 1] <= cfg.shield.recovery_turn_rate + 1e-9
+    assert res.slack[0, r3, 0] == 0
     # nothing seen at all: no rows, every follower reports LOST; without recovery the
     # proposal passes unchanged, with it (the default) each stops and turns (to the left: no
     # bearing was ever seen) at the recovery rate
