@@ -14,7 +14,8 @@ Not a test (minutes of CPU). Two parts:
    never gives way: ``visform.safety.filter``, "Which rows give way first").
 2. With ``--stress DIR`` (a ``visform stress`` output), the grid's shares from its
    ``stress.csv``: variants with a perfect camera, with faults within the contract's bounds,
-   and those built to exceed one (the ``exceeds`` column), per policy.
+   with the ArUco detector on rendered images, and those built to exceed one (the
+   ``exceeds`` column), per policy.
 
     PYTHONPATH=$PWD python scripts/contract_coverage.py --stress docs/stress
     PYTHONPATH=$PWD python scripts/contract_coverage.py --stress docs/stress --scenarios
@@ -54,6 +55,10 @@ FAULTS = {"noise.pixel_std": 1.0, "noise.dropout": 0.1, "noise.delay_frames": 2}
 #: Camera fields of the stress grid's overrides: a variant setting none has a perfect camera.
 CAMERA_FIELDS = ("noise.pixel_std", "noise.round_pixels", "noise.dropout", "noise.delay_frames",
                  "noise.focal_scale")  # fmt: skip
+#: The stress grid's detector variants (issue 31): pixels from the ArUco detector on rendered
+#: images, whose error the contract's ``pixel_std`` states from a measured grid
+#: (docs/vision.md), not simulated within a bound: a class of their own.
+DETECTOR_FIELD = "image.sensing"
 
 
 #: The ``--stress`` table's columns (``stress_shares``).
@@ -117,6 +122,8 @@ def stress_shares(path: Path) -> list[str]:
     for r in rows:
         if r.get("exceeds"):
             cls = "built to exceed a bound"
+        elif DETECTOR_FIELD in r["overrides"]:
+            cls = "ArUco detector on rendered images"
         elif any(k in r["overrides"] for k in CAMERA_FIELDS):
             cls = "faults within the bounds"
         else:
