@@ -33,6 +33,10 @@ TESTS = (
     "tests/test_filter_guarantee.py::test_second_difference_matches_the_integrated_unicycle",
     "tests/test_contract.py::test_bad_contract_fails_naming_the_field_before_any_step",
 )  # fmt: skip
+#: The test that checks this file's own mutant lines exist: deselected while mutants run (a
+#: mutant removes its line, so it would fail on every one and count each as killed).
+SELF_CHECK = ("tests/test_contract_terms.py::"
+              "test_every_mutant_of_contract_mutants_names_a_line_that_exists_once")
 K, B, C, D, CAM = ("safety/filter_kernels.py", "safety/barrier.py", "visform_env/contract.py",
                    "visform_env/dynamics.py", "visform_env/camera.py")  # fmt: skip
 #: (name, file, line as written, mutated line): the issue's five, and the new terms'.
@@ -91,7 +95,7 @@ def run_tests(root: Path) -> bool:
     """Whether the targeted tests pass in ``root``."""
     env = {**os.environ, "NUMBA_DISABLE_JIT": "1", "PYTHONPATH": str(root)}
     cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-           "-W", "ignore::RuntimeWarning", *TESTS]  # fmt: skip
+           "-W", "ignore::RuntimeWarning", "--deselect", SELF_CHECK, *TESTS]  # fmt: skip
     return subprocess.run(cmd, cwd=root, env=env, capture_output=True).returncode == 0
 
 

@@ -10,6 +10,7 @@ the score (killed over killed + survived; skipped mutants are outside the target
 survivor as a diff; exits 1 below ``--min-score``.
 
     PYTHONPATH=$PWD python scripts/contract_mutmut.py
+    PYTHONPATH=$PWD python scripts/contract_mutmut.py --only safety/estimation.py
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
-from contract_mutants import COPY, TESTS  # noqa: E402
+from contract_mutants import COPY, SELF_CHECK, TESTS  # noqa: E402
 
 #: The contract's terms: per file, the functions (``Class.method`` for a method) and module
 #: constants whose lines are mutated.
@@ -105,7 +106,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout-factor", type=float, default=10.0,
                     help="a mutant times out after this many times the clean run, plus 30 s "
                     "(generous: on a loaded machine a tighter limit counts slow runs as kills)")
+    ap.add_argument("--only", nargs="*", default=None, metavar="FILE",
+                    help="mutate only these files of TARGETS (a loaded machine can run the "
+                    "targets in parts)")
     args = ap.parse_args(argv)
+    targets = TARGETS
+    if args.only is not None:
+        unknown = sorted(set(args.only) - set(TARGETS))
+        if unknown or not args.only:
+            print(f"--only: expected some of {sorted(TARGETS)}, got {args.only}")
+            return 2
+        targets = {f: TARGETS[f] for f in args.only}
     mutmut = shutil.which("mutmut")
     if mutmut is None:
         print("mutmut is not installed: pip install 'mutmut==2.5.1' (the dev extra)")
@@ -115,12 +126,13 @@ def main(argv: list[str] | None = None) -> int:
         for name in COPY:
             src = ROOT / name
             (shutil.copytree if src.is_dir() else shutil.copy2)(src, root / name)
-        keep = {f: target_lines(root / f, names, LINES.get(f, ())) for f, names in TARGETS.items()}
+        keep = {f: target_lines(root / f, names, LINES.get(f, ())) for f, names in targets.items()}
         (root / "mutmut_config.py").write_text(CONFIG.format(keep=keep))
         env = {**os.environ, "NUMBA_DISABLE_JIT": "1", "PYTHONPATH": str(root)}
         runner = (f"{sys.executable} -m pytest -q -x -p no:cacheprovider -W "
-                  f"ignore::RuntimeWarning {' '.join(MUTMUT_TESTS)}")  # fmt: skip
-        cmd = [mutmut, "run", "--paths-to-mutate", ",".join(TARGETS), "--runner", runner,
+                  f"ignore::RuntimeWarning --deselect {SELF_CHECK} "
+                  f"{' '.join(MUTMUT_TESTS)}")  # fmt: skip
+        cmd = [mutmut, "run", "--paths-to-mutate", ",".join(targets), "--runner", runner,
                "--simple-output", "--no-progress", "--test-time-multiplier",
                str(args.timeout_factor), "--test-time-base", "30"]  # fmt: skip
         subprocess.run(cmd, cwd=root, env=env)
