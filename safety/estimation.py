@@ -261,11 +261,7 @@ class LeaderTracker:
             _c(meas.slot_mask, np.bool_).reshape(n, 2), _c(meas.u_last, np.float64).reshape(n, 2),
             out,
         )  # fmt: skip
-        est, P, flags = (x.reshape(self.batch_shape + x.shape[1:]) for x in out)
-        return Track(rel_body=est[..., TE_RX:TE_RY + 1], vel_body=est[..., TE_VX:TE_VY + 1],
-                     cov=P, measured=flags[..., TF_MEASURED], tracked=flags[..., TF_TRACKED],
-                     vel_valid=flags[..., TF_VVALID], age=est[..., TE_AGE].copy(),
-                     innovation=est[..., TE_IX:TE_IY + 1])  # fmt: skip
+        return track_of(out, self.batch_shape)
 
     @staticmethod
     def outputs(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -313,6 +309,16 @@ TE_RX, TE_RY, TE_VX, TE_VY, TE_IX, TE_IY, TE_AGE = range(len(TRACK_OUT))
 #: now or coasting within ``coast_frames``), the velocity resting on two detections.
 TRACK_FLAGS = ("measured", "tracked", "vvalid")
 TF_MEASURED, TF_TRACKED, TF_VVALID = range(len(TRACK_FLAGS))
+
+
+def track_of(out: tuple[np.ndarray, np.ndarray, np.ndarray], batch_shape: tuple[int, ...]) -> Track:
+    """``update_flat``'s output blocks (``LeaderTracker.outputs``) as a ``Track`` of batch shape
+    ``batch_shape`` (views of the blocks, the age a copy)."""
+    est, P, flags = (x.reshape(tuple(batch_shape) + x.shape[1:]) for x in out)
+    return Track(rel_body=est[..., TE_RX:TE_RY + 1], vel_body=est[..., TE_VX:TE_VY + 1],
+                 cov=P, measured=flags[..., TF_MEASURED], tracked=flags[..., TF_TRACKED],
+                 vel_valid=flags[..., TF_VVALID], age=est[..., TE_AGE].copy(),
+                 innovation=est[..., TE_IX:TE_IY + 1])  # fmt: skip
 
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:

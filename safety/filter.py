@@ -153,7 +153,9 @@ from visform.safety.estimation import (
     TF_VVALID,
     FollowerModel,
     LeaderTracker,
+    Track,
     decode_flat,
+    track_of,
 )
 from visform.safety.filter_kernels import (
     ACTED,
@@ -354,6 +356,7 @@ class SafetyFilter:
         self._frame = (np.empty((n, 2, 2)), np.empty((n, 2), np.bool_), np.empty((n, 2)),
                        np.empty((n, 2)))  # fmt: skip
         self._track = LeaderTracker.outputs(n)
+        self._untracked(np.ones(n, bool))
         self._no_cov = np.zeros((n, 2, 4, 4))  # observe = "ground_truth": no estimation error
         self._work = np.empty((n, W_WIDTH))  # the step's scratch (``WORK_SLOTS``)
 
@@ -398,6 +401,13 @@ class SafetyFilter:
             self._slot(at)[:] = np.asarray(state[k], np.float64).reshape(self._n, 2)
         self._sighting[:] = np.nan  # the snapshot's bearings are worked out
 
+    def _untracked(self, m: np.ndarray) -> None:
+        """``track_estimates`` of the followers ``m`` (flat) says nothing is tracked (a fresh
+        filter or a reset, before its first frame)."""
+        est, P, flags = self._track
+        est[m], P[m], flags[m] = 0.0, 0.0, False
+        est[m, :, TE_AGE] = np.inf
+
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
         if mask is None:
@@ -406,6 +416,7 @@ class SafetyFilter:
             m = np.asarray(mask, bool)
             m = np.broadcast_to(m.reshape(m.shape + (1,) * (len(self.batch_shape) - m.ndim)),
                                 self.batch_shape).reshape(self._n)  # fmt: skip
+        self._untracked(m)
         st = self._state
         for at, value in ((S_BEARING, 0.0), (S_BEARING_KNOWN, 0.0), (S_PREV_AGE, np.inf),
                           (S_VEL_AGE, np.inf), (S_PREV_U, 0.0), (S_BREAK_AGE, np.inf)):
@@ -445,11 +456,15 @@ class SafetyFilter:
         ``active``: fixed over the linearisations, softened with the CBF rows when the QP is
         infeasible (status RELAXED), and met by the returned input whenever the status is
         OPTIMAL, COASTING or LOST (the discrete condition's safeguard stays within them). None:
-        no extra rows, at no cost. Extra rows do not appear in the result's ``slack``.
+        no extra rows, at no cost. Extra rows do not appear in the result's ``slack``. ``extra``
+        may also be a callable returning that triple (or None), called once after this frame
+        has entered the leader tracks and the step's QP boxes are set: rows that read the
+        shield's own estimates (``track_estimates``, ``input_box``) instead of a copy of them.
         """
         proposed = action
         obs, action, bad = self._checked(obs, action, truth, visible)
-        extra = self._extra_rows(extra)
+        self._advance(obs)  # the frame into the tracks, and the step's QP boxes
+        extra = self._extra_rows(extra() if callable(extra) else extra)
         res, out = self._filter(obs, action, truth, visible, extra)
         if bad is not None:
             self._brake(res, bad, proposed)
@@ -546,15 +561,31 @@ class SafetyFilter:
         res.action_nominal.reshape(self._n, 2)[bad] = self.model.input_to_action(u_nom)
         res.active.reshape(self._n)[bad] = True  # INVALID: the shield acted
 
+    def _advance(self, obs: np.ndarray) -> None:
+        """The step's first half, before any extra row is asked for: the checked frame decoded
+        and folded into the leader tracks (``track_estimates``), and each follower's QP box set
+        (``input_box``; the box's entries are the same in ``_params`` and ``_params_truth``)."""
+        pixel, seen, desired, u_last = self._frame  # buffers reused between calls
+        decode_flat(obs.reshape(self._n, OBS_DIM), self.model, pixel, seen, desired, u_last)
+        self.tracker.update_flat(pixel, seen, desired > 0, u_last, self._track)
+        rate_box_many(u_last, self._leads, self._params, float(self.options.follower_leader_accel),
+                      self._box_work)  # fmt: skip
+
+    def track_estimates(self) -> Track:
+        """The leader tracks' estimates after the newest frame (``LeaderTracker.update``'s
+        ``Track``, batch shape ``batch_shape``): what the filter's rows read this step, for a
+        barrier that needs the leaders' estimates (``visform.safety.collision`` with range
+        sensing) without a second tracker. Views of the filter's buffers, valid until its next
+        call; before the first call after ``reset`` nothing is tracked."""
+        return track_of(self._track, self.batch_shape)
+
     def _filter(self, obs, action, truth, visible, extra) -> tuple[FilterResult, np.ndarray]:
         """The filter on checked input: ``(result, out)``, ``out`` the step's output block
         (``filter_kernels.OUT_BYTES`` per follower) whose views the result's fields are."""
-        opt, model, n = self.options, self.model, self._n
-        pixel, seen, desired, u_last = self._frame  # buffers reused between calls
-        decode_flat(obs.reshape(n, OBS_DIM), model, pixel, seen, desired, u_last)
+        opt, n = self.options, self._n
+        _, _, desired, u_last = self._frame  # decoded by ``_advance``
         slot_mask = desired > 0
         est, P, tfl = self._track
-        self.tracker.update_flat(pixel, seen, slot_mask, u_last, self._track)
         if opt.observe == "ground_truth":
             if truth is None or visible is None:
                 raise ValueError("observe='ground_truth' needs the true state: pass truth, visible")
@@ -579,7 +610,6 @@ class SafetyFilter:
         out = np.empty((n, OUT_BYTES), np.uint8)  # the step's results, fresh every call
         ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
         box = self._box_work  # each follower's QP box (rate box where it leads another)
-        rate_box_many(u_last, self._leads, prm, float(opt.follower_leader_accel), box)
         if opt.solver == "exact":
             kernel = filter_kernel(ex_b.shape[1])
             kernel(est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act, prm, flags,
