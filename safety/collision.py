@@ -112,6 +112,7 @@ shields' ``extra_rows`` callable of a scenario with ``[collision]`` on
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import math
@@ -119,7 +120,7 @@ from typing import Any
 
 import numpy as np
 
-from visform.safety.estimation import FollowerModel, LeaderTracker, decode_observation
+from visform.safety.estimation import Track
 from visform.safety.filter import MAX_EXTRA_ROWS
 from visform_env.batched import BatchedFormationEnv
 from visform_env.config import ScenarioConfig
@@ -308,10 +309,12 @@ class CollisionRows:
     ``(A, b, active)`` for the filter, shaped ``(F, K, ...)`` for the PettingZoo env (one copy)
     and ``(B, F, K, ...)`` for the batched one. With ``collision.sensing = "range"`` the rows
     read only the follower's own pose (odometry), its range scans (``RangeTracks``) and its
-    tracker's estimate of the scripted leader (C4, C5); they keep state across steps (a second
-    call on the same state returns the same rows), so one instance serves one env. That state
-    is not in the shields' ``get_state`` snapshot: after ``set_state`` the sensor goes on from
-    where it was, not from the snapshot's step."""
+    tracker's estimate of the scripted leader (C4, C5): the shield's own tracker, read through
+    ``SafetyFilter.track_estimates`` once the shield has attached its filter (``attach``; the
+    rows are asked for inside the filter's call, after the frame entered its tracks). They keep
+    the scans across steps (one scan a state, however many calls), so one instance serves one
+    env; ``get_state``/``set_state`` (in the shields' snapshot) carry them, so a restored shield
+    continues bit for bit."""
 
     def __init__(self, config: ScenarioConfig):
         c, robot, f = config.collision, config.robot, config.formation_graph
@@ -336,8 +339,7 @@ class CollisionRows:
     def _range_setup(self, config: ScenarioConfig, v_max: float) -> None:
         c, robot, f = config.collision, config.robot, config.formation_graph
         self.tracks = RangeTracks(c.sensor(self.dt), self.followers, c.max_missed)
-        self.tracker = LeaderTracker.from_config(config, (1, len(self.followers)))
-        self.model = FollowerModel.from_config(config)
+        self.source: Any = None  # the shield's filter (``attach``): its leader tracks
         contract = config.resolved_contract
         self.leader_speed = contract.leader_speed
         # V_j of C4: how fast each robot's centre may move
@@ -352,7 +354,23 @@ class CollisionRows:
         self.lag = contract.leader_accel * self.dt
         self.delay = config.noise.delay_frames
         self.worst_case = c.neighbours == "worst_case"
-        self._last: tuple | None = None  # the last state's key and rows (``__call__``)
+        self._scanned: bytes | None = None  # the state the last scan was of (``__call__``)
+
+    def attach(self, source: Any) -> None:
+        """Read the scripted leader's velocity from ``source.track_estimates()`` (the shield's
+        ``SafetyFilter``; ``BarrierSet.attach``) instead of keeping a tracker of its own."""
+        self.source = source
+
+    def get_state(self) -> dict | None:
+        """The range scans held (a copy), or None with ground-truth sensing (no state)."""
+        if self.sensing != "range":
+            return None
+        return copy.deepcopy({"tracks": self.tracks.__dict__, "scanned": self._scanned})
+
+    def set_state(self, state: dict) -> None:
+        state = copy.deepcopy(state)
+        self.tracks.__dict__.update(state["tracks"])
+        self._scanned = state["scanned"]
 
     def rows(self, poses: np.ndarray,
              leader_vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
@@ -366,18 +384,19 @@ class CollisionRows:
         )  # fmt: skip
         return A, b, active
 
-    def sensed_rows(self, poses: np.ndarray, steps: np.ndarray, obs: np.ndarray,
-                    entropy: bytes = b"",
+    def sensed_rows(self, poses: np.ndarray, track: Track, new_scan: bool = True,
+                    steps: np.ndarray | None = None, entropy: bytes = b"",
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-        """C4, C5 for B copies from a range scan of ``poses`` ``(B, R, 3)`` (the follower's own
-        row is all it reads of the truth: odometry), the copies' step counts ``(B,)`` and the
-        followers' observations ``(B, F, OBS_DIM)`` for the tracker; ``entropy`` seeds the
-        scans' noise at a reset (``RangeTracks.update``). Returns ``(A, b, active, h_lo)``
-        shaped as ``collision_rows``'."""
+        """C4, C5 for B copies from the range scans of ``poses`` ``(B, R, 3)`` (the follower's
+        own row is all it reads of the truth: odometry) and the shield's leader tracks ``track``
+        (batch ``(B, F)``); ``new_scan``: fold in this step's scan first (``RangeTracks.update``, at
+        the copies' step counts ``steps`` ``(B,)``; ``entropy`` seeds its noise at a reset).
+        Returns ``(A, b, active, h_lo)`` shaped as ``collision_rows``'."""
         poses = np.asarray(poses, dtype=np.float64)
         K = min(poses.shape[1] - 1, MAX_ROWS)
-        self.tracks.update(poses, steps, entropy)
-        w_hat, eps_w, known = self.leader_velocity(obs, steps, poses)
+        if new_scan:
+            self.tracks.update(poses, steps, entropy)
+        w_hat, eps_w, known = self.leader_velocity(track, poses)
         t = self.tracks
         p = reference_points(poses, self.lookahead)[:, self.followers]  # own point: odometry
         d = p[:, :, None, :] - t.centre  # (B, F, R, 2), to the measured centres
@@ -407,17 +426,12 @@ class CollisionRows:
         )  # fmt: skip
 
     def leader_velocity(
-        self, obs: np.ndarray, steps: np.ndarray, poses: np.ndarray
+        self, track: Track, poses: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The tracker's estimate of the scripted leader's world velocity for every follower
-        that tracks it ``(B, F, 2)``, its error bound ``eps_w`` ``(B, F)`` and where it holds."""
-        B, F = obs.shape[:2]
-        if self.tracker.batch_shape[0] != B:
-            self.tracker = LeaderTracker.from_config(self.config, (B, F))
-        fresh = np.asarray(steps) == 0
-        if fresh.any():
-            self.tracker.reset(fresh)
-        track = self.tracker.update(decode_observation(obs, self.model))
+        """The tracker's estimate (``track``, batch ``(B, F)``) of the scripted leader's world
+        velocity for every follower that tracks it ``(B, F, 2)``, its error bound ``eps_w``
+        ``(B, F)`` and where it holds."""
+        F = len(self.followers)
         slot = np.maximum(self.leader_slot, 0)
         f = np.arange(F)
         vel = track.vel_body[:, f, slot]  # (B, F, 2), in F_i now
@@ -437,14 +451,19 @@ class CollisionRows:
         state = env.sim_state
         single = not isinstance(env, BatchedFormationEnv)  # one copy: returned without its axis
         if self.sensing == "range":
-            key = (state.steps.tobytes(), state.poses.tobytes())
-            if self._last is None or self._last[0] != key:  # one scan a step, however many calls
-                # the scans' noise follows the episode's seed through its start (poses, frame)
-                entropy = state.poses.tobytes() + state.pixel_hist.tobytes()
-                A, b, active, _ = self.sensed_rows(state.poses, state.steps,
-                                                   env.core.observe(state), entropy)  # fmt: skip
-                self._last = (key, (A, b, active))
-            A, b, active = self._last[1]
+            if self.source is None:
+                raise RuntimeError(
+                    "collision.sensing = 'range': the rows read the scripted leader's velocity "
+                    "from the shield's tracker; build them through a shield (SafetyShield, "
+                    "BatchedSafetyShield) or call attach(filter) first"
+                )
+            key = state.steps.tobytes() + state.poses.tobytes()
+            new_scan = key != self._scanned  # one scan a state, however many calls
+            self._scanned = key
+            # the scans' noise follows the episode's seed through its start (poses, frame)
+            entropy = state.poses.tobytes() + state.pixel_hist.tobytes()
+            A, b, active, _ = self.sensed_rows(state.poses, self.source.track_estimates(),
+                                               new_scan, state.steps, entropy)  # fmt: skip
         else:
             A, b, active = self.rows(state.poses, state.vel_world[:, self.leader])
         return (A[0], b[0], active[0]) if single else (A, b, active)

@@ -74,6 +74,7 @@ import copy
 import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import gymnasium
@@ -110,6 +111,7 @@ class SafetyShield(BaseParallelWrapper):
         self.extra_rows = compose(base.config, extra_rows)
         self.options = shield_options(base.config, options, "SafetyShield")
         self.filter = SafetyFilter(base.config, (1, base.core.n_followers), self.options)
+        _attach(self.extra_rows, self.filter)
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
         n = base.core.n_followers
@@ -164,7 +166,8 @@ class SafetyShield(BaseParallelWrapper):
                 "step() called after the episode ended (all agents are done); call reset()"
             )
         proposed = base.validate_actions(actions)
-        extra = _extra(self.extra_rows, base, (1,))
+        # called by the filter once this frame is in its tracks (rows may read them)
+        extra = partial(_extra, self.extra_rows, base, (1,))
         res = _filter(self.filter, base.core, base.sim_state, self._obs, proposed[None], extra)
         self.last_result = res
         return res
@@ -270,6 +273,8 @@ class ShieldSnapshot:
     contract_state: dict[str, np.ndarray]  # SafetyFilter.contract_state()
     # the filter's per-leader estimates in ``state()``, (F, 2, 2); None for the batched shield
     estimate: np.ndarray | None = None
+    # what the barriers keep between steps (``BarrierSet.get_state``; range scans), or None
+    barriers: Any = None
 
 
 def _capture(shield, obs: np.ndarray | None, estimate: np.ndarray | None = None) -> ShieldSnapshot:
@@ -281,6 +286,7 @@ def _capture(shield, obs: np.ndarray | None, estimate: np.ndarray | None = None)
         None if obs is None else obs.copy(),
         shield.filter.contract_state(),
         estimate,
+        getattr(shield.extra_rows, "get_state", lambda: None)(),
     )
 
 
@@ -295,6 +301,8 @@ def _restore(shield, snapshot: ShieldSnapshot) -> np.ndarray | None:
     shield.env.set_state(snapshot.env)
     shield.filter.tracker = copy.deepcopy(snapshot.tracker)
     shield.filter.set_contract_state(snapshot.contract_state)
+    if snapshot.barriers is not None:
+        shield.extra_rows.set_state(snapshot.barriers)
     return None if snapshot.obs is None else snapshot.obs.copy()
 
 
@@ -317,6 +325,7 @@ class BatchedSafetyShield:
         self.extra_rows = compose(base.config, extra_rows)  # module docstring
         self.options = shield_options(base.config, options, "BatchedSafetyShield")
         self.filter = SafetyFilter(base.config, (base.num_envs, base.n_followers), self.options)
+        _attach(self.extra_rows, self.filter)
         self._obs: np.ndarray | None = None
 
     @property
@@ -366,7 +375,8 @@ class BatchedSafetyShield:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         base = self.env.unwrapped
         proposed = base.validate_actions(actions)  # the caller's actions, before the filter's
-        extra = _extra(self.extra_rows, base, ())
+        # called by the filter once this frame is in its tracks (rows may read them)
+        extra = partial(_extra, self.extra_rows, base, ())
         res = _filter(self.filter, base.core, base.sim_state, self._obs, proposed, extra)
         if not np.isfinite(res.action.sum()):  # the filter promises finite actions: a bug
             b, f = np.argwhere(~np.isfinite(res.action))[0][:2]
@@ -467,6 +477,13 @@ def shield_options(config: ScenarioConfig, options: Mapping[str, Any], who: str)
     if unknown:
         raise ConfigError(f"{who}: unknown option(s) {unknown}; options are {sorted(names)}")
     return load_scenario(config, shield=dict(options)).shield if options else config.shield
+
+
+def _attach(extra_rows: ExtraRows | None, flt: SafetyFilter) -> None:
+    """Give the composed barriers the shield's filter (``BarrierSet.attach``): rows that read its
+    leader tracks or QP boxes (range-sensed collision rows, line of sight) read them there."""
+    if hasattr(extra_rows, "attach"):
+        extra_rows.attach(flt)
 
 
 def _extra(extra_rows: ExtraRows | None, env, lead: tuple[int, ...]):

@@ -45,14 +45,16 @@ def run_cell(scenario: str, policy: str, seeds: list[int], pixel_std: float, sen
                                    "collision.neighbours": neighbours, **extra})  # fmt: skip
     env = BatchedFormationEnv(cfg, len(seeds), autoreset=False)
     shield = BatchedSafetyShield(env)
-    rows = shield.extra_rows
+    composed = shield.extra_rows  # the barrier set: collision (and line of sight where on)
+    rows = composed["collision"].collision_rows
     assert isinstance(rows, CollisionRows)
     active_steps = [0]
 
     def counted(e):
-        A, b, act = rows(e)
+        out = composed(e)
+        A, b, act = rows(e)  # the collision rows alone (the same scan: one a state)
         active_steps[0] += int(act.any(-1)[~done].sum())
-        return A, b, act
+        return out
 
     shield.extra_rows = counted
     # the stated assumption on the tracker (docs/contract.md): ||w - w_hat|| <= eps_w where used
@@ -60,8 +62,8 @@ def run_cell(scenario: str, policy: str, seeds: list[int], pixel_std: float, sen
     if sensing == "range":
         estimate = rows.leader_velocity
 
-        def checked(obs, steps, poses):
-            w, eps_w, known = estimate(obs, steps, poses)
+        def checked(track, poses):
+            w, eps_w, known = estimate(track, poses)
             true = env.sim_state.vel_world[:, None, rows.leader]
             out = np.hypot(*(w - true).transpose(2, 0, 1)) > eps_w
             beyond[0] += int((out & known)[~done].sum())

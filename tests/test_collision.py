@@ -419,6 +419,64 @@ def test_range_rows_scan_once_a_step():
     assert held.any() and (rows.tracks.age[held] == 1.0).all()  # one step older, no scan
 
 
+@pytest.mark.parametrize("batched", [False, True])
+def test_range_sensing_shield_snapshot_continues_identically(batched):
+    """collision.sensing = "range" with dropout, a scan every other step and pixel noise: a
+    shield restored from its get_state() snapshot replays the same applied actions and the same
+    held scans as the run that went on (the scans are in the snapshot, the scripted leader's
+    velocity comes from the shield's own tracker, which the snapshot holds)."""
+    import visform_env as ve
+    from visform.safety.shield import BatchedSafetyShield, SafetyShield
+    from visform_env.batched import BatchedFormationEnv
+
+    cfg = load_scenario("v5", {"collision.sensing": "range", "noise.pixel_std": 1.0,
+                               "collision.dropout": 0.2, "collision.scan_rate": 10.0,
+                               "episode.max_cycles": 80})  # fmt: skip
+    if batched:
+        env = BatchedSafetyShield(BatchedFormationEnv(cfg, 2, autoreset=False))
+        env.reset(seed=[4, 5])
+        agents = env.unwrapped.possible_agents
+
+        def step(act):
+            return env.step(act)[-1]["shield"].action.copy()
+    else:
+        env = SafetyShield(ve.parallel_env(cfg))
+        env.reset(seed=4)
+        agents = env.unwrapped.possible_agents
+
+        def step(act):
+            infos = env.step({a: act[0, i] for i, a in enumerate(agents)})[-1]
+            return np.stack([infos[a]["action_safe"] for a in agents])
+
+    rng = np.random.default_rng(1)
+    acts = rng.uniform(-1, 1, (60, 2, len(agents), 2)).astype(np.float32)
+    for k in range(25):
+        step(acts[k])
+    snap = env.get_state()
+    tracks = env.extra_rows["collision"].collision_rows.tracks
+    assert np.isfinite(tracks.age).any()  # scans are held: the snapshot has something to keep
+    first = [step(acts[k]) for k in range(25, 60)]
+    held = (tracks.centre.copy(), tracks.age.copy())
+    env.set_state(snap)
+    again = [step(acts[k]) for k in range(25, 60)]
+    for x, y in zip(first, again, strict=True):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(tracks.centre, held[0])
+    np.testing.assert_array_equal(tracks.age, held[1])
+
+
+def test_range_rows_need_the_shields_tracker():
+    """Range-sensed rows read the shield's tracker: outside a shield, unattached, they say so."""
+    import visform_env as ve
+    from visform.safety.collision import CollisionRows
+
+    cfg = load_scenario("v5", {"collision.sensing": "range"})
+    env = ve.parallel_env(cfg)
+    env.reset(seed=0)
+    with pytest.raises(RuntimeError, match="shield's tracker"):
+        CollisionRows(cfg)(env.unwrapped)
+
+
 def test_first_scan_of_an_episode_sees_every_robot_in_range():
     """With dropout the first scan after a reset still sees every robot in range (a robot close
     at the start has no earlier scan to hold); later scans miss some."""

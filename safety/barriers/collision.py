@@ -26,6 +26,15 @@ class CollisionBarrier:
     def rows(self, env: Any) -> Rows | None:
         return as_batched(env, self.collision_rows(env))
 
+    def attach(self, source: Any) -> None:
+        self.collision_rows.attach(source)  # range sensing: the shield's leader tracks
+
+    def get_state(self) -> dict | None:
+        return self.collision_rows.get_state()
+
+    def set_state(self, state: dict) -> None:
+        self.collision_rows.set_state(state)
+
 
 def build(config: ScenarioConfig, table: None) -> CollisionBarrier | None:
     return CollisionBarrier(config) if config.collision.enabled else None

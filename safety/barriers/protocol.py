@@ -65,7 +65,10 @@ VISIBILITY = "visibility"
 
 
 class Barrier(Protocol):
-    """What the shield calls every step (module docstring)."""
+    """What the shield calls every step (module docstring). Optional, where a barrier needs
+    them: ``attach(filter)`` (it reads the shield's leader tracks or QP boxes; ``BarrierSet.
+    attach``) and ``get_state() / set_state(state)`` (it keeps state between steps, which the
+    shields' snapshot then holds)."""
 
     name: str
 
@@ -194,6 +197,29 @@ class BarrierSet:
 
     def __getitem__(self, name: str) -> Barrier:
         return self.barriers[self.names.index(name)]
+
+    def attach(self, source: Any) -> None:
+        """Hand the shield's filter to every barrier that reads it (an ``attach(filter)``
+        method: its leader tracks, ``SafetyFilter.track_estimates``, or this step's QP boxes,
+        ``SafetyFilter.input_box``); both shields call it once, after building their filter,
+        and ask for the rows from inside the filter's call (``SafetyFilter.filter``'s callable
+        ``extra``), after the frame entered the tracks."""
+        for barrier in self.barriers:
+            if hasattr(barrier, "attach"):
+                barrier.attach(source)
+
+    def get_state(self) -> tuple:
+        """What each barrier keeps between steps (its ``get_state()``, None for a stateless
+        one), for the shields' snapshot: ``set_state`` continues bit for bit."""
+        return tuple(b.get_state() if hasattr(b, "get_state") else None for b in self.barriers)
+
+    def set_state(self, state: tuple) -> None:
+        if len(state) != len(self.barriers):
+            raise ValueError(f"barrier state for {len(state)} barriers, this set has "
+                             f"{len(self.barriers)} ({', '.join(self.names)})")  # fmt: skip
+        for barrier, part in zip(self.barriers, state, strict=True):
+            if part is not None:
+                barrier.set_state(part)
 
     def rows(self, env: Any) -> Rows | None:
         """Every barrier's rows, composed in priority order (with the copy axis)."""
