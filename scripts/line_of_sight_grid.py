@@ -26,6 +26,7 @@ from visform.safety.qp import QPStatus
 from visform.train.registry import resolve_policy
 from visform.train.stress.run import plan_stress
 from visform_env.scenario import load_scenario
+from visform_env.tables import markdown_table
 
 POLICIES = ("cbf", "random", "ppo_single", "ppo_triangle", "generalist")
 _FACTORIES: dict[str, object] = {}
@@ -67,21 +68,24 @@ def measure(cfg, policy: str, seeds: list[int], duration: float, los: bool) -> d
     return out
 
 
+HEADER = ("cell", "policy", "occluded off", "occluded on", "fall", "rms err off (m)",
+          "rms err on (m)", "change", "relaxed off", "relaxed on", "contract viol. on",
+          "collisions on")
+
+
 def markdown(rows: list[dict]) -> str:
-    """The rows as the table docs/barriers.md shows."""
-    out = ["| cell | policy | occluded off | occluded on | fall | rms err off (m) | rms err on (m) "
-           "| change | relaxed off | relaxed on | contract viol. on | collisions on |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    """The rows as the table docs/barriers.md shows (``visform_env.tables.markdown_table``)."""
+    cells = []
     for r in rows:
         off, on = r["off"], r["on"]
         fall = ("n/a" if off["occluded"] == 0 else
                 "inf" if on["occluded"] == 0 else f"{off['occluded'] / on['occluded']:.1f}x")
         change = 100 * (on["rms_err"] / off["rms_err"] - 1)
-        out.append(f"| {r['cell']} | {r['policy']} | {off['occluded']} | {on['occluded']} | {fall} "
-                   f"| {off['rms_err']:.3f} | {on['rms_err']:.3f} | {change:+.1f}% "
-                   f"| {off['relaxed']} | {on['relaxed']} | {on['contract_viol']} "
-                   f"| {on['collisions']} |")
-    return "\n".join(out)
+        cells.append((r["cell"], r["policy"], str(off["occluded"]), str(on["occluded"]), fall,
+                      f"{off['rms_err']:.3f}", f"{on['rms_err']:.3f}", f"{change:+.1f}%",
+                      str(off["relaxed"]), str(on["relaxed"]), str(on["contract_viol"]),
+                      str(on["collisions"])))  # fmt: skip
+    return "\n".join(markdown_table(HEADER, cells))
 
 
 def main(argv: list[str] | None = None) -> None:
