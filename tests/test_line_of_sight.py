@@ -175,6 +175,42 @@ def test_one_step_guarantee_covered_near_the_border():
         assert counts[1] >= near, (a_f, counts)
 
 
+def test_bounds_beyond_the_qp_box_are_cut_to_its_edge():
+    """A follower whose QP box (a rate box, ``v_box``) cannot reach its v interval gets rows at
+    the box's nearest edge, met by some input of the box, and the triple counted unmet: the
+    QP stays feasible instead of relaxing (which would soften its visibility rows too)."""
+    found = 0
+    for seed in range(400):
+        rng = np.random.default_rng(seed)
+        poses = np.column_stack((rng.uniform(-0.8, 0.8, (5, 2)), rng.uniform(-np.pi, np.pi, 5)))
+        vel = np.zeros((5, 2))
+        A, b, active, unmet = _rows(poses, vel, 0.0)
+        lo = np.where(active[0, :, 0], b[0, :, 0], -V)
+        hi = np.where(active[0, :, 1], -b[0, :, 1], V)
+        bounded_ = active[0].any(-1)
+        if not bounded_.any():
+            continue
+        # a box of width 0.1 around a speed outside the follower's interval
+        centre = np.where(active[0, :, 0], lo - 0.3, hi + 0.3)
+        box = np.stack((centre - 0.05, centre + 0.05), -1)[None]
+        A2, b2, act2, unmet2 = line_of_sight_rows(
+            poses[None], vel[None], FOLLOWERS, SLOTS, MASK, RADIUS, HEIGHT, camera_height=ZC,
+            feature_height=HF, margin=0.01, cbf_rate=GAMMA, dt=DT, omega_max=OMEGA,
+            known_target=np.where(np.arange(5) == 0, LEADER_STEP, np.nan),
+            known_occluder=np.where(np.arange(5) == 0, LEADER_STEP, np.nan), activation=1.0,
+            lower=LOWER, upper=UPPER, v_box=box,
+        )  # fmt: skip
+        for f in np.flatnonzero(bounded_):
+            lo2 = b2[0, f, 0] if act2[0, f, 0] else box[0, f, 0]
+            hi2 = -b2[0, f, 1] if act2[0, f, 1] else box[0, f, 1]
+            assert box[0, f, 0] <= lo2 + 1e-12 and hi2 <= box[0, f, 1] + 1e-12
+            assert lo2 <= hi2 + 1e-12  # some speed in the box meets both rows
+            # the cut bound is counted (it may have been cut to the actuator box already)
+            assert unmet2[0, f] >= max(unmet[0, f], 1)
+            found += 1
+    assert found >= 50, found
+
+
 # -------------------------------------------------------------------- config and scenarios
 
 

@@ -96,10 +96,24 @@ feasible. Measured (scripts/line_of_sight_grid.py, the paper's method, seeds 0-2
 with the empty interval handed on, dense10 lost 46 leader-steps to occlusion and wedge10 8;
 with the nearer side kept, 0 and 5.
 
-On by default wherever the camera's occlusion is (``camera.occlusion`` and more than two
-robots); ``[barriers.line_of_sight]`` (``LineOfSightConfig``) sets it. The property tests
-(tests/test_line_of_sight.py) check L2 against finite differences and L3's one-step guarantee
-on random triples stepped with the exact unicycle.
+Within the QP box. The shield's box for a follower that leads another is its rate box around
+its last input (``SafetyFilter.input_box``, which the shield hands over through ``attach``), not
+the actuator box. A bound of the interval that box cannot reach (``v_lo`` above its top or
+``v_hi`` below its bottom) is cut to the box's edge, the nearest speed the follower may take,
+and its triples counted in ``unmet`` (their promise void for the step). Handed on, the QP
+relaxes, and a relaxed QP softens the follower's visibility rows before any extra row (the
+filter's order), so line of sight gives way before visibility. Measured
+(scripts/line_of_sight_grid.py, seeds 0-2, 20 s, every QP box the actuator box against the
+rate box where it applies): the paper's method's relaxed QP steps on dense10 578 -> 250 and
+its RMS formation error +0.1% -> -7.0% against the barrier off; on wedge10 640 -> 234 and
++11.5% -> +4.6%; leader-steps lost to occlusion unchanged but for ppo_single on dense10
+(60 -> 87 against 1,042 off).
+
+Opt-in: ``[barriers.line_of_sight] enabled`` (``LineOfSightConfig``; docs/barriers.md says
+why it is not on wherever ``camera.occlusion`` is: on ``crossing`` the swap the task needs
+passes through an occluded layout, and a one-step barrier without a planner holds it there).
+The property tests (tests/test_line_of_sight.py) check L2 against finite differences and L3's
+one-step guarantee on random triples stepped with the exact unicycle.
 """
 
 from __future__ import annotations
@@ -206,6 +220,7 @@ def line_of_sight_rows(
     activation: float,
     lower: np.ndarray,
     upper: np.ndarray,
+    v_box: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """L4 for every follower of B copies, reduced to its ``v`` interval: ``(A (B, F, 2, 2),
     b (B, F, 2), active (B, F, 2), unmet (B, F))``. Row 0 is ``v >= v_lo``, row 1 ``v <=
@@ -214,7 +229,10 @@ def line_of_sight_rows(
     ``omega_max`` (rad/s) the followers' turn-rate bound; ``known_target``, ``known_occluder``
     ``(R,)``: for a robot whose motion in that role is taken as known, how far (m) its step
     may end from ``vel_world dt`` (the scripted leader's ``leader_accel dt^2 / 2``), NaN for
-    one that acts on its share; ``unmet``: rows the follower could not meet with any ``v``."""
+    one that acts on its share; ``unmet``: rows the follower could not meet with any ``v``.
+    ``v_box`` ``(B, F, 2)``: each follower's speed range in this step's QP box (the rate box
+    of one that leads another, ``SafetyFilter.input_box``; None: the actuator box); a bound
+    beyond it is cut to its edge (module docstring, "Within the QP box")."""
     poses = np.asarray(poses, dtype=np.float64)
     B, R = poses.shape[:2]
     F = len(followers)
@@ -274,7 +292,16 @@ def line_of_sight_rows(
     unmet += conflict
     lo = np.where(conflict & (h_hi < h_lo), -np.inf, lo)
     hi = np.where(conflict & (h_lo <= h_hi), np.inf, hi)
-    active = np.stack((lo > lower[0], hi < upper[0]), -1)
+    if v_box is None:
+        box_lo, box_hi = np.full((B, F), lower[0]), np.full((B, F), upper[0])
+    else:
+        box_lo, box_hi = v_box[..., 0], v_box[..., 1]
+    # a bound the QP box cannot meet is cut to the box's edge, the nearest speed it allows:
+    # handed on, it would relax the QP and soften the follower's visibility rows with it
+    beyond = (lo > box_hi) | (hi < box_lo)
+    unmet += beyond
+    lo, hi = np.minimum(lo, box_hi), np.maximum(hi, box_lo)
+    active = np.stack((lo > box_lo, hi < box_hi), -1)
     b = np.where(active, np.stack((lo, -hi), -1), 0.0)
     A = np.where(active[..., None], A, 0.0)
     return A, b, active, unmet
@@ -326,6 +353,12 @@ class LineOfSightBarrier:
                 f"h < 0), got {self.activation!r}"
             )
         self.unmet: np.ndarray | None = None
+        self.source: Any = None  # the shield's filter (``attach``): this step's QP boxes
+
+    def attach(self, source: Any) -> None:
+        """Cut the rows to ``source.input_box`` (the shield's ``SafetyFilter``: this step's
+        QP box, the rate box of a follower that leads another) instead of the actuator box."""
+        self.source = source
 
     def values(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """L1's ``h`` ``(B, F, 2, R)`` for poses ``(B, R, 3)`` and where it is defined
@@ -337,6 +370,14 @@ class LineOfSightBarrier:
                               len(self.radius))  # fmt: skip
         return h, valid
 
+    def v_box(self, B: int) -> np.ndarray | None:
+        """``(B, F, 2)``: each follower's speed range in this step's QP box, or None (no filter
+        attached: the actuator box)."""
+        if self.source is None:
+            return None
+        box = np.asarray(self.source.input_box).reshape(B, len(self.followers), 4)
+        return box[..., [0, 2]]
+
     def rows(self, env: Any) -> Rows:
         state = env.sim_state
         A, b, active, self.unmet = line_of_sight_rows(
@@ -345,7 +386,7 @@ class LineOfSightBarrier:
             feature_height=self.feature_height, margin=self.margin, cbf_rate=self.cbf_rate,
             dt=self.dt, omega_max=self.omega_max, known_target=self.known_target,
             known_occluder=self.known_occluder, activation=self.activation, lower=self.lower,
-            upper=self.upper,
+            upper=self.upper, v_box=self.v_box(state.poses.shape[0]),
         )  # fmt: skip
         return A, b, active
 
