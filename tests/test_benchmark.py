@@ -125,6 +125,8 @@ def test_small_benchmark_writes_every_output(full):
     for part in ("## Base scenarios", "## Summary", "## Transfer", "## Sweep: pixel_noise"):
         assert part in md
     assert "µs/step" in md and "excluded" in md  # the wall-time caveat
+    # each base cell names its collision sensing (issue 25): paper_single has no collision rows
+    assert "| scenario | policy | sensing |" in md and "| paper_single | cbf | off |" in md
 
 
 @pytest.mark.slow

@@ -103,6 +103,12 @@ class CollisionConfig:
     leader_velocity_sigmas: float = 3.0
     neighbours: str = "reciprocal"
 
+    @property
+    def mode(self) -> str:
+        """The collision rows' sensing as reports name it per cell: ``sensing``, or ``"off"``
+        where the rows are (the stress grid's and the benchmark's ``sensing`` column)."""
+        return self.sensing if self.enabled else "off"
+
     def __post_init__(self) -> None:
         check(isinstance(self.enabled, bool), "collision.enabled", self.enabled, "true or false")
         bounded(self.margin, "collision.margin", 0, 100, "a distance >= 0 (m)", "m")

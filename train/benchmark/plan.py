@@ -277,6 +277,8 @@ class Plan:
     jobs: dict[str, Job]
     config: dict[str, Any]
     notes: list[str] = field(default_factory=list)
+    # each scenario's collision sensing (``CollisionConfig.mode``), the report's ``sensing``
+    sensing: dict[str, str] = field(default_factory=dict)
 
 
 def _hash(data: Any, n: int = 16) -> str:
@@ -518,4 +520,5 @@ def plan_benchmark(spec: BenchmarkSpec) -> Plan:
         jobs,
         config,
         notes,
+        {label: cfg.collision.mode for label, cfg in configs.items()},
     )

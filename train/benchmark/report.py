@@ -108,7 +108,9 @@ def results_markdown(plan: Plan, rows: list[dict[str, Any]]) -> str:
         + ".",
         "",
         "Each entry is the mean over episodes ± the half-width of its Student-t 95% confidence "
-        "interval. `violations`: fraction of steps with a leader out of the image (h < 0); "
+        "interval. `sensing`: where the scenario's collision rows get positions "
+        "(`ground_truth`, `range`: the range sensor, or `off`: no collision rows); "
+        "`violations`: fraction of steps with a leader out of the image (h < 0); "
         "`min h`: the smallest barrier value (eq. 12); `final err`/`rms err`: the largest "
         "|formation error| at the end / its RMS over the episode; `t form`: time after which "
         "the error stays below 0.2 m, over the episodes that reached formation (`reached`: "
@@ -119,7 +121,8 @@ def results_markdown(plan: Plan, rows: list[dict[str, Any]]) -> str:
         "shield's contract; `contract viol.`: feasible steps within the contract that still "
         "ended with a leader out of the image (the contract promises 0); `in contract`: the "
         "share of follower-steps within the contract (docs/contract.md), steps lost to "
-        "occlusion set aside (nan without the shield); "
+        "occlusion set aside (nan without the shield); `occluded`: leader-steps another "
+        "robot's body hid (lost to occlusion); "
         "`µs/step`: wall time per environment step and copy. All columns are deterministic "
         "given the seeds except `µs/step` (wall time, which varies with the machine and its "
         "load; it is excluded when runs are compared for determinism).",
@@ -129,8 +132,9 @@ def results_markdown(plan: Plan, rows: list[dict[str, Any]]) -> str:
     parts += ["", "## Base scenarios", ""]
     parts.append(
         _md_table(
-            ["scenario", "policy", *(SHORT[m] for m in METRICS)],
-            [[r["scenario"], r["policy"], *_metric_cells(r, METRICS)] for r in base],
+            ["scenario", "policy", "sensing", *(SHORT[m] for m in METRICS)],
+            [[r["scenario"], r["policy"], plan.sensing.get(r["scenario"], "n/a"),
+              *_metric_cells(r, METRICS)] for r in base],
         )
     )
     parts += ["", "## Summary", "", *summary_lines(plan, base)]

@@ -345,7 +345,7 @@ def run_job(job: Job) -> dict[str, Any]:
         "seeds": len(job.seeds), **row, "exceeds": exceeds(job.variant),
         "overrides": "; ".join(f"{k}={v}" for k, v in job.variant.sets),
         # how the collision rows know the other robots (issue 25): off, ground_truth or range
-        "sensing": cfg.collision.sensing if cfg.collision.enabled else "off",
+        "sensing": cfg.collision.mode,
     }  # fmt: skip
 
 
