@@ -45,18 +45,18 @@ def run_cell(scenario: str, policy: str, seeds: list[int], pixel_std: float, sen
                                    "collision.neighbours": neighbours, **extra})  # fmt: skip
     env = BatchedFormationEnv(cfg, len(seeds), autoreset=False)
     shield = BatchedSafetyShield(env)
-    composed = shield.extra_rows  # the barrier set: collision (and line of sight where on)
-    rows = composed["collision"].collision_rows
+    barrier = shield.extra_rows["collision"]  # the barrier set's collision instance
+    rows = barrier.collision_rows
     assert isinstance(rows, CollisionRows)
     active_steps = [0]
+    collision_rows = barrier.rows
 
-    def counted(e):
-        out = composed(e)
-        A, b, act = rows(e)  # the collision rows alone (the same scan: one a state)
+    def counted(e):  # once a step, inside the shield's filter call
+        A, b, act = collision_rows(e)
         active_steps[0] += int(act.any(-1)[~done].sum())
-        return out
+        return A, b, act
 
-    shield.extra_rows = counted
+    barrier.rows = counted
     # the stated assumption on the tracker (docs/contract.md): ||w - w_hat|| <= eps_w where used
     beyond, used = [0], [0]
     if sensing == "range":
