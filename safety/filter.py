@@ -371,10 +371,12 @@ class SafetyFilter:
 
     @property
     def input_box(self) -> np.ndarray:
-        """Each follower's QP box of the last step, ``(*batch_shape, 4)`` = ``(v_lo, omega_lo,
-        v_hi, omega_hi)``: the actuator bounds, within the rate box around its last input for a
-        follower that leads another (``filter_kernels.rate_box_point``). Hard, as the actuator
-        bounds: a relaxed QP softens the leaders' rows first, then the extra rows, never it."""
+        """Each follower's QP box of the last step (of this step, read from inside the filter's
+        call by a callable ``extra``; the actuator box before the first step), ``(*batch_shape,
+        4)`` = ``(v_lo, omega_lo, v_hi, omega_hi)``: the actuator bounds, within the rate box
+        around its last input for a follower that leads another
+        (``filter_kernels.rate_box_point``). Hard, as the actuator bounds: a relaxed QP softens
+        the leaders' rows first, then the extra rows, never it."""
         return self._box_work.reshape(self.batch_shape + (4,)).copy()
 
     #: ``contract_state``'s keys and their slots in the state block
@@ -403,10 +405,12 @@ class SafetyFilter:
 
     def _untracked(self, m: np.ndarray) -> None:
         """``track_estimates`` of the followers ``m`` (flat) says nothing is tracked (a fresh
-        filter or a reset, before its first frame)."""
+        filter or a reset, before its first frame), and their ``input_box`` is the actuator
+        box (the rate box needs a last input)."""
         est, P, flags = self._track
         est[m], P[m], flags[m] = 0.0, 0.0, False
         est[m, :, TE_AGE] = np.inf
+        self._box_work[m] = self._box  # and ``input_box`` the actuator box until then
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         self.tracker.reset(mask)
