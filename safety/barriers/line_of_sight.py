@@ -137,11 +137,12 @@ ON_LINE = 1e-12
 class LineOfSightConfig:
     """``[barriers.line_of_sight]``:
 
-    - ``enabled``: off unless set (opt-in). On the benchmark's seeds 0-9 it moved the paper's
-      method's final formation error on ``crossing`` from 0.133 to 4.2 m and on ``wedge10``
-      from 0.513 to 1.2 m, and put a leader out of the image on 0.05% of ``dense10``'s steps
-      and 0.47% of ``diamond_waypoints``' (all out of the contract), against none with it off
-      (``docs/barriers.md``).
+    - ``enabled``: off unless set (opt-in). On the benchmark's seeds 0-2 it moves the paper's
+      method's final formation error on ``crossing`` from 0.133 to 4.20 m (a deadlock: the
+      swap the task needs passes a body through a sight line), on ``wedge10`` from 0.513 to
+      1.15 m and on ``dense10`` from 1.65 to 2.41 m, where a leader left the image on 0.08%
+      of the steps (relaxed QPs, out of the contract) against none with it off
+      (``docs/barriers.md``, ``scripts/line_of_sight_diagnose.py``).
     - ``margin`` (m) kept between a body and the sight line. The occlusion test is exact, so
       the margin covers rounding only, as 0.01 m does many times over; on dense10 in formation
       a sight line passed 7 mm off a body (seed 0 at 40 s), so a wider margin pulls such
