@@ -171,3 +171,42 @@ def test_relaxed_qp_keeps_extra_rows_before_the_leaders():
             assert miss.max() <= 1e-3 * (1.0 + np.abs(b[i, f]).max())
         obs, *_ = env.step(res.action)
     assert relaxed > 50  # the leaders' rows conflicted with the extra rows often enough
+
+
+def test_callable_extra_sees_this_frames_tracks_and_gives_the_same_result():
+    """``extra`` as a callable is called once per filter call, after the frame entered the
+    leader tracks and the QP boxes are set (what the range-sensed collision rows and line of
+    sight read through ``track_estimates`` and ``input_box``), and gives the bits the same rows
+    given as a triple do. Before the first call nothing is tracked and the box is the
+    actuators'."""
+    cfg = load_scenario("v5")
+    env = BatchedFormationEnv(cfg, 4, autoreset=False)
+    F = env.n_followers
+    given, called = SafetyFilter(cfg, (4, F)), SafetyFilter(cfg, (4, F))
+    assert not called.track_estimates().tracked.any()
+    assert np.isinf(called.track_estimates().age).all()
+    box = called.input_box
+    np.testing.assert_array_equal(box[..., :2], np.broadcast_to(called.lb, (4, F, 2)))
+    np.testing.assert_array_equal(box[..., 2:], np.broadcast_to(called.ub, (4, F, 2)))
+    rng = np.random.default_rng(3)
+    obs, _ = env.reset(seed=[0, 1, 2, 3])
+    for _ in range(20):
+        action = rng.uniform(-1, 1, (4, F, 2))
+        rows = random_rows(rng, (4, F), 2, given.lb, given.ub)
+        seen = []
+
+        def extra(rows=rows, seen=seen):
+            seen.append((called.track_estimates().vel_body.copy(), called.input_box))
+            return rows
+
+        a, b = given.filter(obs, action, extra=rows), called.filter(obs, action, extra=extra)
+        assert len(seen) == 1
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_array_equal(seen[0][0], called.track_estimates().vel_body)
+        np.testing.assert_array_equal(seen[0][1], called.input_box)
+        np.testing.assert_array_equal(given.track_estimates().vel_body,
+                                      called.track_estimates().vel_body)
+        obs, *_ = env.step(a.action)
+    assert called.track_estimates().vel_valid.any()  # the frames were folded in
+    called.reset(np.array([True, False, False, False]))
+    assert not called.track_estimates().tracked[0].any()
