@@ -35,6 +35,7 @@ from visform_env.core import FormationCore
 from visform_env.io import atomic_write
 from visform_env.occlusion import occluded
 from visform_env.scenario import load_scenario
+from visform_env.tables import markdown_table
 
 RANGES = (1.0, 2.0, 3.0, 4.5)
 BEARINGS = (-0.9, -0.5, 0.0, 0.5, 0.9)  # of the half field of view
@@ -128,11 +129,10 @@ def run(seeds: int) -> list[dict]:
 
 def summarise(rows: list[dict]) -> str:
     """The markdown tables: by image size and degradation, and by occlusion condition."""
-    out = io.StringIO()
-    out.write("| image | degradation | frames | in view, unoccluded | missed % | missed % (marker "
-              "inside, no third robot near) | occluded, detected | false pos. | err median px "
-              "| err p95 px | err p99 px | err max px |\n|---|---|---|---|---|---|---|---|---|---|"
-              "---|---|\n")  # fmt: skip
+    head = ["image", "degradation", "frames", "in view, unoccluded", "missed %",
+            "missed % (marker inside, no third robot near)", "occluded, detected", "false pos.",
+            "err median px", "err p95 px", "err p99 px", "err max px"]  # fmt: skip
+    body = []
     for (w, h) in SIZES:
         for deg in DEGRADATION:
             sel = [r for r in rows if r["width"] == w and r["degradation"] == deg]
@@ -144,14 +144,11 @@ def summarise(rows: list[dict]) -> str:
             fp = sum(r["false_positives"] for r in sel)
             e = np.array([r["error_px"] for r in want if r["detected"]])
             q = (np.percentile(e, [50, 95, 99]).tolist() + [e.max()]) if e.size else [math.nan] * 4
-            out.write(f"| {w}x{h} | {deg} | {len(sel)} | {len(want)} | "
-                      f"{100 * missed / max(1, len(want)):.1f} | "
-                      f"{100 * missed_free / max(1, len(free)):.1f} of {len(free)} | {occ_det} | "
-                      f"{fp} | " + " | ".join(f"{x:.2f}" for x in q) + " |\n")  # fmt: skip
-    out.write("\nMissed % by the third robot's place (in view and unoccluded by a body per "
-              "`visform_env.occlusion`, marker inside the image, all degradations):\n\n"
-              "| image | " + " | ".join(OCCLUSION) + " |\n|---|" + "---|" * len(OCCLUSION)
-              + "\n")  # fmt: skip
+            body.append([f"{w}x{h}", deg, str(len(sel)), str(len(want)),
+                         f"{100 * missed / max(1, len(want)):.1f}",
+                         f"{100 * missed_free / max(1, len(free)):.1f} of {len(free)}",
+                         str(occ_det), str(fp), *(f"{x:.2f}" for x in q)])  # fmt: skip
+    by_place = []
     for (w, h) in SIZES:
         cells = []
         for on in OCCLUSION:
@@ -159,8 +156,11 @@ def summarise(rows: list[dict]) -> str:
                    and not r["occluded"] and r["marker_inside"]]  # fmt: skip
             miss = sum(not r["detected"] for r in sel)
             cells.append(f"{100 * miss / max(1, len(sel)):.1f} of {len(sel)}")
-        out.write(f"| {w}x{h} | " + " | ".join(cells) + " |\n")
-    return out.getvalue()
+        by_place.append([f"{w}x{h}", *cells])
+    lines = [*markdown_table(head, body), "", "Missed % by the third robot's place (in view and "
+             "unoccluded by a body per `visform_env.occlusion`, marker inside the image, all "
+             "degradations):", "", *markdown_table(["image", *OCCLUSION], by_place)]  # fmt: skip
+    return "".join(line + "\n" for line in lines)
 
 
 def bounds(rows: list[dict], width: int, min_cell_px: float) -> dict[str, float]:
