@@ -16,6 +16,7 @@ from visform.baselines.analysis import (
 )
 from visform.baselines.rollout import Recording
 from visform.safety.barrier import BARRIER_FLOOR, describe_barrier
+from visform_env.tables import markdown_table
 
 
 def _continuous_outcome(name: str, m: dict) -> str:
@@ -82,9 +83,8 @@ def _calibration_lines(rows: list[dict], r3: dict) -> list[str]:
         "'d/s - d' is what scaling the whole position by s would predict. Final error of "
         "nominal + shield (signed, |r| - d), predicted beside measured:",
         "",
-        "| scenario | edge | s | predicted (m) | d/s - d (m) | measured (m) | last 5 s (m) | |",
-        "|---|---|---|---|---|---|---|---|",
     ]
+    body = []
     for r in rows:
         if r["as_predicted"]:
             verdict = "as predicted"
@@ -93,11 +93,12 @@ def _calibration_lines(rows: list[dict], r3: dict) -> list[str]:
         else:
             verdict = "**differs**" if r["predicted"] is not None else "settled"
         pred = f"{r['predicted']:+.3f}" if r["predicted"] is not None else "(two leaders)"
-        lines.append(
-            f"| {r['scenario']} ({r['duration']:g} s) | {r['edge']} | {r['focal_scale']:g} | "
-            f"{pred} | {r['scaled']:+.3f} | {r['measured']:+.3f} | {r['last_min']:+.3f} to "
-            f"{r['last_max']:+.3f} | {verdict} |"
-        )
+        body.append([f"{r['scenario']} ({r['duration']:g} s)", r["edge"],
+                     f"{r['focal_scale']:g}", pred, f"{r['scaled']:+.3f}",
+                     f"{r['measured']:+.3f}", f"{r['last_min']:+.3f} to {r['last_max']:+.3f}",
+                     verdict])  # fmt: skip
+    lines += markdown_table(["scenario", "edge", "s", "predicted (m)", "d/s - d (m)",
+                             "measured (m)", "last 5 s (m)", ""], body)  # fmt: skip
     predicted = [r for r in rows if r["predicted"] is not None]
     good = [r for r in predicted if r["as_predicted"]]
     lines.append("")
@@ -234,30 +235,26 @@ def reproduction_markdown(
         "",
         "## The paper's outcomes beside ours",
         "",
-        "| paper (Sec. 3.3) | measured | |",
-        "|---|---|---|",
-        f"| Nominal alone: h drops below 0 at the beginning (Fig. 4a) | h < 0 during "
-        f"{fmt_intervals(iv)} (with true positions instead of the camera: "
-        f"{fmt_intervals(analysis['fig4a']['truth']['h_negative'])}); min h = "
-        f"{describe_barrier(metrics['single_nominal']['min_barrier'], 3)} | "
-        f"{ok(neg_at_start)} |",
-        f'| ... and around 5 s; R1 leaves R2\'s FOV "after 5 s" (Figs. 2, 4a) | R1 out of view '
-        f"at t = 5 s: {'yes' if neg_near_5 else 'no'} | {ok(neg_near_5)} |",
-        f"| With the CBF, h stays >= 0 throughout (Figs. 3, 4b) | min h = "
-        f"{m_cbf['min_barrier']:.4f}, violation fraction {m_cbf['violation_fraction']:.3f}, "
-        f"{m_cbf['infeasible_steps']} infeasible QPs | "
-        f"{ok(m_cbf['min_barrier'] >= 0)} |",
-        "| Triangle: both of R3's constraints hold (Fig. 6a) | min h "
-        + ", ".join(f"{k}: {v:.4f}" for k, v in r3.items())
-        + f" (R2->R1: {tri_min.get('R2->R1', float('nan')):.4f}) | "
-        f"{ok(all(v >= 0 for v in tri_min.values()))} |",
-        f"| Triangle: formation error converges to zero (Fig. 6b) | final {fin(tri_fin)} | "
-        + (
-            "reproduced (to a small steady-state error)"
-            if all(b < 0.2 for _, b in tri_fin.values())
-            else "**differs**"
-        )
-        + " |",
+        *markdown_table(["paper (Sec. 3.3)", "measured", ""], [
+            ["Nominal alone: h drops below 0 at the beginning (Fig. 4a)",
+             f"h < 0 during {fmt_intervals(iv)} (with true positions instead of the camera: "
+             f"{fmt_intervals(analysis['fig4a']['truth']['h_negative'])}); min h = "
+             f"{describe_barrier(metrics['single_nominal']['min_barrier'], 3)}",
+             ok(neg_at_start)],
+            ['... and around 5 s; R1 leaves R2\'s FOV "after 5 s" (Figs. 2, 4a)',
+             f"R1 out of view at t = 5 s: {'yes' if neg_near_5 else 'no'}", ok(neg_near_5)],
+            ["With the CBF, h stays >= 0 throughout (Figs. 3, 4b)",
+             f"min h = {m_cbf['min_barrier']:.4f}, violation fraction "
+             f"{m_cbf['violation_fraction']:.3f}, {m_cbf['infeasible_steps']} infeasible QPs",
+             ok(m_cbf["min_barrier"] >= 0)],
+            ["Triangle: both of R3's constraints hold (Fig. 6a)",
+             "min h " + ", ".join(f"{k}: {v:.4f}" for k, v in r3.items())
+             + f" (R2->R1: {tri_min.get('R2->R1', float('nan')):.4f})",
+             ok(all(v >= 0 for v in tri_min.values()))],
+            ["Triangle: formation error converges to zero (Fig. 6b)", f"final {fin(tri_fin)}",
+             "reproduced (to a small steady-state error)"
+             if all(b < 0.2 for _, b in tri_fin.values()) else "**differs**"],
+        ]),  # fmt: skip
         "",
         "## Where we differ, and why",
         "",
@@ -280,13 +277,13 @@ def reproduction_markdown(
         "",
         "## Figures",
         "",
-        "| | |",
-        "|---|---|",
-        "| ![Fig. 2](fig2_nominal_trajectory.png) | ![Fig. 3](fig3_cbf_trajectory.png) |",
-        "| ![Fig. 4a](fig4a_nominal_barrier.png) | ![Fig. 4b](fig4b_cbf_barrier.png) |",
-        "| ![Fig. 5](fig5_triangle_trajectory.png) | ![Fig. 6a](fig6a_triangle_barrier.png) |",
-        "| ![Fig. 6b](fig6b_triangle_formation_error.png) | "
-        "![continuous](ablation_continuous_barrier.png) |",
+        *markdown_table(["", ""], [
+            ["![Fig. 2](fig2_nominal_trajectory.png)", "![Fig. 3](fig3_cbf_trajectory.png)"],
+            ["![Fig. 4a](fig4a_nominal_barrier.png)", "![Fig. 4b](fig4b_cbf_barrier.png)"],
+            ["![Fig. 5](fig5_triangle_trajectory.png)", "![Fig. 6a](fig6a_triangle_barrier.png)"],
+            ["![Fig. 6b](fig6b_triangle_formation_error.png)",
+             "![continuous](ablation_continuous_barrier.png)"],
+        ]),  # fmt: skip
         "",
         "## All runs",
         "",
@@ -294,16 +291,15 @@ def reproduction_markdown(
         "measured value; 'behind camera' is the time some leader spent behind its follower's "
         "camera (x_F <= 0).",
         "",
-        "| run | min h | violation fraction | final error (m) | RMS error (m) | interventions "
-        "| behind camera (s) |",
-        "|---|---|---|---|---|---|---|",
     ]
+    body = []
     for name, m in metrics.items():
         rec = recs[name]
         behind = float(behind_camera(rec)[1:].sum() * rec.config.drive().dt)
-        lines.append(
-            f"| {name} | {m['min_barrier']:.4g} | {m['violation_fraction']:.3f} | "
-            f"{m['final_formation_error']:.3f} | {m['rms_formation_error']:.3f} | "
-            f"{m['shield_interventions']} | {behind:.2f} |"
-        )
+        body.append([name, f"{m['min_barrier']:.4g}", f"{m['violation_fraction']:.3f}",
+                     f"{m['final_formation_error']:.3f}", f"{m['rms_formation_error']:.3f}",
+                     str(m["shield_interventions"]), f"{behind:.2f}"])  # fmt: skip
+    head = ["run", "min h", "violation fraction", "final error (m)", "RMS error (m)",
+            "interventions", "behind camera (s)"]  # fmt: skip
+    lines += markdown_table(head, body)
     return "\n".join(lines) + "\n"
