@@ -45,23 +45,25 @@ def run_cell(scenario: str, policy: str, seeds: list[int], pixel_std: float, sen
                                    "collision.neighbours": neighbours, **extra})  # fmt: skip
     env = BatchedFormationEnv(cfg, len(seeds), autoreset=False)
     shield = BatchedSafetyShield(env)
-    rows = shield.extra_rows
+    barrier = shield.extra_rows["collision"]  # the barrier set's collision instance
+    rows = barrier.collision_rows
     assert isinstance(rows, CollisionRows)
     active_steps = [0]
+    collision_rows = barrier.rows
 
-    def counted(e):
-        A, b, act = rows(e)
+    def counted(e):  # once a step, inside the shield's filter call
+        A, b, act = collision_rows(e)
         active_steps[0] += int(act.any(-1)[~done].sum())
         return A, b, act
 
-    shield.extra_rows = counted
+    barrier.rows = counted
     # the stated assumption on the tracker (docs/contract.md): ||w - w_hat|| <= eps_w where used
     beyond, used = [0], [0]
     if sensing == "range":
         estimate = rows.leader_velocity
 
-        def checked(obs, steps, poses):
-            w, eps_w, known = estimate(obs, steps, poses)
+        def checked(track, poses):
+            w, eps_w, known = estimate(track, poses)
             true = env.sim_state.vel_world[:, None, rows.leader]
             out = np.hypot(*(w - true).transpose(2, 0, 1)) > eps_w
             beyond[0] += int((out & known)[~done].sum())
