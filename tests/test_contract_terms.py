@@ -19,6 +19,7 @@ from visform.safety.filter_kernels import P_PIXEL_VARIANCE, W_V, unseen_displace
 from visform.safety.qp import QPStatus
 from visform_env.batched import BatchedFormationEnv
 from visform_env.camera import ROUNDING_VARIANCE
+from visform_env.contract import station_keeping_accel, steady_turn_accel
 from visform_env.dynamics import step_terms
 from visform_env.scenario import load_scenario
 
@@ -82,6 +83,26 @@ def test_a_missed_frame_lengthens_the_horizon_and_the_gap_difference_refreshes_t
             assert res.velocity_valid[0, 0, 0] and res.rows[0, 0, 0]
             assert V == pytest.approx(a * dt**2 * j * (j + 1 + 1.0) / 2, rel=1e-12)
         obs, *_ = env.step(res.action)
+
+
+@pytest.mark.parametrize("lo, hi, want", [(0.8, 1.1, 0.2), (0.95, 1.3, 0.3), (1.0, 1.0, 0.0)])
+def test_focal_error_is_the_largest_relative_error_of_the_focal_range(lo, hi, want):
+    # max |1 - s| over [focal_scale_min, focal_scale_max]: the margin's and the innovation
+    # allowance's calibration term (filter_kernels._innovation_allowance)
+    cfg = load_scenario("paper_single", {"contract.focal_scale_min": lo,
+                                         "contract.focal_scale_max": hi})  # fmt: skip
+    assert cfg.resolved_contract.focal_error == pytest.approx(want, abs=1e-15)
+
+
+def test_station_keeping_floor_is_the_steady_turn_plus_twice_the_leader_accel():
+    # the floor of follower_leader_accel: the robots' fastest steady turn, plus 2 a_L (the
+    # default robots at dt = 0.05 s: 3.0 + 2.0 = 5.0 m/s^2, docs/contract.md)
+    for a in (1.0, 0.5):
+        cfg = load_scenario("paper_triangle", {"contract.leader_accel": a})
+        r, dt = cfg.robot, cfg.drive().dt
+        turn = steady_turn_accel(max(abs(r.v_min), abs(r.v_max)), r.omega_max, dt)
+        assert station_keeping_accel(cfg) == pytest.approx(turn + 2.0 * a, rel=1e-15)
+    assert station_keeping_accel(load_scenario("paper_triangle")) == pytest.approx(5.0, abs=0.01)
 
 
 def test_compiled_discrete_target_is_its_formula():
