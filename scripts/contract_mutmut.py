@@ -18,8 +18,8 @@ from __future__ import annotations
 import argparse
 import ast
 import os
-import re
 import shutil
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -90,6 +90,22 @@ def target_lines(path: Path, names: tuple[str, ...], lines: tuple[str, ...] = ()
     return sorted(out)
 
 
+#: mutmut 2's status names in its cache, as this script counts them.
+STATUSES = {"ok_killed": "killed", "bad_survived": "survived", "bad_timeout": "timeout",
+            "ok_suspicious": "suspicious", "skipped": "skipped", "untested": "untested"}
+
+
+def mutant_ids(cache: Path) -> dict[str, list[int]]:
+    """The mutant ids of each status (``STATUSES``' values), read from mutmut's own cache
+    (sqlite): its ``results`` text lists an interrupted run's untested mutants in a section of
+    ranges that parsing it counted as survivors."""
+    ids: dict[str, list[int]] = {k: [] for k in STATUSES.values()}
+    with sqlite3.connect(cache) as db:
+        for mid, status in db.execute("select id, status from Mutant order by id"):
+            ids[STATUSES.get(status, "untested")].append(int(mid))
+    return ids
+
+
 CONFIG = '''"""Written by scripts/contract_mutmut.py: mutate only the contract's terms."""
 KEEP = {keep!r}
 
@@ -136,23 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                "--simple-output", "--no-progress", "--test-time-multiplier",
                str(args.timeout_factor), "--test-time-base", "30"]  # fmt: skip
         subprocess.run(cmd, cwd=root, env=env)
-        res = subprocess.run([mutmut, "results"], cwd=root, env=env, capture_output=True,
-                             text=True).stdout  # fmt: skip
-        counts = {k: 0 for k in ("killed", "survived", "timeout", "suspicious", "skipped")}
-        ids = {k: [] for k in counts}
-        section = None
-        for line in res.splitlines():
-            for k, pat in (("killed", "Killed"), ("survived", "Survived"),
-                           ("timeout", "Timed out"), ("suspicious", "Suspicious"),
-                           ("skipped", "Skipped")):  # fmt: skip
-                if line.startswith(pat):
-                    section = k
-            if section and re.match(r"^\s*\d+(-\d+)?(, \d+(-\d+)?)*\s*$", line):
-                for part in line.split(","):
-                    lo, _, hi = part.strip().partition("-")
-                    ids[section] += list(range(int(lo), int(hi or lo) + 1))
-        for k in counts:
-            counts[k] = len(ids[k])
+        ids = mutant_ids(root / ".mutmut-cache")
+        counts = {k: len(v) for k, v in ids.items()}
         for mid in ids["survived"]:
             diff = subprocess.run([mutmut, "show", str(mid)], cwd=root, env=env,
                                   capture_output=True, text=True).stdout  # fmt: skip
@@ -163,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     score = killed / total if total else 0.0
     print(f"mutmut over {sum(len(v) for v in keep.values())} lines of the contract's terms: "
           f"{killed} of {total} killed ({counts['timeout']} by timeout), score {score:.1%}; "
-          f"{counts['survived']} survived ({counts['skipped']} outside the targets skipped)")
+          f"{counts['survived']} survived ({counts['skipped']} outside the targets skipped, "
+          f"{counts['untested']} not run)")
     return 0 if score >= args.min_score else 1
 
 
