@@ -46,7 +46,9 @@ TARGETS = {
 #: gap difference's.
 MUTMUT_TESTS = (*TESTS, "tests/test_estimation.py::"
                 "test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_the_bound",
-                "tests/test_estimation.py::test_after_a_gap_the_velocity_is_the_mean_over_it")
+                "tests/test_estimation.py::test_after_a_gap_the_velocity_is_the_mean_over_it",
+                "tests/test_estimation.py::"
+                "test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared")
 #: Lines outside those functions that carry a term: the horizon ``j = 1 + D + age`` and the
 #: velocity age ``W = (g - 1) / 2`` a detection after a gap leaves (``filter_kernels._pre_one``).
 LINES = {"safety/filter_kernels.py": (

@@ -239,6 +239,23 @@ def test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_
         assert P[2, 2] + P[3, 3] <= 4 * vmax**2 * (1 + 1e-9)
 
 
+@pytest.mark.parametrize("vmax", [0.5, 1.5, 3.0])
+def test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared(vmax):
+    # just above (2 vmax)^2 the velocity block is scaled to it exactly; just below, untouched
+    # (the random cases above draw traces far beyond it)
+    for ratio in (4.5, 4.01, 3.99, 1.0):
+        P = np.diag([0.01, 0.02, 0.6, 0.4]) * ratio * vmax**2
+        P[2, 3] = P[3, 2] = 0.1 * ratio * vmax**2
+        P0 = P.copy()
+        bound_speed_point(0.0, 0.0, vmax, P)
+        if ratio > 4.0:
+            assert P[2, 2] + P[3, 3] == pytest.approx(4.0 * vmax**2, rel=1e-12)
+            c = 2.0 * vmax / np.sqrt(P0[2, 2] + P0[3, 3])
+            assert P[2, 3] == pytest.approx(c * c * P0[2, 3], rel=1e-12)
+        else:
+            assert np.array_equal(P, P0)
+
+
 def test_tracker_keeps_its_velocity_within_max_speed_at_range_under_noise():
     """A leader 6 m ahead, its feature a few pixels below the horizon: a pixel of noise moves
     the depth by tens of percent and the two-frame difference reports tens of m/s (what made
