@@ -105,6 +105,42 @@ def test_cli_evaluate_a_bundled_model(tmp_path, name, shielded):
     assert m["aggregate"]["final_formation_error"]["n"] == 2
 
 
+def test_loading_a_model_sets_torch_threads(monkeypatch):
+    # every evaluation path loads through load_model; torch's default (every core) made a
+    # learned policy's evaluation ~50x slower than cbf on a loaded machine (issue 29)
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        for env, want in ((None, 1), ("2", 2), ("junk", 1), ("0", 1)):
+            if env is None:
+                monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+            else:
+                monkeypatch.setenv("OMP_NUM_THREADS", env)
+            torch.set_num_threads(3)
+            resolve_policy("ppo_single")
+            assert torch.get_num_threads() == want, env
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_cli_evaluate_runs_a_learned_policy_on_one_thread(tmp_path, monkeypatch):
+    import torch
+    from typer.testing import CliRunner
+
+    before = torch.get_num_threads()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    try:
+        torch.set_num_threads(2)
+        args = ["evaluate", "--policy", "ppo_single", "--episodes", "1", "--no-progress"]
+        args += ["--set", "episode.duration=0.5", "--out", str(tmp_path / "e")]
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 0, res.output
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_cli_unknown_policy_lists_the_learned_names(tmp_path):
     from typer.testing import CliRunner
 

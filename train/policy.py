@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import os
 import warnings
 import zipfile
 from collections.abc import Callable
@@ -49,8 +50,9 @@ from visform.train.run_folder import (
 from visform_env.core import OBS_DIM
 from visform_env.io import ManifestError, Verified, parse_json, read_file, verify_folder
 
-__all__ = ["SHIPPED", "LearnedPolicy", "MissingStatsWarning", "ModelError", "load_learned_policy",
-           "load_model", "model_shapes", "policy_digest", "run_config", "verify_model"]  # fmt: skip
+__all__ = ["SHIPPED", "LearnedPolicy", "MissingStatsWarning", "ModelError", "inference_threads",
+           "load_learned_policy", "load_model", "model_shapes", "policy_digest", "run_config",
+           "verify_model"]  # fmt: skip
 
 #: The shipped models (``train/models/<name>``), pinned by the SHA-256 of their files: a folder
 #: whose files are these, wherever it is, is the shipped model; any other needs a signature.
@@ -332,14 +334,29 @@ def verify_model(path: str | Path, trust: bool = False) -> Verified:
     return verified
 
 
+def inference_threads() -> int:
+    """The CPU threads torch runs a loaded policy with: ``OMP_NUM_THREADS`` if the user set it
+    (a positive integer), else 1. The policy is a small MLP on a batch of a few followers, so
+    a second thread saves nothing and costs synchronisation: torch's default (every core) made
+    learned-policy evaluation about 50 times slower than cbf on a loaded 2-core machine, where
+    one thread ran at cbf's pace."""
+    raw = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return int(raw) if raw.isdigit() and int(raw) >= 1 else 1
+
+
 def load_model(path: str | Path, trust: bool = False, digest: str | None = None):
     """``(policy, obs_rms or None, clip_obs, train_config dict or None)`` from a model path,
     verified first (``verify_model``; ``trust`` accepts an unsigned model) and built from the
     bytes verified. ``digest``: the ``policy_digest`` those bytes must have (the benchmark's
-    plan), else ``ModelError``."""
+    plan), else ``ModelError``. Sets torch's threads to ``inference_threads()``: every path
+    that runs a learned policy (``visform evaluate``, the benchmark's workers, ``visform
+    learned``) loads it here."""
+    import torch
+
     from visform.train.extras import require
 
     require("train", f"loading the model {str(path)!r}")
+    torch.set_num_threads(inference_threads())
     verified = verify_model(path, trust)
     path = model_path(path)
     if digest is not None and policy_digest(verified.files) != digest:
