@@ -584,7 +584,9 @@ def test_shipped_models_are_pinned_by_hash_and_load_without_a_flag(name):
 def test_shipped_models_act_bit_identically_to_their_pickled_originals(name):
     """The actions (and the unclipped means) of the pickle-free loader on seeded observations
     equal those the pickled originals gave through ``PPO.load`` and ``pickle.load`` (recorded
-    by the loader of main a23ccaa in ``tests/data/shipped_actions.npz``)."""
+    by the loader of main a23ccaa in ``tests/data/shipped_actions.npz``). The generalist was
+    retrained since (issue 29) and never pickled: its entries are this loader's actions on the
+    same observations when it was shipped, a pin against any later change in loading."""
     from visform.train.policy import LearnedPolicy
 
     ref = np.load(ROOT / "tests" / "data" / "shipped_actions.npz")

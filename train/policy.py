@@ -68,9 +68,9 @@ SHIPPED: dict[str, dict[str, str]] = {
         "config.json": "5a7b132b0e3e8099bd630d1f5a781a406cb2fb608e5dd178c190f1c3905a9e82",
     },
     "generalist": {
-        "model.zip": "d922a3fd2e56490ed35e803120911ecf487dbcce01ebbd8ea9831cce2939cf9d",
-        "vecnormalize.json": "0e16514fafec458f87063a88b5689ca054b954732e2630931714d8563f845ecb",
-        "config.json": "6208425868cc4684bb7793a34e94cb576b89adf68806071a4e1e0a5a34de6b9c",
+        "model.zip": "61dc13c0522fff94dd4298dc50580c6edaa4fc232f75e0257192193bc258f12c",
+        "vecnormalize.json": "7a94d36100733877ddf677ae4c3582c796aac612ddc785d933dbbb692859202e",
+        "config.json": "d09ef3d1f02c84fba586b6526e96a1fc05189170d092bf5f150d30c04374d6ea",
     },
 }
 
