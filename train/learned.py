@@ -95,7 +95,9 @@ REFERENCES = {
     "generalist": "generalist (shipped)",
     "generalist+shield": "generalist + shield (shipped)",
 }
-#: The shipped generalist's recipe (train/models/README.md), shared by every method.
+#: The recipe of the generalist shipped before issue 29 (generalist.toml, lr 1e-4), shared by
+#: every method; kept so the table's trials keep their keys (the generalist shipped since is
+#: trained on covering.toml with the recipe of train/models/README.md).
 HP = (
     "groups=8",
     "copies=2",
