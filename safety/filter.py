@@ -37,7 +37,10 @@ The tightening derived from them. Let the leader's last detection be ``age`` fra
 (frames of the measurement's time; 0 when seen now), measured D frames late, and let its
 velocity estimate ``w^`` be the two-frame difference of a pair ``W`` frames older than that
 detection. The difference is the mean velocity over its frame pair, so at the pair's time
-``|w^ - w| <= a dt / 2``, and ``W`` frames later ``<= a dt (W + 1/2)``. The prediction
+``|w^ - w| <= a dt / 2``, and ``W`` frames later ``<= a dt (W + 1/2)``. (The tracker refreshes
+it at every detection of a track: after ``g - 1`` missed frames with the mean over the gap,
+``visform.safety.estimation.gap_velocity_point``, within ``a g dt / 2`` of the velocity at the
+detection: ``W = (g - 1) / 2``.) The prediction
 carries the detection over ``j = 1 + D + age`` frames (the delay multiplies the horizon the
 leader moves unseen), along which ``|integral w - w^ j dt| <= a dt (W + 1/2) j dt + a (j
 dt)^2 / 2``, so the leader ends up within
@@ -57,10 +60,13 @@ stands for: docs/contract.md). A leader missed for longer than ``missed_frames``
 gets no row: the step is LOST, never a silent OPTIMAL, and with ``shield.recovery`` the
 follower's proposal becomes "stop translating, turn towards the leader's last estimated
 bearing at up to ``recovery_turn_rate``" until it is seen again (its other leader's row
-still holds). A focal length off by ``eps`` leaves ``h`` exact now (pixels are re-projected
-with the same intrinsics) and misplaces only the follower's own motion in the prediction,
-by ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` for an input change ``du`` between frames: the
-margin absorbs it (measured: the stress grid's focal-scale variants), and the innovation
+still holds; while that one is in view, "back up" instead of "stop": backing turns every
+bearing towards the optical axis, so a follower between its two leaders, which its other
+row keeps from turning, still brings the lost one into view: ``filter_kernels.
+RECOVERY_BACK_SPEED``). A focal length off by ``eps`` leaves ``h`` exact now (pixels are
+re-projected with the same intrinsics) and misplaces only the follower's own motion in the
+prediction, by ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` for an input change ``du`` between
+frames: the margin absorbs it (measured: the stress grid's focal-scale variants), and the innovation
 check below allows for it.
 
 Outside the contract the shield says so: each detection that meets a track with a known

@@ -10,6 +10,7 @@ the score (killed over killed + survived; skipped mutants are outside the target
 survivor as a diff; exits 1 below ``--min-score``.
 
     PYTHONPATH=$PWD python scripts/contract_mutmut.py
+    PYTHONPATH=$PWD python scripts/contract_mutmut.py --only safety/estimation.py
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ from __future__ import annotations
 import argparse
 import ast
 import os
-import re
 import shutil
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -26,7 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "scripts"))
-from contract_mutants import COPY, TESTS  # noqa: E402
+from contract_mutants import COPY, SELF_CHECK, TESTS  # noqa: E402
 
 #: The contract's terms: per file, the functions (``Class.method`` for a method) and module
 #: constants whose lines are mutated.
@@ -39,13 +40,21 @@ TARGETS = {
     "visform_env/contract.py": ("Contract.focal_error", "steady_turn_accel",
                                 "station_keeping_accel"),
     "visform_env/dynamics.py": ("step_terms",),
-    "safety/estimation.py": ("bound_speed_point",),
+    "safety/estimation.py": ("bound_speed_point", "gap_velocity_point"),
 }  # fmt: skip
-#: The tests that pin those terms: ``contract_mutants``' and the tracker's speed bound's.
+#: The tests that pin those terms: ``contract_mutants``', the tracker's speed bound's and its
+#: gap difference's.
 MUTMUT_TESTS = (*TESTS, "tests/test_estimation.py::"
-                "test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_the_bound")
-#: One line outside those functions that carries a term: the horizon ``j = 1 + D + age``.
-LINES = {"safety/filter_kernels.py": ("d = unseen_displacement(1.0 + prm[P_DELAY_FRAMES] + age",)}
+                "test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_the_bound",
+                "tests/test_estimation.py::test_after_a_gap_the_velocity_is_the_mean_over_it",
+                "tests/test_estimation.py::"
+                "test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared")
+#: Lines outside those functions that carry a term: the horizon ``j = 1 + D + age`` and the
+#: velocity age ``W = (g - 1) / 2`` a detection after a gap leaves (``filter_kernels._pre_one``).
+LINES = {"safety/filter_kernels.py": (
+    "1.0 + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,",
+    "state[i, S_VEL_AGE + s] = 0.5 * prev",
+)}  # fmt: skip
 
 
 def target_lines(path: Path, names: tuple[str, ...], lines: tuple[str, ...] = ()) -> list[int]:
@@ -83,6 +92,22 @@ def target_lines(path: Path, names: tuple[str, ...], lines: tuple[str, ...] = ()
     return sorted(out)
 
 
+#: mutmut 2's status names in its cache, as this script counts them.
+STATUSES = {"ok_killed": "killed", "bad_survived": "survived", "bad_timeout": "timeout",
+            "ok_suspicious": "suspicious", "skipped": "skipped", "untested": "untested"}
+
+
+def mutant_ids(cache: Path) -> dict[str, list[int]]:
+    """The mutant ids of each status (``STATUSES``' values), read from mutmut's own cache
+    (sqlite): its ``results`` text lists an interrupted run's untested mutants in a section of
+    ranges that parsing it counted as survivors."""
+    ids: dict[str, list[int]] = {k: [] for k in STATUSES.values()}
+    with sqlite3.connect(cache) as db:
+        for mid, status in db.execute("select id, status from Mutant order by id"):
+            ids[STATUSES.get(status, "untested")].append(int(mid))
+    return ids
+
+
 CONFIG = '''"""Written by scripts/contract_mutmut.py: mutate only the contract's terms."""
 KEEP = {keep!r}
 
@@ -99,7 +124,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout-factor", type=float, default=10.0,
                     help="a mutant times out after this many times the clean run, plus 30 s "
                     "(generous: on a loaded machine a tighter limit counts slow runs as kills)")
+    ap.add_argument("--only", nargs="*", default=None, metavar="FILE",
+                    help="mutate only these files of TARGETS (a loaded machine can run the "
+                    "targets in parts)")
     args = ap.parse_args(argv)
+    targets = TARGETS
+    if args.only is not None:
+        unknown = sorted(set(args.only) - set(TARGETS))
+        if unknown or not args.only:
+            print(f"--only: expected some of {sorted(TARGETS)}, got {args.only}")
+            return 2
+        targets = {f: TARGETS[f] for f in args.only}
     mutmut = shutil.which("mutmut")
     if mutmut is None:
         print("mutmut is not installed: pip install 'mutmut==2.5.1' (the dev extra)")
@@ -109,32 +144,18 @@ def main(argv: list[str] | None = None) -> int:
         for name in COPY:
             src = ROOT / name
             (shutil.copytree if src.is_dir() else shutil.copy2)(src, root / name)
-        keep = {f: target_lines(root / f, names, LINES.get(f, ())) for f, names in TARGETS.items()}
+        keep = {f: target_lines(root / f, names, LINES.get(f, ())) for f, names in targets.items()}
         (root / "mutmut_config.py").write_text(CONFIG.format(keep=keep))
         env = {**os.environ, "NUMBA_DISABLE_JIT": "1", "PYTHONPATH": str(root)}
         runner = (f"{sys.executable} -m pytest -q -x -p no:cacheprovider -W "
-                  f"ignore::RuntimeWarning {' '.join(MUTMUT_TESTS)}")  # fmt: skip
-        cmd = [mutmut, "run", "--paths-to-mutate", ",".join(TARGETS), "--runner", runner,
+                  f"ignore::RuntimeWarning --deselect {SELF_CHECK} "
+                  f"{' '.join(MUTMUT_TESTS)}")  # fmt: skip
+        cmd = [mutmut, "run", "--paths-to-mutate", ",".join(targets), "--runner", runner,
                "--simple-output", "--no-progress", "--test-time-multiplier",
                str(args.timeout_factor), "--test-time-base", "30"]  # fmt: skip
         subprocess.run(cmd, cwd=root, env=env)
-        res = subprocess.run([mutmut, "results"], cwd=root, env=env, capture_output=True,
-                             text=True).stdout  # fmt: skip
-        counts = {k: 0 for k in ("killed", "survived", "timeout", "suspicious", "skipped")}
-        ids = {k: [] for k in counts}
-        section = None
-        for line in res.splitlines():
-            for k, pat in (("killed", "Killed"), ("survived", "Survived"),
-                           ("timeout", "Timed out"), ("suspicious", "Suspicious"),
-                           ("skipped", "Skipped")):  # fmt: skip
-                if line.startswith(pat):
-                    section = k
-            if section and re.match(r"^\s*\d+(-\d+)?(, \d+(-\d+)?)*\s*$", line):
-                for part in line.split(","):
-                    lo, _, hi = part.strip().partition("-")
-                    ids[section] += list(range(int(lo), int(hi or lo) + 1))
-        for k in counts:
-            counts[k] = len(ids[k])
+        ids = mutant_ids(root / ".mutmut-cache")
+        counts = {k: len(v) for k, v in ids.items()}
         for mid in ids["survived"]:
             diff = subprocess.run([mutmut, "show", str(mid)], cwd=root, env=env,
                                   capture_output=True, text=True).stdout  # fmt: skip
@@ -145,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     score = killed / total if total else 0.0
     print(f"mutmut over {sum(len(v) for v in keep.values())} lines of the contract's terms: "
           f"{killed} of {total} killed ({counts['timeout']} by timeout), score {score:.1%}; "
-          f"{counts['survived']} survived ({counts['skipped']} outside the targets skipped)")
+          f"{counts['survived']} survived ({counts['skipped']} outside the targets skipped, "
+          f"{counts['untested']} not run)")
     return 0 if score >= args.min_score else 1
 
 
