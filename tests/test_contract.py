@@ -302,6 +302,26 @@ def test_stress_quick_reports_no_violation(tmp_path):
     assert "visform stress --quick" in md and "**0**" in md
 
 
+def test_stress_totals_count_collisions_without_rows_apart():
+    """The grid's headline promises no collision only where collision rows are on: a chase
+    policy on a variant without them collides (no promise), and is counted apart."""
+
+    from visform.train.stress.report import stress_markdown, totals
+    from visform.train.stress.run import COLUMNS
+
+    base = {k: "0" for k in COLUMNS}
+    base.update(variant="v", scenario="s", policy="p", seeds="1", follower_steps="10",
+                steps_in_contract="10", max_time_to_reacquire="0", min_barrier="0.5",
+                final_formation_error="0.1", min_separation="0.4", exceeds="", overrides="")
+    rows = [{**base, "sensing": "ground_truth"},
+            {**base, "sensing": "off", "collisions": "7", "min_separation": "-0.02"}]
+    t = totals(rows)
+    assert (t["collisions"], t["collisions_guarded"]) == (7, 0)
+    assert t["min_separation_guarded"] == 0.4 and t["min_separation"] == -0.02
+    md = stress_markdown(rows, "cmd")
+    assert "the shield's promise): **0**" in md and "(no promise): 7" in md
+
+
 @pytest.mark.slow
 def test_every_variant_of_the_full_grid_starts():
     """Each variant of ``visform stress`` builds within its contract and resets (its followers

@@ -29,6 +29,12 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out[k] = sum(int(r[k]) for r in rows)
     out["in_contract_share"] = share(out)
     out["min_separation"] = min((float(r["min_separation"]) for r in rows), default=math.nan)
+    # the shield promises no collision only where collision rows are on: the chase policies
+    # drive into their neighbours on variants without them, and those cells are counted apart
+    guarded = [r for r in rows if r.get("sensing", "off") != "off"]
+    out["collisions_guarded"] = sum(int(r["collisions"]) for r in guarded)
+    out["min_separation_guarded"] = min((float(r["min_separation"]) for r in guarded),
+                                        default=math.nan)  # fmt: skip
     return out
 
 
@@ -112,9 +118,11 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         f"contract) {t['coasting_steps']}; least true h {t['min_barrier']:.3g} (below 0 only on "
         "out-of-contract steps: anywhere else it would count as a violation). Variants built "
         "to exceed a bound say which in the last column. **Collisions** (pair-steps with "
-        f"overlapping bodies): **{t['collisions']}**; near misses (within collision.margin) "
-        f"{t['near_misses']}; least gap between bodies {t['min_separation']:.3g} m; occluded "
-        f"leader-steps {t['occluded_leader_steps']}.",
+        "overlapping bodies) where collision rows are on (`sensing` not `off`, the shield's "
+        f"promise): **{t['collisions_guarded']}**, least gap {t['min_separation_guarded']:.3g} m; "
+        f"in all cells, with those without collision rows (no promise): {t['collisions']}; "
+        f"near misses (within collision.margin) {t['near_misses']}; least gap between bodies "
+        f"{t['min_separation']:.3g} m; occluded leader-steps {t['occluded_leader_steps']}.",
         "",
         *markdown_table(AXIS_HEAD, (axis_row(label, a) for label, a in axis_summary(rows))),
         "",
