@@ -146,7 +146,6 @@ import numpy as np
 
 from visform.safety.barrier import continuous_row_point
 from visform.safety.estimation import (
-    TE_AGE,
     TE_RX,
     TE_VX,
     TF_TRACKED,
@@ -185,7 +184,6 @@ from visform.safety.filter_kernels import (
     P_B,
     P_FEATURE_HEIGHT,
     P_FTOL,
-    P_MISSED_FRAMES,
     QP_TOL,
     S_ACCEL,
     S_BEARING,
@@ -204,6 +202,7 @@ from visform.safety.filter_kernels import (
     W_U_NOM,
     W_WIDTH,
     W_WV,
+    any_lost,
     condition_many,
     filter_flags,
     filter_kernel,
@@ -571,9 +570,8 @@ class SafetyFilter:
         # every follower's proposal is clipped to the box and its correction measured with hypot
         # from the policy's proposal (as the filter always did); a row while the contract
         # covers the gap since the last detection (``filter_kernels._rows_in``)
-        rows = tfl[:, :, TF_TRACKED] & (est[:, :, TE_AGE] <= prm[P_MISSED_FRAMES])
         flags = self._flags
-        flags[F_RECOVERING] = bool(opt.recovery) and bool((slot_mask > rows).any())
+        flags[F_RECOVERING] = bool(opt.recovery) and any_lost(est, tfl, slot_mask, prm)
         action = _c(action, np.float64).reshape(n, 2)
         work, state = self._work, self._state
         out = np.empty((n, OUT_BYTES), np.uint8)  # the step's results, fresh every call
@@ -581,9 +579,7 @@ class SafetyFilter:
         box = self._box_work  # each follower's QP box (rate box where it leads another)
         rate_box_many(u_last, self._leads, prm, float(opt.follower_leader_accel), box)
         if opt.solver == "exact":
-            kernel = filter_kernel(ex_b.shape[1])
-            kernel(est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act, prm, flags,
-                   state, work, out, self._chunks)  # fmt: skip
+            self._exact(est, tfl, P, slot_mask, u_last, action, (ex_A, ex_b, ex_act), prm, out)
         else:
             pre_many(prm, flags, est, tfl, slot_mask, action, state, work, out)
             setup_many(est, tfl, u_last, prm, flags, work, out)
@@ -591,6 +587,17 @@ class SafetyFilter:
             safeguard_finish_many(work, P, out, g, st, prm, flags)
             post_many(prm, flags, est, tfl, slot_mask, u_last, state, work, out)
         return _result(out, self.batch_shape), out
+
+    def _exact(self, est, tfl, P, slot_mask, u_last, action, extra, prm, out) -> None:
+        """The exact filter kernel on the step's blocks (``_filter``)."""
+        ex_A, ex_b, ex_act = extra
+        args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act, prm,
+                self._flags, self._state, self._work, out)  # fmt: skip
+        kernel = filter_kernel(ex_b.shape[1])
+        if self._chunks == 1:  # the serial body itself (``ChunkedKernel``'s path, one call less)
+            kernel.span(0, self._n, *args)
+        else:
+            kernel(*args, self._chunks)
 
     def _general_qp(self, P, prm, flags, box, ex_A, ex_b, ex_act, out):
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
@@ -661,16 +668,30 @@ RESULT_SLOTS = {
 }  # fmt: skip
 
 
+#: The output block's record: each ``RESULT_SLOTS`` field at its byte offset, so that a field
+#: is one numpy indexing (``_result``), not a typed view, a slice and a reshape
+_OUT_RECORD = np.dtype({
+    "names": list(RESULT_SLOTS),
+    "formats": [dt if width == 1 else (dt, (width,)) for dt, _, width in RESULT_SLOTS.values()],
+    "offsets": [at * np.dtype(dt).itemsize for dt, at, _ in RESULT_SLOTS.values()],
+    "itemsize": OUT_BYTES,
+})  # fmt: skip
+
+
 def _result(out: np.ndarray, shape: tuple[int, ...]) -> FilterResult:
     """The ``FilterResult`` whose fields are views of the output block ``out`` (``(n,
-    OUT_BYTES)`` bytes; ``RESULT_SLOTS``) with the batch ``shape``."""
-    views = {dt: out.view(dt) for dt in (np.float64, np.float32, np.int8, np.bool_)}
-    fields = {}
-    for name, (dt, at, width) in RESULT_SLOTS.items():
-        v = views[dt]
-        fields[name] = v[:, at].reshape(shape) if width == 1 else v[:, at : at + 2].reshape(
-            shape + (2,))  # fmt: skip
-    return filter_result(**fields)
+    OUT_BYTES)`` bytes; ``RESULT_SLOTS``) with the batch ``shape``: the block as records
+    (``_OUT_RECORD``), each field a record field (16 views in a third of the time of typed
+    views sliced and reshaped: the single env's step builds them every call)."""
+    rec = out.view(_OUT_RECORD).reshape(shape)
+    res = object.__new__(FilterResult)  # as ``filter_result``, without the keyword dict
+    fields = res.__dict__
+    for name in _RESULT_NAMES:
+        fields[name] = rec[name]
+    return res
+
+
+_RESULT_NAMES = tuple(RESULT_SLOTS)
 
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:

@@ -225,6 +225,18 @@ def _rows_in(i, s, est, tfl, prm):
     return tfl[i, s, TF_TRACKED] and est[i, s, TE_AGE] <= prm[P_MISSED_FRAMES]
 
 
+@njit
+def any_lost(est, tfl, slot_mask, prm) -> bool:
+    """Whether a follower has a leader it should track (``slot_mask``) that gives no row
+    (``_rows_in``): the step's ``recovering`` flag, with ``shield.recovery``. One compiled pass
+    instead of five numpy operations (a sixth of the single env's filter call)."""
+    for i in range(est.shape[0]):
+        for s in range(2):
+            if slot_mask[i, s] and not _rows_in(i, s, est, tfl, prm):
+                return True
+    return False
+
+
 @njit(inline="always")
 def _setup_one(i, est, tfl, u_last, prm, flags, work, out, o, o32):
     """Sanitise the estimates, evaluate h and the discrete targets; start at the last input."""
