@@ -219,7 +219,7 @@ from visform.safety.filter_kernels import (
 from visform.safety.qp import QPStatus, solve_cbf_qp, validate_solver
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
-from visform_env.jit import chunk_count, njit
+from visform_env.jit import await_ahead, chunk_count, compile_ahead, njit
 
 
 @dataclass(frozen=True)
@@ -589,7 +589,11 @@ class SafetyFilter:
         return _result(out, self.batch_shape), out
 
     def _exact(self, est, tfl, P, slot_mask, u_last, action, extra, prm, out) -> None:
-        """The exact filter kernel on the step's blocks (``_filter``)."""
+        """The exact filter kernel on the step's blocks (``_filter``; ``compile_filter`` calls
+        it with the same types, so that its compiled code is this call's)."""
+        if _AHEAD_PENDING:  # a cold cache: the kernel may be compiling in a second process
+            _AHEAD_PENDING.clear()
+            await_ahead("filter")
         ex_A, ex_b, ex_act = extra
         args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act, prm,
                 self._flags, self._state, self._work, out)  # fmt: skip
@@ -651,6 +655,44 @@ class SafetyFilter:
             u[todo] = new_u
             todo = todo[moved]
         return g, st
+
+
+#: ``compile_ahead``'s code for the filter: the serial kernel for two-row QPs (what a single
+#: env's or a small batch's first shielded step calls), compiled in a second process
+COMPILE_FILTER = "from visform.safety.filter import compile_filter; compile_filter()"
+#: whether a ``compile_filter_ahead`` process may still run (one list for all filters)
+_AHEAD_PENDING: list[bool] = []
+
+
+def compile_filter() -> None:
+    """Compile (or load from the disk cache) the exact filter's serial kernel for two-row QPs
+    with the types of a real step: ``SafetyFilter._exact`` on a one-follower filter's own
+    blocks, all zero. Nothing else compiles first (the tracker and the env's kernels are
+    not called), so a second process running it (``compile_filter_ahead``) spends its time on
+    the filter alone."""
+    from visform_env.scenario import load_scenario
+
+    flt = SafetyFilter(load_scenario("paper_single"), (1, 1))
+    n = flt._n
+    est, P, tfl = flt._track
+    est[:], P[:], tfl[:] = 0.0, 0.0, False
+    desired, u_last = flt._frame[2], flt._frame[3]
+    desired[:], u_last[:] = 0.0, 0.0
+    action = _c(np.zeros((1, 1, 2)), np.float64).reshape(n, 2)
+    flt._exact(est, tfl, P, desired > 0, u_last, action, flt._no_extra, flt._params,
+               np.zeros((n, OUT_BYTES), np.uint8))  # fmt: skip
+
+
+def compile_filter_ahead() -> bool:
+    """On a cold cache, start compiling the exact filter in a second process
+    (``jit.compile_ahead``): a first command that compiles other kernels first (the env's, the
+    tracker's) finds the filter, 13 of its 21 s of compiling, done or under way on the other
+    core. The first filter call waits for that process, then loads the kernel. Returns
+    whether it started."""
+    started = compile_ahead("filter", COMPILE_FILTER)
+    if started:
+        _AHEAD_PENDING.append(True)
+    return started
 
 
 #: Each ``FilterResult`` field as a slot of the output block: ``(dtype, offset, width)``, the

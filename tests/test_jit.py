@@ -349,3 +349,58 @@ def test_a_kernel_missing_from_a_warm_cache_is_announced_too(tmp_path):
     assert "_backproject_many" in second.stderr and "first run only" not in second.stderr
     third = _python(code, NUMBA_CACHE_DIR=str(tmp_path))
     assert third.returncode == 0 and "compiling" not in third.stderr, third.stderr
+
+
+def test_compile_ahead_starts_nothing_on_a_warm_cache_or_when_asked_not_to(monkeypatch):
+    from visform_env import jit
+
+    monkeypatch.setattr(jit, "COLD_CACHE", False)
+    assert not jit.compile_ahead("nothing", "pass")
+    monkeypatch.setattr(jit, "COLD_CACHE", True)
+    monkeypatch.setenv(jit.NO_AHEAD_ENV, "1")
+    assert not jit.compile_ahead("nothing", "pass")
+    jit.await_ahead("nothing")  # nothing started: returns at once
+
+
+def test_compile_ahead_runs_in_a_second_process_that_await_waits_for(tmp_path, monkeypatch):
+    """The second process gets this one's cache folder and modules, and starts no third."""
+    from visform_env import jit
+
+    monkeypatch.setattr(jit, "COLD_CACHE", True)
+    monkeypatch.delenv(jit.NO_AHEAD_ENV, raising=False)
+    mark = tmp_path / "done"
+    code = (f"import os, pathlib, time, visform_env.jit as j; time.sleep(0.5); "
+            f"pathlib.Path({str(mark)!r}).write_text(os.environ[j.NO_AHEAD_ENV] + ' ' + "
+            f"str(j.CACHE_DIR) + ' ' + j.__file__)")  # fmt: skip
+    assert jit.compile_ahead("probe", code)
+    assert not jit.compile_ahead("probe", code)  # one process per name
+    jit.await_ahead("probe")
+    assert mark.read_text() == f"1 {jit.CACHE_DIR} {jit.__file__}"
+    jit.await_ahead("probe")  # waited for already: a no-op
+
+
+@pytest.mark.slow
+def test_the_filter_compiled_ahead_is_what_a_first_shielded_step_loads(tmp_path):
+    """``compile_filter`` (the second process of ``compile_filter_ahead``) compiles the filter
+    kernel with the types of a real step: a later first step on that cache compiles the env's
+    kernels and the tracker, never the filter's body again (single and batched shields)."""
+    ahead = _python("from visform.safety.filter import compile_filter; compile_filter()",
+                    NUMBA_CACHE_DIR=str(tmp_path))  # fmt: skip
+    assert ahead.returncode == 0, ahead.stderr[-2000:]
+    r = _python("""
+        import numpy as np
+        import visform_env
+        import visform_env.jit as jit
+        from visform.safety.shield import SafetyShield, with_shield
+        from visform_env.batched import BatchedFormationEnv
+        env = with_shield(BatchedFormationEnv("paper_single", 1), True)
+        env.reset(seed=0)
+        env.step(np.zeros((1, 1, 2)))
+        single = SafetyShield(visform_env.parallel_env("paper_triangle"))
+        single.reset(seed=0)
+        single.step({a: np.zeros(2, np.float32) for a in single.agents})
+        print(" ".join(sorted(name for name, _ in jit.COMPILES.log)))
+    """, NUMBA_CACHE_DIR=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-2000:]
+    compiled = r.stdout.split()
+    assert "_track_span" in compiled and "_filter_span_few" not in compiled, compiled

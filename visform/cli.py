@@ -292,6 +292,9 @@ def reproduce(
     progress: ProgressOpt = True,
 ) -> None:
     """Regenerate the paper's Figs. 2-6 and REPRODUCTION.md."""
+    from visform.safety.filter import compile_filter_ahead
+
+    compile_filter_ahead()  # a fresh install: the filter compiles on the other core meanwhile
     from tqdm import tqdm
 
     from visform.baselines.reproduce import reproduce as run_reproduce

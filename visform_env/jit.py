@@ -21,8 +21,11 @@ numba's classes are not patched, so other numba code in the same process is left
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
+import subprocess
+import sys
 import time
 import types
 from collections.abc import Callable
@@ -110,6 +113,47 @@ COLD_CACHE = bool(uncached(CACHE_DIR, kernel_sources()))
 #: cores (86.9 s of wall time compiling under a load average of 9; earlier quiet runs: 24.8
 #: and 28.6 s to the first step); ``visform bench``'s ``compile`` measures it per run
 FIRST_RUN_COMPILE_S = 30
+
+
+#: kernels being compiled ahead in a second process (``compile_ahead``): name -> process
+_AHEAD: dict[str, subprocess.Popen] = {}
+#: set in the second process itself (and by a user who wants no second process): compile
+#: nothing ahead
+NO_AHEAD_ENV = "VISFORM_NO_COMPILE_AHEAD"
+
+
+def compile_ahead(name: str, code: str) -> bool:
+    """On a cold cache (``COLD_CACHE``), run the Python ``code`` in a second process that
+    compiles kernels into the shared disk cache while this one goes on with others: the first
+    run of a fresh install then compiles on two cores. The process this one waits for with
+    ``await_ahead(name)`` before its first call of those kernels, which then load from the
+    disk cache instead of compiling again. Returns whether a process was started (not on a
+    warm cache, a single core, without the JIT, or with ``VISFORM_NO_COMPILE_AHEAD`` set).
+    Each numba cache file is written to a temporary file and renamed (numba's own
+    ``_open_for_write``), so two processes filling one cache never leave a torn entry."""
+    if (not COLD_CACHE or name in _AHEAD or numba.config.DISABLE_JIT or NO_AHEAD_ENV in os.environ
+            or (os.cpu_count() or 1) < 2):  # fmt: skip
+        return False
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(CACHE_DIR), NO_AHEAD_ENV: "1",
+           "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}  # the same modules
+    _AHEAD[name] = subprocess.Popen([sys.executable, "-c", code], env=env,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    atexit.register(_end_ahead, name)  # a command that never needed them: stop the compile
+    return True
+
+
+def await_ahead(name: str) -> None:
+    """Wait for the process ``compile_ahead(name)`` started, if it runs (a no-op otherwise)."""
+    proc = _AHEAD.pop(name, None)
+    if proc is not None:
+        proc.wait()
+
+
+def _end_ahead(name: str) -> None:
+    proc = _AHEAD.pop(name, None)
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        proc.wait()
 
 
 #: the modules of this project's kernels (an installed visform's and a checkout's names)
