@@ -241,7 +241,7 @@ def _result() -> dict:
         "env": {
             "scenario": "paper_triangle",
             "followers": 2,
-            "single_steps_per_s": {"bare": 8000.0, "shield": 2000.0},  # 2000 / 1000 = 2
+            "single_steps_per_s": {"bare": 8000.0, "shield": 3000.0},  # 3000 / 1000 = 3
             "batched_follower_steps_per_s": {
                 "64": {"bare": 1e6, "shield": 5e5},
                 "4096": {"bare": 8e6, "shield": 4e6},
@@ -288,7 +288,7 @@ def test_targets_at_their_thresholds():
     assert t["qp_speedup_vs_qpsolvers_clarabel"]["value"] == 100.0
     assert t["qp_us_batched_n_ge_1024"]["value"] == 0.5
     assert t["qp_us_batched_up_to_8_rows"]["value"] == 1.0
-    assert t["single_shield_vs_mpe2"]["value"] == 2.0
+    assert t["single_shield_vs_mpe2"]["value"] == 3.0
     assert t["batched_shield_follower_steps_per_s"]["B"] == 4096
     assert t["batched_shield_follower_steps_per_s"]["value"] == 4e6
     assert t["batched_shield_vs_vmas"]["value"] == 2.0
@@ -307,7 +307,7 @@ def test_targets_at_their_thresholds():
         ("qp/qpsolvers_clarabel_us", 49.9, {"qp_speedup_vs_qpsolvers_clarabel"}),
         ("qp/exact_batched_us/4096", 0.51, {"qp_us_batched_n_ge_1024"}),  # the worst size counts
         ("qp/m_rows/ns_per_qp/4", 1001.0, {"qp_us_batched_up_to_8_rows"}),  # the worst counts
-        ("env/single_steps_per_s/shield", 1999.0, {"single_shield_vs_mpe2"}),
+        ("env/single_steps_per_s/shield", 2999.0, {"single_shield_vs_mpe2"}),
         ("env/batched_follower_steps_per_s/4096/shield", 3.99e6,
          {"batched_shield_follower_steps_per_s", "batched_shield_vs_vmas"}),
         ("peers/vmas/agent_steps_per_s", 2.01e6, {"batched_shield_vs_vmas"}),

@@ -33,7 +33,8 @@ def targets(res: dict, spec: BenchSpec) -> dict[str, Any]:
     single = env["single_steps_per_s"]["shield"]
     mpe = peers["mpe2"]
     ratio = single / mpe["steps_per_s"] if mpe else math.nan
-    out["single_shield_vs_mpe2"] = {"value": ratio, "target": ">= 2", "met": ratio >= 2,
+    # issue 28: >= 3x on a quiet machine (issue 18's >= 2x was met)
+    out["single_shield_vs_mpe2"] = {"value": ratio, "target": ">= 3", "met": ratio >= 3,
                                     "peer": _peer_name(mpe)}  # fmt: skip
     key = (
         "4096"
