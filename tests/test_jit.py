@@ -404,3 +404,15 @@ def test_the_filter_compiled_ahead_is_what_a_first_shielded_step_loads(tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     compiled = r.stdout.split()
     assert "_track_span" in compiled and "_filter_span_few" not in compiled, compiled
+
+
+def test_a_second_process_that_hangs_is_stopped_after_the_timeout(monkeypatch):
+    from visform_env import jit
+
+    monkeypatch.setattr(jit, "COLD_CACHE", True)
+    monkeypatch.setattr(jit, "AHEAD_TIMEOUT_S", 0.2)
+    monkeypatch.delenv(jit.NO_AHEAD_ENV, raising=False)
+    assert jit.compile_ahead("hang", "import time; time.sleep(60)")
+    proc = jit._AHEAD["hang"]
+    jit.await_ahead("hang")  # returns after the timeout, the process stopped
+    assert proc.poll() is not None and "hang" not in jit._AHEAD

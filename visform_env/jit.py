@@ -142,11 +142,24 @@ def compile_ahead(name: str, code: str) -> bool:
     return True
 
 
+#: the longest ``await_ahead`` waits (the filter's compile took 13 s quiet, 100 s at a load of
+#: 15 on 2 cores): a second process that hangs is stopped, and this one compiles for itself
+AHEAD_TIMEOUT_S = 900.0
+
+
 def await_ahead(name: str) -> None:
-    """Wait for the process ``compile_ahead(name)`` started, if it runs (a no-op otherwise)."""
+    """Wait for the process ``compile_ahead(name)`` started, if it runs (a no-op otherwise),
+    at most ``AHEAD_TIMEOUT_S``; whatever it did not cache, this process's first call then
+    compiles as on any cache miss."""
     proc = _AHEAD.pop(name, None)
     if proc is not None:
-        proc.wait()
+        try:
+            proc.wait(timeout=AHEAD_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            _log.warning("visform: the kernels compiling ahead (%s) took over %.0f s; compiling "
+                         "them here", name, AHEAD_TIMEOUT_S)  # fmt: skip
+            proc.kill()
+            proc.wait()
 
 
 def _end_ahead(name: str) -> None:
