@@ -229,7 +229,10 @@ def _rows_in(i, s, est, tfl, prm):
 def any_lost(est, tfl, slot_mask, prm) -> bool:
     """Whether a follower has a leader it should track (``slot_mask``) that gives no row
     (``_rows_in``): the step's ``recovering`` flag, with ``shield.recovery``. One compiled pass
-    instead of five numpy operations (a sixth of the single env's filter call)."""
+    instead of five numpy operations (a sixth of the single env's filter call). The arrays are
+    borrowed (``jit.borrowed``): each inlined ``_rows_in`` would otherwise count references,
+    22x slower than numpy at B = 4096."""
+    est, tfl, slot_mask, prm = borrowed(est), borrowed(tfl), borrowed(slot_mask), borrowed(prm)
     for i in range(est.shape[0]):
         for s in range(2):
             if slot_mask[i, s] and not _rows_in(i, s, est, tfl, prm):
