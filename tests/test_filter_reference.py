@@ -123,8 +123,10 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
     # before the QP: the proposal, ages, V, recovery
     u_prop = lo + 0.5 * (np.clip(action, -1, 1) + 1) * (hi - lo)
     w_innov = st["vel_age"] - st["prev_age"]
-    refresh = measured & (st["prev_age"] == 0.0)
-    vel_age = np.where(refresh, 0.0, np.where(np.isfinite(age), st["vel_age"] + 1.0, np.inf))
+    # a detection of a track refreshes the velocity: W = (g - 1) / 2 after g - 1 missed frames
+    refresh = measured & np.isfinite(st["prev_age"])
+    vel_age = np.where(refresh, 0.5 * np.where(refresh, st["prev_age"], 0.0),
+                       np.where(np.isfinite(age), st["vel_age"] + 1.0, np.inf))  # fmt: skip
     V = np.zeros_like(age)
     if F_["observe_camera"]:
         V = np_unseen(1.0 + P_["delay_frames"] + age, vel_age - age, vknown, st["accel"],
@@ -145,9 +147,11 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
                      bearing[np.arange(len(first)), first], np.inf)  # fmt: skip
         rate = P_["recovery_turn_rate"]
         turn = np.clip(np.clip(fk.RECOVERY_GAIN * b, -rate, rate), lo[1], hi[1])
-        u_nom = np.where(any_lost[:, None],
-                         np.stack([np.full_like(turn, np.clip(0.0, lo[0], hi[0])), turn], -1),
-                         u_nom)  # fmt: skip
+        # between its leaders (the other one still gives a row): back up instead of stopping
+        idx = np.arange(len(first))
+        back = slot_mask[idx, 1 - first] & rows_in[idx, 1 - first]
+        speed = np.clip(np.where(back, -fk.RECOVERY_BACK_SPEED, 0.0), lo[0], hi[0])
+        u_nom = np.where(any_lost[:, None], np.stack([speed, turn], -1), u_nom)
     # the rows
     x, y, wx, wy = est[..., 0], est[..., 1], est[..., 2], est[..., 3]
     fin = np.isfinite(wx) & np.isfinite(wy)
@@ -214,9 +218,9 @@ def rotate(x, y, phi):
 @np.errstate(all="ignore")
 def reference_track(frame, state, P, u_hist, fresh, prm, flags):
     """One tracker frame in numpy (``estimation.LeaderTracker``: the back-projection, the
-    relative kinematics' prediction, the two-frame difference with its smoothing or
-    extrapolation, or the Kalman update, then the latency compensation): the new state and
-    covariance, and the output blocks ``(est, P, flags)``."""
+    relative kinematics' prediction, the two-frame difference (over a gap: its mean velocity)
+    with its smoothing or extrapolation, or the Kalman update, then the latency compensation):
+    the new state and covariance, and the output blocks ``(est, P, flags)``."""
     T = {name: prm[i] for i, name in enumerate(est_mod.TRACK_PARAMS)}
     delay, kalman = int(flags[est_mod.TI_DELAY]), bool(flags[est_mod.TI_KALMAN])
     a_m, a_n, hf, dt = T["a_m"], T["a_n"], T["feature_height"], np.float64(T["dt"])
@@ -265,8 +269,9 @@ def reference_track(frame, state, P, u_hist, fresh, prm, flags):
         nd = np.stack([dqx, dqy], -1)
         valid = alive & (count + seen >= 2)
     else:
-        both = seen & alive & (age == 0.0)
+        both = seen & alive  # this detection and the track's last, g frames apart
         coasting = alive & ~both
+        g = np.where(both, age + 1.0, 1.0)
         # the leader's world velocity from its two positions and the follower's motion (the
         # inverse of the prediction, Sec. 3.2)
         ddx, ddy, c_, s_ = np_step_terms(vm, wm, dt)
@@ -274,6 +279,11 @@ def reference_track(frame, state, P, u_hist, fresh, prm, flags):
         ey = np.sin(phi) * mx + np.cos(phi) * my + ddy - ry
         wx, wy = rotate(ex, ey, phi)
         wx, wy = wx / dt, wy / dt
+        # after a gap: the mean velocity over it, the old estimate plus the coasted track's miss
+        # over the gap's length (``estimation.gap_velocity_point``)
+        gap = both & (age > 0.0)
+        wx = np.where(gap, qx + (mx - px) / (g * dt), wx)
+        wy = np.where(gap, qy + (my - py) / (g * dt), wy)
         nd = np.where(both[..., None], np.stack([wx, wy], -1), np.stack([dqx, dqy], -1))
         if lam > 0:
             wx = np.where(vv, lam * qx + (1 - lam) * wx, wx)
@@ -284,8 +294,9 @@ def reference_track(frame, state, P, u_hist, fresh, prm, flags):
                       np.where(coasting[..., None], np.stack([qx, qy], -1), 0.0))  # fmt: skip
         pos = np.where(seen[..., None], np.stack([mx, my], -1), np.stack([px, py], -1))
         nr = np.concatenate([pos, nv], -1)
-        dcov = np.concatenate([np.concatenate([Rz, Rz / dt], -1),
-                               np.concatenate([Rz / dt, 2 * Rz / dt**2], -1)], -2)  # fmt: skip
+        gdt = (g * dt)[..., None, None]
+        dcov = np.concatenate([np.concatenate([Rz, Rz / gdt], -1),
+                               np.concatenate([Rz / gdt, 2 * Rz / gdt**2], -1)], -2)  # fmt: skip
         Pn = np.where(seen[..., None, None], np.where(both[..., None, None], dcov, prior), Pp)
         valid = both | (coasting & vv)
     # the velocity projected onto the contract's speed disc, its covariance's velocity block
