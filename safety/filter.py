@@ -152,6 +152,7 @@ import numpy as np
 
 from visform.safety.barrier import continuous_row_point
 from visform.safety.estimation import (
+    TE_AGE,
     TE_RX,
     TE_VX,
     TF_TRACKED,
