@@ -638,11 +638,7 @@ class SafetyFilter:
         ex_A, ex_b, ex_act = extra
         args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act, prm,
                 self._flags, self._state, self._work, out)  # fmt: skip
-        kernel = filter_kernel(ex_b.shape[1])
-        if self._chunks == 1:  # the serial body itself (``ChunkedKernel``'s path, one call less)
-            kernel.span(0, self._n, *args)
-        else:
-            kernel(*args, self._chunks)
+        filter_kernel(ex_b.shape[1])(*args, self._chunks)
 
     def _general_qp(self, P, prm, flags, box, ex_A, ex_b, ex_act, out):
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for

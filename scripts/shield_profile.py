@@ -129,14 +129,7 @@ def main() -> None:
     times: dict[str, list[int]] = {"tracker kernel": [], "filter kernel": [], "step": []}
     estimation.track_kernel = _timed(estimation.track_kernel, times["tracker kernel"])
     pick = flt.filter_kernel
-
-    def timed_filter(extra):
-        kernel = pick(extra)
-        run = _timed(kernel, times["filter kernel"])
-        run.span = _timed(kernel.span, times["filter kernel"])  # one chunk: the body itself
-        return run
-
-    flt.filter_kernel = timed_filter
+    flt.filter_kernel = lambda extra: _timed(pick(extra), times["filter kernel"])
     env = with_shield(BatchedFormationEnv("paper_triangle", args.batch), True)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
