@@ -627,7 +627,7 @@ class SafetyFilter:
             g, st = self._general_qp(P, prm, flags, box, ex_A, ex_b, ex_act, out)
             safeguard_finish_many(work, P, out, g, st, prm, flags)
             post_many(prm, flags, est, tfl, slot_mask, u_last, state, work, out)
-        return _result(out, self.batch_shape), out
+        return result_of_block(out, self.batch_shape), out
 
     def _exact(self, est, tfl, P, slot_mask, u_last, action, extra, prm, out) -> None:
         """The exact filter kernel on the step's blocks (``_filter``; ``compile_filter`` calls
@@ -639,6 +639,21 @@ class SafetyFilter:
         args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act, prm,
                 self._flags, self._state, self._work, out)  # fmt: skip
         filter_kernel(ex_b.shape[1])(*args, self._chunks)
+
+    def compile_exact(self) -> None:
+        """Run the exact filter kernel once on this filter's own blocks, all zero (no leader
+        wanted, nothing tracked), with the types of ``filter``'s call, so that its compiled
+        code (on the disk cache) is what a real step calls; this filter's state is reset
+        after. ``compile_filter`` is this on a one-follower filter."""
+        n = self._n
+        est, P, tfl = self._track
+        est[:], P[:], tfl[:] = 0.0, 0.0, False
+        desired, u_last = self._frame[2], self._frame[3]
+        desired[:], u_last[:] = 0.0, 0.0
+        action = _c(np.zeros((n, 2)), np.float64)
+        self._exact(est, tfl, P, desired > 0, u_last, action, self._no_extra, self._params,
+                    np.zeros((n, OUT_BYTES), np.uint8))  # fmt: skip
+        self.reset()
 
     def _general_qp(self, P, prm, flags, box, ex_A, ex_b, ex_act, out):
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
@@ -703,21 +718,13 @@ _AHEAD_PENDING: list[bool] = []
 
 def compile_filter() -> None:
     """Compile (or load from the disk cache) the exact filter's serial kernel for two-row QPs
-    with the types of a real step: ``SafetyFilter._exact`` on a one-follower filter's own
-    blocks, all zero. Nothing else compiles first (the tracker and the env's kernels are
-    not called), so a second process running it (``compile_filter_ahead``) spends its time on
-    the filter alone."""
+    with the types of a real step (``SafetyFilter.compile_exact`` on one follower of
+    paper_single). Nothing else compiles first (the tracker and the env's kernels are not
+    called), so a second process running it (``compile_filter_ahead``) spends its time on the
+    filter alone."""
     from visform_env.scenario import load_scenario
 
-    flt = SafetyFilter(load_scenario("paper_single"), (1, 1))
-    n = flt._n
-    est, P, tfl = flt._track
-    est[:], P[:], tfl[:] = 0.0, 0.0, False
-    desired, u_last = flt._frame[2], flt._frame[3]
-    desired[:], u_last[:] = 0.0, 0.0
-    action = _c(np.zeros((1, 1, 2)), np.float64).reshape(n, 2)
-    flt._exact(est, tfl, P, desired > 0, u_last, action, flt._no_extra, flt._params,
-               np.zeros((n, OUT_BYTES), np.uint8))  # fmt: skip
+    SafetyFilter(load_scenario("paper_single"), (1, 1)).compile_exact()
 
 
 def compile_filter_ahead() -> bool:
@@ -757,7 +764,7 @@ _OUT_RECORD = np.dtype({
 })  # fmt: skip
 
 
-def _result(out: np.ndarray, shape: tuple[int, ...]) -> FilterResult:
+def result_of_block(out: np.ndarray, shape: tuple[int, ...]) -> FilterResult:
     """The ``FilterResult`` whose fields are views of the output block ``out`` (``(n,
     OUT_BYTES)`` bytes; ``RESULT_SLOTS``) with the batch ``shape``: the block as records
     (``_OUT_RECORD``), each field a record field (16 views in a third of the time of typed

@@ -501,14 +501,14 @@ def test_the_result_is_the_dataclass_its_fields_make():
 
 
 def test_the_results_record_fields_are_the_output_blocks_typed_slots():
-    """``_result`` reads each field as a record field of the output block: the same dtype,
+    """``result_of_block`` reads each field as a record field of the output block: the same dtype,
     shape, strides and bytes as the field's typed view sliced at its slot (``RESULT_SLOTS``),
     and a view of the block, not a copy."""
     from visform.safety import filter as flt
     from visform.safety.filter_kernels import OUT_BYTES
 
     out = np.random.default_rng(0).integers(0, 256, (6, OUT_BYTES)).astype(np.uint8)
-    res = flt._result(out, (3, 2))
+    res = flt.result_of_block(out, (3, 2))
     for name, (dt, at, width) in flt.RESULT_SLOTS.items():
         typed = out.view(dt)
         want = typed[:, at].reshape(3, 2) if width == 1 else typed[:, at : at + 2].reshape(3, 2, 2)
@@ -522,11 +522,11 @@ def test_any_lost_is_a_wanted_leader_without_a_row():
     """``any_lost`` (the step's recovering flag) against its numpy definition: a slot in
     ``slot_mask`` whose leader is untracked or missed for more than ``missed_frames``."""
     from visform.safety.estimation import TE_AGE, TF_TRACKED, LeaderTracker
-    from visform.safety.filter_kernels import P_MISSED_FRAMES, any_lost
+    from visform.safety.filter_kernels import P_MISSED_FRAMES, PARAM_NAMES, any_lost
 
     rng = np.random.default_rng(3)
-    f = SafetyFilter(load_scenario("paper_triangle"), (4, 2))
-    prm = f._params
+    prm = np.zeros(len(PARAM_NAMES))  # any_lost reads missed_frames alone
+    prm[P_MISSED_FRAMES] = 2.0
     est, _, tfl = LeaderTracker.outputs(8)
     for _ in range(200):
         est[:, :, TE_AGE] = rng.choice([0.0, 1.0, prm[P_MISSED_FRAMES], 9.0, np.nan], (8, 2))

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -406,13 +407,19 @@ def test_the_filter_compiled_ahead_is_what_a_first_shielded_step_loads(tmp_path)
     assert "_track_span" in compiled and "_filter_span_few" not in compiled, compiled
 
 
-def test_a_second_process_that_hangs_is_stopped_after_the_timeout(monkeypatch):
+def test_a_second_process_that_hangs_is_stopped_after_the_timeout(monkeypatch, tmp_path):
     from visform_env import jit
 
     monkeypatch.setattr(jit, "COLD_CACHE", True)
     monkeypatch.setattr(jit, "AHEAD_TIMEOUT_S", 0.2)
     monkeypatch.delenv(jit.NO_AHEAD_ENV, raising=False)
-    assert jit.compile_ahead("hang", "import time; time.sleep(60)")
-    proc = jit._AHEAD["hang"]
-    jit.await_ahead("hang")  # returns after the timeout, the process stopped
-    assert proc.poll() is not None and "hang" not in jit._AHEAD
+    pid = tmp_path / "pid"
+    code = f"import os, pathlib, time; pathlib.Path({str(pid)!r}).write_text(str(os.getpid())); "
+    assert jit.compile_ahead("hang", code + "time.sleep(60)")
+    while not pid.exists() or not pid.read_text():
+        time.sleep(0.05)
+    jit.await_ahead("hang")  # returns after the timeout, the process stopped and reaped
+    with pytest.raises(ProcessLookupError):
+        os.kill(int(pid.read_text()), 0)
+    assert jit.compile_ahead("hang", "pass")  # the name is free again
+    jit.await_ahead("hang")
