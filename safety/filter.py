@@ -193,7 +193,6 @@ from visform.safety.filter_kernels import (
     P_B,
     P_FEATURE_HEIGHT,
     P_FTOL,
-    P_MISSED_FRAMES,
     QP_TOL,
     S_ACCEL,
     S_BEARING,
@@ -212,6 +211,7 @@ from visform.safety.filter_kernels import (
     W_U_NOM,
     W_WIDTH,
     W_WV,
+    any_lost,
     condition_many,
     filter_flags,
     filter_kernel,
@@ -228,7 +228,7 @@ from visform.safety.filter_kernels import (
 from visform.safety.qp import QPStatus, solve_cbf_qp, validate_solver
 from visform_env.config import ScenarioConfig, ShieldConfig
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
-from visform_env.jit import chunk_count, njit
+from visform_env.jit import await_ahead, chunk_count, compile_ahead, njit
 
 
 @dataclass(frozen=True)
@@ -612,25 +612,48 @@ class SafetyFilter:
         # every follower's proposal is clipped to the box and its correction measured with hypot
         # from the policy's proposal (as the filter always did); a row while the contract
         # covers the gap since the last detection (``filter_kernels._rows_in``)
-        rows = tfl[:, :, TF_TRACKED] & (est[:, :, TE_AGE] <= prm[P_MISSED_FRAMES])
         flags = self._flags
-        flags[F_RECOVERING] = bool(opt.recovery) and bool((slot_mask > rows).any())
+        flags[F_RECOVERING] = bool(opt.recovery) and any_lost(est, tfl, slot_mask, prm)
         action = _c(action, np.float64).reshape(n, 2)
         work, state = self._work, self._state
         out = np.empty((n, OUT_BYTES), np.uint8)  # the step's results, fresh every call
         ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
         box = self._box_work  # each follower's QP box (rate box where it leads another)
         if opt.solver == "exact":
-            kernel = filter_kernel(ex_b.shape[1])
-            kernel(est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act, prm, flags,
-                   state, work, out, self._chunks)  # fmt: skip
+            self._exact(est, tfl, P, slot_mask, u_last, action, (ex_A, ex_b, ex_act), prm, out)
         else:
             pre_many(prm, flags, est, tfl, slot_mask, action, state, work, out)
             setup_many(est, tfl, u_last, prm, flags, work, out)
             g, st = self._general_qp(P, prm, flags, box, ex_A, ex_b, ex_act, out)
             safeguard_finish_many(work, P, out, g, st, prm, flags)
             post_many(prm, flags, est, tfl, slot_mask, u_last, state, work, out)
-        return _result(out, self.batch_shape), out
+        return result_of_block(out, self.batch_shape), out
+
+    def _exact(self, est, tfl, P, slot_mask, u_last, action, extra, prm, out) -> None:
+        """The exact filter kernel on the step's blocks (``_filter``; ``compile_filter`` calls
+        it with the same types, so that its compiled code is this call's)."""
+        if _AHEAD_PENDING:  # a cold cache: the kernel may be compiling in a second process
+            _AHEAD_PENDING.clear()
+            await_ahead("filter")
+        ex_A, ex_b, ex_act = extra
+        args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act, prm,
+                self._flags, self._state, self._work, out)  # fmt: skip
+        filter_kernel(ex_b.shape[1])(*args, self._chunks)
+
+    def compile_exact(self) -> None:
+        """Run the exact filter kernel once on this filter's own blocks, all zero (no leader
+        wanted, nothing tracked), with the types of ``filter``'s call, so that its compiled
+        code (on the disk cache) is what a real step calls; this filter's state is reset
+        after. ``compile_filter`` is this on a one-follower filter."""
+        n = self._n
+        est, P, tfl = self._track
+        est[:], P[:], tfl[:] = 0.0, 0.0, False
+        desired, u_last = self._frame[2], self._frame[3]
+        desired[:], u_last[:] = 0.0, 0.0
+        action = _c(np.zeros((n, 2)), np.float64)
+        self._exact(est, tfl, P, desired > 0, u_last, action, self._no_extra, self._params,
+                    np.zeros((n, OUT_BYTES), np.uint8))  # fmt: skip
+        self.reset()
 
     def _general_qp(self, P, prm, flags, box, ex_A, ex_b, ex_act, out):
         """The linearisation loop of ``_filter_kernel`` with a qpsolvers backend (slow; for
@@ -686,6 +709,36 @@ class SafetyFilter:
         return g, st
 
 
+#: ``compile_ahead``'s code for the filter: the serial kernel for two-row QPs (what a single
+#: env's or a small batch's first shielded step calls), compiled in a second process
+COMPILE_FILTER = "from visform.safety.filter import compile_filter; compile_filter()"
+#: whether a ``compile_filter_ahead`` process may still run (one list for all filters)
+_AHEAD_PENDING: list[bool] = []
+
+
+def compile_filter() -> None:
+    """Compile (or load from the disk cache) the exact filter's serial kernel for two-row QPs
+    with the types of a real step (``SafetyFilter.compile_exact`` on one follower of
+    paper_single). Nothing else compiles first (the tracker and the env's kernels are not
+    called), so a second process running it (``compile_filter_ahead``) spends its time on the
+    filter alone."""
+    from visform_env.scenario import load_scenario
+
+    SafetyFilter(load_scenario("paper_single"), (1, 1)).compile_exact()
+
+
+def compile_filter_ahead() -> bool:
+    """On a cold cache, start compiling the exact filter in a second process
+    (``jit.compile_ahead``): a first command that compiles other kernels first (the env's, the
+    tracker's) finds the filter, 13 of its 21 s of compiling, done or under way on the other
+    core. The first filter call waits for that process, then loads the kernel. Returns
+    whether it started."""
+    started = compile_ahead("filter", COMPILE_FILTER)
+    if started:
+        _AHEAD_PENDING.append(True)
+    return started
+
+
 #: Each ``FilterResult`` field as a slot of the output block: ``(dtype, offset, width)``, the
 #: offset in units of the dtype (``filter_kernels.OUT64_SLOTS``, ``OUT32_SLOTS``, ``OUT8_SLOTS``);
 #: width 1 is a per-follower field, 2 one per leader slot (or per input component)
@@ -701,16 +754,30 @@ RESULT_SLOTS = {
 }  # fmt: skip
 
 
-def _result(out: np.ndarray, shape: tuple[int, ...]) -> FilterResult:
+#: The output block's record: each ``RESULT_SLOTS`` field at its byte offset, so that a field
+#: is one numpy indexing (``_result``), not a typed view, a slice and a reshape
+_OUT_RECORD = np.dtype({
+    "names": list(RESULT_SLOTS),
+    "formats": [dt if width == 1 else (dt, (width,)) for dt, _, width in RESULT_SLOTS.values()],
+    "offsets": [at * np.dtype(dt).itemsize for dt, at, _ in RESULT_SLOTS.values()],
+    "itemsize": OUT_BYTES,
+})  # fmt: skip
+
+
+def result_of_block(out: np.ndarray, shape: tuple[int, ...]) -> FilterResult:
     """The ``FilterResult`` whose fields are views of the output block ``out`` (``(n,
-    OUT_BYTES)`` bytes; ``RESULT_SLOTS``) with the batch ``shape``."""
-    views = {dt: out.view(dt) for dt in (np.float64, np.float32, np.int8, np.bool_)}
-    fields = {}
-    for name, (dt, at, width) in RESULT_SLOTS.items():
-        v = views[dt]
-        fields[name] = v[:, at].reshape(shape) if width == 1 else v[:, at : at + 2].reshape(
-            shape + (2,))  # fmt: skip
-    return filter_result(**fields)
+    OUT_BYTES)`` bytes; ``RESULT_SLOTS``) with the batch ``shape``: the block as records
+    (``_OUT_RECORD``), each field a record field (16 views in a third of the time of typed
+    views sliced and reshaped: the single env's step builds them every call)."""
+    rec = out.view(_OUT_RECORD).reshape(shape)
+    res = object.__new__(FilterResult)  # as ``filter_result``, without the keyword dict
+    fields = res.__dict__
+    for name in _RESULT_NAMES:
+        fields[name] = rec[name]
+    return res
+
+
+_RESULT_NAMES = tuple(RESULT_SLOTS)
 
 
 def _c(x: np.ndarray, dtype) -> np.ndarray:
