@@ -415,7 +415,12 @@ def _solve_qpsolvers(
     for i in np.flatnonzero(~skip):
         lb_i, ub_i = lbf[i], ubf[i]
         nrm = np.hypot(A[i, :, 0], A[i, :, 1])
-        live = nrm > DEGENERATE_ROW_NORM
+        # A row that holds over the whole box cannot bind: dropping it leaves the QP (hard or
+        # slack) and its optimum unchanged, and keeps Clarabel's equilibration from stalling
+        # on a far row (a dense10 state with a row 122 m/s away ran into MaxIterations).
+        binding = _can_bind(A[i], b[i], lb_i, ub_i)
+        live = (nrm > DEGENERATE_ROW_NORM) & binding
+        degenerate = (nrm <= DEGENERATE_ROW_NORM) & binding
         N = A[i, live] / nrm[live, None]
         G = mat(np.vstack([-N, box_rows]))
         c = b[i, live] / nrm[live]
@@ -424,25 +429,38 @@ def _solve_qpsolvers(
         # (the stages of the exact path). Degenerate rows (incl. masked and invalid ones)
         # decide feasibility on their own.
         for loosen, which in ((0.0, "hard"), (tol, "loosened hard")):
-            if x is None and np.all(b[i, ~live] <= loosen):
+            if x is None and np.all(b[i, degenerate] <= loosen):
                 h = np.concatenate([loosen - c, ub_i, -lb_i])
                 problem = qpsolvers.Problem(P_hard, -2.0 * u0[i], G, h)
                 x = _run(problem, solver, options, i, which, allow_infeasible=True)
         if x is None:
             relaxed[i] = True
-            # Variables (u, s): a_j . u + s_j >= b_j, s >= 0, lb <= u <= ub.
-            eye = np.eye(m)
-            G = np.zeros((2 * m + 4, 2 + m))
-            G[:m, :2], G[:m, 2:] = -A[i], -eye
-            G[m : 2 * m, 2:] = -eye
-            G[2 * m :, :2] = box_rows
-            h = np.concatenate([-b[i], np.zeros(m), ub_i, -lb_i])
-            q = np.concatenate([-2.0 * u0[i], np.zeros(m)])
-            problem = qpsolvers.Problem(P_slack, q, mat(G), h)
+            # Variables (u, s): a_j . u + s_j >= b_j, s >= 0, lb <= u <= ub; rows that hold
+            # over the whole box keep s_j = 0 at the optimum and are left out.
+            Ai, bi = A[i, binding], b[i, binding]
+            k = len(bi)
+            eye = np.eye(k)
+            G = np.zeros((2 * k + 4, 2 + k))
+            G[:k, :2], G[:k, 2:] = -Ai, -eye
+            G[k : 2 * k, 2:] = -eye
+            G[2 * k :, :2] = box_rows
+            h = np.concatenate([-bi, np.zeros(k), ub_i, -lb_i])
+            q = np.concatenate([-2.0 * u0[i], np.zeros(k)])
+            P_i = P_slack if k == m else mat(np.diag(np.concatenate(
+                [[2.0, 2.0], np.full(k, 2.0 * slack_weight)])))  # fmt: skip
+            problem = qpsolvers.Problem(P_i, q, mat(G), h)
             x = _run(problem, solver, options, i, "slack", allow_infeasible=False)
         ux[i] = min(max(x[0], lb_i[0]), ub_i[0])
         uy[i] = min(max(x[1], lb_i[1]), ub_i[1])
     return ux, uy, relaxed
+
+
+def _can_bind(a: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+    """Rows ``a_j . u >= b_j`` that fail somewhere on the box ``lb <= u <= ub``: the least of
+    ``a_j . u`` over the box is ``sum_k min(a_jk lb_k, a_jk ub_k)``; a row whose least is at
+    least ``b_j`` holds everywhere on it, so it can neither bind nor need slack."""
+    least = np.minimum(a * lb, a * ub).sum(axis=1)
+    return ~(least >= b)  # NaN rows stay in: the solver reports them
 
 
 def _run(

@@ -705,3 +705,48 @@ def test_bad_shapes_and_parameters_raise():
         solve_cbf_qp(z2, A, b, -1.0, 1.0, slack_weight=0.0)
     with pytest.raises(ValueError, match=r"feas_tol must be finite and > 0"):
         solve_cbf_qp(z2, A, b, -1.0, 1.0, feas_tol=np.nan)
+
+
+def test_clarabel_solves_a_state_with_a_far_row():
+    """A dense10 state behind the batched shield (random policy, 1 px noise, dropout 0.2,
+    delay 1, seed 0) whose hard QP has one row 122 m/s from the box: Clarabel's
+    equilibration stalled on it (MaxIterations, at a point 1.3 from the optimum). Rows that
+    hold over the whole box are left out of the qpsolvers problems, and Clarabel agrees with
+    the exact solver."""
+    G = np.array([[0.15739014854435368, 0.9875365011690385],
+                  [0.8396768980741554, -0.543086279370566],
+                  [0.9988697222718507, 0.04753186224582236],
+                  [0.9986216228777312, 0.05248670613637889],
+                  [0.9998414959496785, -0.01780401575794413]])  # fmt: skip
+    h = np.array([122.6982026315926, 5.178302765553262, 0.3693653081346663,
+                  0.9769977323162464, 1.247561650995985])  # fmt: skip
+    u0 = np.array([1.4287351369857788, -0.5405710935592651])
+    lb, ub = np.array([-1.5, -2.0]), np.array([1.5, 2.0])
+    exact = solve_cbf_qp(u0, -G, -h, lb, ub)
+    ours = solve_cbf_qp(u0, -G, -h, lb, ub, solver="clarabel")
+    assert exact.status == ours.status == QPStatus.OPTIMAL
+    np.testing.assert_allclose(ours.u, exact.u, atol=1e-6)
+    np.testing.assert_allclose(exact.u, [0.39784104, -0.58962686], atol=1e-7)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 4))
+def test_rows_that_hold_over_the_box_do_not_change_the_qp(seed, m):
+    """Why the qpsolvers path may leave out rows that hold everywhere on the box: appending
+    such rows leaves the exact solver's solution, status and the other rows' slacks unchanged,
+    and Clarabel with them left out agrees with the exact solver."""
+    rng = np.random.default_rng(seed)
+    u0, A, b, lb, ub = random_instances(rng, 8, m)
+    far = rng.normal(size=(8, 2, 2))
+    least = np.minimum(far * lb[:, None, :], far * ub[:, None, :]).sum(axis=-1)
+    b_far = least - rng.uniform(0.0, 50.0, size=(8, 2))
+    base = solve_cbf_qp(u0, A, b, lb, ub)
+    more = solve_cbf_qp(u0, np.concatenate([A, far], 1), np.concatenate([b, b_far], 1), lb, ub)
+    np.testing.assert_array_equal(more.status, base.status)
+    np.testing.assert_allclose(more.u, base.u, atol=1e-9)
+    np.testing.assert_allclose(more.slack[:, :m], base.slack[:, :m], atol=1e-9)
+    assert np.all(more.slack[:, m:] == 0)
+    A2, b2 = np.concatenate([A, far], 1), np.concatenate([b, b_far], 1)
+    ref, failed = clarabel_per_instance(u0, A2, b2, lb, ub)
+    ok = ~failed & (base.status == QPStatus.OPTIMAL)
+    np.testing.assert_allclose(ref.u[ok], base.u[ok], atol=1e-5)
