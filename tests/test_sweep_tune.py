@@ -5,7 +5,8 @@ contents, the scenario laid out on a worker from the driver's bytes, the storage
 version workers compare, the signing key from ``VISFORM_KEY``. Slow (``ray``): an ASHA sweep
 over 8 trials killed mid-run (SIGKILL to the driver and every process under it) and resumed
 with ``--resume``: the trials finished before the kill are kept, not rerun; an interrupted one
-continues from its last Tune checkpoint.
+continues from the newest complete checkpoint its storage folder held at the kill (which Tune's
+saved experiment state may not list yet).
 """
 
 from __future__ import annotations
@@ -198,13 +199,24 @@ def _statuses(exp: Path) -> dict[str, str]:
     return out
 
 
+def _stored(trial_dir: Path) -> int:
+    """The newest step of a complete trainer checkpoint among the checkpoint folders Tune
+    persisted for a trial (0: none), read here independently of the code under test."""
+    from visform.train.checkpoints import latest_checkpoint
+
+    best = 0
+    for reported in trial_dir.glob("checkpoint_*/reported.json"):
+        try:
+            step = json.loads(reported.read_text())["num_timesteps"]
+            _, manifest = latest_checkpoint(reported.parent, trust=True)
+        except (OSError, ValueError, KeyError):  # being written, or cut by the kill
+            continue
+        if manifest["num_timesteps"] == step:
+            best = max(best, step)
+    return best
+
+
 @pytest.mark.ray
-@pytest.mark.skipif(not os.environ.get("VISFORM_TUNE_KILL_TEST"), reason=(
-    "timing-dependent, run on request (VISFORM_TUNE_KILL_TEST=1): in 1 of 3 fresh-clone CI runs "
-    "the interrupted trial continued from step 0 although it had reported a checkpoint at "
-    "1024, since Tune's saved experiment state did not yet list that checkpoint when the "
-    "driver was killed (the kill point reads the trial's status from that state, not its "
-    "checkpoints); issue 30"))  # fmt: skip
 def test_asha_sweep_killed_and_resumed(tmp_path):
     out = tmp_path / "sweep"
     # Ray runs its workers at nice 15 by default: on a loaded machine they would barely run
@@ -230,12 +242,14 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
                 kids |= descendants(proc.pid)
                 exps = list((out / "tune").glob("visform-sweep-*"))
                 res = _trial_results(exps[0]) if exps else {}
-                finished = {k for k, r in res.items() if r and r[-1].get("finished")}
                 status = _statuses(exps[0]) if exps else {}
-                # running (not stopped by ASHA) as the state a restore reads has it, checkpointed
+                # finished as the state a restore reads has it (so not rerun)
+                finished = {k for k, r in res.items() if r and r[-1].get("finished")
+                            and status.get(k) == "TERMINATED"}  # fmt: skip
+                # running there (not stopped by ASHA) with a checkpoint in its storage folder
                 midway = {
-                    k for k, r in res.items() if r and not r[-1].get("finished")
-                    and r[-1].get("should_checkpoint") and status.get(k) == "RUNNING"
+                    k for k, r in res.items() if finished and r and not r[-1].get("finished")
+                    and status.get(k) == "RUNNING" and _stored(exps[0] / f"trial-{k}") > 0
                 }  # fmt: skip
                 if finished and midway:
                     seen = True
@@ -261,6 +275,10 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
         except ProcessLookupError:
             pass
     before = _trial_results(exps[0])
+    # what each interrupted trial's storage holds once nothing of the first session runs:
+    # Tune's saved state may list an older checkpoint, or none (seen in CI: a trial
+    # restarted at step 0 with a checkpoint at 1024 in its folder)
+    newest = {k: _stored(exps[0] / f"trial-{k}") for k in midway}
     assert not list((out / "trials").glob("*.json"))  # the records come after the experiment
 
     res = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True,
@@ -273,16 +291,16 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
         assert after[key] == before[key], key
     records = {p.stem: json.loads(p.read_text()) for p in (out / "trials").glob("*.json")}
     assert sorted(records) == sorted(after)
-    for key in midway:  # continued from a checkpoint it had, not from step 0
-        # the newest checkpoint Tune's saved state knew of: the last report's may be newer
-        # than the last snapshot of that state (seen: reported at 512, continued from 256)
-        steps = {r["num_timesteps"] for r in before[key] if r.get("should_checkpoint")}
+    for key in midway:  # continued from the newest checkpoint it had, not from step 0
         resumed = after[key][len(before[key]):]
         assert resumed, key
         start = resumed[0]["restored_at"]
-        assert start in steps and start > 0, (key, steps, resumed)
+        print(f"{key}: continued from step {start}; Tune's saved state listed step "
+              f"{resumed[0]['tune_checkpoint_at']}")
+        assert start == newest[key] > 0, (key, newest[key], resumed)
         assert all(r["restored_at"] == start for r in resumed)
-        assert resumed[0]["num_timesteps"] > start
+        # a trial whose final checkpoint was persisted but not heard of reports it again
+        assert resumed[0]["num_timesteps"] > start or resumed[0]["finished"]
         assert records[key]["restored_at"] == start
     statuses = {r["status"] for r in records.values()}
     assert "finished" in statuses and statuses <= {"finished", "stopped"}

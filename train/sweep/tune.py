@@ -12,8 +12,9 @@ trainer evaluates on its held-out seeds and checkpoints every ``eval_every`` ste
 (``tune.report``) with that step's trainer checkpoint, which Tune copies to its storage (a
 local folder or an object-store URI, through pyarrow). A failed trial (``FailureConfig``) or an
 interrupted experiment (``Tuner.restore`` for ``--resume``) restores the trainer from the
-checkpoint Tune hands back and continues at that step, exactly where the trainer would
-continue with ``visform train --resume``. ASHA stops a trial at a report (``num_timesteps``
+newest complete checkpoint the trial's storage holds (Tune's own saved state may lag behind
+it: ``_restore``) and continues at that step, exactly where the trainer would continue with
+``visform train --resume``. ASHA stops a trial at a report (``num_timesteps``
 is its time axis, ``eval_every`` its grace period); the final report carries the whole run
 folder (model, statistics, evaluation), which the driver copies to ``out/trials/<key>/``.
 
@@ -31,9 +32,11 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import shutil
 import threading
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,25 +147,107 @@ def _stage_checkpoint(run: Path, step: int, stage: Path) -> Path | None:
     return stage
 
 
-def _restore(ckpt, run: Path) -> int:
-    """Lay Tune's checkpoint out as the trainer's run folder; returns its step."""
+def _lay_out(ckpt, run: Path) -> int | None:
+    """Lay a Tune checkpoint out as the trainer's run folder; its step, or None (and no
+    folder) when its trainer checkpoint is incomplete (a copy cut by a kill)."""
+    from visform.train.checkpoints import latest_checkpoint
     from visform_env.io import parse_json, read_file
 
     shutil.rmtree(run, ignore_errors=True)
-    with ckpt.as_directory() as d:
-        shutil.copytree(d, run)
-    return int(parse_json(read_file(run / _REPORTED), run / _REPORTED)["num_timesteps"])
+    try:
+        with ckpt.as_directory() as d:
+            shutil.copytree(d, run)
+        step = int(parse_json(read_file(run / _REPORTED), run / _REPORTED)["num_timesteps"])
+        with warnings.catch_warnings():  # a final run folder's checkpoint.prev: not used here
+            warnings.simplefilter("ignore")
+            _, manifest = latest_checkpoint(run, trust=True)  # complete; signed: the trainer's
+    except (OSError, ValueError, KeyError, TypeError):
+        shutil.rmtree(run, ignore_errors=True)
+        return None
+    return step if int(manifest["num_timesteps"]) == step else None
+
+
+def stored_checkpoints(fs, trial_path: str) -> list[tuple[int, int, str]]:
+    """``(step, index, path)`` of each checkpoint folder Tune persisted under ``trial_path`` on
+    pyarrow filesystem ``fs`` whose ``reported.json`` reads, the newest step first (whole or
+    not: ``_lay_out`` verifies)."""
+    import pyarrow.fs as pafs
+
+    try:
+        infos = fs.get_file_info(pafs.FileSelector(trial_path, allow_not_found=True))
+    except OSError:
+        return []
+    out = []
+    for info in infos:
+        name = info.base_name
+        if info.type != pafs.FileType.Directory or not name.startswith("checkpoint_"):
+            continue
+        try:
+            index = int(name.removeprefix("checkpoint_"))
+            with fs.open_input_stream(f"{info.path}/{_REPORTED}") as f:
+                step = int(json.loads(f.readall())["num_timesteps"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        out.append((step, index, info.path))
+    return sorted(out, reverse=True)
+
+
+def _step_of(ckpt) -> int:
+    """The step of a Tune checkpoint as its ``reported.json`` says (0: unreadable)."""
+    try:
+        with ckpt.filesystem.open_input_stream(f"{ckpt.path}/{_REPORTED}") as f:
+            return int(json.loads(f.readall())["num_timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def _restore(ckpt, run: Path, resumed: bool) -> tuple[int, int]:
+    """Lay out the checkpoint to continue from as the trainer's run folder; returns its step
+    (0: none, start afresh) and the step of the one Tune handed back (0: none).
+
+    Tune hands back the newest checkpoint its saved experiment state lists, but that state is
+    a snapshot (every ``TUNE_GLOBAL_CHECKPOINT_S``, at least 10 s by default, and copied to the
+    storage in the background): a driver killed between a trial's ``tune.report`` (which
+    persists the checkpoint to the storage before the driver hears of it) and the next
+    snapshot restores from an older checkpoint, or from none (seen: restarted at step 0 with
+    a checkpoint at 1024 in the storage). So in a restored experiment (``resumed``) a trial
+    continues from the newest complete checkpoint its own storage folder holds, when Tune's
+    is its own or none; a checkpoint of another trial (a PBT exploit) is used as handed. Not
+    in a fresh experiment: an earlier one's trial folders may sit under the same name."""
+    from ray import tune
+
+    handed = 0 if ckpt is None else _step_of(ckpt)
+    storage = tune.get_context().get_storage()
+    own = ckpt is None or Path(ckpt.path).parent.as_posix() == storage.trial_fs_path
+    if resumed and own:
+        fs = storage.storage_filesystem
+        stored = stored_checkpoints(fs, storage.trial_fs_path)
+        if stored:  # Tune's index may be stale too: never write over a persisted folder
+            storage.current_checkpoint_index = max(storage.current_checkpoint_index,
+                                                   max(i for _, i, _ in stored))  # fmt: skip
+        for step, _, path in stored:
+            if _lay_out(tune.Checkpoint(path, filesystem=fs), run) == step:
+                return step, handed
+    if ckpt is None:
+        return 0, 0
+    step = _lay_out(ckpt, run)
+    if step is None:
+        raise TuneSweepError(f"Tune's checkpoint {ckpt.path!r} is incomplete (a trainer "
+                             "checkpoint that does not match its manifest)")  # fmt: skip
+    return step, handed
 
 
 def _metrics(values: dict[str, Any], step: int) -> dict[str, Any]:
     return {"num_timesteps": int(step), **{k: float(values[k]) for k in EVAL_METRICS}}
 
 
-def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None:
+def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
+              resumed: bool = False) -> None:
     """The Tune trial's body (on a worker): check this node runs the driver's code, lay out
-    the trial's scenario from the bytes the driver read, restore the trainer from Tune's
-    checkpoint if there is one, train in a thread and report each evaluation with its
-    checkpoint, then the final one with the whole run folder."""
+    the trial's scenario from the bytes the driver read, restore the trainer from its newest
+    checkpoint if there is one (``_restore``; ``resumed``: the experiment was restored),
+    train in a thread and report each evaluation with its checkpoint, then the final one with
+    the whole run folder."""
     from ray import tune
 
     from visform.train.distributed import check_code
@@ -173,8 +258,10 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None
     trial = trials[config["key"]]
     cfg = trial.worker_config(Path.cwd())
     run = Path.cwd() / "run"
-    ckpt = tune.get_checkpoint()
-    restored = _restore(ckpt, run) if ckpt is not None else 0
+    # restored_at: the step continued from; tune_checkpoint_at: the step of the checkpoint
+    # Tune's state listed (lower when that state lagged behind the trial's storage)
+    restored, handed = _restore(tune.get_checkpoint(), run, resumed)
+    where = {"restored_at": restored, "tune_checkpoint_at": handed}
     outcome: dict[str, Any] = {}
 
     def body() -> None:
@@ -196,8 +283,8 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None
                 continue
             staged = _stage_checkpoint(run, step, stage)
             if staged is not None:
-                write_json(staged / _REPORTED, {"num_timesteps": step})
-            result = {**_metrics(row, step), "restored_at": restored, "finished": False}
+                write_json(staged / _REPORTED, {"num_timesteps": step, "key": trial.key})
+            result = {**_metrics(row, step), **where, "finished": False}
             tune.report(result, checkpoint=tune.Checkpoint.from_directory(staged)
                         if staged is not None else None)  # fmt: skip
             shutil.rmtree(stage, ignore_errors=True)
@@ -209,11 +296,11 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None
     if "error" in outcome:
         raise outcome["error"]
     summary = outcome["summary"]
-    write_json(run / _REPORTED, {"num_timesteps": summary["num_timesteps"]})
+    write_json(run / _REPORTED, {"num_timesteps": summary["num_timesteps"], "key": trial.key})
     final = {
         **_metrics(summary["final_eval"], summary["num_timesteps"]),
         **{k: summary[k] for k in RUN_METRICS if k != "num_timesteps"},
-        "restored_at": restored,
+        **where,
         "finished": True,
     }
     tune.report(final, checkpoint=tune.Checkpoint.from_directory(run))
@@ -269,12 +356,14 @@ def run_tune(
     by_key = {t.key: t for t in pending}
     # the trials (with their scenario files' bytes) go to the workers by value
     every = {t.key: t for t in plan.trials}  # a restored experiment's trials are the plan's
-    fn = tune.with_parameters(trainable, trials=every, code=code_version())
+    storage, fs = storage_of(opts, out)
+    exp = f"{storage.rstrip('/')}/{name}"
+    restoring = resume and tune.Tuner.can_restore(exp, storage_filesystem=fs)
+    fn = tune.with_parameters(trainable, trials=every, code=code_version(), resumed=restoring)
     cpus = max(t.config.torch_threads for t in plan.trials)
     # CPUs only: the trainer runs on the CPU (visform.train.algorithms builds every learner with
     # device="cpu": small MLPs, a numba simulator), so a GPU request would idle the GPU
     fn = tune.with_resources(fn, {"cpu": cpus})
-    storage, fs = storage_of(opts, out)
 
     if opts.scheduler == "asha":
         step = eval_every(plan.spec.base.timesteps, opts.reports)
@@ -284,8 +373,7 @@ def run_tune(
         )  # fmt: skip
     else:
         scheduler = FIFOScheduler()
-    exp = f"{storage.rstrip('/')}/{name}"
-    if resume and tune.Tuner.can_restore(exp, storage_filesystem=fs):
+    if restoring:
         log(f"resuming Tune experiment {exp}")
         tuner = tune.Tuner.restore(exp, fn, resume_unfinished=True, resume_errored=True,
                                    storage_filesystem=fs)  # fmt: skip
