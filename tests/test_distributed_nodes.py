@@ -67,6 +67,15 @@ def _ours(tag: str) -> list[int]:
     return pids
 
 
+def _end(tag: str) -> None:
+    """SIGKILL every process of the cluster whose temp folder is ``tag`` (its own, by id)."""
+    for pid in _ours(tag):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def _rows(path: Path) -> list[dict[str, str]]:
     with path.open() as fh:
         return [{k: v for k, v in r.items() if not k.startswith(NONDETERMINISTIC)}
@@ -143,11 +152,7 @@ def test_benchmark_on_two_nodes_with_different_paths_homes_and_installs(tmp_path
              driver_env, 1200)  # fmt: skip
         t_ray = time.monotonic()
     finally:
-        for pid in _ours(tag):
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        _end(tag)
     local, ray = _rows(driver / "local" / "results.csv"), _rows(driver / "ray" / "results.csv")
     assert len(local) == 3 and [r["policy"] for r in local] == [
         "nominal", "ppo_single+shield", "run/model.zip+shield"]  # fmt: skip

@@ -39,7 +39,8 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"scheduler": "pbt"}, "scheduler: expected one of fifo, asha.*PBT"),
+        ({"scheduler": "hyperband"}, "scheduler: expected one of fifo, asha, pbt"),
+        ({"scheduler": "pbt", "reports": 1}, "pbt: needs reports >= 2"),
         ({"metric": "reward"}, "metric: expected one of final_formation_error"),
         ({"mode": "up"}, "mode: expected min or max"),
         ({"reports": 0}, "reports: expected an integer >= 1"),
@@ -56,6 +57,54 @@ def test_tune_options_need_the_ray_backend(tmp_path):
     spec = SweepSpec(("learning_rate=1e-3",), base=TINY)
     with pytest.raises(SweepError, match="Tune options.*need --backend ray"):
         run_sweep(spec, tmp_path / "o", backend="local", tune=TuneOptions(scheduler="asha"))
+
+
+@pytest.mark.parametrize("axis", ["gamma=0.9,0.99", "net_arch=[64],[32]", "noise.pixel_std=0,1"])
+def test_pbt_refuses_an_axis_it_cannot_perturb(tmp_path, axis):
+    spec = SweepSpec(("learning_rate=1e-3,3e-4", axis), base=TINY)
+    name = axis.partition("=")[0]
+    with pytest.raises(TuneSweepError, match=rf"--grid {name} is not a hyper-parameter PBT"):
+        run_sweep(spec, tmp_path / "o", backend="ray", tune=TuneOptions(scheduler="pbt"))
+    assert not (tmp_path / "o").exists()  # before any work
+
+
+def _optimizer_lr(model_zip: Path) -> float:
+    """The learning rate SB3's Adam last stepped with, from a saved model (its own file)."""
+    import io
+    import zipfile
+
+    import torch
+
+    with zipfile.ZipFile(model_zip) as z:
+        state = torch.load(io.BytesIO(z.read("policy.optimizer.pth")), weights_only=True)
+    return state["param_groups"][0]["lr"]
+
+
+def test_a_pbt_restore_changes_exactly_the_mutable_hyperparameters(tmp_path):
+    """The trainer's side of a PBT exploit: a checkpoint trained under one learning rate
+    continues under another (the learner steps with the new one), and a change of anything
+    outside ``MUTABLE`` is refused, naming the field."""
+    from visform.train.ppo import MUTABLE, train
+
+    cfg = TrainConfig(**{**TINY.to_dict(), "sets": TINY.sets, "timesteps": 256,
+                         "checkpoint_every": 256, "lr_schedule": "constant"})  # fmt: skip
+    run = tmp_path / "run"
+    train(cfg, run, progress_bar=False)
+    assert _optimizer_lr(run / "model.zip") == cfg.learning_rate
+    more = {**cfg.to_dict(), "sets": cfg.sets, "timesteps": 512, "learning_rate": 1e-3,
+            "ent_coef": 0.01}  # fmt: skip
+    with pytest.raises(ValueError, match=r"train.ent_coef: was 0.0, now 0.01; train.learning"):
+        train(TrainConfig(**more), run, resume=True, progress_bar=False)  # not a PBT restore
+    bad = TrainConfig(**{**more, "gamma": 0.9})
+    with pytest.raises(ValueError, match=r"train.gamma: was 0.99, now 0.9 \(a PBT restore may "
+                       r"change only learning_rate, clip_range, ent_coef"):  # fmt: skip
+        train(bad, run, resume=True, progress_bar=False, mutable=True)
+    model, summary = train(TrainConfig(**more), run, resume=True, progress_bar=False,
+                           mutable=True)  # fmt: skip
+    assert summary["num_timesteps"] == 512 and model.ent_coef == 0.01
+    assert _optimizer_lr(run / "model.zip") == 1e-3  # trained on with the new value
+    assert json.loads((run / "config.json").read_text())["train"]["learning_rate"] == 1e-3
+    assert set(MUTABLE["ppo"]) >= {"learning_rate", "clip_range", "ent_coef"}
 
 
 def test_eval_every_gives_the_reports():
@@ -316,6 +365,51 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming: 8 of 8 trials already finished" in again.stderr
     assert "Ray" not in again.stderr and "Tune" not in again.stderr
+
+
+#: 4 trials (a random search over the learning rate, constant schedule) of 1024 steps, a report
+#: (and PBT's chance to exploit) every 256 steps (one rollout: 64 steps x 4 copies)
+PBT_ARGS = [
+    "--grid", "learning_rate=loguniform(1e-4,1e-2)", "--samples", "4", "--seeds", "0",
+    "--timesteps", "1024", "--set", "initial.random=true", "--set", "episode.duration=2.0",
+    "--hp", "copies=4", "--hp", "n_steps=64", "--hp", "batch_size=64", "--hp", "n_epochs=1",
+    "--hp", "eval_episodes=1", "--hp", "lr_schedule=constant", "--backend", "ray", "-j", "2",
+    "--scheduler", "pbt", "--reports", "4", "--no-progress",
+]  # fmt: skip
+
+
+@pytest.mark.ray
+def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
+    """A PBT sweep: some trial continues another's checkpoint (its lineage) at a step that one
+    reported, under a perturbed learning rate, and its final model stepped with the value its
+    record names."""
+    out = tmp_path / "sweep"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_worker_niceness": "0"}
+    cmd = [sys.executable, "-m", "visform", "sweep", "--out", str(out), *PBT_ARGS]
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=900)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    exp = next((out / "tune").glob("visform-sweep-*"))
+    results = _trial_results(exp)
+    records = {p.stem: json.loads(p.read_text()) for p in (out / "trials").glob("*.json")}
+    assert len(records) == 4 and all(r["status"] == "finished" for r in records.values())
+    exploits = [(key, r) for key, rows in results.items() for r in rows
+                if r["lineage"] != key and r["restored_at"] > 0]  # fmt: skip
+    print(f"\n{len(exploits)} reports after an exploit; lineages "
+          f"{ {k: r['lineage'] for k, r in records.items()} }")
+    assert exploits, "no trial exploited another's checkpoint"
+    for key, r in exploits:
+        # the values the clone reported at the step continued from (a checkpoint of its)
+        trained = {x["hp"]["learning_rate"] for x in results[r["lineage"]]
+                   if x["num_timesteps"] == r["restored_at"] and x["should_checkpoint"]}
+        assert trained, (key, r)
+        assert r["num_timesteps"] > r["restored_at"]
+        assert r["hp"]["learning_rate"] not in trained  # perturbed
+        assert r["hp"] == {"learning_rate": r["config"]["learning_rate"]}
+    for key, rec in records.items():  # trained on with the value its record names
+        assert _optimizer_lr(out / "trials" / key / "model.zip") == pytest.approx(
+            rec["hp"]["learning_rate"], rel=1e-12)
+        assert rec["hp"] == results[key][-1]["hp"] and rec["lineage"] == results[key][-1]["lineage"]
 
 
 def test_shipped_code_is_the_same_code(tmp_path):

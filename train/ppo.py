@@ -233,13 +233,26 @@ def config_digest(resolved: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+#: What a resume may change besides ``timesteps`` when asked (``train(..., mutable=True)``: a
+#: PBT exploit continuing another trial's checkpoint, ``visform.train.sweep.tune``), per
+#: algorithm: hyper-parameters the learner built from the new configuration applies to the
+#: restored state at its next update (SB3 sets each optimiser's rate from the schedule before
+#: every update, PPO's clip_range is a schedule, the rest are read as attributes), none of
+#: which shapes what a checkpoint holds.
+MUTABLE = {
+    "ppo": ("learning_rate", "clip_range", "ent_coef", "vf_coef", "max_grad_norm", "n_epochs"),
+    "sac": ("learning_rate", "tau", "gradient_steps"),
+}
+
+
 def _holds_a_run(out: Path) -> bool:
     """More than a ``config.json`` (a run killed before its first checkpoint holds nothing
     else worth keeping, and may be started again)."""
     return any((out / n).exists() for n in (CHECKPOINT, PREVIOUS, "model.zip", "summary.json"))
 
 
-def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust: bool):
+def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust: bool,
+           mutable: bool = False):  # fmt: skip
     """``train`` with the folder's lock held."""
     import torch
 
@@ -254,17 +267,24 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
             raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
         old = read_run_config(saved)
         mine = as_stored(resolved)  # as config.json holds it
-        diff = _config_diff(old, mine, ignore={"train.timesteps", RUN_ID})
+        free = MUTABLE.get(cfg.algorithm, ()) if mutable else ()
+        diff = _config_diff(old, mine, ignore={"train.timesteps", RUN_ID,
+                                               *(f"train.{m}" for m in free)})  # fmt: skip
         if diff:
             raise ValueError(
                 f"--resume {str(out)!r}: that run used a different configuration: "
                 + "; ".join(diff)
+                + (f" (a PBT restore may change only {', '.join(free)})" if mutable else "")
             )
         resolved[RUN_ID] = old.get(RUN_ID)
         identity = {RUN_ID: resolved[RUN_ID], "config_digest": config_digest(resolved)}
-        folder, manifest = latest_checkpoint(out, trust, identity)
+        # the checkpoint was signed under the values it was trained with
+        was = {**resolved, "train": {**resolved["train"],
+                                     **{m: old["train"][m] for m in free if m in old["train"]}}}
+        signed = {RUN_ID: resolved[RUN_ID], "config_digest": config_digest(was)}
+        folder, manifest = latest_checkpoint(out, trust, signed)
         model, verified = restore_checkpoint(folder, _builder(cfg, out), algorithm(cfg.algorithm),
-                                             trust, identity)  # fmt: skip
+                                             trust, signed)  # fmt: skip
         resumed_at = int(model.num_timesteps)
         done = _finished_summary(out, resumed_at, cfg.timesteps)
         if done is not None:  # a finished run: nothing to add, nothing to rewrite
@@ -381,11 +401,13 @@ def train_run(
 
 def train(
     cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
-    trust: bool = False,
+    trust: bool = False, mutable: bool = False,
 ):  # fmt: skip
     """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
     checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
-    resumes a run whose checkpoint was signed elsewhere (a copied folder). One run at a time
+    resumes a run whose checkpoint was signed elsewhere (a copied folder). ``mutable``: the
+    resume may change the hyper-parameters ``MUTABLE`` names for ``cfg.algorithm`` (a PBT
+    exploit), any other difference is refused, naming the field. One run at a time
     per folder: ``out/.lock`` is held throughout (a second ``visform train`` into it is
     refused at once, naming the holder's pid)."""
     require("train", "training")
@@ -395,7 +417,7 @@ def train(
     if resume and not (out / "config.json").is_file():
         raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
     with folder_lock(out, "training run"):
-        return _train(cfg, out, resume, progress_bar, trust)
+        return _train(cfg, out, resume, progress_bar, trust, mutable)
 
 
 def _config_diff(old: dict, new: dict, ignore: set[str], prefix: str = "") -> list[str]:

@@ -166,7 +166,7 @@ def sweep(
         int | None, typer.Option("--cpus", min=1, hidden=True, help="deprecated: --jobs")
     ] = None,
     scheduler: Annotated[
-        str, typer.Option(help="with --backend ray: fifo (every trial to the end) or asha")
+        str, typer.Option(help="with --backend ray: fifo (every trial to the end), asha or pbt")
     ] = "fifo",
     metric: Annotated[
         str, typer.Option(help="the evaluation metric the scheduler compares")

@@ -27,7 +27,9 @@ FINISHED, STOPPED = "finished", "stopped"
 def trial_record(trial: Trial, result: dict[str, Any], status: str) -> dict[str, Any]:
     """The driver's record of a completed trial (``out/trials/<key>.json``) from its last
     result: the evaluation metrics and the run's (NaN where a trial stopped early has none);
-    ``restored_at`` the step a Tune trial last continued from (0: never restored)."""
+    ``restored_at`` the step a Tune trial last continued from (0: never restored); under PBT
+    ``hp`` the hyper-parameters it ended with and ``lineage`` the trial whose checkpoint (and
+    planned configuration) it last continued."""
     step = int(result["num_timesteps"])
     wall = float(result.get("wall_time_s", result.get("time_total_s", math.nan)))
     return {
@@ -42,6 +44,7 @@ def trial_record(trial: Trial, result: dict[str, Any], status: str) -> dict[str,
         "steps_per_second": result.get("steps_per_second", step / wall if wall else math.nan),
         "status": status,
         "restored_at": int(result.get("restored_at", 0)),
+        **({"hp": dict(result["hp"]), "lineage": result["lineage"]} if "hp" in result else {}),
     }
 
 

@@ -40,7 +40,7 @@ from typing import Any
 
 from visform.train.ppo import EVAL_METRICS, TrainConfig
 from visform.train.sweep.report import FINISHED, trial_record, trial_row, write_outputs
-from visform.train.sweep.tune import TuneOptions, eval_every, storage_of
+from visform.train.sweep.tune import TuneOptions, eval_every, pbt_axes, storage_of
 from visform_env.config import ConfigError
 from visform_env.io import (
     as_stored,
@@ -370,6 +370,8 @@ def run_sweep(
     plan = plan_sweep(spec, out)
     if backend == "ray":
         storage_of(opts, out)  # a bad URI fails here
+        if opts.scheduler == "pbt":
+            pbt_axes(plan)  # an axis PBT cannot perturb, likewise
     _check_out(out, plan.config, resume)
     write_json(out / "sweep.json", plan.config)
 

@@ -22,15 +22,21 @@ After the experiment the driver writes ``out/trials/<key>.json`` for every trial
 results (those finished in an earlier, killed session included: Tune's state keeps them), and a
 sweep whose every trial has a record resumes without starting Ray.
 
-PBT is not offered: its exploit step continues one trial's checkpoint under another trial's
-hyper-parameters, and the trainer's resume refuses a checkpoint of another configuration
-(``visform.train.ppo``: only ``timesteps`` may change), which is the rule that keeps a resumed
-run the run it was.
+PBT (``--scheduler pbt``, ``PopulationBasedTraining`` on ``num_timesteps``, one report its
+perturbation interval) perturbs the grid's axes, each of which must be a hyper-parameter the
+trainer's resume may change on a restored learner (``visform.train.ppo.MUTABLE``:
+learning_rate, clip_range, ent_coef, vf_coef, max_grad_norm, n_epochs for PPO; ``pbt_axes``
+refuses any other, naming it). Its exploit step hands a trial another trial's checkpoint with
+that trial's config perturbed: the trial then trains that lineage's planned configuration under
+the perturbed values (``trainable``), the only difference the trainer's resume lets through
+(``train(..., mutable=True)``); everything else (the scenario, the network, gamma, ...) must be
+the checkpoint's, or the resume refuses, naming the field.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -45,7 +51,7 @@ from typing import Any
 from visform.train.ppo import EVAL_METRICS
 from visform.train.sweep.report import FINISHED, RUN_METRICS, STOPPED, trial_record
 
-SCHEDULERS = ("fifo", "asha")
+SCHEDULERS = ("fifo", "asha", "pbt")
 MODES = ("min", "max")
 _POLL_S = 0.5
 #: Files of the trainer's run folder a mid-run checkpoint needs (with ``checkpoint/``).
@@ -82,9 +88,7 @@ class TuneOptions:
         if self.scheduler not in SCHEDULERS:
             raise TuneSweepError(
                 f"scheduler: expected one of {', '.join(SCHEDULERS)}, got {self.scheduler!r}"
-                + (" (PBT: see visform.train.sweep.tune's docstring)" if self.scheduler == "pbt"
-                   else "")
-            )  # fmt: skip
+            )
         if self.metric not in EVAL_METRICS:
             raise TuneSweepError(
                 f"metric: expected one of {', '.join(EVAL_METRICS)}, got {self.metric!r}"
@@ -100,6 +104,59 @@ class TuneOptions:
             raise TuneSweepError(f"max_concurrent: expected an integer >= 1, got {mc!r}")
         if self.scheduler == "asha" and self.reports < 2:
             raise TuneSweepError("scheduler asha: needs reports >= 2 (it stops trials at them)")
+        if self.scheduler == "pbt" and self.reports < 2:
+            raise TuneSweepError("scheduler pbt: needs reports >= 2 (it exploits at them)")
+
+
+def pbt_axes(plan) -> tuple[str, ...]:
+    """The hyper-parameters ``--scheduler pbt`` perturbs: every grid axis, each one the
+    trainer's resume may change (``visform.train.ppo.MUTABLE`` for the sweep's algorithm),
+    since an exploit continues another trial's checkpoint; any other axis (a scenario field,
+    ``net_arch``, ``gamma``, ...) is refused here, naming it, before any work."""
+    from visform.train.ppo import MUTABLE
+
+    algo = plan.spec.base.algorithm
+    free = MUTABLE.get(algo, ())
+    for a in plan.axes:
+        if a.scenario or a.name not in free:
+            raise TuneSweepError(
+                f"--scheduler pbt: --grid {a.name} is not a hyper-parameter PBT may perturb: an "
+                f"exploit continues another trial's checkpoint, which {algo} can do under other "
+                f"values of {', '.join(free)} only"
+            )
+    return tuple(a.name for a in plan.axes)
+
+
+def _mutations(plan) -> dict[str, Any]:
+    """PBT's ``hyperparam_mutations``: an axis's values (PBT moves to a neighbour or draws
+    again) or its distribution (PBT scales by 0.8 or 1.2, or draws again)."""
+    from ray import tune
+
+    out: dict[str, Any] = {}
+    for a in plan.axes:
+        if a.dist is None:
+            out[a.name] = list(a.values)
+            continue
+        kind, low, high = a.dist
+        out[a.name] = (tune.randint(int(low), int(high)) if kind == "randint" else
+                       getattr(tune, kind)(low, high))  # fmt: skip
+    return out
+
+
+def _pbt(**kwargs):
+    """Tune's ``PopulationBasedTraining``, except at a trial's final report: an exploit there
+    (seen) hands the finished trial another's final run folder, which it "continues" for 0
+    steps, so its record would be the other's model under hyper-parameters it never trained
+    with."""
+    from ray.tune.schedulers import PopulationBasedTraining
+
+    class FinalReportKept(PopulationBasedTraining):
+        def on_trial_result(self, tune_controller, trial, result):
+            if result.get("finished"):
+                return self.CONTINUE
+            return super().on_trial_result(tune_controller, trial, result)
+
+    return FinalReportKept(**kwargs)
 
 
 def eval_every(timesteps: int, reports: int) -> int:
@@ -147,9 +204,10 @@ def _stage_checkpoint(run: Path, step: int, stage: Path) -> Path | None:
     return stage
 
 
-def _lay_out(ckpt, run: Path) -> int | None:
-    """Lay a Tune checkpoint out as the trainer's run folder; its step, or None (and no
-    folder) when its trainer checkpoint is incomplete (a copy cut by a kill)."""
+def _lay_out(ckpt, run: Path) -> tuple[int, str | None] | None:
+    """Lay a Tune checkpoint out as the trainer's run folder; its step and lineage (the
+    planned trial whose configuration it trains, ``trainable``), or None (and no folder) when
+    its trainer checkpoint is incomplete (a copy cut by a kill)."""
     from visform.train.checkpoints import latest_checkpoint
     from visform_env.io import parse_json, read_file
 
@@ -157,14 +215,15 @@ def _lay_out(ckpt, run: Path) -> int | None:
     try:
         with ckpt.as_directory() as d:
             shutil.copytree(d, run)
-        step = int(parse_json(read_file(run / _REPORTED), run / _REPORTED)["num_timesteps"])
+        reported = parse_json(read_file(run / _REPORTED), run / _REPORTED)
+        step, lineage = int(reported["num_timesteps"]), reported.get("key")
         with warnings.catch_warnings():  # a final run folder's checkpoint.prev: not used here
             warnings.simplefilter("ignore")
             _, manifest = latest_checkpoint(run, trust=True)  # complete; signed: the trainer's
     except (OSError, ValueError, KeyError, TypeError):
         shutil.rmtree(run, ignore_errors=True)
         return None
-    return step if int(manifest["num_timesteps"]) == step else None
+    return (step, lineage) if int(manifest["num_timesteps"]) == step else None
 
 
 def stored_checkpoints(fs, trial_path: str) -> list[tuple[int, int, str]]:
@@ -201,9 +260,10 @@ def _step_of(ckpt) -> int:
         return 0
 
 
-def _restore(ckpt, run: Path, resumed: bool) -> tuple[int, int]:
+def _restore(ckpt, run: Path, resumed: bool) -> tuple[int, int, str | None]:
     """Lay out the checkpoint to continue from as the trainer's run folder; returns its step
-    (0: none, start afresh) and the step of the one Tune handed back (0: none).
+    (0: none, start afresh), the step of the one Tune handed back (0: none) and its lineage
+    (None: none).
 
     Tune hands back the newest checkpoint its saved experiment state lists, but that state is
     a snapshot (every ``TUNE_GLOBAL_CHECKPOINT_S``, at least 10 s by default, and copied to the
@@ -226,15 +286,16 @@ def _restore(ckpt, run: Path, resumed: bool) -> tuple[int, int]:
             storage.current_checkpoint_index = max(storage.current_checkpoint_index,
                                                    max(i for _, i, _ in stored))  # fmt: skip
         for step, _, path in stored:
-            if _lay_out(tune.Checkpoint(path, filesystem=fs), run) == step:
-                return step, handed
+            got = _lay_out(tune.Checkpoint(path, filesystem=fs), run)
+            if got is not None and got[0] == step:
+                return step, handed, got[1]
     if ckpt is None:
-        return 0, 0
-    step = _lay_out(ckpt, run)
-    if step is None:
+        return 0, 0, None
+    got = _lay_out(ckpt, run)
+    if got is None:
         raise TuneSweepError(f"Tune's checkpoint {ckpt.path!r} is incomplete (a trainer "
                              "checkpoint that does not match its manifest)")  # fmt: skip
-    return step, handed
+    return got[0], handed, got[1]
 
 
 def _metrics(values: dict[str, Any], step: int) -> dict[str, Any]:
@@ -242,12 +303,19 @@ def _metrics(values: dict[str, Any], step: int) -> dict[str, Any]:
 
 
 def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
-              resumed: bool = False) -> None:
+              resumed: bool = False, pbt: tuple[str, ...] = ()) -> None:
     """The Tune trial's body (on a worker): check this node runs the driver's code, lay out
     the trial's scenario from the bytes the driver read, restore the trainer from its newest
     checkpoint if there is one (``_restore``; ``resumed``: the experiment was restored),
     train in a thread and report each evaluation with its checkpoint, then the final one with
-    the whole run folder."""
+    the whole run folder.
+
+    The trial trains its lineage's planned configuration: its own, or after a PBT exploit the
+    trial whose checkpoint it continues (``config["key"]``, which PBT copies with the rest of
+    the clone's config; a checkpoint's ``reported.json`` names it too), with ``pbt``'s
+    hyper-parameters taken from ``config`` (PBT's perturbed values); the trainer's resume
+    accepts a checkpoint trained under other values of exactly those
+    (``visform.train.ppo.MUTABLE``)."""
     from ray import tune
 
     from visform.train.distributed import check_code
@@ -255,18 +323,21 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
     from visform_env.io import write_json
 
     check_code(code)
-    trial = trials[config["key"]]
-    cfg = trial.worker_config(Path.cwd())
     run = Path.cwd() / "run"
     # restored_at: the step continued from; tune_checkpoint_at: the step of the checkpoint
     # Tune's state listed (lower when that state lagged behind the trial's storage)
-    restored, handed = _restore(tune.get_checkpoint(), run, resumed)
-    where = {"restored_at": restored, "tune_checkpoint_at": handed}
+    restored, handed, lineage = _restore(tune.get_checkpoint(), run, resumed)
+    trial = trials[lineage or config["key"]]
+    hp = {name: config[name] for name in pbt}
+    cfg = dataclasses.replace(trial.worker_config(Path.cwd()), **hp)
+    where = {"restored_at": restored, "tune_checkpoint_at": handed, "lineage": trial.key,
+             **({"hp": hp} if pbt else {})}  # fmt: skip
     outcome: dict[str, Any] = {}
 
     def body() -> None:
         try:
-            outcome["summary"] = train(cfg, run, resume=restored > 0, progress_bar=False)[1]
+            outcome["summary"] = train(cfg, run, resume=restored > 0, progress_bar=False,
+                                       mutable=bool(pbt))[1]  # fmt: skip
         except BaseException as e:  # re-raised in the trial's thread, which Tune watches
             outcome["error"] = e
 
@@ -359,17 +430,29 @@ def run_tune(
     storage, fs = storage_of(opts, out)
     exp = f"{storage.rstrip('/')}/{name}"
     restoring = resume and tune.Tuner.can_restore(exp, storage_filesystem=fs)
-    fn = tune.with_parameters(trainable, trials=every, code=code_version(), resumed=restoring)
+    pbt = pbt_axes(plan) if opts.scheduler == "pbt" else ()
+    fn = tune.with_parameters(trainable, trials=every, code=code_version(), resumed=restoring,
+                              pbt=pbt)  # fmt: skip
     cpus = max(t.config.torch_threads for t in plan.trials)
     # CPUs only: the trainer runs on the CPU (visform.train.algorithms builds every learner with
     # device="cpu": small MLPs, a numba simulator), so a GPU request would idle the GPU
     fn = tune.with_resources(fn, {"cpu": cpus})
 
+    step = eval_every(plan.spec.base.timesteps, opts.reports)
+    space: dict[str, Any] = {"key": tune.grid_search([t.key for t in pending])}
     if opts.scheduler == "asha":
-        step = eval_every(plan.spec.base.timesteps, opts.reports)
         scheduler = ASHAScheduler(
             time_attr="num_timesteps", max_t=plan.spec.base.timesteps, grace_period=step *
             opts.grace, reduction_factor=opts.reduction,
+        )  # fmt: skip
+    elif pbt:
+        # each trial starts at its planned values (PBT's config holds them, to perturb)
+        start = {t.key: dict(t.params) for t in plan.trials}
+        space.update({n: tune.sample_from(lambda spec, n=n: start[spec.config.key][n])
+                      for n in pbt})  # fmt: skip
+        scheduler = _pbt(
+            time_attr="num_timesteps", perturbation_interval=step,
+            hyperparam_mutations=_mutations(plan),
         )  # fmt: skip
     else:
         scheduler = FIFOScheduler()
@@ -380,7 +463,7 @@ def run_tune(
     else:
         tuner = tune.Tuner(
             fn,
-            param_space={"key": tune.grid_search([t.key for t in pending])},
+            param_space=space,
             tune_config=tune.TuneConfig(
                 metric=opts.metric,
                 mode=opts.mode,
@@ -393,13 +476,15 @@ def run_tune(
                 storage_path=storage,
                 storage_filesystem=fs,
                 failure_config=tune.FailureConfig(max_failures=opts.max_failures),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+                # PBT: every checkpoint kept, one a trial is about to exploit included
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=None if pbt else 2),
                 verbose=1 if progress else 0,
             ),
         )
     results = tuner.fit()
     for result in results:  # every trial of the experiment, those of an earlier session too
-        key = (result.config or {}).get("key")
+        # the trial's own key is its folder's (a PBT exploit copies another's config["key"])
+        key = Path(result.path).name.removeprefix("trial-") if result.path else None
         metrics = result.metrics or {}
         if key not in by_key or result.error is not None or "num_timesteps" not in metrics:
             continue
