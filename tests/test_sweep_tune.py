@@ -412,6 +412,60 @@ def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
         assert rec["hp"] == results[key][-1]["hp"] and rec["lineage"] == results[key][-1]["lineage"]
 
 
+@pytest.mark.ray
+def test_a_sweep_on_s3_storage(tmp_path):
+    """``--storage s3://...`` end to end against a local S3 server (moto's): Tune's state and
+    the trial's checkpoints are objects in the bucket, and the driver copies the finished run
+    folder back from there."""
+    pytest.importorskip("moto", reason="an S3 server to test against (moto[server], dev extra)")
+    import pyarrow.fs
+    from test_distributed_nodes import _free_port
+
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_worker_niceness": "0",
+           "AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test",
+           "AWS_DEFAULT_REGION": "us-east-1"}  # fmt: skip
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
+                               str(port)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        fs = pyarrow.fs.S3FileSystem(access_key="test", secret_key="test", region="us-east-1",
+                                     scheme="http", endpoint_override=f"127.0.0.1:{port}",
+                                     allow_bucket_creation=True)
+        end = time.monotonic() + 60
+        while True:  # the server answers once it is up
+            try:
+                fs.create_dir("bucket")
+                break
+            except OSError:
+                assert time.monotonic() < end, "moto's S3 server did not start"
+                time.sleep(0.5)
+        uri = (f"s3://bucket/sweeps?endpoint_override=127.0.0.1:{port}&scheme=http"
+               "&region=us-east-1")  # fmt: skip
+        out = tmp_path / "sweep"
+        cmd = [sys.executable, "-m", "visform", "sweep", "--out", str(out), "--grid",
+               "learning_rate=1e-3", "--seeds", "0", "--timesteps", "256", "--set",
+               "episode.duration=2.0", "--hp", "copies=4", "--hp", "n_steps=64", "--hp",
+               "batch_size=64", "--hp", "n_epochs=1", "--hp", "eval_episodes=1", "--reports",
+               "1", "--backend", "ray", "-j", "1", "--storage", uri, "--no-progress"]  # fmt: skip
+        res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                             timeout=600)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        objects = [i.path for i in fs.get_file_info(pyarrow.fs.FileSelector("bucket/sweeps",
+                                                                            recursive=True))]
+    finally:
+        server.kill()
+        server.wait()
+    assert any("/experiment_state-" in o for o in objects), objects
+    assert any("/trial-" in o and "/checkpoint_" in o and o.endswith("model.zip")
+               for o in objects), objects  # fmt: skip
+    assert not (out / "tune").exists()  # nothing of Tune's on the driver's disk
+    (key,) = [p.stem for p in (out / "trials").glob("*.json")]
+    assert (out / "trials" / key / "model.zip").is_file()  # copied back from the bucket
+    rows = (out / "sweep.csv").read_text().splitlines()
+    assert len(rows) == 2 and rows[1].endswith(",finished")
+
+
 def test_shipped_code_is_the_same_code(tmp_path):
     """``--ship-code``'s ``py_modules`` (visform laid out as installed) give a worker importing
     them the driver's code version, so it passes ``check_code``."""
