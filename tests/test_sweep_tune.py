@@ -401,7 +401,7 @@ def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
     for key, r in exploits:
         # the values the clone reported at the step continued from (a checkpoint of its)
         trained = {x["hp"]["learning_rate"] for x in results[r["lineage"]]
-                   if x["num_timesteps"] == r["restored_at"] and x["should_checkpoint"]}
+                   if x["num_timesteps"] == r["restored_at"]}
         assert trained, (key, r)
         assert r["num_timesteps"] > r["restored_at"]
         assert r["hp"]["learning_rate"] not in trained  # perturbed
