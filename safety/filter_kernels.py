@@ -72,6 +72,12 @@ INNOVATION_CURVATURE = 1.5
 INNOVATION_FLOOR = 0.05
 #: Recovery turn rate per radian of bearing (1/s), before the ``recovery_turn_rate`` clip.
 RECOVERY_GAIN = 2.0
+#: Reverse speed (m/s) of a recovery while the follower's other leader is still in view: backing
+#: up turns every bearing towards the optical axis (a point at ``(x, y)`` in ``F_i`` goes to
+#: ``(x + d, y)``), so a lost leader beside or behind it comes into view while the other stays
+#: (issue 23: on ``dense10`` a follower sitting between its two leaders, 185 deg apart, had
+#: the turn towards the lost one held back by the other's row for thousands of steps).
+RECOVERY_BACK_SPEED = 0.3
 
 
 
@@ -365,7 +371,8 @@ def _finish_one(i, work, out, o, o32, prm, st):
 def unseen_displacement(j, w, known, a, speed, dt):
     """The bound (m) on how far a leader may end up from where the constant-velocity
     prediction puts it, ``j`` frames after its last detection, with a velocity estimate taken
-    ``w`` frames before that detection: ``a dt^2 j (j + 1 + 2 w) / 2`` (``visform.safety.filter``,
+    ``w`` frames before that detection (``(g - 1) / 2`` for the mean over a gap of ``g``
+    frames): ``a dt^2 j (j + 1 + 2 w) / 2`` (``visform.safety.filter``,
     "The tightening derived from them"; exact, no factor: ``barrier.disc_gradient_bound``
     carries the barrier's curvature over it); a leader
     whose velocity is not known yet (``known`` False, predicted still) ``v_max dt j + a (j
@@ -414,9 +421,12 @@ def _pre_one(i, prm, flags, est, tfl, slot_mask, action, state, work, out, o, o3
         old = state[i, S_VEL_AGE + s]
         prev = state[i, S_PREV_AGE + s]
         work[i, W_W_INNOV + s] = old - prev  # the previous frame's, for its innovation
-        # the two-frame difference is refreshed by a detection right after a detection
-        if tfl[i, s, TF_MEASURED] and prev == 0.0:
-            state[i, S_VEL_AGE + s] = 0.0
+        # every detection of a track refreshes the velocity: right after a detection the
+        # two-frame difference (W = 0), after g - 1 = prev missed frames the mean over the gap,
+        # as old as a two-frame difference (g - 1) / 2 frames old (``estimation.
+        # gap_velocity_point``)
+        if tfl[i, s, TF_MEASURED] and math.isfinite(prev):
+            state[i, S_VEL_AGE + s] = 0.5 * prev
         else:
             state[i, S_VEL_AGE + s] = old + 1.0 if math.isfinite(age) else math.inf
         work[i, W_V + s] = 0.0
@@ -429,11 +439,15 @@ def _pre_one(i, prm, flags, est, tfl, slot_mask, action, state, work, out, o, o3
         uy = min(max(uy, prm[P_LBY]), prm[P_UBY])
         for s in range(2):  # the first lost leader is the one looked for
             if slot_mask[i, s] and not _rows_in(i, s, est, tfl, prm):
-                # stop translating, turn towards its last estimated bearing (unknown: left)
+                # stop translating (or back up), turn towards its last estimated bearing
+                # (unknown: left)
                 rate = prm[P_RECOVERY_TURN_RATE]
                 known = state[i, S_BEARING_KNOWN + s] != 0.0
                 b = _bearing_of(i, s, state, dt) if known else math.inf
-                ux = min(max(0.0, prm[P_LBX]), prm[P_UBX])
+                # (between its leaders: back up while the other one keeps its row)
+                o = 1 - s
+                back = slot_mask[i, o] and _rows_in(i, o, est, tfl, prm)
+                ux = min(max(-RECOVERY_BACK_SPEED if back else 0.0, prm[P_LBX]), prm[P_UBX])
                 uy = min(max(min(max(RECOVERY_GAIN * b, -rate), rate), prm[P_LBY]), prm[P_UBY])
                 break
     work[i, W_U_NOM], work[i, W_U_NOM + 1] = ux, uy
@@ -738,7 +752,8 @@ def following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_a
     of the same copy: that leader's second difference this step (its input ``u`` now, its
     ``u_last`` before) against the contract's ``accel dt^2``; ``break_age`` counts the frames
     since it was last exceeded. A row with a known velocity whose prediction spans such a frame
-    (``break_age <= delay + vel_age``: from the velocity's frame pair to the step's end) flags
+    (``break_age <= delay + 2 vel_age``: from the velocity's first frame to the step's end,
+    with room to spare where it rests on no gap) flags
     the follower-step ``violated``: the guarantee's derivation does not apply to it."""
     for i in range(u.shape[0]):
         base = (i // n_followers) * n_followers
@@ -753,5 +768,7 @@ def following_leaders_many(u, u_last, lead, n_followers, accel, dt, delay, vel_a
                 break_age[i, s] = 0.0
             else:
                 break_age[i, s] += 1.0
-            if rows[i, s] and vvalid[i, s] and break_age[i, s] <= delay + vel_age[i, s]:
+            # (2 vel_age: the velocity's W = vel_age - age rests on the gap difference's
+            # g - 1 = 2 W frames before the detection too; at most 2 vel_age - age of them)
+            if rows[i, s] and vvalid[i, s] and break_age[i, s] <= delay + 2.0 * vel_age[i, s]:
                 violated[i] = True

@@ -155,6 +155,43 @@ def test_difference_on_the_circle_is_the_chord_velocity():
         assert err <= bound * 1.01 + 1e-9
 
 
+@pytest.mark.parametrize("setup, actions", [(LINE, wiggle), (CENTRE, turn_with_circle)])
+def test_after_a_gap_the_velocity_is_the_mean_over_it(setup, actions):
+    """A detection after ``g - 1`` missed frames refreshes the velocity with the mean over the
+    gap (``gap_velocity_point``): exact for the line leader, within ``a g dt / 2`` of the
+    current velocity on the circle (``a``: its centripetal acceleration), what the
+    tightening's ``W = (g - 1) / 2`` assumes; a track of one detection gets its first velocity
+    from the gap too."""
+    cfg = load_scenario("paper_single", **setup)
+    core = FormationCore(cfg)
+    state = core.new_state(1)
+    rngs = [np.random.default_rng(0)]
+    core.reset(state, rngs)
+    tracker = LeaderTracker.from_config(cfg, (1, 1))
+    dt, accel = cfg.episode.dt, 0.9 * 0.3
+    # seen on frame 0 only, then gaps of 1, 2 and 4 missed frames between detections
+    seen_at = {0, 3, 4, 5, 8, 9, 14, 15}
+    last, checked = None, 0
+    for k in range(16):
+        meas = exact_measurement(core, state)
+        meas.seen[...] &= k in seen_at
+        track = tracker.update(meas)
+        rel, vel = core.ground_truth(state)
+        if k in seen_at and last is not None:
+            g = k - last
+            err = np.linalg.norm(track.vel_body[0, 0, 0] - vel[0, 0, 0])
+            assert track.vel_valid[0, 0, 0]
+            if setup is LINE:
+                assert err < 1e-9
+            else:
+                assert err <= accel * g * dt / 2 * 1.01 + 1e-9
+            checked += g > 1
+        if k in seen_at:
+            last = k
+        core.step(state, actions(k)[None], rngs)
+    assert checked == 3
+
+
 def test_kalman_converges_to_the_truth():
     cfg = load_scenario("paper_single", **LINE)
     out = run_tracker(cfg, 150, wiggle, method="kalman")
@@ -200,6 +237,23 @@ def test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_
         D = np.diag([1.0, 1.0, c, c])
         np.testing.assert_allclose(P, D @ P0 @ D, rtol=1e-12, atol=1e-12)
         assert P[2, 2] + P[3, 3] <= 4 * vmax**2 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("vmax", [0.5, 1.5, 3.0])
+def test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared(vmax):
+    # just above (2 vmax)^2 the velocity block is scaled to it exactly; just below, untouched
+    # (the random cases above draw traces far beyond it)
+    for ratio in (4.5, 4.01, 3.99, 1.0):
+        P = np.diag([0.01, 0.02, 0.6, 0.4]) * ratio * vmax**2
+        P[2, 3] = P[3, 2] = 0.1 * ratio * vmax**2
+        P0 = P.copy()
+        bound_speed_point(0.0, 0.0, vmax, P)
+        if ratio > 4.0:
+            assert P[2, 2] + P[3, 3] == pytest.approx(4.0 * vmax**2, rel=1e-12)
+            c = 2.0 * vmax / np.sqrt(P0[2, 2] + P0[3, 3])
+            assert P[2, 3] == pytest.approx(c * c * P0[2, 3], rel=1e-12)
+        else:
+            assert np.array_equal(P, P0)
 
 
 def test_tracker_keeps_its_velocity_within_max_speed_at_range_under_noise():

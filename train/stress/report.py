@@ -29,6 +29,12 @@ def totals(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out[k] = sum(int(r[k]) for r in rows)
     out["in_contract_share"] = share(out)
     out["min_separation"] = min((float(r["min_separation"]) for r in rows), default=math.nan)
+    # the shield promises no collision only where collision rows are on: the chase policies
+    # drive into their neighbours on variants without them, and those cells are counted apart
+    guarded = [r for r in rows if r.get("sensing", "off") != "off"]
+    out["collisions_guarded"] = sum(int(r["collisions"]) for r in guarded)
+    out["min_separation_guarded"] = min((float(r["min_separation"]) for r in guarded),
+                                        default=math.nan)  # fmt: skip
     return out
 
 
@@ -61,6 +67,21 @@ def axis_summary(rows: Sequence[dict[str, Any]]) -> list[tuple[str, dict[str, An
         if part:
             out.append((label, totals(part)))
     return out
+
+
+#: The per-axis table's columns (``axis_row``).
+AXIS_HEAD = ("axis", "runs", "follower-steps", "in contract", "share", "violations",
+             "out: relaxed", "out: occluded", "out: lost", "out: assumption", "reacquire (s)",
+             "min h", "collisions", "occluded", "min gap (m)")  # fmt: skip
+
+
+def axis_row(label: str, a: dict[str, Any]) -> list[str]:
+    """One axis's ``totals`` as the cells of ``AXIS_HEAD``."""
+    return [label, str(a["runs"]), str(a["follower_steps"]), str(a["steps_in_contract"]),
+            f"{a['in_contract_share']:.2%}", str(a["violations"]), str(a["out_relaxed"]),
+            str(a["out_occluded"]), str(a["out_lost"]), str(a["out_assumption"]),
+            f"{a['max_time_to_reacquire']:.2f}", f"{a['min_barrier']:.3g}", str(a["collisions"]),
+            str(a["occluded_leader_steps"]), f"{a['min_separation']:.3g}"]  # fmt: skip
 
 
 def _fmt(v: Any) -> str:
@@ -97,20 +118,13 @@ def stress_markdown(rows: Sequence[dict[str, Any]], command: str) -> str:
         f"contract) {t['coasting_steps']}; least true h {t['min_barrier']:.3g} (below 0 only on "
         "out-of-contract steps: anywhere else it would count as a violation). Variants built "
         "to exceed a bound say which in the last column. **Collisions** (pair-steps with "
-        f"overlapping bodies): **{t['collisions']}**; near misses (within collision.margin) "
-        f"{t['near_misses']}; least gap between bodies {t['min_separation']:.3g} m; occluded "
-        f"leader-steps {t['occluded_leader_steps']}.",
+        "overlapping bodies) where collision rows are on (`sensing` not `off`, the shield's "
+        f"promise): **{t['collisions_guarded']}**, least gap {t['min_separation_guarded']:.3g} m; "
+        f"in all cells, with those without collision rows (no promise): {t['collisions']}; "
+        f"near misses (within collision.margin) {t['near_misses']}; least gap between bodies "
+        f"{t['min_separation']:.3g} m; occluded leader-steps {t['occluded_leader_steps']}.",
         "",
-        "| axis | runs | follower-steps | in contract | share | violations | out: relaxed "
-        "| out: occluded | out: lost | out: assumption | reacquire (s) | min h | collisions "
-        "| occluded | min gap (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-        *(f"| {label} | {a['runs']} | {a['follower_steps']} | {a['steps_in_contract']} | "
-          f"{a['in_contract_share']:.2%} | {a['violations']} | {a['out_relaxed']} | "
-          f"{a['out_occluded']} | {a['out_lost']} "
-          f"| {a['out_assumption']} | {a['max_time_to_reacquire']:.2f} | "
-          f"{a['min_barrier']:.3g} | {a['collisions']} | {a['occluded_leader_steps']} | "
-          f"{a['min_separation']:.3g} |" for label, a in axis_summary(rows)),
+        *markdown_table(AXIS_HEAD, (axis_row(label, a) for label, a in axis_summary(rows))),
         "",
         "Every variant and policy:",
         "",
