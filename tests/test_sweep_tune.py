@@ -5,7 +5,8 @@ contents, the scenario laid out on a worker from the driver's bytes, the storage
 version workers compare, the signing key from ``VISFORM_KEY``. Slow (``ray``): an ASHA sweep
 over 8 trials killed mid-run (SIGKILL to the driver and every process under it) and resumed
 with ``--resume``: the trials finished before the kill are kept, not rerun; an interrupted one
-continues from its last Tune checkpoint.
+continues from the newest complete checkpoint its storage folder held at the kill (which Tune's
+saved experiment state may not list yet).
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ ROOT = Path(__file__).resolve().parent.parent
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"scheduler": "pbt"}, "scheduler: expected one of fifo, asha.*PBT"),
+        ({"scheduler": "hyperband"}, "scheduler: expected one of fifo, asha, pbt"),
+        ({"scheduler": "pbt", "reports": 1}, "pbt: needs reports >= 2"),
         ({"metric": "reward"}, "metric: expected one of final_formation_error"),
         ({"mode": "up"}, "mode: expected min or max"),
         ({"reports": 0}, "reports: expected an integer >= 1"),
@@ -55,6 +57,54 @@ def test_tune_options_need_the_ray_backend(tmp_path):
     spec = SweepSpec(("learning_rate=1e-3",), base=TINY)
     with pytest.raises(SweepError, match="Tune options.*need --backend ray"):
         run_sweep(spec, tmp_path / "o", backend="local", tune=TuneOptions(scheduler="asha"))
+
+
+@pytest.mark.parametrize("axis", ["gamma=0.9,0.99", "net_arch=[64],[32]", "noise.pixel_std=0,1"])
+def test_pbt_refuses_an_axis_it_cannot_perturb(tmp_path, axis):
+    spec = SweepSpec(("learning_rate=1e-3,3e-4", axis), base=TINY)
+    name = axis.partition("=")[0]
+    with pytest.raises(TuneSweepError, match=rf"--grid {name} is not a hyper-parameter PBT"):
+        run_sweep(spec, tmp_path / "o", backend="ray", tune=TuneOptions(scheduler="pbt"))
+    assert not (tmp_path / "o").exists()  # before any work
+
+
+def _optimizer_lr(model_zip: Path) -> float:
+    """The learning rate SB3's Adam last stepped with, from a saved model (its own file)."""
+    import io
+    import zipfile
+
+    import torch
+
+    with zipfile.ZipFile(model_zip) as z:
+        state = torch.load(io.BytesIO(z.read("policy.optimizer.pth")), weights_only=True)
+    return state["param_groups"][0]["lr"]
+
+
+def test_a_pbt_restore_changes_exactly_the_mutable_hyperparameters(tmp_path):
+    """The trainer's side of a PBT exploit: a checkpoint trained under one learning rate
+    continues under another (the learner steps with the new one), and a change of anything
+    outside ``MUTABLE`` is refused, naming the field."""
+    from visform.train.ppo import MUTABLE, train
+
+    cfg = TrainConfig(**{**TINY.to_dict(), "sets": TINY.sets, "timesteps": 256,
+                         "checkpoint_every": 256, "lr_schedule": "constant"})  # fmt: skip
+    run = tmp_path / "run"
+    train(cfg, run, progress_bar=False)
+    assert _optimizer_lr(run / "model.zip") == cfg.learning_rate
+    more = {**cfg.to_dict(), "sets": cfg.sets, "timesteps": 512, "learning_rate": 1e-3,
+            "ent_coef": 0.01}  # fmt: skip
+    with pytest.raises(ValueError, match=r"train.ent_coef: was 0.0, now 0.01; train.learning"):
+        train(TrainConfig(**more), run, resume=True, progress_bar=False)  # not a PBT restore
+    bad = TrainConfig(**{**more, "gamma": 0.9})
+    with pytest.raises(ValueError, match=r"train.gamma: was 0.99, now 0.9 \(a PBT restore may "
+                       r"change only learning_rate, clip_range, ent_coef"):  # fmt: skip
+        train(bad, run, resume=True, progress_bar=False, mutable=True)
+    model, summary = train(TrainConfig(**more), run, resume=True, progress_bar=False,
+                           mutable=True)  # fmt: skip
+    assert summary["num_timesteps"] == 512 and model.ent_coef == 0.01
+    assert _optimizer_lr(run / "model.zip") == 1e-3  # trained on with the new value
+    assert json.loads((run / "config.json").read_text())["train"]["learning_rate"] == 1e-3
+    assert set(MUTABLE["ppo"]) >= {"learning_rate", "clip_range", "ent_coef"}
 
 
 def test_eval_every_gives_the_reports():
@@ -198,13 +248,24 @@ def _statuses(exp: Path) -> dict[str, str]:
     return out
 
 
+def _stored(trial_dir: Path) -> int:
+    """The newest step of a complete trainer checkpoint among the checkpoint folders Tune
+    persisted for a trial (0: none), read here independently of the code under test."""
+    from visform.train.checkpoints import latest_checkpoint
+
+    best = 0
+    for reported in trial_dir.glob("checkpoint_*/reported.json"):
+        try:
+            step = json.loads(reported.read_text())["num_timesteps"]
+            _, manifest = latest_checkpoint(reported.parent, trust=True)
+        except (OSError, ValueError, KeyError):  # being written, or cut by the kill
+            continue
+        if manifest["num_timesteps"] == step:
+            best = max(best, step)
+    return best
+
+
 @pytest.mark.ray
-@pytest.mark.skipif(not os.environ.get("VISFORM_TUNE_KILL_TEST"), reason=(
-    "timing-dependent, run on request (VISFORM_TUNE_KILL_TEST=1): in 1 of 3 fresh-clone CI runs "
-    "the interrupted trial continued from step 0 although it had reported a checkpoint at "
-    "1024, since Tune's saved experiment state did not yet list that checkpoint when the "
-    "driver was killed (the kill point reads the trial's status from that state, not its "
-    "checkpoints); issue 30"))  # fmt: skip
 def test_asha_sweep_killed_and_resumed(tmp_path):
     out = tmp_path / "sweep"
     # Ray runs its workers at nice 15 by default: on a loaded machine they would barely run
@@ -230,12 +291,14 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
                 kids |= descendants(proc.pid)
                 exps = list((out / "tune").glob("visform-sweep-*"))
                 res = _trial_results(exps[0]) if exps else {}
-                finished = {k for k, r in res.items() if r and r[-1].get("finished")}
                 status = _statuses(exps[0]) if exps else {}
-                # running (not stopped by ASHA) as the state a restore reads has it, checkpointed
+                # finished as the state a restore reads has it (so not rerun)
+                finished = {k for k, r in res.items() if r and r[-1].get("finished")
+                            and status.get(k) == "TERMINATED"}  # fmt: skip
+                # running there (not stopped by ASHA) with a checkpoint in its storage folder
                 midway = {
-                    k for k, r in res.items() if r and not r[-1].get("finished")
-                    and r[-1].get("should_checkpoint") and status.get(k) == "RUNNING"
+                    k for k, r in res.items() if finished and r and not r[-1].get("finished")
+                    and status.get(k) == "RUNNING" and _stored(exps[0] / f"trial-{k}") > 0
                 }  # fmt: skip
                 if finished and midway:
                     seen = True
@@ -261,6 +324,10 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
         except ProcessLookupError:
             pass
     before = _trial_results(exps[0])
+    # what each interrupted trial's storage holds once nothing of the first session runs:
+    # Tune's saved state may list an older checkpoint, or none (seen in CI: a trial
+    # restarted at step 0 with a checkpoint at 1024 in its folder)
+    newest = {k: _stored(exps[0] / f"trial-{k}") for k in midway}
     assert not list((out / "trials").glob("*.json"))  # the records come after the experiment
 
     res = subprocess.run([*cmd, "--resume"], cwd=tmp_path, env=env, capture_output=True,
@@ -273,16 +340,16 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
         assert after[key] == before[key], key
     records = {p.stem: json.loads(p.read_text()) for p in (out / "trials").glob("*.json")}
     assert sorted(records) == sorted(after)
-    for key in midway:  # continued from a checkpoint it had, not from step 0
-        # the newest checkpoint Tune's saved state knew of: the last report's may be newer
-        # than the last snapshot of that state (seen: reported at 512, continued from 256)
-        steps = {r["num_timesteps"] for r in before[key] if r.get("should_checkpoint")}
+    for key in midway:  # continued from the newest checkpoint it had, not from step 0
         resumed = after[key][len(before[key]):]
         assert resumed, key
         start = resumed[0]["restored_at"]
-        assert start in steps and start > 0, (key, steps, resumed)
+        print(f"{key}: continued from step {start}; Tune's saved state listed step "
+              f"{resumed[0]['tune_checkpoint_at']}")
+        assert start == newest[key] > 0, (key, newest[key], resumed)
         assert all(r["restored_at"] == start for r in resumed)
-        assert resumed[0]["num_timesteps"] > start
+        # a trial whose final checkpoint was persisted but not heard of reports it again
+        assert resumed[0]["num_timesteps"] > start or resumed[0]["finished"]
         assert records[key]["restored_at"] == start
     statuses = {r["status"] for r in records.values()}
     assert "finished" in statuses and statuses <= {"finished", "stopped"}
@@ -298,6 +365,105 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming: 8 of 8 trials already finished" in again.stderr
     assert "Ray" not in again.stderr and "Tune" not in again.stderr
+
+
+#: 4 trials (a random search over the learning rate, constant schedule) of 1024 steps, a report
+#: (and PBT's chance to exploit) every 256 steps (one rollout: 64 steps x 4 copies)
+PBT_ARGS = [
+    "--grid", "learning_rate=loguniform(1e-4,1e-2)", "--samples", "4", "--seeds", "0",
+    "--timesteps", "1024", "--set", "initial.random=true", "--set", "episode.duration=2.0",
+    "--hp", "copies=4", "--hp", "n_steps=64", "--hp", "batch_size=64", "--hp", "n_epochs=1",
+    "--hp", "eval_episodes=1", "--hp", "lr_schedule=constant", "--backend", "ray", "-j", "2",
+    "--scheduler", "pbt", "--reports", "4", "--no-progress",
+]  # fmt: skip
+
+
+@pytest.mark.ray
+def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
+    """A PBT sweep: some trial continues another's checkpoint (its lineage) at a step that one
+    reported, under a perturbed learning rate, and its final model stepped with the value its
+    record names."""
+    out = tmp_path / "sweep"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_worker_niceness": "0"}
+    cmd = [sys.executable, "-m", "visform", "sweep", "--out", str(out), *PBT_ARGS]
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=900)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    exp = next((out / "tune").glob("visform-sweep-*"))
+    results = _trial_results(exp)
+    records = {p.stem: json.loads(p.read_text()) for p in (out / "trials").glob("*.json")}
+    assert len(records) == 4 and all(r["status"] == "finished" for r in records.values())
+    exploits = [(key, r) for key, rows in results.items() for r in rows
+                if r["lineage"] != key and r["restored_at"] > 0]  # fmt: skip
+    print(f"\n{len(exploits)} reports after an exploit; lineages "
+          f"{ {k: r['lineage'] for k, r in records.items()} }")
+    assert exploits, "no trial exploited another's checkpoint"
+    for key, r in exploits:
+        # the values the clone reported at the step continued from (a checkpoint of its)
+        trained = {x["hp"]["learning_rate"] for x in results[r["lineage"]]
+                   if x["num_timesteps"] == r["restored_at"]}
+        assert trained, (key, r)
+        assert r["num_timesteps"] > r["restored_at"]
+        assert r["hp"]["learning_rate"] not in trained  # perturbed
+        assert r["hp"] == {"learning_rate": r["config"]["learning_rate"]}
+    for key, rec in records.items():  # trained on with the value its record names
+        assert _optimizer_lr(out / "trials" / key / "model.zip") == pytest.approx(
+            rec["hp"]["learning_rate"], rel=1e-12)
+        assert rec["hp"] == results[key][-1]["hp"] and rec["lineage"] == results[key][-1]["lineage"]
+
+
+@pytest.mark.ray
+def test_a_sweep_on_s3_storage(tmp_path):
+    """``--storage s3://...`` end to end against a local S3 server (moto's): Tune's state and
+    the trial's checkpoints are objects in the bucket, and the driver copies the finished run
+    folder back from there."""
+    pytest.importorskip("moto", reason="an S3 server to test against (moto[server], dev extra)")
+    import pyarrow.fs
+    from test_distributed_nodes import _free_port
+
+    port = _free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "RAY_worker_niceness": "0",
+           "AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test",
+           "AWS_DEFAULT_REGION": "us-east-1"}  # fmt: skip
+    server = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p",
+                               str(port)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        fs = pyarrow.fs.S3FileSystem(access_key="test", secret_key="test", region="us-east-1",
+                                     scheme="http", endpoint_override=f"127.0.0.1:{port}",
+                                     allow_bucket_creation=True)
+        end = time.monotonic() + 60
+        while True:  # the server answers once it is up
+            try:
+                fs.create_dir("bucket")
+                break
+            except OSError:
+                assert time.monotonic() < end, "moto's S3 server did not start"
+                time.sleep(0.5)
+        uri = (f"s3://bucket/sweeps?endpoint_override=127.0.0.1:{port}&scheme=http"
+               "&region=us-east-1")  # fmt: skip
+        out = tmp_path / "sweep"
+        cmd = [sys.executable, "-m", "visform", "sweep", "--out", str(out), "--grid",
+               "learning_rate=1e-3", "--seeds", "0", "--timesteps", "256", "--set",
+               "episode.duration=2.0", "--hp", "copies=4", "--hp", "n_steps=64", "--hp",
+               "batch_size=64", "--hp", "n_epochs=1", "--hp", "eval_episodes=1", "--reports",
+               "1", "--backend", "ray", "-j", "1", "--storage", uri, "--no-progress"]  # fmt: skip
+        res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                             timeout=600)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        objects = [i.path for i in fs.get_file_info(pyarrow.fs.FileSelector("bucket/sweeps",
+                                                                            recursive=True))]
+    finally:
+        server.kill()
+        server.wait()
+    assert any("/experiment_state-" in o for o in objects), objects
+    assert any("/trial-" in o and "/checkpoint_" in o and o.endswith("model.zip")
+               for o in objects), objects  # fmt: skip
+    assert not (out / "tune").exists()  # nothing of Tune's on the driver's disk
+    (key,) = [p.stem for p in (out / "trials").glob("*.json")]
+    assert (out / "trials" / key / "model.zip").is_file()  # copied back from the bucket
+    rows = (out / "sweep.csv").read_text().splitlines()
+    assert len(rows) == 2 and rows[1].endswith(",finished")
 
 
 def test_shipped_code_is_the_same_code(tmp_path):

@@ -12,8 +12,9 @@ trainer evaluates on its held-out seeds and checkpoints every ``eval_every`` ste
 (``tune.report``) with that step's trainer checkpoint, which Tune copies to its storage (a
 local folder or an object-store URI, through pyarrow). A failed trial (``FailureConfig``) or an
 interrupted experiment (``Tuner.restore`` for ``--resume``) restores the trainer from the
-checkpoint Tune hands back and continues at that step, exactly where the trainer would
-continue with ``visform train --resume``. ASHA stops a trial at a report (``num_timesteps``
+newest complete checkpoint the trial's storage holds (Tune's own saved state may lag behind
+it: ``_restore``) and continues at that step, exactly where the trainer would continue with
+``visform train --resume``. ASHA stops a trial at a report (``num_timesteps``
 is its time axis, ``eval_every`` its grace period); the final report carries the whole run
 folder (model, statistics, evaluation), which the driver copies to ``out/trials/<key>/``.
 
@@ -21,19 +22,27 @@ After the experiment the driver writes ``out/trials/<key>.json`` for every trial
 results (those finished in an earlier, killed session included: Tune's state keeps them), and a
 sweep whose every trial has a record resumes without starting Ray.
 
-PBT is not offered: its exploit step continues one trial's checkpoint under another trial's
-hyper-parameters, and the trainer's resume refuses a checkpoint of another configuration
-(``visform.train.ppo``: only ``timesteps`` may change), which is the rule that keeps a resumed
-run the run it was.
+PBT (``--scheduler pbt``, ``PopulationBasedTraining`` on ``num_timesteps``, one report its
+perturbation interval) perturbs the grid's axes, each of which must be a hyper-parameter the
+trainer's resume may change on a restored learner (``visform.train.ppo.MUTABLE``:
+learning_rate, clip_range, ent_coef, vf_coef, max_grad_norm, n_epochs for PPO; ``pbt_axes``
+refuses any other, naming it). Its exploit step hands a trial another trial's checkpoint with
+that trial's config perturbed: the trial then trains that lineage's planned configuration under
+the perturbed values (``trainable``), the only difference the trainer's resume lets through
+(``train(..., mutable=True)``); everything else (the scenario, the network, gamma, ...) must be
+the checkpoint's, or the resume refuses, naming the field.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
+import json
 import math
 import shutil
 import threading
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +51,7 @@ from typing import Any
 from visform.train.ppo import EVAL_METRICS
 from visform.train.sweep.report import FINISHED, RUN_METRICS, STOPPED, trial_record
 
-SCHEDULERS = ("fifo", "asha")
+SCHEDULERS = ("fifo", "asha", "pbt")
 MODES = ("min", "max")
 _POLL_S = 0.5
 #: Files of the trainer's run folder a mid-run checkpoint needs (with ``checkpoint/``).
@@ -79,9 +88,7 @@ class TuneOptions:
         if self.scheduler not in SCHEDULERS:
             raise TuneSweepError(
                 f"scheduler: expected one of {', '.join(SCHEDULERS)}, got {self.scheduler!r}"
-                + (" (PBT: see visform.train.sweep.tune's docstring)" if self.scheduler == "pbt"
-                   else "")
-            )  # fmt: skip
+            )
         if self.metric not in EVAL_METRICS:
             raise TuneSweepError(
                 f"metric: expected one of {', '.join(EVAL_METRICS)}, got {self.metric!r}"
@@ -97,6 +104,59 @@ class TuneOptions:
             raise TuneSweepError(f"max_concurrent: expected an integer >= 1, got {mc!r}")
         if self.scheduler == "asha" and self.reports < 2:
             raise TuneSweepError("scheduler asha: needs reports >= 2 (it stops trials at them)")
+        if self.scheduler == "pbt" and self.reports < 2:
+            raise TuneSweepError("scheduler pbt: needs reports >= 2 (it exploits at them)")
+
+
+def pbt_axes(plan) -> tuple[str, ...]:
+    """The hyper-parameters ``--scheduler pbt`` perturbs: every grid axis, each one the
+    trainer's resume may change (``visform.train.ppo.MUTABLE`` for the sweep's algorithm),
+    since an exploit continues another trial's checkpoint; any other axis (a scenario field,
+    ``net_arch``, ``gamma``, ...) is refused here, naming it, before any work."""
+    from visform.train.ppo import MUTABLE
+
+    algo = plan.spec.base.algorithm
+    free = MUTABLE.get(algo, ())
+    for a in plan.axes:
+        if a.scenario or a.name not in free:
+            raise TuneSweepError(
+                f"--scheduler pbt: --grid {a.name} is not a hyper-parameter PBT may perturb: an "
+                f"exploit continues another trial's checkpoint, which {algo} can do under other "
+                f"values of {', '.join(free)} only"
+            )
+    return tuple(a.name for a in plan.axes)
+
+
+def _mutations(plan) -> dict[str, Any]:
+    """PBT's ``hyperparam_mutations``: an axis's values (PBT moves to a neighbour or draws
+    again) or its distribution (PBT scales by 0.8 or 1.2, or draws again)."""
+    from ray import tune
+
+    out: dict[str, Any] = {}
+    for a in plan.axes:
+        if a.dist is None:
+            out[a.name] = list(a.values)
+            continue
+        kind, low, high = a.dist
+        out[a.name] = (tune.randint(int(low), int(high)) if kind == "randint" else
+                       getattr(tune, kind)(low, high))  # fmt: skip
+    return out
+
+
+def _pbt(**kwargs):
+    """Tune's ``PopulationBasedTraining``, except at a trial's final report: an exploit there
+    (seen) hands the finished trial another's final run folder, which it "continues" for 0
+    steps, so its record would be the other's model under hyper-parameters it never trained
+    with."""
+    from ray.tune.schedulers import PopulationBasedTraining
+
+    class FinalReportKept(PopulationBasedTraining):
+        def on_trial_result(self, tune_controller, trial, result):
+            if result.get("finished"):
+                return self.CONTINUE
+            return super().on_trial_result(tune_controller, trial, result)
+
+    return FinalReportKept(**kwargs)
 
 
 def eval_every(timesteps: int, reports: int) -> int:
@@ -144,25 +204,118 @@ def _stage_checkpoint(run: Path, step: int, stage: Path) -> Path | None:
     return stage
 
 
-def _restore(ckpt, run: Path) -> int:
-    """Lay Tune's checkpoint out as the trainer's run folder; returns its step."""
+def _lay_out(ckpt, run: Path) -> tuple[int, str | None] | None:
+    """Lay a Tune checkpoint out as the trainer's run folder; its step and lineage (the
+    planned trial whose configuration it trains, ``trainable``), or None (and no folder) when
+    its trainer checkpoint is incomplete (a copy cut by a kill)."""
+    from visform.train.checkpoints import latest_checkpoint
     from visform_env.io import parse_json, read_file
 
     shutil.rmtree(run, ignore_errors=True)
-    with ckpt.as_directory() as d:
-        shutil.copytree(d, run)
-    return int(parse_json(read_file(run / _REPORTED), run / _REPORTED)["num_timesteps"])
+    try:
+        with ckpt.as_directory() as d:
+            shutil.copytree(d, run)
+        reported = parse_json(read_file(run / _REPORTED), run / _REPORTED)
+        step, lineage = int(reported["num_timesteps"]), reported.get("key")
+        with warnings.catch_warnings():  # a final run folder's checkpoint.prev: not used here
+            warnings.simplefilter("ignore")
+            _, manifest = latest_checkpoint(run, trust=True)  # complete; signed: the trainer's
+    except (OSError, ValueError, KeyError, TypeError):
+        shutil.rmtree(run, ignore_errors=True)
+        return None
+    return (step, lineage) if int(manifest["num_timesteps"]) == step else None
+
+
+def stored_checkpoints(fs, trial_path: str) -> list[tuple[int, int, str]]:
+    """``(step, index, path)`` of each checkpoint folder Tune persisted under ``trial_path`` on
+    pyarrow filesystem ``fs`` whose ``reported.json`` reads, the newest step first (whole or
+    not: ``_lay_out`` verifies)."""
+    import pyarrow.fs as pafs
+
+    try:
+        infos = fs.get_file_info(pafs.FileSelector(trial_path, allow_not_found=True))
+    except OSError:
+        return []
+    out = []
+    for info in infos:
+        name = info.base_name
+        if info.type != pafs.FileType.Directory or not name.startswith("checkpoint_"):
+            continue
+        try:
+            index = int(name.removeprefix("checkpoint_"))
+            with fs.open_input_stream(f"{info.path}/{_REPORTED}") as f:
+                step = int(json.loads(f.readall())["num_timesteps"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        out.append((step, index, info.path))
+    return sorted(out, reverse=True)
+
+
+def _step_of(ckpt) -> int:
+    """The step of a Tune checkpoint as its ``reported.json`` says (0: unreadable)."""
+    try:
+        with ckpt.filesystem.open_input_stream(f"{ckpt.path}/{_REPORTED}") as f:
+            return int(json.loads(f.readall())["num_timesteps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+def _restore(ckpt, run: Path, resumed: bool) -> tuple[int, int, str | None]:
+    """Lay out the checkpoint to continue from as the trainer's run folder; returns its step
+    (0: none, start afresh), the step of the one Tune handed back (0: none) and its lineage
+    (None: none).
+
+    Tune hands back the newest checkpoint its saved experiment state lists, but that state is
+    a snapshot (every ``TUNE_GLOBAL_CHECKPOINT_S``, at least 10 s by default, and copied to the
+    storage in the background): a driver killed between a trial's ``tune.report`` (which
+    persists the checkpoint to the storage before the driver hears of it) and the next
+    snapshot restores from an older checkpoint, or from none (seen: restarted at step 0 with
+    a checkpoint at 1024 in the storage). So in a restored experiment (``resumed``) a trial
+    continues from the newest complete checkpoint its own storage folder holds, when Tune's
+    is its own or none; a checkpoint of another trial (a PBT exploit) is used as handed. Not
+    in a fresh experiment: an earlier one's trial folders may sit under the same name."""
+    from ray import tune
+
+    handed = 0 if ckpt is None else _step_of(ckpt)
+    storage = tune.get_context().get_storage()
+    own = ckpt is None or Path(ckpt.path).parent.as_posix() == storage.trial_fs_path
+    if resumed and own:
+        fs = storage.storage_filesystem
+        stored = stored_checkpoints(fs, storage.trial_fs_path)
+        if stored:  # Tune's index may be stale too: never write over a persisted folder
+            storage.current_checkpoint_index = max(storage.current_checkpoint_index,
+                                                   max(i for _, i, _ in stored))  # fmt: skip
+        for step, _, path in stored:
+            got = _lay_out(tune.Checkpoint(path, filesystem=fs), run)
+            if got is not None and got[0] == step:
+                return step, handed, got[1]
+    if ckpt is None:
+        return 0, 0, None
+    got = _lay_out(ckpt, run)
+    if got is None:
+        raise TuneSweepError(f"Tune's checkpoint {ckpt.path!r} is incomplete (a trainer "
+                             "checkpoint that does not match its manifest)")  # fmt: skip
+    return got[0], handed, got[1]
 
 
 def _metrics(values: dict[str, Any], step: int) -> dict[str, Any]:
     return {"num_timesteps": int(step), **{k: float(values[k]) for k in EVAL_METRICS}}
 
 
-def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None:
+def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
+              resumed: bool = False, pbt: tuple[str, ...] = ()) -> None:
     """The Tune trial's body (on a worker): check this node runs the driver's code, lay out
-    the trial's scenario from the bytes the driver read, restore the trainer from Tune's
-    checkpoint if there is one, train in a thread and report each evaluation with its
-    checkpoint, then the final one with the whole run folder."""
+    the trial's scenario from the bytes the driver read, restore the trainer from its newest
+    checkpoint if there is one (``_restore``; ``resumed``: the experiment was restored),
+    train in a thread and report each evaluation with its checkpoint, then the final one with
+    the whole run folder.
+
+    The trial trains its lineage's planned configuration: its own, or after a PBT exploit the
+    trial whose checkpoint it continues (``config["key"]``, which PBT copies with the rest of
+    the clone's config; a checkpoint's ``reported.json`` names it too), with ``pbt``'s
+    hyper-parameters taken from ``config`` (PBT's perturbed values); the trainer's resume
+    accepts a checkpoint trained under other values of exactly those
+    (``visform.train.ppo.MUTABLE``)."""
     from ray import tune
 
     from visform.train.distributed import check_code
@@ -170,16 +323,21 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None
     from visform_env.io import write_json
 
     check_code(code)
-    trial = trials[config["key"]]
-    cfg = trial.worker_config(Path.cwd())
     run = Path.cwd() / "run"
-    ckpt = tune.get_checkpoint()
-    restored = _restore(ckpt, run) if ckpt is not None else 0
+    # restored_at: the step continued from; tune_checkpoint_at: the step of the checkpoint
+    # Tune's state listed (lower when that state lagged behind the trial's storage)
+    restored, handed, lineage = _restore(tune.get_checkpoint(), run, resumed)
+    trial = trials[lineage or config["key"]]
+    hp = {name: config[name] for name in pbt}
+    cfg = dataclasses.replace(trial.worker_config(Path.cwd()), **hp)
+    where = {"restored_at": restored, "tune_checkpoint_at": handed, "lineage": trial.key,
+             **({"hp": hp} if pbt else {})}  # fmt: skip
     outcome: dict[str, Any] = {}
 
     def body() -> None:
         try:
-            outcome["summary"] = train(cfg, run, resume=restored > 0, progress_bar=False)[1]
+            outcome["summary"] = train(cfg, run, resume=restored > 0, progress_bar=False,
+                                       mutable=bool(pbt))[1]  # fmt: skip
         except BaseException as e:  # re-raised in the trial's thread, which Tune watches
             outcome["error"] = e
 
@@ -196,8 +354,8 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None
                 continue
             staged = _stage_checkpoint(run, step, stage)
             if staged is not None:
-                write_json(staged / _REPORTED, {"num_timesteps": step})
-            result = {**_metrics(row, step), "restored_at": restored, "finished": False}
+                write_json(staged / _REPORTED, {"num_timesteps": step, "key": trial.key})
+            result = {**_metrics(row, step), **where, "finished": False}
             tune.report(result, checkpoint=tune.Checkpoint.from_directory(staged)
                         if staged is not None else None)  # fmt: skip
             shutil.rmtree(stage, ignore_errors=True)
@@ -209,11 +367,11 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str) -> None
     if "error" in outcome:
         raise outcome["error"]
     summary = outcome["summary"]
-    write_json(run / _REPORTED, {"num_timesteps": summary["num_timesteps"]})
+    write_json(run / _REPORTED, {"num_timesteps": summary["num_timesteps"], "key": trial.key})
     final = {
         **_metrics(summary["final_eval"], summary["num_timesteps"]),
         **{k: summary[k] for k in RUN_METRICS if k != "num_timesteps"},
-        "restored_at": restored,
+        **where,
         "finished": True,
     }
     tune.report(final, checkpoint=tune.Checkpoint.from_directory(run))
@@ -269,30 +427,43 @@ def run_tune(
     by_key = {t.key: t for t in pending}
     # the trials (with their scenario files' bytes) go to the workers by value
     every = {t.key: t for t in plan.trials}  # a restored experiment's trials are the plan's
-    fn = tune.with_parameters(trainable, trials=every, code=code_version())
+    storage, fs = storage_of(opts, out)
+    exp = f"{storage.rstrip('/')}/{name}"
+    restoring = resume and tune.Tuner.can_restore(exp, storage_filesystem=fs)
+    pbt = pbt_axes(plan) if opts.scheduler == "pbt" else ()
+    fn = tune.with_parameters(trainable, trials=every, code=code_version(), resumed=restoring,
+                              pbt=pbt)  # fmt: skip
     cpus = max(t.config.torch_threads for t in plan.trials)
     # CPUs only: the trainer runs on the CPU (visform.train.algorithms builds every learner with
     # device="cpu": small MLPs, a numba simulator), so a GPU request would idle the GPU
     fn = tune.with_resources(fn, {"cpu": cpus})
-    storage, fs = storage_of(opts, out)
 
+    step = eval_every(plan.spec.base.timesteps, opts.reports)
+    space: dict[str, Any] = {"key": tune.grid_search([t.key for t in pending])}
     if opts.scheduler == "asha":
-        step = eval_every(plan.spec.base.timesteps, opts.reports)
         scheduler = ASHAScheduler(
             time_attr="num_timesteps", max_t=plan.spec.base.timesteps, grace_period=step *
             opts.grace, reduction_factor=opts.reduction,
         )  # fmt: skip
+    elif pbt:
+        # each trial starts at its planned values (PBT's config holds them, to perturb)
+        start = {t.key: dict(t.params) for t in plan.trials}
+        space.update({n: tune.sample_from(lambda spec, n=n: start[spec.config.key][n])
+                      for n in pbt})  # fmt: skip
+        scheduler = _pbt(
+            time_attr="num_timesteps", perturbation_interval=step,
+            hyperparam_mutations=_mutations(plan),
+        )  # fmt: skip
     else:
         scheduler = FIFOScheduler()
-    exp = f"{storage.rstrip('/')}/{name}"
-    if resume and tune.Tuner.can_restore(exp, storage_filesystem=fs):
+    if restoring:
         log(f"resuming Tune experiment {exp}")
         tuner = tune.Tuner.restore(exp, fn, resume_unfinished=True, resume_errored=True,
                                    storage_filesystem=fs)  # fmt: skip
     else:
         tuner = tune.Tuner(
             fn,
-            param_space={"key": tune.grid_search([t.key for t in pending])},
+            param_space=space,
             tune_config=tune.TuneConfig(
                 metric=opts.metric,
                 mode=opts.mode,
@@ -305,13 +476,15 @@ def run_tune(
                 storage_path=storage,
                 storage_filesystem=fs,
                 failure_config=tune.FailureConfig(max_failures=opts.max_failures),
-                checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+                # PBT: every checkpoint kept, one a trial is about to exploit included
+                checkpoint_config=tune.CheckpointConfig(num_to_keep=None if pbt else 2),
                 verbose=1 if progress else 0,
             ),
         )
     results = tuner.fit()
     for result in results:  # every trial of the experiment, those of an earlier session too
-        key = (result.config or {}).get("key")
+        # the trial's own key is its folder's (a PBT exploit copies another's config["key"])
+        key = Path(result.path).name.removeprefix("trial-") if result.path else None
         metrics = result.metrics or {}
         if key not in by_key or result.error is not None or "num_timesteps" not in metrics:
             continue
