@@ -327,6 +327,12 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
     # restored_at: the step continued from; tune_checkpoint_at: the step of the checkpoint
     # Tune's state listed (lower when that state lagged behind the trial's storage)
     restored, handed, lineage = _restore(tune.get_checkpoint(), run, resumed)
+    if restored == 0 and run.exists():
+        # No checkpoint to continue from: the trial starts again from step 0, and a run folder
+        # left in this scratch working directory by an earlier start of it (a retry after a
+        # failure, or PBT restarting a trial whose last report carried no checkpoint: seen on
+        # a quiet CI machine) is stale; the trainer would rightly refuse to write over it.
+        shutil.rmtree(run)
     trial = trials[lineage or config["key"]]
     hp = {name: config[name] for name in pbt}
     cfg = dataclasses.replace(trial.worker_config(Path.cwd()), **hp)
