@@ -409,7 +409,6 @@ def _solve_qpsolvers(
     u0 = np.stack([u0x, u0y], axis=-1)
     box_rows = np.vstack([np.eye(2), -np.eye(2)])  # u <= ub, -u <= -lb
     P_hard = mat(2.0 * np.eye(2))
-    P_slack = mat(np.diag(np.concatenate([[2.0, 2.0], np.full(m, 2.0 * slack_weight)])))
     ux, uy = np.zeros(n), np.zeros(n)
     relaxed = np.zeros(n, dtype=bool)
     for i in np.flatnonzero(~skip):
@@ -446,9 +445,8 @@ def _solve_qpsolvers(
             G[2 * k :, :2] = box_rows
             h = np.concatenate([-bi, np.zeros(k), ub_i, -lb_i])
             q = np.concatenate([-2.0 * u0[i], np.zeros(k)])
-            P_i = P_slack if k == m else mat(np.diag(np.concatenate(
-                [[2.0, 2.0], np.full(k, 2.0 * slack_weight)])))  # fmt: skip
-            problem = qpsolvers.Problem(P_i, q, mat(G), h)
+            P = mat(np.diag(np.concatenate([[2.0, 2.0], np.full(k, 2.0 * slack_weight)])))
+            problem = qpsolvers.Problem(P, q, mat(G), h)
             x = _run(problem, solver, options, i, "slack", allow_infeasible=False)
         ux[i] = min(max(x[0], lb_i[0]), ub_i[0])
         uy[i] = min(max(x[1], lb_i[1]), ub_i[1])
