@@ -62,7 +62,6 @@ class WorkerError(RuntimeError):
 
 #: How cells execute: processes on this machine, or Ray tasks (``visform.train.distributed``).
 BACKENDS = ("local", "ray")
-_IN_WORKER = False
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
@@ -105,8 +104,6 @@ def die_with_parent(parent: int, poll_s: float = 0.2) -> None:
 
 
 def _init_worker(parent: int | None = None) -> None:
-    global _IN_WORKER
-    _IN_WORKER = True
     if parent is not None:
         die_with_parent(parent)
     os.environ.update({k: "1" for k in _THREAD_VARS})
@@ -118,10 +115,7 @@ def _init_worker(parent: int | None = None) -> None:
 # loaded in a worker: its jobs run sorted by cost, so a smaller cache reloaded groups in turn
 @lru_cache(maxsize=64)
 def _learned_factory(path: str, digest: str, trust: bool = False) -> Callable:
-    if _IN_WORKER:
-        import torch
-
-        torch.set_num_threads(1)
+    # torch's threads: load_model sets them (OMP_NUM_THREADS, which _init_worker sets to 1)
     from visform.train.policy import load_learned_policy
 
     # verified again here, with this account's key, from the bytes this process reads once:
