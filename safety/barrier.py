@@ -121,6 +121,57 @@ def disc_gradient_bound(px, py, e, a_m, a_n, hf, a, b, k):
     return math.hypot(gx, gy)
 
 
+#: Arcs into which ``disc_barrier_floor`` splits the quarter circle where ``h`` is least.
+DISC_ARCS = 8
+# each arc's bounding corner: the cosine of its first angle (the least depth) and the sine of
+# its last (the largest lateral offset), ``theta_i = (pi / 2) i / DISC_ARCS``
+_ARC_COS = tuple(math.cos(0.5 * math.pi * i / DISC_ARCS) for i in range(DISC_ARCS))
+_ARC_SIN = tuple(math.sin(0.5 * math.pi * (i + 1) / DISC_ARCS) for i in range(DISC_ARCS))
+
+
+@njit(inline="always")
+def disc_barrier_floor(px, py, e, a_m, a_n, hf, a, b, k):
+    """A lower bound on ``h`` over the disc of radius ``e`` around ``(px, py)``, for the pinhole
+    camera of eq. (6) and the barrier of eq. (12); ``-inf`` if the disc reaches
+    ``x <= MIN_DEPTH`` (no projection there).
+
+    Derivation. With ``m = -a_m y / x`` and ``n = -a_n h_f / x`` (``k`` even),
+    ``1 - h = f(x, |y|) = (a_m |y| / (a x))^k + (a_n h_f / (b x))^k``, which for ``x > 0``
+    falls as ``x`` grows and rises with ``|y|``. So on the disc ``f`` is largest on the arc
+    ``x = px - e cos(theta)``, ``|y| = |py| + e sin(theta)``, ``theta in [0, pi/2]`` (any
+    point of the disc is dominated by the arc's point at its height moved to the disc's left
+    edge, then mirrored to the side of ``py``). Split into ``DISC_ARCS`` equal arcs
+    ``[theta_i, theta_i+1]``: on each, ``x >= px - e cos(theta_i)`` and ``|y| <= |py| +
+    e sin(theta_i+1)``, so ``f`` is at most its value at that corner, and ``h`` at least
+    ``1 -`` the largest corner value: a bound for every displacement up to ``e``, within one
+    arc's box of the exact minimum (3,000 discs sampled over the image at radii up to 0.4 of
+    the range, ``paper_triangle``'s camera: ``h``'s drop to this floor overstates the exact
+    drop by a median 10%, at most 39%, where ``e disc_gradient_bound`` overstates it a median
+    2.4x; ``barrier_tightening`` takes the smaller of the two)."""
+    if not px - e > MIN_DEPTH:
+        return -math.inf
+    ay = abs(py)
+    worst = 0.0
+    for i in range(DISC_ARCS):
+        x = px - e * _ARC_COS[i]
+        worst = max(worst, ipow(a_m * (ay + e * _ARC_SIN[i]) / (a * x), k)
+                    + ipow(a_n * hf / (b * x), k))  # fmt: skip
+    return 1.0 - worst
+
+
+@njit(inline="always")
+def displacement_drop(h, px, py, e, a_m, a_n, hf, a, b, k):
+    """How far the barrier, ``h`` at ``(px, py)``, may fall when the point moves by up to ``e``
+    (m): ``min(e G, h - h_min, TIGHTENING_CAP)``, ``G = disc_gradient_bound``, ``h_min =
+    disc_barrier_floor`` (both hold for every such move; the smaller is the closer); 0 for
+    ``e <= 0``."""
+    if not e > 0.0:
+        return 0.0
+    drop = min(e * disc_gradient_bound(px, py, e, a_m, a_n, hf, a, b, k),
+               h - disc_barrier_floor(px, py, e, a_m, a_n, hf, a, b, k))  # fmt: skip
+    return min(drop, TIGHTENING_CAP)
+
+
 @njit(inline="always")
 def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, P,
                        displacement, robust, T):  # fmt: skip
@@ -132,8 +183,8 @@ def discrete_row_terms(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, 
     A0, A1 = gx * j00 + gy * j10, gx * j01 + gy * j11
     rhs = A0 * v0 + A1 * w0 - (h - target)
     if robust > 0.0 or displacement > 0.0:
-        rhs += barrier_tightening(gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, displacement,
-                                  nx, ny, a_m, a_n, hf, a, b, k)  # fmt: skip
+        rhs += barrier_tightening(h, gx, gy, T.cos_phi, T.sin_phi, dt, P, robust,
+                                  displacement, nx, ny, a_m, a_n, hf, a, b, k)  # fmt: skip
     return A0, A1, rhs, h
 
 
@@ -152,11 +203,12 @@ def discrete_row_point(x, y, wx, wy, v0, w0, target, a_m, a_n, hf, a, b, k, dt, 
 
 
 @njit(inline="always")
-def barrier_tightening(gx, gy, c, s, dt, P, robust, displacement, nx, ny, a_m, a_n, hf, a, b,
-                       k) -> float:  # fmt: skip
-    """How much the discrete condition is tightened at the prediction ``(nx, ny)``:
-    ``robust sqrt(g.Sigma_r+.g) + min(e G, TIGHTENING_CAP)``, ``e = displacement``,
-    ``G = disc_gradient_bound(nx, ny, e)``.
+def barrier_tightening(h, gx, gy, c, s, dt, P, robust, displacement, nx, ny, a_m, a_n, hf, a,
+                       b, k) -> float:  # fmt: skip
+    """How much the discrete condition is tightened at the prediction ``(nx, ny)`` (where the
+    barrier is ``h``): ``robust sqrt(g.Sigma_r+.g) + min(e G, h - h_min, TIGHTENING_CAP)``,
+    ``e = displacement``, ``G = disc_gradient_bound(nx, ny, e)``, ``h_min =
+    disc_barrier_floor(nx, ny, e)``.
 
     ``Sigma_r+ = F[:2] P F[:2]^T`` is the covariance of the predicted position from the
     covariance ``P`` (4x4) of ``(r, w)`` (``visform_env.dynamics.fill_transition``; ``c, s`` are
@@ -166,9 +218,12 @@ def barrier_tightening(gx, gy, c, s, dt, P, robust, displacement, nx, ny, a_m, a
     the probability it stands for). The second bounds what a displacement of the leader by up
     to ``e`` that no camera predicts (the contract's bound, ``filter_kernels.
     unseen_displacement``) can do to ``h``: ``e`` times the bound on ``|grad h|`` over the
-    disc of radius ``e`` around the prediction, which holds for every such displacement (the
-    first-order ``1.5 e |g|`` it replaces did not: issue 23). The two add: the displacement is a
-    worst case, the noise the probabilistic part."""
+    disc of radius ``e`` around the prediction, or the drop of ``h`` to its floor over that disc,
+    whichever is smaller: both hold for every such displacement (the first-order ``1.5 e |g|``
+    they replace did not: issue 23), the floor is much the closer for large ``e`` (a following
+    leader under delay: ``e`` 0.38 m at 1.4 m range, where ``e G`` was 0.110 and the exact drop
+    0.029) and the gradient bound for small ``e`` (it is first-order exact as ``e -> 0``).
+    The two terms add: the displacement is a worst case, the noise the probabilistic part."""
     e, f = gx * c - gy * s, gx * s + gy * c  # g . F[:2] = (e, f, e dt, f dt)
     fx = (e, f, e * dt, f * dt)
     var = 0.0
@@ -176,10 +231,7 @@ def barrier_tightening(gx, gy, c, s, dt, P, robust, displacement, nx, ny, a_m, a
         for j in range(4):
             var += fx[i] * P[i, j] * fx[j]
     out = robust * math.sqrt(max(var, 0.0))
-    if displacement > 0.0:
-        out += min(displacement * disc_gradient_bound(nx, ny, displacement, a_m, a_n, hf, a, b,
-                                                      k), TIGHTENING_CAP)  # fmt: skip
-    return out
+    return out + displacement_drop(h, nx, ny, displacement, a_m, a_n, hf, a, b, k)
 
 
 @njit(inline="always")
@@ -191,8 +243,8 @@ def discrete_condition_terms(x, y, wx, wy, target, a_m, a_n, hf, a, b, k, dt, P,
     h, gx, gy = barrier_grad_point(nx, ny, a_m, a_n, hf, a, b, k)
     g = h - target
     if robust > 0.0 or displacement > 0.0:
-        g -= barrier_tightening(gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, displacement, nx,
-                                ny, a_m, a_n, hf, a, b, k)  # fmt: skip
+        g -= barrier_tightening(h, gx, gy, T.cos_phi, T.sin_phi, dt, P, robust, displacement,
+                                nx, ny, a_m, a_n, hf, a, b, k)  # fmt: skip
     return g, h
 
 

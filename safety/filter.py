@@ -48,26 +48,27 @@ dt)^2 / 2``, so the leader ends up within
     e = a dt^2 j (j + 1 + 2 W) / 2    (a dt^2 at j = 1, W = 0)
 
 of where the constant-velocity model puts it; a leader whose velocity is not known yet is
-predicted still and ends up within ``v_max dt j + a (j dt)^2 / 2``. The discrete condition
-is tightened by ``e G``, ``G`` a bound on ``|grad h|`` over the disc of radius ``e`` around
-the prediction (``visform.safety.barrier.disc_gradient_bound``, derived there for the pinhole model:
-a bound for every displacement up to ``e``, issue 23; the first-order ``1.5 e |grad h|`` at
-the prediction it replaces let 33-58 of ~390,000 sampled accepted steps end with ``h < 0``;
-``barrier_tightening``, inside the compiled kernels, which the single and batched shields
-share), plus ``robust`` standard deviations of the predicted barrier from the tracker's
-covariance, which carries the pixel noise (and rounding, 1/12 px^2; the probability this
-stands for: docs/contract.md). A leader missed for longer than ``missed_frames``
-gets no row: the step is LOST, never a silent OPTIMAL, and with ``shield.recovery`` the
-follower's proposal becomes "stop translating, turn towards the leader's last estimated
-bearing at up to ``recovery_turn_rate``" until it is seen again (its other leader's row
-still holds; while that one is in view, "back up" instead of "stop": backing turns every
-bearing towards the optical axis, so a follower between its two leaders, which its other
+predicted still and ends up within ``v_max dt j + a (j dt)^2 / 2``. The discrete condition is
+tightened by how far ``h`` may fall over the disc of radius ``e`` around the prediction
+(``visform.safety.barrier.displacement_drop``: the smaller of ``e G``, ``G`` a bound on ``|grad
+h|`` over the disc, and ``h`` less a lower bound on ``h`` over it, ``disc_barrier_floor``, both
+derived there for the pinhole model: bounds for every displacement up to ``e``, issue 23; the
+first-order ``1.5 e |grad h|`` at the prediction they replace let 33-58 of ~390,000 sampled
+accepted steps end with ``h < 0``; ``barrier_tightening``, inside the compiled kernels, which
+the single and batched shields share), plus ``robust`` standard deviations of the predicted
+barrier from the tracker's covariance, which carries the pixel noise (and rounding, 1/12 px^2;
+the probability this stands for: docs/contract.md). A leader missed for longer than
+``missed_frames`` gets no row: the step is LOST, never a silent OPTIMAL, and with
+``shield.recovery`` the follower's proposal becomes "stop translating, turn towards the leader's
+last estimated bearing at up to ``recovery_turn_rate``" until it is seen again (its other
+leader's row still holds; while that one is in view, "back up" instead of "stop": backing turns
+every bearing towards the optical axis, so a follower between its two leaders, which its other
 row keeps from turning, still brings the lost one into view: ``filter_kernels.
 RECOVERY_BACK_SPEED``). A focal length off by ``eps`` leaves ``h`` exact now (pixels are
 re-projected with the same intrinsics) and misplaces only the follower's own motion in the
 prediction, by ``eps (|dv| + sqrt(2) |r| |d omega|) dt`` for an input change ``du`` between
-frames: the margin absorbs it (measured: the stress grid's focal-scale variants), and the innovation
-check below allows for it.
+frames: the margin absorbs it (measured: the stress grid's focal-scale variants), and the
+innovation check below allows for it.
 
 Outside the contract the shield says so: each detection that meets a track with a known
 velocity gives an innovation, predicted minus observed pixels; beyond what the contract

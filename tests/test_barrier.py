@@ -434,13 +434,15 @@ def test_discrete_row_holds_exactly_at_the_linearisation_point():
 def test_displacement_bound_tightening():
     """``displacement`` ``e`` in the row and condition terms (the contract's bound on a leader's
     unpredicted motion): the tightening is ``robust`` standard deviations of the predicted
-    barrier plus ``e`` times ``disc_gradient_bound`` at the prediction (issue 23: a bound over
-    the disc, added to the noise's term), the same in the row and the exact condition."""
+    barrier plus the barrier's drop over the disc of radius ``e`` around the prediction
+    (``displacement_drop``: issue 23, a bound over the disc, added to the noise's term), the
+    same in the row and the exact condition."""
     from visform.safety.barrier import (
         barrier_grad_point,
         disc_gradient_bound,
         discrete_condition_terms,
         discrete_row_terms,
+        displacement_drop,
     )
     from visform_env.dynamics import fill_transition, predict_terms, step_terms
 
@@ -457,14 +459,16 @@ def test_displacement_bound_tightening():
         v, w = rng.uniform(-1.5, 1.5), rng.uniform(-2.0, 2.0)
         T = step_terms(v, w, dt)
         nx, ny = predict_terms(x, y, wx, wy, dt, T)
-        _, gx, gy = barrier_grad_point(nx, ny, *cam, 4)
+        hn, gx, gy = barrier_grad_point(nx, ny, *cam, 4)
         F = np.zeros((4, 4))
         fill_transition(math.atan2(T.sin_phi, T.cos_phi), dt, F)
         g4 = np.array([gx, gy]) @ F[:2]
         sigma = math.sqrt(g4 @ P @ g4)
         G = disc_gradient_bound(nx, ny, e, *cam, 4)
         assert G >= math.hypot(gx, gy) * (1 - 1e-12)  # it bounds the gradient at the centre
-        want = kappa * sigma + e * G
+        drop = displacement_drop(hn, nx, ny, e, *cam, 4)
+        assert drop <= e * G  # never looser than the gradient bound
+        want = kappa * sigma + drop
         g0, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, 0.0, 0.0, T)
         g1, _ = discrete_condition_terms(x, y, wx, wy, 0.3, *cam, 4, dt, P, e, kappa, T)
         assert g0 - g1 == pytest.approx(want, rel=1e-9, abs=1e-15)
@@ -501,6 +505,63 @@ def test_disc_gradient_bound_bounds_every_gradient_on_the_disc_and_is_tight_at_z
     from visform_env.camera import MIN_DEPTH
 
     assert disc_gradient_bound(MIN_DEPTH, 0.0, 0.0, *cam, 4) == math.inf
+
+
+def test_disc_barrier_floor_bounds_h_on_the_disc_and_is_close_to_its_minimum():
+    """``disc_barrier_floor`` against ``h`` sampled over its disc (its edge, where the least
+    ``h`` lies, and inside; border, close range, k = 2, 4, 8): never above any sample, and its
+    drop from the centre within 2x the exact one (the densely sampled edge's least ``h``)."""
+    from visform.safety.barrier import barrier_grad_point, disc_barrier_floor
+
+    rng = np.random.default_rng(23)
+    i = INTR_DEFAULT
+    cam = (i.a_m, i.a_n, i.feature_height, i.a, i.b)
+    edge = np.linspace(0, 2 * math.pi, 721)
+    for k in (2, 4, 8):
+        for _ in range(200):
+            r = point_from_ratios(rng.uniform(-1.0, 1.0), rng.uniform(-1.0, -0.1), i)
+            e = float(rng.uniform(0.0, 0.4)) * r[0]
+            floor = disc_barrier_floor(r[0], r[1], e, *cam, k)
+            h0 = barrier_grad_point(r[0], r[1], *cam, k)[0]
+            rad = np.concatenate([np.full(edge.size, e), e * np.sqrt(rng.uniform(0, 1, 64))])
+            ang = np.concatenate([edge, rng.uniform(0, 2 * math.pi, 64)])
+            hs = [barrier_grad_point(r[0] + q * math.cos(t), r[1] + q * math.sin(t), *cam, k)[0]
+                  for t, q in zip(ang, rad, strict=True)]  # fmt: skip
+            assert floor <= min(hs) + 1e-12
+            assert h0 - floor <= 2.0 * (h0 - min(hs)) + 1e-9
+        h0 = barrier_grad_point(2.0, 0.3, *cam, k)[0]
+        assert disc_barrier_floor(2.0, 0.3, 0.0, *cam, k) == pytest.approx(h0, rel=1e-12)
+    assert disc_barrier_floor(0.5, 0.0, 0.5, *cam, 4) == -math.inf  # reaches the camera plane
+
+
+def test_displacement_drop_is_the_smaller_bound_capped():
+    """``displacement_drop``: ``min(e G, h - floor, TIGHTENING_CAP)``, 0 for ``e <= 0`` or NaN;
+    the floor is the smaller for a large ``e`` (a following leader under delay: 0.38 m at
+    1.4 m), the gradient bound for a small one."""
+    from visform.safety.barrier import (
+        TIGHTENING_CAP,
+        barrier_grad_point,
+        disc_barrier_floor,
+        disc_gradient_bound,
+        displacement_drop,
+    )
+
+    i = INTR_DEFAULT
+    cam = (i.a_m, i.a_n, i.feature_height, i.a, i.b)
+    for x, y, e in ((1.42, 0.21, 0.376), (2.0, 0.3, 1e-4), (3.0, -1.0, 0.1), (0.6, 0.5, 0.5)):
+        h = barrier_grad_point(x, y, *cam, 4)[0]
+        want = min(e * disc_gradient_bound(x, y, e, *cam, 4),
+                   h - disc_barrier_floor(x, y, e, *cam, 4), TIGHTENING_CAP)  # fmt: skip
+        assert displacement_drop(h, x, y, e, *cam, 4) == want
+    h = barrier_grad_point(1.42, 0.21, *cam, 4)[0]
+    assert displacement_drop(h, 1.42, 0.21, 0.376, *cam, 4) < 0.5 * 0.376 * disc_gradient_bound(
+        1.42, 0.21, 0.376, *cam, 4)  # fmt: skip
+    h = barrier_grad_point(2.0, 0.3, *cam, 4)[0]
+    assert displacement_drop(h, 2.0, 0.3, 1e-4, *cam, 4) == pytest.approx(
+        1e-4 * disc_gradient_bound(2.0, 0.3, 1e-4, *cam, 4), rel=1e-12)  # fmt: skip
+    assert displacement_drop(h, 0.6, 0.0, 0.6, *cam, 4) == TIGHTENING_CAP  # behind the camera
+    for e in (0.0, -1.0, math.nan):
+        assert displacement_drop(h, 2.0, 0.3, e, *cam, 4) == 0.0
 
 
 @pytest.mark.parametrize("k", [3, 0, 4.0, True])

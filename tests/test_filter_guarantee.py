@@ -19,7 +19,12 @@ import pytest
 
 from visform.baselines.registry import resolve_policy
 from visform.baselines.rollout import contract_violations, rollout
-from visform.safety.barrier import barrier_point, discrete_condition_terms, discrete_target_point
+from visform.safety.barrier import (
+    barrier_point,
+    discrete_condition_terms,
+    discrete_target_point,
+    displacement_drop,
+)
 from visform.safety.filter_kernels import (
     following_leaders_many,
     rate_box_point,
@@ -251,8 +256,11 @@ def _brute_force_tightening(seed, n_accept, a_m, a_n, hf, a, b, k, dt, gamma, ma
                             max_w):  # fmt: skip
     """One-step cases near the image border and at close range that the tightened discrete
     condition accepts (robust 0: the displacement's part), each leader then displaced by the
-    contract's whole ``e`` in 64 directions around the prediction: ``(accepted, sampled,
-    failures, least h)``."""
+    contract's whole ``e`` in 64 directions around the prediction (the least ``h`` over the
+    disc lies on its edge, ``barrier.disc_barrier_floor``): ``(accepted, sampled, failures,
+    least h)``. Half the cases take the shield's target, from the robust barrier now (``h``
+    less its drop over the disc of the unseen displacement one frame earlier, ``filter_kernels.
+    _setup_one``), half the target from ``h`` itself: the promise holds for any target >= 0."""
     np.random.seed(seed)
     P = np.zeros((4, 4))
     accepted = sampled = failures = 0
@@ -266,12 +274,15 @@ def _brute_force_tightening(seed, n_accept, a_m, a_n, hf, a, b, k, dt, gamma, ma
         h = barrier_point(-a_m * y / x, -a_n * hf / x, a, b, k)
         if h < 0.0:
             continue
-        target = discrete_target_point(h, gamma, dt, margin)
         j = float(np.random.randint(1, max_j + 1))
         w_age = float(np.random.randint(0, max_w + 1))
         known = np.random.uniform(0.0, 1.0) < 0.8
         acc = 10.0 if np.random.uniform(0.0, 1.0) < 0.5 else 1.0  # following / scripted leader
         e = unseen_displacement(j, w_age, known, acc, 1.5, dt)
+        if np.random.uniform(0.0, 1.0) < 0.5:
+            e_now = unseen_displacement(j - 1.0, w_age, known, acc, 1.5, dt)
+            h = h - displacement_drop(h, x, y, e_now, a_m, a_n, hf, a, b, k)
+        target = discrete_target_point(h, gamma, dt, margin)
         wx, wy = np.random.uniform(-1.5, 1.5), np.random.uniform(-1.5, 1.5)
         v, om = np.random.uniform(-1.5, 1.5), np.random.uniform(-2.0, 2.0)
         T = step_terms(v, om, dt)

@@ -26,7 +26,7 @@ import pytest
 import visform.safety.estimation as est_mod
 import visform.safety.filter as flt_mod
 import visform.safety.filter_kernels as fk
-from visform.safety.barrier import TIGHTENING_CAP
+from visform.safety.barrier import DISC_ARCS, TIGHTENING_CAP
 from visform.safety.estimation import VEL_PRIOR_STD
 from visform.safety.shield import BatchedSafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -71,8 +71,8 @@ def np_barrier_grad(x, y, cam, k):
 @np.errstate(all="ignore")
 def np_condition(r, wv, P, V, target, u, cam, k, dt, robust):
     """The exact discrete condition per slot ``(g, h(r+))`` at the inputs ``u (n, 2)``:
-    ``h(r+) - target - robust sqrt(g F P F^T g) - min(V G, cap)``, ``G`` the gradient bound
-    over the disc of radius ``V`` (``barrier.disc_gradient_bound``)."""
+    ``h(r+) - target - robust sqrt(g F P F^T g) - drop``, ``drop`` the barrier's drop over the
+    disc of radius ``V`` (``np_drop``)."""
     v, w = u[:, None, 0], u[:, None, 1]
     nx, ny = np_predict(r[..., 0], r[..., 1], wv[..., 0], wv[..., 1], v, w, dt)
     h, gx, gy = np_barrier_grad(nx, ny, cam, k)
@@ -81,16 +81,27 @@ def np_condition(r, wv, P, V, target, u, cam, k, dt, robust):
     fx = np.stack([e, f, e * dt, f * dt], axis=-1)
     var = np.einsum("nsi,nsij,nsj->ns", fx, P, fx)
     tight = robust * np.sqrt(np.maximum(var, 0.0))
+    return h - target - tight - np_drop(h, nx, ny, V, cam, k), h
+
+
+@np.errstate(all="ignore")
+def np_drop(h, x, y, V, cam, k):
+    """``barrier.displacement_drop`` from its docstring: ``min(V G, h - floor, cap)`` where
+    ``V > 0``, ``G`` the gradient bound over the disc of radius ``V``, ``floor`` the least ``h``
+    over the corners of ``DISC_ARCS`` arcs of its worst quarter circle."""
     a_m, a_n, hf, a, b = cam
-    x0 = nx - V
-    with np.errstate(divide="ignore", invalid="ignore"):
-        M = a_m * (np.abs(ny) + V) / x0 / a
-        N = a_n * hf / x0 / b
-        G = np.hypot(k * (M**k + N**k) / x0, k * a_m * M ** (k - 1) / (a * x0))
+    x0 = x - V
+    M = a_m * (np.abs(y) + V) / x0 / a
+    N = a_n * hf / x0 / b
+    G = np.hypot(k * (M**k + N**k) / x0, k * a_m * M ** (k - 1) / (a * x0))
     G = np.where(x0 > MIN_DEPTH, G, np.inf)
-    with np.errstate(invalid="ignore"):
-        tight = tight + np.where(V > 0, np.minimum(V * G, TIGHTENING_CAP), 0.0)
-    return h - target - tight, h
+    th = 0.5 * np.pi * np.arange(DISC_ARCS + 1) / DISC_ARCS
+    xs = x[..., None] - V[..., None] * np.cos(th[:-1])  # each arc's least depth ...
+    ys = np.abs(y)[..., None] + V[..., None] * np.sin(th[1:])  # ... and largest offset
+    worst = ((a_m * ys / (a * xs)) ** k + (a_n * hf / (b * xs)) ** k).max(axis=-1)
+    floor = np.where(x0 > MIN_DEPTH, 1.0 - worst, -np.inf)
+    drop = np.minimum(np.minimum(V * G, h - floor), TIGHTENING_CAP)
+    return np.where(V > 0, drop, 0.0)
 
 
 def np_unseen(j, w, known, a, speed, dt):
@@ -191,8 +202,8 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
         with np.errstate(invalid="ignore"):
             violated = (innov > jn * (e + cal) + noise + fk.INNOVATION_FLOOR).any(axis=1)
     new = dict(vel_age=vel_age, prev_age=age.copy(), prev_u=u_last.copy())
-    return dict(u_nominal=u_prop, u_nom=u_nom, V=V, rows=rows, vvalid=vvalid, h_est=h_est,
-                target=target, r=r, wv=wv, idle=idle, g=g, cand=cand, innovation=innov,
+    return dict(u_nominal=u_prop, u_nom=u_nom, V=V, rows=rows, vvalid=vvalid,
+                h_est=h_est, target=target, r=r, wv=wv, idle=idle, g=g, cand=cand, innovation=innov,
                 violated=violated, lost=slot_mask & ~rows, coasting=rows & ~measured,
                 action_nominal=(2 * (u_prop - lo) / (hi - lo) - 1).astype(np.float32),
                 bearing=bearing, state=new)  # fmt: skip
