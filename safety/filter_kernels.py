@@ -23,6 +23,7 @@ from visform.safety.barrier import (
     discrete_condition_terms,
     discrete_row_terms,
     discrete_target_point,
+    displacement_drop,
 )
 from visform.safety.estimation import (
     TE_AGE,
@@ -134,9 +135,10 @@ STATE_SLOTS = (("vel_age", 2), ("prev_age", 2), ("prev_u", 2), ("bearing", 2),
 #: displacement, the velocity estimate's age at the previous frame, the QP's proposal
 #: (recovery applied), the sanitised leader positions and velocities, the discrete
 #: condition's bounds, its linearised rows ``A u >= rhs``, the predicted barriers, the best
-#: point linearised at ``(g, ux, uy)`` (the safeguard's anchor).
+#: point linearised at ``(g, ux, uy)`` (the safeguard's anchor), the bound on each leader's
+#: unseen displacement now, at the step's start (``v_now``: one frame fewer than ``v``).
 WORK_SLOTS = (("v", 2), ("w_innov", 2), ("u_nom", 2), ("r", 4), ("wv", 4), ("target", 2),
-              ("a", 4), ("rhs", 2), ("hp", 2), ("best", 3))  # fmt: skip
+              ("a", 4), ("rhs", 2), ("hp", 2), ("best", 3), ("v_now", 2))  # fmt: skip
 #: The step's results per follower, in ``out``'s bytes: float64 slots (index into
 #: ``out.view(float64)``), then float32 (into ``out.view(float32)``), then the status (int8) and
 #: the flags (bool), both indexed into the bytes. ``FilterResult``'s fields are their views.
@@ -150,8 +152,8 @@ OUT8_SLOTS = (("status", 1), ("rows", 2), ("vvalid", 2), ("coasting", 2), ("lost
 # layouts above at import (``_check_layout``)
 (S_VEL_AGE, S_PREV_AGE, S_PREV_U, S_BEARING, S_BEARING_KNOWN, S_SIGHTING, S_ACCEL, S_SPEED,
  S_BREAK_AGE, S_WIDTH) = (0, 2, 4, 6, 8, 10, 16, 18, 20, 22)  # fmt: skip
-(W_V, W_W_INNOV, W_U_NOM, W_R, W_WV, W_TARGET, W_A, W_RHS, W_HP, W_BEST, W_WIDTH) = (0, 2, 4, 6,
- 10, 14, 16, 20, 22, 24, 27)  # fmt: skip
+(W_V, W_W_INNOV, W_U_NOM, W_R, W_WV, W_TARGET, W_A, W_RHS, W_HP, W_BEST, W_V_NOW,
+ W_WIDTH) = (0, 2, 4, 6, 10, 14, 16, 20, 22, 24, 27, 29)  # fmt: skip
 (O_U_SAFE, O_U_NOMINAL, O_DELTA, O_SLACK, O_H_EST, O_H_PRED, O_INNOV, O_ACTION, O_ACTION_NOMINAL,
  O_STATUS, O_ROWS, O_VVALID, O_COASTING, O_LOST, O_VIOLATED, O_ACTIVE) = (0, 2, 4, 5, 7, 9, 11, 26,
  28, 120, 121, 123, 125, 127, 129, 130)  # fmt: skip
@@ -269,7 +271,13 @@ def _setup_one(i, est, tfl, u_last, prm, flags, work, out, o, o32):
         m_px, n_px, front = project_point(x, y, a_m, a_n, hf)
         h = barrier_point(m_px, n_px, a, b, k) if front else BARRIER_FLOOR
         o[i, O_H_EST + s] = h
-        work[i, W_TARGET + s] = discrete_target_point(h, cbf_rate, dt, margin)
+        # the discrete condition on the robust barrier, the least h over where the leader may
+        # be: the prediction's tightening bounds h(r_k+1) from below, so the target starts from
+        # the same bound on h(r_k) (``visform.safety.filter``, "The discrete condition on the
+        # robust barrier"; from the estimate itself the condition asked every step to win back
+        # the whole tightening, infeasible once it passed cbf_rate dt (h - margin))
+        h_rob = h - displacement_drop(h, x, y, work[i, W_V_NOW + s], a_m, a_n, hf, a, b, k)
+        work[i, W_TARGET + s] = discrete_target_point(h_rob, cbf_rate, dt, margin)
     o[i, O_U_SAFE] = min(max(u_last[i, 0], prm[P_LBX]), prm[P_UBX])
     o[i, O_U_SAFE + 1] = min(max(u_last[i, 1], prm[P_LBY]), prm[P_UBY])
     work[i, W_BEST], work[i, W_BEST + 1], work[i, W_BEST + 2] = (
@@ -444,11 +452,15 @@ def _pre_one(i, prm, flags, est, tfl, slot_mask, action, state, work, out, o, o3
             state[i, S_VEL_AGE + s] = 0.5 * prev
         else:
             state[i, S_VEL_AGE + s] = old + 1.0 if math.isfinite(age) else math.inf
-        work[i, W_V + s] = 0.0
+        work[i, W_V + s] = work[i, W_V_NOW + s] = 0.0
         if flags[F_OBSERVE_CAMERA]:
-            work[i, W_V + s] = unseen_displacement(
-                1.0 + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,
-                tfl[i, s, TF_VVALID], state[i, S_ACCEL + s], state[i, S_SPEED + s], dt)  # fmt: skip
+            # at the step's end, 1 + D + age frames after the detection, and now, D + age
+            # (where the current estimate may be wrong by: the discrete target's h, _setup_one)
+            for at, j in ((W_V, 1.0), (W_V_NOW, 0.0)):
+                work[i, at + s] = unseen_displacement(
+                    j + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,
+                    tfl[i, s, TF_VVALID], state[i, S_ACCEL + s], state[i, S_SPEED + s],
+                    dt)  # fmt: skip
     if flags[F_RECOVERING]:
         ux = min(max(ux, prm[P_LBX]), prm[P_UBX])
         uy = min(max(uy, prm[P_LBY]), prm[P_UBY])

@@ -27,6 +27,8 @@ TESTS = (
     "tests/test_contract_terms.py",
     "tests/test_barrier.py::test_displacement_bound_tightening",
     "tests/test_barrier.py::test_disc_gradient_bound_bounds_every_gradient_on_the_disc_and_is_tight_at_zero",
+    "tests/test_barrier.py::test_disc_barrier_floor_bounds_h_on_the_disc_and_is_close_to_its_minimum",
+    "tests/test_barrier.py::test_displacement_drop_is_the_smaller_bound_capped",
     "tests/test_filter_guarantee.py::test_rate_box_implies_the_following_leaders_bound",
     "tests/test_filter_guarantee.py::test_steady_turn_accel_is_the_held_inputs_second_difference",
     "tests/test_filter_guarantee.py::test_issue_23_example_state_is_no_longer_accepted_or_stays_inside",
@@ -41,8 +43,8 @@ K, B, C, D, CAM = ("safety/filter_kernels.py", "safety/barrier.py", "visform_env
                    "visform_env/dynamics.py", "visform_env/camera.py")  # fmt: skip
 #: (name, file, line as written, mutated line): the issue's five, and the new terms'.
 MUTANTS = (
-    ("delay dropped from j", K, "1.0 + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,",
-     "1.0 + age, state[i, S_VEL_AGE + s] - age,"),
+    ("delay dropped from j", K, "j + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,",
+     "j + age, state[i, S_VEL_AGE + s] - age,"),
     ("margin dropped from the discrete target", B,
      "return max(0.0, margin + lam * (h - margin))", "return max(0.0, lam * h)"),
     ("rounding variance dropped", CAM, "ROUNDING_VARIANCE = 1.0 / 12.0", "ROUNDING_VARIANCE = 0.0"),
@@ -60,9 +62,14 @@ MUTANTS = (
      "gx = k * ipow(N, k) / x0"),
     ("disc: dh/dy dropped", B, "return math.hypot(gx, gy)", "return gx"),
     ("tightening: displacement halved", B,
-     "out += min(displacement * disc_gradient_bound(nx, ny, displacement, a_m, a_n, hf, a, b,",
-     "out += min(0.5 * displacement * disc_gradient_bound(nx, ny, displacement, a_m, a_n, hf, a,"
-     " b,"),
+     "drop = min(e * disc_gradient_bound(px, py, e, a_m, a_n, hf, a, b, k),",
+     "drop = min(0.5 * e * disc_gradient_bound(px, py, e, a_m, a_n, hf, a, b, k),"),
+    ("floor: arcs at the centre's depth", B, "x = px - e * _ARC_COS[i]", "x = px"),
+    ("floor: arcs at the centre's offset", B,
+     "worst = max(worst, ipow(a_m * (ay + e * _ARC_SIN[i])", "worst = max(worst, ipow(a_m * ay"),
+    ("floor: first arc's corner at its start", B,
+     "_ARC_SIN = tuple(math.sin(0.5 * math.pi * (i + 1) / DISC_ARCS)",
+     "_ARC_SIN = tuple(math.sin(0.5 * math.pi * i / DISC_ARCS)"),
     ("tightening: robust factor dropped", B, "out = robust * math.sqrt(max(var, 0.0))",
      "out = math.sqrt(max(var, 0.0))"),
     ("target: gamma dt not capped", B,

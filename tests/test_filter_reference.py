@@ -138,10 +138,12 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
     refresh = measured & np.isfinite(st["prev_age"])
     vel_age = np.where(refresh, 0.5 * np.where(refresh, st["prev_age"], 0.0),
                        np.where(np.isfinite(age), st["vel_age"] + 1.0, np.inf))  # fmt: skip
-    V = np.zeros_like(age)
+    V, V_now = np.zeros_like(age), np.zeros_like(age)
     if F_["observe_camera"]:
         V = np_unseen(1.0 + P_["delay_frames"] + age, vel_age - age, vknown, st["accel"],
                       st["speed"], dt)  # fmt: skip
+        V_now = np_unseen(P_["delay_frames"] + age, vel_age - age, vknown, st["accel"],
+                          st["speed"], dt)  # fmt: skip
     rows_in = tracked & (age <= P_["missed_frames"])
     # the bearings, updated every step (the kernel works them out when needed: the same bits)
     sx, sy, so = (st["sighting"][:, j::3] for j in range(3))
@@ -174,7 +176,9 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
     wv = np.stack([wx, wy], -1)
     h_est = np_barrier_grad(r[..., 0], r[..., 1], cam, k)[0]
     lam = max(0.0, 1 - P_["cbf_rate"] * dt)
-    target = np.maximum(0.0, P_["margin"] + lam * (h_est - P_["margin"]))
+    # the robust barrier's target: from the least h where the leader may be now
+    h_rob = h_est - np_drop(h_est, r[..., 0], r[..., 1], V_now, cam, k)
+    target = np.maximum(0.0, P_["margin"] + lam * (h_rob - P_["margin"]))
     # the proposal clipped to the box: the optimum where it meets the exact condition
     cand = np.clip(u_nom, box[:, :2], box[:, 2:])
     g, _ = np_condition(r, wv, P, V, target, cand, cam, k, dt, P_["robust"])
@@ -202,7 +206,7 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
         with np.errstate(invalid="ignore"):
             violated = (innov > jn * (e + cal) + noise + fk.INNOVATION_FLOOR).any(axis=1)
     new = dict(vel_age=vel_age, prev_age=age.copy(), prev_u=u_last.copy())
-    return dict(u_nominal=u_prop, u_nom=u_nom, V=V, rows=rows, vvalid=vvalid,
+    return dict(u_nominal=u_prop, u_nom=u_nom, V=V, V_now=V_now, rows=rows, vvalid=vvalid,
                 h_est=h_est, target=target, r=r, wv=wv, idle=idle, g=g, cand=cand, innovation=innov,
                 violated=violated, lost=slot_mask & ~rows, coasting=rows & ~measured,
                 action_nominal=(2 * (u_prop - lo) / (hi - lo) - 1).astype(np.float32),
@@ -473,6 +477,7 @@ def check(kernel, args: list) -> int:
     close(slot(o, fk.O_U_NOMINAL), ref["u_nominal"], "u_nominal")
     close(slot(work, fk.W_U_NOM), ref["u_nom"], "the QP's proposal (recovery)")
     close(slot(work, fk.W_V), ref["V"], "V")
+    close(slot(work, fk.W_V_NOW), ref["V_now"], "V now")
     close(slot(work, fk.W_TARGET), ref["target"], "target", 1e-9)
     close(slot(o, fk.O_H_EST), np.where(ref["rows"], ref["h_est"], 0.0), "barrier_est", 1e-9)
     close(slot(o, fk.O_INNOV), ref["innovation"], "innovation")
