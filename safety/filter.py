@@ -241,6 +241,7 @@ from visform.safety.filter_kernels import (
 )
 from visform.safety.qp import QPStatus, solve_cbf_qp, validate_solver
 from visform_env.config import ScenarioConfig, ShieldConfig
+from visform_env.contract import follower_leader_bound
 from visform_env.core import OBS_DIM, SLOT_FEATURES, observation_bounds
 from visform_env.jit import await_ahead, chunk_count, compile_ahead, njit
 
@@ -300,6 +301,8 @@ class SafetyFilter:
     ):
         self.options = config.shield if options is None else options
         validate_solver(self.options.solver, None)
+        # the following leaders' bound, as set or the delay's default (``visform_env.contract``)
+        self.follower_leader_accel = follower_leader_bound(config, self.options)
         self.model = FollowerModel.from_config(config)
         self.k = config.barrier.k
         self.batch_shape = tuple(batch_shape)
@@ -318,7 +321,7 @@ class SafetyFilter:
         # leader that is itself a follower (whose next move no camera predicts)
         follows = np.array([[f.slot_mask[i, s] and f.slot_leaders[i, s] != f.leader
                              for s in range(2)] for i in range(len(f.followers))])  # fmt: skip
-        accel = np.where(follows, self.options.follower_leader_accel, contract.leader_accel)
+        accel = np.where(follows, self.follower_leader_accel, contract.leader_accel)
         n = self._n = math.prod(self.batch_shape)
         lead = self.batch_shape[:-1]
         # what the filter keeps per follower between steps, one block with named slots
@@ -592,7 +595,7 @@ class SafetyFilter:
         pixel, seen, desired, u_last = self._frame  # buffers reused between calls
         decode_flat(obs.reshape(self._n, OBS_DIM), self.model, pixel, seen, desired, u_last)
         self.tracker.update_flat(pixel, seen, desired > 0, u_last, self._track)
-        rate_box_many(u_last, self._leads, self._params, float(self.options.follower_leader_accel),
+        rate_box_many(u_last, self._leads, self._params, self.follower_leader_accel,
                       self._box_work)  # fmt: skip
 
     def track_estimates(self) -> Track:

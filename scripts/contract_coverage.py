@@ -76,7 +76,7 @@ def rate_box_binding(rec, b: int) -> int:
     leads = sorted({index[int(f.slot_leaders[i, s])] for i in range(len(f.followers))
                     for s in range(2) if f.slot_mask[i, s] and int(f.slot_leaders[i, s]) in index})
     lb, ub = cfg.robot.lower, cfg.robot.upper
-    a, dt = cfg.shield.follower_leader_accel, cfg.drive().dt
+    a, dt = cfg.resolved_contract.follower_leader_accel, cfg.drive().dt
     n, count = int(rec.length[b]), 0
     for L in leads:
         for t in np.flatnonzero(rec.status[:n, b, L] == QPStatus.RELAXED):

@@ -48,8 +48,10 @@ from visform_env.trajectories import leader_state, trajectory_bounds
         # a following leaders' bound the shield cannot enforce (issue 23): below the steady
         # turn at the robots' limits (3.0 m/s^2) plus twice the leader's acceleration (2.0)
         ({"shield.follower_leader_accel": 4.9}, "shield.follower_leader_accel"),
-        ({"contract.leader_accel": 3.6}, "shield.follower_leader_accel"),
-        ({"robot.v_max": 5.0}, "shield.follower_leader_accel"),
+        ({"contract.leader_accel": 3.6, "shield.follower_leader_accel": 10.0},
+         "shield.follower_leader_accel"),
+        ({"robot.v_max": 5.0, "shield.follower_leader_accel": 10.0},
+         "shield.follower_leader_accel"),
     ],  # fmt: skip
 )
 def test_bad_contract_fails_naming_the_field_before_any_step(sets, field):
@@ -67,6 +69,44 @@ def test_unenforceable_following_bound_names_every_field_it_depends_on():
     for name in ("shield.follower_leader_accel", "robot.v_max/v_min = 1.5/-1.5",
                  "robot.omega_max = 2.0", "contract.leader_accel = 1.0", ">= 4.998"):  # fmt: skip
         assert name in msg, (name, msg)
+
+
+def test_unset_following_bound_is_the_delays_default_and_always_enforceable():
+    """``shield.follower_leader_accel`` unset (issue 23): 10 m/s^2 without delay, scaled by
+    ``2 / (j0 (j0 + 1))``, ``j0 = 1 + delay``, so that a following leader's unseen displacement
+    over the shortest horizon stays that of 10 m/s^2 at one frame, never below station
+    keeping's floor; the contract's, the filter's and the rate box's bound; a set one kept."""
+    from visform.safety.filter import SafetyFilter
+    from visform_env.contract import (
+        FOLLOWER_LEADER_ACCEL,
+        default_follower_leader_accel,
+        follower_leader_bound,
+        station_keeping_accel,
+    )
+
+    cfg = load_scenario("paper_triangle")
+    assert cfg.shield.follower_leader_accel is None
+    need = station_keeping_accel(cfg)
+    assert cfg.resolved_contract.follower_leader_accel == FOLLOWER_LEADER_ACCEL == 10.0
+    for d, want in ((1, max(need, 10.0 / 3)), (2, max(need, 10.0 / 6)), (4, need)):
+        c = load_scenario("paper_triangle", {"noise.delay_frames": d})
+        assert c.resolved_contract.follower_leader_accel == want == default_follower_leader_accel(
+            c, d)  # fmt: skip
+        assert SafetyFilter(c, (1, 2)).follower_leader_accel == want
+    # the contract's own delay decides, not the simulated one
+    c = load_scenario("paper_triangle", {"contract.delay_frames": 2})
+    assert c.resolved_contract.follower_leader_accel == need
+    # where the robots or the leader need more, the floor: never a bound the shield refuses
+    hard = load_scenario("paper_triangle", {"contract.leader_accel": 3.6, "robot.v_max": 2.0})
+    assert hard.resolved_contract.follower_leader_accel == station_keeping_accel(hard) > 10.0
+    # a set bound is kept, by the contract and by a filter given other options
+    c = load_scenario("paper_triangle", {"noise.delay_frames": 4,
+                                         "shield.follower_leader_accel": 10.0})  # fmt: skip
+    assert c.resolved_contract.follower_leader_accel == 10.0
+    assert follower_leader_bound(cfg, load_scenario(cfg, {"shield.follower_leader_accel": 7.0})
+                                 .shield) == 7.0  # fmt: skip
+    assert follower_leader_bound(cfg, load_scenario(cfg, {"shield.follower_leader_accel": 0.0})
+                                 .shield) == 0.0  # fmt: skip
 
 
 def test_default_contract_covers_every_bundled_scenario():

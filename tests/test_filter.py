@@ -199,7 +199,7 @@ def test_follower_leader_bound_tightens_rows_to_a_following_leader_and_boxes_it(
     (``rate_box_point``), so its second difference stays within ``a dt^2``, where without the
     bound it left it; R3's input differs; exact and Clarabel agree with the bound on."""
     cfg = load_scenario("paper_triangle", {"episode.max_cycles": 80})
-    a, dt = cfg.shield.follower_leader_accel, cfg.drive().dt
+    a, dt = cfg.resolved_contract.follower_leader_accel, cfg.drive().dt
     assert a > 0
     env = BatchedSafetyShield(BatchedFormationEnv(cfg, 1, autoreset=False))
     no_bound = load_scenario(cfg, shield={"follower_leader_accel": 0}).shield

@@ -73,7 +73,7 @@ def test_following_leader_reversal_is_boxed_by_its_own_shield():
     # within a dt^2, and follower 6's promise holds
     res, h, env = replay("dense10_ppo_single_seed5.npz", 5)
     cfg, flt = env.unwrapped.config, env.filter
-    a, dt = cfg.shield.follower_leader_accel, cfg.drive().dt
+    a, dt = cfg.resolved_contract.follower_leader_accel, cfg.drive().dt
     data = np.load(DATA / "dense10_ppo_single_seed5.npz")
     last = flt.model.action_to_input(data["applied"][-2][5].astype(np.float64))
     proposed = flt.model.action_to_input(data["proposed"][-1][5].astype(np.float64))
@@ -137,7 +137,7 @@ def run_triangle(r2_action):
         row.append(bool(res.rows[0, 1, slot] and res.velocity_valid[0, 1, slot]))
     p = np.array(pos)
     second = np.r_[np.nan, np.hypot(*(p[2:] - 2 * p[1:-1] + p[:-2]).T)]  # at steps 1..
-    bound = cfg.shield.follower_leader_accel * cfg.drive().dt**2
+    bound = cfg.resolved_contract.follower_leader_accel * cfg.drive().dt**2
     return np.array(flagged), np.array(row), second, bound
 
 

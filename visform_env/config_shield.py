@@ -44,20 +44,23 @@ class ShieldConfig:
     (linearised ``iterations`` times); ``"continuous"`` is eq. (13) as written.
     ``observe = "camera"`` uses only what the follower measures (tracked by
     ``[estimator]``); ``"ground_truth"`` the true relative state and leader velocity (ablation).
-    ``robust`` tightens the discrete condition by that many standard deviations of the
-    predicted barrier, from the estimator's covariance (0: off). ``follower_leader_accel``
-    (m/s^2) bounds how hard a leader that is itself a follower may manoeuvre between two frames:
-    the discrete condition is tightened against a displacement of up to ``a dt^2`` a frame of those
-    leaders, whose next move a camera cannot predict (0: off; combined with ``robust``, see
+    ``robust`` tightens the discrete condition by that many standard deviations of the predicted
+    barrier, from the estimator's covariance (0: off). ``follower_leader_accel`` (m/s^2) bounds
+    how hard a leader that is itself a follower may manoeuvre between two frames: the discrete
+    condition is tightened against a displacement of up to ``a dt^2`` a frame of those leaders,
+    whose next move a camera cannot predict (0: off; combined with ``robust``, see
     ``visform.safety.barrier.barrier_tightening``), and the shield enforces it on every follower
     that leads another, with a rate box around its last input (``visform.safety.filter_kernels.
     rate_box_point``); ``visform_env.contract`` refuses a bound below what that box needs
-    (``station_keeping_accel``). Without it a manoeuvring R2 pushed R3's barrier
-    below zero on random_triangle (1 seed in 10, nominal controller); with 10 m/s^2 no
-    violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in barrier units:
-    with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge. With ``recovery``
-    a follower that has lost a leader (no row) is proposed, instead of its policy's input, to
-    stop translating and turn towards the leader's last estimated bearing at up to
+    (``station_keeping_accel``). Unset, it is ``visform_env.contract.
+    default_follower_leader_accel``: 10 m/s^2 without delay, scaled down with the camera's delay
+    (as the followers' unseen displacement grows with it) to station keeping's floor (5.0 m/s^2
+    with the default robots from one frame of delay on). Without the bound a manoeuvring R2
+    pushed R3's barrier below zero on random_triangle (1 seed in 10, nominal controller); with
+    10 m/s^2 no violation remained in 5 scenarios x 2 policies x 10 seeds. ``margin`` is in
+    barrier units: with k = 4, h = 0.05 sits 1.3% of the half-width inside the image edge. With
+    ``recovery`` a follower that has lost a leader (no row) is proposed, instead of its policy's
+    input, to stop translating and turn towards the leader's last estimated bearing at up to
     ``recovery_turn_rate`` (rad/s) until it sees it again; its other leader's row still holds
     (and while it does, the follower backs up instead of stopping: ``visform.safety.
     filter_kernels.RECOVERY_BACK_SPEED``)."""
@@ -70,7 +73,7 @@ class ShieldConfig:
     slack_weight: float = 1e4
     observe: str = "camera"
     robust: float = 2.0
-    follower_leader_accel: float = 10.0
+    follower_leader_accel: float | None = None
     recovery: bool = True
     recovery_turn_rate: float = 1.0
 
@@ -116,10 +119,11 @@ class ShieldConfig:
             self.robust,
             "a number of standard deviations in [0, 10]",
         )
-        bounded(
-            self.follower_leader_accel, "shield.follower_leader_accel", 0, 1000,
-            ">= 0 (m/s^2, 0: off)", "m/s^2",
-        )  # fmt: skip
+        if self.follower_leader_accel is not None:
+            bounded(
+                self.follower_leader_accel, "shield.follower_leader_accel", 0, 1000,
+                ">= 0 (m/s^2, 0: off; unset: the delay's default)", "m/s^2",
+            )  # fmt: skip
         check(isinstance(self.recovery, bool), "shield.recovery", self.recovery, "true or false")
         check(
             is_finite(self.recovery_turn_rate) and self.recovery_turn_rate > 0,

@@ -93,6 +93,10 @@ class Contract:
     focal_scale_min: float
     focal_scale_max: float
     max_dt: float
+    #: The bound (m/s^2) on a following leader's acceleration its followers assume and its own
+    #: shield enforces: ``shield.follower_leader_accel``, or where unset the delay's default
+    #: (``default_follower_leader_accel``); 0: off.
+    follower_leader_accel: float = 0.0
 
     @property
     def pixel_variance(self) -> float:
@@ -132,23 +136,60 @@ def station_keeping_accel(config: ScenarioConfig) -> float:
     return turn + 2.0 * config.contract.leader_accel
 
 
+#: The following leaders' acceleration bound (m/s^2) without delay: what
+#: ``default_follower_leader_accel`` gives at ``delay_frames = 0`` (issue 17: with it no
+#: violation remained in 5 scenarios x 2 policies x 10 seeds).
+FOLLOWER_LEADER_ACCEL = 10.0
+
+
+def default_follower_leader_accel(config: ScenarioConfig, delay_frames: int) -> float:
+    """``shield.follower_leader_accel`` where it is unset (m/s^2): ``FOLLOWER_LEADER_ACCEL``
+    scaled so that a following leader's unseen displacement over the prediction's shortest
+    horizon, ``j0 = 1 + delay_frames`` frames (``e = a dt^2 j0 (j0 + 1) / 2``,
+    ``visform.safety.filter``), is the one ``FOLLOWER_LEADER_ACCEL`` gives at ``j0 = 1``:
+    ``2 FOLLOWER_LEADER_ACCEL / (j0 (j0 + 1))``, but never below what station keeping needs
+    (``station_keeping_accel``). The bound trades two things: a follower that leads another
+    keeps its own leader in view better with a wide rate box, the follower behind it better
+    with a small ``e``; without delay the first wins, under delay the second (``e`` grows as
+    ``j0^2``). Measured on the stress grid, seeds 0-1 (issue 23): 5 m/s^2 in place of 10 on
+    every variant raised the faulted class 95.86% -> 97.08% (``delay4`` 93.6% -> 98.0%,
+    ``combined`` 89.9% -> 92.7%) and lowered the perfect camera's 99.45% -> 99.24%
+    (``stationary0.6`` 99.9% -> 90.9%), and lowered dropout- or noise-only variants (no delay)
+    by up to 1.2 points: the delay, not the other faults, is what decides it. With the robots'
+    default limits ``j0 >= 2`` already gives station keeping's floor (5.0 m/s^2)."""
+    j0 = 1 + int(delay_frames)
+    return max(station_keeping_accel(config), 2.0 * FOLLOWER_LEADER_ACCEL / (j0 * (j0 + 1)))
+
+
+def follower_leader_bound(config: ScenarioConfig, shield=None) -> float:
+    """The following leaders' acceleration bound (m/s^2) for the shield options ``shield``
+    (default: the scenario's ``[shield]``): its ``follower_leader_accel``, or where unset the
+    scenario contract's (``Contract.follower_leader_accel``, the delay's default)."""
+    a = (config.shield if shield is None else shield).follower_leader_accel
+    return config.resolved_contract.follower_leader_accel if a is None else float(a)
+
+
 def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, float]) -> Contract:
     """The scenario's contract with its unset camera fields taken from ``[noise]``, checked
     against the scenario (``leader_bounds``: ``trajectory_bounds`` of its leader, which the
     caller computes once): a scenario that breaks its own contract fails naming the field."""
     c, noise = config.contract, config.noise
     pick = lambda v, default: default if v is None else v  # noqa: E731
+    delay = pick(c.delay_frames, noise.delay_frames)
+    a_set = config.shield.follower_leader_accel
     out = Contract(
         leader_speed=c.leader_speed,
         leader_accel=c.leader_accel,
         pixel_std=pick(c.pixel_std, noise.pixel_std),
         round_pixels=noise.round_pixels,
         missed_frames=pick(c.missed_frames, config.estimator.coast_frames),
-        delay_frames=pick(c.delay_frames, noise.delay_frames),
+        delay_frames=delay,
         focal_scale_min=pick(c.focal_scale_min, min(noise.focal_scale, 1.0)),
         focal_scale_max=pick(c.focal_scale_max, max(noise.focal_scale, 1.0)),
         max_dt=c.max_dt,
-    )
+        follower_leader_accel=(default_follower_leader_accel(config, delay) if a_set is None
+                               else float(a_set)),
+    )  # fmt: skip
     speed, accel, _ = leader_bounds  # (its heading rate enters no bound: REMOVED)
     slack = 1e-9  # sampled bounds of an exactly bounded path may round above the bound
     for name, value, bound in (
@@ -187,7 +228,7 @@ def resolve_contract(config: ScenarioConfig, leader_bounds: tuple[float, float, 
         (out.focal_scale_min, out.focal_scale_max),
         f"a range holding noise.focal_scale = {noise.focal_scale}",
     )
-    a = config.shield.follower_leader_accel
+    a = out.follower_leader_accel
     need = station_keeping_accel(config)
     check(
         a == 0 or a >= need,

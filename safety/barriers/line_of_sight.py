@@ -335,7 +335,7 @@ class LineOfSightBarrier:
         self.known_target = np.full(len(names), np.nan)
         self.known_occluder = np.full(len(names), np.nan)
         self.known_target[self.leader] = self.known_occluder[self.leader] = self.leader_step
-        a_f = config.shield.follower_leader_accel
+        a_f = config.resolved_contract.follower_leader_accel  # as set, or the delay's default
         if a_f > 0:
             self.known_target[self.followers] = a_f * self.dt**2
         self.margin, self.activation = table.margin, table.activation
