@@ -114,18 +114,20 @@ check above stays as a backstop: with the box it flags a step only if the box's 
 were wrong, or where the input applied is not the shield's (the braking input of ``INVALID``
 followers is clipped to the box too).
 
-The discrete condition on the robust barrier (issue 23). The tightening bounds the barrier
-after the step over every place the leader may be then, ``h(r_k+1) >= h(r^_k+1) - drop(e_j)``;
-the target it must reach starts from the same bound now, ``h_rob = h(r^_k) - drop(e_(j-1))``
-(the estimate now is the detection carried ``j - 1 = D + age`` frames, wrong by up to that
-many frames' ``e``; 0 right after a detection without delay), ``target = max(0, eps + (1 -
-gamma dt)(h_rob - eps))``. The promise needs only ``target >= 0``: ``h >= h(r^_k+1) - drop >=
-target >= 0``. From ``h`` itself, as before, the condition asked every step to win the whole
-tightening back, ``h(r^_k+1) - h(r^_k) >= drop - gamma dt (h - eps)``, which no input can
-once ``drop`` passes ``gamma dt (h - eps)``. On the robust barrier only the disc's growth
+The discrete condition on the robust barrier (issue 23). The tightening bounds the barrier after
+the step over every place the leader may be then, ``h(r_k+1) >= h(r^_k+1) - drop(e_j)``; the
+target it must reach starts from the same bound now, ``h_rob = h(r^_k) - drop(e_(j-1))`` (the
+estimate now is the detection carried ``j - 1 = D + age`` frames, wrong by up to that many
+frames' ``e``; 0 right after a detection without delay), ``target = max(0, eps + (1 - gamma
+dt)(h_rob - eps))``, with ``h_rob`` taken no lower than 0 while the estimate itself is inside
+(``h >= 0``): the target stays at least ``eps gamma dt``, above the accepted linearisation miss
+``ftol`` (half of it), as it was from ``h``. The promise needs only that: ``h >= h(r^_k+1) -
+drop >= target - ftol > 0``. From ``h`` itself, as before, the condition asked every step to win
+the whole tightening back, ``h(r^_k+1) - h(r^_k) >= drop - gamma dt (h - eps)``, which no input
+can once ``drop`` passes ``gamma dt (h - eps)``. On the robust barrier only the disc's growth
 over the step, ``drop(e_j) - drop(e_(j-1))``, is to be won back (stress grid cells, seeds 0-1,
-relaxed steps: ``combined`` ``dense10`` nominal 792 -> 632, ``wedge10`` 618 -> 500,
-``delay4`` ``paper_triangle`` chase_leader 154 -> 102).
+relaxed steps: ``combined`` ``dense10`` nominal 792 -> 632, ``wedge10`` 618 -> 500, ``delay4``
+``paper_triangle`` chase_leader 154 -> 102).
 
 A step that starts with a leader outside the safe set (``h < -eps gamma dt / (1 - gamma dt)``,
 after a relaxed step or a leader reacquired beyond the border) cannot promise ``h >= 0`` from

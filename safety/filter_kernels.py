@@ -275,9 +275,12 @@ def _setup_one(i, est, tfl, u_last, prm, flags, work, out, o, o32):
         # be: the prediction's tightening bounds h(r_k+1) from below, so the target starts from
         # the same bound on h(r_k) (``visform.safety.filter``, "The discrete condition on the
         # robust barrier"; from the estimate itself the condition asked every step to win back
-        # the whole tightening, infeasible once it passed cbf_rate dt (h - margin))
+        # the whole tightening, infeasible once it passed cbf_rate dt (h - margin)); never
+        # below h = 0's target while the estimate is inside (margin cbf_rate dt > ftol: the
+        # accepted linearisation miss still ends above 0), nor above the estimate's own
         h_rob = h - displacement_drop(h, x, y, work[i, W_V_NOW + s], a_m, a_n, hf, a, b, k)
-        work[i, W_TARGET + s] = discrete_target_point(h_rob, cbf_rate, dt, margin)
+        work[i, W_TARGET + s] = discrete_target_point(max(h_rob, min(h, 0.0)), cbf_rate, dt,
+                                                      margin)  # fmt: skip
     o[i, O_U_SAFE] = min(max(u_last[i, 0], prm[P_LBX]), prm[P_UBX])
     o[i, O_U_SAFE + 1] = min(max(u_last[i, 1], prm[P_LBY]), prm[P_UBY])
     work[i, W_BEST], work[i, W_BEST + 1], work[i, W_BEST + 2] = (

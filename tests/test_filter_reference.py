@@ -178,6 +178,7 @@ def reference_filter(inp: dict, prm: np.ndarray, flags: np.ndarray, state: np.nd
     lam = max(0.0, 1 - P_["cbf_rate"] * dt)
     # the robust barrier's target: from the least h where the leader may be now
     h_rob = h_est - np_drop(h_est, r[..., 0], r[..., 1], V_now, cam, k)
+    h_rob = np.maximum(h_rob, np.minimum(h_est, 0.0))  # never below h = 0's while inside
     target = np.maximum(0.0, P_["margin"] + lam * (h_rob - P_["margin"]))
     # the proposal clipped to the box: the optimum where it meets the exact condition
     cand = np.clip(u_nom, box[:, :2], box[:, 2:])
@@ -479,6 +480,12 @@ def check(kernel, args: list) -> int:
     close(slot(work, fk.W_V), ref["V"], "V")
     close(slot(work, fk.W_V_NOW), ref["V_now"], "V now")
     close(slot(work, fk.W_TARGET), ref["target"], "target", 1e-9)
+    # a leader estimated inside keeps a target above the accepted miss ftol: an accepted step
+    # still ends with h > 0 (the robust barrier's target, issue 23)
+    inside = ref["rows"] & (ref["h_est"] >= 0.0)
+    floor = prm[fk.P_MARGIN] * min(1.0, prm[fk.P_CBF_RATE] * prm[fk.P_DT])
+    assert (slot(work, fk.W_TARGET)[inside] >= floor * (1 - 1e-12)).all()
+    assert floor > prm[fk.P_FTOL] or not inside.any()
     close(slot(o, fk.O_H_EST), np.where(ref["rows"], ref["h_est"], 0.0), "barrier_est", 1e-9)
     close(slot(o, fk.O_INNOV), ref["innovation"], "innovation")
     eq(ob[:, fk.O_VIOLATED], ref["violated"], "assumption_violated")
