@@ -33,12 +33,14 @@ from contract_mutants import COPY, SELF_CHECK, TESTS  # noqa: E402
 #: constants whose lines are mutated.
 TARGETS = {
     "safety/barrier.py": ("discrete_target_point", "disc_gradient_bound", "barrier_tightening",
-                          "discrete_target", "TIGHTENING_CAP"),
+                          "discrete_target", "TIGHTENING_CAP", "disc_barrier_floor",
+                          "displacement_drop", "DISC_ARCS", "_ARC_COS", "_ARC_SIN"),
     "safety/filter_kernels.py": ("unseen_displacement", "second_difference_point",
                                  "rate_box_point", "RATE_BOX_ROOM"),
     "visform_env/camera.py": ("ROUNDING_VARIANCE", "pixel_variance"),
     "visform_env/contract.py": ("Contract.focal_error", "steady_turn_accel",
-                                "station_keeping_accel"),
+                                "station_keeping_accel", "default_follower_leader_accel",
+                                "FOLLOWER_LEADER_ACCEL"),
     "visform_env/dynamics.py": ("step_terms",),
     "safety/estimation.py": ("bound_speed_point", "gap_velocity_point"),
 }  # fmt: skip
@@ -49,10 +51,14 @@ MUTMUT_TESTS = (*TESTS, "tests/test_estimation.py::"
                 "tests/test_estimation.py::test_after_a_gap_the_velocity_is_the_mean_over_it",
                 "tests/test_estimation.py::"
                 "test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared")
-#: Lines outside those functions that carry a term: the horizon ``j = 1 + D + age`` and the
-#: velocity age ``W = (g - 1) / 2`` a detection after a gap leaves (``filter_kernels._pre_one``).
+#: Lines outside those functions that carry a term: the horizon ``j = 1 + D + age`` (and the
+#: robust target's ``D + age``), the velocity age ``W = (g - 1) / 2`` a detection after a gap
+#: leaves (``filter_kernels._pre_one``), the robust target (``_setup_one``).
 LINES = {"safety/filter_kernels.py": (
-    "1.0 + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,",
+    "j + prm[P_DELAY_FRAMES] + age, state[i, S_VEL_AGE + s] - age,",
+    "for at, j in ((W_V, 1.0), (W_V_NOW, 0.0)):",
+    "h_rob = h - displacement_drop(h, x, y, work[i, W_V_NOW + s], a_m, a_n, hf, a, b, k)",
+    "work[i, W_TARGET + s] = discrete_target_point(max(h_rob, min(h, 0.0)), cbf_rate, dt,",
     "state[i, S_VEL_AGE + s] = 0.5 * prev",
 )}  # fmt: skip
 
