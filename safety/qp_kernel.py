@@ -475,12 +475,10 @@ def workspace(m: int) -> np.ndarray:
     return np.empty((10, max(m, 5 * (1 << min(m, ENUMERATE_ROWS)))))
 
 
-@njit
-def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slack, work):
-    """One CBF-QP: returns ``(ux, uy, status)`` and writes the per-row violation of the
-    returned input into ``slack`` (0 for inactive rows). Never raises, never returns NaN.
-    ``A (m, 2)``, ``b``/``active``/``slack (m,)``; ``work`` comes from ``workspace(m)``."""
-    m = b.shape[0]
+@njit(inline="always")
+def _load_rows(u0x, u0y, A, b, active, m, work) -> bool:
+    """Rows 0-2 of ``work``: each active row's ``a_x, a_y, b``, an inactive one as ``(0, 0) . u
+    >= -1`` (always met: no line, no slack); whether everything is within ``MAX_MAGNITUDE``."""
     finite = abs(u0x) <= MAX_MAGNITUDE and abs(u0y) <= MAX_MAGNITUDE
     for j in range(m):
         if active[j]:
@@ -488,19 +486,36 @@ def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slac
             finite = finite and (
                 abs(ax) <= MAX_MAGNITUDE and abs(ay) <= MAX_MAGNITUDE and abs(bj) <= MAX_MAGNITUDE
             )
-        else:  # (0, 0) . u >= -1: always satisfied, no line, no slack
+        else:
             ax, ay, bj = 0.0, 0.0, -1.0
         work[0, j], work[1, j], work[2, j] = ax, ay, bj
+    return finite
+
+
+@njit(inline="always")
+def _hard_pass(u0x, u0y, work, m, lbx, lby, ubx, uby, tol):
+    """The hard QP on the loaded rows, then, on an empty polygon, loosened by the distance
+    ``tol`` (not when it is known to stay empty loosened by tol, or a row misses the box):
+    ``(ux, uy, feasible)``."""
+    ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, 0.0)
+    if not ok and not (m > ENUMERATE_ROWS and work[9, 0] > tol) and not hopeless(
+        work, m, lbx, lby, ubx, uby, tol
+    ):
+        ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, tol)
+    return ux, uy, ok
+
+
+@njit
+def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slack, work):
+    """One CBF-QP: returns ``(ux, uy, status)`` and writes the per-row violation of the
+    returned input into ``slack`` (0 for inactive rows). Never raises, never returns NaN.
+    ``A (m, 2)``, ``b``/``active``/``slack (m,)``; ``work`` comes from ``workspace(m)``."""
+    m = b.shape[0]
+    finite = _load_rows(u0x, u0y, A, b, active, m, work)
     status = OPTIMAL
     ux = uy = math.nan
     if finite:
-        ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, 0.0)
-        # an empty polygon: loosen the rows by the distance tol, then soften them
-        # (known to stay empty loosened by tol, or a row misses the box: no loosened pass)
-        if not ok and not (m > ENUMERATE_ROWS and work[9, 0] > tol) and not hopeless(
-            work, m, lbx, lby, ubx, uby, tol
-        ):
-            ux, uy, ok = hard_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, tol)
+        ux, uy, ok = _hard_pass(u0x, u0y, work, m, lbx, lby, ubx, uby, tol)
         if not ok:
             status = RELAXED
             ux, uy = relaxed_qp(u0x, u0y, work, m, lbx, lby, ubx, uby, slack_weight)
@@ -514,6 +529,80 @@ def qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slac
         for j in range(m):
             slack[j] = 0.0
     return ux, uy, status
+
+
+#: Bisection steps for the most of a yielding row the rows above it allow
+#: (``qp_point_yielding``): at most the 52 halvings of a double's mantissa.
+YIELD_BISECTIONS = 52
+
+
+@njit
+def qp_point_yielding(u0x, u0y, A, b, active, yields, lbx, lby, ubx, uby, slack_weight, tol,
+                      slack, work, keep, bsave):  # fmt: skip
+    """``qp_point`` with the rows ``yields`` below the others in a strict order: they give way
+    first when the QP is infeasible. Without a yielding active row, or when every row can
+    hold, it is ``qp_point`` itself (the same bits). Otherwise, lexicographically:
+
+    1. the other rows alone: if they are infeasible too, their relaxed QP is the answer (the
+       yielding rows have no say: that QP's minimiser is unique) and the status RELAXED;
+    2. else each yielding row ``a_j u >= b_j`` in turn (row order: the barriers' priority)
+       is kept as far as the rows before it allow: ``b_j`` replaced by the largest ``t <= b_j``
+       for which ``a_j u >= t`` still meets them, by bisection on ``t`` from its value at a
+       point that meets them (feasibility is monotone in ``t``: the polygon shrinks as ``t``
+       grows; each test a hard QP), less the distance ``tol``, so the row misses by the least
+       the higher rows permit (to ``tol``);
+    3. the hard QP with the rows so cut, from ``u0``: OPTIMAL, since every row above the
+       yielding ones holds (the leaders' and collision rows' promises stand; the yielding
+       rows' is void for the step, their ``slack`` reported against their own ``b``).
+
+    ``yields``, ``keep`` (scratch, bool) and ``bsave`` (scratch, float) are ``(m,)``; ``b`` and
+    ``active`` are the caller's again on return."""
+    ux, uy, status = qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol,
+                              slack, work)  # fmt: skip
+    m = b.shape[0]
+    if status != RELAXED:
+        return ux, uy, status
+    lower = False
+    for j in range(m):
+        keep[j], bsave[j] = active[j], b[j]
+        if active[j] and yields[j]:
+            active[j] = False
+            lower = True
+    if not lower:
+        return ux, uy, status
+    vx, vy, st = qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight, tol, slack,
+                          work)  # fmt: skip
+    if st == OPTIMAL:
+        for j in range(m):
+            if not (keep[j] and yields[j]):
+                continue
+            active[j] = True
+            _load_rows(vx, vy, A, b, active, m, work)
+            if not _hard_pass(vx, vy, work, m, lbx, lby, ubx, uby, tol)[2]:
+                lo, hi = A[j, 0] * vx + A[j, 1] * vy, bsave[j]  # met at (vx, vy); missed
+                for _ in range(YIELD_BISECTIONS):
+                    mid = 0.5 * (lo + hi)
+                    if not lo < mid < hi:
+                        break
+                    b[j] = mid
+                    _load_rows(vx, vy, A, b, active, m, work)
+                    if _hard_pass(vx, vy, work, m, lbx, lby, ubx, uby, tol)[2]:
+                        lo = mid
+                    else:
+                        hi = mid
+                # by the distance tol below the most (as the hard QP loosens an empty polygon):
+                # at the most itself the polygon is a vertex or an edge, which rounding loses
+                b[j] = lo - tol * math.sqrt(A[j, 0] * A[j, 0] + A[j, 1] * A[j, 1])
+            px, py, sp = qp_point(u0x, u0y, A, b, active, lbx, lby, ubx, uby, slack_weight,
+                                  tol, slack, work)  # fmt: skip
+            if sp == OPTIMAL:
+                vx, vy = px, py
+            else:  # rounding at the cut: the point before this row, the row left out
+                b[j], active[j] = bsave[j], False
+    for j in range(m):  # the caller's rows back; the slack against them
+        active[j], b[j] = keep[j], bsave[j]
+        slack[j] = max(b[j] - A[j, 0] * vx - A[j, 1] * vy, 0.0) if active[j] else 0.0
+    return vx, vy, st
 
 
 @njit
@@ -537,5 +626,9 @@ def qp_many(u0, A, b, active, lb, ub, slack_weight, tol, u, status, slack):
 #: ``qp_point`` for at most ``ENUMERATE_ROWS`` rows (the enumerations only, the same answers
 #: bit for bit): the filter kernel's QP when a step has no extra rows, which so never
 #: compiles the many-row algorithms (a fifth of a first run's compile time).
-qp_point_few = njit(variant(qp_point, "_few", hard_qp=_hard_enumerate,
+_hard_pass_few = njit(variant(_hard_pass, "_few", hard_qp=_hard_enumerate), inline="always")
+qp_point_few = njit(variant(qp_point, "_few", _hard_pass=_hard_pass_few,
                             relaxed_qp=_relaxed_enumerate))  # fmt: skip
+#: ``qp_point_yielding`` for at most ``ENUMERATE_ROWS`` rows (``qp_point_few``'s algorithms).
+qp_point_yielding_few = njit(variant(qp_point_yielding, "_few", qp_point=qp_point_few,
+                                     _hard_pass=_hard_pass_few))  # fmt: skip

@@ -283,3 +283,133 @@ def test_workspace_stays_small():
     """The slack QP no longer enumerates 2^m pieces: its scratch space is linear in m."""
     assert qp_kernel.workspace(16).size <= 10 * 20
     assert qp_kernel.workspace(64).shape == (10, 64)
+
+
+# ----------------------------------------------------------------------------- yielding rows
+
+
+def _yielding(u0, A, b, active, yields, lb, ub):
+    """``qp_kernel.qp_point_yielding`` on one instance: ``(u, status, slack)``; checks that it
+    hands the caller's rows back unchanged."""
+    m = len(b)
+    A, b, active = np.array(A, float), np.array(b, float), np.array(active, bool)
+    b0, act0 = b.copy(), active.copy()
+    slack = np.zeros(m)
+    ux, uy, st = qp_kernel.qp_point_yielding(
+        u0[0], u0[1], A, b, active, np.array(yields, bool), lb[0], lb[1], ub[0], ub[1], W,
+        FEAS_TOL, slack, qp_kernel.workspace(m), np.empty(m, bool), np.empty(m))  # fmt: skip
+    assert np.array_equal(b, b0) and np.array_equal(active, act0)
+    return np.array([ux, uy]), int(st), slack
+
+
+def _point(u0, A, b, active, lb, ub):
+    m = len(b)
+    slack = np.zeros(m)
+    ux, uy, st = qp_kernel.qp_point(u0[0], u0[1], np.array(A, float), np.array(b, float),
+                                    np.array(active, bool), lb[0], lb[1], ub[0], ub[1], W,
+                                    FEAS_TOL, slack, qp_kernel.workspace(m))  # fmt: skip
+    return np.array([ux, uy]), int(st), slack
+
+
+def _most(a, A_hi, b_hi, lb, ub):
+    """``max a . u`` over the box and the rows ``A_hi u >= b_hi`` (an LP, scipy's HiGHS: an
+    independent solver), or None where they are infeasible."""
+    from scipy.optimize import linprog
+
+    res = linprog(-np.asarray(a), A_ub=-np.asarray(A_hi).reshape(-1, 2),
+                  b_ub=-np.asarray(b_hi).reshape(-1), bounds=list(zip(lb, ub, strict=True)),
+                  method="highs")  # fmt: skip
+    return None if res.status != 0 else -res.fun
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(0, 6))
+def test_yielding_is_qp_point_without_a_yielding_row_or_a_conflict(seed, k):
+    """No yielding active row, or a feasible QP: ``qp_point``'s answer, bit for bit."""
+    rng = np.random.default_rng(seed)
+    m = 2 + k
+    u0, A, b, lb, ub = random_instances(rng, 60, m)
+    for i in range(60):
+        active = rng.random(m) < 0.8
+        yields = rng.random(m) < 0.5
+        plain = _point(u0[i], A[i], b[i], active, lb[i], ub[i])
+        if plain[1] == QPStatus.RELAXED:
+            yields &= ~active  # only inactive rows yield: nothing to give way
+        got = _yielding(u0[i], A[i], b[i], active, yields, lb[i], ub[i])
+        assert np.array_equal(got[0], plain[0]) and got[1] == plain[1], (seed, i)
+        assert np.array_equal(got[2], plain[2]), (seed, i)
+
+
+def conditioned_instances(rng: np.random.Generator, n: int, m: int):
+    """Rows with normals of length 0.1-10 at any angle (a third axis-aligned, as the
+    line-of-sight rows are) passing near a box of half-widths 0.1-3: instances an LP solver
+    decides without tolerance games (``random_instances`` adds near-degenerate rows on
+    purpose, which the tests above cover)."""
+    centre = rng.normal(0.0, 1.0, (n, 2))
+    half = 10.0 ** rng.uniform(-1, 0.5, (n, 2))
+    u0 = centre + half * rng.uniform(-2.0, 2.0, (n, 2))
+    ang = rng.uniform(0, 2 * np.pi, (n, m))
+    ang = np.where(rng.random((n, m)) < 1 / 3, np.round(ang / (np.pi / 2)) * np.pi / 2, ang)
+    A = np.stack((np.cos(ang), np.sin(ang)), -1) * 10.0 ** rng.uniform(-1, 1, (n, m, 1))
+    anchor = centre[:, None] + half[:, None] * rng.uniform(-1.3, 1.3, (n, m, 2))
+    b = np.einsum("nmi,nmi->nm", A, anchor)
+    return u0, A, b, centre - half, centre + half
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), hi=st.integers(0, 3), lo=st.integers(1, 3))
+def test_yielding_rows_give_way_lexicographically(seed, hi, lo):
+    """``hi`` rows above ``lo`` yielding ones, on instances whose QP is infeasible. Where the
+    upper rows alone are infeasible: their own relaxed QP. Else OPTIMAL, every upper row met,
+    and each yielding row in turn met up to the most of it the rows before allow (an LP by
+    scipy's HiGHS over the box, the upper rows and the earlier yielding rows so cut), the
+    point the nearest to ``u0`` among those meeting the cut rows (``qp_point`` on them)."""
+    rng = np.random.default_rng(seed)
+    m = hi + lo
+    u0, A, b, lb, ub = conditioned_instances(rng, 80, m)
+    yields = np.arange(m) >= hi
+    for i in range(80):
+        active = np.ones(m, bool)
+        if _point(u0[i], A[i], b[i], active, lb[i], ub[i])[1] != QPStatus.RELAXED:
+            continue
+        u, status, slack = _yielding(u0[i], A[i], b[i], active, yields, lb[i], ub[i])
+        upper = _point(u0[i], A[i], b[i], ~yields, lb[i], ub[i])
+        if upper[1] != QPStatus.OPTIMAL:
+            assert np.array_equal(u, upper[0]) and status == upper[1], (seed, i)
+            continue
+        assert status == QPStatus.OPTIMAL, (seed, i)
+        scale = 1.0 + np.abs(A[i]).sum(-1) * (np.abs(lb[i]) + np.abs(ub[i])).max() + np.abs(b[i])
+        cut = b[i].copy()
+        for j in range(hi, m):
+            most = _most(A[i, j], A[i, :j], cut[:j], lb[i], ub[i])
+            if most is None:  # HiGHS calls the kept rows infeasible at its own tolerance
+                break
+            cut[j] = min(b[i, j], most)
+        else:
+            value = A[i] @ u
+            assert np.all(value[:hi] >= b[i, :hi] - 1e-7 * scale[:hi]), (seed, i)
+            assert np.all(value[hi:] >= cut[hi:] - 1e-6 * scale[hi:]), (seed, i, value, cut)
+            assert np.allclose(slack[hi:], np.maximum(b[i, hi:] - value[hi:], 0.0))
+            nearest = _point(u0[i], A[i], cut - 1e-9 * (1.0 + np.abs(cut)), active, lb[i], ub[i])
+            assert nearest[1] == QPStatus.OPTIMAL, (seed, i)
+            gap = np.linalg.norm(u - u0[i]) - np.linalg.norm(nearest[0] - u0[i])
+            assert gap <= 1e-6 * (1.0 + np.linalg.norm(u0[i])), (seed, i, gap)
+
+
+def test_yielding_covers_conflicts_on_a_seeded_grid():
+    """The lexicographic test's instances do reach its checks: on 40 seeds, most infeasible
+    instances with feasible upper rows are checked, not skipped."""
+    rng = np.random.default_rng(7)
+    reached = 0
+    for _ in range(40):
+        u0, A, b, lb, ub = conditioned_instances(rng, 50, 3)
+        yields = np.array([False, False, True])
+        for i in range(50):
+            active = np.ones(3, bool)
+            if _point(u0[i], A[i], b[i], active, lb[i], ub[i])[1] != QPStatus.RELAXED:
+                continue
+            if _point(u0[i], A[i], b[i], ~yields, lb[i], ub[i])[1] == QPStatus.OPTIMAL:
+                u, status, _ = _yielding(u0[i], A[i], b[i], active, yields, lb[i], ub[i])
+                assert status == QPStatus.OPTIMAL
+                reached += 1
+    assert reached >= 50, reached
