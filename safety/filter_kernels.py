@@ -37,7 +37,7 @@ from visform.safety.estimation import (
     TF_VVALID,
 )
 from visform.safety.qp import QPStatus
-from visform.safety.qp_kernel import qp_point, qp_point_few, workspace
+from visform.safety.qp_kernel import qp_point_yielding, qp_point_yielding_few, workspace
 from visform_env.camera import CameraParams, pixel_jacobian_point, project_point
 from visform_env.config import ShieldConfig
 from visform_env.dynamics import action_to_input_point, input_to_action_point, step_terms
@@ -57,7 +57,9 @@ MAX_EXTRA_ROWS = 8
 #: when the QP is infeasible: each enters the QP scaled by this factor, which leaves its
 #: half-plane (and so the hard QP) unchanged but weighs its squared slack ``EXTRA_ROW_SCALE^2
 #: = 1e6`` times a leader row's in the relaxed QP, so the relaxed input gives up view-keeping
-#: before it lets robots collide (a soft lexicographic priority: collisions first).
+#: before it lets robots collide (a soft lexicographic priority: collisions first). Extra rows
+#: marked ``yields`` are scaled alike but stand below the leaders' rows, strictly
+#: (``qp_kernel.qp_point_yielding``).
 EXTRA_ROW_SCALE = 1e3
 #: Distance by which the QP loosens rows whose polygon is empty before softening them.
 QP_TOL = 1e-9
@@ -554,17 +556,20 @@ def post_many(prm, flags, est, tfl, slot_mask, u_last, state, work, out):
 
 
 @njit
-def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act, prm,
-                 flags, state, work, out):  # fmt: skip
+def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act,
+                 ex_yield, prm, flags, state, work, out):  # fmt: skip
     """eq. (13) for the followers ``lo..hi-1`` with the exact QP and the contract's
     bookkeeping, all steps fused in one pass per follower; see ``SafetyFilter``. ``prm``,
     ``flags``: ``filter_params``, ``filter_flags``; each QP has the two leader rows and the K
-    extra rows; ``state``, ``work``, ``out``: the blocks (``STATE_SLOTS``, ``WORK_SLOTS``,
+    extra rows, of which those ``ex_yield`` marks give way before the leader rows when the QP
+    is infeasible (``qp_kernel.qp_point_yielding``; the others after them, scaled by
+    ``EXTRA_ROW_SCALE``); ``state``, ``work``, ``out``: the blocks (``STATE_SLOTS``, ``WORK_SLOTS``,
     ``OUT_BYTES``). The arrays are borrowed (``jit.borrowed``): the step's inlined helpers
     copy them."""
     est, tfl, P, slot_mask = borrowed(est), borrowed(tfl), borrowed(P), borrowed(slot_mask)
     u_last, action, box = borrowed(u_last), borrowed(action), borrowed(box)
     ex_A, ex_b, ex_act = borrowed(ex_A), borrowed(ex_b), borrowed(ex_act)
+    ex_yield = borrowed(ex_yield)
     prm, flags, state = borrowed(prm), borrowed(flags), borrowed(state)
     work, out = borrowed(work), borrowed(out)
     o, o32 = out.view(np.float64), out.view(np.float32)  # out's typed slots, made once
@@ -574,6 +579,7 @@ def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b
     slack_weight, tol, ftol = prm[P_SLACK_WEIGHT], prm[P_TOL], prm[P_FTOL]
     cbf_rate, margin = prm[P_CBF_RATE], prm[P_MARGIN]
     Ai, bi, ai, si = np.empty((m, 2)), np.empty(m), np.empty(m, np.bool_), np.empty(m)
+    yi, keep, bsave = np.zeros(m, np.bool_), np.empty(m, np.bool_), np.empty(m)
     qw = workspace(m)
     for i in range(lo, hi):
         _pre_one(i, prm, flags, est, tfl, slot_mask, action, state, work, out, o, o32)
@@ -588,6 +594,7 @@ def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b
             Ai[2 + j, 0] = EXTRA_ROW_SCALE * ex_A[i, j, 0]
             Ai[2 + j, 1] = EXTRA_ROW_SCALE * ex_A[i, j, 1]
             bi[2 + j], ai[2 + j] = EXTRA_ROW_SCALE * ex_b[i, j], ex_act[i, j]
+            yi[2 + j] = ex_yield[i, j]
         st = 0
         if not discrete:
             for s in range(2):
@@ -595,8 +602,9 @@ def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b
                     work[i, W_R + 2 * s], work[i, W_R + 2 * s + 1], work[i, W_WV + 2 * s],
                     work[i, W_WV + 2 * s + 1], a_m, a_n, hf, a, b, k, cbf_rate,
                     margin)  # fmt: skip
-            o[i, O_U_SAFE], o[i, O_U_SAFE + 1], st = qp_point(
-                un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight, tol, si, qw)  # fmt: skip
+            o[i, O_U_SAFE], o[i, O_U_SAFE + 1], st = qp_point_yielding(
+                un, wn, Ai, bi, ai, yi, lbx, lby, ubx, uby, slack_weight, tol, si, qw, keep,
+                bsave)  # fmt: skip
             work[i, W_HP] = work[i, W_HP + 1] = 0.0
         else:
             # the nominal itself meets the exact condition (the shield is idle): it is the
@@ -618,8 +626,9 @@ def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b
                 for s in range(2):
                     Ai[s, 0], Ai[s, 1] = work[i, W_A + 2 * s], work[i, W_A + 2 * s + 1]
                     bi[s] = work[i, W_RHS + s]
-                nux, nuy, st = qp_point(un, wn, Ai, bi, ai, lbx, lby, ubx, uby, slack_weight,
-                                        tol, si, qw)  # fmt: skip
+                nux, nuy, st = qp_point_yielding(un, wn, Ai, bi, ai, yi, lbx, lby, ubx, uby,
+                                                 slack_weight, tol, si, qw, keep,
+                                                 bsave)  # fmt: skip
                 if nux == o[i, O_U_SAFE] and nuy == o[i, O_U_SAFE + 1]:  # at its own solution
                     break
                 o[i, O_U_SAFE], o[i, O_U_SAFE + 1] = nux, nuy
@@ -632,20 +641,20 @@ def _filter_span(lo, hi, est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b
 
 
 @chunked(span=_filter_span)
-def _filter_kernel(est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act, prm, flags,
-                   state, work, out, nchunks):  # fmt: skip
+def _filter_kernel(est, tfl, P, slot_mask, u_last, action, box, ex_A, ex_b, ex_act, ex_yield,
+                   prm, flags, state, work, out, nchunks):  # fmt: skip
     """``_filter_span`` over all N followers, split into ``nchunks`` chunks over the cores
     (followers are independent)."""
     n = est.shape[0]
     for chunk in prange(nchunks):
         _filter_span(chunk * n // nchunks, (chunk + 1) * n // nchunks, est, tfl, P, slot_mask,
-                     u_last, action, box, ex_A, ex_b, ex_act, prm, flags, state, work,
+                     u_last, action, box, ex_A, ex_b, ex_act, ex_yield, prm, flags, state, work,
                      out)  # fmt: skip
 
 
 # The exact filter for steps without extra rows (two-row QPs): the same kernel calling
 # ``qp_point_few``, so a first run on such scenarios never compiles the many-row QP.
-filter_span_few = njit(variant(_filter_span, "_few", qp_point=qp_point_few))
+filter_span_few = njit(variant(_filter_span, "_few", qp_point_yielding=qp_point_yielding_few))
 _filter_kernel_few = ChunkedKernel(
     variant(_filter_kernel, "_few", _filter_span=filter_span_few), span=filter_span_few
 )
