@@ -127,8 +127,13 @@ the QP is infeasible, but with priority: scaled by ``EXTRA_ROW_SCALE`` (same hal
 squared slack weighs ``EXTRA_ROW_SCALE^2`` times a leader row's, so when both cannot hold the
 relaxed input keeps robots apart before it keeps the leaders in view (the exact solver; a
 qpsolvers backend, for cross-checks, weighs them alike: its interior point fails on the slack QP
-so weighted). The discrete condition's safeguard only backs off towards points that meet them,
-so a feasible step's input always does.
+so weighted). Rows marked ``yields`` (``extra=(A, b, active, yields)``: the barriers after
+``visibility`` in ``[barriers] priority``) stand below the leaders' instead, strictly: when the
+QP is infeasible they give way first, each kept as far as the rows above it allow
+(``qp_kernel.qp_point_yielding``), and a step on which only they gave way is OPTIMAL with the
+leaders' rows met (the exact solver; the qpsolvers backends weigh them as any extra row).
+The discrete condition's safeguard only backs off towards points that meet them, so a
+feasible step's input always meets every extra row but the yielding ones.
 
 Input the filter cannot use. Arrays of the wrong shape or of a non-numeric dtype are a
 ``ValueError`` naming the expected shape, before any compiled code reads them. A follower whose
@@ -355,7 +360,8 @@ class SafetyFilter:
         self._params_truth = filter_params(opt, contract, self.intr_true.params, dt, self._box,
                                            ftol, math.inf)  # fmt: skip
         self._flags = filter_flags(opt, self.k, opt.observe == "camera")
-        self._no_extra = (np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), np.bool_))
+        self._no_extra = (np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), np.bool_),
+                          np.zeros((n, 0), np.bool_))  # fmt: skip
         self._bad = np.empty(n, np.bool_)  # the followers with unusable input (``_checked``)
         # the decoded frame and the tracker's output blocks, reused between calls (the result's
         # block is fresh every call)
@@ -466,9 +472,13 @@ class SafetyFilter:
         ``active``: fixed over the linearisations, softened with the CBF rows when the QP is
         infeasible (status RELAXED), and met by the returned input whenever the status is
         OPTIMAL, COASTING or LOST (the discrete condition's safeguard stays within them). None:
-        no extra rows, at no cost. Extra rows do not appear in the result's ``slack``. ``extra``
-        may also be a callable returning that triple (or None), called once after this frame
-        has entered the leader tracks and the step's QP boxes are set: rows that read the
+        no extra rows, at no cost. Extra rows do not appear in the result's ``slack``. A fourth
+        array ``yields`` (bool, as ``active``) marks rows below the leaders' in the softening
+        order: when the QP is infeasible they give way first, strictly (each kept as far as the
+        rows above it allow, ``qp_kernel.qp_point_yielding``), and a step on which only they
+        gave way is OPTIMAL (exact solver; the qpsolvers backends weigh every row alike).
+        ``extra`` may also be a callable returning those arrays (or None), called once after
+        this frame has entered the leader tracks and the step's QP boxes are set: rows that read the
         shield's own estimates (``track_estimates``, ``input_box``) instead of a copy of them.
         """
         proposed = action
@@ -519,12 +529,13 @@ class SafetyFilter:
         return obs, action, np.flatnonzero(bad)
 
     def _extra_rows(self, extra):
-        """The caller's extra rows as flat contiguous arrays ``(n, K, 2), (n, K), (n, K)``, or
-        None; a ``ValueError`` for anything else."""
+        """The caller's extra rows as flat contiguous arrays ``(n, K, 2), (n, K), (n, K),
+        (n, K)`` (the last: ``yields``, all False unless given), or None; a ``ValueError`` for
+        anything else."""
         if extra is None:
             return None
-        if not isinstance(extra, (tuple, list)) or len(extra) != 3:
-            raise ValueError("filter: extra must be a triple (A, b, active) or None")
+        if not isinstance(extra, (tuple, list)) or len(extra) not in (3, 4):
+            raise ValueError("filter: extra must be (A, b, active), (A, b, active, yields) or None")
         bs, n = self.batch_shape, self._n
         b = np.asarray(extra[1])
         if b.ndim != len(bs) + 1:
@@ -538,6 +549,10 @@ class SafetyFilter:
         if active.shape != bs + (K,) or active.dtype != np.bool_:
             raise ValueError(f"filter: extra active must be bool of shape {bs + (K,)}, got "
                              f"{active.dtype} {active.shape}")  # fmt: skip
+        yields = np.zeros(active.shape, np.bool_) if len(extra) == 3 else np.asarray(extra[3])
+        if yields.shape != bs + (K,) or yields.dtype != np.bool_:
+            raise ValueError(f"filter: extra yields must be bool of shape {bs + (K,)}, got "
+                             f"{yields.dtype} {yields.shape}")  # fmt: skip
         bad = active & ~(np.isfinite(np.asarray(A, float)).all(axis=-1)
                          & np.isfinite(np.asarray(b, float)))  # fmt: skip
         if bad.any():  # a non-finite row would be dropped silently by the QP
@@ -545,7 +560,7 @@ class SafetyFilter:
             raise ValueError(f"filter: extra row {where} (batch index + row) is active but not "
                              "finite (A or b is nan/inf); give finite rows or mark it inactive")
         return (_c(A, np.float64).reshape(n, K, 2), _c(b, np.float64).reshape(n, K),
-                _c(active, np.bool_).reshape(n, K))  # fmt: skip
+                _c(active, np.bool_).reshape(n, K), _c(yields, np.bool_).reshape(n, K))  # fmt: skip
 
     def _brake(self, res: FilterResult, bad: np.ndarray, proposed) -> None:
         """The documented answer to unusable input, for the followers ``bad`` (``proposed``:
@@ -617,10 +632,11 @@ class SafetyFilter:
         action = _c(action, np.float64).reshape(n, 2)
         work, state = self._work, self._state
         out = np.empty((n, OUT_BYTES), np.uint8)  # the step's results, fresh every call
-        ex_A, ex_b, ex_act = self._no_extra if extra is None else extra
+        ex_A, ex_b, ex_act, ex_yield = self._no_extra if extra is None else extra
         box = self._box_work  # each follower's QP box (rate box where it leads another)
         if opt.solver == "exact":
-            self._exact(est, tfl, P, slot_mask, u_last, action, (ex_A, ex_b, ex_act), prm, out)
+            self._exact(est, tfl, P, slot_mask, u_last, action, (ex_A, ex_b, ex_act, ex_yield),
+                        prm, out)  # fmt: skip
         else:
             pre_many(prm, flags, est, tfl, slot_mask, action, state, work, out)
             setup_many(est, tfl, u_last, prm, flags, work, out)
@@ -635,9 +651,9 @@ class SafetyFilter:
         if _AHEAD_PENDING:  # a cold cache: the kernel may be compiling in a second process
             _AHEAD_PENDING.clear()
             await_ahead("filter")
-        ex_A, ex_b, ex_act = extra
-        args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act, prm,
-                self._flags, self._state, self._work, out)  # fmt: skip
+        ex_A, ex_b, ex_act, ex_yield = extra
+        args = (est, tfl, P, slot_mask, u_last, action, self._box_work, ex_A, ex_b, ex_act,
+                ex_yield, prm, self._flags, self._state, self._work, out)  # fmt: skip
         filter_kernel(ex_b.shape[1])(*args, self._chunks)
 
     def compile_exact(self) -> None:

@@ -47,7 +47,8 @@ Barriers (``visform.safety.barriers``). At construction ``extra_rows`` becomes a
 ``BarrierSet``: the scenario's barriers that give linear rows (``collision`` with
 ``[collision]`` on, ``line_of_sight`` where the camera's occlusion is) and the caller's callable
 as the ``user`` barrier, composed in ``[barriers] priority`` order (collision, line_of_sight,
-user by default; the visibility rows, the compiled kernel's, always last), checked before any
+user by default, then the visibility rows, the compiled kernel's; a barrier listed after
+``visibility`` yields to the leaders' rows when a QP is infeasible), checked before any
 step: an unknown barrier or field is a ``ConfigError`` naming it. ``extra_rows`` is None when
 no barrier gives rows; a callable set as the attribute later replaces the whole set.
 
@@ -496,6 +497,9 @@ def _extra(extra_rows: ExtraRows | None, env, lead: tuple[int, ...]):
         raise ValueError(
             f"extra_rows must return (A, b, active) or None, got {type(rows).__name__}"
         )
+    # the composed barriers' rows below the leaders' in the softening order (BarrierSet.yields)
+    yields = getattr(extra_rows, "yields_for", lambda _: None)(env)
+    rows = tuple(rows) if yields is None else (*rows, yields)
     return tuple(np.reshape(x, lead + np.shape(x)) for x in rows)
 
 

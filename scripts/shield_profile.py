@@ -79,11 +79,11 @@ def _count(batch: int, steps: int) -> None:
 
     def qp(*a):
         qps_of[current[0]] += 1
-        return fk.qp_point_few(*a)
+        return fk.qp_point_yielding_few(*a)
 
     glb = span.__globals__
     glb.update(condition_one=condition_one, safeguard_one=safeguard_one,
-               linearise_one=linearise_one, qp_point=qp)  # fmt: skip
+               linearise_one=linearise_one, qp_point_yielding=qp)  # fmt: skip
     fk.condition_one = condition_one  # also the calls from inside the safeguard
     env = with_shield(BatchedFormationEnv("paper_triangle", batch), True)
     # the counters follow the discrete condition's sequential QP (a continuous one solves

@@ -9,7 +9,7 @@ import pytest
 
 import visform_env as ve
 from visform.safety.barriers import compose, registry
-from visform.safety.barriers.protocol import box_implies, fit_budget
+from visform.safety.barriers.protocol import BarrierSet, box_implies, fit_budget
 from visform.safety.collision import CollisionRows
 from visform.safety.shield import BatchedSafetyShield, SafetyShield
 from visform_env.batched import BatchedFormationEnv
@@ -24,7 +24,7 @@ def test_every_barrier_module_is_registered():
 @pytest.mark.parametrize(("sets", "match"), [
     ({"barriers.priority": ["collision", "sight", "visibility"]},
      r"barriers.priority: unknown barrier 'sight'; barriers are collision, line_of_sight"),
-    ({"barriers.priority": ["visibility", "collision"]}, "expected 'visibility' last"),
+    ({"barriers.priority": ["collision", "user"]}, "expected 'visibility' in the list"),
     ({"barriers.sight.margin": 0.1}, "barriers.sight: unknown barrier"),
     ({"barriers.line_of_sight.marginn": 0.1},
      "barriers.line_of_sight.marginn: unknown field; .* has enabled, margin"),
@@ -104,6 +104,68 @@ def test_budget_drops_box_implied_rows_first_then_the_last():
     b = np.array([[-2.0, 0.5, 1.0, 0.1]])  # row 0: v >= -2 holds on the whole box
     active = np.ones((1, 4), bool)
     assert box_implies(A, b, lower, upper).tolist() == [[True, False, False, False]]
-    A2, b2, act2, dropped = fit_budget(A, b, active, lower, upper, 2)
+    A2, b2, act2, dropped, _ = fit_budget(A, b, active, lower, upper, 2)
     assert act2.tolist() == [[True, True]] and b2.tolist() == [[0.5, 1.0]]
     assert dropped.tolist() == [1]  # the last row that mattered
+
+
+YIELDING = {"barriers.priority": ["collision", "user", "visibility", "line_of_sight"],
+            "barriers.line_of_sight.enabled": True}
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_barriers_after_visibility_yield(batched):
+    """``line_of_sight`` after ``visibility`` yields; before it (the default) nothing does,
+    and the shield hands the filter the three arrays it always did."""
+    for sets, want in ((YIELDING, {"line_of_sight"}), ({"barriers.line_of_sight.enabled": True},
+                                                       set())):  # fmt: skip
+        cfg = load_scenario("dense10", sets)
+        env = (BatchedSafetyShield(BatchedFormationEnv(cfg, 2)) if batched
+               else SafetyShield(ve.parallel_env(cfg)))  # fmt: skip
+        assert env.extra_rows.yielding == want
+        env.reset(seed=1)
+        env.extra_rows(env.unwrapped)
+        if not want:
+            assert env.extra_rows.yields_for(env.unwrapped) is None
+
+
+class _Fixed:
+    """A barrier giving the same rows every step."""
+
+    def __init__(self, name, K, act):
+        self.name, self.K, self.act = name, K, act
+
+    def rows(self, env):
+        shape = (1, 2, self.K)
+        return np.zeros(shape + (2,)) + [1.0, 0.0], np.full(shape, 0.5), np.full(shape, self.act)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_yields_mark_the_rows_of_the_barriers_after_visibility(batched):
+    cfg = load_scenario("dense10")
+    env = BatchedFormationEnv(cfg, 1) if batched else ve.parallel_env(cfg)
+    box = (np.array([-1.5, -2.0]), np.array([1.5, 2.0]))
+    both = BarrierSet([_Fixed("collision", 3, True), _Fixed("line_of_sight", 2, True)], *box,
+                      yielding=("line_of_sight",))  # fmt: skip
+    A, b, active = both(env)
+    yields = both.yields_for(env)
+    assert yields.shape == b.shape
+    assert yields[..., :3].sum() == 0 and yields[..., 3:].all()
+    idle = BarrierSet([_Fixed("collision", 3, True), _Fixed("line_of_sight", 2, False)], *box,
+                      yielding=("line_of_sight",))  # fmt: skip
+    idle(env)
+    assert idle.yields_for(env) is not None  # inactive rows keep their mark; none is active
+    none = BarrierSet([_Fixed("collision", 3, True)], *box, yielding=("line_of_sight",))
+    none(env)
+    assert none.yields_for(env) is None
+
+
+def test_budget_keeps_yields_with_their_rows():
+    lower, upper = np.array([-1.5, -2.0]), np.array([1.5, 2.0])
+    A = np.array([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [-1.0, 0.0]]])
+    b = np.array([[-2.0, 1.0, 0.1, -1.0]])  # row 0 holds on the whole box: dropped first
+    active = np.ones((1, 4), bool)
+    yields = np.array([[False, False, True, True]])
+    _, b2, act2, dropped, y2 = fit_budget(A, b, active, lower, upper, 2, yields)
+    assert b2.tolist() == [[1.0, 0.1]] and y2.tolist() == [[False, True]]
+    assert dropped.tolist() == [1]

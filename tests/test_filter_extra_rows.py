@@ -80,7 +80,10 @@ def test_extra_rows_hold_whenever_feasible(condition, seed):
     assert feasible > 100
 
 
-def test_no_active_extra_rows_change_nothing():
+@pytest.mark.parametrize("case", ["inactive", "no_yields"])
+def test_extra_rows_that_cannot_matter_change_nothing(case):
+    """Inactive extra rows are no rows; ``(A, b, active, yields)`` with ``yields`` all False is
+    the triple itself: bit for bit."""
     cfg = load_scenario(SCENARIO)
     env = BatchedFormationEnv(cfg, B, autoreset=False)
     F = env.n_followers
@@ -89,9 +92,14 @@ def test_no_active_extra_rows_change_nothing():
     obs, _ = env.reset(seed=0)
     for _ in range(20):
         action = rng.uniform(-1, 1, (B, F, 2))
-        A, b, _ = random_rows(rng, (B, F), 3, plain.lb, plain.ub)
-        res = plain.filter(obs, action)
-        alt = masked.filter(obs, action, extra=(A, b, np.zeros(b.shape, bool)))
+        A, b, active = random_rows(rng, (B, F), 3, plain.lb, plain.ub)
+        none = np.zeros(b.shape, bool)
+        if case == "inactive":
+            res = plain.filter(obs, action)
+            alt = masked.filter(obs, action, extra=(A, b, none))
+        else:
+            res = plain.filter(obs, action, extra=(A, b, active))
+            alt = masked.filter(obs, action, extra=(A, b, active, none))
         for name in ("u_safe", "status", "slack", "barrier_pred"):
             np.testing.assert_array_equal(getattr(res, name), getattr(alt, name))
         obs, *_ = env.step(res.action)
@@ -128,7 +136,7 @@ def test_shields_take_extra_rows_from_a_callable():
 @pytest.mark.parametrize(
     "extra, match",
     [
-        ((np.zeros((1, 2, 1, 2)), np.zeros((1, 2, 1))), "triple"),
+        ((np.zeros((1, 2, 1, 2)), np.zeros((1, 2, 1))), "extra must be"),
         ((np.zeros((1, 2, 1, 3)), np.zeros((1, 2, 1)), np.ones((1, 2, 1), bool)), "extra A"),
         ((np.zeros((1, 2, 1, 2)), np.zeros((1, 2, 1)), np.ones((1, 2, 1))), "bool"),
         ((np.zeros((1, 2, 9, 2)), np.zeros((1, 2, 9)), np.ones((1, 2, 9), bool)), "at most"),
@@ -144,22 +152,31 @@ def test_bad_extra_rows_are_named(extra, match):
         flt.filter(obs, np.zeros((1, 2, 2)), extra=extra)
 
 
+def _steps_with_rows(seed: int, K: int, yields: bool = False, steps: int = 40):
+    """A filter on SCENARIO's frames under random proposals with ``K`` random rows per follower
+    (each feasible alone), all marked ``yields`` or none; per step ``(filter, rows, result)``."""
+    cfg = load_scenario(SCENARIO)
+    env = BatchedFormationEnv(cfg, B, autoreset=False)
+    F = env.n_followers
+    flt = SafetyFilter(cfg, (B, F))
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        action = rng.uniform(-1, 1, (B, F, 2))
+        rows = random_rows(rng, (B, F), K, flt.lb, flt.ub, infeasible=0.0)
+        extra = (*rows, np.ones(rows[1].shape, bool)) if yields else rows
+        res = flt.filter(obs, action, extra=extra)
+        yield flt, rows, res
+        obs, *_ = env.step(res.action)
+
+
 def test_relaxed_qp_keeps_extra_rows_before_the_leaders():
     """The extra rows' priority (``EXTRA_ROW_SCALE``): on a step whose QP had to relax while
     its extra rows alone could hold (the leaders' rows conflict with them), the applied input
     meets the extra rows to a thousandth (without the priority they were softened alike with
     the leaders' rows and missed by up to 0.45 on this grid)."""
-    cfg = load_scenario(SCENARIO)
-    env = BatchedFormationEnv(cfg, B, autoreset=False)
-    F = env.n_followers
-    flt = SafetyFilter(cfg, (B, F))
-    rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=0)
     relaxed = 0
-    for _ in range(40):
-        action = rng.uniform(-1, 1, (B, F, 2))
-        A, b, active = random_rows(rng, (B, F), 3, flt.lb, flt.ub, infeasible=0.0)
-        res = flt.filter(obs, action, extra=(A, b, active))
+    for flt, (A, b, active), res in _steps_with_rows(seed=0, K=3):
         for i, f in zip(*np.nonzero(res.status == QPStatus.RELAXED), strict=True):
             box = flt.input_box[i, f]  # a follower that leads another: its rate box (hard)
             alone = solve_cbf_qp(res.u_nominal[i, f], A[i, f], b[i, f], box[:2], box[2:],
@@ -169,7 +186,6 @@ def test_relaxed_qp_keeps_extra_rows_before_the_leaders():
             relaxed += 1
             miss = np.where(active[i, f], b[i, f] - A[i, f] @ res.u_safe[i, f], 0.0)
             assert miss.max() <= 1e-3 * (1.0 + np.abs(b[i, f]).max())
-        obs, *_ = env.step(res.action)
     assert relaxed > 50  # the leaders' rows conflicted with the extra rows often enough
 
 
@@ -210,3 +226,17 @@ def test_callable_extra_sees_this_frames_tracks_and_gives_the_same_result():
     assert called.track_estimates().vel_valid.any()  # the frames were folded in
     called.reset(np.array([True, False, False, False]))
     assert not called.track_estimates().tracked[0].any()
+
+
+def test_yielding_rows_give_way_before_the_leaders():
+    """Rows marked ``yields`` (a barrier after ``visibility`` in ``[barriers] priority``): on a
+    step where they conflict with the leaders' rows, the leaders' rows hold (a feasible status,
+    no slack beyond the QP's loosening) and the yielding rows are missed instead."""
+    gave_way = 0
+    for _, (A, b, active), res in _steps_with_rows(seed=1, K=2, yields=True):
+        ok = np.isin(res.status, FEASIBLE_STATUSES)
+        missed = ~met(A, b, active, res.u_safe)
+        assert (res.slack[ok & missed] <= 1e-8).all()  # the QP's loosening (QP_TOL) only
+        assert np.isin(res.status[missed & ~ok], (QPStatus.RELAXED, QPStatus.INVALID)).all()
+        gave_way += int((ok & missed).sum())
+    assert gave_way > 20, gave_way

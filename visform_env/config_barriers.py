@@ -23,7 +23,8 @@ from typing import Any
 from visform_env.checks import check
 
 #: The shield's default order: collisions, then lines of sight, then the caller's rows, and the
-#: compiled visibility rows last (the filter softens them first; ``visform.safety.barriers``).
+#: compiled visibility rows last (the filter softens them first); a barrier listed after
+#: ``visibility`` would give way before them (``visform.safety.barriers.protocol``).
 DEFAULT_PRIORITY = ("collision", "line_of_sight", "user", "visibility")
 
 

@@ -24,10 +24,13 @@ so a new barrier is one new module here (CONTRIBUTING.md, "Adding a barrier").
 
 Composition (``compose``, what both shields call). ``[barriers] priority`` orders the barriers,
 highest first (``visform_env.config_barriers.DEFAULT_PRIORITY``: collision, line_of_sight,
-user, visibility); a registered barrier not in the list is off. ``visibility`` must come last:
-the filter softens its rows before any extra row when the QP is infeasible (the extra rows'
-squared slack weighs ``EXTRA_ROW_SCALE^2`` times a leader row's; ``visform.safety.filter``),
-so no other order could be honoured. Among the extra rows, priority decides which rows the
+user, visibility); a registered barrier not in the list is off. Where ``visibility`` stands is
+the softening order when a follower's QP is infeasible: the barriers before it keep their rows
+before the leaders' (their squared slack weighs ``EXTRA_ROW_SCALE^2`` times a leader row's,
+``visform.safety.filter``); the barriers after it *yield*: their rows give way first, strictly
+(each kept as far as the rows above allow, ``visform.safety.qp_kernel.qp_point_yielding``;
+``BarrierSet.yields``), and a step on which only they gave way keeps the leaders' promise.
+Among the extra rows, priority decides which rows the
 follower keeps when they are more than the filter's budget (``MAX_EXTRA_ROWS`` per follower):
 
 1. while the barriers' rows fit, they are the concatenation in priority order, unchanged
@@ -38,8 +41,9 @@ follower keeps when they are more than the filter's budget (``MAX_EXTRA_ROWS`` p
    order are kept; the others are dropped and counted (``BarrierSet.dropped``, per copy and
    follower, for the last step), their guarantee void for that step.
 
-All extra rows then share one weight in a relaxed QP (the kernel's; its order within them is
-not a softening order).
+The extra rows above visibility then share one weight in a relaxed QP (the kernel's; its order
+within them is not a softening order); those below it yield one after the other, in priority
+order.
 """
 
 from __future__ import annotations
@@ -135,7 +139,7 @@ def section_values(spec: BarrierSpec, config: ScenarioConfig) -> Any:
 def check_barriers(config: ScenarioConfig, user: bool = False) -> list[BarrierSpec]:
     """The barriers ``config`` turns on, highest priority first (visibility, the kernel's,
     left out), after checking ``[barriers]``: every name in the priority list and every table
-    a known barrier, visibility last, and ``user`` (the caller gave ``extra_rows``) listed."""
+    a known barrier, visibility listed, and ``user`` (the caller gave ``extra_rows``) listed."""
     known = registry()
     prio = config.barriers.priority
     names = ", ".join(sorted(known))
@@ -147,10 +151,10 @@ def check_barriers(config: ScenarioConfig, user: bool = False) -> list[BarrierSp
     for name, _ in config.barriers.tables:
         if name not in known:
             raise ConfigError(f"barriers.{name}: unknown barrier; barriers are {names}")
-    if not prio or prio[-1] != VISIBILITY:
+    if VISIBILITY not in prio:
         raise ConfigError(
-            f"barriers.priority: expected {VISIBILITY!r} last (the filter softens the compiled "
-            f"visibility rows before every other barrier's), got {list(prio)}"
+            f"barriers.priority: expected {VISIBILITY!r} in the list (the leaders' rows, which "
+            f"the compiled filter computes; the barriers after it yield to them), got {list(prio)}"
         )
     if user and "user" not in prio:
         raise ConfigError(
@@ -186,11 +190,14 @@ class BarrierSet:
     in the env's shape (the shields' hook), the barriers in priority order (module docstring).
     ``dropped`` ``(B, F)`` int: rows beyond the budget the last call dropped."""
 
-    def __init__(self, barriers: list[Barrier], lower: np.ndarray, upper: np.ndarray):
+    def __init__(self, barriers: list[Barrier], lower: np.ndarray, upper: np.ndarray,
+                 yielding: tuple[str, ...] = ()):  # fmt: skip
         self.barriers = tuple(barriers)
         self.names = tuple(b.name for b in barriers)
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        self.yielding = frozenset(yielding)  # the barriers after visibility in the priority
         self.dropped: np.ndarray | None = None
+        self.yields: np.ndarray | None = None
 
     def __call__(self, env: Any):
         return as_env_shape(env, self.rows(env))
@@ -221,20 +228,33 @@ class BarrierSet:
             if part is not None:
                 barrier.set_state(part)
 
+    def yields_for(self, env: Any) -> np.ndarray | None:
+        """``yields`` of the last ``rows`` call in the env's shape, or None where no row yields
+        (the filter then softens every extra row after the leaders', as before)."""
+        if self.yields is None or not self.yields.any():
+            return None
+        return self.yields if isinstance(env, BatchedFormationEnv) else self.yields[0]
+
     def rows(self, env: Any) -> Rows | None:
-        """Every barrier's rows, composed in priority order (with the copy axis)."""
-        parts = [r for r in (b.rows(env) for b in self.barriers) if r is not None]
-        self.dropped = None
+        """Every barrier's rows, composed in priority order (with the copy axis); ``yields``
+        ``(B, F, K)`` then marks the rows of the barriers after visibility."""
+        got = [(b.name, b.rows(env)) for b in self.barriers]
+        parts = [r for _, r in got if r is not None]
+        self.dropped = self.yields = None
         if not parts:
             return None
+        ylds = [np.full(np.shape(r[1]), name in self.yielding) for name, r in got if r is not None]
         if len(parts) == 1 and parts[0][1].shape[-1] <= MAX_EXTRA_ROWS:
+            self.yields = ylds[0]
             return parts[0]  # one barrier's rows, as the shield took them before
         A = np.concatenate([np.asarray(p[0], float) for p in parts], axis=-2)
         b = np.concatenate([np.asarray(p[1], float) for p in parts], axis=-1)
         act = np.concatenate([np.asarray(p[2], bool) for p in parts], axis=-1)
+        self.yields = np.concatenate(ylds, axis=-1)
         if b.shape[-1] <= MAX_EXTRA_ROWS:
             return A, b, act
-        A, b, act, self.dropped = fit_budget(A, b, act, self.lower, self.upper, MAX_EXTRA_ROWS)
+        A, b, act, self.dropped, self.yields = fit_budget(A, b, act, self.lower, self.upper,
+                                                          MAX_EXTRA_ROWS, self.yields)  # fmt: skip
         return A, b, act
 
 
@@ -246,18 +266,21 @@ def box_implies(A: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarr
 
 
 def fit_budget(A: np.ndarray, b: np.ndarray, active: np.ndarray, lower: np.ndarray,
-               upper: np.ndarray, budget: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                         np.ndarray]:  # fmt: skip
+               upper: np.ndarray, budget: int,
+               yields: np.ndarray | None = None) -> tuple[np.ndarray, ...]:  # fmt: skip
     """Rows ``(..., K, .)`` in priority order cut to ``budget`` per follower (module docstring,
     step 2): inactive and box-implied rows dropped, then the first ``budget`` kept. Returns the
-    rows and how many rows that mattered were dropped ``(...)``."""
+    rows, how many rows that mattered were dropped ``(...)`` and the kept rows' ``yields``
+    (None: none yields)."""
+    yields = np.zeros(active.shape, bool) if yields is None else yields
     keep = active & ~box_implies(A, b, lower, upper)
     order = np.argsort(~keep, axis=-1, kind="stable")[..., :budget]  # kept rows first, in order
     out_act = np.take_along_axis(keep, order, -1)
     out_A = np.where(out_act[..., None], np.take_along_axis(A, order[..., None], -2), 0.0)
     out_b = np.where(out_act, np.take_along_axis(b, order, -1), 0.0)
     dropped = keep.sum(-1) - out_act.sum(-1)
-    return out_A, out_b, out_act, dropped
+    out_yields = out_act & np.take_along_axis(yields, order, -1)
+    return out_A, out_b, out_act, dropped, out_yields
 
 
 def compose(config: ScenarioConfig, extra_rows: Any = None) -> BarrierSet | None:
@@ -276,4 +299,5 @@ def compose(config: ScenarioConfig, extra_rows: Any = None) -> BarrierSet | None
     if not built:
         return None
     drive = config.drive()
-    return BarrierSet(built, drive.lower, drive.upper)
+    prio = config.barriers.priority
+    return BarrierSet(built, drive.lower, drive.upper, prio[prio.index(VISIBILITY) + 1 :])
