@@ -407,7 +407,8 @@ def capture(scenario: str, B: int, steps: int, overrides=None, shield=None, seed
 
 
 ARGS = ("est", "tfl", "P", "slot_mask", "u_last", "action", "box", "ex_A", "ex_b", "ex_act",
-        "prm", "flags", "state", "work", "out")  # fmt: skip
+        "ex_yield", "prm", "flags", "state", "work", "out")  # fmt: skip
+PRM, FLAGS, STATE, WORK, OUT = (ARGS.index(k) for k in ("prm", "flags", "state", "work", "out"))
 
 
 def perturb(args: list, rng: np.random.Generator) -> list:
@@ -415,7 +416,7 @@ def perturb(args: list, rng: np.random.Generator) -> list:
     estimates, tracks dropped or aged past the contract, non-finite innovations, actions
     beyond [-1, 1], bearings pending or unknown."""
     a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]
-    est, tfl, action, state = a[0], a[1], a[5], a[12]
+    est, tfl, action, state = a[0], a[1], a[5], a[STATE]
     n = est.shape[0]
     pick = rng.random((n, 2)) < 0.05
     est[..., 2][pick] = np.nan  # a broken velocity
@@ -443,11 +444,11 @@ def check(kernel, args: list) -> int:
     follower-steps compared."""
     a = [x.copy() if isinstance(x, np.ndarray) else x for x in args[: len(ARGS)]]
     inp = dict(zip(ARGS, a, strict=True))
-    prm, flags, state0 = inp["prm"], inp["flags"], args[12].copy()
+    prm, flags, state0 = inp["prm"], inp["flags"], args[STATE].copy()
     ref = reference_filter(inp, prm, flags, state0)
     with np.errstate(all="ignore"):
         kernel(*a, 1)  # one chunk: the serial span
-    out, state, work = a[14], a[12], a[13]
+    out, state, work = a[OUT], a[STATE], a[WORK]
     o, o32, ob = out.view(np.float64), out.view(np.float32), out.view(np.bool_)
     status = out.view(np.int8)[:, fk.O_STATUS]
     eq = np.testing.assert_array_equal
@@ -524,6 +525,6 @@ def test_the_compiled_filter_matches_the_numpy_reference(scenario, overrides, sh
         compared += check(kernel, args)
         compared += check(kernel, perturb(args, rng))
         inp = dict(zip(ARGS, args[: len(ARGS)], strict=True))
-        idle += int(reference_filter(inp, args[10], args[11], args[12])["idle"].sum())
+        idle += int(reference_filter(inp, args[PRM], args[FLAGS], args[STATE])["idle"].sum())
     assert compared >= 16 * 2 * 25  # every follower-step of 25 steps, as captured and perturbed
     assert 0 < idle < compared // 2  # both paths covered: idle followers and corrected ones
