@@ -86,6 +86,7 @@ def diagnose(name: str, policy: str, seeds: list[int], sets: list[str]) -> dict:
             break
     final = np.abs(env.unwrapped.state.formation_error).max(axis=(1, 2))
     out["final_err"] = float(final.mean())
+    out["final_err_per_seed"] = final.round(3).tolist()
     out["rms_err"] = float(np.sqrt(sq_err / max(out["steps"] * F, 1)))  # over follower-steps
     out["cut_per_follower"] = {names[f]: int(c) for f, c in zip(followers, cut_per, strict=True)}
     out["h_at_cut_p10_50_90"] = (np.percentile(h_cut, [10, 50, 90]).round(3).tolist()

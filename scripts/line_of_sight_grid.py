@@ -3,13 +3,16 @@
 paper's method (``cbf``), ``random``, ``ppo_single``, ``ppo_triangle`` and the generalist.
 
     python scripts/line_of_sight_grid.py [--seeds 5] [--duration 40] [--stress-duration 15]
-        [--cells dense10 ...] [--policies cbf ...] [--out FILE.json]
+        [--cells dense10 ...] [--policies cbf ...] [--set section.field=value ...]
+        [--out FILE.json]
 
 Per cell and setting: ``occluded`` (leader-steps a body hid, ``body_metrics``), ``rms_err``
 (the episodes' mean RMS formation error, m), ``contract_viol`` (feasible steps within the
 contract that ended with a leader out of the image: the contract's 0), ``relaxed`` (QP steps
 that softened rows), ``collisions`` (pair-steps with overlapping bodies). Every episode is
 seeded (0..seeds-1), the same for both settings; the stress variants are ``plan_stress()``'s.
+``--set`` overrides apply to both settings (``barriers.priority`` with ``line_of_sight`` after
+``visibility``: the barrier yields to the leaders' rows, ``visform.safety.barriers.protocol``).
 """
 
 from __future__ import annotations
@@ -50,7 +53,9 @@ def cells() -> list[tuple[str, object]]:
     return out
 
 
-def measure(cfg, policy: str, seeds: list[int], duration: float, los: bool) -> dict:
+def measure(cfg, policy: str, seeds: list[int], duration: float, los: bool,
+            sets: tuple[str, ...] = ()) -> dict:  # fmt: skip
+    cfg = load_scenario(cfg, list(sets))
     cfg = load_scenario(cfg, {"episode.duration": min(cfg.episode.duration, duration),
                               **(ON if los else OFF)})  # fmt: skip
     rec = rollout(cfg, policy_factory(policy), seeds, shield=True)
@@ -96,6 +101,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="the stress grid's variants (s; its DURATION)")
     ap.add_argument("--cells", nargs="*", help="labels to run (default: all)")
     ap.add_argument("--policies", nargs="*", default=list(POLICIES))
+    ap.add_argument("--set", dest="sets", action="append", default=[],
+                    help="section.field=value, both settings (repeatable)")
     ap.add_argument("--out", help="write the rows as JSON here")
     ap.add_argument("--markdown", nargs="+", metavar="JSON",
                     help="print the table of these --out files and stop")
@@ -118,7 +125,8 @@ def main(argv: list[str] | None = None) -> None:
                 start = time.perf_counter()
                 bundled = label in ("dense10", "wedge10")
                 m = measure(cfg, policy, seeds,
-                            args.duration if bundled else args.stress_duration, los)
+                            args.duration if bundled else args.stress_duration, los,
+                            tuple(args.sets))  # fmt: skip
                 row["on" if los else "off"] = m
                 print(f"{label:12s} {policy:12s} los={'on ' if los else 'off'} {m} "
                       f"({time.perf_counter() - start:.0f} s)", flush=True)
