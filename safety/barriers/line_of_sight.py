@@ -109,9 +109,20 @@ its RMS formation error +0.1% -> -7.0% against the barrier off; on wedge10 640 -
 +11.5% -> +4.6%; leader-steps lost to occlusion unchanged but for ppo_single on dense10
 (60 -> 87 against 1,042 off).
 
+Softening order. Listed after ``visibility`` in ``[barriers] priority`` the rows yield to the
+leaders' (``visform.safety.barriers.protocol``): where the QP cannot meet them with the
+visibility and collision rows, the bound is kept as far as those allow (strictly,
+``qp_kernel.qp_point_yielding``) instead of the QP relaxing. Measured (docs/barriers.md, "Three
+ways out"): the paper's method's relaxed QP steps fall to the barrier-off level on wedge10 and
+dense10 with no leader-step lost to occlusion on wedge10, but its final formation error moves
+from 1.15 to 0.878 m on wedge10 (0.513 off) and from 2.41 to 4.23 m on dense10 (1.61 off):
+what costs the formation is braking in front of sight lines it must cross, not relaxation.
+
 Opt-in: ``[barriers.line_of_sight] enabled`` (``LineOfSightConfig``; docs/barriers.md says
 why it is not on wherever ``camera.occlusion`` is: on ``crossing`` the swap the task needs
-passes through an occluded layout, and a one-step barrier without a planner holds it there).
+passes through an occluded layout, and a one-step barrier without a planner holds it there;
+the occlusions the paper's method drives through last 6-51 frames, longer than the tracker
+coasts, so exempting the coastable ones would exempt almost none).
 The property tests (tests/test_line_of_sight.py) check L2 against finite differences and L3's
 one-step guarantee on random triples stepped with the exact unicycle.
 """
