@@ -313,6 +313,24 @@ def test_half_then_resume_equals_the_whole_run(resumed):
     assert max(diff.values()) <= 1e-6, diff
 
 
+@pytest.mark.training
+def test_the_checkpoint_hook_sees_each_checkpoint_while_it_is_that_steps(tmp_path):
+    """``on_checkpoint`` (what a Ray Tune trial copies its reports from) runs in the trainer's
+    thread after each periodic checkpoint and that step's evaluation, before training goes
+    on: the folder on disk is that step's, its evaluation row already written."""
+    seen = []
+
+    def hook(step: int) -> None:
+        manifest = json.loads((tmp_path / "run" / CHECKPOINT / "manifest.json").read_text())
+        evals = tmp_path / "run" / "eval.csv"
+        rows = evals.read_text().splitlines()[1:] if evals.is_file() else []
+        seen.append((step, manifest["num_timesteps"], [int(r.split(",")[0]) for r in rows]))
+
+    cfg = tiny()  # checkpoints at 0 and 512 (the final one at 1024 is not periodic)
+    train(cfg, tmp_path / "run", progress_bar=False, on_checkpoint=hook)
+    assert seen == [(0, 0, []), (2 * ROLLOUT, 2 * ROLLOUT, [2 * ROLLOUT])]
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     """A run to N and its final checkpoint loaded back."""

@@ -309,21 +309,31 @@ def test_asha_sweep_killed_and_resumed(tmp_path):
             proc.kill()  # SIGKILL to the driver alone, as a preempted head would see it
             proc.wait()
             proc.stderr.close()
-        if seen:
+        if not seen:
+            print(f"\nattempt {attempt + 1}: the sweep ended before a kill point was seen")
+            continue
+        end = time.monotonic() + 20
+        while any(alive(p) for p in kids) and time.monotonic() < end:
+            time.sleep(0.2)
+        survivors = [p for p in kids if alive(p)]
+        print(f"\n{len(survivors)} of {len(kids)} processes under the killed driver alive 20 s on")
+        for pid in survivors:  # Ray's own, started by the driver's ray.init: ended here
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        before = _trial_results(exps[0])
+        # The driver may hear of a trial's final result between the last look above and the
+        # kill (seen in CI: a trial looked at as midway had its final result in result.json and
+        # was TERMINATED in the state the restore read, so it rightly ran no more). Such a
+        # trial is neither kept for sure nor interrupted for sure: left out of both checks.
+        late = {k for k in midway if before[k] and before[k][-1].get("finished")}
+        finished, midway = finished - late, midway - late
+        if finished and midway:
             break
-        print(f"\nattempt {attempt + 1}: the sweep ended before a kill point was seen")
+        seen = False
+        print(f"\nattempt {attempt + 1}: every trial looked at as midway finished before the kill")
     assert seen, "three sweeps ended before a finished trial ran beside a checkpointed one"
-    end = time.monotonic() + 20
-    while any(alive(p) for p in kids) and time.monotonic() < end:
-        time.sleep(0.2)
-    survivors = [p for p in kids if alive(p)]
-    print(f"\n{len(survivors)} of {len(kids)} processes under the killed driver alive 20 s on")
-    for pid in survivors:  # Ray's own, started by the driver's ray.init: ended here
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-    before = _trial_results(exps[0])
     # what each interrupted trial's storage holds once nothing of the first session runs:
     # Tune's saved state may list an older checkpoint, or none (seen in CI: a trial
     # restarted at step 0 with a checkpoint at 1024 in its folder)
@@ -379,13 +389,6 @@ PBT_ARGS = [
 
 
 @pytest.mark.ray
-@pytest.mark.skipif(
-    not os.environ.get("VISFORM_PBT_TEST"),
-    reason="on request (VISFORM_PBT_TEST=1): on a quiet machine the trainer's single checkpoint "
-    "moves on before the trial's poll copies it, so reports carry no checkpoint and PBT's "
-    "exploits start over from step 0 (three sweeps in a row, 242 s, no exploit); passes on a "
-    "loaded one (155-637 s). Needs a report per checkpoint from inside the trainer (issue 30)",
-)
 def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
     """A PBT sweep: some trial continues another's checkpoint (its lineage) at a step that one
     reported, under a perturbed learning rate, and its final model stepped with the value its
@@ -405,6 +408,8 @@ def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
     print(f"\n{len(exploits)} reports after an exploit; lineages "
           f"{ {k: r['lineage'] for k, r in records.items()} }")
     assert exploits, "no trial exploited another's checkpoint"
+    for key, rows in results.items():  # every report carried its checkpoint (PBT keeps them all)
+        assert len(list((exp / f"trial-{key}").glob("checkpoint_*"))) == len(rows), key
     for key, r in exploits:
         # the values the clone reported at the step continued from (a checkpoint of its)
         trained = {x["hp"]["learning_rate"] for x in results[r["lineage"]]

@@ -30,6 +30,7 @@ import json
 import time
 import uuid
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +98,7 @@ def _first_due(start: int, every: int, rollout: int, minimum: int) -> int:
 def _callbacks(
     cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step: int, clock=None,
     resumed: bool = False, identity: dict | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ):  # fmt: skip
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -117,16 +119,22 @@ def _callbacks(
 
         def _on_rollout_start(self) -> None:
             n = self.model.num_timesteps
+            saved = False
             if cfg.checkpoint_every and n >= self.next_ckpt:
                 if clock is not None:
                     setattr(self.model, WALL, clock())
                 save_checkpoint(self.model, out / CHECKPOINT, algorithm(cfg.algorithm), identity)
+                saved = True
                 while self.next_ckpt <= n:
                     self.next_ckpt += cfg.checkpoint_every
             if self.next_eval is not None and n >= self.next_eval:
                 evaluate_during_training(self.model, cfg, scenario, out, self.logger)
                 while self.next_eval <= n:
                     self.next_eval += cfg.eval_every
+            if saved and on_checkpoint is not None:
+                # in the trainer's thread, before the next rollout: the checkpoint (and the
+                # evaluation of this step, if one was due) stay as they are until it returns
+                on_checkpoint(int(n))
 
         def _on_step(self) -> bool:
             return True
@@ -252,7 +260,7 @@ def _holds_a_run(out: Path) -> bool:
 
 
 def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust: bool,
-           mutable: bool = False):  # fmt: skip
+           mutable: bool = False, on_checkpoint: Callable[[int], None] | None = None):  # fmt: skip
     """``train`` with the folder's lock held."""
     import torch
 
@@ -316,7 +324,8 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
     def clock() -> float:
         return before + time.perf_counter() - t0
 
-    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume, identity=identity)
+    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume, identity=identity,
+                           on_checkpoint=on_checkpoint)  # fmt: skip
     if progress_bar:
         from visform.train.progress import TqdmCallback
 
@@ -402,12 +411,16 @@ def train_run(
 def train(
     cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
     trust: bool = False, mutable: bool = False,
+    on_checkpoint: Callable[[int], None] | None = None,
 ):  # fmt: skip
     """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
     checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
     resumes a run whose checkpoint was signed elsewhere (a copied folder). ``mutable``: the
     resume may change the hyper-parameters ``MUTABLE`` names for ``cfg.algorithm`` (a PBT
-    exploit), any other difference is refused, naming the field. One run at a time
+    exploit), any other difference is refused, naming the field. ``on_checkpoint(step)`` is
+    called in the trainer's thread after each periodic checkpoint (and that step's evaluation,
+    when one is due), before training goes on: ``out/checkpoint`` is that step's until it
+    returns (a Ray Tune trial copies it there). One run at a time
     per folder: ``out/.lock`` is held throughout (a second ``visform train`` into it is
     refused at once, naming the holder's pid)."""
     require("train", "training")
@@ -417,7 +430,7 @@ def train(
     if resume and not (out / "config.json").is_file():
         raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
     with folder_lock(out, "training run"):
-        return _train(cfg, out, resume, progress_bar, trust, mutable)
+        return _train(cfg, out, resume, progress_bar, trust, mutable, on_checkpoint)
 
 
 def _config_diff(old: dict, new: dict, ignore: set[str], prefix: str = "") -> list[str]:

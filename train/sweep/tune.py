@@ -10,13 +10,16 @@ Tune trial's own working directory (node-local: nothing needs a shared filesyste
 trainer evaluates on its held-out seeds and checkpoints every ``eval_every`` steps
 (``TuneOptions.reports`` evaluations per trial); each evaluation is reported to Tune
 (``tune.report``) with that step's trainer checkpoint, which Tune copies to its storage (a
-local folder or an object-store URI, through pyarrow). A failed trial (``FailureConfig``) or an
-interrupted experiment (``Tuner.restore`` for ``--resume``) restores the trainer from the
-newest complete checkpoint the trial's storage holds (Tune's own saved state may lag behind
-it: ``_restore``) and continues at that step, exactly where the trainer would continue with
-``visform train --resume``. ASHA stops a trial at a report (``num_timesteps``
-is its time axis, ``eval_every`` its grace period); the final report carries the whole run
-folder (model, statistics, evaluation), which the driver copies to ``out/trials/<key>/``.
+local folder or an object-store URI, through pyarrow). The trial copies each checkpoint in the
+trainer's own thread, through ``train``'s ``on_checkpoint`` hook, before the trainer writes the
+next one: every report carries its checkpoint, on a quiet machine or a loaded one. A failed
+trial (``FailureConfig``) or an interrupted experiment (``Tuner.restore`` for ``--resume``)
+restores the trainer from the newest complete checkpoint the trial's storage holds (Tune's
+own saved state may lag behind it: ``_restore``) and continues at that step, exactly where
+the trainer would continue with ``visform train --resume``. ASHA stops a trial at a report
+(``num_timesteps`` is its time axis, ``eval_every`` its grace period); the final report
+carries the whole run folder (model, statistics, evaluation), which the driver copies to
+``out/trials/<key>/``.
 
 After the experiment the driver writes ``out/trials/<key>.json`` for every trial in Tune's
 results (those finished in an earlier, killed session included: Tune's state keeps them), and a
@@ -40,6 +43,7 @@ import dataclasses
 import io
 import json
 import math
+import queue
 import shutil
 import threading
 import warnings
@@ -185,7 +189,7 @@ def _eval_rows(path: Path) -> list[dict[str, float]]:
 
 def _stage_checkpoint(run: Path, step: int, stage: Path) -> Path | None:
     """Copy the trainer's checkpoint of ``step`` (and what its resume needs) to ``stage``;
-    None when the trainer has moved on to a later one (the copy is verified, not assumed)."""
+    None when the copy is not whole or not that step's (verified, not assumed)."""
     from visform.train.checkpoints import CHECKPOINT, latest_checkpoint
 
     shutil.rmtree(stage, ignore_errors=True)
@@ -307,8 +311,9 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
     """The Tune trial's body (on a worker): check this node runs the driver's code, lay out
     the trial's scenario from the bytes the driver read, restore the trainer from its newest
     checkpoint if there is one (``_restore``; ``resumed``: the experiment was restored),
-    train in a thread and report each evaluation with its checkpoint, then the final one with
-    the whole run folder.
+    train in a thread and report each evaluation with its checkpoint (copied by the trainer's
+    ``on_checkpoint`` hook while it is that step's), then the final one with the whole run
+    folder.
 
     The trial trains its lineage's planned configuration: its own, or after a PBT exploit the
     trial whose checkpoint it continues (``config["key"]``, which PBT copies with the rest of
@@ -339,37 +344,51 @@ def trainable(config: dict[str, Any], trials: dict[str, Any], code: str,
     where = {"restored_at": restored, "tune_checkpoint_at": handed, "lineage": trial.key,
              **({"hp": hp} if pbt else {})}  # fmt: skip
     outcome: dict[str, Any] = {}
+    stage = Path.cwd() / "stage"
+    staged: queue.SimpleQueue = queue.SimpleQueue()
+
+    def keep(step: int) -> None:
+        """The trainer's hook (its thread, the trainer waiting): copy the checkpoint of
+        ``step`` while it is still that step's, with the evaluation it was reported with.
+        Polling the run folder from this thread instead lost the race on a quiet machine:
+        the trainer had written the next checkpoint before the copy, so reports carried
+        none and PBT's exploits started over from step 0."""
+        if step >= cfg.timesteps:  # the final checkpoint: reported with the whole run below
+            return
+        row = next((r for r in _eval_rows(run / "eval.csv")
+                    if int(r["num_timesteps"]) == step), None)  # fmt: skip
+        if row is None:  # a checkpoint without an evaluation of its step: nothing to report
+            return
+        folder = _stage_checkpoint(run, step, stage / str(step))
+        if folder is None:
+            raise TuneSweepError(f"trial {trial.key}: the trainer's checkpoint of step {step} "
+                                 "did not copy whole")  # fmt: skip
+        write_json(folder / _REPORTED, {"num_timesteps": step, "key": trial.key})
+        staged.put((step, row, folder))
 
     def body() -> None:
         try:
             outcome["summary"] = train(cfg, run, resume=restored > 0, progress_bar=False,
-                                       mutable=bool(pbt))[1]  # fmt: skip
+                                       mutable=bool(pbt), on_checkpoint=keep)[1]  # fmt: skip
         except BaseException as e:  # re-raised in the trial's thread, which Tune watches
             outcome["error"] = e
 
     worker = threading.Thread(target=body, name=f"train-{trial.key}", daemon=True)
     worker.start()
-    last = restored
-    stage = Path.cwd() / "stage"
 
-    def report_new() -> None:
-        nonlocal last
-        for row in _eval_rows(run / "eval.csv"):
-            step = int(row["num_timesteps"])
-            if step <= last or step >= cfg.timesteps:  # the final evaluation: reported below
-                continue
-            staged = _stage_checkpoint(run, step, stage)
-            if staged is not None:
-                write_json(staged / _REPORTED, {"num_timesteps": step, "key": trial.key})
-            result = {**_metrics(row, step), **where, "finished": False}
-            tune.report(result, checkpoint=tune.Checkpoint.from_directory(staged)
-                        if staged is not None else None)  # fmt: skip
-            shutil.rmtree(stage, ignore_errors=True)
-            last = step
+    def report_staged() -> None:
+        # tune.report from the trial's own thread (where Tune's session runs); it persists the
+        # checkpoint to the storage before it returns, so the staged copy goes after it
+        while not staged.empty():
+            step, row, folder = staged.get()
+            if step > restored:  # defensive: the trainer does not checkpoint its start again
+                result = {**_metrics(row, step), **where, "finished": False}
+                tune.report(result, checkpoint=tune.Checkpoint.from_directory(folder))
+            shutil.rmtree(folder, ignore_errors=True)
 
     while worker.is_alive():
         worker.join(_POLL_S)
-        report_new()
+        report_staged()
     if "error" in outcome:
         raise outcome["error"]
     summary = outcome["summary"]
