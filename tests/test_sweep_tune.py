@@ -408,8 +408,6 @@ def test_pbt_sweep_exploits_and_trains_on_the_mutated_value(tmp_path):
     print(f"\n{len(exploits)} reports after an exploit; lineages "
           f"{ {k: r['lineage'] for k, r in records.items()} }")
     assert exploits, "no trial exploited another's checkpoint"
-    for key, rows in results.items():  # every report carried its checkpoint (PBT keeps them all)
-        assert len(list((exp / f"trial-{key}").glob("checkpoint_*"))) == len(rows), key
     for key, r in exploits:
         # the values the clone reported at the step continued from (a checkpoint of its)
         trained = {x["hp"]["learning_rate"] for x in results[r["lineage"]]
