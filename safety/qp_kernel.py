@@ -549,8 +549,9 @@ def qp_point_yielding(u0x, u0y, A, b, active, yields, lbx, lby, ubx, uby, slack_
        is kept as far as the rows before it allow: ``b_j`` replaced by the largest ``t <= b_j``
        for which ``a_j u >= t`` still meets them, by bisection on ``t`` from its value at a
        point that meets them (feasibility is monotone in ``t``: the polygon shrinks as ``t``
-       grows; each test a hard QP), less the distance ``tol``, so the row misses by the least
-       the higher rows permit (to ``tol``);
+       grows; each test a hard QP, not loosened), less the distance ``tol`` (so the polygon
+       left is not a bare edge, which rounding loses), so the row misses by the least the
+       higher rows permit (to ``tol``);
     3. the hard QP with the rows so cut, from ``u0``: OPTIMAL, since every row above the
        yielding ones holds (the leaders' and collision rows' promises stand; the yielding
        rows' is void for the step, their ``slack`` reported against their own ``b``).
@@ -586,7 +587,8 @@ def qp_point_yielding(u0x, u0y, A, b, active, yields, lbx, lby, ubx, uby, slack_
                         break
                     b[j] = mid
                     _load_rows(vx, vy, A, b, active, m, work)
-                    if _hard_pass(vx, vy, work, m, lbx, lby, ubx, uby, tol)[2]:
+                    # unloosened: the most itself, not the most of the rows loosened by tol
+                    if hard_qp(vx, vy, work, m, lbx, lby, ubx, uby, 0.0)[2]:
                         lo = mid
                     else:
                         hi = mid
@@ -631,4 +633,5 @@ qp_point_few = njit(variant(qp_point, "_few", _hard_pass=_hard_pass_few,
                             relaxed_qp=_relaxed_enumerate))  # fmt: skip
 #: ``qp_point_yielding`` for at most ``ENUMERATE_ROWS`` rows (``qp_point_few``'s algorithms).
 qp_point_yielding_few = njit(variant(qp_point_yielding, "_few", qp_point=qp_point_few,
-                                     _hard_pass=_hard_pass_few))  # fmt: skip
+                                     _hard_pass=_hard_pass_few,
+                                     hard_qp=_hard_enumerate))  # fmt: skip

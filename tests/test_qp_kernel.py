@@ -341,14 +341,15 @@ def test_yielding_is_qp_point_without_a_yielding_row_or_a_conflict(seed, k):
 
 
 def conditioned_instances(rng: np.random.Generator, n: int, m: int):
-    """Rows with normals of length 0.1-10 at any angle (a third axis-aligned, as the
-    line-of-sight rows are) passing near a box of half-widths 0.1-3: instances an LP solver
-    decides without tolerance games (``random_instances`` adds near-degenerate rows on
+    """Rows with normals of length 0.1-10 at multiples of 3 degrees (a third axis-aligned, as
+    the line-of-sight rows are; two rows are parallel or at least 3 degrees apart) passing near
+    a box of half-widths 0.1-3: instances an LP solver decides, and whose cut vertices stay put,
+    without tolerance games (``random_instances`` adds near-degenerate and near-parallel rows on
     purpose, which the tests above cover)."""
     centre = rng.normal(0.0, 1.0, (n, 2))
     half = 10.0 ** rng.uniform(-1, 0.5, (n, 2))
     u0 = centre + half * rng.uniform(-2.0, 2.0, (n, 2))
-    ang = rng.uniform(0, 2 * np.pi, (n, m))
+    ang = np.radians(3.0 * rng.integers(0, 120, (n, m)))
     ang = np.where(rng.random((n, m)) < 1 / 3, np.round(ang / (np.pi / 2)) * np.pi / 2, ang)
     A = np.stack((np.cos(ang), np.sin(ang)), -1) * 10.0 ** rng.uniform(-1, 1, (n, m, 1))
     anchor = centre[:, None] + half[:, None] * rng.uniform(-1.3, 1.3, (n, m, 2))
