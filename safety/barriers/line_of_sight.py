@@ -113,9 +113,9 @@ Softening order. Listed after ``visibility`` in ``[barriers] priority`` the rows
 leaders' (``visform.safety.barriers.protocol``): where the QP cannot meet them with the
 visibility and collision rows, the bound is kept as far as those allow (strictly,
 ``qp_kernel.qp_point_yielding``) instead of the QP relaxing. Measured (docs/barriers.md, "Three
-ways out"): the paper's method's relaxed QP steps fall to the barrier-off level on wedge10 and
-dense10 with no leader-step lost to occlusion on wedge10, but its final formation error moves
-from 1.15 to 0.878 m on wedge10 (0.513 off) and from 2.41 to 4.23 m on dense10 (1.61 off):
+ways out"): the paper's method's relaxed QP steps fall to or near the barrier-off level on
+wedge10 and dense10 with no leader-step lost to occlusion, but its final formation error moves
+from 1.15 to 0.880 m on wedge10 (0.513 off) and from 2.41 to 4.29 m on dense10 (1.61 off):
 what costs the formation is braking in front of sight lines it must cross, not relaxation.
 
 Opt-in: ``[barriers.line_of_sight] enabled`` (``LineOfSightConfig``; docs/barriers.md says
