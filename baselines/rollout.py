@@ -264,8 +264,16 @@ def in_contract(rec: Recording, b: int = 0) -> np.ndarray:
     feasible, every leader it should track gave a row (status OPTIMAL or COASTING: a LOST step
     is out, the contract's missed-frames bound broke) and no assumption was seen to break."""
     n = int(rec.length[b])
-    ok = np.isin(rec.status[:n, b], CONTRACT_STATUSES) & ~rec.assumption_violated[:n, b]
-    return ok & _derived_tracker(rec.config)
+    return steps_in_contract(rec.status[:n, b], rec.assumption_violated[:n, b], rec.config)
+
+
+def steps_in_contract(
+    status: np.ndarray, assumption_violated: np.ndarray, cfg: ScenarioConfig
+) -> np.ndarray:
+    """``in_contract`` on the filter's own arrays (any shape; a ``FilterResult``'s ``status``
+    and ``assumption_violated``), for a scenario ``cfg``: what a training env counts with."""
+    ok = np.isin(status, CONTRACT_STATUSES) & ~np.asarray(assumption_violated, dtype=bool)
+    return ok & _derived_tracker(cfg)
 
 
 def in_contract_share(rec: Recording, b: int = 0) -> float:

@@ -54,6 +54,26 @@ def test_groups_are_redrawn_when_their_episode_ends_and_seeded(dist):
     assert names == names2
 
 
+def test_violations_are_counted_across_redraws_with_this_envs_step():
+    """Unshielded random actions lose leaders: every group's violations count (the groups
+    redrawn included), none within a contract, and each logged step carries the mixture's own
+    follower-step count (a multiple of its slots), in order."""
+    from visform.train.vecenv import VIOLATION_LOG
+
+    env = MixtureVecEnv(ScenarioDistribution(robots=(3, 4), sets=("episode.max_cycles=40",)),
+                        2, 2, seed=0)  # fmt: skip
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        env.step(rng.uniform(-1, 1, (env.num_envs, 2)))
+    assert env.redraws >= 4 and env.violations > VIOLATION_LOG
+    assert env.contract_violations == 0
+    log = env.violation_log
+    assert len(log) == VIOLATION_LOG and all(e["cause"] == "unshielded" for e in log)
+    steps = [e["train_step"] for e in log]
+    assert steps == sorted(steps) and all(s % env.num_envs == 0 for s in steps)
+
+
 def test_bad_groups_is_refused(dist):
     with pytest.raises(ValueError, match="groups: expected an integer >= 1"):
         MixtureVecEnv(dist, 0, 1)

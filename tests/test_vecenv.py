@@ -385,3 +385,75 @@ def test_late_weight_adds_the_error_term_in_the_last_window(triangle5):
 def test_bad_late_options_are_named(triangle, late, field):
     with pytest.raises(ValueError, match=f"^{field}"):
         FormationVecEnv(triangle, 1, late=late)
+
+
+def _spied(env: FormationVecEnv, edit):
+    """``env`` whose batched env's ``step`` passes its info through ``edit`` first."""
+    step = env.env.step
+
+    def spy(actions):
+        out = step(actions)
+        edit(out[-1])
+        return out
+
+    env.env.step = spy
+    return env
+
+
+def test_training_violations_are_counted_in_and_out_of_the_contract(triangle):
+    """Two follower-steps end with a leader out of the image (set here, after the step): one
+    whose QP was optimal with every row and no broken assumption (within the contract: the
+    shield's promise broke, counted as a contract violation) and one whose QP relaxed
+    (outside it); both are logged, with the cause of the second."""
+    from visform.safety.qp import QPStatus
+
+    def edit(info):
+        info["barrier"][0, 0, 0] = -0.5
+        info["barrier"][1, 1, 1] = -0.1
+        res = info["shield"]
+        res.status[0, 0], res.assumption_violated[0, 0] = QPStatus.OPTIMAL, False
+        res.status[1, 1] = QPStatus.RELAXED
+
+    env = _spied(FormationVecEnv(triangle, 2, shield=True, seed=0), edit)
+    env.reset()
+    env.step_async(np.zeros((env.num_envs, 2)))
+    env.step_wait()
+    assert env.violations == 2 and env.contract_violations == 1
+    first, second = env.violation_log
+    assert first["in_contract"] and first["cause"] is None and first["h"][0] == -0.5
+    assert (first["copy"], first["follower"], first["train_step"]) == (0, 0, 0)
+    assert not second["in_contract"] and second["cause"] == "relaxed"
+    assert second["status"] == "relaxed" and second["scenario"] == triangle.name
+    import json
+
+    json.dumps(env.violation_log, allow_nan=False)  # plain JSON, no NaN
+
+
+def test_a_broken_assumption_puts_a_violation_out_of_contract(triangle):
+    def edit(info):
+        info["barrier"][0, 1, 0] = -0.2
+        info["shield"].status[0, 1] = 0  # OPTIMAL
+        info["shield"].assumption_violated[0, 1] = True
+
+    env = _spied(FormationVecEnv(triangle, 1, shield=True, seed=0), edit)
+    env.reset()
+    env.step_async(np.zeros((env.num_envs, 2)))
+    env.step_wait()
+    assert env.violations == 1 and env.contract_violations == 0
+    assert env.violation_log[0]["cause"] == "assumption"
+
+
+def test_unshielded_violations_are_never_in_contract_and_the_log_is_capped(triangle):
+    from visform.train.vecenv import VIOLATION_LOG
+
+    env = FormationVecEnv(triangle, 4, shield=False, seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(200):  # random actions lose leaders within a few seconds
+        env.step_async(rng.uniform(-1, 1, (env.num_envs, 2)))
+        env.step_wait()
+    assert env.violations > VIOLATION_LOG and env.contract_violations == 0
+    assert len(env.violation_log) == VIOLATION_LOG
+    assert {e["cause"] for e in env.violation_log} == {"unshielded"}
+    steps = [e["train_step"] for e in env.violation_log]
+    assert steps == sorted(steps) and all(min(e["h"]) < 0 for e in env.violation_log)

@@ -20,7 +20,12 @@ import numpy as np
 from visform.train.lagrangian import CostShapedVecEnv
 from visform.train.observe import extra_dim
 from visform.train.residual import ResidualVecEnv
-from visform.train.vecenv import FormationVecEnv, SlotVecEnv, VelocityObsVecEnv
+from visform.train.vecenv import (
+    VIOLATION_LOG,
+    FormationVecEnv,
+    SlotVecEnv,
+    VelocityObsVecEnv,
+)
 from visform_env.config import ScenarioConfig
 from visform_env.distribution import ScenarioDistribution
 
@@ -59,7 +64,8 @@ class MixtureVecEnv(SlotVecEnv):
                          first.action_space)  # fmt: skip
         bounds = np.cumsum([0] + [g.num_envs for g in self.groups])
         self.slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-        self._retired = {"violations": 0, "steps": 0, "cost": 0.0}
+        self._retired = {"violations": 0, "contract_violations": 0, "steps": 0, "cost": 0.0}
+        self._retired_log: list[dict] = []  # the violation logs of groups redrawn since
         self.redraws = 0
         self._base_seed = seed
         self._start_counters()
@@ -79,8 +85,16 @@ class MixtureVecEnv(SlotVecEnv):
         return self._retired[name] + sum(getattr(g, name) for g in self.groups)
 
     violations = property(lambda self: self._total("violations"))
+    contract_violations = property(lambda self: self._total("contract_violations"))
     steps = property(lambda self: self._total("steps"))
     cost = property(lambda self: self._total("cost"))
+
+    @property
+    def violation_log(self) -> list[dict]:
+        """The first ``VIOLATION_LOG`` violating follower-steps of every group, retired ones
+        first (``train_step``: this env's follower-steps before the step)."""
+        logs = self._retired_log + [e for g in self.groups for e in g.violation_log]
+        return sorted(logs, key=lambda e: e["train_step"])[:VIOLATION_LOG]
 
     def scenarios(self) -> list[str]:
         """The groups' current scenarios' names (``<distribution>_<robots>``)."""
@@ -100,11 +114,16 @@ class MixtureVecEnv(SlotVecEnv):
 
     def step_wait(self):
         obs, rews, dones, infos = [], [], [], []
+        start = self.steps
         for k, g in enumerate(self.groups):
+            logged = len(g.violation_log)
             o, r, d, i = g.step_wait()
+            for entry in g.violation_log[logged:]:  # the group's count -> this env's
+                entry["train_step"] = start
             if d.all():  # every copy's episode ended: the next is in a new scenario
                 for name in self._retired:
                     self._retired[name] += getattr(g, name)
+                self._retired_log = (self._retired_log + g.violation_log)[:VIOLATION_LOG]
                 g = self.groups[k] = self._make(self.sizes[k])
                 o = g.reset()
                 self.redraws += 1

@@ -22,6 +22,8 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
+from visform.baselines.rollout import CONTRACT_STATUSES, steps_in_contract
+from visform.safety.qp import QPStatus
 from visform.safety.shield import with_shield
 from visform.train.observe import VelocityObserver, bounds
 from visform_env.batched import BatchedFormationEnv
@@ -148,6 +150,10 @@ class FormationVecEnv(SlotVecEnv):
         self._actions: np.ndarray | None = None
         self._start_counters()
         self.violations = 0  # follower-steps with a true barrier < 0, since construction
+        # of them, the steps within the shield's contract (its promise broke: 0 is what it
+        # promises; 0 without the shield, which promises nothing), and the first few of all
+        self.contract_violations = 0
+        self.violation_log: list[dict[str, Any]] = []
         self.steps = 0  # follower-steps since construction
         self.cost = 0.0  # summed info["cost"] (leaders out of view) since construction
 
@@ -183,7 +189,8 @@ class FormationVecEnv(SlotVecEnv):
         h = info["barrier"]
         mask = self.env.core.slot_mask
         violated = np.any((h < 0) & mask, axis=-1)  # (copies, followers)
-        self.violations += int(violated.sum())
+        if violated.any():  # rare behind the shield: say which steps, in contract or not
+            self._log_violations(violated, h, info)
         self.steps += n
         rewards = rew.reshape(n).astype(np.float32)
         done_copy = term | trunc
@@ -204,8 +211,65 @@ class FormationVecEnv(SlotVecEnv):
             infos.append(d)
         return obs.reshape(n, -1), rewards, dones, infos
 
+    def _log_violations(self, violated: np.ndarray, h: np.ndarray, info: dict) -> None:
+        """Count the step's follower-steps ``violated`` ``(B, F)`` (a leader's true barrier
+        ``h`` below zero after the step), those within the shield's contract apart
+        (``steps_in_contract``: its QP feasible, every leader it should track with a row, no
+        assumption seen to break), and log the first ``VIOLATION_LOG`` of them."""
+        res = info.get("shield")
+        if res is None:
+            ok = np.zeros_like(violated)
+        else:
+            ok = steps_in_contract(res.status, res.assumption_violated, self.config)
+        self.violations += int(violated.sum())
+        self.contract_violations += int((violated & ok).sum())
+        for b, f in np.argwhere(violated)[: VIOLATION_LOG - len(self.violation_log)]:
+            entry = violation_entry(self.config, info, res, b, f, h, ok)
+            self.violation_log.append(entry | {"train_step": self.steps})
+
     def _attr(self, attr_name: str) -> Any:
         return getattr(self.env, attr_name)
+
+
+#: How many violating follower-steps a training env describes (``violation_log``).
+VIOLATION_LOG = 20
+
+
+def violation_entry(config: ScenarioConfig, info: dict, res, b: int, f: int, h: np.ndarray,
+                    ok: np.ndarray) -> dict[str, Any]:  # fmt: skip
+    """What a training summary says of one follower-step (copy ``b``, follower ``f``) with a
+    true barrier below zero: where and when, the true barriers, and whether the shield's
+    contract covered it (``in_contract``) or which of its conditions failed (``cause``:
+    ``unshielded``; the QP status ``relaxed``, ``invalid`` or ``lost``; ``assumption``, an
+    innovation or a following leader's manoeuvre beyond ``[contract]``; ``tracker``, a
+    tracker the tightening is not derived for)."""
+    b, f = int(b), int(f)
+    entry = {"scenario": config.name, "copy": b, "follower": f, "t": float(info["t"][b]),
+             "h": _floats(h[b, f]), "in_contract": bool(ok[b, f])}  # fmt: skip
+    if res is None:
+        return entry | {"cause": "unshielded"}
+    status = QPStatus(int(res.status[b, f]))
+    if status not in CONTRACT_STATUSES:
+        cause = status.name.lower()
+    elif res.assumption_violated[b, f]:
+        cause = "assumption"
+    else:
+        cause = None if ok[b, f] else "tracker"
+    return entry | {
+        "cause": cause,
+        "status": status.name.lower(),
+        "rows": [bool(x) for x in res.rows[b, f]],
+        "lost": [bool(x) for x in res.lost[b, f]],
+        "barrier_estimate": _floats(res.barrier_est[b, f]),
+        "barrier_predicted": _floats(res.barrier_pred[b, f]),
+        "innovation_px": _floats(res.innovation[b, f]),
+        "slack": _floats(res.slack[b, f]),
+    }
+
+
+def _floats(x: np.ndarray) -> list[float | None]:
+    """JSON numbers (None where not finite: an empty slot, no prediction)."""
+    return [float(v) if np.isfinite(v) else None for v in np.ravel(x)]
 
 
 class VelocityObsVecEnv(PicklableWrapper):
