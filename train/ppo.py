@@ -362,6 +362,11 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         "steps_per_second": model.num_timesteps / max(wall, 1e-9),
         "train_violations": int(venv.violations),
         "train_violation_rate": venv.violations / max(1, venv.steps),
+        # of them, within the shield's contract (its promise broke) and outside it (a
+        # condition of the contract failed: relaxed, lost, an assumption), and the first few
+        "train_contract_violations": int(venv.contract_violations),
+        "train_out_of_contract_violations": int(venv.violations - venv.contract_violations),
+        "train_violation_steps": venv.violation_log,
         # the safe-RL cost per follower-step (leaders out of view, info["cost"])
         "train_cost_rate": venv.cost / max(1, venv.steps),
         "cost_multiplier": float(venv.lam),  # venv: visform.train.lagrangian.CostShapedVecEnv
