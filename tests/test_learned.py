@@ -65,6 +65,12 @@ def test_tiny_run_trains_benchmarks_and_writes_the_table(done):
     for label in ("nominal + shield (cbf)", "PPO", "PPO-Lagrangian + shield"):
         assert f"| paper_single | {label} |" in md
     assert "## Training" in md and "| PPO-Lagrangian + shield | 0 [0, 0] |" in md
+    # training violations in / out of the shield's contract, summed over the seeds: the
+    # unshielded run's are all out of contract (there is none)
+    ppo_row = next(line for line in md.splitlines() if line.startswith("| PPO | "))
+    total = sum(s["train_violations"] for s in tr["ppo"]["seeds"])
+    assert f" | 0 / {total} | " in ppo_row
+    assert all(s["train_contract_violations"] == 0 for s in tr["lagrangian_shield"]["seeds"])
     cells = [json.loads(p.read_text()) for p in (out / "cells").glob("*.json")]
     assert len(cells) == 3 and all(len(c["episodes"]) == 2 for c in cells)
     ppo = next(c for c in cells if c["policy"].endswith("/ppo"))

@@ -208,6 +208,9 @@ def training_record(runs: Path, method: str) -> dict[str, Any]:
                 "train_cost_rate": s["train_cost_rate"],
                 "train_violation_rate": s["train_violation_rate"],
                 "cost_multiplier": s.get("cost_multiplier", 0.0),
+                "train_violations": s["train_violations"],
+                # None: a run from before training told the contract's steps apart
+                "train_contract_violations": s.get("train_contract_violations"),
             }
         )
     pooled = {
@@ -378,6 +381,17 @@ def ablation_lines(rows: list[dict[str, Any]], a: str, b: str, la: str, lb: str)
     return out
 
 
+def _contract_split(seeds: list[dict[str, Any]]) -> str:
+    """``in / out`` of the training violations summed over the seeds (``FormationVecEnv``'s
+    count: within the shield's contract, and outside it; unshielded runs are all out), or
+    ``–`` when a seed's run did not count them apart."""
+    inside = [s["train_contract_violations"] for s in seeds]
+    if not seeds or any(v is None for v in inside):
+        return "–"
+    total = sum(s["train_violations"] for s in seeds)
+    return f"{sum(inside)} / {total - sum(inside)}"
+
+
 def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
     labels, training, sp = result["labels"], result["training"], result["spec"]
     lines = [
@@ -390,14 +404,16 @@ def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         "",
         "## Training",
         "",
-        "| method | train cost rate | train violation rate | cost weight (final λ) | wall s/seed |",
-        "|---|---|---|---|---|",
+        "| method | train cost rate | train violation rate | violations in / out of the "
+        "shield's contract (all seeds) | cost weight (final λ) | wall s/seed |",
+        "|---|---|---|---|---|---|",
     ]
     for t in training.values():
         p = t["pooled"]
         cells = [f"{_f(v[0])} [{_f(v[1])}, {_f(v[2])}]" for v in (
             p["train_cost_rate"], p["train_violation_rate"], p["cost_multiplier"],
             p["wall_time_s"])]  # fmt: skip
+        cells.insert(2, _contract_split(t["seeds"]))
         lines.append(f"| {t['label']} | " + " | ".join(cells) + " |")
     policies = list(labels)
     train_rate = {
