@@ -192,3 +192,90 @@ def test_a_residual_run_is_loaded_as_residual(tmp_path):
     assert rec.length[0] > 0
     policy = factory(type("E", (), {"config": scen, "possible_agents": ["R2"], "num_envs": 1}))
     assert isinstance(policy, ResidualPolicy) and policy.scale == 0.4
+
+
+def test_the_annealed_scale_ramps_then_holds():
+    from visform.train.residual import annealed_scale
+
+    assert annealed_scale(0.0, 0.8, 0.0, 0.0) == 0.8  # off: the final scale throughout
+    assert annealed_scale(0.2, 0.8, 0.5, 0.0) == 0.2
+    assert annealed_scale(0.2, 0.8, 0.5, 0.25) == pytest.approx(0.5)
+    assert annealed_scale(0.2, 0.8, 0.5, 0.5) == pytest.approx(0.8)
+    assert annealed_scale(0.2, 0.8, 0.5, 1.0) == 0.8
+    assert annealed_scale(1.0, 0.3, 1.0, 0.5) == pytest.approx(0.65)  # down works too
+
+
+@given(st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1))
+def test_the_annealed_scale_stays_between_its_ends(start, final, anneal, p, q):
+    from visform.train.residual import annealed_scale
+
+    s = annealed_scale(start, final, anneal, p)
+    assert min(start, final) - 1e-12 <= s <= max(start, final) + 1e-12
+    lo, hi = sorted((p, q))  # monotone in progress, toward the final scale
+    a, b = annealed_scale(start, final, anneal, lo), annealed_scale(start, final, anneal, hi)
+    assert abs(final - b) <= abs(final - a) + 1e-12
+
+
+def test_bad_anneal_options_are_named():
+    for bad in (1.5, -0.1, float("nan"), True):
+        with pytest.raises(ValueError, match=r"^train\.residual_scale_start: expected a number "
+                                             r"in \[0, 1\]"):  # fmt: skip
+            TrainConfig(policy="residual", residual_anneal=0.5, residual_scale_start=bad)
+        with pytest.raises(ValueError, match=r"^train\.residual_anneal: expected a number "
+                                             r"in \[0, 1\]"):  # fmt: skip
+            TrainConfig(policy="residual", residual_anneal=bad)
+    with pytest.raises(ValueError, match=r"^train\.residual_anneal > 0 needs train\.policy"):
+        TrainConfig(residual_anneal=0.5)
+    # at their defaults the fields stay out of config.json (earlier runs keep their keys)
+    assert "residual_anneal" not in TrainConfig().to_dict()
+
+
+def test_a_mixture_sets_the_scale_of_its_groups_and_of_the_next():
+    from visform.train.mixture import MixtureVecEnv
+    from visform.train.residual import set_residual_scale
+    from visform_env.distribution import ScenarioDistribution
+
+    dist = ScenarioDistribution(robots=(3, 4), sets=("episode.max_cycles=3",))
+    env = MixtureVecEnv(dist, 2, 1, residual={"scale": 0.1, "l2": 0.5}, seed=0)
+    assert set_residual_scale(env, 0.6)
+    assert [g.scale for g in env.groups] == [0.6, 0.6]
+    env.reset()
+    for _ in range(4):  # past an episode's end: the groups are redrawn
+        env.step(np.zeros((env.num_envs, 2)))
+    assert env.redraws >= 2 and [g.scale for g in env.groups] == [0.6, 0.6]
+    assert env.residual == {"scale": 0.6, "l2": 0.5}
+    plain = MixtureVecEnv(dist, 2, 1, seed=0)
+    with pytest.raises(RuntimeError, match="not residual"):
+        set_residual_scale(plain, 0.5)
+    assert not set_residual_scale(FormationVecEnv(load_scenario("paper_single"), 1), 0.5)
+
+
+@pytest.mark.training
+def test_an_annealed_run_sets_the_scale_before_each_rollout(tmp_path, monkeypatch):
+    """Four rollouts of 256 steps, the scale from 0 to 0.8 over the first half: 0, 0.4, 0.8,
+    0.8 at the rollouts' starts; the model is evaluated (and loaded) at 0.8."""
+    from visform.train.policy import load_learned_policy
+
+    seen = []
+    original = ResidualVecEnv.set_residual_scale
+
+    def spy(self, scale):
+        seen.append(scale)
+        original(self, scale)
+
+    monkeypatch.setattr(ResidualVecEnv, "set_residual_scale", spy)
+    cfg = TrainConfig(
+        scenario="paper_single", sets=SHORT, timesteps=1024, copies=4, n_steps=64,
+        batch_size=64, n_epochs=1, eval_every=0, eval_episodes=1, checkpoint_every=0,
+        policy="residual", residual_scale=0.8, residual_anneal=0.5, residual_scale_start=0.0,
+    )  # fmt: skip
+    model, _ = train(cfg, tmp_path / "run", progress_bar=False)
+    assert seen == pytest.approx([0.0, 0.4, 0.8, 0.8])
+    env = model.get_env()
+    while not isinstance(env, ResidualVecEnv):  # under VecNormalize, CostShapedVecEnv
+        env = env.venv
+    assert env.scale == 0.8
+    factory = load_learned_policy(tmp_path / "run" / "model.zip")
+    scen = load_scenario("paper_single", SHORT)
+    policy = factory(type("E", (), {"config": scen, "possible_agents": ["R2"], "num_envs": 1}))
+    assert policy.scale == 0.8

@@ -88,6 +88,9 @@ TRAIN_FIELDS: dict[str, tuple[type, Any, Any, str]] = {
     "gradient_steps": (int, 1, 10_000, "an integer in [1, 10000]"),
     "tau": (float, 0.0, 1.0, "a number in (0, 1]"),
     "residual_scale": (float, 0.0, 1.0, "a number in [0, 1] (the correction's authority)"),
+    "residual_scale_start": (float, 0.0, 1.0, "a number in [0, 1] (the authority at step 0)"),
+    "residual_anneal": (float, 0.0, 1.0, "a number in [0, 1] (the share of training the "
+                        "authority ramps over; 0: off)"),  # fmt: skip
     "residual_l2": (float, 0.0, 1e3, "a number in [0, 1000]"),
     "shield_penalty_on": (str, ("action", "learned"), None, "'action' or 'learned'"),
     "late_weight": (float, 0.0, 1e3, "a number in [0, 1000]"),
@@ -175,6 +178,16 @@ class TrainConfig:
     residual_l2: float = _hp(
         0.0, "policy=residual: reward penalty weight on ||s a_policy||^2 (toward 0)", later=True
     )
+    residual_anneal: float = _hp(
+        0.0,
+        "policy=residual: the share of timesteps over which s ramps linearly from "
+        "residual_scale_start to residual_scale, then held (0: residual_scale throughout)",
+        later=True,
+    )
+    residual_scale_start: float = _hp(
+        0.0, "policy=residual, residual_anneal > 0: s at the start of training, in [0, 1]",
+        later=True,
+    )
     shield_penalty_on: str = _hp(
         "action",
         "'action' (shield_penalty on the whole proposal's correction) or 'learned' (only the "
@@ -226,6 +239,11 @@ class TrainConfig:
             raise ValueError(
                 "train.shield_penalty_on='learned' needs train.policy='residual' (only a residual "
                 f"policy has a learned part apart from its nominal one), got {self.policy!r}"
+            )
+        if self.residual_anneal and self.policy != "residual":
+            raise ValueError(
+                "train.residual_anneal > 0 needs train.policy='residual' (it schedules the "
+                f"residual's scale), got policy {self.policy!r}"
             )
         if self.eval_seed + self.eval_episodes - 1 > MAX_SEED:
             bad("eval_seed", f"an integer with eval_seed + eval_episodes - 1 <= {MAX_SEED}")

@@ -19,7 +19,7 @@ import numpy as np
 
 from visform.train.lagrangian import CostShapedVecEnv
 from visform.train.observe import extra_dim
-from visform.train.residual import ResidualVecEnv
+from visform.train.residual import ResidualVecEnv, set_residual_scale
 from visform.train.vecenv import (
     VIOLATION_LOG,
     FormationVecEnv,
@@ -95,6 +95,15 @@ class MixtureVecEnv(SlotVecEnv):
         first (``train_step``: this env's follower-steps before the step)."""
         logs = self._retired_log + [e for g in self.groups for e in g.violation_log]
         return sorted(logs, key=lambda e: e["train_step"])[:VIOLATION_LOG]
+
+    def set_residual_scale(self, scale: float) -> None:
+        """The residual's scale in every group from the next step on, and in the groups
+        drawn later (``visform.train.residual.scale_schedule_callback``)."""
+        if self.residual is None or self.residual is False:
+            raise RuntimeError("MixtureVecEnv.set_residual_scale: its groups are not residual")
+        self.residual = {**({} if self.residual is True else self.residual), "scale": scale}
+        for g in self.groups:
+            set_residual_scale(g, scale)
 
     def scenarios(self) -> list[str]:
         """The groups' current scenarios' names (``<distribution>_<robots>``)."""

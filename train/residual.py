@@ -12,7 +12,12 @@ action head near zero, so training starts from the paper's controller.
 
 Bounded authority. ``s = residual_scale`` in [0, 1] bounds what the correction can do
 (``a_policy`` is in [-1, 1]): 1 is the whole action range, 0 the nominal controller alone, at
-evaluation too (``ResidualPolicy`` reads it from the run's ``config.json``). Two reward terms
+evaluation too (``ResidualPolicy`` reads it from the run's ``config.json``). Annealed:
+``residual_anneal`` ``> 0`` ramps ``s`` during training from ``residual_scale_start``
+linearly to ``residual_scale`` over that share of the run, then holds it
+(``annealed_scale``, set before each rollout by ``scale_schedule_callback``), so the policy
+starts near the nominal controller and is given authority as it learns; the model is
+evaluated at ``residual_scale``, the scale it ends training with. Two reward terms
 pull toward the nominal controller (both on the raw reward, before normalisation):
 
 - ``residual_l2`` ``w``: ``- w ||s a_policy||^2``, a regulariser toward a zero correction;
@@ -47,6 +52,58 @@ def check_scale(scale: float, field: str = "train.residual_scale") -> float:
     if not ok or not 0.0 <= float(scale) <= 1.0:
         raise ValueError(f"{field}: expected a number in [0, 1], got {scale!r}")
     return float(scale)
+
+
+def annealed_scale(start: float, final: float, anneal: float, progress: float) -> float:
+    """The correction's authority after the share ``progress`` in [0, 1] of training: from
+    ``start`` linearly to ``final`` over the first ``anneal`` of it, then ``final``; ``final``
+    throughout when ``anneal = 0`` (``TrainConfig.residual_scale_start``,
+    ``residual_scale``, ``residual_anneal``, each checked in [0, 1] there). A convex
+    combination of two scales in [0, 1], so in [0, 1] itself."""
+    if anneal <= 0.0:
+        return float(final)
+    w = min(1.0, max(0.0, progress) / anneal)
+    return float(start + w * (final - start))
+
+
+def set_residual_scale(venv, scale: float) -> bool:
+    """Set the scale of the residual in ``venv``'s wrapper chain (the first class on it that
+    has ``set_residual_scale``: ``ResidualVecEnv``, or a ``MixtureVecEnv``, which sets its
+    groups' and the one it builds new groups with); False if the chain has none."""
+    while venv is not None:
+        setter = getattr(type(venv), "set_residual_scale", None)
+        if setter is not None:
+            setter(venv, scale)
+            return True
+        venv = vars(venv).get("venv")
+    return False
+
+
+def scale_schedule_callback(cfg):
+    """An SB3 callback that sets the residual's scale (``annealed_scale`` at the run's
+    progress ``num_timesteps / timesteps``) before each rollout, so a rollout's transitions
+    share one scale (PPO's on-policy batch: one action map) and a resumed run, which
+    restarts at a rollout boundary, sets the same scale the uninterrupted one did."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class ScaleSchedule(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            s = scale_at(cfg, self.model.num_timesteps)
+            if not set_residual_scale(self.model.get_env(), s):
+                raise RuntimeError("residual_anneal: the training env has no residual wrapper")
+            self.logger.record("train/residual_scale", s)
+
+        def _on_step(self) -> bool:
+            return True
+
+    return ScaleSchedule()
+
+
+def scale_at(cfg, num_timesteps: int) -> float:
+    """``annealed_scale`` of a ``TrainConfig`` ``cfg`` after ``num_timesteps`` steps."""
+    progress = num_timesteps / cfg.timesteps
+    return annealed_scale(cfg.residual_scale_start, cfg.residual_scale, cfg.residual_anneal,
+                          progress)  # fmt: skip
 
 
 def residual_action(nominal: np.ndarray, correction: np.ndarray, scale: float = 1.0
@@ -88,6 +145,10 @@ class ResidualVecEnv(PicklableWrapper):
         )
         self._obs: np.ndarray | None = None
         self._step: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def set_residual_scale(self, scale: float) -> None:
+        """The correction's authority from the next step on (``scale_schedule_callback``)."""
+        self.scale = check_scale(scale)
 
     def _nominal(self) -> np.ndarray:
         if self._obs is None:
