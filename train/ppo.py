@@ -161,7 +161,7 @@ def evaluate_during_training(
     from visform.train.mixture import eval_scenarios
     from visform.train.observe import observe_factory
     from visform.train.policy import LearnedPolicy
-    from visform.train.residual import residual_factory
+    from visform.train.residual import residual_factory, scale_at
 
     vn = model.get_env()
     obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
@@ -172,7 +172,8 @@ def evaluate_during_training(
 
     factory = observe_factory(factory, cfg.observe)
     if cfg.policy == "residual":
-        factory = residual_factory(factory, cfg.residual_scale)
+        # the scale training is at (residual_anneal), cfg.residual_scale at the end
+        factory = residual_factory(factory, scale_at(cfg, model.num_timesteps))
     ms = []
     for scen in eval_scenarios(cfg, scenario):
         rec = rollout(scen, factory, seeds, shield=cfg.shield)
@@ -321,6 +322,10 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         from visform.train.progress import TqdmCallback
 
         callbacks.append(TqdmCallback(cfg.timesteps, start, desc=f"train {cfg.scenario}"))
+    if cfg.residual_anneal:  # the residual's scale schedule (visform.train.residual)
+        from visform.train.residual import scale_schedule_callback
+
+        callbacks.append(scale_schedule_callback(cfg))
     interrupted = False
     try:
         if remaining > 0:
