@@ -69,8 +69,9 @@ def test_tiny_run_trains_benchmarks_and_writes_the_table(done):
     # unshielded run's are all out of contract (there is none)
     ppo_row = next(line for line in md.splitlines() if line.startswith("| PPO | "))
     total = sum(s["train_violations"] for s in tr["ppo"]["seeds"])
-    assert f" | 0 / {total} | " in ppo_row
+    assert f" | 0 (0) / {total} | " in ppo_row
     assert all(s["train_contract_violations"] == 0 for s in tr["lagrangian_shield"]["seeds"])
+    assert all(s["train_exact_contract_violations"] == 0 for t in tr.values() for s in t["seeds"])
     cells = [json.loads(p.read_text()) for p in (out / "cells").glob("*.json")]
     assert len(cells) == 3 and all(len(c["episodes"]) == 2 for c in cells)
     ppo = next(c for c in cells if c["policy"].endswith("/ppo"))

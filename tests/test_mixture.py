@@ -67,7 +67,7 @@ def test_violations_are_counted_across_redraws_with_this_envs_step():
     for _ in range(100):
         env.step(rng.uniform(-1, 1, (env.num_envs, 2)))
     assert env.redraws >= 4 and env.violations > VIOLATION_LOG
-    assert env.contract_violations == 0
+    assert env.contract_violations == 0 and env.exact_contract_violations == 0
     log = env.violation_log
     assert len(log) == VIOLATION_LOG and all(e["cause"] == "unshielded" for e in log)
     steps = [e["train_step"] for e in log]

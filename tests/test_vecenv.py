@@ -419,6 +419,8 @@ def test_training_violations_are_counted_in_and_out_of_the_contract(triangle):
     env.step_async(np.zeros((env.num_envs, 2)))
     env.step_wait()
     assert env.violations == 2 and env.contract_violations == 1
+    # paper_triangle's camera has no pixel noise: the promise broken was a certain one
+    assert triangle.resolved_contract.pixel_std == 0 and env.exact_contract_violations == 1
     first, second = env.violation_log
     assert first["in_contract"] and first["cause"] is None and first["h"][0] == -0.5
     assert (first["copy"], first["follower"], first["train_step"]) == (0, 0, 0)
@@ -427,6 +429,26 @@ def test_training_violations_are_counted_in_and_out_of_the_contract(triangle):
     import json
 
     json.dumps(env.violation_log, allow_nan=False)  # plain JSON, no NaN
+
+
+def test_with_pixel_noise_an_in_contract_violation_is_not_an_exact_one(triangle):
+    """With pixel noise the contract's promise is a probability (docs/contract.md): such a
+    violation counts within the contract, not among the exact ones, and its entry says the
+    noise bound."""
+    from visform_env.scenario import load_scenario as load
+
+    noisy = load(triangle, ["noise.pixel_std=0.3"])
+
+    def edit(info):
+        info["barrier"][0, 0, 0] = -0.01
+        info["shield"].status[0, 0], info["shield"].assumption_violated[0, 0] = 0, False
+
+    env = _spied(FormationVecEnv(noisy, 1, shield=True, seed=0), edit)
+    env.reset()
+    env.step_async(np.zeros((env.num_envs, 2)))
+    env.step_wait()
+    assert env.contract_violations == 1 and env.exact_contract_violations == 0
+    assert env.violation_log[0]["pixel_std"] == 0.3
 
 
 def test_a_broken_assumption_puts_a_violation_out_of_contract(triangle):

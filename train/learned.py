@@ -211,6 +211,7 @@ def training_record(runs: Path, method: str) -> dict[str, Any]:
                 "train_violations": s["train_violations"],
                 # None: a run from before training told the contract's steps apart
                 "train_contract_violations": s.get("train_contract_violations"),
+                "train_exact_contract_violations": s.get("train_exact_contract_violations"),
             }
         )
     pooled = {
@@ -382,14 +383,16 @@ def ablation_lines(rows: list[dict[str, Any]], a: str, b: str, la: str, lb: str)
 
 
 def _contract_split(seeds: list[dict[str, Any]]) -> str:
-    """``in / out`` of the training violations summed over the seeds (``FormationVecEnv``'s
-    count: within the shield's contract, and outside it; unshielded runs are all out), or
-    ``–`` when a seed's run did not count them apart."""
+    """``in (exact) / out`` of the training violations summed over the seeds
+    (``FormationVecEnv``'s count: within the shield's contract, of them on a camera without
+    pixel noise, where the promise is a certainty, and outside it; unshielded runs are all
+    out), or ``–`` when a seed's run did not count them apart."""
     inside = [s["train_contract_violations"] for s in seeds]
-    if not seeds or any(v is None for v in inside):
+    exact = [s["train_exact_contract_violations"] for s in seeds]
+    if not seeds or any(v is None for v in inside + exact):
         return "–"
     total = sum(s["train_violations"] for s in seeds)
-    return f"{sum(inside)} / {total - sum(inside)}"
+    return f"{sum(inside)} ({sum(exact)}) / {total - sum(inside)}"
 
 
 def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
@@ -404,8 +407,8 @@ def learned_markdown(result: dict[str, Any], rows: list[dict[str, Any]]) -> str:
         "",
         "## Training",
         "",
-        "| method | train cost rate | train violation rate | violations in / out of the "
-        "shield's contract (all seeds) | cost weight (final λ) | wall s/seed |",
+        "| method | train cost rate | train violation rate | violations in (without pixel "
+        "noise) / out of the shield's contract, all seeds | cost weight (final λ) | wall s/seed |",
         "|---|---|---|---|---|---|",
     ]
     for t in training.values():

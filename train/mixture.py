@@ -64,7 +64,8 @@ class MixtureVecEnv(SlotVecEnv):
                          first.action_space)  # fmt: skip
         bounds = np.cumsum([0] + [g.num_envs for g in self.groups])
         self.slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-        self._retired = {"violations": 0, "contract_violations": 0, "steps": 0, "cost": 0.0}
+        self._retired = {"violations": 0, "contract_violations": 0,
+                         "exact_contract_violations": 0, "steps": 0, "cost": 0.0}  # fmt: skip
         self._retired_log: list[dict] = []  # the violation logs of groups redrawn since
         self.redraws = 0
         self._base_seed = seed
@@ -86,6 +87,7 @@ class MixtureVecEnv(SlotVecEnv):
 
     violations = property(lambda self: self._total("violations"))
     contract_violations = property(lambda self: self._total("contract_violations"))
+    exact_contract_violations = property(lambda self: self._total("exact_contract_violations"))
     steps = property(lambda self: self._total("steps"))
     cost = property(lambda self: self._total("cost"))
 

@@ -153,6 +153,9 @@ class FormationVecEnv(SlotVecEnv):
         # of them, the steps within the shield's contract (its promise broke: 0 is what it
         # promises; 0 without the shield, which promises nothing), and the first few of all
         self.contract_violations = 0
+        # of those, on a camera without pixel noise, where the promise is a certainty (with
+        # noise it holds with a probability: docs/contract.md, "With which probability")
+        self.exact_contract_violations = 0
         self.violation_log: list[dict[str, Any]] = []
         self.steps = 0  # follower-steps since construction
         self.cost = 0.0  # summed info["cost"] (leaders out of view) since construction
@@ -223,12 +226,22 @@ class FormationVecEnv(SlotVecEnv):
             ok = steps_in_contract(res.status, res.assumption_violated, self.config)
         self.violations += int(violated.sum())
         self.contract_violations += int((violated & ok).sum())
+        if not noisy_camera(self.config):
+            self.exact_contract_violations += int((violated & ok).sum())
         for b, f in np.argwhere(violated)[: VIOLATION_LOG - len(self.violation_log)]:
             entry = violation_entry(self.config, info, res, b, f, h, ok)
             self.violation_log.append(entry | {"train_step": self.steps})
 
     def _attr(self, attr_name: str) -> Any:
         return getattr(self.env, attr_name)
+
+
+def noisy_camera(config: ScenarioConfig) -> bool:
+    """Whether the shield's contract for ``config`` allows pixel noise or rounding: then its
+    promise holds with a probability (the tightening covers ``shield.robust`` standard
+    deviations), not for certain."""
+    c = config.resolved_contract
+    return c.pixel_std > 0 or c.round_pixels
 
 
 #: How many violating follower-steps a training env describes (``violation_log``).
@@ -245,7 +258,8 @@ def violation_entry(config: ScenarioConfig, info: dict, res, b: int, f: int, h: 
     tracker the tightening is not derived for)."""
     b, f = int(b), int(f)
     entry = {"scenario": config.name, "copy": b, "follower": f, "t": float(info["t"][b]),
-             "h": _floats(h[b, f]), "in_contract": bool(ok[b, f])}  # fmt: skip
+             "h": _floats(h[b, f]), "in_contract": bool(ok[b, f]),
+             "pixel_std": config.resolved_contract.pixel_std}  # fmt: skip
     if res is None:
         return entry | {"cause": "unshielded"}
     status = QPStatus(int(res.status[b, f]))
