@@ -370,6 +370,8 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         # of them, within the shield's contract (its promise broke) and outside it (a
         # condition of the contract failed: relaxed, lost, an assumption), and the first few
         "train_contract_violations": int(venv.contract_violations),
+        # of them, on a camera without pixel noise (the promise a certainty, not a probability)
+        "train_exact_contract_violations": int(venv.exact_contract_violations),
         "train_out_of_contract_violations": int(venv.violations - venv.contract_violations),
         "train_violation_steps": venv.violation_log,
         # the safe-RL cost per follower-step (leaders out of view, info["cost"])
