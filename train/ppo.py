@@ -169,7 +169,7 @@ def evaluate_during_training(
     from visform.train.mixture import eval_scenarios
     from visform.train.observe import observe_factory
     from visform.train.policy import LearnedPolicy
-    from visform.train.residual import residual_factory
+    from visform.train.residual import residual_factory, scale_at
 
     vn = model.get_env()
     obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
@@ -180,7 +180,8 @@ def evaluate_during_training(
 
     factory = observe_factory(factory, cfg.observe)
     if cfg.policy == "residual":
-        factory = residual_factory(factory, cfg.residual_scale)
+        # the scale training is at (residual_anneal), cfg.residual_scale at the end
+        factory = residual_factory(factory, scale_at(cfg, model.num_timesteps))
     ms = []
     for scen in eval_scenarios(cfg, scenario):
         rec = rollout(scen, factory, seeds, shield=cfg.shield)
@@ -330,6 +331,10 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         from visform.train.progress import TqdmCallback
 
         callbacks.append(TqdmCallback(cfg.timesteps, start, desc=f"train {cfg.scenario}"))
+    if cfg.residual_anneal:  # the residual's scale schedule (visform.train.residual)
+        from visform.train.residual import scale_schedule_callback
+
+        callbacks.append(scale_schedule_callback(cfg))
     interrupted = False
     try:
         if remaining > 0:
@@ -371,6 +376,13 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         "steps_per_second": model.num_timesteps / max(wall, 1e-9),
         "train_violations": int(venv.violations),
         "train_violation_rate": venv.violations / max(1, venv.steps),
+        # of them, within the shield's contract (its promise broke) and outside it (a
+        # condition of the contract failed: relaxed, lost, an assumption), and the first few
+        "train_contract_violations": int(venv.contract_violations),
+        # of them, on a camera without pixel noise (the promise a certainty, not a probability)
+        "train_exact_contract_violations": int(venv.exact_contract_violations),
+        "train_out_of_contract_violations": int(venv.violations - venv.contract_violations),
+        "train_violation_steps": venv.violation_log,
         # the safe-RL cost per follower-step (leaders out of view, info["cost"])
         "train_cost_rate": venv.cost / max(1, venv.steps),
         "cost_multiplier": float(venv.lam),  # venv: visform.train.lagrangian.CostShapedVecEnv
