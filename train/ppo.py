@@ -30,6 +30,7 @@ import json
 import time
 import uuid
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -97,6 +98,7 @@ def _first_due(start: int, every: int, rollout: int, minimum: int) -> int:
 def _callbacks(
     cfg: TrainConfig, out: Path, scenario: ScenarioConfig, start_step: int, clock=None,
     resumed: bool = False, identity: dict | None = None,
+    on_checkpoint: Callable[[int], None] | None = None,
 ):  # fmt: skip
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -117,16 +119,22 @@ def _callbacks(
 
         def _on_rollout_start(self) -> None:
             n = self.model.num_timesteps
+            saved = False
             if cfg.checkpoint_every and n >= self.next_ckpt:
                 if clock is not None:
                     setattr(self.model, WALL, clock())
                 save_checkpoint(self.model, out / CHECKPOINT, algorithm(cfg.algorithm), identity)
+                saved = True
                 while self.next_ckpt <= n:
                     self.next_ckpt += cfg.checkpoint_every
             if self.next_eval is not None and n >= self.next_eval:
                 evaluate_during_training(self.model, cfg, scenario, out, self.logger)
                 while self.next_eval <= n:
                     self.next_eval += cfg.eval_every
+            if saved and on_checkpoint is not None:
+                # in the trainer's thread, before the next rollout: the checkpoint (and the
+                # evaluation of this step, if one was due) stay as they are until it returns
+                on_checkpoint(int(n))
 
         def _on_step(self) -> bool:
             return True
@@ -161,7 +169,7 @@ def evaluate_during_training(
     from visform.train.mixture import eval_scenarios
     from visform.train.observe import observe_factory
     from visform.train.policy import LearnedPolicy
-    from visform.train.residual import residual_factory
+    from visform.train.residual import residual_factory, scale_at
 
     vn = model.get_env()
     obs_rms = (vn.obs_rms.mean.copy(), vn.obs_rms.var.copy()) if cfg.normalize_obs else None
@@ -172,7 +180,8 @@ def evaluate_during_training(
 
     factory = observe_factory(factory, cfg.observe)
     if cfg.policy == "residual":
-        factory = residual_factory(factory, cfg.residual_scale)
+        # the scale training is at (residual_anneal), cfg.residual_scale at the end
+        factory = residual_factory(factory, scale_at(cfg, model.num_timesteps))
     ms = []
     for scen in eval_scenarios(cfg, scenario):
         rec = rollout(scen, factory, seeds, shield=cfg.shield)
@@ -252,7 +261,7 @@ def _holds_a_run(out: Path) -> bool:
 
 
 def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust: bool,
-           mutable: bool = False):  # fmt: skip
+           mutable: bool = False, on_checkpoint: Callable[[int], None] | None = None):  # fmt: skip
     """``train`` with the folder's lock held."""
     import torch
 
@@ -316,11 +325,16 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
     def clock() -> float:
         return before + time.perf_counter() - t0
 
-    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume, identity=identity)
+    callbacks = _callbacks(cfg, out, scenario, start, clock, resumed=resume, identity=identity,
+                           on_checkpoint=on_checkpoint)  # fmt: skip
     if progress_bar:
         from visform.train.progress import TqdmCallback
 
         callbacks.append(TqdmCallback(cfg.timesteps, start, desc=f"train {cfg.scenario}"))
+    if cfg.residual_anneal:  # the residual's scale schedule (visform.train.residual)
+        from visform.train.residual import scale_schedule_callback
+
+        callbacks.append(scale_schedule_callback(cfg))
     interrupted = False
     try:
         if remaining > 0:
@@ -362,6 +376,13 @@ def _train(cfg: TrainConfig, out: Path, resume: bool, progress_bar: bool, trust:
         "steps_per_second": model.num_timesteps / max(wall, 1e-9),
         "train_violations": int(venv.violations),
         "train_violation_rate": venv.violations / max(1, venv.steps),
+        # of them, within the shield's contract (its promise broke) and outside it (a
+        # condition of the contract failed: relaxed, lost, an assumption), and the first few
+        "train_contract_violations": int(venv.contract_violations),
+        # of them, on a camera without pixel noise (the promise a certainty, not a probability)
+        "train_exact_contract_violations": int(venv.exact_contract_violations),
+        "train_out_of_contract_violations": int(venv.violations - venv.contract_violations),
+        "train_violation_steps": venv.violation_log,
         # the safe-RL cost per follower-step (leaders out of view, info["cost"])
         "train_cost_rate": venv.cost / max(1, venv.steps),
         "cost_multiplier": float(venv.lam),  # venv: visform.train.lagrangian.CostShapedVecEnv
@@ -402,12 +423,16 @@ def train_run(
 def train(
     cfg: TrainConfig, out: str | Path, resume: bool = False, progress_bar: bool = True,
     trust: bool = False, mutable: bool = False,
+    on_checkpoint: Callable[[int], None] | None = None,
 ):  # fmt: skip
     """Train (or continue) into ``out``; returns ``(model, summary)``. Ctrl-C keeps the last
     checkpoint and says how to continue. Resuming a finished run changes nothing. ``trust``
     resumes a run whose checkpoint was signed elsewhere (a copied folder). ``mutable``: the
     resume may change the hyper-parameters ``MUTABLE`` names for ``cfg.algorithm`` (a PBT
-    exploit), any other difference is refused, naming the field. One run at a time
+    exploit), any other difference is refused, naming the field. ``on_checkpoint(step)`` is
+    called in the trainer's thread after each periodic checkpoint (and that step's evaluation,
+    when one is due), before training goes on: ``out/checkpoint`` is that step's until it
+    returns (a Ray Tune trial copies it there). One run at a time
     per folder: ``out/.lock`` is held throughout (a second ``visform train`` into it is
     refused at once, naming the holder's pid)."""
     require("train", "training")
@@ -417,7 +442,7 @@ def train(
     if resume and not (out / "config.json").is_file():
         raise ValueError(f"--resume {str(out)!r}: no config.json, not a visform training run")
     with folder_lock(out, "training run"):
-        return _train(cfg, out, resume, progress_bar, trust, mutable)
+        return _train(cfg, out, resume, progress_bar, trust, mutable, on_checkpoint)
 
 
 def _config_diff(old: dict, new: dict, ignore: set[str], prefix: str = "") -> list[str]:
