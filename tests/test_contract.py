@@ -15,6 +15,7 @@ from visform.safety.filter import SafetyFilter
 from visform.safety.qp import QPStatus
 from visform.safety.shield import SafetyShield
 from visform_env.config import ConfigError, LeaderConfig
+from visform_env.contract import station_keeping_accel
 from visform_env.scenario import load_scenario
 from visform_env.trajectories import leader_state, trajectory_bounds
 
@@ -379,6 +380,21 @@ def test_every_variant_of_the_full_grid_starts():
         cfg = v.config()
         core = FormationCore(cfg)
         core.reset(core.new_state(2), [np.random.default_rng(0), np.random.default_rng(1)])
+
+
+def test_a_stress_variant_takes_a_set_following_bound():
+    """``visform stress --set shield.follower_leader_accel=...`` reaches the variant's
+    contract (the loose pass that reads the leader's bounds keeps its own off) and is still
+    refused below station keeping, naming the field."""
+    from visform.train.stress.run import Variant
+
+    sets = (("noise.delay_frames", 4), ("shield.follower_leader_accel", 10.0))
+    assert Variant("x", "paper_triangle", sets).config().resolved_contract.follower_leader_accel \
+        == 10.0  # fmt: skip
+    assert Variant("x", "paper_triangle", sets[:1]).config().resolved_contract \
+        .follower_leader_accel == station_keeping_accel(load_scenario("paper_triangle"))
+    with pytest.raises(ConfigError, match=r"shield\.follower_leader_accel"):
+        Variant("x", "paper_triangle", (("shield.follower_leader_accel", 4.9),)).config()
 
 
 @pytest.mark.slow

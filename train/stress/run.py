@@ -79,7 +79,10 @@ _LOOSE = {"contract.leader_speed": 1e9, "contract.leader_accel": 1e9,
 
 
 def _loose(sets: dict[str, Any]) -> dict[str, Any]:
-    return {**_LOOSE, **sets}
+    # the loose pass only reads the leader's trajectory bounds: its contract and following
+    # bound stay off whatever the variant sets (a --set shield.follower_leader_accel would
+    # otherwise be checked against the loose 1e9 m/s^2 leader and refused)
+    return {**sets, **_LOOSE}
 
 
 def contract_for(loose: ScenarioConfig, sets: dict[str, Any]) -> ScenarioConfig:
