@@ -50,7 +50,9 @@ MUTMUT_TESTS = (*TESTS, "tests/test_estimation.py::"
                 "test_bound_speed_point_never_moves_the_estimate_away_from_a_velocity_within_the_bound",
                 "tests/test_estimation.py::test_after_a_gap_the_velocity_is_the_mean_over_it",
                 "tests/test_estimation.py::"
-                "test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared")
+                "test_bound_speed_point_caps_the_velocity_trace_at_four_vmax_squared",
+                "tests/test_dynamics.py::"
+                "test_step_terms_series_match_the_closed_forms_to_rounding_below_the_threshold")
 #: Lines outside those functions that carry a term: the horizon ``j = 1 + D + age`` (and the
 #: robust target's ``D + age``), the velocity age ``W = (g - 1) / 2`` a detection after a gap
 #: leaves (``filter_kernels._pre_one``), the robust target (``_setup_one``).

@@ -388,3 +388,26 @@ def test_scenario_drive_is_the_one_reader_of_dt():
     np.testing.assert_array_equal(drive.lower, [-0.5, -cfg.robot.omega_max])
     np.testing.assert_array_equal(drive.upper, [cfg.robot.v_max, cfg.robot.omega_max])
     assert FormationCore(cfg).dt == 0.02
+
+
+@pytest.mark.parametrize("phi", [9.99e-4, -9.99e-4, 7e-4, 3e-4, -1e-4])
+def test_step_terms_series_match_the_closed_forms_to_rounding_below_the_threshold(phi):
+    """Below ``|phi| = 1e-3`` ``step_terms`` uses the series of ``sin(phi)/phi``,
+    ``(1 - cos phi)/phi`` and their derivatives, which its docstring calls exact to rounding
+    there: against the closed forms in 50-digit arithmetic (mpmath) the terms agree within
+    4e-16 relative (``d sinc``, whose series stops one term earlier, within 5e-15: its next
+    term, ``-phi^5 / 840``, is 3.6e-15 of it at 1e-3), so a wrong sign of a series' last term
+    (5e-15 to 3e-14 at phi = 1e-3, which the coarser tests here let through: mutmut, issue 23)
+    is seen."""
+    mp = pytest.importorskip("mpmath")
+    from visform_env.dynamics import step_terms
+
+    mp.mp.dps = 50
+    p = mp.mpf(phi)
+    sinc = mp.sin(p) / p
+    cosc = (1 - mp.cos(p)) / p
+    want = (sinc, cosc, (mp.cos(p) - sinc) / p, (mp.sin(p) - cosc) / p)
+    T = step_terms(1.0, phi, 1.0)  # v dt = dt = 1: the terms themselves
+    got = (T.dx, T.dy, T.ddx_domega, T.ddy_domega)
+    for g, w, rtol in zip(got, want, (4e-16, 4e-16, 5e-15, 4e-16), strict=True):
+        assert abs(g - float(w)) <= rtol * abs(float(w)), (g, float(w))
