@@ -260,3 +260,24 @@ def test_the_hook_serves_figures_from_outside_docs():
             "train/models/paper_single/training_curve.png"}  # fmt: skip
     assert hook.outside_targets("sub/page.md", "![a](../../CITATION.cff)") == {
         "../../CITATION.cff": "CITATION.cff"}  # fmt: skip
+
+
+def test_the_readme_reproduction_table_is_what_reproduce_wrote():
+    """The README's short table of the paper's claims quotes ``visform reproduce``'s report
+    (docs/reproduction/REPRODUCTION.md) rounded to three decimals: a change that moves the
+    report and leaves the README behind fails here (it did once: 0.155 against 0.1300)."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    table = readme.split("[start:reproduction] -->", 1)[1].split("<!-- --8<-- [end:", 1)[0]
+    report = (ROOT / "docs" / "reproduction" / "REPRODUCTION.md").read_text(encoding="utf-8")
+    cbf = re.search(r"With the CBF, h stays >= 0 throughout.*?min h = ([0-9.]+)", report)
+    tri = re.search(r"min h R3->R1: ([0-9.]+), R3->R2: ([0-9.]+) \(R2->R1: ([0-9.]+)\)", report)
+    err = re.search(r"final R2->R1: ([0-9.]+) m.*?R3->R1: ([0-9.]+) m.*?R3->R2: ([0-9.]+) m",
+                    report)  # fmt: skip
+    assert cbf and tri and err, "REPRODUCTION.md's claim rows changed shape"
+
+    def r3(x: str) -> str:
+        return f"{float(x):.3f}"
+
+    assert f"min h = {r3(cbf[1])}," in table
+    assert f"R3→R1 {r3(tri[1])}, R3→R2 {r3(tri[2])} (R2→R1 {r3(tri[3])})" in table
+    assert f"final \\|e\\|: {r3(err[1])}, {r3(err[2])}, {r3(err[3])} m" in table
