@@ -136,8 +136,12 @@ def test_observer_names_a_misshaped_frame(triangle):
 #: an option is added at its default (``TrainConfig.observe``, then issue 29's algorithm and
 #: residual options). It moved once on purpose: issue 30 keys a trial by its scenario's
 #: contents (the resolved scenario, a file by its bytes' SHA-256), no longer by its path; it
-#: was "d39edf45255cde41" before.
-RESIDUAL_SHIELD_SEED0 = "0ab25f8637e663b6"
+#: was "d39edf45255cde41" before. And once more on purpose: issue 23 left
+#: ``shield.follower_leader_accel`` unset by default (the delay's default: 10 m/s^2 without
+#: delay, 5.0 from one frame on), so the resolved scenario the key hashes holds null where it
+#: held 10.0 and a run trained under the old bound is not resumed as if it were the new one
+#: (it was "0ab25f8637e663b6"; the only difference in what is hashed is that one field).
+RESIDUAL_SHIELD_SEED0 = "6ea28afdc83dcec3"
 
 
 def test_keys_of_runs_from_before_the_option_are_unchanged():
